@@ -1,0 +1,1 @@
+//! zima-embodiments (in progress).

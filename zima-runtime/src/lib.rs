@@ -1,0 +1,1 @@
+//! zima-runtime (in progress).

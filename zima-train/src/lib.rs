@@ -1,0 +1,1 @@
+//! zima-train (in progress).
