@@ -127,6 +127,6 @@ mod tests {
         assert_eq!(b.shape(), &[3, 2]);
         assert!(a.clone().reshape(&[4]).is_err());
         assert!(a.expect_shape("a", &[2, 3]).is_ok());
-        assert!(a.expect_shape("a", &[3, 2]).unwrap_err().to_string().contains("a: expected"));
+        assert!(a.expect_shape("a", &[3, 2]).expect_err("mismatch").to_string().contains("a: expected"));
     }
 }

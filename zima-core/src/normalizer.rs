@@ -48,7 +48,7 @@ pub enum NormalizerError {
     /// The JSON could not be parsed.
     #[error("normaliser {place}: {message}")]
     Parse {
-        /// File name or "<string>".
+        /// File name or `<string>`.
         place: String,
         /// Parser message.
         message: String,
@@ -56,7 +56,7 @@ pub enum NormalizerError {
     /// A schema version this build does not read.
     #[error("normaliser {place}: schema version {found}, this build reads {expected}")]
     Version {
-        /// File name or "<string>".
+        /// File name or `<string>`.
         place: String,
         /// Version in the file.
         found: u32,
@@ -66,7 +66,7 @@ pub enum NormalizerError {
     /// Wrong vector lengths or non-finite bounds in a loaded file.
     #[error("normaliser {place}: {message}")]
     Invalid {
-        /// File name or "<string>".
+        /// File name or `<string>`.
         place: String,
         /// What is wrong.
         message: String,

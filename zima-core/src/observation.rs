@@ -287,7 +287,7 @@ pub struct Canvas {
 }
 
 impl Canvas {
-    /// Packs views into their canonical rows (bilinear resize to the row size, [0,255] → [-1,1]).
+    /// Packs views into their canonical rows (bilinear resize to the row size, `[0, 255]` → `[-1, 1]`).
     ///
     /// Errors when two views share a row or the spec is empty.
     pub fn pack(spec: CanvasSpec, views: &[CameraView]) -> Result<Canvas, ObservationError> {

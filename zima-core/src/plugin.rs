@@ -79,6 +79,54 @@ pub trait Plugin {
     fn build(&self, registry: &mut Registry) -> Result<(), RegistryError>;
 }
 
+/// Depth-first topological ordering of plugins by declared dependencies.
+struct Topo<'a> {
+    plugins: &'a [Box<dyn Plugin>],
+    by_name: &'a BTreeMap<String, usize>,
+    done_before: &'a [String],
+    available: &'a [String],
+    /// 0 = unvisited, 1 = on the stack, 2 = done.
+    state: Vec<u8>,
+    stack: Vec<String>,
+    order: Vec<usize>,
+}
+
+impl Topo<'_> {
+    fn visit(&mut self, i: usize) -> Result<(), RegistryError> {
+        if self.state[i] == 2 {
+            return Ok(());
+        }
+        let name = self.plugins[i].name().to_string();
+        if self.state[i] == 1 {
+            let start = self.stack.iter().position(|s| *s == name).unwrap_or(0);
+            let mut cycle = self.stack[start..].to_vec();
+            cycle.push(name);
+            return Err(RegistryError::DependencyCycle(cycle));
+        }
+        self.state[i] = 1;
+        self.stack.push(name.clone());
+        for dep in self.plugins[i].dependencies() {
+            if self.done_before.contains(&dep) {
+                continue;
+            }
+            match self.by_name.get(&dep) {
+                Some(&j) => self.visit(j)?,
+                None => {
+                    return Err(RegistryError::MissingDependency {
+                        plugin: name,
+                        dependency: dep,
+                        available: self.available.to_vec(),
+                    })
+                }
+            }
+        }
+        self.stack.pop();
+        self.state[i] = 2;
+        self.order.push(i);
+        Ok(())
+    }
+}
+
 /// What a factory can see: the components built before it in the same pipeline.
 #[derive(Clone, Copy, Default)]
 pub struct BuildContext<'a> {
@@ -177,56 +225,19 @@ impl Registry {
         }
         let available: Vec<String> =
             self.plugins.iter().cloned().chain(by_name.keys().cloned()).collect();
-        // Depth-first topological order; `state` 1 = on the stack, 2 = done.
-        let mut state = vec![0u8; plugins.len()];
-        let mut order = Vec::with_capacity(plugins.len());
-        fn visit(
-            i: usize,
-            plugins: &[Box<dyn Plugin>],
-            by_name: &BTreeMap<String, usize>,
-            done_before: &[String],
-            available: &[String],
-            state: &mut [u8],
-            stack: &mut Vec<String>,
-            order: &mut Vec<usize>,
-        ) -> Result<(), RegistryError> {
-            if state[i] == 2 {
-                return Ok(());
-            }
-            let name = plugins[i].name().to_string();
-            if state[i] == 1 {
-                let start = stack.iter().position(|s| *s == name).unwrap_or(0);
-                let mut cycle = stack[start..].to_vec();
-                cycle.push(name);
-                return Err(RegistryError::DependencyCycle(cycle));
-            }
-            state[i] = 1;
-            stack.push(name.clone());
-            for dep in plugins[i].dependencies() {
-                if done_before.contains(&dep) {
-                    continue;
-                }
-                match by_name.get(&dep) {
-                    Some(&j) => visit(j, plugins, by_name, done_before, available, state, stack, order)?,
-                    None => {
-                        return Err(RegistryError::MissingDependency {
-                            plugin: name,
-                            dependency: dep,
-                            available: available.to_vec(),
-                        })
-                    }
-                }
-            }
-            stack.pop();
-            state[i] = 2;
-            order.push(i);
-            Ok(())
-        }
-        let done_before = self.plugins.clone();
+        let mut topo = Topo {
+            plugins: &plugins,
+            by_name: &by_name,
+            done_before: &self.plugins,
+            available: &available,
+            state: vec![0u8; plugins.len()],
+            stack: Vec::new(),
+            order: Vec::with_capacity(plugins.len()),
+        };
         for i in 0..plugins.len() {
-            let mut stack = Vec::new();
-            visit(i, &plugins, &by_name, &done_before, &available, &mut state, &mut stack, &mut order)?;
+            topo.visit(i)?;
         }
+        let order = topo.order;
         for i in order {
             let p = &plugins[i];
             self.building = p.name().to_string();
