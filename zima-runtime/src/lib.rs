@@ -1,1 +1,25 @@
-//! zima-runtime (in progress).
+//! # zima-runtime
+//!
+//! The program that runs a policy: the plugin registry of everything built in
+//! ([`builtin_registry`]), pipelines from config files, and the `zima` command-line tool
+//! (`src/bin/zima.rs`, subcommands in [`cli`]).
+//!
+//! The asynchronous Slow/Fast executor, the QP safety projection, ROS 2, MCAP recording and the
+//! policy server arrive with the runtime issue; this crate already owns the registry and CLI.
+#![warn(missing_docs)]
+
+pub mod cli;
+pub mod safety;
+
+use zima_core::plugin::{Plugin, Registry, RegistryError};
+
+/// Every plugin compiled into this build, in no particular order (the registry orders them by
+/// their declared dependencies).
+pub fn builtin_plugins() -> Vec<Box<dyn Plugin>> {
+    Vec::new()
+}
+
+/// A registry holding every built-in plugin.
+pub fn builtin_registry() -> Result<Registry, RegistryError> {
+    Registry::with_plugins(builtin_plugins())
+}

@@ -1,0 +1,82 @@
+//! `zima` — one binary for everything: data, training, evaluation, serving, robots.
+//!
+//! Run `zima --help` or `zima <command> --help` for what each command does.
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use zima_runtime::{builtin_registry, cli};
+
+#[derive(Parser)]
+#[command(name = "zima", version, about = "World Action Models in Rust: train, evaluate and run Slow/Fast robot policies.")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List every built-in plugin and the components it registers (JSON).
+    Plugins,
+    /// Build every component a pipeline config names and report them (JSON); fails with the
+    /// file, key and expectation on a bad config.
+    Check {
+        /// The pipeline config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// The main job on the built-in default: runs every stage of the pipeline this build has
+    /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
+    Demo {
+        /// A much shorter run (used by CI).
+        #[arg(long)]
+        smoke: bool,
+        /// Folder for run outputs.
+        #[arg(long, default_value = "runs")]
+        out: PathBuf,
+        /// Seed of the generated data.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Plugins => {
+            let reg = builtin_registry()?;
+            println!("{}", serde_json::to_string_pretty(&cli::pipeline::plugins_report(&reg))?);
+        }
+        Command::Check { config } => {
+            let reg = builtin_registry()?;
+            println!("{}", serde_json::to_string_pretty(&cli::pipeline::check_report(&reg, &config)?)?);
+        }
+        Command::Demo { smoke, out, seed } => {
+            let reg = builtin_registry()?;
+            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed })?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the whole cause chain.
+            // One line: the cause chain, skipping causes the previous message already quotes.
+            let mut line = String::new();
+            for cause in e.chain() {
+                let c = cause.to_string();
+                if !line.contains(&c) {
+                    if !line.is_empty() {
+                        line.push_str(": ");
+                    }
+                    line.push_str(&c);
+                }
+            }
+            eprintln!("zima: error: {}", line.replace('\n', " "));
+            ExitCode::FAILURE
+        }
+    }
+}

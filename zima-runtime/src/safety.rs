@@ -1,0 +1,766 @@
+//! The QP safety projection (SPEC §8): every outgoing chunk of joint-position commands is
+//! projected onto the robot's constraints before it reaches the robot.
+//!
+//! # The problem
+//! Variables `x[h, j]` (H steps × n dims, the embodiment's [`Limits::dims`] order). With targets
+//! `a[h, j]` (the raw chunk, first clipped to the position box; non-finite entries replaced by
+//! the hold position with a tiny weight), weights `w_j` and control period `dt`:
+//!
+//! ```text
+//! minimise   ½ Σ w_j (x[h,j] − a[h,j])²
+//! subject to lower_j ≤ x[h,j] ≤ upper_j                          (position, gripper range)
+//!            |x[h,j] − x[h−1,j]| ≤ v_j·dt                         (velocity; x[−1] = measured q)
+//!            |x[h,j] − 2x[h−1,j] + x[h−2,j]| ≤ a_j·dt²            (acceleration; x[−2] = q − q̇·dt)
+//!            box_min ≤ p_c(q_ref,h) + J_c(q_ref,h)(x_h − q_ref,h) ≤ box_max   (EEF workspace,
+//!                                                                  per chain c, linearised)
+//! ```
+//! solved with **clarabel** (interior point). The workspace rows are linearised at the clipped
+//! targets; after a solve, forward kinematics checks the box and, when it is violated by more
+//! than [`WORKSPACE_TOL`], the rows are re-linearised at the solution (at most
+//! [`MAX_SQP_ITERS`] solves).
+//!
+//! Fast path: when the clipped targets already satisfy every constraint, they are the optimum
+//! and are returned without a solve.
+//!
+//! # Guarantees and fallback
+//! Every returned command is finite and inside the position limits (a final clamp absorbs the
+//! solver's tolerance; the velocity/acceleration rows are tightened by a relative 1e-6 so the
+//! clamp cannot push them over). The output is checked against every limit; when the QP is
+//! infeasible (e.g. the robot moves too fast to stop before a limit, or starts outside them),
+//! fails, or its output does not pass the check, the documented fallback is returned instead:
+//! **decelerate to hold** — every joint brakes from its measured velocity at its acceleration
+//! limit to a stop, clamped to the position limits — and a [`SafetyEvent`] says why. If the
+//! measured state itself is not finite, the last safe command is held; with no safe command
+//! yet, [`SafetyError::NoSafeCommand`] is returned and nothing must be sent.
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+use zima_core::embodiment::{Aabb, DimLimit, Embodiment, Kinematics, Limits, NativeChunk};
+
+/// Largest FK violation of the workspace box accepted after the SQP refinements (metres).
+pub const WORKSPACE_TOL: f64 = 1e-3;
+/// Most QP solves per projection (1 + re-linearisations of the workspace rows).
+pub const MAX_SQP_ITERS: usize = 3;
+/// Relative tightening of velocity/acceleration rows, absorbing solver tolerance.
+const TIGHTEN: f64 = 1e-6;
+/// Tolerance of the limit check on outputs (relative to each bound, plus 1e-9 absolute).
+const CHECK_TOL: f64 = 1e-6;
+
+/// Errors of the safety projection.
+#[derive(Debug, thiserror::Error)]
+pub enum SafetyError {
+    /// The raw chunk's width does not match the limits.
+    #[error("raw chunk has {got} dims per step, the embodiment's limits have {expected}")]
+    Dims {
+        /// Limit dims.
+        expected: usize,
+        /// Chunk dims.
+        got: usize,
+    },
+    /// A measured vector has the wrong length.
+    #[error("measured {what} has {got} values, expected {expected}")]
+    Measured {
+        /// Which vector.
+        what: &'static str,
+        /// Expected length.
+        expected: usize,
+        /// Actual length.
+        got: usize,
+    },
+    /// The limits themselves are unusable (NaN, lower > upper, non-positive rates).
+    #[error("limit of '{name}' is unusable: {why}")]
+    BadLimit {
+        /// Dim name.
+        name: String,
+        /// Why.
+        why: String,
+    },
+    /// The measured state is not finite and no safe command was ever produced.
+    #[error("measured state is not finite and there is no previous safe command to hold")]
+    NoSafeCommand,
+    /// A workspace chain's joints could not be matched to command dims.
+    #[error("workspace chain '{chain}': {why}")]
+    Chain {
+        /// Chain.
+        chain: String,
+        /// Why.
+        why: String,
+    },
+}
+
+/// Why a projection did not return the QP's (or the fast path's) result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "event")]
+pub enum SafetyEvent {
+    /// The QP had no feasible point (or clarabel stopped without a solution).
+    Infeasible {
+        /// Solver status.
+        status: String,
+    },
+    /// The solution failed the output check (numbers say by how much).
+    CheckFailed {
+        /// What was violated.
+        what: String,
+    },
+    /// The measured state was not finite: the last safe command was held.
+    HeldLast,
+}
+
+/// How a chunk was produced.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "outcome")]
+pub enum Outcome {
+    /// The raw chunk (after clipping) already satisfied every limit.
+    Unchanged,
+    /// The QP's solution.
+    Projected {
+        /// Number of QP solves.
+        solves: usize,
+    },
+    /// The fallback chunk.
+    Fallback {
+        /// Why.
+        event: SafetyEvent,
+    },
+}
+
+/// A projected chunk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Projection {
+    /// The safe commands, `[H, n]`.
+    pub chunk: NativeChunk,
+    /// How they were produced.
+    pub outcome: Outcome,
+    /// Wall time of the projection (µs).
+    pub micros: f64,
+    /// Largest change from the clipped raw target.
+    pub max_change: f64,
+}
+
+/// Settings of the projector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SafetyConfig {
+    /// Control period (s).
+    pub dt: f64,
+    /// Per-dim objective weights (default 1).
+    pub weights: Option<Vec<f64>>,
+    /// Enforce the workspace boxes of [`Limits::workspace`].
+    pub workspace: bool,
+}
+
+impl Default for SafetyConfig {
+    fn default() -> SafetyConfig {
+        SafetyConfig { dt: 1.0 / 15.0, weights: None, workspace: true }
+    }
+}
+
+/// A workspace chain resolved to command dims.
+struct Chain {
+    name: String,
+    aabb: Aabb,
+    /// For each chain joint: (index in the native state, index in the command dims).
+    joints: Vec<(usize, usize)>,
+}
+
+/// Projects chunks onto an embodiment's limits; keeps the last safe command.
+pub struct SafetyProjector {
+    dims: Vec<DimLimit>,
+    weights: Vec<f64>,
+    dt: f64,
+    chains: Vec<Chain>,
+    last_safe: Option<Vec<f64>>,
+}
+
+fn check_limits(dims: &[DimLimit]) -> Result<(), SafetyError> {
+    for d in dims {
+        let bad = |why: &str| SafetyError::BadLimit { name: d.name.clone(), why: why.into() };
+        if ![d.lower, d.upper, d.velocity, d.acceleration].iter().all(|v| v.is_finite()) {
+            return Err(bad("non-finite value"));
+        }
+        if d.lower > d.upper {
+            return Err(bad("lower > upper"));
+        }
+        if d.velocity <= 0.0 || d.acceleration <= 0.0 {
+            return Err(bad("velocity and acceleration limits must be positive"));
+        }
+    }
+    Ok(())
+}
+
+impl SafetyProjector {
+    /// A projector for explicit limits (no workspace chains).
+    pub fn from_limits(limits: &Limits, config: &SafetyConfig) -> Result<SafetyProjector, SafetyError> {
+        check_limits(&limits.dims)?;
+        let n = limits.dims.len();
+        let weights = match &config.weights {
+            Some(w) if w.len() == n && w.iter().all(|x| x.is_finite() && *x > 0.0) => w.clone(),
+            Some(w) => {
+                return Err(SafetyError::BadLimit {
+                    name: "weights".into(),
+                    why: format!("need {n} positive finite weights, got {}", w.len()),
+                })
+            }
+            None => vec![1.0; n],
+        };
+        if !(config.dt.is_finite() && config.dt > 0.0) {
+            return Err(SafetyError::BadLimit { name: "dt".into(), why: "must be positive".into() });
+        }
+        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), last_safe: None })
+    }
+
+    /// A projector for an embodiment: its limits and, when enabled, its workspace boxes
+    /// (chain joints matched to command dims by name).
+    pub fn for_embodiment(emb: &dyn Embodiment, config: &SafetyConfig) -> Result<SafetyProjector, SafetyError> {
+        let limits = emb.limits();
+        let mut p = SafetyProjector::from_limits(&limits, config)?;
+        if !config.workspace {
+            return Ok(p);
+        }
+        let Some(kin) = emb.kinematics() else { return Ok(p) };
+        let names = emb.state_names();
+        for (chain, aabb) in &limits.workspace {
+            let err = |why: String| SafetyError::Chain { chain: chain.clone(), why };
+            let idx = kin.chain_joints(chain).ok_or_else(|| err("unknown chain".into()))?;
+            let mut joints = Vec::new();
+            for si in idx {
+                let name = names.get(si).ok_or_else(|| err(format!("state index {si} out of range")))?;
+                let ci = p
+                    .dims
+                    .iter()
+                    .position(|d| &d.name == name)
+                    .ok_or_else(|| err(format!("joint '{name}' is not a command dim")))?;
+                joints.push((si, ci));
+            }
+            p.chains.push(Chain { name: chain.clone(), aabb: *aabb, joints });
+        }
+        Ok(p)
+    }
+
+    /// Number of command dims.
+    pub fn dims(&self) -> usize {
+        self.dims.len()
+    }
+
+    /// Projects `raw` given the measured command-space position `q` (and velocity `qd`, zero if
+    /// unknown). `state` is the full native state for FK (needed only with workspace chains).
+    pub fn project(
+        &mut self,
+        raw: &NativeChunk,
+        q: &[f64],
+        qd: Option<&[f64]>,
+        state: Option<&[f64]>,
+        kin: Option<&dyn Kinematics>,
+    ) -> Result<Projection, SafetyError> {
+        let t0 = Instant::now();
+        let n = self.dims.len();
+        if raw.dim != n || raw.values.len() % n.max(1) != 0 {
+            return Err(SafetyError::Dims { expected: n, got: raw.dim });
+        }
+        if q.len() != n {
+            return Err(SafetyError::Measured { what: "position", expected: n, got: q.len() });
+        }
+        let zeros = vec![0.0; n];
+        let qd = qd.unwrap_or(&zeros);
+        if qd.len() != n {
+            return Err(SafetyError::Measured { what: "velocity", expected: n, got: qd.len() });
+        }
+        let h = raw.horizon();
+        if !q.iter().chain(qd).all(|v| v.is_finite()) {
+            let last = self.last_safe.clone().ok_or(SafetyError::NoSafeCommand)?;
+            let values: Vec<f64> = (0..h).flat_map(|_| last.iter().copied()).collect();
+            return Ok(self.finish(t0, values, raw, Outcome::Fallback { event: SafetyEvent::HeldLast }, n));
+        }
+        // Targets: clipped to the box; non-finite → hold position (tiny weight).
+        let hold: Vec<f64> = (0..n).map(|j| q[j].clamp(self.dims[j].lower, self.dims[j].upper)).collect();
+        let mut target = vec![0.0; h * n];
+        let mut weight = vec![0.0; h * n];
+        for s in 0..h {
+            for j in 0..n {
+                let a = raw.values[s * n + j];
+                let d = &self.dims[j];
+                let (t, w) = if a.is_finite() { (a.clamp(d.lower, d.upper), self.weights[j]) } else { (hold[j], 1e-3 * self.weights[j]) };
+                target[s * n + j] = t;
+                weight[s * n + j] = w;
+            }
+        }
+        let state_vec = state.map(<[f64]>::to_vec);
+        let use_ws = !self.chains.is_empty() && kin.is_some() && state_vec.is_some();
+        let ws_ok = |x: &[f64]| -> Result<(), String> {
+            if !use_ws {
+                return Ok(());
+            }
+            self.workspace_violation(x, kin, state_vec.as_deref())
+        };
+        if self.check(&target, q, qd).is_ok() && ws_ok(&target).is_ok() {
+            return Ok(self.finish(t0, target.clone(), raw, Outcome::Unchanged, n));
+        }
+        if !use_ws {
+            return Ok(self.project_separable(t0, raw, &target, &weight, q, qd));
+        }
+        let mut lin = target.clone();
+        let mut solves = 0;
+        let mut event = None;
+        let mut result = None;
+        while solves < MAX_SQP_ITERS {
+            solves += 1;
+            match self.solve(&self.dims, &target, &weight, q, qd, if use_ws { Some((&lin, kin, state_vec.as_deref())) } else { None }) {
+                Ok(mut x) => {
+                    self.clamp_box(&mut x);
+                    if let Err(what) = self.check(&x, q, qd) {
+                        event = Some(SafetyEvent::CheckFailed { what });
+                        break;
+                    }
+                    match ws_ok(&x) {
+                        Ok(()) => {
+                            result = Some(x);
+                            break;
+                        }
+                        Err(what) => {
+                            event = Some(SafetyEvent::CheckFailed { what });
+                            lin = x;
+                        }
+                    }
+                }
+                Err(status) => {
+                    event = Some(SafetyEvent::Infeasible { status });
+                    break;
+                }
+            }
+        }
+        match result {
+            Some(x) => Ok(self.finish(t0, x, raw, Outcome::Projected { solves }, n)),
+            None => {
+                let fb = self.decelerate(q, qd, h);
+                let event = event.unwrap_or(SafetyEvent::CheckFailed { what: "no solution".into() });
+                Ok(self.finish(t0, fb, raw, Outcome::Fallback { event }, n))
+            }
+        }
+    }
+
+    /// Without workspace rows the QP separates by joint: each joint is an H-variable QP, and a
+    /// joint whose targets already satisfy its limits is its own optimum (no solve).
+    fn project_separable(&mut self, t0: Instant, raw: &NativeChunk, target: &[f64], weight: &[f64], q: &[f64], qd: &[f64]) -> Projection {
+        let n = self.dims.len();
+        let h = target.len() / n;
+        let mut x = target.to_vec();
+        let mut solves = 0;
+        let mut failure = None;
+        for j in 0..n {
+            let dims = &self.dims[j..j + 1];
+            let tj: Vec<f64> = (0..h).map(|s| target[s * n + j]).collect();
+            if Self::check_dims(dims, self.dt, &tj, &q[j..j + 1], &qd[j..j + 1]).is_ok() {
+                continue;
+            }
+            let wj: Vec<f64> = (0..h).map(|s| weight[s * n + j]).collect();
+            solves += 1;
+            match self.solve(dims, &tj, &wj, &q[j..j + 1], &qd[j..j + 1], None) {
+                Ok(xj) => {
+                    for s in 0..h {
+                        x[s * n + j] = xj[s];
+                    }
+                }
+                Err(status) => {
+                    failure = Some(SafetyEvent::Infeasible { status: format!("{}: {status}", self.dims[j].name) });
+                    break;
+                }
+            }
+        }
+        if failure.is_none() {
+            self.clamp_box(&mut x);
+            match self.check(&x, q, qd) {
+                Ok(()) => return self.finish(t0, x, raw, Outcome::Projected { solves }, n),
+                Err(what) => failure = Some(SafetyEvent::CheckFailed { what }),
+            }
+        }
+        let fb = self.decelerate(q, qd, h);
+        let event = failure.unwrap_or(SafetyEvent::CheckFailed { what: "no solution".into() });
+        self.finish(t0, fb, raw, Outcome::Fallback { event }, n)
+    }
+
+    fn finish(&mut self, t0: Instant, values: Vec<f64>, raw: &NativeChunk, outcome: Outcome, n: usize) -> Projection {
+        let max_change = values
+            .iter()
+            .zip(&raw.values)
+            .map(|(x, a)| if a.is_finite() { (x - a).abs() } else { 0.0 })
+            .fold(0.0, f64::max);
+        if values.len() >= n && n > 0 {
+            self.last_safe = Some(values[..n].to_vec());
+        }
+        Projection { chunk: NativeChunk { dim: n, values }, outcome, micros: t0.elapsed().as_secs_f64() * 1e6, max_change }
+    }
+
+    fn clamp_box(&self, x: &mut [f64]) {
+        let n = self.dims.len();
+        for (i, v) in x.iter_mut().enumerate() {
+            let d = &self.dims[i % n];
+            *v = if v.is_finite() { v.clamp(d.lower, d.upper) } else { f64::NAN };
+        }
+    }
+
+    /// Checks position, velocity and acceleration limits of `x` from `(q, qd)`.
+    pub fn check(&self, x: &[f64], q: &[f64], qd: &[f64]) -> Result<(), String> {
+        Self::check_dims(&self.dims, self.dt, x, q, qd)
+    }
+
+    fn check_dims(dims: &[DimLimit], dt: f64, x: &[f64], q: &[f64], qd: &[f64]) -> Result<(), String> {
+        let n = dims.len();
+        let h = x.len() / n.max(1);
+        let tol = |b: f64| b * CHECK_TOL + 1e-9;
+        for s in 0..h {
+            for (j, d) in dims.iter().enumerate() {
+                let v = x[s * n + j];
+                if !v.is_finite() || v < d.lower || v > d.upper {
+                    return Err(format!("step {s} {}: position {v} outside [{}, {}]", d.name, d.lower, d.upper));
+                }
+                let prev = if s == 0 { q[j] } else { x[(s - 1) * n + j] };
+                let prev2 = match s {
+                    0 => q[j] - qd[j] * dt,
+                    1 => q[j],
+                    _ => x[(s - 2) * n + j],
+                };
+                let vb = d.velocity * dt;
+                if (v - prev).abs() > vb + tol(vb) {
+                    return Err(format!("step {s} {}: velocity {} > {}", d.name, (v - prev).abs() / dt, d.velocity));
+                }
+                let ab = d.acceleration * dt * dt;
+                let acc = v - 2.0 * prev + prev2;
+                if acc.abs() > ab + tol(ab) {
+                    return Err(format!("step {s} {}: acceleration {} > {}", d.name, acc.abs() / (dt * dt), d.acceleration));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn full_state(&self, chain: &Chain, x_step: &[f64], state: &[f64]) -> Vec<f64> {
+        let mut s = state.to_vec();
+        for &(si, ci) in &chain.joints {
+            if si < s.len() {
+                s[si] = x_step[ci];
+            }
+        }
+        s
+    }
+
+    fn workspace_violation(&self, x: &[f64], kin: Option<&dyn Kinematics>, state: Option<&[f64]>) -> Result<(), String> {
+        let (Some(kin), Some(state)) = (kin, state) else { return Ok(()) };
+        let n = self.dims.len();
+        for s in 0..x.len() / n {
+            for c in &self.chains {
+                let full = self.full_state(c, &x[s * n..(s + 1) * n], state);
+                let pose = kin.fk(&c.name, &full).map_err(|e| e.to_string())?;
+                for a in 0..3 {
+                    let p = pose.p[a];
+                    if p < c.aabb.min[a] - WORKSPACE_TOL || p > c.aabb.max[a] + WORKSPACE_TOL {
+                        return Err(format!("step {s} chain {}: EEF axis {a} at {p:.4} outside [{}, {}]", c.name, c.aabb.min[a], c.aabb.max[a]));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds and solves the QP; returns the solution or the solver status.
+    fn solve(
+        &self,
+        dims: &[DimLimit],
+        target: &[f64],
+        weight: &[f64],
+        q: &[f64],
+        qd: &[f64],
+        ws: Option<(&[f64], Option<&dyn Kinematics>, Option<&[f64]>)>,
+    ) -> Result<Vec<f64>, String> {
+        let n = dims.len();
+        let h = target.len() / n;
+        let nv = h * n;
+        // Rows as sparse (col, value) lists with a right-hand side: row·x ≤ b.
+        let mut rows: Vec<(Vec<(usize, f64)>, f64)> = Vec::with_capacity(nv * 6);
+        let dt = self.dt;
+        for s in 0..h {
+            for (j, d) in dims.iter().enumerate() {
+                let i = s * n + j;
+                rows.push((vec![(i, 1.0)], d.upper));
+                rows.push((vec![(i, -1.0)], -d.lower));
+                let vb = d.velocity * dt * (1.0 - TIGHTEN);
+                // x_s − x_{s−1} within ±vb
+                let (mut lhs, c) = if s == 0 { (vec![(i, 1.0)], -q[j]) } else { (vec![(i, 1.0), (i - n, -1.0)], 0.0) };
+                rows.push((lhs.clone(), vb - c));
+                for e in lhs.iter_mut() {
+                    e.1 = -e.1;
+                }
+                rows.push((lhs, vb + c));
+                let ab = d.acceleration * dt * dt * (1.0 - TIGHTEN);
+                // x_s − 2x_{s−1} + x_{s−2}: constants from the measured state where s < 2.
+                let (mut lhs, c) = match s {
+                    0 => (vec![(i, 1.0)], -2.0 * q[j] + (q[j] - qd[j] * dt)),
+                    1 => (vec![(i, 1.0), (i - n, -2.0)], q[j]),
+                    _ => (vec![(i, 1.0), (i - n, -2.0), (i - 2 * n, 1.0)], 0.0),
+                };
+                rows.push((lhs.clone(), ab - c));
+                for e in lhs.iter_mut() {
+                    e.1 = -e.1;
+                }
+                rows.push((lhs, ab + c));
+            }
+        }
+        if let Some((lin, Some(kin), Some(state))) = ws {
+            for s in 0..h {
+                for c in &self.chains {
+                    let full = self.full_state(c, &lin[s * n..(s + 1) * n], state);
+                    let pose = kin.fk(&c.name, &full).map_err(|e| e.to_string())?;
+                    let jac = kin.jacobian(&c.name, &full).map_err(|e| e.to_string())?;
+                    let nj = c.joints.len();
+                    if jac.len() != 6 * nj {
+                        return Err(format!("jacobian of {} has {} entries, expected {}", c.name, jac.len(), 6 * nj));
+                    }
+                    for a in 0..3 {
+                        // p + J (x − x_lin) ≤ max  and  ≥ min
+                        let mut lhs = Vec::with_capacity(nj);
+                        let mut jx = 0.0;
+                        for (k, &(_, ci)) in c.joints.iter().enumerate() {
+                            let jv = jac[a * nj + k];
+                            lhs.push((s * n + ci, jv));
+                            jx += jv * lin[s * n + ci];
+                        }
+                        rows.push((lhs.clone(), c.aabb.max[a] - pose.p[a] + jx));
+                        let neg: Vec<(usize, f64)> = lhs.iter().map(|&(i, v)| (i, -v)).collect();
+                        rows.push((neg, -(c.aabb.min[a] - pose.p[a] + jx)));
+                    }
+                }
+            }
+        }
+        let m = rows.len();
+        // CSC of A (m × nv).
+        let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nv];
+        for (r, (lhs, _)) in rows.iter().enumerate() {
+            for &(c, v) in lhs {
+                cols[c].push((r, v));
+            }
+        }
+        let mut colptr = Vec::with_capacity(nv + 1);
+        let mut rowval = Vec::new();
+        let mut nzval = Vec::new();
+        colptr.push(0);
+        for col in &cols {
+            for &(r, v) in col {
+                rowval.push(r);
+                nzval.push(v);
+            }
+            colptr.push(rowval.len());
+        }
+        let a = CscMatrix::new(m, nv, colptr, rowval, nzval);
+        let b: Vec<f64> = rows.iter().map(|(_, b)| *b).collect();
+        let p = CscMatrix::new(nv, nv, (0..=nv).collect(), (0..nv).collect(), weight.to_vec());
+        let lin_q: Vec<f64> = target.iter().zip(weight).map(|(t, w)| -t * w).collect();
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .max_iter(50)
+            .tol_gap_abs(1e-9)
+            .tol_gap_rel(1e-9)
+            .tol_feas(1e-9)
+            .build()
+            .map_err(|e| format!("settings: {e:?}"))?;
+        let cones = [NonnegativeConeT(m)];
+        let mut solver = DefaultSolver::new(&p, &lin_q, &a, &b, &cones, settings).map_err(|e| format!("setup: {e:?}"))?;
+        solver.solve();
+        match solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => Ok(solver.solution.x.clone()),
+            other => Err(format!("{other:?}")),
+        }
+    }
+
+    /// The fallback: brake every joint at its acceleration limit to a stop, clamped to the box.
+    pub fn decelerate(&self, q: &[f64], qd: &[f64], h: usize) -> Vec<f64> {
+        let n = self.dims.len();
+        let mut out = vec![0.0; h * n];
+        for (j, d) in self.dims.iter().enumerate() {
+            let mut x = q[j];
+            let mut v = qd[j].clamp(-d.velocity, d.velocity);
+            for s in 0..h {
+                let dv = d.acceleration * self.dt * (1.0 - TIGHTEN);
+                v = if v.abs() <= dv { 0.0 } else { v - dv * v.signum() };
+                x += v * self.dt;
+                x = x.clamp(d.lower, d.upper);
+                out[s * n + j] = x;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+
+    fn limits(n: usize) -> Limits {
+        Limits {
+            dims: (0..n)
+                .map(|j| DimLimit {
+                    name: format!("j{j}"),
+                    lower: -1.0 - 0.1 * j as f64,
+                    upper: 1.0 + 0.2 * j as f64,
+                    velocity: 1.5,
+                    acceleration: 8.0,
+                })
+                .collect(),
+            workspace: vec![],
+        }
+    }
+
+    struct Rng(u64);
+    impl Rng {
+        fn u(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+        }
+        fn range(&mut self, lo: f64, hi: f64) -> f64 {
+            lo + (hi - lo) * self.u()
+        }
+    }
+
+    /// An independent dense ADMM solve (OSQP-style) of the same QP for comparison.
+    fn admm(p: &SafetyProjector, target: &[f64], q: &[f64], qd: &[f64]) -> Vec<f64> {
+        let n = p.dims.len();
+        let h = target.len() / n;
+        let nv = h * n;
+        // Constraints l ≤ A x ≤ u, written densely.
+        let mut a_rows: Vec<Vec<f64>> = Vec::new();
+        let mut lo = Vec::new();
+        let mut up = Vec::new();
+        for s in 0..h {
+            for (j, d) in p.dims.iter().enumerate() {
+                let i = s * n + j;
+                let mut r = vec![0.0; nv];
+                r[i] = 1.0;
+                a_rows.push(r);
+                lo.push(d.lower);
+                up.push(d.upper);
+                let vb = d.velocity * p.dt;
+                let mut r = vec![0.0; nv];
+                r[i] = 1.0;
+                let c = if s == 0 { q[j] } else { r[i - n] = -1.0; 0.0 };
+                a_rows.push(r);
+                lo.push(c - vb);
+                up.push(c + vb);
+                let ab = d.acceleration * p.dt * p.dt;
+                let mut r = vec![0.0; nv];
+                r[i] = 1.0;
+                let c = match s {
+                    0 => 2.0 * q[j] - (q[j] - qd[j] * p.dt),
+                    1 => { r[i - n] = -2.0; -q[j] }
+                    _ => { r[i - n] = -2.0; r[i - 2 * n] = 1.0; 0.0 }
+                };
+                a_rows.push(r);
+                lo.push(c - ab);
+                up.push(c + ab);
+            }
+        }
+        let m = a_rows.len();
+        let a = DMatrix::from_fn(m, nv, |r, c| a_rows[r][c]);
+        let (rho, sigma) = (10.0, 1e-6);
+        let kkt = DMatrix::identity(nv, nv) * (1.0 + sigma) + a.transpose() * &a * rho;
+        let chol = kkt.cholesky().expect("spd");
+        let t = DVector::from_column_slice(target);
+        let mut x = t.clone();
+        let mut z = &a * &x;
+        let mut y = DVector::zeros(m);
+        for _ in 0..20000 {
+            let rhs = &t + &x * sigma + a.transpose() * (&z * rho - &y);
+            x = chol.solve(&rhs);
+            let ax = &a * &x;
+            let zn = DVector::from_fn(m, |r, _| (ax[r] + y[r] / rho).clamp(lo[r], up[r]));
+            y += (&ax - &zn) * rho;
+            z = zn;
+        }
+        x.as_slice().to_vec()
+    }
+
+    #[test]
+    fn equals_an_independent_qp_solve_on_feasible_cases() {
+        let lim = limits(2);
+        let mut p = SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 0.1, ..Default::default() }).expect("p");
+        let mut rng = Rng(5);
+        let mut compared = 0;
+        for _ in 0..20 {
+            let q: Vec<f64> = (0..2).map(|_| rng.range(-0.5, 0.5)).collect();
+            let raw: Vec<f64> = (0..8 * 2).map(|_| rng.range(-2.0, 2.0)).collect();
+            let out = p.project(&NativeChunk { dim: 2, values: raw.clone() }, &q, None, None, None).expect("project");
+            if !matches!(out.outcome, Outcome::Projected { .. }) {
+                continue;
+            }
+            let target: Vec<f64> = raw.iter().enumerate().map(|(i, a)| a.clamp(lim.dims[i % 2].lower, lim.dims[i % 2].upper)).collect();
+            let reference = admm(&p, &target, &q, &[0.0, 0.0]);
+            for (a, b) in out.chunk.values.iter().zip(&reference) {
+                assert!((a - b).abs() < 1e-4, "clarabel {a} vs ADMM {b}");
+            }
+            compared += 1;
+        }
+        assert!(compared >= 10, "only {compared} cases needed the QP");
+    }
+
+    #[test]
+    fn never_outside_limits_over_random_and_adversarial_chunks() {
+        let lim = limits(7);
+        let mut p = SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("p");
+        let mut rng = Rng(11);
+        let cases = if cfg!(debug_assertions) { 3_000 } else { 100_000 };
+        let mut fallbacks = 0;
+        let specials = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300, -1e300, 0.0];
+        for case in 0..cases {
+            let h = 24;
+            let q: Vec<f64> = (0..7).map(|j| {
+                let d = &lim.dims[j];
+                if case % 17 == 0 { rng.range(d.lower - 0.5, d.upper + 0.5) } else { rng.range(d.lower, d.upper) }
+            }).collect();
+            let qd: Vec<f64> = (0..7).map(|_| if case % 5 == 0 { rng.range(-3.0, 3.0) } else { rng.range(-0.5, 0.5) }).collect();
+            let raw: Vec<f64> = (0..h * 7)
+                .map(|i| match case % 4 {
+                    0 => specials[(rng.u() * specials.len() as f64) as usize % specials.len()],
+                    1 => rng.range(-1e6, 1e6),
+                    _ => q[i % 7] + rng.range(-0.3, 0.3) * (i / 7) as f64 * 0.2,
+                })
+                .collect();
+            let out = p.project(&NativeChunk { dim: 7, values: raw }, &q, Some(&qd), None, None).expect("project");
+            for (i, v) in out.chunk.values.iter().enumerate() {
+                let d = &lim.dims[i % 7];
+                assert!(v.is_finite() && *v >= d.lower && *v <= d.upper, "case {case}: {v} outside {d:?}");
+            }
+            // Outside the box by more than one step's travel: no feasible chunk exists.
+            let dt = 1.0 / 15.0;
+            let hopeless = q.iter().zip(&lim.dims).any(|(x, d)| *x < d.lower - d.velocity * dt || *x > d.upper + d.velocity * dt);
+            match &out.outcome {
+                Outcome::Fallback { .. } => fallbacks += 1,
+                _ => p.check(&out.chunk.values, &q, &qd).expect("QP output within every limit"),
+            }
+            if hopeless {
+                assert!(matches!(out.outcome, Outcome::Fallback { .. }), "case {case}: infeasible start must fall back");
+            }
+        }
+        assert!(fallbacks > 0 && fallbacks < cases, "fallbacks {fallbacks}");
+    }
+
+    #[test]
+    fn unchanged_when_already_safe_and_holds_last_on_bad_state() {
+        let lim = limits(2);
+        let mut p = SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 0.1, ..Default::default() }).expect("p");
+        let q = [0.1, 0.2];
+        assert!(matches!(
+            p.project(&NativeChunk { dim: 2, values: vec![0.0; 4] }, &[f64::NAN, 0.0], None, None, None),
+            Err(SafetyError::NoSafeCommand)
+        ));
+        let raw = NativeChunk { dim: 2, values: vec![0.1, 0.2, 0.11, 0.21] };
+        let out = p.project(&raw, &q, None, None, None).expect("ok");
+        assert_eq!(out.outcome, Outcome::Unchanged);
+        assert_eq!(out.chunk.values, raw.values);
+        let out = p.project(&raw, &[f64::NAN, 0.0], None, None, None).expect("held");
+        assert_eq!(out.outcome, Outcome::Fallback { event: SafetyEvent::HeldLast });
+        assert_eq!(out.chunk.values, vec![0.1, 0.2, 0.1, 0.2]);
+        assert!(matches!(p.project(&NativeChunk { dim: 3, values: vec![0.0; 3] }, &q, None, None, None), Err(SafetyError::Dims { .. })));
+        let mut bad = lim.clone();
+        bad.dims[0].velocity = f64::NAN;
+        assert!(SafetyProjector::from_limits(&bad, &SafetyConfig::default()).is_err());
+    }
+}
