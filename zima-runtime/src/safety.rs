@@ -148,11 +148,14 @@ pub struct SafetyConfig {
     pub weights: Option<Vec<f64>>,
     /// Enforce the workspace boxes of [`Limits::workspace`].
     pub workspace: bool,
+    /// Without workspace rows, solve one small QP per joint (the same optimum as the coupled
+    /// QP, since nothing else couples the joints) and skip joints that are already safe.
+    pub separable: bool,
 }
 
 impl Default for SafetyConfig {
     fn default() -> SafetyConfig {
-        SafetyConfig { dt: 1.0 / 15.0, weights: None, workspace: true }
+        SafetyConfig { dt: 1.0 / 15.0, weights: None, workspace: true, separable: true }
     }
 }
 
@@ -170,6 +173,7 @@ pub struct SafetyProjector {
     weights: Vec<f64>,
     dt: f64,
     chains: Vec<Chain>,
+    separable: bool,
     last_safe: Option<Vec<f64>>,
 }
 
@@ -207,7 +211,7 @@ impl SafetyProjector {
         if !(config.dt.is_finite() && config.dt > 0.0) {
             return Err(SafetyError::BadLimit { name: "dt".into(), why: "must be positive".into() });
         }
-        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), last_safe: None })
+        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), separable: config.separable, last_safe: None })
     }
 
     /// A projector for an embodiment: its limits and, when enabled, its workspace boxes
@@ -296,7 +300,7 @@ impl SafetyProjector {
         if self.check(&target, q, qd).is_ok() && ws_ok(&target).is_ok() {
             return Ok(self.finish(t0, target.clone(), raw, Outcome::Unchanged, n));
         }
-        if !use_ws {
+        if !use_ws && self.separable {
             return Ok(self.project_separable(t0, raw, &target, &weight, q, qd));
         }
         let mut lin = target.clone();
@@ -557,9 +561,11 @@ impl SafetyProjector {
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
             .max_iter(50)
-            .tol_gap_abs(1e-9)
-            .tol_gap_rel(1e-9)
-            .tol_feas(1e-9)
+            .tol_gap_abs(1e-7)
+            .tol_gap_rel(1e-7)
+            .tol_feas(1e-8)
+            .equilibrate_enable(false)
+            .iterative_refinement_enable(false)
             .build()
             .map_err(|e| format!("settings: {e:?}"))?;
         let cones = [NonnegativeConeT(m)];
