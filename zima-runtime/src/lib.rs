@@ -9,6 +9,7 @@
 #![warn(missing_docs)]
 
 pub mod cli;
+pub mod executor;
 pub mod safety;
 
 use zima_core::plugin::{Plugin, Registry, RegistryError};

@@ -1,0 +1,466 @@
+//! The asynchronous Slow/Fast executor with inference-time real-time chunking (SPEC §8).
+//!
+//! Three threads share the newest observation, the newest guidance and an action queue indexed
+//! by control tick:
+//!
+//! - **control** (the clock, at `control_hz`): reads the robot, publishes the observation,
+//!   pops the action for the current tick and sends it. An empty slot (a missed deadline) or a
+//!   non-finite value holds the last safe command — never a gap, never a NaN.
+//! - **slow** (at `slow_hz`): newest observation → [`SlowBranch::rollout`] → guidance, swapped
+//!   in atomically (`Arc`), shared read-only.
+//! - **fast** (as often as it can, at most once per tick): newest observation + newest guidance
+//!   + the committed prefix → [`FastBranch::chunk`] → safety projection → queue.
+//!
+//! **RTC.** When Fast starts at tick `t`, the queued actions for ticks `t … t+d−1` (`d` =
+//! `prefix_steps`, the inference delay it must cover) become *committed*: they are handed to
+//! Fast as the clean prefix and are never replaced. When Fast finishes, only not-yet-executed,
+//! uncommitted ticks of the new chunk overwrite the queue. The projection of a new chunk starts
+//! from the end of its prefix (position and velocity of its last two steps), so the seam is
+//! within the velocity/acceleration limits too.
+
+use crate::safety::{Outcome, SafetyProjector};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use zima_core::embodiment::NativeChunk;
+use zima_core::model::Guidance;
+use zima_core::observation::{CameraView, Timestamp};
+
+/// What the robot reports at a control tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotObservation {
+    /// Camera views.
+    pub views: Vec<CameraView>,
+    /// Native state (command-space positions for position-controlled robots).
+    pub state: Vec<f64>,
+    /// Measured velocity, if known.
+    pub velocity: Option<Vec<f64>>,
+    /// Current instruction.
+    pub instruction: String,
+    /// When it was read (executor clock, ns since start).
+    pub stamp: Timestamp,
+}
+
+/// Robot I/O as the executor drives it.
+pub trait Robot: Send {
+    /// Reads the current observation (the executor sets `stamp`).
+    fn observe(&mut self) -> Result<RobotObservation, String>;
+    /// Sends one command (native action dims).
+    fn command(&mut self, command: &[f64]) -> Result<(), String>;
+}
+
+/// The Slow branch as the executor calls it.
+pub trait SlowBranch: Send + Sync {
+    /// Observation → guidance.
+    fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String>;
+}
+
+/// The Fast branch as the executor calls it.
+pub trait FastBranch: Send + Sync {
+    /// Chunk horizon H.
+    fn horizon(&self) -> usize;
+    /// A native chunk `[H, n]` whose first `prefix.len()` steps are `prefix`.
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        guidance: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+    ) -> Result<NativeChunk, String>;
+}
+
+/// Executor settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExecutorConfig {
+    /// Control rate (Hz).
+    pub control_hz: f64,
+    /// Slow refresh rate (Hz); the Slow thread never runs faster than this.
+    pub slow_hz: f64,
+    /// Committed prefix length `d` (ticks of inference delay Fast must cover).
+    pub prefix_steps: usize,
+}
+
+impl Default for ExecutorConfig {
+    fn default() -> ExecutorConfig {
+        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2 }
+    }
+}
+
+/// One control tick's record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TickRecord {
+    /// Tick index.
+    pub tick: u64,
+    /// The command sent.
+    pub command: Vec<f64>,
+    /// Whether the queue had no action for this tick (the last safe command was held).
+    pub held: bool,
+    /// How late the tick woke up (ms).
+    pub lateness_ms: f64,
+    /// Age of the newest guidance at this tick (ms since its observation), if any.
+    pub guidance_age_ms: Option<f64>,
+}
+
+/// One Fast chunk's record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChunkRecord {
+    /// Tick at which Fast started.
+    pub start_tick: u64,
+    /// Fast inference latency (ms), model only.
+    pub latency_ms: f64,
+    /// Safety projection time (ms).
+    pub projection_ms: f64,
+    /// Age of the observation used (ms).
+    pub obs_age_ms: f64,
+    /// Age of the guidance used (ms), if any.
+    pub guidance_age_ms: Option<f64>,
+    /// Sequence number of the guidance used.
+    pub guidance_sequence: Option<u64>,
+    /// Ticks whose actions this chunk wrote.
+    pub written: usize,
+    /// The safety outcome.
+    pub outcome: Outcome,
+    /// The model error, if Fast failed (nothing was written).
+    pub error: Option<String>,
+}
+
+/// Everything measured during a run.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct ExecutorReport {
+    /// Per tick.
+    pub ticks: Vec<TickRecord>,
+    /// Per Fast chunk.
+    pub chunks: Vec<ChunkRecord>,
+    /// Slow rollout latencies (ms).
+    pub slow_latency_ms: Vec<f64>,
+    /// Slow failures (messages).
+    pub slow_errors: Vec<String>,
+    /// Robot I/O errors (messages).
+    pub io_errors: Vec<String>,
+    /// Every (tick, action) handed to Fast as committed prefix.
+    pub committed: Vec<(u64, Vec<f64>)>,
+    /// Wall time of the run (s).
+    pub seconds: f64,
+}
+
+impl ExecutorReport {
+    /// Achieved control rate (Hz).
+    pub fn control_hz(&self) -> f64 {
+        self.ticks.len() as f64 / self.seconds.max(1e-9)
+    }
+    /// Guidance refresh rate (Hz).
+    pub fn guidance_hz(&self) -> f64 {
+        self.slow_latency_ms.len() as f64 / self.seconds.max(1e-9)
+    }
+    /// Ticks that held the last command.
+    pub fn deadline_misses(&self) -> usize {
+        self.ticks.iter().filter(|t| t.held).count()
+    }
+    /// Percentile of Fast latency (ms).
+    pub fn fast_latency_percentile(&self, p: f64) -> f64 {
+        let mut v: Vec<f64> = self.chunks.iter().filter(|c| c.error.is_none()).map(|c| c.latency_ms).collect();
+        percentile(&mut v, p)
+    }
+}
+
+/// The `p` percentile (0..1) of `v` (NaN when empty).
+pub fn percentile(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p.clamp(0.0, 1.0)).round() as usize]
+}
+
+#[derive(Default)]
+struct Queue {
+    /// tick → (action, committed)
+    actions: BTreeMap<u64, (Vec<f64>, bool)>,
+    /// Next tick the control thread will execute.
+    next_tick: u64,
+}
+
+struct Shared {
+    stop: AtomicBool,
+    start: Instant,
+    obs: Mutex<Option<Arc<RobotObservation>>>,
+    guidance: Mutex<Option<(Arc<Guidance>, u64)>>,
+    queue: Mutex<Queue>,
+    report: Mutex<ExecutorReport>,
+}
+
+impl Shared {
+    fn now(&self) -> Timestamp {
+        Timestamp(self.start.elapsed().as_nanos() as u64)
+    }
+    fn age_ms(&self, t: Timestamp) -> f64 {
+        self.now().seconds_since(t) * 1e3
+    }
+    fn latest_obs(&self) -> Option<Arc<RobotObservation>> {
+        self.obs.lock().ok().and_then(|g| g.clone())
+    }
+    fn latest_guidance(&self) -> Option<(Arc<Guidance>, u64)> {
+        self.guidance.lock().ok().and_then(|g| g.clone())
+    }
+    fn record<F: FnOnce(&mut ExecutorReport)>(&self, f: F) {
+        if let Ok(mut r) = self.report.lock() {
+            f(&mut r);
+        }
+    }
+}
+
+/// A running executor; [`Executor::stop`] joins its threads and returns the robot and report.
+pub struct Executor<R: Robot + 'static> {
+    shared: Arc<Shared>,
+    control: Option<JoinHandle<R>>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl<R: Robot + 'static> Executor<R> {
+    /// Starts the three threads. The first command holds the measured position until Fast
+    /// delivers a chunk.
+    pub fn start(
+        mut robot: R,
+        slow: Option<Arc<dyn SlowBranch>>,
+        fast: Arc<dyn FastBranch>,
+        mut safety: SafetyProjector,
+        config: ExecutorConfig,
+    ) -> Result<Executor<R>, String> {
+        if !(config.control_hz.is_finite() && config.control_hz > 0.0) {
+            return Err(format!("control_hz must be positive, got {}", config.control_hz));
+        }
+        let first = robot.observe()?;
+        if first.state.len() != safety.dims() || first.state.iter().any(|v| !v.is_finite()) {
+            return Err(format!(
+                "initial robot state must be {} finite values, got {:?}",
+                safety.dims(),
+                first.state
+            ));
+        }
+        let shared = Arc::new(Shared {
+            stop: AtomicBool::new(false),
+            start: Instant::now(),
+            obs: Mutex::new(None),
+            guidance: Mutex::new(None),
+            queue: Mutex::new(Queue::default()),
+            report: Mutex::new(ExecutorReport::default()),
+        });
+        let dt = Duration::from_secs_f64(1.0 / config.control_hz);
+        let mut workers = Vec::new();
+
+        if let Some(slow) = slow {
+            let sh = shared.clone();
+            let period = Duration::from_secs_f64(1.0 / config.slow_hz.max(1e-3));
+            workers.push(std::thread::spawn(move || {
+                let mut seq = 0u64;
+                while !sh.stop.load(Ordering::Relaxed) {
+                    let t0 = Instant::now();
+                    let Some(obs) = sh.latest_obs() else {
+                        std::thread::sleep(Duration::from_millis(1));
+                        continue;
+                    };
+                    match slow.rollout(&obs) {
+                        Ok(mut g) => {
+                            seq += 1;
+                            g.sequence = seq;
+                            g.observed_at = obs.stamp;
+                            if let Ok(mut slot) = sh.guidance.lock() {
+                                *slot = Some((Arc::new(g), seq));
+                            }
+                            let ms = t0.elapsed().as_secs_f64() * 1e3;
+                            sh.record(|r| r.slow_latency_ms.push(ms));
+                        }
+                        Err(e) => sh.record(|r| r.slow_errors.push(e)),
+                    }
+                    if let Some(rest) = period.checked_sub(t0.elapsed()) {
+                        sleep_unless_stopped(&sh.stop, rest);
+                    }
+                }
+            }));
+        }
+
+        {
+            let sh = shared.clone();
+            let d = config.prefix_steps;
+            workers.push(std::thread::spawn(move || {
+                let mut last_tick = u64::MAX;
+                while !sh.stop.load(Ordering::Relaxed) {
+                    let Some(obs) = sh.latest_obs() else {
+                        std::thread::sleep(Duration::from_millis(1));
+                        continue;
+                    };
+                    // Commit the prefix: the queued actions of the next d ticks.
+                    let (start_tick, prefix) = {
+                        let Ok(mut q) = sh.queue.lock() else { return };
+                        let t = q.next_tick;
+                        if t == last_tick {
+                            drop(q);
+                            std::thread::sleep(Duration::from_micros(200));
+                            continue;
+                        }
+                        let mut prefix = Vec::new();
+                        for k in t..t + d as u64 {
+                            match q.actions.get_mut(&k) {
+                                Some((a, committed)) => {
+                                    *committed = true;
+                                    prefix.push(a.clone());
+                                }
+                                None => break,
+                            }
+                        }
+                        (t, prefix)
+                    };
+                    last_tick = start_tick;
+                    let committed: Vec<(u64, Vec<f64>)> =
+                        prefix.iter().enumerate().map(|(i, a)| (start_tick + i as u64, a.clone())).collect();
+                    sh.record(|r| r.committed.extend(committed));
+                    let guidance = sh.latest_guidance();
+                    let obs_age_ms = sh.age_ms(obs.stamp);
+                    let t0 = Instant::now();
+                    let result = fast.chunk(&obs, guidance.as_ref().map(|(g, _)| g.as_ref()), &prefix);
+                    let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+                    let g_age = guidance.as_ref().map(|(g, _)| sh.age_ms(g.observed_at));
+                    let g_seq = guidance.as_ref().map(|(_, s)| *s);
+                    let chunk = match result {
+                        Ok(c) if c.dim == safety.dims() && c.horizon() > prefix.len() => c,
+                        Ok(c) => {
+                            let error = Some(format!("chunk of {}×{} does not extend the {}-step prefix", c.horizon(), c.dim, prefix.len()));
+                            sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error }));
+                            continue;
+                        }
+                        Err(e) => {
+                            sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error: Some(e) }));
+                            std::thread::sleep(Duration::from_millis(1));
+                            continue;
+                        }
+                    };
+                    // Project the suffix, starting from the end of the prefix (or the measured state).
+                    let n = chunk.dim;
+                    let p = prefix.len();
+                    let (q0, qd0) = match p {
+                        0 => (obs.state.clone(), obs.velocity.clone().unwrap_or_else(|| vec![0.0; n])),
+                        1 => (prefix[0].clone(), vec![0.0; n]),
+                        _ => {
+                            let (a, b) = (&prefix[p - 2], &prefix[p - 1]);
+                            (b.clone(), a.iter().zip(b).map(|(x, y)| (y - x) * (config.control_hz)).collect())
+                        }
+                    };
+                    let suffix = NativeChunk { dim: n, values: chunk.values[p * n..].to_vec() };
+                    let projected = match safety.project(&suffix, &q0, Some(&qd0), None, None) {
+                        Ok(pr) => pr,
+                        Err(e) => {
+                            sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error: Some(e.to_string()) }));
+                            continue;
+                        }
+                    };
+                    let mut written = 0;
+                    if let Ok(mut q) = sh.queue.lock() {
+                        let next = q.next_tick;
+                        for (i, step) in projected.chunk.values.chunks(n).enumerate() {
+                            let tick = start_tick + (p + i) as u64;
+                            if tick < next {
+                                continue; // already executed
+                            }
+                            match q.actions.get(&tick) {
+                                Some((_, true)) => continue, // committed: never replaced
+                                _ => {
+                                    q.actions.insert(tick, (step.to_vec(), false));
+                                    written += 1;
+                                }
+                            }
+                        }
+                    }
+                    let projection_ms = projected.micros / 1e3;
+                    sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written, outcome: projected.outcome, error: None }));
+                }
+            }));
+        }
+
+        let sh = shared.clone();
+        let control = std::thread::spawn(move || {
+            let mut last_safe = first.state.clone();
+            let mut deadline = Instant::now();
+            let mut tick = 0u64;
+            while !sh.stop.load(Ordering::Relaxed) {
+                let now = Instant::now();
+                if now < deadline {
+                    std::thread::sleep(deadline - now);
+                }
+                let lateness_ms = Instant::now().saturating_duration_since(deadline).as_secs_f64() * 1e3;
+                match robot.observe() {
+                    Ok(mut o) => {
+                        o.stamp = sh.now();
+                        if let Ok(mut slot) = sh.obs.lock() {
+                            *slot = Some(Arc::new(o));
+                        }
+                    }
+                    Err(e) => sh.record(|r| r.io_errors.push(e)),
+                }
+                let action = sh.queue.lock().ok().and_then(|mut q| {
+                    q.next_tick = tick + 1;
+                    let a = q.actions.remove(&tick).map(|(a, _)| a);
+                    // Drop anything older (cannot be executed any more).
+                    let stale: Vec<u64> = q.actions.range(..tick).map(|(k, _)| *k).collect();
+                    for k in stale {
+                        q.actions.remove(&k);
+                    }
+                    a
+                });
+                let (command, held) = match action {
+                    Some(a) if a.len() == last_safe.len() && a.iter().all(|v| v.is_finite()) => (a, false),
+                    _ => (last_safe.clone(), true),
+                };
+                if let Err(e) = robot.command(&command) {
+                    sh.record(|r| r.io_errors.push(e));
+                }
+                last_safe = command.clone();
+                let g_age = sh.latest_guidance().map(|(g, _)| sh.age_ms(g.observed_at));
+                sh.record(|r| r.ticks.push(TickRecord { tick, command, held, lateness_ms, guidance_age_ms: g_age }));
+                tick += 1;
+                deadline += dt;
+                // After a long stall, do not try to catch up with a burst of ticks.
+                if Instant::now() > deadline + dt * 4 {
+                    deadline = Instant::now();
+                }
+            }
+            robot
+        });
+        Ok(Executor { shared, control: Some(control), workers })
+    }
+
+    /// Stops every thread and returns the robot and the report.
+    pub fn stop(mut self) -> Result<(R, ExecutorReport), String> {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        let robot = self
+            .control
+            .take()
+            .ok_or("control thread already joined")?
+            .join()
+            .map_err(|_| "control thread panicked".to_string())?;
+        for w in self.workers.drain(..) {
+            w.join().map_err(|_| "worker thread panicked".to_string())?;
+        }
+        let mut report = self.shared.report.lock().map_err(|_| "report lock poisoned")?.clone();
+        report.seconds = self.shared.start.elapsed().as_secs_f64();
+        Ok((robot, report))
+    }
+}
+
+impl<R: Robot + 'static> Drop for Executor<R> {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+fn sleep_unless_stopped(stop: &AtomicBool, total: Duration) {
+    let until = Instant::now() + total;
+    while !stop.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        if now >= until {
+            break;
+        }
+        std::thread::sleep((until - now).min(Duration::from_millis(5)));
+    }
+}

@@ -1,0 +1,140 @@
+//! The executor under an artificially slow Slow branch, a failing Fast branch and NaN outputs.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use zima_core::array::Array;
+use zima_core::embodiment::{DimLimit, Limits, NativeChunk};
+use zima_core::model::{Guidance, LayerKv};
+use zima_core::observation::Timestamp;
+use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, Robot, RobotObservation, SlowBranch};
+use zima_runtime::safety::{SafetyConfig, SafetyProjector};
+
+/// A position-controlled robot that reaches each command exactly.
+struct SimRobot {
+    q: Vec<f64>,
+    sent: Vec<Vec<f64>>,
+}
+
+impl Robot for SimRobot {
+    fn observe(&mut self) -> Result<RobotObservation, String> {
+        Ok(RobotObservation { views: vec![], state: self.q.clone(), velocity: None, instruction: "reach".into(), stamp: Timestamp(0) })
+    }
+    fn command(&mut self, c: &[f64]) -> Result<(), String> {
+        self.q = c.to_vec();
+        self.sent.push(c.to_vec());
+        Ok(())
+    }
+}
+
+struct SlowSleeper {
+    delay: Duration,
+}
+
+impl SlowBranch for SlowSleeper {
+    fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String> {
+        std::thread::sleep(self.delay);
+        let kv = Array::new(vec![1, obs.state.len()], obs.state.iter().map(|v| *v as f32).collect()).map_err(|e| e.to_string())?;
+        Ok(Guidance { model: "sleeper".into(), steps: vec![vec![LayerKv { k: kv.clone(), v: kv }]], observed_at: obs.stamp, sequence: 0 })
+    }
+}
+
+/// Moves every joint toward `goal` by `step` per tick; `mode` selects failures.
+struct Reacher {
+    goal: f64,
+    step: f64,
+    delay: Duration,
+    calls: AtomicUsize,
+    mode: &'static str,
+}
+
+impl FastBranch for Reacher {
+    fn horizon(&self) -> usize {
+        8
+    }
+    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>]) -> Result<NativeChunk, String> {
+        std::thread::sleep(self.delay);
+        let call = self.calls.fetch_add(1, Ordering::Relaxed);
+        if self.mode == "fail" && call % 2 == 1 {
+            return Err("model exploded".into());
+        }
+        let n = obs.state.len();
+        let mut values = Vec::new();
+        for p in prefix {
+            // A careless model may not reproduce the prefix: the executor must keep the
+            // committed actions regardless.
+            values.extend(p.iter().map(|v| v + 0.3));
+        }
+        let mut x = prefix.last().cloned().unwrap_or_else(|| obs.state.clone());
+        for _ in prefix.len()..self.horizon() {
+            for v in x.iter_mut() {
+                *v += (self.goal - *v).clamp(-self.step, self.step);
+            }
+            values.extend(&x);
+        }
+        if self.mode == "nan" {
+            for v in values[prefix.len() * n..].iter_mut().step_by(3) {
+                *v = f64::NAN;
+            }
+        }
+        Ok(NativeChunk { dim: n, values })
+    }
+}
+
+fn limits() -> Limits {
+    Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -1.0, upper: 1.0, velocity: 2.0, acceleration: 40.0 }).collect(), workspace: vec![] }
+}
+
+fn run(fast: Reacher, slow_delay: Duration, secs: f64) -> (SimRobot, zima_runtime::executor::ExecutorReport) {
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2 };
+    let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let robot = SimRobot { q: vec![0.0; 3], sent: vec![] };
+    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), Arc::new(fast), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    exec.stop().expect("stop")
+}
+
+#[test]
+fn control_keeps_rate_with_a_slow_slow_branch_and_committed_actions_never_change() {
+    let fast = Reacher { goal: 0.8, step: 0.02, delay: Duration::from_millis(4), calls: AtomicUsize::new(0), mode: "ok" };
+    let (robot, report) = run(fast, Duration::from_millis(400), 2.0);
+    // Control continued at rate while each Slow rollout took 400 ms (8× the control period).
+    assert!(report.control_hz() > 40.0, "control at {} Hz", report.control_hz());
+    assert!(report.guidance_hz() > 0.5 && report.guidance_hz() < 3.0, "guidance {} Hz", report.guidance_hz());
+    // Guidance age is reported and reflects the slow branch (≥ its latency once it exists).
+    let ages: Vec<f64> = report.ticks.iter().filter_map(|t| t.guidance_age_ms).collect();
+    assert!(!ages.is_empty(), "guidance age reported");
+    assert!(ages.iter().cloned().fold(0.0, f64::max) >= 400.0, "max guidance age {:?}", ages.iter().cloned().fold(0.0, f64::max));
+    // Every committed action was executed exactly as committed.
+    let executed: HashMap<u64, Vec<f64>> = report.ticks.iter().map(|t| (t.tick, t.command.clone())).collect();
+    assert!(report.committed.len() > 20, "committed {}", report.committed.len());
+    for (tick, action) in &report.committed {
+        if let Some(done) = executed.get(tick) {
+            assert_eq!(done, action, "committed action at tick {tick} changed");
+        }
+    }
+    // It reached the goal, within limits, and never sent NaN.
+    assert!(robot.q.iter().all(|v| (v - 0.8).abs() < 1e-6), "final {:?}", robot.q);
+    for w in robot.sent.windows(2) {
+        for (a, b) in w[0].iter().zip(&w[1]) {
+            assert!((b - a).abs() <= 2.0 / 50.0 * (1.0 + 1e-6) + 1e-9, "velocity limit");
+        }
+    }
+    assert!(report.chunks.iter().any(|c| c.guidance_sequence.is_some()), "fast used guidance");
+    assert!(report.fast_latency_percentile(0.5) >= 4.0);
+}
+
+#[test]
+fn failing_or_nan_fast_holds_safe_commands() {
+    let fast = Reacher { goal: 0.5, step: 0.01, delay: Duration::from_millis(2), calls: AtomicUsize::new(0), mode: "fail" };
+    let (robot, report) = run(fast, Duration::from_millis(50), 0.8);
+    assert!(report.chunks.iter().any(|c| c.error.as_deref() == Some("model exploded")));
+    assert!(robot.sent.iter().flatten().all(|v| v.is_finite()));
+    assert!(robot.q[0] > 0.05, "still made progress: {:?}", robot.q);
+
+    let fast = Reacher { goal: 0.5, step: 0.01, delay: Duration::from_millis(2), calls: AtomicUsize::new(0), mode: "nan" };
+    let (robot, report) = run(fast, Duration::from_millis(50), 0.8);
+    assert!(robot.sent.iter().flatten().all(|v| v.is_finite() && v.abs() <= 1.0), "NaN never reaches the robot");
+    assert!(report.ticks.len() > 30);
+}
