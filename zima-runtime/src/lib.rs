@@ -11,6 +11,7 @@
 pub mod cli;
 pub mod executor;
 pub mod safety;
+pub mod server;
 
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 

@@ -1,0 +1,536 @@
+//! The policy server: a websocket server speaking the openpi protocol, so that the
+//! `openpi-client` Python package's `WebsocketClientPolicy` drives a zima policy unchanged.
+//!
+//! # Protocol (as `openpi-client` 0.1.2 implements it)
+//! - The client connects (`ws://host:port`, optional `Authorization: Api-Key <key>` header).
+//! - The server sends one binary frame: the **metadata**, a msgpack map with
+//!   `observation_spec` (key → `{shape, dtype}`, dtype `uint8` / `float32` / `str`),
+//!   `action_shape` `[H, D]`, and descriptive fields (`embodiment`, `policy`, `zima_version`).
+//! - Then, repeatedly: one binary frame with the observation (a msgpack map) → one binary frame
+//!   with `{actions: ndarray float32 [H, D], server_timing: {infer_ms, total_ms}}`.
+//! - numpy arrays travel as msgpack maps with binary keys `__ndarray__` (true), `data` (raw
+//!   bytes), `dtype` (numpy dtype string such as `<f4`, `|u1`) and `shape`; numpy scalars as
+//!   `__npgeneric__`, `data`, `dtype`.
+//! - A malformed or non-conforming request is answered with a **text** frame carrying the error
+//!   (the client raises `RuntimeError` with it) and the connection is closed; the server keeps
+//!   serving everyone else.
+//! - `GET /healthz` (a plain HTTP request on the same port) answers `200 OK`.
+//!
+//! Each connection has its own thread (at most `max_clients` at once, others get HTTP 503);
+//! messages above `max_message_bytes` are refused by the websocket layer.
+
+use rmpv::{Value, ValueRef};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tungstenite::handshake::server::{ErrorResponse, Request, Response};
+use tungstenite::protocol::WebSocketConfig;
+use tungstenite::Message;
+
+/// The dtype of one observation entry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SpecDtype {
+    /// `uint8` arrays (images).
+    Uint8,
+    /// `float32` arrays (states); float64 arrays are accepted and converted.
+    Float32,
+    /// A string (the prompt).
+    Str,
+}
+
+impl SpecDtype {
+    fn name(self) -> &'static str {
+        match self {
+            SpecDtype::Uint8 => "uint8",
+            SpecDtype::Float32 => "float32",
+            SpecDtype::Str => "str",
+        }
+    }
+}
+
+/// Shape and dtype of one observation entry (`shape` empty for strings).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ArraySpec {
+    /// Expected shape.
+    pub shape: Vec<usize>,
+    /// Expected dtype.
+    pub dtype: SpecDtype,
+}
+
+/// What the metadata frame announces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServerMetadata {
+    /// Inputs the served embodiment expects.
+    pub observation_spec: BTreeMap<String, ArraySpec>,
+    /// `[H, D]` of the returned actions.
+    pub action_shape: [usize; 2],
+    /// Embodiment name.
+    pub embodiment: String,
+    /// Policy description (pipeline name, preset).
+    pub policy: String,
+}
+
+/// A decoded observation entry.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ObsValue {
+    /// A uint8 array.
+    U8 {
+        /// Shape.
+        shape: Vec<usize>,
+        /// Row-major data.
+        data: Vec<u8>,
+    },
+    /// A float array (converted to f32).
+    F32 {
+        /// Shape.
+        shape: Vec<usize>,
+        /// Row-major data.
+        data: Vec<f32>,
+    },
+    /// A string.
+    Str(String),
+}
+
+/// A policy the server can serve.
+pub trait ServedPolicy: Send + Sync {
+    /// The metadata frame.
+    fn metadata(&self) -> ServerMetadata;
+    /// One request: validated observation → actions `[H, D]` row-major.
+    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, String>;
+}
+
+/// Server settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServerConfig {
+    /// Address to bind (default `127.0.0.1`).
+    pub host: String,
+    /// Port (0 = any free port).
+    pub port: u16,
+    /// Required API key, if any.
+    pub api_key: Option<String>,
+    /// Largest accepted message (bytes).
+    pub max_message_bytes: usize,
+    /// Most concurrent clients.
+    pub max_clients: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> ServerConfig {
+        ServerConfig { host: "127.0.0.1".into(), port: 8000, api_key: None, max_message_bytes: 16 << 20, max_clients: 16 }
+    }
+}
+
+/// A running server; dropping it (or [`PolicyServer::stop`]) stops accepting.
+pub struct PolicyServer {
+    addr: SocketAddr,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl PolicyServer {
+    /// Binds and starts serving in a background thread.
+    pub fn start(policy: Arc<dyn ServedPolicy>, config: ServerConfig) -> std::io::Result<PolicyServer> {
+        let listener = TcpListener::bind((config.host.as_str(), config.port))?;
+        listener.set_nonblocking(true)?;
+        let addr = listener.local_addr()?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let thread = std::thread::spawn(move || accept_loop(listener, policy, config, st));
+        Ok(PolicyServer { addr, stop, thread: Some(thread) })
+    }
+
+    /// The bound address.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// Stops accepting new connections and joins the accept thread.
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    /// Blocks until the server stops (it runs until the process ends otherwise).
+    pub fn wait(mut self) {
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for PolicyServer {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+fn accept_loop(listener: TcpListener, policy: Arc<dyn ServedPolicy>, config: ServerConfig, stop: Arc<AtomicBool>) {
+    let active = Arc::new(AtomicUsize::new(0));
+    let config = Arc::new(config);
+    while !stop.load(Ordering::Relaxed) {
+        match listener.accept() {
+            Ok((stream, _peer)) => {
+                let _ = stream.set_nonblocking(false);
+                if active.load(Ordering::Relaxed) >= config.max_clients {
+                    let _ = http_reply(stream, "503 Service Unavailable", "too many clients\n");
+                    continue;
+                }
+                active.fetch_add(1, Ordering::Relaxed);
+                let (p, c, a, s) = (policy.clone(), config.clone(), active.clone(), stop.clone());
+                std::thread::spawn(move || {
+                    handle(stream, p.as_ref(), &c, &s);
+                    a.fetch_sub(1, Ordering::Relaxed);
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(5)),
+            Err(_) => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+}
+
+fn http_reply(mut stream: TcpStream, status: &str, body: &str) -> std::io::Result<()> {
+    write!(stream, "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len())?;
+    stream.flush()
+}
+
+fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, stop: &AtomicBool) {
+    // A plain `GET /healthz` (no websocket upgrade) gets a 200 without consuming a handshake.
+    let mut head = [0u8; 512];
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(10)));
+    if let Ok(n) = stream.peek(&mut head) {
+        let text = String::from_utf8_lossy(&head[..n]).to_ascii_lowercase();
+        if text.starts_with("get /healthz") && !text.contains("upgrade: websocket") {
+            let _ = http_reply(stream, "200 OK", "OK\n");
+            return;
+        }
+    }
+    let key = config.api_key.clone();
+    let check = move |req: &Request, resp: Response| -> Result<Response, ErrorResponse> {
+        if let Some(k) = &key {
+            let given = req.headers().get("authorization").and_then(|v| v.to_str().ok()).unwrap_or("");
+            if given != format!("Api-Key {k}") {
+                let mut r = ErrorResponse::new(Some("invalid or missing API key\n".into()));
+                *r.status_mut() = tungstenite::http::StatusCode::UNAUTHORIZED;
+                return Err(r);
+            }
+        }
+        Ok(resp)
+    };
+    let ws_config = WebSocketConfig::default()
+        .max_message_size(Some(config.max_message_bytes))
+        .max_frame_size(Some(config.max_message_bytes));
+    let Ok(mut ws) = tungstenite::accept_hdr_with_config(stream, check, Some(ws_config)) else { return };
+    let _ = ws.get_mut().set_read_timeout(Some(Duration::from_millis(500)));
+    let meta = policy.metadata();
+    if ws.send(Message::binary(encode_metadata(&meta))).is_err() {
+        return;
+    }
+    while !stop.load(Ordering::Relaxed) {
+        let msg = match ws.read() {
+            Ok(m) => m,
+            Err(tungstenite::Error::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
+            Err(tungstenite::Error::Capacity(e)) => {
+                let _ = ws.send(Message::text(format!("zima: message refused: {e}")));
+                let _ = ws.close(None);
+                let _ = ws.flush();
+                return;
+            }
+            Err(_) => return,
+        };
+        let data = match msg {
+            Message::Binary(b) => b,
+            Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
+            Message::Close(_) => return,
+            Message::Text(_) => {
+                let _ = ws.send(Message::text("zima: expected a binary msgpack frame, got text"));
+                let _ = ws.close(None);
+                let _ = ws.flush();
+                return;
+            }
+        };
+        let t0 = Instant::now();
+        match answer(policy, &meta, &data, t0) {
+            Ok(bytes) => {
+                if ws.send(Message::binary(bytes)).is_err() {
+                    return;
+                }
+            }
+            Err(e) => {
+                let _ = ws.send(Message::text(format!("zima: {e}")));
+                let _ = ws.close(None);
+                // Drain until the close handshake completes or the peer goes away.
+                for _ in 0..20 {
+                    match ws.read() {
+                        Ok(_) => continue,
+                        Err(_) => break,
+                    }
+                }
+                return;
+            }
+        }
+    }
+}
+
+fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Instant) -> Result<Vec<u8>, String> {
+    let obs = decode_observation(data, &meta.observation_spec)?;
+    let t1 = Instant::now();
+    let actions = policy.infer(&obs)?;
+    let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let [h, d] = meta.action_shape;
+    if actions.len() != h * d {
+        return Err(format!("policy returned {} values, expected {h}x{d}", actions.len()));
+    }
+    if let Some(i) = actions.iter().position(|v| !v.is_finite()) {
+        return Err(format!("policy produced a non-finite action at index {i}"));
+    }
+    let total_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let resp = Value::Map(vec![
+        (Value::from("actions"), ndarray_f32(&actions, &[h, d])),
+        (
+            Value::from("server_timing"),
+            Value::Map(vec![(Value::from("infer_ms"), Value::from(infer_ms)), (Value::from("total_ms"), Value::from(total_ms))]),
+        ),
+    ]);
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, &resp).map_err(|e| format!("encoding the response: {e}"))?;
+    Ok(out)
+}
+
+/// msgpack of the metadata frame.
+pub fn encode_metadata(meta: &ServerMetadata) -> Vec<u8> {
+    let spec: Vec<(Value, Value)> = meta
+        .observation_spec
+        .iter()
+        .map(|(k, s)| {
+            (
+                Value::from(k.as_str()),
+                Value::Map(vec![
+                    (Value::from("shape"), Value::Array(s.shape.iter().map(|&x| Value::from(x as u64)).collect())),
+                    (Value::from("dtype"), Value::from(s.dtype.name())),
+                ]),
+            )
+        })
+        .collect();
+    let v = Value::Map(vec![
+        (Value::from("observation_spec"), Value::Map(spec)),
+        (Value::from("action_shape"), Value::Array(meta.action_shape.iter().map(|&x| Value::from(x as u64)).collect())),
+        (Value::from("embodiment"), Value::from(meta.embodiment.as_str())),
+        (Value::from("policy"), Value::from(meta.policy.as_str())),
+        (Value::from("zima_version"), Value::from(env!("CARGO_PKG_VERSION"))),
+    ]);
+    let mut out = Vec::new();
+    // Writing to a Vec cannot fail.
+    let _ = rmpv::encode::write_value(&mut out, &v);
+    out
+}
+
+/// A numpy-style float32 array value.
+pub fn ndarray_f32(data: &[f32], shape: &[usize]) -> Value {
+    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(bytes)),
+        (Value::Binary(b"dtype".to_vec()), Value::from("<f4")),
+        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&x| Value::from(x as u64)).collect())),
+    ])
+}
+
+fn key_str<'a>(k: &'a ValueRef<'a>) -> Option<&'a str> {
+    match k {
+        ValueRef::String(s) => s.as_str(),
+        ValueRef::Binary(b) => std::str::from_utf8(b).ok(),
+        _ => None,
+    }
+}
+
+fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
+    match v {
+        ValueRef::String(s) => s.as_str().map(|s| ObsValue::Str(s.to_string())).ok_or_else(|| format!("`{key}`: string is not UTF-8")),
+        ValueRef::Map(entries) => {
+            let mut nd = false;
+            let mut data: Option<&[u8]> = None;
+            let mut dtype: Option<&str> = None;
+            let mut shape: Option<Vec<usize>> = None;
+            let mut scalar: Option<&ValueRef<'_>> = None;
+            for (k, val) in entries {
+                match key_str(k) {
+                    Some("__ndarray__") => nd = true,
+                    Some("__npgeneric__") => nd = false,
+                    Some("data") => match val {
+                        ValueRef::Binary(b) => data = Some(b),
+                        other => scalar = Some(other),
+                    },
+                    Some("dtype") => dtype = key_str(val),
+                    Some("shape") => {
+                        let ValueRef::Array(dims) = val else { return Err(format!("`{key}`: shape is not an array")) };
+                        let mut s = Vec::with_capacity(dims.len());
+                        for d in dims {
+                            let n = d.as_u64().ok_or_else(|| format!("`{key}`: shape entries must be non-negative integers"))?;
+                            s.push(usize::try_from(n).map_err(|_| format!("`{key}`: shape entry too large"))?);
+                        }
+                        shape = Some(s);
+                    }
+                    _ => {}
+                }
+            }
+            let dtype = dtype.ok_or_else(|| format!("`{key}`: array without dtype"))?;
+            if !nd {
+                // numpy scalar
+                let s = scalar.ok_or_else(|| format!("`{key}`: scalar without data"))?;
+                let x = match s {
+                    ValueRef::F64(x) => *x,
+                    ValueRef::F32(x) => *x as f64,
+                    ValueRef::Integer(i) => i.as_f64().ok_or_else(|| format!("`{key}`: scalar is not a number"))?,
+                    ValueRef::Boolean(b) => f64::from(u8::from(*b)),
+                    _ => return Err(format!("`{key}`: scalar is not a number")),
+                };
+                return Ok(ObsValue::F32 { shape: vec![], data: vec![x as f32] });
+            }
+            let data = data.ok_or_else(|| format!("`{key}`: array without data"))?;
+            let shape = shape.ok_or_else(|| format!("`{key}`: array without shape"))?;
+            let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or_else(|| format!("`{key}`: shape overflows"))?;
+            let need = |w: usize| -> Result<(), String> {
+                if count.checked_mul(w) == Some(data.len()) {
+                    Ok(())
+                } else {
+                    Err(format!("`{key}`: shape {shape:?} of {dtype} needs {} bytes, got {}", count.saturating_mul(w), data.len()))
+                }
+            };
+            match dtype {
+                "|u1" | "u1" | "uint8" => {
+                    need(1)?;
+                    Ok(ObsValue::U8 { shape, data: data.to_vec() })
+                }
+                "<f4" | "float32" => {
+                    need(4)?;
+                    Ok(ObsValue::F32 { shape, data: data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect() })
+                }
+                "<f8" | "float64" => {
+                    need(8)?;
+                    let v = data.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32).collect();
+                    Ok(ObsValue::F32 { shape, data: v })
+                }
+                other => Err(format!("`{key}`: unsupported dtype {other} (expected |u1, <f4 or <f8)")),
+            }
+        }
+        ValueRef::F32(x) => Ok(ObsValue::F32 { shape: vec![], data: vec![*x] }),
+        ValueRef::F64(x) => Ok(ObsValue::F32 { shape: vec![], data: vec![*x as f32] }),
+        other => Err(format!("`{key}`: unsupported value {other}")),
+    }
+}
+
+/// Decodes and validates an observation frame against the spec: every spec key present, with
+/// its dtype and shape; other keys are ignored. Errors name the key.
+pub fn decode_observation(data: &[u8], spec: &BTreeMap<String, ArraySpec>) -> Result<BTreeMap<String, ObsValue>, String> {
+    let mut cursor = data;
+    let root = rmpv::decode::read_value_ref(&mut cursor).map_err(|e| format!("request is not valid msgpack: {e}"))?;
+    if !cursor.is_empty() {
+        return Err(format!("request has {} trailing bytes after the msgpack value", cursor.len()));
+    }
+    let ValueRef::Map(entries) = root else { return Err("request must be a msgpack map of observation keys".into()) };
+    let mut out = BTreeMap::new();
+    for (k, v) in &entries {
+        let Some(name) = key_str(k) else { continue };
+        let Some(s) = spec.get(name) else { continue };
+        let val = decode_value(name, v)?;
+        let ok = match (&val, s.dtype) {
+            (ObsValue::U8 { shape, .. }, SpecDtype::Uint8) | (ObsValue::F32 { shape, .. }, SpecDtype::Float32) => {
+                if shape != &s.shape {
+                    return Err(format!("`{name}`: shape {shape:?}, expected {:?}", s.shape));
+                }
+                true
+            }
+            (ObsValue::Str(_), SpecDtype::Str) => true,
+            _ => false,
+        };
+        if !ok {
+            return Err(format!("`{name}`: expected {} {:?}", s.dtype.name(), s.shape));
+        }
+        if let ObsValue::F32 { data, .. } = &val {
+            if let Some(i) = data.iter().position(|x| !x.is_finite()) {
+                return Err(format!("`{name}`: non-finite value at index {i}"));
+            }
+        }
+        out.insert(name.to_string(), val);
+    }
+    for (k, s) in spec {
+        if !out.contains_key(k) {
+            return Err(format!("missing observation key `{k}` (expected {} {:?})", s.dtype.name(), s.shape));
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> BTreeMap<String, ArraySpec> {
+        BTreeMap::from([
+            ("observation/state".to_string(), ArraySpec { shape: vec![3], dtype: SpecDtype::Float32 }),
+            ("prompt".to_string(), ArraySpec { shape: vec![], dtype: SpecDtype::Str }),
+        ])
+    }
+
+    fn obs(state: Value) -> Vec<u8> {
+        let v = Value::Map(vec![(Value::from("observation/state"), state), (Value::from("prompt"), Value::from("go")), (Value::from("extra"), Value::from(1))]);
+        let mut out = Vec::new();
+        rmpv::encode::write_value(&mut out, &v).expect("encode");
+        out
+    }
+
+    #[test]
+    fn decodes_numpy_arrays_and_checks_the_spec() {
+        let ok = decode_observation(&obs(ndarray_f32(&[1.0, 2.0, 3.0], &[3])), &spec()).expect("ok");
+        assert_eq!(ok["observation/state"], ObsValue::F32 { shape: vec![3], data: vec![1.0, 2.0, 3.0] });
+        assert_eq!(ok["prompt"], ObsValue::Str("go".into()));
+        let e = decode_observation(&obs(ndarray_f32(&[1.0, 2.0], &[2])), &spec()).expect_err("shape");
+        assert!(e.contains("`observation/state`: shape [2], expected [3]"), "{e}");
+        let e = decode_observation(&obs(ndarray_f32(&[1.0, f32::NAN, 3.0], &[3])), &spec()).expect_err("nan");
+        assert!(e.contains("non-finite"), "{e}");
+        let e = decode_observation(&obs(Value::from("nope")), &spec()).expect_err("type");
+        assert!(e.contains("expected float32"), "{e}");
+        let e = decode_observation(b"\xc1garbage", &spec()).expect_err("msgpack");
+        assert!(e.contains("trailing bytes") || e.contains("not valid msgpack"), "{e}");
+        let e = decode_observation(b"\x92\x01", &spec()).expect_err("truncated");
+        assert!(e.contains("not valid msgpack"), "{e}");
+        // A length prefix far beyond the data must not allocate or panic.
+        let e = decode_observation(b"\x81\xa1k\xc6\xff\xff\xff\xff", &spec()).expect_err("huge");
+        assert!(e.contains("not valid msgpack"), "{e}");
+        let mut bad = obs(ndarray_f32(&[1.0, 2.0, 3.0], &[3]));
+        bad.truncate(bad.len() - 3);
+        assert!(decode_observation(&bad, &spec()).is_err());
+        let mut missing = Vec::new();
+        rmpv::encode::write_value(&mut missing, &Value::Map(vec![(Value::from("prompt"), Value::from("x"))])).expect("enc");
+        let e = decode_observation(&missing, &spec()).expect_err("missing");
+        assert!(e.contains("missing observation key `observation/state`"), "{e}");
+    }
+
+    #[test]
+    fn random_bytes_never_panic() {
+        let mut seed = 9u64;
+        let base = obs(ndarray_f32(&[1.0, 2.0, 3.0], &[3]));
+        for _ in 0..20_000 {
+            let mut m = base.clone();
+            for _ in 0..3 {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let i = (seed >> 33) as usize % m.len();
+                m[i] = (seed >> 13) as u8;
+            }
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+            m.truncate(((seed >> 33) as usize % (m.len() + 1)).max(1));
+            let _ = decode_observation(&m, &spec());
+        }
+    }
+}
