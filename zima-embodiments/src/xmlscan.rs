@@ -1,0 +1,209 @@
+//! A tolerant pre-scan of URDF text that names the element at fault.
+//!
+//! urdf-rs reports serde/XML messages that do not always say which joint is wrong, and it
+//! silently skips unparsable tokens inside `xyz="…"`. Before handing the text to urdf-rs we walk
+//! the tags ourselves (no allocation-heavy DOM, never panics) and check the joints that are
+//! direct children of `<robot>`: a known `type`, present `<parent>`/`<child>`, and well-formed
+//! numbers in `<origin>`, `<axis>`, `<limit>` and `<mimic>`. Anything this scan cannot judge is
+//! left to urdf-rs.
+
+use crate::error::EmbodimentsError;
+
+/// One start tag: name, attributes, whether it is self-closing.
+struct Tag<'a> {
+    name: &'a str,
+    attrs: Vec<(&'a str, &'a str)>,
+    self_closing: bool,
+    closing: bool,
+}
+
+/// Iterates over the tags of `text` (skipping comments, declarations and CDATA).
+fn tags(text: &str) -> impl Iterator<Item = Tag<'_>> {
+    let mut rest = text;
+    std::iter::from_fn(move || loop {
+        let start = rest.find('<')?;
+        rest = &rest[start + 1..];
+        if let Some(r) = rest.strip_prefix("!--") {
+            let end = r.find("-->")?;
+            rest = &r[end + 3..];
+            continue;
+        }
+        if let Some(r) = rest.strip_prefix("![CDATA[") {
+            let end = r.find("]]>")?;
+            rest = &r[end + 3..];
+            continue;
+        }
+        if rest.starts_with('?') || rest.starts_with('!') {
+            let end = rest.find('>')?;
+            rest = &rest[end + 1..];
+            continue;
+        }
+        // Find the end of the tag, respecting quotes.
+        let mut quote: Option<char> = None;
+        let mut end = None;
+        for (i, c) in rest.char_indices() {
+            match quote {
+                Some(q) if c == q => quote = None,
+                Some(_) => {}
+                None if c == '"' || c == '\'' => quote = Some(c),
+                None if c == '>' => {
+                    end = Some(i);
+                    break;
+                }
+                None => {}
+            }
+        }
+        let end = end?;
+        let body = &rest[..end];
+        rest = &rest[end + 1..];
+        let closing = body.starts_with('/');
+        let body = body.trim_start_matches('/');
+        let self_closing = body.ends_with('/');
+        let body = body.trim_end_matches('/');
+        let name_end = body.find(|c: char| c.is_whitespace()).unwrap_or(body.len());
+        let name = &body[..name_end];
+        let mut attrs = Vec::new();
+        let mut a = &body[name_end..];
+        loop {
+            a = a.trim_start();
+            let Some(eq) = a.find('=') else { break };
+            let key = a[..eq].trim();
+            let after = a[eq + 1..].trim_start();
+            let Some(q) = after.chars().next() else { break };
+            if q != '"' && q != '\'' {
+                break;
+            }
+            let Some(close) = after[1..].find(q) else { break };
+            attrs.push((key, &after[1..1 + close]));
+            a = &after[close + 2..];
+        }
+        return Some(Tag { name, attrs, self_closing, closing });
+    })
+}
+
+fn attr<'a>(t: &Tag<'a>, key: &str) -> Option<&'a str> {
+    t.attrs.iter().find(|(k, _)| *k == key).map(|(_, v)| *v)
+}
+
+/// Checks that `value` is `n` whitespace-separated finite numbers.
+fn check_numbers(element: &str, attribute: &str, value: &str, n: usize) -> Result<(), EmbodimentsError> {
+    let bad = || EmbodimentsError::BadNumber {
+        element: element.to_string(),
+        attribute: attribute.to_string(),
+        value: value.to_string(),
+    };
+    let mut count = 0;
+    for tok in value.split_whitespace() {
+        let v: f64 = tok.parse().map_err(|_| bad())?;
+        if !v.is_finite() {
+            return Err(bad());
+        }
+        count += 1;
+    }
+    if count != n {
+        return Err(bad());
+    }
+    Ok(())
+}
+
+const JOINT_TYPES: [&str; 7] =
+    ["revolute", "continuous", "prismatic", "fixed", "floating", "planar", "spherical"];
+
+/// Pre-scans URDF text; returns the first problem it can name, if any.
+pub fn diagnose(text: &str) -> Result<(), EmbodimentsError> {
+    let mut stack: Vec<String> = Vec::new();
+    // (joint name, saw parent, saw child)
+    let mut joint: Option<(String, bool, bool)> = None;
+    for t in tags(text) {
+        if t.closing {
+            if t.name == "joint" && stack.len() == 2 {
+                if let Some((name, parent, child)) = joint.take() {
+                    if !parent {
+                        return Err(EmbodimentsError::MissingJointElement { joint: name, element: "parent" });
+                    }
+                    if !child {
+                        return Err(EmbodimentsError::MissingJointElement { joint: name, element: "child" });
+                    }
+                }
+            }
+            stack.pop();
+            continue;
+        }
+        let depth = stack.len();
+        let under_robot_joint = depth == 2 && stack[0] == "robot" && stack[1] == "joint";
+        if t.name == "joint" && depth == 1 && stack[0] == "robot" {
+            let name = attr(&t, "name").unwrap_or("<unnamed>").to_string();
+            match attr(&t, "type") {
+                Some(k) if JOINT_TYPES.contains(&k) => {}
+                Some(k) => {
+                    return Err(EmbodimentsError::UnknownJointType { joint: name, kind: k.to_string() })
+                }
+                None => {
+                    return Err(EmbodimentsError::UnknownJointType { joint: name, kind: String::new() })
+                }
+            }
+            if t.self_closing {
+                return Err(EmbodimentsError::MissingJointElement { joint: name, element: "parent" });
+            }
+            joint = Some((name, false, false));
+        } else if under_robot_joint {
+            if let Some((jn, parent, child)) = joint.as_mut() {
+                let el = |e: &str| format!("joint '{jn}' <{e}>");
+                match t.name {
+                    "parent" => *parent = true,
+                    "child" => *child = true,
+                    "origin" => {
+                        for a in ["xyz", "rpy"] {
+                            if let Some(v) = attr(&t, a) {
+                                check_numbers(&el("origin"), a, v, 3)?;
+                            }
+                        }
+                    }
+                    "axis" => {
+                        if let Some(v) = attr(&t, "xyz") {
+                            check_numbers(&el("axis"), "xyz", v, 3)?;
+                        }
+                    }
+                    "limit" => {
+                        for a in ["lower", "upper", "effort", "velocity"] {
+                            if let Some(v) = attr(&t, a) {
+                                check_numbers(&el("limit"), a, v, 1)?;
+                            }
+                        }
+                    }
+                    "mimic" => {
+                        for a in ["multiplier", "offset"] {
+                            if let Some(v) = attr(&t, a) {
+                                check_numbers(&el("mimic"), a, v, 1)?;
+                            }
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+        if !t.self_closing {
+            stack.push(t.name.to_string());
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_the_joint() {
+        let u = r#"<robot name="r"><link name="a"/><!-- <joint name="x" type="bogus"> -->
+            <joint name="j1" type="revolut"><parent link="a"/><child link="b"/></joint></robot>"#;
+        assert!(matches!(diagnose(u), Err(EmbodimentsError::UnknownJointType { joint, .. }) if joint == "j1"));
+        let u = r#"<robot><joint name="j2" type="fixed"><child link="b"/></joint></robot>"#;
+        assert!(matches!(diagnose(u), Err(EmbodimentsError::MissingJointElement { joint, element: "parent" }) if joint == "j2"));
+        let u = r#"<robot><joint name="j3" type="fixed"><parent link="a"/><child link="b"/><origin xyz="0 1e 0"/></joint></robot>"#;
+        assert!(matches!(diagnose(u), Err(EmbodimentsError::BadNumber { element, .. }) if element.contains("j3")));
+        // transmission joints are not robot joints
+        let u = r#"<robot><transmission><joint name="t"/></transmission></robot>"#;
+        assert!(diagnose(u).is_ok());
+    }
+}

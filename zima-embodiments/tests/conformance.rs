@@ -1,0 +1,85 @@
+//! The shared conformance suite over every built-in embodiment and over every native action
+//! mode, plus registry/pipeline wiring.
+
+use zima_core::config::PipelineConfig;
+use zima_core::plugin::Registry;
+use zima_core::Embodiment;
+use zima_embodiments::builtin::{builtin, BUILTIN_ROBOTS};
+use zima_embodiments::conformance::{check_urdf_mapping, run_suite};
+use zima_embodiments::mapping::{ActionMode, DecodeFrom, Mapping};
+use zima_embodiments::{BuiltinEmbodiments, UrdfEmbodiment};
+
+#[test]
+fn every_builtin_passes_the_suite() {
+    let expected = [("franka_droid", 17), ("franka_dual", 34), ("mobile_bimanual", 68), ("fetch", 21), ("allegro_right", 16)];
+    for (name, count) in expected {
+        let e = builtin(name).expect(name);
+        assert_eq!(e.mask().count(), count, "{name}");
+        check_urdf_mapping(&e).expect("mapping");
+        let rep = run_suite(&e, 7).unwrap_or_else(|err| panic!("{err}"));
+        println!("{name}: {rep:?}");
+    }
+    assert_eq!(BUILTIN_ROBOTS.len(), expected.len());
+}
+
+fn variant(name: &str, action: ActionMode, decode_from: DecodeFrom) -> UrdfEmbodiment {
+    let r = BUILTIN_ROBOTS.iter().find(|r| r.name == name).expect("robot");
+    let mut m = Mapping::from_toml(r.mapping, "m").expect("mapping");
+    m.action = Some(action);
+    m.decode_from = Some(decode_from);
+    UrdfEmbodiment::from_urdf_str(r.urdf, Some(&m)).expect("build")
+}
+
+#[test]
+fn every_action_mode_passes_the_suite() {
+    for name in ["franka_droid", "franka_dual", "fetch"] {
+        for action in [ActionMode::JointPosition, ActionMode::JointVelocity, ActionMode::EefPose, ActionMode::EefDelta] {
+            let e = variant(name, action, DecodeFrom::Joints);
+            let rep = run_suite(&e, 11).unwrap_or_else(|err| panic!("{name} {action:?}: {err}"));
+            println!("{name} {action:?}: {rep:?}");
+        }
+    }
+    // Decoding joint targets by IK from the EEF slot.
+    let e = variant("franka_droid", ActionMode::JointPosition, DecodeFrom::Eef);
+    run_suite(&e, 3).unwrap_or_else(|err| panic!("decode_from eef: {err}"));
+}
+
+#[test]
+fn base_controller_mapping() {
+    let r = BUILTIN_ROBOTS.iter().find(|r| r.name == "franka_droid").expect("robot");
+    let m = Mapping::from_toml(&format!("{}\n[base]\ncontroller = \"planar_velocity\"\n", r.mapping), "m").expect("mapping");
+    let e = UrdfEmbodiment::from_urdf_str(r.urdf, Some(&m)).expect("build");
+    assert_eq!(e.mask().count(), 20);
+    assert!(e.state_names().ends_with(&["base_vx".to_string(), "base_vy".into(), "base_wz".into()]));
+    run_suite(&e, 5).unwrap_or_else(|err| panic!("{err}"));
+}
+
+#[test]
+fn droid_layout_and_gripper_normalisation() {
+    let e = builtin("franka_droid").expect("droid");
+    let names = e.state_names();
+    assert_eq!(names.len(), 8);
+    assert_eq!(names[7], "panda_finger_joint1");
+    let mut s = vec![0.0, -0.5, 0.0, -2.0, 0.0, 1.5, 0.7, 0.04];
+    assert_eq!(e.encode_state(&s).expect("enc").values[9], 0.0, "0.04 m = open = 0");
+    s[7] = 0.0;
+    assert_eq!(e.encode_state(&s).expect("enc").values[9], 1.0, "0 m = closed = 1");
+    assert!(e.mask().indices().eq((0..10).chain(20..27)));
+}
+
+#[test]
+fn registry_builds_from_a_pipeline_config() {
+    let reg = Registry::with_plugins(vec![Box::new(BuiltinEmbodiments)]).expect("registry");
+    assert_eq!(reg.names::<dyn Embodiment>(), ["allegro_right", "fetch", "franka_droid", "franka_dual", "mobile_bimanual"]);
+    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_dual\"\naction = \"eef_delta\"\n", "p.toml").expect("cfg");
+    let p = reg.build_pipeline(&cfg).expect("pipeline");
+    let e = p.embodiment.expect("embodiment");
+    assert_eq!(e.name(), "franka_dual");
+    assert_eq!(e.action_spec().len(), 2 * (9 + 1));
+    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"fetch\"\nurdf_path = \"x\"\n", "p.toml").expect("cfg");
+    let err = reg.build_pipeline(&cfg).err().expect("typo rejected").to_string();
+    assert!(err.contains("embodiment.urdf_path"), "{err}");
+    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"fetch\"\nmapping = \"/nonexistent.toml\"\n", "p.toml").expect("cfg");
+    let err = reg.build_pipeline(&cfg).err().expect("missing file").to_string();
+    assert!(err.contains("embodiment.mapping"), "{err}");
+}
