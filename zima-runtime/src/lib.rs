@@ -16,9 +16,10 @@ pub mod server;
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 
 /// Every plugin compiled into this build, in no particular order (the registry orders them by
-/// their declared dependencies).
+/// their declared dependencies). The SO-100 plugin crate is linked the way a third party links
+/// its own robot crate into its binary.
 pub fn builtin_plugins() -> Vec<Box<dyn Plugin>> {
-    Vec::new()
+    vec![Box::new(zima_embodiments::BuiltinEmbodiments), Box::new(zima_robot_so100::So100Plugin)]
 }
 
 /// A registry holding every built-in plugin.

@@ -25,6 +25,11 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Robots from URDF: print FK of every link, or the tree, slot mapping and mask.
+    Embodiment {
+        #[command(subcommand)]
+        command: EmbodimentCommand,
+    },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
     Demo {
@@ -40,20 +45,54 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum EmbodimentCommand {
+    /// FK of every link frame (root at the origin) as JSON
+    /// `{"links": {name: {"position": [x,y,z], "quaternion_xyzw": [x,y,z,w]}}}`.
+    Fk {
+        /// The robot's URDF.
+        urdf: PathBuf,
+        /// A JSON file with an object of joint name → position (unlisted joints are 0).
+        #[arg(long)]
+        joints: PathBuf,
+    },
+    /// The kinematic tree, the proposed (or overridden) slot mapping and the 100-D mask as JSON.
+    Inspect {
+        /// The robot's URDF.
+        urdf: PathBuf,
+        /// A mapping override file (TOML).
+        #[arg(long)]
+        mapping: Option<PathBuf>,
+    },
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Plugins => {
             let reg = builtin_registry()?;
-            println!("{}", serde_json::to_string_pretty(&cli::pipeline::plugins_report(&reg))?);
+            zima_runtime::say!("{}", serde_json::to_string_pretty(&cli::pipeline::plugins_report(&reg))?);
         }
         Command::Check { config } => {
             let reg = builtin_registry()?;
-            println!("{}", serde_json::to_string_pretty(&cli::pipeline::check_report(&reg, &config)?)?);
+            zima_runtime::say!("{}", serde_json::to_string_pretty(&cli::pipeline::check_report(&reg, &config)?)?);
+        }
+        Command::Embodiment { command } => {
+            let report = match command {
+                EmbodimentCommand::Fk { urdf, joints } => {
+                    let text = std::fs::read_to_string(&joints)
+                        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", joints.display()))?;
+                    zima_embodiments::fk_report(&urdf, &text)?
+                }
+                EmbodimentCommand::Inspect { urdf, mapping } => {
+                    zima_embodiments::inspect_report(&urdf, mapping.as_deref())?
+                }
+            };
+            zima_runtime::say!("{}", serde_json::to_string_pretty(&report)?);
         }
         Command::Demo { smoke, out, seed } => {
             let reg = builtin_registry()?;
             let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed })?;
-            println!("{}", serde_json::to_string(&summary)?);
+            zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
     }
     Ok(())

@@ -86,7 +86,7 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let name = emb.name().to_string();
     let (episodes, length) = if opts.smoke { (4, 120) } else { (64, 600) };
     let h = DEFAULT_HORIZON;
-    println!("zima demo: embodiment '{name}' ({} active coordinates), {episodes} scripted episodes × {length} steps", emb.mask().count());
+    crate::say!("zima demo: embodiment '{name}' ({} active coordinates), {episodes} scripted episodes × {length} steps", emb.mask().count());
 
     // Data: native trajectories → (anchor state, native chunk) pairs.
     let mut rng = Lcg(opts.seed);
@@ -136,12 +136,12 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         }
     }
     let frac = in_range as f64 / total.max(1) as f64;
-    println!("  data+stats: {} chunks of {h} steps; normaliser → {}", samples.len(), norm_path.display());
-    println!("  normalised action values inside [-1, 1]: {:.2}% (1st/99th percentile bounds)", 100.0 * frac);
-    println!("  native → 100-D → relative → normalised → native round trip: max |error| = {max_err:.3e}");
-    println!("  not in this build yet:");
+    crate::say!("  data+stats: {} chunks of {h} steps; normaliser → {}", samples.len(), norm_path.display());
+    crate::say!("  normalised action values inside [-1, 1]: {:.2}% (1st/99th percentile bounds)", 100.0 * frac);
+    crate::say!("  native → 100-D → relative → normalised → native round trip: max |error| = {max_err:.3e}");
+    crate::say!("  not in this build yet:");
     for (stage, what) in PENDING {
-        println!("    {stage}: {what}");
+        crate::say!("    {stage}: {what}");
     }
     Ok(json!({
         "embodiment": name,

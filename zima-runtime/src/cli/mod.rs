@@ -3,3 +3,19 @@
 
 pub mod demo;
 pub mod pipeline;
+
+/// Prints one line to stdout; a closed pipe (e.g. `zima … | head`) ends the process quietly
+/// instead of panicking.
+pub fn print_line(line: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if writeln!(out, "{line}").and_then(|_| out.flush()).is_err() {
+        std::process::exit(0);
+    }
+}
+
+/// `print_line` with `format!` arguments.
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => { $crate::cli::print_line(&format!($($arg)*)) };
+}
