@@ -1,0 +1,76 @@
+//! The `zima` binary's machine-readable outputs and its one-line errors.
+
+use std::process::Command;
+
+fn zima(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_zima")).args(args).output().expect("run zima");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn root(p: &str) -> String {
+    format!("{}/../{p}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn embodiment_fk_matches_the_reference_and_errors_are_one_line() {
+    let reference: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root("zima-embodiments/tests/fixtures/panda/fk_reference.json")).expect("fixture"),
+    )
+    .expect("json");
+    let sample = &reference["samples"][3];
+    let dir = std::env::temp_dir().join(format!("zima-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let joints = dir.join("joints.json");
+    std::fs::write(&joints, sample["joint_positions"].to_string()).expect("write");
+    let (ok, out, err) = zima(&["embodiment", "fk", &root("zima-embodiments/robots/panda.urdf"), "--joints", joints.to_str().expect("utf8")]);
+    assert!(ok, "{err}");
+    let got: serde_json::Value = serde_json::from_str(&out).expect("fk json");
+    let links = sample["link_poses"].as_object().expect("links");
+    for (name, pose) in links {
+        let p = &got["links"][name]["position"];
+        for a in 0..3 {
+            let (x, y) = (p[a].as_f64().expect("num"), pose["position"][a].as_f64().expect("num"));
+            assert!((x - y).abs() < 1e-5, "{name}[{a}]: {x} vs {y}");
+        }
+        assert_eq!(got["links"][name]["quaternion_xyzw"].as_array().map(|q| q.len()), Some(4));
+    }
+    std::fs::write(&joints, "{\"panda_joint1\": \"x\"}").expect("write");
+    let (ok, _, err) = zima(&["embodiment", "fk", &root("zima-embodiments/robots/panda.urdf"), "--joints", joints.to_str().expect("utf8")]);
+    assert!(!ok && err.trim().lines().count() == 1 && err.starts_with("zima: error:"), "{err}");
+    let (ok, _, err) = zima(&["embodiment", "inspect", "/nonexistent.urdf"]);
+    assert!(!ok && err.trim().lines().count() == 1 && err.contains("/nonexistent.urdf"), "{err}");
+    let (ok, out, _) = zima(&["embodiment", "inspect", &root("zima-embodiments/robots/panda.urdf")]);
+    assert!(ok);
+    let inspect: serde_json::Value = serde_json::from_str(&out).expect("inspect json");
+    assert_eq!(inspect["active_coordinates"], 17);
+    assert_eq!(inspect["mask"].as_array().map(|m| m.len()), Some(17));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn check_reports_components_and_config_errors() {
+    let (ok, out, err) = zima(&["check", "--config", &root("plugins/zima-robot-so100/configs/so100_pipeline.toml")]);
+    assert!(ok, "{err}");
+    assert!(out.contains("\"embodiment\": \"so100\""), "{out}");
+    let dir = std::env::temp_dir().join(format!("zima-cli-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[embodiment]\ncomponent = \"franka_quad\"\n").expect("write");
+    let (ok, _, err) = zima(&["check", "--config", bad.to_str().expect("utf8")]);
+    assert!(!ok, "unknown component must fail");
+    assert!(err.contains("bad.toml") && err.contains("`embodiment.component`") && err.contains("franka_droid"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn demo_smoke_ends_with_a_json_line() {
+    let out_dir = std::env::temp_dir().join(format!("zima-demo-{}", std::process::id()));
+    let (ok, out, err) = zima(&["demo", "--smoke", "--out", out_dir.to_str().expect("utf8")]);
+    assert!(ok, "{err}");
+    let last = out.trim().lines().last().expect("output");
+    let v: serde_json::Value = serde_json::from_str(last).expect("json line");
+    assert_eq!(v["embodiment"], "franka_droid");
+    assert!(v["round_trip_max_abs_error"].as_f64().expect("err") < 1e-4);
+    assert!(out_dir.join("demo/normalizer.json").exists());
+    std::fs::remove_dir_all(&out_dir).ok();
+}
