@@ -10,6 +10,8 @@
 
 pub mod cli;
 pub mod executor;
+#[cfg(feature = "ros2")]
+pub mod ros2;
 pub mod safety;
 pub mod server;
 

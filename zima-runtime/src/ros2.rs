@@ -1,0 +1,412 @@
+//! ROS 2 robot I/O over **ros2-client** (pure Rust DDS; no ROS installation needed).
+//!
+//! [`Ros2Robot`] implements the executor's [`Robot`]: it subscribes to
+//! `sensor_msgs/msg/JointState`, one `sensor_msgs/msg/Image` or `CompressedImage` topic per
+//! camera and a `std_msgs/msg/String` instruction topic, and publishes each command as a
+//! one-point `trajectory_msgs/msg/JointTrajectory` (positions, `time_from_start` = one control
+//! period). Topic names, the domain id and QoS come from the `[ros2]` section of a pipeline
+//! config ([`Ros2Config`]).
+//!
+//! Joint states are matched to the embodiment's state order **by name**; a state that misses
+//! a joint the embodiment needs is an error naming the joint, never a silently zero value.
+//! Compressed images are kept as they arrive (decoding belongs to the data crate).
+
+use crate::executor::{Robot, RobotObservation};
+use ros2_client::{
+    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile, Subscription,
+};
+use serde::{Deserialize, Serialize};
+use zima_core::observation::{CameraRole, CameraView, Image, Timestamp};
+
+/// `builtin_interfaces/msg/Time`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Time {
+    /// Seconds.
+    pub sec: i32,
+    /// Nanoseconds.
+    pub nanosec: u32,
+}
+
+/// `builtin_interfaces/msg/Duration`.
+pub type RosDuration = Time;
+
+/// `std_msgs/msg/Header`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Header {
+    /// Stamp.
+    pub stamp: Time,
+    /// Frame id.
+    pub frame_id: String,
+}
+
+/// `sensor_msgs/msg/JointState`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct JointState {
+    /// Header.
+    pub header: Header,
+    /// Joint names.
+    pub name: Vec<String>,
+    /// Positions.
+    pub position: Vec<f64>,
+    /// Velocities (may be empty).
+    pub velocity: Vec<f64>,
+    /// Efforts (may be empty).
+    pub effort: Vec<f64>,
+}
+impl ros2_client::Message for JointState {}
+
+/// `sensor_msgs/msg/Image`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct RosImage {
+    /// Header.
+    pub header: Header,
+    /// Rows.
+    pub height: u32,
+    /// Columns.
+    pub width: u32,
+    /// Pixel encoding (`rgb8`, `bgr8`, …).
+    pub encoding: String,
+    /// Endianness flag.
+    pub is_bigendian: u8,
+    /// Bytes per row.
+    pub step: u32,
+    /// Pixels.
+    pub data: Vec<u8>,
+}
+impl ros2_client::Message for RosImage {}
+
+/// `trajectory_msgs/msg/JointTrajectoryPoint`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct JointTrajectoryPoint {
+    /// Positions.
+    pub positions: Vec<f64>,
+    /// Velocities.
+    pub velocities: Vec<f64>,
+    /// Accelerations.
+    pub accelerations: Vec<f64>,
+    /// Efforts.
+    pub effort: Vec<f64>,
+    /// Time from the trajectory start.
+    pub time_from_start: RosDuration,
+}
+
+/// `trajectory_msgs/msg/JointTrajectory`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct JointTrajectory {
+    /// Header.
+    pub header: Header,
+    /// Joint names.
+    pub joint_names: Vec<String>,
+    /// Points.
+    pub points: Vec<JointTrajectoryPoint>,
+}
+impl ros2_client::Message for JointTrajectory {}
+
+/// One camera topic.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraTopic {
+    /// Camera name.
+    pub name: String,
+    /// Its role on the canvas.
+    pub role: CameraRole,
+    /// Topic (`sensor_msgs/msg/Image`, `rgb8` or `bgr8`).
+    pub topic: String,
+}
+
+/// The `[ros2]` section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ros2Config {
+    /// DDS domain id.
+    #[serde(default)]
+    pub domain_id: u16,
+    /// Node name.
+    #[serde(default = "default_node")]
+    pub node: String,
+    /// JointState topic.
+    #[serde(default = "default_joint_states")]
+    pub joint_states: String,
+    /// Command topic (JointTrajectory).
+    #[serde(default = "default_command")]
+    pub command: String,
+    /// Instruction topic (std_msgs/String).
+    #[serde(default = "default_instruction")]
+    pub instruction: String,
+    /// Cameras.
+    #[serde(default)]
+    pub cameras: Vec<CameraTopic>,
+    /// History depth of every subscription.
+    #[serde(default = "default_depth")]
+    pub depth: usize,
+    /// Reliable (true) or best-effort (false) delivery.
+    #[serde(default = "default_true")]
+    pub reliable: bool,
+    /// Control period (s), written as `time_from_start`.
+    #[serde(default = "default_period")]
+    pub period_s: f64,
+}
+
+fn default_node() -> String {
+    "zima".into()
+}
+fn default_joint_states() -> String {
+    "/joint_states".into()
+}
+fn default_command() -> String {
+    "/joint_command".into()
+}
+fn default_instruction() -> String {
+    "/instruction".into()
+}
+fn default_depth() -> usize {
+    5
+}
+fn default_true() -> bool {
+    true
+}
+fn default_period() -> f64 {
+    1.0 / 15.0
+}
+
+impl Default for Ros2Config {
+    fn default() -> Ros2Config {
+        Ros2Config {
+            domain_id: 0,
+            node: default_node(),
+            joint_states: default_joint_states(),
+            command: default_command(),
+            instruction: default_instruction(),
+            cameras: vec![],
+            depth: default_depth(),
+            reliable: true,
+            period_s: default_period(),
+        }
+    }
+}
+
+/// Errors of the ROS 2 bridge.
+#[derive(Debug, thiserror::Error)]
+pub enum Ros2Error {
+    /// DDS / node setup failed.
+    #[error("ROS 2 setup ({what}): {message}")]
+    Setup {
+        /// What was being created.
+        what: String,
+        /// Message.
+        message: String,
+    },
+}
+
+fn setup<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> Ros2Error + '_ {
+    move |e| Ros2Error::Setup { what: what.to_string(), message: format!("{e:?}") }
+}
+
+/// Splits `/ns/name` into ROS 2 namespace and base name.
+pub fn split_topic(topic: &str) -> (String, String) {
+    let t = topic.trim_end_matches('/');
+    match t.rfind('/') {
+        Some(0) | None => ("/".into(), t.trim_start_matches('/').into()),
+        Some(i) => (t[..i].into(), t[i + 1..].into()),
+    }
+}
+
+/// A node with helpers to create typed topics (used by the bridge and by tests/tools).
+pub struct Ros2Node {
+    /// The context (kept alive with the node).
+    pub context: Context,
+    /// The node.
+    pub node: ros2_client::Node,
+    qos: QosProfile,
+}
+
+impl Ros2Node {
+    /// A node on `domain_id` with QoS from `depth`/`reliable`; its spinner runs on its own thread.
+    pub fn new(domain_id: u16, name: &str, depth: usize, reliable: bool) -> Result<Ros2Node, Ros2Error> {
+        let context = Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(setup("context"))?;
+        let mut node = context
+            .new_node(NodeName::new("/zima", name).map_err(setup("node name"))?, NodeOptions::new().enable_rosout(false))
+            .map_err(setup("node"))?;
+        let spinner = node.spinner().map_err(setup("spinner"))?;
+        std::thread::spawn(move || {
+            let _ = smol::block_on(spinner.spin());
+        });
+        let mut qos = QosProfile::publisher_default().history(ros2_client::qos::History::KeepLast { depth });
+        qos = if reliable {
+            qos.reliability_reliable(ros2_client::qos::WhenFull::DEFAULT)
+        } else {
+            qos.reliability_best_effort()
+        };
+        Ok(Ros2Node { context, node, qos })
+    }
+
+    fn name(topic: &str) -> Result<Name, Ros2Error> {
+        let (ns, base) = split_topic(topic);
+        Name::new(&ns, &base).map_err(setup(topic))
+    }
+
+    /// A publisher of `pkg/msg/ty` on `topic`.
+    pub fn publisher<M: ros2_client::Message>(&mut self, topic: &str, pkg: &str, ty: &str) -> Result<Publisher<M>, Ros2Error> {
+        let t = self.node.create_topic(&Self::name(topic)?, MessageTypeName::new(pkg, ty), &self.qos).map_err(setup(topic))?;
+        self.node.create_publisher::<M>(&t, None).map_err(setup(topic))
+    }
+
+    /// A subscription to `pkg/msg/ty` on `topic`.
+    pub fn subscription<M: ros2_client::Message + 'static>(&mut self, topic: &str, pkg: &str, ty: &str) -> Result<Subscription<M>, Ros2Error> {
+        let t = self.node.create_topic(&Self::name(topic)?, MessageTypeName::new(pkg, ty), &self.qos).map_err(setup(topic))?;
+        self.node.create_subscription::<M>(&t, None).map_err(setup(topic))
+    }
+}
+
+/// The robot over ROS 2.
+pub struct Ros2Robot {
+    _node: Ros2Node,
+    joint_names: Vec<String>,
+    states: Subscription<JointState>,
+    cameras: Vec<(CameraTopic, Subscription<RosImage>)>,
+    instruction_sub: Subscription<String>,
+    command: Publisher<JointTrajectory>,
+    latest: Option<JointState>,
+    images: Vec<Option<RosImage>>,
+    instruction: String,
+    period_s: f64,
+}
+
+impl Ros2Robot {
+    /// Connects with `joint_names` = the embodiment's state order (also the command order).
+    pub fn new(config: &Ros2Config, joint_names: Vec<String>) -> Result<Ros2Robot, Ros2Error> {
+        let mut node = Ros2Node::new(config.domain_id, &config.node, config.depth, config.reliable)?;
+        let states = node.subscription::<JointState>(&config.joint_states, "sensor_msgs", "JointState")?;
+        let mut cameras = Vec::new();
+        for c in &config.cameras {
+            let s = node.subscription::<RosImage>(&c.topic, "sensor_msgs", "Image")?;
+            cameras.push((c.clone(), s));
+        }
+        let instruction_sub = node.subscription::<String>(&config.instruction, "std_msgs", "String")?;
+        let command = node.publisher::<JointTrajectory>(&config.command, "trajectory_msgs", "JointTrajectory")?;
+        let n = cameras.len();
+        Ok(Ros2Robot {
+            _node: node,
+            joint_names,
+            states,
+            cameras,
+            instruction_sub,
+            command,
+            latest: None,
+            images: vec![None; n],
+            instruction: String::new(),
+            period_s: config.period_s,
+        })
+    }
+
+    fn drain(&mut self) {
+        while let Ok(Some((m, _))) = self.states.take() {
+            self.latest = Some(m);
+        }
+        for (i, (_, sub)) in self.cameras.iter().enumerate() {
+            while let Ok(Some((m, _))) = sub.take() {
+                self.images[i] = Some(m);
+            }
+        }
+        while let Ok(Some((m, _))) = self.instruction_sub.take() {
+            self.instruction = m;
+        }
+    }
+
+    /// Whether a JointState has arrived yet.
+    pub fn has_state(&mut self) -> bool {
+        self.drain();
+        self.latest.is_some()
+    }
+}
+
+fn to_rgb(img: &RosImage, name: &str) -> Result<Image, String> {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let step = img.step as usize;
+    let swap = match img.encoding.as_str() {
+        "rgb8" => false,
+        "bgr8" => true,
+        other => return Err(format!("camera '{name}': unsupported encoding '{other}' (rgb8 or bgr8)")),
+    };
+    if step < w * 3 || img.data.len() < step * h {
+        return Err(format!("camera '{name}': {}x{} image with step {} has {} bytes", w, h, step, img.data.len()));
+    }
+    let mut data = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let p = &img.data[y * step + x * 3..y * step + x * 3 + 3];
+            if swap {
+                data.extend([p[2], p[1], p[0]]);
+            } else {
+                data.extend_from_slice(p);
+            }
+        }
+    }
+    Image::new(name, w, h, data).map_err(|e| e.to_string())
+}
+
+impl Robot for Ros2Robot {
+    fn observe(&mut self) -> Result<RobotObservation, String> {
+        self.drain();
+        let js = self.latest.as_ref().ok_or("no JointState received yet")?;
+        if js.name.len() != js.position.len() {
+            return Err(format!("JointState has {} names but {} positions", js.name.len(), js.position.len()));
+        }
+        let mut state = Vec::with_capacity(self.joint_names.len());
+        let mut velocity = Vec::with_capacity(self.joint_names.len());
+        let has_vel = js.velocity.len() == js.name.len();
+        for j in &self.joint_names {
+            let i = js.name.iter().position(|n| n == j).ok_or_else(|| format!("JointState lacks joint '{j}'"))?;
+            state.push(js.position[i]);
+            velocity.push(if has_vel { js.velocity[i] } else { 0.0 });
+        }
+        let mut views = Vec::new();
+        for ((cam, _), img) in self.cameras.iter().zip(&self.images) {
+            if let Some(img) = img {
+                let stamp = Timestamp(img.header.stamp.sec.max(0) as u64 * 1_000_000_000 + img.header.stamp.nanosec as u64);
+                views.push(CameraView { name: cam.name.clone(), role: cam.role, image: to_rgb(img, &cam.name)?, stamp });
+            }
+        }
+        Ok(RobotObservation {
+            views,
+            state,
+            velocity: has_vel.then_some(velocity),
+            instruction: self.instruction.clone(),
+            stamp: Timestamp(0),
+        })
+    }
+
+    fn command(&mut self, command: &[f64]) -> Result<(), String> {
+        if command.len() != self.joint_names.len() || command.iter().any(|v| !v.is_finite()) {
+            return Err(format!("refusing command {command:?}: need {} finite values", self.joint_names.len()));
+        }
+        let dur = Time { sec: self.period_s.trunc() as i32, nanosec: (self.period_s.fract() * 1e9) as u32 };
+        let msg = JointTrajectory {
+            header: Header::default(),
+            joint_names: self.joint_names.clone(),
+            points: vec![JointTrajectoryPoint { positions: command.to_vec(), time_from_start: dur, ..Default::default() }],
+        };
+        self.command.publish(msg).map_err(|e| format!("publishing the command: {e:?}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn topics_split_into_namespace_and_name() {
+        assert_eq!(split_topic("/joint_states"), ("/".into(), "joint_states".into()));
+        assert_eq!(split_topic("/robot/arm/joint_states"), ("/robot/arm".into(), "joint_states".into()));
+        assert_eq!(split_topic("cmd"), ("/".into(), "cmd".into()));
+    }
+
+    #[test]
+    fn images_convert_and_bad_ones_error() {
+        let img = RosImage { height: 1, width: 2, encoding: "bgr8".into(), step: 6, data: vec![1, 2, 3, 4, 5, 6], ..Default::default() };
+        assert_eq!(to_rgb(&img, "c").expect("ok").data, vec![3, 2, 1, 6, 5, 4]);
+        let short = RosImage { data: vec![1, 2], ..img.clone() };
+        assert!(to_rgb(&short, "c").expect_err("short").contains("camera 'c'"));
+        let mono = RosImage { encoding: "mono8".into(), ..img };
+        assert!(to_rgb(&mono, "c").expect_err("enc").contains("mono8"));
+    }
+}
