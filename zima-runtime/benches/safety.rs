@@ -22,8 +22,8 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-fn run(separable: bool, chunks: &[(Vec<f64>, Vec<f64>)]) -> (f64, f64, usize) {
-    let cfg = SafetyConfig { dt: 1.0 / 15.0, separable, ..Default::default() };
+fn run(separable: bool, active_set: bool, chunks: &[(Vec<f64>, Vec<f64>)]) -> (f64, f64, usize) {
+    let cfg = SafetyConfig { dt: 1.0 / 15.0, separable, active_set, ..Default::default() };
     let mut p = SafetyProjector::from_limits(&limits(), &cfg).expect("projector");
     let mut times = Vec::new();
     let mut projected = 0;
@@ -52,11 +52,13 @@ fn main() {
         })
         .collect();
     let t = Instant::now();
-    let (sep50, sep99, n_sep) = run(true, &chunks);
-    let (cpl50, cpl99, n_cpl) = run(false, &chunks);
-    println!("24x7 chunk projection over {} chunks ({} / {} needed a QP), {:.1} s", chunks.len(), n_sep, n_cpl, t.elapsed().as_secs_f64());
-    println!("  separable per-joint QPs: p50 {sep50:.3} ms, p99 {sep99:.3} ms");
-    println!("  coupled single QP:       p50 {cpl50:.3} ms, p99 {cpl99:.3} ms  (baseline, same run)");
-    println!("  ratio p99 separable/coupled: {:.2}", sep99 / cpl99);
-    println!("{{\"qp_p50_ms\": {sep50:.4}, \"qp_p99_ms\": {sep99:.4}, \"coupled_qp_p99_ms\": {cpl99:.4}}}");
+    let (as50, as99, n_as) = run(true, true, &chunks);
+    let (sep50, sep99, n_sep) = run(true, false, &chunks);
+    let (cpl50, cpl99, n_cpl) = run(false, false, &chunks);
+    println!("24x7 chunk projection over {} chunks ({} / {} / {} needed a QP), {:.1} s", chunks.len(), n_as, n_sep, n_cpl, t.elapsed().as_secs_f64());
+    println!("  per-joint dual active set (default): p50 {as50:.3} ms, p99 {as99:.3} ms");
+    println!("  per-joint clarabel QPs:              p50 {sep50:.3} ms, p99 {sep99:.3} ms");
+    println!("  coupled clarabel QP (baseline):      p50 {cpl50:.3} ms, p99 {cpl99:.3} ms");
+    println!("  ratio p99 default/coupled clarabel: {:.3}", as99 / cpl99);
+    println!("{{\"qp_p50_ms\": {as50:.4}, \"qp_p99_ms\": {as99:.4}, \"clarabel_coupled_p99_ms\": {cpl99:.4}, \"clarabel_separable_p99_ms\": {sep99:.4}}}");
 }

@@ -12,6 +12,7 @@ pub mod cli;
 pub mod executor;
 #[cfg(feature = "ros2")]
 pub mod ros2;
+pub mod qp;
 pub mod safety;
 pub mod server;
 

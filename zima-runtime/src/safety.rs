@@ -33,6 +33,7 @@
 //! measured state itself is not finite, the last safe command is held; with no safe command
 //! yet, [`SafetyError::NoSafeCommand`] is returned and nothing must be sent.
 
+use crate::qp;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
 use serde::{Deserialize, Serialize};
@@ -151,11 +152,14 @@ pub struct SafetyConfig {
     /// Without workspace rows, solve one small QP per joint (the same optimum as the coupled
     /// QP, since nothing else couples the joints) and skip joints that are already safe.
     pub separable: bool,
+    /// Solve the per-joint problems with the dense dual active-set method ([`crate::qp`]),
+    /// falling back to clarabel when it fails; `false` uses clarabel for everything.
+    pub active_set: bool,
 }
 
 impl Default for SafetyConfig {
     fn default() -> SafetyConfig {
-        SafetyConfig { dt: 1.0 / 15.0, weights: None, workspace: true, separable: true }
+        SafetyConfig { dt: 1.0 / 15.0, weights: None, workspace: true, separable: true, active_set: true }
     }
 }
 
@@ -174,6 +178,7 @@ pub struct SafetyProjector {
     dt: f64,
     chains: Vec<Chain>,
     separable: bool,
+    solver: Solver,
     last_safe: Option<Vec<f64>>,
 }
 
@@ -211,7 +216,7 @@ impl SafetyProjector {
         if !(config.dt.is_finite() && config.dt > 0.0) {
             return Err(SafetyError::BadLimit { name: "dt".into(), why: "must be positive".into() });
         }
-        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), separable: config.separable, last_safe: None })
+        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), separable: config.separable, solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel }, last_safe: None })
     }
 
     /// A projector for an embodiment: its limits and, when enabled, its workspace boxes
@@ -309,7 +314,7 @@ impl SafetyProjector {
         let mut result = None;
         while solves < MAX_SQP_ITERS {
             solves += 1;
-            match self.solve(&self.dims, &target, &weight, q, qd, if use_ws { Some((&lin, kin, state_vec.as_deref())) } else { None }) {
+            match self.solve(&self.dims, &target, &weight, q, qd, if use_ws { Some((&lin, kin, state_vec.as_deref())) } else { None }, Solver::Clarabel) {
                 Ok(mut x) => {
                     self.clamp_box(&mut x);
                     if let Err(what) = self.check(&x, q, qd) {
@@ -359,7 +364,15 @@ impl SafetyProjector {
             }
             let wj: Vec<f64> = (0..h).map(|s| weight[s * n + j]).collect();
             solves += 1;
-            match self.solve(dims, &tj, &wj, &q[j..j + 1], &qd[j..j + 1], None) {
+            let (qj, qdj) = (&q[j..j + 1], &qd[j..j + 1]);
+            let solved = match self.solve(dims, &tj, &wj, qj, qdj, None, self.solver) {
+                Ok(xj) if self.solver == Solver::ActiveSet && Self::check_dims(dims, self.dt, &xj, qj, qdj).is_err() => {
+                    self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel)
+                }
+                Err(_) if self.solver == Solver::ActiveSet => self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel),
+                other => other,
+            };
+            match solved {
                 Ok(xj) => {
                     for s in 0..h {
                         x[s * n + j] = xj[s];
@@ -466,7 +479,8 @@ impl SafetyProjector {
         Ok(())
     }
 
-    /// Builds and solves the QP; returns the solution or the solver status.
+    /// Builds the QP and solves it with `solver`; returns the solution or why it failed.
+    #[allow(clippy::too_many_arguments)]
     fn solve(
         &self,
         dims: &[DimLimit],
@@ -475,9 +489,28 @@ impl SafetyProjector {
         q: &[f64],
         qd: &[f64],
         ws: Option<(&[f64], Option<&dyn Kinematics>, Option<&[f64]>)>,
+        solver: Solver,
     ) -> Result<Vec<f64>, String> {
+        let rows = self.rows(dims, target.len() / dims.len().max(1), q, qd, ws)?;
+        match solver {
+            Solver::ActiveSet => {
+                let qrows: Vec<qp::Row> = rows.into_iter().map(|(coeffs, b)| qp::Row { coeffs, b }).collect();
+                qp::solve(weight, target, &qrows).map_err(|e| e.to_string())
+            }
+            Solver::Clarabel => solve_clarabel(&rows, target, weight),
+        }
+    }
+
+    /// The constraint rows `row·x ≤ b` of the projection (see the module docs).
+    fn rows(
+        &self,
+        dims: &[DimLimit],
+        h: usize,
+        q: &[f64],
+        qd: &[f64],
+        ws: Option<(&[f64], Option<&dyn Kinematics>, Option<&[f64]>)>,
+    ) -> Result<Vec<(Vec<(usize, f64)>, f64)>, String> {
         let n = dims.len();
-        let h = target.len() / n;
         let nv = h * n;
         // Rows as sparse (col, value) lists with a right-hand side: row·x ≤ b.
         let mut rows: Vec<(Vec<(usize, f64)>, f64)> = Vec::with_capacity(nv * 6);
@@ -535,6 +568,23 @@ impl SafetyProjector {
                 }
             }
         }
+        Ok(rows)
+    }
+}
+
+/// Which QP solver a projection uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Solver {
+    /// The dense dual active-set method of [`crate::qp`] (small per-joint problems).
+    ActiveSet,
+    /// clarabel's interior-point method (coupled problems; fallback of the active set).
+    Clarabel,
+}
+
+/// Solves `min ½ Σ w (x − t)²` s.t. `rows` with clarabel.
+fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f64]) -> Result<Vec<f64>, String> {
+    {
+        let nv = target.len();
         let m = rows.len();
         // CSC of A (m × nv).
         let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nv];
@@ -576,6 +626,9 @@ impl SafetyProjector {
             other => Err(format!("{other:?}")),
         }
     }
+}
+
+impl SafetyProjector {
 
     /// The fallback: brake every joint at its acceleration limit to a stop, clamped to the box.
     pub fn decelerate(&self, q: &[f64], qd: &[f64], h: usize) -> Vec<f64> {
@@ -708,11 +761,48 @@ mod tests {
     }
 
     #[test]
+    fn active_set_equals_clarabel_on_per_joint_problems() {
+        let lim = limits(1);
+        let p = SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("p");
+        let mut rng = Rng(21);
+        let (mut solved, mut infeasible) = (0, 0);
+        for case in 0..400 {
+            let h = 24;
+            let q = [rng.range(-1.2, 1.2)];
+            let qd = [rng.range(-2.0, 2.0)];
+            let target: Vec<f64> = (0..h).map(|s| (q[0] + rng.range(-0.4, 0.4) * s as f64 * 0.3).clamp(-1.0, 1.0)).collect();
+            let weight: Vec<f64> = (0..h).map(|_| if case % 7 == 0 { rng.range(1e-3, 2.0) } else { 1.0 }).collect();
+            let a = p.solve(&lim.dims, &target, &weight, &q, &qd, None, Solver::ActiveSet);
+            let c = p.solve(&lim.dims, &target, &weight, &q, &qd, None, Solver::Clarabel);
+            match (a, c) {
+                (Ok(a), Ok(c)) => {
+                    // Same optimum: the active-set solution is feasible, no worse than
+                    // clarabel's (interior point, tolerance 1e-7), and equal to it within 1e-4.
+                    SafetyProjector::check_dims(&lim.dims, p.dt, &a, &q, &qd).expect("active-set solution feasible");
+                    let obj = |x: &[f64]| -> f64 { x.iter().zip(&target).zip(&weight).map(|((x, t), w)| 0.5 * w * (x - t) * (x - t)).sum() };
+                    let (fa, fc) = (obj(&a), obj(&c));
+                    assert!(fa <= fc + 1e-7 * (1.0 + fc), "case {case}: objective {fa} > clarabel {fc}");
+                    // Strong convexity: ‖c − a‖² ≤ 2 (f(c) − f(a)) / w_min when a is optimal.
+                    let wmin = weight.iter().cloned().fold(f64::INFINITY, f64::min);
+                    let bound = (2.0 * ((fc - fa).max(0.0) + 1e-7 * (1.0 + fc)) / wmin).sqrt() + 1e-6;
+                    for (x, y) in a.iter().zip(&c) {
+                        assert!((x - y).abs() <= bound, "case {case}: active set {x} vs clarabel {y} (bound {bound})");
+                    }
+                    solved += 1;
+                }
+                (Err(_), Err(_)) => infeasible += 1,
+                (a, c) => panic!("case {case}: solvers disagree on feasibility: {a:?} vs {c:?}"),
+            }
+        }
+        assert!(solved > 200 && infeasible > 0, "solved {solved}, infeasible {infeasible}");
+    }
+
+    #[test]
     fn never_outside_limits_over_random_and_adversarial_chunks() {
         let lim = limits(7);
         let mut p = SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("p");
         let mut rng = Rng(11);
-        let cases = if cfg!(debug_assertions) { 3_000 } else { 100_000 };
+        let cases = std::env::var("ZIMA_SAFETY_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
         let mut fallbacks = 0;
         let specials = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300, -1e300, 0.0];
         for case in 0..cases {

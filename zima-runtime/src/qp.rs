@@ -1,0 +1,267 @@
+//! A dense dual active-set QP solver (Goldfarb–Idnani) for small, strictly convex problems with
+//! a diagonal Hessian — the per-joint problems of the safety projection.
+//!
+//! Written by hand because the projection must finish well inside a control period: clarabel
+//! (an interior-point method, used for the coupled problem and as the fallback of this one)
+//! spends most of a 24-variable solve on setup and KKT factorisations, while this method starts
+//! from the unconstrained optimum and typically adds only the few constraints that end up
+//! active. Problem:
+//!
+//! ```text
+//! minimise ½ Σ w_i (x_i − a_i)²   subject to   c_kᵀ x ≤ b_k   (k = 1..m),   w_i > 0
+//! ```
+//!
+//! Method (Goldfarb & Idnani, 1983): keep `J = L⁻ᵀ Q` and the upper-triangular `R` of the
+//! active constraints' factorisation; repeatedly take the most violated constraint, step in
+//! primal and dual space, dropping constraints whose multiplier would turn negative, and update
+//! `J`/`R` with Givens rotations. Every iterate is dual feasible and the objective never
+//! decreases, so the method ends at the optimum or proves infeasibility. Tolerance: constraints
+//! hold to `1e-9 · (1 + |b_k|)` on return.
+
+/// A constraint row `cᵀx ≤ b` with its non-zeros.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    /// `(column, coefficient)` pairs.
+    pub coeffs: Vec<(usize, f64)>,
+    /// Right-hand side.
+    pub b: f64,
+}
+
+/// Why the solver stopped without a solution.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum QpError {
+    /// No point satisfies the constraints.
+    #[error("infeasible: no point satisfies the constraints")]
+    Infeasible,
+    /// The iteration limit was reached (degenerate problem).
+    #[error("no convergence within {0} iterations")]
+    MaxIterations(usize),
+    /// Bad input (non-positive weight, non-finite data, column out of range).
+    #[error("invalid problem: {0}")]
+    Invalid(String),
+}
+
+fn dot_row(row: &Row, x: &[f64]) -> f64 {
+    row.coeffs.iter().map(|&(j, c)| c * x[j]).sum()
+}
+
+/// Applies a Givens rotation to columns `c` and `c + 1` of the column-major `n × n` matrix.
+fn rotate_columns(m: &mut [f64], n: usize, c: usize, cs: f64, sn: f64) {
+    let (left, right) = m.split_at_mut((c + 1) * n);
+    let a = &mut left[c * n..];
+    let b = &mut right[..n];
+    for (x, y) in a.iter_mut().zip(b.iter_mut()) {
+        let (p, q) = (*x, *y);
+        *x = cs * p + sn * q;
+        *y = -sn * p + cs * q;
+    }
+}
+
+/// Solves the problem above; returns `x`.
+pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
+    let n = w.len();
+    if a.len() != n {
+        return Err(QpError::Invalid(format!("{} weights but {} targets", n, a.len())));
+    }
+    if w.iter().any(|v| !(v.is_finite() && *v > 0.0)) || a.iter().any(|v| !v.is_finite()) {
+        return Err(QpError::Invalid("weights must be positive and targets finite".into()));
+    }
+    for (k, r) in rows.iter().enumerate() {
+        if !r.b.is_finite() || r.coeffs.iter().any(|&(j, c)| j >= n || !c.is_finite()) {
+            return Err(QpError::Invalid(format!("row {k} is not finite or indexes past {n} columns")));
+        }
+    }
+    // Constraints in GI form: nᵀx ≥ β with n = −c, β = −b.
+    let mut x = a.to_vec();
+    // J = L⁻ᵀ (G = diag(w) = L Lᵀ), dense column-major n×n.
+    let mut jm = vec![0.0; n * n];
+    for i in 0..n {
+        jm[i * n + i] = 1.0 / w[i].sqrt();
+    }
+    // R: upper triangular q×q, stored column-major in an n×n buffer.
+    let mut r = vec![0.0; n * n];
+    let mut active: Vec<usize> = Vec::new();
+    let mut in_active = vec![false; rows.len()];
+    let mut u: Vec<f64> = Vec::new();
+    let mut u_plus: Vec<f64> = Vec::with_capacity(n + 1);
+    let (mut np, mut d, mut z, mut rv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let max_iter = 20 * (rows.len() + n) + 100;
+    let mut iter = 0;
+    let tol = |b: f64| 1e-10 * (1.0 + b.abs());
+    loop {
+        // Most violated inactive constraint (scaled by the row norm).
+        let mut p = None;
+        let mut worst = 0.0;
+        for (k, row) in rows.iter().enumerate() {
+            if in_active[k] {
+                continue;
+            }
+            let viol = dot_row(row, &x) - row.b;
+            if viol > tol(row.b) {
+                let norm: f64 = row.coeffs.iter().map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300);
+                let s = viol / norm;
+                if s > worst {
+                    worst = s;
+                    p = Some(k);
+                }
+            }
+        }
+        let Some(p) = p else { return Ok(x) };
+        // n⁺ = −c_p (dense).
+        np.iter_mut().for_each(|v| *v = 0.0);
+        for &(j, c) in &rows[p].coeffs {
+            np[j] -= c;
+        }
+        let beta = -rows[p].b;
+        u_plus.clear();
+        u_plus.extend_from_slice(&u);
+        u_plus.push(0.0);
+        loop {
+            iter += 1;
+            if iter > max_iter {
+                return Err(QpError::MaxIterations(max_iter));
+            }
+            let q = active.len();
+            // d = Jᵀ n⁺ (n⁺ has at most a few non-zeros)
+            let nz: Vec<(usize, f64)> = rows[p].coeffs.iter().map(|&(j, c)| (j, -c)).collect();
+            for (c, dc) in d.iter_mut().enumerate() {
+                *dc = nz.iter().map(|&(i, v)| jm[c * n + i] * v).sum();
+            }
+            // z = Σ_{c ≥ q} d_c J_c
+            z.iter_mut().for_each(|v| *v = 0.0);
+            for c in q..n {
+                if d[c] != 0.0 {
+                    for i in 0..n {
+                        z[i] += d[c] * jm[c * n + i];
+                    }
+                }
+            }
+            // rv = R⁻¹ d[..q] (back substitution)
+            for i in (0..q).rev() {
+                let mut s = d[i];
+                for k in i + 1..q {
+                    s -= r[k * n + i] * rv[k];
+                }
+                let diag = r[i * n + i];
+                rv[i] = if diag.abs() > 1e-300 { s / diag } else { 0.0 };
+            }
+            // Partial step (dual feasibility): t1 = min u⁺_j / rv_j over rv_j > 0.
+            let mut t1 = f64::INFINITY;
+            let mut l = usize::MAX;
+            for j in 0..q {
+                if rv[j] > 1e-14 {
+                    let t = u_plus[j] / rv[j];
+                    if t < t1 {
+                        t1 = t;
+                        l = j;
+                    }
+                }
+            }
+            // Full step (primal feasibility of p).
+            let zn: f64 = nz.iter().map(|&(i, v)| z[i] * v).sum();
+            let slack: f64 = nz.iter().map(|&(i, v)| x[i] * v).sum::<f64>() - beta; // < 0
+            let t2 = if zn.abs() > 1e-14 { -slack / zn } else { f64::INFINITY };
+            let t = t1.min(t2);
+            if !t.is_finite() {
+                return Err(QpError::Infeasible);
+            }
+            if t2.is_finite() {
+                for i in 0..n {
+                    x[i] += t * z[i];
+                }
+            }
+            for j in 0..q {
+                u_plus[j] -= t * rv[j];
+            }
+            u_plus[q] += t;
+            if t2.is_finite() && t2 <= t1 {
+                // Full step: add p. Rotate d[q..] into d[q] and J's columns alike.
+                for c in (q + 1..n).rev() {
+                    let (a0, b0) = (d[c - 1], d[c]);
+                    if b0 == 0.0 {
+                        continue;
+                    }
+                    let h = a0.hypot(b0);
+                    let (cs, sn) = (a0 / h, b0 / h);
+                    d[c - 1] = h;
+                    d[c] = 0.0;
+                    rotate_columns(&mut jm, n, c - 1, cs, sn);
+                }
+                for i in 0..=q {
+                    r[q * n + i] = d[i];
+                }
+                active.push(p);
+                in_active[p] = true;
+                u.clear();
+                u.extend_from_slice(&u_plus);
+                break;
+            }
+            // Partial step: drop active constraint l, restore R's triangle with Givens
+            // rotations (applied to J's columns too), and try p again.
+            in_active[active.remove(l)] = false;
+            u_plus.remove(l);
+            for c in l..q - 1 {
+                for i in 0..n {
+                    r[c * n + i] = r[(c + 1) * n + i];
+                }
+            }
+            for i in 0..n {
+                r[(q - 1) * n + i] = 0.0;
+            }
+            for i in l..q - 1 {
+                // Zero R[i+1, i] using R[i, i].
+                let (a0, b0) = (r[i * n + i], r[i * n + i + 1]);
+                if b0 == 0.0 {
+                    continue;
+                }
+                let h = a0.hypot(b0);
+                let (cs, sn) = (a0 / h, b0 / h);
+                for c in i..q - 1 {
+                    let (ra, rb) = (r[c * n + i], r[c * n + i + 1]);
+                    r[c * n + i] = cs * ra + sn * rb;
+                    r[c * n + i + 1] = -sn * ra + cs * rb;
+                }
+                rotate_columns(&mut jm, n, i, cs, sn);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(coeffs: &[(usize, f64)], b: f64) -> Row {
+        Row { coeffs: coeffs.to_vec(), b }
+    }
+
+    #[test]
+    fn box_projection_is_clipping() {
+        let rows = vec![row(&[(0, 1.0)], 1.0), row(&[(0, -1.0)], 1.0), row(&[(1, 1.0)], 1.0), row(&[(1, -1.0)], 1.0)];
+        let x = solve(&[1.0, 2.0], &[3.0, -0.5], &rows).expect("solve");
+        assert!((x[0] - 1.0).abs() < 1e-12 && (x[1] + 0.5).abs() < 1e-12, "{x:?}");
+    }
+
+    #[test]
+    fn coupled_constraint_matches_the_closed_form() {
+        // min (x0−2)² + (x1−2)² s.t. x0 + x1 ≤ 1 → (0.5, 0.5)
+        let x = solve(&[1.0, 1.0], &[2.0, 2.0], &[row(&[(0, 1.0), (1, 1.0)], 1.0)]).expect("solve");
+        assert!((x[0] - 0.5).abs() < 1e-12 && (x[1] - 0.5).abs() < 1e-12, "{x:?}");
+        // Weighted: min 1(x0−2)² + 3(x1−2)² s.t. x0 + x1 ≤ 1 → x0 = 2 − 3/4·3, x1 = 2 − 3/4
+        let x = solve(&[1.0, 3.0], &[2.0, 2.0], &[row(&[(0, 1.0), (1, 1.0)], 1.0)]).expect("solve");
+        assert!((x[0] + 0.25).abs() < 1e-12 && (x[1] - 1.25).abs() < 1e-12, "{x:?}");
+    }
+
+    #[test]
+    fn dependent_and_redundant_constraints() {
+        // x0 ≤ 1 twice, 2x0 ≤ 2, and x0 ≥ 0.5.
+        let rows = vec![row(&[(0, 1.0)], 1.0), row(&[(0, 1.0)], 1.0), row(&[(0, 2.0)], 2.0), row(&[(0, -1.0)], -0.5)];
+        let x = solve(&[1.0], &[5.0], &rows).expect("solve");
+        assert!((x[0] - 1.0).abs() < 1e-12, "{x:?}");
+        // Infeasible: x0 ≤ 0 and x0 ≥ 1.
+        let rows = vec![row(&[(0, 1.0)], 0.0), row(&[(0, -1.0)], -1.0)];
+        assert_eq!(solve(&[1.0], &[0.0], &rows), Err(QpError::Infeasible));
+        assert!(matches!(solve(&[0.0], &[0.0], &[]), Err(QpError::Invalid(_))));
+        assert!(matches!(solve(&[1.0], &[0.0], &[row(&[(3, 1.0)], 0.0)]), Err(QpError::Invalid(_))));
+    }
+}
