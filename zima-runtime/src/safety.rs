@@ -488,7 +488,7 @@ impl SafetyProjector {
         weight: &[f64],
         q: &[f64],
         qd: &[f64],
-        ws: Option<(&[f64], Option<&dyn Kinematics>, Option<&[f64]>)>,
+        ws: Option<Linearisation<'_>>,
         solver: Solver,
     ) -> Result<Vec<f64>, String> {
         let rows = self.rows(dims, target.len() / dims.len().max(1), q, qd, ws)?;
@@ -508,8 +508,8 @@ impl SafetyProjector {
         h: usize,
         q: &[f64],
         qd: &[f64],
-        ws: Option<(&[f64], Option<&dyn Kinematics>, Option<&[f64]>)>,
-    ) -> Result<Vec<(Vec<(usize, f64)>, f64)>, String> {
+        ws: Option<Linearisation<'_>>,
+    ) -> Result<SparseRows, String> {
         let n = dims.len();
         let nv = h * n;
         // Rows as sparse (col, value) lists with a right-hand side: row·x ≤ b.
@@ -571,6 +571,11 @@ impl SafetyProjector {
         Ok(rows)
     }
 }
+
+/// Workspace linearisation point: `(x_lin [H, n], kinematics, full native state)`.
+type Linearisation<'a> = (&'a [f64], Option<&'a dyn Kinematics>, Option<&'a [f64]>);
+/// Constraint rows `Σ coeff·x ≤ b` as `(non-zeros, b)`.
+type SparseRows = Vec<(Vec<(usize, f64)>, f64)>;
 
 /// Which QP solver a projection uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

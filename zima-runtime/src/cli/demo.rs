@@ -62,7 +62,7 @@ fn trajectory(emb: &dyn Embodiment, steps: usize, rng: &mut Lcg) -> Vec<Vec<f64>
             let mid = 0.5 * (d.lower + d.upper);
             let half = 0.4 * (d.upper - d.lower);
             let (a, f1, f2, p1, p2) = (rng.uniform(), rng.uniform(), rng.uniform(), rng.uniform(), rng.uniform());
-            (mid, half, a, 0.02 + 0.05 * f1, 0.05 + 0.1 * f2, 6.28 * p1, 6.28 * p2)
+            (mid, half, a, 0.02 + 0.05 * f1, 0.05 + 0.1 * f2, std::f64::consts::TAU * p1, std::f64::consts::TAU * p2)
         })
         .collect();
     (0..steps)
