@@ -1,0 +1,827 @@
+//! Episodes from MCAP files: [`TopicMap`] (which topic plays which part), [`Episode`] (frame
+//! timestamps with lazy decode, joint-state and action series, instruction segments) and
+//! [`load_episodes`]. The conventions are in the [module docs](super).
+
+use super::mcap_io::{IndexOptions, McapIndex, TopicIndex};
+use super::ros2::{
+    type_matches, Float64MultiArray, JointState, JointTrajectoryPoint, RosCompressedImage, RosImage,
+    RosMessage, RosString,
+};
+use super::{role_names, DataError};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use zima_core::config::{ComponentParams, ConfigError};
+use zima_core::observation::{CameraRole, CameraView, Image, Instruction, Timestamp};
+
+/// Largest image side accepted when decoding (larger is treated as corrupt data).
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+
+/// One camera of a [`TopicMap`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// The camera's role (its canvas row), by its config name (`exterior_1`, `wrist`, …).
+    #[serde(with = "role_name")]
+    pub role: CameraRole,
+    /// Its topic; by default `/<camera>/image_raw` or `/<camera>/image_raw/compressed`,
+    /// whichever the file has.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topic: Option<String>,
+}
+
+/// `CameraRole` by [`CameraRole::name`] (`exterior_1`); zima-core's derived serde spells the
+/// exterior roles `exterior1`/`exterior2`, which is accepted too.
+mod role_name {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use zima_core::observation::CameraRole;
+
+    pub fn serialize<S: Serializer>(r: &CameraRole, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(r.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<CameraRole, D::Error> {
+        let s = String::deserialize(d)?;
+        let alias = match s.as_str() {
+            "exterior1" => "exterior_1",
+            "exterior2" => "exterior_2",
+            other => other,
+        };
+        CameraRole::from_name(alias).ok_or_else(|| {
+            serde::de::Error::custom(format!("unknown camera role '{s}', expected one of {}", super::role_names()))
+        })
+    }
+}
+
+/// Which topic plays which part (a pipeline config section, e.g. `[topics]`).
+///
+/// ```
+/// use zima_train::data::TopicMap;
+/// let t: TopicMap = toml::from_str(
+///     "action = \"/cmd\"\n[cameras.front]\nrole = \"exterior_1\"\n",
+/// ).unwrap();
+/// assert_eq!(t.action, "/cmd");
+/// assert_eq!(t.joint_states, "/joint_states");
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TopicMap {
+    /// `sensor_msgs/msg/JointState` topic (default `/joint_states`).
+    pub joint_states: String,
+    /// Action topic (default `/action`): `std_msgs/msg/Float64MultiArray` or
+    /// `trajectory_msgs/msg/JointTrajectoryPoint`.
+    pub action: String,
+    /// `std_msgs/msg/String` instruction topic (default `/instruction`).
+    pub instruction: String,
+    /// `std_msgs/msg/String` episode marker topic (default `/episode`).
+    pub episode: String,
+    /// Cameras by name. Empty: every image topic is a camera whose role is its name.
+    pub cameras: BTreeMap<String, CameraSpec>,
+    /// Whether a robot episode without instructions is an error (default false: an episode
+    /// without instructions gets none).
+    pub require_instruction: bool,
+}
+
+impl Default for TopicMap {
+    fn default() -> Self {
+        TopicMap {
+            joint_states: "/joint_states".into(),
+            action: "/action".into(),
+            instruction: "/instruction".into(),
+            episode: "/episode".into(),
+            cameras: BTreeMap::new(),
+            require_instruction: false,
+        }
+    }
+}
+
+impl TopicMap {
+    /// From a pipeline config section (unknown keys are rejected with their key path).
+    pub fn from_params(params: &ComponentParams) -> Result<TopicMap, ConfigError> {
+        params.parse()
+    }
+
+    /// The default raw image topic of `camera`: `/<camera>/image_raw`.
+    pub fn raw_topic(camera: &str) -> String {
+        format!("/{camera}/image_raw")
+    }
+
+    /// The default compressed image topic of `camera`: `/<camera>/image_raw/compressed`.
+    pub fn compressed_topic(camera: &str) -> String {
+        format!("/{camera}/image_raw/compressed")
+    }
+
+    /// Adds a camera (builder style).
+    pub fn with_camera(mut self, name: &str, role: CameraRole) -> TopicMap {
+        self.cameras.insert(name.to_string(), CameraSpec { role, topic: None });
+        self
+    }
+
+    /// Resolves the cameras of `index`: `(name, role, topic)`. With `default_role` `None`, a
+    /// discovered camera whose name is no role is an error; otherwise it gets that role.
+    pub(crate) fn resolve_cameras(
+        &self,
+        index: &McapIndex,
+        default_role: Option<CameraRole>,
+    ) -> Result<Vec<(String, CameraRole, String)>, DataError> {
+        let path = index.path();
+        let mut out = Vec::new();
+        if self.cameras.is_empty() {
+            for (topic, t) in index.topics() {
+                if image_kind(&t.schema_name).is_none() {
+                    continue;
+                }
+                let name = camera_name(topic);
+                let role = match CameraRole::from_name(&name).or(default_role) {
+                    Some(r) => r,
+                    None => {
+                        return Err(DataError::CameraRole {
+                            path: path.to_path_buf(),
+                            camera: name,
+                            topic: topic.clone(),
+                            roles: role_names(),
+                        })
+                    }
+                };
+                out.push((name, role, topic.clone()));
+            }
+        } else {
+            for (name, spec) in &self.cameras {
+                let candidates = match &spec.topic {
+                    Some(t) => vec![t.clone()],
+                    None => vec![TopicMap::raw_topic(name), TopicMap::compressed_topic(name)],
+                };
+                let Some(topic) = candidates.iter().find(|t| index.topic(t).is_some()) else {
+                    return Err(DataError::MissingTopic {
+                        path: path.to_path_buf(),
+                        topic: candidates.join(" or "),
+                        what: format!("camera '{name}'"),
+                    });
+                };
+                let schema = index.topic(topic).map(|t| t.schema_name.clone()).unwrap_or_default();
+                if image_kind(&schema).is_none() {
+                    return Err(DataError::Schema {
+                        path: path.to_path_buf(),
+                        topic: topic.clone(),
+                        found: schema,
+                        expected: format!("{} or {}", RosImage::TYPE_NAME, RosCompressedImage::TYPE_NAME),
+                    });
+                }
+                out.push((name.clone(), spec.role, topic.clone()));
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// `/front/image_raw` → `front`, `/cam/left/image_raw/compressed` → `cam_left`.
+pub(crate) fn camera_name(topic: &str) -> String {
+    let t = topic.trim_end_matches("/compressed").trim_end_matches("/image_raw");
+    let t = t.trim_matches('/');
+    if t.is_empty() {
+        topic.trim_matches('/').replace('/', "_")
+    } else {
+        t.replace('/', "_")
+    }
+}
+
+/// Raw or compressed image topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageKind {
+    /// `sensor_msgs/msg/Image`.
+    Raw,
+    /// `sensor_msgs/msg/CompressedImage`.
+    Compressed,
+}
+
+/// The image kind of a schema name, if it is an image type.
+pub fn image_kind(schema_name: &str) -> Option<ImageKind> {
+    if type_matches(schema_name, RosImage::TYPE_NAME) {
+        Some(ImageKind::Raw)
+    } else if type_matches(schema_name, RosCompressedImage::TYPE_NAME) {
+        Some(ImageKind::Compressed)
+    } else {
+        None
+    }
+}
+
+/// Decodes message `index` of an image topic to RGB.
+pub(crate) fn decode_image(index: &McapIndex, topic: &str, i: usize) -> Result<Image, DataError> {
+    let path = index.path();
+    let t = index.topic(topic).ok_or_else(|| DataError::MissingTopic {
+        path: path.to_path_buf(),
+        topic: topic.into(),
+        what: "camera frames".into(),
+    })?;
+    let fail = |m: String| DataError::msg(path, topic, i, m);
+    match image_kind(&t.schema_name) {
+        Some(ImageKind::Raw) => {
+            let m: RosImage = index.decode(topic, i)?;
+            raw_to_rgb(&m).map_err(fail)
+        }
+        Some(ImageKind::Compressed) => {
+            let m: RosCompressedImage = index.decode(topic, i)?;
+            compressed_to_rgb(&m.data).map_err(fail)
+        }
+        None => Err(DataError::Schema {
+            path: path.to_path_buf(),
+            topic: topic.into(),
+            found: t.schema_name.clone(),
+            expected: format!("{} or {}", RosImage::TYPE_NAME, RosCompressedImage::TYPE_NAME),
+        }),
+    }
+}
+
+fn raw_to_rgb(m: &RosImage) -> Result<Image, String> {
+    let (w, h) = (m.width, m.height);
+    if w == 0 || h == 0 || w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+        return Err(format!("image size {w}x{h} is outside 1..={MAX_IMAGE_SIDE}"));
+    }
+    let (ch, order): (usize, [usize; 3]) = match m.encoding.as_str() {
+        "rgb8" => (3, [0, 1, 2]),
+        "bgr8" => (3, [2, 1, 0]),
+        "rgba8" => (4, [0, 1, 2]),
+        "bgra8" => (4, [2, 1, 0]),
+        "mono8" | "8UC1" => (1, [0, 0, 0]),
+        other => return Err(format!("unsupported image encoding '{other}' (rgb8, bgr8, rgba8, bgra8, mono8)")),
+    };
+    let (w, h, step) = (w as usize, h as usize, m.step as usize);
+    if step < w * ch {
+        return Err(format!("step {step} is smaller than width {w} × {ch} bytes"));
+    }
+    let need = step * (h - 1) + w * ch;
+    if m.data.len() < need {
+        return Err(format!("{}x{} {} needs {need} bytes of data, got {}", w, h, m.encoding, m.data.len()));
+    }
+    let mut data = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        let row = &m.data[y * step..y * step + w * ch];
+        for px in row.chunks_exact(ch) {
+            data.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
+        }
+    }
+    Ok(Image { width: w, height: h, data })
+}
+
+/// Decodes PNG or JPEG bytes (format from the magic bytes) to RGB, with size limits.
+pub(crate) fn compressed_to_rgb(bytes: &[u8]) -> Result<Image, String> {
+    let format = if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+        image::ImageFormat::Png
+    } else if bytes.starts_with(&[0xFF, 0xD8]) {
+        image::ImageFormat::Jpeg
+    } else {
+        return Err("compressed image is neither PNG nor JPEG".into());
+    };
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(1 << 28);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| format!("{format:?} decode: {e}"))?.to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    Ok(Image { width: w, height: h, data: img.into_raw() })
+}
+
+/// One camera's frames inside an episode (decoded on demand).
+#[derive(Debug, Clone)]
+pub struct CameraStream {
+    /// Camera name.
+    pub name: String,
+    /// Its role.
+    pub role: CameraRole,
+    /// Its topic.
+    pub topic: String,
+    /// Raw or compressed.
+    pub kind: ImageKind,
+    /// Frame log times.
+    pub stamps: Vec<Timestamp>,
+    first: usize,
+}
+
+/// Joint states of an episode: `[N, J]` positions (and velocities when every message has them).
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointSeries {
+    /// Joint names (the same in every message).
+    pub names: Vec<String>,
+    /// Log times, `[N]`.
+    pub stamps: Vec<Timestamp>,
+    /// Row-major `[N, J]` positions.
+    pub positions: Vec<f64>,
+    /// Row-major `[N, J]` velocities, when every message carried them.
+    pub velocities: Option<Vec<f64>>,
+}
+
+impl JointSeries {
+    /// Number of samples N.
+    pub fn len(&self) -> usize {
+        self.stamps.len()
+    }
+
+    /// Whether there are no samples.
+    pub fn is_empty(&self) -> bool {
+        self.stamps.is_empty()
+    }
+
+    /// Positions of sample `i` (`[J]`); panics if `i >= len()` (an index bug).
+    pub fn position(&self, i: usize) -> &[f64] {
+        let j = self.names.len();
+        &self.positions[i * j..(i + 1) * j]
+    }
+
+    /// Index of the last sample at or before `t`, else 0 (the first) — `None` when empty.
+    pub fn index_at(&self, t: Timestamp) -> Option<usize> {
+        if self.stamps.is_empty() {
+            return None;
+        }
+        Some(self.stamps.partition_point(|s| *s <= t).saturating_sub(1))
+    }
+}
+
+/// Native actions of an episode: `[N, A]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionSeries {
+    /// Action dimension A.
+    pub dim: usize,
+    /// Log times, `[N]`.
+    pub stamps: Vec<Timestamp>,
+    /// Row-major `[N, A]` values.
+    pub values: Vec<f64>,
+}
+
+impl ActionSeries {
+    /// Number of actions N.
+    pub fn len(&self) -> usize {
+        self.stamps.len()
+    }
+
+    /// Whether there are no actions.
+    pub fn is_empty(&self) -> bool {
+        self.stamps.is_empty()
+    }
+
+    /// Action `i` (`[A]`); panics if `i >= len()` (an index bug).
+    pub fn action(&self, i: usize) -> &[f64] {
+        &self.values[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+/// One episode of an MCAP file.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// Episode id (from the begin marker, or the file stem).
+    pub id: String,
+    /// Embodiment name, when the file says.
+    pub embodiment: Option<String>,
+    /// Begin time.
+    pub start: Timestamp,
+    /// End time.
+    pub end: Timestamp,
+    /// Cameras in [`TopicMap`] order.
+    pub cameras: Vec<CameraStream>,
+    /// Joint states (empty for video-only episodes).
+    pub joints: JointSeries,
+    /// Native actions (empty for video-only episodes).
+    pub actions: ActionSeries,
+    /// Instruction segments with their `[start, end)` spans.
+    pub instructions: Vec<Instruction>,
+    index: Arc<McapIndex>,
+}
+
+impl Episode {
+    /// The file it came from.
+    pub fn path(&self) -> &Path {
+        self.index.path()
+    }
+
+    /// The file's index (shared by its episodes).
+    pub fn index(&self) -> &Arc<McapIndex> {
+        &self.index
+    }
+
+    /// Duration in seconds.
+    pub fn duration_secs(&self) -> f64 {
+        self.end.seconds_since(self.start)
+    }
+
+    /// The camera named `name`.
+    pub fn camera(&self, name: &str) -> Option<&CameraStream> {
+        self.cameras.iter().find(|c| c.name == name)
+    }
+
+    /// Decodes frame `i` of camera number `camera` (reads one message from the file).
+    pub fn frame(&self, camera: usize, i: usize) -> Result<CameraView, DataError> {
+        let c = self.cameras.get(camera).ok_or_else(|| DataError::Episode {
+            path: self.path().to_path_buf(),
+            episode: self.id.clone(),
+            message: format!("no camera number {camera} (has {})", self.cameras.len()),
+        })?;
+        let stamp = *c.stamps.get(i).ok_or_else(|| {
+            DataError::msg(self.path(), &c.topic, i, format!("episode '{}' has {} frames", self.id, c.stamps.len()))
+        })?;
+        let image = decode_image(&self.index, &c.topic, c.first + i)?;
+        Ok(CameraView { name: c.name.clone(), role: c.role, image, stamp })
+    }
+
+    /// The frame of camera `name` shown at time `t`: the last one at or before `t` (or the first
+    /// when `t` precedes it). Binary search on the index; no scan.
+    pub fn frame_at(&self, name: &str, t: Timestamp) -> Result<CameraView, DataError> {
+        let (n, c) = self.cameras.iter().enumerate().find(|(_, c)| c.name == name).ok_or_else(|| {
+            DataError::Episode {
+                path: self.path().to_path_buf(),
+                episode: self.id.clone(),
+                message: format!("no camera '{name}'"),
+            }
+        })?;
+        let i = c.stamps.partition_point(|s| *s <= t).saturating_sub(1);
+        self.frame(n, i)
+    }
+
+    /// The instruction whose segment contains `t`.
+    pub fn instruction_at(&self, t: Timestamp) -> Option<&Instruction> {
+        self.instructions.iter().find(|i| matches!(i.span, Some((a, b)) if a <= t && (t < b || b == self.end && t == b)))
+    }
+}
+
+/// The episodes of one file plus what went wrong.
+#[derive(Debug)]
+pub struct EpisodeSet {
+    /// The file.
+    pub path: PathBuf,
+    /// The complete episodes, in time order.
+    pub episodes: Vec<Episode>,
+    /// Ids of episodes that were begun but not ended before the damage / file end (dropped).
+    pub incomplete: Vec<String>,
+    /// The damage that stopped reading, if any ([`DataError::Damaged`]).
+    pub damage: Option<DataError>,
+    /// Notes about the file that are no damage of its data (e.g. an unusable summary or a
+    /// missing end magic, after which the data section was scanned instead), naming the file.
+    pub warnings: Vec<String>,
+    /// The index (for inspection and further random access).
+    pub index: Arc<McapIndex>,
+}
+
+/// An episode's time span as found from the markers.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Span {
+    pub id: String,
+    pub embodiment: Option<String>,
+    pub start: u64,
+    pub end: u64,
+    pub complete: bool,
+}
+
+#[derive(Deserialize)]
+struct Marker {
+    event: String,
+    episode: String,
+    #[serde(default)]
+    embodiment: Option<String>,
+}
+
+/// Finds the episodes of `index` from the marker topic (or the whole file).
+pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<Span>, DataError> {
+    let path = index.path();
+    let file_embodiment = index.metadata_value("zima", "embodiment").map(str::to_string);
+    let Some(t) = index.topic(&topics.episode) else {
+        let Some((start, end)) = index.time_range() else { return Ok(Vec::new()) };
+        let id = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "episode".into());
+        return Ok(vec![Span { id, embodiment: file_embodiment, start, end, complete: index.damage().is_none() }]);
+    };
+    check_schema(index, t, &[RosString::TYPE_NAME])?;
+    let last_time = index.time_range().map(|r| r.1).unwrap_or(0);
+    let mut spans = Vec::new();
+    let mut open: Option<Span> = None;
+    for (i, e) in t.entries().iter().enumerate() {
+        let s: RosString = index.decode(&topics.episode, i)?;
+        let m: Marker = serde_json::from_str(&s.data).map_err(|err| {
+            DataError::msg(path, &topics.episode, i, format!("episode marker is not {{\"event\",\"episode\"}} JSON: {err}"))
+        })?;
+        match m.event.as_str() {
+            "begin" => {
+                if let Some(prev) = open.take() {
+                    return Err(DataError::msg(
+                        path,
+                        &topics.episode,
+                        i,
+                        format!("episode '{}' begins while '{}' is still open", m.episode, prev.id),
+                    ));
+                }
+                open = Some(Span {
+                    id: m.episode,
+                    embodiment: m.embodiment.or_else(|| file_embodiment.clone()),
+                    start: e.log_time,
+                    end: e.log_time,
+                    complete: false,
+                });
+            }
+            "end" => match open.take() {
+                Some(mut sp) if sp.id == m.episode => {
+                    sp.end = e.log_time;
+                    sp.complete = true;
+                    spans.push(sp);
+                }
+                Some(sp) => {
+                    return Err(DataError::msg(
+                        path,
+                        &topics.episode,
+                        i,
+                        format!("end of episode '{}' while '{}' is open", m.episode, sp.id),
+                    ))
+                }
+                None => {
+                    return Err(DataError::msg(
+                        path,
+                        &topics.episode,
+                        i,
+                        format!("end of episode '{}' that was never begun", m.episode),
+                    ))
+                }
+            },
+            other => {
+                return Err(DataError::msg(path, &topics.episode, i, format!("unknown marker event '{other}' (begin, end)")))
+            }
+        }
+    }
+    if let Some(mut sp) = open {
+        sp.end = last_time.max(sp.start);
+        spans.push(sp);
+    }
+    Ok(spans)
+}
+
+fn check_schema(index: &McapIndex, t: &TopicIndex, accepted: &[&str]) -> Result<(), DataError> {
+    if accepted.iter().any(|a| type_matches(&t.schema_name, a)) {
+        Ok(())
+    } else {
+        Err(DataError::Schema {
+            path: index.path().to_path_buf(),
+            topic: t.topic.clone(),
+            found: t.schema_name.clone(),
+            expected: accepted.join(" or "),
+        })
+    }
+}
+
+/// What an episode load needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum LoadKind {
+    /// Joint states and actions are required.
+    Robot,
+    /// Only cameras; unknown camera names get the egocentric role.
+    VideoOnly,
+}
+
+/// Builds an [`Episode`] for `span`.
+pub(crate) fn load_episode(
+    index: &Arc<McapIndex>,
+    topics: &TopicMap,
+    span: &Span,
+    kind: LoadKind,
+) -> Result<Episode, DataError> {
+    let path = index.path();
+    let default_role = (kind == LoadKind::VideoOnly).then_some(CameraRole::Egocentric);
+    let mut cameras = Vec::new();
+    for (name, role, topic) in topics.resolve_cameras(index, default_role)? {
+        let Some(t) = index.topic(&topic) else { continue };
+        let r = t.range_inclusive(span.start, span.end);
+        let kind = image_kind(&t.schema_name).unwrap_or(ImageKind::Raw);
+        cameras.push(CameraStream {
+            name,
+            role,
+            topic,
+            kind,
+            stamps: t.entries()[r.clone()].iter().map(|e| Timestamp(e.log_time)).collect(),
+            first: r.start,
+        });
+    }
+    let mut ep = Episode {
+        id: span.id.clone(),
+        embodiment: span.embodiment.clone(),
+        start: Timestamp(span.start),
+        end: Timestamp(span.end),
+        cameras,
+        joints: JointSeries { names: Vec::new(), stamps: Vec::new(), positions: Vec::new(), velocities: None },
+        actions: ActionSeries { dim: 0, stamps: Vec::new(), values: Vec::new() },
+        instructions: Vec::new(),
+        index: index.clone(),
+    };
+    if kind == LoadKind::VideoOnly {
+        if ep.cameras.is_empty() {
+            return Err(DataError::MissingTopic {
+                path: path.to_path_buf(),
+                topic: "/<camera>/image_raw[/compressed]".into(),
+                what: "video-only clips need at least one image topic".into(),
+            });
+        }
+        ep.instructions = load_instructions(index, topics, span, false)?;
+        return Ok(ep);
+    }
+    ep.joints = load_joints(index, &topics.joint_states, span)?;
+    ep.actions = load_actions(index, &topics.action, span)?;
+    ep.instructions = load_instructions(index, topics, span, topics.require_instruction)?;
+    Ok(ep)
+}
+
+fn required<'a>(index: &'a McapIndex, topic: &str, what: &str) -> Result<&'a TopicIndex, DataError> {
+    index.topic(topic).ok_or_else(|| DataError::MissingTopic {
+        path: index.path().to_path_buf(),
+        topic: topic.to_string(),
+        what: what.to_string(),
+    })
+}
+
+fn check_finite(path: &Path, topic: &str, i: usize, what: &str, v: &[f64]) -> Result<(), DataError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(k) => Err(DataError::msg(path, topic, i, format!("{what}[{k}] is not finite ({})", v[k]))),
+        None => Ok(()),
+    }
+}
+
+fn load_joints(index: &McapIndex, topic: &str, span: &Span) -> Result<JointSeries, DataError> {
+    let path = index.path();
+    let t = required(index, topic, "joint states (sensor_msgs/msg/JointState)")?;
+    check_schema(index, t, &[JointState::TYPE_NAME])?;
+    let r = t.range_inclusive(span.start, span.end);
+    if r.is_empty() {
+        return Err(DataError::Episode {
+            path: path.to_path_buf(),
+            episode: span.id.clone(),
+            message: format!("no messages on '{topic}' inside the episode"),
+        });
+    }
+    let mut s = JointSeries { names: Vec::new(), stamps: Vec::new(), positions: Vec::new(), velocities: Some(Vec::new()) };
+    for i in r {
+        let m: JointState = index.decode(topic, i)?;
+        let n = m.name.len();
+        if s.stamps.is_empty() {
+            if n == 0 {
+                return Err(DataError::msg(path, topic, i, "joint state without joint names"));
+            }
+            s.names = m.name.clone();
+        } else if m.name != s.names {
+            return Err(DataError::msg(
+                path,
+                topic,
+                i,
+                format!("joint names {:?} differ from the episode's first message {:?}", m.name, s.names),
+            ));
+        }
+        if m.position.len() != n {
+            return Err(DataError::msg(
+                path,
+                topic,
+                i,
+                format!("{n} joint names but {} positions", m.position.len()),
+            ));
+        }
+        if !m.velocity.is_empty() && m.velocity.len() != n {
+            return Err(DataError::msg(path, topic, i, format!("{n} joint names but {} velocities", m.velocity.len())));
+        }
+        if !m.effort.is_empty() && m.effort.len() != n {
+            return Err(DataError::msg(path, topic, i, format!("{n} joint names but {} efforts", m.effort.len())));
+        }
+        check_finite(path, topic, i, "position", &m.position)?;
+        s.stamps.push(Timestamp(t.entries()[i].log_time));
+        s.positions.extend_from_slice(&m.position);
+        if m.velocity.is_empty() {
+            s.velocities = None;
+        } else if let Some(v) = s.velocities.as_mut() {
+            v.extend_from_slice(&m.velocity);
+        }
+    }
+    Ok(s)
+}
+
+fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSeries, DataError> {
+    let path = index.path();
+    let t = required(index, topic, "actions (std_msgs/msg/Float64MultiArray)")?;
+    check_schema(index, t, &[Float64MultiArray::TYPE_NAME, JointTrajectoryPoint::TYPE_NAME])?;
+    let is_point = type_matches(&t.schema_name, JointTrajectoryPoint::TYPE_NAME);
+    let r = t.range_inclusive(span.start, span.end);
+    if r.is_empty() {
+        return Err(DataError::Episode {
+            path: path.to_path_buf(),
+            episode: span.id.clone(),
+            message: format!("no messages on '{topic}' inside the episode"),
+        });
+    }
+    let mut s = ActionSeries { dim: 0, stamps: Vec::new(), values: Vec::new() };
+    for i in r {
+        let v = if is_point {
+            index.decode::<JointTrajectoryPoint>(topic, i)?.positions
+        } else {
+            let m: Float64MultiArray = index.decode(topic, i)?;
+            if !m.dim.is_empty() {
+                let prod = m.dim.iter().try_fold(1usize, |a, d| a.checked_mul(d.size as usize));
+                let offset = m.data_offset as usize;
+                if prod.and_then(|p| p.checked_add(offset)) != Some(m.data.len()) {
+                    return Err(DataError::msg(
+                        path,
+                        topic,
+                        i,
+                        format!("layout sizes {:?} (+offset {offset}) do not match {} values", m.dim.iter().map(|d| d.size).collect::<Vec<_>>(), m.data.len()),
+                    ));
+                }
+                m.data[offset..].to_vec()
+            } else {
+                m.data
+            }
+        };
+        if s.stamps.is_empty() {
+            if v.is_empty() {
+                return Err(DataError::msg(path, topic, i, "empty action vector"));
+            }
+            s.dim = v.len();
+        } else if v.len() != s.dim {
+            return Err(DataError::msg(
+                path,
+                topic,
+                i,
+                format!("action has {} values, the episode's first had {}", v.len(), s.dim),
+            ));
+        }
+        check_finite(path, topic, i, "action", &v)?;
+        s.stamps.push(Timestamp(t.entries()[i].log_time));
+        s.values.extend_from_slice(&v);
+    }
+    Ok(s)
+}
+
+fn load_instructions(index: &McapIndex, topics: &TopicMap, span: &Span, require: bool) -> Result<Vec<Instruction>, DataError> {
+    let topic = &topics.instruction;
+    let Some(t) = index.topic(topic) else {
+        if require {
+            return Err(DataError::MissingTopic {
+                path: index.path().to_path_buf(),
+                topic: topic.clone(),
+                what: "instructions (std_msgs/msg/String); set require_instruction = false to allow none".into(),
+            });
+        }
+        return Ok(Vec::new());
+    };
+    check_schema(index, t, &[RosString::TYPE_NAME])?;
+    let r = t.range_inclusive(span.start, span.end);
+    let mut texts = Vec::new();
+    for i in r {
+        let s: RosString = index.decode(topic, i)?;
+        texts.push((t.entries()[i].log_time, s.data));
+    }
+    if texts.is_empty() && require {
+        return Err(DataError::Episode {
+            path: index.path().to_path_buf(),
+            episode: span.id.clone(),
+            message: format!("no instruction on '{topic}' inside the episode"),
+        });
+    }
+    let mut out = Vec::with_capacity(texts.len());
+    for k in 0..texts.len() {
+        let start = texts[k].0;
+        let end = texts.get(k + 1).map(|x| x.0).unwrap_or(span.end);
+        out.push(Instruction { text: std::mem::take(&mut texts[k].1), span: Some((Timestamp(start), Timestamp(end))) });
+    }
+    Ok(out)
+}
+
+/// Reads the robot episodes of one MCAP file.
+///
+/// Returns the complete episodes before any damage, the ids of the incomplete ones and the
+/// damage itself; errors when the file cannot be read at all, when a required topic is missing
+/// or a message is malformed (naming file, topic and message index).
+pub fn load_episodes(path: &Path, topics: &TopicMap) -> Result<EpisodeSet, DataError> {
+    let index = Arc::new(McapIndex::open_with(path, &IndexOptions::default())?);
+    episodes_from_index(index, topics, LoadKind::Robot)
+}
+
+/// Like [`load_episodes`] over an existing index (e.g. [`McapIndex::from_bytes`]).
+pub fn load_episodes_from_index(index: Arc<McapIndex>, topics: &TopicMap) -> Result<EpisodeSet, DataError> {
+    episodes_from_index(index, topics, LoadKind::Robot)
+}
+
+pub(crate) fn episodes_from_index(index: Arc<McapIndex>, topics: &TopicMap, kind: LoadKind) -> Result<EpisodeSet, DataError> {
+    let spans = episode_spans(&index, topics)?;
+    let mut set = EpisodeSet {
+        path: index.path().to_path_buf(),
+        episodes: Vec::new(),
+        incomplete: Vec::new(),
+        damage: index.damage(),
+        warnings: index.notes().to_vec(),
+        index: index.clone(),
+    };
+    if kind == LoadKind::Robot && set.damage.is_none() {
+        // Missing required topics are reported even for a file without episodes (a damaged
+        // file may have lost them with the damage: then only its complete episodes count).
+        required(&index, &topics.joint_states, "joint states (sensor_msgs/msg/JointState)")?;
+        required(&index, &topics.action, "actions (std_msgs/msg/Float64MultiArray)")?;
+    }
+    for sp in &spans {
+        if sp.complete {
+            set.episodes.push(load_episode(&index, topics, sp, kind)?);
+        } else {
+            set.incomplete.push(sp.id.clone());
+        }
+    }
+    Ok(set)
+}
