@@ -1,0 +1,51 @@
+//! Ops: forward kernels, backward kernels and the [`Graph`](super::Graph) methods that record them.
+//!
+//! One file per family. Every graph op validates shapes first and returns a typed error naming
+//! the op and the argument; kernels after validation cannot fail on input.
+
+pub mod attention;
+pub mod elementwise;
+pub mod matmul;
+pub mod misc;
+pub mod norm;
+pub mod reduce;
+pub mod rope;
+pub mod shape;
+
+use rayon::prelude::*;
+
+use super::cpu::rows_per_task;
+
+/// Run `f(row_index, row)` over the rows (`width` elements each) of `out`, in parallel.
+pub(crate) fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    if width == 0 || out.is_empty() {
+        return;
+    }
+    let rows = out.len() / width;
+    let per = rows_per_task(rows, width);
+    if rows <= per {
+        for (r, row) in out.chunks_mut(width).enumerate() {
+            f(r, row);
+        }
+        return;
+    }
+    out.par_chunks_mut(per * width)
+        .enumerate()
+        .for_each(|(c, chunk)| {
+            for (j, row) in chunk.chunks_mut(width).enumerate() {
+                f(c * per + j, row);
+            }
+        });
+}
+
+/// Run `f(chunk_start, chunk)` over large flat chunks of `out`, in parallel.
+pub(crate) fn par_flat(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    const CH: usize = 32_768;
+    if out.len() <= CH {
+        f(0, out);
+        return;
+    }
+    out.par_chunks_mut(CH)
+        .enumerate()
+        .for_each(|(c, chunk)| f(c * CH, chunk));
+}

@@ -1,0 +1,157 @@
+//! LayerNorm (with or without affine) and RMSNorm over the last axis.
+//!
+//! Legend: `N` rows (all leading dims folded), `D` normalised width. Forward saves one mean and
+//! one reciprocal std per row (O(N)), backward recomputes the normalised row.
+
+use super::par_rows;
+use crate::engine::autodiff::{Graph, Var};
+use crate::engine::error::{shape_err, Result};
+use crate::engine::tensor::Tensor;
+
+impl Graph {
+    fn norm_params(
+        &self,
+        op: &'static str,
+        d: usize,
+        w: Option<Var>,
+        b: Option<Var>,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let get = |v: Option<Var>, name: &str| -> Result<Option<Tensor>> {
+            match v {
+                None => Ok(None),
+                Some(v) => {
+                    let t = self.value(v)?.contiguous_in(self.pool());
+                    if t.shape() != [d] {
+                        return Err(shape_err(op, name, format!("[{d}]"), t.shape()));
+                    }
+                    Ok(Some(t))
+                }
+            }
+        };
+        Ok((get(w, "weight")?, get(b, "bias")?))
+    }
+
+    /// LayerNorm over the last axis: `(x − mean)/sqrt(var + eps)·w + b` (`w`, `b` optional).
+    ///
+    /// # Shapes
+    /// `x: [.., D]`, `w, b: [D]` → `[.., D]`.
+    pub fn layer_norm(&mut self, x: Var, w: Option<Var>, b: Option<Var>, eps: f32) -> Result<Var> {
+        self.norm("layer_norm", x, w, b, eps, true)
+    }
+
+    /// RMSNorm over the last axis: `x/sqrt(mean(x²) + eps)·w` (`w` optional).
+    ///
+    /// # Shapes
+    /// `x: [.., D]`, `w: [D]` → `[.., D]`.
+    pub fn rms_norm(&mut self, x: Var, w: Option<Var>, eps: f32) -> Result<Var> {
+        self.norm("rms_norm", x, w, None, eps, false)
+    }
+
+    fn norm(
+        &mut self,
+        op: &'static str,
+        x: Var,
+        w: Option<Var>,
+        b: Option<Var>,
+        eps: f32,
+        center: bool,
+    ) -> Result<Var> {
+        let mut ins = vec![x];
+        ins.extend(w);
+        ins.extend(b);
+        self.check(&ins)?;
+        let tx = self.value(x)?.contiguous_in(self.pool());
+        if tx.rank() == 0 || tx.numel() == 0 {
+            return Err(shape_err(op, "input", "[.., D] with D > 0", tx.shape()));
+        }
+        let d = tx.shape()[tx.rank() - 1];
+        let (tw, tb) = self.norm_params(op, d, w, b)?;
+        let n = tx.numel() / d;
+        let xs = tx.as_slice().unwrap_or(&[]);
+        // stats: [mean, rstd] per row
+        let mut stats = self.pool().take(2 * n);
+        par_rows(&mut stats, 2, |r, st| {
+            let row = &xs[r * d..(r + 1) * d];
+            let mean = if center {
+                row.iter().sum::<f32>() / d as f32
+            } else {
+                0.0
+            };
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            st[0] = mean;
+            st[1] = 1.0 / (var + eps).sqrt();
+        });
+        let mut out = self.pool().take(n * d);
+        {
+            let ws = tw.as_ref().and_then(|t| t.as_slice());
+            let bs = tb.as_ref().and_then(|t| t.as_slice());
+            let st = &stats;
+            par_rows(&mut out, d, |r, o| {
+                let row = &xs[r * d..(r + 1) * d];
+                let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
+                for j in 0..d {
+                    let mut v = (row[j] - mean) * rstd;
+                    if let Some(ws) = ws {
+                        v *= ws[j];
+                    }
+                    if let Some(bs) = bs {
+                        v += bs[j];
+                    }
+                    o[j] = v;
+                }
+            });
+        }
+        let y = Tensor::pooled(out, tx.shape(), self.pool());
+        let stats = Tensor::pooled(stats, &[n, 2], self.pool());
+        self.push_op(op, y, &ins, move |ctx, g| {
+            let pool = ctx.pool().clone();
+            let g = g.contiguous_in(&pool);
+            let gs = g.as_slice().unwrap_or(&[]);
+            let xs = tx.as_slice().unwrap_or(&[]);
+            let st = stats.as_slice().unwrap_or(&[]);
+            let ws = tw.as_ref().and_then(|t| t.as_slice());
+            if ctx.needs(x) {
+                let mut dx = pool.take(n * d);
+                par_rows(&mut dx, d, |r, o| {
+                    let (xr, gr) = (&xs[r * d..(r + 1) * d], &gs[r * d..(r + 1) * d]);
+                    let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
+                    let (mut s1, mut s2) = (0.0f32, 0.0f32);
+                    for j in 0..d {
+                        let xh = (xr[j] - mean) * rstd;
+                        let dxh = gr[j] * ws.map(|w| w[j]).unwrap_or(1.0);
+                        s1 += dxh;
+                        s2 += dxh * xh;
+                    }
+                    let (m1, m2) = (if center { s1 / d as f32 } else { 0.0 }, s2 / d as f32);
+                    for j in 0..d {
+                        let xh = (xr[j] - mean) * rstd;
+                        let dxh = gr[j] * ws.map(|w| w[j]).unwrap_or(1.0);
+                        o[j] = rstd * (dxh - m1 - xh * m2);
+                    }
+                });
+                ctx.accum(x, Tensor::pooled(dx, tx.shape(), &pool))?;
+            }
+            if let Some(w) = w.filter(|w| ctx.needs(*w)) {
+                let mut dw = pool.take_zeroed(d);
+                for r in 0..n {
+                    let (xr, gr) = (&xs[r * d..(r + 1) * d], &gs[r * d..(r + 1) * d]);
+                    let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
+                    for j in 0..d {
+                        dw[j] += gr[j] * (xr[j] - mean) * rstd;
+                    }
+                }
+                ctx.accum(w, Tensor::pooled(dw, &[d], &pool))?;
+            }
+            if let Some(b) = b.filter(|b| ctx.needs(*b)) {
+                let mut db = pool.take_zeroed(d);
+                for gr in gs.chunks(d) {
+                    for (a, v) in db.iter_mut().zip(gr) {
+                        *a += *v;
+                    }
+                }
+                ctx.accum(b, Tensor::pooled(db, &[d], &pool))?;
+            }
+            Ok(())
+        })
+    }
+}

@@ -1,0 +1,4 @@
+//! Compute engine and models.
+#![warn(missing_docs)]
+
+pub mod engine;
