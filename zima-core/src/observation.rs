@@ -55,8 +55,10 @@ pub enum CameraRole {
     /// Fixed top-down camera.
     Top,
     /// First exterior (third-person) camera.
+    #[serde(rename = "exterior_1")]
     Exterior1,
     /// Second exterior camera.
+    #[serde(rename = "exterior_2")]
     Exterior2,
     /// Wrist camera of a single-arm robot.
     Wrist,
@@ -404,6 +406,7 @@ mod tests {
     fn roles_and_time() {
         for r in CameraRole::ALL {
             assert_eq!(CameraRole::from_name(r.name()), Some(r));
+            assert_eq!(serde_json::to_string(&r).expect("ser"), format!("\"{}\"", r.name()));
             assert!(r.canonical_row() < CANVAS_ROWS);
         }
         assert_eq!(Timestamp::from_secs_f64(1.5).0, 1_500_000_000);

@@ -9,7 +9,8 @@
 //!
 //! Joint states are matched to the embodiment's state order **by name**; a state that misses
 //! a joint the embodiment needs is an error naming the joint, never a silently zero value.
-//! Compressed images are kept as they arrive (decoding belongs to the data crate).
+//! The message types are zima-train's (`zima_train::data::ros2`), the same ones the MCAP
+//! reader and recorder use.
 
 use crate::executor::{Robot, RobotObservation};
 use ros2_client::{
@@ -18,89 +19,7 @@ use ros2_client::{
 use serde::{Deserialize, Serialize};
 use zima_core::observation::{CameraRole, CameraView, Image, Timestamp};
 
-/// `builtin_interfaces/msg/Time`.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct Time {
-    /// Seconds.
-    pub sec: i32,
-    /// Nanoseconds.
-    pub nanosec: u32,
-}
-
-/// `builtin_interfaces/msg/Duration`.
-pub type RosDuration = Time;
-
-/// `std_msgs/msg/Header`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct Header {
-    /// Stamp.
-    pub stamp: Time,
-    /// Frame id.
-    pub frame_id: String,
-}
-
-/// `sensor_msgs/msg/JointState`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct JointState {
-    /// Header.
-    pub header: Header,
-    /// Joint names.
-    pub name: Vec<String>,
-    /// Positions.
-    pub position: Vec<f64>,
-    /// Velocities (may be empty).
-    pub velocity: Vec<f64>,
-    /// Efforts (may be empty).
-    pub effort: Vec<f64>,
-}
-impl ros2_client::Message for JointState {}
-
-/// `sensor_msgs/msg/Image`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct RosImage {
-    /// Header.
-    pub header: Header,
-    /// Rows.
-    pub height: u32,
-    /// Columns.
-    pub width: u32,
-    /// Pixel encoding (`rgb8`, `bgr8`, …).
-    pub encoding: String,
-    /// Endianness flag.
-    pub is_bigendian: u8,
-    /// Bytes per row.
-    pub step: u32,
-    /// Pixels.
-    pub data: Vec<u8>,
-}
-impl ros2_client::Message for RosImage {}
-
-/// `trajectory_msgs/msg/JointTrajectoryPoint`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct JointTrajectoryPoint {
-    /// Positions.
-    pub positions: Vec<f64>,
-    /// Velocities.
-    pub velocities: Vec<f64>,
-    /// Accelerations.
-    pub accelerations: Vec<f64>,
-    /// Efforts.
-    pub effort: Vec<f64>,
-    /// Time from the trajectory start.
-    pub time_from_start: RosDuration,
-}
-
-/// `trajectory_msgs/msg/JointTrajectory`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct JointTrajectory {
-    /// Header.
-    pub header: Header,
-    /// Joint names.
-    pub joint_names: Vec<String>,
-    /// Points.
-    pub points: Vec<JointTrajectoryPoint>,
-}
-impl ros2_client::Message for JointTrajectory {}
+pub use zima_train::data::ros2::{Header, JointState, JointTrajectory, JointTrajectoryPoint, RosImage, Time};
 
 /// One camera topic.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

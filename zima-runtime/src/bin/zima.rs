@@ -30,6 +30,27 @@ enum Command {
         #[command(subcommand)]
         command: EmbodimentCommand,
     },
+    /// Datasets: inspect recordings.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+    /// Fit the normaliser (robust 1st/99th percentiles of states and chunk-relative actions)
+    /// of the config's embodiment over MCAP episodes and write it as JSON.
+    Stats {
+        /// Pipeline config naming the `[embodiment]` (and optionally `[topics]`).
+        #[arg(long)]
+        config: PathBuf,
+        /// Output file.
+        #[arg(long, default_value = "normalizer.json")]
+        out: PathBuf,
+        /// Action horizon H of the chunks.
+        #[arg(long, default_value_t = 24)]
+        horizon: usize,
+        /// MCAP files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
     Demo {
@@ -66,6 +87,16 @@ enum EmbodimentCommand {
     },
 }
 
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Episodes, per-topic message counts, duration, instructions with their time spans and
+    /// the errors found, as JSON.
+    Inspect {
+        /// The MCAP file.
+        file: PathBuf,
+    },
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Plugins => {
@@ -88,6 +119,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             };
             zima_runtime::say!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Dataset { command: DatasetCommand::Inspect { file } } => {
+            let report = zima_train::data::inspect_report(&file)?;
+            zima_runtime::say!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Stats { config, out, horizon, files } => {
+            let reg = builtin_registry()?;
+            let report = cli::pipeline::stats(&reg, &config, &files, horizon, &out)?;
+            zima_runtime::say!("{}", serde_json::to_string(&report)?);
         }
         Command::Demo { smoke, out, seed } => {
             let reg = builtin_registry()?;

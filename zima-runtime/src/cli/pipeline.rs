@@ -42,3 +42,31 @@ pub fn check_report(registry: &Registry, config: &Path) -> anyhow::Result<serde_
         "mask_count": p.embodiment.as_ref().map(|e| e.mask().count()),
     }))
 }
+
+/// `zima stats`: fits the normaliser of the config's embodiment over MCAP files and saves it.
+pub fn stats(
+    registry: &Registry,
+    config: &Path,
+    files: &[std::path::PathBuf],
+    horizon: usize,
+    out: &Path,
+) -> anyhow::Result<serde_json::Value> {
+    use zima_core::embodiment::Embodiment;
+    let cfg = PipelineConfig::from_file(config)?;
+    let params = cfg.require("embodiment", "the robot whose statistics are fitted")?;
+    let emb = registry.build::<dyn Embodiment>(&params, &zima_core::plugin::BuildContext::default())?;
+    let topics = match cfg.section("topics") {
+        Some(p) => zima_train::data::TopicMap::from_params(&p)?,
+        None => zima_train::data::TopicMap::default(),
+    };
+    let report = zima_train::data::fit_normalizer_files(files, &topics, emb.as_ref(), horizon, Default::default())?;
+    report.normalizer.save(out)?;
+    Ok(json!({
+        "embodiment": emb.name(),
+        "episodes": report.episodes,
+        "states": report.states,
+        "chunks": report.chunks,
+        "warnings": report.warnings,
+        "out": out.display().to_string(),
+    }))
+}

@@ -82,7 +82,7 @@ impl Header {
 }
 
 /// `sensor_msgs/msg/Image` (uncompressed pixels).
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct RosImage {
     /// Header.
     pub header: Header,
@@ -166,7 +166,7 @@ impl RosMessage for RosCompressedImage {
 }
 
 /// `sensor_msgs/msg/JointState`.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct JointState {
     /// Header.
     pub header: Header,
@@ -265,7 +265,7 @@ impl RosMessage for Float64MultiArray {
 
 /// `trajectory_msgs/msg/JointTrajectoryPoint` — accepted as an alternative action message:
 /// `positions` is the action vector.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct JointTrajectoryPoint {
     /// Target positions.
     pub positions: Vec<f64>,
@@ -288,23 +288,83 @@ impl RosMessage for JointTrajectoryPoint {
     }
     fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::new();
+        self.write(&mut w);
+        w.finish()
+    }
+    fn decode(data: &[u8]) -> Result<Self, CdrError> {
+        JointTrajectoryPoint::read(&mut CdrReader::new(data)?)
+    }
+}
+
+impl JointTrajectoryPoint {
+    fn write(&self, w: &mut CdrWriter) {
         w.f64_seq(&self.positions);
         w.f64_seq(&self.velocities);
         w.f64_seq(&self.accelerations);
         w.f64_seq(&self.effort);
-        self.time_from_start.write(&mut w);
-        w.finish()
+        self.time_from_start.write(w);
     }
-    fn decode(data: &[u8]) -> Result<Self, CdrError> {
-        let mut r = CdrReader::new(data)?;
+
+    fn read(r: &mut CdrReader<'_>) -> Result<JointTrajectoryPoint, CdrError> {
         Ok(JointTrajectoryPoint {
             positions: r.f64_seq()?,
             velocities: r.f64_seq()?,
             accelerations: r.f64_seq()?,
             effort: r.f64_seq()?,
-            time_from_start: Time::read(&mut r)?,
+            time_from_start: Time::read(r)?,
         })
     }
+}
+
+/// `trajectory_msgs/msg/JointTrajectory` — the command type the runtime publishes and records.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct JointTrajectory {
+    /// Header.
+    pub header: Header,
+    /// Joint names, in the order of every point's vectors.
+    pub joint_names: Vec<String>,
+    /// Trajectory points.
+    pub points: Vec<JointTrajectoryPoint>,
+}
+
+impl RosMessage for JointTrajectory {
+    const TYPE_NAME: &'static str = "trajectory_msgs/msg/JointTrajectory";
+    fn schema_text() -> String {
+        format!(
+            "std_msgs/Header header\nstring[] joint_names\nJointTrajectoryPoint[] points\n{SEP}MSG: std_msgs/Header\n{HEADER_DEF}{SEP}MSG: builtin_interfaces/Time\n{TIME_DEF}{SEP}MSG: trajectory_msgs/JointTrajectoryPoint\nfloat64[] positions\nfloat64[] velocities\nfloat64[] accelerations\nfloat64[] effort\nbuiltin_interfaces/Duration time_from_start\n{SEP}MSG: builtin_interfaces/Duration\n{TIME_DEF}"
+        )
+    }
+    fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::new();
+        self.header.write(&mut w);
+        w.string_seq(&self.joint_names);
+        w.u32(self.points.len() as u32);
+        for p in &self.points {
+            p.write(&mut w);
+        }
+        w.finish()
+    }
+    fn decode(data: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(data)?;
+        let header = Header::read(&mut r)?;
+        let joint_names = r.string_seq()?;
+        // Each point takes at least 4 sequence lengths + a time: 24 bytes.
+        let n = r.seq_len("points", 24)?;
+        let mut points = Vec::with_capacity(n);
+        for _ in 0..n {
+            points.push(JointTrajectoryPoint::read(&mut r)?);
+        }
+        Ok(JointTrajectory { header, joint_names, points })
+    }
+}
+
+/// With the `ros2-client` feature the message types travel over DDS unchanged (serde CDR of
+/// `ros2-client`; field order is the ROS definition order, as in the codecs above).
+#[cfg(feature = "ros2-client")]
+mod dds {
+    impl ros2_client::Message for super::JointState {}
+    impl ros2_client::Message for super::RosImage {}
+    impl ros2_client::Message for super::JointTrajectory {}
 }
 
 /// `std_msgs/msg/String` — instructions and episode markers.
@@ -370,6 +430,19 @@ mod tests {
         assert_eq!(JointTrajectoryPoint::decode(&p.encode()), Ok(p));
         let s = RosString { data: "hi".into() };
         assert_eq!(RosString::decode(&s.encode()), Ok(s));
+        let t = JointTrajectory {
+            header: Header { stamp: Time { sec: 1, nanosec: 2 }, frame_id: String::new() },
+            joint_names: vec!["j1".into(), "j2".into()],
+            points: vec![
+                JointTrajectoryPoint { positions: vec![0.1, 0.2], time_from_start: Time { sec: 0, nanosec: 66_666_666 }, ..Default::default() },
+                JointTrajectoryPoint { positions: vec![0.3, 0.4], velocities: vec![1.0, 1.0], ..Default::default() },
+            ],
+        };
+        assert_eq!(JointTrajectory::decode(&t.encode()), Ok(t.clone()));
+        let bytes = t.encode();
+        for cut in 4..bytes.len() {
+            assert!(JointTrajectory::decode(&bytes[..cut]).is_err(), "cut {cut}");
+        }
         assert!(type_matches("sensor_msgs/Image", RosImage::TYPE_NAME));
         assert_eq!(Time::from_nanos(3_000_000_007).as_nanos(), 3_000_000_007);
     }
