@@ -55,10 +55,10 @@ pub enum CameraRole {
     /// Fixed top-down camera.
     Top,
     /// First exterior (third-person) camera.
-    #[serde(rename = "exterior_1")]
+    #[serde(rename = "exterior_1", alias = "exterior1")]
     Exterior1,
     /// Second exterior camera.
-    #[serde(rename = "exterior_2")]
+    #[serde(rename = "exterior_2", alias = "exterior2")]
     Exterior2,
     /// Wrist camera of a single-arm robot.
     Wrist,

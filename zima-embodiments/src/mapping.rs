@@ -35,7 +35,7 @@
 //! ```toml
 //! name = "so100"                  # embodiment name (default: the URDF robot name)
 //! control_rate_hz = 30.0
-//! cameras = ["exterior1", "wrist"]
+//! cameras = ["exterior_1", "wrist"]
 //! action = "joint_position"       # joint_position | joint_velocity | eef_pose | eef_delta
 //! decode_from = "joints"          # joints | eef (IK from the EEF slot)
 //! auto = true                     # propose the parts not given here

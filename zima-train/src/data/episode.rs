@@ -23,7 +23,6 @@ pub const MAX_IMAGE_SIDE: u32 = 16384;
 #[serde(deny_unknown_fields)]
 pub struct CameraSpec {
     /// The camera's role (its canvas row), by its config name (`exterior_1`, `wrist`, …).
-    #[serde(with = "role_name")]
     pub role: CameraRole,
     /// Its topic; by default `/<camera>/image_raw` or `/<camera>/image_raw/compressed`,
     /// whichever the file has.
@@ -31,28 +30,6 @@ pub struct CameraSpec {
     pub topic: Option<String>,
 }
 
-/// `CameraRole` by [`CameraRole::name`] (`exterior_1`); zima-core's derived serde spells the
-/// exterior roles `exterior1`/`exterior2`, which is accepted too.
-mod role_name {
-    use serde::{Deserialize, Deserializer, Serializer};
-    use zima_core::observation::CameraRole;
-
-    pub fn serialize<S: Serializer>(r: &CameraRole, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(r.name())
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<CameraRole, D::Error> {
-        let s = String::deserialize(d)?;
-        let alias = match s.as_str() {
-            "exterior1" => "exterior_1",
-            "exterior2" => "exterior_2",
-            other => other,
-        };
-        CameraRole::from_name(alias).ok_or_else(|| {
-            serde::de::Error::custom(format!("unknown camera role '{s}', expected one of {}", super::role_names()))
-        })
-    }
-}
 
 /// Which topic plays which part (a pipeline config section, e.g. `[topics]`).
 ///

@@ -1,5 +1,5 @@
 //! Prints `zima dataset inspect`'s JSON report of an MCAP file:
-//! `cargo run -p zima-train --example inspect -- FILE.mcap`.
+//! `cargo run -p zima-train --example dataset_inspect -- FILE.mcap`.
 fn main() {
     let Some(path) = std::env::args().nth(1) else {
         eprintln!("usage: inspect FILE.mcap");
