@@ -18,6 +18,7 @@
 //! from the end of its prefix (position and velocity of its last two steps), so the seam is
 //! within the velocity/acceleration limits too.
 
+use crate::recorder::{RecordEvent, RecordSink};
 use crate::safety::{Outcome, SafetyProjector};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -222,11 +223,24 @@ impl<R: Robot + 'static> Executor<R> {
     /// Starts the three threads. The first command holds the measured position until Fast
     /// delivers a chunk.
     pub fn start(
+        robot: R,
+        slow: Option<Arc<dyn SlowBranch>>,
+        fast: Arc<dyn FastBranch>,
+        safety: SafetyProjector,
+        config: ExecutorConfig,
+    ) -> Result<Executor<R>, String> {
+        Executor::start_recording(robot, slow, fast, safety, config, RecordSink::none())
+    }
+
+    /// [`Executor::start`], sending every observation, command, chunk and timing to `record`
+    /// (see [`crate::recorder`]).
+    pub fn start_recording(
         mut robot: R,
         slow: Option<Arc<dyn SlowBranch>>,
         fast: Arc<dyn FastBranch>,
         mut safety: SafetyProjector,
         config: ExecutorConfig,
+        record: RecordSink,
     ) -> Result<Executor<R>, String> {
         if !(config.control_hz.is_finite() && config.control_hz > 0.0) {
             return Err(format!("control_hz must be positive, got {}", config.control_hz));
@@ -252,6 +266,7 @@ impl<R: Robot + 'static> Executor<R> {
 
         if let Some(slow) = slow {
             let sh = shared.clone();
+            let rec = record.clone();
             let period = Duration::from_secs_f64(1.0 / config.slow_hz.max(1e-3));
             workers.push(std::thread::spawn(move || {
                 let mut seq = 0u64;
@@ -271,6 +286,10 @@ impl<R: Robot + 'static> Executor<R> {
                             }
                             let ms = t0.elapsed().as_secs_f64() * 1e3;
                             sh.record(|r| r.slow_latency_ms.push(ms));
+                            rec.send(RecordEvent::Timing {
+                                t_ns: sh.now().0,
+                                json: serde_json::json!({"slow_rollout": {"sequence": seq, "latency_ms": ms}}).to_string(),
+                            });
                         }
                         Err(e) => sh.record(|r| r.slow_errors.push(e)),
                     }
@@ -283,6 +302,7 @@ impl<R: Robot + 'static> Executor<R> {
 
         {
             let sh = shared.clone();
+            let rec = record.clone();
             let d = config.prefix_steps;
             workers.push(std::thread::spawn(move || {
                 let mut last_tick = u64::MAX;
@@ -373,12 +393,22 @@ impl<R: Robot + 'static> Executor<R> {
                         }
                     }
                     let projection_ms = projected.micros / 1e3;
-                    sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written, outcome: projected.outcome, error: None }));
+                    let record_entry = ChunkRecord { start_tick, latency_ms, projection_ms, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written, outcome: projected.outcome, error: None };
+                    if rec.active() {
+                        rec.send(RecordEvent::Chunk {
+                            t_ns: sh.now().0,
+                            raw: suffix.values.clone(),
+                            projected: projected.chunk.values.clone(),
+                            timing: serde_json::json!({ "fast_chunk": &record_entry }).to_string(),
+                        });
+                    }
+                    sh.record(|r| r.chunks.push(record_entry));
                 }
             }));
         }
 
         let sh = shared.clone();
+        let rec = record;
         let control = std::thread::spawn(move || {
             let mut last_safe = first.state.clone();
             let mut deadline = Instant::now();
@@ -392,6 +422,15 @@ impl<R: Robot + 'static> Executor<R> {
                 match robot.observe() {
                     Ok(mut o) => {
                         o.stamp = sh.now();
+                        if rec.active() {
+                            rec.send(RecordEvent::Observation {
+                                t_ns: o.stamp.0,
+                                state: o.state.clone(),
+                                velocity: o.velocity.clone(),
+                                views: Arc::new(o.views.clone()),
+                                instruction: o.instruction.clone(),
+                            });
+                        }
                         if let Ok(mut slot) = sh.obs.lock() {
                             *slot = Some(Arc::new(o));
                         }
@@ -415,6 +454,7 @@ impl<R: Robot + 'static> Executor<R> {
                 if let Err(e) = robot.command(&command) {
                     sh.record(|r| r.io_errors.push(e));
                 }
+                rec.send(RecordEvent::Command { t_ns: sh.now().0, command: command.clone() });
                 last_safe = command.clone();
                 let g_age = sh.latest_guidance().map(|(g, _)| sh.age_ms(g.observed_at));
                 sh.record(|r| r.ticks.push(TickRecord { tick, command, held, lateness_ms, guidance_age_ms: g_age }));

@@ -13,6 +13,7 @@ pub mod executor;
 #[cfg(feature = "ros2")]
 pub mod ros2;
 pub mod qp;
+pub mod recorder;
 pub mod safety;
 pub mod server;
 
