@@ -2,3 +2,6 @@
 #![warn(missing_docs)]
 
 pub mod engine;
+pub mod config;
+pub mod sequence;
+pub mod schedulers;
