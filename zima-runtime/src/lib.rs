@@ -23,7 +23,11 @@ use zima_core::plugin::{Plugin, Registry, RegistryError};
 /// their declared dependencies). The SO-100 plugin crate is linked the way a third party links
 /// its own robot crate into its binary.
 pub fn builtin_plugins() -> Vec<Box<dyn Plugin>> {
-    vec![Box::new(zima_embodiments::BuiltinEmbodiments), Box::new(zima_robot_so100::So100Plugin)]
+    vec![
+        Box::new(zima_embodiments::BuiltinEmbodiments),
+        Box::new(zima_models::schedulers::SchedulersPlugin),
+        Box::new(zima_robot_so100::So100Plugin),
+    ]
 }
 
 /// A registry holding every built-in plugin.

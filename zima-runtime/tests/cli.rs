@@ -74,3 +74,15 @@ fn demo_smoke_ends_with_a_json_line() {
     assert!(out_dir.join("demo/normalizer.json").exists());
     std::fs::remove_dir_all(&out_dir).ok();
 }
+
+#[test]
+fn model_info_counts_the_paper_preset_by_shape() {
+    let (ok, out, err) = zima(&["model", "info", "--preset", "paper"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    let slow = v["slow_params"].as_u64().expect("slow_params");
+    assert!((slow as f64 - 5e9).abs() / 5e9 < 0.02, "slow {slow}");
+    assert!(v["fast_params"].as_u64().expect("fast_params") > 0);
+    let (ok, _, err) = zima(&["model", "info", "--preset", "huge"]);
+    assert!(!ok && err.contains("huge"), "{err}");
+}

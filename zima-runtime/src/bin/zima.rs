@@ -30,6 +30,11 @@ enum Command {
         #[command(subcommand)]
         command: EmbodimentCommand,
     },
+    /// Models: sizes and configs of the presets.
+    Model {
+        #[command(subcommand)]
+        command: ModelCommand,
+    },
     /// Datasets: inspect recordings.
     Dataset {
         #[command(subcommand)]
@@ -88,6 +93,17 @@ enum EmbodimentCommand {
 }
 
 #[derive(Subcommand)]
+enum ModelCommand {
+    /// Parameter counts of the Slow and Fast DiTs of a preset (`tiny`, `small`, `paper`),
+    /// computed from shapes only (nothing is allocated), with a per-group breakdown, as JSON.
+    Info {
+        /// The preset.
+        #[arg(long, default_value = "small")]
+        preset: String,
+    },
+}
+
+#[derive(Subcommand)]
 enum DatasetCommand {
     /// Episodes, per-topic message counts, duration, instructions with their time spans and
     /// the errors found, as JSON.
@@ -119,6 +135,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             };
             zima_runtime::say!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Model { command: ModelCommand::Info { preset } } => {
+            let info = zima_models::config::model_info(&preset)?;
+            zima_runtime::say!("{}", serde_json::to_string_pretty(&info)?);
         }
         Command::Dataset { command: DatasetCommand::Inspect { file } } => {
             let report = zima_train::data::inspect_report(&file)?;
