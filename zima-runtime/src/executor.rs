@@ -364,7 +364,9 @@ impl<R: Robot + 'static> Executor<R> {
                         1 => (prefix[0].clone(), vec![0.0; n]),
                         _ => {
                             let (a, b) = (&prefix[p - 2], &prefix[p - 1]);
-                            (b.clone(), a.iter().zip(b).map(|(x, y)| (y - x) * (config.control_hz)).collect())
+                            // Velocity over the projector's period (the embodiment's control period).
+                            let dt = safety.dt();
+                            (b.clone(), a.iter().zip(b).map(|(x, y)| (y - x) / dt).collect())
                         }
                     };
                     let suffix = NativeChunk { dim: n, values: chunk.values[p * n..].to_vec() };

@@ -16,6 +16,7 @@ pub mod qp;
 pub mod recorder;
 pub mod safety;
 pub mod server;
+pub mod sim;
 
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 

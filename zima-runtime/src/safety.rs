@@ -247,6 +247,11 @@ impl SafetyProjector {
         Ok(p)
     }
 
+    /// The control period the limits are applied over (s).
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
     /// Number of command dims.
     pub fn dims(&self) -> usize {
         self.dims.len()

@@ -1,0 +1,119 @@
+//! End to end: the asynchronous executor drives the tabletop simulator like a real robot, with
+//! the safety projection on and the run recorded to MCAP. The Fast branch here is a planner
+//! that rolls the scripted expert forward on a copy of the simulator (no learned model yet), so
+//! the test checks the runtime, not a policy: tasks still succeed through RTC chunking, the
+//! committed prefix, the QP projection and the control clock. The planner serves the expert's
+//! command sequence (computed once on a copy of the episode) indexed by the simulator's step
+//! counter, so a dropped, repeated or reordered command in the runtime shows up as a failure.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zima_core::embodiment::{Embodiment, NativeChunk};
+use zima_core::model::Guidance;
+use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, RobotObservation};
+use zima_runtime::recorder::Recorder;
+use zima_runtime::safety::{SafetyConfig, SafetyProjector};
+use zima_runtime::sim::{SharedSim, SimRobot};
+use zima_sim_tabletop::{tasks, Expert, SimConfig, TabletopSim};
+
+/// Chunks from the expert's command sequence, indexed by the simulator's step counter.
+struct ExpertPlanner {
+    sim: SharedSim,
+    commands: Vec<Vec<f64>>,
+    horizon: usize,
+}
+
+impl ExpertPlanner {
+    fn new(sim: SharedSim, horizon: usize) -> ExpertPlanner {
+        let mut copy = sim.lock().expect("lock").clone();
+        let mut expert = Expert::new();
+        let mut commands = Vec::new();
+        for _ in 0..400 {
+            let a = expert.act(&copy).expect("expert");
+            let info = copy.step(&a).expect("step");
+            commands.push(a);
+            if info.success {
+                break;
+            }
+        }
+        assert!(copy.success(), "the expert succeeds open loop");
+        ExpertPlanner { sim, commands, horizon }
+    }
+}
+
+impl FastBranch for ExpertPlanner {
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+    fn chunk(&self, _obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>]) -> Result<NativeChunk, String> {
+        let executed = self.sim.lock().map_err(|_| "lock")?.steps();
+        let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
+        let last = self.commands.len() - 1;
+        for k in prefix.len()..self.horizon {
+            values.extend(&self.commands[(executed + k).min(last)]);
+        }
+        Ok(NativeChunk { dim: 8, values })
+    }
+}
+
+#[test]
+fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
+    let emb = zima_embodiments::builtin::builtin("franka_droid").expect("franka");
+    let dir = std::env::temp_dir().join(format!("zima-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    // One task of each kind the seen split has (reach, push, pick-and-place, stack, drawer).
+    let mut kinds = std::collections::BTreeSet::new();
+    let chosen: Vec<_> = tasks::seen().into_iter().filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string())).collect();
+    assert!(chosen.len() >= 4, "{:?}", kinds);
+    let mut successes = 0;
+    let episodes = chosen.len();
+    for (seed, task) in chosen.iter().enumerate() {
+        let seed = seed as u64;
+        let mut sim = TabletopSim::new(SimConfig::default()).expect("sim");
+        sim.reset(task, seed);
+        let shared: SharedSim = Arc::new(Mutex::new(sim));
+        let rate = emb.control_rate_hz();
+        let safety = SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / rate, ..Default::default() }).expect("safety");
+        let path = dir.join(format!("ep{seed}.mcap"));
+        let rec = Recorder::start(&path, &format!("ep{seed}"), emb.name(), emb.state_names(), 1.0 / rate).expect("recorder");
+        // Run faster than real time (the simulator has no clock): 60 Hz control.
+        let cfg = ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, prefix_steps: 2 };
+        let planner = Arc::new(ExpertPlanner::new(shared.clone(), 16));
+        let exec = Executor::start_recording(SimRobot::new(shared.clone()), None, planner, safety, cfg, rec.sink()).expect("start");
+        let t0 = Instant::now();
+        let mut done = false;
+        while t0.elapsed() < Duration::from_secs(20) {
+            std::thread::sleep(Duration::from_millis(50));
+            if shared.lock().expect("lock").success() {
+                done = true;
+                break;
+            }
+        }
+        let (_robot, report) = exec.stop().expect("stop");
+        let fallbacks = report.chunks.iter().filter(|c| matches!(c.outcome, zima_runtime::safety::Outcome::Fallback { .. })).count();
+        eprintln!(
+            "{} seed {seed}: success {done}, ticks {}, held {}, chunks {}, fallbacks {fallbacks}, fast p50 {:.1} ms, sim steps {}",
+            task.name,
+            report.ticks.len(),
+            report.deadline_misses(),
+            report.chunks.len(),
+            report.fast_latency_percentile(0.5),
+            shared.lock().expect("lock").steps()
+        );
+        if let Some(c) = report.chunks.iter().find(|c| matches!(c.outcome, zima_runtime::safety::Outcome::Fallback { .. })) {
+            eprintln!("  first fallback: {:?}", c.outcome);
+        }
+        let summary = rec.finish().expect("recording");
+        assert!(summary.written > 0);
+        assert!(report.io_errors.is_empty(), "{:?}", report.io_errors.first());
+        assert!(report.chunks.iter().all(|c| c.error.is_none()), "{:?}", report.chunks.iter().find(|c| c.error.is_some()));
+        let set = zima_train::data::load_episodes(&path, &zima_train::data::TopicMap::default()).expect("read back");
+        assert_eq!(set.episodes.len(), 1);
+        assert_eq!(set.episodes[0].cameras.len(), 3, "three views recorded");
+        if done {
+            successes += 1;
+        }
+    }
+    assert_eq!(successes, episodes, "the expert through the async runtime should succeed");
+    std::fs::remove_dir_all(&dir).ok();
+}
