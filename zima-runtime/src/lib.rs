@@ -9,6 +9,7 @@
 #![warn(missing_docs)]
 
 pub mod cli;
+pub mod datagen;
 pub mod executor;
 #[cfg(feature = "ros2")]
 pub mod ros2;

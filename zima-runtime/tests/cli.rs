@@ -70,6 +70,17 @@ fn demo_smoke_ends_with_a_json_line() {
     let last = out.trim().lines().last().expect("output");
     let v: serde_json::Value = serde_json::from_str(last).expect("json line");
     assert_eq!(v["embodiment"], "franka_droid");
+    assert_eq!(v["episodes"], 4);
+    assert_eq!(v["expert_successes"], 4);
+    assert!(v["chunks"].as_u64().expect("chunks") > 0);
+    // The recorded data reads back as complete episodes with three views.
+    let files: Vec<_> = std::fs::read_dir(out_dir.join("demo/data")).expect("data dir").filter_map(|e| e.ok()).map(|e| e.path()).collect();
+    assert_eq!(files.len(), 2);
+    for f in &files {
+        let set = zima_train::data::load_episodes(f, &zima_train::data::TopicMap::default()).expect("episodes");
+        assert_eq!(set.episodes.len(), 2);
+        assert!(set.episodes.iter().all(|e| e.cameras.len() == 3 && !e.instructions.is_empty()));
+    }
     assert!(v["round_trip_max_abs_error"].as_f64().expect("err") < 1e-4);
     assert!(out_dir.join("demo/normalizer.json").exists());
     std::fs::remove_dir_all(&out_dir).ok();

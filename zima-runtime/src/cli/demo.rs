@@ -4,11 +4,11 @@
 //! evaluation — and grows as the crates that own each stage land. Every stage it runs is real
 //! and prints what it measured; stages whose crates are not built yet are listed as such.
 //!
-//! Today it runs the data side on the built-in DROID Franka: scripted smooth joint-space
-//! trajectories within the robot's limits are encoded into the unified 100-D layout (FK gives
-//! the end-effector pose), cut into 24-step chunk-relative action chunks, the normaliser is
-//! fitted over them and saved, and every chunk is pushed back through normalise → denormalise →
-//! decode to native joints to measure the round-trip error.
+//! Today it runs the data side on the built-in tabletop simulator with the DROID Franka: the
+//! scripted experts of the seen tasks are recorded as MCAP episodes (`runs/demo/data/`), the
+//! episodes are read back by the dataset reader, the normaliser is fitted over their states and
+//! 24-step chunk-relative action chunks and saved, and every chunk is pushed back through
+//! normalise → denormalise → decode to native joints to measure the round-trip error.
 
 use anyhow::Context;
 use serde_json::json;
@@ -43,61 +43,61 @@ const PENDING: [(&str, &str); 6] = [
     ("eval", "closed-loop evaluation in the tabletop simulator (demo issue)"),
 ];
 
-struct Lcg(u64);
-
-impl Lcg {
-    fn uniform(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64 + 0.5) / ((1u64 << 53) as f64)
-    }
-}
-
-/// A smooth joint trajectory: per joint a sum of two sinusoids inside 80% of the limits.
-fn trajectory(emb: &dyn Embodiment, steps: usize, rng: &mut Lcg) -> Vec<Vec<f64>> {
-    let lim = emb.limits();
-    let params: Vec<_> = lim
-        .dims
-        .iter()
-        .map(|d| {
-            let mid = 0.5 * (d.lower + d.upper);
-            let half = 0.4 * (d.upper - d.lower);
-            let (a, f1, f2, p1, p2) = (rng.uniform(), rng.uniform(), rng.uniform(), rng.uniform(), rng.uniform());
-            (mid, half, a, 0.02 + 0.05 * f1, 0.05 + 0.1 * f2, std::f64::consts::TAU * p1, std::f64::consts::TAU * p2)
-        })
-        .collect();
-    (0..steps)
-        .map(|t| {
-            let t = t as f64;
-            params
-                .iter()
-                .map(|&(mid, half, a, f1, f2, p1, p2)| {
-                    mid + half * (a * (f1 * t + p1).sin() + (1.0 - a) * (f2 * t + p2).sin())
-                })
-                .collect()
-        })
-        .collect()
-}
-
 /// Runs the demo and returns its summary (also printed as the last JSON line by the CLI).
 pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json::Value> {
     let cfg = PipelineConfig::from_str_named(DEFAULT_CONFIG, "<built-in configs/demo.toml>")?;
     let params = cfg.require("embodiment", "the robot of the demo")?;
     let emb = registry.build::<dyn Embodiment>(&params, &BuildContext::default())?;
     let name = emb.name().to_string();
-    let (episodes, length) = if opts.smoke { (4, 120) } else { (64, 600) };
+    let all_tasks = zima_sim_tabletop::tasks::seen();
+    // Smoke: one short and one long task kind; full: every seen task.
+    let smoke: Vec<_> = ["reach/", "pick_place/"]
+        .iter()
+        .filter_map(|kind| all_tasks.iter().find(|t| t.name.starts_with(kind)).cloned())
+        .collect();
+    let (tasks, n_seeds) = if opts.smoke { (smoke, 2) } else { (all_tasks.clone(), 8) };
+    let seeds = opts.seed..opts.seed + n_seeds;
     let h = DEFAULT_HORIZON;
-    crate::say!("zima demo: embodiment '{name}' ({} active coordinates), {episodes} scripted episodes × {length} steps", emb.mask().count());
+    let run_dir = opts.out.join("demo");
+    let data_dir = run_dir.join("data");
+    crate::say!(
+        "zima demo: embodiment '{name}' ({} active coordinates); data: {} seen tasks × {} seeds of scripted experts in the tabletop simulator",
+        emb.mask().count(),
+        tasks.len(),
+        seeds.end - seeds.start
+    );
+    let t0 = std::time::Instant::now();
+    let data = crate::datagen::generate(&tasks, seeds, &data_dir, zima_sim_tabletop::SimConfig::default())?;
+    crate::say!(
+        "  data: {} episodes ({} expert successes), {} steps, 3 views each, {} MCAP files in {:.1} s → {}",
+        data.episodes,
+        data.successes,
+        data.steps,
+        data.files.len(),
+        t0.elapsed().as_secs_f64(),
+        data_dir.display()
+    );
 
-    // Data: native trajectories → (anchor state, native chunk) pairs.
-    let mut rng = Lcg(opts.seed);
+    // Read the episodes back and cut them into (anchor state, native chunk) pairs.
+    let topics = zima_train::data::TopicMap::default();
     let mut samples = Vec::new();
-    for _ in 0..episodes {
-        let traj = trajectory(emb.as_ref(), length, &mut rng);
-        for start in (0..length - h).step_by(h / 2) {
-            let chunk: Vec<f64> = traj[start + 1..start + 1 + h].iter().flatten().copied().collect();
-            samples.push((traj[start].clone(), NativeChunk { dim: traj[start].len(), values: chunk }));
+    for f in &data.files {
+        let set = zima_train::data::load_episodes(f, &topics)?;
+        for ep in &set.episodes {
+            let n = ep.joints.names.len();
+            let states: Vec<&[f64]> = ep.joints.positions.chunks(n).collect();
+            let d = ep.actions.dim;
+            let actions: Vec<&[f64]> = ep.actions.values.chunks(d).collect();
+            if states.len() <= h || actions.len() < states.len() {
+                continue;
+            }
+            for start in (0..states.len() - h).step_by(h / 2) {
+                let chunk: Vec<f64> = actions[start..start + h].iter().flat_map(|a| a.iter().copied()).collect();
+                samples.push((states[start].to_vec(), NativeChunk { dim: d, values: chunk }));
+            }
         }
     }
+    anyhow::ensure!(!samples.is_empty(), "no episode was long enough for a {h}-step chunk");
 
     // Statistics over states and chunk-relative actions.
     let mut fitter = NormalizerFitter::new(&name, FitConfig::default())?;
@@ -110,7 +110,6 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         relative.push(rel);
     }
     let norm = fitter.finish()?;
-    let run_dir = opts.out.join("demo");
     let norm_path = run_dir.join("normalizer.json");
     norm.save(&norm_path).with_context(|| format!("writing {}", norm_path.display()))?;
 
@@ -136,7 +135,7 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         }
     }
     let frac = in_range as f64 / total.max(1) as f64;
-    crate::say!("  data+stats: {} chunks of {h} steps; normaliser → {}", samples.len(), norm_path.display());
+    crate::say!("  stats: {} chunks of {h} steps read back from MCAP; normaliser → {}", samples.len(), norm_path.display());
     crate::say!("  normalised action values inside [-1, 1]: {:.2}% (1st/99th percentile bounds)", 100.0 * frac);
     crate::say!("  native → 100-D → relative → normalised → native round trip: max |error| = {max_err:.3e}");
     crate::say!("  not in this build yet:");
@@ -145,6 +144,9 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     }
     Ok(json!({
         "embodiment": name,
+        "episodes": data.episodes,
+        "expert_successes": data.successes,
+        "data_files": data.files.len(),
         "chunks": samples.len(),
         "normalizer": path_str(&norm_path),
         "fraction_in_unit_range": frac,
