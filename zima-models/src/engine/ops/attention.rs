@@ -180,6 +180,19 @@ enum Tile {
     Partial,
 }
 
+impl Tile {
+    /// The tile kind from whether any / all of its (query, key) pairs are allowed.
+    fn classify(any: bool, all: bool) -> Tile {
+        if !any {
+            Tile::Empty
+        } else if all {
+            Tile::Full
+        } else {
+            Tile::Partial
+        }
+    }
+}
+
 /// Classify every (query tile, key tile) pair. Cost O(Tq + Tk + tiles·g²) for group masks.
 fn tile_plan(mask: &AttnMask, tq: usize, tk: usize) -> Vec<Tile> {
     let (nq, nk) = (tq.div_ceil(BQ), tk.div_ceil(BK));
@@ -197,13 +210,7 @@ fn tile_plan(mask: &AttnMask, tq: usize, tk: usize) -> Vec<Tile> {
                             all &= a;
                         }
                     }
-                    plan[qi * nk + ki] = if !any {
-                        Tile::Empty
-                    } else if all {
-                        Tile::Full
-                    } else {
-                        Tile::Partial
-                    };
+                    plan[qi * nk + ki] = Tile::classify(any, all);
                 }
             }
         }
@@ -235,13 +242,7 @@ fn tile_plan(mask: &AttnMask, tq: usize, tk: usize) -> Vec<Tile> {
                             all &= v;
                         }
                     }
-                    plan[qi * nk + ki] = if !any {
-                        Tile::Empty
-                    } else if all {
-                        Tile::Full
-                    } else {
-                        Tile::Partial
-                    };
+                    plan[qi * nk + ki] = Tile::classify(any, all);
                 }
             }
         }
