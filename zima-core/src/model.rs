@@ -81,6 +81,44 @@ pub trait Tokenizer: Send + Sync {
     fn encode(&self, video: &Array) -> Result<Array, ModelError>;
     /// Decodes `[C, T', h, w]` latents back into `[T, 3, H, W]` frames.
     fn decode(&self, latents: &Array) -> Result<Array, ModelError>;
+    /// Encodes a three-row canvas video and zeroes the latents of invalid views.
+    ///
+    /// The latent height `h` splits into [`CANVAS_ROWS`](crate::observation::CANVAS_ROWS)
+    /// equal rows (row `r` = latent rows `r·h/3 .. (r+1)·h/3`, which cover exactly canvas row
+    /// `r` when the tokenizer's height stride divides the view height); every latent of a row
+    /// whose `views` entry is false is set to 0. A tokenizer without spatial mixing across
+    /// rows (both in zima-models) then gives latents that do not depend on a padded view's
+    /// pixels at all.
+    ///
+    /// # Shapes
+    /// `video: [T, 3, 3·Hrow, W]` → `[C, T', h, w]` with `h % 3 == 0` (else
+    /// [`ModelError::Shape`]).
+    fn encode_views(&self, video: &Array, views: ViewMask) -> Result<Array, ModelError> {
+        let mut z = self.encode(video)?;
+        let rows = crate::observation::CANVAS_ROWS;
+        let s = z.shape().to_vec();
+        if s.len() != 4 || s[2] % rows != 0 {
+            return Err(ModelError::Shape {
+                model: self.name().to_string(),
+                input: "latents".into(),
+                got: s,
+                expected: format!("[C, T', h, w] with h divisible by {rows} canvas rows"),
+            });
+        }
+        let (hh, ww) = (s[2], s[3]);
+        if z.is_empty() {
+            return Ok(z);
+        }
+        let per_row = hh / rows;
+        for plane in z.data_mut().chunks_mut(hh * ww) {
+            for (y, line) in plane.chunks_mut(ww).enumerate() {
+                if !views.get(y / per_row) {
+                    line.fill(0.0);
+                }
+            }
+        }
+        Ok(z)
+    }
 }
 
 /// Instruction text → `[L, E]` embeddings for cross-attention.
@@ -96,7 +134,8 @@ pub trait TextEncoder: Send + Sync {
 /// Per-layer K/V of the Slow branch's video tokens at one denoising step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LayerKv {
-    /// Keys `[Tv, Dk]` (after the layer's q/k norm and RoPE).
+    /// Keys `[Tv, Dk]` (the producer documents the form; zima's Slow DiT exports them after
+    /// the layer's k-norm and before RoPE, with [`Guidance::positions`]).
     pub k: Array,
     /// Values `[Tv, Dk]`.
     pub v: Array,
@@ -112,6 +151,11 @@ pub struct Guidance {
     pub model: String,
     /// Per step, per layer K/V.
     pub steps: Vec<Vec<LayerKv>>,
+    /// `[Tv]` positions `(frame, row, col)` of the exported tokens in the producer's sequence
+    /// (the consumer applies its own rotary embedding with them); empty when not positional.
+    pub positions: Vec<[f32; 3]>,
+    /// `[Tv]` which exported tokens are real (false for padded canvas views); empty = all.
+    pub valid: Vec<bool>,
     /// Time of the observation the rollout started from.
     pub observed_at: Timestamp,
     /// Sequence number of the rollout (monotonic per runtime).

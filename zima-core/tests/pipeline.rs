@@ -202,7 +202,7 @@ impl WorldModel for Persistence {
         Ok(SlowOutput {
             video,
             actions: None,
-            guidance: Arc::new(Guidance { model: "persistence".into(), steps, observed_at: req.observed_at, sequence: 0 }),
+            guidance: Arc::new(Guidance { model: "persistence".into(), steps, positions: vec![], valid: vec![], observed_at: req.observed_at, sequence: 0 }),
         })
     }
 }

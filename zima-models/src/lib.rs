@@ -5,3 +5,6 @@ pub mod engine;
 pub mod config;
 pub mod sequence;
 pub mod schedulers;
+pub mod models;
+pub mod tokenizers;
+pub mod text;

@@ -36,7 +36,7 @@ impl SlowBranch for SlowSleeper {
     fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String> {
         std::thread::sleep(self.delay);
         let kv = Array::new(vec![1, obs.state.len()], obs.state.iter().map(|v| *v as f32).collect()).map_err(|e| e.to_string())?;
-        Ok(Guidance { model: "sleeper".into(), steps: vec![vec![LayerKv { k: kv.clone(), v: kv }]], observed_at: obs.stamp, sequence: 0 })
+        Ok(Guidance { model: "sleeper".into(), steps: vec![vec![LayerKv { k: kv.clone(), v: kv }]], positions: vec![], valid: vec![], observed_at: obs.stamp, sequence: 0 })
     }
 }
 

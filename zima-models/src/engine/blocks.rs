@@ -66,6 +66,8 @@ pub trait ForwardOps {
     fn silu(&mut self, x: Var) -> Result<Var>;
     /// See [`Graph::adaln_chunk`].
     fn adaln_chunk(&mut self, e: Var, modulation: Var, i: usize) -> Result<Var>;
+    /// See [`Graph::concat`].
+    fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var>;
     /// Three linears of the same input (q, k, v). The default runs them one by one; the CPU
     /// tape fuses them into one wider GEMM.
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
@@ -133,6 +135,9 @@ impl ForwardOps for Graph {
     }
     fn adaln_chunk(&mut self, e: Var, modulation: Var, i: usize) -> Result<Var> {
         Graph::adaln_chunk(self, e, modulation, i)
+    }
+    fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
+        Graph::concat(self, xs, axis)
     }
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
         // one [N, 3·Dout] GEMM instead of three [N, Dout] ones (weights concatenated per call)
@@ -253,6 +258,17 @@ pub struct DitBlock {
     ffn2: LinearIds,
 }
 
+/// What [`DitBlock::forward_ext`] returns.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockOutput {
+    /// The block output `[B, T, D]`.
+    pub x: Var,
+    /// Self-attention keys of the block's own tokens after `norm_k`, before RoPE `[B, T, D]`.
+    pub k: Var,
+    /// Self-attention values of the block's own tokens `[B, T, D]`.
+    pub v: Var,
+}
+
 /// Masks and positions shared by every block of a forward pass.
 #[derive(Clone, Debug)]
 pub struct BlockInputs<'a> {
@@ -344,6 +360,31 @@ impl DitBlock {
         context: Var,
         inp: &BlockInputs<'_>,
     ) -> Result<Var> {
+        Ok(self.forward_ext(g, store, x, e, context, inp, None)?.x)
+    }
+
+    /// Run the block with optional extra self-attention keys/values and return its own K/V.
+    ///
+    /// `extra` (already in this block's head space, keys already rotated) is appended after the
+    /// block's own keys: the self-attention mask must then cover `T + Te` keys. This is how the
+    /// Fast branch reads the Slow guidance cache inside its self-attention, and how a rollout
+    /// reuses a cached clean context.
+    ///
+    /// # Shapes
+    /// as [`DitBlock::forward`]; `extra: ([B, Te, D], [B, Te, D])`. The returned
+    /// [`BlockOutput::k`]/[`BlockOutput::v`] are `[B, T, D]`: keys after `norm_k` and before RoPE,
+    /// values as projected.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_ext<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        x: Var,
+        e: Var,
+        context: Var,
+        inp: &BlockInputs<'_>,
+        extra: Option<(Var, Var)>,
+    ) -> Result<BlockOutput> {
         let (d, h, eps) = (self.cfg.dim, self.cfg.heads, self.cfg.eps);
         let xs = expect_rank(g, "DitBlock", "x", x, 3)?;
         let es = expect_rank(g, "DitBlock", "e", e, 4)?;
@@ -379,8 +420,13 @@ impl DitBlock {
         let q = g.rms_norm(q, Some(wq), eps)?;
         let wk = g.param(store, self.sa_norm_k)?;
         let k = g.rms_norm(k, Some(wk), eps)?;
+        let (k_pre, v_own) = (k, v);
         let q = g.rope(q, h, inp.rope)?;
         let k = g.rope(k, h, inp.rope)?;
+        let (k, v) = match extra {
+            Some((ke, ve)) => (g.concat(&[k, ke], 1)?, g.concat(&[v, ve], 1)?),
+            None => (k, v),
+        };
         let a = g.attention(q, k, v, h, inp.self_mask, None)?;
         let y = self.sa[3].forward(g, store, a)?;
         let x = g.gated_add(x, chunks[2], y)?;
@@ -409,7 +455,12 @@ impl DitBlock {
         let f = self.ffn0.forward(g, store, hmod)?;
         let f = g.gelu_tanh(f)?;
         let f = self.ffn2.forward(g, store, f)?;
-        g.gated_add(x, chunks[5], f)
+        let x = g.gated_add(x, chunks[5], f)?;
+        Ok(BlockOutput {
+            x,
+            k: k_pre,
+            v: v_own,
+        })
     }
 
     /// The parameter ids in a fixed order (for GPU upload).
@@ -486,6 +537,155 @@ impl DitStackConfig {
     }
 }
 
+/// Wan's timestep path: sinusoidal embedding → `time_embedding` (Linear, SiLU, Linear) → `e`,
+/// and `time_projection` (SiLU, Linear) → the 6 adaLN vectors `e6`.
+#[derive(Clone, Debug)]
+pub struct TimeEmbedding {
+    /// Width `D`.
+    pub dim: usize,
+    /// Sinusoidal width `Cf`.
+    pub freq_dim: usize,
+    time0: LinearIds,
+    time2: LinearIds,
+    proj: LinearIds,
+}
+
+impl TimeEmbedding {
+    /// Register `time_embedding.{0,2}` and `time_projection.1`.
+    pub fn init(store: &mut ParamStore, dim: usize, freq_dim: usize, rng: &mut Rng) -> Result<Self> {
+        Ok(Self {
+            dim,
+            freq_dim,
+            time0: LinearIds::init(store, "time_embedding.0", freq_dim, dim, rng)?,
+            time2: LinearIds::init(store, "time_embedding.2", dim, dim, rng)?,
+            proj: LinearIds::init(store, "time_projection.1", dim, 6 * dim, rng)?,
+        })
+    }
+
+    /// Per-token adaLN inputs: `(e [B, T, D], e6 [B, T, 6, D])` from timesteps `t [B·T]`
+    /// (Wan's scale: σ·1000).
+    pub fn forward<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        t: &[f32],
+        b: usize,
+        tt: usize,
+    ) -> Result<(Var, Var)> {
+        if t.len() != b * tt {
+            return Err(super::error::shape_err(
+                "TimeEmbedding",
+                "t",
+                format!("[{b}, {tt}]"),
+                &[t.len()],
+            ));
+        }
+        let sin = timestep_embedding(t, self.freq_dim)?.reshape(&[b, tt, self.freq_dim])?;
+        let sin = g.constant("timestep_embedding", sin)?;
+        let e = self.time0.forward(g, store, sin)?;
+        let e = g.silu(e)?;
+        let e = self.time2.forward(g, store, e)?;
+        let s = g.silu(e)?;
+        let e6 = self.proj.forward(g, store, s)?;
+        let e6 = g.reshape(e6, &[b, tt, 6, self.dim])?;
+        Ok((e, e6))
+    }
+}
+
+/// Wan's output head: `Linear(LN(x)·(1 + m1 + e) + m0 + e)` with a learned `[1, 2, D]`
+/// modulation added to the time embedding `e` (`{prefix}.modulation`, `{prefix}.head`).
+#[derive(Clone, Debug)]
+pub struct ModulatedHead {
+    dim: usize,
+    eps: f32,
+    modulation: ParamId,
+    head: LinearIds,
+}
+
+impl ModulatedHead {
+    /// Register `{prefix}.modulation [1, 2, D]` and `{prefix}.head` (D → `out`).
+    pub fn init(
+        store: &mut ParamStore,
+        prefix: &str,
+        dim: usize,
+        out: usize,
+        eps: f32,
+        rng: &mut Rng,
+    ) -> Result<Self> {
+        let modulation = store.add(
+            &format!("{prefix}.modulation"),
+            Tensor::randn(&[1, 2, dim], 1.0 / (dim as f32).sqrt(), rng),
+        )?;
+        let head = LinearIds::init(store, &format!("{prefix}.head"), dim, out, rng)?;
+        Ok(Self {
+            dim,
+            eps,
+            modulation,
+            head,
+        })
+    }
+
+    /// # Shapes
+    /// `h: [B, T, D]`, `e: [B, T, D]` → `[B, T, out]`.
+    pub fn forward<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        h: Var,
+        e: Var,
+    ) -> Result<Var> {
+        let s = expect_rank(g, "ModulatedHead", "h", h, 3)?;
+        let (b, tt, d) = (s[0], s[1], self.dim);
+        let hm = g.param(store, self.modulation)?;
+        let hm = g.reshape(hm, &[1, 1, 2, d])?;
+        let e4 = g.reshape(e, &[b, tt, 1, d])?;
+        let em = g.add(hm, e4)?;
+        let shift = g.narrow(em, 2, 0, 1)?;
+        let shift = g.reshape(shift, &[b, tt, d])?;
+        let scale = g.narrow(em, 2, 1, 1)?;
+        let scale = g.reshape(scale, &[b, tt, d])?;
+        let n = g.layer_norm(h, None, None, self.eps)?;
+        let n = g.modulate(n, shift, scale)?;
+        self.head.forward(g, store, n)
+    }
+}
+
+/// Two linears with a tanh-GELU between (`{prefix}.0`, `{prefix}.2`, as Wan's
+/// `text_embedding`).
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    l0: LinearIds,
+    l2: LinearIds,
+}
+
+impl Mlp {
+    /// Register `{prefix}.0` (din → dout) and `{prefix}.2` (dout → dout).
+    pub fn init(
+        store: &mut ParamStore,
+        prefix: &str,
+        din: usize,
+        dout: usize,
+        rng: &mut Rng,
+    ) -> Result<Self> {
+        Ok(Self {
+            l0: LinearIds::init(store, &format!("{prefix}.0"), din, dout, rng)?,
+            l2: LinearIds::init(store, &format!("{prefix}.2"), dout, dout, rng)?,
+        })
+    }
+
+    /// `x: [.., din]` → `[.., dout]`.
+    pub fn forward<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        x: Var,
+    ) -> Result<Var> {
+        let h = self.l0.forward(g, store, x)?;
+        let h = g.gelu_tanh(h)?;
+        self.l2.forward(g, store, h)
+    }
+}
+
 /// A stack of DiT blocks with Wan's embeddings and head: patch embedding (a linear here),
 /// per-token timestep embedding → adaLN projection, `L` blocks, modulated head.
 #[derive(Clone, Debug)]
@@ -493,13 +693,10 @@ pub struct DitStack {
     /// Sizes.
     pub cfg: DitStackConfig,
     patch: LinearIds,
-    time0: LinearIds,
-    time2: LinearIds,
-    proj: LinearIds,
+    time: TimeEmbedding,
     /// The blocks.
     pub blocks: Vec<DitBlock>,
-    head_mod: ParamId,
-    head: LinearIds,
+    head: ModulatedHead,
 }
 
 impl DitStack {
@@ -507,25 +704,16 @@ impl DitStack {
     pub fn init(store: &mut ParamStore, cfg: DitStackConfig, rng: &mut Rng) -> Result<Self> {
         let d = cfg.block.dim;
         let patch = LinearIds::init(store, "patch_embedding", cfg.in_dim, d, rng)?;
-        let time0 = LinearIds::init(store, "time_embedding.0", cfg.freq_dim, d, rng)?;
-        let time2 = LinearIds::init(store, "time_embedding.2", d, d, rng)?;
-        let proj = LinearIds::init(store, "time_projection.1", d, 6 * d, rng)?;
+        let time = TimeEmbedding::init(store, d, cfg.freq_dim, rng)?;
         let blocks = (0..cfg.layers)
             .map(|i| DitBlock::init(store, &format!("blocks.{i}"), cfg.block, rng))
             .collect::<Result<Vec<_>>>()?;
-        let head_mod = store.add(
-            "head.modulation",
-            Tensor::randn(&[1, 2, d], 1.0 / (d as f32).sqrt(), rng),
-        )?;
-        let head = LinearIds::init(store, "head.head", d, cfg.in_dim, rng)?;
+        let head = ModulatedHead::init(store, "head", d, cfg.in_dim, cfg.block.eps, rng)?;
         Ok(Self {
             cfg,
             patch,
-            time0,
-            time2,
-            proj,
+            time,
             blocks,
-            head_mod,
             head,
         })
     }
@@ -539,24 +727,7 @@ impl DitStack {
         b: usize,
         tt: usize,
     ) -> Result<(Var, Var)> {
-        let d = self.cfg.block.dim;
-        if t.len() != b * tt {
-            return Err(super::error::shape_err(
-                "DitStack",
-                "t",
-                format!("[{b}, {tt}]"),
-                &[t.len()],
-            ));
-        }
-        let sin = timestep_embedding(t, self.cfg.freq_dim)?.reshape(&[b, tt, self.cfg.freq_dim])?;
-        let sin = g.constant("timestep_embedding", sin)?;
-        let e = self.time0.forward(g, store, sin)?;
-        let e = g.silu(e)?;
-        let e = self.time2.forward(g, store, e)?;
-        let s = g.silu(e)?;
-        let e6 = self.proj.forward(g, store, s)?;
-        let e6 = g.reshape(e6, &[b, tt, 6, d])?;
-        Ok((e, e6))
+        self.time.forward(g, store, t, b, tt)
     }
 
     /// Full forward.
@@ -573,22 +744,12 @@ impl DitStack {
         inp: &BlockInputs<'_>,
     ) -> Result<Var> {
         let s = expect_rank(g, "DitStack", "x", x, 3)?;
-        let (b, tt, d) = (s[0], s[1], self.cfg.block.dim);
+        let (b, tt) = (s[0], s[1]);
         let (e, e6) = self.time_inputs(g, store, t, b, tt)?;
         let mut h = self.patch.forward(g, store, x)?;
         for blk in &self.blocks {
             h = blk.forward(g, store, h, e6, context, inp)?;
         }
-        let hm = g.param(store, self.head_mod)?;
-        let hm = g.reshape(hm, &[1, 1, 2, d])?;
-        let e4 = g.reshape(e, &[b, tt, 1, d])?;
-        let em = g.add(hm, e4)?;
-        let shift = g.narrow(em, 2, 0, 1)?;
-        let shift = g.reshape(shift, &[b, tt, d])?;
-        let scale = g.narrow(em, 2, 1, 1)?;
-        let scale = g.reshape(scale, &[b, tt, d])?;
-        let n = g.layer_norm(h, None, None, self.cfg.block.eps)?;
-        let n = g.modulate(n, shift, scale)?;
-        self.head.forward(g, store, n)
+        self.head.forward(g, store, h, e)
     }
 }

@@ -148,7 +148,8 @@ pub fn save_safetensors_bytes_as(
     safetensors::serialize(views, metadata).map_err(st_err("<bytes>"))
 }
 
-/// Write named tensors to `path` as `dtype`.
+/// Write named tensors to `path` as `dtype`, atomically (a temporary file in the same folder,
+/// synced, then renamed: a crash leaves the old file or the new one, never a torn one).
 pub fn save_safetensors(
     path: impl AsRef<Path>,
     tensors: &[(String, Tensor)],
@@ -157,7 +158,7 @@ pub fn save_safetensors(
 ) -> Result<()> {
     let p = path.as_ref();
     let bytes = save_safetensors_bytes_as(tensors, dtype, metadata)?;
-    std::fs::write(p, bytes).map_err(|source| EngineError::Io {
+    zima_core::io::write_atomic(p, &bytes).map_err(|source| EngineError::Io {
         path: p.display().to_string(),
         source,
     })

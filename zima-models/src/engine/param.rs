@@ -23,7 +23,7 @@ struct Slot {
     len: usize,
 }
 
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 struct Entry {
     name: String,
     value: Tensor,
@@ -33,7 +33,7 @@ struct Entry {
 }
 
 /// Named parameters with their gradient buckets.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct ParamStore {
     entries: Vec<Entry>,
     by_name: HashMap<String, ParamId>,

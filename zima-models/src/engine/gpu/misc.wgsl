@@ -1,5 +1,6 @@
 // Small kernels sharing one module; the entry point picks the op.
 // narrow:    P 0 outer, 1 len, 2 inner, 3 full axis size, 4 start
+// place:     P 0 outer, 1 len, 2 inner, 3 full axis size, 4 start   (inverse of narrow: concat)
 // reduce:    P 0 outer, 1 len, 2 inner, 3 scale (f32)           (sum/mean over an axis)
 // embedding: P 0 n ids, 1 d                                     (U = ids)
 // timestep:  P 0 n, 1 dim                                       (X = timesteps)
@@ -21,6 +22,17 @@ fn narrow(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let l = (i / inner) % len;
     let o = i / (inner * len);
     O[i] = X[(o * pu(3u) + pu(4u) + l) * inner + k];
+}
+
+@compute @workgroup_size(256)
+fn place(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let i = flat(wid, nwg, li, 256u);
+    let len = pu(1u); let inner = pu(2u);
+    if (i >= pu(0u) * len * inner) { return; }
+    let k = i % inner;
+    let l = (i / inner) % len;
+    let o = i / (inner * len);
+    O[(o * pu(3u) + pu(4u) + l) * inner + k] = X[i];
 }
 
 @compute @workgroup_size(256)

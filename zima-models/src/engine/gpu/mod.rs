@@ -37,7 +37,7 @@ const SOURCES: [(&str, &str, &str); 11] = [
     ("reduce", include_str!("misc.wgsl"), "reduce"),
     ("embedding", include_str!("misc.wgsl"), "embedding"),
 ];
-const EXTRA: [(&str, &str); 2] = [("timestep", "timestep"), ("mse", "mse")];
+const EXTRA: [(&str, &str); 3] = [("timestep", "timestep"), ("mse", "mse"), ("place", "place")];
 
 /// A tensor resident in GPU memory (f32, contiguous row-major).
 #[derive(Clone, Debug)]
@@ -948,6 +948,58 @@ impl ForwardOps for GpuGraph<'_> {
             Self::elementwise_groups(outer * len * inner),
             None,
         )?;
+        Ok(self.push(out))
+    }
+    fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
+        let ts: Vec<GpuTensor> = xs
+            .iter()
+            .map(|v| self.get(*v).cloned())
+            .collect::<Result<_>>()?;
+        let Some(first) = ts.first() else {
+            return Err(invalid("gpu concat", "no inputs"));
+        };
+        let r = first.shape.len() as isize;
+        let a = if axis < 0 { axis + r } else { axis };
+        if a < 0 || a >= r {
+            return Err(invalid("gpu concat", format!("axis {axis} out of range")));
+        }
+        let a = a as usize;
+        let mut shape = first.shape.clone();
+        shape[a] = 0;
+        for t in &ts {
+            let ok = t.shape.len() == first.shape.len()
+                && t.shape
+                    .iter()
+                    .zip(&first.shape)
+                    .enumerate()
+                    .all(|(i, (x, y))| i == a || x == y);
+            if !ok {
+                return Err(shape_err(
+                    "gpu concat",
+                    "xs",
+                    format!("{:?} outside axis {a}", first.shape),
+                    &t.shape,
+                ));
+            }
+            shape[a] += t.shape[a];
+        }
+        let outer: usize = shape[..a].iter().product();
+        let inner: usize = shape[a + 1..].iter().product();
+        let out = self.dev.empty(numel_of(&shape), &shape);
+        let mut start = 0;
+        for t in &ts {
+            let len = t.shape[a];
+            if len > 0 && outer * inner > 0 {
+                self.dev.dispatch(
+                    "place",
+                    params(&[u(outer), u(len), u(inner), u(shape[a]), u(start)]),
+                    &[(1, &t.buf), (5, &out.buf)],
+                    Self::elementwise_groups(outer * len * inner),
+                    None,
+                )?;
+            }
+            start += len;
+        }
         Ok(self.push(out))
     }
     fn reshape(&mut self, x: Var, shape: &[usize]) -> Result<Var> {
