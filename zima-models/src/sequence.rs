@@ -345,6 +345,16 @@ impl FastSpec {
     }
 }
 
+/// Part of a layout: its own layout (for assembling tokens) and the indices of its tokens in
+/// the parent layout. See [`SequenceLayout::split_static`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SubLayout {
+    /// The part as a layout of its own.
+    pub layout: SequenceLayout,
+    /// `[T_part]` token indices in the parent.
+    pub rows: Vec<usize>,
+}
+
 /// A declarative token sequence: segments in order, the grid, view validity and the branch rule.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SequenceLayout {
@@ -554,6 +564,56 @@ impl SequenceLayout {
     /// The canvas grid.
     pub fn grid(&self) -> VideoGrid {
         self.grid
+    }
+
+    /// `[V]` which canvas views are real.
+    pub fn view_valid(&self) -> &[bool] {
+        &self.view_valid
+    }
+
+    /// Splits the tokens into the **static** ones — clean context and state (σ = 0), whose
+    /// queries see only static keys in both branches — and the **dynamic** rest (noised
+    /// targets and actions). During one denoising loop the static tokens' hidden states and
+    /// K/V never change, so a sampler computes them once and runs only the dynamic tokens per
+    /// step. Returns `(static, dynamic)` sub-layouts (for assembling their tokens) with the
+    /// indices of their tokens in `self`. Fails if the rule would let a static query see a
+    /// dynamic key (never for the built-in rules; checked).
+    pub fn split_static(&self) -> Result<(SubLayout, SubLayout)> {
+        let is_static = |s: &Segment| matches!(s.stream, Stream::Context | Stream::State);
+        let tokens = self.tokens();
+        for q in tokens.iter().filter(|t| matches!(t.stream, Stream::Context | Stream::State)) {
+            if let Some(k) = tokens
+                .iter()
+                .find(|k| !matches!(k.stream, Stream::Context | Stream::State) && self.allows(q, k))
+            {
+                return Err(SequenceError::Invalid(format!(
+                    "static query {}_{} may attend to dynamic key {}_{}",
+                    q.stream.letter(),
+                    q.block,
+                    k.stream.letter(),
+                    k.block
+                )));
+            }
+        }
+        let part = |keep: bool| -> Result<SubLayout> {
+            let mut segs = Vec::new();
+            let mut rows = Vec::new();
+            for (n, s) in self.segments.iter().enumerate() {
+                if is_static(s) == keep {
+                    segs.push(*s);
+                    rows.extend(self.offsets[n]..self.offsets[n + 1]);
+                }
+            }
+            let layout = Self::from_segments(
+                self.branch,
+                self.grid,
+                self.view_valid.clone(),
+                self.state_attention,
+                segs,
+            )?;
+            Ok(SubLayout { layout, rows })
+        };
+        Ok((part(true)?, part(false)?))
     }
 
     /// The segments in sequence order.

@@ -90,7 +90,7 @@ fn slow_case(view_valid: [bool; 3]) -> SlowCase {
     }
 }
 
-/// Hidden outputs per token: video velocity rows then action rows, as `[token] -> values`.
+/// Final hidden state of every token of the layout, as rows.
 fn slow_outputs(c: &SlowCase) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let cpu = Cpu::new(1);
     let mut g = Graph::no_grad(&cpu);
@@ -112,21 +112,20 @@ fn slow_outputs(c: &SlowCase) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
             c.cfg.guidance_layers,
         )
         .unwrap();
-    let v = g.value(pass.video).unwrap().to_vec();
+    let h = g.value(pass.hidden).unwrap().to_vec();
     let a = g.value(pass.action.unwrap()).unwrap().to_vec();
-    let dz = c.slow.geometry().token_dim();
     (
-        v.chunks(dz).map(|r| r.to_vec()).collect(),
+        h.chunks(c.cfg.slow.dim).map(|r| r.to_vec()).collect(),
         a.chunks(A).map(|r| r.to_vec()).collect(),
     )
 }
 
-/// Token indices (within the video / action streams) of each layout segment.
-fn stream_rows(layout: &SequenceLayout, stream: Stream, block: u32) -> Vec<usize> {
-    let mut rows = Vec::new();
+/// `(rows in the stream's input tensor, rows in the layout)` of segment (stream, block).
+fn seg_rows(layout: &SequenceLayout, stream: Stream, block: u32) -> (Vec<usize>, Vec<usize>) {
+    let (mut input, mut seq) = (Vec::new(), Vec::new());
     let mut cursor = 0;
     for (n, s) in layout.segments().iter().enumerate() {
-        let len = layout.offsets()[n + 1] - layout.offsets()[n];
+        let (a, b) = (layout.offsets()[n], layout.offsets()[n + 1]);
         let same_kind = match stream {
             Stream::Context | Stream::Target => s.stream.is_video(),
             other => s.stream == other,
@@ -135,11 +134,12 @@ fn stream_rows(layout: &SequenceLayout, stream: Stream, block: u32) -> Vec<usize
             continue;
         }
         if s.stream == stream && s.block == block {
-            rows.extend(cursor..cursor + len);
+            input.extend(cursor..cursor + b - a);
+            seq.extend(a..b);
         }
-        cursor += len;
+        cursor += b - a;
     }
-    rows
+    (input, seq)
 }
 
 fn perturb(v: &mut [f32], rows: &[usize], width: usize) {
@@ -157,80 +157,98 @@ fn rows_equal(a: &[Vec<f32>], b: &[Vec<f32>], rows: &[usize]) -> bool {
 #[test]
 fn slow_targets_never_see_their_outcome_or_other_transitions() {
     let base = slow_case([true; 3]);
-    let (v0, a0) = slow_outputs(&base);
+    let (h0, a0) = slow_outputs(&base);
     let dz = base.slow.geometry().token_dim();
-    let z0 = stream_rows(&base.layout, Stream::Target, 0);
-    let z1 = stream_rows(&base.layout, Stream::Target, 1);
-    let c0 = stream_rows(&base.layout, Stream::Context, 0);
-    let c1 = stream_rows(&base.layout, Stream::Context, 1);
-    let act0 = stream_rows(&base.layout, Stream::Action, 0);
-    let act1 = stream_rows(&base.layout, Stream::Action, 1);
+    let l = &base.layout;
+    let (z0i, z0) = seg_rows(l, Stream::Target, 0);
+    let (z1i, z1) = seg_rows(l, Stream::Target, 1);
+    let (c0i, c0) = seg_rows(l, Stream::Context, 0);
+    let (c1i, c1) = seg_rows(l, Stream::Context, 1);
+    let (a0i, act0) = seg_rows(l, Stream::Action, 0);
+    let (a1i, act1) = seg_rows(l, Stream::Action, 1);
+    let (_, s0) = seg_rows(l, Stream::State, 0);
+    let (_, s1) = seg_rows(l, Stream::State, 1);
     assert!(!z0.is_empty() && !c1.is_empty() && !act0.is_empty());
+    let a0_out: Vec<usize> = (0..a0i.len()).collect();
 
-    // the clean outcome of transition 0 (c_1) is forbidden for z_0, a_0 and c_0
+    // the clean outcome of transition 0 (c_1) is forbidden for z_0, a_0, s_0 and c_0
     let mut c = slow_case([true; 3]);
-    perturb(&mut c.video, &c1, dz);
-    let (v, a) = slow_outputs(&c);
-    assert!(rows_equal(&v0, &v, &z0), "z_0 saw c_1");
-    assert!(rows_equal(&v0, &v, &c0), "c_0 saw c_1");
-    assert!(rows_equal(&a0, &a, &act0), "a_0 saw c_1");
-    assert!(!rows_equal(&v0, &v, &z1), "z_1 must see c_1");
+    perturb(&mut c.video, &c1i, dz);
+    let (h, a) = slow_outputs(&c);
+    for (rows, what) in [(&z0, "z_0"), (&c0, "c_0"), (&act0, "a_0"), (&s0, "s_0")] {
+        assert!(rows_equal(&h0, &h, rows), "{what} saw c_1");
+    }
+    assert!(rows_equal(&a0, &a, &a0_out), "a_0 velocity saw c_1");
+    assert!(!rows_equal(&h0, &h, &z1), "z_1 must see c_1");
+    assert!(!rows_equal(&h0, &h, &s1), "s_1 must see c_1 (clean history)");
 
     // another transition's target / actions / state are forbidden
     let mut c = slow_case([true; 3]);
-    perturb(&mut c.video, &z1, dz);
-    perturb(&mut c.action, &act1, 2 * A);
+    perturb(&mut c.video, &z1i, dz);
+    perturb(&mut c.action, &a1i, 2 * A);
     perturb(&mut c.state, &[1], 2 * A);
-    let (v, a) = slow_outputs(&c);
-    assert!(rows_equal(&v0, &v, &z0), "z_0 saw block 1");
-    assert!(rows_equal(&a0, &a, &act0), "a_0 saw block 1");
-    assert!(rows_equal(&v0, &v, &c0) && rows_equal(&v0, &v, &c1), "context saw targets");
-
-    // allowed sources do influence: c_0 → z_0, s_0 → a_0, a_0 → z_0, z_0 → a_0
+    let (h, a) = slow_outputs(&c);
+    for (rows, what) in [(&z0, "z_0"), (&act0, "a_0"), (&s0, "s_0"), (&c0, "c_0"), (&c1, "c_1")] {
+        assert!(rows_equal(&h0, &h, rows), "{what} saw block 1's target/actions/state");
+    }
+    assert!(rows_equal(&a0, &a, &a0_out));
+    assert!(!rows_equal(&h0, &h, &act1) && !rows_equal(&h0, &h, &z1));
+    // targets are forbidden for every context and state token
     let mut c = slow_case([true; 3]);
-    perturb(&mut c.video, &c0, dz);
-    let (v, _) = slow_outputs(&c);
-    assert!(!rows_equal(&v0, &v, &z0));
+    perturb(&mut c.video, &z0i, dz);
+    perturb(&mut c.action, &a0i, 2 * A);
+    let (h, _) = slow_outputs(&c);
+    for (rows, what) in [(&c0, "c_0"), (&c1, "c_1"), (&s0, "s_0"), (&s1, "s_1")] {
+        assert!(rows_equal(&h0, &h, rows), "{what} saw a target");
+    }
+    assert!(!rows_equal(&h0, &h, &z0) && !rows_equal(&h0, &h, &act0));
+
+    // allowed sources do influence: c_0 → z_0, c_0 → c_1, s_0 → a_0/z_0, a_0 → z_0, z_0 → a_0
+    let mut c = slow_case([true; 3]);
+    perturb(&mut c.video, &c0i, dz);
+    let (h, _) = slow_outputs(&c);
+    assert!(!rows_equal(&h0, &h, &z0) && !rows_equal(&h0, &h, &c1));
     let mut c = slow_case([true; 3]);
     perturb(&mut c.state, &[0], 2 * A);
-    let (v, a) = slow_outputs(&c);
-    assert!(!rows_equal(&a0, &a, &act0) && !rows_equal(&v0, &v, &z0));
-    assert!(rows_equal(&v0, &v, &c0), "context saw the state");
+    let (h, a) = slow_outputs(&c);
+    assert!(!rows_equal(&a0, &a, &a0_out) && !rows_equal(&h0, &h, &z0));
+    assert!(rows_equal(&h0, &h, &c0) && rows_equal(&h0, &h, &c1), "context saw the state");
     let mut c = slow_case([true; 3]);
-    perturb(&mut c.action, &act0, 2 * A);
-    let (v, _) = slow_outputs(&c);
-    assert!(!rows_equal(&v0, &v, &z0), "z_0 must see a_0");
+    perturb(&mut c.action, &a0i, 2 * A);
+    let (h, _) = slow_outputs(&c);
+    assert!(!rows_equal(&h0, &h, &z0), "z_0 must see a_0");
     let mut c = slow_case([true; 3]);
-    perturb(&mut c.video, &z0, dz);
+    perturb(&mut c.video, &z0i, dz);
     let (_, a) = slow_outputs(&c);
-    assert!(!rows_equal(&a0, &a, &act0), "a_0 must see z_0");
+    assert!(!rows_equal(&a0, &a, &a0_out), "a_0 must see z_0");
 }
 
 #[test]
 fn padded_views_do_not_influence_anything() {
     let base = slow_case([true, false, true]);
-    let (v0, a0) = slow_outputs(&base);
+    let (h0, a0) = slow_outputs(&base);
     let dz = base.slow.geometry().token_dim();
-    // tokens of view 1 in the video stream
+    let tokens = base.layout.tokens();
+    let pad_seq: Vec<usize> = (0..tokens.len()).filter(|&t| tokens[t].view == Some(1)).collect();
+    let real_seq: Vec<usize> = (0..tokens.len()).filter(|&t| tokens[t].view != Some(1)).collect();
+    // video input rows of view 1
     let grid = base.cfg.video.grid();
-    let tpf = grid.tokens_per_frame();
     let per_view = grid.view_rows * grid.cols;
-    let mut pad_rows = Vec::new();
-    let mut real_rows = Vec::new();
+    let tpf = grid.tokens_per_frame();
     let tv = base.video.len() / dz;
-    for r in 0..tv {
-        let view = (r % tpf) / per_view;
-        if view == 1 {
-            pad_rows.push(r);
-        } else {
-            real_rows.push(r);
-        }
-    }
+    let pad_in: Vec<usize> = (0..tv).filter(|r| (r % tpf) / per_view == 1).collect();
+    assert!(!pad_seq.is_empty() && !pad_in.is_empty());
     let mut c = slow_case([true, false, true]);
-    perturb(&mut c.video, &pad_rows, dz);
-    let (v, a) = slow_outputs(&c);
-    assert!(rows_equal(&v0, &v, &real_rows));
+    perturb(&mut c.video, &pad_in, dz);
+    let (h, a) = slow_outputs(&c);
+    assert!(rows_equal(&h0, &h, &real_seq), "a padded view leaked");
     assert!(rows_equal(&a0, &a, &(0..a0.len()).collect::<Vec<_>>()));
+    // and a real view does matter
+    let real_in: Vec<usize> = (0..tv).filter(|r| (r % tpf) / per_view == 0).collect();
+    let mut c = slow_case([true, false, true]);
+    perturb(&mut c.video, &real_in, dz);
+    let (_, a) = slow_outputs(&c);
+    assert!(!rows_equal(&a0, &a, &(0..a0.len()).collect::<Vec<_>>()));
 }
 
 fn text(cfg: &Config) -> Array {
@@ -509,4 +527,142 @@ fn fast_training_step_reaches_adapters_and_never_the_cache() {
     assert!(gk.iter().any(|x| *x != 0.0), "no gradient reached the key adapter");
     let gp = store.grad(store.id("patch_embedding.weight").unwrap()).unwrap();
     assert!(gp.iter().any(|x| *x != 0.0));
+}
+
+#[test]
+fn cached_sampling_equals_the_full_pass() {
+    use zima_core::scheduler::sample;
+    let cfg = Config::tiny();
+    let dit = SlowDit::new(&cfg, 5).unwrap();
+    let slow = SlowWorldModel::new("slow-dit", dit.clone(), 1);
+    let fast_dit = FastDit::from_slow(&dit).unwrap();
+    let fast = FastActionHead::new("fast-dit", fast_dit.clone(), 1);
+    let txt = text(&cfg);
+    let st = state();
+    let fpb = cfg.video.latent_frames_per_chunk();
+    let ctx = latents(&cfg, 1 + fpb, 7); // c_0 plus one history block
+    let sched = UniPcScheduler::new(5.0).unwrap();
+    let req = SlowRequest {
+        context: &ctx,
+        view_mask: ViewMask([true, true, false]),
+        state: Some(&st),
+        text: &txt,
+        steps: 3,
+        seed: 11,
+        observed_at: Timestamp(0),
+    };
+    let out = slow.rollout(&req, &sched).unwrap();
+
+    // the same rollout with full passes
+    let geo = dit.geometry();
+    let layout = dit.rollout_layout(1 + fpb, true, &[true, true, false]).unwrap();
+    let tz = layout.stream_len(Stream::Target);
+    let na = layout.stream_len(Stream::Action);
+    let dz = geo.token_dim();
+    let mut rng = Rng::new(11);
+    let mut x: Vec<f32> = (0..tz * dz + na * A).map(|_| rng.normal() as f32).collect();
+    let mut ctx_tok = Vec::new();
+    geo.patchify(ctx.data(), 1 + fpb, 0..1 + fpb, &mut ctx_tok).unwrap();
+    let tv = layout.stream_len(Stream::Context) + tz;
+    let cpu = Cpu::new(1);
+    let mut last_k = Vec::new();
+    sample(&sched, 3, &mut x, |xs, sigma| {
+        let mut video = ctx_tok.clone();
+        video.extend_from_slice(&xs[..tz * dz]);
+        let mut st_tok = Vec::new();
+        zima_models::models::tokens::vector_token(&st.values, st.mask, &mut st_tok);
+        let mut a = Vec::new();
+        for k in 0..na {
+            zima_models::models::tokens::vector_token(&xs[tz * dz + k * A..tz * dz + (k + 1) * A], st.mask, &mut a);
+        }
+        let ts = layout_timesteps(&layout, |s, _| if matches!(s, Stream::Target | Stream::Action) { sigma } else { 0.0 });
+        let mut g = Graph::no_grad(&cpu);
+        let pass = dit
+            .forward(
+                &mut g,
+                &SlowInputs {
+                    layout: &layout,
+                    video: Tensor::from_vec(video, &[1, tv, dz]).unwrap(),
+                    state: Some(Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap()),
+                    action: Some(Tensor::from_vec(a, &[1, na, 2 * A]).unwrap()),
+                    timesteps: &ts,
+                    text: Tensor::from_vec(txt.data().to_vec(), &[1, 3, cfg.slow.text_dim]).unwrap(),
+                },
+                cfg.guidance_layers,
+            )
+            .unwrap();
+        last_k = g.value(pass.kv[0].0).unwrap().to_vec();
+        let mut v = g.value(pass.video.unwrap()).unwrap().to_vec();
+        v.extend(g.value(pass.action.unwrap()).unwrap().to_vec());
+        Ok(v)
+    })
+    .unwrap();
+    let video_full = geo.unpatchify(&x[..tz * dz], fpb).unwrap();
+    let diff = video_full.iter().zip(out.video.data()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(diff < 1e-4, "cached Slow rollout differs from the full pass by {diff}");
+    let acts = out.actions.unwrap();
+    for k in 0..na {
+        for i in st.mask.indices() {
+            let d = (acts.step(k)[i] - x[tz * dz + k * A + i]).abs();
+            assert!(d < 1e-4, "action {k} slot {i} differs by {d}");
+        }
+    }
+    let gk = out.guidance.steps[2][0].k.data();
+    let kd = gk.iter().zip(&last_k).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(kd < 1e-4, "exported K differ by {kd}");
+
+    // Fast: cached chunk vs full passes, with a prefix and the guidance
+    let prefix = vec![st.clone()];
+    let obs = latents(&cfg, 1, 8);
+    let freq = FastRequest {
+        observation: &obs,
+        view_mask: ViewMask([true, true, false]),
+        state: &st,
+        text: &txt,
+        guidance: Some(&out.guidance),
+        prefix: &prefix,
+        steps: 3,
+        seed: 4,
+    };
+    let chunk = fast.predict(&freq, &sched).unwrap();
+    let h = cfg.action.horizon;
+    let flayout = fast_dit.layout(h, &[true, true, false]).unwrap();
+    let mut rng = Rng::new(4);
+    let mut x: Vec<f32> = (0..(h - 1) * A).map(|_| rng.normal() as f32).collect();
+    let mut obs_tok = Vec::new();
+    geo.patchify(obs.data(), 1, 0..1, &mut obs_tok).unwrap();
+    let mut step = 0;
+    sample(&sched, 3, &mut x, |xs, sigma| {
+        let gd = FastGuidance::from_guidance(&out.guidance, step).unwrap();
+        step += 1;
+        let mut full = st.values.to_vec();
+        full.extend_from_slice(xs);
+        let mut a = Vec::new();
+        for s in full.chunks(A) {
+            zima_models::models::tokens::vector_token(s, st.mask, &mut a);
+        }
+        let mut st_tok = Vec::new();
+        zima_models::models::tokens::vector_token(&st.values, st.mask, &mut st_tok);
+        let mut ts = layout_timesteps(&flayout, |s, _| if s == Stream::Action { sigma } else { 0.0 });
+        let a0 = flayout.offsets()[2];
+        ts[a0] = 0.0;
+        let mut g = Graph::no_grad(&cpu);
+        let inp = FastInputs {
+            layout: &flayout,
+            obs: Tensor::from_vec(obs_tok.clone(), &[1, obs_tok.len() / dz, dz]).unwrap(),
+            state: Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap(),
+            action: Tensor::from_vec(a, &[1, h, 2 * A]).unwrap(),
+            timesteps: &ts,
+            text: Tensor::from_vec(txt.data().to_vec(), &[1, 3, cfg.fast.text_dim]).unwrap(),
+        };
+        let v = fast_dit.forward(&mut g, &inp, Some(&gd)).unwrap();
+        Ok(g.value(v).unwrap().to_vec()[A..].to_vec())
+    })
+    .unwrap();
+    for k in 1..h {
+        for i in st.mask.indices() {
+            let d = (chunk.step(k)[i] - x[(k - 1) * A + i]).abs();
+            assert!(d < 1e-4, "Fast step {k} slot {i} differs by {d}");
+        }
+    }
 }

@@ -68,6 +68,8 @@ pub trait ForwardOps {
     fn adaln_chunk(&mut self, e: Var, modulation: Var, i: usize) -> Result<Var>;
     /// See [`Graph::concat`].
     fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var>;
+    /// See [`Graph::embedding`].
+    fn embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var>;
     /// Three linears of the same input (q, k, v). The default runs them one by one; the CPU
     /// tape fuses them into one wider GEMM.
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
@@ -138,6 +140,9 @@ impl ForwardOps for Graph {
     }
     fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
         Graph::concat(self, xs, axis)
+    }
+    fn embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var> {
+        Graph::embedding(self, table, ids, ids_shape)
     }
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
         // one [N, 3·Dout] GEMM instead of three [N, Dout] ones (weights concatenated per call)
@@ -580,14 +585,46 @@ impl TimeEmbedding {
                 &[t.len()],
             ));
         }
-        let sin = timestep_embedding(t, self.freq_dim)?.reshape(&[b, tt, self.freq_dim])?;
+        // tokens share few distinct timesteps (one per block): run the MLP on the distinct
+        // values and gather the rows (exact; the gather's backward sums the gradients)
+        let mut distinct: Vec<f32> = Vec::new();
+        let mut index = std::collections::HashMap::new();
+        let ids: Vec<usize> = t
+            .iter()
+            .map(|v| {
+                *index.entry(v.to_bits()).or_insert_with(|| {
+                    distinct.push(*v);
+                    distinct.len() - 1
+                })
+            })
+            .collect();
+        if distinct.len() * 2 > t.len() {
+            let sin = timestep_embedding(t, self.freq_dim)?.reshape(&[b, tt, self.freq_dim])?;
+            let sin = g.constant("timestep_embedding", sin)?;
+            let (e, e6) = self.mlp(g, store, sin)?;
+            let e6 = g.reshape(e6, &[b, tt, 6, self.dim])?;
+            return Ok((e, e6));
+        }
+        let sin = timestep_embedding(&distinct, self.freq_dim)?;
         let sin = g.constant("timestep_embedding", sin)?;
+        let (e, e6) = self.mlp(g, store, sin)?;
+        let e = g.embedding(e, &ids, &[b, tt])?;
+        let e6 = g.embedding(e6, &ids, &[b, tt])?;
+        let e6 = g.reshape(e6, &[b, tt, 6, self.dim])?;
+        Ok((e, e6))
+    }
+
+    fn mlp<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        sin: Var,
+    ) -> Result<(Var, Var)> {
         let e = self.time0.forward(g, store, sin)?;
         let e = g.silu(e)?;
         let e = self.time2.forward(g, store, e)?;
         let s = g.silu(e)?;
         let e6 = self.proj.forward(g, store, s)?;
-        let e6 = g.reshape(e6, &[b, tt, 6, self.dim])?;
         Ok((e, e6))
     }
 }

@@ -283,9 +283,16 @@ pub fn gemm(
     } else {
         Accum::Replace
     };
+    // small products run on the calling thread: waking the pool costs more than it saves
+    let par = if m * n * ak < SEQ_GEMM_MACS { Par::Seq } else { par };
     matmul(dst, acc, a.faer(), b.faer(), alpha, par);
     Ok(())
 }
+
+/// GEMMs below this many multiply-adds run on the calling thread (≈ 0.15 ms of one core):
+/// measured on the 2-core reference machine, faer's parallel hand-off costs more than it saves
+/// below this size (Fast chunk 9.8 ms at 2^22 and 12 ms at 2^20, against 9.5 ms here).
+pub const SEQ_GEMM_MACS: usize = 1 << 23;
 
 /// `C (+)= alpha·Aᵀ·B` where `A` is stored `[K, M]` and `B` `[K, N]` (both row-major with
 /// `K` rows): the weight-gradient GEMM `dW = Gᵀ·X`. For a long `K` and a small output faer
@@ -372,7 +379,9 @@ pub fn fast_exp(x: f32) -> f32 {
         * r
         + 0.5;
     let y = p * r2 + r + 1.0;
-    let bits = ((k as i32 + 127) as u32) << 23;
+    // 2^k from the bits of (k + 127 + MAGIC): its low mantissa bits hold k + 127. A float→int
+    // `as` cast would be a saturating conversion that LLVM does not vectorise.
+    let bits = ((k + (127.0 + MAGIC)).to_bits().wrapping_sub(MAGIC.to_bits())) << 23;
     let v = y * f32::from_bits(bits);
     if x <= -87.3 {
         0.0
@@ -383,7 +392,7 @@ pub fn fast_exp(x: f32) -> f32 {
 
 /// Rows per rayon task for a row-wise kernel with rows of `width` elements.
 pub(crate) fn rows_per_task(rows: usize, width: usize) -> usize {
-    let target = 16_384usize; // elements per task
+    let target = 65_536usize; // elements per task (smaller rows run on the caller)
     (target / width.max(1)).clamp(1, rows.max(1))
 }
 
@@ -471,12 +480,22 @@ pub mod simd {
 
     #[inline(always)]
     fn exp_shift_body(row: &mut [f32], m: f32) -> f32 {
+        // 8 independent partial sums: a single running sum is a loop-carried dependency that
+        // keeps LLVM from vectorising the exponentials at all
+        let mut acc = [0.0f32; 8];
+        let mut chunks = row.chunks_exact_mut(8);
+        for c in &mut chunks {
+            for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
+                *v = super::fast_exp(*v - m);
+                *a += *v;
+            }
+        }
         let mut s = 0.0f32;
-        for v in row.iter_mut() {
+        for v in chunks.into_remainder() {
             *v = super::fast_exp(*v - m);
             s += *v;
         }
-        s
+        acc.iter().sum::<f32>() + s
     }
 
     #[inline(always)]

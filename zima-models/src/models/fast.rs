@@ -28,12 +28,12 @@ use crate::config::Config;
 use crate::engine::blocks::ForwardOps;
 use crate::engine::error::{invalid, shape_err};
 use crate::engine::{Cpu, Graph, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
-use crate::sequence::{FastSpec, SequenceLayout, Stream};
+use crate::sequence::{FastSpec, SequenceLayout};
 
-use super::slow::{geometry, layout_timesteps, SlowDit};
+use super::slow::{geometry, SlowDit};
 use super::tokens::{self, PatchGeometry, A};
-use super::tower::{DitTower, TowerInputs, TowerOutput};
-use super::{backend_err, check_text, interp};
+use super::tower::{DitTower, Export, TowerInputs, TowerOutput};
+use super::{backend_err, cache, check_text, interp};
 
 /// The trainable Fast DiT.
 #[derive(Clone, Debug)]
@@ -226,60 +226,22 @@ impl FastDit {
         let layout = inp.layout;
         let c = &self.cfg;
         let pos = tokens::positions(layout, self.action_span())?;
-        let dh = c.fast.head_dim();
-        let rope = Rope3d::new(&pos, dh, c.fast.rope_theta)?;
-        let mut extra = Vec::new();
-        let mask = match guidance {
-            Some(gd) => {
-                if gd.layers.len() != c.fast.layers {
-                    return Err(invalid(
-                        "FastDit",
-                        format!(
-                            "guidance has {} layers, the Fast DiT {} blocks",
-                            gd.layers.len(),
-                            c.fast.layers
-                        ),
-                    ));
-                }
-                let tg = gd.positions.len();
-                let grope = Rope3d::new(&gd.positions, dh, c.fast.rope_theta)?;
-                let (nh, dhs) = (c.fast.heads, c.slow.head_dim());
-                for (l, (k, v)) in gd.layers.iter().enumerate() {
-                    let b = k.shape().first().copied().unwrap_or(0);
-                    let want = [b, tg, c.slow.dim];
-                    if k.shape() != want || v.shape() != want {
-                        return Err(shape_err("FastDit", "guidance K/V", format!("{want:?}"), k.shape()));
-                    }
-                    let (wk, wv) = self.adapters[l];
-                    // per head: [B, Tg, Dh_s] · W[h]ᵀ → [B, Tg, Dh_f], heads concatenated
-                    let adapt = |g: &mut O, t: &Tensor, w: ParamId, name: &str| -> Result<Var> {
-                        let x = g.constant(name, t.clone())?;
-                        let w = g.param(&self.store, w)?;
-                        let mut heads = Vec::with_capacity(nh);
-                        for hh in 0..nh {
-                            let xh = g.narrow(x, -1, hh * dhs, dhs)?;
-                            let wh = g.narrow(w, 0, hh, 1)?;
-                            let wh = g.reshape(wh, &[dh, dhs])?;
-                            heads.push(g.linear(xh, wh, None)?);
-                        }
-                        g.concat(&heads, -1)
-                    };
-                    let ka = adapt(g, k, wk, "guidance_k")?;
-                    let ka = g.rope(ka, nh, &grope)?;
-                    let va = adapt(g, v, wv, "guidance_v")?;
-                    extra.push(Some((ka, va)));
-                }
+        let rope = Rope3d::new(&pos, c.fast.head_dim(), c.fast.rope_theta)?;
+        let (extra, mask) = match guidance {
+            Some(gd) => (
+                self.adapt_guidance(g, gd)?.into_iter().map(Some).collect(),
                 layout
                     .fast_mask_with_guidance(&gd.valid)
                     .map_err(|e| invalid("FastDit", e.to_string()))?
-                    .mask
-            }
-            None => {
+                    .mask,
+            ),
+            None => (
+                Vec::new(),
                 layout
                     .group_mask()
                     .map_err(|e| invalid("FastDit", e.to_string()))?
-                    .mask
-            }
+                    .mask,
+            ),
         };
         let ti = TowerInputs {
             layout,
@@ -291,16 +253,119 @@ impl FastDit {
             rope: &rope,
             self_mask: &mask,
         };
-        self.tower.forward(g, &self.store, &ti, &extra, 0)
+        self.tower.forward(g, &self.store, &ti, &extra, &Export::none())
+    }
+
+    /// The guidance of every Fast block in Fast's head space: keys adapted and rotated with the
+    /// Slow positions, values adapted; `[B, Tg, Df]` each.
+    pub fn adapt_guidance<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        gd: &FastGuidance,
+    ) -> Result<Vec<(Var, Var)>> {
+        let c = &self.cfg;
+        if gd.layers.len() != c.fast.layers {
+            return Err(invalid(
+                "FastDit",
+                format!(
+                    "guidance has {} layers, the Fast DiT {} blocks",
+                    gd.layers.len(),
+                    c.fast.layers
+                ),
+            ));
+        }
+        let tg = gd.positions.len();
+        let dh = c.fast.head_dim();
+        let grope = Rope3d::new(&gd.positions, dh, c.fast.rope_theta)?;
+        let (nh, dhs) = (c.fast.heads, c.slow.head_dim());
+        let mut out = Vec::with_capacity(gd.layers.len());
+        for (l, (k, v)) in gd.layers.iter().enumerate() {
+            let b = k.shape().first().copied().unwrap_or(0);
+            let want = [b, tg, c.slow.dim];
+            if k.shape() != want || v.shape() != want {
+                return Err(shape_err("FastDit", "guidance K/V", format!("{want:?}"), k.shape()));
+            }
+            let (wk, wv) = self.adapters[l];
+            // per head: [B, Tg, Dh_s] · W[h]ᵀ → [B, Tg, Dh_f], heads concatenated
+            let adapt = |g: &mut O, t: &Tensor, w: ParamId, name: &str| -> Result<Var> {
+                let x = g.constant(name, t.clone())?;
+                let w = g.param(&self.store, w)?;
+                let mut heads = Vec::with_capacity(nh);
+                for hh in 0..nh {
+                    let xh = g.narrow(x, -1, hh * dhs, dhs)?;
+                    let wh = g.narrow(w, 0, hh, 1)?;
+                    let wh = g.reshape(wh, &[dh, dhs])?;
+                    heads.push(g.linear(xh, wh, None)?);
+                }
+                g.concat(&heads, -1)
+            };
+            let ka = adapt(g, k, wk, "guidance_k")?;
+            let ka = g.rope(ka, nh, &grope)?;
+            let va = adapt(g, v, wv, "guidance_v")?;
+            out.push((ka, va));
+        }
+        Ok(out)
     }
 }
 
 /// The Fast branch as an [`ActionHead`] plugin.
+///
+/// The adapted guidance (per-head adapters + RoPE of the Slow tokens) depends only on the
+/// guidance, which changes at the Slow rate: it is cached across chunks, keyed by a hash of the
+/// guidance's content.
 #[derive(Debug)]
 pub struct FastActionHead {
     name: String,
     dit: FastDit,
     cpu: Cpu,
+    adapted: std::sync::Mutex<Option<AdaptedCache>>,
+    plan: std::sync::Mutex<Option<std::sync::Arc<ChunkPlan>>>,
+}
+
+/// Adapted guidance of one [`Guidance`]: per Slow step, per layer `(K rotated, V)` `[1, Tg, Df]`.
+#[derive(Debug, Clone)]
+struct AdaptedCache {
+    key: u64,
+    steps: Vec<Option<std::sync::Arc<Vec<(Tensor, Tensor)>>>>,
+}
+
+/// A content hash of a guidance (FxHash-style multiply–rotate over the bit patterns, four
+/// independent lanes so it runs at memory speed).
+fn guidance_key(g: &Guidance) -> u64 {
+    const K: u64 = 0x51_7cc1_b727_220a_95;
+    let mut lanes = [0xcbf2_9ce4_8422_2325u64, 1, 2, 3];
+    let scalar = |lanes: &mut [u64; 4], v: u64| lanes[0] = (lanes[0].rotate_left(5) ^ v).wrapping_mul(K);
+    for b in g.model.bytes() {
+        scalar(&mut lanes, b as u64);
+    }
+    scalar(&mut lanes, g.steps.len() as u64);
+    for p in &g.positions {
+        scalar(&mut lanes, ((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
+        scalar(&mut lanes, p[2].to_bits() as u64);
+    }
+    for v in &g.valid {
+        scalar(&mut lanes, *v as u64);
+    }
+    for step in &g.steps {
+        for kv in step {
+            for a in [&kv.k, &kv.v] {
+                scalar(&mut lanes, a.len() as u64);
+                let d = a.data();
+                let mut chunks = d.chunks_exact(4);
+                for c in &mut chunks {
+                    for (l, x) in lanes.iter_mut().zip(c) {
+                        *l = (l.rotate_left(5) ^ x.to_bits() as u64).wrapping_mul(K);
+                    }
+                }
+                for x in chunks.remainder() {
+                    scalar(&mut lanes, x.to_bits() as u64);
+                }
+            }
+        }
+    }
+    lanes
+        .iter()
+        .fold(0u64, |h, l| (h.rotate_left(5) ^ l).wrapping_mul(K))
 }
 
 impl FastActionHead {
@@ -310,12 +375,49 @@ impl FastActionHead {
             name: name.to_string(),
             dit,
             cpu: Cpu::new(threads),
+            adapted: std::sync::Mutex::new(None),
+            plan: std::sync::Mutex::new(None),
         }
     }
 
     /// The network.
     pub fn dit(&self) -> &FastDit {
         &self.dit
+    }
+
+    /// The adapted guidance of Slow step `j` of `gd`, from the cache or computed.
+    fn adapted(
+        &self,
+        gd: &Guidance,
+        key: u64,
+        j: usize,
+    ) -> Result<std::sync::Arc<Vec<(Tensor, Tensor)>>> {
+        let mut guard = self
+            .adapted
+            .lock()
+            .map_err(|_| invalid("FastActionHead", "the guidance cache lock is poisoned"))?;
+        let entry = match guard.as_mut() {
+            Some(c) if c.key == key => c,
+            _ => guard.insert(AdaptedCache {
+                key,
+                steps: vec![None; gd.steps.len()],
+            }),
+        };
+        if let Some(Some(a)) = entry.steps.get(j) {
+            return Ok(a.clone());
+        }
+        let fg = FastGuidance::from_guidance(gd, j)?;
+        let mut g = Graph::no_grad(&self.cpu);
+        let vars = self.dit.adapt_guidance(&mut g, &fg)?;
+        let mut layers = Vec::with_capacity(vars.len());
+        for (k, v) in vars {
+            layers.push((g.value(k)?.clone(), g.value(v)?.clone()));
+        }
+        let a = std::sync::Arc::new(layers);
+        if let Some(slot) = entry.steps.get_mut(j) {
+            *slot = Some(a.clone());
+        }
+        Ok(a)
     }
 }
 
@@ -460,7 +562,6 @@ impl ActionHead for FastActionHead {
         let hr = head_request(&self.name, req, &geo, cfg.fast.text_dim, h)?;
         let p = hr.prefix.len() / A;
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
-        let layout = self.dit.layout(h, &view_valid).map_err(|e| backend_err(&self.name, e))?;
         if let Some(gd) = req.guidance {
             if gd.layers() != cfg.guidance_layers {
                 return Err(ModelError::Invalid {
@@ -474,35 +575,210 @@ impl ActionHead for FastActionHead {
                 });
             }
         }
-        let mut cached: Option<(usize, FastGuidance)> = None;
+        let plan = self.plan(&view_valid, req.guidance).map_err(|e| backend_err(&self.name, e))?;
+        let mut chunk = FastChunk {
+            head: self,
+            hr: &hr,
+            guidance: req.guidance,
+            key: req.guidance.map(guidance_key),
+            plan: &plan,
+            static_kv: None,
+        };
         sample_chunk(&self.name, scheduler, req.steps, req.seed, h, &hr, |step, full, sigma| {
-            let guidance = match req.guidance {
-                Some(gd) => {
-                    let j = step.min(gd.steps.len().saturating_sub(1));
-                    if cached.as_ref().map(|c| c.0) != Some(j) {
-                        cached = Some((j, FastGuidance::from_guidance(gd, j)?));
-                    }
-                    cached.as_ref().map(|c| &c.1)
-                }
-                None => None,
-            };
-            let ts = layout_timesteps(&layout, |s, _| if s == Stream::Action { sigma } else { 0.0 });
-            let mut ts = ts;
-            let a0 = layout.offsets()[2];
-            for t in ts.iter_mut().skip(a0).take(p) {
-                *t = 0.0;
-            }
-            let mut g = Graph::no_grad(&self.cpu);
-            let inp = FastInputs {
-                layout: &layout,
-                obs: tokens::batch1(hr.obs.clone(), hr.obs_tokens, geo.token_dim(), "obs")?,
-                state: tokens::batch1(hr.state.clone(), 1, 2 * A, "state")?,
-                action: tokens::batch1(action_tokens(full, hr.mask), h, 2 * A, "action")?,
-                timesteps: &ts,
-                text: hr.text.clone(),
-            };
-            let v = self.dit.forward(&mut g, &inp, guidance)?;
-            Ok(g.value(v)?.to_vec())
+            chunk.step(step, full, sigma, p)
         })
+    }
+}
+
+/// Everything about a chunk that depends only on the layout (view validity) and the guidance
+/// token positions/validity: RoPE tables, masks, the static/dynamic split. Cached across chunks.
+#[derive(Debug)]
+struct ChunkPlan {
+    key: u64,
+    layout: SequenceLayout,
+    dynamic: crate::sequence::SubLayout,
+    static_rows: Vec<usize>,
+    full_rope: Rope3d,
+    static_rope: Rope3d,
+    dynamic_rope: Rope3d,
+    full_mask: crate::engine::AttnMask,
+    dynamic_mask: crate::engine::AttnMask,
+}
+
+/// Key of a plan: view validity and the guidance's token positions/validity.
+fn plan_key(view_valid: &[bool], g: Option<&Guidance>) -> u64 {
+    let mut h: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x51_7cc1_b727_220a_95);
+    for v in view_valid {
+        mix(*v as u64);
+    }
+    match g {
+        None => mix(u64::MAX),
+        Some(g) => {
+            mix(g.positions.len() as u64);
+            for p in &g.positions {
+                mix(((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
+                mix(p[2].to_bits() as u64);
+            }
+            mix(g.valid.len() as u64);
+            for v in &g.valid {
+                mix(*v as u64);
+            }
+        }
+    }
+    h
+}
+
+impl FastActionHead {
+    /// The cached plan for this view validity and guidance layout, or a new one.
+    fn plan(&self, view_valid: &[bool], guidance: Option<&Guidance>) -> Result<std::sync::Arc<ChunkPlan>> {
+        let key = plan_key(view_valid, guidance);
+        {
+            let guard = self
+                .plan
+                .lock()
+                .map_err(|_| invalid("FastActionHead", "the plan cache lock is poisoned"))?;
+            if let Some(p) = guard.as_ref().filter(|p| p.key == key) {
+                return Ok(p.clone());
+            }
+        }
+        let dit = &self.dit;
+        let c = &dit.cfg;
+        let layout = dit.layout(c.action.horizon, view_valid)?;
+        let (st, dy) = layout
+            .split_static()
+            .map_err(|e| invalid("FastActionHead", e.to_string()))?;
+        let pos = tokens::positions(&layout, dit.action_span())?;
+        let t = layout.len();
+        let group = match guidance {
+            Some(gd) => {
+                let valid = if gd.valid.is_empty() {
+                    vec![true; gd.positions.len()]
+                } else {
+                    gd.valid.clone()
+                };
+                layout.fast_mask_with_guidance(&valid)
+            }
+            None => layout.group_mask(),
+        }
+        .map_err(|e| invalid("FastActionHead", e.to_string()))?;
+        let tk = t + guidance.map(|g| g.positions.len()).unwrap_or(0);
+        let dense = group.mask.to_dense(t, tk);
+        let (dh, theta) = (c.fast.head_dim(), c.fast.rope_theta);
+        let mut cols = dy.rows.clone();
+        cols.extend_from_slice(&st.rows);
+        cols.extend(t..tk);
+        let plan = std::sync::Arc::new(ChunkPlan {
+            key,
+            full_rope: Rope3d::new(&pos, dh, theta)?,
+            static_rope: Rope3d::new(&cache::pick(&pos, &st.rows), dh, theta)?,
+            dynamic_rope: Rope3d::new(&cache::pick(&pos, &dy.rows), dh, theta)?,
+            full_mask: group.mask,
+            dynamic_mask: cache::sub_mask(&dense, tk, &dy.rows, &cols)?,
+            dynamic: dy,
+            static_rows: st.rows,
+            layout,
+        });
+        if let Ok(mut guard) = self.plan.lock() {
+            *guard = Some(plan.clone());
+        }
+        Ok(plan)
+    }
+}
+
+/// One chunk being sampled. The first step runs the whole sequence (obs, state, actions;
+/// guidance keys appended) and keeps the per-layer K/V of the static obs/state tokens; later
+/// steps run only the action tokens against `[actions ; cached obs/state ; guidance]` keys.
+struct FastChunk<'a> {
+    head: &'a FastActionHead,
+    hr: &'a HeadRequest,
+    guidance: Option<&'a Guidance>,
+    key: Option<u64>,
+    plan: &'a ChunkPlan,
+    static_kv: Option<Vec<(Tensor, Tensor)>>,
+}
+
+impl FastChunk<'_> {
+    fn step(&mut self, step: usize, full: &[f32], sigma: f32, prefix: usize) -> Result<Vec<f32>> {
+        let dit = &self.head.dit;
+        let c = &dit.cfg;
+        let h = c.action.horizon;
+        let adapted = match (self.guidance, self.key) {
+            (Some(gd), Some(key)) => {
+                let j = step.min(gd.steps.len().saturating_sub(1));
+                Some(self.head.adapted(gd, key, j)?)
+            }
+            _ => None,
+        };
+        let mut g = Graph::no_grad(&self.head.cpu);
+        let action = tokens::batch1(action_tokens(full, self.hr.mask), h, 2 * A, "action")?;
+        let Some(static_kv) = &self.static_kv else {
+            // first step: the whole sequence, keeping the obs/state K/V
+            let extra = match &adapted {
+                Some(a) => a
+                    .iter()
+                    .map(|(k, v)| Ok(Some((g.constant("guidance_k", k.clone())?, g.constant("guidance_v", v.clone())?))))
+                    .collect::<Result<Vec<_>>>()?,
+                None => Vec::new(),
+            };
+            let mut ts = vec![0.0; self.plan.layout.len()];
+            let a0 = self.plan.dynamic.rows[0];
+            for (i, t) in ts.iter_mut().enumerate().skip(a0 + prefix) {
+                if i < a0 + h {
+                    *t = 1000.0 * sigma;
+                }
+            }
+            let ti = TowerInputs {
+                layout: &self.plan.layout,
+                video: Some(tokens::batch1(self.hr.obs.clone(), self.hr.obs_tokens, dit.geometry().token_dim(), "obs")?),
+                state: Some(tokens::batch1(self.hr.state.clone(), 1, 2 * A, "state")?),
+                action: Some(action),
+                timesteps: &ts,
+                text: self.hr.text.clone(),
+                rope: &self.plan.full_rope,
+                self_mask: &self.plan.full_mask,
+            };
+            let export = Export {
+                layers: c.fast.layers,
+                runs: tokens::runs(&self.plan.layout, |s| {
+                    matches!(s, crate::sequence::Stream::Context | crate::sequence::Stream::State)
+                }),
+            };
+            let out = dit.tower.forward(&mut g, &dit.store, &ti, &extra, &export)?;
+            let mut kv = Vec::with_capacity(out.kv.len());
+            for (k, v) in &out.kv {
+                kv.push((cache::rotate(g.value(*k)?, c.fast.heads, &self.plan.static_rope)?, g.value(*v)?.clone()));
+            }
+            debug_assert_eq!(kv.first().map(|x| x.0.shape()[1]), Some(self.plan.static_rows.len()));
+            self.static_kv = Some(kv);
+            let v = dit.tower.action_velocity(&mut g, &dit.store, &self.plan.layout, &out)?;
+            return Ok(g.value(v)?.to_vec());
+        };
+        // later steps: the action tokens only
+        let mut extra = Vec::with_capacity(static_kv.len());
+        for (l, (sk, sv)) in static_kv.iter().enumerate() {
+            let (k, v) = match adapted.as_ref().and_then(|a| a.get(l)) {
+                Some((gk, gv)) => (Tensor::concat(&[sk, gk], 1)?, Tensor::concat(&[sv, gv], 1)?),
+                None => (sk.clone(), sv.clone()),
+            };
+            extra.push(Some((g.constant("cache_k", k)?, g.constant("cache_v", v)?)));
+        }
+        let mut ts = vec![1000.0 * sigma; h];
+        for t in ts.iter_mut().take(prefix) {
+            *t = 0.0;
+        }
+        let ti = TowerInputs {
+            layout: &self.plan.dynamic.layout,
+            video: None,
+            state: None,
+            action: Some(action),
+            timesteps: &ts,
+            text: self.hr.text.clone(),
+            rope: &self.plan.dynamic_rope,
+            self_mask: &self.plan.dynamic_mask,
+        };
+        let out = dit.tower.forward(&mut g, &dit.store, &ti, &extra, &Export::none())?;
+        let v = dit.tower.action_velocity(&mut g, &dit.store, &self.plan.dynamic.layout, &out)?;
+        Ok(g.value(v)?.to_vec())
     }
 }

@@ -64,15 +64,20 @@ pub fn along(t: &Tensor, axis: usize, m: &[f32], n_f: usize) -> Result<Tensor> {
     let outer: usize = s[..axis].iter().product();
     let inner: usize = s[axis + 1..].iter().product();
     let src = t.to_vec();
+    // the operator is sparse (≤ 2 entries per row): keep the non-zeros only
+    let nz: Vec<Vec<(usize, f32)>> = (0..n_f)
+        .map(|i| {
+            (0..n_s)
+                .filter(|&j| m[i * n_s + j] != 0.0)
+                .map(|j| (j, m[i * n_s + j]))
+                .collect()
+        })
+        .collect();
     let mut out = vec![0.0f32; outer * n_f * inner];
     for o in 0..outer {
-        for i in 0..n_f {
+        for (i, row_nz) in nz.iter().enumerate() {
             let dst = &mut out[(o * n_f + i) * inner..(o * n_f + i + 1) * inner];
-            for j in 0..n_s {
-                let w = m[i * n_s + j];
-                if w == 0.0 {
-                    continue;
-                }
+            for &(j, w) in row_nz {
                 let row = &src[(o * n_s + j) * inner..(o * n_s + j + 1) * inner];
                 for (d, v) in dst.iter_mut().zip(row) {
                     *d += w * v;

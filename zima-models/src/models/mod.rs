@@ -7,6 +7,7 @@
 //! * [`fast`] — [`FastDit`] and [`FastActionHead`] (the `ActionHead` plugin reading the Slow
 //!   cache); [`interp`] is the channel interpolation that initialises Fast from Slow.
 
+pub mod cache;
 pub mod fast;
 pub mod interp;
 pub mod slow;

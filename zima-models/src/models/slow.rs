@@ -15,6 +15,10 @@
 //! Rollout layout (**decision**): the observed context is `c_0` (one latent frame) plus
 //! `m ≥ 0` history blocks `c_1..c_m`; one transition `z_m` (+ `s_m`, `a_m`) is denoised. Video
 //! and action tokens of `z_m`/`a_m` share the step's σ (coupled noise), clean tokens get σ = 0.
+//! The exported guidance carries the video tokens' positions with time measured from the last
+//! observed latent frame (frame `Tc − 1` → 0), the frame where the Fast branch places its
+//! observation. A rollout runs the static tokens (context, state) once and only the noised
+//! tokens per step ([`super::cache`]).
 
 use std::sync::Arc;
 
@@ -30,8 +34,8 @@ use crate::engine::{Cpu, Graph, ParamStore, Result, Rng, Rope3d, Tensor, Var};
 use crate::sequence::{Segment, SegmentKind, SequenceLayout, StateAttention, Stream};
 
 use super::tokens::{self, PatchGeometry, A};
-use super::tower::{gather, DitTower, TowerInputs};
-use super::{backend_err, check_text};
+use super::tower::{gather, DitTower, Export, TowerInputs, TowerOutput};
+use super::{backend_err, cache, check_text};
 
 /// The trainable Slow DiT: parameters and their structure.
 #[derive(Clone, Debug)]
@@ -62,12 +66,14 @@ pub struct SlowInputs<'a> {
 /// Outputs of one Slow pass.
 #[derive(Clone, Debug)]
 pub struct SlowPass {
-    /// `[B, Tv, Cz·P]` predicted velocity of every video token (targets are the supervised ones).
-    pub video: Var,
+    /// `[B, Tz, Cz·P]` predicted velocity of the noised target tokens (layout order).
+    pub video: Option<Var>,
     /// `[B, Na, A]` predicted action velocity.
     pub action: Option<Var>,
     /// Per exported layer: `(K, V)` of the video tokens, `[B, Tv, D]`.
     pub kv: Vec<(Var, Var)>,
+    /// Final hidden states of every token `[B, T, D]` (before the heads).
+    pub hidden: Var,
 }
 
 impl SlowDit {
@@ -170,7 +176,7 @@ impl SlowDit {
         .map_err(|e| invalid("SlowDit::rollout_layout", e.to_string()))
     }
 
-    /// One pass; `export` leading layers return their video K/V.
+    /// One pass over the whole layout; `export` leading layers return their video K/V.
     pub fn forward<O: ForwardOps + ?Sized>(
         &self,
         g: &mut O,
@@ -184,6 +190,26 @@ impl SlowDit {
             .group_mask()
             .map_err(|e| invalid("SlowDit", e.to_string()))?
             .mask;
+        let ex = Export {
+            layers: export,
+            runs: tokens::runs(layout, Stream::is_video),
+        };
+        let (pass, _) = self.pass(g, inp, &rope, &mask, &[], &ex)?;
+        Ok(pass)
+    }
+
+    /// A pass over the tokens of `inp.layout` with explicit RoPE tables, mask and extra K/V
+    /// (the cached path runs the static and the dynamic tokens this way).
+    pub fn pass<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        inp: &SlowInputs<'_>,
+        rope: &Rope3d,
+        mask: &crate::engine::AttnMask,
+        extra: &[Option<(Var, Var)>],
+        export: &Export,
+    ) -> Result<(SlowPass, TowerOutput)> {
+        let layout = inp.layout;
         let ti = TowerInputs {
             layout,
             video: Some(inp.video.clone()),
@@ -191,24 +217,33 @@ impl SlowDit {
             action: inp.action.clone(),
             timesteps: inp.timesteps,
             text: inp.text.clone(),
-            rope: &rope,
-            self_mask: &mask,
+            rope,
+            self_mask: mask,
         };
-        let out = self.tower.forward(g, &self.store, &ti, &[], export)?;
-        let runs = tokens::runs(layout, Stream::is_video);
-        let h = gather(g, out.h, &runs)?;
-        let e = gather(g, out.e, &runs)?;
-        let video = self.head.forward(g, &self.store, h, e)?;
-        let action = if layout.stream_len(Stream::Action) > 0 {
+        let out = self.tower.forward(g, &self.store, &ti, extra, export)?;
+        let has = |s: Stream| layout.stream_len(s) > 0;
+        let video = if has(Stream::Target) {
+            let runs = tokens::runs(layout, |s| s == Stream::Target);
+            let h = gather(g, out.h, &runs)?;
+            let e = gather(g, out.e, &runs)?;
+            Some(self.head.forward(g, &self.store, h, e)?)
+        } else {
+            None
+        };
+        let action = if has(Stream::Action) {
             Some(self.tower.action_velocity(g, &self.store, layout, &out)?)
         } else {
             None
         };
-        Ok(SlowPass {
-            video,
-            action,
-            kv: out.kv,
-        })
+        Ok((
+            SlowPass {
+                video,
+                action,
+                kv: out.kv.clone(),
+                hidden: out.h,
+            },
+            out,
+        ))
     }
 }
 
@@ -281,142 +316,259 @@ impl WorldModel for SlowWorldModel {
     ) -> std::result::Result<SlowOutput, ModelError> {
         let cfg = &self.dit.cfg;
         let geo = self.dit.geometry();
-        let shape_error = |input: &str, got: &[usize], expected: String| ModelError::Shape {
-            model: self.name.clone(),
-            input: input.into(),
-            got: got.to_vec(),
-            expected,
-        };
         let cs = req.context.shape();
         if cs.len() != 4 || cs[0] != geo.channels || cs[2] != geo.height || cs[3] != geo.width {
-            return Err(shape_error(
-                "context",
-                cs,
-                format!("[{}, Tc, {}, {}]", geo.channels, geo.height, geo.width),
-            ));
-        }
-        if !req.context.all_finite() {
-            return Err(ModelError::NonFinite {
+            return Err(ModelError::Shape {
                 model: self.name.clone(),
-                tensor: "context".into(),
+                input: "context".into(),
+                got: cs.to_vec(),
+                expected: format!("[{}, Tc, {}, {}]", geo.channels, geo.height, geo.width),
             });
         }
+        let non_finite = |t: &str| ModelError::NonFinite {
+            model: self.name.clone(),
+            tensor: t.into(),
+        };
+        if !req.context.all_finite() {
+            return Err(non_finite("context"));
+        }
+        if let Some(s) = req.state {
+            if s.check_finite().is_err() {
+                return Err(non_finite("state"));
+            }
+        }
         let text = check_text(&self.name, req.text, cfg.slow.text_dim)?;
-        let tc = cs[1];
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
         let layout = self
             .dit
-            .rollout_layout(tc, req.state.is_some(), &view_valid)
+            .rollout_layout(cs[1], req.state.is_some(), &view_valid)
             .map_err(|e| ModelError::Invalid {
                 model: self.name.clone(),
                 message: e.to_string(),
             })?;
-        let mut ctx_tokens = Vec::new();
-        geo.patchify(req.context.data(), tc, 0..tc, &mut ctx_tokens)
+        let mut roll = Rollout::new(&self.dit, &self.cpu, &layout, req, text)
             .map_err(|e| self.err(e))?;
-        let tz = layout.stream_len(Stream::Target);
-        let na = layout.stream_len(Stream::Action);
-        let zdim = tz * geo.token_dim();
-        let mut rng = Rng::new(req.seed);
-        let mut x: Vec<f32> = (0..zdim + na * A).map(|_| rng.normal() as f32).collect();
-        let (state_tok, mask) = match req.state {
-            Some(s) => {
-                if s.check_finite().is_err() {
-                    return Err(ModelError::NonFinite {
-                        model: self.name.clone(),
-                        tensor: "state".into(),
-                    });
-                }
-                let mut v = Vec::with_capacity(2 * A);
-                tokens::vector_token(&s.values, s.mask, &mut v);
-                (Some(v), s.mask)
-            }
-            None => (None, zima_core::slots::Mask::EMPTY),
-        };
-        let export = cfg.guidance_layers;
-        let tv = layout.stream_len(Stream::Context) + tz;
-        let mut steps_kv: Vec<Vec<LayerKv>> = Vec::new();
+        let mut x = roll.initial_noise(req.seed);
         let result = sample(scheduler, req.steps, &mut x, |xs, sigma| {
-            let mut run = || -> Result<Vec<f32>> {
-                let mut video = ctx_tokens.clone();
-                video.extend_from_slice(&xs[..zdim]);
-                let video = tokens::batch1(video, tv, geo.token_dim(), "video")?;
-                let (state, action) = match &state_tok {
-                    Some(st) => {
-                        let mut a = Vec::with_capacity(na * 2 * A);
-                        for k in 0..na {
-                            tokens::vector_token(&xs[zdim + k * A..zdim + (k + 1) * A], mask, &mut a);
-                        }
-                        (
-                            Some(tokens::batch1(st.clone(), 1, 2 * A, "state")?),
-                            Some(tokens::batch1(a, na, 2 * A, "action")?),
-                        )
-                    }
-                    None => (None, None),
-                };
-                let ts = layout_timesteps(&layout, |s, _| match s {
-                    Stream::Target | Stream::Action => sigma,
-                    _ => 0.0,
-                });
-                let mut g = Graph::no_grad(&self.cpu);
-                let pass = self.dit.forward(
-                    &mut g,
-                    &SlowInputs {
-                        layout: &layout,
-                        video,
-                        state,
-                        action,
-                        timesteps: &ts,
-                        text: text.clone(),
-                    },
-                    export,
-                )?;
-                let mut layers = Vec::with_capacity(export);
-                for (k, v) in &pass.kv {
-                    let d = g.value(*k)?.shape()[2];
-                    let arr = |t: &Tensor| {
-                        Array::new(vec![tv, d], t.to_vec())
-                            .map_err(|e| invalid("SlowWorldModel", e.to_string()))
-                    };
-                    layers.push(LayerKv {
-                        k: arr(g.value(*k)?)?,
-                        v: arr(g.value(*v)?)?,
-                    });
-                }
-                steps_kv.push(layers);
-                let vid = g.value(pass.video)?.to_vec();
-                let dz = geo.token_dim();
-                let ctx_len = tv - tz;
-                let mut vel = vid[ctx_len * dz..].to_vec();
-                if let Some(a) = pass.action {
-                    vel.extend(g.value(a)?.to_vec());
-                }
-                Ok(vel)
-            };
-            run().map_err(|e| e.to_string())
+            roll.step(xs, sigma).map_err(|e| e.to_string())
         });
         result.map_err(|e| ModelError::Backend {
             model: self.name.clone(),
             message: e.to_string(),
         })?;
+        roll.finish(&self.name, &x, req)
+    }
+}
+
+/// One cached rollout: the static pass once, then dynamic passes per step.
+struct Rollout<'a> {
+    dit: &'a SlowDit,
+    cpu: &'a Cpu,
+    layout: &'a SequenceLayout,
+    geo: PatchGeometry,
+    text: Tensor,
+    dynamic: crate::sequence::SubLayout,
+    /// Mask of the dynamic rows over `[dynamic ; static]` keys.
+    mask: crate::engine::AttnMask,
+    rope: Rope3d,
+    cache: cache::StaticKv,
+    /// Static video K/V per exported layer (`[1, Tcv, D]`).
+    static_video: Vec<(Tensor, Tensor)>,
+    mask_bits: zima_core::slots::Mask,
+    tz: usize,
+    na: usize,
+    steps_kv: Vec<Vec<LayerKv>>,
+}
+
+impl<'a> Rollout<'a> {
+    fn new(
+        dit: &'a SlowDit,
+        cpu: &'a Cpu,
+        layout: &'a SequenceLayout,
+        req: &SlowRequest<'_>,
+        text: Tensor,
+    ) -> Result<Self> {
+        let cfg = &dit.cfg;
+        let geo = dit.geometry();
+        let (st, dy) = layout
+            .split_static()
+            .map_err(|e| invalid("SlowWorldModel", e.to_string()))?;
+        let pos = tokens::positions(layout, 0.0)?;
+        let t = layout.len();
+        let dense = layout
+            .group_mask()
+            .map_err(|e| invalid("SlowWorldModel", e.to_string()))?
+            .mask
+            .to_dense(t, t);
+        let (dh, theta) = (cfg.slow.head_dim(), cfg.slow.rope_theta);
+        // static pass: clean context (+ state), every layer's K/V kept
+        let tc = req.context.shape()[1];
+        let mut ctx_tokens = Vec::new();
+        geo.patchify(req.context.data(), tc, 0..tc, &mut ctx_tokens)?;
+        let tcv = st.layout.stream_len(Stream::Context);
+        let mask_bits = req.state.map(|s| s.mask).unwrap_or(zima_core::slots::Mask::EMPTY);
+        let state = match req.state {
+            Some(s) => {
+                let mut v = Vec::with_capacity(2 * A);
+                tokens::vector_token(&s.values, s.mask, &mut v);
+                Some(tokens::batch1(v, 1, 2 * A, "state")?)
+            }
+            None => None,
+        };
+        let srope = Rope3d::new(&cache::pick(&pos, &st.rows), dh, theta)?;
+        let smask = cache::sub_mask(&dense, t, &st.rows, &st.rows)?;
+        let ts = vec![0.0; st.rows.len()];
+        let mut g = Graph::no_grad(cpu);
+        let inp = SlowInputs {
+            layout: &st.layout,
+            video: tokens::batch1(ctx_tokens, tcv, geo.token_dim(), "context")?,
+            state,
+            action: None,
+            timesteps: &ts,
+            text: text.clone(),
+        };
+        let export = Export {
+            layers: cfg.slow.layers,
+            runs: vec![(0, st.rows.len())],
+        };
+        let (pass, _) = dit.pass(&mut g, &inp, &srope, &smask, &[], &export)?;
+        let video_runs = tokens::runs(&st.layout, Stream::is_video);
+        let mut layers = Vec::with_capacity(cfg.slow.layers);
+        let mut k_pre = Vec::with_capacity(cfg.slow.layers);
+        let mut static_video = Vec::new();
+        for (l, (k, v)) in pass.kv.iter().enumerate() {
+            let (k, v) = (g.value(*k)?.clone(), g.value(*v)?.clone());
+            if l < cfg.guidance_layers {
+                let pick_rows = |x: &Tensor| -> Result<Tensor> {
+                    let parts = video_runs
+                        .iter()
+                        .map(|&(s0, n)| x.narrow(1, s0, n))
+                        .collect::<Result<Vec<_>>>()?;
+                    Tensor::concat(&parts.iter().collect::<Vec<_>>(), 1)
+                };
+                static_video.push((pick_rows(&k)?, pick_rows(&v)?));
+            }
+            layers.push((cache::rotate(&k, cfg.slow.heads, &srope)?, v));
+            k_pre.push(k);
+        }
+        let mut cols = dy.rows.clone();
+        cols.extend_from_slice(&st.rows);
+        let mask = cache::sub_mask(&dense, t, &dy.rows, &cols)?;
+        let rope = Rope3d::new(&cache::pick(&pos, &dy.rows), dh, theta)?;
+        Ok(Self {
+            dit,
+            cpu,
+            layout,
+            geo,
+            text,
+            tz: dy.layout.stream_len(Stream::Target),
+            na: dy.layout.stream_len(Stream::Action),
+            dynamic: dy,
+            mask,
+            rope,
+            cache: cache::StaticKv { layers, k_pre },
+            static_video,
+            mask_bits,
+            steps_kv: Vec::new(),
+        })
+    }
+
+    fn initial_noise(&self, seed: u64) -> Vec<f32> {
+        let mut rng = Rng::new(seed);
+        let n = self.tz * self.geo.token_dim() + self.na * A;
+        (0..n).map(|_| rng.normal() as f32).collect()
+    }
+
+    fn step(&mut self, xs: &[f32], sigma: f32) -> Result<Vec<f32>> {
+        let cfg = &self.dit.cfg;
+        let zdim = self.tz * self.geo.token_dim();
+        let video = tokens::batch1(xs[..zdim].to_vec(), self.tz, self.geo.token_dim(), "video")?;
+        let action = if self.na > 0 {
+            let mut a = Vec::with_capacity(self.na * 2 * A);
+            for k in 0..self.na {
+                tokens::vector_token(&xs[zdim + k * A..zdim + (k + 1) * A], self.mask_bits, &mut a);
+            }
+            Some(tokens::batch1(a, self.na, 2 * A, "action")?)
+        } else {
+            None
+        };
+        let ts = vec![1000.0 * sigma; self.dynamic.rows.len()];
+        let mut g = Graph::no_grad(self.cpu);
+        let extra = self
+            .cache
+            .layers
+            .iter()
+            .map(|(k, v)| Ok(Some((g.constant("cache_k", k.clone())?, g.constant("cache_v", v.clone())?))))
+            .collect::<Result<Vec<_>>>()?;
+        let inp = SlowInputs {
+            layout: &self.dynamic.layout,
+            video,
+            state: None,
+            action,
+            timesteps: &ts,
+            text: self.text.clone(),
+        };
+        let export = Export {
+            layers: cfg.guidance_layers,
+            runs: tokens::runs(&self.dynamic.layout, Stream::is_video),
+        };
+        let (pass, _) = self.dit.pass(&mut g, &inp, &self.rope, &self.mask, &extra, &export)?;
+        let mut layers = Vec::with_capacity(cfg.guidance_layers);
+        for ((k, v), (sk, sv)) in pass.kv.iter().zip(&self.static_video) {
+            let cat = |a: &Tensor, b: &Tensor| -> Result<Array> {
+                let t = Tensor::concat(&[a, b], 1)?;
+                let s = t.shape().to_vec();
+                Array::new(vec![s[1], s[2]], t.to_vec())
+                    .map_err(|e| invalid("SlowWorldModel", e.to_string()))
+            };
+            layers.push(LayerKv {
+                k: cat(sk, g.value(*k)?)?,
+                v: cat(sv, g.value(*v)?)?,
+            });
+        }
+        self.steps_kv.push(layers);
+        let mut vel = match pass.video {
+            Some(v) => g.value(v)?.to_vec(),
+            None => return Err(invalid("SlowWorldModel", "the rollout has no target tokens")),
+        };
+        if let Some(a) = pass.action {
+            vel.extend(g.value(a)?.to_vec());
+        }
+        Ok(vel)
+    }
+
+    fn finish(
+        self,
+        name: &str,
+        x: &[f32],
+        req: &SlowRequest<'_>,
+    ) -> std::result::Result<SlowOutput, ModelError> {
+        let cfg = &self.dit.cfg;
+        let invalid_err = |m: String| ModelError::Invalid {
+            model: name.into(),
+            message: m,
+        };
+        let zdim = self.tz * self.geo.token_dim();
         let fpb = cfg.video.latent_frames_per_chunk();
-        let video = geo.unpatchify(&x[..zdim], fpb).map_err(|e| self.err(e))?;
-        let video = Array::new(vec![geo.channels, fpb, geo.height, geo.width], video)
-            .map_err(|e| ModelError::Invalid {
-                model: self.name.clone(),
-                message: e.to_string(),
-            })?;
-        let actions = if na > 0 {
-            let mut chunk = ActionChunk::from_flat(x[zdim..].to_vec(), mask).map_err(|e| {
-                ModelError::Invalid {
-                    model: self.name.clone(),
-                    message: e.to_string(),
-                }
-            })?;
+        let video = self
+            .geo
+            .unpatchify(&x[..zdim], fpb)
+            .map_err(|e| backend_err(name, e))?;
+        let video = Array::new(vec![self.geo.channels, fpb, self.geo.height, self.geo.width], video)
+            .map_err(|e| invalid_err(e.to_string()))?;
+        if !video.all_finite() {
+            return Err(ModelError::NonFinite {
+                model: name.into(),
+                tensor: "video".into(),
+            });
+        }
+        let actions = if self.na > 0 {
+            let mut chunk = ActionChunk::from_flat(x[zdim..].to_vec(), self.mask_bits)
+                .map_err(|e| invalid_err(e.to_string()))?;
             chunk.zero_masked();
             if chunk.check_finite().is_err() {
                 return Err(ModelError::NonFinite {
-                    model: self.name.clone(),
+                    model: name.into(),
                     tensor: "actions".into(),
                 });
             }
@@ -424,30 +576,37 @@ impl WorldModel for SlowWorldModel {
         } else {
             None
         };
-        if !video.all_finite() {
-            return Err(ModelError::NonFinite {
-                model: self.name.clone(),
-                tensor: "video".into(),
-            });
+        let layout = self.layout;
+        let pos = tokens::positions(layout, 0.0).map_err(|e| backend_err(name, e))?;
+        // exported order: static video tokens, then dynamic video tokens
+        let (st, dy) = layout
+            .split_static()
+            .map_err(|e| invalid_err(e.to_string()))?;
+        let mut rows = Vec::new();
+        for part in [&st, &dy] {
+            for (s0, n) in tokens::runs(&part.layout, Stream::is_video) {
+                rows.extend(part.rows[s0..s0 + n].iter().copied());
+            }
         }
-        let pos = tokens::positions(&layout, 0.0).map_err(|e| self.err(e))?;
-        let video_idx: Vec<usize> = tokens::runs(&layout, Stream::is_video)
-            .into_iter()
-            .flat_map(|(s, l)| s..s + l)
-            .collect();
         let valid = layout.query_valid();
+        // time relative to the last observed frame, which is where the Fast branch puts its
+        // (newest) observation: the same physical frame then has the same RoPE time in both
+        let last_observed = (req.context.shape()[1] - 1) as f32;
+        let positions = cache::pick(&pos, &rows)
+            .into_iter()
+            .map(|[t, r, c]| [t - last_observed, r, c])
+            .collect();
         Ok(SlowOutput {
             video,
             actions,
             guidance: Arc::new(Guidance {
-                model: self.name.clone(),
-                steps: steps_kv,
-                positions: video_idx.iter().map(|&i| pos[i]).collect(),
-                valid: video_idx.iter().map(|&i| valid[i]).collect(),
+                model: name.into(),
+                steps: self.steps_kv,
+                positions,
+                valid: cache::pick(&valid, &rows),
                 observed_at: req.observed_at,
                 sequence: 0,
             }),
         })
     }
 }
-

@@ -13,9 +13,10 @@
 //!   tokens sit at `h = w = −1` (off the image grid) and in time after their anchor: the state of
 //!   a transition at the last observed frame `f₀`, its `n` actions spread over the `span` latent
 //!   frames they drive, step `k` at `f₀ + (k + 1)·span / n` (**decision**: the paper does not give
-//!   positions for non-video tokens). The Fast branch uses the same rule with `f₀` = its last
-//!   observation frame and `span = K·frames_per_block`, so Fast action `k` and Slow action `k` of
-//!   a rollout from the same frame share a time position.
+//!   positions for non-video tokens). The Fast branch uses the same rule with `f₀` = its
+//!   observation frame (0) and `span = K·frames_per_block`; the Slow guidance it reads is shifted
+//!   so that the Slow rollout's last observed frame is at time 0 too (see [`super::slow`]), so a
+//!   Fast action and the Slow action of the same step share a time position.
 
 use zima_core::slots::Mask;
 

@@ -56,6 +56,22 @@ pub struct TowerInputs<'a> {
     pub self_mask: &'a AttnMask,
 }
 
+/// Which K/V a tower pass returns.
+#[derive(Clone, Debug, Default)]
+pub struct Export {
+    /// Leading layers that export.
+    pub layers: usize,
+    /// Token runs `(start, len)` whose K/V are exported (concatenated in order).
+    pub runs: Vec<(usize, usize)>,
+}
+
+impl Export {
+    /// Nothing exported.
+    pub fn none() -> Self {
+        Self::default()
+    }
+}
+
 /// What a tower pass returns.
 #[derive(Clone, Debug)]
 pub struct TowerOutput {
@@ -63,8 +79,8 @@ pub struct TowerOutput {
     pub h: Var,
     /// Time embedding `[B, T, D]` (for the heads).
     pub e: Var,
-    /// For each of the first `export` layers: keys (after `norm_k`, before RoPE) and values of
-    /// the video tokens, `[B, Tv, D]` each.
+    /// For each exporting layer: keys (after `norm_k`, before RoPE) and values of the exported
+    /// runs, `[B, Te, D]` each.
     pub kv: Vec<(Var, Var)>,
 }
 
@@ -119,14 +135,15 @@ impl DitTower {
     }
 
     /// The tower pass. `extra[l]` are extra keys/values for block `l` (already in its head
-    /// space, keys rotated); `export` is how many leading layers return their video K/V.
+    /// space, keys rotated); `export.layers` leading layers return the K/V of the token runs
+    /// `export.runs`.
     pub fn forward<O: ForwardOps + ?Sized>(
         &self,
         g: &mut O,
         store: &ParamStore,
         inp: &TowerInputs<'_>,
         extra: &[Option<(Var, Var)>],
-        export: usize,
+        export: &Export,
     ) -> Result<TowerOutput> {
         let layout = inp.layout;
         let t_all = layout.len();
@@ -215,14 +232,13 @@ impl DitTower {
             self_mask: inp.self_mask,
             cross_mask: &AttnMask::None,
         };
-        let video_runs = super::tokens::runs(layout, Stream::is_video);
-        let mut kv = Vec::with_capacity(export);
+        let mut kv = Vec::with_capacity(export.layers);
         for (l, blk) in self.blocks.iter().enumerate() {
             let ex = extra.get(l).copied().flatten();
             let out = blk.forward_ext(g, store, x, e6, ctx, &bi, ex)?;
-            if l < export {
-                let k = gather(g, out.k, &video_runs)?;
-                let v = gather(g, out.v, &video_runs)?;
+            if l < export.layers && !export.runs.is_empty() {
+                let k = gather(g, out.k, &export.runs)?;
+                let v = gather(g, out.v, &export.runs)?;
                 kv.push((k, v));
             }
             x = out.x;

@@ -542,7 +542,7 @@ impl<'a> GpuGraph<'a> {
     }
 
     /// Embedding lookup (ids checked against the table size).
-    pub fn embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var> {
+    fn gpu_embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var> {
         let t = self.get(table)?.clone();
         let [v, d] = t.shape[..] else {
             return Err(shape_err("gpu embedding", "table", "[V, D]", &t.shape));
@@ -949,6 +949,9 @@ impl ForwardOps for GpuGraph<'_> {
             None,
         )?;
         Ok(self.push(out))
+    }
+    fn embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var> {
+        self.gpu_embedding(table, ids, ids_shape)
     }
     fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
         let ts: Vec<GpuTensor> = xs

@@ -25,6 +25,9 @@ use crate::engine::error::{invalid, shape_err, Result};
 use crate::engine::tensor::Tensor;
 use faer::Par;
 
+/// Attention problems below this many multiply-adds (`B·H·Tq·Tk·Dh`) run sequentially.
+pub const SEQ_ATTENTION_MACS: usize = 1 << 22;
+
 /// Query tile size.
 pub const BQ: usize = 128;
 /// Key tile size.
@@ -541,10 +544,17 @@ pub fn attention_forward(
         mask,
         plan: &plan,
     };
-    let results: Vec<(Vec<f32>, Vec<f32>)> = (0..b * heads)
-        .into_par_iter()
-        .map(|task| forward_head(&p, task / heads, task % heads))
-        .collect::<Result<_>>()?;
+    // small problems (one Fast step) run on the calling thread: waking rayon costs more
+    let results: Vec<(Vec<f32>, Vec<f32>)> = if b * heads * tq * tk * dh < SEQ_ATTENTION_MACS {
+        (0..b * heads)
+            .map(|task| forward_head(&p, task / heads, task % heads))
+            .collect::<Result<_>>()?
+    } else {
+        (0..b * heads)
+            .into_par_iter()
+            .map(|task| forward_head(&p, task / heads, task % heads))
+            .collect::<Result<_>>()?
+    };
     let mut out = vec![0.0f32; b * tq * w];
     let mut lse = Vec::with_capacity(b * heads * tq);
     let mut outs = Vec::with_capacity(results.len());

@@ -347,15 +347,20 @@ pub fn timestep_embedding(t: &[f32], dim: usize) -> Result<Tensor> {
         });
     }
     let half = dim / 2;
-    let mut out = Vec::with_capacity(t.len() * dim);
-    for &tv in t {
+    let freqs: Vec<f64> = (0..half)
+        .map(|i| 10000f64.powf(-(i as f64) / half as f64))
+        .collect();
+    let mut out: Vec<f32> = Vec::with_capacity(t.len() * dim);
+    for (n, &tv) in t.iter().enumerate() {
+        // tokens of one block share their timestep: reuse the previous row
+        if n > 0 && t[n - 1].to_bits() == tv.to_bits() {
+            let start = out.len() - dim;
+            out.extend_from_within(start..);
+            continue;
+        }
         let tv = tv as f64;
-        for i in 0..half {
-            out.push((tv * 10000f64.powf(-(i as f64) / half as f64)).cos() as f32);
-        }
-        for i in 0..half {
-            out.push((tv * 10000f64.powf(-(i as f64) / half as f64)).sin() as f32);
-        }
+        out.extend(freqs.iter().map(|f| (tv * f).cos() as f32));
+        out.extend(freqs.iter().map(|f| (tv * f).sin() as f32));
     }
     Tensor::from_vec(out, &[t.len(), dim])
 }
