@@ -8,9 +8,9 @@
 //! A Slow rollout denoises one transition (96 video + 12 action tokens) from one observed latent
 //! frame (48 tokens) with UniPC; a Fast chunk denoises 24 actions from the latest observation,
 //! the state and the Slow cache of the rollout (144 guidance tokens per layer). Each figure is the
-//! median of `ZIMA_BENCH_RUNS` (default 20) runs after a warm-up. The baseline measured in the
-//! same run is one full-sequence model evaluation (the Slow/Fast pass without the clean-token
-//! cache); the ratio `per_step / baseline` shows what the cache saves.
+//! median of `ZIMA_BENCH_RUNS` (default 20; Fast at least 50) runs after a warm-up. The baseline
+//! measured in the same run is one full-sequence model evaluation (the Slow/Fast pass without the
+//! static-token cache); the ratio `per step / full pass` shows what the cache saves.
 //!
 //! With `--features gpu` it also times one Slow and one Fast pass on the wgpu adapter (lavapipe
 //! in CI; for information). Ends with one JSON line.
@@ -123,6 +123,23 @@ fn main() {
         let mut g = Graph::no_grad(&cpu);
         slow_dit.forward(&mut g, &inputs, cfg.guidance_layers).unwrap();
     });
+    let fast_pass = {
+        let layout = fast.dit().layout(cfg.action.horizon, &[true; 3]).unwrap();
+        let ts = layout_timesteps(&layout, |s, _| if s == Stream::Action { 0.5 } else { 0.0 });
+        let fg = zima_models::models::FastGuidance::from_guidance(&guidance, 0).unwrap();
+        let fi = zima_models::models::FastInputs {
+            layout: &layout,
+            obs: Tensor::zeros(&[1, geo.tokens_per_frame(), geo.token_dim()]),
+            state: Tensor::zeros(&[1, 1, 200]),
+            action: Tensor::zeros(&[1, cfg.action.horizon, 200]),
+            timesteps: &ts,
+            text: inputs.text.clone(),
+        };
+        time_ms(fast_runs, || {
+            let mut g = Graph::no_grad(&cpu);
+            fast.dit().forward(&mut g, &fi, Some(&fg)).unwrap();
+        })
+    };
     println!("preset small, {THREADS} threads, median of {runs} (Fast: {fast_runs}) runs");
     println!(
         "slow rollout: 2 steps {slow_2:.1} ms, 8 steps {slow_8:.1} ms (target 2-step ≤ 500 ms: {:.2}× of target); one full Slow pass {slow_pass:.1} ms (per-step/pass {:.2})",
@@ -130,8 +147,9 @@ fn main() {
         slow_8 / 8.0 / slow_pass
     );
     println!(
-        "fast chunk:   2 steps {fast_2:.2} ms, 8 steps {fast_8:.2} ms (target 2-step ≤ 10 ms: {:.2}× of target)",
-        fast_2 / 10.0
+        "fast chunk:   2 steps {fast_2:.2} ms, 8 steps {fast_8:.2} ms (target 2-step ≤ 10 ms: {:.2}× of target); one full Fast pass {fast_pass:.2} ms (per-step/pass {:.2})",
+        fast_2 / 10.0,
+        fast_8 / 8.0 / fast_pass
     );
     let mut json = serde_json::json!({
         "preset": "small",
@@ -141,15 +159,24 @@ fn main() {
         "fast_2step_ms": fast_2,
         "fast_8step_ms": fast_8,
         "slow_pass_ms": slow_pass,
+        "fast_pass_ms": fast_pass,
     });
     #[cfg(feature = "gpu")]
-    gpu_section(&mut json, &slow_dit, &inputs, runs);
+    gpu_section(&mut json, &slow_dit, fast.dit(), &inputs, &guidance, runs);
     println!("{json}");
 }
 
 #[cfg(feature = "gpu")]
-fn gpu_section(json: &mut serde_json::Value, slow: &SlowDit, inputs: &SlowInputs<'_>, runs: usize) {
+fn gpu_section(
+    json: &mut serde_json::Value,
+    slow: &SlowDit,
+    fast: &FastDit,
+    inputs: &SlowInputs<'_>,
+    guidance: &zima_core::model::Guidance,
+    runs: usize,
+) {
     use zima_models::engine::gpu::{GpuDevice, GpuGraph, GpuWeights};
+    use zima_models::models::{FastGuidance, FastInputs};
     let dev = match GpuDevice::new() {
         Ok(d) => d,
         Err(e) => {
@@ -157,13 +184,37 @@ fn gpu_section(json: &mut serde_json::Value, slow: &SlowDit, inputs: &SlowInputs
             return;
         }
     };
-    let weights = GpuWeights::upload(&dev, slow.store()).unwrap();
-    let ms = time_ms(runs.min(5), || {
-        let mut g = GpuGraph::new(&dev, &weights);
+    let sw = GpuWeights::upload(&dev, slow.store()).unwrap();
+    let slow_ms = time_ms(runs.min(5), || {
+        let mut g = GpuGraph::new(&dev, &sw);
         let p = slow.forward(&mut g, inputs, slow.config().guidance_layers).unwrap();
-        g.value(p.video).unwrap();
+        g.value(p.video.unwrap()).unwrap();
     });
-    println!("wgpu ({}): one Slow pass {ms:.1} ms (for information)", dev.info());
+    let cfg = fast.config();
+    let layout = fast.layout(cfg.action.horizon, &[true; 3]).unwrap();
+    let geo = fast.geometry();
+    let to = geo.tokens_per_frame();
+    let ts = layout_timesteps(&layout, |s, _| if s == Stream::Action { 0.5 } else { 0.0 });
+    let fi = FastInputs {
+        layout: &layout,
+        obs: Tensor::zeros(&[1, to, geo.token_dim()]),
+        state: Tensor::zeros(&[1, 1, 200]),
+        action: Tensor::zeros(&[1, cfg.action.horizon, 200]),
+        timesteps: &ts,
+        text: inputs.text.clone(),
+    };
+    let fg = FastGuidance::from_guidance(guidance, 0).unwrap();
+    let fw = GpuWeights::upload(&dev, fast.store()).unwrap();
+    let fast_ms = time_ms(runs.min(10), || {
+        let mut g = GpuGraph::new(&dev, &fw);
+        let v = fast.forward(&mut g, &fi, Some(&fg)).unwrap();
+        g.value(v).unwrap();
+    });
+    println!(
+        "wgpu ({}): one full Slow pass {slow_ms:.1} ms, one full Fast pass {fast_ms:.1} ms (for information)",
+        dev.info()
+    );
     json["wgpu_adapter"] = serde_json::json!(dev.info());
-    json["wgpu_slow_pass_ms"] = serde_json::json!(ms);
+    json["wgpu_slow_pass_ms"] = serde_json::json!(slow_ms);
+    json["wgpu_fast_pass_ms"] = serde_json::json!(fast_ms);
 }

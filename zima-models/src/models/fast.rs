@@ -329,43 +329,39 @@ struct AdaptedCache {
     steps: Vec<Option<std::sync::Arc<Vec<(Tensor, Tensor)>>>>,
 }
 
-/// A content hash of a guidance (FxHash-style multiply–rotate over the bit patterns, four
-/// independent lanes so it runs at memory speed).
+/// Identity of a guidance for the adapted-guidance cache: its header (model, sequence,
+/// observation time, sizes, token positions/validity) and 64 evenly strided values of every
+/// exported K and V. A new rollout changes every value, so this distinguishes guidances without
+/// hashing all of them (0.3 ms per chunk at `small`); a [`Guidance`] is immutable once shared.
 fn guidance_key(g: &Guidance) -> u64 {
-    const K: u64 = 0x51_7cc1_b727_220a_95;
-    let mut lanes = [0xcbf2_9ce4_8422_2325u64, 1, 2, 3];
-    let scalar = |lanes: &mut [u64; 4], v: u64| lanes[0] = (lanes[0].rotate_left(5) ^ v).wrapping_mul(K);
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x51_7cc1_b727_220a_95);
     for b in g.model.bytes() {
-        scalar(&mut lanes, b as u64);
+        mix(b as u64);
     }
-    scalar(&mut lanes, g.steps.len() as u64);
+    mix(g.sequence);
+    mix(g.observed_at.0);
+    mix(g.steps.len() as u64);
     for p in &g.positions {
-        scalar(&mut lanes, ((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
-        scalar(&mut lanes, p[2].to_bits() as u64);
+        mix(((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
+        mix(p[2].to_bits() as u64);
     }
     for v in &g.valid {
-        scalar(&mut lanes, *v as u64);
+        mix(*v as u64);
     }
     for step in &g.steps {
         for kv in step {
             for a in [&kv.k, &kv.v] {
-                scalar(&mut lanes, a.len() as u64);
                 let d = a.data();
-                let mut chunks = d.chunks_exact(4);
-                for c in &mut chunks {
-                    for (l, x) in lanes.iter_mut().zip(c) {
-                        *l = (l.rotate_left(5) ^ x.to_bits() as u64).wrapping_mul(K);
-                    }
-                }
-                for x in chunks.remainder() {
-                    scalar(&mut lanes, x.to_bits() as u64);
+                mix(d.len() as u64);
+                let stride = (d.len() / 64).max(1);
+                for x in d.iter().step_by(stride) {
+                    mix(x.to_bits() as u64);
                 }
             }
         }
     }
-    lanes
-        .iter()
-        .fold(0u64, |h, l| (h.rotate_left(5) ^ l).wrapping_mul(K))
+    h
 }
 
 impl FastActionHead {
