@@ -8,3 +8,4 @@ pub mod schedulers;
 pub mod models;
 pub mod tokenizers;
 pub mod text;
+pub mod plugin;

@@ -28,6 +28,7 @@ pub fn builtin_plugins() -> Vec<Box<dyn Plugin>> {
     vec![
         Box::new(zima_embodiments::BuiltinEmbodiments),
         Box::new(zima_models::schedulers::SchedulersPlugin),
+        Box::new(zima_models::plugin::ModelsPlugin),
         Box::new(zima_robot_so100::So100Plugin),
     ]
 }

@@ -52,6 +52,12 @@ fn check_reports_components_and_config_errors() {
     let (ok, out, err) = zima(&["check", "--config", &root("plugins/zima-robot-so100/configs/so100_pipeline.toml")]);
     assert!(ok, "{err}");
     assert!(out.contains("\"embodiment\": \"so100\""), "{out}");
+    // the shipped Slow/Fast model pipeline builds every role
+    let (ok, out, err) = zima(&["check", "--config", &root("configs/tiny_models.toml")]);
+    assert!(ok, "{err}");
+    for part in ["\"world_model\": \"slow-dit\"", "\"action_head\": \"fast-dit\"", "\"tokenizer\": \"causal-vae\"", "\"text_encoder\": \"byte-text\""] {
+        assert!(out.contains(part), "{out}");
+    }
     let dir = std::env::temp_dir().join(format!("zima-cli-cfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let bad = dir.join("bad.toml");

@@ -8,6 +8,7 @@
 //!   cache); [`interp`] is the channel interpolation that initialises Fast from Slow.
 
 pub mod cache;
+pub mod checkpoint;
 pub mod fast;
 pub mod interp;
 pub mod slow;

@@ -1,0 +1,199 @@
+//! The built-in model plugin: registers every model-side component of this crate by name.
+//!
+//! | section | component | keys (all optional) |
+//! |---|---|---|
+//! | `[world_model]` | `slow-dit` | `preset` (tiny\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
+//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads` |
+//! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (no Slow guidance) |
+//! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
+//! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed` |
+//! | `[text_encoder]` | `byte-text` | `preset` (width = the preset's text width), `checkpoint`, `seed` |
+//! | `[text_encoder]` | `precomputed-text` | `path` (required) |
+//!
+//! Paths are relative to the config file. A `checkpoint` carries its own configuration; a
+//! `preset` given with it must agree. `paper` without a checkpoint is refused (random 5B
+//! weights would allocate ~20 GB for nothing). `fast-dit` with `init = "from_slow"` starts from
+//! the Slow DiT of the same preset and seed (or `slow_checkpoint`), as SPEC §4 prescribes, and
+//! checks the pipeline's world model exports as many guidance layers as it reads.
+
+use std::path::PathBuf;
+
+use zima_core::config::{ComponentParams, ConfigError};
+use zima_core::model::{ActionHead, TextEncoder, Tokenizer, WorldModel};
+use zima_core::plugin::{BuildContext, Plugin, Registry, RegistryError};
+
+use crate::config::Config;
+use crate::models::{FastActionHead, FastDit, SlowDit, SlowWorldModel};
+use crate::text::{ByteTextConfig, ByteTextEncoder, PrecomputedText};
+use crate::tokenizers::{CausalVae, PatchTokenizer, VaeConfig};
+
+/// Plugin name.
+pub const PLUGIN_NAME: &str = "builtin-models";
+
+/// Registers `slow-dit`, `fast-dit`, `flow-head`, `patch`, `causal-vae`, `byte-text`,
+/// `precomputed-text`.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct ModelsPlugin;
+
+fn preset(p: &ComponentParams) -> Result<Config, ConfigError> {
+    let name: String = p.get_or("preset", "small".to_string())?;
+    Config::preset(&name).map_err(|e| p.invalid("preset", e))
+}
+
+fn threads(p: &ComponentParams) -> Result<usize, ConfigError> {
+    let t: usize = p.get_or("threads", 2)?;
+    if t == 0 {
+        return Err(p.invalid("threads", "must be ≥ 1"));
+    }
+    Ok(t)
+}
+
+fn path(p: &ComponentParams, key: &str) -> Result<Option<PathBuf>, ConfigError> {
+    Ok(p.opt::<String>(key)?.map(|s| p.resolve_path(&s)))
+}
+
+/// The configuration a checkpoint brings, checked against an explicit `preset`.
+fn agree(p: &ComponentParams, loaded: &Config) -> Result<(), ConfigError> {
+    if let Some(name) = p.opt::<String>("preset")? {
+        if name != loaded.name {
+            return Err(p.invalid(
+                "preset",
+                format!("'{name}' disagrees with the checkpoint's configuration '{}'", loaded.name),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn refuse_paper(p: &ComponentParams, cfg: &Config) -> Result<(), ConfigError> {
+    if cfg.name == "paper" {
+        return Err(p.invalid(
+            "preset",
+            "'paper' needs a trained `checkpoint` (random 5B weights would allocate ~20 GB)",
+        ));
+    }
+    Ok(())
+}
+
+fn build_slow(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
+    p.check_keys(&["preset", "checkpoint", "wan_checkpoint", "seed", "threads"])?;
+    let mut dit = match path(p, "checkpoint")? {
+        Some(ck) => {
+            let d = SlowDit::load(&ck).map_err(|e| p.invalid("checkpoint", e))?;
+            agree(p, d.config())?;
+            d
+        }
+        None => {
+            let cfg = preset(p)?;
+            refuse_paper(p, &cfg)?;
+            SlowDit::new(&cfg, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
+        }
+    };
+    if let Some(shards) = p.opt::<Vec<String>>("wan_checkpoint")? {
+        let paths: Vec<PathBuf> = shards.iter().map(|s| p.resolve_path(s)).collect();
+        let refs: Vec<&std::path::Path> = paths.iter().map(|p| p.as_path()).collect();
+        dit.load_wan(&refs).map_err(|e| p.invalid("wan_checkpoint", e))?;
+    }
+    Ok(dit)
+}
+
+fn build_fast(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<FastDit, ConfigError> {
+    p.check_keys(&["preset", "checkpoint", "init", "slow_checkpoint", "seed", "threads"])?;
+    let dit = match path(p, "checkpoint")? {
+        Some(ck) => {
+            let d = FastDit::load(&ck).map_err(|e| p.invalid("checkpoint", e))?;
+            agree(p, d.config())?;
+            d
+        }
+        None => {
+            let init: String = p.get_or("init", "from_slow".to_string())?;
+            match init.as_str() {
+                "from_slow" => {
+                    let slow = match path(p, "slow_checkpoint")? {
+                        Some(ck) => SlowDit::load(&ck).map_err(|e| p.invalid("slow_checkpoint", e))?,
+                        None => {
+                            let cfg = preset(p)?;
+                            refuse_paper(p, &cfg)?;
+                            SlowDit::new(&cfg, p.get_or("seed", 0u64)?)
+                                .map_err(|e| p.invalid("preset", e))?
+                        }
+                    };
+                    FastDit::from_slow(&slow).map_err(|e| p.invalid("init", e))?
+                }
+                "random" => {
+                    let cfg = preset(p)?;
+                    refuse_paper(p, &cfg)?;
+                    FastDit::new(&cfg, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
+                }
+                other => {
+                    return Err(p.invalid("init", format!("'{other}': expected from_slow or random")))
+                }
+            }
+        }
+    };
+    if let Some(wm) = ctx.world_model {
+        if wm.guidance_layers() != dit.config().guidance_layers {
+            return Err(p.invalid(
+                "preset",
+                format!(
+                    "reads {} guidance layers but the world model '{}' exports {}",
+                    dit.config().guidance_layers,
+                    wm.name(),
+                    wm.guidance_layers()
+                ),
+            ));
+        }
+    }
+    Ok(dit)
+}
+
+impl Plugin for ModelsPlugin {
+    fn name(&self) -> &str {
+        PLUGIN_NAME
+    }
+
+    fn build(&self, registry: &mut Registry) -> Result<(), RegistryError> {
+        registry.register::<dyn WorldModel>("slow-dit", |p, _ctx| {
+            let dit = build_slow(p)?;
+            Ok(Box::new(SlowWorldModel::new("slow-dit", dit, threads(p)?)))
+        })?;
+        registry.register::<dyn ActionHead>("fast-dit", |p, ctx| {
+            let dit = build_fast(p, ctx)?;
+            Ok(Box::new(FastActionHead::new("fast-dit", dit, threads(p)?)))
+        })?;
+        registry.register::<dyn Tokenizer>("patch", |p, _ctx| {
+            p.check_keys(&["stride"])?;
+            let stride: [usize; 3] = p.get_or("stride", [4, 8, 8])?;
+            Ok(Box::new(PatchTokenizer::new(stride).map_err(|e| p.invalid("stride", e))?))
+        })?;
+        registry.register::<dyn Tokenizer>("causal-vae", |p, _ctx| {
+            p.check_keys(&["preset", "hidden", "checkpoint", "seed"])?;
+            if let Some(ck) = path(p, "checkpoint")? {
+                return Ok(Box::new(CausalVae::load(&ck).map_err(|e| p.invalid("checkpoint", e))?));
+            }
+            let cfg = preset(p)?;
+            let hidden: usize = p.get_or("hidden", 256)?;
+            let vc = VaeConfig::for_video(&cfg.video, hidden).map_err(|e| p.invalid("preset", e))?;
+            let vae = CausalVae::new(vc, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?;
+            Ok(Box::new(vae))
+        })?;
+        registry.register::<dyn TextEncoder>("byte-text", |p, _ctx| {
+            p.check_keys(&["preset", "checkpoint", "seed"])?;
+            if let Some(ck) = path(p, "checkpoint")? {
+                return Ok(Box::new(
+                    ByteTextEncoder::load(&ck).map_err(|e| p.invalid("checkpoint", e))?,
+                ));
+            }
+            let cfg = preset(p)?;
+            let tc = ByteTextConfig::with_width(cfg.slow.text_dim);
+            let enc = ByteTextEncoder::new(tc, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?;
+            Ok(Box::new(enc))
+        })?;
+        registry.register::<dyn TextEncoder>("precomputed-text", |p, _ctx| {
+            p.check_keys(&["path"])?;
+            let file = p.resolve_path(&p.get::<String>("path")?);
+            Ok(Box::new(PrecomputedText::load(&file).map_err(|e| p.invalid("path", e))?))
+        })?;
+        Ok(())
+    }
+}
