@@ -4,13 +4,18 @@
 //! ([`builtin_registry`]), pipelines from config files, and the `zima` command-line tool
 //! (`src/bin/zima.rs`, subcommands in [`cli`]).
 //!
-//! The asynchronous Slow/Fast executor, the QP safety projection, ROS 2, MCAP recording and the
-//! policy server arrive with the runtime issue; this crate already owns the registry and CLI.
+//! * [`executor`] — the asynchronous Slow/Fast executor with real-time chunking;
+//! * [`safety`] / [`qp`] — the QP safety projection;
+//! * [`policy`] — a whole pipeline as one policy (images + state + prompt → native actions);
+//! * [`server`] — the openpi-protocol websocket policy server (`zima serve`);
+//! * [`recorder`] — MCAP recording; `ros2` (feature) — the ROS 2 bridge;
+//! * [`sim`] / [`datagen`] — the built-in simulator as a robot, expert data generation.
 #![warn(missing_docs)]
 
 pub mod cli;
 pub mod datagen;
 pub mod executor;
+pub mod policy;
 #[cfg(feature = "ros2")]
 pub mod ros2;
 pub mod qp;

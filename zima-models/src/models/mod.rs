@@ -10,12 +10,14 @@
 pub mod cache;
 pub mod checkpoint;
 pub mod fast;
+pub mod flow_head;
 pub mod interp;
 pub mod slow;
 pub mod tokens;
 pub mod tower;
 
 pub use fast::{FastActionHead, FastDit, FastGuidance, FastInputs};
+pub use flow_head::{FlowHead, FlowHeadConfig, FlowActionHead, FlowInputs};
 pub use slow::{SlowDit, SlowInputs, SlowPass, SlowWorldModel};
 
 use zima_core::array::Array;

@@ -56,6 +56,22 @@ enum Command {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+    /// Serve a pipeline's policy over the openpi websocket protocol (what `openpi-client`'s
+    /// `WebsocketClientPolicy` speaks), with `GET /healthz`. Prints `listening on HOST:PORT`.
+    Serve {
+        /// The pipeline config (TOML) with every model role and an optional `[policy]` section.
+        #[arg(long)]
+        config: PathBuf,
+        /// Address to bind.
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// Port (0 = any free port).
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Require this API key (`Authorization: Api-Key <key>`); also read from `ZIMA_API_KEY`.
+        #[arg(long)]
+        api_key: Option<String>,
+    },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
     Demo {
@@ -148,6 +164,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let reg = builtin_registry()?;
             let report = cli::pipeline::stats(&reg, &config, &files, horizon, &out)?;
             zima_runtime::say!("{}", serde_json::to_string(&report)?);
+        }
+        Command::Serve { config, host, port, api_key } => {
+            let reg = builtin_registry()?;
+            let policy = zima_runtime::policy::PipelinePolicy::from_config(&reg, &config)?;
+            let api_key = api_key.or_else(|| std::env::var("ZIMA_API_KEY").ok().filter(|k| !k.is_empty()));
+            let server = zima_runtime::server::PolicyServer::start(
+                std::sync::Arc::new(policy),
+                zima_runtime::server::ServerConfig { host, port, api_key, ..Default::default() },
+            )?;
+            zima_runtime::say!("listening on {}", server.addr());
+            server.wait();
         }
         Command::Demo { smoke, out, seed } => {
             let reg = builtin_registry()?;

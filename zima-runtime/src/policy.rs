@@ -1,0 +1,386 @@
+//! A complete policy from a pipeline config: images + state + instruction → native actions.
+//!
+//! [`PipelinePolicy`] wires the pipeline's embodiment, tokenizer, text encoder, world model
+//! (Slow), action head (Fast) and scheduler with the normaliser: one [`PipelinePolicy::act`]
+//! packs the camera images into the three-row canvas, encodes it, encodes the state (unified,
+//! normalised), embeds the instruction (cached per prompt), runs a Slow rollout for the
+//! guidance and a Fast chunk, denormalises and decodes the chunk into the robot's native
+//! actions. It is also the [`ServedPolicy`] behind `zima serve`.
+//!
+//! Settings come from an optional `[policy]` section:
+//! `view_size = [h, w]` (pixels of one canvas row; default the `small` preset's 64×64),
+//! `stats` (normaliser JSON; default identity — fine for untrained smoke models only),
+//! `slow_steps`, `fast_steps` (default 2), `seed` (default 0: the noise seeds of request `n` are
+//! `seed + n`, so a replay is deterministic).
+//! Construction runs one dry inference on blank inputs, so a mismatched tokenizer / model /
+//! view size fails at start-up naming the component, not at the first request.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+
+use anyhow::Context;
+use zima_core::array::Array;
+use zima_core::config::PipelineConfig;
+use zima_core::model::{FastRequest, SlowRequest};
+use zima_core::normalizer::Normalizer;
+use zima_core::observation::{CameraRole, CameraView, Canvas, CanvasSpec, Image, Timestamp};
+use zima_core::plugin::{Pipeline, Registry};
+
+use crate::server::{ArraySpec, ObsValue, ServedPolicy, ServerMetadata, SpecDtype};
+
+/// `[policy]` settings.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySettings {
+    /// Pixel size `[h, w]` of one canvas row.
+    #[serde(default = "default_view")]
+    pub view_size: [usize; 2],
+    /// Normaliser statistics (JSON written by `zima stats`).
+    #[serde(default)]
+    pub stats: Option<String>,
+    /// Slow denoising steps per rollout.
+    #[serde(default = "two")]
+    pub slow_steps: usize,
+    /// Fast denoising steps per chunk.
+    #[serde(default = "two")]
+    pub fast_steps: usize,
+    /// Base noise seed.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_view() -> [usize; 2] {
+    [64, 64]
+}
+
+fn two() -> usize {
+    2
+}
+
+impl Default for PolicySettings {
+    fn default() -> Self {
+        Self {
+            view_size: default_view(),
+            stats: None,
+            slow_steps: 2,
+            fast_steps: 2,
+            seed: 0,
+        }
+    }
+}
+
+/// One observation in native units.
+#[derive(Debug, Clone)]
+pub struct PolicyInput<'a> {
+    /// Camera images by role (missing roles become padded canvas rows).
+    pub images: Vec<(CameraRole, Image)>,
+    /// Native state (the embodiment's `state_names` order).
+    pub state: &'a [f64],
+    /// The instruction.
+    pub prompt: &'a str,
+    /// Observation time.
+    pub stamp: Timestamp,
+}
+
+/// The inference components of a pipeline (a [`Pipeline`] minus its training-only parts).
+pub struct PolicyParts {
+    /// Pipeline name.
+    pub name: String,
+    /// `[embodiment]`.
+    pub embodiment: Option<Box<dyn zima_core::embodiment::Embodiment>>,
+    /// `[tokenizer]`.
+    pub tokenizer: Option<Box<dyn zima_core::model::Tokenizer>>,
+    /// `[text_encoder]`.
+    pub text_encoder: Option<Box<dyn zima_core::model::TextEncoder>>,
+    /// `[world_model]`.
+    pub world_model: Option<Box<dyn zima_core::model::WorldModel>>,
+    /// `[action_head]`.
+    pub action_head: Option<Box<dyn zima_core::model::ActionHead>>,
+    /// `[scheduler]`.
+    pub scheduler: Option<Box<dyn zima_core::scheduler::Scheduler>>,
+}
+
+impl From<Pipeline> for PolicyParts {
+    fn from(p: Pipeline) -> Self {
+        Self {
+            name: p.name,
+            embodiment: p.embodiment,
+            tokenizer: p.tokenizer,
+            text_encoder: p.text_encoder,
+            world_model: p.world_model,
+            action_head: p.action_head,
+            scheduler: p.scheduler,
+        }
+    }
+}
+
+/// A pipeline ready to act.
+pub struct PipelinePolicy {
+    pipeline: PolicyParts,
+    settings: PolicySettings,
+    normalizer: Normalizer,
+    text_cache: Mutex<Option<(String, Array)>>,
+    requests: AtomicU64,
+}
+
+/// The image key of a camera role in the served observation.
+pub fn image_key(role: CameraRole) -> String {
+    let name = serde_json::to_value(role)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_else(|| format!("{role:?}").to_lowercase());
+    format!("observation/{name}")
+}
+
+impl PipelinePolicy {
+    /// Builds the pipeline of `config` with `registry` and checks it with a dry run.
+    pub fn from_config(registry: &Registry, config: &Path) -> anyhow::Result<PipelinePolicy> {
+        let cfg = PipelineConfig::from_file(config)?;
+        cfg.check_sections(&["policy", "topics", "train", "eval"])?;
+        let settings: PolicySettings = match cfg.section("policy") {
+            Some(p) => p.parse()?,
+            None => PolicySettings::default(),
+        };
+        let pipeline: PolicyParts = registry
+            .build_pipeline(&cfg)
+            .with_context(|| format!("building pipeline '{}'", cfg.name))?
+            .into();
+        for (part, what) in [
+            (pipeline.embodiment.is_some(), "embodiment"),
+            (pipeline.tokenizer.is_some(), "tokenizer"),
+            (pipeline.text_encoder.is_some(), "text_encoder"),
+            (pipeline.world_model.is_some(), "world_model"),
+            (pipeline.action_head.is_some(), "action_head"),
+            (pipeline.scheduler.is_some(), "scheduler"),
+        ] {
+            if !part {
+                anyhow::bail!("{}: a policy needs a [{what}] section", cfg.file);
+            }
+        }
+        let emb_name = pipeline.embodiment.as_ref().map(|e| e.name().to_string()).unwrap_or_default();
+        let normalizer = match &settings.stats {
+            Some(s) => {
+                let path = cfg.dir().join(s);
+                let n = Normalizer::load(&path)?;
+                n.check_embodiment(&emb_name)?;
+                n
+            }
+            None => Normalizer::identity(&emb_name),
+        };
+        let policy = PipelinePolicy {
+            pipeline,
+            settings,
+            normalizer,
+            text_cache: Mutex::new(None),
+            requests: AtomicU64::new(0),
+        };
+        policy.dry_run().with_context(|| format!("{}: the pipeline does not run", cfg.file))?;
+        policy.requests.store(0, Ordering::SeqCst);
+        Ok(policy)
+    }
+
+    fn dry_run(&self) -> anyhow::Result<()> {
+        let emb = self.embodiment()?;
+        let [h, w] = self.settings.view_size;
+        let images = emb
+            .camera_roles()
+            .into_iter()
+            .map(|r| Ok((r, Image::new("dry", w, h, vec![0; h * w * 3])?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let state = vec![0.0; emb.state_names().len()];
+        self.act(&PolicyInput {
+            images,
+            state: &state,
+            prompt: "dry run",
+            stamp: Timestamp(0),
+        })?;
+        Ok(())
+    }
+
+    /// The components.
+    pub fn parts(&self) -> &PolicyParts {
+        &self.pipeline
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &PolicySettings {
+        &self.settings
+    }
+
+    fn embodiment(&self) -> anyhow::Result<&dyn zima_core::embodiment::Embodiment> {
+        self.pipeline.embodiment.as_deref().context("the pipeline has no embodiment")
+    }
+
+    /// Native action dimension and horizon `[H, D]`.
+    pub fn action_shape(&self) -> [usize; 2] {
+        let h = self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0);
+        let d = self.pipeline.embodiment.as_ref().map(|e| e.action_spec().len()).unwrap_or(0);
+        [h, d]
+    }
+
+    fn text(&self, prompt: &str) -> anyhow::Result<Array> {
+        if let Ok(guard) = self.text_cache.lock() {
+            if let Some((p, a)) = guard.as_ref() {
+                if p == prompt {
+                    return Ok(a.clone());
+                }
+            }
+        }
+        let enc = self
+            .pipeline
+            .text_encoder
+            .as_deref()
+            .context("no text encoder")?;
+        let a = enc.encode(prompt)?;
+        if let Ok(mut guard) = self.text_cache.lock() {
+            *guard = Some((prompt.to_string(), a.clone()));
+        }
+        Ok(a)
+    }
+
+    /// One observation → a native chunk `[H·D]` (row-major, f64).
+    pub fn act(&self, input: &PolicyInput<'_>) -> anyhow::Result<Vec<f64>> {
+        let p = &self.pipeline;
+        let (Some(emb), Some(tok), Some(wm), Some(head), Some(sched)) = (
+            p.embodiment.as_deref(),
+            p.tokenizer.as_deref(),
+            p.world_model.as_deref(),
+            p.action_head.as_deref(),
+            p.scheduler.as_deref(),
+        ) else {
+            anyhow::bail!("the pipeline lacks a component a policy needs");
+        };
+        let n = self.requests.fetch_add(1, Ordering::SeqCst);
+        let [rh, rw] = self.settings.view_size;
+        let views: Vec<CameraView> = input
+            .images
+            .iter()
+            .map(|(role, image)| CameraView {
+                name: image_key(*role),
+                role: *role,
+                image: image.clone(),
+                stamp: input.stamp,
+            })
+            .collect();
+        let canvas = Canvas::pack(
+            CanvasSpec {
+                width: rw,
+                row_height: rh,
+                pad_value: -1.0,
+            },
+            &views,
+        )?;
+        let frame = Array::new(vec![1, 3, 3 * rh, rw], canvas.pixels.clone())?;
+        let latents = tok.encode_views(&frame, canvas.view_mask)?;
+        let mut state = emb.encode_state(input.state)?;
+        self.normalizer.normalize_state(&mut state);
+        let text = self.text(input.prompt)?;
+        let seed = self.settings.seed.wrapping_add(n);
+        let slow = wm.rollout(
+            &SlowRequest {
+                context: &latents,
+                view_mask: canvas.view_mask,
+                state: Some(&state),
+                text: &text,
+                steps: self.settings.slow_steps,
+                seed,
+                observed_at: input.stamp,
+            },
+            sched,
+        )?;
+        let mut chunk = head.predict(
+            &FastRequest {
+                observation: &latents,
+                view_mask: canvas.view_mask,
+                state: &state,
+                text: &text,
+                guidance: head.uses_guidance().then_some(slow.guidance.as_ref()),
+                prefix: &[],
+                steps: self.settings.fast_steps,
+                seed: seed ^ 0x9e37_79b9_7f4a_7c15,
+            },
+            sched,
+        )?;
+        self.normalizer.denormalize_chunk(&mut chunk);
+        let native = emb.decode_actions_relative(&chunk, input.state)?;
+        if native.values.iter().any(|v| !v.is_finite()) {
+            anyhow::bail!("the policy produced non-finite actions");
+        }
+        Ok(native.values)
+    }
+}
+
+impl ServedPolicy for PipelinePolicy {
+    fn metadata(&self) -> ServerMetadata {
+        let [h, w] = self.settings.view_size;
+        let mut spec = BTreeMap::new();
+        let (roles, state_len, name) = match self.pipeline.embodiment.as_deref() {
+            Some(e) => (e.camera_roles(), e.state_names().len(), e.name().to_string()),
+            None => (Vec::new(), 0, String::new()),
+        };
+        for role in roles {
+            spec.insert(
+                image_key(role),
+                ArraySpec {
+                    shape: vec![h, w, 3],
+                    dtype: SpecDtype::Uint8,
+                },
+            );
+        }
+        spec.insert(
+            "observation/state".into(),
+            ArraySpec {
+                shape: vec![state_len],
+                dtype: SpecDtype::Float32,
+            },
+        );
+        spec.insert(
+            "prompt".into(),
+            ArraySpec {
+                shape: vec![],
+                dtype: SpecDtype::Str,
+            },
+        );
+        ServerMetadata {
+            observation_spec: spec,
+            action_shape: self.action_shape(),
+            embodiment: name,
+            policy: self.pipeline.name.clone(),
+        }
+    }
+
+    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, String> {
+        let emb = self.embodiment().map_err(|e| e.to_string())?;
+        let mut images = Vec::new();
+        for role in emb.camera_roles() {
+            let key = image_key(role);
+            match obs.get(&key) {
+                Some(ObsValue::U8 { shape, data }) if shape.len() == 3 && shape[2] == 3 => {
+                    let img = Image::new(&key, shape[1], shape[0], data.clone()).map_err(|e| e.to_string())?;
+                    images.push((role, img));
+                }
+                Some(_) => return Err(format!("'{key}' must be a uint8 [H, W, 3] image")),
+                None => {} // a missing camera is a padded canvas row
+            }
+        }
+        let state: Vec<f64> = match obs.get("observation/state") {
+            Some(ObsValue::F32 { data, .. }) => data.iter().map(|v| *v as f64).collect(),
+            _ => return Err("'observation/state' (float32) is required".into()),
+        };
+        let prompt = match obs.get("prompt") {
+            Some(ObsValue::Str(s)) => s.clone(),
+            _ => String::new(),
+        };
+        let out = self
+            .act(&PolicyInput {
+                images,
+                state: &state,
+                prompt: &prompt,
+                stamp: Timestamp(0),
+            })
+            .map_err(|e| format!("{e:#}"))?;
+        Ok(out.into_iter().map(|v| v as f32).collect())
+    }
+}
