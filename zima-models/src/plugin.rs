@@ -4,7 +4,7 @@
 //! |---|---|---|
 //! | `[world_model]` | `slow-dit` | `preset` (tiny\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
 //! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads` |
-//! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (no Slow guidance) |
+//! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
 //! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed` |
 //! | `[text_encoder]` | `byte-text` | `preset` (width = the preset's text width), `checkpoint`, `seed` |
@@ -23,7 +23,9 @@ use zima_core::model::{ActionHead, TextEncoder, Tokenizer, WorldModel};
 use zima_core::plugin::{BuildContext, Plugin, Registry, RegistryError};
 
 use crate::config::Config;
-use crate::models::{FastActionHead, FastDit, SlowDit, SlowWorldModel};
+use crate::models::{
+    FastActionHead, FastDit, FlowActionHead, FlowHead, FlowHeadConfig, SlowDit, SlowWorldModel,
+};
 use crate::text::{ByteTextConfig, ByteTextEncoder, PrecomputedText};
 use crate::tokenizers::{CausalVae, PatchTokenizer, VaeConfig};
 
@@ -160,6 +162,22 @@ impl Plugin for ModelsPlugin {
         registry.register::<dyn ActionHead>("fast-dit", |p, ctx| {
             let dit = build_fast(p, ctx)?;
             Ok(Box::new(FastActionHead::new("fast-dit", dit, threads(p)?)))
+        })?;
+        registry.register::<dyn ActionHead>("flow-head", |p, _ctx| {
+            p.check_keys(&["preset", "checkpoint", "seed", "threads"])?;
+            let head = match path(p, "checkpoint")? {
+                Some(ck) => {
+                    let h = FlowHead::load(&ck).map_err(|e| p.invalid("checkpoint", e))?;
+                    agree(p, h.family())?;
+                    h
+                }
+                None => {
+                    let cfg = preset(p)?;
+                    let fc = FlowHeadConfig::for_config(&cfg);
+                    FlowHead::new(&fc, &cfg, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
+                }
+            };
+            Ok(Box::new(FlowActionHead::new("flow-head", head, threads(p)?)))
         })?;
         registry.register::<dyn Tokenizer>("patch", |p, _ctx| {
             p.check_keys(&["stride"])?;
