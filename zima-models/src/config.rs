@@ -307,6 +307,11 @@ pub struct Config {
     pub action: ActionConfig,
     /// Slow layers whose video K/V are exported to Fast (`N`; one per Fast block).
     pub guidance_layers: usize,
+    /// Text tokens the models see: a shorter instruction embedding is zero-padded to this
+    /// length (as Wan pads its umT5 features to 512, with no cross-attention mask), a longer
+    /// one truncated, so training batches and inference see the same context. 0 = as given.
+    #[serde(default)]
+    pub text_len: usize,
 }
 
 impl Config {
@@ -349,6 +354,7 @@ impl Config {
                 horizon: 8,
             },
             guidance_layers: 1,
+            text_len: 16,
         }
     }
 
@@ -393,6 +399,7 @@ impl Config {
                 horizon: 24,
             },
             guidance_layers: 4,
+            text_len: 32,
         }
     }
 
@@ -438,6 +445,7 @@ impl Config {
                 horizon: 24,
             },
             guidance_layers: 12,
+            text_len: 512,
         }
     }
 

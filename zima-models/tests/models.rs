@@ -586,7 +586,7 @@ fn cached_sampling_equals_the_full_pass() {
                     state: Some(Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap()),
                     action: Some(Tensor::from_vec(a, &[1, na, 2 * A]).unwrap()),
                     timesteps: &ts,
-                    text: Tensor::from_vec(txt.data().to_vec(), &[1, 3, cfg.slow.text_dim]).unwrap(),
+                    text: Tensor::from_vec(zima_models::models::pad_text(txt.data(), 3, cfg.slow.text_dim, cfg.text_len), &[1, cfg.text_len, cfg.slow.text_dim]).unwrap(),
                 },
                 cfg.guidance_layers,
             )
@@ -653,7 +653,7 @@ fn cached_sampling_equals_the_full_pass() {
             state: Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap(),
             action: Tensor::from_vec(a, &[1, h, 2 * A]).unwrap(),
             timesteps: &ts,
-            text: Tensor::from_vec(txt.data().to_vec(), &[1, 3, cfg.fast.text_dim]).unwrap(),
+            text: Tensor::from_vec(zima_models::models::pad_text(txt.data(), 3, cfg.fast.text_dim, cfg.text_len), &[1, cfg.text_len, cfg.fast.text_dim]).unwrap(),
         };
         let v = fast_dit.forward(&mut g, &inp, Some(&gd)).unwrap();
         Ok(g.value(v).unwrap().to_vec()[A..].to_vec())

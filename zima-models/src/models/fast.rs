@@ -432,6 +432,7 @@ pub(crate) fn head_request(
     req: &FastRequest<'_>,
     geo: &PatchGeometry,
     text_dim: usize,
+    text_len: usize,
     horizon: usize,
 ) -> std::result::Result<HeadRequest, ModelError> {
     let os = req.observation.shape();
@@ -477,7 +478,7 @@ pub(crate) fn head_request(
         obs,
         obs_tokens: geo.tokens_per_frame(),
         state,
-        text: check_text(name, req.text, text_dim)?,
+        text: check_text(name, req.text, text_dim, text_len)?,
         mask: req.state.mask,
         prefix,
     })
@@ -555,7 +556,7 @@ impl ActionHead for FastActionHead {
         let cfg = &self.dit.cfg;
         let h = cfg.action.horizon;
         let geo = self.dit.geometry();
-        let hr = head_request(&self.name, req, &geo, cfg.fast.text_dim, h)?;
+        let hr = head_request(&self.name, req, &geo, cfg.fast.text_dim, cfg.text_len, h)?;
         let p = hr.prefix.len() / A;
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
         if let Some(gd) = req.guidance {

@@ -33,8 +33,14 @@ pub(crate) fn backend_err(model: &str, e: EngineError) -> ModelError {
     }
 }
 
-/// A `[L, E]` text embedding as a `[1, L, E]` tensor, checked.
-pub(crate) fn check_text(model: &str, text: &Array, width: usize) -> Result<Tensor, ModelError> {
+/// A `[L, E]` text embedding as a `[1, L', E]` tensor, checked; zero-padded or truncated to
+/// `text_len` tokens when it is non-zero ([`crate::config::Config::text_len`]).
+pub(crate) fn check_text(
+    model: &str,
+    text: &Array,
+    width: usize,
+    text_len: usize,
+) -> Result<Tensor, ModelError> {
     let s = text.shape();
     if s.len() != 2 || s[1] != width || s[0] == 0 {
         return Err(ModelError::Shape {
@@ -50,5 +56,18 @@ pub(crate) fn check_text(model: &str, text: &Array, width: usize) -> Result<Tens
             tensor: "text".into(),
         });
     }
-    Tensor::from_vec(text.data().to_vec(), &[1, s[0], s[1]]).map_err(|e| backend_err(model, e))
+    let data = pad_text(text.data(), s[0], width, text_len);
+    let l = data.len() / width;
+    Tensor::from_vec(data, &[1, l, width]).map_err(|e| backend_err(model, e))
+}
+
+/// `[L, E]` values zero-padded / truncated to `text_len` rows (unchanged when 0).
+pub fn pad_text(values: &[f32], rows: usize, width: usize, text_len: usize) -> Vec<f32> {
+    if text_len == 0 {
+        return values[..rows * width].to_vec();
+    }
+    let keep = rows.min(text_len);
+    let mut out = values[..keep * width].to_vec();
+    out.resize(text_len * width, 0.0);
+    out
 }

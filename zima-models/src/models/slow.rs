@@ -337,7 +337,7 @@ impl WorldModel for SlowWorldModel {
                 return Err(non_finite("state"));
             }
         }
-        let text = check_text(&self.name, req.text, cfg.slow.text_dim)?;
+        let text = check_text(&self.name, req.text, cfg.slow.text_dim, cfg.text_len)?;
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
         let layout = self
             .dit

@@ -1,0 +1,269 @@
+//! Fast action-head training (SPEC §4–5, stage III): Slow frozen, action-only flow matching
+//! with the RTC offset (already applied to the sample) and a committed clean prefix.
+
+use std::collections::BTreeMap;
+
+use zima_core::model::{Guidance, SlowRequest, WorldModel};
+use zima_core::observation::Timestamp;
+use zima_models::engine::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use zima_models::engine::{Cpu, Graph, Tensor};
+use zima_models::models::slow::layout_timesteps;
+use zima_models::models::tokens::{vector_token, A};
+use zima_models::models::{FastDit, FastGuidance, FastInputs, SlowWorldModel};
+use zima_models::schedulers::UniPcScheduler;
+use zima_models::sequence::Stream;
+
+use super::slow::text_batch;
+use super::{draw_sigma, step_rng, FastSample, StepReport, TrainError};
+
+/// Fast training settings.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FastTrainConfig {
+    /// Learning-rate schedule.
+    pub schedule: LrSchedule,
+    /// Shift of the training σ distribution (and of the Slow rollout's schedule).
+    pub shift: f64,
+    /// Global gradient-norm clip.
+    pub clip_norm: f32,
+    /// AdamW weight decay.
+    pub weight_decay: f32,
+    /// Longest committed prefix drawn (`p ∈ [0, max_prefix]`, at most valid − 1).
+    pub max_prefix: usize,
+    /// Denoising steps of the Slow rollout that supplies the guidance (one of its steps is drawn).
+    pub guidance_steps: usize,
+    /// Seed of the per-step randomness.
+    pub seed: u64,
+}
+
+impl Default for FastTrainConfig {
+    fn default() -> Self {
+        Self {
+            schedule: LrSchedule::WarmupConstant {
+                peak: 1e-4,
+                warmup: 100,
+            },
+            shift: 5.0,
+            clip_norm: 1.0,
+            weight_decay: 0.01,
+            max_prefix: 8,
+            guidance_steps: 2,
+            seed: 0,
+        }
+    }
+}
+
+/// Trains a [`FastDit`] against a frozen Slow world model.
+pub struct FastTrainer {
+    /// The network being trained.
+    pub fast: FastDit,
+    /// The frozen Slow branch (inference only; no gradient reaches it).
+    pub slow: SlowWorldModel,
+    /// Its optimiser.
+    pub opt: AdamW,
+    /// Settings.
+    pub cfg: FastTrainConfig,
+    cpu: Cpu,
+}
+
+fn bad(index: usize, message: impl Into<String>) -> TrainError {
+    TrainError::Sample {
+        index,
+        message: message.into(),
+    }
+}
+
+/// A batch-1 guidance concatenated over a group into `[B, Tg, Ds]` per layer.
+fn stack_guidance(parts: &[FastGuidance]) -> Result<FastGuidance, TrainError> {
+    let first = parts.first().ok_or_else(|| bad(0, "empty group"))?;
+    let mut layers = Vec::with_capacity(first.layers.len());
+    for l in 0..first.layers.len() {
+        let ks: Vec<&Tensor> = parts.iter().map(|p| &p.layers[l].0).collect();
+        let vs: Vec<&Tensor> = parts.iter().map(|p| &p.layers[l].1).collect();
+        layers.push((Tensor::concat(&ks, 0)?, Tensor::concat(&vs, 0)?));
+    }
+    Ok(FastGuidance {
+        layers,
+        positions: first.positions.clone(),
+        valid: first.valid.clone(),
+    })
+}
+
+impl FastTrainer {
+    /// A trainer for `fast` reading the guidance of `slow`; `threads` CPU threads.
+    pub fn new(fast: FastDit, slow: SlowWorldModel, cfg: FastTrainConfig, threads: usize) -> Self {
+        let opt = AdamW::new(AdamWConfig {
+            weight_decay: cfg.weight_decay,
+            ..AdamWConfig::default()
+        });
+        Self {
+            fast,
+            slow,
+            opt,
+            cfg,
+            cpu: Cpu::new(threads),
+        }
+    }
+
+    /// The guidance of the frozen Slow for one sample (a rollout from its context).
+    pub fn guidance(&self, s: &FastSample, seed: u64) -> Result<Guidance, TrainError> {
+        let sched = UniPcScheduler::new(self.cfg.shift).map_err(|e| bad(0, e.to_string()))?;
+        let out = self.slow.rollout(
+            &SlowRequest {
+                context: &s.slow_context,
+                view_mask: s.view_mask,
+                state: Some(&s.slow_state),
+                text: &s.text,
+                steps: self.cfg.guidance_steps.max(1),
+                seed,
+                observed_at: Timestamp(0),
+            },
+            &sched,
+        )?;
+        Ok((*out.guidance).clone())
+    }
+
+    fn groups(&self, batch: &[FastSample]) -> Vec<Vec<usize>> {
+        let mut map: BTreeMap<(u8, usize), Vec<usize>> = BTreeMap::new();
+        for (i, s) in batch.iter().enumerate() {
+            let bits = (0..3).fold(0u8, |a, v| a | ((s.view_mask.get(v) as u8) << v));
+            let valid = s.actions.step_mask.iter().take_while(|v| **v).count();
+            map.entry((bits, valid)).or_default().push(i);
+        }
+        map.into_values().collect()
+    }
+
+    /// The loss of one group: `(loss, value)`; `train` records the tape.
+    fn group_loss(
+        &self,
+        g: &mut Graph,
+        batch: &[FastSample],
+        idx: &[usize],
+        rng: &mut zima_models::engine::Rng,
+    ) -> Result<(zima_models::engine::Var, f32), TrainError> {
+        let cfg = self.fast.config();
+        let geo = self.fast.geometry();
+        let dz = geo.token_dim();
+        let h = cfg.action.horizon;
+        let first = &batch[idx[0]];
+        let valid = first.actions.step_mask.iter().take_while(|v| **v).count();
+        if valid == 0 {
+            return Err(bad(idx[0], "no valid action step"));
+        }
+        let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| first.view_mask.get(v)).collect();
+        let layout = self.fast.layout(valid, &view_valid)?;
+        let b = idx.len();
+        let (mut obs, mut state, mut act, mut target, mut mask, mut ts) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut guides = Vec::with_capacity(b);
+        for &i in idx {
+            let s = &batch[i];
+            let os = s.obs.shape();
+            if os != [geo.channels, 1, geo.height, geo.width] {
+                return Err(bad(i, format!("observation {os:?}, expected [{}, 1, {}, {}]", geo.channels, geo.height, geo.width)));
+            }
+            if s.actions.horizon() != h {
+                return Err(bad(i, format!("{} actions, expected {h}", s.actions.horizon())));
+            }
+            if s.actions.check_finite().is_err() || s.state.check_finite().is_err() || !s.obs.all_finite() {
+                return Err(bad(i, "non-finite input"));
+            }
+            geo.patchify(s.obs.data(), 1, 0..1, &mut obs)?;
+            vector_token(&s.state.values, s.state.mask, &mut state);
+            let p = rng.below((self.cfg.max_prefix.min(valid - 1) + 1) as u64) as usize;
+            let sigma = draw_sigma(rng, self.cfg.shift);
+            for k in 0..h {
+                let a = s.actions.step(k);
+                let mut tok = vec![0.0f32; A];
+                for (d, x) in a.iter().enumerate() {
+                    let supervised = k >= p && k < valid && s.actions.mask.get(d);
+                    if k < p {
+                        tok[d] = *x;
+                        target.push(0.0);
+                    } else if k < valid {
+                        let e = rng.normal() as f32;
+                        tok[d] = (1.0 - sigma) * x + sigma * e;
+                        target.push(e - x);
+                    } else {
+                        target.push(0.0);
+                    }
+                    mask.push(if supervised { 1.0 } else { 0.0 });
+                }
+                vector_token(&tok, s.actions.mask, &mut act);
+            }
+            let mut t = layout_timesteps(&layout, |st, _| if st == Stream::Action { sigma } else { 0.0 });
+            let a0 = layout.offsets()[2];
+            for v in t.iter_mut().skip(a0).take(p) {
+                *v = 0.0;
+            }
+            ts.extend(t);
+            let gseed = rng.next_u64();
+            let gd = self.guidance(s, gseed)?;
+            let j = rng.below(gd.steps.len().max(1) as u64) as usize;
+            guides.push(FastGuidance::from_guidance(&gd, j)?);
+        }
+        let to = geo.tokens_per_frame();
+        let texts: Vec<(usize, &zima_core::array::Array)> = idx.iter().map(|&i| (i, &batch[i].text)).collect();
+        let inp = FastInputs {
+            layout: &layout,
+            obs: Tensor::from_vec(obs, &[b, to, dz])?,
+            state: Tensor::from_vec(state, &[b, 1, 2 * A])?,
+            action: Tensor::from_vec(act, &[b, h, 2 * A])?,
+            timesteps: &ts,
+            text: text_batch(&texts, cfg.fast.text_dim, cfg.text_len)?,
+        };
+        let gd = stack_guidance(&guides)?;
+        let v = self.fast.forward(g, &inp, Some(&gd))?;
+        let t = g.constant("target", Tensor::from_vec(target, &[b, h, A])?)?;
+        let loss = g.masked_mse(v, t, &Tensor::from_vec(mask, &[b, h, A])?)?;
+        let value = g.value(loss)?.item()?;
+        Ok((loss, value))
+    }
+
+    /// One optimiser step.
+    pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<StepReport, TrainError> {
+        if batch.is_empty() {
+            return Err(bad(0, "empty batch"));
+        }
+        let mut rng = step_rng(self.cfg.seed, step);
+        self.fast.store_mut().zero_grad();
+        let mut total = 0.0f32;
+        for idx in self.groups(batch) {
+            let w = idx.len() as f32 / batch.len() as f32;
+            let mut g = Graph::new(&self.cpu);
+            let (l, v) = self.group_loss(&mut g, batch, &idx, &mut rng)?;
+            total += w * v;
+            let l = g.scale(l, w)?;
+            g.backward(l, self.fast.store_mut())?;
+        }
+        let grad_norm = clip_grad_norm(self.fast.store_mut(), self.cfg.clip_norm)?;
+        let lr = self.cfg.schedule.lr(step);
+        self.opt.step(self.fast.store_mut(), lr)?;
+        Ok(StepReport {
+            loss: total,
+            loss_vid: 0.0,
+            loss_act: total,
+            grad_norm,
+            lr,
+        })
+    }
+
+    /// The loss on `batch` without updating (noise of `seed`).
+    pub fn eval(&self, batch: &[FastSample], seed: u64) -> Result<StepReport, TrainError> {
+        let mut rng = step_rng(seed, u64::MAX);
+        let mut total = 0.0f32;
+        for idx in self.groups(batch) {
+            let w = idx.len() as f32 / batch.len().max(1) as f32;
+            let mut g = Graph::no_grad(&self.cpu);
+            let (_, v) = self.group_loss(&mut g, batch, &idx, &mut rng)?;
+            total += w * v;
+        }
+        Ok(StepReport {
+            loss: total,
+            loss_vid: 0.0,
+            loss_act: total,
+            grad_norm: 0.0,
+            lr: 0.0,
+        })
+    }
+}

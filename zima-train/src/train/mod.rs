@@ -1,0 +1,85 @@
+//! The training loops of SPEC §5: flow matching for the Slow world model (stages I–III) and
+//! for the Fast action head (Slow frozen, RTC offset + committed prefix).
+//!
+//! Legend: `B` batch, `K` transitions of a clip, `fpb` latent frames per block, `Cz` latent
+//! channels, `H` action horizon, `na = H/K` actions per transition, `A = 100`.
+//!
+//! # Flow matching (SPEC §5)
+//! `x_σ = (1 − σ)·x + σ·ε`, target velocity `v = ε − x`, masked MSE. The noise level of a
+//! training block is `σ = s·u / (1 + (s − 1)·u)` with `u ~ U(0, 1)` and the sampler's shift `s`
+//! (**decision**: the same shifted distribution the σ schedule uses at inference, so training
+//! spends its effort where sampling does).
+//! * **Slow** ([`slow::SlowTrainer`]): every transition `i` of a clip draws its own `σ_i`, shared
+//!   by its video target `z_i` and its actions `a_i` (coupled noise); the block-causal layout
+//!   teacher-forces all `K` transitions in one pass. Loss `λ_vid·L_vid + λ_act·L_act`: `L_vid`
+//!   over the target tokens of valid views, `L_act` over valid action slots. Stage I
+//!   (`video_only`) drops the state/action streams and `L_act`.
+//! * **Fast** ([`fast::FastTrainer`]): the Slow DiT is frozen and supplies the guidance (its
+//!   per-layer video K/V from a rollout on the sample's context, one of its denoising steps
+//!   drawn at random); the sample's chunk is already shifted by the RTC offset δ (the last δ
+//!   steps are padding); a prefix of `p ∈ [0, max_prefix]` steps is given clean (σ = 0) and only
+//!   the suffix is noised and supervised.
+//!
+//! Batches mix samples of different view validity or padding: they are grouped by layout and
+//! the groups' gradients accumulated (each weighted by its share of the batch).
+//!
+//! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
+//! checkpoint at step `n` draws exactly what the uninterrupted run drew.
+
+pub mod fast;
+pub mod sample;
+pub mod slow;
+
+pub use fast::{FastTrainConfig, FastTrainer};
+pub use sample::{FastSample, SlowSample};
+pub use slow::{SlowTrainConfig, SlowTrainer};
+
+use zima_models::engine::Rng;
+
+/// The report of one optimiser step.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct StepReport {
+    /// Total loss.
+    pub loss: f32,
+    /// Video part (0 when absent).
+    pub loss_vid: f32,
+    /// Action part (0 when absent).
+    pub loss_act: f32,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Learning rate used.
+    pub lr: f32,
+}
+
+/// Training errors.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The compute engine failed.
+    #[error("{0}")]
+    Engine(#[from] zima_models::engine::EngineError),
+    /// A sample does not fit the model.
+    #[error("training sample {index}: {message}")]
+    Sample {
+        /// Sample index in the batch.
+        index: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// A model call failed.
+    #[error("{0}")]
+    Model(#[from] zima_core::model::ModelError),
+}
+
+/// The generator of step `step` of a run seeded with `seed`.
+pub fn step_rng(seed: u64, step: u64) -> Rng {
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    Rng::new(z ^ (z >> 31))
+}
+
+/// A training σ from the shifted distribution (see the module docs).
+pub fn draw_sigma(rng: &mut Rng, shift: f64) -> f32 {
+    let u = rng.uniform();
+    (shift * u / (1.0 + (shift - 1.0) * u)) as f32
+}
