@@ -7,5 +7,7 @@
 #![warn(missing_docs)]
 
 pub mod data;
+pub mod run;
+pub mod train;
 
 pub use data::DataError;

@@ -176,3 +176,91 @@ fn a_step_is_a_pure_function_of_weights_batch_and_step() {
     };
     assert_eq!(run(), run());
 }
+
+/// Fast samples whose actions are bimodal given the observation (pairs of samples share the
+/// observation, a hidden coin adds ±0.8):
+/// few-step sampling of such a flow lands between the modes, which is what distillation fixes.
+fn fast_data(cfg: &Config, range: std::ops::Range<u64>) -> Vec<FastSample> {
+    let geo = geometry(cfg);
+    let h = cfg.action.horizon;
+    let m = mask();
+    range
+        .map(|n| {
+            let c = clip(cfg, n / 2, false);
+            let frame = |t: usize| {
+                let per = geo.height * geo.width;
+                let frames = c.latents.shape()[1];
+                let mut v = Vec::new();
+                for ch in 0..geo.channels {
+                    let off = (ch * frames + t) * per;
+                    v.extend_from_slice(&c.latents.data()[off..off + per]);
+                }
+                Array::new(vec![geo.channels, 1, geo.height, geo.width], v).unwrap()
+            };
+            let st = c.states.as_ref().unwrap()[0].clone();
+            let mut chunk = ActionChunk::zeros(h, m);
+            for k in 0..h {
+                for d in m.indices() {
+                    let coin = if n % 2 == 0 { 0.8 } else { -0.8 };
+                    chunk.step_mut(k)[d] = 0.3 * st.values[d] + coin + 0.05 * k as f32;
+                }
+            }
+            FastSample { slow_context: frame(0), slow_state: st.clone(), obs: frame(1), view_mask: ViewMask::ALL, state: st, actions: chunk, text: c.text.clone() }
+        })
+        .collect()
+}
+
+/// Mean squared distance (valid dims) of a head's 2-step chunks from the teacher's 8-step
+/// chunks for the same noise seeds and guidance.
+fn distance_to_teacher(student: &FastDit, teacher: &FastDit, tr: &FastTrainer, held: &[FastSample]) -> f32 {
+    use zima_core::model::{ActionHead, FastRequest};
+    use zima_models::models::FastActionHead;
+    use zima_models::schedulers::UniPcScheduler;
+    let sched = UniPcScheduler::new(5.0).unwrap();
+    let s = FastActionHead::new("student", student.clone(), 1);
+    let t = FastActionHead::new("teacher", teacher.clone(), 1);
+    let mut acc = 0.0;
+    let mut n = 0.0;
+    for (i, smp) in held.iter().enumerate() {
+        let gd = tr.guidance(smp, 1000 + i as u64).unwrap();
+        for seed in 0..4u64 {
+            let req = |steps| FastRequest { observation: &smp.obs, view_mask: smp.view_mask, state: &smp.state, text: &smp.text, guidance: Some(&gd), prefix: &[], steps, seed };
+            let a = s.predict(&req(2), &sched).unwrap();
+            let b = t.predict(&req(8), &sched).unwrap();
+            for k in 0..a.horizon() {
+                for d in smp.state.mask.indices() {
+                    let e = a.step(k)[d] - b.step(k)[d];
+                    acc += e * e;
+                    n += 1.0;
+                }
+            }
+        }
+    }
+    acc / n
+}
+
+#[test]
+fn dmd_two_step_student_beats_the_undistilled_model_at_two_steps() {
+    use zima_train::train::{DmdConfig, FastDmd};
+    let cfg = Config::tiny();
+    let slow = SlowDit::new(&cfg, 1).unwrap();
+    let data = fast_data(&cfg, 0..8);
+    let held = fast_data(&cfg, 20..22);
+    let tc = FastTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, max_prefix: 0, seed: 5, ..Default::default() };
+    let mut tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), SlowWorldModel::new("slow-dit", slow, 1), tc, 1);
+    for step in 0..400u64 {
+        let batch: Vec<FastSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
+        tr.step(&batch, step).unwrap();
+    }
+    let teacher = tr.fast.clone();
+    let before = distance_to_teacher(&teacher, &teacher, &tr, &held);
+    let mut dmd = FastDmd::new(tr, DmdConfig { schedule: LrSchedule::Constant { lr: 2e-4 }, fake_schedule: LrSchedule::Constant { lr: 1e-3 }, seed: 8, ..Default::default() });
+    for step in 0..80u64 {
+        let batch: Vec<FastSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
+        let r = dmd.step(&batch, step).unwrap();
+        assert!(r.loss.is_finite() && r.fake.is_finite());
+    }
+    let after = distance_to_teacher(&dmd.student.fast, &teacher, &dmd.student, &held);
+    eprintln!("2-step distance to the 8-step teacher: undistilled {before}, distilled {after}");
+    assert!(after < 0.9 * before, "distilled {after} vs undistilled {before}");
+}

@@ -46,10 +46,13 @@
 //! - [`stats`]: [`fit_normalizer`], the library side of `zima stats`.
 //! - [`inspect`]: [`inspect_report`], the library side of `zima dataset inspect`.
 
+pub mod augment;
 pub mod cdr;
+pub mod clips;
 pub mod episode;
 pub mod inspect;
 pub mod mcap_io;
+pub mod prefetch;
 pub mod ros2;
 pub mod stats;
 pub mod video_only;
@@ -58,6 +61,11 @@ pub use episode::{
     load_episodes, load_episodes_from_index, ActionSeries, CameraSpec, CameraStream, Episode, EpisodeSet, JointSeries,
     TopicMap,
 };
+pub use augment::{AugmentConfig, AugmentParams, CropBox, Jitter, JitterConfig, SampleRng};
+pub use clips::{
+    load_video_episodes, Clip, ClipError, ClipLocation, ClipSampler, ClipSpec, Dataset, PackedClip, SkippedEpisode,
+};
+pub use prefetch::Prefetcher;
 pub use inspect::{inspect_report, inspect_report_with};
 pub use mcap_io::{encode_compressed, ChunkCompression, CompressedFormat, EpisodeWriter, IndexOptions, McapIndex, WriterOptions};
 pub use stats::{fit_normalizer, fit_normalizer_files, FitReport};

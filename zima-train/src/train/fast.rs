@@ -63,7 +63,68 @@ pub struct FastTrainer {
     pub opt: AdamW,
     /// Settings.
     pub cfg: FastTrainConfig,
-    cpu: Cpu,
+    pub(crate) cpu: Cpu,
+}
+
+/// The inputs of one layout group of Fast samples.
+pub(crate) struct FastGroup {
+    pub layout: zima_models::sequence::SequenceLayout,
+    pub obs: Tensor,
+    pub state: Tensor,
+    pub text: Tensor,
+    /// `[B, H, A]` clean chunks (0 beyond the valid steps).
+    pub clean: Vec<f32>,
+    /// `[B, H, A]` 1 where supervised: valid slot, past the prefix, before the padding.
+    pub supervised: Tensor,
+    pub prefix: Vec<usize>,
+    pub masks: Vec<zima_core::slots::Mask>,
+    pub guidance: Vec<Guidance>,
+    pub valid: usize,
+    pub b: usize,
+    pub h: usize,
+}
+
+/// Fast velocities `[B, H, A]` of noised chunks `x [B, H, A]` (the prefix positions hold the
+/// clean values) at per-sample `sigma`, each sample reading Slow step `js[s]` of its guidance.
+pub(crate) fn velocity(
+    dit: &FastDit,
+    g: &mut Graph,
+    grp: &FastGroup,
+    x: &[f32],
+    sigma: &[f32],
+    js: &[usize],
+) -> Result<zima_models::engine::Var, TrainError> {
+    let (b, h) = (grp.b, grp.h);
+    let mut act = Vec::with_capacity(b * h * 2 * A);
+    let mut ts = Vec::with_capacity(b * grp.layout.len());
+    let mut guides = Vec::with_capacity(b);
+    for s in 0..b {
+        for k in 0..h {
+            let row = &x[(s * h + k) * A..(s * h + k + 1) * A];
+            if k < grp.valid {
+                vector_token(row, grp.masks[s], &mut act);
+            } else {
+                act.extend(std::iter::repeat_n(0.0, 2 * A));
+            }
+        }
+        let mut t = layout_timesteps(&grp.layout, |st, _| if st == Stream::Action { sigma[s] } else { 0.0 });
+        let a0 = grp.layout.offsets()[2];
+        for v in t.iter_mut().skip(a0).take(grp.prefix[s]) {
+            *v = 0.0;
+        }
+        ts.extend(t);
+        guides.push(FastGuidance::from_guidance(&grp.guidance[s], js[s])?);
+    }
+    let inp = FastInputs {
+        layout: &grp.layout,
+        obs: grp.obs.clone(),
+        state: grp.state.clone(),
+        action: Tensor::from_vec(act, &[b, h, 2 * A])?,
+        timesteps: &ts,
+        text: grp.text.clone(),
+    };
+    let gd = stack_guidance(&guides)?;
+    Ok(dit.forward(g, &inp, Some(&gd))?)
 }
 
 fn bad(index: usize, message: impl Into<String>) -> TrainError {
@@ -123,7 +184,7 @@ impl FastTrainer {
         Ok((*out.guidance).clone())
     }
 
-    fn groups(&self, batch: &[FastSample]) -> Vec<Vec<usize>> {
+    pub(crate) fn groups(&self, batch: &[FastSample]) -> Vec<Vec<usize>> {
         let mut map: BTreeMap<(u8, usize), Vec<usize>> = BTreeMap::new();
         for (i, s) in batch.iter().enumerate() {
             let bits = (0..3).fold(0u8, |a, v| a | ((s.view_mask.get(v) as u8) << v));
@@ -133,14 +194,14 @@ impl FastTrainer {
         map.into_values().collect()
     }
 
-    /// The loss of one group: `(loss, value)`; `train` records the tape.
-    fn group_loss(
+    /// The inputs of one layout group (no noise drawn yet): observation/state/text tensors,
+    /// the clean chunks, the supervision masks, per-sample prefixes and guidance.
+    pub(crate) fn build_group(
         &self,
-        g: &mut Graph,
         batch: &[FastSample],
         idx: &[usize],
         rng: &mut zima_models::engine::Rng,
-    ) -> Result<(zima_models::engine::Var, f32), TrainError> {
+    ) -> Result<FastGroup, TrainError> {
         let cfg = self.fast.config();
         let geo = self.fast.geometry();
         let dz = geo.token_dim();
@@ -153,9 +214,8 @@ impl FastTrainer {
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| first.view_mask.get(v)).collect();
         let layout = self.fast.layout(valid, &view_valid)?;
         let b = idx.len();
-        let (mut obs, mut state, mut act, mut target, mut mask, mut ts) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let mut guides = Vec::with_capacity(b);
+        let (mut obs, mut state, mut clean, mut slots) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut prefix, mut guidance, mut masks) = (Vec::new(), Vec::new(), Vec::new());
         for &i in idx {
             let s = &batch[i];
             let os = s.obs.shape();
@@ -171,51 +231,67 @@ impl FastTrainer {
             geo.patchify(s.obs.data(), 1, 0..1, &mut obs)?;
             vector_token(&s.state.values, s.state.mask, &mut state);
             let p = rng.below((self.cfg.max_prefix.min(valid - 1) + 1) as u64) as usize;
-            let sigma = draw_sigma(rng, self.cfg.shift);
             for k in 0..h {
-                let a = s.actions.step(k);
-                let mut tok = vec![0.0f32; A];
-                for (d, x) in a.iter().enumerate() {
-                    let supervised = k >= p && k < valid && s.actions.mask.get(d);
-                    if k < p {
-                        tok[d] = *x;
-                        target.push(0.0);
-                    } else if k < valid {
-                        let e = rng.normal() as f32;
-                        tok[d] = (1.0 - sigma) * x + sigma * e;
-                        target.push(e - x);
-                    } else {
-                        target.push(0.0);
-                    }
-                    mask.push(if supervised { 1.0 } else { 0.0 });
+                for (d, x) in s.actions.step(k).iter().enumerate() {
+                    clean.push(if k < valid { *x } else { 0.0 });
+                    slots.push(if k >= p && k < valid && s.actions.mask.get(d) { 1.0 } else { 0.0 });
                 }
-                vector_token(&tok, s.actions.mask, &mut act);
             }
-            let mut t = layout_timesteps(&layout, |st, _| if st == Stream::Action { sigma } else { 0.0 });
-            let a0 = layout.offsets()[2];
-            for v in t.iter_mut().skip(a0).take(p) {
-                *v = 0.0;
-            }
-            ts.extend(t);
+            prefix.push(p);
+            masks.push(s.actions.mask);
             let gseed = rng.next_u64();
-            let gd = self.guidance(s, gseed)?;
-            let j = rng.below(gd.steps.len().max(1) as u64) as usize;
-            guides.push(FastGuidance::from_guidance(&gd, j)?);
+            guidance.push(self.guidance(s, gseed)?);
         }
         let to = geo.tokens_per_frame();
         let texts: Vec<(usize, &zima_core::array::Array)> = idx.iter().map(|&i| (i, &batch[i].text)).collect();
-        let inp = FastInputs {
-            layout: &layout,
+        Ok(FastGroup {
             obs: Tensor::from_vec(obs, &[b, to, dz])?,
             state: Tensor::from_vec(state, &[b, 1, 2 * A])?,
-            action: Tensor::from_vec(act, &[b, h, 2 * A])?,
-            timesteps: &ts,
             text: text_batch(&texts, cfg.fast.text_dim, cfg.text_len)?,
-        };
-        let gd = stack_guidance(&guides)?;
-        let v = self.fast.forward(g, &inp, Some(&gd))?;
+            clean,
+            supervised: Tensor::from_vec(slots, &[b, h, A])?,
+            prefix,
+            masks,
+            guidance,
+            valid,
+            layout,
+            b,
+            h,
+        })
+    }
+
+    /// The supervised flow-matching loss of a group: `(loss, value)`.
+    pub(crate) fn supervised_loss(
+        &self,
+        dit: &FastDit,
+        g: &mut Graph,
+        grp: &FastGroup,
+        rng: &mut zima_models::engine::Rng,
+    ) -> Result<(zima_models::engine::Var, f32), TrainError> {
+        let (b, h) = (grp.b, grp.h);
+        let mut x = grp.clean.clone();
+        let mut target = vec![0.0f32; b * h * A];
+        let mut sigma = Vec::with_capacity(b);
+        for s in 0..b {
+            let sg = draw_sigma(rng, self.cfg.shift);
+            sigma.push(sg);
+            for k in grp.prefix[s]..grp.valid {
+                for d in 0..A {
+                    let i = (s * h + k) * A + d;
+                    let e = rng.normal() as f32;
+                    target[i] = e - x[i];
+                    x[i] = (1.0 - sg) * x[i] + sg * e;
+                }
+            }
+        }
+        let js: Vec<usize> = grp
+            .guidance
+            .iter()
+            .map(|gd| rng.below(gd.steps.len().max(1) as u64) as usize)
+            .collect();
+        let v = velocity(dit, g, grp, &x, &sigma, &js)?;
         let t = g.constant("target", Tensor::from_vec(target, &[b, h, A])?)?;
-        let loss = g.masked_mse(v, t, &Tensor::from_vec(mask, &[b, h, A])?)?;
+        let loss = g.masked_mse(v, t, &grp.supervised)?;
         let value = g.value(loss)?.item()?;
         Ok((loss, value))
     }
@@ -230,8 +306,9 @@ impl FastTrainer {
         let mut total = 0.0f32;
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len() as f32;
+            let grp = self.build_group(batch, &idx, &mut rng)?;
             let mut g = Graph::new(&self.cpu);
-            let (l, v) = self.group_loss(&mut g, batch, &idx, &mut rng)?;
+            let (l, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;
             let l = g.scale(l, w)?;
             g.backward(l, self.fast.store_mut())?;
@@ -254,8 +331,9 @@ impl FastTrainer {
         let mut total = 0.0f32;
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len().max(1) as f32;
+            let grp = self.build_group(batch, &idx, &mut rng)?;
             let mut g = Graph::no_grad(&self.cpu);
-            let (_, v) = self.group_loss(&mut g, batch, &idx, &mut rng)?;
+            let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;
         }
         Ok(StepReport {

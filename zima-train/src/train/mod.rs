@@ -23,13 +23,17 @@
 //! Batches mix samples of different view validity or padding: they are grouped by layout and
 //! the groups' gradients accumulated (each weighted by its share of the batch).
 //!
+//! * **DMD** ([`dmd::FastDmd`], SPEC §6): the Fast head distilled 8 → 2 evaluations.
+//!
 //! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
 //! checkpoint at step `n` draws exactly what the uninterrupted run drew.
 
+pub mod dmd;
 pub mod fast;
 pub mod sample;
 pub mod slow;
 
+pub use dmd::{DmdConfig, DmdReport, FastDmd};
 pub use fast::{FastTrainConfig, FastTrainer};
 pub use sample::{FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
