@@ -23,11 +23,13 @@ use std::sync::Mutex;
 use anyhow::Context;
 use zima_core::array::Array;
 use zima_core::config::PipelineConfig;
-use zima_core::model::{FastRequest, SlowRequest};
+use zima_core::embodiment::NativeChunk;
+use zima_core::model::{FastRequest, Guidance, SlowRequest};
 use zima_core::normalizer::Normalizer;
 use zima_core::observation::{CameraRole, CameraView, Canvas, CanvasSpec, Image, Timestamp};
 use zima_core::plugin::{Pipeline, Registry};
 
+use crate::executor::{FastBranch, RobotObservation, SlowBranch};
 use crate::server::{ArraySpec, ObsValue, ServedPolicy, ServerMetadata, SpecDtype};
 
 /// `[policy]` settings.
@@ -240,19 +242,12 @@ impl PipelinePolicy {
         Ok(a)
     }
 
-    /// One observation → a native chunk `[H·D]` (row-major, f64).
-    pub fn act(&self, input: &PolicyInput<'_>) -> anyhow::Result<Vec<f64>> {
+    /// Encodes one observation: canvas latents, view mask, unified normalised state, text.
+    pub fn prepare(&self, input: &PolicyInput<'_>) -> anyhow::Result<Prepared> {
         let p = &self.pipeline;
-        let (Some(emb), Some(tok), Some(wm), Some(head), Some(sched)) = (
-            p.embodiment.as_deref(),
-            p.tokenizer.as_deref(),
-            p.world_model.as_deref(),
-            p.action_head.as_deref(),
-            p.scheduler.as_deref(),
-        ) else {
-            anyhow::bail!("the pipeline lacks a component a policy needs");
+        let (Some(emb), Some(tok)) = (p.embodiment.as_deref(), p.tokenizer.as_deref()) else {
+            anyhow::bail!("the pipeline lacks an embodiment or a tokenizer");
         };
-        let n = self.requests.fetch_add(1, Ordering::SeqCst);
         let [rh, rw] = self.settings.view_size;
         let views: Vec<CameraView> = input
             .images
@@ -276,39 +271,155 @@ impl PipelinePolicy {
         let latents = tok.encode_views(&frame, canvas.view_mask)?;
         let mut state = emb.encode_state(input.state)?;
         self.normalizer.normalize_state(&mut state);
-        let text = self.text(input.prompt)?;
-        let seed = self.settings.seed.wrapping_add(n);
-        let slow = wm.rollout(
+        Ok(Prepared {
+            latents,
+            view_mask: canvas.view_mask,
+            state,
+            text: self.text(input.prompt)?,
+            stamp: input.stamp,
+        })
+    }
+
+    /// A Slow rollout from a prepared observation (noise seed `seed`).
+    pub fn rollout(&self, prep: &Prepared, seed: u64) -> anyhow::Result<std::sync::Arc<Guidance>> {
+        let p = &self.pipeline;
+        let (Some(wm), Some(sched)) = (p.world_model.as_deref(), p.scheduler.as_deref()) else {
+            anyhow::bail!("the pipeline lacks a world model or a scheduler");
+        };
+        let out = wm.rollout(
             &SlowRequest {
-                context: &latents,
-                view_mask: canvas.view_mask,
-                state: Some(&state),
-                text: &text,
+                context: &prep.latents,
+                view_mask: prep.view_mask,
+                state: Some(&prep.state),
+                text: &prep.text,
                 steps: self.settings.slow_steps,
                 seed,
-                observed_at: input.stamp,
+                observed_at: prep.stamp,
             },
             sched,
         )?;
+        Ok(out.guidance)
+    }
+
+    /// A Fast chunk in native units from a prepared observation, the guidance and the committed
+    /// native prefix (its steps are returned exactly). `current` is the native state.
+    pub fn chunk(
+        &self,
+        prep: &Prepared,
+        current: &[f64],
+        guidance: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+        seed: u64,
+    ) -> anyhow::Result<NativeChunk> {
+        let p = &self.pipeline;
+        let (Some(emb), Some(head), Some(sched)) = (
+            p.embodiment.as_deref(),
+            p.action_head.as_deref(),
+            p.scheduler.as_deref(),
+        ) else {
+            anyhow::bail!("the pipeline lacks an embodiment, an action head or a scheduler");
+        };
+        let dim = emb.action_spec().len();
+        let mut unified_prefix = Vec::with_capacity(prefix.len());
+        if !prefix.is_empty() {
+            if prefix.iter().any(|s| s.len() != dim) {
+                anyhow::bail!("prefix steps must have {dim} values");
+            }
+            let native = NativeChunk {
+                dim,
+                values: prefix.iter().flatten().copied().collect(),
+            };
+            let mut rel = emb.encode_actions_relative(&native, current)?;
+            self.normalizer.normalize_chunk(&mut rel);
+            unified_prefix = (0..rel.horizon()).map(|h| rel.step_state(h)).collect();
+        }
         let mut chunk = head.predict(
             &FastRequest {
-                observation: &latents,
-                view_mask: canvas.view_mask,
-                state: &state,
-                text: &text,
-                guidance: head.uses_guidance().then_some(slow.guidance.as_ref()),
-                prefix: &[],
+                observation: &prep.latents,
+                view_mask: prep.view_mask,
+                state: &prep.state,
+                text: &prep.text,
+                guidance: if head.uses_guidance() { guidance } else { None },
+                prefix: &unified_prefix,
                 steps: self.settings.fast_steps,
-                seed: seed ^ 0x9e37_79b9_7f4a_7c15,
+                seed,
             },
             sched,
         )?;
         self.normalizer.denormalize_chunk(&mut chunk);
-        let native = emb.decode_actions_relative(&chunk, input.state)?;
+        let mut native = emb.decode_actions_relative(&chunk, current)?;
+        // the committed steps are returned exactly (no round trip through the unified space)
+        for (k, step) in prefix.iter().enumerate() {
+            native.values[k * dim..(k + 1) * dim].copy_from_slice(step);
+        }
         if native.values.iter().any(|v| !v.is_finite()) {
             anyhow::bail!("the policy produced non-finite actions");
         }
+        Ok(native)
+    }
+
+    /// One observation → a native chunk `[H·D]` (row-major, f64): Slow rollout, then Fast.
+    pub fn act(&self, input: &PolicyInput<'_>) -> anyhow::Result<Vec<f64>> {
+        let n = self.requests.fetch_add(1, Ordering::SeqCst);
+        let seed = self.settings.seed.wrapping_add(n);
+        let prep = self.prepare(input)?;
+        let guidance = self.rollout(&prep, seed)?;
+        let native = self.chunk(&prep, input.state, Some(&guidance), &[], seed ^ 0x9e37_79b9_7f4a_7c15)?;
         Ok(native.values)
+    }
+
+    fn robot_input<'a>(&self, obs: &'a RobotObservation) -> PolicyInput<'a> {
+        PolicyInput {
+            images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(),
+            state: &obs.state,
+            prompt: &obs.instruction,
+            stamp: obs.stamp,
+        }
+    }
+}
+
+/// An encoded observation.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// Canvas latents `[C, 1, h, w]`.
+    pub latents: Array,
+    /// Which canvas rows are real.
+    pub view_mask: zima_core::observation::ViewMask,
+    /// Unified normalised state.
+    pub state: zima_core::vectors::StateVec,
+    /// Instruction embedding.
+    pub text: Array,
+    /// Observation time.
+    pub stamp: Timestamp,
+}
+
+/// The Slow branch of the executor: a rollout per refresh (seeds `seed + refresh`).
+impl SlowBranch for PipelinePolicy {
+    fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String> {
+        let n = self.requests.fetch_add(1, Ordering::SeqCst);
+        let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
+        let g = PipelinePolicy::rollout(self, &prep, self.settings.seed.wrapping_add(n))
+            .map_err(|e| format!("{e:#}"))?;
+        Ok((*g).clone())
+    }
+}
+
+/// The Fast branch of the executor.
+impl FastBranch for PipelinePolicy {
+    fn horizon(&self) -> usize {
+        self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0)
+    }
+
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        guidance: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+    ) -> Result<NativeChunk, String> {
+        let n = self.requests.fetch_add(1, Ordering::SeqCst);
+        let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
+        PipelinePolicy::chunk(self, &prep, &obs.state, guidance, prefix, self.settings.seed ^ n)
+            .map_err(|e| format!("{e:#}"))
     }
 }
 
