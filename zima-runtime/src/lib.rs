@@ -9,10 +9,12 @@
 //! * [`policy`] — a whole pipeline as one policy (images + state + prompt → native actions);
 //! * [`server`] — the openpi-protocol websocket policy server (`zima serve`);
 //! * [`recorder`] — MCAP recording; `ros2` (feature) — the ROS 2 bridge;
-//! * [`sim`] / [`datagen`] — the built-in simulator as a robot, expert data generation.
+//! * [`sim`] / [`datagen`] — the built-in simulator as a robot, expert data generation;
+//! * [`closed_loop`] — policy episodes on the simulator through the executor (`zima run`).
 #![warn(missing_docs)]
 
 pub mod cli;
+pub mod closed_loop;
 pub mod datagen;
 pub mod executor;
 pub mod policy;

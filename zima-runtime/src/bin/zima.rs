@@ -72,6 +72,35 @@ enum Command {
         #[arg(long)]
         api_key: Option<String>,
     },
+    /// Run a pipeline's policy closed-loop on the built-in tabletop simulator through the
+    /// asynchronous executor (Slow thread, Fast thread, control clock, safety projection);
+    /// prints one JSON line: success, steps, control rate, Fast latency, guidance rate.
+    Run {
+        /// The pipeline config (TOML) with every model role.
+        #[arg(long)]
+        config: PathBuf,
+        /// Task name (`zima_sim_tabletop::tasks`); default the first seen task.
+        #[arg(long)]
+        task: Option<String>,
+        /// Scene seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Control rate (Hz).
+        #[arg(long, default_value_t = 30.0)]
+        control_hz: f64,
+        /// Slow refresh rate (Hz).
+        #[arg(long, default_value_t = 2.0)]
+        slow_hz: f64,
+        /// Committed prefix (ticks).
+        #[arg(long, default_value_t = 2)]
+        prefix: usize,
+        /// Wall-time limit (s).
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Record the episode to this MCAP file.
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
     Demo {
@@ -175,6 +204,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             )?;
             zima_runtime::say!("listening on {}", server.addr());
             server.wait();
+        }
+        Command::Run { config, task, seed, control_hz, slow_hz, prefix, seconds, record } => {
+            let reg = builtin_registry()?;
+            let policy = std::sync::Arc::new(zima_runtime::policy::PipelinePolicy::from_config(&reg, &config)?);
+            let task = match task {
+                Some(t) => zima_sim_tabletop::tasks::by_name(&t)?,
+                None => zima_sim_tabletop::tasks::seen().into_iter().next().ok_or_else(|| anyhow::anyhow!("no tasks"))?,
+            };
+            let emb = policy.parts().embodiment.as_deref().ok_or_else(|| anyhow::anyhow!("no embodiment"))?;
+            let settings = zima_runtime::closed_loop::EpisodeSettings {
+                executor: zima_runtime::executor::ExecutorConfig { control_hz, slow_hz, prefix_steps: prefix },
+                wall_limit_s: seconds,
+                record,
+                ..Default::default()
+            };
+            let slow: std::sync::Arc<dyn zima_runtime::executor::SlowBranch> = policy.clone();
+            let fast: std::sync::Arc<dyn zima_runtime::executor::FastBranch> = policy.clone();
+            let result = zima_runtime::closed_loop::run_episode(emb, Some(slow), fast, &task, seed, &settings)?;
+            zima_runtime::say!("{}", serde_json::to_string(&result)?);
         }
         Command::Demo { smoke, out, seed } => {
             let reg = builtin_registry()?;

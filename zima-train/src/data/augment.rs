@@ -7,8 +7,10 @@
 //!   image side (both sides scale by the same `s`, so the crop keeps the source aspect ratio;
 //!   `crop_scale = (0.85, 1.0)` keeps 72–100 % of the area); its position is uniform over the
 //!   places where it fits. Boxes are stored as fractions of the image, so frames of different
-//!   sizes get the same relative crop. The crop is cut at whole pixels and then resized
-//!   bilinearly into the canvas row by [`Canvas::pack`](zima_core::Canvas::pack).
+//!   sizes get the same relative crop. The crop is cut at whole pixels and resized bilinearly
+//!   into its canvas row in one pass by [`pack_frame`], which computes exactly what
+//!   [`Canvas::pack`](zima_core::Canvas::pack) computes for the cropped image (so with
+//!   augmentation off, training frames equal what inference packs).
 //! - **Jitter.** One [`Jitter`] per clip, shared by every camera and frame (no flicker), applied
 //!   to the packed canvas rows that hold a view (padded rows are untouched), in `[0, 1]` colour
 //!   units, in the fixed order brightness → contrast → saturation, clamping to `[0, 1]` after
@@ -254,6 +256,7 @@ impl Jitter {
             let range = row * h * w..(row + 1) * h * w;
             let m = match *pivot {
                 Some(m) => m,
+                None if c == 1.0 => 0.0,
                 None => {
                     let mut sum = 0.0f64;
                     for i in range.clone() {
@@ -280,6 +283,110 @@ impl Jitter {
             }
         }
     }
+}
+
+/// `i / 255` for every byte, the value [`Canvas::pack`](zima_core::Canvas::pack) reads.
+fn unit_lut() -> &'static [f32; 256] {
+    static LUT: std::sync::OnceLock<[f32; 256]> = std::sync::OnceLock::new();
+    LUT.get_or_init(|| std::array::from_fn(|i| i as f32 / 255.0))
+}
+
+/// Source coordinates of one output line: `(first, second, weight of second)`, with the
+/// formulas of `Canvas::pack` (pixel-centre alignment, coordinates clamped to the image).
+fn taps(out: usize, src: usize) -> Vec<(usize, usize, f32)> {
+    let scale = src as f32 / out as f32;
+    (0..out)
+        .map(|i| {
+            if src == out {
+                return (i, i, 0.0);
+            }
+            let f = ((i as f32 + 0.5) * scale - 0.5).max(0.0);
+            let a = f.floor() as usize;
+            (a.min(src - 1), (a + 1).min(src - 1), f - a as f32)
+        })
+        .collect()
+}
+
+/// Packs one frame's views into `out` (`[3, 3·row_height, width]`, overwritten): each view is
+/// cropped by its [`CropBox`] and resized bilinearly into its role's canonical row, in one
+/// pass and with exactly the arithmetic of [`Canvas::pack`](zima_core::Canvas::pack) applied
+/// to the cropped image (so un-augmented training frames equal what inference packs); rows
+/// without a view get the pad value. Returns the view mask.
+///
+/// Errors when two views share a row, the spec is empty or `out` has the wrong length.
+pub fn pack_frame(
+    views: &[zima_core::observation::CameraView],
+    crops: &[CropBox],
+    spec: &CanvasSpec,
+    out: &mut [f32],
+) -> Result<ViewMask, zima_core::observation::ObservationError> {
+    use zima_core::observation::ObservationError;
+    let (w, h) = (spec.width, spec.row_height);
+    if w == 0 || h == 0 {
+        return Err(ObservationError::EmptyCanvas { width: w, height: h });
+    }
+    let height = CANVAS_ROWS * h;
+    if out.len() != 3 * height * w {
+        return Err(ObservationError::ImageSize {
+            name: "canvas".into(),
+            width: w,
+            height,
+            expected: 3 * height * w,
+            got: out.len(),
+        });
+    }
+    let mut owner: [Option<&str>; CANVAS_ROWS] = [None; CANVAS_ROWS];
+    for v in views {
+        let row = v.role.canonical_row();
+        if let Some(first) = owner[row] {
+            return Err(ObservationError::RowConflict { first: first.to_string(), second: v.name.clone(), row });
+        }
+        owner[row] = Some(&v.name);
+    }
+    let lut = unit_lut();
+    let plane = height * w;
+    let mut mask = [false; CANVAS_ROWS];
+    for (k, v) in views.iter().enumerate() {
+        let img = &v.image;
+        if img.width == 0 || img.height == 0 || img.data.len() != img.width * img.height * 3 {
+            return Err(ObservationError::ImageSize {
+                name: v.name.clone(),
+                width: img.width,
+                height: img.height,
+                expected: img.width * img.height * 3,
+                got: img.data.len(),
+            });
+        }
+        let row = v.role.canonical_row();
+        mask[row] = true;
+        let (x0, y0, cw, ch) = crops.get(k).copied().unwrap_or(CropBox::FULL).pixels(img.width, img.height);
+        let (xs, ys) = (taps(w, cw), taps(h, ch));
+        let px = |x: usize, y: usize| ((y0 + y) * img.width + x0 + x) * 3;
+        for (y, &(ya, yb, ty)) in ys.iter().enumerate() {
+            let base = (row * h + y) * w;
+            for (x, &(xa, xb, tx)) in xs.iter().enumerate() {
+                let (p00, p10, p01, p11) = (px(xa, ya), px(xb, ya), px(xa, yb), px(xb, yb));
+                for c in 0..3 {
+                    let val = if cw == w && ch == h {
+                        lut[img.data[p00 + c] as usize]
+                    } else {
+                        let a = lut[img.data[p00 + c] as usize] * (1.0 - tx) + lut[img.data[p10 + c] as usize] * tx;
+                        let b = lut[img.data[p01 + c] as usize] * (1.0 - tx) + lut[img.data[p11 + c] as usize] * tx;
+                        a * (1.0 - ty) + b * ty
+                    };
+                    out[c * plane + base + x] = val * 2.0 - 1.0;
+                }
+            }
+        }
+    }
+    for (row, valid) in mask.iter().enumerate() {
+        if !valid {
+            for c in 0..3 {
+                out[c * plane + row * h * w..c * plane + (row + 1) * h * w].fill(spec.pad_value);
+            }
+        }
+    }
+    Ok(ViewMask(mask))
 }
 
 /// The augmentation drawn for one clip.
@@ -321,6 +428,46 @@ mod tests {
         assert!(matches!(CropBox::FULL.apply(&img), Cow::Borrowed(_)));
         let out = CropBox { left: 0.5, top: 0.5, width: 0.5, height: 0.5 }.apply(&img);
         assert_eq!((out.width, out.height, out.data.len()), (2, 2, 12));
+    }
+
+    #[test]
+    fn pack_frame_matches_canvas_pack_of_the_crop() {
+        use zima_core::observation::{CameraRole, CameraView, Canvas, Timestamp};
+        let pattern = |w: usize, h: usize, seed: usize| {
+            let data = (0..w * h * 3).map(|i| ((i * 37 + seed * 11) % 251) as u8).collect();
+            Image { width: w, height: h, data }
+        };
+        let view = |name: &str, role, image| CameraView { name: name.into(), role, image, stamp: Timestamp(0) };
+        let spec = CanvasSpec { width: 16, row_height: 12, pad_value: -0.5 };
+        let crops = [
+            CropBox::FULL,
+            CropBox { left: 0.1, top: 0.2, width: 0.6, height: 0.6 },
+            CropBox { left: 0.0, top: 0.5, width: 0.5, height: 0.5 },
+        ];
+        for (sizes, crop_set) in [([(16, 12), (8, 8), (40, 30)], [0, 0, 0]), ([(16, 12), (8, 8), (40, 30)], [1, 2, 1]), ([(32, 24), (5, 3), (16, 12)], [2, 0, 1])] {
+            let views = [
+                view("a", CameraRole::Head, pattern(sizes[0].0, sizes[0].1, 1)),
+                view("b", CameraRole::LeftWrist, pattern(sizes[1].0, sizes[1].1, 2)),
+                view("c", CameraRole::RightWrist, pattern(sizes[2].0, sizes[2].1, 3)),
+            ];
+            let cs: Vec<CropBox> = crop_set.iter().map(|&i| crops[i]).collect();
+            for n in [3, 1] {
+                let mut out = vec![0.0; 3 * 36 * 16];
+                let mask = pack_frame(&views[..n], &cs, &spec, &mut out).expect("pack");
+                let cropped: Vec<CameraView> = views[..n]
+                    .iter()
+                    .zip(&cs)
+                    .map(|(v, c)| CameraView { image: c.apply(&v.image).into_owned(), ..v.clone() })
+                    .collect();
+                let want = Canvas::pack(spec, &cropped).expect("canvas");
+                assert_eq!(mask, want.view_mask);
+                assert_eq!(out, want.pixels, "sizes {sizes:?} crops {crop_set:?} views {n}");
+            }
+        }
+        let mut out = vec![0.0; 3 * 36 * 16];
+        let dup = [view("a", CameraRole::Head, pattern(4, 4, 0)), view("b", CameraRole::Top, pattern(4, 4, 0))];
+        assert!(pack_frame(&dup, &[], &spec, &mut out).is_err());
+        assert!(pack_frame(&[], &[], &spec, &mut out[1..]).is_err());
     }
 
     #[test]

@@ -48,7 +48,7 @@
 //! Video-only episodes (no joint states and no actions, e.g. from [`load_video_episodes`]) give
 //! clips with `states` and `actions` set to `None`.
 
-use super::augment::{AugmentConfig, AugmentParams, SampleRng};
+use super::augment::{pack_frame, AugmentConfig, AugmentParams, SampleRng};
 use super::episode::{episodes_from_index, load_episodes, Episode, EpisodeSet, LoadKind, TopicMap};
 use super::mcap_io::{IndexOptions, McapIndex};
 use super::DataError;
@@ -58,7 +58,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use zima_core::embodiment::NativeChunk;
 use zima_core::observation::{
-    CameraRole, CameraView, Canvas, CanvasSpec, ObservationError, Timestamp, ViewMask, CANVAS_ROWS,
+    CameraRole, CameraView, CanvasSpec, ObservationError, Timestamp, ViewMask, CANVAS_ROWS,
 };
 
 /// [`SampleRng`] stream of the clip choice (dataset and start).
@@ -835,27 +835,18 @@ impl ClipSampler {
         let params = self.augment.draw(&mut SampleRng::new(self.seed, index, STREAM_AUGMENT), cameras);
         let canvas = self.spec.canvas();
         let t = clip.views.len();
-        let mut frames = Vec::with_capacity(t * self.spec.frame_len());
+        let n = self.spec.frame_len();
+        let mut frames = vec![0.0f32; t * n];
         let mut view_mask = ViewMask::default();
         let mut pivots = [None; CANVAS_ROWS];
-        for (j, mut views) in clip.views.into_iter().enumerate() {
-            for (v, crop) in views.iter_mut().zip(&params.crops) {
-                if !crop.is_full() {
-                    v.image = crop.apply(&v.image).into_owned();
-                }
-            }
-            let c = Canvas::pack(canvas, &views).map_err(|source| ClipError::Canvas {
+        for (views, out) in clip.views.iter().zip(frames.chunks_exact_mut(n)) {
+            view_mask = pack_frame(views, &params.crops, &canvas, out).map_err(|source| ClipError::Canvas {
                 index,
                 dataset: clip.dataset.clone(),
                 episode: clip.episode.clone(),
                 source,
             })?;
-            if j == 0 {
-                view_mask = c.view_mask;
-            }
-            let mut px = c.pixels;
-            params.jitter.apply_canvas(&mut px, &canvas, c.view_mask, &mut pivots);
-            frames.extend_from_slice(&px);
+            params.jitter.apply_canvas(out, &canvas, view_mask, &mut pivots);
         }
         let action_dim = clip.actions.as_ref().map(|a| a.dim).unwrap_or(0);
         Ok(PackedClip {
