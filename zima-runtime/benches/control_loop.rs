@@ -1,0 +1,65 @@
+//! `cargo bench -p zima-runtime --bench control_loop` — the asynchronous runtime at the
+//! `small` preset: the Slow branch (2-step rollouts) refreshing concurrently with the Fast loop
+//! (2-step chunks) and the 30 Hz control clock on the built-in simulator, safety projection on.
+//!
+//! Pipeline: `configs/small_models.toml` (random weights: timing only — a distilled model has
+//! the same cost per step). 2 CPU threads (the machine's 2 cores: the Slow thread takes one,
+//! Fast and control share the other). Runs `ZIMA_BENCH_SECONDS` (default 12) of one episode and
+//! reports the sustained control rate, Fast latency p50/p99 (observation encoding + model +
+//! decoding), the guidance refresh rate and the QP projection p99. The baseline measured in the
+//! same run is the Fast chunk alone with no Slow thread competing (the ratio shows what the
+//! concurrent Slow costs the Fast loop). Targets: ≥ 30 Hz, p99 ≤ 20 ms, guidance ≥ 1 Hz.
+//! Ends with one JSON line.
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+use std::sync::Arc;
+
+use zima_runtime::closed_loop::{run_episode, EpisodeSettings};
+use zima_runtime::executor::{ExecutorConfig, FastBranch, SlowBranch};
+use zima_runtime::policy::PipelinePolicy;
+
+fn main() {
+    let seconds: f64 = std::env::var("ZIMA_BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(12.0);
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/small_models.toml");
+    let reg = zima_runtime::builtin_registry().unwrap();
+    let policy = Arc::new(PipelinePolicy::from_config(&reg, std::path::Path::new(config)).unwrap());
+    let emb = policy.parts().embodiment.as_deref().unwrap();
+    let task = zima_sim_tabletop::tasks::seen().into_iter().next().unwrap();
+    let mut settings = EpisodeSettings {
+        executor: ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2 },
+        wall_limit_s: seconds,
+        max_steps: Some(usize::MAX),
+        ..Default::default()
+    };
+    let slow: Arc<dyn SlowBranch> = policy.clone();
+    let fast: Arc<dyn FastBranch> = policy.clone();
+    // baseline: the Fast loop alone
+    let alone = run_episode(emb, None, fast.clone(), &task, 0, &EpisodeSettings { wall_limit_s: seconds / 3.0, ..settings.clone() }).unwrap();
+    settings.max_steps = Some(usize::MAX);
+    let r = run_episode(emb, Some(slow), fast, &task, 0, &settings).unwrap();
+    println!("small preset, 2 threads, {seconds:.0} s on the simulator, 30 Hz clock, Slow at ≤ 2 Hz");
+    println!(
+        "control {:.1} Hz (target ≥ 30), held ticks {}; Fast p50 {:.1} ms, p99 {:.1} ms (target ≤ 20; alone p99 {:.1} ms, ratio {:.2}); guidance {:.2} Hz (target ≥ 1); QP p99 {:.2} ms",
+        r.control_hz,
+        r.held_ticks,
+        r.fast_p50_ms,
+        r.fast_p99_ms,
+        alone.fast_p99_ms,
+        r.fast_p99_ms / alone.fast_p99_ms,
+        r.guidance_hz,
+        r.qp_p99_ms
+    );
+    println!(
+        "{}",
+        serde_json::json!({
+            "control_hz": r.control_hz,
+            "fast_p50_ms": r.fast_p50_ms,
+            "fast_p99_ms": r.fast_p99_ms,
+            "guidance_hz": r.guidance_hz,
+            "qp_p99_ms": r.qp_p99_ms,
+            "fast_alone_p99_ms": alone.fast_p99_ms,
+            "held_ticks": r.held_ticks,
+            "errors": r.errors,
+        })
+    );
+}
