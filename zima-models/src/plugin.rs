@@ -77,7 +77,9 @@ fn refuse_paper(p: &ComponentParams, cfg: &Config) -> Result<(), ConfigError> {
     Ok(())
 }
 
-fn build_slow(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
+/// The Slow DiT a `[world_model]` section of component `slow-dit` describes (also used by the
+/// trainers, which need the network rather than the inference wrapper).
+pub fn build_slow_dit(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
     p.check_keys(&["preset", "checkpoint", "wan_checkpoint", "seed", "threads"])?;
     let mut dit = match path(p, "checkpoint")? {
         Some(ck) => {
@@ -99,7 +101,8 @@ fn build_slow(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
     Ok(dit)
 }
 
-fn build_fast(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<FastDit, ConfigError> {
+/// The Fast DiT an `[action_head]` section of component `fast-dit` describes.
+pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<FastDit, ConfigError> {
     p.check_keys(&["preset", "checkpoint", "init", "slow_checkpoint", "seed", "threads"])?;
     let dit = match path(p, "checkpoint")? {
         Some(ck) => {
@@ -156,11 +159,11 @@ impl Plugin for ModelsPlugin {
 
     fn build(&self, registry: &mut Registry) -> Result<(), RegistryError> {
         registry.register::<dyn WorldModel>("slow-dit", |p, _ctx| {
-            let dit = build_slow(p)?;
+            let dit = build_slow_dit(p)?;
             Ok(Box::new(SlowWorldModel::new("slow-dit", dit, threads(p)?)))
         })?;
         registry.register::<dyn ActionHead>("fast-dit", |p, ctx| {
-            let dit = build_fast(p, ctx)?;
+            let dit = build_fast_dit(p, ctx)?;
             Ok(Box::new(FastActionHead::new("fast-dit", dit, threads(p)?)))
         })?;
         registry.register::<dyn ActionHead>("flow-head", |p, _ctx| {

@@ -72,6 +72,17 @@ enum Command {
         #[arg(long)]
         api_key: Option<String>,
     },
+    /// Train one stage (video, video_action, post, fast, distill_fast) from a pipeline config
+    /// with a `[train]` section; resumes from the run folder's last checkpoint; ends with one
+    /// JSON line: stage, steps, first and last loss, samples/s.
+    Train {
+        /// The stage config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Run a pipeline's policy closed-loop on the built-in tabletop simulator through the
     /// asynchronous executor (Slow thread, Fast thread, control clock, safety projection);
     /// prints one JSON line: success, steps, control rate, Fast latency, guidance rate.
@@ -204,6 +215,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             )?;
             zima_runtime::say!("listening on {}", server.addr());
             server.wait();
+        }
+        Command::Train { config, quiet } => {
+            let reg = builtin_registry()?;
+            let summary = cli::train::train(&reg, &config, !quiet)?;
+            zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
         Command::Run { config, task, seed, control_hz, slow_hz, prefix, seconds, record } => {
             let reg = builtin_registry()?;

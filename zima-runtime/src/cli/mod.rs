@@ -3,6 +3,7 @@
 
 pub mod demo;
 pub mod pipeline;
+pub mod train;
 
 /// Prints one line to stdout; a closed pipe (e.g. `zima … | head`) ends the process quietly
 /// instead of panicking.

@@ -30,11 +30,13 @@
 
 pub mod dmd;
 pub mod fast;
+pub mod runner;
 pub mod sample;
 pub mod slow;
 
 pub use dmd::{DmdConfig, DmdReport, FastDmd};
 pub use fast::{FastTrainConfig, FastTrainer};
+pub use runner::{run_stage, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary, TrainSection};
 pub use sample::{FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
 

@@ -1,0 +1,86 @@
+//! `zima train --config STAGE.toml`: one training stage from a pipeline config with a `[train]`
+//! section (see `zima_train::train::runner`): builds the tokenizer, text encoder, embodiment and
+//! the Slow (and Fast) DiT from the config, loads the datasets, runs or resumes the stage.
+
+use anyhow::Context;
+use std::path::Path;
+use std::sync::Arc;
+use zima_core::config::PipelineConfig;
+use zima_core::embodiment::Embodiment;
+use zima_core::model::{TextEncoder, Tokenizer};
+use zima_core::normalizer::Normalizer;
+use zima_core::plugin::{BuildContext, Registry};
+use zima_train::data::{ClipSampler, Dataset, TopicMap};
+use zima_train::train::{run_stage, Stage, StageInputs, StageSummary, TrainSection};
+
+/// Runs the stage the config describes; `progress` shows a progress bar on a terminal.
+pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
+    let cfg = PipelineConfig::from_file(config)?;
+    cfg.check_sections(&["train", "policy", "topics", "eval"])?;
+    let section: TrainSection = cfg.require("train", "what to train")?.parse()?;
+    let ctx = BuildContext::default();
+    let tokenizer = registry.build::<dyn Tokenizer>(&cfg.require("tokenizer", "images → latents")?, &ctx)?;
+    let text = registry.build::<dyn TextEncoder>(&cfg.require("text_encoder", "instructions → embeddings")?, &ctx)?;
+    let embodiment = match cfg.section("embodiment") {
+        Some(p) => Some(registry.build::<dyn Embodiment>(&p, &ctx)?),
+        None => None,
+    };
+    let slow = zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?;
+    let fast = match section.stage {
+        Stage::Fast | Stage::DistillFast => {
+            Some(zima_models::plugin::build_fast_dit(&cfg.require("action_head", "the Fast DiT")?, &ctx)?)
+        }
+        _ => None,
+    };
+    let emb_name = embodiment.as_ref().map(|e| e.name().to_string()).unwrap_or_default();
+    let normalizer = match &section.stats {
+        Some(s) => {
+            let n = Normalizer::load(&cfg.dir().join(s))?;
+            n.check_embodiment(&emb_name)?;
+            n
+        }
+        None => Normalizer::identity(&emb_name),
+    };
+    let topics = match cfg.section("topics") {
+        Some(p) => TopicMap::from_params(&p)?,
+        None => TopicMap::default(),
+    };
+    let mut datasets = Vec::new();
+    for (i, d) in section.data.iter().enumerate() {
+        let files: Vec<_> = d.files.iter().map(|f| cfg.dir().join(f)).collect();
+        let name = format!("data[{i}]");
+        let ds = if d.video_only {
+            let mut eps = Vec::new();
+            for f in &files {
+                eps.extend(zima_train::data::load_video_episodes(f, &topics)?.episodes);
+            }
+            Dataset::new(&name, &emb_name, d.weight, eps)
+        } else {
+            let (ds, warnings) = Dataset::load_files(&name, &emb_name, d.weight, &files, &topics)?;
+            for w in warnings {
+                eprintln!("zima: warning: {w}");
+            }
+            match &embodiment {
+                Some(e) => ds.with_state_names(e.state_names()),
+                None => ds,
+            }
+        };
+        datasets.push(ds);
+    }
+    anyhow::ensure!(!datasets.is_empty(), "{}: [train] names no data", cfg.file);
+    let sampler = Arc::new(
+        ClipSampler::new(datasets, section.clip, section.augment.clone(), section.seed)
+            .with_context(|| format!("{}: the datasets of [train]", cfg.file))?,
+    );
+    let inputs = StageInputs {
+        tokenizer: tokenizer.as_ref(),
+        text: text.as_ref(),
+        embodiment: embodiment.as_deref(),
+        normalizer,
+        slow,
+        fast,
+        sampler,
+        out: cfg.dir().join(&section.out),
+    };
+    Ok(run_stage(&section, inputs, progress)?)
+}
