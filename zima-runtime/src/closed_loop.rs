@@ -152,3 +152,113 @@ pub fn run_episode(
         errors: report.chunks.iter().filter(|c| c.error.is_some()).count() + report.slow_errors.len(),
     })
 }
+
+/// A random policy (the baseline of the success tables): each chunk is a random walk from the
+/// current state with steps of `step` (fraction of each joint's range), clipped to the limits.
+pub struct RandomPolicy {
+    limits: Vec<(f64, f64)>,
+    horizon: usize,
+    step: f64,
+    state: Mutex<u64>,
+}
+
+impl RandomPolicy {
+    /// A random policy for `embodiment`, chunks of `horizon`, seeded.
+    pub fn new(embodiment: &dyn Embodiment, horizon: usize, seed: u64) -> Self {
+        Self {
+            limits: embodiment.limits().dims.iter().map(|d| (d.lower, d.upper)).collect(),
+            horizon,
+            step: 0.05,
+            state: Mutex::new(seed ^ 0x9E37_79B9_7F4A_7C15),
+        }
+    }
+
+    fn normal(&self) -> f64 {
+        let mut s = self.state.lock().map(|g| *g).unwrap_or(1);
+        let mut next = || {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (u1, u2) = (next().max(1e-12), next());
+        if let Ok(mut g) = self.state.lock() {
+            *g = s;
+        }
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+impl FastBranch for RandomPolicy {
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    fn chunk(
+        &self,
+        obs: &crate::executor::RobotObservation,
+        _guidance: Option<&zima_core::model::Guidance>,
+        prefix: &[Vec<f64>],
+    ) -> Result<zima_core::embodiment::NativeChunk, String> {
+        let dim = self.limits.len();
+        let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
+        let mut cur: Vec<f64> = prefix.last().cloned().unwrap_or_else(|| obs.state.iter().take(dim).copied().collect());
+        cur.resize(dim, 0.0);
+        for _ in prefix.len()..self.horizon {
+            for (d, (lo, hi)) in self.limits.iter().enumerate() {
+                cur[d] = (cur[d] + self.step * (hi - lo) * self.normal()).clamp(*lo, *hi);
+            }
+            values.extend_from_slice(&cur);
+        }
+        Ok(zima_core::embodiment::NativeChunk { dim, values })
+    }
+}
+
+/// Success counts of one split.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SplitResult {
+    /// Mean over tasks of the per-task success rate.
+    pub task_macro_success: f64,
+    /// Per task: `[successes, attempts]`.
+    pub tasks: std::collections::BTreeMap<String, [usize; 2]>,
+    /// Mean achieved control rate over the episodes (Hz).
+    pub control_hz: f64,
+    /// Mean Fast p50 latency (ms).
+    pub fast_p50_ms: f64,
+}
+
+/// Runs `episodes` episodes (seeds `seed..seed+episodes`) of every task and tallies success.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate(
+    embodiment: &dyn Embodiment,
+    slow: Option<Arc<dyn SlowBranch>>,
+    fast: Arc<dyn FastBranch>,
+    tasks: &[TaskSpec],
+    episodes: usize,
+    seed: u64,
+    settings: &EpisodeSettings,
+    mut on_episode: impl FnMut(&EpisodeResult),
+) -> anyhow::Result<SplitResult> {
+    let mut out = SplitResult::default();
+    let (mut hz, mut lat, mut n) = (0.0, 0.0, 0.0);
+    for task in tasks {
+        let mut wins = 0;
+        for e in 0..episodes {
+            let r = run_episode(embodiment, slow.clone(), fast.clone(), task, seed + e as u64, settings)?;
+            wins += r.success as usize;
+            hz += r.control_hz;
+            if r.fast_p50_ms.is_finite() {
+                lat += r.fast_p50_ms;
+            }
+            n += 1.0;
+            on_episode(&r);
+        }
+        out.tasks.insert(task.name.clone(), [wins, episodes]);
+    }
+    let rates: Vec<f64> = out.tasks.values().map(|[w, a]| *w as f64 / (*a).max(1) as f64).collect();
+    out.task_macro_success = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
+    out.control_hz = hz / f64::max(n, 1.0);
+    out.fast_p50_ms = lat / f64::max(n, 1.0);
+    Ok(out)
+}

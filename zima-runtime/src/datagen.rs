@@ -26,13 +26,25 @@ pub struct DatagenReport {
 
 /// Records `seeds` expert episodes of every task in `tasks` under `out`.
 pub fn generate(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig) -> anyhow::Result<DatagenReport> {
+    record(tasks, seeds, out, config, true)
+}
+
+/// A video-only set for stage I: the same scripted motions recorded as camera frames and the
+/// instruction only (no joint states, no actions — like egocentric human video), one MCAP file
+/// per task named `video__<task>.mcap`.
+pub fn generate_video_only(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig) -> anyhow::Result<DatagenReport> {
+    record(tasks, seeds, out, config, false)
+}
+
+fn record(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig, robot: bool) -> anyhow::Result<DatagenReport> {
     std::fs::create_dir_all(out)?;
     let mut sim = TabletopSim::new(config)?;
     let mut report = DatagenReport { files: vec![], episodes: 0, successes: 0, steps: 0 };
     let names: Vec<String> = sim.arm().embodiment().state_names();
     let period_ns = (1e9 / sim.arm().embodiment().control_rate_hz()) as u64;
     for task in tasks {
-        let path = out.join(format!("{}.mcap", task.name.replace('/', "__")));
+        let prefix = if robot { "" } else { "video__" };
+        let path = out.join(format!("{prefix}{}.mcap", task.name.replace('/', "__")));
         let mut w = EpisodeWriter::create(&path, "/episode", WriterOptions::default())?;
         let mut t = 0u64;
         for seed in seeds.clone() {
@@ -44,7 +56,9 @@ pub fn generate(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, con
             for _ in 0..limit {
                 let obs = sim.observe()?;
                 let stamp = Header { stamp: Time::from_nanos(t), frame_id: String::new() };
-                w.write("/joint_states", t, &JointState { header: stamp, name: names.clone(), position: obs.state.clone(), velocity: vec![], effort: vec![] })?;
+                if robot {
+                    w.write("/joint_states", t, &JointState { header: stamp, name: names.clone(), position: obs.state.clone(), velocity: vec![], effort: vec![] })?;
+                }
                 for v in &obs.views {
                     w.write_rgb_image(&format!("/{}/image_raw", v.name), t, &v.name, &v.image)?;
                 }
@@ -53,7 +67,9 @@ pub fn generate(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, con
                     instruction_written = true;
                 }
                 let action = expert.act(&sim)?;
-                w.write("/action", t, &Float64MultiArray { data: action.clone(), ..Default::default() })?;
+                if robot {
+                    w.write("/action", t, &Float64MultiArray { data: action.clone(), ..Default::default() })?;
+                }
                 let info = sim.step(&action)?;
                 report.steps += 1;
                 t += period_ns;

@@ -358,6 +358,50 @@ impl PipelinePolicy {
         Ok(native)
     }
 
+    /// The Slow branch's own (auxiliary) actions as a native chunk of `H/K` steps: the
+    /// Slow-only baseline of the paper's comparison. The committed prefix is returned exactly.
+    pub fn slow_chunk(
+        &self,
+        prep: &Prepared,
+        current: &[f64],
+        prefix: &[Vec<f64>],
+        seed: u64,
+    ) -> anyhow::Result<NativeChunk> {
+        let p = &self.pipeline;
+        let (Some(emb), Some(wm), Some(sched)) = (
+            p.embodiment.as_deref(),
+            p.world_model.as_deref(),
+            p.scheduler.as_deref(),
+        ) else {
+            anyhow::bail!("the pipeline lacks an embodiment, a world model or a scheduler");
+        };
+        let out = wm.rollout(
+            &SlowRequest {
+                context: &prep.latents,
+                view_mask: prep.view_mask,
+                state: Some(&prep.state),
+                text: &prep.text,
+                steps: self.settings.slow_steps,
+                seed,
+                observed_at: prep.stamp,
+            },
+            sched,
+        )?;
+        let mut chunk = out.actions.context("the world model has no action stream")?;
+        self.normalizer.denormalize_chunk(&mut chunk);
+        let mut native = emb.decode_actions_relative(&chunk, current)?;
+        let dim = native.dim;
+        for (k, step) in prefix.iter().enumerate().take(native.horizon()) {
+            if step.len() == dim {
+                native.values[k * dim..(k + 1) * dim].copy_from_slice(step);
+            }
+        }
+        if native.values.iter().any(|v| !v.is_finite()) {
+            anyhow::bail!("the policy produced non-finite actions");
+        }
+        Ok(native)
+    }
+
     /// One observation → a native chunk `[H·D]` (row-major, f64): Slow rollout, then Fast.
     pub fn act(&self, input: &PolicyInput<'_>) -> anyhow::Result<Vec<f64>> {
         let n = self.requests.fetch_add(1, Ordering::SeqCst);
@@ -493,5 +537,28 @@ impl ServedPolicy for PipelinePolicy {
             })
             .map_err(|e| format!("{e:#}"))?;
         Ok(out.into_iter().map(|v| v as f32).collect())
+    }
+}
+
+/// The Slow-only baseline as the executor's Fast branch: every chunk is the Slow branch's own
+/// `H/K` actions (no Fast head, no guidance).
+pub struct SlowOnly(pub std::sync::Arc<PipelinePolicy>);
+
+impl FastBranch for SlowOnly {
+    fn horizon(&self) -> usize {
+        self.0.pipeline.world_model.as_ref().map(|w| w.horizon()).unwrap_or(0)
+    }
+
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        _guidance: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+    ) -> Result<NativeChunk, String> {
+        let n = self.0.requests.fetch_add(1, Ordering::SeqCst);
+        let prep = self.0.prepare(&self.0.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
+        self.0
+            .slow_chunk(&prep, &obs.state, prefix, self.0.settings.seed ^ n)
+            .map_err(|e| format!("{e:#}"))
     }
 }

@@ -76,9 +76,35 @@ fn demo_smoke_ends_with_a_json_line() {
     let last = out.trim().lines().last().expect("output");
     let v: serde_json::Value = serde_json::from_str(last).expect("json line");
     assert_eq!(v["embodiment"], "franka_droid");
-    assert_eq!(v["episodes"], 4);
-    assert_eq!(v["expert_successes"], 4);
-    assert!(v["chunks"].as_u64().expect("chunks") > 0);
+    let d = &v["data"];
+    assert_eq!(d["episodes"], 4);
+    assert_eq!(d["expert_successes"], 4);
+    assert!(d["chunks"].as_u64().expect("chunks") > 0);
+    // every training stage ran and wrote its model
+    let stages: Vec<&str> = v["stages"].as_array().expect("stages").iter().map(|s| s["stage"].as_str().expect("stage")).collect();
+    assert_eq!(stages, ["video", "video_action", "post", "fast", "distill_fast"]);
+    for s in v["stages"].as_array().expect("stages") {
+        assert!(s["last_loss"].as_f64().expect("loss").is_finite());
+        assert!(std::path::Path::new(s["model"].as_str().expect("model")).exists());
+    }
+    // the machine-readable result: seen/unseen tables for every variant and the random baseline
+    for split in ["seen", "unseen"] {
+        assert!(v[split]["task_macro_success"].as_f64().is_some(), "{v}");
+        assert!(!v[split]["tasks"].as_object().expect("tasks").is_empty());
+        assert!(v["random"][split]["task_macro_success"].as_f64().is_some());
+        for variant in ["slow_only", "slow_fast", "distilled", "random"] {
+            let t = &v["variants"][variant][split]["tasks"];
+            assert!(t.as_object().expect("tasks").values().all(|st| st[1].as_u64() == Some(1)), "{t}");
+        }
+    }
+    assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
+    // a second run resumes: every stage is already complete
+    let (ok, out, err) = zima(&["demo", "--smoke", "--out", out_dir.to_str().expect("utf8")]);
+    assert!(ok, "{err}");
+    let again: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("output")).expect("json");
+    for s in again["stages"].as_array().expect("stages") {
+        assert_eq!(s["resumed_from"], s["steps"], "{s}");
+    }
     // The recorded data reads back as complete episodes with three views.
     let files: Vec<_> = std::fs::read_dir(out_dir.join("demo/data")).expect("data dir").filter_map(|e| e.ok()).map(|e| e.path()).collect();
     assert_eq!(files.len(), 2);
@@ -87,7 +113,7 @@ fn demo_smoke_ends_with_a_json_line() {
         assert_eq!(set.episodes.len(), 2);
         assert!(set.episodes.iter().all(|e| e.cameras.len() == 3 && !e.instructions.is_empty()));
     }
-    assert!(v["round_trip_max_abs_error"].as_f64().expect("err") < 1e-4);
+    assert!(d["round_trip_max_abs_error"].as_f64().expect("err") < 1e-4);
     assert!(out_dir.join("demo/normalizer.json").exists());
     std::fs::remove_dir_all(&out_dir).ok();
 }

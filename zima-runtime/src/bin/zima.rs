@@ -124,6 +124,12 @@ enum Command {
         /// Seed of the generated data.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Evaluation episodes per task.
+        #[arg(long, default_value_t = 1)]
+        episodes: usize,
+        /// Multiply every training stage's step count (longer runs).
+        #[arg(long, default_value_t = 1.0)]
+        steps_scale: f64,
     },
 }
 
@@ -240,9 +246,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let result = zima_runtime::closed_loop::run_episode(emb, Some(slow), fast, &task, seed, &settings)?;
             zima_runtime::say!("{}", serde_json::to_string(&result)?);
         }
-        Command::Demo { smoke, out, seed } => {
+        Command::Demo { smoke, out, seed, episodes, steps_scale } => {
             let reg = builtin_registry()?;
-            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed })?;
+            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, steps_scale })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
     }

@@ -1,14 +1,22 @@
 //! `zima demo`: the main job on the built-in default.
 //!
-//! The demo is the whole pipeline — data → statistics → stage I → II → III → DMD → closed-loop
-//! evaluation — and grows as the crates that own each stage land. Every stage it runs is real
-//! and prints what it measured; stages whose crates are not built yet are listed as such.
+//! The whole pipeline on the built-in tabletop simulator with the DROID Franka, in one run
+//! folder (`runs/demo/`): data → statistics → stage I → II → III (Slow, then Fast) → DMD →
+//! closed-loop evaluation through the asynchronous runtime with the safety projection on.
 //!
-//! Today it runs the data side on the built-in tabletop simulator with the DROID Franka: the
-//! scripted experts of the seen tasks are recorded as MCAP episodes (`runs/demo/data/`), the
-//! episodes are read back by the dataset reader, the normaliser is fitted over their states and
-//! 24-step chunk-relative action chunks and saved, and every chunk is pushed back through
-//! normalise → denormalise → decode to native joints to measure the round-trip error.
+//! * **data** — the scripted experts of the seen tasks recorded as MCAP episodes
+//!   (`data/`), and a video-only set of the same motions without states/actions
+//!   (`data_video/`, the stage-I "human video");
+//! * **stats** — the normaliser over states and chunk-relative actions (with a round-trip check);
+//! * **stages** — each stage is an ordinary `zima train` config written into the run folder
+//!   (`stage*.toml`) and run by the same code, so it can be re-run or edited by hand; a stage
+//!   resumes from its last checkpoint, a finished stage is skipped;
+//! * **eval** — per-task success on the seen and the unseen split for the Slow-only baseline,
+//!   Slow + Fast (8 steps), the distilled policy (2 steps) and a random policy.
+//!
+//! The tokenizer is the causal VAE with random weights (its own training run is not part of
+//! the demo yet); the text encoder is the byte encoder with random weights (a fixed feature
+//! map of the instruction).
 
 use anyhow::Context;
 use serde_json::json;
@@ -31,16 +39,16 @@ pub struct DemoOptions {
     pub out: PathBuf,
     /// Seed of the scripted data.
     pub seed: u64,
+    /// Evaluation episodes per task (default 1; the smoke run uses 1).
+    pub episodes: usize,
+    /// Multiply every stage's step count (longer runs).
+    pub steps_scale: f64,
 }
 
-/// Stages of the full demo that are not part of this build yet, with the issue that adds them.
-const PENDING: [(&str, &str); 6] = [
-    ("tokenizer", "video autoencoder training (training issue)"),
-    ("stage_1", "video pre-training of the Slow DiT (models + training issues)"),
-    ("stage_2", "video-action mid-training (training issue)"),
-    ("stage_3", "target-robot post-training: Slow, then Fast (training issue)"),
-    ("dmd", "8→2 step distillation (training issue)"),
-    ("eval", "closed-loop evaluation in the tabletop simulator (demo issue)"),
+/// Stages of the full demo that are not part of this build yet.
+const PENDING: [(&str, &str); 2] = [
+    ("tokenizer", "video autoencoder training (the demo uses the VAE at random initialisation)"),
+    ("slow_dmd", "DMD of the Slow branch (the Fast head is distilled; Slow runs its 2 steps undistilled)"),
 ];
 
 /// Runs the demo and returns its summary (also printed as the last JSON line by the CLI).
@@ -138,11 +146,7 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     crate::say!("  stats: {} chunks of {h} steps read back from MCAP; normaliser → {}", samples.len(), norm_path.display());
     crate::say!("  normalised action values inside [-1, 1]: {:.2}% (1st/99th percentile bounds)", 100.0 * frac);
     crate::say!("  native → 100-D → relative → normalised → native round trip: max |error| = {max_err:.3e}");
-    crate::say!("  not in this build yet:");
-    for (stage, what) in PENDING {
-        crate::say!("    {stage}: {what}");
-    }
-    Ok(json!({
+    let stats = json!({
         "embodiment": name,
         "episodes": data.episodes,
         "expert_successes": data.successes,
@@ -151,8 +155,202 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         "normalizer": path_str(&norm_path),
         "fraction_in_unit_range": frac,
         "round_trip_max_abs_error": max_err,
-        "stages_run": ["data", "stats"],
-        "stages_pending": PENDING.iter().map(|(s, _)| *s).collect::<Vec<_>>(),
+    });
+    let video = crate::datagen::generate_video_only(&tasks, opts.seed + 100..opts.seed + 100 + n_seeds, &run_dir.join("data_video"), zima_sim_tabletop::SimConfig::default())?;
+    crate::say!("  video-only set: {} episodes without states or actions → {}", video.episodes, run_dir.join("data_video").display());
+    let stages = train_stages(registry, opts, &run_dir, &data.files, &video.files, &norm_path)?;
+    let eval = evaluate(registry, opts, &run_dir, &norm_path, emb.as_ref())?;
+    crate::say!("  not in this build yet:");
+    for (stage, what) in PENDING {
+        crate::say!("    {stage}: {what}");
+    }
+    let mut summary = eval;
+    if let Some(m) = summary.as_object_mut() {
+        m.insert("data".into(), stats);
+        m.insert("stages".into(), stages);
+        m.insert("stages_pending".into(), json!(PENDING.iter().map(|(s, _)| *s).collect::<Vec<_>>()));
+        m.insert("embodiment".into(), json!(name));
+    }
+    Ok(summary)
+}
+
+/// The model sections of the demo's configs (tiny preset, random VAE and text encoder).
+const MODELS: &str = r#"[embodiment]
+component = "franka_droid"
+
+[tokenizer]
+component = "causal-vae"
+preset = "tiny"
+hidden = 32
+
+[text_encoder]
+component = "byte-text"
+preset = "tiny"
+"#;
+
+fn quoted(files: &[PathBuf]) -> String {
+    files.iter().map(|f| format!("\"{}\"", f.display())).collect::<Vec<_>>().join(", ")
+}
+
+/// Runs the training stages in order; each writes its model into its own run folder.
+fn train_stages(
+    registry: &Registry,
+    opts: &DemoOptions,
+    run_dir: &Path,
+    robot: &[PathBuf],
+    video: &[PathBuf],
+    norm: &Path,
+) -> anyhow::Result<serde_json::Value> {
+    let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
+    let (s1, s2, s3, sf, sd, batch) = if opts.smoke { (8, 8, 8, 8, 2, 2) } else { (scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
+    let slow = |ck: Option<&Path>| match ck {
+        Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
+        None => "[world_model]\ncomponent = \"slow-dit\"\npreset = \"tiny\"\nthreads = 2\n".to_string(),
+    };
+    let clip = "clip = { chunks = 2, frames_per_chunk = 8, horizon = 8, view = [16, 16] }";
+    let mut reports = Vec::new();
+    let mut prev: Option<PathBuf> = None;
+    let slow_stages: [(&str, &str, u64, &[PathBuf], bool); 3] =
+        [("stage1_video", "video", s1, video, true), ("stage2_video_action", "video_action", s2, robot, false), ("stage3_post", "post", s3, robot, false)];
+    for (file, stage, steps, files, vo) in slow_stages {
+        let text = format!(
+            "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{MODELS}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{{ files = [{}], video_only = {vo} }}]\n{clip}\n",
+            slow(prev.as_deref()),
+            norm.display(),
+            opts.seed,
+            quoted(files)
+        );
+        reports.push(run_stage_file(registry, run_dir, file, &text)?);
+        prev = Some(run_dir.join(file).join("slow.safetensors"));
+    }
+    let slow_ck = prev.unwrap_or_default();
+    let fast_models = format!(
+        "{}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 2\n",
+        slow(Some(&slow_ck)),
+        slow_ck.display()
+    );
+    let text = format!(
+        "[pipeline]\nname = \"demo-fast\"\n\n{MODELS}\n{fast_models}\n[train]\nstage = \"fast\"\nsteps = {sf}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"stage3_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2 }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
+        norm.display(),
+        opts.seed,
+        quoted(robot)
+    );
+    reports.push(run_stage_file(registry, run_dir, "stage3_fast", &text)?);
+    let fast_ck = run_dir.join("stage3_fast/fast.safetensors");
+    let dmd_models = format!(
+        "{}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n",
+        slow(Some(&slow_ck)),
+        fast_ck.display()
+    );
+    let text = format!(
+        "[pipeline]\nname = \"demo-dmd\"\n\n{MODELS}\n{dmd_models}\n[train]\nstage = \"distill_fast\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ max_prefix = 2 }}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
+        norm.display(),
+        opts.seed,
+        quoted(robot)
+    );
+    reports.push(run_stage_file(registry, run_dir, "dmd_fast", &text)?);
+    Ok(json!(reports))
+}
+
+fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -> anyhow::Result<serde_json::Value> {
+    let path = run_dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    let t0 = std::time::Instant::now();
+    let r = crate::cli::train::train(registry, &path, true).with_context(|| format!("stage {name} ({})", path.display()))?;
+    crate::say!(
+        "  {name}: {} steps (resumed from {}), loss {:.4} → {:.4}, {:.1} samples/s, {:.1} s → {}",
+        r.steps,
+        r.resumed_from,
+        r.first_loss,
+        r.last_loss,
+        r.samples_per_s,
+        t0.elapsed().as_secs_f64(),
+        r.model
+    );
+    Ok(serde_json::to_value(&r)?)
+}
+
+/// Closed-loop success of every policy variant on the seen and unseen splits.
+fn evaluate(
+    registry: &Registry,
+    opts: &DemoOptions,
+    run_dir: &Path,
+    norm: &Path,
+    emb: &dyn Embodiment,
+) -> anyhow::Result<serde_json::Value> {
+    use crate::closed_loop::{evaluate as eval_split, EpisodeSettings, RandomPolicy};
+    use crate::executor::{ExecutorConfig, FastBranch, SlowBranch};
+    use crate::policy::{PipelinePolicy, SlowOnly};
+    use std::sync::Arc;
+    let pick = |all: Vec<zima_sim_tabletop::tasks::TaskSpec>, n: usize| -> Vec<_> {
+        let mut kinds = std::collections::BTreeSet::new();
+        let mut out: Vec<_> = all.iter().filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string())).cloned().collect();
+        out.truncate(n);
+        if !opts.smoke {
+            return all;
+        }
+        out
+    };
+    let seen = pick(zima_sim_tabletop::tasks::seen(), 2);
+    let unseen = pick(zima_sim_tabletop::tasks::unseen(), 1);
+    let settings = EpisodeSettings {
+        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2 },
+        max_steps: opts.smoke.then_some(60),
+        wall_limit_s: 120.0,
+        record: Some(run_dir.join("eval_rollouts.mcap")),
+        ..Default::default()
+    };
+    let slow_ck = run_dir.join("stage3_post/slow.safetensors");
+    let policy_config = |name: &str, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
+        let text = format!(
+            "[pipeline]\nname = \"demo-{name}\"\n\n{MODELS}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n",
+            slow_ck.display(),
+            fast.display(),
+            norm.display(),
+            opts.seed
+        );
+        let path = run_dir.join(format!("policy_{name}.toml"));
+        std::fs::write(&path, text)?;
+        Ok(Arc::new(PipelinePolicy::from_config(registry, &path)?))
+    };
+    let dual = policy_config("slow_fast", &run_dir.join("stage3_fast/fast.safetensors"), 8)?;
+    let distilled = policy_config("distilled", &run_dir.join("dmd_fast/fast.safetensors"), 2)?;
+    let horizon = dual.parts().action_head.as_ref().map(|h| h.horizon()).unwrap_or(8);
+    type Variant = (&'static str, Option<Arc<dyn SlowBranch>>, Arc<dyn FastBranch>);
+    let variants: Vec<Variant> = vec![
+        ("slow_only", None, Arc::new(SlowOnly(dual.clone()))),
+        ("slow_fast", Some(dual.clone()), dual.clone()),
+        ("distilled", Some(distilled.clone()), distilled.clone()),
+        ("random", None, Arc::new(RandomPolicy::new(emb, horizon, opts.seed))),
+    ];
+    let mut results = serde_json::Map::new();
+    // the per-episode rollouts go to one MCAP per variant and split
+    for (name, slow, fast) in variants {
+        let mut per = serde_json::Map::new();
+        for (split, tasks) in [("seen", &seen), ("unseen", &unseen)] {
+            let s = EpisodeSettings { record: Some(run_dir.join(format!("eval_{name}_{split}.mcap"))), ..settings.clone() };
+            let t0 = std::time::Instant::now();
+            let r = eval_split(emb, slow.clone(), fast.clone(), tasks, opts.episodes.max(1), opts.seed + 1000, &s, |_| {})?;
+            crate::say!(
+                "  eval {name:<10} {split:<6}: task-macro success {:.2} over {} tasks ({:.0} Hz control, Fast p50 {:.1} ms, {:.0} s)",
+                r.task_macro_success,
+                r.tasks.len(),
+                r.control_hz,
+                r.fast_p50_ms,
+                t0.elapsed().as_secs_f64()
+            );
+            per.insert(split.to_string(), serde_json::to_value(&r)?);
+        }
+        results.insert(name.to_string(), serde_json::Value::Object(per));
+    }
+    let take = |v: &str, s: &str| results.get(v).and_then(|x| x.get(s)).cloned().unwrap_or(serde_json::Value::Null);
+    let control = results.get("distilled").and_then(|x| x.get("seen")).and_then(|x| x.get("control_hz")).cloned().unwrap_or(json!(0.0));
+    Ok(json!({
+        "seen": take("distilled", "seen"),
+        "unseen": take("distilled", "unseen"),
+        "random": {"seen": take("random", "seen"), "unseen": take("random", "unseen")},
+        "control_hz": control,
+        "variants": results,
     }))
 }
 
