@@ -41,7 +41,7 @@
 //! assert_eq!(e.shape(), &[15 + 2, 16]);
 //! ```
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -52,7 +52,7 @@ use crate::engine::blocks::LinearIds;
 use crate::engine::dtype::DType;
 use crate::engine::error::invalid;
 use crate::engine::io::{load_safetensors, save_safetensors, TensorFile};
-use crate::engine::{AttnMask, Cpu, EngineError, Graph, ParamId, ParamStore, Rng, Tensor, Var};
+use crate::engine::{AttnMask, Cpu, Graph, ParamId, ParamStore, Rng, Tensor, Var};
 use crate::tokenizers::{model_err, tensor_to_array};
 
 /// Beginning-of-sequence token id.
@@ -396,16 +396,7 @@ impl ByteTextEncoder {
 
     /// Writes the parameters (f32) and the config to a safetensors file.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), ModelError> {
-        let config = serde_json::to_string(&self.cfg).map_err(|e| ModelError::Backend {
-            model: NAME.into(),
-            message: format!("config to JSON: {e}"),
-        })?;
-        let meta = HashMap::from([
-            ("format".to_string(), BYTE_TEXT_FORMAT.to_string()),
-            ("config".to_string(), config),
-        ]);
-        self.store
-            .save(path, DType::F32, Some(meta))
+        crate::models::checkpoint::save_with_config(path.as_ref(), BYTE_TEXT_FORMAT, &self.cfg, &self.store)
             .map_err(|e| model_err(NAME, e))
     }
 
@@ -446,38 +437,9 @@ impl ByteTextEncoder {
     }
 }
 
+/// The [`ByteTextConfig`] in a checkpoint's metadata (format checked, validated).
 fn read_config(file: &TensorFile) -> Result<ByteTextConfig, ModelError> {
-    let meta_err = |key: &str, msg: String| {
-        model_err(
-            NAME,
-            EngineError::Metadata {
-                file: file.source.clone(),
-                key: key.to_string(),
-                msg,
-            },
-        )
-    };
-    match file.metadata.get("format") {
-        Some(f) if f == BYTE_TEXT_FORMAT => {}
-        Some(f) => {
-            return Err(meta_err(
-                "format",
-                format!("expected `{BYTE_TEXT_FORMAT}`, got `{f}`"),
-            ))
-        }
-        None => {
-            return Err(meta_err(
-                "format",
-                format!("missing (expected `{BYTE_TEXT_FORMAT}`)"),
-            ))
-        }
-    }
-    let text = file
-        .metadata
-        .get("config")
-        .ok_or_else(|| meta_err("config", "missing".into()))?;
-    let cfg: ByteTextConfig =
-        serde_json::from_str(text).map_err(|e| meta_err("config", format!("invalid JSON: {e}")))?;
+    let cfg: ByteTextConfig = crate::models::checkpoint::config_from(file, BYTE_TEXT_FORMAT).map_err(|e| model_err(NAME, e))?;
     cfg.validate()?;
     Ok(cfg)
 }

@@ -1,5 +1,6 @@
 //! Checkpoints: round trip, strict loading (missing / unused / mis-shaped keys named), format
 //! and configuration checks, Wan-layout loading by name and shape.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::HashMap;
 

@@ -1,5 +1,6 @@
 //! Slow/Fast DiT behaviour: parameter layout vs the shape-only count, attention isolation
 //! (forbidden sources change nothing bit-for-bit, allowed ones do), rollouts, RTC prefix.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use zima_core::array::Array;
 use zima_core::model::{ActionHead, FastRequest, SlowRequest, WorldModel};

@@ -1,5 +1,6 @@
 //! The model plugin from a pipeline config: build Slow + Fast + tokenizer + text encoder and
 //! run them end to end; swap the action head by editing one line; bad configs are named.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use zima_core::array::Array;
 use zima_core::config::PipelineConfig;

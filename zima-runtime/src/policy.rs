@@ -280,13 +280,14 @@ impl PipelinePolicy {
         })
     }
 
-    /// A Slow rollout from a prepared observation (noise seed `seed`).
-    pub fn rollout(&self, prep: &Prepared, seed: u64) -> anyhow::Result<std::sync::Arc<Guidance>> {
+    /// A Slow rollout from a prepared observation (noise seed `seed`): predicted latents, its
+    /// auxiliary actions and the guidance.
+    pub fn slow_output(&self, prep: &Prepared, seed: u64) -> anyhow::Result<zima_core::model::SlowOutput> {
         let p = &self.pipeline;
         let (Some(wm), Some(sched)) = (p.world_model.as_deref(), p.scheduler.as_deref()) else {
             anyhow::bail!("the pipeline lacks a world model or a scheduler");
         };
-        let out = wm.rollout(
+        Ok(wm.rollout(
             &SlowRequest {
                 context: &prep.latents,
                 view_mask: prep.view_mask,
@@ -297,8 +298,12 @@ impl PipelinePolicy {
                 observed_at: prep.stamp,
             },
             sched,
-        )?;
-        Ok(out.guidance)
+        )?)
+    }
+
+    /// The guidance of a Slow rollout from a prepared observation (noise seed `seed`).
+    pub fn rollout(&self, prep: &Prepared, seed: u64) -> anyhow::Result<std::sync::Arc<Guidance>> {
+        Ok(self.slow_output(prep, seed)?.guidance)
     }
 
     /// A Fast chunk in native units from a prepared observation, the guidance and the committed
@@ -367,26 +372,8 @@ impl PipelinePolicy {
         prefix: &[Vec<f64>],
         seed: u64,
     ) -> anyhow::Result<NativeChunk> {
-        let p = &self.pipeline;
-        let (Some(emb), Some(wm), Some(sched)) = (
-            p.embodiment.as_deref(),
-            p.world_model.as_deref(),
-            p.scheduler.as_deref(),
-        ) else {
-            anyhow::bail!("the pipeline lacks an embodiment, a world model or a scheduler");
-        };
-        let out = wm.rollout(
-            &SlowRequest {
-                context: &prep.latents,
-                view_mask: prep.view_mask,
-                state: Some(&prep.state),
-                text: &prep.text,
-                steps: self.settings.slow_steps,
-                seed,
-                observed_at: prep.stamp,
-            },
-            sched,
-        )?;
+        let emb = self.embodiment()?;
+        let out = self.slow_output(prep, seed)?;
         let mut chunk = out.actions.context("the world model has no action stream")?;
         self.normalizer.denormalize_chunk(&mut chunk);
         let mut native = emb.decode_actions_relative(&chunk, current)?;

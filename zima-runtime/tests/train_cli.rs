@@ -1,5 +1,6 @@
 //! `zima train` end to end on simulator data: the Slow stages, the Fast stage and DMD run from
 //! configs; a run killed with SIGKILL and resumed reproduces the uninterrupted run's losses.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -1,5 +1,6 @@
 //! Each training stage lowers its held-out loss on a small structured dataset (`tiny` preset);
 //! the margin is one a broken gradient (or a frozen model) cannot meet.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use zima_core::array::Array;
 use zima_core::observation::ViewMask;
@@ -62,6 +63,18 @@ fn clip(cfg: &Config, n: u64, video_only: bool) -> SlowSample {
     SlowSample { latents, view_mask: ViewMask::ALL, states, actions, text }
 }
 
+/// Latent frame `t` of `[Cz, T, h, w]` latents as `[Cz, 1, h, w]`.
+fn latent_frame(latents: &Array, t: usize) -> Array {
+    let s = latents.shape();
+    let (c, frames, per) = (s[0], s[1], s[2] * s[3]);
+    let mut v = Vec::with_capacity(c * per);
+    for ch in 0..c {
+        let off = (ch * frames + t) * per;
+        v.extend_from_slice(&latents.data()[off..off + per]);
+    }
+    Array::new(vec![c, 1, s[2], s[3]], v).unwrap()
+}
+
 fn train_slow(video_only: bool) -> (f32, f32, f32, f32) {
     let cfg = Config::tiny();
     let data: Vec<SlowSample> = (0..6).map(|n| clip(&cfg, n, video_only)).collect();
@@ -119,22 +132,13 @@ fn fast_training_with_frozen_slow_lowers_the_action_loss() {
     let cfg = Config::tiny();
     let slow = SlowDit::new(&cfg, 1).unwrap();
     let fast = FastDit::from_slow(&slow).unwrap();
-    let geo = geometry(&cfg);
+
     let h = cfg.action.horizon;
     let m = mask();
     let data: Vec<FastSample> = (0..6u64)
         .map(|n| {
             let c = clip(&cfg, n, false);
-            let frame = |t: usize| {
-                let per = geo.height * geo.width;
-                let frames = c.latents.shape()[1];
-                let mut v = Vec::new();
-                for ch in 0..geo.channels {
-                    let off = (ch * frames + t) * per;
-                    v.extend_from_slice(&c.latents.data()[off..off + per]);
-                }
-                Array::new(vec![geo.channels, 1, geo.height, geo.width], v).unwrap()
-            };
+            let frame = |t: usize| latent_frame(&c.latents, t);
             let st = c.states.as_ref().unwrap()[0].clone();
             let mut chunk = ActionChunk::zeros(h, m);
             for k in 0..h {
@@ -181,22 +185,13 @@ fn a_step_is_a_pure_function_of_weights_batch_and_step() {
 /// observation, a hidden coin adds ±0.8):
 /// few-step sampling of such a flow lands between the modes, which is what distillation fixes.
 fn fast_data(cfg: &Config, range: std::ops::Range<u64>) -> Vec<FastSample> {
-    let geo = geometry(cfg);
+
     let h = cfg.action.horizon;
     let m = mask();
     range
         .map(|n| {
             let c = clip(cfg, n / 2, false);
-            let frame = |t: usize| {
-                let per = geo.height * geo.width;
-                let frames = c.latents.shape()[1];
-                let mut v = Vec::new();
-                for ch in 0..geo.channels {
-                    let off = (ch * frames + t) * per;
-                    v.extend_from_slice(&c.latents.data()[off..off + per]);
-                }
-                Array::new(vec![geo.channels, 1, geo.height, geo.width], v).unwrap()
-            };
+            let frame = |t: usize| latent_frame(&c.latents, t);
             let st = c.states.as_ref().unwrap()[0].clone();
             let mut chunk = ActionChunk::zeros(h, m);
             for k in 0..h {

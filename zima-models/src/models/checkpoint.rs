@@ -26,8 +26,15 @@ pub const FAST_FORMAT: &str = "zima.fast_dit.v1";
 /// Parameter-name prefixes of ours that a Wan checkpoint does not have.
 pub const NON_WAN_PREFIXES: [&str; 3] = ["state_embedding.", "action_embedding.", "action_head."];
 
-/// Write `store` with `format` and `cfg` in the metadata, atomically, as f32.
-pub fn save(path: &Path, format: &str, cfg: &Config, store: &ParamStore) -> Result<()> {
+/// Write `store` with `format` and the configuration `cfg` (JSON) in the metadata, atomically,
+/// as f32. Every model checkpoint of this crate (Slow, Fast, flow head, VAE, text encoder) is
+/// written this way.
+pub fn save_with_config<T: serde::Serialize>(
+    path: &Path,
+    format: &str,
+    cfg: &T,
+    store: &ParamStore,
+) -> Result<()> {
     let config = serde_json::to_string(cfg)
         .map_err(|e| invalid("checkpoint::save", format!("config: {e}")))?;
     let meta = HashMap::from([
@@ -37,31 +44,37 @@ pub fn save(path: &Path, format: &str, cfg: &Config, store: &ParamStore) -> Resu
     store.save(path, DType::F32, Some(meta))
 }
 
-/// Read a checkpoint of `format`: its configuration (validated) and tensors.
-pub fn read(path: &Path, format: &str) -> Result<(Config, TensorFile)> {
-    let file = load_safetensors(path)?;
-    let shown = path.display();
+/// The configuration in a parsed checkpoint's metadata, after checking its `format`; errors
+/// name the file and the metadata key.
+pub fn config_from<T: serde::de::DeserializeOwned>(file: &TensorFile, format: &str) -> Result<T> {
+    let meta_err = |key: &str, msg: String| EngineError::Metadata {
+        file: file.source.clone(),
+        key: key.to_string(),
+        msg,
+    };
     match file.metadata.get("format") {
         Some(f) if f == format => {}
-        Some(f) => {
-            return Err(invalid(
-                "checkpoint",
-                format!("{shown}: format '{f}', expected '{format}'"),
-            ))
-        }
-        None => {
-            return Err(invalid(
-                "checkpoint",
-                format!("{shown}: no 'format' metadata (expected '{format}')"),
-            ))
-        }
+        Some(f) => return Err(meta_err("format", format!("'{f}', expected '{format}'"))),
+        None => return Err(meta_err("format", format!("missing (expected '{format}')"))),
     }
     let text = file
         .metadata
         .get("config")
-        .ok_or_else(|| invalid("checkpoint", format!("{shown}: no 'config' metadata")))?;
-    let cfg = Config::from_json(text)
-        .map_err(|e| invalid("checkpoint", format!("{shown}: config: {e}")))?;
+        .ok_or_else(|| meta_err("config", "missing".into()))?;
+    serde_json::from_str(text).map_err(|e| meta_err("config", format!("invalid: {e}")))
+}
+
+/// [`save_with_config`] for the model family's [`Config`].
+pub fn save(path: &Path, format: &str, cfg: &Config, store: &ParamStore) -> Result<()> {
+    save_with_config(path, format, cfg, store)
+}
+
+/// Read a checkpoint of `format`: its configuration (validated) and tensors.
+pub fn read(path: &Path, format: &str) -> Result<(Config, TensorFile)> {
+    let file = load_safetensors(path)?;
+    let cfg: Config = config_from(&file, format)?;
+    cfg.validate()
+        .map_err(|e| invalid("checkpoint", format!("{}: config: {e}", path.display())))?;
     Ok((cfg, file))
 }
 

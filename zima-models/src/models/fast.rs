@@ -322,11 +322,14 @@ pub struct FastActionHead {
     plan: std::sync::Mutex<Option<std::sync::Arc<ChunkPlan>>>,
 }
 
-/// Adapted guidance of one [`Guidance`]: per Slow step, per layer `(K rotated, V)` `[1, Tg, Df]`.
+/// Per layer `(K rotated, V)` `[1, Tg, Df]` of one Slow step, adapted to Fast's head space.
+type AdaptedStep = std::sync::Arc<Vec<(Tensor, Tensor)>>;
+
+/// Adapted guidance of one [`Guidance`], per Slow step (computed on first use).
 #[derive(Debug, Clone)]
 struct AdaptedCache {
     key: u64,
-    steps: Vec<Option<std::sync::Arc<Vec<(Tensor, Tensor)>>>>,
+    steps: Vec<Option<AdaptedStep>>,
 }
 
 /// Identity of a guidance for the adapted-guidance cache: its header (model, sequence,
@@ -387,7 +390,7 @@ impl FastActionHead {
         gd: &Guidance,
         key: u64,
         j: usize,
-    ) -> Result<std::sync::Arc<Vec<(Tensor, Tensor)>>> {
+    ) -> Result<AdaptedStep> {
         let mut guard = self
             .adapted
             .lock()

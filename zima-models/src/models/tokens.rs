@@ -205,6 +205,7 @@ pub fn batch1(values: Vec<f32>, n: usize, d: usize, what: &str) -> Result<Tensor
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::sequence::{SlowSpec, VideoGrid};

@@ -40,7 +40,7 @@
 //!   `config` = the [`VaeConfig`] as JSON; loading is strict (missing, unused or mis-shaped keys
 //!   are errors naming the key) and checks the config.
 
-use std::collections::HashMap;
+
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -49,10 +49,10 @@ use zima_core::Array;
 
 use crate::config::VideoConfig;
 use crate::engine::blocks::LinearIds;
-use crate::engine::dtype::DType;
+
 use crate::engine::error::shape_err;
 use crate::engine::io::{load_safetensors, TensorFile};
-use crate::engine::{Cpu, EngineError, Graph, ParamId, ParamStore, Rng, Tensor, Var};
+use crate::engine::{Cpu, Graph, ParamId, ParamStore, Rng, Tensor, Var};
 
 use super::{
     array_to_tensor, check_finite, check_latents, check_video, model_err, tensor_to_array,
@@ -434,16 +434,7 @@ impl CausalVae {
 
     /// Writes the parameters (f32) and the config to a safetensors file.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), ModelError> {
-        let config = serde_json::to_string(&self.cfg).map_err(|e| ModelError::Backend {
-            model: self.name.clone(),
-            message: format!("config to JSON: {e}"),
-        })?;
-        let meta = HashMap::from([
-            ("format".to_string(), VAE_FORMAT.to_string()),
-            ("config".to_string(), config),
-        ]);
-        self.store
-            .save(path, DType::F32, Some(meta))
+        crate::models::checkpoint::save_with_config(path.as_ref(), VAE_FORMAT, &self.cfg, &self.store)
             .map_err(|e| model_err(&self.name, e))
     }
 
@@ -484,29 +475,9 @@ impl CausalVae {
     }
 }
 
-/// The [`VaeConfig`] in a checkpoint's metadata (format checked).
+/// The [`VaeConfig`] in a checkpoint's metadata (format checked, validated).
 fn read_config(file: &TensorFile) -> Result<VaeConfig, ModelError> {
-    let meta_err = |key: &str, msg: String| {
-        model_err(
-            NAME,
-            EngineError::Metadata {
-                file: file.source.clone(),
-                key: key.to_string(),
-                msg,
-            },
-        )
-    };
-    match file.metadata.get("format") {
-        Some(f) if f == VAE_FORMAT => {}
-        Some(f) => return Err(meta_err("format", format!("expected `{VAE_FORMAT}`, got `{f}`"))),
-        None => return Err(meta_err("format", format!("missing (expected `{VAE_FORMAT}`)"))),
-    }
-    let text = file
-        .metadata
-        .get("config")
-        .ok_or_else(|| meta_err("config", "missing".into()))?;
-    let cfg: VaeConfig =
-        serde_json::from_str(text).map_err(|e| meta_err("config", format!("invalid JSON: {e}")))?;
+    let cfg: VaeConfig = crate::models::checkpoint::config_from(file, VAE_FORMAT).map_err(|e| model_err(NAME, e))?;
     cfg.validate()?;
     Ok(cfg)
 }

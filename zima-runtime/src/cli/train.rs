@@ -69,7 +69,7 @@ pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Resu
     }
     anyhow::ensure!(!datasets.is_empty(), "{}: [train] names no data", cfg.file);
     let sampler = Arc::new(
-        ClipSampler::new(datasets, section.clip, section.augment.clone(), section.seed)
+        ClipSampler::new(datasets, section.clip, section.augment, section.seed)
             .with_context(|| format!("{}: the datasets of [train]", cfg.file))?,
     );
     let inputs = StageInputs {

@@ -10,6 +10,8 @@
 //! Step `n` trains on clips `n·batch … (n+1)·batch − 1` of the index-deterministic sampler, and
 //! all its noise comes from `(seed, n)`: a run killed at any point and resumed from its last
 //! checkpoint (weights + optimiser state + step) repeats the uninterrupted run's losses exactly.
+// Errors here are cold (a run stops on the first one) and carry their file/key context inline.
+#![allow(clippy::result_large_err)]
 
 use std::collections::HashMap;
 use std::path::PathBuf;

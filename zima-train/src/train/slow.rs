@@ -214,9 +214,8 @@ impl SlowTrainer {
         let mut mask_rows = Vec::with_capacity(tz);
         for (n, seg) in layout.segments().iter().enumerate() {
             if seg.stream == Stream::Target {
-                for r in layout.offsets()[n]..layout.offsets()[n + 1] {
-                    mask_rows.push(if valid[r] { 1.0 } else { 0.0 });
-                }
+                let rows = &valid[layout.offsets()[n]..layout.offsets()[n + 1]];
+                mask_rows.extend(rows.iter().map(|v| if *v { 1.0 } else { 0.0 }));
             }
         }
         let mask_v: Vec<f32> = (0..b).flat_map(|_| mask_rows.iter().copied()).collect();
