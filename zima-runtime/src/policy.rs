@@ -11,7 +11,8 @@
 //! `view_size = [h, w]` (pixels of one canvas row; default the `small` preset's 64×64),
 //! `stats` (normaliser JSON; default identity — fine for untrained smoke models only),
 //! `slow_steps`, `fast_steps` (default 2), `seed` (default 0: the noise seeds of request `n` are
-//! `seed + n`, so a replay is deterministic).
+//! `seed + n`, so a replay is deterministic), `ticks_per_action` (control ticks per model
+//! action step, default 1).
 //! Construction runs one dry inference on blank inputs, so a mismatched tokenizer / model /
 //! view size fails at start-up naming the component, not at the first request.
 
@@ -51,6 +52,15 @@ pub struct PolicySettings {
     /// Base noise seed.
     #[serde(default)]
     pub seed: u64,
+    /// Control ticks per model action step (the training clips' `8K·frame_stride / H`): each
+    /// chunk step is spread over this many ticks by linear interpolation from the previous
+    /// step (the current state before the first). Default 1.
+    #[serde(default = "one")]
+    pub ticks_per_action: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 fn default_view() -> [usize; 2] {
@@ -69,6 +79,7 @@ impl Default for PolicySettings {
             slow_steps: 2,
             fast_steps: 2,
             seed: 0,
+            ticks_per_action: 1,
         }
     }
 }
@@ -399,6 +410,35 @@ impl PipelinePolicy {
         Ok(native.values)
     }
 
+    /// The model-step prefix of a committed tick prefix: the ticks ending each complete step.
+    fn model_prefix(&self, ticks: &[Vec<f64>]) -> Vec<Vec<f64>> {
+        let r = self.settings.ticks_per_action.max(1);
+        (1..=ticks.len() / r).map(|k| ticks[k * r - 1].clone()).collect()
+    }
+
+    /// A model-step chunk spread over control ticks (see [`PolicySettings::ticks_per_action`]);
+    /// the committed ticks are returned exactly.
+    fn to_ticks(&self, native: NativeChunk, current: &[f64], prefix: &[Vec<f64>]) -> NativeChunk {
+        let r = self.settings.ticks_per_action.max(1);
+        let d = native.dim;
+        let mut values = Vec::with_capacity(native.values.len() * r);
+        let mut prev: Vec<f64> = current.iter().take(d).copied().collect();
+        prev.resize(d, 0.0);
+        for step in native.values.chunks(d.max(1)) {
+            for t in 1..=r {
+                let w = t as f64 / r as f64;
+                values.extend(prev.iter().zip(step).map(|(a, b)| a + w * (b - a)));
+            }
+            prev = step.to_vec();
+        }
+        for (k, tick) in prefix.iter().enumerate() {
+            if tick.len() == d && (k + 1) * d <= values.len() {
+                values[k * d..(k + 1) * d].copy_from_slice(tick);
+            }
+        }
+        NativeChunk { dim: d, values }
+    }
+
     fn robot_input<'a>(&self, obs: &'a RobotObservation) -> PolicyInput<'a> {
         PolicyInput {
             images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(),
@@ -438,7 +478,8 @@ impl SlowBranch for PipelinePolicy {
 /// The Fast branch of the executor.
 impl FastBranch for PipelinePolicy {
     fn horizon(&self) -> usize {
-        self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0)
+        let h = self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0);
+        h * self.settings.ticks_per_action.max(1)
     }
 
     fn chunk(
@@ -449,8 +490,10 @@ impl FastBranch for PipelinePolicy {
     ) -> Result<NativeChunk, String> {
         let n = self.requests.fetch_add(1, Ordering::SeqCst);
         let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
-        PipelinePolicy::chunk(self, &prep, &obs.state, guidance, prefix, self.settings.seed ^ n)
-            .map_err(|e| format!("{e:#}"))
+        let steps = self.model_prefix(prefix);
+        let native = PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, self.settings.seed ^ n)
+            .map_err(|e| format!("{e:#}"))?;
+        Ok(self.to_ticks(native, &obs.state, prefix))
     }
 }
 
@@ -533,7 +576,8 @@ pub struct SlowOnly(pub std::sync::Arc<PipelinePolicy>);
 
 impl FastBranch for SlowOnly {
     fn horizon(&self) -> usize {
-        self.0.pipeline.world_model.as_ref().map(|w| w.horizon()).unwrap_or(0)
+        let h = self.0.pipeline.world_model.as_ref().map(|w| w.horizon()).unwrap_or(0);
+        h * self.0.settings.ticks_per_action.max(1)
     }
 
     fn chunk(
@@ -544,8 +588,11 @@ impl FastBranch for SlowOnly {
     ) -> Result<NativeChunk, String> {
         let n = self.0.requests.fetch_add(1, Ordering::SeqCst);
         let prep = self.0.prepare(&self.0.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
-        self.0
-            .slow_chunk(&prep, &obs.state, prefix, self.0.settings.seed ^ n)
-            .map_err(|e| format!("{e:#}"))
+        let steps = self.0.model_prefix(prefix);
+        let native = self
+            .0
+            .slow_chunk(&prep, &obs.state, &steps, self.0.settings.seed ^ n)
+            .map_err(|e| format!("{e:#}"))?;
+        Ok(self.0.to_ticks(native, &obs.state, prefix))
     }
 }

@@ -129,3 +129,16 @@ fn model_info_counts_the_paper_preset_by_shape() {
     let (ok, _, err) = zima(&["model", "info", "--preset", "huge"]);
     assert!(!ok && err.contains("huge"), "{err}");
 }
+
+#[test]
+fn eval_prints_the_success_tables_with_the_random_baseline() {
+    let (ok, out, err) = zima(&["eval", "--config", &root("configs/tiny_models.toml"), "--only", "reach/red", "--episodes", "1"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("line")).expect("json");
+    let tasks = v["seen"]["tasks"].as_object().expect("tasks");
+    assert_eq!(tasks.len(), 1, "{v}");
+    assert_eq!(tasks["reach/red_disc"][1], 1);
+    assert!(v["random"]["seen"]["task_macro_success"].as_f64().is_some());
+    assert!(v["unseen"]["tasks"].as_object().is_some());
+    assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
+}

@@ -112,6 +112,26 @@ enum Command {
         #[arg(long)]
         record: Option<PathBuf>,
     },
+    /// Evaluate a policy config closed-loop on the simulator's seen and unseen splits (N
+    /// episodes per task, scene seeds from `--seed`), with a random-policy baseline; ends with
+    /// one JSON line `{"seen": …, "unseen": …, "random": {"seen": …, "unseen": …}, "control_hz": x}`.
+    Eval {
+        /// The policy's pipeline config (TOML) with every model role and a `[policy]` section.
+        #[arg(long)]
+        config: PathBuf,
+        /// Episodes per task.
+        #[arg(long, default_value_t = 1)]
+        episodes: usize,
+        /// First scene seed.
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        /// Control rate (Hz; the simulator has no clock, so faster than 15 Hz is fine).
+        #[arg(long, default_value_t = 60.0)]
+        control_hz: f64,
+        /// Only tasks whose name starts with this.
+        #[arg(long)]
+        only: Option<String>,
+    },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
     Demo {
@@ -245,6 +265,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let fast: std::sync::Arc<dyn zima_runtime::executor::FastBranch> = policy.clone();
             let result = zima_runtime::closed_loop::run_episode(emb, Some(slow), fast, &task, seed, &settings)?;
             zima_runtime::say!("{}", serde_json::to_string(&result)?);
+        }
+        Command::Eval { config, episodes, seed, control_hz, only } => {
+            let reg = builtin_registry()?;
+            let summary = cli::eval::eval(&reg, &config, episodes, seed, control_hz, only.as_deref())?;
+            zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
         Command::Demo { smoke, out, seed, episodes, steps_scale } => {
             let reg = builtin_registry()?;

@@ -303,7 +303,7 @@ fn evaluate(
     let slow_ck = run_dir.join("stage3_post/slow.safetensors");
     let policy_config = |name: &str, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
         let text = format!(
-            "[pipeline]\nname = \"demo-{name}\"\n\n{MODELS}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n",
+            "[pipeline]\nname = \"demo-{name}\"\n\n{MODELS}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",
             slow_ck.display(),
             fast.display(),
             norm.display(),

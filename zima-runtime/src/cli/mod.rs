@@ -2,6 +2,7 @@
 //! its own output; `main` turns errors into one line on stderr and a non-zero exit code.
 
 pub mod demo;
+pub mod eval;
 pub mod pipeline;
 pub mod train;
 

@@ -425,7 +425,9 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         }
         run.discard_checkpoints_after(start)?;
     }
-    let mut metrics = if start > 0 { run.metrics(Some(start))? } else { MetricsLog::create(run.metrics_path())? };
+    // rows are logged by step index; the checkpoint at `start` covers rows 0..start−1 (a row
+    // the killed run wrote for step `start` is dropped, it is redone)
+    let mut metrics = if start > 0 { run.metrics(Some(start - 1))? } else { MetricsLog::create(run.metrics_path())? };
     let encoder = ClipEncoder::new(
         inputs.tokenizer,
         inputs.text,
