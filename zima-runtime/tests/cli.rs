@@ -70,8 +70,15 @@ fn check_reports_components_and_config_errors() {
 
 #[test]
 fn demo_smoke_ends_with_a_json_line() {
-    let out_dir = std::env::temp_dir().join(format!("zima-demo-{}", std::process::id()));
-    let (ok, out, err) = zima(&["demo", "--smoke", "--out", out_dir.to_str().expect("utf8")]);
+    // a relative --out, as the README's command uses (the stage configs must still resolve)
+    let base = std::env::temp_dir().join(format!("zima-demo-{}", std::process::id()));
+    std::fs::create_dir_all(&base).expect("dir");
+    let demo = || {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_zima")).args(["demo", "--smoke", "--out", "runs"]).current_dir(&base).output().expect("run zima");
+        (o.status.success(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let out_dir = base.join("runs");
+    let (ok, out, err) = demo();
     assert!(ok, "{err}");
     let last = out.trim().lines().last().expect("output");
     let v: serde_json::Value = serde_json::from_str(last).expect("json line");
@@ -99,7 +106,7 @@ fn demo_smoke_ends_with_a_json_line() {
     }
     assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
     // a second run resumes: every stage is already complete
-    let (ok, out, err) = zima(&["demo", "--smoke", "--out", out_dir.to_str().expect("utf8")]);
+    let (ok, out, err) = demo();
     assert!(ok, "{err}");
     let again: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("output")).expect("json");
     for s in again["stages"].as_array().expect("stages") {
@@ -115,7 +122,7 @@ fn demo_smoke_ends_with_a_json_line() {
     }
     assert!(d["round_trip_max_abs_error"].as_f64().expect("err") < 1e-4);
     assert!(out_dir.join("demo/normalizer.json").exists());
-    std::fs::remove_dir_all(&out_dir).ok();
+    std::fs::remove_dir_all(&base).ok();
 }
 
 #[test]

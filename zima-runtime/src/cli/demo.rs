@@ -66,7 +66,9 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let (tasks, n_seeds) = if opts.smoke { (smoke, 2) } else { (all_tasks.clone(), 8) };
     let seeds = opts.seed..opts.seed + n_seeds;
     let h = DEFAULT_HORIZON;
-    let run_dir = opts.out.join("demo");
+    // absolute: the stage configs written into the run folder name files by path
+    std::fs::create_dir_all(opts.out.join("demo")).with_context(|| format!("creating {}", opts.out.display()))?;
+    let run_dir = std::path::absolute(opts.out.join("demo"))?;
     let data_dir = run_dir.join("data");
     crate::say!(
         "zima demo: embodiment '{name}' ({} active coordinates); data: {} seen tasks × {} seeds of scripted experts in the tabletop simulator",
