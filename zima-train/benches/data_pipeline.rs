@@ -1,7 +1,9 @@
 //! Data pipeline throughput: sampling + JPEG decode + crop/jitter + canvas packing of K = 2
 //! clips (17 frames) of three 64×64 cameras into a 3×64×64 canvas, through a [`Prefetcher`]
-//! with 1 and 2 workers. Prints clips/s for each and their ratio, then one JSON line
-//! `{"clips_per_s_1": …, "clips_per_s_2": …}`.
+//! with 1 and 2 workers, against the consumer it feeds: one Slow training step of the `small`
+//! preset (batch 4, stage II: video + actions; 2 threads), measured in the same run. Prints
+//! clips/s, training samples/s and their ratio (> 1: the pipeline is not the bottleneck), then
+//! one JSON line `{"clips_per_s_1": …, "clips_per_s_2": …, "train_samples_per_s_small": …}`.
 //!
 //! `ZIMA_BENCH_CLIPS` sets the clips per measurement (default 300).
 
@@ -114,6 +116,53 @@ fn main() -> Result<(), Box<dyn Error>> {
     println!("  2 workers: {r2:8.1} clips/s ({:.2} ms/clip)", 1e3 / r2);
     println!("  ratio 2/1: {:.2}", r2 / r1);
     let _ = std::fs::remove_dir_all(&dir);
-    println!("{}", serde_json::json!({"clips_per_s_1": r1, "clips_per_s_2": r2}));
+    let train = small_train_samples_per_s()?;
+    println!(
+        "  small Slow training step (batch 4, 2 threads): {train:.2} samples/s; pipeline / training = {:.0}× (1 worker)",
+        r1 / train
+    );
+    println!(
+        "{}",
+        serde_json::json!({"clips_per_s_1": r1, "clips_per_s_2": r2, "train_samples_per_s_small": train})
+    );
     Ok(())
+}
+
+/// Samples/s of stage-II Slow training at the `small` preset on synthetic clips.
+fn small_train_samples_per_s() -> Result<f64, Box<dyn Error>> {
+    use zima_core::array::Array;
+    use zima_core::observation::ViewMask;
+    use zima_core::slots::{Mask, Slot};
+    use zima_core::vectors::{ActionChunk, StateVec};
+    use zima_models::config::Config;
+    use zima_models::engine::Rng;
+    use zima_models::models::slow::geometry;
+    use zima_models::models::SlowDit;
+    use zima_train::train::{SlowSample, SlowTrainConfig, SlowTrainer};
+    let cfg = Config::small();
+    let geo = geometry(&cfg);
+    let frames = 1 + cfg.video.chunks * cfg.video.latent_frames_per_chunk();
+    let (k, na) = (cfg.video.chunks, cfg.action.horizon / cfg.video.chunks);
+    let mask = Mask::from_slot(Slot::of_index(0).ok_or("slot")?);
+    let mut rng = Rng::new(3);
+    let n = geo.channels * frames * geo.height * geo.width;
+    let batch: Vec<SlowSample> = (0..4)
+        .map(|_| -> Result<SlowSample, Box<dyn Error>> {
+            Ok(SlowSample {
+                latents: Array::new(vec![geo.channels, frames, geo.height, geo.width], (0..n).map(|_| rng.normal() as f32).collect())?,
+                view_mask: ViewMask::ALL,
+                states: Some(vec![StateVec::zeros(mask); k]),
+                actions: Some(vec![ActionChunk::zeros(na, mask); k]),
+                text: Array::new(vec![8, cfg.slow.text_dim], vec![0.1; 8 * cfg.slow.text_dim])?,
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let mut tr = SlowTrainer::new(SlowDit::new(&cfg, 0)?, SlowTrainConfig::default(), 2);
+    tr.step(&batch, 0)?;
+    let steps = 3;
+    let t = Instant::now();
+    for s in 1..=steps {
+        tr.step(&batch, s)?;
+    }
+    Ok((steps as usize * batch.len()) as f64 / t.elapsed().as_secs_f64())
 }
