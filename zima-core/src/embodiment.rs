@@ -251,6 +251,13 @@ pub trait Embodiment: Send + Sync {
         None
     }
 
+    /// The same kinematics as an owned handle, for components that outlive a borrow of the
+    /// embodiment (the runtime's safety projector checks the EEF workspace box on its own
+    /// thread). Embodiments with kinematics should return them here too.
+    fn shared_kinematics(&self) -> Option<std::sync::Arc<dyn Kinematics>> {
+        None
+    }
+
     /// Native chunk → unified chunk relative to the current state (SPEC §1): what training
     /// targets are.
     fn encode_actions_relative(

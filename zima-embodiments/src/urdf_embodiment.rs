@@ -630,4 +630,8 @@ impl Embodiment for UrdfEmbodiment {
     fn kinematics(&self) -> Option<&dyn Kinematics> {
         if self.arms.is_empty() { None } else { Some(self) }
     }
+
+    fn shared_kinematics(&self) -> Option<std::sync::Arc<dyn Kinematics>> {
+        if self.arms.is_empty() { None } else { Some(std::sync::Arc::new(self.clone())) }
+    }
 }

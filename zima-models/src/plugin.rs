@@ -152,6 +152,19 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
     Ok(dit)
 }
 
+/// The causal VAE a `[tokenizer]` section of component `causal-vae` describes (also used by
+/// the tokenizer's training stage, which needs the trainable network).
+pub fn build_causal_vae(p: &ComponentParams) -> Result<CausalVae, ConfigError> {
+    p.check_keys(&["preset", "hidden", "checkpoint", "seed"])?;
+    if let Some(ck) = path(p, "checkpoint")? {
+        return CausalVae::load(&ck).map_err(|e| p.invalid("checkpoint", e));
+    }
+    let cfg = preset(p)?;
+    let hidden: usize = p.get_or("hidden", 256)?;
+    let vc = VaeConfig::for_video(&cfg.video, hidden).map_err(|e| p.invalid("preset", e))?;
+    CausalVae::new(vc, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))
+}
+
 impl Plugin for ModelsPlugin {
     fn name(&self) -> &str {
         PLUGIN_NAME
@@ -187,17 +200,7 @@ impl Plugin for ModelsPlugin {
             let stride: [usize; 3] = p.get_or("stride", [4, 8, 8])?;
             Ok(Box::new(PatchTokenizer::new(stride).map_err(|e| p.invalid("stride", e))?))
         })?;
-        registry.register::<dyn Tokenizer>("causal-vae", |p, _ctx| {
-            p.check_keys(&["preset", "hidden", "checkpoint", "seed"])?;
-            if let Some(ck) = path(p, "checkpoint")? {
-                return Ok(Box::new(CausalVae::load(&ck).map_err(|e| p.invalid("checkpoint", e))?));
-            }
-            let cfg = preset(p)?;
-            let hidden: usize = p.get_or("hidden", 256)?;
-            let vc = VaeConfig::for_video(&cfg.video, hidden).map_err(|e| p.invalid("preset", e))?;
-            let vae = CausalVae::new(vc, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?;
-            Ok(Box::new(vae))
-        })?;
+        registry.register::<dyn Tokenizer>("causal-vae", |p, _ctx| Ok(Box::new(build_causal_vae(p)?)))?;
         registry.register::<dyn TextEncoder>("byte-text", |p, _ctx| {
             p.check_keys(&["preset", "checkpoint", "seed"])?;
             if let Some(ck) = path(p, "checkpoint")? {

@@ -26,7 +26,7 @@ fn main() {
     let emb = policy.parts().embodiment.as_deref().unwrap();
     let task = zima_sim_tabletop::tasks::seen().into_iter().next().unwrap();
     let mut settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2 },
+        executor: ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, seed: 0 },
         wall_limit_s: seconds,
         max_steps: Some(usize::MAX),
         ..Default::default()
@@ -37,6 +37,25 @@ fn main() {
     let alone = run_episode(emb, None, fast.clone(), &task, 0, &EpisodeSettings { wall_limit_s: seconds / 3.0, ..settings.clone() }).unwrap();
     settings.max_steps = Some(usize::MAX);
     let r = run_episode(emb, Some(slow), fast, &task, 0, &settings).unwrap();
+    // Where a Fast chunk's time goes (no Slow competing): observation encoding vs model + decoding.
+    let (encode_ms, model_ms) = {
+        let mut sim = zima_sim_tabletop::TabletopSim::new(settings.sim).unwrap();
+        sim.reset(&task, 0);
+        let mut robot = zima_runtime::sim::SimRobot::new(Arc::new(std::sync::Mutex::new(sim)));
+        let obs = zima_runtime::executor::Robot::observe(&mut robot).unwrap();
+        let input = policy.robot_input(&obs);
+        let guidance = policy.rollout(&policy.prepare(&input).unwrap(), 0).unwrap();
+        let (mut enc, mut model) = (Vec::new(), Vec::new());
+        for i in 0..30 {
+            let t0 = std::time::Instant::now();
+            let prep = policy.prepare(&input).unwrap();
+            let t1 = std::time::Instant::now();
+            policy.chunk(&prep, &obs.state, Some(&guidance), &[], i).unwrap();
+            enc.push((t1 - t0).as_secs_f64() * 1e3);
+            model.push(t1.elapsed().as_secs_f64() * 1e3);
+        }
+        (zima_runtime::executor::percentile(&mut enc, 0.5), zima_runtime::executor::percentile(&mut model, 0.5))
+    };
     println!("small preset, 2 threads, {seconds:.0} s on the simulator, 30 Hz clock, Slow at ≤ 2 Hz");
     println!(
         "control {:.1} Hz (target ≥ 30), held ticks {}; Fast p50 {:.1} ms, p99 {:.1} ms (target ≤ 20; alone p99 {:.1} ms, ratio {:.2}); guidance {:.2} Hz (target ≥ 1); QP p99 {:.2} ms",
@@ -49,6 +68,7 @@ fn main() {
         r.guidance_hz,
         r.qp_p99_ms
     );
+    println!("a Fast chunk alone (p50): observation encoding {encode_ms:.1} ms + model and decoding {model_ms:.1} ms");
     println!(
         "{}",
         serde_json::json!({
@@ -58,6 +78,8 @@ fn main() {
             "guidance_hz": r.guidance_hz,
             "qp_p99_ms": r.qp_p99_ms,
             "fast_alone_p99_ms": alone.fast_p99_ms,
+            "encode_p50_ms": encode_ms,
+            "fast_model_p50_ms": model_ms,
             "held_ticks": r.held_ticks,
             "errors": r.errors,
         })

@@ -73,6 +73,12 @@ pub struct EpisodeResult {
     pub errors: usize,
 }
 
+/// The safety projector every run of `embodiment` uses: its limits and workspace boxes over
+/// its control period.
+pub fn projector_for(embodiment: &dyn Embodiment) -> Result<SafetyProjector, crate::safety::SafetyError> {
+    SafetyProjector::for_embodiment(embodiment, &SafetyConfig { dt: 1.0 / embodiment.control_rate_hz(), ..Default::default() })
+}
+
 /// Runs `task` (scene `seed`) with `slow`/`fast` through the executor.
 pub fn run_episode(
     embodiment: &dyn Embodiment,
@@ -86,13 +92,7 @@ pub fn run_episode(
     sim.reset(task, seed);
     let shared: SharedSim = Arc::new(Mutex::new(sim));
     let rate = embodiment.control_rate_hz();
-    let safety = SafetyProjector::for_embodiment(
-        embodiment,
-        &SafetyConfig {
-            dt: 1.0 / rate,
-            ..Default::default()
-        },
-    )?;
+    let safety = projector_for(embodiment)?;
     let recorder = match &settings.record {
         Some(p) => Some(Recorder::start(
             p.as_path(),
@@ -110,7 +110,8 @@ pub fn run_episode(
         slow,
         fast,
         safety,
-        settings.executor.clone(),
+        // Each scene draws its own model noise; the seeds are recorded for `zima replay`.
+        ExecutorConfig { seed: settings.executor.seed.wrapping_add(seed), ..settings.executor.clone() },
         sink,
     )
     .map_err(|e| anyhow::anyhow!(e))?;
@@ -159,33 +160,36 @@ pub struct RandomPolicy {
     limits: Vec<(f64, f64)>,
     horizon: usize,
     step: f64,
-    state: Mutex<u64>,
+    seed: u64,
 }
 
 impl RandomPolicy {
-    /// A random policy for `embodiment`, chunks of `horizon`, seeded.
+    /// A random policy for `embodiment`, chunks of `horizon`, seeded (each chunk draws from
+    /// this seed and the executor's chunk seed, so a recorded random run replays exactly).
     pub fn new(embodiment: &dyn Embodiment, horizon: usize, seed: u64) -> Self {
         Self {
             limits: embodiment.limits().dims.iter().map(|d| (d.lower, d.upper)).collect(),
             horizon,
             step: 0.05,
-            state: Mutex::new(seed ^ 0x9E37_79B9_7F4A_7C15),
+            seed: seed ^ 0x9E37_79B9_7F4A_7C15,
         }
     }
+}
 
-    fn normal(&self) -> f64 {
-        let mut s = self.state.lock().map(|g| *g).unwrap_or(1);
-        let mut next = || {
-            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
-        let (u1, u2) = (next().max(1e-12), next());
-        if let Ok(mut g) = self.state.lock() {
-            *g = s;
-        }
+/// Standard normal draws from a SplitMix64 stream (Box–Muller).
+struct NormalStream(u64);
+
+impl NormalStream {
+    fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f64 {
+        let (u1, u2) = (self.uniform().max(1e-12), self.uniform());
         (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
 }
@@ -195,19 +199,25 @@ impl FastBranch for RandomPolicy {
         self.horizon
     }
 
+    fn label(&self) -> &str {
+        "random"
+    }
+
     fn chunk(
         &self,
         obs: &crate::executor::RobotObservation,
         _guidance: Option<&zima_core::model::Guidance>,
         prefix: &[Vec<f64>],
+        seed: u64,
     ) -> Result<zima_core::embodiment::NativeChunk, String> {
         let dim = self.limits.len();
+        let mut rng = NormalStream(self.seed ^ seed);
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
         let mut cur: Vec<f64> = prefix.last().cloned().unwrap_or_else(|| obs.state.iter().take(dim).copied().collect());
         cur.resize(dim, 0.0);
         for _ in prefix.len()..self.horizon {
             for (d, (lo, hi)) in self.limits.iter().enumerate() {
-                cur[d] = (cur[d] + self.step * (hi - lo) * self.normal()).clamp(*lo, *hi);
+                cur[d] = (cur[d] + self.step * (hi - lo) * rng.normal()).clamp(*lo, *hi);
             }
             values.extend_from_slice(&cur);
         }

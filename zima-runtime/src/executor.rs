@@ -55,20 +55,27 @@ pub trait Robot: Send {
 
 /// The Slow branch as the executor calls it.
 pub trait SlowBranch: Send + Sync {
-    /// Observation → guidance.
-    fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String>;
+    /// Observation → guidance, drawing its noise from `seed` (the executor derives it from
+    /// [`ExecutorConfig::seed`] and the rollout's sequence number; see [`slow_seed`]).
+    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, String>;
 }
 
 /// The Fast branch as the executor calls it.
 pub trait FastBranch: Send + Sync {
     /// Chunk horizon H.
     fn horizon(&self) -> usize;
-    /// A native chunk `[H, n]` whose first `prefix.len()` steps are `prefix`.
+    /// What this branch is (recorded, so `zima replay` rebuilds the same branch).
+    fn label(&self) -> &str {
+        "custom"
+    }
+    /// A native chunk `[H, n]` whose first `prefix.len()` steps are `prefix`, drawing its noise
+    /// from `seed` (see [`fast_seed`]).
     fn chunk(
         &self,
         obs: &RobotObservation,
         guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
+        seed: u64,
     ) -> Result<NativeChunk, String>;
 }
 
@@ -81,12 +88,34 @@ pub struct ExecutorConfig {
     pub slow_hz: f64,
     /// Committed prefix length `d` (ticks of inference delay Fast must cover).
     pub prefix_steps: usize,
+    /// Base noise seed: rollout `k` draws from [`slow_seed`]`(seed, k)`, the chunk started at
+    /// tick `t` from [`fast_seed`]`(seed, t)`. Both are recorded, so `zima replay` can re-run
+    /// every model call exactly.
+    #[serde(default)]
+    pub seed: u64,
 }
 
 impl Default for ExecutorConfig {
     fn default() -> ExecutorConfig {
-        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2 }
+        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, seed: 0 }
     }
+}
+
+/// SplitMix64 finaliser: decorrelates the seeds derived from one base seed.
+fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The noise seed of Slow rollout number `sequence` (1-based) under base seed `seed`.
+pub fn slow_seed(seed: u64, sequence: u64) -> u64 {
+    mix(seed ^ mix(sequence.wrapping_mul(2).wrapping_add(1)))
+}
+
+/// The noise seed of the Fast chunk started at control tick `tick` under base seed `seed`.
+pub fn fast_seed(seed: u64, tick: u64) -> u64 {
+    mix(seed ^ mix(tick.wrapping_mul(2).wrapping_add(2)))
 }
 
 /// One control tick's record.
@@ -102,6 +131,9 @@ pub struct TickRecord {
     pub lateness_ms: f64,
     /// Age of the newest guidance at this tick (ms since its observation), if any.
     pub guidance_age_ms: Option<f64>,
+    /// When the command went out (ms since the executor started).
+    #[serde(default)]
+    pub at_ms: f64,
 }
 
 /// One Fast chunk's record.
@@ -147,9 +179,15 @@ pub struct ExecutorReport {
 }
 
 impl ExecutorReport {
-    /// Achieved control rate (Hz).
+    /// Achieved control rate (Hz): ticks per second between the first and the last command
+    /// (start-up before the first tick and shutdown after the last are not control time).
     pub fn control_hz(&self) -> f64 {
-        self.ticks.len() as f64 / self.seconds.max(1e-9)
+        match (self.ticks.first(), self.ticks.last()) {
+            (Some(a), Some(b)) if self.ticks.len() > 1 && b.at_ms > a.at_ms => {
+                (self.ticks.len() - 1) as f64 / ((b.at_ms - a.at_ms) / 1e3)
+            }
+            _ => self.ticks.len() as f64 / self.seconds.max(1e-9),
+        }
     }
     /// Guidance refresh rate (Hz).
     pub fn guidance_hz(&self) -> f64 {
@@ -263,11 +301,26 @@ impl<R: Robot + 'static> Executor<R> {
         });
         let dt = Duration::from_secs_f64(1.0 / config.control_hz);
         let mut workers = Vec::new();
+        if record.active() {
+            let cameras: Vec<serde_json::Value> =
+                first.views.iter().map(|v| serde_json::json!({"name": v.name, "role": v.role})).collect();
+            record.send(RecordEvent::Timing {
+                t_ns: 0,
+                json: serde_json::json!({"session": {
+                    "fast": fast.label(),
+                    "slow": slow.is_some(),
+                    "executor": &config,
+                    "cameras": cameras,
+                }})
+                .to_string(),
+            });
+        }
 
         if let Some(slow) = slow {
             let sh = shared.clone();
             let rec = record.clone();
             let period = Duration::from_secs_f64(1.0 / config.slow_hz.max(1e-3));
+            let base_seed = config.seed;
             workers.push(std::thread::spawn(move || {
                 let mut seq = 0u64;
                 while !sh.stop.load(Ordering::Relaxed) {
@@ -276,7 +329,8 @@ impl<R: Robot + 'static> Executor<R> {
                         std::thread::sleep(Duration::from_millis(1));
                         continue;
                     };
-                    match slow.rollout(&obs) {
+                    let seed = slow_seed(base_seed, seq + 1);
+                    match slow.rollout(&obs, seed) {
                         Ok(mut g) => {
                             seq += 1;
                             g.sequence = seq;
@@ -288,7 +342,7 @@ impl<R: Robot + 'static> Executor<R> {
                             sh.record(|r| r.slow_latency_ms.push(ms));
                             rec.send(RecordEvent::Timing {
                                 t_ns: sh.now().0,
-                                json: serde_json::json!({"slow_rollout": {"sequence": seq, "latency_ms": ms}}).to_string(),
+                                json: serde_json::json!({"slow_rollout": {"sequence": seq, "latency_ms": ms, "seed": seed, "obs_t_ns": obs.stamp.0}}).to_string(),
                             });
                         }
                         Err(e) => sh.record(|r| r.slow_errors.push(e)),
@@ -304,6 +358,7 @@ impl<R: Robot + 'static> Executor<R> {
             let sh = shared.clone();
             let rec = record.clone();
             let d = config.prefix_steps;
+            let base_seed = config.seed;
             workers.push(std::thread::spawn(move || {
                 let mut last_tick = u64::MAX;
                 while !sh.stop.load(Ordering::Relaxed) {
@@ -339,7 +394,8 @@ impl<R: Robot + 'static> Executor<R> {
                     let guidance = sh.latest_guidance();
                     let obs_age_ms = sh.age_ms(obs.stamp);
                     let t0 = Instant::now();
-                    let result = fast.chunk(&obs, guidance.as_ref().map(|(g, _)| g.as_ref()), &prefix);
+                    let seed = fast_seed(base_seed, start_tick);
+                    let result = fast.chunk(&obs, guidance.as_ref().map(|(g, _)| g.as_ref()), &prefix, seed);
                     let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
                     let g_age = guidance.as_ref().map(|(g, _)| sh.age_ms(g.observed_at));
                     let g_seq = guidance.as_ref().map(|(_, s)| *s);
@@ -356,21 +412,10 @@ impl<R: Robot + 'static> Executor<R> {
                             continue;
                         }
                     };
-                    // Project the suffix, starting from the end of the prefix (or the measured state).
                     let n = chunk.dim;
                     let p = prefix.len();
-                    let (q0, qd0) = match p {
-                        0 => (obs.state.clone(), obs.velocity.clone().unwrap_or_else(|| vec![0.0; n])),
-                        1 => (prefix[0].clone(), vec![0.0; n]),
-                        _ => {
-                            let (a, b) = (&prefix[p - 2], &prefix[p - 1]);
-                            // Velocity over the projector's period (the embodiment's control period).
-                            let dt = safety.dt();
-                            (b.clone(), a.iter().zip(b).map(|(x, y)| (y - x) / dt).collect())
-                        }
-                    };
-                    let suffix = NativeChunk { dim: n, values: chunk.values[p * n..].to_vec() };
-                    let projected = match safety.project(&suffix, &q0, Some(&qd0), None, None) {
+                    let (suffix, projected) = project_suffix(&mut safety, &chunk, &prefix, &obs);
+                    let projected = match projected {
                         Ok(pr) => pr,
                         Err(e) => {
                             sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error: Some(e.to_string()) }));
@@ -401,7 +446,13 @@ impl<R: Robot + 'static> Executor<R> {
                             t_ns: sh.now().0,
                             raw: suffix.values.clone(),
                             projected: projected.chunk.values.clone(),
-                            timing: serde_json::json!({ "fast_chunk": &record_entry }).to_string(),
+                            timing: serde_json::json!({
+                                "fast_chunk": &record_entry,
+                                "seed": seed,
+                                "obs_t_ns": obs.stamp.0,
+                                "prefix": &prefix,
+                            })
+                            .to_string(),
                         });
                     }
                     sh.record(|r| r.chunks.push(record_entry));
@@ -459,7 +510,8 @@ impl<R: Robot + 'static> Executor<R> {
                 rec.send(RecordEvent::Command { t_ns: sh.now().0, command: command.clone() });
                 last_safe = command.clone();
                 let g_age = sh.latest_guidance().map(|(g, _)| sh.age_ms(g.observed_at));
-                sh.record(|r| r.ticks.push(TickRecord { tick, command, held, lateness_ms, guidance_age_ms: g_age }));
+                let at_ms = sh.start.elapsed().as_secs_f64() * 1e3;
+                sh.record(|r| r.ticks.push(TickRecord { tick, command, held, lateness_ms, guidance_age_ms: g_age, at_ms }));
                 tick += 1;
                 deadline += dt;
                 // After a long stall, do not try to catch up with a burst of ticks.
@@ -494,6 +546,35 @@ impl<R: Robot + 'static> Drop for Executor<R> {
     fn drop(&mut self) {
         self.shared.stop.store(true, Ordering::Relaxed);
     }
+}
+
+/// The safety projection of a new chunk's uncommitted suffix, starting from the end of its
+/// committed prefix (position, and velocity over the projector's period, of its last two
+/// steps) or from the measured state when there is no prefix; joint limits, velocity and
+/// acceleration limits, and the embodiment's EEF workspace boxes when the projector has its
+/// kinematics ([`SafetyProjector::for_embodiment`]). Returns the raw suffix and the
+/// projection; the executor and `zima replay` share it.
+pub fn project_suffix(
+    safety: &mut SafetyProjector,
+    chunk: &NativeChunk,
+    prefix: &[Vec<f64>],
+    obs: &RobotObservation,
+) -> (NativeChunk, Result<crate::safety::Projection, crate::safety::SafetyError>) {
+    let n = chunk.dim;
+    let p = prefix.len().min(chunk.horizon());
+    let (q0, qd0) = match p {
+        0 => (obs.state.clone(), obs.velocity.clone().unwrap_or_else(|| vec![0.0; n])),
+        1 => (prefix[0].clone(), vec![0.0; n]),
+        _ => {
+            let (a, b) = (&prefix[p - 2], &prefix[p - 1]);
+            let dt = safety.dt();
+            (b.clone(), a.iter().zip(b).map(|(x, y)| (y - x) / dt).collect())
+        }
+    };
+    let suffix = NativeChunk { dim: n, values: chunk.values[p * n..].to_vec() };
+    // The measured state completes the chain joints for FK (the EEF workspace boxes).
+    let projected = safety.project(&suffix, &q0, Some(&qd0), Some(&obs.state), None);
+    (suffix, projected)
 }
 
 fn sleep_unless_stopped(stop: &AtomicBool, total: Duration) {

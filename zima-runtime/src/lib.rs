@@ -29,14 +29,15 @@ pub mod sim;
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 
 /// Every plugin compiled into this build, in no particular order (the registry orders them by
-/// their declared dependencies). The SO-100 plugin crate is linked the way a third party links
-/// its own robot crate into its binary.
+/// their declared dependencies). The SO-100 and Meta-World Sawyer plugin crates are linked the
+/// way a third party links its own robot crate into its binary.
 pub fn builtin_plugins() -> Vec<Box<dyn Plugin>> {
     vec![
         Box::new(zima_embodiments::BuiltinEmbodiments),
         Box::new(zima_models::schedulers::SchedulersPlugin),
         Box::new(zima_models::plugin::ModelsPlugin),
         Box::new(zima_robot_so100::So100Plugin),
+        Box::new(zima_robot_sawyer::SawyerPlugin),
     ]
 }
 

@@ -10,8 +10,9 @@
 //! Settings come from an optional `[policy]` section:
 //! `view_size = [h, w]` (pixels of one canvas row; default the `small` preset's 64×64),
 //! `stats` (normaliser JSON; default identity — fine for untrained smoke models only),
-//! `slow_steps`, `fast_steps` (default 2), `seed` (default 0: the noise seeds of request `n` are
-//! `seed + n`, so a replay is deterministic), `ticks_per_action` (control ticks per model
+//! `slow_steps`, `fast_steps` (default 2), `seed` (default 0: served request `n` draws its noise
+//! from `seed + n`; under the executor the seeds come from the executor's own seed, which
+//! closed-loop runs set to this one, and are recorded, so `zima replay` is exact), `ticks_per_action` (control ticks per model
 //! action step, default 1).
 //! Construction runs one dry inference on blank inputs, so a mismatched tokenizer / model /
 //! view size fails at start-up naming the component, not at the first request.
@@ -151,7 +152,7 @@ impl PipelinePolicy {
     /// Builds the pipeline of `config` with `registry` and checks it with a dry run.
     pub fn from_config(registry: &Registry, config: &Path) -> anyhow::Result<PipelinePolicy> {
         let cfg = PipelineConfig::from_file(config)?;
-        cfg.check_sections(&["policy", "topics", "train", "eval"])?;
+        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2"])?;
         let settings: PolicySettings = match cfg.section("policy") {
             Some(p) => p.parse()?,
             None => PolicySettings::default(),
@@ -439,7 +440,8 @@ impl PipelinePolicy {
         NativeChunk { dim: d, values }
     }
 
-    fn robot_input<'a>(&self, obs: &'a RobotObservation) -> PolicyInput<'a> {
+    /// The policy input of a robot observation.
+    pub fn robot_input<'a>(&self, obs: &'a RobotObservation) -> PolicyInput<'a> {
         PolicyInput {
             images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(),
             state: &obs.state,
@@ -464,13 +466,11 @@ pub struct Prepared {
     pub stamp: Timestamp,
 }
 
-/// The Slow branch of the executor: a rollout per refresh (seeds `seed + refresh`).
+/// The Slow branch of the executor: one rollout per refresh, its noise from the executor's seed.
 impl SlowBranch for PipelinePolicy {
-    fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String> {
-        let n = self.requests.fetch_add(1, Ordering::SeqCst);
+    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, String> {
         let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
-        let g = PipelinePolicy::rollout(self, &prep, self.settings.seed.wrapping_add(n))
-            .map_err(|e| format!("{e:#}"))?;
+        let g = PipelinePolicy::rollout(self, &prep, seed).map_err(|e| format!("{e:#}"))?;
         Ok((*g).clone())
     }
 }
@@ -482,16 +482,20 @@ impl FastBranch for PipelinePolicy {
         h * self.settings.ticks_per_action.max(1)
     }
 
+    fn label(&self) -> &str {
+        "pipeline"
+    }
+
     fn chunk(
         &self,
         obs: &RobotObservation,
         guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
+        seed: u64,
     ) -> Result<NativeChunk, String> {
-        let n = self.requests.fetch_add(1, Ordering::SeqCst);
         let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
         let steps = self.model_prefix(prefix);
-        let native = PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, self.settings.seed ^ n)
+        let native = PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, seed)
             .map_err(|e| format!("{e:#}"))?;
         Ok(self.to_ticks(native, &obs.state, prefix))
     }
@@ -580,18 +584,22 @@ impl FastBranch for SlowOnly {
         h * self.0.settings.ticks_per_action.max(1)
     }
 
+    fn label(&self) -> &str {
+        "slow_only"
+    }
+
     fn chunk(
         &self,
         obs: &RobotObservation,
         _guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
+        seed: u64,
     ) -> Result<NativeChunk, String> {
-        let n = self.0.requests.fetch_add(1, Ordering::SeqCst);
         let prep = self.0.prepare(&self.0.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
         let steps = self.0.model_prefix(prefix);
         let native = self
             .0
-            .slow_chunk(&prep, &obs.state, &steps, self.0.settings.seed ^ n)
+            .slow_chunk(&prep, &obs.state, &steps, seed)
             .map_err(|e| format!("{e:#}"))?;
         Ok(self.0.to_ticks(native, &obs.state, prefix))
     }

@@ -19,7 +19,8 @@ use ros2_client::{
 use serde::{Deserialize, Serialize};
 use zima_core::observation::{CameraRole, CameraView, Image, Timestamp};
 
-pub use zima_train::data::ros2::{Header, JointState, JointTrajectory, JointTrajectoryPoint, RosImage, Time};
+pub use zima_train::data::ros2::{Header, JointState, JointTrajectory, JointTrajectoryPoint, RosCompressedImage, RosImage, Time};
+use zima_train::data::episode::{compressed_to_rgb, raw_to_rgb};
 
 /// One camera topic.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,8 +29,43 @@ pub struct CameraTopic {
     pub name: String,
     /// Its role on the canvas.
     pub role: CameraRole,
-    /// Topic (`sensor_msgs/msg/Image`, `rgb8` or `bgr8`).
+    /// Topic: `sensor_msgs/msg/Image` (rgb8, bgr8, rgba8, bgra8, mono8), or with `compressed`
+    /// `sensor_msgs/msg/CompressedImage` (PNG or JPEG).
     pub topic: String,
+    /// Whether the topic carries `CompressedImage` (default false: raw `Image`).
+    #[serde(default)]
+    pub compressed: bool,
+}
+
+/// A camera subscription of either message type.
+enum CameraSub {
+    Raw(Subscription<RosImage>),
+    Compressed(Subscription<RosCompressedImage>),
+}
+
+/// The newest frame of a camera, still encoded.
+#[derive(Clone)]
+enum Frame {
+    Raw(RosImage),
+    Compressed(RosCompressedImage),
+}
+
+impl Frame {
+    fn stamp(&self) -> Timestamp {
+        let h = match self {
+            Frame::Raw(m) => &m.header,
+            Frame::Compressed(m) => &m.header,
+        };
+        Timestamp(h.stamp.sec.max(0) as u64 * 1_000_000_000 + h.stamp.nanosec as u64)
+    }
+
+    fn decode(&self, camera: &str) -> Result<Image, String> {
+        match self {
+            Frame::Raw(m) => raw_to_rgb(m),
+            Frame::Compressed(m) => compressed_to_rgb(&m.data),
+        }
+        .map_err(|e| format!("camera '{camera}': {e}"))
+    }
 }
 
 /// The `[ros2]` section.
@@ -181,11 +217,11 @@ pub struct Ros2Robot {
     _node: Ros2Node,
     joint_names: Vec<String>,
     states: Subscription<JointState>,
-    cameras: Vec<(CameraTopic, Subscription<RosImage>)>,
+    cameras: Vec<(CameraTopic, CameraSub)>,
     instruction_sub: Subscription<String>,
     command: Publisher<JointTrajectory>,
     latest: Option<JointState>,
-    images: Vec<Option<RosImage>>,
+    images: Vec<Option<Frame>>,
     instruction: String,
     period_s: f64,
 }
@@ -197,7 +233,11 @@ impl Ros2Robot {
         let states = node.subscription::<JointState>(&config.joint_states, "sensor_msgs", "JointState")?;
         let mut cameras = Vec::new();
         for c in &config.cameras {
-            let s = node.subscription::<RosImage>(&c.topic, "sensor_msgs", "Image")?;
+            let s = if c.compressed {
+                CameraSub::Compressed(node.subscription::<RosCompressedImage>(&c.topic, "sensor_msgs", "CompressedImage")?)
+            } else {
+                CameraSub::Raw(node.subscription::<RosImage>(&c.topic, "sensor_msgs", "Image")?)
+            };
             cameras.push((c.clone(), s));
         }
         let instruction_sub = node.subscription::<String>(&config.instruction, "std_msgs", "String")?;
@@ -222,8 +262,17 @@ impl Ros2Robot {
             self.latest = Some(m);
         }
         for (i, (_, sub)) in self.cameras.iter().enumerate() {
-            while let Ok(Some((m, _))) = sub.take() {
-                self.images[i] = Some(m);
+            match sub {
+                CameraSub::Raw(sub) => {
+                    while let Ok(Some((m, _))) = sub.take() {
+                        self.images[i] = Some(Frame::Raw(m));
+                    }
+                }
+                CameraSub::Compressed(sub) => {
+                    while let Ok(Some((m, _))) = sub.take() {
+                        self.images[i] = Some(Frame::Compressed(m));
+                    }
+                }
             }
         }
         while let Ok(Some((m, _))) = self.instruction_sub.take() {
@@ -236,31 +285,6 @@ impl Ros2Robot {
         self.drain();
         self.latest.is_some()
     }
-}
-
-fn to_rgb(img: &RosImage, name: &str) -> Result<Image, String> {
-    let (w, h) = (img.width as usize, img.height as usize);
-    let step = img.step as usize;
-    let swap = match img.encoding.as_str() {
-        "rgb8" => false,
-        "bgr8" => true,
-        other => return Err(format!("camera '{name}': unsupported encoding '{other}' (rgb8 or bgr8)")),
-    };
-    if step < w * 3 || img.data.len() < step * h {
-        return Err(format!("camera '{name}': {}x{} image with step {} has {} bytes", w, h, step, img.data.len()));
-    }
-    let mut data = Vec::with_capacity(w * h * 3);
-    for y in 0..h {
-        for x in 0..w {
-            let p = &img.data[y * step + x * 3..y * step + x * 3 + 3];
-            if swap {
-                data.extend([p[2], p[1], p[0]]);
-            } else {
-                data.extend_from_slice(p);
-            }
-        }
-    }
-    Image::new(name, w, h, data).map_err(|e| e.to_string())
 }
 
 impl Robot for Ros2Robot {
@@ -281,8 +305,7 @@ impl Robot for Ros2Robot {
         let mut views = Vec::new();
         for ((cam, _), img) in self.cameras.iter().zip(&self.images) {
             if let Some(img) = img {
-                let stamp = Timestamp(img.header.stamp.sec.max(0) as u64 * 1_000_000_000 + img.header.stamp.nanosec as u64);
-                views.push(CameraView { name: cam.name.clone(), role: cam.role, image: to_rgb(img, &cam.name)?, stamp });
+                views.push(CameraView { name: cam.name.clone(), role: cam.role, image: img.decode(&cam.name)?, stamp: img.stamp() });
             }
         }
         Ok(RobotObservation {
@@ -322,10 +345,19 @@ mod tests {
     #[test]
     fn images_convert_and_bad_ones_error() {
         let img = RosImage { height: 1, width: 2, encoding: "bgr8".into(), step: 6, data: vec![1, 2, 3, 4, 5, 6], ..Default::default() };
-        assert_eq!(to_rgb(&img, "c").expect("ok").data, vec![3, 2, 1, 6, 5, 4]);
+        assert_eq!(Frame::Raw(img.clone()).decode("c").expect("ok").data, vec![3, 2, 1, 6, 5, 4]);
         let short = RosImage { data: vec![1, 2], ..img.clone() };
-        assert!(to_rgb(&short, "c").expect_err("short").contains("camera 'c'"));
-        let mono = RosImage { encoding: "mono8".into(), ..img };
-        assert!(to_rgb(&mono, "c").expect_err("enc").contains("mono8"));
+        assert!(Frame::Raw(short).decode("c").expect_err("short").contains("camera 'c'"));
+        let yuv = RosImage { encoding: "yuv422".into(), ..img };
+        assert!(Frame::Raw(yuv).decode("c").expect_err("enc").contains("yuv422"));
+        let png = zima_train::data::encode_compressed(
+            &Image { width: 2, height: 1, data: vec![3, 2, 1, 6, 5, 4] },
+            zima_train::data::CompressedFormat::Png,
+        )
+        .expect("png");
+        let frame = Frame::Compressed(RosCompressedImage { format: "png".into(), data: png, ..Default::default() });
+        assert_eq!(frame.decode("c").expect("png").data, vec![3, 2, 1, 6, 5, 4]);
+        let junk = Frame::Compressed(RosCompressedImage { format: "jpeg".into(), data: vec![0; 8], ..Default::default() });
+        assert!(junk.decode("c").expect_err("junk").contains("camera 'c'"));
     }
 }

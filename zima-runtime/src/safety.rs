@@ -180,6 +180,9 @@ pub struct SafetyProjector {
     separable: bool,
     solver: Solver,
     last_safe: Option<Vec<f64>>,
+    /// The embodiment's kinematics (owned), used for the workspace rows when a caller passes
+    /// the full state but no kinematics of its own.
+    kinematics: Option<std::sync::Arc<dyn Kinematics>>,
 }
 
 fn check_limits(dims: &[DimLimit]) -> Result<(), SafetyError> {
@@ -216,7 +219,7 @@ impl SafetyProjector {
         if !(config.dt.is_finite() && config.dt > 0.0) {
             return Err(SafetyError::BadLimit { name: "dt".into(), why: "must be positive".into() });
         }
-        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), separable: config.separable, solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel }, last_safe: None })
+        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), separable: config.separable, solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel }, last_safe: None, kinematics: None })
     }
 
     /// A projector for an embodiment: its limits and, when enabled, its workspace boxes
@@ -243,6 +246,9 @@ impl SafetyProjector {
                 joints.push((si, ci));
             }
             p.chains.push(Chain { name: chain.clone(), aabb: *aabb, joints });
+        }
+        if !p.chains.is_empty() {
+            p.kinematics = emb.shared_kinematics();
         }
         Ok(p)
     }
@@ -300,18 +306,25 @@ impl SafetyProjector {
             }
         }
         let state_vec = state.map(<[f64]>::to_vec);
+        let owned = self.kinematics.clone();
+        let kin = kin.or(owned.as_deref());
         let use_ws = !self.chains.is_empty() && kin.is_some() && state_vec.is_some();
-        let ws_ok = |x: &[f64]| -> Result<(), String> {
+        let ws_ok = |this: &Self, x: &[f64]| -> Result<(), String> {
             if !use_ws {
                 return Ok(());
             }
-            self.workspace_violation(x, kin, state_vec.as_deref())
+            this.workspace_violation(x, kin, state_vec.as_deref())
         };
-        if self.check(&target, q, qd).is_ok() && ws_ok(&target).is_ok() {
+        if self.check(&target, q, qd).is_ok() && ws_ok(self, &target).is_ok() {
             return Ok(self.finish(t0, target.clone(), raw, Outcome::Unchanged, n));
         }
-        if !use_ws && self.separable {
-            return Ok(self.project_separable(t0, raw, &target, &weight, q, qd));
+        if self.separable {
+            let p = self.project_separable(t0, raw, &target, &weight, q, qd);
+            // Without workspace rows, or when the per-joint optimum already lies inside every
+            // workspace box (then it is also the optimum with the box rows), this is the answer.
+            if !use_ws || (matches!(p.outcome, Outcome::Projected { .. }) && ws_ok(self, &p.chunk.values).is_ok()) {
+                return Ok(p);
+            }
         }
         let mut lin = target.clone();
         let mut solves = 0;
@@ -326,7 +339,7 @@ impl SafetyProjector {
                         event = Some(SafetyEvent::CheckFailed { what });
                         break;
                     }
-                    match ws_ok(&x) {
+                    match ws_ok(self, &x) {
                         Ok(()) => {
                             result = Some(x);
                             break;

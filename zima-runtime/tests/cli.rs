@@ -89,7 +89,7 @@ fn demo_smoke_ends_with_a_json_line() {
     assert!(d["chunks"].as_u64().expect("chunks") > 0);
     // every training stage ran and wrote its model
     let stages: Vec<&str> = v["stages"].as_array().expect("stages").iter().map(|s| s["stage"].as_str().expect("stage")).collect();
-    assert_eq!(stages, ["video", "video_action", "post", "fast", "distill_fast"]);
+    assert_eq!(stages, ["tokenizer", "video", "video_action", "post", "fast", "distill_slow", "distill_fast"]);
     for s in v["stages"].as_array().expect("stages") {
         assert!(s["last_loss"].as_f64().expect("loss").is_finite());
         assert!(std::path::Path::new(s["model"].as_str().expect("model")).exists());

@@ -33,7 +33,7 @@ struct SlowSleeper {
 }
 
 impl SlowBranch for SlowSleeper {
-    fn rollout(&self, obs: &RobotObservation) -> Result<Guidance, String> {
+    fn rollout(&self, obs: &RobotObservation, _seed: u64) -> Result<Guidance, String> {
         std::thread::sleep(self.delay);
         let kv = Array::new(vec![1, obs.state.len()], obs.state.iter().map(|v| *v as f32).collect()).map_err(|e| e.to_string())?;
         Ok(Guidance { model: "sleeper".into(), steps: vec![vec![LayerKv { k: kv.clone(), v: kv }]], positions: vec![], valid: vec![], observed_at: obs.stamp, sequence: 0 })
@@ -53,7 +53,7 @@ impl FastBranch for Reacher {
     fn horizon(&self) -> usize {
         8
     }
-    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>]) -> Result<NativeChunk, String> {
+    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
         std::thread::sleep(self.delay);
         let call = self.calls.fetch_add(1, Ordering::Relaxed);
         if self.mode == "fail" && call % 2 == 1 {
@@ -87,7 +87,7 @@ fn limits() -> Limits {
 }
 
 fn run(fast: Reacher, slow_delay: Duration, secs: f64) -> (SimRobot, zima_runtime::executor::ExecutorReport) {
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, seed: 0 };
     let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: vec![0.0; 3], sent: vec![] };
     let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), Arc::new(fast), safety, cfg).expect("start");
@@ -137,4 +137,44 @@ fn failing_or_nan_fast_holds_safe_commands() {
     let (robot, report) = run(fast, Duration::from_millis(50), 0.8);
     assert!(robot.sent.iter().flatten().all(|v| v.is_finite() && v.abs() <= 1.0), "NaN never reaches the robot");
     assert!(report.ticks.len() > 30);
+}
+
+/// The executor's projection keeps the end effector inside the embodiment's workspace box
+/// (linearised through the Jacobian, checked by FK): a Franka whose mapping gives a ±4 cm box
+/// around the start pose, driven by a Fast branch that swings every joint far away.
+#[test]
+fn commands_keep_the_eef_inside_the_workspace_box() {
+    use zima_core::embodiment::Embodiment;
+    use zima_embodiments::{Mapping, UrdfEmbodiment};
+    let urdf = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/panda.urdf")).expect("urdf");
+    let mapping = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/franka_droid.toml")).expect("mapping");
+    let plain = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&mapping, "franka_droid.toml").expect("map"))).expect("emb");
+    let q0: Vec<f64> = plain.limits().dims.iter().map(|d| 0.5 * (d.lower + d.upper)).collect();
+    let kin = plain.kinematics().expect("kinematics");
+    let chain = kin.chains()[0].clone();
+    let p0 = kin.fk(&chain, &q0).expect("fk").p;
+    let r = 0.04;
+    let boxed = format!(
+        "{mapping}\n[workspace.{chain}]\nmin = [{}, {}, {}]\nmax = [{}, {}, {}]\n",
+        p0.x - r, p0.y - r, p0.z - r, p0.x + r, p0.y + r, p0.z + r
+    );
+    let emb = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&boxed, "boxed.toml").expect("map"))).expect("emb");
+    let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, prefix_steps: 2, seed: 0 };
+    let safety = SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("safety");
+    let robot = SimRobot { q: q0.clone(), sent: vec![] };
+    let fast = Reacher { goal: 1.2, step: 0.05, delay: Duration::from_millis(1), calls: AtomicUsize::new(0), mode: "ok" };
+    let exec = Executor::start(robot, None, Arc::new(fast), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(2500));
+    let (robot, report) = exec.stop().expect("stop");
+    assert!(report.chunks.len() > 10, "{} chunks", report.chunks.len());
+    let mut moved = 0.0f64;
+    for c in &robot.sent {
+        let p = kin.fk(&chain, c).expect("fk").p;
+        for (a, (v, c0)) in [(p.x, p0.x), (p.y, p0.y), (p.z, p0.z)].into_iter().enumerate() {
+            assert!((v - c0).abs() <= r + 2e-3, "axis {a}: EEF at {v:.4}, box centre {c0:.4} ± {r}");
+            moved = moved.max((v - c0).abs());
+        }
+    }
+    // It did push against the box (the projection was binding, not idle).
+    assert!(moved > 0.5 * r, "the EEF moved only {moved:.4} m");
 }

@@ -65,14 +65,7 @@ fn clip(cfg: &Config, n: u64, video_only: bool) -> SlowSample {
 
 /// Latent frame `t` of `[Cz, T, h, w]` latents as `[Cz, 1, h, w]`.
 fn latent_frame(latents: &Array, t: usize) -> Array {
-    let s = latents.shape();
-    let (c, frames, per) = (s[0], s[1], s[2] * s[3]);
-    let mut v = Vec::with_capacity(c * per);
-    for ch in 0..c {
-        let off = (ch * frames + t) * per;
-        v.extend_from_slice(&latents.data()[off..off + per]);
-    }
-    Array::new(vec![c, 1, s[2], s[3]], v).unwrap()
+    zima_train::train::latent_frame(latents, t).unwrap()
 }
 
 fn train_slow(video_only: bool) -> (f32, f32, f32, f32) {
@@ -258,4 +251,246 @@ fn dmd_two_step_student_beats_the_undistilled_model_at_two_steps() {
     let after = distance_to_teacher(&dmd.student.fast, &teacher, &dmd.student, &held);
     eprintln!("2-step distance to the 8-step teacher: undistilled {before}, distilled {after}");
     assert!(after < 0.9 * before, "distilled {after} vs undistilled {before}");
+}
+
+/// Slow clips whose actions are bimodal given the context: pairs share the clip (context,
+/// state, video), a hidden coin adds ±0.8 to every action.
+fn slow_bimodal(cfg: &Config, range: std::ops::Range<u64>) -> Vec<SlowSample> {
+    range
+        .map(|n| {
+            let mut c = clip(cfg, n / 2, false);
+            let coin = if n % 2 == 0 { 0.8 } else { -0.8 };
+            for chunk in c.actions.as_mut().unwrap() {
+                for h in 0..chunk.horizon() {
+                    for d in chunk.mask.indices() {
+                        chunk.step_mut(h)[d] += coin;
+                    }
+                }
+            }
+            c
+        })
+        .collect()
+}
+
+/// Mean squared distance (valid dims) of a Slow's 2-step rollout actions from the teacher's
+/// 8-step actions, same context, state and noise seeds (the deployed rollout path).
+fn slow_distance_to_teacher(student: &SlowDit, teacher: &SlowDit, held: &[SlowSample]) -> f32 {
+    use zima_core::model::{SlowRequest, WorldModel};
+    use zima_core::observation::Timestamp;
+    use zima_models::schedulers::UniPcScheduler;
+    let sched = UniPcScheduler::new(5.0).unwrap();
+    let s = SlowWorldModel::new("student", student.clone(), 1);
+    let t = SlowWorldModel::new("teacher", teacher.clone(), 1);
+    let (mut acc, mut n) = (0.0, 0.0);
+    for smp in held {
+        let ctx = latent_frame(&smp.latents, 0);
+        let st = &smp.states.as_ref().unwrap()[0];
+        for seed in 0..4u64 {
+            let req = |steps| SlowRequest { context: &ctx, view_mask: smp.view_mask, state: Some(st), text: &smp.text, steps, seed, observed_at: Timestamp(0) };
+            let a = s.rollout(&req(2), &sched).unwrap().actions.unwrap();
+            let b = t.rollout(&req(8), &sched).unwrap().actions.unwrap();
+            for k in 0..a.horizon() {
+                for d in st.mask.indices() {
+                    let e = a.step(k)[d] - b.step(k)[d];
+                    acc += e * e;
+                    n += 1.0;
+                }
+            }
+        }
+    }
+    acc / n
+}
+
+#[test]
+fn slow_dmd_two_step_student_beats_the_undistilled_slow_at_two_steps() {
+    use zima_train::train::{DmdConfig, SlowDmd};
+    let cfg = Config::tiny();
+    let data = slow_bimodal(&cfg, 0..8);
+    let held = slow_bimodal(&cfg, 20..24);
+    let tc = SlowTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, seed: 3, ..Default::default() };
+    let mut tr = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), tc, 1);
+    let t0 = std::time::Instant::now();
+    for step in 0..300u64 {
+        let batch: Vec<SlowSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
+        tr.step(&batch, step).unwrap();
+    }
+    let teacher = tr.dit.clone();
+    let before = slow_distance_to_teacher(&teacher, &teacher, &held);
+    let t1 = std::time::Instant::now();
+    let mut dmd = SlowDmd::new(tr, DmdConfig { schedule: LrSchedule::Constant { lr: 2e-4 }, fake_schedule: LrSchedule::Constant { lr: 1e-3 }, seed: 8, ..Default::default() });
+    let mut first = None;
+    let mut last = None;
+    for step in 0..80u64 {
+        let batch: Vec<SlowSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
+        let r = dmd.step(&batch, step).unwrap();
+        assert!(r.loss.is_finite() && r.fake.is_finite() && r.dmd.is_finite());
+        first.get_or_insert(r);
+        last = Some(r);
+    }
+    let after = slow_distance_to_teacher(&dmd.student.dit, &teacher, &held);
+    eprintln!(
+        "Slow 2-step action error vs the 8-step teacher: undistilled {before}, distilled {after} (teacher {:.1} s, DMD {:.1} s; first {:?}, last {:?})",
+        (t1 - t0).as_secs_f64(),
+        t1.elapsed().as_secs_f64(),
+        first.unwrap(),
+        last.unwrap()
+    );
+    assert!(after < 0.9 * before, "distilled {after} vs undistilled {before}");
+    // the teacher is untouched
+    for ((na, a), (_, b)) in dmd.real.store().named_values().iter().zip(teacher.store().named_values().iter()) {
+        assert_eq!(a.to_vec(), b.to_vec(), "{na}");
+    }
+}
+
+#[test]
+fn fast_step_j_reads_the_guidance_slow_exported_at_its_step_j() {
+    use zima_core::model::{ActionHead, FastRequest};
+    use zima_models::models::FastActionHead;
+    use zima_models::schedulers::UniPcScheduler;
+    use zima_train::train::{DmdConfig, FastDmd};
+    let cfg = Config::tiny();
+    let slow = SlowDit::new(&cfg, 1).unwrap();
+    let smp = fast_data(&cfg, 0..1).remove(0);
+    let tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), SlowWorldModel::new("slow-dit", slow, 1), FastTrainConfig { guidance_steps: 8, ..Default::default() }, 1);
+    let head = FastActionHead::new("fast", tr.fast.clone(), 1);
+    // DMD rolls the Slow out with the student's step count: one guidance per step
+    let dmd = FastDmd::new(tr, DmdConfig::default());
+    let gd = dmd.student.guidance(&smp, 3).unwrap();
+    assert_eq!(gd.steps.len(), 2, "one exported guidance per Slow step");
+    assert_ne!(gd.steps[0][0].k.data(), gd.steps[1][0].k.data(), "the two Slow steps export different K/V");
+    let sched = UniPcScheduler::new(5.0).unwrap();
+    let chunk = |g: &zima_core::model::Guidance| {
+        let req = FastRequest { observation: &smp.obs, view_mask: smp.view_mask, state: &smp.state, text: &smp.text, guidance: Some(g), prefix: &[], steps: 2, seed: 1 };
+        head.predict(&req, &sched).unwrap().values
+    };
+    let base = chunk(&gd);
+    // replacing either step's guidance changes the 2-step chunk: step 0 reads Slow step 0,
+    // step 1 reads Slow step 1 (not only the final one)
+    let mut only_last = gd.clone();
+    only_last.steps[0] = gd.steps[1].clone();
+    let mut only_first = gd.clone();
+    only_first.steps[1] = gd.steps[0].clone();
+    assert_ne!(chunk(&only_last), base, "Fast step 0 must read Slow step 0");
+    assert_ne!(chunk(&only_first), base, "Fast step 1 must read Slow step 1");
+}
+
+#[test]
+fn tokenizer_training_lowers_the_reconstruction_loss() {
+    use zima_models::tokenizers::{CausalVae, VaeConfig};
+    use zima_train::train::{VaeTrainConfig, VaeTrainer};
+    // smooth moving canvases [T = 5, 3, 48, 16] in [-1, 1]
+    let video = |n: u64| {
+        let mut rng = Rng::new(500 + n);
+        let (fx, fy, ph, speed) = (0.2 + 0.3 * rng.uniform() as f32, 0.1 + 0.3 * rng.uniform() as f32, rng.uniform() as f32 * 6.0, 0.3 * rng.normal() as f32);
+        let mut v = Vec::with_capacity(5 * 3 * 48 * 16);
+        for t in 0..5 {
+            for c in 0..3 {
+                for y in 0..48 {
+                    for x in 0..16 {
+                        let a = fx * x as f32 + fy * y as f32 + ph + speed * t as f32 + c as f32;
+                        v.push(0.8 * a.sin());
+                    }
+                }
+            }
+        }
+        Array::new(vec![5, 3, 48, 16], v).unwrap()
+    };
+    let data: Vec<Array> = (0..8).map(video).collect();
+    let held: Vec<Array> = (20..24).map(video).collect();
+    let mut tr = VaeTrainer::new(CausalVae::new(VaeConfig::tiny(), 2).unwrap(), VaeTrainConfig::default(), 1);
+    let before = tr.eval(&held).unwrap();
+    for step in 0..300u64 {
+        let batch: Vec<Array> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
+        let r = tr.step(&batch, step).unwrap();
+        assert!(r.loss.is_finite() && r.grad_norm.is_finite());
+    }
+    let after = tr.eval(&held).unwrap();
+    eprintln!("tokenizer held-out reconstruction loss {before} → {after}");
+    assert!(after < 0.5 * before, "reconstruction {before} → {after}");
+    // a mixed-shape batch is a typed error
+    let e = tr.step(&[data[0].clone(), Array::new(vec![1, 3, 48, 16], vec![0.0; 3 * 48 * 16]).unwrap()], 300).unwrap_err().to_string();
+    assert!(e.contains("sample 1"), "{e}");
+}
+
+/// Native clips of a robot the model has never seen: 3 joints in degrees-like units, joint
+/// position control (actions relative to the state after the adapter), latents from `clip`.
+fn native_clips(cfg: &Config, range: std::ops::Range<u64>) -> Vec<zima_train::train::NativeClip> {
+    use zima_core::embodiment::NativeChunk;
+    let k = cfg.video.chunks;
+    let na = cfg.action.horizon / k;
+    range
+        .map(|n| {
+            let c = clip(cfg, n, true);
+            let mut rng = Rng::new(900 + n);
+            let q0: Vec<f64> = (0..3).map(|_| 30.0 * rng.normal() + 10.0).collect();
+            let mut states = Vec::new();
+            let mut actions = Vec::new();
+            for i in 0..k {
+                let q: Vec<f64> = q0.iter().enumerate().map(|(j, x)| x + 2.0 * (i * (j + 1)) as f64).collect();
+                let mut v = Vec::with_capacity(na * 3);
+                for h in 0..na {
+                    for j in 0..3 {
+                        v.push(q[j] + 0.2 * q[(j + 1) % 3] * (h + 1) as f64 / na as f64 + 3.0);
+                    }
+                }
+                states.push(q);
+                actions.push(NativeChunk { dim: 3, values: v });
+            }
+            zima_train::train::NativeClip { latents: c.latents, view_mask: c.view_mask, states, actions, text: c.text }
+        })
+        .collect()
+}
+
+#[test]
+fn post_training_with_a_native_adapter_lowers_the_native_error_and_round_trips() {
+    use zima_train::train::{AdaptedPost, AdapterConfig, AdapterTrainConfig, NativeAdapter};
+    let cfg = Config::tiny();
+    let data = native_clips(&cfg, 0..6);
+    let held = native_clips(&cfg, 30..33);
+    let pairs: Vec<_> = data.iter().flat_map(|c| c.states.iter().cloned().zip(c.actions.iter().cloned())).collect();
+    let acfg = AdapterConfig::from_data("three_joint_arm", vec![20, 21, 22], &pairs).unwrap();
+    assert!(acfg.relative);
+    let adapter = NativeAdapter::new(acfg, 0).unwrap();
+    let tc = SlowTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, seed: 3, ..Default::default() };
+    let mut slow = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), tc, 1);
+    // frozen model parts as configured: the first block stays fixed
+    assert!(slow.dit.store_mut().freeze_prefix("blocks.0.", true) > 0);
+    let frozen_before: Vec<f32> = slow.dit.store().named_values().iter().filter(|(n, _)| n.starts_with("blocks.0.")).flat_map(|(_, t)| t.to_vec()).collect();
+    let mut post = AdaptedPost::new(slow, adapter, AdapterTrainConfig { schedule: LrSchedule::Constant { lr: 2e-3 }, ..Default::default() });
+    // the native error on the training clips, fixed evaluation noise (as the stage tests do)
+    let before = post.eval_native(&data, 7).unwrap();
+    for step in 0..150u64 {
+        let batch: Vec<_> = (0..3).map(|i| data[((step * 3 + i) % 6) as usize].clone()).collect();
+        let r = post.step(&batch, step).unwrap();
+        assert!(r.adapter.is_finite() && r.slow.loss.is_finite());
+    }
+    let after = post.eval_native(&data, 7).unwrap();
+    eprintln!("native-space action error of the adapted Slow {before} → {after}");
+    assert!(after < 0.5 * before, "native error {before} → {after}");
+    let frozen_after: Vec<f32> = post.slow.dit.store().named_values().iter().filter(|(n, _)| n.starts_with("blocks.0.")).flat_map(|(_, t)| t.to_vec()).collect();
+    assert_eq!(frozen_before, frozen_after, "frozen Slow parts must not move");
+    // the adapter moved away from its identity start
+    let id = NativeAdapter::new(post.adapter.config().clone(), 0).unwrap();
+    let moved: Vec<String> = id.store().named_values().iter().zip(post.adapter.store().named_values()).filter(|(a, b)| a.1.to_vec() != b.1.to_vec()).map(|(a, _)| a.0.clone()).collect();
+    assert!(moved.iter().any(|n| n.starts_with("action_dec")), "the decoder must learn from the native-space loss: moved {moved:?}");
+    // save / load round trip: the same codes and the same native commands
+    let dir = std::env::temp_dir().join(format!("zima-adapter-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("adapter.safetensors");
+    post.adapter.save(&path).unwrap();
+    let back = NativeAdapter::load(&path).unwrap();
+    let (q, c) = (&held[0].states[0], &held[0].actions[0]);
+    assert_eq!(back.encode_state(q).unwrap().values, post.adapter.encode_state(q).unwrap().values);
+    let u = post.adapter.encode_actions(c, q).unwrap();
+    assert_eq!(back.decode_actions(&u, q).unwrap().values, post.adapter.decode_actions(&u, q).unwrap().values);
+    // decode ∘ encode reconstructs native commands
+    let rt = back.decode_actions(&u, q).unwrap();
+    let worst = rt.values.iter().zip(&c.values).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(worst < 1.0, "native round trip error {worst}");
+    // bad input is a typed error
+    assert!(back.encode_state(&[1.0, f64::NAN, 0.0]).is_err());
+    assert!(back.encode_state(&[1.0]).is_err());
+    std::fs::write(&path, b"not a safetensors file").unwrap();
+    assert!(NativeAdapter::load(&path).is_err());
+    std::fs::remove_dir_all(&dir).ok();
 }

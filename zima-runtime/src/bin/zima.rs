@@ -83,17 +83,22 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
-    /// Run a pipeline's policy closed-loop on the built-in tabletop simulator through the
-    /// asynchronous executor (Slow thread, Fast thread, control clock, safety projection);
-    /// prints one JSON line: success, steps, control rate, Fast latency, guidance rate.
+    /// Run a pipeline's policy on a robot through the asynchronous executor (Slow thread, Fast
+    /// thread, control clock, safety projection): the built-in tabletop simulator (one task
+    /// episode) or a ROS 2 robot (topics, QoS and domain from the config's `[ros2]` section;
+    /// runs until `--seconds` or Ctrl-C). Prints one JSON line: control rate, Fast latency,
+    /// guidance rate, held ticks (and success, steps on the simulator).
     Run {
         /// The pipeline config (TOML) with every model role.
         #[arg(long)]
         config: PathBuf,
-        /// Task name (`zima_sim_tabletop::tasks`); default the first seen task.
+        /// The robot.
+        #[arg(long, value_enum, default_value = "sim")]
+        robot: cli::run::RobotKind,
+        /// Simulator task (`zima_sim_tabletop::tasks`); default the first seen task.
         #[arg(long)]
         task: Option<String>,
-        /// Scene seed.
+        /// Simulator scene seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Control rate (Hz).
@@ -108,9 +113,29 @@ enum Command {
         /// Wall-time limit (s).
         #[arg(long, default_value_t = 60.0)]
         seconds: f64,
-        /// Record the episode to this MCAP file.
+        /// ROS 2: how long to wait for the first JointState (s).
+        #[arg(long, default_value_t = 10.0)]
+        wait: f64,
+        /// The Slow-only baseline (no Fast head).
+        #[arg(long)]
+        slow_only: bool,
+        /// Record the run to this MCAP file (replayable with `zima replay`).
         #[arg(long)]
         record: Option<PathBuf>,
+    },
+    /// Re-run a policy on a recording made by `zima run --record` (or `zima eval`'s recorder):
+    /// every Slow rollout and Fast chunk on its recorded observation, prefix and noise seed,
+    /// then the safety projection; reports whether the actions match as one JSON line and
+    /// exits non-zero when they do not.
+    Replay {
+        /// The recording (MCAP).
+        file: PathBuf,
+        /// The policy's pipeline config (the same models and `[policy]` as the recorded run).
+        #[arg(long)]
+        config: PathBuf,
+        /// Largest absolute difference accepted (native units).
+        #[arg(long, default_value_t = 1e-9)]
+        tolerance: f64,
     },
     /// Evaluate a policy config closed-loop on the simulator's seen and unseen splits (N
     /// episodes per task, scene seeds from `--seed`), with a random-policy baseline; ends with
@@ -247,24 +272,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let summary = cli::train::train(&reg, &config, !quiet)?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Run { config, task, seed, control_hz, slow_hz, prefix, seconds, record } => {
+        Command::Run { config, robot, task, seed, control_hz, slow_hz, prefix, seconds, wait, slow_only, record } => {
             let reg = builtin_registry()?;
-            let policy = std::sync::Arc::new(zima_runtime::policy::PipelinePolicy::from_config(&reg, &config)?);
-            let task = match task {
-                Some(t) => zima_sim_tabletop::tasks::by_name(&t)?,
-                None => zima_sim_tabletop::tasks::seen().into_iter().next().ok_or_else(|| anyhow::anyhow!("no tasks"))?,
-            };
-            let emb = policy.parts().embodiment.as_deref().ok_or_else(|| anyhow::anyhow!("no embodiment"))?;
-            let settings = zima_runtime::closed_loop::EpisodeSettings {
-                executor: zima_runtime::executor::ExecutorConfig { control_hz, slow_hz, prefix_steps: prefix },
-                wall_limit_s: seconds,
-                record,
-                ..Default::default()
-            };
-            let slow: std::sync::Arc<dyn zima_runtime::executor::SlowBranch> = policy.clone();
-            let fast: std::sync::Arc<dyn zima_runtime::executor::FastBranch> = policy.clone();
-            let result = zima_runtime::closed_loop::run_episode(emb, Some(slow), fast, &task, seed, &settings)?;
+            let opts = cli::run::RunOptions { config, robot, task, seed, control_hz, slow_hz, prefix, seconds, wait_s: wait, record, slow_only };
+            let result = cli::run::run(&reg, &opts)?;
             zima_runtime::say!("{}", serde_json::to_string(&result)?);
+        }
+        Command::Replay { file, config, tolerance } => {
+            let reg = builtin_registry()?;
+            let report = cli::replay::replay(&reg, &config, &file, tolerance)?;
+            zima_runtime::say!("{}", serde_json::to_string(&report)?);
+            if !report.matched {
+                anyhow::bail!("{}: the replayed actions do not match the recording ({} mismatches, {} compared)", file.display(), report.mismatches.len(), report.compared);
+            }
         }
         Command::Eval { config, episodes, seed, control_hz, only } => {
             let reg = builtin_registry()?;

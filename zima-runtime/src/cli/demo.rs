@@ -1,8 +1,10 @@
 //! `zima demo`: the main job on the built-in default.
 //!
 //! The whole pipeline on the built-in tabletop simulator with the DROID Franka, in one run
-//! folder (`runs/demo/`): data → statistics → stage I → II → III (Slow, then Fast) → DMD →
-//! closed-loop evaluation through the asynchronous runtime with the safety projection on.
+//! folder (`runs/demo/`): data → statistics → the tokenizer (causal VAE) → stage I → II → III
+//! (Slow, then Fast) → DMD of the Slow, then of the Fast head reading the distilled Slow's
+//! per-step guidance → closed-loop evaluation through the asynchronous runtime with the safety
+//! projection on.
 //!
 //! * **data** — the scripted experts of the seen tasks recorded as MCAP episodes
 //!   (`data/`), and a video-only set of the same motions without states/actions
@@ -14,9 +16,9 @@
 //! * **eval** — per-task success on the seen and the unseen split for the Slow-only baseline,
 //!   Slow + Fast (8 steps), the distilled policy (2 steps) and a random policy.
 //!
-//! The tokenizer is the causal VAE with random weights (its own training run is not part of
-//! the demo yet); the text encoder is the byte encoder with random weights (a fixed feature
-//! map of the instruction).
+//! The tokenizer is the causal VAE trained by the demo's first stage (`tokenizer/`, on the robot
+//! and the video-only clips) and named by every later stage; the text encoder is the byte
+//! encoder with random weights (a fixed feature map of the instruction).
 
 use anyhow::Context;
 use serde_json::json;
@@ -46,10 +48,7 @@ pub struct DemoOptions {
 }
 
 /// Stages of the full demo that are not part of this build yet.
-const PENDING: [(&str, &str); 2] = [
-    ("tokenizer", "video autoencoder training (the demo uses the VAE at random initialisation)"),
-    ("slow_dmd", "DMD of the Slow branch (the Fast head is distilled; Slow runs its 2 steps undistilled)"),
-];
+const PENDING: [(&str, &str); 0] = [];
 
 /// Runs the demo and returns its summary (also printed as the last JSON line by the CLI).
 pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json::Value> {
@@ -162,9 +161,11 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     crate::say!("  video-only set: {} episodes without states or actions → {}", video.episodes, run_dir.join("data_video").display());
     let stages = train_stages(registry, opts, &run_dir, &data.files, &video.files, &norm_path)?;
     let eval = evaluate(registry, opts, &run_dir, &norm_path, emb.as_ref())?;
-    crate::say!("  not in this build yet:");
-    for (stage, what) in PENDING {
-        crate::say!("    {stage}: {what}");
+    if !PENDING.is_empty() {
+        crate::say!("  not in this build yet:");
+        for (stage, what) in PENDING {
+            crate::say!("    {stage}: {what}");
+        }
     }
     let mut summary = eval;
     if let Some(m) = summary.as_object_mut() {
@@ -176,19 +177,21 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     Ok(summary)
 }
 
-/// The model sections of the demo's configs (tiny preset, random VAE and text encoder).
-const MODELS: &str = r#"[embodiment]
-component = "franka_droid"
+/// The model sections of the demo's configs: tiny preset, the causal VAE (at `tokenizer`: the
+/// tokenizer stage's output; `None`: random initialisation, the tokenizer stage's start), random
+/// byte text encoder.
+fn models(tokenizer: Option<&Path>) -> String {
+    let vae = match tokenizer {
+        Some(p) => format!("checkpoint = \"{}\"", p.display()),
+        None => "preset = \"tiny\"\nhidden = 32".to_string(),
+    };
+    format!("[embodiment]\ncomponent = \"franka_droid\"\n\n[tokenizer]\ncomponent = \"causal-vae\"\n{vae}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n")
+}
 
-[tokenizer]
-component = "causal-vae"
-preset = "tiny"
-hidden = 32
-
-[text_encoder]
-component = "byte-text"
-preset = "tiny"
-"#;
+/// The tokenizer the demo's stages and policies use (written by its tokenizer stage).
+fn tokenizer_path(run_dir: &Path) -> PathBuf {
+    run_dir.join("tokenizer/tokenizer.safetensors")
+}
 
 fn quoted(files: &[PathBuf]) -> String {
     files.iter().map(|f| format!("\"{}\"", f.display())).collect::<Vec<_>>().join(", ")
@@ -204,19 +207,30 @@ fn train_stages(
     norm: &Path,
 ) -> anyhow::Result<serde_json::Value> {
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
-    let (s1, s2, s3, sf, sd, batch) = if opts.smoke { (8, 8, 8, 8, 2, 2) } else { (scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
+    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (8, 8, 8, 8, 8, 2, 2) } else { (scale(200), scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
         None => "[world_model]\ncomponent = \"slow-dit\"\npreset = \"tiny\"\nthreads = 2\n".to_string(),
     };
     let clip = "clip = { chunks = 2, frames_per_chunk = 8, horizon = 8, view = [16, 16] }";
     let mut reports = Vec::new();
+    // the tokenizer first: the causal VAE by reconstruction on robot and video-only clips
+    let text = format!(
+        "# written by `zima demo`; run again with `zima train --config tokenizer.toml`\n[pipeline]\nname = \"demo-tokenizer\"\n\n{}\n[train]\nstage = \"tokenizer\"\nsteps = {st}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"tokenizer\"\nseed = {}\ntokenizer = {{ schedule = {{ kind = \"warmup_constant\", peak = 2e-3, warmup = 10 }} }}\ndata = [{{ files = [{}] }}, {{ files = [{}], video_only = true }}]\n{clip}\n",
+        models(None),
+        opts.seed,
+        quoted(robot),
+        quoted(video)
+    );
+    reports.push(run_stage_file(registry, run_dir, "tokenizer", &text)?);
+    let models = models(Some(&tokenizer_path(run_dir)));
+    let models = models.as_str();
     let mut prev: Option<PathBuf> = None;
     let slow_stages: [(&str, &str, u64, &[PathBuf], bool); 3] =
         [("stage1_video", "video", s1, video, true), ("stage2_video_action", "video_action", s2, robot, false), ("stage3_post", "post", s3, robot, false)];
     for (file, stage, steps, files, vo) in slow_stages {
         let text = format!(
-            "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{MODELS}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{{ files = [{}], video_only = {vo} }}]\n{clip}\n",
+            "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{models}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{{ files = [{}], video_only = {vo} }}]\n{clip}\n",
             slow(prev.as_deref()),
             norm.display(),
             opts.seed,
@@ -232,20 +246,30 @@ fn train_stages(
         slow_ck.display()
     );
     let text = format!(
-        "[pipeline]\nname = \"demo-fast\"\n\n{MODELS}\n{fast_models}\n[train]\nstage = \"fast\"\nsteps = {sf}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"stage3_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2 }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
+        "[pipeline]\nname = \"demo-fast\"\n\n{models}\n{fast_models}\n[train]\nstage = \"fast\"\nsteps = {sf}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"stage3_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2 }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
         norm.display(),
         opts.seed,
         quoted(robot)
     );
     reports.push(run_stage_file(registry, run_dir, "stage3_fast", &text)?);
+    // SPEC §6, sequential: the Slow distilled 8 → 2 first …
+    let text = format!(
+        "[pipeline]\nname = \"demo-dmd-slow\"\n\n{models}\n{}\n[train]\nstage = \"distill_slow\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_slow\"\nstats = \"{}\"\nseed = {}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
+        slow(Some(&slow_ck)),
+        norm.display(),
+        opts.seed,
+        quoted(robot)
+    );
+    reports.push(run_stage_file(registry, run_dir, "dmd_slow", &text)?);
+    // … then frozen, supplying the per-step guidance of its 2-step rollout to the Fast DMD
     let fast_ck = run_dir.join("stage3_fast/fast.safetensors");
     let dmd_models = format!(
         "{}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n",
-        slow(Some(&slow_ck)),
+        slow(Some(&run_dir.join("dmd_slow/slow.safetensors"))),
         fast_ck.display()
     );
     let text = format!(
-        "[pipeline]\nname = \"demo-dmd\"\n\n{MODELS}\n{dmd_models}\n[train]\nstage = \"distill_fast\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ max_prefix = 2 }}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
+        "[pipeline]\nname = \"demo-dmd\"\n\n{models}\n{dmd_models}\n[train]\nstage = \"distill_fast\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ max_prefix = 2 }}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
         norm.display(),
         opts.seed,
         quoted(robot)
@@ -296,17 +320,18 @@ fn evaluate(
     let seen = pick(zima_sim_tabletop::tasks::seen(), 2);
     let unseen = pick(zima_sim_tabletop::tasks::unseen(), 1);
     let settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2 },
+        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, seed: opts.seed },
         max_steps: opts.smoke.then_some(60),
         wall_limit_s: 120.0,
         record: Some(run_dir.join("eval_rollouts.mcap")),
         ..Default::default()
     };
     let slow_ck = run_dir.join("stage3_post/slow.safetensors");
-    let policy_config = |name: &str, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
+    let models = models(Some(&tokenizer_path(run_dir)));
+    let policy_config = |name: &str, slow: &Path, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
         let text = format!(
-            "[pipeline]\nname = \"demo-{name}\"\n\n{MODELS}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",
-            slow_ck.display(),
+            "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",
+            slow.display(),
             fast.display(),
             norm.display(),
             opts.seed
@@ -315,8 +340,9 @@ fn evaluate(
         std::fs::write(&path, text)?;
         Ok(Arc::new(PipelinePolicy::from_config(registry, &path)?))
     };
-    let dual = policy_config("slow_fast", &run_dir.join("stage3_fast/fast.safetensors"), 8)?;
-    let distilled = policy_config("distilled", &run_dir.join("dmd_fast/fast.safetensors"), 2)?;
+    let dual = policy_config("slow_fast", &slow_ck, &run_dir.join("stage3_fast/fast.safetensors"), 8)?;
+    // the distilled policy: the distilled Slow (2 steps) and the Fast head distilled on its guidance
+    let distilled = policy_config("distilled", &run_dir.join("dmd_slow/slow.safetensors"), &run_dir.join("dmd_fast/fast.safetensors"), 2)?;
     let horizon = dual.parts().action_head.as_ref().map(|h| h.horizon()).unwrap_or(8);
     type Variant = (&'static str, Option<Arc<dyn SlowBranch>>, Arc<dyn FastBranch>);
     let variants: Vec<Variant> = vec![

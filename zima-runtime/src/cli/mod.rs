@@ -4,6 +4,8 @@
 pub mod demo;
 pub mod eval;
 pub mod pipeline;
+pub mod replay;
+pub mod run;
 pub mod train;
 
 /// Prints one line to stdout; a closed pipe (e.g. `zima … | head`) ends the process quietly

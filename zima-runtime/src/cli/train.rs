@@ -1,6 +1,7 @@
 //! `zima train --config STAGE.toml`: one training stage from a pipeline config with a `[train]`
 //! section (see `zima_train::train::runner`): builds the tokenizer, text encoder, embodiment and
-//! the Slow (and Fast) DiT from the config, loads the datasets, runs or resumes the stage.
+//! the Slow (and Fast) DiT — or, for the `tokenizer` stage, the causal VAE to train — from the
+//! config, loads the datasets, runs or resumes the stage.
 
 use anyhow::Context;
 use std::path::Path;
@@ -25,10 +26,21 @@ pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Resu
         Some(p) => Some(registry.build::<dyn Embodiment>(&p, &ctx)?),
         None => None,
     };
-    let slow = zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?;
-    let fast = match section.stage {
-        Stage::Fast | Stage::DistillFast => {
-            Some(zima_models::plugin::build_fast_dit(&cfg.require("action_head", "the Fast DiT")?, &ctx)?)
+    let slow = match section.stage.needs_slow() {
+        true => Some(zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?),
+        false => None,
+    };
+    let fast = match section.stage.trains_fast() {
+        true => Some(zima_models::plugin::build_fast_dit(&cfg.require("action_head", "the Fast DiT")?, &ctx)?),
+        false => None,
+    };
+    // the tokenizer stage trains the `[tokenizer]` causal VAE itself
+    let vae = match section.stage {
+        Stage::Tokenizer => {
+            let p = cfg.require("tokenizer", "the causal VAE to train")?;
+            let component: String = p.get("component")?;
+            anyhow::ensure!(component == "causal-vae", "{}: stage 'tokenizer' trains a `causal-vae` [tokenizer], not '{component}'", cfg.file);
+            Some(zima_models::plugin::build_causal_vae(&p)?)
         }
         _ => None,
     };
@@ -79,6 +91,7 @@ pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Resu
         normalizer,
         slow,
         fast,
+        vae,
         sampler,
         out: cfg.dir().join(&section.out),
     };

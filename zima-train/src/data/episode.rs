@@ -211,7 +211,9 @@ pub(crate) fn decode_image(index: &McapIndex, topic: &str, i: usize) -> Result<I
     }
 }
 
-fn raw_to_rgb(m: &RosImage) -> Result<Image, String> {
+/// Decodes a `sensor_msgs/msg/Image` (rgb8, bgr8, rgba8, bgra8, mono8) to RGB, with size and
+/// length checks.
+pub fn raw_to_rgb(m: &RosImage) -> Result<Image, String> {
     let (w, h) = (m.width, m.height);
     if w == 0 || h == 0 || w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
         return Err(format!("image size {w}x{h} is outside 1..={MAX_IMAGE_SIDE}"));
@@ -243,7 +245,7 @@ fn raw_to_rgb(m: &RosImage) -> Result<Image, String> {
 }
 
 /// Decodes PNG or JPEG bytes (format from the magic bytes) to RGB, with size limits.
-pub(crate) fn compressed_to_rgb(bytes: &[u8]) -> Result<Image, String> {
+pub fn compressed_to_rgb(bytes: &[u8]) -> Result<Image, String> {
     let format = if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
         image::ImageFormat::Png
     } else if bytes.starts_with(&[0xFF, 0xD8]) {

@@ -133,7 +133,7 @@ impl RosMessage for RosImage {
 }
 
 /// `sensor_msgs/msg/CompressedImage` (PNG or JPEG bytes).
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct RosCompressedImage {
     /// Header.
     pub header: Header,
@@ -364,6 +364,7 @@ impl RosMessage for JointTrajectory {
 mod dds {
     impl ros2_client::Message for super::JointState {}
     impl ros2_client::Message for super::RosImage {}
+    impl ros2_client::Message for super::RosCompressedImage {}
     impl ros2_client::Message for super::JointTrajectory {}
 }
 

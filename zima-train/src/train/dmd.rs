@@ -1,29 +1,34 @@
-//! Distribution-matching step distillation (DMD, SPEC §6) of the Fast action head, 8 → 2
-//! evaluations.
+//! Distribution-matching step distillation (DMD, SPEC §6), 8 → 2 evaluations, of either branch:
+//! [`SlowDmd`](super::slow_dmd::SlowDmd) (video + action terms) and [`FastDmd`] (action term,
+//! each Fast step reading the Slow guidance of the same Slow step).
 //!
-//! Legend: `B` batch, `H` horizon, `A = 100`; `G` the student (deployed), `D_r` the frozen real
-//! score (the teacher), `D_f` the online fake score (tracks the student).
+//! Legend: `B` batch; `G` the student (deployed), `D_r` the frozen real score (the teacher), `D_f`
+//! the online fake score (tracks the student). A branch describes what it generates as a list of
+//! [`Part`]s (`[B, …]` flat values each: the Fast chunk; the Slow video targets and actions).
 //!
-//! One generator update ([`FastDmd::step`]):
+//! One generator update ([`dmd_update`], shared by both branches through [`DmdNets`]):
 //! 1. The student samples with the truncated two-step UniPC schedule `σ_0 > σ_1 > 0`: one step
 //!    `j ∈ {0, 1}` is drawn; the steps before it run without gradient; at step `j` the student's
-//!    clean estimate `x_g = x_{σ_j} − σ_j·v_G(x_{σ_j})` keeps its gradient. Fast step `j` reads the
-//!    Slow guidance of Slow step `j` (the Slow rollout runs two steps too).
-//! 2. `x_g` is re-noised at `σ' ~ U(σ_min, σ_max)` (0.02, 0.98); `D_r` and `D_f` give clean
-//!    estimates `x̂_r`, `x̂_f` at it.
-//! 3. The DMD direction `g = (x̂_f − x̂_r) / (mean_valid |x_g − x̂_r| + ε)` (per sample, over the
-//!    supervised dims) becomes a stop-gradient target: `L_dmd = ½·mse(x_g, sg(x_g − g))`, whose
-//!    gradient in `x_g` is `g`.
-//! 4. The generator loss is the supervised flow-matching anchor plus `L_dmd` (unit weights).
+//!    clean estimate `x_g = x_{σ_j} − σ_j·v_G(x_{σ_j})` keeps its gradient. Entries a part does
+//!    not generate (the Fast committed prefix) are held at their clean values.
+//! 2. `x_g` is re-noised at `σ' ~ U(σ_min, σ_max)` (0.02, 0.98), one `σ'` per sample; `D_r` and
+//!    `D_f` give clean estimates `x̂_r`, `x̂_f` at it.
+//! 3. Per part and sample, the DMD direction `g = (x̂_f − x̂_r) / (mean_valid |x_g − x̂_r| + ε)`
+//!    (mean over the part's supervised entries) becomes a stop-gradient target:
+//!    `L_dmd = ½·mse(x_g, sg(x_g − g))`, whose gradient in `x_g` is `g` (per supervised entry).
+//! 4. The generator loss is the branch's supervised flow-matching anchor plus the DMD terms of
+//!    every part, unit weights.
 //! 5. `D_f` then takes `fake_updates` (5) plain flow-matching steps on the detached student
 //!    samples (two time-scale update rule).
 //!
-//! The committed prefix and the RTC padding are handled as in [`super::fast`]: prefix steps are
-//! clean inputs, only the supervised dims enter the losses and the normalisation.
+//! The randomness of generator update `n` comes from `step_rng(seed, n)`, so a resumed run
+//! repeats the uninterrupted one.
 
+use zima_core::distill::{Branch, DistillReport, DistillSchedule, Distiller, TrainBatch};
+use zima_core::model::ModelError;
 use zima_core::scheduler::Scheduler;
 use zima_models::engine::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
-use zima_models::engine::{Graph, Rng, Tensor};
+use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Tensor, Var};
 use zima_models::models::tokens::A;
 use zima_models::models::FastDit;
 use zima_models::schedulers::UniPcScheduler;
@@ -37,6 +42,8 @@ use super::{draw_sigma, step_rng, FastSample, FastTrainer, TrainError};
 pub struct DmdConfig {
     /// Student steps (2).
     pub student_steps: usize,
+    /// Teacher steps the student replaces (8; reported, and the reference of the evaluations).
+    pub teacher_steps: usize,
     /// Fake-score updates per generator update (5).
     pub fake_updates: usize,
     /// Range of the re-noising σ'.
@@ -57,6 +64,7 @@ impl Default for DmdConfig {
     fn default() -> Self {
         Self {
             student_steps: 2,
+            teacher_steps: 8,
             fake_updates: 5,
             sigma_range: (0.02, 0.98),
             eps: 1e-6,
@@ -68,6 +76,32 @@ impl Default for DmdConfig {
     }
 }
 
+impl DmdConfig {
+    /// Checks the settings (a typed error naming the field, never a panic later).
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let (lo, hi) = self.sigma_range;
+        if self.student_steps == 0 {
+            return Err(bad("dmd.student_steps must be ≥ 1"));
+        }
+        if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo < hi && hi < 1.0) {
+            return Err(bad(format!("dmd.sigma_range must satisfy 0 < lo < hi < 1, got ({lo}, {hi})")));
+        }
+        if !(self.eps.is_finite() && self.eps > 0.0) {
+            return Err(bad(format!("dmd.eps must be a positive number, got {}", self.eps)));
+        }
+        Ok(())
+    }
+
+    /// The schedule in the vocabulary of [`Distiller`].
+    pub fn distill_schedule(&self) -> DistillSchedule {
+        DistillSchedule {
+            teacher_steps: self.teacher_steps,
+            student_steps: self.student_steps,
+            fake_updates_per_generator: self.fake_updates,
+        }
+    }
+}
+
 /// The losses of one DMD update.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct DmdReport {
@@ -75,14 +109,296 @@ pub struct DmdReport {
     pub loss: f32,
     /// Supervised anchor part.
     pub anchor: f32,
-    /// DMD part.
+    /// DMD part (sum over the generated parts).
     pub dmd: f32,
     /// Mean fake-score loss of the update's `fake_updates` steps.
     pub fake: f32,
 }
 
-/// DMD of a Fast head: the student inside a [`FastTrainer`] (with the frozen Slow that supplies
-/// the guidance), the frozen teacher and the online fake score.
+/// One generated quantity of a DMD group: `numel = B·per_sample` values.
+#[derive(Debug, Clone)]
+pub(crate) struct Part {
+    /// The prediction's shape (`[B, …]`).
+    pub shape: Vec<usize>,
+    /// Clean values (the data; the held values of entries not generated).
+    pub clean: Vec<f32>,
+    /// Entries the sampler generates (noised); the others stay clean.
+    pub generated: Vec<bool>,
+    /// 1 where supervised (the losses and the direction's normalisation), same shape.
+    pub supervised: Tensor,
+}
+
+impl Part {
+    fn per_sample(&self) -> usize {
+        self.clean.len() / self.shape.first().copied().unwrap_or(1).max(1)
+    }
+}
+
+/// Which of the three networks a call uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Net {
+    /// The student `G`.
+    Student,
+    /// The real score `D_r` (frozen teacher).
+    Real,
+    /// The fake score `D_f`.
+    Fake,
+}
+
+/// What DMD needs from a branch: its batches, its three networks and their velocity.
+pub(crate) trait DmdNets {
+    /// A training sample.
+    type Sample;
+    /// The prepared inputs of one layout group.
+    type Group;
+    /// Samples grouped by layout.
+    fn groups(&self, batch: &[Self::Sample]) -> Vec<Vec<usize>>;
+    /// The clean inputs of one group (draws its non-noise randomness, e.g. the Fast prefix).
+    fn build(&self, batch: &[Self::Sample], idx: &[usize], rng: &mut Rng) -> Result<Self::Group, TrainError>;
+    /// What the group generates.
+    fn parts<'g>(&self, grp: &'g Self::Group) -> &'g [Part];
+    /// Samples in the group.
+    fn len(&self, grp: &Self::Group) -> usize;
+    /// Velocities (one `Var` per part, the part's shape) of `net` at the per-sample `sigma`,
+    /// at denoising step `step` of the student's schedule.
+    fn velocity(&self, net: Net, g: &mut Graph, grp: &Self::Group, x: &[Vec<f32>], sigma: &[f32], step: usize) -> Result<Vec<Var>, TrainError>;
+    /// The student's supervised flow-matching loss on the group: `(loss, value)`.
+    fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError>;
+    /// A network's parameters and optimiser (`Real` has none: it is frozen).
+    fn train_parts(&mut self, net: Net) -> Result<(&mut ParamStore, &mut AdamW), TrainError>;
+    /// Shift of the σ schedule and of the fake score's training σ.
+    fn shift(&self) -> f64;
+    /// The CPU the graphs run on.
+    fn cpu(&self) -> &Cpu;
+}
+
+/// The flat values of `x`'s parts with the non-generated entries reset to clean.
+fn hold(parts: &[Part], x: &mut [Vec<f32>]) {
+    for (p, xs) in parts.iter().zip(x.iter_mut()) {
+        for ((v, c), gen) in xs.iter_mut().zip(&p.clean).zip(&p.generated) {
+            if !gen {
+                *v = *c;
+            }
+        }
+    }
+}
+
+/// `x_σ = (1 − σ_s)·x + σ_s·ε` on the generated entries (σ per sample), the clean value
+/// elsewhere; with `target` also the flow-matching target `ε − x` (0 elsewhere).
+fn noise_parts(parts: &[Part], x: &[Vec<f32>], sigma: &[f32], rng: &mut Rng, mut target: Option<&mut Vec<Vec<f32>>>) -> Vec<Vec<f32>> {
+    let mut out = Vec::with_capacity(parts.len());
+    for (pi, (p, xs)) in parts.iter().zip(x).enumerate() {
+        let per = p.per_sample().max(1);
+        let mut v = p.clean.clone();
+        let mut t = vec![0.0f32; v.len()];
+        for i in 0..v.len() {
+            if p.generated[i] {
+                let s = sigma[i / per];
+                let e = rng.normal() as f32;
+                v[i] = (1.0 - s) * xs[i] + s * e;
+                t[i] = e - xs[i];
+            }
+        }
+        if let Some(tg) = target.as_deref_mut() {
+            if let Some(slot) = tg.get_mut(pi) {
+                *slot = t;
+            }
+        }
+        out.push(v);
+    }
+    out
+}
+
+/// Clean estimates `x − σ·v` (σ per sample) of a network's velocity values.
+fn clean_estimate(x: &[f32], v: &[f32], sigma: &[f32], per: usize) -> Vec<f32> {
+    (0..x.len()).map(|i| x[i] - sigma[i / per.max(1)] * v[i]).collect()
+}
+
+/// The student's truncated rollout up to step `j`: the parts at `σ_j`, and `σ_j`.
+fn rollout_to<N: DmdNets>(nets: &N, cfg: &DmdConfig, grp: &N::Group, j: usize, rng: &mut Rng) -> Result<(Vec<Vec<f32>>, f32), TrainError> {
+    let sched = UniPcScheduler::new(nets.shift()).map_err(|e| bad(e.to_string()))?;
+    let sigmas = sched.sigmas(cfg.student_steps);
+    let parts = nets.parts(grp);
+    let b = nets.len(grp);
+    let mut x: Vec<Vec<f32>> = parts
+        .iter()
+        .map(|p| p.clean.iter().zip(&p.generated).map(|(c, g)| if *g { rng.normal() as f32 } else { *c }).collect())
+        .collect();
+    let mut run = sched.start(cfg.student_steps).map_err(|e| bad(e.to_string()))?;
+    for step in 0..j {
+        let sigma = run.sigma().ok_or_else(|| bad("the schedule ended early"))?;
+        let mut g = Graph::no_grad(nets.cpu());
+        let vs = nets.velocity(Net::Student, &mut g, grp, &x, &vec![sigma; b], step)?;
+        let mut flat_v = Vec::new();
+        for v in vs {
+            flat_v.extend(g.value(v)?.to_vec());
+        }
+        let mut flat_x: Vec<f32> = x.iter().flatten().copied().collect();
+        run.step(&flat_v, &mut flat_x).map_err(|e| bad(e.to_string()))?;
+        let mut off = 0;
+        for xs in x.iter_mut() {
+            let n = xs.len();
+            xs.copy_from_slice(&flat_x[off..off + n]);
+            off += n;
+        }
+        hold(parts, &mut x);
+    }
+    Ok((x, sigmas.get(j).copied().unwrap_or(0.0)))
+}
+
+/// A detached student sample kept for the fake-score updates.
+struct FakeItem<G> {
+    grp: G,
+    x: Vec<Vec<f32>>,
+    step: usize,
+    w: f32,
+}
+
+/// One generator update and `fake_updates` fake-score updates (see the module docs).
+pub(crate) fn dmd_update<N: DmdNets>(nets: &mut N, cfg: &DmdConfig, batch: &[N::Sample], step: u64) -> Result<DmdReport, TrainError> {
+    if batch.is_empty() {
+        return Err(bad("empty batch"));
+    }
+    cfg.validate()?;
+    let mut rng = step_rng(cfg.seed, step);
+    nets.train_parts(Net::Student)?.0.zero_grad();
+    let (mut loss, mut anchor_sum, mut dmd_sum) = (0.0f32, 0.0f32, 0.0f32);
+    let mut fakes: Vec<FakeItem<N::Group>> = Vec::new();
+    for idx in nets.groups(batch) {
+        let w = idx.len() as f32 / batch.len() as f32;
+        let grp = nets.build(batch, &idx, &mut rng)?;
+        let b = nets.len(&grp);
+        let j = rng.below(cfg.student_steps.max(1) as u64) as usize;
+        let (xj, sj) = rollout_to(nets, cfg, &grp, j, &mut rng)?;
+        let parts = nets.parts(&grp);
+        // the student's clean estimate with gradient
+        let mut g = Graph::new(nets.cpu());
+        let vs = nets.velocity(Net::Student, &mut g, &grp, &xj, &vec![sj; b], j)?;
+        let mut xg = Vec::with_capacity(parts.len());
+        let mut xg_val = Vec::with_capacity(parts.len());
+        for ((p, v), x) in parts.iter().zip(vs).zip(&xj) {
+            let xc = g.constant("x_j", Tensor::from_vec(x.clone(), &p.shape)?)?;
+            let sv = g.scale(v, sj)?;
+            let e = g.sub(xc, sv)?;
+            xg_val.push(g.value(e)?.to_vec());
+            xg.push(e);
+        }
+        // re-noise and score with the real and fake networks
+        let (lo, hi) = cfg.sigma_range;
+        let sig: Vec<f32> = (0..b).map(|_| lo + (hi - lo) * rng.uniform() as f32).collect();
+        let xr = noise_parts(parts, &xg_val, &sig, &mut rng, None);
+        let estimate = |net: Net| -> Result<Vec<Vec<f32>>, TrainError> {
+            let mut g = Graph::no_grad(nets.cpu());
+            let vs = nets.velocity(net, &mut g, &grp, &xr, &sig, j)?;
+            let mut out = Vec::with_capacity(vs.len());
+            for ((v, x), p) in vs.into_iter().zip(&xr).zip(parts) {
+                out.push(clean_estimate(x, &g.value(v)?.to_vec(), &sig, p.per_sample()));
+            }
+            Ok(out)
+        };
+        let x_real = estimate(Net::Real)?;
+        let x_fake = estimate(Net::Fake)?;
+        let mut total = None;
+        let mut ld_val = 0.0f32;
+        for (pi, p) in parts.iter().enumerate() {
+            let target = dmd_target(p, &xg_val[pi], &x_real[pi], &x_fake[pi], cfg.eps);
+            let t = g.constant("dmd_target", Tensor::from_vec(target, &p.shape)?)?;
+            let ld = g.masked_mse(xg[pi], t, &p.supervised)?;
+            let ld = g.scale(ld, 0.5)?;
+            ld_val += g.value(ld)?.item()?;
+            total = Some(match total {
+                None => ld,
+                Some(acc) => g.add(acc, ld)?,
+            });
+        }
+        let (la, la_val) = nets.anchor(&mut g, &grp, &mut rng)?;
+        let total = match total {
+            Some(t) => g.add(la, t)?,
+            None => la,
+        };
+        let total = g.scale(total, w)?;
+        loss += g.value(total)?.item()?;
+        anchor_sum += w * la_val;
+        dmd_sum += w * ld_val;
+        g.backward(total, nets.train_parts(Net::Student)?.0)?;
+        fakes.push(FakeItem { grp, x: xg_val, step: j, w });
+    }
+    {
+        let (store, opt) = nets.train_parts(Net::Student)?;
+        clip_grad_norm(store, cfg.clip_norm)?;
+        opt.step(store, cfg.schedule.lr(step))?;
+    }
+    // the fake score tracks the (detached) student samples
+    let mut fake_sum = 0.0f32;
+    for u in 0..cfg.fake_updates {
+        nets.train_parts(Net::Fake)?.0.zero_grad();
+        for item in &fakes {
+            let parts = nets.parts(&item.grp);
+            let b = nets.len(&item.grp);
+            let sig: Vec<f32> = (0..b).map(|_| draw_sigma(&mut rng, nets.shift())).collect();
+            let mut targets = vec![Vec::new(); parts.len()];
+            let x = noise_parts(parts, &item.x, &sig, &mut rng, Some(&mut targets));
+            let mut g = Graph::new(nets.cpu());
+            let vs = nets.velocity(Net::Fake, &mut g, &item.grp, &x, &sig, item.step)?;
+            let mut l = None;
+            for ((v, t), p) in vs.into_iter().zip(targets).zip(parts) {
+                let t = g.constant("fake_target", Tensor::from_vec(t, &p.shape)?)?;
+                let lp = g.masked_mse(v, t, &p.supervised)?;
+                l = Some(match l {
+                    None => lp,
+                    Some(acc) => g.add(acc, lp)?,
+                });
+            }
+            let Some(l) = l else { continue };
+            let l = g.scale(l, item.w)?;
+            fake_sum += g.value(l)?.item()?;
+            g.backward(l, nets.train_parts(Net::Fake)?.0)?;
+        }
+        let (store, opt) = nets.train_parts(Net::Fake)?;
+        clip_grad_norm(store, cfg.clip_norm)?;
+        opt.step(store, cfg.fake_schedule.lr(step * cfg.fake_updates as u64 + u as u64))?;
+    }
+    let report = DmdReport {
+        loss,
+        anchor: anchor_sum,
+        dmd: dmd_sum,
+        fake: fake_sum / cfg.fake_updates.max(1) as f32,
+    };
+    if !(report.loss.is_finite() && report.fake.is_finite()) {
+        return Err(bad(format!("non-finite DMD losses {report:?}")));
+    }
+    Ok(report)
+}
+
+/// `x_g − (x̂_f − x̂_r) / (mean_valid |x_g − x̂_r| + ε)`, normalised per sample over the part's
+/// supervised entries.
+fn dmd_target(p: &Part, xg: &[f32], x_real: &[f32], x_fake: &[f32], eps: f32) -> Vec<f32> {
+    let sup = p.supervised.to_vec();
+    let per = p.per_sample().max(1);
+    let mut target = xg.to_vec();
+    for s in 0..xg.len() / per {
+        let range = s * per..(s + 1) * per;
+        let (mut n, mut acc) = (0.0f32, 0.0f32);
+        for i in range.clone() {
+            if sup[i] > 0.0 {
+                n += 1.0;
+                acc += (xg[i] - x_real[i]).abs();
+            }
+        }
+        let norm = acc / n.max(1.0) + eps;
+        for i in range {
+            target[i] = xg[i] - (x_fake[i] - x_real[i]) / norm;
+        }
+    }
+    target
+}
+
+/// DMD of a Fast head: the student inside a [`FastTrainer`] (with the frozen — possibly
+/// distilled — Slow that supplies the guidance), the frozen teacher and the online fake score.
+///
+/// Fast step `j` of the student's rollout reads the guidance the Slow exported at its step `j`
+/// (the Slow rollout runs `student_steps` steps too), as SPEC §6 prescribes; with a distilled
+/// Slow in the trainer this is the guidance of the distilled 2-step rollout that is deployed.
 pub struct FastDmd {
     /// The student and its optimiser (its `slow` supplies the guidance).
     pub student: FastTrainer,
@@ -90,7 +406,8 @@ pub struct FastDmd {
     pub real: FastDit,
     /// The fake score.
     pub fake: FastDit,
-    fake_opt: AdamW,
+    /// The fake score's optimiser.
+    pub fake_opt: AdamW,
     /// Settings.
     pub cfg: DmdConfig,
 }
@@ -112,165 +429,153 @@ impl FastDmd {
         }
     }
 
-    /// The student's truncated rollout up to step `j`: `(x at σ_j, σ_j)`.
-    fn rollout_to(
-        &self,
-        grp: &FastGroup,
-        j: usize,
-        rng: &mut Rng,
-    ) -> Result<(Vec<f32>, f32), TrainError> {
-        let sched = UniPcScheduler::new(self.student.cfg.shift).map_err(|e| bad(e.to_string()))?;
-        let sigmas = sched.sigmas(self.cfg.student_steps);
-        let mut x = grp.clean.clone();
+    /// One generator update and `fake_updates` fake-score updates.
+    pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<DmdReport, TrainError> {
+        let cfg = self.cfg.clone();
+        dmd_update(self, &cfg, batch, step)
+    }
+}
+
+impl DmdNets for FastDmd {
+    type Sample = FastSample;
+    type Group = (FastGroup, Vec<Part>);
+
+    fn groups(&self, batch: &[FastSample]) -> Vec<Vec<usize>> {
+        self.student.groups(batch)
+    }
+
+    fn build(&self, batch: &[FastSample], idx: &[usize], rng: &mut Rng) -> Result<Self::Group, TrainError> {
+        let grp = self.student.build_group(batch, idx, rng)?;
+        let mut generated = vec![false; grp.b * grp.h * A];
         for s in 0..grp.b {
             for k in grp.prefix[s]..grp.valid {
                 for d in 0..A {
-                    x[(s * grp.h + k) * A + d] = rng.normal() as f32;
+                    generated[(s * grp.h + k) * A + d] = true;
                 }
             }
         }
-        let mut run = sched.start(self.cfg.student_steps).map_err(|e| bad(e.to_string()))?;
-        for step in 0..j {
-            let sigma = run.sigma().ok_or_else(|| bad("the schedule ended early"))?;
-            let mut g = Graph::no_grad(&self.student.cpu);
-            let v = velocity(&self.student.fast, &mut g, grp, &x, &vec![sigma; grp.b], &vec![step; grp.b])?;
-            let v = g.value(v)?.to_vec();
-            run.step(&v, &mut x).map_err(|e| bad(e.to_string()))?;
-            restore_prefix(&mut x, grp);
-        }
-        Ok((x, sigmas.get(j).copied().unwrap_or(0.0)))
+        let part = Part {
+            shape: vec![grp.b, grp.h, A],
+            clean: grp.clean.clone(),
+            generated,
+            supervised: grp.supervised.clone(),
+        };
+        Ok((grp, vec![part]))
     }
 
-    /// One generator update and `fake_updates` fake-score updates.
-    pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<DmdReport, TrainError> {
-        if batch.is_empty() {
-            return Err(bad("empty batch"));
+    fn parts<'g>(&self, grp: &'g Self::Group) -> &'g [Part] {
+        &grp.1
+    }
+
+    fn len(&self, grp: &Self::Group) -> usize {
+        grp.0.b
+    }
+
+    fn velocity(&self, net: Net, g: &mut Graph, grp: &Self::Group, x: &[Vec<f32>], sigma: &[f32], step: usize) -> Result<Vec<Var>, TrainError> {
+        let dit = match net {
+            Net::Student => &self.student.fast,
+            Net::Real => &self.real,
+            Net::Fake => &self.fake,
+        };
+        let x = x.first().ok_or_else(|| bad("the Fast group has no part"))?;
+        // Fast step j reads Slow step j of the guidance
+        Ok(vec![velocity(dit, g, &grp.0, x, sigma, &vec![step; grp.0.b])?])
+    }
+
+    fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError> {
+        self.student.supervised_loss(&self.student.fast, g, &grp.0, rng)
+    }
+
+    fn train_parts(&mut self, net: Net) -> Result<(&mut ParamStore, &mut AdamW), TrainError> {
+        match net {
+            Net::Student => Ok((self.student.fast.store_mut(), &mut self.student.opt)),
+            Net::Fake => Ok((self.fake.store_mut(), &mut self.fake_opt)),
+            Net::Real => Err(bad("the real score is frozen")),
         }
-        let mut rng = step_rng(self.cfg.seed, step);
-        self.student.fast.store_mut().zero_grad();
-        let (mut loss, mut anchor_sum, mut dmd_sum) = (0.0f32, 0.0f32, 0.0f32);
-        let mut fakes: Vec<(FastGroup, Vec<f32>, usize, f32)> = Vec::new();
-        for idx in self.student.groups(batch) {
-            let w = idx.len() as f32 / batch.len() as f32;
-            let grp = self.student.build_group(batch, &idx, &mut rng)?;
-            let j = rng.below(self.cfg.student_steps.max(1) as u64) as usize;
-            let (xj, sj) = self.rollout_to(&grp, j, &mut rng)?;
-            // the student's clean estimate with gradient
-            let mut g = Graph::new(&self.student.cpu);
-            let v = velocity(&self.student.fast, &mut g, &grp, &xj, &vec![sj; grp.b], &vec![j; grp.b])?;
-            let xc = g.constant("x_j", Tensor::from_vec(xj.clone(), &[grp.b, grp.h, A])?)?;
-            let sv = g.scale(v, sj)?;
-            let xg = g.sub(xc, sv)?;
-            let xg_val = g.value(xg)?.to_vec();
-            // re-noise and score with the real and fake networks
-            let (lo, hi) = self.cfg.sigma_range;
-            let mut xr = grp.clean.clone();
-            let mut sig = Vec::with_capacity(grp.b);
-            for s in 0..grp.b {
-                let sp = lo + (hi - lo) * rng.uniform() as f32;
-                sig.push(sp);
-                for k in grp.prefix[s]..grp.valid {
-                    for d in 0..A {
-                        let i = (s * grp.h + k) * A + d;
-                        xr[i] = (1.0 - sp) * xg_val[i] + sp * rng.normal() as f32;
-                    }
-                }
-            }
-            let js = vec![j; grp.b];
-            let clean_est = |dit: &FastDit| -> Result<Vec<f32>, TrainError> {
-                let mut g = Graph::no_grad(&self.student.cpu);
-                let v = velocity(dit, &mut g, &grp, &xr, &sig, &js)?;
-                let v = g.value(v)?.to_vec();
-                Ok((0..v.len()).map(|i| xr[i] - sig[i / (grp.h * A)] * v[i]).collect())
-            };
-            let x_real = clean_est(&self.real)?;
-            let x_fake = clean_est(&self.fake)?;
-            let sup = grp.supervised.to_vec();
-            let mut target = xg_val.clone();
-            let per = grp.h * A;
-            for s in 0..grp.b {
-                let range = s * per..(s + 1) * per;
-                let (mut n, mut acc) = (0.0f32, 0.0f32);
-                for i in range.clone() {
-                    if sup[i] > 0.0 {
-                        n += 1.0;
-                        acc += (xg_val[i] - x_real[i]).abs();
-                    }
-                }
-                let norm = acc / n.max(1.0) + self.cfg.eps;
-                for i in range {
-                    target[i] = xg_val[i] - (x_fake[i] - x_real[i]) / norm;
-                }
-            }
-            let t = g.constant("dmd_target", Tensor::from_vec(target, &[grp.b, grp.h, A])?)?;
-            let ld = g.masked_mse(xg, t, &grp.supervised)?;
-            let ld = g.scale(ld, 0.5)?;
-            let (la, la_val) = self.student.supervised_loss(&self.student.fast, &mut g, &grp, &mut rng)?;
-            let ld_val = g.value(ld)?.item()?;
-            let total = g.add(la, ld)?;
-            let total = g.scale(total, w)?;
-            loss += g.value(total)?.item()?;
-            anchor_sum += w * la_val;
-            dmd_sum += w * ld_val;
-            g.backward(total, self.student.fast.store_mut())?;
-            fakes.push((grp, xg_val, j, w));
-        }
-        clip_grad_norm(self.student.fast.store_mut(), self.cfg.clip_norm)?;
-        let lr = self.cfg.schedule.lr(step);
-        self.student.opt.step(self.student.fast.store_mut(), lr)?;
-        // the fake score tracks the (detached) student samples
-        let mut fake_sum = 0.0f32;
-        for u in 0..self.cfg.fake_updates {
-            self.fake.store_mut().zero_grad();
-            for (grp, xs, j, w) in &fakes {
-                let mut x = grp.clean.clone();
-                let mut target = vec![0.0f32; x.len()];
-                let mut sig = Vec::with_capacity(grp.b);
-                for s in 0..grp.b {
-                    let sg = draw_sigma(&mut rng, self.student.cfg.shift);
-                    sig.push(sg);
-                    for k in grp.prefix[s]..grp.valid {
-                        for d in 0..A {
-                            let i = (s * grp.h + k) * A + d;
-                            let e = rng.normal() as f32;
-                            target[i] = e - xs[i];
-                            x[i] = (1.0 - sg) * xs[i] + sg * e;
-                        }
-                    }
-                }
-                let mut g = Graph::new(&self.student.cpu);
-                let v = velocity(&self.fake, &mut g, grp, &x, &sig, &vec![*j; grp.b])?;
-                let t = g.constant("fake_target", Tensor::from_vec(target, &[grp.b, grp.h, A])?)?;
-                let l = g.masked_mse(v, t, &grp.supervised)?;
-                let l = g.scale(l, *w)?;
-                fake_sum += g.value(l)?.item()?;
-                g.backward(l, self.fake.store_mut())?;
-            }
-            clip_grad_norm(self.fake.store_mut(), self.cfg.clip_norm)?;
-            let flr = self.cfg.fake_schedule.lr(step * self.cfg.fake_updates as u64 + u as u64);
-            self.fake_opt.step(self.fake.store_mut(), flr)?;
-        }
-        Ok(DmdReport {
-            loss,
-            anchor: anchor_sum,
-            dmd: dmd_sum,
-            fake: fake_sum / self.cfg.fake_updates.max(1) as f32,
+    }
+
+    fn shift(&self) -> f64 {
+        self.student.cfg.shift
+    }
+
+    fn cpu(&self) -> &Cpu {
+        &self.student.cpu
+    }
+}
+
+impl Distiller for FastDmd {
+    fn name(&self) -> &str {
+        "dmd-fast"
+    }
+
+    fn branch(&self) -> Branch {
+        Branch::Fast
+    }
+
+    fn schedule(&self) -> DistillSchedule {
+        self.cfg.distill_schedule()
+    }
+
+    /// Each clip of the batch becomes the Fast sample of its first transition (δ = 0): Slow
+    /// context and Fast observation are the clip's first latent frame.
+    fn update(&mut self, batch: &TrainBatch) -> Result<DistillReport, ModelError> {
+        let samples = batch
+            .samples
+            .iter()
+            .enumerate()
+            .map(|(i, s)| fast_sample_of(i, s, self.student.fast.config().action.horizon))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| distill_err("dmd-fast", e))?;
+        let step = self.student.opt.steps();
+        let r = self.step(&samples, step).map_err(|e| distill_err("dmd-fast", e))?;
+        Ok(DistillReport {
+            step: step + 1,
+            generator_loss: r.loss,
+            fake_score_loss: r.fake,
         })
     }
 }
 
-fn restore_prefix(x: &mut [f32], grp: &FastGroup) {
-    for s in 0..grp.b {
-        for k in 0..grp.prefix[s] {
-            for d in 0..A {
-                let i = (s * grp.h + k) * A + d;
-                x[i] = grp.clean[i];
+/// The Fast sample (δ = 0) of a unified training sample: the first latent frame as context and
+/// observation, the first state, the chunk of all transitions concatenated.
+fn fast_sample_of(i: usize, s: &zima_core::distill::TrainSample, horizon: usize) -> Result<FastSample, TrainError> {
+    let e = |m: String| TrainError::Sample { index: i, message: m };
+    let st = s.states.first().ok_or_else(|| e("a Fast sample needs states".into()))?;
+    let first = super::slow_dmd::latent_frame(&s.latents, 0).map_err(|m| e(m.to_string()))?;
+    let mask = st.mask;
+    let mut chunk = zima_core::vectors::ActionChunk::zeros(horizon, mask);
+    let mut k = 0;
+    for c in &s.actions {
+        for h in 0..c.horizon() {
+            if k < horizon {
+                chunk.step_mut(k).copy_from_slice(c.step(h));
+                k += 1;
             }
         }
     }
+    if k < horizon {
+        return Err(e(format!("{k} actions, expected {horizon}")));
+    }
+    Ok(FastSample {
+        slow_context: first.clone(),
+        slow_state: st.clone(),
+        obs: first,
+        view_mask: s.view_mask,
+        state: st.clone(),
+        actions: chunk,
+        text: s.text.clone(),
+    })
 }
 
-fn bad(message: impl Into<String>) -> TrainError {
+/// A training error as the [`Distiller`] trait reports it.
+pub(crate) fn distill_err(name: &str, e: TrainError) -> ModelError {
+    ModelError::Invalid {
+        model: name.into(),
+        message: e.to_string(),
+    }
+}
+
+pub(crate) fn bad(message: impl Into<String>) -> TrainError {
     TrainError::Sample {
         index: 0,
         message: message.into(),

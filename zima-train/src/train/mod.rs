@@ -23,22 +23,34 @@
 //! Batches mix samples of different view validity or padding: they are grouped by layout and
 //! the groups' gradients accumulated (each weighted by its share of the batch).
 //!
-//! * **DMD** ([`dmd::FastDmd`], SPEC §6): the Fast head distilled 8 → 2 evaluations.
+//! * **DMD** (SPEC §6, [`dmd`]): [`slow_dmd::SlowDmd`] distils the Slow world model 8 → 2
+//!   evaluations (video + action terms), then [`dmd::FastDmd`] the Fast head reading the
+//!   (distilled) Slow's guidance step by step; one shared generator/fake-score loop, both
+//!   [`zima_core::distill::Distiller`]s.
+//!
+//! * **New embodiments** ([`adapter`]): stage III with a learned native ↔ unified adapter.
+//! * **Tokenizer** ([`tokenizer::VaeTrainer`]): the causal VAE by reconstruction.
 //!
 //! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
 //! checkpoint at step `n` draws exactly what the uninterrupted run drew.
 
+pub mod adapter;
 pub mod dmd;
 pub mod fast;
 pub mod runner;
 pub mod sample;
 pub mod slow;
+pub mod slow_dmd;
+pub mod tokenizer;
 
+pub use adapter::{AdaptedPost, AdaptedReport, AdapterConfig, AdapterTrainConfig, NativeAdapter, NativeClip};
 pub use dmd::{DmdConfig, DmdReport, FastDmd};
 pub use fast::{FastTrainConfig, FastTrainer};
 pub use runner::{run_stage, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary, TrainSection};
 pub use sample::{FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
+pub use slow_dmd::{latent_frame, SlowDmd};
+pub use tokenizer::{VaeTrainConfig, VaeTrainer};
 
 use zima_models::engine::Rng;
 

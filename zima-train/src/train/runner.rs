@@ -1,11 +1,19 @@
 //! A training run of one stage from a `[train]` config section: data → samples → steps, with
 //! atomic checkpoints, exact resume, metrics, a progress bar and a loss plot (`zima train`).
 //!
-//! Stages (SPEC §5–6): `video` (I, video-only Slow), `video_action` (II, Slow with states and
-//! actions), `post` (III, Slow on the target robot), `fast` (III, Fast with the Slow frozen),
-//! `distill_fast` (DMD of the Fast head). Each starts from the model checkpoint the pipeline
-//! config names (the previous stage's output) and writes `<out>/slow.safetensors` or
-//! `<out>/fast.safetensors` at the end.
+//! Stages (SPEC §5–6): `tokenizer` (the causal VAE by reconstruction, [`super::tokenizer`]),
+//! `video` (I, video-only Slow), `video_action` (II, Slow with states and actions), `post` (III,
+//! Slow on the target robot), `fast` (III, Fast with the Slow frozen), `distill_slow` (DMD of the
+//! Slow, [`super::slow_dmd`]), `distill_fast` (DMD of the Fast head, reading the guidance of
+//! the Slow the config names — the distilled one — step by step). Each starts from the model
+//! checkpoint the pipeline config names (the previous stage's output) and writes
+//! `<out>/tokenizer.safetensors`, `<out>/slow.safetensors` or `<out>/fast.safetensors` at the
+//! end.
+//!
+//! The sequential distillation of SPEC §6 is `post → distill_slow → fast (on the distilled
+//! Slow) or an existing Fast → distill_fast` with `[world_model] checkpoint` naming the
+//! distilled Slow: the Fast student's step `j` then consumes the guidance the distilled Slow
+//! exported at its step `j` of its 2-step rollout.
 //!
 //! Step `n` trains on clips `n·batch … (n+1)·batch − 1` of the index-deterministic sampler, and
 //! all its noise comes from `(seed, n)`: a run killed at any point and resumed from its last
@@ -30,10 +38,12 @@ use zima_models::models::{FastDit, SlowDit, SlowWorldModel};
 use crate::data::{AugmentConfig, ClipSampler, ClipSpec, PackedClip, Prefetcher};
 use crate::run::{Checkpoint, MetricsLog, Progress, RunDir};
 
+use super::tokenizer::{VaeTrainConfig, VaeTrainer};
 use super::{
-    DmdConfig, FastDmd, FastSample, FastTrainConfig, FastTrainer, SlowSample, SlowTrainConfig,
-    SlowTrainer,
+    DmdConfig, FastDmd, FastSample, FastTrainConfig, FastTrainer, SlowDmd, SlowSample,
+    SlowTrainConfig, SlowTrainer,
 };
+use zima_models::tokenizers::CausalVae;
 
 /// Which stage a run trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -49,6 +59,10 @@ pub enum Stage {
     Fast,
     /// DMD of the Fast head.
     DistillFast,
+    /// DMD of the Slow world model.
+    DistillSlow,
+    /// The tokenizer (causal VAE) by reconstruction.
+    Tokenizer,
 }
 
 impl Stage {
@@ -60,11 +74,19 @@ impl Stage {
             Stage::Post => "post",
             Stage::Fast => "fast",
             Stage::DistillFast => "distill_fast",
+            Stage::DistillSlow => "distill_slow",
+            Stage::Tokenizer => "tokenizer",
         }
     }
 
-    fn trains_fast(self) -> bool {
+    /// Whether the stage needs an `[action_head]` Fast DiT.
+    pub fn trains_fast(self) -> bool {
         matches!(self, Stage::Fast | Stage::DistillFast)
+    }
+
+    /// Whether the stage needs a `[world_model]` Slow DiT.
+    pub fn needs_slow(self) -> bool {
+        self != Stage::Tokenizer
     }
 }
 
@@ -117,9 +139,12 @@ pub struct TrainSection {
     /// Fast stage's settings.
     #[serde(default)]
     pub fast: FastTrainConfig,
-    /// DMD settings.
+    /// DMD settings (both distillation stages).
     #[serde(default)]
     pub dmd: DmdConfig,
+    /// Tokenizer stage's settings.
+    #[serde(default)]
+    pub tokenizer: VaeTrainConfig,
 }
 
 fn one() -> usize {
@@ -211,10 +236,12 @@ pub struct StageInputs<'a> {
     pub embodiment: Option<&'a dyn Embodiment>,
     /// Normaliser of states and actions.
     pub normalizer: Normalizer,
-    /// The Slow DiT (trained, or frozen for the Fast stages).
-    pub slow: SlowDit,
+    /// The Slow DiT (trained, or frozen for the Fast stages; not needed by `tokenizer`).
+    pub slow: Option<SlowDit>,
     /// The Fast DiT (Fast stages).
     pub fast: Option<FastDit>,
+    /// The causal VAE to train (stage `tokenizer`).
+    pub vae: Option<CausalVae>,
     /// The data.
     pub sampler: Arc<ClipSampler>,
     /// Run folder.
@@ -361,6 +388,21 @@ enum Trainer {
     Slow(Box<SlowTrainer>),
     Fast(Box<FastTrainer>),
     Dmd(Box<FastDmd>),
+    SlowDmd(Box<SlowDmd>),
+    Vae(Box<VaeTrainer>),
+}
+
+impl Trainer {
+    /// The checkpoint groups: `(group, store, optimiser)` (the DMD fake score has its own).
+    fn groups(&mut self) -> Vec<(&'static str, &mut zima_models::engine::ParamStore, &mut AdamW)> {
+        match self {
+            Trainer::Slow(t) => vec![("slow", t.dit.store_mut(), &mut t.opt)],
+            Trainer::Fast(t) => vec![("fast", t.fast.store_mut(), &mut t.opt)],
+            Trainer::Dmd(d) => vec![("fast", d.student.fast.store_mut(), &mut d.student.opt), ("fake", d.fake.store_mut(), &mut d.fake_opt)],
+            Trainer::SlowDmd(d) => vec![("slow", d.student.dit.store_mut(), &mut d.student.opt), ("fake", d.fake.store_mut(), &mut d.fake_opt)],
+            Trainer::Vae(t) => vec![("tokenizer", t.vae.store_mut(), &mut t.opt)],
+        }
+    }
 }
 
 /// Runs (or resumes) one stage; `progress` selects how progress is shown.
@@ -371,25 +413,47 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     }
     let run = RunDir::create_or_open(&inputs.out)?;
     run.write_config(&serde_json::to_value(section).map_err(|e| RunnerError::Config(e.to_string()))?)?;
-    let cfg = inputs.slow.config().clone();
+    let slow_dit = match (&inputs.slow, stage.needs_slow()) {
+        (Some(s), _) => Some(s.clone()),
+        (None, true) => return Err(RunnerError::Config(format!("stage '{}' needs a [world_model] slow-dit", stage.name()))),
+        (None, false) => None,
+    };
+    let cfg = match &slow_dit {
+        Some(s) => s.config().clone(),
+        None => zima_models::config::Config::tiny(),
+    };
     let video_only = stage == Stage::Video;
     let mut slow_cfg = section.slow.clone();
     slow_cfg.video_only = video_only;
     slow_cfg.seed = section.seed;
     let mut fast_cfg = section.fast.clone();
     fast_cfg.seed = section.seed;
+    let slow_of = || slow_dit.clone().ok_or_else(|| RunnerError::Config("no Slow DiT".into()));
     let mut trainer = match stage {
         Stage::Video | Stage::VideoAction | Stage::Post => {
-            Trainer::Slow(Box::new(SlowTrainer::new(inputs.slow.clone(), slow_cfg, section.threads)))
+            Trainer::Slow(Box::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads)))
+        }
+        Stage::DistillSlow => {
+            section.dmd.validate()?;
+            let mut dmd = section.dmd.clone();
+            dmd.seed = section.seed;
+            Trainer::SlowDmd(Box::new(SlowDmd::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads), dmd)))
+        }
+        Stage::Tokenizer => {
+            let vae = inputs
+                .vae
+                .ok_or_else(|| RunnerError::Config("stage 'tokenizer' needs a [tokenizer] causal-vae".into()))?;
+            Trainer::Vae(Box::new(VaeTrainer::new(vae, section.tokenizer.clone(), section.threads)))
         }
         Stage::Fast | Stage::DistillFast => {
             let fast = inputs
                 .fast
                 .clone()
                 .ok_or_else(|| RunnerError::Config(format!("stage '{}' needs an [action_head] fast-dit", stage.name())))?;
-            let frozen = SlowWorldModel::new("slow-dit", inputs.slow.clone(), 1);
+            let frozen = SlowWorldModel::new("slow-dit", slow_of()?, 1);
             let tr = FastTrainer::new(fast, frozen, fast_cfg, section.threads);
             if stage == Stage::DistillFast {
+                section.dmd.validate()?;
                 let mut dmd = section.dmd.clone();
                 dmd.seed = section.seed;
                 Trainer::Dmd(Box::new(FastDmd::new(tr, dmd)))
@@ -402,25 +466,10 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     let mut start = 0u64;
     if let Some(ck) = run.load_latest()? {
         start = ck.step;
-        match &mut trainer {
-            Trainer::Slow(t) => {
-                ck.load_group_into("slow", t.dit.store_mut())?;
-                if let Some(b) = ck.optimizer("slow") {
-                    t.opt = AdamW::load_state_bytes(b, t.dit.store())?;
-                }
-            }
-            Trainer::Fast(t) => {
-                ck.load_group_into("fast", t.fast.store_mut())?;
-                if let Some(b) = ck.optimizer("fast") {
-                    t.opt = AdamW::load_state_bytes(b, t.fast.store())?;
-                }
-            }
-            Trainer::Dmd(d) => {
-                ck.load_group_into("fast", d.student.fast.store_mut())?;
-                ck.load_group_into("fake", d.fake.store_mut())?;
-                if let Some(b) = ck.optimizer("fast") {
-                    d.student.opt = AdamW::load_state_bytes(b, d.student.fast.store())?;
-                }
+        for (group, store, opt) in trainer.groups() {
+            ck.load_group_into(group, store)?;
+            if let Some(b) = ck.optimizer(group) {
+                *opt = AdamW::load_state_bytes(b, store)?;
             }
         }
         run.discard_checkpoints_after(start)?;
@@ -482,6 +531,16 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
                 let r = d.step(&batch, step)?;
                 (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
             }
+            Trainer::SlowDmd(d) => {
+                let batch = clips.iter().map(|c| encoder.slow_sample(c, false)).collect::<Result<Vec<_>, _>>()?;
+                let r = d.step(&batch, step)?;
+                (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
+            }
+            Trainer::Vae(t) => {
+                let batch = clips.iter().map(canvas_video).collect::<Result<Vec<_>, _>>()?;
+                let r = t.step(&batch, step)?;
+                (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
+            }
         };
         if first.is_nan() {
             first = loss;
@@ -496,40 +555,21 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             let mut ck = Checkpoint::new(done);
             ck.config = serde_json::to_value(&cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
             ck.normalizer = Some(inputs.normalizer.to_json());
-            match &trainer {
-                Trainer::Slow(t) => {
-                    ck.add_store("slow", t.dit.store());
-                    ck.add_optimizer("slow", t.opt.state_to_bytes()?);
-                }
-                Trainer::Fast(t) => {
-                    ck.add_store("fast", t.fast.store());
-                    ck.add_optimizer("fast", t.opt.state_to_bytes()?);
-                }
-                Trainer::Dmd(d) => {
-                    ck.add_store("fast", d.student.fast.store());
-                    ck.add_store("fake", d.fake.store());
-                    ck.add_optimizer("fast", d.student.opt.state_to_bytes()?);
-                }
+            for (group, store, opt) in trainer.groups() {
+                ck.add_store(group, store);
+                ck.add_optimizer(group, opt.state_to_bytes()?);
             }
             run.save_checkpoint(&ck, section.keep)?;
         }
     }
     bar.finish();
     let _ = run.plot_metrics(&["loss"], &format!("{} loss", stage.name()));
-    let model = if stage.trains_fast() {
-        let p = run.root().join("fast.safetensors");
-        match &trainer {
-            Trainer::Fast(t) => t.fast.save(&p)?,
-            Trainer::Dmd(d) => d.student.fast.save(&p)?,
-            Trainer::Slow(_) => {}
-        }
-        p
-    } else {
-        let p = run.root().join("slow.safetensors");
-        if let Trainer::Slow(t) = &trainer {
-            t.dit.save(&p)?;
-        }
-        p
+    let model = match &trainer {
+        Trainer::Fast(t) => save(run.root().join("fast.safetensors"), |p| t.fast.save(p))?,
+        Trainer::Dmd(d) => save(run.root().join("fast.safetensors"), |p| d.student.fast.save(p))?,
+        Trainer::Slow(t) => save(run.root().join("slow.safetensors"), |p| t.dit.save(p))?,
+        Trainer::SlowDmd(d) => save(run.root().join("slow.safetensors"), |p| d.student.dit.save(p))?,
+        Trainer::Vae(t) => save(run.root().join("tokenizer.safetensors"), |p| t.vae.save(p))?,
     };
     let done = section.steps.saturating_sub(start);
     Ok(StageSummary {
@@ -541,4 +581,16 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         samples_per_s: (done as usize * section.batch) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         model: model.display().to_string(),
     })
+}
+
+/// Writes a model with `write` and returns its path.
+fn save<E: Into<RunnerError>>(p: PathBuf, write: impl FnOnce(&std::path::Path) -> Result<(), E>) -> Result<PathBuf, RunnerError> {
+    write(&p).map_err(Into::into)?;
+    Ok(p)
+}
+
+/// A clip's canvas frames as `[T, 3, 3·Hrow, W]` (the tokenizer stage's input).
+fn canvas_video(clip: &PackedClip) -> Result<Array, RunnerError> {
+    let (h, w) = (3 * clip.canvas.row_height, clip.canvas.width);
+    Array::new(vec![clip.num_frames, 3, h, w], clip.frames.clone()).map_err(|e| RunnerError::Config(format!("clip {}: {e}", clip.index)))
 }

@@ -62,21 +62,123 @@ pub struct SlowTrainer {
     pub opt: AdamW,
     /// Settings.
     pub cfg: SlowTrainConfig,
-    cpu: Cpu,
+    pub(crate) cpu: Cpu,
 }
 
-/// The tensors of one layout group.
-struct Group {
-    layout: SequenceLayout,
-    inputs_video: Tensor,
-    state: Option<Tensor>,
-    action: Option<Tensor>,
-    timesteps: Vec<f32>,
-    text: Tensor,
-    target_v: Tensor,
-    mask_v: Tensor,
-    target_a: Option<Tensor>,
-    mask_a: Option<Tensor>,
+/// The clean inputs of one layout group (no noise drawn): what the flow-matching loss, the
+/// DMD rollout and the fake score all start from.
+pub(crate) struct SlowGroup {
+    pub layout: SequenceLayout,
+    pub b: usize,
+    /// `[B, Tv, Cz·P]` clean video tokens (context and targets) in layout order.
+    pub clean_video: Vec<f32>,
+    /// Rows (within `Tv`) and blocks of the target tokens, in layout order.
+    pub target_rows: Vec<(usize, u32)>,
+    pub tv: usize,
+    pub dz: usize,
+    /// `[B, Ns, 2A]` state tokens.
+    pub state: Option<Tensor>,
+    /// `[B·Na·A]` clean actions; their per-sample slot masks and per-token blocks.
+    pub clean_actions: Option<Vec<f32>>,
+    pub action_masks: Vec<zima_core::slots::Mask>,
+    pub action_blocks: Vec<u32>,
+    pub na_tokens: usize,
+    /// `[B, Tz, 1]` view validity of the target tokens.
+    pub mask_v: Tensor,
+    /// `[B, Na, A]` valid action slots and steps.
+    pub mask_a: Option<Tensor>,
+    pub text: Tensor,
+}
+
+impl SlowGroup {
+    /// Target tokens per sample.
+    pub fn tz(&self) -> usize {
+        self.target_rows.len()
+    }
+
+    /// `[B·Tz·Cz·P]` clean target tokens.
+    pub fn clean_targets(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.b * self.tz() * self.dz);
+        for s in 0..self.b {
+            for &(r, _) in &self.target_rows {
+                let o = (s * self.tv + r) * self.dz;
+                out.extend_from_slice(&self.clean_video[o..o + self.dz]);
+            }
+        }
+        out
+    }
+
+    /// Per-token σ of sample `s` for every target token / action token: `sigma(s, block)`.
+    fn timesteps(&self, sigma: &dyn Fn(usize, u32) -> f32) -> Vec<f32> {
+        let mut ts = Vec::with_capacity(self.b * self.layout.len());
+        for s in 0..self.b {
+            ts.extend(layout_timesteps(&self.layout, |st, blk| match st {
+                Stream::Target | Stream::Action => sigma(s, blk),
+                _ => 0.0,
+            }));
+        }
+        ts
+    }
+
+    /// The Slow inputs with noised targets `xz [B·Tz·Cz·P]` and actions `xa [B·Na·A]`.
+    fn inputs<'a>(&'a self, xz: &[f32], xa: Option<&[f32]>, timesteps: &'a [f32]) -> Result<SlowInputs<'a>, TrainError> {
+        let tz = self.tz();
+        if xz.len() != self.b * tz * self.dz {
+            return Err(bad(0, format!("{} target values, expected {}", xz.len(), self.b * tz * self.dz)));
+        }
+        let mut video = self.clean_video.clone();
+        for s in 0..self.b {
+            for (n, &(r, _)) in self.target_rows.iter().enumerate() {
+                let o = (s * self.tv + r) * self.dz;
+                let i = (s * tz + n) * self.dz;
+                video[o..o + self.dz].copy_from_slice(&xz[i..i + self.dz]);
+            }
+        }
+        let action = match (xa, self.clean_actions.is_some()) {
+            (Some(xa), true) => {
+                if xa.len() != self.b * self.na_tokens * A {
+                    return Err(bad(0, format!("{} action values, expected {}", xa.len(), self.b * self.na_tokens * A)));
+                }
+                let mut acts = Vec::with_capacity(self.b * self.na_tokens * 2 * A);
+                for s in 0..self.b {
+                    for k in 0..self.na_tokens {
+                        let o = (s * self.na_tokens + k) * A;
+                        vector_token(&xa[o..o + A], self.action_masks[s], &mut acts);
+                    }
+                }
+                Some(Tensor::from_vec(acts, &[self.b, self.na_tokens, 2 * A])?)
+            }
+            (None, false) => None,
+            _ => return Err(bad(0, "actions given to a video-only group or missing")),
+        };
+        Ok(SlowInputs {
+            layout: &self.layout,
+            video: Tensor::from_vec(video, &[self.b, self.tv, self.dz])?,
+            state: self.state.clone(),
+            action,
+            timesteps,
+            text: self.text.clone(),
+        })
+    }
+}
+
+/// Slow velocities `(video [B, Tz, Cz·P], action [B, Na, A])` of `dit` at noised targets `xz`
+/// and actions `xa`, with `sigma(sample, block)` on the noised tokens.
+pub(crate) fn slow_velocity(
+    dit: &SlowDit,
+    g: &mut Graph,
+    grp: &SlowGroup,
+    xz: &[f32],
+    xa: Option<&[f32]>,
+    sigma: &dyn Fn(usize, u32) -> f32,
+) -> Result<(Var, Option<Var>), TrainError> {
+    let ts = grp.timesteps(sigma);
+    let inp = grp.inputs(xz, xa, &ts)?;
+    let pass = dit.forward(g, &inp, 0)?;
+    let Some(pv) = pass.video else {
+        return Err(bad(0, "the training layout has no target tokens"));
+    };
+    Ok((pv, pass.action))
 }
 
 fn bad(index: usize, message: impl Into<String>) -> TrainError {
@@ -124,8 +226,8 @@ impl SlowTrainer {
         self.dit.config()
     }
 
-    /// Builds the tensors of the samples `idx` (one layout), drawing their noise from `rng`.
-    fn group(&self, batch: &[SlowSample], idx: &[usize], rng: &mut Rng) -> Result<Group, TrainError> {
+    /// The clean inputs of the samples `idx` (one layout).
+    pub(crate) fn clean_group(&self, batch: &[SlowSample], idx: &[usize]) -> Result<SlowGroup, TrainError> {
         let cfg = self.model_cfg();
         let geo = self.dit.geometry();
         let dz = geo.token_dim();
@@ -138,9 +240,19 @@ impl SlowTrainer {
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| first.view_mask.get(v)).collect();
         let layout = self.dit.training_layout(!with_actions, &view_valid)?;
         let b = idx.len();
-        let (mut video, mut tv_target, mut states, mut acts, mut ta_target, mut ma) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let mut sigmas = Vec::with_capacity(b * k);
+        let (mut video, mut states, mut acts, mut ma) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut action_masks = Vec::with_capacity(b);
+        let mut target_rows = Vec::new();
+        let mut row = 0usize;
+        for seg in layout.segments() {
+            let SegmentKind::Video { frames: n, .. } = seg.kind else { continue };
+            let len = n * geo.tokens_per_frame();
+            if seg.stream == Stream::Target {
+                target_rows.extend((row..row + len).map(|r| (r, seg.block)));
+            }
+            row += len;
+        }
+        let tv = row;
         for &i in idx {
             let s = &batch[i];
             let ls = s.latents.shape();
@@ -150,22 +262,9 @@ impl SlowTrainer {
             if !s.latents.all_finite() {
                 return Err(bad(i, "non-finite latents"));
             }
-            let sig: Vec<f32> = (0..k).map(|_| draw_sigma(rng, self.cfg.shift)).collect();
             for seg in layout.segments() {
                 let SegmentKind::Video { first_frame, frames: n } = seg.kind else { continue };
-                let mut clean = Vec::new();
-                geo.patchify(s.latents.data(), frames, first_frame..first_frame + n, &mut clean)?;
-                match seg.stream {
-                    Stream::Context => video.extend_from_slice(&clean),
-                    _ => {
-                        let sg = sig[seg.block as usize];
-                        for x in clean {
-                            let e = rng.normal() as f32;
-                            video.push((1.0 - sg) * x + sg * e);
-                            tv_target.push(e - x);
-                        }
-                    }
-                }
+                geo.patchify(s.latents.data(), frames, first_frame..first_frame + n, &mut video)?;
             }
             if with_actions {
                 let (Some(st), Some(ac)) = (&s.states, &s.actions) else {
@@ -174,6 +273,7 @@ impl SlowTrainer {
                 if st.len() != k || ac.len() != k {
                     return Err(bad(i, format!("{} states / {} action chunks, expected {k}", st.len(), ac.len())));
                 }
+                action_masks.push(ac[0].mask);
                 for (t, (state, chunk)) in st.iter().zip(ac).enumerate() {
                     if chunk.horizon() != na {
                         return Err(bad(i, format!("transition {t} has {} actions, expected {na}", chunk.horizon())));
@@ -182,94 +282,108 @@ impl SlowTrainer {
                         return Err(bad(i, format!("non-finite state/actions in transition {t}")));
                     }
                     vector_token(&state.values, state.mask, &mut states);
-                    let sg = sig[t];
                     for h in 0..na {
-                        let a = chunk.step(h);
-                        let mut noised = Vec::with_capacity(A);
-                        for (d, x) in a.iter().enumerate() {
-                            let e = rng.normal() as f32;
-                            noised.push((1.0 - sg) * x + sg * e);
-                            ta_target.push(e - x);
+                        acts.extend_from_slice(chunk.step(h));
+                        for d in 0..A {
                             let valid = chunk.mask.get(d) && chunk.step_mask.get(h).copied().unwrap_or(true);
                             ma.push(if valid { 1.0 } else { 0.0 });
                         }
-                        vector_token(&noised, chunk.mask, &mut acts);
                     }
                 }
             }
-            sigmas.push(sig);
         }
-        let t = layout.len();
-        let mut timesteps = Vec::with_capacity(b * t);
-        for sig in &sigmas {
-            timesteps.extend(layout_timesteps(&layout, |st, blk| match st {
-                Stream::Target | Stream::Action => sig[blk as usize],
-                _ => 0.0,
-            }));
+        if video.len() != b * tv * dz {
+            return Err(bad(idx[0], format!("{} video values, expected {}", video.len(), b * tv * dz)));
         }
-        let tvid = layout.stream_len(Stream::Context) + layout.stream_len(Stream::Target);
-        let tz = layout.stream_len(Stream::Target);
         // loss mask of the target tokens: their view validity
         let valid = layout.query_valid();
-        let mut mask_rows = Vec::with_capacity(tz);
+        let mut mask_rows = Vec::new();
         for (n, seg) in layout.segments().iter().enumerate() {
             if seg.stream == Stream::Target {
                 let rows = &valid[layout.offsets()[n]..layout.offsets()[n + 1]];
                 mask_rows.extend(rows.iter().map(|v| if *v { 1.0 } else { 0.0 }));
             }
         }
+        let tz = target_rows.len();
         let mask_v: Vec<f32> = (0..b).flat_map(|_| mask_rows.iter().copied()).collect();
         let texts: Vec<(usize, &zima_core::array::Array)> = idx.iter().map(|&i| (i, &batch[i].text)).collect();
         let nst = layout.stream_len(Stream::State);
         let nac = layout.stream_len(Stream::Action);
-        Ok(Group {
-            inputs_video: Tensor::from_vec(video, &[b, tvid, dz])?,
+        let mut action_blocks = Vec::with_capacity(nac);
+        for seg in layout.segments() {
+            if seg.stream == Stream::Action {
+                if let SegmentKind::Vector { len, .. } = seg.kind {
+                    action_blocks.extend(std::iter::repeat_n(seg.block, len));
+                }
+            }
+        }
+        Ok(SlowGroup {
+            b,
+            clean_video: video,
+            target_rows,
+            tv,
+            dz,
             state: with_actions.then(|| Tensor::from_vec(states, &[b, nst, 2 * A])).transpose()?,
-            action: with_actions.then(|| Tensor::from_vec(acts, &[b, nac, 2 * A])).transpose()?,
-            timesteps,
-            text: text_batch(&texts, cfg.slow.text_dim, cfg.text_len)?,
-            target_v: Tensor::from_vec(tv_target, &[b, tz, dz])?,
+            clean_actions: with_actions.then_some(acts),
+            action_masks,
+            action_blocks,
+            na_tokens: if with_actions { nac } else { 0 },
             mask_v: Tensor::from_vec(mask_v, &[b, tz, 1])?,
-            target_a: with_actions.then(|| Tensor::from_vec(ta_target, &[b, nac, A])).transpose()?,
             mask_a: with_actions.then(|| Tensor::from_vec(ma, &[b, nac, A])).transpose()?,
+            text: text_batch(&texts, cfg.slow.text_dim, cfg.text_len)?,
             layout,
         })
     }
 
-    /// The loss of one group on `g`: `(total, video, action)`.
-    fn group_loss(&self, g: &mut Graph, gr: &Group) -> Result<(Var, f32, f32), TrainError> {
-        let pass = self.dit.forward(
-            g,
-            &SlowInputs {
-                layout: &gr.layout,
-                video: gr.inputs_video.clone(),
-                state: gr.state.clone(),
-                action: gr.action.clone(),
-                timesteps: &gr.timesteps,
-                text: gr.text.clone(),
-            },
-            0,
-        )?;
-        let Some(pv) = pass.video else {
-            return Err(bad(0, "the training layout has no target tokens"));
+    /// The flow-matching loss of a group on `g` for `dit` (noise from `rng`): per-block σ shared
+    /// by a transition's video target and its actions; `(total, video, action)`.
+    pub(crate) fn group_loss(&self, dit: &SlowDit, g: &mut Graph, gr: &SlowGroup, rng: &mut Rng) -> Result<(Var, f32, f32), TrainError> {
+        let (l, v, a, _) = self.group_loss_estimates(dit, g, gr, rng)?;
+        Ok((l, v, a))
+    }
+
+    /// [`Self::group_loss`] and the clean action estimates `x_σ − σ·v̂` `[B·Na·A]` of the pass
+    /// (None for video-only groups).
+    fn group_loss_estimates(&self, dit: &SlowDit, g: &mut Graph, gr: &SlowGroup, rng: &mut Rng) -> Result<(Var, f32, f32, Option<Vec<f32>>), TrainError> {
+        let k = self.model_cfg().video.chunks;
+        let sig: Vec<Vec<f32>> = (0..gr.b).map(|_| (0..k).map(|_| draw_sigma(rng, self.cfg.shift)).collect()).collect();
+        let sigma_of = |s: usize, blk: u32| sig[s].get(blk as usize).copied().unwrap_or(0.0);
+        let noise = |clean: &[f32], per: usize, block_of: &dyn Fn(usize) -> u32, rng: &mut Rng| {
+            let (mut x, mut t) = (Vec::with_capacity(clean.len()), Vec::with_capacity(clean.len()));
+            for (i, c) in clean.iter().enumerate() {
+                let s = i / per.max(1);
+                let sg = sigma_of(s, block_of(i % per.max(1)));
+                let e = rng.normal() as f32;
+                x.push((1.0 - sg) * c + sg * e);
+                t.push(e - c);
+            }
+            (x, t)
         };
-        let tv = g.constant("target_v", gr.target_v.clone())?;
+        let dz = gr.dz;
+        let (xz, tvz) = noise(&gr.clean_targets(), gr.tz() * dz, &|i| gr.target_rows[i / dz].1, rng);
+        let xa = gr.clean_actions.as_ref().map(|a| noise(a, gr.na_tokens * A, &|i| gr.action_blocks[i / A], rng));
+        let (pv, pa) = slow_velocity(dit, g, gr, &xz, xa.as_ref().map(|(x, _)| x.as_slice()), &sigma_of)?;
+        let tv = g.constant("target_v", Tensor::from_vec(tvz, &[gr.b, gr.tz(), dz])?)?;
         let lv = g.masked_mse(pv, tv, &gr.mask_v)?;
         let lv_val = g.value(lv)?.item()?;
         let mut loss = g.scale(lv, self.cfg.lambda_vid)?;
         let mut la_val = 0.0;
-        if let (Some(pa), Some(ta), Some(ma)) = (pass.action, &gr.target_a, &gr.mask_a) {
-            let ta = g.constant("target_a", ta.clone())?;
+        let mut estimates = None;
+        if let (Some(pa), Some((xs, ta)), Some(ma)) = (pa, xa, &gr.mask_a) {
+            let v = g.value(pa)?.to_vec();
+            let per = gr.na_tokens * A;
+            estimates = Some((0..v.len()).map(|i| xs[i] - sigma_of(i / per.max(1), gr.action_blocks[(i % per.max(1)) / A]) * v[i]).collect());
+            let ta = g.constant("target_a", Tensor::from_vec(ta, &[gr.b, gr.na_tokens, A])?)?;
             let la = g.masked_mse(pa, ta, ma)?;
             la_val = g.value(la)?.item()?;
             let la = g.scale(la, self.cfg.lambda_act)?;
             loss = g.add(loss, la)?;
         }
-        Ok((loss, lv_val, la_val))
+        Ok((loss, lv_val, la_val, estimates))
     }
 
     /// Samples grouped by layout (view validity, action streams present), in batch order.
-    fn groups(&self, batch: &[SlowSample]) -> Vec<Vec<usize>> {
+    pub(crate) fn groups(&self, batch: &[SlowSample]) -> Vec<Vec<usize>> {
         let mut map: BTreeMap<(u8, bool), Vec<usize>> = BTreeMap::new();
         for (i, s) in batch.iter().enumerate() {
             let bits = (0..3).fold(0u8, |a, v| a | ((s.view_mask.get(v) as u8) << v));
@@ -281,17 +395,39 @@ impl SlowTrainer {
 
     /// One optimiser step on `batch` (the randomness of step `step`).
     pub fn step(&mut self, batch: &[SlowSample], step: u64) -> Result<StepReport, TrainError> {
+        Ok(self.step_with_estimates(batch, step)?.0)
+    }
+
+    /// The clean action estimates `[K·na·A]` per sample of the loss pass on `batch` (noise of
+    /// `seed`), without updating (empty for video-only samples).
+    pub fn estimates(&self, batch: &[SlowSample], seed: u64) -> Result<Vec<Vec<f32>>, TrainError> {
+        let mut rng = step_rng(seed, u64::MAX);
+        let mut out = vec![Vec::new(); batch.len()];
+        for idx in self.groups(batch) {
+            let gr = self.clean_group(batch, &idx)?;
+            let mut g = Graph::no_grad(&self.cpu);
+            let (_, _, _, e) = self.group_loss_estimates(&self.dit, &mut g, &gr, &mut rng)?;
+            scatter_estimates(&mut out, &idx, e);
+        }
+        Ok(out)
+    }
+
+    /// [`Self::step`], also returning the pass's clean action estimates per sample (what the
+    /// adapter's native-space loss reads, [`super::adapter`]).
+    pub fn step_with_estimates(&mut self, batch: &[SlowSample], step: u64) -> Result<(StepReport, Vec<Vec<f32>>), TrainError> {
         if batch.is_empty() {
             return Err(bad(0, "empty batch"));
         }
         let mut rng = step_rng(self.cfg.seed, step);
         self.dit.store_mut().zero_grad();
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);
+        let mut est = vec![Vec::new(); batch.len()];
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len() as f32;
-            let gr = self.group(batch, &idx, &mut rng)?;
+            let gr = self.clean_group(batch, &idx)?;
             let mut g = Graph::new(&self.cpu);
-            let (l, v, a) = self.group_loss(&mut g, &gr)?;
+            let (l, v, a, e) = self.group_loss_estimates(&self.dit, &mut g, &gr, &mut rng)?;
+            scatter_estimates(&mut est, &idx, e);
             let l = g.scale(l, w)?;
             loss += g.value(l)?.item()?;
             lv += w * v;
@@ -301,13 +437,14 @@ impl SlowTrainer {
         let grad_norm = clip_grad_norm(self.dit.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
         self.opt.step(self.dit.store_mut(), lr)?;
-        Ok(StepReport {
+        let report = StepReport {
             loss,
             loss_vid: lv,
             loss_act: la,
             grad_norm,
             lr,
-        })
+        };
+        Ok((report, est))
     }
 
     /// The loss on `batch` without updating (held-out evaluation; noise of `seed`).
@@ -316,9 +453,9 @@ impl SlowTrainer {
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len().max(1) as f32;
-            let gr = self.group(batch, &idx, &mut rng)?;
+            let gr = self.clean_group(batch, &idx)?;
             let mut g = Graph::no_grad(&self.cpu);
-            let (l, v, a) = self.group_loss(&mut g, &gr)?;
+            let (l, v, a) = self.group_loss(&self.dit, &mut g, &gr, &mut rng)?;
             loss += w * g.value(l)?.item()?;
             lv += w * v;
             la += w * a;
@@ -330,5 +467,14 @@ impl SlowTrainer {
             grad_norm: 0.0,
             lr: 0.0,
         })
+    }
+}
+
+/// Per-sample slices of a group's `[B·Na·A]` estimates into `out` (batch order).
+fn scatter_estimates(out: &mut [Vec<f32>], idx: &[usize], e: Option<Vec<f32>>) {
+    let Some(e) = e else { return };
+    let per = e.len() / idx.len().max(1);
+    for (s, &i) in idx.iter().enumerate() {
+        out[i] = e[s * per..(s + 1) * per].to_vec();
     }
 }
