@@ -271,9 +271,11 @@ impl ComponentParams {
                 let msg = e.message().to_string();
                 if let Some(field) = msg.strip_prefix("missing field `") {
                     let field = field.trim_end_matches('`');
+                    // a field of a nested table: its path inside the section
+                    let field = if path == "." || path.is_empty() { field.to_string() } else { format!("{path}.{field}") };
                     Err(ConfigError::MissingKey {
                         file: self.file.clone(),
-                        key: self.key_path(field),
+                        key: self.key_path(&field),
                         expected: std::any::type_name::<T>().into(),
                     })
                 } else if msg.starts_with("unknown field") {
@@ -462,5 +464,9 @@ mod tests {
         let cfg = PipelineConfig::from_str_named("[m]\ninner = { width = 1 }\n", "m.toml").expect("parse");
         let err = cfg.section("m").expect("m").parse::<P>().expect_err("missing");
         assert!(matches!(err, ConfigError::MissingKey { ref key, .. } if key == "m.steps"), "{err}");
+        // a missing field of a nested table is named by its full path
+        let cfg = PipelineConfig::from_str_named("[m]\nsteps = 3\ninner = {}\n", "m.toml").expect("parse");
+        let err = cfg.section("m").expect("m").parse::<P>().expect_err("missing");
+        assert!(matches!(err, ConfigError::MissingKey { ref key, .. } if key == "m.inner.width"), "{err}");
     }
 }

@@ -10,10 +10,20 @@
 //! Settings come from an optional `[policy]` section:
 //! `view_size = [h, w]` (pixels of one canvas row; default the `small` preset's 64×64),
 //! `stats` (normaliser JSON; default identity — fine for untrained smoke models only),
-//! `slow_steps`, `fast_steps` (default 2), `seed` (default 0: served request `n` draws its noise
+//! `slow_steps`, `fast_steps` (default 2), `slow_only` (serve the Slow-only baseline), `seed` (default 0: served request `n` draws its noise
 //! from `seed + n`; under the executor the seeds come from the executor's own seed, which
 //! closed-loop runs set to this one, and are recorded, so `zima replay` is exact), `ticks_per_action` (control ticks per model
-//! action step, default 1).
+//! action step, default 1), `adapter` (a learned native ↔ unified adapter written by stage
+//! `post` with `[train] adapter`, `<run>/adapter.safetensors`; relative to the config's folder
+//! like `stats`).
+//!
+//! With an `adapter`, the embodiment's slot mapping and the global normaliser are bypassed for
+//! the state and the actions (the adapter's codes are already normalised): the state is
+//! [`NativeAdapter::encode_state`], the committed prefix is encoded by
+//! [`NativeAdapter::encode_actions`] (relative to the current state), and the model's unified
+//! chunks — the Fast head's and the Slow-only baseline's — become native actions through
+//! [`NativeAdapter::decode_actions`]. The embodiment still gives the cameras and the state
+//! layout; its native state/action dims must equal the adapter's (checked at start-up).
 //! Construction runs one dry inference on blank inputs, so a mismatched tokenizer / model /
 //! view size fails at start-up naming the component, not at the first request.
 
@@ -30,6 +40,8 @@ use zima_core::model::{FastRequest, Guidance, SlowRequest};
 use zima_core::normalizer::Normalizer;
 use zima_core::observation::{CameraRole, CameraView, Canvas, CanvasSpec, Image, Timestamp};
 use zima_core::plugin::{Pipeline, Registry};
+use zima_core::vectors::{ActionChunk, StateVec};
+use zima_train::train::NativeAdapter;
 
 use crate::executor::{FastBranch, RobotObservation, SlowBranch};
 use crate::server::{ArraySpec, ObsValue, ServedPolicy, ServerMetadata, SpecDtype};
@@ -58,6 +70,13 @@ pub struct PolicySettings {
     /// step (the current state before the first). Default 1.
     #[serde(default = "one")]
     pub ticks_per_action: usize,
+    /// A learned native ↔ unified adapter (`adapter.safetensors` of an adapted `post` run).
+    #[serde(default)]
+    pub adapter: Option<String>,
+    /// Serve the Slow-only baseline (`zima serve`): each response is the Slow rollout's own
+    /// `H/K` actions, no Fast head (the paper's Slow-only row). Default false (Slow + Fast).
+    #[serde(default)]
+    pub slow_only: bool,
 }
 
 fn one() -> usize {
@@ -81,6 +100,8 @@ impl Default for PolicySettings {
             fast_steps: 2,
             seed: 0,
             ticks_per_action: 1,
+            adapter: None,
+            slow_only: false,
         }
     }
 }
@@ -135,6 +156,7 @@ pub struct PipelinePolicy {
     pipeline: PolicyParts,
     settings: PolicySettings,
     normalizer: Normalizer,
+    adapter: Option<NativeAdapter>,
     text_cache: Mutex<Option<(String, Array)>>,
     requests: AtomicU64,
 }
@@ -183,10 +205,21 @@ impl PipelinePolicy {
             }
             None => Normalizer::identity(&emb_name),
         };
+        let adapter = match (&settings.adapter, pipeline.embodiment.as_deref()) {
+            (Some(a), Some(emb)) => {
+                let path = cfg.dir().join(a);
+                let adapter = NativeAdapter::load(&path).with_context(|| format!("{}: policy.adapter '{}'", cfg.file, path.display()))?;
+                zima_train::train::check_native_dims(adapter.config(), emb)
+                    .map_err(|e| anyhow::anyhow!("{}: policy.adapter '{}': {e}", cfg.file, path.display()))?;
+                Some(adapter)
+            }
+            _ => None,
+        };
         let policy = PipelinePolicy {
             pipeline,
             settings,
             normalizer,
+            adapter,
             text_cache: Mutex::new(None),
             requests: AtomicU64::new(0),
         };
@@ -229,7 +262,11 @@ impl PipelinePolicy {
 
     /// Native action dimension and horizon `[H, D]`.
     pub fn action_shape(&self) -> [usize; 2] {
-        let h = self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0);
+        let h = if self.settings.slow_only {
+            self.pipeline.world_model.as_ref().map(|w| w.horizon()).unwrap_or(0)
+        } else {
+            self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0)
+        };
         let d = self.pipeline.embodiment.as_ref().map(|e| e.action_spec().len()).unwrap_or(0);
         [h, d]
     }
@@ -281,8 +318,7 @@ impl PipelinePolicy {
         )?;
         let frame = Array::new(vec![1, 3, 3 * rh, rw], canvas.pixels.clone())?;
         let latents = tok.encode_views(&frame, canvas.view_mask)?;
-        let mut state = emb.encode_state(input.state)?;
-        self.normalizer.normalize_state(&mut state);
+        let state = self.encode_state(emb, input.state)?;
         Ok(Prepared {
             latents,
             view_mask: canvas.view_mask,
@@ -290,6 +326,56 @@ impl PipelinePolicy {
             text: self.text(input.prompt)?,
             stamp: input.stamp,
         })
+    }
+
+    /// The adapter, when the policy has one.
+    pub fn adapter(&self) -> Option<&NativeAdapter> {
+        self.adapter.as_ref()
+    }
+
+    /// Native state → unified normalised state (the adapter's code, or the slot mapping and the
+    /// normaliser).
+    fn encode_state(&self, emb: &dyn zima_core::embodiment::Embodiment, native: &[f64]) -> anyhow::Result<StateVec> {
+        if let Some(a) = &self.adapter {
+            return Ok(a.encode_state(native)?);
+        }
+        let mut state = emb.encode_state(native)?;
+        self.normalizer.normalize_state(&mut state);
+        Ok(state)
+    }
+
+    /// A committed native prefix (from native state `current`) → the unified normalised steps
+    /// the Fast head conditions on.
+    fn encode_prefix(&self, emb: &dyn zima_core::embodiment::Embodiment, native: &NativeChunk, current: &[f64]) -> anyhow::Result<ActionChunk> {
+        if let Some(a) = &self.adapter {
+            return Ok(a.encode_actions(native, current)?);
+        }
+        let mut rel = emb.encode_actions_relative(native, current)?;
+        self.normalizer.normalize_chunk(&mut rel);
+        Ok(rel)
+    }
+
+    /// A model's unified normalised chunk → native actions from native state `current`, with
+    /// the committed `prefix` steps returned exactly.
+    fn decode_chunk(&self, emb: &dyn zima_core::embodiment::Embodiment, mut chunk: ActionChunk, current: &[f64], prefix: &[Vec<f64>]) -> anyhow::Result<NativeChunk> {
+        let mut native = match &self.adapter {
+            Some(a) => a.decode_actions(&chunk, current)?,
+            None => {
+                self.normalizer.denormalize_chunk(&mut chunk);
+                emb.decode_actions_relative(&chunk, current)?
+            }
+        };
+        // the committed steps are returned exactly (no round trip through the unified space)
+        let dim = native.dim;
+        for (k, step) in prefix.iter().enumerate().take(native.horizon()) {
+            if step.len() == dim {
+                native.values[k * dim..(k + 1) * dim].copy_from_slice(step);
+            }
+        }
+        if native.values.iter().any(|v| !v.is_finite()) {
+            anyhow::bail!("the policy produced non-finite actions");
+        }
+        Ok(native)
     }
 
     /// A Slow rollout from a prepared observation (noise seed `seed`): predicted latents, its
@@ -346,11 +432,10 @@ impl PipelinePolicy {
                 dim,
                 values: prefix.iter().flatten().copied().collect(),
             };
-            let mut rel = emb.encode_actions_relative(&native, current)?;
-            self.normalizer.normalize_chunk(&mut rel);
+            let rel = self.encode_prefix(emb, &native, current)?;
             unified_prefix = (0..rel.horizon()).map(|h| rel.step_state(h)).collect();
         }
-        let mut chunk = head.predict(
+        let chunk = head.predict(
             &FastRequest {
                 observation: &prep.latents,
                 view_mask: prep.view_mask,
@@ -363,16 +448,7 @@ impl PipelinePolicy {
             },
             sched,
         )?;
-        self.normalizer.denormalize_chunk(&mut chunk);
-        let mut native = emb.decode_actions_relative(&chunk, current)?;
-        // the committed steps are returned exactly (no round trip through the unified space)
-        for (k, step) in prefix.iter().enumerate() {
-            native.values[k * dim..(k + 1) * dim].copy_from_slice(step);
-        }
-        if native.values.iter().any(|v| !v.is_finite()) {
-            anyhow::bail!("the policy produced non-finite actions");
-        }
-        Ok(native)
+        self.decode_chunk(emb, chunk, current, prefix)
     }
 
     /// The Slow branch's own (auxiliary) actions as a native chunk of `H/K` steps: the
@@ -386,19 +462,8 @@ impl PipelinePolicy {
     ) -> anyhow::Result<NativeChunk> {
         let emb = self.embodiment()?;
         let out = self.slow_output(prep, seed)?;
-        let mut chunk = out.actions.context("the world model has no action stream")?;
-        self.normalizer.denormalize_chunk(&mut chunk);
-        let mut native = emb.decode_actions_relative(&chunk, current)?;
-        let dim = native.dim;
-        for (k, step) in prefix.iter().enumerate().take(native.horizon()) {
-            if step.len() == dim {
-                native.values[k * dim..(k + 1) * dim].copy_from_slice(step);
-            }
-        }
-        if native.values.iter().any(|v| !v.is_finite()) {
-            anyhow::bail!("the policy produced non-finite actions");
-        }
-        Ok(native)
+        let chunk = out.actions.context("the world model has no action stream")?;
+        self.decode_chunk(emb, chunk, current, prefix)
     }
 
     /// One observation → a native chunk `[H·D]` (row-major, f64): Slow rollout, then Fast.
@@ -406,6 +471,9 @@ impl PipelinePolicy {
         let n = self.requests.fetch_add(1, Ordering::SeqCst);
         let seed = self.settings.seed.wrapping_add(n);
         let prep = self.prepare(input)?;
+        if self.settings.slow_only {
+            return Ok(self.slow_chunk(&prep, input.state, &[], seed)?.values);
+        }
         let guidance = self.rollout(&prep, seed)?;
         let native = self.chunk(&prep, input.state, Some(&guidance), &[], seed ^ 0x9e37_79b9_7f4a_7c15)?;
         Ok(native.values)

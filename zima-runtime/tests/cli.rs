@@ -149,3 +149,24 @@ fn eval_prints_the_success_tables_with_the_random_baseline() {
     assert!(v["unseen"]["tasks"].as_object().is_some());
     assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
 }
+
+#[test]
+fn distill_refuses_a_non_distill_stage_naming_it() {
+    let dir = std::env::temp_dir().join(format!("zima-cli-distill-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let cfg = dir.join("post.toml");
+    std::fs::write(
+        &cfg,
+        "[embodiment]\ncomponent = \"franka_droid\"\n\n[world_model]\ncomponent = \"slow-dit\"\npreset = \"tiny\"\n\n[train]\nstage = \"post\"\nsteps = 1\nout = \"run\"\n",
+    )
+    .expect("write");
+    let (ok, out, err) = zima(&["distill", "--config", cfg.to_str().expect("utf8"), "--quiet"]);
+    assert!(!ok && out.is_empty(), "{out}");
+    assert!(err.trim().lines().count() == 1 && err.starts_with("zima: error:"), "{err}");
+    assert!(err.contains("post.toml") && err.contains("train.stage is 'post'") && err.contains("distill_slow"), "{err}");
+    assert!(!dir.join("run").exists(), "nothing may run");
+    // the help explains the order of SPEC §6
+    let (ok, help, _) = zima(&["distill", "--help"]);
+    assert!(ok && help.contains("distill_slow") && help.contains("distill_fast") && help.contains("guidance"), "{help}");
+    std::fs::remove_dir_all(&dir).ok();
+}

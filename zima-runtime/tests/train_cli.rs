@@ -2,57 +2,20 @@
 //! configs; a run killed with SIGKILL and resumed reproduces the uninterrupted run's losses.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
+use common::{rows, sim_data as data, zima, MODELS, SLOW};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-fn zima(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_zima")).args(args).output().expect("run zima");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
-}
-
-fn data(dir: &Path) -> Vec<PathBuf> {
-    let tasks: Vec<_> = zima_sim_tabletop::tasks::seen().into_iter().filter(|t| t.name.starts_with("reach/") || t.name.starts_with("pick_place/")).take(2).collect();
-    let report = zima_runtime::datagen::generate(&tasks, 0..2, &dir.join("data"), zima_sim_tabletop::SimConfig::default()).expect("datagen");
-    report.files
-}
-
-const MODELS: &str = r#"
-[pipeline]
-name = "train-test"
-
-[embodiment]
-component = "franka_droid"
-
-[tokenizer]
-component = "causal-vae"
-preset = "tiny"
-hidden = 32
-
-[text_encoder]
-component = "byte-text"
-preset = "tiny"
-"#;
-
 fn config(dir: &Path, name: &str, files: &[PathBuf], stage: &str, steps: u64, extra: &str) -> PathBuf {
-    let list = files.iter().map(|f| format!("\"{}\"", f.display())).collect::<Vec<_>>().join(", ");
-    let text = format!(
-        "{MODELS}\n{extra}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = 2\ncheckpoint_every = 3\nlog_every = 1\nout = \"{name}\"\nthreads = 1\nseed = 4\ndata = [{{ files = [{list}] }}]\nclip = {{ chunks = 2, frames_per_chunk = 8, horizon = 8, view = [16, 16] }}\n"
-    );
-    let p = dir.join(format!("{name}.toml"));
-    std::fs::write(&p, text).expect("write config");
-    p
+    common::stage_config(dir, name, extra, &format!("stage = \"{stage}\"\nsteps = {steps}\ncheckpoint_every = 3\nseed = 4"), files)
 }
 
 fn losses(run: &Path) -> Vec<(u64, f64)> {
-    zima_train::run::read_metrics(run.join("metrics.jsonl"))
-        .expect("metrics")
-        .iter()
-        .map(|r| (r["step"].as_u64().expect("step"), r["loss"].as_f64().expect("loss")))
-        .collect()
+    rows(run).iter().map(|r| (r["step"].as_u64().expect("step"), r["loss"].as_f64().expect("loss"))).collect()
 }
-
-const SLOW: &str = "[world_model]\ncomponent = \"slow-dit\"\npreset = \"tiny\"\nthreads = 1\n";
 
 #[test]
 fn stages_run_and_a_killed_run_resumes_exactly() {

@@ -217,9 +217,41 @@ impl Tensor {
         if let Some(s) = self.as_slice() {
             return s.to_vec();
         }
-        let mut out = Vec::with_capacity(self.numel());
-        self.for_each_offset(|o| out.push(self.storage.data[o]));
+        let mut out = vec![0.0; self.numel()];
+        self.copy_logical(&mut out);
         out
+    }
+
+    /// Writes the elements in logical order into `buf` (`numel` long): whole rows at a time
+    /// when the last dimension is contiguous (views from `narrow`/`slice` along outer axes),
+    /// element by element otherwise.
+    fn copy_logical(&self, buf: &mut [f32]) {
+        if let Some(s) = self.as_slice() {
+            buf.copy_from_slice(s);
+            return;
+        }
+        let r = self.rank();
+        let data = &self.storage.data;
+        if r >= 1 && self.strides[r - 1] == 1 && self.shape[r - 1] > 1 {
+            let w = self.shape[r - 1];
+            let outer = Tensor {
+                storage: self.storage.clone(),
+                shape: self.shape[..r - 1].to_vec(),
+                strides: self.strides[..r - 1].to_vec(),
+                offset: self.offset,
+            };
+            let mut row = 0;
+            outer.for_each_offset(|o| {
+                buf[row * w..(row + 1) * w].copy_from_slice(&data[o..o + w]);
+                row += 1;
+            });
+        } else {
+            let mut i = 0;
+            self.for_each_offset(|o| {
+                buf[i] = data[o];
+                i += 1;
+            });
+        }
     }
 
     /// Visit storage offsets in logical order.
@@ -273,29 +305,7 @@ impl Tensor {
             return self.clone();
         }
         let mut buf = pool.take(self.numel());
-        let r = self.rank();
-        if r >= 1 && self.strides[r - 1] == 1 && self.shape[r - 1] > 1 {
-            // copy whole rows of the (contiguous) last dimension
-            let w = self.shape[r - 1];
-            let outer = Tensor {
-                storage: self.storage.clone(),
-                shape: self.shape[..r - 1].to_vec(),
-                strides: self.strides[..r - 1].to_vec(),
-                offset: self.offset,
-            };
-            let mut row = 0;
-            let data = &self.storage.data;
-            outer.for_each_offset(|o| {
-                buf[row * w..(row + 1) * w].copy_from_slice(&data[o..o + w]);
-                row += 1;
-            });
-        } else {
-            let mut i = 0;
-            self.for_each_offset(|o| {
-                buf[i] = self.storage.data[o];
-                i += 1;
-            });
-        }
+        self.copy_logical(&mut buf);
         Self::pooled(buf, &self.shape, pool)
     }
 
@@ -510,7 +520,14 @@ impl Tensor {
         }
         let outer: usize = shape[..d].iter().product();
         let mut out = Vec::with_capacity(numel_of(&shape));
-        let parts: Vec<Vec<f32>> = tensors.iter().map(|t| t.to_vec()).collect();
+        // contiguous parts are read in place; only strided views are copied first
+        let parts: Vec<std::borrow::Cow<'_, [f32]>> = tensors
+            .iter()
+            .map(|t| match t.as_slice() {
+                Some(s) => std::borrow::Cow::Borrowed(s),
+                None => std::borrow::Cow::Owned(t.to_vec()),
+            })
+            .collect();
         for o in 0..outer {
             for (t, p) in tensors.iter().zip(&parts) {
                 let inner: usize = t.shape[d..].iter().product();

@@ -72,11 +72,28 @@ enum Command {
         #[arg(long)]
         api_key: Option<String>,
     },
-    /// Train one stage (video, video_action, post, fast, distill_fast) from a pipeline config
-    /// with a `[train]` section; resumes from the run folder's last checkpoint; ends with one
-    /// JSON line: stage, steps, first and last loss, samples/s.
+    /// Train one stage (tokenizer, video, video_action, post, fast, distill_slow, distill_fast)
+    /// from a pipeline config with a `[train]` section; resumes from the run folder's last
+    /// checkpoint; ends with one JSON line: stage, steps, first and last loss, samples/s. A
+    /// `post` stage with `[train] adapter = { slots = […], … }` also learns a native ↔ unified
+    /// adapter for a robot new to the model and writes `<out>/adapter.safetensors`.
     Train {
         /// The stage config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// DMD step distillation (SPEC §6), one stage per config: the `zima train` runner for a
+    /// config whose `train.stage` is `distill_slow` or `distill_fast` (any other stage is an
+    /// error). The order is sequential: first `distill_slow` distils the post-trained Slow
+    /// (8 → 2 steps) into `<out>/slow.safetensors`; then `distill_fast`, with
+    /// `[world_model] checkpoint` naming that distilled Slow, distils the Fast head, whose step
+    /// `j` reads the guidance the distilled Slow exports at its step `j`. Resumes like
+    /// `zima train` and ends with the same JSON line.
+    Distill {
+        /// The stage config (TOML) with `train.stage = "distill_slow"` or `"distill_fast"`.
         #[arg(long)]
         config: PathBuf,
         /// No progress bar.
@@ -270,6 +287,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train { config, quiet } => {
             let reg = builtin_registry()?;
             let summary = cli::train::train(&reg, &config, !quiet)?;
+            zima_runtime::say!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Distill { config, quiet } => {
+            let reg = builtin_registry()?;
+            let summary = cli::train::distill(&reg, &config, !quiet)?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
         Command::Run { config, robot, task, seed, control_hz, slow_hz, prefix, seconds, wait, slow_only, record } => {

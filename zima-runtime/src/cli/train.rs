@@ -1,7 +1,8 @@
 //! `zima train --config STAGE.toml`: one training stage from a pipeline config with a `[train]`
 //! section (see `zima_train::train::runner`): builds the tokenizer, text encoder, embodiment and
 //! the Slow (and Fast) DiT — or, for the `tokenizer` stage, the causal VAE to train — from the
-//! config, loads the datasets, runs or resumes the stage.
+//! config, loads the datasets, runs or resumes the stage. `zima distill --config STAGE.toml` is
+//! the same runner restricted to the DMD stages ([`distill`]).
 
 use anyhow::Context;
 use std::path::Path;
@@ -16,9 +17,30 @@ use zima_train::train::{run_stage, Stage, StageInputs, StageSummary, TrainSectio
 
 /// Runs the stage the config describes; `progress` shows a progress bar on a terminal.
 pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
+    run(registry, config, progress, |_| Ok(()))
+}
+
+/// `zima distill`: [`train`] for a config whose stage is `distill_slow` or `distill_fast`
+/// (SPEC §6: the Slow first, then the Fast head reading the distilled Slow's per-step
+/// guidance); any other stage is an error naming it.
+pub fn distill(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
+    run(registry, config, progress, |stage| {
+        anyhow::ensure!(
+            matches!(stage, Stage::DistillSlow | Stage::DistillFast),
+            "{}: `zima distill` runs stage 'distill_slow' or 'distill_fast', but train.stage is '{}' (use `zima train` for it)",
+            config.display(),
+            stage.name()
+        );
+        Ok(())
+    })
+}
+
+/// Loads the config, checks its stage with `allow`, runs it.
+fn run(registry: &Registry, config: &Path, progress: bool, allow: impl Fn(Stage) -> anyhow::Result<()>) -> anyhow::Result<StageSummary> {
     let cfg = PipelineConfig::from_file(config)?;
     cfg.check_sections(&["train", "policy", "topics", "eval"])?;
     let section: TrainSection = cfg.require("train", "what to train")?.parse()?;
+    allow(section.stage)?;
     let ctx = BuildContext::default();
     let tokenizer = registry.build::<dyn Tokenizer>(&cfg.require("tokenizer", "images → latents")?, &ctx)?;
     let text = registry.build::<dyn TextEncoder>(&cfg.require("text_encoder", "instructions → embeddings")?, &ctx)?;

@@ -39,7 +39,13 @@
 //! its statistics as JSON metadata, tensors `state_enc.weight`, …), written by
 //! [`NativeAdapter::save`] next to the Slow checkpoint; [`NativeAdapter::load`] restores it
 //! strictly at inference, and the run checkpoint carries it as group `adapter` (with its
-//! optimiser) for exact resume.
+//! optimiser, and the config with its statistics in `extra.adapter`) for exact resume.
+//!
+//! # From config
+//! `zima train` with `stage = "post"` and `[train] adapter = { slots = […], … }` runs
+//! [`AdaptedPost`] on the datasets' native clips (keys in [`super::runner`]); a pipeline's
+//! `[policy] adapter = "<run>/adapter.safetensors"` makes `zima_runtime::policy::PipelinePolicy`
+//! encode states and prefixes and decode chunks through it.
 
 use std::path::Path;
 
@@ -110,9 +116,18 @@ impl AdapterConfig {
     /// A config with statistics from native `(state, action chunk)` pairs (`relative` when the
     /// dimensions agree).
     pub fn from_data(embodiment: &str, slots: Vec<usize>, data: &[(Vec<f64>, NativeChunk)]) -> Result<Self, TrainError> {
+        Self::from_data_with(embodiment, slots, None, data)
+    }
+
+    /// [`AdapterConfig::from_data`] with the action convention chosen: `relative = Some(r)`
+    /// forces it (relative needs `d == n`), `None` picks relative when the dimensions agree.
+    pub fn from_data_with(embodiment: &str, slots: Vec<usize>, relative: Option<bool>, data: &[(Vec<f64>, NativeChunk)]) -> Result<Self, TrainError> {
         let (q0, c0) = data.first().ok_or_else(|| err("no data to fit the statistics"))?;
         let (n, d) = (q0.len(), c0.dim);
-        let relative = n == d;
+        let relative = relative.unwrap_or(n == d);
+        if relative && n != d {
+            return Err(err(format!("relative actions need the native action dim ({d}) to equal the state dim ({n})")));
+        }
         let states: Vec<Vec<f64>> = data.iter().map(|(q, _)| q.clone()).collect();
         let mut acts = Vec::new();
         for (q, c) in data {

@@ -28,7 +28,8 @@
 //!   (distilled) Slow's guidance step by step; one shared generator/fake-score loop, both
 //!   [`zima_core::distill::Distiller`]s.
 //!
-//! * **New embodiments** ([`adapter`]): stage III with a learned native ↔ unified adapter.
+//! * **New embodiments** ([`adapter`]): stage III with a learned native ↔ unified adapter
+//!   (`[train] adapter = { … }` of stage `post`, [`runner`]; `[policy] adapter` at runtime).
 //! * **Tokenizer** ([`tokenizer::VaeTrainer`]): the causal VAE by reconstruction.
 //!
 //! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
@@ -46,7 +47,7 @@ pub mod tokenizer;
 pub use adapter::{AdaptedPost, AdaptedReport, AdapterConfig, AdapterTrainConfig, NativeAdapter, NativeClip};
 pub use dmd::{DmdConfig, DmdReport, FastDmd};
 pub use fast::{FastTrainConfig, FastTrainer};
-pub use runner::{run_stage, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary, TrainSection};
+pub use runner::{check_native_dims, run_stage, AdapterSection, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary, TrainSection};
 pub use sample::{FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
 pub use slow_dmd::{latent_frame, SlowDmd};

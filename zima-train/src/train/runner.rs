@@ -15,6 +15,33 @@
 //! distilled Slow: the Fast student's step `j` then consumes the guidance the distilled Slow
 //! exported at its step `j` of its 2-step rollout.
 //!
+//! # Stage III for an embodiment new to the model: `[train] adapter = { … }`
+//! With an `adapter` table, stage `post` trains the Slow specialisation jointly with a learned
+//! native ↔ unified [`NativeAdapter`] ([`AdaptedPost`], see [`super::adapter`]): the samples'
+//! unified states/actions come from the adapter's encoders applied to the datasets' native
+//! states and actions (no URDF slot mapping, no global normaliser for them), and the run writes
+//! `<out>/adapter.safetensors` next to `<out>/slow.safetensors` (the runtime's
+//! `[policy] adapter` names it). Keys ([`AdapterSection`]; inline or as a `[train.adapter]` table):
+//!
+//! | key | meaning | default |
+//! |---|---|---|
+//! | `slots` | the unified coordinates (ascending, `< 100`) the codes occupy, e.g. the slots of the closest known robot | required |
+//! | `relative` | actions chunk-relative to the chunk's first native state (needs native action dim = state dim, joint-position control) | `true` when the dims agree |
+//! | `lambda_native` (alias `lambda_nat`) | weight of the native-space loss `mse(dec(û), ā)` | 1.0 |
+//! | `lambda_rec` | weight of the encoder/decoder reconstruction terms | 1.0 |
+//! | `schedule` | the adapter's learning rate (`{ kind = "constant", lr = … }`, as `slow.schedule`) | constant 1e-3 |
+//! | `clip_norm` | the adapter's gradient clip | 1.0 |
+//! | `fit_clips` | clips `0 … fit_clips − 1` of the sampler whose native states/actions fix the adapter's normalisation statistics | 64 |
+//!
+//! The metric rows add `adapter` (its loss) and `native` (the native-space part of the step),
+//! the summary `adapter` (the file) and `native_before` / `native_after`: the native-space
+//! error on a fixed evaluation batch (clips `0 … max(batch, 4) − 1`, fixed noise) when this
+//! process started and at the end. The run checkpoint carries the adapter as group
+//! `adapter` (weights + optimiser) and its config with the statistics in `extra.adapter`, so a
+//! resumed run uses the same statistics and repeats the uninterrupted losses exactly. A bad key
+//! or value is a [`RunnerError::Config`] naming `train.adapter.<key>`; with an `[embodiment]`
+//! the data's native dims must match its state names and action spec.
+//!
 //! Step `n` trains on clips `n·batch … (n+1)·batch − 1` of the index-deterministic sampler, and
 //! all its noise comes from `(seed, n)`: a run killed at any point and resumed from its last
 //! checkpoint (weights + optimiser state + step) repeats the uninterrupted run's losses exactly.
@@ -40,9 +67,10 @@ use crate::run::{Checkpoint, MetricsLog, Progress, RunDir};
 
 use super::tokenizer::{VaeTrainConfig, VaeTrainer};
 use super::{
-    DmdConfig, FastDmd, FastSample, FastTrainConfig, FastTrainer, SlowDmd, SlowSample,
-    SlowTrainConfig, SlowTrainer,
+    AdaptedPost, AdapterConfig, AdapterTrainConfig, DmdConfig, FastDmd, FastSample, FastTrainConfig, FastTrainer,
+    NativeAdapter, NativeClip, SlowDmd, SlowSample, SlowTrainConfig, SlowTrainer,
 };
+use zima_models::engine::optim::LrSchedule;
 use zima_models::tokenizers::CausalVae;
 
 /// Which stage a run trains.
@@ -145,6 +173,85 @@ pub struct TrainSection {
     /// Tokenizer stage's settings.
     #[serde(default)]
     pub tokenizer: VaeTrainConfig,
+    /// Stage `post` for a new embodiment: the learned native ↔ unified adapter (module docs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<AdapterSection>,
+}
+
+/// `[train] adapter = { … }` (see the [module docs](self) for every key).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdapterSection {
+    /// Unified coordinates the codes occupy (ascending, `< 100`).
+    pub slots: Vec<usize>,
+    /// Chunk-relative native actions; default: when native action and state dims agree.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub relative: Option<bool>,
+    /// Weight of the native-space loss.
+    #[serde(default = "AdapterSection::default_lambda_native", alias = "lambda_nat")]
+    pub lambda_native: f32,
+    /// Weight of the reconstruction terms.
+    #[serde(default = "AdapterSection::default_lambda_rec")]
+    pub lambda_rec: f32,
+    /// The adapter's learning-rate schedule.
+    #[serde(default = "AdapterSection::default_schedule")]
+    pub schedule: LrSchedule,
+    /// The adapter's gradient clip.
+    #[serde(default = "AdapterSection::default_clip_norm")]
+    pub clip_norm: f32,
+    /// Clips whose native states/actions fix the normalisation statistics.
+    #[serde(default = "AdapterSection::default_fit_clips")]
+    pub fit_clips: usize,
+}
+
+impl AdapterSection {
+    fn default_lambda_native() -> f32 {
+        AdapterTrainConfig::default().lambda_native
+    }
+    fn default_lambda_rec() -> f32 {
+        AdapterTrainConfig::default().lambda_rec
+    }
+    fn default_schedule() -> LrSchedule {
+        AdapterTrainConfig::default().schedule
+    }
+    fn default_clip_norm() -> f32 {
+        AdapterTrainConfig::default().clip_norm
+    }
+    fn default_fit_clips() -> usize {
+        64
+    }
+
+    /// The joint-training settings.
+    pub fn train_config(&self) -> AdapterTrainConfig {
+        AdapterTrainConfig { lambda_native: self.lambda_native, lambda_rec: self.lambda_rec, schedule: self.schedule, clip_norm: self.clip_norm }
+    }
+
+    /// Checks every value, naming the key (`train.adapter.<key>`).
+    pub fn validate(&self) -> Result<(), RunnerError> {
+        let bad = |key: &str, msg: String| Err(RunnerError::Config(format!("train.adapter.{key}: {msg}")));
+        if self.slots.is_empty() {
+            return bad("slots", "must name at least one unified slot".into());
+        }
+        if self.slots.windows(2).any(|w| w[0] >= w[1]) || self.slots.iter().any(|s| *s >= zima_core::slots::SLOT_DIM) {
+            return bad("slots", format!("must be ascending unified coordinates < {}, got {:?}", zima_core::slots::SLOT_DIM, self.slots));
+        }
+        for (key, v, zero_ok) in [("lambda_native", self.lambda_native, true), ("lambda_rec", self.lambda_rec, true), ("clip_norm", self.clip_norm, false)] {
+            if !v.is_finite() || v < 0.0 || (!zero_ok && v == 0.0) {
+                return bad(key, format!("must be a finite number {} 0, got {v}", if zero_ok { "≥" } else { ">" }));
+            }
+        }
+        if self.lambda_native == 0.0 && self.lambda_rec == 0.0 {
+            return bad("lambda_native", "and lambda_rec are both 0: the adapter would not learn".into());
+        }
+        let lr = self.schedule.lr(0).max(self.schedule.lr(u64::MAX / 2));
+        if !lr.is_finite() || lr < 0.0 {
+            return bad("schedule", format!("needs a finite non-negative rate, got {lr}"));
+        }
+        if self.fit_clips == 0 {
+            return bad("fit_clips", "must be > 0".into());
+        }
+        Ok(())
+    }
 }
 
 fn one() -> usize {
@@ -201,6 +308,16 @@ pub struct StageSummary {
     pub samples_per_s: f64,
     /// The model written at the end.
     pub model: String,
+    /// The adapter written at the end (stage `post` with `adapter`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<String>,
+    /// With `adapter`: the native-space error `mse(dec(û), ā)` on a fixed evaluation batch
+    /// (clips `0 … max(batch, 4) − 1`, fixed noise) when this process started training.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub native_before: Option<f32>,
+    /// The same error at the end.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub native_after: Option<f32>,
 }
 
 /// Errors of a run.
@@ -353,6 +470,19 @@ impl<'a> ClipEncoder<'a> {
         })
     }
 
+    /// A native clip for [`AdaptedPost`]: latents, text, the `K` native chunk-start states and
+    /// their `H/K`-step native chunks (no embodiment mapping, no normaliser).
+    pub fn native_clip(&self, clip: &PackedClip) -> Result<NativeClip, RunnerError> {
+        let (states, actions) = native_steps(clip.index, &clip.path, clip.states.as_deref(), clip.actions.as_ref(), self.chunks, self.horizon)?;
+        Ok(NativeClip {
+            latents: self.frames(clip, 0..clip.num_frames)?,
+            view_mask: clip.view_mask,
+            states,
+            actions,
+            text: self.text(&clip.instruction)?,
+        })
+    }
+
     /// A Fast sample at transition `i` of a clip: observation and state at the start of
     /// transition `i` (RTC offset δ = i·H/K), the chunk from there padded to H; the Slow
     /// context is the clip's first frame.
@@ -384,8 +514,71 @@ impl<'a> ClipEncoder<'a> {
     }
 }
 
+/// The `K` chunk-start native states of a clip and their `horizon / K`-step native chunks.
+fn native_steps(
+    index: u64,
+    path: &std::path::Path,
+    states: Option<&[Vec<f64>]>,
+    actions: Option<&NativeChunk>,
+    chunks: usize,
+    horizon: usize,
+) -> Result<(Vec<Vec<f64>>, Vec<NativeChunk>), RunnerError> {
+    let (Some(st), Some(acts)) = (states, actions) else {
+        return Err(RunnerError::Config(format!(
+            "clip {index} ({}) has no states/actions: train.adapter trains on robot data, not video-only data",
+            path.display()
+        )));
+    };
+    let na = horizon / chunks.max(1);
+    let d = acts.dim;
+    if st.len() < chunks || d == 0 || acts.values.len() < chunks * na * d {
+        return Err(RunnerError::Config(format!(
+            "clip {index} ({}): {} states and {} action values of dim {d}, expected {chunks} states and {chunks}×{na} actions",
+            path.display(),
+            st.len(),
+            acts.values.len()
+        )));
+    }
+    let chunked = (0..chunks).map(|i| NativeChunk { dim: d, values: acts.values[i * na * d..(i + 1) * na * d].to_vec() }).collect();
+    Ok((st[..chunks].to_vec(), chunked))
+}
+
+/// A fresh adapter for stage `post`: its statistics from clips `0 … fit_clips − 1` of the
+/// sampler; with an embodiment, the native dims must match it.
+fn fit_adapter(a: &AdapterSection, inputs: &StageInputs<'_>, chunks: usize, horizon: usize) -> Result<AdapterConfig, RunnerError> {
+    let mut pairs = Vec::new();
+    for i in 0..a.fit_clips as u64 {
+        let clip = inputs.sampler.sample(i)?;
+        let (states, actions) = native_steps(i, &clip.path, clip.states.as_deref(), clip.actions.as_ref(), chunks, horizon)?;
+        pairs.extend(states.into_iter().zip(actions));
+    }
+    let name = inputs.embodiment.map(|e| e.name().to_string()).unwrap_or_else(|| "native".into());
+    let cfg = AdapterConfig::from_data_with(&name, a.slots.clone(), a.relative, &pairs)
+        .map_err(|e| RunnerError::Config(format!("train.adapter{}: {e}", if a.relative.is_some() { ".relative" } else { "" })))?;
+    if let Some(emb) = inputs.embodiment {
+        check_native_dims(&cfg, emb).map_err(|e| RunnerError::Config(format!("train.adapter: {e}")))?;
+    }
+    Ok(cfg)
+}
+
+/// Whether an adapter's native dims match an embodiment's (the message names both).
+pub fn check_native_dims(cfg: &AdapterConfig, emb: &dyn Embodiment) -> Result<(), String> {
+    let (n, d) = (emb.state_names().len(), emb.action_spec().len());
+    if cfg.state_dim != n || cfg.action_dim != d {
+        return Err(format!(
+            "the adapter (embodiment '{}') has native state/action dims {}/{}, the embodiment '{}' has {n}/{d}",
+            cfg.embodiment,
+            cfg.state_dim,
+            cfg.action_dim,
+            emb.name()
+        ));
+    }
+    Ok(())
+}
+
 enum Trainer {
     Slow(Box<SlowTrainer>),
+    Adapted(Box<AdaptedPost>),
     Fast(Box<FastTrainer>),
     Dmd(Box<FastDmd>),
     SlowDmd(Box<SlowDmd>),
@@ -397,6 +590,7 @@ impl Trainer {
     fn groups(&mut self) -> Vec<(&'static str, &mut zima_models::engine::ParamStore, &mut AdamW)> {
         match self {
             Trainer::Slow(t) => vec![("slow", t.dit.store_mut(), &mut t.opt)],
+            Trainer::Adapted(t) => vec![("slow", t.slow.dit.store_mut(), &mut t.slow.opt), ("adapter", t.adapter.store_mut(), &mut t.opt)],
             Trainer::Fast(t) => vec![("fast", t.fast.store_mut(), &mut t.opt)],
             Trainer::Dmd(d) => vec![("fast", d.student.fast.store_mut(), &mut d.student.opt), ("fake", d.fake.store_mut(), &mut d.fake_opt)],
             Trainer::SlowDmd(d) => vec![("slow", d.student.dit.store_mut(), &mut d.student.opt), ("fake", d.fake.store_mut(), &mut d.fake_opt)],
@@ -429,23 +623,40 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     let mut fast_cfg = section.fast.clone();
     fast_cfg.seed = section.seed;
     let slow_of = || slow_dit.clone().ok_or_else(|| RunnerError::Config("no Slow DiT".into()));
-    let mut trainer = match stage {
-        Stage::Video | Stage::VideoAction | Stage::Post => {
+    let latest = run.load_latest()?;
+    if let Some(a) = &section.adapter {
+        if stage != Stage::Post {
+            return Err(RunnerError::Config(format!("train.adapter: only stage 'post' trains an adapter, this config's stage is '{}'", stage.name())));
+        }
+        a.validate()?;
+    }
+    let mut trainer = match (stage, &section.adapter) {
+        (Stage::Post, Some(a)) => {
+            // a resumed run keeps the statistics it started with
+            let resumed = latest.as_ref().and_then(|ck| ck.extra.get("adapter")).cloned();
+            let acfg = match resumed {
+                Some(v) => serde_json::from_value(v).map_err(|e| RunnerError::Config(format!("the checkpoint's extra.adapter: {e}")))?,
+                None => fit_adapter(a, &inputs, cfg.video.chunks, cfg.action.horizon)?,
+            };
+            let slow = SlowTrainer::new(slow_of()?, slow_cfg, section.threads);
+            Trainer::Adapted(Box::new(AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config())))
+        }
+        (Stage::Video | Stage::VideoAction | Stage::Post, _) => {
             Trainer::Slow(Box::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads)))
         }
-        Stage::DistillSlow => {
+        (Stage::DistillSlow, _) => {
             section.dmd.validate()?;
             let mut dmd = section.dmd.clone();
             dmd.seed = section.seed;
             Trainer::SlowDmd(Box::new(SlowDmd::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads), dmd)))
         }
-        Stage::Tokenizer => {
+        (Stage::Tokenizer, _) => {
             let vae = inputs
                 .vae
                 .ok_or_else(|| RunnerError::Config("stage 'tokenizer' needs a [tokenizer] causal-vae".into()))?;
             Trainer::Vae(Box::new(VaeTrainer::new(vae, section.tokenizer.clone(), section.threads)))
         }
-        Stage::Fast | Stage::DistillFast => {
+        (Stage::Fast | Stage::DistillFast, _) => {
             let fast = inputs
                 .fast
                 .clone()
@@ -464,7 +675,7 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     };
     // resume
     let mut start = 0u64;
-    if let Some(ck) = run.load_latest()? {
+    if let Some(ck) = latest {
         start = ck.step;
         for (group, store, opt) in trainer.groups() {
             ck.load_group_into(group, store)?;
@@ -500,6 +711,17 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     bar.set_position(start);
     let t0 = Instant::now();
     let (mut first, mut last) = (f32::NAN, f32::NAN);
+    // the adapter's native-space error on a fixed batch, fixed noise: before and after
+    let native_eval = match &trainer {
+        Trainer::Adapted(t) => {
+            let clips = (0..section.batch.max(4) as u64)
+                .map(|i| encoder.native_clip(&inputs.sampler.sample_packed(i)?))
+                .collect::<Result<Vec<_>, RunnerError>>()?;
+            let before = t.eval_native(&clips, section.seed ^ 0x6e61_7469_7665)?;
+            Some((clips, before))
+        }
+        _ => None,
+    };
     let fpb = section.clip.frames_per_chunk;
     for step in start..section.steps {
         let mut clips = Vec::with_capacity(section.batch);
@@ -514,6 +736,12 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
                     .collect::<Result<Vec<_>, _>>()?;
                 let r = t.step(&batch, step)?;
                 (r.loss, serde_json::json!({"loss": r.loss, "loss_vid": r.loss_vid, "loss_act": r.loss_act, "grad_norm": r.grad_norm, "lr": r.lr}))
+            }
+            Trainer::Adapted(t) => {
+                let batch = clips.iter().map(|c| encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
+                let r = t.step(&batch, step)?;
+                let s = r.slow;
+                (s.loss, serde_json::json!({"loss": s.loss, "loss_vid": s.loss_vid, "loss_act": s.loss_act, "grad_norm": s.grad_norm, "lr": s.lr, "adapter": r.adapter, "native": r.native}))
             }
             Trainer::Fast(t) => {
                 let batch = clips
@@ -555,6 +783,9 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             let mut ck = Checkpoint::new(done);
             ck.config = serde_json::to_value(&cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
             ck.normalizer = Some(inputs.normalizer.to_json());
+            if let Trainer::Adapted(t) = &trainer {
+                ck.extra = serde_json::json!({ "adapter": t.adapter.config() });
+            }
             for (group, store, opt) in trainer.groups() {
                 ck.add_store(group, store);
                 ck.add_optimizer(group, opt.state_to_bytes()?);
@@ -568,8 +799,17 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         Trainer::Fast(t) => save(run.root().join("fast.safetensors"), |p| t.fast.save(p))?,
         Trainer::Dmd(d) => save(run.root().join("fast.safetensors"), |p| d.student.fast.save(p))?,
         Trainer::Slow(t) => save(run.root().join("slow.safetensors"), |p| t.dit.save(p))?,
+        Trainer::Adapted(t) => save(run.root().join("slow.safetensors"), |p| t.slow.dit.save(p))?,
         Trainer::SlowDmd(d) => save(run.root().join("slow.safetensors"), |p| d.student.dit.save(p))?,
         Trainer::Vae(t) => save(run.root().join("tokenizer.safetensors"), |p| t.vae.save(p))?,
+    };
+    let (adapter, native_before, native_after) = match (&trainer, native_eval) {
+        (Trainer::Adapted(t), Some((clips, before))) => {
+            let after = t.eval_native(&clips, section.seed ^ 0x6e61_7469_7665)?;
+            let path = save(run.root().join("adapter.safetensors"), |p| t.adapter.save(p))?;
+            (Some(path.display().to_string()), Some(before), Some(after))
+        }
+        _ => (None, None, None),
     };
     let done = section.steps.saturating_sub(start);
     Ok(StageSummary {
@@ -580,6 +820,9 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         last_loss: last,
         samples_per_s: (done as usize * section.batch) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         model: model.display().to_string(),
+        adapter,
+        native_before,
+        native_after,
     })
 }
 

@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The whole Meta-World pipeline in one command (see the README's "Meta-World" section):
+#   harness venv → expert demonstrations (MCAP, cached) → normaliser → stages I, II, III (Slow),
+#   Fast, DMD of the Fast head → closed-loop evaluation of the expert, a random policy and the
+#   served zima policies (Slow + Fast 8 steps, distilled 2 steps) on the training tasks and the
+#   held-out ML10 test tasks. Results: runs/metaworld/results/<policy>.json (one JSON object
+#   each, the harness's last line) and runs/metaworld/results/summary.md (the README table).
+#
+# Knobs (environment): VENV (default /work/venv-mw, made if missing), TRAIN_TASKS (train5),
+# HELDOUT (ml10-test), DEMOS (10 per task), EPISODES (evaluation episodes per task, 10),
+# MAX_STEPS (200), PORT (8765), SKIP_TRAIN=1 (evaluate existing checkpoints), ONLY_BASELINES=1
+# (expert + random only: no zima build or training needed).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+ROOT="$PWD"
+VENV="${VENV:-/work/venv-mw}"
+TRAIN_TASKS="${TRAIN_TASKS:-train5}"
+HELDOUT="${HELDOUT:-ml10-test}"
+DEMOS="${DEMOS:-10}"
+EPISODES="${EPISODES:-10}"
+MAX_STEPS="${MAX_STEPS:-200}"
+PORT="${PORT:-8765}"
+RUN="$ROOT/runs/metaworld"
+RES="$RUN/results"
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+mkdir -p "$RES"
+t_start=$(date +%s)
+step() { printf '\n=== %s (%s) ===\n' "$1" "$(date -u +%H:%M:%S)"; }
+timed() { local t0; t0=$(date +%s); "$@"; echo "  ($(( $(date +%s) - t0 )) s)"; }
+
+step "harness venv ($VENV)"
+if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c "import metaworld, openpi_client, mcap_ros2" 2>/dev/null; then
+  python3 -m venv "$VENV"
+  "$VENV/bin/pip" install -q --disable-pip-version-check -r tests/metaworld/requirements.txt
+fi
+PY="$VENV/bin/python"
+mw() { (cd "$ROOT/tests/metaworld" && "$PY" -m zima_metaworld "$@"); }
+
+step "baselines: scripted expert and random policy"
+mw expert --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/expert.json"
+mw random --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" --seed 0 | tail -n 1 > "$RES/random.json"
+if [ "${ONLY_BASELINES:-0}" = 1 ]; then
+  echo "baselines written to $RES"; exit 0
+fi
+
+step "build zima"
+cargo build --release -p zima-runtime --bin zima
+ZIMA="$ROOT/target/release/zima"
+
+step "expert demonstrations ($TRAIN_TASKS x $DEMOS, cached)"
+timed mw gen --tasks "$TRAIN_TASKS" --episodes "$DEMOS" --out "$RUN/data" | tail -n 1 > "$RES/gen.json"
+
+if [ "${SKIP_TRAIN:-0}" != 1 ]; then
+  step "normaliser"
+  "$ZIMA" stats --config configs/metaworld/serve_random.toml --horizon 33 --out "$RUN/normalizer.json" "$RUN"/data/*.mcap
+  for s in stage1_video stage2_video_action stage3_post stage3_fast dmd_fast; do
+    step "train $s"
+    timed "$ZIMA" train --quiet --config "configs/metaworld/$s.toml" | tail -n 1 > "$RES/train_$s.json"
+  done
+fi
+
+for p in policy_slow_only policy_slow_fast policy_distilled; do
+  step "evaluate $p through zima serve"
+  "$ZIMA" serve --config "configs/metaworld/$p.toml" --port "$PORT" > "$RES/serve_$p.log" 2>&1 &
+  pid=$!
+  trap 'kill $pid 2>/dev/null || true' EXIT
+  mw eval --port "$PORT" --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/$p.json"
+  kill "$pid" 2>/dev/null || true
+  wait "$pid" 2>/dev/null || true
+  trap - EXIT
+done
+
+step "summary"
+"$PY" tests/metaworld/summarize.py "$RES" > "$RES/summary.md"
+cat "$RES/summary.md"
+echo "total $(( $(date +%s) - t_start )) s"

@@ -1,0 +1,104 @@
+"""Unit tests of the harness's pure parts and one real Meta-World round trip.
+
+``cd tests/metaworld && python -m unittest -v test_harness`` (needs requirements.txt and a
+headless GL for the rendering test).
+"""
+
+import os
+import tempfile
+import unittest
+
+import numpy as np
+
+from zima_metaworld import env as mwenv
+from zima_metaworld import tasks
+
+
+class Adapter(unittest.TestCase):
+    def test_delta_round_trip(self):
+        obs = np.zeros(39)
+        obs[0:4] = [0.05, 0.62, 0.15, 0.8]
+        for a in ([0.5, -1.0, 0.25, 1.0], [0.0, 0.0, 0.0, -1.0], [1.0, 1.0, -1.0, 0.3]):
+            target = mwenv.target_from_env_action(obs, a)
+            back = mwenv.env_action_from_target(obs, target)
+            np.testing.assert_allclose(back, a, atol=1e-9)
+
+    def test_out_of_range_is_clipped(self):
+        obs = np.zeros(39)
+        target = mwenv.target_from_env_action(obs, [5.0, -5.0, 0.0, 3.0])
+        np.testing.assert_allclose(target, [0.01, -0.01, 0.0, 1.0])
+        far = mwenv.env_action_from_target(obs, [1.0, -1.0, 0.0, 2.0])
+        np.testing.assert_allclose(far, [1.0, -1.0, 0.0, 1.0])
+
+
+class Resize(unittest.TestCase):
+    def test_identity_and_constant(self):
+        img = np.random.default_rng(0).integers(0, 256, size=(16, 16, 3), dtype=np.uint8)
+        np.testing.assert_array_equal(mwenv.resize_bilinear(img, 16, 16), img)
+        flat = np.full((64, 64, 3), 77, np.uint8)
+        np.testing.assert_array_equal(mwenv.resize_bilinear(flat, 16, 16), np.full((16, 16, 3), 77, np.uint8))
+
+    def test_matches_zima_canvas_sampling(self):
+        # Canvas::pack samples a 4x downscale at source pixel centre 4x + 1.5: the mean of pixels
+        # 4x+1 and 4x+2 in each direction.
+        img = np.arange(64 * 64 * 3, dtype=np.int64).reshape(64, 64, 3) % 251
+        img = img.astype(np.uint8)
+        out = mwenv.resize_bilinear(img, 16, 16)
+        x = img.astype(np.float64)
+        expect = (x[1::4, 1::4] + x[1::4, 2::4] + x[2::4, 1::4] + x[2::4, 2::4]) / 4.0
+        self.assertLessEqual(np.abs(out.astype(np.float64) - expect).max(), 0.5 + 1e-6)
+
+
+class Tasks(unittest.TestCase):
+    def test_splits(self):
+        self.assertEqual(len(tasks.ML10_TRAIN), 10)
+        self.assertEqual(len(tasks.ML10_TEST), 5)
+        self.assertFalse(set(tasks.ML10_TRAIN) & set(tasks.ML10_TEST))
+        self.assertTrue(set(tasks.TRAIN5) <= set(tasks.ML10_TRAIN))
+        self.assertEqual(tasks.resolve("smoke,reach-v3"), ["reach-v3"])
+        with self.assertRaises(SystemExit):
+            tasks.resolve("no-such-task-v3")
+        self.assertEqual(tasks.instruction("bin-picking-v3"), "bin picking")
+
+    def test_benchmark_lists_match_metaworld(self):
+        import metaworld
+
+        ml10 = metaworld.ML10(seed=0)
+        self.assertEqual(sorted(ml10.train_classes), sorted(tasks.ML10_TRAIN))
+        self.assertEqual(sorted(ml10.test_classes), sorted(tasks.ML10_TEST))
+
+
+class RealEnv(unittest.TestCase):
+    def test_render_and_record(self):
+        from mcap_ros2.reader import read_ros2_messages
+
+        from zima_metaworld import gen
+
+        class Args:
+            size, frame_every, post_success, max_steps, benchmark_seed, episodes, force = 32, 4, 4, 120, 0, 1, False
+
+        with tempfile.TemporaryDirectory() as d:
+            Args.out = d
+            summary = gen.generate(["reach-v3"], Args, log=lambda m: None)
+            info = summary["tasks"]["reach-v3"]
+            self.assertEqual(info["episodes"], 1)
+            path = os.path.join(d, "reach-v3.mcap")
+            topics = {}
+            for m in read_ros2_messages(path):
+                topics.setdefault(m.channel.topic, []).append(m.ros_msg)
+            self.assertEqual(len(topics["/joint_states"]), len(topics["/action"]) + 1)
+            self.assertEqual(topics["/instruction"][0].data, "reach the goal position")
+            png = bytes(topics["/wrist/image_raw/compressed"][0].data)
+            self.assertTrue(png.startswith(b"\x89PNG"))
+            # the recorded absolute targets give back the recorded env actions
+            for js, act, raw in zip(topics["/joint_states"], topics["/action"], topics["/metaworld/env_action"]):
+                obs = np.zeros(39)
+                obs[0:4] = js.position
+                np.testing.assert_allclose(mwenv.env_action_from_target(obs, act.data), np.clip(raw.data, -1, 1), atol=1e-9)
+            # a second call with the same settings is served from the cache
+            again = gen.generate(["reach-v3"], Args, log=lambda m: None)
+            self.assertTrue(again["tasks"]["reach-v3"]["cached"])
+
+
+if __name__ == "__main__":
+    unittest.main()
