@@ -98,6 +98,9 @@ fn a_run_records_to_mcap_that_both_readers_open() {
     assert_eq!(v["counts"]["/wrist/image_raw"].as_u64(), Some(ticks as u64));
     assert_eq!(v["first"]["/wrist/image_raw"], serde_json::json!([8, 8, "rgb8"]));
     assert!(v["counts"]["/zima/chunk_projected"].as_u64().unwrap_or(0) > 0);
-    assert!(v["first"]["/zima/timing"].as_str().unwrap_or("").contains("fast_chunk"));
+    // the first timing record is the session's (branch, cameras, executor settings: what
+    // `zima replay` rebuilds); chunk records follow
+    assert!(v["first"]["/zima/timing"].as_str().unwrap_or("").contains("\"session\""), "{v}");
+    assert!(v["counts"]["/zima/timing"].as_u64().unwrap_or(0) > v["counts"]["/zima/chunk_projected"].as_u64().unwrap_or(0), "{v}");
     std::fs::remove_dir_all(&dir).ok();
 }
