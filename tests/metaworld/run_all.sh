@@ -6,15 +6,16 @@
 #   held-out ML10 test tasks. Results: runs/metaworld/results/<policy>.json (one JSON object
 #   each, the harness's last line) and runs/metaworld/results/summary.md (the README table).
 #
-# Knobs (environment): VENV (default /work/venv-mw, made if missing), TRAIN_TASKS (train5),
+# Knobs (environment): VENV (default /work/venv-mw, made if missing), TRAIN_TASKS (ml10-train),
 # HELDOUT (ml10-test), DEMOS (10 per task), EPISODES (evaluation episodes per task, 10),
-# MAX_STEPS (200), PORT (8765), SKIP_TRAIN=1 (evaluate existing checkpoints), ONLY_BASELINES=1
+# MAX_STEPS (200), PORT (8765), SKIP_TRAIN=1 (evaluate existing checkpoints), SKIP_BASELINES=1 (keep
+# the expert/random results already in results/), ONLY_BASELINES=1
 # (expert + random only: no zima build or training needed).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT="$PWD"
 VENV="${VENV:-/work/venv-mw}"
-TRAIN_TASKS="${TRAIN_TASKS:-train5}"
+TRAIN_TASKS="${TRAIN_TASKS:-ml10-train}"
 HELDOUT="${HELDOUT:-ml10-test}"
 DEMOS="${DEMOS:-10}"
 EPISODES="${EPISODES:-10}"
@@ -26,7 +27,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 mkdir -p "$RES"
 t_start=$(date +%s)
 step() { printf '\n=== %s (%s) ===\n' "$1" "$(date -u +%H:%M:%S)"; }
-timed() { local t0; t0=$(date +%s); "$@"; echo "  ($(( $(date +%s) - t0 )) s)"; }
+timed() { local t0; t0=$(date +%s); "$@"; echo "  ($(( $(date +%s) - t0 )) s)" >&2; }
 
 step "harness venv ($VENV)"
 if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c "import metaworld, openpi_client, mcap_ros2" 2>/dev/null; then
@@ -36,9 +37,11 @@ fi
 PY="$VENV/bin/python"
 mw() { (cd "$ROOT/tests/metaworld" && "$PY" -m zima_metaworld "$@"); }
 
+if [ "${SKIP_BASELINES:-0}" != 1 ]; then
 step "baselines: scripted expert and random policy"
 mw expert --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/expert.json"
 mw random --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" --seed 0 | tail -n 1 > "$RES/random.json"
+fi
 if [ "${ONLY_BASELINES:-0}" = 1 ]; then
   echo "baselines written to $RES"; exit 0
 fi
@@ -49,8 +52,23 @@ ZIMA="$ROOT/target/release/zima"
 
 step "expert demonstrations ($TRAIN_TASKS x $DEMOS, cached)"
 timed mw gen --tasks "$TRAIN_TASKS" --episodes "$DEMOS" --out "$RUN/data" | tail -n 1 > "$RES/gen.json"
+# The stage configs train on every MCAP in runs/metaworld/data: a held-out task there would leak.
+leak=$(cd tests/metaworld && "$PY" -c 'import sys, os
+from zima_metaworld.tasks import resolve
+print(" ".join(t for t in resolve(sys.argv[1]) if os.path.exists(os.path.join(sys.argv[2], t + ".mcap"))))' "$HELDOUT" "$RUN/data")
+if [ -n "$leak" ]; then
+  echo "run_all: held-out task(s) in $RUN/data (the configs train on every file there): $leak" >&2; exit 1
+fi
 
 if [ "${SKIP_TRAIN:-0}" != 1 ]; then
+  # Each stage resumes from its run folder (a crashed run goes on where it stopped); folders
+  # trained on another task list or demo count are cleared first.
+  key="tasks=$TRAIN_TASKS demos=$DEMOS"
+  if [ -f "$RUN/trained_on.txt" ] && [ "$(cat "$RUN/trained_on.txt")" != "$key" ]; then
+    echo "stage folders were trained on '$(cat "$RUN/trained_on.txt")', not '$key': starting the stages afresh"
+    rm -rf "$RUN"/stage1_video "$RUN"/stage2_video_action "$RUN"/stage3_post "$RUN"/stage3_fast "$RUN"/dmd_fast
+  fi
+  echo "$key" > "$RUN/trained_on.txt"
   step "normaliser"
   "$ZIMA" stats --config configs/metaworld/serve_random.toml --horizon 33 --out "$RUN/normalizer.json" "$RUN"/data/*.mcap
   for s in stage1_video stage2_video_action stage3_post stage3_fast dmd_fast; do

@@ -24,7 +24,7 @@
 //! ```
 
 use crate::error::EmbodimentsError;
-use crate::mapping::{ActionMode, Mapping};
+use crate::mapping::{ActionMode, DecodeFrom, Mapping};
 use crate::urdf_embodiment::UrdfEmbodiment;
 use zima_core::config::{ComponentParams, ConfigError};
 use zima_core::embodiment::Embodiment;
@@ -60,7 +60,7 @@ pub fn builtin(name: &str) -> Result<UrdfEmbodiment, EmbodimentsError> {
 /// behind every built-in, public so that plugin crates register their robot in one line
 /// ([`register_urdf_embodiment`]).
 pub fn build_from_params(params: &ComponentParams, name: &str, urdf: &str, mapping: &str) -> Result<UrdfEmbodiment, ConfigError> {
-    params.check_keys(&["urdf", "mapping", "action"])?;
+    params.check_keys(&["urdf", "mapping", "action", "decode_from"])?;
     let read = |key: &str| -> Result<Option<(String, String)>, ConfigError> {
         match params.opt::<String>(key)? {
             Some(p) => {
@@ -77,12 +77,16 @@ pub fn build_from_params(params: &ComponentParams, name: &str, urdf: &str, mappi
     if let Some(a) = params.opt::<ActionMode>("action")? {
         m.action = Some(a);
     }
+    if let Some(d) = params.opt::<DecodeFrom>("decode_from")? {
+        m.decode_from = Some(d);
+    }
     let e = UrdfEmbodiment::from_urdf_str(&urdf_text, Some(&m)).map_err(|e| params.invalid("urdf", e))?;
     Ok(e.with_name(name))
 }
 
 /// Registers a URDF embodiment `name` whose URDF and mapping are `urdf` / `mapping` text
-/// (usually `include_str!`), overridable by the config keys `urdf`, `mapping`, `action`.
+/// (usually `include_str!`), overridable by the config keys `urdf`, `mapping`, `action`, `decode_from`
+/// (`"joints"` | `"eef"`: arm joints by IK of the EEF slot).
 pub fn register_urdf_embodiment(registry: &mut Registry, name: &'static str, urdf: &'static str, mapping: &'static str) -> Result<(), RegistryError> {
     registry.register::<dyn Embodiment>(name, move |params, _ctx| {
         let e = build_from_params(params, name, urdf, mapping)?;

@@ -24,7 +24,10 @@
 //! Unified action chunks are absolute targets in the state layout; the trait's default
 //! `encode_actions_relative` / `decode_actions_relative` apply SPEC §1's chunk-relative form.
 //! With `decode_from = "eef"`, joint-commanded robots decode arm joints by IK of the EEF slot
-//! (seeded at the previous step; an IK failure is an [`EmbodimentError::Ik`]).
+//! (seeded at the previous step; best effort: a pose out of reach decodes to the joints of the
+//! closest pose the damped-least-squares solve reaches, inside the joint limits — a policy's
+//! target a few centimetres outside the arm's reach still moves the arm towards it, and the
+//! runtime's safety projection bounds the command as usual).
 //!
 //! # Limits (for the runtime's safety projection)
 //! One [`DimLimit`] per native action dimension: joint positions from the URDF (continuous
@@ -558,7 +561,8 @@ impl Embodiment for UrdfEmbodiment {
             if ik_decode && chunk.step_mask.get(h).copied().unwrap_or(false) {
                 for (ai, p) in poses.iter().enumerate() {
                     let mut seeded = prev.clone();
-                    self.ik_into(ai, p, &mut seeded, true).map_err(|e| err(self.name(), e))?;
+                    // best effort: a predicted pose slightly out of reach gives the closest reachable one
+                    self.ik_into(ai, p, &mut seeded, false).map_err(|e| err(self.name(), e))?;
                     let arm = &self.arms[ai];
                     for (k, st) in arm.var_state.iter().enumerate() {
                         if let (Some(st), true) = (st, arm.free[k]) {

@@ -83,3 +83,34 @@ fn registry_builds_from_a_pipeline_config() {
     let err = reg.build_pipeline(&cfg).err().expect("missing file").to_string();
     assert!(err.contains("embodiment.mapping"), "{err}");
 }
+
+#[test]
+fn decode_from_eef_is_a_config_key() {
+    use zima_core::embodiment::NativeChunk;
+    let reg = Registry::with_plugins(vec![Box::new(BuiltinEmbodiments)]).expect("registry");
+    let build = |extra: &str| {
+        let cfg = PipelineConfig::from_str_named(&format!("[embodiment]\ncomponent = \"franka_droid\"\n{extra}"), "p.toml").expect("cfg");
+        reg.build_pipeline(&cfg).expect("pipeline").embodiment.expect("embodiment")
+    };
+    let (joints, eef) = (build(""), build("decode_from = \"eef\"\n"));
+    let current = vec![0.0, -0.5, 0.0, -2.0, 0.0, 1.5, 0.7, 0.04];
+    let target = vec![0.05, -0.45, 0.02, -1.95, 0.01, 1.55, 0.72, 0.02];
+    let native = NativeChunk { dim: 8, values: target.clone() };
+    let mut chunk = joints.encode_actions(&native, &current).expect("encode");
+    // corrupt the arm-joint slots (20..27): only the EEF pose still says where the hand goes
+    for i in 20..27 {
+        chunk.values[i] += 0.3;
+    }
+    let from_joints = joints.decode_actions(&chunk, &current).expect("decode joints");
+    let from_eef = eef.decode_actions(&chunk, &current).expect("decode eef");
+    assert!((from_joints.values[0] - target[0] - 0.3).abs() < 1e-5, "joint slots decoded as they are");
+    let kin = eef.kinematics().expect("kinematics");
+    let chain = kin.chains()[0].clone();
+    let want = kin.fk(&chain, &target).expect("fk");
+    let got = kin.fk(&chain, &from_eef.values[..8]).expect("fk");
+    assert!((want.p - got.p).norm() < 1e-4, "IK of the EEF slot reaches the target: {:?} vs {:?}", got.p, want.p);
+    assert!((from_eef.values[7] - target[7]).abs() < 1e-6, "gripper unchanged");
+    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_droid\"\ndecode_from = \"ik\"\n", "p.toml").expect("cfg");
+    let err = reg.build_pipeline(&cfg).err().expect("bad value").to_string();
+    assert!(err.contains("embodiment.decode_from"), "{err}");
+}

@@ -60,7 +60,7 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 3] = ["tiny", "small", "paper"];
+pub const PRESETS: [&str; 4] = ["tiny", "mini", "small", "paper"];
 
 /// Configuration errors, naming the key and what was expected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -76,7 +76,7 @@ pub enum ConfigError {
         got: String,
     },
     /// Not one of [`PRESETS`].
-    #[error("unknown model preset `{0}` (known: tiny, small, paper)")]
+    #[error("unknown model preset `{0}` (known: tiny, mini, small, paper)")]
     UnknownPreset(String),
     /// The JSON text did not parse into a [`Config`].
     #[error("config JSON: {0}")]
@@ -358,6 +358,18 @@ impl Config {
         }
     }
 
+    /// The demo's size: [`Config::tiny`]'s Slow and geometry with a Fast head as wide as the Slow
+    /// and one block per Slow layer (32 wide, 2 layers, FFN 64; guidance from both Slow layers).
+    /// The `tiny` Fast (16 × 1) does not fit the demo's action flow (its loss stalls near 0.2
+    /// where the Slow's reaches 0.08); this one costs about 4× the tiny Fast step.
+    pub fn mini() -> Self {
+        let mut c = Self::tiny();
+        c.name = "mini".into();
+        c.fast = DitConfig { dim: 32, heads: 2, layers: 2, ffn_dim: 64, ..c.fast };
+        c.guidance_layers = 2;
+        c
+    }
+
     /// Workstation-sized (fixed by the issue): Slow 256 wide, 4 heads, 8 layers, FFN 1024;
     /// Fast 128 wide, 4 layers; three 64×64 views; stride 4×8×8; K = 2 (17 frames); H = 24.
     /// Decisions: 16 latent channels, text width 256, Fast FFN 512 and 4 heads.
@@ -453,6 +465,7 @@ impl Config {
     pub fn preset(name: &str) -> Result<Self, ConfigError> {
         let c = match name {
             "tiny" => Self::tiny(),
+            "mini" => Self::mini(),
             "small" => Self::small(),
             "paper" => Self::paper(),
             other => return Err(ConfigError::UnknownPreset(other.to_string())),

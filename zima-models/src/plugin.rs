@@ -2,7 +2,7 @@
 //!
 //! | section | component | keys (all optional) |
 //! |---|---|---|
-//! | `[world_model]` | `slow-dit` | `preset` (tiny\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
+//! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
 //! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads` |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |

@@ -267,7 +267,8 @@ pub fn evaluate(
         out.tasks.insert(task.name.clone(), [wins, episodes]);
     }
     let rates: Vec<f64> = out.tasks.values().map(|[w, a]| *w as f64 / (*a).max(1) as f64).collect();
-    out.task_macro_success = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
+    // (an empty split is 0, not the −0.0 an empty float sum starts from)
+    out.task_macro_success = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
     out.control_hz = hz / f64::max(n, 1.0);
     out.fast_p50_ms = lat / f64::max(n, 1.0);
     Ok(out)

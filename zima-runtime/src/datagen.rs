@@ -3,7 +3,10 @@
 //! `/<camera>/image_raw` for `exterior_1`, `exterior_2`, `wrist` (camera names are role names,
 //! so the reader assigns canvas rows without a mapping), `/instruction`, `/action`
 //! (`Float64MultiArray`: the joint-position command of that step) and `/episode` markers.
-//! One file per task, one episode per seed; written atomically.
+//! One file per task, one episode per seed; written atomically. After the task first succeeds
+//! the expert goes on for [`POST_SUCCESS_STEPS`] more steps (it finishes its plan and holds
+//! still), so the data also shows what to do once the goal is reached — without them every
+//! clip ends in motion and a policy learns never to stop.
 
 use std::path::{Path, PathBuf};
 use zima_core::embodiment::Embodiment;
@@ -23,6 +26,9 @@ pub struct DatagenReport {
     /// Control steps recorded.
     pub steps: usize,
 }
+
+/// Control steps recorded after an episode's first success (one 16-step clip chunk).
+pub const POST_SUCCESS_STEPS: usize = 16;
 
 /// Records `seeds` expert episodes of every task in `tasks` under `out`.
 pub fn generate(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig) -> anyhow::Result<DatagenReport> {
@@ -53,7 +59,8 @@ fn record(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: S
             w.begin_episode(&format!("{}#{seed}", task.name), "franka_droid", t)?;
             let mut instruction_written = false;
             let limit = task.max_steps;
-            for _ in 0..limit {
+            let mut succeeded_at: Option<usize> = None;
+            for step in 0..limit + POST_SUCCESS_STEPS {
                 let obs = sim.observe()?;
                 let stamp = Header { stamp: Time::from_nanos(t), frame_id: String::new() };
                 if robot {
@@ -73,12 +80,19 @@ fn record(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: S
                 let info = sim.step(&action)?;
                 report.steps += 1;
                 t += period_ns;
-                if info.done {
+                if info.success && succeeded_at.is_none() {
+                    succeeded_at = Some(step);
+                }
+                let stop = match succeeded_at {
+                    Some(at) => step >= at + POST_SUCCESS_STEPS,
+                    None => step + 1 >= limit,
+                };
+                if stop {
                     break;
                 }
             }
             report.episodes += 1;
-            if sim.success() {
+            if succeeded_at.is_some() {
                 report.successes += 1;
             }
             w.end_episode(t)?;

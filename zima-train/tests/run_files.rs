@@ -509,3 +509,27 @@ fn progress_hidden_modes() {
     p.println("above the bar");
     p.finish();
 }
+
+#[test]
+fn data_file_patterns_expand_sorted_and_name_a_pattern_that_matches_nothing() {
+    use zima_train::train::runner::DataEntry;
+    let d = tmp("glob");
+    std::fs::create_dir_all(d.join("data")).unwrap();
+    for f in ["b.mcap", "a.mcap", "c.json"] {
+        std::fs::write(d.join("data").join(f), b"x").unwrap();
+    }
+    let entry = |files: &[&str]| DataEntry {
+        files: files.iter().map(|s| s.to_string()).collect(),
+        weight: 1.0,
+        video_only: false,
+    };
+    let got = entry(&["data/*.mcap", "other/plain.mcap"]).paths(&d).unwrap();
+    assert_eq!(
+        got,
+        vec![d.join("data/a.mcap"), d.join("data/b.mcap"), d.join("other/plain.mcap")]
+    );
+    let err = entry(&["data/*.bag"]).paths(&d).unwrap_err().to_string();
+    assert!(err.contains("data/*.bag") && err.contains("matches no file"), "{err}");
+    let err = entry(&["data/[.mcap"]).paths(&d).unwrap_err().to_string();
+    assert!(err.contains("data/[.mcap"), "{err}");
+}

@@ -5,7 +5,7 @@ import sys
 
 
 def _common_eval(p):
-    p.add_argument("--tasks", default="train5", help="training-task list: splits and/or env names, comma-separated")
+    p.add_argument("--tasks", default="ml10-train", help="training-task list: splits and/or env names, comma-separated")
     p.add_argument("--heldout", default="", help="held-out task list (reported separately), e.g. ml10-test")
     p.add_argument("--episodes", type=int, default=5, help="episodes per task (variants 25, 26, ...)")
     p.add_argument("--max-steps", type=int, default=200, help="control steps per episode (Meta-World's own cap is 500)")
@@ -18,7 +18,7 @@ def parser():
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     g = sub.add_parser("gen", help="record scripted-expert demonstrations as MCAP (cached)")
-    g.add_argument("--tasks", default="train5")
+    g.add_argument("--tasks", default="ml10-train")
     g.add_argument("--episodes", type=int, default=10, help="successful episodes per task")
     g.add_argument("--out", default="runs/metaworld/data")
     g.add_argument("--size", type=int, default=64, help="rendered image side (pixels)")

@@ -6,8 +6,8 @@ metaworld 3.1.1), plus the smaller lists the CPU-sized zima runs use:
 - ``ml10-train`` — ML10's 10 meta-training environments;
 - ``ml10-test`` — ML10's 5 held-out meta-test environments (never in any training set here);
 - ``mt10`` — MT10's 10 environments;
-- ``train5`` — the 5 ML10 training environments the measured zima run trains on
-  (the CPU budget does not allow all 10; see the README's Meta-World section);
+- ``train5`` — 5 of the ML10 training environments (a quicker run; the measured zima run
+  trains on all of ``ml10-train``, see the README's Meta-World section);
 - ``smoke`` — one environment, for CI.
 
 A *variant* is one of the 50 goal/object-position parametrisations Meta-World's

@@ -192,6 +192,13 @@ enum Command {
         /// Multiply every training stage's step count (longer runs).
         #[arg(long, default_value_t = 1.0)]
         steps_scale: f64,
+        /// Only these task kinds, comma-separated name prefixes (`reach`, `push`, `pick_place`,
+        /// `stack`, `drawer`, or a whole name such as `reach/red_disc`), for data and evaluation.
+        #[arg(long, value_delimiter = ',')]
+        tasks: Option<Vec<String>>,
+        /// Scene seeds of scripted data per task (default: 2 for --smoke, 8 otherwise).
+        #[arg(long)]
+        data_seeds: Option<u64>,
     },
 }
 
@@ -313,9 +320,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let summary = cli::eval::eval(&reg, &config, episodes, seed, control_hz, only.as_deref())?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Demo { smoke, out, seed, episodes, steps_scale } => {
+        Command::Demo { smoke, out, seed, episodes, steps_scale, tasks, data_seeds } => {
             let reg = builtin_registry()?;
-            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, steps_scale })?;
+            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, steps_scale, tasks, data_seeds })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
     }

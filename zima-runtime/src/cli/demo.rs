@@ -45,7 +45,24 @@ pub struct DemoOptions {
     pub episodes: usize,
     /// Multiply every stage's step count (longer runs).
     pub steps_scale: f64,
+    /// Only the task kinds whose names start with one of these (e.g. `reach`, `drawer`), for
+    /// data and evaluation; `None`: the smoke's or the full run's own lists.
+    pub tasks: Option<Vec<String>>,
+    /// Scene seeds of scripted data per task (`None`: 2 for the smoke, 8 for the full run).
+    pub data_seeds: Option<u64>,
 }
+
+impl DemoOptions {
+    /// Whether a task passes the `tasks` filter (a split prefix such as `unseen/` is ignored).
+    fn keeps(&self, task: &str) -> bool {
+        let kind = task.strip_prefix("unseen/").unwrap_or(task);
+        self.tasks.as_ref().is_none_or(|ks| ks.iter().any(|k| kind.starts_with(k.as_str())))
+    }
+}
+
+/// The models' size: `mini` (the `tiny` Slow with a Fast head as wide as it and one block per
+/// Slow layer; the tokenizer and text encoder are the `tiny` ones, the same widths).
+pub const MODEL_PRESET: &str = "mini";
 
 /// Stages of the full demo that are not part of this build yet.
 const PENDING: [(&str, &str); 0] = [];
@@ -62,8 +79,16 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         .iter()
         .filter_map(|kind| all_tasks.iter().find(|t| t.name.starts_with(kind)).cloned())
         .collect();
-    let (tasks, n_seeds) = if opts.smoke { (smoke, 2) } else { (all_tasks.clone(), 8) };
+    let (tasks, n_seeds) = match (&opts.tasks, opts.smoke) {
+        (Some(_), _) => (all_tasks.iter().filter(|t| opts.keeps(&t.name)).cloned().collect(), if opts.smoke { 2 } else { 8 }),
+        (None, true) => (smoke, 2),
+        (None, false) => (all_tasks.clone(), 8),
+    };
+    anyhow::ensure!(!tasks.is_empty(), "--tasks {:?} names no seen task kind", opts.tasks.as_deref().unwrap_or_default());
+    let n_seeds = opts.data_seeds.unwrap_or(n_seeds);
     let seeds = opts.seed..opts.seed + n_seeds;
+    // the robot section every stage and policy config of the run repeats
+    let emb_section = format!("[embodiment]\n{}", toml::to_string(params.table())?);
     let h = DEFAULT_HORIZON;
     // absolute: the stage configs written into the run folder name files by path
     std::fs::create_dir_all(opts.out.join("demo")).with_context(|| format!("creating {}", opts.out.display()))?;
@@ -159,8 +184,8 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     });
     let video = crate::datagen::generate_video_only(&tasks, opts.seed + 100..opts.seed + 100 + n_seeds, &run_dir.join("data_video"), zima_sim_tabletop::SimConfig::default())?;
     crate::say!("  video-only set: {} episodes without states or actions → {}", video.episodes, run_dir.join("data_video").display());
-    let stages = train_stages(registry, opts, &run_dir, &data.files, &video.files, &norm_path)?;
-    let eval = evaluate(registry, opts, &run_dir, &norm_path, emb.as_ref())?;
+    let stages = train_stages(registry, opts, &emb_section, &run_dir, &data.files, &video.files, &norm_path)?;
+    let eval = evaluate(registry, opts, &emb_section, &run_dir, &norm_path, emb.as_ref())?;
     if !PENDING.is_empty() {
         crate::say!("  not in this build yet:");
         for (stage, what) in PENDING {
@@ -177,15 +202,15 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     Ok(summary)
 }
 
-/// The model sections of the demo's configs: tiny preset, the causal VAE (at `tokenizer`: the
-/// tokenizer stage's output; `None`: random initialisation, the tokenizer stage's start), random
-/// byte text encoder.
-fn models(tokenizer: Option<&Path>) -> String {
+/// The model sections of the demo's configs: the robot (`embodiment`, the built-in config's
+/// section), tiny preset, the causal VAE (at `tokenizer`: the tokenizer stage's output; `None`:
+/// random initialisation, the tokenizer stage's start), random byte text encoder.
+fn models(embodiment: &str, tokenizer: Option<&Path>) -> String {
     let vae = match tokenizer {
         Some(p) => format!("checkpoint = \"{}\"", p.display()),
         None => "preset = \"tiny\"\nhidden = 32".to_string(),
     };
-    format!("[embodiment]\ncomponent = \"franka_droid\"\n\n[tokenizer]\ncomponent = \"causal-vae\"\n{vae}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n")
+    format!("{embodiment}\n[tokenizer]\ncomponent = \"causal-vae\"\n{vae}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n")
 }
 
 /// The tokenizer the demo's stages and policies use (written by its tokenizer stage).
@@ -201,6 +226,7 @@ fn quoted(files: &[PathBuf]) -> String {
 fn train_stages(
     registry: &Registry,
     opts: &DemoOptions,
+    embodiment: &str,
     run_dir: &Path,
     robot: &[PathBuf],
     video: &[PathBuf],
@@ -210,20 +236,20 @@ fn train_stages(
     let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (8, 8, 8, 8, 8, 2, 2) } else { (scale(200), scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
-        None => "[world_model]\ncomponent = \"slow-dit\"\npreset = \"tiny\"\nthreads = 2\n".to_string(),
+        None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{MODEL_PRESET}\"\nthreads = 2\n"),
     };
     let clip = "clip = { chunks = 2, frames_per_chunk = 8, horizon = 8, view = [16, 16] }";
     let mut reports = Vec::new();
     // the tokenizer first: the causal VAE by reconstruction on robot and video-only clips
     let text = format!(
         "# written by `zima demo`; run again with `zima train --config tokenizer.toml`\n[pipeline]\nname = \"demo-tokenizer\"\n\n{}\n[train]\nstage = \"tokenizer\"\nsteps = {st}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"tokenizer\"\nseed = {}\ntokenizer = {{ schedule = {{ kind = \"warmup_constant\", peak = 2e-3, warmup = 10 }} }}\ndata = [{{ files = [{}] }}, {{ files = [{}], video_only = true }}]\n{clip}\n",
-        models(None),
+        models(embodiment, None),
         opts.seed,
         quoted(robot),
         quoted(video)
     );
     reports.push(run_stage_file(registry, run_dir, "tokenizer", &text)?);
-    let models = models(Some(&tokenizer_path(run_dir)));
+    let models = models(embodiment, Some(&tokenizer_path(run_dir)));
     let models = models.as_str();
     let mut prev: Option<PathBuf> = None;
     let slow_stages: [(&str, &str, u64, &[PathBuf], bool); 3] =
@@ -300,6 +326,7 @@ fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -
 fn evaluate(
     registry: &Registry,
     opts: &DemoOptions,
+    embodiment: &str,
     run_dir: &Path,
     norm: &Path,
     emb: &dyn Embodiment,
@@ -309,6 +336,9 @@ fn evaluate(
     use crate::policy::{PipelinePolicy, SlowOnly};
     use std::sync::Arc;
     let pick = |all: Vec<zima_sim_tabletop::tasks::TaskSpec>, n: usize| -> Vec<_> {
+        if opts.tasks.is_some() {
+            return all.into_iter().filter(|t| opts.keeps(&t.name)).collect();
+        }
         let mut kinds = std::collections::BTreeSet::new();
         let mut out: Vec<_> = all.iter().filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string())).cloned().collect();
         out.truncate(n);
@@ -327,7 +357,7 @@ fn evaluate(
         ..Default::default()
     };
     let slow_ck = run_dir.join("stage3_post/slow.safetensors");
-    let models = models(Some(&tokenizer_path(run_dir)));
+    let models = models(embodiment, Some(&tokenizer_path(run_dir)));
     let policy_config = |name: &str, slow: &Path, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
         let text = format!(
             "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",

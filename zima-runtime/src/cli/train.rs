@@ -81,8 +81,8 @@ fn run(registry: &Registry, config: &Path, progress: bool, allow: impl Fn(Stage)
     };
     let mut datasets = Vec::new();
     for (i, d) in section.data.iter().enumerate() {
-        let files: Vec<_> = d.files.iter().map(|f| cfg.dir().join(f)).collect();
         let name = format!("data[{i}]");
+        let files = d.paths(cfg.dir()).with_context(|| format!("{}: [train] {name}", cfg.file))?;
         let ds = if d.video_only {
             let mut eps = Vec::new();
             for f in &files {

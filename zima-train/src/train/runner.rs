@@ -277,7 +277,8 @@ fn hundred() -> u64 {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataEntry {
-    /// MCAP files (relative to the config file).
+    /// MCAP files (relative to the config file). An entry with `*`, `?` or `[…]` is a glob
+    /// pattern (e.g. `"data/*.mcap"`), expanded in sorted order by [`DataEntry::paths`].
     pub files: Vec<String>,
     /// Mixing weight.
     #[serde(default = "unit")]
@@ -289,6 +290,35 @@ pub struct DataEntry {
 
 fn unit() -> f64 {
     1.0
+}
+
+impl DataEntry {
+    /// The files of this entry, relative to `dir` (the config file's folder), with glob patterns
+    /// expanded in sorted order. A pattern that matches no file, or is malformed, is an error
+    /// naming it; a plain name is passed through (a missing file is reported when it is opened).
+    pub fn paths(&self, dir: &std::path::Path) -> Result<Vec<PathBuf>, RunnerError> {
+        let mut out = Vec::new();
+        for f in &self.files {
+            let path = dir.join(f);
+            if !f.contains(['*', '?', '[']) {
+                out.push(path);
+                continue;
+            }
+            let pattern = path.to_string_lossy().into_owned();
+            let entries = glob::glob(&pattern)
+                .map_err(|e| RunnerError::Config(format!("data file pattern '{f}': {e}")))?;
+            let mut matched = Vec::new();
+            for e in entries {
+                matched.push(e.map_err(|e| RunnerError::Config(format!("data file pattern '{f}': {e}")))?);
+            }
+            if matched.is_empty() {
+                return Err(RunnerError::Config(format!("data file pattern '{f}' matches no file (in {})", dir.display())));
+            }
+            matched.sort();
+            out.extend(matched);
+        }
+        Ok(out)
+    }
 }
 
 /// What a run reports at the end (the JSON line of `zima train`).
