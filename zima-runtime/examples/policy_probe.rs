@@ -6,72 +6,93 @@
 //! `… <task> <seeds> closed <ticks>` instead runs the policy closed loop without the executor
 //! (a new chunk every `ticks` control steps, each model step held 2 ticks) and prints the
 //! closest horizontal distance to the first target disc and the TCP after each chunk.
-#![allow(clippy::unwrap_used, missing_docs)]
+#![allow(missing_docs)]
+use anyhow::{bail, Context};
 use zima_runtime::policy::{PipelinePolicy, PolicyInput};
-use zima_sim_tabletop::{tasks, Expert, SimConfig, TabletopSim};
+use zima_sim_tabletop::{tasks, Expert, SimConfig, SimObservation, TabletopSim};
 
-fn main() {
+const USAGE: &str = "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks>]";
+
+fn input(obs: &SimObservation) -> PolicyInput<'_> {
+    PolicyInput { images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(), state: &obs.state, prompt: &obs.instruction, stamp: obs.stamp }
+}
+
+fn arg<T: std::str::FromStr>(args: &[String], i: usize, name: &str, default: T) -> anyhow::Result<T> {
+    match args.get(i) {
+        Some(s) => s.parse().map_err(|_| anyhow::anyhow!("{name} must be a number, got '{s}' ({USAGE})")),
+        None => Ok(default),
+    }
+}
+
+fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let cfg = std::path::PathBuf::from(&args[1]);
-    let task = tasks::by_name(&args[2]).unwrap();
-    let seeds: u64 = args.get(3).map(|s| s.parse().unwrap()).unwrap_or(3);
-    let reg = zima_runtime::builtin_registry().unwrap();
-    let policy = PipelinePolicy::from_config(&reg, &cfg).unwrap();
-    let emb = policy.parts().embodiment.as_deref().unwrap();
-    let kin = emb.kinematics().unwrap();
-    let chain = kin.chains()[0].clone();
-    let tcp = |q: &[f64]| kin.fk(&chain, &q[..8]).unwrap().p;
+    let (Some(cfg), Some(task)) = (args.get(1), args.get(2)) else { bail!(USAGE) };
+    let task = tasks::by_name(task)?;
+    let seeds: u64 = arg(&args, 3, "seeds", 3)?;
+    let reg = zima_runtime::builtin_registry()?;
+    let policy = PipelinePolicy::from_config(&reg, std::path::Path::new(cfg))?;
+    let emb = policy.parts().embodiment.as_deref().context("the policy has no embodiment")?;
+    let kin = emb.kinematics().context("the embodiment has no kinematics")?;
+    let chain = kin.chains().first().cloned().context("the embodiment has no chain")?;
+    let d = emb.action_spec().len().max(1);
+    let tcp = |q: &[f64]| kin.fk(&chain, q).map(|p| p.p);
     if args.get(4).map(|s| s.as_str()) == Some("closed") {
-        let exec: usize = args.get(5).map(|s| s.parse().unwrap()).unwrap_or(8);
+        let exec: usize = arg(&args, 5, "ticks", 8)?;
         for seed in 0..seeds {
-            let mut sim = TabletopSim::new(SimConfig::default()).unwrap();
+            let mut sim = TabletopSim::new(SimConfig::default())?;
             sim.reset(&task, seed);
-            let goal = sim.world().targets[0].xy;
+            let goal = sim.world().targets.first().map(|t| t.xy).context("closed mode needs a task with a target disc (reach, push, place on target)")?;
             let mut best = f64::MAX;
             let mut ok = false;
             let mut trace = vec![];
             'ep: for _ in 0..12 {
-                let obs = sim.observe().unwrap();
-                let input = PolicyInput { images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(), state: &obs.state, prompt: &obs.instruction, stamp: obs.stamp };
-                let chunk = policy.act(&input).unwrap();
-                let steps: Vec<&[f64]> = chunk.chunks(8).collect();
+                let obs = sim.observe()?;
+                let chunk = policy.act(&input(&obs))?;
+                let steps: Vec<&[f64]> = chunk.chunks(d).collect();
+                if steps.is_empty() {
+                    bail!("the policy returned an empty chunk");
+                }
                 for t in 0..exec {
-                    let a = steps[(t / 2).min(steps.len() - 1)];
-                    let info = sim.step(a).unwrap();
+                    let info = sim.step(steps[(t / 2).min(steps.len() - 1)])?;
                     let p = sim.tcp().translation.vector;
                     best = best.min(((p.x - goal.x).powi(2) + (p.y - goal.y).powi(2)).sqrt());
-                    if info.done { ok = sim.success(); break 'ep; }
+                    if info.done {
+                        ok = sim.success();
+                        break 'ep;
+                    }
                 }
                 let p = sim.tcp().translation.vector;
                 trace.push(format!("[{:.2} {:.2} {:.2}]", p.x, p.y, p.z));
             }
             println!("seed {seed}: success {ok}, goal ({:.3},{:.3}), closest xy {:.3}; trace {}", goal.x, goal.y, best, trace.join(" "));
         }
-        return;
+        return Ok(());
     }
     for seed in 0..seeds {
-        let mut sim = TabletopSim::new(SimConfig::default()).unwrap();
+        let mut sim = TabletopSim::new(SimConfig::default())?;
         sim.reset(&task, seed);
-        let obs = sim.observe().unwrap();
-        let input = PolicyInput { images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(), state: &obs.state, prompt: &obs.instruction, stamp: obs.stamp };
-        let chunk = policy.act(&input).unwrap();
-        let d = 8;
-        let mut ex = TabletopSim::new(SimConfig::default()).unwrap();
+        let obs = sim.observe()?;
+        let chunk = policy.act(&input(&obs))?;
+        let mut ex = TabletopSim::new(SimConfig::default())?;
         ex.reset(&task, seed);
         let mut expert = Expert::new();
         let mut ex_tcp = vec![];
         for _ in 0..40 {
-            let a = expert.act(&ex).unwrap();
-            ex.step(&a).unwrap();
+            let a = expert.act(&ex)?;
+            ex.step(&a)?;
             ex_tcp.push(ex.tcp().translation.vector);
         }
         let t: Vec<String> = sim.world().targets.iter().map(|t| format!("{:?}({:.3},{:.3})", t.colour, t.xy.x, t.xy.y)).collect();
-        println!("seed {seed}: '{}' targets {t:?} start tcp {:.3?}", obs.instruction, tcp(&obs.state).as_slice());
+        let start = tcp(&obs.state)?;
+        println!("seed {seed}: '{}' targets {t:?} start tcp [{:.3} {:.3} {:.3}]", obs.instruction, start.x, start.y, start.z);
         for (k, step) in chunk.chunks(d).enumerate() {
-            let p = tcp(step);
-            let e = ex_tcp[(2 * (k + 1) - 1).min(ex_tcp.len() - 1)];
-            println!("  k{k}: policy tcp [{:.3} {:.3} {:.3}] grip {:.2} | expert tick {} [{:.3} {:.3} {:.3}]  dq0 {:.3}", p.x, p.y, p.z, step[7], 2 * (k + 1), e.x, e.y, e.z, step[0] - obs.state[0]);
+            let p = tcp(step)?;
+            let e = ex_tcp[(2 * k + 1).min(ex_tcp.len() - 1)];
+            let grip = step.last().copied().unwrap_or(f64::NAN);
+            println!("  k{k}: policy tcp [{:.3} {:.3} {:.3}] grip {grip:.2} | expert tick {} [{:.3} {:.3} {:.3}]  dq0 {:.3}", p.x, p.y, p.z, 2 * (k + 1), e.x, e.y, e.z, step[0] - obs.state[0]);
         }
-        println!("  expert end tick 40 [{:.3} {:.3} {:.3}]", ex_tcp[39].x, ex_tcp[39].y, ex_tcp[39].z);
+        let e = ex_tcp[ex_tcp.len() - 1];
+        println!("  expert end tick 40 [{:.3} {:.3} {:.3}]", e.x, e.y, e.z);
     }
+    Ok(())
 }
