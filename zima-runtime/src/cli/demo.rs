@@ -79,13 +79,13 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         .iter()
         .filter_map(|kind| all_tasks.iter().find(|t| t.name.starts_with(kind)).cloned())
         .collect();
-    let (tasks, n_seeds) = match (&opts.tasks, opts.smoke) {
-        (Some(_), _) => (all_tasks.iter().filter(|t| opts.keeps(&t.name)).cloned().collect(), if opts.smoke { 2 } else { 8 }),
-        (None, true) => (smoke, 2),
-        (None, false) => (all_tasks.clone(), 8),
+    let tasks: Vec<_> = match (&opts.tasks, opts.smoke) {
+        (Some(_), _) => all_tasks.iter().filter(|t| opts.keeps(&t.name)).cloned().collect(),
+        (None, true) => smoke,
+        (None, false) => all_tasks.clone(),
     };
     anyhow::ensure!(!tasks.is_empty(), "--tasks {:?} names no seen task kind", opts.tasks.as_deref().unwrap_or_default());
-    let n_seeds = opts.data_seeds.unwrap_or(n_seeds);
+    let n_seeds = opts.data_seeds.unwrap_or(if opts.smoke { 2 } else { 8 });
     let seeds = opts.seed..opts.seed + n_seeds;
     // the robot section every stage and policy config of the run repeats
     let emb_section = format!("[embodiment]\n{}", toml::to_string(params.table())?);
@@ -203,8 +203,8 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
 }
 
 /// The model sections of the demo's configs: the robot (`embodiment`, the built-in config's
-/// section), tiny preset, the causal VAE (at `tokenizer`: the tokenizer stage's output; `None`:
-/// random initialisation, the tokenizer stage's start), random byte text encoder.
+/// section), the causal VAE (at `tokenizer`: the tokenizer stage's output; `None`:
+/// random initialisation, the tokenizer stage's start; `tiny` widths), random byte text encoder.
 fn models(embodiment: &str, tokenizer: Option<&Path>) -> String {
     let vae = match tokenizer {
         Some(p) => format!("checkpoint = \"{}\"", p.display()),
