@@ -358,15 +358,20 @@ impl Config {
         }
     }
 
-    /// The demo's size: [`Config::tiny`]'s Slow and geometry with a Fast head as wide as the Slow
-    /// and one block per Slow layer (32 wide, 2 layers, FFN 64; guidance from both Slow layers).
+    /// The demo's size: [`Config::tiny`]'s Slow with a Fast head as wide as the Slow and one
+    /// block per Slow layer (32 wide, 2 layers, FFN 64; guidance from both Slow layers), on
+    /// 32×32 views at tokenizer stride 4×4×4 (4×4 tokens per view and latent frame).
     /// The `tiny` Fast (16 × 1) does not fit the demo's action flow (its loss stalls near 0.2
-    /// where the Slow's reaches 0.08); this one costs about 4× the tiny Fast step.
+    /// where the Slow's reaches 0.08), and `tiny`'s 16×16 views at stride 8 give one token per
+    /// view: a 4 cm target disc is about a pixel, and the reach policies never found it.
     pub fn mini() -> Self {
         let mut c = Self::tiny();
         c.name = "mini".into();
         c.fast = DitConfig { dim: 32, heads: 2, layers: 2, ffn_dim: 64, ..c.fast };
         c.guidance_layers = 2;
+        c.video.view_height = 32;
+        c.video.view_width = 32;
+        c.video.stride = [4, 4, 4];
         c
     }
 

@@ -666,4 +666,12 @@ fn cached_sampling_equals_the_full_pass() {
             assert!(d < 1e-4, "Fast step {k} slot {i} differs by {d}");
         }
     }
+    // the head keeps the instruction's cross-attention K/V: a new instruction is not served
+    // the previous one's, and the first one again gives the same chunk bit for bit
+    let other_txt = Array::new(txt.shape().to_vec(), txt.data().iter().map(|v| -v).collect()).unwrap();
+    let other = fast.predict(&FastRequest { text: &other_txt, ..freq.clone() }, &sched).unwrap();
+    let moved = (1..h).flat_map(|k| st.mask.indices().map(move |i| (k, i))).map(|(k, i)| (other.step(k)[i] - chunk.step(k)[i]).abs()).fold(0.0f32, f32::max);
+    assert!(moved > 1e-5, "another instruction gave the same chunk (max difference {moved})");
+    let again = fast.predict(&freq, &sched).unwrap();
+    assert_eq!(again, chunk, "the same request after another instruction changed the chunk");
 }

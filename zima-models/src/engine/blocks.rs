@@ -81,6 +81,9 @@ pub trait ForwardOps {
     }
 }
 
+/// Rows from which [`ForwardOps::linear3`] on the CPU tape fuses q/k/v into one GEMM.
+const FUSE_QKV_MIN_ROWS: usize = 128;
+
 impl ForwardOps for Graph {
     fn param(&mut self, store: &ParamStore, id: ParamId) -> Result<Var> {
         Graph::param(self, store, id)
@@ -145,7 +148,20 @@ impl ForwardOps for Graph {
         Graph::embedding(self, table, ids, ids_shape)
     }
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
-        // one [N, 3·Dout] GEMM instead of three [N, Dout] ones (weights concatenated per call)
+        // one [N, 3·Dout] GEMM instead of three [N, Dout] ones; the weights are concatenated
+        // per call, which costs about as much as the GEMM itself below ~128 rows (a Fast step's
+        // 24–73 tokens), so short inputs take three plain linears
+        let rows = {
+            let s = self.value(x)?.shape();
+            s.iter().product::<usize>() / s.last().copied().unwrap_or(1).max(1)
+        };
+        if rows < FUSE_QKV_MIN_ROWS {
+            return Ok([
+                Graph::linear(self, x, w[0], Some(b[0]))?,
+                Graph::linear(self, x, w[1], Some(b[1]))?,
+                Graph::linear(self, x, w[2], Some(b[2]))?,
+            ]);
+        }
         let douts: Vec<usize> = w
             .iter()
             .map(|v| {
@@ -274,6 +290,21 @@ pub struct BlockOutput {
     pub v: Var,
 }
 
+/// Where a block's cross-attention keys/values come from.
+#[derive(Clone, Copy, Debug)]
+pub enum Cross {
+    /// Projected from the context `[B, Tc, C]` in the block ([`DitBlock::cross_kv`]).
+    Context(Var),
+    /// Given, as [`DitBlock::cross_kv`] returned them for the same context (a cache: the text
+    /// of a prompt is the same for every step of a rollout and every chunk of an episode).
+    Cached {
+        /// Keys after `norm_k` `[B, Tc, D]`.
+        k: Var,
+        /// Values `[B, Tc, D]`.
+        v: Var,
+    },
+}
+
 /// Masks and positions shared by every block of a forward pass.
 #[derive(Clone, Debug)]
 pub struct BlockInputs<'a> {
@@ -365,7 +396,19 @@ impl DitBlock {
         context: Var,
         inp: &BlockInputs<'_>,
     ) -> Result<Var> {
-        Ok(self.forward_ext(g, store, x, e, context, inp, None)?.x)
+        Ok(self.forward_ext(g, store, x, e, Cross::Context(context), inp, None)?.x)
+    }
+
+    /// The cross-attention keys (after `norm_k`) and values of a context.
+    ///
+    /// # Shapes
+    /// `context: [B, Tc, C]` → `([B, Tc, D], [B, Tc, D])`.
+    pub fn cross_kv<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, context: Var) -> Result<(Var, Var)> {
+        let k = self.ca[1].forward(g, store, context)?;
+        let wk = g.param(store, self.ca_norm_k)?;
+        let k = g.rms_norm(k, Some(wk), self.cfg.eps)?;
+        let v = self.ca[2].forward(g, store, context)?;
+        Ok((k, v))
     }
 
     /// Run the block with optional extra self-attention keys/values and return its own K/V.
@@ -386,7 +429,7 @@ impl DitBlock {
         store: &ParamStore,
         x: Var,
         e: Var,
-        context: Var,
+        cross: Cross,
         inp: &BlockInputs<'_>,
         extra: Option<(Var, Var)>,
     ) -> Result<BlockOutput> {
@@ -447,10 +490,10 @@ impl DitBlock {
         let q = self.ca[0].forward(g, store, c)?;
         let wq = g.param(store, self.ca_norm_q)?;
         let q = g.rms_norm(q, Some(wq), eps)?;
-        let k = self.ca[1].forward(g, store, context)?;
-        let wk = g.param(store, self.ca_norm_k)?;
-        let k = g.rms_norm(k, Some(wk), eps)?;
-        let v = self.ca[2].forward(g, store, context)?;
+        let (k, v) = match cross {
+            Cross::Context(context) => self.cross_kv(g, store, context)?,
+            Cross::Cached { k, v } => (k, v),
+        };
         let a = g.attention(q, k, v, h, inp.cross_mask, None)?;
         let y = self.ca[3].forward(g, store, a)?;
         let x = g.add(x, y)?;

@@ -400,6 +400,27 @@ pub(crate) fn rows_per_task(rows: usize, width: usize) -> usize {
 mod tests {
     use super::*;
 
+    #[test]
+    fn vectorised_reductions_match_plain_loops() {
+        for n in [0usize, 1, 7, 8, 9, 31, 128, 133] {
+            let x: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.37).collect();
+            let plain: f32 = x.iter().map(|v| v - 0.5).sum();
+            assert!((simd::sum_shifted(&x, 0.5, false) - plain).abs() <= 1e-4 * (1.0 + plain.abs()), "n = {n}");
+            let sq: f32 = x.iter().map(|v| (v - 0.5) * (v - 0.5)).sum();
+            assert!((simd::sum_shifted(&x, 0.5, true) - sq).abs() <= 1e-4 * (1.0 + sq), "n = {n}");
+            let mut ok = x.clone();
+            ok.extend([f32::MAX, -f32::MAX, -0.0, f32::MIN_POSITIVE / 4.0]);
+            assert!(simd::all_finite(&ok), "n = {n}");
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                for at in 0..ok.len() {
+                    let mut y = ok.clone();
+                    y[at] = bad;
+                    assert!(!simd::all_finite(&y), "{bad} at {at} of {} missed", y.len());
+                }
+            }
+        }
+    }
+
     fn naive(a: &MatView<'_>, b: &MatView<'_>) -> Vec<f32> {
         let (m, k) = a.dims();
         let (_, n) = b.dims();
@@ -516,8 +537,51 @@ pub mod simd {
         m
     }
 
+    #[inline(always)]
+    fn sum_body(row: &[f32], shift: f32, square: bool) -> f32 {
+        // 8 independent partial sums (a single running sum is a loop-carried dependency that
+        // keeps LLVM from vectorising the reduction)
+        let mut acc = [0.0f32; 8];
+        let chunks = row.chunks_exact(8);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for (a, v) in acc.iter_mut().zip(c) {
+                let d = *v - shift;
+                *a += if square { d * d } else { d };
+            }
+        }
+        let mut s = 0.0f32;
+        for v in rest {
+            let d = *v - shift;
+            s += if square { d * d } else { d };
+        }
+        acc.iter().sum::<f32>() + s
+    }
+
+    #[inline(always)]
+    fn finite_body(x: &[f32]) -> bool {
+        // x·0 is ±0 for a finite x and NaN for ±∞ or NaN; no early exit, so it vectorises
+        let mut acc = [0.0f32; 8];
+        let chunks = x.chunks_exact(8);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for (a, v) in acc.iter_mut().zip(c) {
+                *a += *v * 0.0;
+            }
+        }
+        acc.iter().chain(rest).all(|v| *v * 0.0 == 0.0)
+    }
+
     #[cfg(target_arch = "x86_64")]
     mod x86 {
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) unsafe fn finite_256(x: &[f32]) -> bool {
+            super::finite_body(x)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) unsafe fn sum_256(row: &[f32], shift: f32, square: bool) -> f32 {
+            super::sum_body(row, shift, square)
+        }
         #[target_feature(enable = "avx2,fma")]
         pub(super) unsafe fn max_256(row: &[f32]) -> f32 {
             super::max_body(row)
@@ -565,6 +629,33 @@ pub mod simd {
             }
         }
         map2_body(out, x, y, &f)
+    }
+
+    /// `Σ (row[i] − shift)` (`square = false`) or `Σ (row[i] − shift)²` (`square = true`), in
+    /// eight interleaved partial sums (the order differs from a left-to-right sum by rounding).
+    #[inline]
+    pub fn sum_shifted(row: &[f32], shift: f32, square: bool) -> f32 {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                return unsafe { x86::sum_256(row, shift, square) };
+            }
+        }
+        sum_body(row, shift, square)
+    }
+
+    /// Whether every element is finite (no NaN, no ±∞).
+    #[inline]
+    pub fn all_finite(x: &[f32]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                return unsafe { x86::finite_256(x) };
+            }
+        }
+        finite_body(x)
     }
 
     /// Largest element (−∞ for an empty row; NaNs are skipped).

@@ -539,7 +539,12 @@ impl Tensor {
 
     /// First non-finite element, if any (index in logical order).
     pub fn find_non_finite(&self) -> Option<usize> {
-        self.to_vec().iter().position(|v| !v.is_finite())
+        match self.as_slice() {
+            // contiguous: a vectorised scan first (the common, all-finite case), no copy
+            Some(s) if super::cpu::simd::all_finite(s) => None,
+            Some(s) => s.iter().position(|v| !v.is_finite()),
+            None => self.to_vec().iter().position(|v| !v.is_finite()),
+        }
     }
 
     /// Error naming `name` if any element is NaN or infinite.

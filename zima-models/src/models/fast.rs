@@ -250,6 +250,7 @@ impl FastDit {
             action: Some(inp.action.clone()),
             timesteps: inp.timesteps,
             text: inp.text.clone(),
+            text_kv: None,
             rope: &rope,
             self_mask: &mask,
         };
@@ -320,6 +321,23 @@ pub struct FastActionHead {
     cpu: Cpu,
     adapted: std::sync::Mutex<Option<AdaptedCache>>,
     plan: std::sync::Mutex<Option<std::sync::Arc<ChunkPlan>>>,
+    text_kv: std::sync::Mutex<Option<(u64, TextKv)>>,
+}
+
+/// Every block's cross-attention `(K, V)` `[1, L, Df]` of one instruction.
+type TextKv = std::sync::Arc<Vec<(Tensor, Tensor)>>;
+
+/// Identity of a text-feature tensor (its shape and every value).
+fn text_key(t: &Tensor) -> u64 {
+    let mut h: u64 = 0x2545_f491_4f6c_dd1d;
+    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x51_7cc1_b727_220a_95);
+    for d in t.shape() {
+        mix(*d as u64);
+    }
+    for x in t.as_slice().unwrap_or(&[]) {
+        mix(x.to_bits() as u64);
+    }
+    h
 }
 
 /// Per layer `(K rotated, V)` `[1, Tg, Df]` of one Slow step, adapted to Fast's head space.
@@ -376,12 +394,37 @@ impl FastActionHead {
             cpu: Cpu::new(threads),
             adapted: std::sync::Mutex::new(None),
             plan: std::sync::Mutex::new(None),
+            text_kv: std::sync::Mutex::new(None),
         }
     }
 
     /// The network.
     pub fn dit(&self) -> &FastDit {
         &self.dit
+    }
+
+    /// The cross-attention K/V of an instruction's features `[1, L, Ct]`, from the cache (the
+    /// last instruction seen) or computed.
+    fn text_kv(&self, text: &Tensor) -> Result<TextKv> {
+        let key = text_key(&text.contiguous());
+        let mut guard = self
+            .text_kv
+            .lock()
+            .map_err(|_| invalid("FastActionHead", "the text cache lock is poisoned"))?;
+        if let Some((k, kv)) = guard.as_ref() {
+            if *k == key {
+                return Ok(kv.clone());
+            }
+        }
+        let mut g = Graph::no_grad(&self.cpu);
+        let vars = self.dit.tower.text_kv(&mut g, &self.dit.store, text)?;
+        let kv = std::sync::Arc::new(
+            vars.into_iter()
+                .map(|(k, v)| Ok((g.value(k)?.clone(), g.value(v)?.clone())))
+                .collect::<Result<Vec<_>>>()?,
+        );
+        *guard = Some((key, kv.clone()));
+        Ok(kv)
     }
 
     /// The adapted guidance of Slow step `j` of `gd`, from the cache or computed.
@@ -576,9 +619,11 @@ impl ActionHead for FastActionHead {
             }
         }
         let plan = self.plan(&view_valid, req.guidance).map_err(|e| backend_err(&self.name, e))?;
+        let text_kv = self.text_kv(&hr.text).map_err(|e| backend_err(&self.name, e))?;
         let mut chunk = FastChunk {
             head: self,
             hr: &hr,
+            text_kv: &text_kv,
             guidance: req.guidance,
             key: req.guidance.map(guidance_key),
             plan: &plan,
@@ -692,6 +737,7 @@ impl FastActionHead {
 struct FastChunk<'a> {
     head: &'a FastActionHead,
     hr: &'a HeadRequest,
+    text_kv: &'a [(Tensor, Tensor)],
     guidance: Option<&'a Guidance>,
     key: Option<u64>,
     plan: &'a ChunkPlan,
@@ -735,6 +781,7 @@ impl FastChunk<'_> {
                 action: Some(action),
                 timesteps: &ts,
                 text: self.hr.text.clone(),
+                text_kv: Some(self.text_kv),
                 rope: &self.plan.full_rope,
                 self_mask: &self.plan.full_mask,
             };
@@ -774,6 +821,7 @@ impl FastChunk<'_> {
             action: Some(action),
             timesteps: &ts,
             text: self.hr.text.clone(),
+            text_kv: Some(self.text_kv),
             rope: &self.plan.dynamic_rope,
             self_mask: &self.plan.dynamic_mask,
         };

@@ -217,6 +217,7 @@ impl SlowDit {
             action: inp.action.clone(),
             timesteps: inp.timesteps,
             text: inp.text.clone(),
+            text_kv: None,
             rope,
             self_mask: mask,
         };

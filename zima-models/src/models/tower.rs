@@ -9,7 +9,7 @@
 
 use crate::config::DitConfig;
 use crate::engine::blocks::{
-    BlockInputs, DitBlock, DitBlockConfig, ForwardOps, Mlp, ModulatedHead, TimeEmbedding,
+    BlockInputs, Cross, DitBlock, DitBlockConfig, ForwardOps, Mlp, ModulatedHead, TimeEmbedding,
 };
 use crate::engine::error::shape_err;
 use crate::engine::{AttnMask, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
@@ -50,6 +50,9 @@ pub struct TowerInputs<'a> {
     pub timesteps: &'a [f32],
     /// `[B, L, Ct]` text features (before `text_embedding`).
     pub text: Tensor,
+    /// Every block's cross-attention K/V of `text`, as [`DitTower::text_kv`] computed them
+    /// (then the text is not embedded again); `None`: computed in the pass.
+    pub text_kv: Option<&'a [(Tensor, Tensor)]>,
     /// RoPE tables of the `T` tokens.
     pub rope: &'a Rope3d,
     /// Self-attention mask over `[T, T + Te]` (Te extra keys per layer, if any).
@@ -224,8 +227,20 @@ impl DitTower {
         } else {
             g.concat(&parts, 1)?
         };
-        let text = g.constant("text", inp.text.clone())?;
-        let ctx = self.text.forward(g, store, text)?;
+        let cross: Vec<Cross> = match inp.text_kv {
+            Some(kv) if kv.len() == self.blocks.len() => kv
+                .iter()
+                .map(|(k, v)| Ok(Cross::Cached { k: g.constant("text_k", k.clone())?, v: g.constant("text_v", v.clone())? }))
+                .collect::<Result<_>>()?,
+            Some(kv) => {
+                return Err(shape_err("DitTower", "text_kv", format!("{} blocks", self.blocks.len()), &[kv.len()]));
+            }
+            None => {
+                let text = g.constant("text", inp.text.clone())?;
+                let ctx = self.text.forward(g, store, text)?;
+                vec![Cross::Context(ctx); self.blocks.len()]
+            }
+        };
         let (e, e6) = self.time.forward(g, store, inp.timesteps, b, t_all)?;
         let bi = BlockInputs {
             rope: inp.rope,
@@ -235,7 +250,7 @@ impl DitTower {
         let mut kv = Vec::with_capacity(export.layers);
         for (l, blk) in self.blocks.iter().enumerate() {
             let ex = extra.get(l).copied().flatten();
-            let out = blk.forward_ext(g, store, x, e6, ctx, &bi, ex)?;
+            let out = blk.forward_ext(g, store, x, e6, cross[l], &bi, ex)?;
             if l < export.layers && !export.runs.is_empty() {
                 let k = gather(g, out.k, &export.runs)?;
                 let v = gather(g, out.v, &export.runs)?;
@@ -244,6 +259,17 @@ impl DitTower {
             x = out.x;
         }
         Ok(TowerOutput { h: x, e, kv })
+    }
+
+    /// Every block's cross-attention keys/values of `text` `[B, L, Ct]` (the text embedding,
+    /// then each block's projections): pass them as [`TowerInputs::text_kv`] to reuse them.
+    pub fn text_kv<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, text: &Tensor) -> Result<Vec<(Var, Var)>> {
+        if text.shape().len() != 3 || text.shape()[2] != self.cfg.text_dim {
+            return Err(shape_err("DitTower", "text", format!("[B, L, {}]", self.cfg.text_dim), text.shape()));
+        }
+        let t = g.constant("text", text.clone())?;
+        let ctx = self.text.forward(g, store, t)?;
+        self.blocks.iter().map(|b| b.cross_kv(g, store, ctx)).collect()
     }
 
     /// The action head on the action rows of a tower output: `[B, Na, A]` velocities.

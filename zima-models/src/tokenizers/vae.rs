@@ -1,7 +1,7 @@
 //! `CausalVae`: a small learned causal video autoencoder on the engine's autodiff tape.
 //!
 //! Legend: `B` batch, `T` pixel frames, `T' = 1 + (T − 1)/st` latent frames, `H×W` pixels,
-//! `s` spatial stride (8 or 16), `h = H/s`, `w = W/s`, `N = h·w` latent cells per frame,
+//! `s` spatial stride (4, 8 or 16), `h = H/s`, `w = W/s`, `N = h·w` latent cells per frame,
 //! `P = 3·st·s·s` values of one space-time patch, `D` hidden width, `K` causal temporal kernel
 //! (latent frames seen by one mixing step), `F = 2·D` mixing MLP width, `C` latent channels.
 //!
@@ -67,7 +67,7 @@ pub const VAE_FORMAT: &str = "zima.causal_vae.v1";
 pub struct VaeConfig {
     /// Temporal stride `st` (4 in the presets; any value ≥ 1 works).
     pub temporal_stride: usize,
-    /// Spatial stride `s` in both directions: 8 or 16.
+    /// Spatial stride `s` in both directions: 4, 8 or 16.
     pub spatial_stride: usize,
     /// Latent channels `C`.
     pub latent_channels: usize,
@@ -106,7 +106,7 @@ impl VaeConfig {
     }
 
     /// The strides and latent channels of a model's [`VideoConfig`] with the given hidden
-    /// width and `K = 3`. Errors unless the spatial strides are equal and 8 or 16.
+    /// width and `K = 3`. Errors unless the spatial strides are equal and 4, 8 or 16.
     pub fn for_video(video: &VideoConfig, hidden: usize) -> Result<Self, ModelError> {
         let [st, sh, sw] = video.stride;
         if sh != sw {
@@ -148,8 +148,8 @@ impl VaeConfig {
                 return Err(bad(k, "a positive integer", "0".into()));
             }
         }
-        if self.spatial_stride != 8 && self.spatial_stride != 16 {
-            return Err(bad("spatial_stride", "8 or 16", self.spatial_stride.to_string()));
+        if ![4, 8, 16].contains(&self.spatial_stride) {
+            return Err(bad("spatial_stride", "4, 8 or 16", self.spatial_stride.to_string()));
         }
         if !(self.eps.is_finite() && self.eps > 0.0) {
             return Err(bad("eps", "a positive finite number", self.eps.to_string()));

@@ -61,8 +61,15 @@ impl DemoOptions {
 }
 
 /// The models' size: `mini` (the `tiny` Slow with a Fast head as wide as it and one block per
-/// Slow layer; the tokenizer and text encoder are the `tiny` ones, the same widths).
+/// Slow layer, 32×32 views at tokenizer stride 4; the text encoder is the `tiny` one, the same
+/// width).
 pub const MODEL_PRESET: &str = "mini";
+
+/// The view size of [`MODEL_PRESET`] (the clips' and the policies' canvas rows).
+fn view_size() -> anyhow::Result<[usize; 2]> {
+    let v = zima_models::config::Config::preset(MODEL_PRESET)?.video;
+    Ok([v.view_height, v.view_width])
+}
 
 /// Stages of the full demo that are not part of this build yet.
 const PENDING: [(&str, &str); 0] = [];
@@ -208,7 +215,7 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
 fn models(embodiment: &str, tokenizer: Option<&Path>) -> String {
     let vae = match tokenizer {
         Some(p) => format!("checkpoint = \"{}\"", p.display()),
-        None => "preset = \"tiny\"\nhidden = 32".to_string(),
+        None => format!("preset = \"{MODEL_PRESET}\"\nhidden = 32"),
     };
     format!("{embodiment}\n[tokenizer]\ncomponent = \"causal-vae\"\n{vae}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n")
 }
@@ -238,7 +245,8 @@ fn train_stages(
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
         None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{MODEL_PRESET}\"\nthreads = 2\n"),
     };
-    let clip = "clip = { chunks = 2, frames_per_chunk = 8, horizon = 8, view = [16, 16] }";
+    let [vh, vw] = view_size()?;
+    let clip = format!("clip = {{ chunks = 2, frames_per_chunk = 8, horizon = 8, view = [{vh}, {vw}] }}");
     let mut reports = Vec::new();
     // the tokenizer first: the causal VAE by reconstruction on robot and video-only clips
     let text = format!(
@@ -358,9 +366,10 @@ fn evaluate(
     };
     let slow_ck = run_dir.join("stage3_post/slow.safetensors");
     let models = models(embodiment, Some(&tokenizer_path(run_dir)));
+    let [vh, vw] = view_size()?;
     let policy_config = |name: &str, slow: &Path, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
         let text = format!(
-            "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [16, 16]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",
+            "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [{vh}, {vw}]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",
             slow.display(),
             fast.display(),
             norm.display(),

@@ -288,10 +288,25 @@ impl Problem<'_> {
         MatView::strided(&data[start..end], n, self.dh, w)
     }
     fn apply_mask(&self, s: &mut [f32], i0: usize, mq: usize, j0: usize, nk: usize) {
-        for i in 0..mq {
-            for j in 0..nk {
-                if !self.mask.allowed(i0 + i, j0 + j) {
-                    s[i * nk + j] = f32::NEG_INFINITY;
+        // one row of the mask at a time (the per-element `allowed` match is 4% of a Fast chunk)
+        for (i, row) in s.chunks_exact_mut(nk).take(mq).enumerate() {
+            match self.mask {
+                AttnMask::None => {}
+                AttnMask::Dense { tk, allowed, .. } => {
+                    let start = (i0 + i) * tk + j0;
+                    for (v, ok) in row.iter_mut().zip(&allowed[start..start + nk]) {
+                        if !ok {
+                            *v = f32::NEG_INFINITY;
+                        }
+                    }
+                }
+                AttnMask::Groups { q_group, k_group, groups, table } => {
+                    let t = &table[q_group[i0 + i] as usize * groups..][..*groups];
+                    for (v, kg) in row.iter_mut().zip(&k_group[j0..j0 + nk]) {
+                        if !t[*kg as usize] {
+                            *v = f32::NEG_INFINITY;
+                        }
+                    }
                 }
             }
         }

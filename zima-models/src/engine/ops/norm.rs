@@ -4,6 +4,7 @@
 //! one reciprocal std per row (O(N)), backward recomputes the normalised row.
 
 use super::par_rows;
+use crate::engine::cpu::simd;
 use crate::engine::autodiff::{Graph, Var};
 use crate::engine::error::{shape_err, Result};
 use crate::engine::tensor::Tensor;
@@ -73,11 +74,11 @@ impl Graph {
         par_rows(&mut stats, 2, |r, st| {
             let row = &xs[r * d..(r + 1) * d];
             let mean = if center {
-                row.iter().sum::<f32>() / d as f32
+                simd::sum_shifted(row, 0.0, false) / d as f32
             } else {
                 0.0
             };
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let var = simd::sum_shifted(row, mean, true) / d as f32;
             st[0] = mean;
             st[1] = 1.0 / (var + eps).sqrt();
         });
@@ -86,18 +87,31 @@ impl Graph {
             let ws = tw.as_ref().and_then(|t| t.as_slice());
             let bs = tb.as_ref().and_then(|t| t.as_slice());
             let st = &stats;
+            // one loop per affine form, so each is a plain vectorisable map
             par_rows(&mut out, d, |r, o| {
                 let row = &xs[r * d..(r + 1) * d];
                 let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
-                for j in 0..d {
-                    let mut v = (row[j] - mean) * rstd;
-                    if let Some(ws) = ws {
-                        v *= ws[j];
+                match (ws, bs) {
+                    (Some(ws), Some(bs)) => {
+                        for (((o, x), w), b) in o.iter_mut().zip(row).zip(ws).zip(bs) {
+                            *o = (x - mean) * rstd * w + b;
+                        }
                     }
-                    if let Some(bs) = bs {
-                        v += bs[j];
+                    (Some(ws), None) => {
+                        for ((o, x), w) in o.iter_mut().zip(row).zip(ws) {
+                            *o = (x - mean) * rstd * w;
+                        }
                     }
-                    o[j] = v;
+                    (None, Some(bs)) => {
+                        for ((o, x), b) in o.iter_mut().zip(row).zip(bs) {
+                            *o = (x - mean) * rstd + b;
+                        }
+                    }
+                    (None, None) => {
+                        for (o, x) in o.iter_mut().zip(row) {
+                            *o = (x - mean) * rstd;
+                        }
+                    }
                 }
             });
         }
