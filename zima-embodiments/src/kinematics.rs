@@ -293,16 +293,30 @@ impl Chain {
                 let (ep, er) = pose_error(target, &t);
                 Ok((q, ep, er))
             }
-            Err(EmbodimentsError::IkFailed { .. }) => {
-                // Re-run the first attempt to return its end point (cheap and deterministic).
-                let all = vec![true; self.dof()];
-                let mut q = seed.to_vec();
-                self.clamp(&mut q);
-                let (ep, er, q, _) = self.ik_attempt(target, q, free.unwrap_or(&all), opts);
-                Ok((q, ep, er))
-            }
+            // the first attempt's end point (cheap and deterministic)
+            Err(EmbodimentsError::IkFailed { .. }) => self.ik_near(target, seed, free, opts),
             Err(e) => Err(e),
         }
+    }
+
+    /// One damped least-squares descent from `seed`, no restarts: the end point and its
+    /// position/rotation errors, converged or not. For following a trajectory (decoding a chunk
+    /// of predicted poses step by step): a restart from another seed can land on another branch
+    /// of a redundant arm's solutions, a jump of several radians between consecutive steps,
+    /// where this stays next to the seed and, for a pose out of reach, stops at the closest
+    /// point the descent finds.
+    pub fn ik_near(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
+        self.check(seed)?;
+        let n = self.dof();
+        let all = vec![true; n];
+        let free = free.unwrap_or(&all);
+        if free.len() != n {
+            return Err(EmbodimentsError::Length { what: "IK free mask", expected: n, got: free.len() });
+        }
+        let mut q = seed.to_vec();
+        self.clamp(&mut q);
+        let (ep, er, q, _) = self.ik_attempt(target, q, free, opts);
+        Ok((q, ep, er))
     }
 
     fn ik_attempt(&self, target: &Isometry3<f64>, mut q: Vec<f64>, free: &[bool], opts: &IkOptions) -> (f64, f64, Vec<f64>, usize) {

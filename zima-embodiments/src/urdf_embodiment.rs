@@ -340,7 +340,8 @@ impl UrdfEmbodiment {
         let q = if strict {
             a.chain.ik(target, &seed, Some(&a.free), &self.ik)?
         } else {
-            a.chain.ik_best_effort(target, &seed, Some(&a.free), &self.ik)?.0
+            // following a trajectory: stay on the seed's branch (no restarts)
+            a.chain.ik_near(target, &seed, Some(&a.free), &self.ik)?.0
         };
         for (k, s) in a.var_state.iter().enumerate() {
             if let (Some(s), true) = (s, a.free[k]) {

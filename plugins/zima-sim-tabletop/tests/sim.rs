@@ -194,3 +194,48 @@ fn plugin_registers_nothing_but_needs_the_builtins() {
     assert_eq!(reg.plugins(), ["builtin-embodiments", "tabletop-sim"]);
     assert!(Registry::with_plugins(vec![Box::new(zima_sim_tabletop::TabletopPlugin)]).is_err());
 }
+
+/// The demo's robot decodes arm joints by IK of the predicted EEF pose, step by step. Decoding
+/// the experts' own chunks (through the chunk-relative 100-D form, as training sees them) must
+/// give back joints on the same branch of the arm's solutions: a restart of the IK from another
+/// seed once turned these into jumps of up to 5.8 rad.
+#[test]
+fn expert_chunks_decode_from_eef_on_the_same_ik_branch() {
+    use zima_core::config::PipelineConfig;
+    use zima_core::embodiment::NativeChunk;
+    let reg = Registry::with_plugins(vec![Box::new(zima_embodiments::BuiltinEmbodiments)]).expect("registry");
+    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_droid\"\ndecode_from = \"eef\"\n", "eef.toml").expect("cfg");
+    let emb = reg.build_pipeline(&cfg).expect("pipeline").embodiment.expect("embodiment");
+    let h = 24;
+    let mut s = sim();
+    let mut worst = (0.0f64, String::new());
+    // every seen task on two scenes, and the scene where the restart showed up
+    let mut cases: Vec<(TaskSpec, u64)> = tasks::seen().into_iter().flat_map(|t| [(t.clone(), 0), (t, 1)]).collect();
+    cases.push((tasks::by_name("push/blue_cylinder/yellow_target").expect("task"), 7));
+    for (task, seed) in cases {
+        s.reset(&task, seed);
+        let mut expert = Expert::new();
+        let (mut states, mut actions) = (Vec::new(), Vec::new());
+        loop {
+            states.push(s.observe().expect("observe").state);
+            let a = expert.act(&s).expect("act");
+            actions.push(a.clone());
+            if s.step(&a).expect("step").done {
+                break;
+            }
+        }
+        for start in (0..actions.len().saturating_sub(h)).step_by(h / 2) {
+            let d = actions[start].len();
+            let native = NativeChunk { dim: d, values: actions[start..start + h].concat() };
+            let rel = emb.encode_actions_relative(&native, &states[start]).expect("encode");
+            let back = emb.decode_actions_relative(&rel, &states[start]).expect("decode");
+            for (k, (a, b)) in back.values.iter().zip(&native.values).enumerate() {
+                // arm joints only (the gripper is decoded from its own slot)
+                if k % d < 7 && (a - b).abs() > worst.0 {
+                    worst = ((a - b).abs(), format!("{} seed {seed}, chunk at step {start}, step {}, joint {}", task.name, k / d, k % d));
+                }
+            }
+        }
+    }
+    assert!(worst.0 < 0.5, "decoded joints left the expert's branch by {:.3} rad ({})", worst.0, worst.1);
+}
