@@ -252,13 +252,8 @@ impl Chain {
     /// chain). Iterates `Δq = Jᵀ (J Jᵀ + λ² I)⁻¹ e` (6 × 6 Cholesky solve) with
     /// Levenberg–Marquardt damping and joint-limit clamping; restarts from deterministic seeds.
     pub fn ik(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<Vec<f64>, EmbodimentsError> {
-        self.check(seed)?;
         let n = self.dof();
-        let all = vec![true; n];
-        let free = free.unwrap_or(&all);
-        if free.len() != n {
-            return Err(EmbodimentsError::Length { what: "IK free mask", expected: n, got: free.len() });
-        }
+        let free = &self.ik_free(seed, free)?;
         let mut rng = SplitMix(0x5EED ^ n as u64);
         let mut best: (f64, f64, Vec<f64>) = (f64::INFINITY, f64::INFINITY, seed.to_vec());
         let mut iterations = 0;
@@ -306,17 +301,22 @@ impl Chain {
     /// where this stays next to the seed and, for a pose out of reach, stops at the closest
     /// point the descent finds.
     pub fn ik_near(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
+        let free = self.ik_free(seed, free)?;
+        let mut q = seed.to_vec();
+        self.clamp(&mut q);
+        let (ep, er, q, _) = self.ik_attempt(target, q, &free, opts);
+        Ok((q, ep, er))
+    }
+
+    /// Checks an IK seed and returns the free mask (`None`: every variable free).
+    fn ik_free(&self, seed: &[f64], free: Option<&[bool]>) -> Result<Vec<bool>, EmbodimentsError> {
         self.check(seed)?;
         let n = self.dof();
-        let all = vec![true; n];
-        let free = free.unwrap_or(&all);
+        let free = free.map_or_else(|| vec![true; n], <[bool]>::to_vec);
         if free.len() != n {
             return Err(EmbodimentsError::Length { what: "IK free mask", expected: n, got: free.len() });
         }
-        let mut q = seed.to_vec();
-        self.clamp(&mut q);
-        let (ep, er, q, _) = self.ik_attempt(target, q, free, opts);
-        Ok((q, ep, er))
+        Ok(free)
     }
 
     fn ik_attempt(&self, target: &Isometry3<f64>, mut q: Vec<f64>, free: &[bool], opts: &IkOptions) -> (f64, f64, Vec<f64>, usize) {
