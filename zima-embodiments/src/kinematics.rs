@@ -280,7 +280,8 @@ impl Chain {
         Err(EmbodimentsError::IkFailed { chain: self.name.clone(), position_error: best.0, rotation_error: best.1, iterations })
     }
 
-    /// Like [`Self::ik`] but returns the best solution found with its errors instead of failing.
+    /// Like [`Self::ik`] (restarts included), but when every attempt fails it returns the seeded
+    /// attempt's end point with its errors ([`Self::ik_near`]) instead of an error.
     pub fn ik_best_effort(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
         match self.ik(target, seed, free, opts) {
             Ok(q) => {

@@ -211,7 +211,8 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
 
 /// The model sections of the demo's configs: the robot (`embodiment`, the built-in config's
 /// section), the causal VAE (at `tokenizer`: the tokenizer stage's output; `None`:
-/// random initialisation, the tokenizer stage's start; `tiny` widths), random byte text encoder.
+/// random initialisation, the tokenizer stage's start, at [`MODEL_PRESET`]'s geometry), random
+/// byte text encoder.
 fn models(embodiment: &str, tokenizer: Option<&Path>) -> String {
     let vae = match tokenizer {
         Some(p) => format!("checkpoint = \"{}\"", p.display()),
