@@ -53,6 +53,11 @@ pub struct EpisodeResult {
     pub seed: u64,
     /// Whether the task's success check held at the end.
     pub success: bool,
+    /// The task's goal distance when the episode ended (metres;
+    /// [`zima_sim_tabletop::tasks::goal_distance`]): how close a failure came.
+    pub goal_distance: f64,
+    /// The goal distance at the start (the scene's, before the policy moved).
+    pub start_goal_distance: f64,
     /// Simulator steps executed.
     pub steps: usize,
     /// Achieved control rate (Hz).
@@ -90,6 +95,7 @@ pub fn run_episode(
 ) -> anyhow::Result<EpisodeResult> {
     let mut sim = TabletopSim::new(settings.sim).context("simulator")?;
     sim.reset(task, seed);
+    let start_goal_distance = sim.goal_distance();
     let shared: SharedSim = Arc::new(Mutex::new(sim));
     let rate = embodiment.control_rate_hz();
     let safety = projector_for(embodiment)?;
@@ -132,12 +138,14 @@ pub fn run_episode(
     if let Some(r) = recorder {
         r.finish()?;
     }
-    let steps = shared.lock().map(|s| s.steps()).unwrap_or(0);
+    let (steps, goal_distance) = shared.lock().map(|s| (s.steps(), s.goal_distance())).unwrap_or((0, f64::INFINITY));
     let mut qp: Vec<f64> = report.chunks.iter().map(|c| c.projection_ms).collect();
     Ok(EpisodeResult {
         task: task.name.clone(),
         seed,
         success,
+        goal_distance,
+        start_goal_distance,
         steps,
         control_hz: report.control_hz(),
         fast_p50_ms: report.fast_latency_percentile(0.5),
@@ -236,6 +244,10 @@ pub struct SplitResult {
     pub control_hz: f64,
     /// Mean Fast p50 latency (ms).
     pub fast_p50_ms: f64,
+    /// Mean over episodes of the goal distance at the end (metres; see [`EpisodeResult`]).
+    pub mean_goal_distance_m: f64,
+    /// Mean over episodes of the goal distance at the start.
+    pub mean_start_goal_distance_m: f64,
 }
 
 /// Runs `episodes` episodes (seeds `seed..seed+episodes`) of every task and tallies success.
@@ -251,13 +263,15 @@ pub fn evaluate(
     mut on_episode: impl FnMut(&EpisodeResult),
 ) -> anyhow::Result<SplitResult> {
     let mut out = SplitResult::default();
-    let (mut hz, mut lat, mut n) = (0.0, 0.0, 0.0);
+    let (mut hz, mut lat, mut dist, mut start, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for task in tasks {
         let mut wins = 0;
         for e in 0..episodes {
             let r = run_episode(embodiment, slow.clone(), fast.clone(), task, seed + e as u64, settings)?;
             wins += r.success as usize;
             hz += r.control_hz;
+            dist += r.goal_distance;
+            start += r.start_goal_distance;
             if r.fast_p50_ms.is_finite() {
                 lat += r.fast_p50_ms;
             }
@@ -271,5 +285,7 @@ pub fn evaluate(
     out.task_macro_success = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
     out.control_hz = hz / f64::max(n, 1.0);
     out.fast_p50_ms = lat / f64::max(n, 1.0);
+    out.mean_goal_distance_m = dist / f64::max(n, 1.0);
+    out.mean_start_goal_distance_m = start / f64::max(n, 1.0);
     Ok(out)
 }

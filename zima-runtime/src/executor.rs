@@ -11,10 +11,17 @@
 //! - **fast** (as often as it can, at most once per tick): newest observation + newest guidance
 //!   + the committed prefix → [`FastBranch::chunk`] → safety projection → queue.
 //!
-//! **RTC.** When Fast starts at tick `t`, the queued actions for ticks `t … t+d−1` (`d` =
-//! `prefix_steps`, the inference delay it must cover) become *committed*: they are handed to
-//! Fast as the clean prefix and are never replaced. When Fast finishes, only not-yet-executed,
-//! uncommitted ticks of the new chunk overwrite the queue. The projection of a new chunk starts
+//! **RTC.** A chunk is aligned with its observation: the control thread reads the robot at
+//! tick `t` just before it sends tick `t`'s command, and the chunk Fast makes from that
+//! observation has step `i` at tick `t + i` — the same alignment as a training chunk, whose step
+//! 0 is the command sent at the state that anchors it. When Fast starts, the commands of ticks
+//! `t … t+d−1` (`d` = `prefix_steps`, the inference delay it must cover) become *committed*:
+//! tick `t`'s (already sent) and any later ones already executed come from the record of sent
+//! commands, the rest from the queue; they are handed to Fast as the clean prefix and are never
+//! replaced. When Fast finishes, only not-yet-executed, uncommitted ticks of the new chunk
+//! overwrite the queue. (Aligning step 0 with the next tick instead, one tick after the state
+//! the chunk is anchored at, had made every executed command two ticks late and a policy that
+//! reproduces its demonstrations open loop move at half their speed closed loop.) The projection of a new chunk starts
 //! from the end of its prefix (position and velocity of its last two steps), so the seam is
 //! within the velocity/acceleration limits too.
 
@@ -217,14 +224,21 @@ pub fn percentile(v: &mut [f64], p: f64) -> f64 {
 struct Queue {
     /// tick → (action, committed)
     actions: BTreeMap<u64, (Vec<f64>, bool)>,
+    /// The commands of the last [`SENT_KEPT`] executed ticks (tick → command), the start of
+    /// a prefix whose observation is a tick or more old.
+    sent: BTreeMap<u64, Vec<f64>>,
     /// Next tick the control thread will execute.
     next_tick: u64,
 }
 
+/// How many executed ticks' commands the queue remembers for prefixes.
+const SENT_KEPT: u64 = 64;
+
 struct Shared {
     stop: AtomicBool,
     start: Instant,
-    obs: Mutex<Option<Arc<RobotObservation>>>,
+    /// The newest observation and the tick it was read at (before that tick's command).
+    obs: Mutex<Option<(Arc<RobotObservation>, u64)>>,
     guidance: Mutex<Option<(Arc<Guidance>, u64)>>,
     queue: Mutex<Queue>,
     report: Mutex<ExecutorReport>,
@@ -238,6 +252,9 @@ impl Shared {
         self.now().seconds_since(t) * 1e3
     }
     fn latest_obs(&self) -> Option<Arc<RobotObservation>> {
+        self.latest_obs_tick().map(|(o, _)| o)
+    }
+    fn latest_obs_tick(&self) -> Option<(Arc<RobotObservation>, u64)> {
         self.obs.lock().ok().and_then(|g| g.clone())
     }
     fn latest_guidance(&self) -> Option<(Arc<Guidance>, u64)> {
@@ -362,26 +379,30 @@ impl<R: Robot + 'static> Executor<R> {
             workers.push(std::thread::spawn(move || {
                 let mut last_tick = u64::MAX;
                 while !sh.stop.load(Ordering::Relaxed) {
-                    let Some(obs) = sh.latest_obs() else {
+                    let Some((obs, t)) = sh.latest_obs_tick() else {
                         std::thread::sleep(Duration::from_millis(1));
                         continue;
                     };
-                    // Commit the prefix: the queued actions of the next d ticks.
+                    if t == last_tick {
+                        std::thread::sleep(Duration::from_micros(200));
+                        continue;
+                    }
+                    // Commit the prefix: the commands of ticks t … t+d−1, sent or queued.
                     let (start_tick, prefix) = {
                         let Ok(mut q) = sh.queue.lock() else { return };
-                        let t = q.next_tick;
-                        if t == last_tick {
-                            drop(q);
-                            std::thread::sleep(Duration::from_micros(200));
-                            continue;
-                        }
+                        let next = q.next_tick;
                         let mut prefix = Vec::new();
                         for k in t..t + d as u64 {
-                            match q.actions.get_mut(&k) {
-                                Some((a, committed)) => {
+                            let a = if k < next {
+                                q.sent.get(&k).cloned()
+                            } else {
+                                q.actions.get_mut(&k).map(|(a, committed)| {
                                     *committed = true;
-                                    prefix.push(a.clone());
-                                }
+                                    a.clone()
+                                })
+                            };
+                            match a {
+                                Some(a) => prefix.push(a),
                                 None => break,
                             }
                         }
@@ -472,7 +493,7 @@ impl<R: Robot + 'static> Executor<R> {
                     std::thread::sleep(deadline - now);
                 }
                 let lateness_ms = Instant::now().saturating_duration_since(deadline).as_secs_f64() * 1e3;
-                match robot.observe() {
+                let observed = match robot.observe() {
                     Ok(mut o) => {
                         o.stamp = sh.now();
                         if rec.active() {
@@ -484,13 +505,15 @@ impl<R: Robot + 'static> Executor<R> {
                                 instruction: o.instruction.clone(),
                             });
                         }
-                        if let Ok(mut slot) = sh.obs.lock() {
-                            *slot = Some(Arc::new(o));
-                        }
+                        Some(o)
                     }
-                    Err(e) => sh.record(|r| r.io_errors.push(e)),
-                }
-                let action = sh.queue.lock().ok().and_then(|mut q| {
+                    Err(e) => {
+                        sh.record(|r| r.io_errors.push(e));
+                        None
+                    }
+                };
+                let mut queue = sh.queue.lock().ok();
+                let action = queue.as_mut().and_then(|q| {
                     q.next_tick = tick + 1;
                     let a = q.actions.remove(&tick).map(|(a, _)| a);
                     // Drop anything older (cannot be executed any more).
@@ -504,6 +527,18 @@ impl<R: Robot + 'static> Executor<R> {
                     Some(a) if a.len() == last_safe.len() && a.iter().all(|v| v.is_finite()) => (a, false),
                     _ => (last_safe.clone(), true),
                 };
+                if let Some(q) = queue.as_mut() {
+                    q.sent.insert(tick, command.clone());
+                    if tick >= SENT_KEPT {
+                        q.sent.remove(&(tick - SENT_KEPT));
+                    }
+                }
+                drop(queue);
+                // Published once this tick's command is decided, so a prefix starting at this
+                // tick always finds it.
+                if let (Some(o), Ok(mut slot)) = (observed, sh.obs.lock()) {
+                    *slot = Some((Arc::new(o), tick));
+                }
                 if let Err(e) = robot.command(&command) {
                     sh.record(|r| r.io_errors.push(e));
                 }

@@ -101,10 +101,21 @@ fn demo_smoke_ends_with_a_json_line() {
         assert!(v["random"][split]["task_macro_success"].as_f64().is_some());
         for variant in ["slow_only", "slow_fast", "distilled", "random"] {
             let t = &v["variants"][variant][split]["tasks"];
-            assert!(t.as_object().expect("tasks").values().all(|st| st[1].as_u64() == Some(1)), "{t}");
+            let attempts = if split == "seen" { 2 } else { 1 };
+            assert!(t.as_object().expect("tasks").values().all(|st| st[1].as_u64() == Some(attempts)), "{t}");
         }
     }
     assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
+    // The learning check: the smoke evaluates its two reach tasks on their two training scenes
+    // each; the trained Slow + Fast policy must beat the random one there (more successes, or
+    // as many, closer to the goals than random, and at most 3/4 of the start distance away).
+    let seen = v["variants"]["slow_fast"]["seen"]["tasks"].as_object().expect("tasks");
+    assert_eq!(seen.keys().collect::<Vec<_>>(), ["reach/blue_disc", "reach/red_disc"], "{v}");
+    assert!(seen.values().all(|st| st[1].as_u64() == Some(2)), "{v}");
+    let check = &v["learning_check"];
+    assert_eq!(check["passed"], true, "{check}");
+    let (dist, random_dist) = (check["goal_distance_m"].as_f64().expect("dist"), check["random_goal_distance_m"].as_f64().expect("random dist"));
+    assert!(check["successes"].as_u64() > check["random_successes"].as_u64() || dist < random_dist, "{check}");
     // a second run resumes: every stage is already complete
     let (ok, out, err) = demo();
     assert!(ok, "{err}");

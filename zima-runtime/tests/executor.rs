@@ -178,3 +178,60 @@ fn commands_keep_the_eef_inside_the_workspace_box() {
     // It did push against the box (the projection was binding, not idle).
     assert!(moved > 0.5 * r, "the EEF moved only {moved:.4} m");
 }
+
+/// A robot whose state is a clock: `0.01 ×` the commands it has received.
+struct Clock {
+    sent: Vec<Vec<f64>>,
+}
+
+impl Robot for Clock {
+    fn observe(&mut self) -> Result<RobotObservation, String> {
+        Ok(RobotObservation { views: vec![], state: vec![self.sent.len() as f64 * 0.01, 0.0, 0.0], velocity: None, instruction: String::new(), stamp: Timestamp(0) })
+    }
+    fn command(&mut self, c: &[f64]) -> Result<(), String> {
+        self.sent.push(c.to_vec());
+        Ok(())
+    }
+}
+
+/// Plans step `i` of a chunk for "the observation's clock + i ticks".
+struct TickPlanner;
+
+impl FastBranch for TickPlanner {
+    fn horizon(&self) -> usize {
+        8
+    }
+    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
+        let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
+        for i in prefix.len()..self.horizon() {
+            values.extend([obs.state[0] + i as f64 * 0.01, 0.0, 0.0]);
+        }
+        Ok(NativeChunk { dim: 3, values })
+    }
+}
+
+#[test]
+fn chunk_steps_run_at_the_ticks_they_were_planned_for() {
+    // Step i of a chunk made from the observation read at tick t is tick t + i's command (as in
+    // training, where step 0 is the command sent at the anchoring state). Aligning step 0 with
+    // the next tick instead would make every command one tick late here.
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, seed: 0 };
+    // (limits loose enough that a held tick's catch-up is never projected)
+    let loose = Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 }).collect(), workspace: vec![] };
+    let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let exec = Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(800));
+    let (robot, report) = exec.stop().expect("stop");
+    let planned: Vec<_> = report.ticks.iter().filter(|t| !t.held && t.tick > 3).collect();
+    assert!(planned.len() > 20, "{} planned ticks", planned.len());
+    for t in planned {
+        assert!((t.command[0] - t.tick as f64 * 0.01).abs() < 1e-9, "tick {} ran the command planned for {:.2}", t.tick, t.command[0] / 0.01);
+    }
+    // the committed prefix starts with the command already sent at the observation's tick
+    let sent: HashMap<u64, Vec<f64>> = robot.sent.iter().enumerate().map(|(k, c)| (k as u64, c.clone())).collect();
+    for (tick, action) in &report.committed {
+        if let Some(done) = sent.get(tick) {
+            assert_eq!(done, action, "committed action at tick {tick} changed");
+        }
+    }
+}

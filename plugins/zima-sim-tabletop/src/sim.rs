@@ -157,6 +157,11 @@ impl TabletopSim {
         self.task.success(&self.world, &self.arm.tcp().translation.vector)
     }
 
+    /// How far the world is from the task's goal now ([`crate::tasks::goal_distance`], metres).
+    pub fn goal_distance(&self) -> f64 {
+        self.task.goal_distance(&self.world, &self.arm.tcp().translation.vector)
+    }
+
     /// Applies one control period of `command` (`[q1..q7 targets, gripper 0..1]`).
     ///
     /// Errors (and changes nothing) on a wrong length or a non-finite value.

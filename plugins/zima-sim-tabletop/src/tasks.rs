@@ -189,6 +189,11 @@ impl TaskSpec {
     pub fn success(&self, world: &World, tcp: &Vector3<f64>) -> bool {
         success(&self.kind, world, tcp)
     }
+
+    /// How far the world is from the task's goal (see [`goal_distance`]).
+    pub fn goal_distance(&self, world: &World, tcp: &Vector3<f64>) -> f64 {
+        goal_distance(&self.kind, world, tcp)
+    }
 }
 
 fn default_name(kind: &TaskKind) -> String {
@@ -471,6 +476,31 @@ pub fn success(kind: &TaskKind, w: &World, tcp: &Vector3<f64>) -> bool {
         TaskKind::OpenDrawer => w.drawer.as_ref().is_some_and(|d| d.opening >= 0.15),
         TaskKind::CloseDrawer => w.drawer.as_ref().is_some_and(|d| d.opening <= 0.02),
     }
+}
+
+/// A graded measure of progress (metres; 0 at the goal, `inf` when a named thing is missing),
+/// for diagnosing policies that come close without succeeding. Reach: the TCP's distance to
+/// the disc's centre, counting height only above the success check's 8 cm. Push and place on
+/// a target: the object's horizontal distance to the target's centre. Box: the object's
+/// horizontal distance to the box's centre. Stack: the top cube's horizontal distance to the
+/// bottom cube. Drawer: how far the opening is from the success threshold.
+pub fn goal_distance(kind: &TaskKind, w: &World, tcp: &Vector3<f64>) -> f64 {
+    let flat = |a: &Vector3<f64>, b: Vector2<f64>| (Vector2::new(a.x, a.y) - b).norm();
+    let object = |r: &ObjectRef| find(w, r).and_then(|i| w.objects.get(i));
+    let d = match *kind {
+        TaskKind::Reach { disc } => w.target(disc).map(|t| flat(tcp, t.xy).hypot((tcp.z - 0.08).max(0.0))),
+        TaskKind::Push { object: o, target } | TaskKind::PlaceOnTarget { object: o, target } => {
+            object(&o).zip(w.target(target)).map(|(o, t)| flat(&o.pos, t.xy))
+        }
+        TaskKind::PlaceInBox { object: o } => object(&o).zip(w.container.as_ref()).map(|(o, c)| flat(&o.pos, c.xy)),
+        TaskKind::Stack { top, bottom } => match (w.find(top, "cube"), w.find(bottom, "cube")) {
+            (Some(a), Some(b)) => Some(flat(&w.objects[a].pos, Vector2::new(w.objects[b].pos.x, w.objects[b].pos.y))),
+            _ => None,
+        },
+        TaskKind::OpenDrawer => w.drawer.as_ref().map(|d| (0.15 - d.opening).max(0.0)),
+        TaskKind::CloseDrawer => w.drawer.as_ref().map(|d| (d.opening - 0.02).max(0.0)),
+    };
+    d.unwrap_or(f64::INFINITY)
 }
 
 #[cfg(test)]

@@ -52,6 +52,26 @@ fn no_task_starts_solved_and_idling_does_not_solve() {
     }
 }
 
+#[test]
+fn goal_distance_falls_as_the_expert_works() {
+    let mut s = sim();
+    for t in tasks::all() {
+        for seed in 0..4 {
+            s.reset(&t, seed);
+            let d0 = s.goal_distance();
+            assert!(d0.is_finite() && d0 > 0.0, "{} seed {seed}: start distance {d0}", t.name);
+            let mut e = Expert::new();
+            while !s.success() && s.steps() < t.max_steps {
+                let a = e.act(&s).expect("act");
+                s.step(&a).expect("step");
+            }
+            let d1 = s.goal_distance();
+            assert!(s.success(), "{} seed {seed}: the expert failed", t.name);
+            assert!(d1 < 0.5 * d0, "{} seed {seed}: distance {d0:.3} → {d1:.3} at success", t.name);
+        }
+    }
+}
+
 /// Runs the expert for `steps` steps, returning the commands it sent.
 fn drive(s: &mut TabletopSim, steps: usize) -> Vec<Vec<f64>> {
     let mut e = Expert::new();

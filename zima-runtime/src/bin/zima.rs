@@ -173,11 +173,17 @@ enum Command {
         /// Only tasks whose name starts with this.
         #[arg(long)]
         only: Option<String>,
+        /// Episode length in simulator steps (default: each task's own limit).
+        #[arg(long)]
+        max_steps: Option<usize>,
     },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
     Demo {
-        /// A much shorter run (used by CI).
+        /// A much shorter run (used by CI): the reach tasks on two scenes each, evaluated on those
+        /// training scenes; fails unless the trained Slow + Fast policy beats the random one there
+        /// (more successes, or as many, closer to the goals than random and than 3/4 of the start
+        /// distance).
         #[arg(long)]
         smoke: bool,
         /// Folder for run outputs.
@@ -315,15 +321,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 anyhow::bail!("{}: the replayed actions do not match the recording ({} mismatches, {} compared)", file.display(), report.mismatches.len(), report.compared);
             }
         }
-        Command::Eval { config, episodes, seed, control_hz, only } => {
+        Command::Eval { config, episodes, seed, control_hz, only, max_steps } => {
             let reg = builtin_registry()?;
-            let summary = cli::eval::eval(&reg, &config, episodes, seed, control_hz, only.as_deref())?;
+            let summary = cli::eval::eval(&reg, &config, episodes, seed, control_hz, only.as_deref(), max_steps)?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
         Command::Demo { smoke, out, seed, episodes, steps_scale, tasks, data_seeds } => {
             let reg = builtin_registry()?;
             let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, steps_scale, tasks, data_seeds })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
+            if smoke && summary["learning_check"]["passed"] != true {
+                anyhow::bail!("the smoke's learning check failed: the trained policy did not beat the random one on its training scenes ({})", summary["learning_check"]);
+            }
         }
     }
     Ok(())

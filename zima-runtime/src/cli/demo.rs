@@ -35,7 +35,9 @@ pub const DEFAULT_CONFIG: &str = include_str!("../../../configs/demo.toml");
 /// Options of `zima demo`.
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
-    /// A much shorter run (CI).
+    /// A much shorter run (CI): the two reach tasks, two scenes each, evaluated on those
+    /// training scenes — a check that the pipeline learns (the trained policy must beat the
+    /// random one there), not of generalisation.
     pub smoke: bool,
     /// Where the run folder goes.
     pub out: PathBuf,
@@ -81,11 +83,8 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let emb = registry.build::<dyn Embodiment>(&params, &BuildContext::default())?;
     let name = emb.name().to_string();
     let all_tasks = zima_sim_tabletop::tasks::seen();
-    // Smoke: one short and one long task kind; full: every seen task.
-    let smoke: Vec<_> = ["reach/", "pick_place/"]
-        .iter()
-        .filter_map(|kind| all_tasks.iter().find(|t| t.name.starts_with(kind)).cloned())
-        .collect();
+    // Smoke: the two reach tasks (the instruction names the disc); full: every seen task.
+    let smoke: Vec<_> = all_tasks.iter().filter(|t| t.name.starts_with("reach/")).cloned().collect();
     let tasks: Vec<_> = match (&opts.tasks, opts.smoke) {
         (Some(_), _) => all_tasks.iter().filter(|t| opts.keeps(&t.name)).cloned().collect(),
         (None, true) => smoke,
@@ -192,7 +191,7 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let video = crate::datagen::generate_video_only(&tasks, opts.seed + 100..opts.seed + 100 + n_seeds, &run_dir.join("data_video"), zima_sim_tabletop::SimConfig::default())?;
     crate::say!("  video-only set: {} episodes without states or actions → {}", video.episodes, run_dir.join("data_video").display());
     let stages = train_stages(registry, opts, &emb_section, &run_dir, &data.files, &video.files, &norm_path)?;
-    let eval = evaluate(registry, opts, &emb_section, &run_dir, &norm_path, emb.as_ref())?;
+    let eval = evaluate(registry, opts, &emb_section, &run_dir, &norm_path, emb.as_ref(), &tasks, n_seeds)?;
     if !PENDING.is_empty() {
         crate::say!("  not in this build yet:");
         for (stage, what) in PENDING {
@@ -241,7 +240,8 @@ fn train_stages(
     norm: &Path,
 ) -> anyhow::Result<serde_json::Value> {
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
-    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (8, 8, 8, 8, 8, 2, 2) } else { (scale(200), scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
+    // the smoke trains the action stages (III, Fast) longest: they decide its learning check
+    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(400), scale(600), 2, 2) } else { (scale(200), scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
         None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{MODEL_PRESET}\"\nthreads = 2\n"),
@@ -331,7 +331,10 @@ fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -
     Ok(serde_json::to_value(&r)?)
 }
 
-/// Closed-loop success of every policy variant on the seen and unseen splits.
+/// Closed-loop success of every policy variant on the seen and unseen splits (the smoke: the
+/// training tasks on their `n_seeds` training scenes, and the first unseen task), with the
+/// smoke's learning check.
+#[allow(clippy::too_many_arguments)]
 fn evaluate(
     registry: &Registry,
     opts: &DemoOptions,
@@ -339,6 +342,8 @@ fn evaluate(
     run_dir: &Path,
     norm: &Path,
     emb: &dyn Embodiment,
+    trained: &[zima_sim_tabletop::tasks::TaskSpec],
+    n_seeds: u64,
 ) -> anyhow::Result<serde_json::Value> {
     use crate::closed_loop::{evaluate as eval_split, EpisodeSettings, RandomPolicy};
     use crate::executor::{ExecutorConfig, FastBranch, SlowBranch};
@@ -356,8 +361,10 @@ fn evaluate(
         }
         out
     };
-    let seen = pick(zima_sim_tabletop::tasks::seen(), 2);
+    let seen = if opts.smoke { trained.to_vec() } else { pick(zima_sim_tabletop::tasks::seen(), 2) };
     let unseen = pick(zima_sim_tabletop::tasks::unseen(), 1);
+    // the smoke's seen split is its training scenes; every other split has new scenes
+    let (seen_seed, seen_episodes) = if opts.smoke { (opts.seed, n_seeds as usize) } else { (opts.seed + 1000, opts.episodes.max(1)) };
     let settings = EpisodeSettings {
         executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, seed: opts.seed },
         max_steps: opts.smoke.then_some(60),
@@ -398,11 +405,13 @@ fn evaluate(
         for (split, tasks) in [("seen", &seen), ("unseen", &unseen)] {
             let s = EpisodeSettings { record: Some(run_dir.join(format!("eval_{name}_{split}.mcap"))), ..settings.clone() };
             let t0 = std::time::Instant::now();
-            let r = eval_split(emb, slow.clone(), fast.clone(), tasks, opts.episodes.max(1), opts.seed + 1000, &s, |_| {})?;
+            let (seed, episodes) = if split == "seen" { (seen_seed, seen_episodes) } else { (opts.seed + 1000, opts.episodes.max(1)) };
+            let r = eval_split(emb, slow.clone(), fast.clone(), tasks, episodes, seed, &s, |_| {})?;
             crate::say!(
-                "  eval {name:<10} {split:<6}: task-macro success {:.2} over {} tasks ({:.0} Hz control, Fast p50 {:.1} ms, {:.0} s)",
+                "  eval {name:<10} {split:<6}: task-macro success {:.2} over {} tasks, mean goal distance {:.3} m ({:.0} Hz control, Fast p50 {:.1} ms, {:.0} s)",
                 r.task_macro_success,
                 r.tasks.len(),
+                r.mean_goal_distance_m,
                 r.control_hz,
                 r.fast_p50_ms,
                 t0.elapsed().as_secs_f64()
@@ -413,13 +422,41 @@ fn evaluate(
     }
     let take = |v: &str, s: &str| results.get(v).and_then(|x| x.get(s)).cloned().unwrap_or(serde_json::Value::Null);
     let control = results.get("distilled").and_then(|x| x.get("seen")).and_then(|x| x.get("control_hz")).cloned().unwrap_or(json!(0.0));
+    let check = learning_check(&take("slow_fast", "seen"), &take("random", "seen"));
+    if opts.smoke {
+        crate::say!(
+            "  learning check (Slow + Fast against random on the training scenes): {} successes against {}, mean goal distance {:.3} m against {:.3} m (from {:.3} m) → {}",
+            check["successes"],
+            check["random_successes"],
+            check["goal_distance_m"].as_f64().unwrap_or(f64::NAN),
+            check["random_goal_distance_m"].as_f64().unwrap_or(f64::NAN),
+            check["start_goal_distance_m"].as_f64().unwrap_or(f64::NAN),
+            if check["passed"] == true { "passed" } else { "FAILED" }
+        );
+    }
     Ok(json!({
+        "learning_check": check,
         "seen": take("distilled", "seen"),
         "unseen": take("distilled", "unseen"),
         "random": {"seen": take("random", "seen"), "unseen": take("random", "unseen")},
         "control_hz": control,
         "variants": results,
     }))
+}
+
+/// Whether a policy's split result beats a random policy's: more successes, or as many, a
+/// smaller mean goal distance at the end of the episodes than random's, and at most three
+/// quarters of the distance the episodes started at (the policy went towards the goals, where
+/// a random walk drifts away).
+fn learning_check(policy: &serde_json::Value, random: &serde_json::Value) -> serde_json::Value {
+    let wins = |v: &serde_json::Value| -> u64 {
+        v["tasks"].as_object().map(|t| t.values().filter_map(|c| c[0].as_u64()).sum()).unwrap_or(0)
+    };
+    let dist = |v: &serde_json::Value| v["mean_goal_distance_m"].as_f64().unwrap_or(f64::INFINITY);
+    let (w, rw, d, rd) = (wins(policy), wins(random), dist(policy), dist(random));
+    let d0 = policy["mean_start_goal_distance_m"].as_f64().unwrap_or(0.0);
+    let passed = w > rw || (w == rw && d < rd && d <= 0.75 * d0);
+    json!({"policy": "slow_fast", "successes": w, "random_successes": rw, "goal_distance_m": d, "random_goal_distance_m": rd, "start_goal_distance_m": d0, "passed": passed})
 }
 
 fn path_str(p: &Path) -> String {

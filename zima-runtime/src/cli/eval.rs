@@ -11,7 +11,8 @@ use crate::closed_loop::{evaluate, EpisodeSettings, RandomPolicy};
 use crate::executor::{ExecutorConfig, FastBranch, SlowBranch};
 use crate::policy::PipelinePolicy;
 
-/// Evaluates `config` (`episodes` per task from scene seed `seed`); `only` filters task names.
+/// Evaluates `config` (`episodes` per task from scene seed `seed`); `only` filters task names,
+/// `max_steps` overrides the tasks' episode lengths.
 pub fn eval(
     registry: &Registry,
     config: &Path,
@@ -19,6 +20,7 @@ pub fn eval(
     seed: u64,
     control_hz: f64,
     only: Option<&str>,
+    max_steps: Option<usize>,
 ) -> anyhow::Result<serde_json::Value> {
     let policy = Arc::new(PipelinePolicy::from_config(registry, config)?);
     let emb = policy.parts().embodiment.as_deref().ok_or_else(|| anyhow::anyhow!("no embodiment"))?;
@@ -27,6 +29,7 @@ pub fn eval(
     let unseen: Vec<_> = zima_sim_tabletop::tasks::unseen().into_iter().filter(keep).collect();
     let settings = EpisodeSettings {
         executor: ExecutorConfig { control_hz, slow_hz: 4.0, prefix_steps: 2, seed: policy.settings().seed },
+        max_steps,
         ..Default::default()
     };
     let slow: Arc<dyn SlowBranch> = policy.clone();
@@ -35,7 +38,7 @@ pub fn eval(
     let n = episodes.max(1);
     let run = |s: Option<Arc<dyn SlowBranch>>, f: Arc<dyn FastBranch>, tasks: &[zima_sim_tabletop::tasks::TaskSpec]| {
         evaluate(emb, s, f, tasks, n, seed, &settings, |r| {
-            crate::say!("  {} seed {}: success {} in {} steps", r.task, r.seed, r.success, r.steps);
+            crate::say!("  {} seed {}: success {} in {} steps, {:.3} m from the goal (from {:.3} m)", r.task, r.seed, r.success, r.steps, r.goal_distance, r.start_goal_distance);
         })
     };
     let s = run(Some(slow.clone()), fast.clone(), &seen)?;
