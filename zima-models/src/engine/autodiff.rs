@@ -135,9 +135,7 @@ impl BackCtx<'_> {
                 }
                 let gs = g.contiguous();
                 let src = gs.as_slice().unwrap_or(&[]);
-                for (a, b) in acc.data_mut().iter_mut().zip(src) {
-                    *a += *b;
-                }
+                add_into(acc.data_mut(), src);
             }
         }
         Ok(())
@@ -191,15 +189,27 @@ impl BackCtx<'_> {
         for i in 0..outer {
             let d0 = (i * full[axis] + start) * inner;
             let s0 = i * len * inner;
-            for (d, s) in dst[d0..d0 + len * inner]
-                .iter_mut()
-                .zip(&gs[s0..s0 + len * inner])
-            {
-                *d += *s;
-            }
+            add_into(&mut dst[d0..d0 + len * inner], &gs[s0..s0 + len * inner]);
         }
         Ok(())
     }
+}
+
+/// `dst += src` elementwise, in parallel chunks when long (gradient accumulation).
+fn add_into(dst: &mut [f32], src: &[f32]) {
+    use rayon::prelude::*;
+    const CH: usize = 1 << 16;
+    if dst.len() <= CH {
+        for (a, b) in dst.iter_mut().zip(src) {
+            *a += *b;
+        }
+        return;
+    }
+    dst.par_chunks_mut(CH).zip(src.par_chunks(CH)).for_each(|(d, s)| {
+        for (a, b) in d.iter_mut().zip(s) {
+            *a += *b;
+        }
+    });
 }
 
 /// Gradients of the [`Graph::leaf`] inputs after [`Graph::backward`].

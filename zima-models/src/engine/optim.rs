@@ -75,6 +75,9 @@ impl AdamW {
             .collect();
         for id in &ids {
             if let Some(g) = store.grad(*id) {
+                if super::cpu::simd::all_finite(g) {
+                    continue;
+                }
                 if let Some(i) = g.iter().position(|v| !v.is_finite()) {
                     return Err(EngineError::NonFinite {
                         tensor: format!("grad of {}", store.name(*id)?),

@@ -25,6 +25,33 @@ fn mod_tokens(
     }
 }
 
+/// The gradient of a modulation tensor: `out[m] = Σ a[r]` (or `Σ a[r]·b[r]`) over the rows `r`
+/// of `x: [B, T, D]` that modulation row `m` applies to — row `m` itself when the modulation is
+/// per token (`mt == t`), the `t` rows of sample `m` when it is per sample (`mt == 1`). Rows of
+/// `out` in parallel, each a run of contiguous slices (the same summation order as a serial
+/// loop over `r`).
+fn modulation_grad(out: &mut [f32], d: usize, t: usize, mt: usize, a: &[f32], b: Option<&[f32]>) {
+    par_rows(out, d, |m, o| {
+        let rows = if mt == t { m..m + 1 } else { m * t..(m + 1) * t };
+        o.fill(0.0);
+        for r in rows {
+            let ar = &a[r * d..(r + 1) * d];
+            match b {
+                Some(b) => {
+                    for ((v, x), y) in o.iter_mut().zip(ar).zip(&b[r * d..(r + 1) * d]) {
+                        *v += x * y;
+                    }
+                }
+                None => {
+                    for (v, x) in o.iter_mut().zip(ar) {
+                        *v += x;
+                    }
+                }
+            }
+        }
+    });
+}
+
 impl Graph {
     /// adaLN modulation `x·(1 + scale) + shift`.
     ///
@@ -76,25 +103,22 @@ impl Graph {
                 let mut dx = pool.take(b * t * d);
                 par_rows(&mut dx, d, |r, o| {
                     let m = mrow(r);
-                    for j in 0..d {
-                        o[j] = gs[r * d + j] * (1.0 + scs[m * d + j]);
+                    let (gr, sc) = (&gs[r * d..(r + 1) * d], &scs[m * d..(m + 1) * d]);
+                    for ((v, g), s) in o.iter_mut().zip(gr).zip(sc) {
+                        *v = g * (1.0 + s);
                     }
                 });
                 ctx.accum(x, Tensor::pooled(dx, &[b, t, d], &pool))?;
             }
             let (nsh, nsc) = (ctx.needs(shift), ctx.needs(scale));
-            if nsh || nsc {
-                let mut dsh = pool.take_zeroed(b * mt * d);
-                let mut dsc = pool.take_zeroed(b * mt * d);
-                for r in 0..b * t {
-                    let m = mrow(r);
-                    for j in 0..d {
-                        let gv = gs[r * d + j];
-                        dsh[m * d + j] += gv;
-                        dsc[m * d + j] += gv * xs[r * d + j];
-                    }
-                }
+            if nsh {
+                let mut dsh = pool.take(b * mt * d);
+                modulation_grad(&mut dsh, d, t, mt, gs, None);
                 ctx.accum(shift, Tensor::pooled(dsh, &[b, mt, d], &pool))?;
+            }
+            if nsc {
+                let mut dsc = pool.take(b * mt * d);
+                modulation_grad(&mut dsc, d, t, mt, gs, Some(xs));
                 ctx.accum(scale, Tensor::pooled(dsc, &[b, mt, d], &pool))?;
             }
             Ok(())
@@ -140,20 +164,16 @@ impl Graph {
                 let mut dy = pool.take(b * t * d);
                 par_rows(&mut dy, d, |r, o| {
                     let m = mrow(r);
-                    for j in 0..d {
-                        o[j] = gs[r * d + j] * gts[m * d + j];
+                    let (gr, gt) = (&gs[r * d..(r + 1) * d], &gts[m * d..(m + 1) * d]);
+                    for ((v, g), w) in o.iter_mut().zip(gr).zip(gt) {
+                        *v = g * w;
                     }
                 });
                 ctx.accum(y, Tensor::pooled(dy, &[b, t, d], &pool))?;
             }
             if ctx.needs(gate) {
-                let mut dg = pool.take_zeroed(b * mt * d);
-                for r in 0..b * t {
-                    let m = mrow(r);
-                    for j in 0..d {
-                        dg[m * d + j] += gs[r * d + j] * ys[r * d + j];
-                    }
-                }
+                let mut dg = pool.take(b * mt * d);
+                modulation_grad(&mut dg, d, t, mt, gs, Some(ys));
                 ctx.accum(gate, Tensor::pooled(dg, &[b, mt, d], &pool))?;
             }
             Ok(())

@@ -129,43 +129,96 @@ impl Graph {
                 par_rows(&mut dx, d, |r, o| {
                     let (xr, gr) = (&xs[r * d..(r + 1) * d], &gs[r * d..(r + 1) * d]);
                     let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
-                    let (mut s1, mut s2) = (0.0f32, 0.0f32);
-                    for j in 0..d {
-                        let xh = (xr[j] - mean) * rstd;
-                        let dxh = gr[j] * ws.map(|w| w[j]).unwrap_or(1.0);
-                        s1 += dxh;
-                        s2 += dxh * xh;
-                    }
+                    let (s1, s2) = backward_row_sums(gr, xr, ws, mean, rstd);
                     let (m1, m2) = (if center { s1 / d as f32 } else { 0.0 }, s2 / d as f32);
-                    for j in 0..d {
-                        let xh = (xr[j] - mean) * rstd;
-                        let dxh = gr[j] * ws.map(|w| w[j]).unwrap_or(1.0);
-                        o[j] = rstd * (dxh - m1 - xh * m2);
+                    // (one loop per case: a per-element weight branch kept it scalar)
+                    match ws {
+                        Some(w) => {
+                            for (((v, x), g), w) in o.iter_mut().zip(xr).zip(gr).zip(w) {
+                                *v = rstd * (g * w - m1 - (x - mean) * rstd * m2);
+                            }
+                        }
+                        None => {
+                            for ((v, x), g) in o.iter_mut().zip(xr).zip(gr) {
+                                *v = rstd * (g - m1 - (x - mean) * rstd * m2);
+                            }
+                        }
                     }
                 });
                 ctx.accum(x, Tensor::pooled(dx, tx.shape(), &pool))?;
             }
             if let Some(w) = w.filter(|w| ctx.needs(*w)) {
-                let mut dw = pool.take_zeroed(d);
-                for r in 0..n {
+                let dw = column_sums(n, d, |r, acc| {
                     let (xr, gr) = (&xs[r * d..(r + 1) * d], &gs[r * d..(r + 1) * d]);
                     let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
-                    for j in 0..d {
-                        dw[j] += gr[j] * (xr[j] - mean) * rstd;
+                    for ((a, g), x) in acc.iter_mut().zip(gr).zip(xr) {
+                        *a += g * (x - mean) * rstd;
                     }
-                }
-                ctx.accum(w, Tensor::pooled(dw, &[d], &pool))?;
+                });
+                ctx.accum(w, Tensor::from_vec(dw, &[d])?)?;
             }
             if let Some(b) = b.filter(|b| ctx.needs(*b)) {
-                let mut db = pool.take_zeroed(d);
-                for gr in gs.chunks(d) {
-                    for (a, v) in db.iter_mut().zip(gr) {
+                let db = column_sums(n, d, |r, acc| {
+                    for (a, v) in acc.iter_mut().zip(&gs[r * d..(r + 1) * d]) {
                         *a += *v;
                     }
-                }
-                ctx.accum(b, Tensor::pooled(db, &[d], &pool))?;
+                });
+                ctx.accum(b, Tensor::from_vec(db, &[d])?)?;
             }
             Ok(())
         })
     }
+}
+
+/// `(Σ dx̂, Σ dx̂·x̂)` over one row of the normalisation backward (`dx̂ = g·w`, or `g` without a
+/// weight; `x̂ = (x − mean)·rstd`), in 8 independent lanes so the sums vectorise (a single f32
+/// accumulator is a serial dependency chain), as the forward's reductions do.
+fn backward_row_sums(gr: &[f32], xr: &[f32], ws: Option<&[f32]>, mean: f32, rstd: f32) -> (f32, f32) {
+    const L: usize = 8;
+    let (mut a1, mut a2) = ([0.0f32; L], [0.0f32; L]);
+    let full = gr.len().min(xr.len()) / L * L;
+    let ones = [1.0f32; L];
+    for c in (0..full).step_by(L) {
+        let (g, x) = (&gr[c..c + L], &xr[c..c + L]);
+        let w = ws.map_or(&ones[..], |w| &w[c..c + L]);
+        for l in 0..L {
+            let xh = (x[l] - mean) * rstd;
+            let dxh = g[l] * w[l];
+            a1[l] += dxh;
+            a2[l] += dxh * xh;
+        }
+    }
+    let (mut s1, mut s2) = (a1.iter().sum::<f32>(), a2.iter().sum::<f32>());
+    for j in full..gr.len().min(xr.len()) {
+        let xh = (xr[j] - mean) * rstd;
+        let dxh = gr[j] * ws.map_or(1.0, |w| w[j]);
+        s1 += dxh;
+        s2 += dxh * xh;
+    }
+    (s1, s2)
+}
+
+/// `Σ_r row(r)` over `n` rows of width `d`, where `add(r, acc)` adds row `r` into `acc`: blocks
+/// of rows summed on the worker threads, the block sums then added in block order (a weight's
+/// or bias's gradient, reduced over every token).
+fn column_sums(n: usize, d: usize, add: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
+    use rayon::prelude::*;
+    const BLOCK: usize = 256;
+    let blocks: Vec<Vec<f32>> = (0..n.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|k| {
+            let mut acc = vec![0.0f32; d];
+            for r in k * BLOCK..((k + 1) * BLOCK).min(n) {
+                add(r, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    let mut out = vec![0.0f32; d];
+    for b in &blocks {
+        for (o, v) in out.iter_mut().zip(b) {
+            *o += v;
+        }
+    }
+    out
 }
