@@ -6,7 +6,7 @@
 //! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads` |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
-//! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed` |
+//! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed`, `threads` (default: rayon's pool) |
 //! | `[text_encoder]` | `byte-text` | `preset` (width = the preset's text width), `checkpoint`, `seed` |
 //! | `[text_encoder]` | `precomputed-text` | `path` (required) |
 //!
@@ -155,14 +155,20 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
 /// The causal VAE a `[tokenizer]` section of component `causal-vae` describes (also used by
 /// the tokenizer's training stage, which needs the trainable network).
 pub fn build_causal_vae(p: &ComponentParams) -> Result<CausalVae, ConfigError> {
-    p.check_keys(&["preset", "hidden", "checkpoint", "seed"])?;
-    if let Some(ck) = path(p, "checkpoint")? {
-        return CausalVae::load(&ck).map_err(|e| p.invalid("checkpoint", e));
+    p.check_keys(&["preset", "hidden", "checkpoint", "seed", "threads"])?;
+    let mut vae = match path(p, "checkpoint")? {
+        Some(ck) => CausalVae::load(&ck).map_err(|e| p.invalid("checkpoint", e))?,
+        None => {
+            let cfg = preset(p)?;
+            let hidden: usize = p.get_or("hidden", 256)?;
+            let vc = VaeConfig::for_video(&cfg.video, hidden).map_err(|e| p.invalid("preset", e))?;
+            CausalVae::new(vc, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
+        }
+    };
+    if p.opt::<usize>("threads")?.is_some() {
+        vae.set_threads(threads(p)?);
     }
-    let cfg = preset(p)?;
-    let hidden: usize = p.get_or("hidden", 256)?;
-    let vc = VaeConfig::for_video(&cfg.video, hidden).map_err(|e| p.invalid("preset", e))?;
-    CausalVae::new(vc, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))
+    Ok(vae)
 }
 
 impl Plugin for ModelsPlugin {

@@ -356,9 +356,16 @@ fn attention_cross_source_kv() {
 
 #[test]
 fn attention_matches_naive_softmax() {
-    // Fused streaming attention equals softmax(QKᵀ/√d + mask)·V computed with plain ops.
-    let (b, t, w, h) = (2, 70, 8, 2);
-    let q_block: Vec<u32> = (0..t).map(|i| (i / 30) as u32).collect();
+    // Fused streaming attention equals softmax(QKᵀ/√d + mask)·V computed with plain ops:
+    // keys in one tile (≤ 512: the forward scores them at once), and 600 keys in five tiles of
+    // 128 with blocks straddling tile edges (the running-max rescaling across tiles).
+    naive_attention_case(70, 30);
+    naive_attention_case(600, 150);
+}
+
+fn naive_attention_case(t: usize, block: usize) {
+    let (b, w, h) = (2, 8, 2);
+    let q_block: Vec<u32> = (0..t).map(|i| (i / block) as u32).collect();
     let mask = AttnMask::block_causal(q_block.clone(), q_block).unwrap();
     let dense = mask.to_dense(t, t);
     let ins = attn_inputs(b, t, t, w, 130);
@@ -402,7 +409,7 @@ fn attention_matches_naive_softmax() {
                         .map(|j| s[j] / z * vv[(bi * t + j) * w + hh * dh + c] as f64)
                         .sum();
                     let f = fused[(bi * t + i) * w + hh * dh + c] as f64;
-                    assert!((o - f).abs() < 1e-5, "b{bi} h{hh} q{i} c{c}: {o} vs {f}");
+                    assert!((o - f).abs() < 1e-5, "t{t} b{bi} h{hh} q{i} c{c}: {o} vs {f}");
                 }
             }
         }

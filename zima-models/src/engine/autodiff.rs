@@ -199,7 +199,7 @@ impl BackCtx<'_> {
 fn add_into(dst: &mut [f32], src: &[f32]) {
     use rayon::prelude::*;
     const CH: usize = 1 << 16;
-    if dst.len() <= CH {
+    if dst.len() <= CH || crate::engine::cpu::sequential() {
         for (a, b) in dst.iter_mut().zip(src) {
             *a += *b;
         }

@@ -6,6 +6,10 @@
 //!   large products.
 //! * Elementwise kernels split rows over rayon's pool (size it once with
 //!   `rayon::ThreadPoolBuilder::build_global`, e.g. 2 threads on the reference machine).
+//! * A one-thread device runs its work inside [`Cpu::scope`], which marks the calling thread
+//!   sequential ([`sequential`]): every kernel then stays on that thread instead of queueing
+//!   tasks on the shared pool. The runtime's Slow and Fast branches each own one core this way,
+//!   so a Fast chunk never waits behind Slow's tasks in rayon's queue.
 //! * [`BufferPool`] recycles f32 buffers by exact length: a training step reuses the buffers that
 //!   the previous step dropped, so after the first step no kernel allocates.
 
@@ -109,6 +113,25 @@ impl BufferPool {
     }
 }
 
+thread_local! {
+    static SEQUENTIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// True inside a one-thread [`Cpu::scope`] on this thread: kernels run on the calling thread.
+#[inline]
+pub fn sequential() -> bool {
+    SEQUENTIAL.with(|s| s.get())
+}
+
+/// Restores the thread's previous [`sequential`] flag (also when the scoped work panics).
+struct SequentialGuard(bool);
+
+impl Drop for SequentialGuard {
+    fn drop(&mut self) {
+        SEQUENTIAL.with(|s| s.set(self.0));
+    }
+}
+
 /// The CPU device: thread count for GEMM and the buffer pool. Cheap to clone.
 #[derive(Clone, Debug)]
 pub struct Cpu {
@@ -144,6 +167,16 @@ impl Cpu {
     /// Number of threads.
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// Run `f` on this device's threads: with one thread, every kernel `f` starts stays on the
+    /// calling thread (see [`sequential`]); with more, kernels use rayon's pool as usual.
+    pub fn scope<R>(&self, f: impl FnOnce() -> R) -> R {
+        if self.threads > 1 {
+            return f();
+        }
+        let _restore = SequentialGuard(SEQUENTIAL.with(|s| s.replace(true)));
+        f()
     }
 
     /// faer parallelism for large GEMMs.

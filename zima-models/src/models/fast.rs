@@ -599,6 +599,17 @@ impl ActionHead for FastActionHead {
         req: &FastRequest<'_>,
         scheduler: &dyn Scheduler,
     ) -> std::result::Result<ActionChunk, ModelError> {
+        self.cpu.scope(|| self.predict_on_device(req, scheduler))
+    }
+}
+
+impl FastActionHead {
+    /// [`ActionHead::predict`] inside the device's [`Cpu::scope`].
+    fn predict_on_device(
+        &self,
+        req: &FastRequest<'_>,
+        scheduler: &dyn Scheduler,
+    ) -> std::result::Result<ActionChunk, ModelError> {
         let cfg = &self.dit.cfg;
         let h = cfg.action.horizon;
         let geo = self.dit.geometry();

@@ -315,6 +315,17 @@ impl WorldModel for SlowWorldModel {
         req: &SlowRequest<'_>,
         scheduler: &dyn Scheduler,
     ) -> std::result::Result<SlowOutput, ModelError> {
+        self.cpu.scope(|| self.rollout_on_device(req, scheduler))
+    }
+}
+
+impl SlowWorldModel {
+    /// [`WorldModel::rollout`] inside the device's [`Cpu::scope`].
+    fn rollout_on_device(
+        &self,
+        req: &SlowRequest<'_>,
+        scheduler: &dyn Scheduler,
+    ) -> std::result::Result<SlowOutput, ModelError> {
         let cfg = &self.dit.cfg;
         let geo = self.dit.geometry();
         let cs = req.context.shape();

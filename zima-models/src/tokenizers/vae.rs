@@ -302,6 +302,12 @@ impl CausalVae {
         })
     }
 
+    /// Run on `threads` CPU threads (one: every kernel on the calling thread, see
+    /// [`Cpu::scope`]); the default is rayon's pool.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.cpu = Cpu::new(threads);
+    }
+
     /// The sizes.
     pub fn config(&self) -> &VaeConfig {
         &self.cfg
@@ -499,6 +505,19 @@ impl Tokenizer for CausalVae {
     /// # Shapes
     /// `video: [T, 3, H, W]` → `[C, T', h, w]`.
     fn encode(&self, video: &Array) -> Result<Array, ModelError> {
+        self.cpu.scope(|| self.encode_on_device(video))
+    }
+
+    /// # Shapes
+    /// `latents: [C, T', h, w]` → `[1 + (T' − 1)·st, 3, h·s, w·s]`.
+    fn decode(&self, latents: &Array) -> Result<Array, ModelError> {
+        self.cpu.scope(|| self.decode_on_device(latents))
+    }
+}
+
+impl CausalVae {
+    /// [`Tokenizer::encode`] inside the device's [`Cpu::scope`].
+    fn encode_on_device(&self, video: &Array) -> Result<Array, ModelError> {
         let (t, hh, ww) = check_video(&self.name, video.shape(), self.strides())?;
         check_finite(&self.name, "video", video)?;
         let e = |e| model_err(NAME, e);
@@ -516,9 +535,8 @@ impl Tokenizer for CausalVae {
         Ok(out)
     }
 
-    /// # Shapes
-    /// `latents: [C, T', h, w]` → `[1 + (T' − 1)·st, 3, h·s, w·s]`.
-    fn decode(&self, latents: &Array) -> Result<Array, ModelError> {
+    /// [`Tokenizer::decode`] inside the device's [`Cpu::scope`].
+    fn decode_on_device(&self, latents: &Array) -> Result<Array, ModelError> {
         let c = self.cfg.latent_channels;
         let (tl, hl, wl) = check_latents(&self.name, latents.shape(), c)?;
         check_finite(&self.name, "latents", latents)?;

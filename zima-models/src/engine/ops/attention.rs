@@ -17,8 +17,6 @@
 
 use std::sync::Arc;
 
-use rayon::prelude::*;
-
 use crate::engine::autodiff::{Graph, Var};
 use crate::engine::cpu::{fast_exp, gemm, simd, MatView};
 use crate::engine::error::{invalid, shape_err, Result};
@@ -196,9 +194,23 @@ impl Tile {
     }
 }
 
-/// Classify every (query tile, key tile) pair. Cost O(Tq + Tk + tiles·g²) for group masks.
-fn tile_plan(mask: &AttnMask, tq: usize, tk: usize) -> Vec<Tile> {
-    let (nq, nk) = (tq.div_ceil(BQ), tk.div_ceil(BK));
+/// The forward's key tile: all keys at once up to [`ONE_TILE_KEYS`] (a short problem then makes
+/// one score GEMM and one value GEMM per query tile, with no running-max rescaling), else [`BK`].
+fn forward_key_tile(tk: usize) -> usize {
+    if tk <= ONE_TILE_KEYS {
+        tk.max(1)
+    } else {
+        BK
+    }
+}
+
+/// Keys up to which the forward scores every key in one tile (see [`forward_key_tile`]).
+pub const ONE_TILE_KEYS: usize = 512;
+
+/// Classify every (query tile, key tile of `bk` keys) pair. Cost O(Tq + Tk + tiles·g²) for
+/// group masks.
+fn tile_plan(mask: &AttnMask, tq: usize, tk: usize, bk: usize) -> Vec<Tile> {
+    let (nq, nk) = (tq.div_ceil(BQ), tk.div_ceil(bk));
     let mut plan = vec![Tile::Full; nq * nk];
     match mask {
         AttnMask::None => {}
@@ -207,7 +219,7 @@ fn tile_plan(mask: &AttnMask, tq: usize, tk: usize) -> Vec<Tile> {
                 for ki in 0..nk {
                     let (mut any, mut all) = (false, true);
                     for i in qi * BQ..((qi + 1) * BQ).min(tq) {
-                        for j in ki * BK..((ki + 1) * BK).min(tk) {
+                        for j in ki * bk..((ki + 1) * bk).min(tk) {
                             let a = mask.allowed(i, j);
                             any |= a;
                             all &= a;
@@ -233,7 +245,7 @@ fn tile_plan(mask: &AttnMask, tq: usize, tk: usize) -> Vec<Tile> {
                 .map(|qi| distinct(&q_group[qi * BQ..((qi + 1) * BQ).min(tq)]))
                 .collect();
             let ksets: Vec<Vec<u32>> = (0..nk)
-                .map(|ki| distinct(&k_group[ki * BK..((ki + 1) * BK).min(tk)]))
+                .map(|ki| distinct(&k_group[ki * bk..((ki + 1) * bk).min(tk)]))
                 .collect();
             for qi in 0..nq {
                 for ki in 0..nk {
@@ -265,6 +277,8 @@ struct Problem<'a> {
     dh: usize,
     scale: f32,
     mask: &'a AttnMask,
+    /// Key tile size the plan was made for.
+    bk: usize,
     plan: &'a [Tile],
 }
 
@@ -316,10 +330,10 @@ impl Problem<'_> {
 /// Forward for one (batch, head): returns `(out [Tq·Dh], lse [Tq])`.
 fn forward_head(p: &Problem<'_>, bi: usize, h: usize) -> Result<(Vec<f32>, Vec<f32>)> {
     let (tq, tk, dh) = (p.tq, p.tk, p.dh);
-    let nk_tiles = tk.div_ceil(BK);
+    let (bk, nk_tiles) = (p.bk, tk.div_ceil(p.bk));
     let mut out = vec![0.0f32; tq * dh];
     let mut lse = vec![f32::INFINITY; tq];
-    let mut s = vec![0.0f32; BQ * BK];
+    let mut s = vec![0.0f32; BQ * bk];
     let mut m = vec![0.0f32; BQ];
     let mut l = vec![0.0f32; BQ];
     for (qi, i0) in (0..tq).step_by(BQ).enumerate() {
@@ -327,12 +341,12 @@ fn forward_head(p: &Problem<'_>, bi: usize, h: usize) -> Result<(Vec<f32>, Vec<f
         let acc = &mut out[i0 * dh..(i0 + mq) * dh];
         m[..mq].fill(f32::NEG_INFINITY);
         l[..mq].fill(0.0);
-        for (ki, j0) in (0..tk).step_by(BK).enumerate() {
+        for (ki, j0) in (0..tk).step_by(bk).enumerate() {
             let tile = p.plan[qi * nk_tiles + ki];
             if tile == Tile::Empty {
                 continue;
             }
-            let nk = BK.min(tk - j0);
+            let nk = bk.min(tk - j0);
             let st = &mut s[..mq * nk];
             gemm(
                 st,
@@ -545,7 +559,8 @@ pub fn attention_forward(
         ));
     }
     mask.check(tq, tk)?;
-    let plan = tile_plan(mask, tq, tk);
+    let bk = forward_key_tile(tk);
+    let plan = tile_plan(mask, tq, tk, bk);
     let p = Problem {
         q,
         k,
@@ -557,17 +572,16 @@ pub fn attention_forward(
         dh,
         scale,
         mask,
+        bk,
         plan: &plan,
     };
     // small problems (one Fast step) run on the calling thread: waking rayon costs more
+    let head = |task: usize| forward_head(&p, task / heads, task % heads);
     let results: Vec<(Vec<f32>, Vec<f32>)> = if b * heads * tq * tk * dh < SEQ_ATTENTION_MACS {
-        (0..b * heads)
-            .map(|task| forward_head(&p, task / heads, task % heads))
-            .collect::<Result<_>>()?
+        (0..b * heads).map(head).collect::<Result<_>>()?
     } else {
-        (0..b * heads)
-            .into_par_iter()
-            .map(|task| forward_head(&p, task / heads, task % heads))
+        super::map_tasks(b * heads, head)
+            .into_iter()
             .collect::<Result<_>>()?
     };
     let mut out = vec![0.0f32; b * tq * w];
@@ -646,7 +660,7 @@ impl Graph {
                 tvv.as_slice().unwrap_or(&[]),
             );
             let os = ysaved.as_slice().unwrap_or(&[]);
-            let plan = tile_plan(&mask, tq, tk);
+            let plan = tile_plan(&mask, tq, tk, BK);
             let p = Problem {
                 q: qs,
                 k: ks,
@@ -658,16 +672,16 @@ impl Graph {
                 dh,
                 scale,
                 mask: &mask,
+                bk: BK,
                 plan: &plan,
             };
             let (need_q, need_kv) = (ctx.needs(q), ctx.needs(k) || ctx.needs(v));
             let lse = lse.as_slice().unwrap_or(&[]);
-            let res: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..b * heads)
-                .into_par_iter()
-                .map(|task| {
-                    backward_head(&p, os, gs, lse, task / heads, task % heads, need_q, need_kv)
-                })
-                .collect::<Result<_>>()?;
+            let res: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = super::map_tasks(b * heads, |task| {
+                backward_head(&p, os, gs, lse, task / heads, task % heads, need_q, need_kv)
+            })
+            .into_iter()
+            .collect::<Result<_>>()?;
             let mut parts_q = Vec::with_capacity(res.len());
             let mut parts_k = Vec::with_capacity(res.len());
             let mut parts_v = Vec::with_capacity(res.len());

@@ -137,15 +137,20 @@ pub fn binary_forward(
                 // chunk the output by the shorter period so the inner loop is a plain zip
                 let p = px.min(py);
                 let mut rows: Vec<&mut [f32]> = out.chunks_mut(p).collect();
-                use rayon::prelude::*;
-                rows.par_iter_mut().enumerate().for_each(|(r, o)| {
+                let row = |r: usize, o: &mut &mut [f32]| {
                     let s = r * p;
                     let xs = &x[s % px..s % px + o.len()];
                     let ys = &y[s % py..s % py + o.len()];
                     for ((v, a), b) in o.iter_mut().zip(xs).zip(ys) {
                         *v = f(*a, *b);
                     }
-                });
+                };
+                if crate::engine::cpu::sequential() {
+                    rows.iter_mut().enumerate().for_each(|(r, o)| row(r, o));
+                } else {
+                    use rayon::prelude::*;
+                    rows.par_iter_mut().enumerate().for_each(|(r, o)| row(r, o));
+                }
             }
             return Ok(Tensor::pooled(out, &shape, pool));
         }
@@ -192,7 +197,8 @@ pub fn fast_tanh(u: f32) -> f32 {
 /// GELU, tanh approximation (PyTorch `approximate="tanh"`).
 #[inline(always)]
 pub fn gelu_tanh_scalar(x: f32) -> f32 {
-    0.5 * x * (1.0 + fast_tanh(GELU_C * (x + GELU_A * x * x * x)))
+    // ½·(1 + tanh u) = σ(2u): one exponential and one division, no sign juggling
+    x / (1.0 + fast_exp(-2.0 * GELU_C * (x + GELU_A * x * x * x)))
 }
 
 /// d/dx of [`gelu_tanh_scalar`].

@@ -14,7 +14,7 @@ pub mod shape;
 
 use rayon::prelude::*;
 
-use super::cpu::rows_per_task;
+use super::cpu::{rows_per_task, sequential};
 
 /// Run `f(row_index, row)` over the rows (`width` elements each) of `out`, in parallel.
 pub(crate) fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
@@ -23,7 +23,7 @@ pub(crate) fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f3
     }
     let rows = out.len() / width;
     let per = rows_per_task(rows, width);
-    if rows <= per {
+    if rows <= per || sequential() {
         for (r, row) in out.chunks_mut(width).enumerate() {
             f(r, row);
         }
@@ -38,10 +38,20 @@ pub(crate) fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f3
         });
 }
 
+/// `[f(0), …, f(n − 1)]`, the tasks spread over rayon's pool unless this thread is
+/// [`sequential`] (then in order on the calling thread).
+pub(crate) fn map_tasks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    if sequential() {
+        (0..n).map(f).collect()
+    } else {
+        (0..n).into_par_iter().map(f).collect()
+    }
+}
+
 /// Run `f(chunk_start, chunk)` over large flat chunks of `out`, in parallel.
 pub(crate) fn par_flat(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync + Send) {
     const CH: usize = 32_768;
-    if out.len() <= CH {
+    if out.len() <= CH || sequential() {
         f(0, out);
         return;
     }

@@ -202,18 +202,14 @@ fn backward_row_sums(gr: &[f32], xr: &[f32], ws: Option<&[f32]>, mean: f32, rstd
 /// of rows summed on the worker threads, the block sums then added in block order (a weight's
 /// or bias's gradient, reduced over every token).
 fn column_sums(n: usize, d: usize, add: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
-    use rayon::prelude::*;
     const BLOCK: usize = 256;
-    let blocks: Vec<Vec<f32>> = (0..n.div_ceil(BLOCK))
-        .into_par_iter()
-        .map(|k| {
-            let mut acc = vec![0.0f32; d];
-            for r in k * BLOCK..((k + 1) * BLOCK).min(n) {
-                add(r, &mut acc);
-            }
-            acc
-        })
-        .collect();
+    let blocks: Vec<Vec<f32>> = super::map_tasks(n.div_ceil(BLOCK), |k| {
+        let mut acc = vec![0.0f32; d];
+        for r in k * BLOCK..((k + 1) * BLOCK).min(n) {
+            add(r, &mut acc);
+        }
+        acc
+    });
     let mut out = vec![0.0f32; d];
     for b in &blocks {
         for (o, v) in out.iter_mut().zip(b) {
