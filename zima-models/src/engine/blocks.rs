@@ -305,6 +305,33 @@ pub enum Cross {
     },
 }
 
+/// Rows of a block's input whose outputs are wanted (the others only give keys and values):
+/// the block then computes queries, attention, cross-attention and FFN for these rows alone,
+/// and its output holds just them, in run order. Used for the last block of a pass whose other
+/// rows' final states nobody reads (a Fast chunk's first step: only the action rows).
+#[derive(Clone, Copy, Debug)]
+pub struct QueryRows<'a> {
+    /// Token runs `(start, len)` of the wanted rows.
+    pub runs: &'a [(usize, usize)],
+    /// RoPE tables of those rows.
+    pub rope: &'a Rope3d,
+    /// Self-attention mask of those rows over every key.
+    pub self_mask: &'a AttnMask,
+}
+
+/// Rows `runs` of `x [B, T, …]` concatenated along tokens.
+pub fn gather_rows<O: ForwardOps + ?Sized>(g: &mut O, x: Var, runs: &[(usize, usize)]) -> Result<Var> {
+    let parts = runs
+        .iter()
+        .map(|&(s, l)| g.narrow(x, 1, s, l))
+        .collect::<Result<Vec<_>>>()?;
+    match parts.len() {
+        0 => Err(super::error::shape_err("gather_rows", "runs", "at least one run", &[0])),
+        1 => Ok(parts[0]),
+        _ => g.concat(&parts, 1),
+    }
+}
+
 /// Masks and positions shared by every block of a forward pass.
 #[derive(Clone, Debug)]
 pub struct BlockInputs<'a> {
@@ -396,7 +423,7 @@ impl DitBlock {
         context: Var,
         inp: &BlockInputs<'_>,
     ) -> Result<Var> {
-        Ok(self.forward_ext(g, store, x, e, Cross::Context(context), inp, None)?.x)
+        Ok(self.forward_ext(g, store, x, e, Cross::Context(context), inp, None, None)?.x)
     }
 
     /// The cross-attention keys (after `norm_k`) and values of a context.
@@ -432,6 +459,7 @@ impl DitBlock {
         cross: Cross,
         inp: &BlockInputs<'_>,
         extra: Option<(Var, Var)>,
+        queries: Option<&QueryRows<'_>>,
     ) -> Result<BlockOutput> {
         let (d, h, eps) = (self.cfg.dim, self.cfg.heads, self.cfg.eps);
         let xs = expect_rank(g, "DitBlock", "x", x, 3)?;
@@ -469,13 +497,29 @@ impl DitBlock {
         let wk = g.param(store, self.sa_norm_k)?;
         let k = g.rms_norm(k, Some(wk), eps)?;
         let (k_pre, v_own) = (k, v);
-        let q = g.rope(q, h, inp.rope)?;
+        // from here on, only the wanted rows (every row by default)
+        let (x, q, q_rope, self_mask) = match queries {
+            None => (x, q, inp.rope, inp.self_mask),
+            Some(qr) => {
+                if !matches!(inp.cross_mask, AttnMask::None) {
+                    return Err(invalid("DitBlock", "query rows need an unmasked cross-attention"));
+                }
+                let rows = |g: &mut O, v: Var| gather_rows(g, v, qr.runs);
+                for c in chunks.iter_mut().skip(2) {
+                    if es[1] != 1 {
+                        *c = rows(g, *c)?;
+                    }
+                }
+                (rows(g, x)?, rows(g, q)?, qr.rope, qr.self_mask)
+            }
+        };
+        let q = g.rope(q, h, q_rope)?;
         let k = g.rope(k, h, inp.rope)?;
         let (k, v) = match extra {
             Some((ke, ve)) => (g.concat(&[k, ke], 1)?, g.concat(&[v, ve], 1)?),
             None => (k, v),
         };
-        let a = g.attention(q, k, v, h, inp.self_mask, None)?;
+        let a = g.attention(q, k, v, h, self_mask, None)?;
         let y = self.sa[3].forward(g, store, a)?;
         let x = g.gated_add(x, chunks[2], y)?;
         // cross-attention

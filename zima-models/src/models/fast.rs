@@ -33,6 +33,7 @@ use crate::sequence::{FastSpec, SequenceLayout};
 use super::slow::{geometry, SlowDit};
 use super::tokens::{self, PatchGeometry, A};
 use super::tower::{DitTower, Export, TowerInputs, TowerOutput};
+use crate::engine::blocks::QueryRows;
 use super::{backend_err, cache, check_text, interp};
 
 /// The trainable Fast DiT.
@@ -253,6 +254,7 @@ impl FastDit {
             text_kv: None,
             rope: &rope,
             self_mask: &mask,
+            queries: None,
         };
         self.tower.forward(g, &self.store, &ti, &extra, &Export::none())
     }
@@ -659,6 +661,10 @@ struct ChunkPlan {
     dynamic_rope: Rope3d,
     full_mask: crate::engine::AttnMask,
     dynamic_mask: crate::engine::AttnMask,
+    /// The action rows of the full layout (the dynamic rows, as runs) …
+    action_runs: Vec<(usize, usize)>,
+    /// … and their mask over the first step's keys (every row, then the guidance).
+    action_mask: crate::engine::AttnMask,
 }
 
 /// Key of a plan: view validity and the guidance's token positions/validity.
@@ -731,6 +737,8 @@ impl FastActionHead {
             dynamic_rope: Rope3d::new(&cache::pick(&pos, &dy.rows), dh, theta)?,
             full_mask: group.mask,
             dynamic_mask: cache::sub_mask(&dense, tk, &dy.rows, &cols)?,
+            action_runs: row_runs(&dy.rows),
+            action_mask: cache::sub_mask(&dense, tk, &dy.rows, &(0..tk).collect::<Vec<_>>())?,
             dynamic: dy,
             static_rows: st.rows,
             layout,
@@ -740,6 +748,18 @@ impl FastActionHead {
         }
         Ok(plan)
     }
+}
+
+/// Consecutive `rows` as runs `(start, len)`.
+fn row_runs(rows: &[usize]) -> Vec<(usize, usize)> {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &r in rows {
+        match runs.last_mut() {
+            Some((s, l)) if *s + *l == r => *l += 1,
+            _ => runs.push((r, 1)),
+        }
+    }
+    runs
 }
 
 /// One chunk being sampled. The first step runs the whole sequence (obs, state, actions;
@@ -795,6 +815,12 @@ impl FastChunk<'_> {
                 text_kv: Some(self.text_kv),
                 rope: &self.plan.full_rope,
                 self_mask: &self.plan.full_mask,
+                // the static rows' last-block outputs are never read: only their K/V
+                queries: Some(QueryRows {
+                    runs: &self.plan.action_runs,
+                    rope: &self.plan.dynamic_rope,
+                    self_mask: &self.plan.action_mask,
+                }),
             };
             let export = Export {
                 layers: c.fast.layers,
@@ -835,6 +861,7 @@ impl FastChunk<'_> {
             text_kv: Some(self.text_kv),
             rope: &self.plan.dynamic_rope,
             self_mask: &self.plan.dynamic_mask,
+            queries: None,
         };
         let out = dit.tower.forward(&mut g, &dit.store, &ti, &extra, &Export::none())?;
         let v = dit.tower.action_velocity(&mut g, &dit.store, &self.plan.dynamic.layout, &out)?;

@@ -220,6 +220,7 @@ impl SlowDit {
             text_kv: None,
             rope,
             self_mask: mask,
+            queries: None,
         };
         let out = self.tower.forward(g, &self.store, &ti, extra, export)?;
         let has = |s: Stream| layout.stream_len(s) > 0;

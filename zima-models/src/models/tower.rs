@@ -9,7 +9,8 @@
 
 use crate::config::DitConfig;
 use crate::engine::blocks::{
-    BlockInputs, Cross, DitBlock, DitBlockConfig, ForwardOps, Mlp, ModulatedHead, TimeEmbedding,
+    BlockInputs, Cross, DitBlock, DitBlockConfig, ForwardOps, Mlp, ModulatedHead, QueryRows,
+    TimeEmbedding,
 };
 use crate::engine::error::shape_err;
 use crate::engine::{AttnMask, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
@@ -57,6 +58,9 @@ pub struct TowerInputs<'a> {
     pub rope: &'a Rope3d,
     /// Self-attention mask over `[T, T + Te]` (Te extra keys per layer, if any).
     pub self_mask: &'a AttnMask,
+    /// Only these rows' final states are wanted: the last block computes just them (see
+    /// [`QueryRows`]) and [`TowerOutput::h`] holds them alone. `None`: every row.
+    pub queries: Option<QueryRows<'a>>,
 }
 
 /// Which K/V a tower pass returns.
@@ -78,8 +82,10 @@ impl Export {
 /// What a tower pass returns.
 #[derive(Clone, Debug)]
 pub struct TowerOutput {
-    /// Final hidden states `[B, T, D]`.
+    /// Final hidden states `[B, T, D]` (`[B, Tq, D]` of [`TowerInputs::queries`] when set).
     pub h: Var,
+    /// The runs `h` holds when it is not every row ([`TowerInputs::queries`]).
+    pub h_runs: Option<Vec<(usize, usize)>>,
     /// Time embedding `[B, T, D]` (for the heads).
     pub e: Var,
     /// For each exporting layer: keys (after `norm_k`, before RoPE) and values of the exported
@@ -248,9 +254,11 @@ impl DitTower {
             cross_mask: &AttnMask::None,
         };
         let mut kv = Vec::with_capacity(export.layers);
+        let last = self.blocks.len().saturating_sub(1);
         for (l, blk) in self.blocks.iter().enumerate() {
             let ex = extra.get(l).copied().flatten();
-            let out = blk.forward_ext(g, store, x, e6, cross[l], &bi, ex)?;
+            let queries = if l == last { inp.queries.as_ref() } else { None };
+            let out = blk.forward_ext(g, store, x, e6, cross[l], &bi, ex, queries)?;
             if l < export.layers && !export.runs.is_empty() {
                 let k = gather(g, out.k, &export.runs)?;
                 let v = gather(g, out.v, &export.runs)?;
@@ -258,7 +266,8 @@ impl DitTower {
             }
             x = out.x;
         }
-        Ok(TowerOutput { h: x, e, kv })
+        let h_runs = inp.queries.as_ref().filter(|_| !self.blocks.is_empty()).map(|q| q.runs.to_vec());
+        Ok(TowerOutput { h: x, h_runs, e, kv })
     }
 
     /// Every block's cross-attention keys/values of `text` `[B, L, Ct]` (the text embedding,
@@ -281,21 +290,15 @@ impl DitTower {
         out: &TowerOutput,
     ) -> Result<Var> {
         let runs = super::tokens::runs(layout, |s| s == Stream::Action);
-        let h = gather(g, out.h, &runs)?;
+        let h = match &out.h_runs {
+            None => gather(g, out.h, &runs)?,
+            Some(r) if *r == runs => out.h,
+            Some(_) => return Err(shape_err("DitTower", "h", "the action rows (queries set to other rows)", &[])),
+        };
         let e = gather(g, out.e, &runs)?;
         self.action_head.forward(g, store, h, e)
     }
 }
 
 /// Rows `runs` of `x [B, T, D]` concatenated along tokens.
-pub fn gather<O: ForwardOps + ?Sized>(g: &mut O, x: Var, runs: &[(usize, usize)]) -> Result<Var> {
-    let parts = runs
-        .iter()
-        .map(|&(s, l)| g.narrow(x, 1, s, l))
-        .collect::<Result<Vec<_>>>()?;
-    match parts.len() {
-        0 => Err(shape_err("gather", "runs", "at least one run", &[0])),
-        1 => Ok(parts[0]),
-        _ => g.concat(&parts, 1),
-    }
-}
+pub use crate::engine::blocks::gather_rows as gather;
