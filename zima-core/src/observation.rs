@@ -185,23 +185,6 @@ impl Image {
         Image { width, height, data }
     }
 
-    /// Pixel `(x, y)` channel `c` as a float in [0, 1] (coordinates clamped).
-    fn sample(&self, x: usize, y: usize, c: usize) -> f32 {
-        let x = x.min(self.width - 1);
-        let y = y.min(self.height - 1);
-        self.data[(y * self.width + x) * 3 + c] as f32 / 255.0
-    }
-
-    /// Bilinear sample at continuous pixel-centre coordinates.
-    fn bilinear(&self, fx: f32, fy: f32, c: usize) -> f32 {
-        let fx = fx.max(0.0);
-        let fy = fy.max(0.0);
-        let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
-        let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
-        let a = self.sample(x0, y0, c) * (1.0 - tx) + self.sample(x0 + 1, y0, c) * tx;
-        let b = self.sample(x0, y0 + 1, c) * (1.0 - tx) + self.sample(x0 + 1, y0 + 1, c) * tx;
-        a * (1.0 - ty) + b * ty
-    }
 }
 
 /// One camera's image at a time.
@@ -288,6 +271,17 @@ pub struct Canvas {
     pub view_mask: ViewMask,
 }
 
+/// `b / 255` for every byte `b`.
+static UNIT: [f32; 256] = {
+    let mut t = [0.0f32; 256];
+    let mut b = 0;
+    while b < 256 {
+        t[b] = b as f32 / 255.0;
+        b += 1;
+    }
+    t
+};
+
 impl Canvas {
     /// Packs views into their canonical rows (bilinear resize to the row size, `[0, 255]` → `[-1, 1]`).
     ///
@@ -316,19 +310,38 @@ impl Canvas {
             let row = v.role.canonical_row();
             mask[row] = true;
             let img = &v.image;
-            let sx = img.width as f32 / w as f32;
-            let sy = img.height as f32 / h as f32;
-            for y in 0..h {
-                let fy = (y as f32 + 0.5) * sy - 0.5;
-                for x in 0..w {
-                    let fx = (x as f32 + 0.5) * sx - 0.5;
-                    for c in 0..3 {
-                        let val = if img.width == w && img.height == h {
-                            img.sample(x, y, c)
+            let (iw, ih) = (img.width, img.height);
+            let same = iw == w && ih == h;
+            // bilinear taps per output column and row: (first, second, weight of the second),
+            // at pixel centres, clamped at the far edge (the same size samples pixels as they are)
+            let taps = |n_out: usize, n_in: usize| -> Vec<(usize, usize, f32)> {
+                let s = n_in as f32 / n_out as f32;
+                (0..n_out)
+                    .map(|o| {
+                        if same {
+                            return (o, o, 0.0);
+                        }
+                        let f = ((o as f32 + 0.5) * s - 0.5).max(0.0);
+                        let i0 = f.floor() as usize;
+                        (i0.min(n_in - 1), (i0 + 1).min(n_in - 1), f - i0 as f32)
+                    })
+                    .collect()
+            };
+            let (xt, yt) = (taps(w, iw), taps(h, ih));
+            for (y, &(y0, y1, ty)) in yt.iter().enumerate() {
+                let r0 = &img.data[y0 * iw * 3..(y0 + 1) * iw * 3];
+                let r1 = &img.data[y1 * iw * 3..(y1 + 1) * iw * 3];
+                for c in 0..3 {
+                    let start = (c * height + row * h + y) * w;
+                    for (o, &(x0, x1, tx)) in pixels[start..start + w].iter_mut().zip(&xt) {
+                        let val = if same {
+                            UNIT[r0[x0 * 3 + c] as usize]
                         } else {
-                            img.bilinear(fx, fy, c)
+                            let a = UNIT[r0[x0 * 3 + c] as usize] * (1.0 - tx) + UNIT[r0[x1 * 3 + c] as usize] * tx;
+                            let b = UNIT[r1[x0 * 3 + c] as usize] * (1.0 - tx) + UNIT[r1[x1 * 3 + c] as usize] * tx;
+                            a * (1.0 - ty) + b * ty
                         };
-                        pixels[(c * height + row * h + y) * w + x] = val * 2.0 - 1.0;
+                        *o = val * 2.0 - 1.0;
                     }
                 }
             }
@@ -345,6 +358,58 @@ impl Canvas {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The per-pixel definition [`Canvas::pack`] implements with precomputed taps.
+    impl Image {
+        /// Pixel `(x, y)` channel `c` as a float in [0, 1] (coordinates clamped).
+        fn sample(&self, x: usize, y: usize, c: usize) -> f32 {
+            let x = x.min(self.width - 1);
+            let y = y.min(self.height - 1);
+            self.data[(y * self.width + x) * 3 + c] as f32 / 255.0
+        }
+
+        /// Bilinear sample at continuous pixel-centre coordinates.
+        fn bilinear(&self, fx: f32, fy: f32, c: usize) -> f32 {
+            let fx = fx.max(0.0);
+            let fy = fy.max(0.0);
+            let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+            let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
+            let a = self.sample(x0, y0, c) * (1.0 - tx) + self.sample(x0 + 1, y0, c) * tx;
+            let b = self.sample(x0, y0 + 1, c) * (1.0 - tx) + self.sample(x0 + 1, y0 + 1, c) * tx;
+            a * (1.0 - ty) + b * ty
+        }
+    }
+
+    #[test]
+    fn pack_equals_per_pixel_bilinear_sampling() {
+        let mut seed = 7u32;
+        let mut byte = || {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (seed >> 24) as u8
+        };
+        for (iw, ih) in [(8, 4), (13, 7), (5, 3), (40, 21)] {
+            let data: Vec<u8> = (0..iw * ih * 3).map(|_| byte()).collect();
+            let img = Image::new("cam", iw, ih, data).unwrap();
+            let views = [CameraView { name: "cam".into(), role: CameraRole::Wrist, image: img.clone(), stamp: Timestamp(0) }];
+            let c = Canvas::pack(SPEC, &views).unwrap();
+            let row = CameraRole::Wrist.canonical_row();
+            let (w, h) = (SPEC.width, SPEC.row_height);
+            let (sx, sy) = (iw as f32 / w as f32, ih as f32 / h as f32);
+            for ch in 0..3 {
+                for y in 0..h {
+                    for x in 0..w {
+                        let unit = if iw == w && ih == h {
+                            img.sample(x, y, ch)
+                        } else {
+                            img.bilinear((x as f32 + 0.5) * sx - 0.5, (y as f32 + 0.5) * sy - 0.5, ch)
+                        };
+                        let want = unit * 2.0 - 1.0;
+                        assert_eq!(c.at(ch, row * h + y, x), want, "{iw}×{ih} c{ch} ({x}, {y})");
+                    }
+                }
+            }
+        }
+    }
 
     fn view(name: &str, role: CameraRole, w: usize, h: usize, rgb: [u8; 3]) -> CameraView {
         CameraView { name: name.into(), role, image: Image::filled(w, h, rgb), stamp: Timestamp(0) }
