@@ -151,6 +151,7 @@ fn main() {
         fast_2 / 10.0,
         fast_8 / 8.0 / fast_pass
     );
+    #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
     let mut json = serde_json::json!({
         "preset": "small",
         "threads": THREADS,
