@@ -359,14 +359,26 @@ fn attention_matches_naive_softmax() {
     // Fused streaming attention equals softmax(QKᵀ/√d + mask)·V computed with plain ops:
     // keys in one tile (≤ 512: the forward scores them at once), and 600 keys in five tiles of
     // 128 with blocks straddling tile edges (the running-max rescaling across tiles).
-    naive_attention_case(70, 30);
-    naive_attention_case(600, 150);
+    let causal = |t: usize, block: usize| {
+        let q_block: Vec<u32> = (0..t).map(|i| (i / block) as u32).collect();
+        AttnMask::block_causal(q_block.clone(), q_block).unwrap()
+    };
+    naive_attention_case(70, causal(70, 30));
+    naive_attention_case(600, causal(600, 150));
+    // groups whose allowed keys are not one span (group 1 skips its own keys; group 3 sees none)
+    let ids: Vec<u32> = (0..70).map(|i| [0, 1, 2, 1, 3][i % 5]).collect();
+    #[rustfmt::skip]
+    let table = vec![
+        true, false, false, false,
+        true, false, true, false,
+        true, true, true, false,
+        false, false, false, false,
+    ];
+    naive_attention_case(70, AttnMask::groups(ids.clone(), ids, 4, table).unwrap());
 }
 
-fn naive_attention_case(t: usize, block: usize) {
+fn naive_attention_case(t: usize, mask: AttnMask) {
     let (b, w, h) = (2, 8, 2);
-    let q_block: Vec<u32> = (0..t).map(|i| (i / block) as u32).collect();
-    let mask = AttnMask::block_causal(q_block.clone(), q_block).unwrap();
     let dense = mask.to_dense(t, t);
     let ins = attn_inputs(b, t, t, w, 130);
     let cpu = Cpu::new(1);
@@ -405,9 +417,12 @@ fn naive_attention_case(t: usize, block: usize) {
                     })
                     .sum();
                 for c in 0..dh {
-                    let o: f64 = (0..t)
-                        .map(|j| s[j] / z * vv[(bi * t + j) * w + hh * dh + c] as f64)
-                        .sum();
+                    // a query that sees no key outputs 0 (as flash kernels do)
+                    let o: f64 = if m == f64::NEG_INFINITY {
+                        0.0
+                    } else {
+                        (0..t).map(|j| s[j] / z * vv[(bi * t + j) * w + hh * dh + c] as f64).sum()
+                    };
                     let f = fused[(bi * t + i) * w + hh * dh + c] as f64;
                     assert!((o - f).abs() < 1e-5, "t{t} b{bi} h{hh} q{i} c{c}: {o} vs {f}");
                 }

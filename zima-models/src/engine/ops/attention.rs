@@ -405,6 +405,76 @@ fn forward_head(p: &Problem<'_>, bi: usize, h: usize) -> Result<(Vec<f32>, Vec<f
     Ok((out, lse))
 }
 
+/// For a group mask: each query group's allowed key span `[lo, hi)` and whether every key in
+/// it is allowed (`None`: the group sees no key). O(G·Tk).
+fn group_spans(k_group: &[u32], groups: usize, table: &[bool]) -> Vec<Option<(usize, usize, bool)>> {
+    (0..groups)
+        .map(|g| {
+            let row = &table[g * groups..(g + 1) * groups];
+            let lo = k_group.iter().position(|kg| row[*kg as usize])?;
+            let hi = k_group.len() - k_group.iter().rev().position(|kg| row[*kg as usize]).unwrap_or(0);
+            let full = k_group[lo..hi].iter().all(|kg| row[*kg as usize]);
+            Some((lo, hi, full))
+        })
+        .collect()
+}
+
+/// Forward for one (batch, head) under a group mask with all keys in one tile: the queries go
+/// in runs of one group (≤ [`BQ`] rows), each scored against its group's key span only. A Fast
+/// chunk's observation rows see only their own 48 of 217 keys, so this halves its first step's
+/// attention work. Same `(out, lse)` as [`forward_head`].
+fn forward_head_spans(
+    p: &Problem<'_>,
+    bi: usize,
+    h: usize,
+    q_group: &[u32],
+    spans: &[Option<(usize, usize, bool)>],
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let (tq, dh) = (p.tq, p.dh);
+    let mut out = vec![0.0f32; tq * dh];
+    let mut lse = vec![f32::INFINITY; tq];
+    let mut s = Vec::new();
+    let mut i0 = 0;
+    while i0 < tq {
+        let gq = q_group[i0];
+        let mut i1 = i0 + 1;
+        while i1 < tq && q_group[i1] == gq && i1 - i0 < BQ {
+            i1 += 1;
+        }
+        let mq = i1 - i0;
+        if let Some(&Some((lo, hi, full))) = spans.get(gq as usize) {
+            let nk = hi - lo;
+            s.resize(mq * nk, 0.0);
+            let st = &mut s[..mq * nk];
+            gemm(st, mq, nk, nk, p.view(p.q, tq, bi, h, i0, mq), p.view(p.k, p.tk, bi, h, lo, nk).t(), false, p.scale, Par::Seq)?;
+            if !full {
+                p.apply_mask(st, i0, mq, lo, nk);
+            }
+            let mut inv = [0.0f32; BQ];
+            for i in 0..mq {
+                let row = &mut st[i * nk..(i + 1) * nk];
+                let m = simd::row_max(row);
+                if m == f32::NEG_INFINITY {
+                    row.fill(0.0);
+                    continue;
+                }
+                let sum = simd::exp_shift(row, m);
+                inv[i] = 1.0 / sum;
+                lse[i0 + i] = m + sum.ln();
+            }
+            let acc = &mut out[i0 * dh..i1 * dh];
+            gemm(acc, mq, dh, dh, MatView::new(st, mq, nk), p.view(p.v, p.tk, bi, h, lo, nk), false, 1.0, Par::Seq)?;
+            for (row, f) in acc.chunks_exact_mut(dh).zip(&inv) {
+                for a in row {
+                    *a *= f;
+                }
+            }
+        }
+        i0 = i1;
+    }
+    Ok((out, lse))
+}
+
 /// Gradients for one (batch, head): `(dq [Tq·Dh], dk [Tk·Dh], dv [Tk·Dh])` (empty when unneeded).
 #[allow(clippy::too_many_arguments)]
 fn backward_head(
@@ -560,7 +630,12 @@ pub fn attention_forward(
     }
     mask.check(tq, tk)?;
     let bk = forward_key_tile(tk);
-    let plan = tile_plan(mask, tq, tk, bk);
+    // a group mask over one key tile: query runs against their group's key span (no tile plan)
+    let spans = match mask {
+        AttnMask::Groups { k_group, groups, table, .. } if bk == tk => Some(group_spans(k_group, *groups, table)),
+        _ => None,
+    };
+    let plan = if spans.is_some() { Vec::new() } else { tile_plan(mask, tq, tk, bk) };
     let p = Problem {
         q,
         k,
@@ -576,7 +651,10 @@ pub fn attention_forward(
         plan: &plan,
     };
     // small problems (one Fast step) run on the calling thread: waking rayon costs more
-    let head = |task: usize| forward_head(&p, task / heads, task % heads);
+    let head = |task: usize| match (mask, &spans) {
+        (AttnMask::Groups { q_group, .. }, Some(sp)) => forward_head_spans(&p, task / heads, task % heads, q_group, sp),
+        _ => forward_head(&p, task / heads, task % heads),
+    };
     let results: Vec<(Vec<f32>, Vec<f32>)> = if b * heads * tq * tk * dh < SEQ_ATTENTION_MACS {
         (0..b * heads).map(head).collect::<Result<_>>()?
     } else {
