@@ -646,7 +646,9 @@ impl ActionHead for FlowActionHead {
         let obs =
             tokens::batch1(hr.obs.clone(), hr.obs_tokens, geo.token_dim(), "obs").map_err(be)?;
         let state = tokens::batch1(hr.state.clone(), 1, 2 * A, "state").map_err(be)?;
-        sample_chunk(
+        // every model pass runs in the sampling loop: inside the device's scope (one thread:
+        // every kernel on this thread, as the Fast DiT head does)
+        self.cpu.scope(|| sample_chunk(
             &self.name,
             scheduler,
             req.steps,
@@ -671,6 +673,6 @@ impl ActionHead for FlowActionHead {
                 let v = self.head.forward(&mut g, &inp)?;
                 Ok(g.value(v)?.to_vec())
             },
-        )
+        ))
     }
 }
