@@ -505,8 +505,9 @@ impl DitBlock {
                     return Err(invalid("DitBlock", "query rows need an unmasked cross-attention"));
                 }
                 let rows = |g: &mut O, v: Var| gather_rows(g, v, qr.runs);
-                for c in chunks.iter_mut().skip(2) {
-                    if es[1] != 1 {
+                // per-token modulation (a `[B, 1, …]` one broadcasts to any rows)
+                if es[1] != 1 {
+                    for c in chunks.iter_mut().skip(2) {
                         *c = rows(g, *c)?;
                     }
                 }
