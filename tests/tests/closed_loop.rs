@@ -77,7 +77,7 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
         let path = dir.join(format!("ep{seed}.mcap"));
         let rec = Recorder::start(&path, &format!("ep{seed}"), emb.name(), emb.state_names(), 1.0 / rate).expect("recorder");
         // Run faster than real time (the simulator has no clock): 60 Hz control.
-        let cfg = ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, prefix_steps: 2, seed: 0 };
+        let cfg = ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
         let planner = Arc::new(ExpertPlanner::new(shared.clone(), 16));
         let exec = Executor::start_recording(SimRobot::new(shared.clone()), None, planner, safety, cfg, rec.sink()).expect("start");
         let t0 = Instant::now();

@@ -45,15 +45,32 @@ fn main() -> anyhow::Result<()> {
             let mut best = f64::MAX;
             let mut ok = false;
             let mut trace = vec![];
-            'ep: for _ in 0..12 {
+            let mut prev_state = sim.observe()?.state;
+            'ep: for _ in 0..60usize.div_ceil(exec) {
                 let obs = sim.observe()?;
                 let chunk = policy.act(&input(&obs))?;
-                let steps: Vec<&[f64]> = chunk.chunks(d).collect();
+                let h = chunk.len() / d;
+                let ticks = zima_runtime::policy::spread_over_ticks(&chunk, d, &zima_runtime::policy::action_ticks(h, 2));
+                let ticks = if std::env::var("PROBE_QP").is_ok() {
+                    let mut safety = zima_runtime::closed_loop::projector_for(emb)?;
+                    let qd: Vec<f64> = obs.state.iter().zip(&prev_state).map(|(a, b)| (a - b) / safety.dt()).collect();
+                    let raw = zima_core::embodiment::NativeChunk { dim: d, values: ticks.clone() };
+                    let pr = safety.project(&raw, &obs.state[..d], Some(&qd[..d]), Some(&obs.state), None)?;
+                    let dev = pr.chunk.values.iter().zip(&ticks).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                    eprintln!("qp {:?} max change {dev:.3}", pr.outcome);
+                    pr.chunk.values
+                } else {
+                    ticks
+                };
+                let steps: Vec<&[f64]> = ticks.chunks(d).collect();
                 if steps.is_empty() {
                     bail!("the policy returned an empty chunk");
                 }
                 for t in 0..exec {
-                    let info = sim.step(steps[(t / 2).min(steps.len() - 1)])?;
+                    if t + 1 == exec {
+                        prev_state = sim.observe()?.state;
+                    }
+                    let info = sim.step(steps[t.min(steps.len() - 1)])?;
                     let p = sim.tcp().translation.vector;
                     best = best.min(((p.x - goal.x).powi(2) + (p.y - goal.y).powi(2)).sqrt());
                     if info.done {

@@ -8,8 +8,10 @@
 //!   non-finite value holds the last safe command — never a gap, never a NaN.
 //! - **slow** (at `slow_hz`): newest observation → [`SlowBranch::rollout`] → guidance, swapped
 //!   in atomically (`Arc`), shared read-only.
-//! - **fast** (as often as it can, at most once per tick): newest observation + newest guidance
-//!   + the committed prefix → [`FastBranch::chunk`] → safety projection → queue.
+//! - **fast** (as often as it can, at most once per tick, or once per
+//!   [`ExecutorConfig::replan_ticks`]): newest observation + newest guidance + the committed
+//!   prefix → [`FastBranch::chunk`] → safety projection → queue. With a Slow branch, Fast
+//!   starts only once the first guidance exists (until then the robot holds its start).
 //!
 //! **RTC.** A chunk is aligned with its observation: the control thread reads the robot at
 //! tick `t` just before it sends tick `t`'s command, and the chunk Fast makes from that
@@ -95,6 +97,12 @@ pub struct ExecutorConfig {
     pub slow_hz: f64,
     /// Committed prefix length `d` (ticks of inference delay Fast must cover).
     pub prefix_steps: usize,
+    /// Ticks between the observations of consecutive chunks (the execution horizon; default 1:
+    /// a new chunk from every tick's observation, as fast as Fast allows). With `n > 1`, a chunk
+    /// starts only at an observation at least `n` ticks after the last chunk's. Capped at the
+    /// Fast horizon minus `prefix_steps`, so a chunk lasts until its successor lands.
+    #[serde(default = "one_tick")]
+    pub replan_ticks: usize,
     /// Base noise seed: rollout `k` draws from [`slow_seed`]`(seed, k)`, the chunk started at
     /// tick `t` from [`fast_seed`]`(seed, t)`. Both are recorded, so `zima replay` can re-run
     /// every model call exactly.
@@ -104,8 +112,12 @@ pub struct ExecutorConfig {
 
 impl Default for ExecutorConfig {
     fn default() -> ExecutorConfig {
-        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, seed: 0 }
+        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, replan_ticks: 1, seed: 0 }
     }
+}
+
+fn one_tick() -> usize {
+    1
 }
 
 /// SplitMix64 finaliser: decorrelates the seeds derived from one base seed.
@@ -333,6 +345,9 @@ impl<R: Robot + 'static> Executor<R> {
             });
         }
 
+        // With a Slow branch, Fast waits for its first guidance: a chunk without one is not
+        // what the head was trained on (the robot holds its start meanwhile).
+        let needs_guidance = slow.is_some();
         if let Some(slow) = slow {
             let sh = shared.clone();
             let rec = record.clone();
@@ -375,6 +390,8 @@ impl<R: Robot + 'static> Executor<R> {
             let sh = shared.clone();
             let rec = record.clone();
             let d = config.prefix_steps;
+            // a chunk must still cover the ticks until its successor lands (`d` of latency)
+            let replan = config.replan_ticks.clamp(1, fast.horizon().saturating_sub(d).max(1)) as u64;
             let base_seed = config.seed;
             workers.push(std::thread::spawn(move || {
                 let mut last_tick = u64::MAX;
@@ -383,8 +400,12 @@ impl<R: Robot + 'static> Executor<R> {
                         std::thread::sleep(Duration::from_millis(1));
                         continue;
                     };
-                    if t == last_tick {
+                    if last_tick != u64::MAX && t < last_tick.saturating_add(replan) {
                         std::thread::sleep(Duration::from_micros(200));
+                        continue;
+                    }
+                    if needs_guidance && sh.latest_guidance().is_none() {
+                        std::thread::sleep(Duration::from_millis(1));
                         continue;
                     }
                     // Commit the prefix: the commands of ticks t … t+d−1, sent or queued.

@@ -13,7 +13,9 @@
 //! `slow_steps`, `fast_steps` (default 2), `slow_only` (serve the Slow-only baseline), `seed` (default 0: served request `n` draws its noise
 //! from `seed + n`; under the executor the seeds come from the executor's own seed, which
 //! closed-loop runs set to this one, and are recorded, so `zima replay` is exact), `ticks_per_action` (control ticks per model
-//! action step, default 1), `adapter` (a learned native ↔ unified adapter written by stage
+//! action step, default 1: a chunk's steps lie at the control ticks where the training clips
+//! took them, see [`action_ticks`]), `replan_ticks` (the executor's execution horizon: ticks
+//! between the observations of consecutive chunks, default 1), `adapter` (a learned native ↔ unified adapter written by stage
 //! `post` with `[train] adapter`, `<run>/adapter.safetensors`; relative to the config's folder
 //! like `stats`).
 //!
@@ -65,11 +67,16 @@ pub struct PolicySettings {
     /// Base noise seed.
     #[serde(default)]
     pub seed: u64,
-    /// Control ticks per model action step (the training clips' `8K·frame_stride / H`): each
-    /// chunk step is spread over this many ticks by linear interpolation from the previous
-    /// step (the current state before the first). Default 1.
+    /// Control ticks per model action step (the training clips' `8K·frame_stride / H`): a
+    /// chunk's `H` steps lie at the ticks where the clips took them ([`action_ticks`]: step 0 at
+    /// the observation's own tick, the last `H·r` ticks later), linearly interpolated between.
+    /// Default 1.
     #[serde(default = "one")]
     pub ticks_per_action: usize,
+    /// Control ticks between the observations of consecutive chunks under the executor
+    /// (`ExecutorConfig::replan_ticks`, the execution horizon). Default 1: replan every tick.
+    #[serde(default = "one")]
+    pub replan_ticks: usize,
     /// A learned native ↔ unified adapter (`adapter.safetensors` of an adapted `post` run).
     #[serde(default)]
     pub adapter: Option<String>,
@@ -100,6 +107,7 @@ impl Default for PolicySettings {
             fast_steps: 2,
             seed: 0,
             ticks_per_action: 1,
+            replan_ticks: 1,
             adapter: None,
             slow_only: false,
         }
@@ -479,27 +487,39 @@ impl PipelinePolicy {
         Ok(native.values)
     }
 
-    /// The model-step prefix of a committed tick prefix: the ticks ending each complete step.
-    fn model_prefix(&self, ticks: &[Vec<f64>]) -> Vec<Vec<f64>> {
-        let r = self.settings.ticks_per_action.max(1);
-        (1..=ticks.len() / r).map(|k| ticks[k * r - 1].clone()).collect()
+    /// Actions per training clip, `H`: the Fast head's horizon (its chunk is a whole clip's
+    /// actions); without an action head, the world model's (its chunk is then taken as a clip).
+    fn clip_horizon(&self) -> usize {
+        let p = &self.pipeline;
+        p.action_head.as_ref().map(|a| a.horizon()).or_else(|| p.world_model.as_ref().map(|w| w.horizon())).unwrap_or(0)
     }
 
-    /// A model-step chunk spread over control ticks (see [`PolicySettings::ticks_per_action`]);
-    /// the committed ticks are returned exactly.
-    fn to_ticks(&self, native: NativeChunk, current: &[f64], prefix: &[Vec<f64>]) -> NativeChunk {
-        let r = self.settings.ticks_per_action.max(1);
-        let d = native.dim;
-        let mut values = Vec::with_capacity(native.values.len() * r);
-        let mut prev: Vec<f64> = current.iter().take(d).copied().collect();
-        prev.resize(d, 0.0);
-        for step in native.values.chunks(d.max(1)) {
-            for t in 1..=r {
-                let w = t as f64 / r as f64;
-                values.extend(prev.iter().zip(step).map(|(a, b)| a + w * (b - a)));
-            }
-            prev = step.to_vec();
+    /// The control tick of each model step of a chunk, relative to the tick of its observation
+    /// (see [`action_ticks`]).
+    fn step_ticks(&self) -> Vec<usize> {
+        action_ticks(self.clip_horizon(), self.settings.ticks_per_action.max(1))
+    }
+
+    /// Ticks covered by a chunk of `steps` model steps: its last step's tick + 1.
+    fn tick_horizon(&self, steps: usize) -> usize {
+        let at = self.step_ticks();
+        match steps.checked_sub(1) {
+            Some(last) => at.get(last).map_or(0, |t| t + 1),
+            None => 0,
         }
+    }
+
+    /// The model-step prefix of a committed tick prefix: the committed commands at the ticks
+    /// of the model's steps.
+    fn model_prefix(&self, ticks: &[Vec<f64>]) -> Vec<Vec<f64>> {
+        self.step_ticks().into_iter().take_while(|&t| t < ticks.len()).map(|t| ticks[t].clone()).collect()
+    }
+
+    /// A model-step chunk spread over control ticks (see [`action_ticks`]); the committed
+    /// ticks are returned exactly.
+    fn to_ticks(&self, native: NativeChunk, prefix: &[Vec<f64>]) -> NativeChunk {
+        let d = native.dim;
+        let mut values = spread_over_ticks(&native.values, d, &self.step_ticks());
         for (k, tick) in prefix.iter().enumerate() {
             if tick.len() == d && (k + 1) * d <= values.len() {
                 values[k * d..(k + 1) * d].copy_from_slice(tick);
@@ -517,6 +537,40 @@ impl PipelinePolicy {
             stamp: obs.stamp,
         }
     }
+}
+
+/// The control tick of each of a clip's `h` action steps, relative to the tick of the
+/// observation that anchors the clip, with `r` = [`PolicySettings::ticks_per_action`].
+///
+/// A training clip (zima-train's `clips`) takes its `H` actions at `H` query times evenly
+/// spaced from its first to its last frame, a span of `H·r` control ticks, so step `i` is the
+/// command of tick `⌊H·r·i / (H−1)⌋`: for `H = 8`, `r = 2` the ticks 0, 2, 4, 6, 9, 11, 13, 16.
+/// Step 0 is the command sent at the anchoring observation's own tick.
+pub fn action_ticks(h: usize, r: usize) -> Vec<usize> {
+    if h <= 1 {
+        return vec![0; h];
+    }
+    let span = h * r;
+    (0..h).map(|i| span * i / (h - 1)).collect()
+}
+
+/// Model steps (`values`, row-major `[n, d]`) at control ticks `at` (ascending; the first `n`
+/// are used) → one command per tick from tick 0 to the last step's tick, linear between
+/// consecutive steps (each step exactly at its own tick).
+pub fn spread_over_ticks(values: &[f64], d: usize, at: &[usize]) -> Vec<f64> {
+    let steps: Vec<&[f64]> = values.chunks_exact(d.max(1)).collect();
+    let n = steps.len().min(at.len());
+    let Some(last) = n.checked_sub(1) else { return Vec::new() };
+    let mut out = Vec::with_capacity((at[last] + 1) * d);
+    out.extend_from_slice(steps[0]);
+    for i in 1..n {
+        let (t0, t1) = (at[i - 1], at[i]);
+        for t in t0 + 1..=t1 {
+            let w = (t - t0) as f64 / (t1 - t0) as f64;
+            out.extend(steps[i - 1].iter().zip(steps[i]).map(|(a, b)| a + w * (b - a)));
+        }
+    }
+    out
 }
 
 /// An encoded observation.
@@ -547,7 +601,7 @@ impl SlowBranch for PipelinePolicy {
 impl FastBranch for PipelinePolicy {
     fn horizon(&self) -> usize {
         let h = self.pipeline.action_head.as_ref().map(|a| a.horizon()).unwrap_or(0);
-        h * self.settings.ticks_per_action.max(1)
+        self.tick_horizon(h)
     }
 
     fn label(&self) -> &str {
@@ -565,7 +619,7 @@ impl FastBranch for PipelinePolicy {
         let steps = self.model_prefix(prefix);
         let native = PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, seed)
             .map_err(|e| format!("{e:#}"))?;
-        Ok(self.to_ticks(native, &obs.state, prefix))
+        Ok(self.to_ticks(native, prefix))
     }
 }
 
@@ -649,7 +703,7 @@ pub struct SlowOnly(pub std::sync::Arc<PipelinePolicy>);
 impl FastBranch for SlowOnly {
     fn horizon(&self) -> usize {
         let h = self.0.pipeline.world_model.as_ref().map(|w| w.horizon()).unwrap_or(0);
-        h * self.0.settings.ticks_per_action.max(1)
+        self.0.tick_horizon(h)
     }
 
     fn label(&self) -> &str {
@@ -669,6 +723,35 @@ impl FastBranch for SlowOnly {
             .0
             .slow_chunk(&prep, &obs.state, &steps, seed)
             .map_err(|e| format!("{e:#}"))?;
-        Ok(self.0.to_ticks(native, &obs.state, prefix))
+        Ok(self.0.to_ticks(native, prefix))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{action_ticks, spread_over_ticks};
+
+    #[test]
+    fn action_ticks_are_the_clips_query_times() {
+        // 8 actions over the 16 control ticks of a clip (zima-train: τ_h = ⌊16·h/7⌋)
+        assert_eq!(action_ticks(8, 2), vec![0, 2, 4, 6, 9, 11, 13, 16]);
+        assert_eq!(action_ticks(4, 1), vec![0, 1, 2, 4]);
+        assert_eq!(action_ticks(1, 2), vec![0]);
+        assert!(action_ticks(0, 2).is_empty());
+    }
+
+    #[test]
+    fn spread_puts_each_step_at_its_tick_and_interpolates_between() {
+        // two dims, steps at ticks 0, 2, 5
+        let values = [0.0, 10.0, 2.0, 12.0, 8.0, 18.0];
+        let out = spread_over_ticks(&values, 2, &[0, 2, 5]);
+        let want = [0.0, 10.0, 1.0, 11.0, 2.0, 12.0, 4.0, 14.0, 6.0, 16.0, 8.0, 18.0];
+        assert_eq!(out.len(), want.len());
+        for (a, b) in out.iter().zip(want) {
+            assert!((a - b).abs() < 1e-12, "{out:?}");
+        }
+        // fewer steps than ticks given: only the first steps' ticks are covered
+        assert_eq!(spread_over_ticks(&values[..4], 2, &[0, 2, 5]).len(), 6);
+        assert!(spread_over_ticks(&[], 2, &[0, 2]).is_empty());
     }
 }

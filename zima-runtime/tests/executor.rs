@@ -87,7 +87,7 @@ fn limits() -> Limits {
 }
 
 fn run(fast: Reacher, slow_delay: Duration, secs: f64) -> (SimRobot, zima_runtime::executor::ExecutorReport) {
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: vec![0.0; 3], sent: vec![] };
     let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), Arc::new(fast), safety, cfg).expect("start");
@@ -159,7 +159,7 @@ fn commands_keep_the_eef_inside_the_workspace_box() {
         p0.x - r, p0.y - r, p0.z - r, p0.x + r, p0.y + r, p0.z + r
     );
     let emb = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&boxed, "boxed.toml").expect("map"))).expect("emb");
-    let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, prefix_steps: 2, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     let safety = SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: q0.clone(), sent: vec![] };
     let fast = Reacher { goal: 1.2, step: 0.05, delay: Duration::from_millis(1), calls: AtomicUsize::new(0), mode: "ok" };
@@ -215,7 +215,7 @@ fn chunk_steps_run_at_the_ticks_they_were_planned_for() {
     // Step i of a chunk made from the observation read at tick t is tick t + i's command (as in
     // training, where step 0 is the command sent at the anchoring state). Aligning step 0 with
     // the next tick instead would make every command one tick late here.
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     // (limits loose enough that a held tick's catch-up is never projected)
     let loose = Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 }).collect(), workspace: vec![] };
     let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
@@ -234,4 +234,75 @@ fn chunk_steps_run_at_the_ticks_they_were_planned_for() {
             assert_eq!(done, action, "committed action at tick {tick} changed");
         }
     }
+}
+
+#[test]
+fn chunks_start_every_replan_ticks_and_still_run_on_time() {
+    // An execution horizon of 5 ticks: chunk starts are at least 5 apart, never more than the
+    // horizon minus the prefix (8 − 2), and every planned tick still runs its own command.
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 5, seed: 0 };
+    let loose = Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 }).collect(), workspace: vec![] };
+    let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let exec = Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg.clone()).expect("start");
+    std::thread::sleep(Duration::from_millis(800));
+    let (_robot, report) = exec.stop().expect("stop");
+    let starts: Vec<u64> = report.chunks.iter().map(|c| c.start_tick).collect();
+    assert!(starts.len() > 4, "{starts:?}");
+    for w in starts.windows(2) {
+        assert!(w[1] - w[0] >= 5, "chunks started at {starts:?}");
+    }
+    let planned: Vec<_> = report.ticks.iter().filter(|t| !t.held && t.tick > 3).collect();
+    assert!(planned.len() > 20, "{} planned ticks", planned.len());
+    for t in planned {
+        assert!((t.command[0] - t.tick as f64 * 0.01).abs() < 1e-9, "tick {} ran the command planned for {:.2}", t.tick, t.command[0] / 0.01);
+    }
+    // an execution horizon longer than a chunk is capped: chunks still follow each other
+    let cfg = ExecutorConfig { replan_ticks: 100, ..cfg };
+    let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let exec = Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(600));
+    let (_robot, report) = exec.stop().expect("stop");
+    let starts: Vec<u64> = report.chunks.iter().map(|c| c.start_tick).collect();
+    assert!(starts.len() > 3 && starts.windows(2).all(|w| w[1] - w[0] <= 6 + 1), "chunks started at {starts:?}");
+}
+
+/// Counts the chunks asked for without guidance.
+struct GuidanceSpy {
+    without: AtomicUsize,
+    with: AtomicUsize,
+}
+
+impl FastBranch for GuidanceSpy {
+    fn horizon(&self) -> usize {
+        8
+    }
+    fn chunk(&self, obs: &RobotObservation, g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
+        let counter = if g.is_some() { &self.with } else { &self.without };
+        counter.fetch_add(1, Ordering::Relaxed);
+        let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
+        for _ in prefix.len()..self.horizon() {
+            values.extend(obs.state.iter().map(|v| v + 0.01));
+        }
+        Ok(NativeChunk { dim: obs.state.len(), values })
+    }
+}
+
+#[test]
+fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
+    // The first rollout takes 300 ms: until it lands, no chunk is made (a Fast head without
+    // guidance is outside what it was trained on) and the robot holds its start.
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let robot = SimRobot { q: vec![0.1; 3], sent: vec![] };
+    let spy = Arc::new(GuidanceSpy { without: AtomicUsize::new(0), with: AtomicUsize::new(0) });
+    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: Duration::from_millis(300) })), spy.clone(), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(900));
+    let (robot, report) = exec.stop().expect("stop");
+    assert_eq!(spy.without.load(Ordering::Relaxed), 0, "chunks made without guidance");
+    assert!(spy.with.load(Ordering::Relaxed) > 5, "{} chunks with guidance", spy.with.load(Ordering::Relaxed));
+    // the first ticks (well inside the first rollout's 300 ms) held the start exactly
+    for t in report.ticks.iter().take(8) {
+        assert!(t.command.iter().all(|v| (v - 0.1).abs() < 1e-12), "tick {} sent {:?} before any guidance", t.tick, t.command);
+    }
+    assert!(robot.q[0] > 0.1, "moved once guidance came: {:?}", robot.q);
 }

@@ -59,7 +59,7 @@ fn a_run_records_to_mcap_that_both_readers_open() {
     let recorder = Recorder::start(&path, "run0", "test2", names.clone(), 1.0 / 50.0).expect("recorder");
     let limits = Limits { dims: names.iter().map(|n| DimLimit { name: n.clone(), lower: -1.0, upper: 1.0, velocity: 2.0, acceleration: 50.0 }).collect(), workspace: vec![] };
     let safety = SafetyProjector::from_limits(&limits, &SafetyConfig { dt: 0.02, workspace: false, ..Default::default() }).expect("safety");
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     let exec = Executor::start_recording(Cam { q: vec![0.0, 0.0], frame: 0 }, None, Arc::new(Wave), safety, cfg, recorder.sink()).expect("start");
     std::thread::sleep(Duration::from_millis(600));
     let (_robot, report) = exec.stop().expect("stop");

@@ -29,6 +29,12 @@ use zima_core::normalizer::{FitConfig, NormalizerFitter};
 use zima_core::plugin::{BuildContext, Registry};
 use zima_core::vectors::DEFAULT_HORIZON;
 
+/// Control ticks between chunk starts in the demo's closed loop (the execution horizon; see
+/// [`ExecutorConfig::replan_ticks`]). A chunk spans 17 ticks; replanning at every tick made the
+/// arm creep (each tick ran only a fresh chunk's first uncommitted step, and a small model's
+/// first steps lag its demonstrations), replanning every 8 let the policies reach their goals.
+pub const REPLAN_TICKS: usize = 8;
+
 /// The built-in default pipeline of the demo.
 pub const DEFAULT_CONFIG: &str = include_str!("../../../configs/demo.toml");
 
@@ -241,7 +247,7 @@ fn train_stages(
 ) -> anyhow::Result<serde_json::Value> {
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
     // the smoke trains the action stages (III, Fast) longest: they decide its learning check
-    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(400), scale(600), 2, 2) } else { (scale(200), scale(300), scale(300), scale(200), scale(300), scale(60), 4) };
+    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(1200), scale(1200), scale(800), scale(1200), scale(240), 4) };
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
         None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{MODEL_PRESET}\"\nthreads = 2\n"),
@@ -366,7 +372,7 @@ fn evaluate(
     // the smoke's seen split is its training scenes; every other split has new scenes
     let (seen_seed, seen_episodes) = if opts.smoke { (opts.seed, n_seeds as usize) } else { (opts.seed + 1000, opts.episodes.max(1)) };
     let settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, seed: opts.seed },
+        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, replan_ticks: REPLAN_TICKS, seed: opts.seed },
         max_steps: opts.smoke.then_some(60),
         wall_limit_s: 120.0,
         record: Some(run_dir.join("eval_rollouts.mcap")),
@@ -377,7 +383,7 @@ fn evaluate(
     let [vh, vw] = view_size()?;
     let policy_config = |name: &str, slow: &Path, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
         let text = format!(
-            "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [{vh}, {vw}]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n",
+            "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [{vh}, {vw}]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n# a new chunk every {REPLAN_TICKS} ticks (each executes about half of its 17)\nreplan_ticks = {REPLAN_TICKS}\n",
             slow.display(),
             fast.display(),
             norm.display(),

@@ -28,7 +28,7 @@ pub fn eval(
     let seen: Vec<_> = zima_sim_tabletop::tasks::seen().into_iter().filter(keep).collect();
     let unseen: Vec<_> = zima_sim_tabletop::tasks::unseen().into_iter().filter(keep).collect();
     let settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz, slow_hz: 4.0, prefix_steps: 2, seed: policy.settings().seed },
+        executor: ExecutorConfig { control_hz, slow_hz: 4.0, prefix_steps: 2, replan_ticks: policy.settings().replan_ticks, seed: policy.settings().seed },
         max_steps,
         ..Default::default()
     };

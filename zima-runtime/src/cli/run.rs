@@ -86,7 +86,7 @@ fn report_json(report: &ExecutorReport) -> serde_json::Value {
 pub fn run(registry: &Registry, opts: &RunOptions) -> anyhow::Result<serde_json::Value> {
     let policy = Arc::new(PipelinePolicy::from_config(registry, &opts.config)?);
     let emb = policy.parts().embodiment.as_deref().context("the config has no embodiment")?;
-    let executor = ExecutorConfig { control_hz: opts.control_hz, slow_hz: opts.slow_hz, prefix_steps: opts.prefix, seed: policy.settings().seed };
+    let executor = ExecutorConfig { control_hz: opts.control_hz, slow_hz: opts.slow_hz, prefix_steps: opts.prefix, replan_ticks: policy.settings().replan_ticks, seed: policy.settings().seed };
     let (slow, fast) = branches(&policy, opts.slow_only);
     match opts.robot {
         RobotKind::Sim => {
