@@ -4,8 +4,10 @@
 //! prints, for scene seeds `0..seeds`, the TCP of each step of the policy's first chunk (FK of
 //! the decoded joints) beside the expert's TCP at the same control tick.
 //! `… <task> <seeds> closed <ticks>` instead runs the policy closed loop without the executor
-//! (a new chunk every `ticks` control steps, each model step held 2 ticks) and prints the
-//! closest horizontal distance to the first target disc and the TCP after each chunk.
+//! for 60 control steps (a new chunk every `ticks` steps, its model steps spread over the ticks
+//! as the runtime does, `ticks_per_action` = 2) and prints the closest horizontal distance to
+//! the first target disc and the TCP after each chunk. With `PROBE_QP` set, each chunk first
+//! passes the safety projection (from the measured state and last tick's velocity).
 #![allow(missing_docs)]
 use anyhow::{bail, Context};
 use zima_runtime::policy::{PipelinePolicy, PolicyInput};

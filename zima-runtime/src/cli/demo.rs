@@ -247,7 +247,7 @@ fn train_stages(
 ) -> anyhow::Result<serde_json::Value> {
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
     // the smoke trains the action stages (III, Fast) longest: they decide its learning check
-    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(1200), scale(1200), scale(800), scale(1200), scale(240), 4) };
+    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(1200), scale(1200), scale(3200), scale(4800), scale(240), 4) };
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
         None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{MODEL_PRESET}\"\nthreads = 2\n"),
