@@ -123,7 +123,7 @@ impl ActionChunk {
         if values.is_empty() {
             return Err(VectorError::EmptyHorizon);
         }
-        if values.len() % SLOT_DIM != 0 {
+        if !values.len().is_multiple_of(SLOT_DIM) {
             return Err(VectorError::Length {
                 what: "ActionChunk",
                 expected: (values.len() / SLOT_DIM + 1) * SLOT_DIM,

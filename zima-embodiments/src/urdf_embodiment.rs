@@ -481,7 +481,7 @@ impl Embodiment for UrdfEmbodiment {
     fn encode_actions(&self, native: &NativeChunk, current: &[f64]) -> Result<ActionChunk, EmbodimentError> {
         check_native(self.name(), "native state", current, self.targets.len())?;
         let a = self.dims.len();
-        if native.dim != a || native.values.is_empty() || native.values.len() % a.max(1) != 0 {
+        if native.dim != a || native.values.is_empty() || !native.values.len().is_multiple_of(a.max(1)) {
             return Err(EmbodimentError::Length { embodiment: self.name().into(), what: "native action chunk", expected: a, got: native.dim });
         }
         check_native(self.name(), "native action chunk", &native.values, native.values.len())?;

@@ -132,7 +132,7 @@ impl DitConfig {
                 return Err(invalid(format!("{prefix}.{k}"), "a positive integer", 0));
             }
         }
-        if self.dim % self.heads != 0 {
+        if !self.dim.is_multiple_of(self.heads) {
             return Err(invalid(
                 format!("{prefix}.dim"),
                 format!("a multiple of {prefix}.heads = {}", self.heads),
@@ -141,14 +141,14 @@ impl DitConfig {
         }
         let hd = self.head_dim();
         // 3-axis RoPE: the Dh/2 pairs split into (c − 2⌊c/3⌋, ⌊c/3⌋, ⌊c/3⌋); each axis needs ≥ 1.
-        if hd % 2 != 0 || hd / 2 < 3 {
+        if !hd.is_multiple_of(2) || hd / 2 < 3 {
             return Err(invalid(
                 format!("{prefix}.heads"),
                 "a head width dim/heads that is even and ≥ 6 (3-axis RoPE split)",
                 format!("head width {hd}"),
             ));
         }
-        if self.freq_dim % 2 != 0 {
+        if !self.freq_dim.is_multiple_of(2) {
             return Err(invalid(
                 format!("{prefix}.freq_dim"),
                 "an even number",
@@ -247,7 +247,7 @@ impl VideoConfig {
                 self.patch[0],
             ));
         }
-        if self.frames_per_chunk % self.stride[0] != 0 {
+        if !self.frames_per_chunk.is_multiple_of(self.stride[0]) {
             return Err(invalid(
                 "video.frames_per_chunk",
                 format!("a multiple of the temporal stride {}", self.stride[0]),
@@ -498,7 +498,7 @@ impl Config {
                 format!("{} / {}", self.action.dim, self.action.horizon),
             ));
         }
-        if self.action.horizon % self.video.chunks != 0 {
+        if !self.action.horizon.is_multiple_of(self.video.chunks) {
             return Err(invalid(
                 "action.horizon",
                 format!("a multiple of video.chunks = {}", self.video.chunks),

@@ -275,7 +275,7 @@ impl SafetyProjector {
     ) -> Result<Projection, SafetyError> {
         let t0 = Instant::now();
         let n = self.dims.len();
-        if raw.dim != n || raw.values.len() % n.max(1) != 0 {
+        if raw.dim != n || !raw.values.len().is_multiple_of(n.max(1)) {
             return Err(SafetyError::Dims { expected: n, got: raw.dim });
         }
         if q.len() != n {

@@ -352,7 +352,7 @@ impl DitBlock {
         rng: &mut Rng,
     ) -> Result<Self> {
         let d = cfg.dim;
-        if cfg.heads == 0 || d % cfg.heads != 0 || (d / cfg.heads) % 2 != 0 {
+        if cfg.heads == 0 || !d.is_multiple_of(cfg.heads) || !(d / cfg.heads).is_multiple_of(2) {
             return Err(invalid(
                 "DitBlock::init",
                 format!("dim {d} must split into {} heads of even width", cfg.heads),

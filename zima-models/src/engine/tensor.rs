@@ -370,7 +370,7 @@ impl Tensor {
                 .filter(|(i, _)| *i != pos)
                 .map(|(_, d)| *d)
                 .product();
-            if rest == 0 || n % rest != 0 {
+            if rest == 0 || !n.is_multiple_of(rest) {
                 return Err(shape_err(
                     "reshape",
                     "self",

@@ -332,7 +332,7 @@ type TextKv = std::sync::Arc<Vec<(Tensor, Tensor)>>;
 /// Identity of a text-feature tensor (its shape and every value).
 fn text_key(t: &Tensor) -> u64 {
     let mut h: u64 = 0x2545_f491_4f6c_dd1d;
-    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x51_7cc1_b727_220a_95);
+    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
     for d in t.shape() {
         mix(*d as u64);
     }
@@ -358,7 +358,7 @@ struct AdaptedCache {
 /// hashing all of them (0.3 ms per chunk at `small`); a [`Guidance`] is immutable once shared.
 fn guidance_key(g: &Guidance) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x51_7cc1_b727_220a_95);
+    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
     for b in g.model.bytes() {
         mix(b as u64);
     }
@@ -670,7 +670,7 @@ struct ChunkPlan {
 /// Key of a plan: view validity and the guidance's token positions/validity.
 fn plan_key(view_valid: &[bool], g: Option<&Guidance>) -> u64 {
     let mut h: u64 = 0x9e37_79b9_7f4a_7c15;
-    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x51_7cc1_b727_220a_95);
+    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
     for v in view_valid {
         mix(*v as u64);
     }

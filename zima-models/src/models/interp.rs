@@ -22,7 +22,7 @@ use crate::engine::{Result, Tensor};
 
 /// The `[n_f, n_s]` interpolation matrix of `segments` independent blocks (row-major).
 pub fn matrix(n_f: usize, n_s: usize, segments: usize) -> Result<Vec<f32>> {
-    if segments == 0 || n_f % segments != 0 || n_s % segments != 0 {
+    if segments == 0 || !n_f.is_multiple_of(segments) || !n_s.is_multiple_of(segments) {
         return Err(invalid(
             "interp::matrix",
             format!("{n_s} → {n_f} channels do not split into {segments} segments"),

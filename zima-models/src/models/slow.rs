@@ -136,7 +136,7 @@ impl SlowDit {
         view_valid: &[bool],
     ) -> Result<SequenceLayout> {
         let fpb = self.cfg.video.latent_frames_per_chunk();
-        if context_frames == 0 || (context_frames - 1) % fpb != 0 {
+        if context_frames == 0 || !(context_frames - 1).is_multiple_of(fpb) {
             return Err(invalid(
                 "SlowDit::rollout_layout",
                 format!("context has {context_frames} latent frames; expected 1 + m·{fpb}"),

@@ -247,7 +247,7 @@ impl NativeAdapter {
     /// `[H·d]` normalised (relative) native actions of a chunk.
     pub fn norm_actions(&self, chunk: &NativeChunk, q: &[f64]) -> Result<Vec<f32>, TrainError> {
         let d = self.cfg.action_dim;
-        if chunk.dim != d || chunk.values.len() % d != 0 || chunk.values.iter().any(|x| !x.is_finite()) {
+        if chunk.dim != d || !chunk.values.len().is_multiple_of(d) || chunk.values.iter().any(|x| !x.is_finite()) {
             return Err(err(format!("native chunk of dim {} ({} values), expected dim {d}", chunk.dim, chunk.values.len())));
         }
         self.check("native state", q, self.cfg.state_dim)?;

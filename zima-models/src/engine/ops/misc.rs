@@ -354,7 +354,7 @@ impl Graph {
 /// # Shapes
 /// `t: [N]` → `[N, dim]` (`dim` even).
 pub fn timestep_embedding(t: &[f32], dim: usize) -> Result<Tensor> {
-    if dim == 0 || dim % 2 != 0 {
+    if dim == 0 || !dim.is_multiple_of(2) {
         return Err(invalid(
             "timestep_embedding",
             format!("dim must be even and > 0, got {dim}"),

@@ -23,7 +23,7 @@ pub struct Rope3d {
 impl Rope3d {
     /// Tables for `positions[t] = [f, h, w]` and an even `head_dim`.
     pub fn new(positions: &[[f32; 3]], head_dim: usize, theta: f64) -> Result<Self> {
-        if head_dim == 0 || head_dim % 2 != 0 {
+        if head_dim == 0 || !head_dim.is_multiple_of(2) {
             return Err(invalid(
                 "Rope3d::new",
                 format!("head_dim must be even and > 0, got {head_dim}"),
