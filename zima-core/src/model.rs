@@ -261,4 +261,11 @@ pub trait ActionHead: Send + Sync {
         request: &FastRequest<'_>,
         scheduler: &dyn Scheduler,
     ) -> Result<ActionChunk, ModelError>;
+    /// Precompute what the head derives from a guidance alone (e.g. its adapted K/V), so that
+    /// [`ActionHead::predict`] with this guidance finds it ready. The runtime calls this on the
+    /// Slow thread as each guidance is produced, off the control path. Default: nothing.
+    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), ModelError> {
+        let _ = guidance;
+        Ok(())
+    }
 }

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use zima_core::array::Array;
-use zima_core::model::{ActionHead, FastRequest, SlowRequest, WorldModel};
+use zima_core::model::{ActionHead, FastRequest, Guidance, SlowRequest, WorldModel};
 use zima_core::observation::{Timestamp, ViewMask};
 use zima_core::slots::{Mask, Slot};
 use zima_core::vectors::StateVec;
@@ -367,6 +367,42 @@ fn rollout_and_fast_chunk_end_to_end() {
     // wrong observation shape
     let wrong = latents(&Config::small(), 1, 1);
     assert!(fast.predict(&FastRequest { observation: &wrong, ..freq.clone() }, &unipc).is_err());
+}
+
+#[test]
+fn a_prepared_guidance_is_ready_and_the_current_one_stays_cached() {
+    let cfg = Config::tiny();
+    let slow = SlowWorldModel::new("slow-dit", SlowDit::new(&cfg, 5).unwrap(), 1);
+    let fast = FastActionHead::new("fast-dit", FastDit::from_slow(slow.dit()).unwrap(), 1);
+    let fresh = FastActionHead::new("fast-dit", FastDit::from_slow(slow.dit()).unwrap(), 1);
+    let (txt, st, ctx, obs) = (text(&cfg), state(), latents(&cfg, 1, 7), latents(&cfg, 1, 8));
+    let unipc = UniPcScheduler::new(5.0).unwrap();
+    let rollout = |seed: u64| {
+        let req = SlowRequest { context: &ctx, view_mask: ViewMask::ALL, state: Some(&st), text: &txt, steps: 2, seed, observed_at: Timestamp(seed) };
+        slow.rollout(&req, &unipc).unwrap().guidance
+    };
+    let (g1, g2) = (rollout(11), rollout(12));
+    fn req<'a>(obs: &'a Array, st: &'a StateVec, txt: &'a Array, g: &'a Guidance) -> FastRequest<'a> {
+        FastRequest { observation: obs, view_mask: ViewMask::ALL, state: st, text: txt, guidance: Some(g), prefix: &[], steps: 2, seed: 3 }
+    }
+    let req = |g| req(&obs, &st, &txt, g);
+    let c1 = fast.predict(&req(&g1), &unipc).unwrap();
+    let after_first = fast.adaptations();
+    assert!(after_first >= 1);
+    // the Slow thread prepares the next guidance: both Slow steps, once
+    fast.prepare_guidance(&g2).unwrap();
+    assert_eq!(fast.adaptations(), after_first + g2.steps.len());
+    // chunks with either guidance now compute nothing more, and equal a fresh head's
+    assert_eq!(fast.predict(&req(&g1), &unipc).unwrap().values, c1.values);
+    let c2 = fast.predict(&req(&g2), &unipc).unwrap();
+    assert_eq!(fast.adaptations(), after_first + g2.steps.len());
+    assert_eq!(c2.values, fresh.predict(&req(&g2), &unipc).unwrap().values);
+    assert_ne!(c2.values, c1.values);
+    // a guidance the head cannot read is refused by the preparation too
+    let mut bad = (*g2).clone();
+    bad.steps[0].pop();
+    bad.steps[1].pop();
+    assert!(fast.prepare_guidance(&bad).is_err());
 }
 
 /// Fast hidden states of every token as rows.

@@ -86,6 +86,13 @@ pub trait FastBranch: Send + Sync {
         prefix: &[Vec<f64>],
         seed: u64,
     ) -> Result<NativeChunk, String>;
+    /// Precompute what [`FastBranch::chunk`] derives from `guidance` alone. The executor calls
+    /// it on the Slow thread before publishing each guidance, so the first chunk with a new
+    /// guidance costs no more than the others. Default: nothing.
+    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), String> {
+        let _ = guidance;
+        Ok(())
+    }
 }
 
 /// Executor settings.
@@ -185,7 +192,7 @@ pub struct ExecutorReport {
     pub ticks: Vec<TickRecord>,
     /// Per Fast chunk.
     pub chunks: Vec<ChunkRecord>,
-    /// Slow rollout latencies (ms).
+    /// Slow latencies (ms): each rollout, with the Fast branch's preparation of its guidance.
     pub slow_latency_ms: Vec<f64>,
     /// Slow failures (messages).
     pub slow_errors: Vec<String>,
@@ -353,6 +360,7 @@ impl<R: Robot + 'static> Executor<R> {
             let rec = record.clone();
             let period = Duration::from_secs_f64(1.0 / config.slow_hz.max(1e-3));
             let base_seed = config.seed;
+            let fast_for_slow = fast.clone();
             workers.push(std::thread::spawn(move || {
                 let mut seq = 0u64;
                 while !sh.stop.load(Ordering::Relaxed) {
@@ -367,6 +375,9 @@ impl<R: Robot + 'static> Executor<R> {
                             seq += 1;
                             g.sequence = seq;
                             g.observed_at = obs.stamp;
+                            if let Err(e) = fast_for_slow.prepare_guidance(&g) {
+                                sh.record(|r| r.slow_errors.push(format!("preparing the guidance for Fast: {e}")));
+                            }
                             if let Ok(mut slot) = sh.guidance.lock() {
                                 *slot = Some((Arc::new(g), seq));
                             }

@@ -604,6 +604,13 @@ impl FastBranch for PipelinePolicy {
         self.tick_horizon(h)
     }
 
+    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), String> {
+        match self.pipeline.action_head.as_deref() {
+            Some(head) if head.uses_guidance() => head.prepare_guidance(guidance).map_err(|e| e.to_string()),
+            _ => Ok(()),
+        }
+    }
+
     fn label(&self) -> &str {
         "pipeline"
     }

@@ -266,19 +266,35 @@ fn chunks_start_every_replan_ticks_and_still_run_on_time() {
     assert!(starts.len() > 3 && starts.windows(2).all(|w| w[1] - w[0] <= 6 + 1), "chunks started at {starts:?}");
 }
 
-/// Counts the chunks asked for without guidance.
+/// Counts the chunks asked for without guidance, and which guidances were prepared where.
+#[derive(Default)]
 struct GuidanceSpy {
     without: AtomicUsize,
     with: AtomicUsize,
+    /// `(sequence, thread)` of each `prepare_guidance`.
+    prepared: std::sync::Mutex<Vec<(u64, std::thread::ThreadId)>>,
+    /// Chunks whose guidance had not been prepared, and the threads chunks ran on.
+    unprepared: AtomicUsize,
+    chunk_threads: std::sync::Mutex<Vec<std::thread::ThreadId>>,
 }
 
 impl FastBranch for GuidanceSpy {
     fn horizon(&self) -> usize {
         8
     }
+    fn prepare_guidance(&self, g: &Guidance) -> Result<(), String> {
+        self.prepared.lock().map_err(|e| e.to_string())?.push((g.sequence, std::thread::current().id()));
+        Ok(())
+    }
     fn chunk(&self, obs: &RobotObservation, g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
         let counter = if g.is_some() { &self.with } else { &self.without };
         counter.fetch_add(1, Ordering::Relaxed);
+        if let Some(g) = g {
+            if !self.prepared.lock().map_err(|e| e.to_string())?.iter().any(|(s, _)| *s == g.sequence) {
+                self.unprepared.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        self.chunk_threads.lock().map_err(|e| e.to_string())?.push(std::thread::current().id());
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
         for _ in prefix.len()..self.horizon() {
             values.extend(obs.state.iter().map(|v| v + 0.01));
@@ -294,7 +310,7 @@ fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: vec![0.1; 3], sent: vec![] };
-    let spy = Arc::new(GuidanceSpy { without: AtomicUsize::new(0), with: AtomicUsize::new(0) });
+    let spy = Arc::new(GuidanceSpy::default());
     let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: Duration::from_millis(300) })), spy.clone(), safety, cfg).expect("start");
     std::thread::sleep(Duration::from_millis(900));
     let (robot, report) = exec.stop().expect("stop");
@@ -305,4 +321,27 @@ fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
         assert!(t.command.iter().all(|v| (v - 0.1).abs() < 1e-12), "tick {} sent {:?} before any guidance", t.tick, t.command);
     }
     assert!(robot.q[0] > 0.1, "moved once guidance came: {:?}", robot.q);
+}
+
+#[test]
+fn each_guidance_is_prepared_on_the_slow_thread_before_fast_reads_it() {
+    // Fast derives per-guidance state (its adapted K/V); the Slow thread does that work before
+    // it publishes a guidance, so the first chunk with it costs no more than the others.
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let robot = SimRobot { q: vec![0.1; 3], sent: vec![] };
+    let spy = Arc::new(GuidanceSpy::default());
+    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: Duration::from_millis(30) })), spy.clone(), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(700));
+    let (_robot, report) = exec.stop().expect("stop");
+    let prepared = spy.prepared.lock().expect("lock").clone();
+    assert!(prepared.len() >= 3, "{} guidances prepared", prepared.len());
+    assert_eq!(prepared.len(), report.slow_latency_ms.len(), "one preparation per rollout");
+    assert!(report.slow_errors.is_empty(), "{:?}", report.slow_errors);
+    assert!(spy.with.load(Ordering::Relaxed) > 5);
+    assert_eq!(spy.unprepared.load(Ordering::Relaxed), 0, "a chunk read a guidance before its preparation");
+    let chunk_threads = spy.chunk_threads.lock().expect("lock").clone();
+    for (seq, thread) in &prepared {
+        assert!(!chunk_threads.contains(thread), "guidance {seq} was prepared on the Fast thread");
+    }
 }

@@ -321,7 +321,8 @@ pub struct FastActionHead {
     name: String,
     dit: FastDit,
     cpu: Cpu,
-    adapted: std::sync::Mutex<Option<AdaptedCache>>,
+    adapted: std::sync::Mutex<Vec<AdaptedCache>>,
+    adaptations: std::sync::atomic::AtomicUsize,
     plan: std::sync::Mutex<Option<std::sync::Arc<ChunkPlan>>>,
     text_kv: std::sync::Mutex<Option<(u64, TextKv)>>,
 }
@@ -394,7 +395,8 @@ impl FastActionHead {
             name: name.to_string(),
             dit,
             cpu: Cpu::new(threads),
-            adapted: std::sync::Mutex::new(None),
+            adapted: std::sync::Mutex::new(Vec::new()),
+            adaptations: std::sync::atomic::AtomicUsize::new(0),
             plan: std::sync::Mutex::new(None),
             text_kv: std::sync::Mutex::new(None),
         }
@@ -403,6 +405,11 @@ impl FastActionHead {
     /// The network.
     pub fn dit(&self) -> &FastDit {
         &self.dit
+    }
+
+    /// How many adapted guidance steps this head has computed (its cache misses; diagnostics).
+    pub fn adaptations(&self) -> usize {
+        self.adaptations.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The cross-attention K/V of an instruction's features `[1, L, Ct]`, from the cache (the
@@ -429,28 +436,24 @@ impl FastActionHead {
         Ok(kv)
     }
 
-    /// The adapted guidance of Slow step `j` of `gd`, from the cache or computed.
-    fn adapted(
-        &self,
-        gd: &Guidance,
-        key: u64,
-        j: usize,
-    ) -> Result<AdaptedStep> {
-        let mut guard = self
-            .adapted
-            .lock()
-            .map_err(|_| invalid("FastActionHead", "the guidance cache lock is poisoned"))?;
-        let entry = match guard.as_mut() {
-            Some(c) if c.key == key => c,
-            _ => guard.insert(AdaptedCache {
-                key,
-                steps: vec![None; gd.steps.len()],
-            }),
+    /// The adapted guidance of Slow step `j` of `gd`, from the cache or computed. The cache
+    /// keeps the two newest guidances (the one Fast runs on and the one the Slow thread is
+    /// preparing, [`ActionHead::prepare_guidance`]); the work runs outside the lock, so a
+    /// preparation never blocks a chunk.
+    fn adapted(&self, gd: &Guidance, key: u64, j: usize) -> Result<AdaptedStep> {
+        let lock = || {
+            self.adapted
+                .lock()
+                .map_err(|_| invalid("FastActionHead", "the guidance cache lock is poisoned"))
         };
-        if let Some(Some(a)) = entry.steps.get(j) {
-            return Ok(a.clone());
+        {
+            let guard = lock()?;
+            if let Some(Some(a)) = guard.iter().find(|c| c.key == key).and_then(|c| c.steps.get(j)) {
+                return Ok(a.clone());
+            }
         }
         let fg = FastGuidance::from_guidance(gd, j)?;
+        self.adaptations.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let mut g = Graph::no_grad(&self.cpu);
         let vars = self.dit.adapt_guidance(&mut g, &fg)?;
         let mut layers = Vec::with_capacity(vars.len());
@@ -458,7 +461,21 @@ impl FastActionHead {
             layers.push((g.value(k)?.clone(), g.value(v)?.clone()));
         }
         let a = std::sync::Arc::new(layers);
-        if let Some(slot) = entry.steps.get_mut(j) {
+        let mut guard = lock()?;
+        let pos = match guard.iter().position(|c| c.key == key) {
+            Some(p) => p,
+            None => {
+                if guard.len() >= 2 {
+                    guard.remove(0);
+                }
+                guard.push(AdaptedCache {
+                    key,
+                    steps: vec![None; gd.steps.len()],
+                });
+                guard.len() - 1
+            }
+        };
+        if let Some(slot) = guard[pos].steps.get_mut(j) {
             *slot = Some(a.clone());
         }
         Ok(a)
@@ -603,9 +620,32 @@ impl ActionHead for FastActionHead {
     ) -> std::result::Result<ActionChunk, ModelError> {
         self.cpu.scope(|| self.predict_on_device(req, scheduler))
     }
+
+    fn prepare_guidance(&self, guidance: &Guidance) -> std::result::Result<(), ModelError> {
+        self.check_layers(guidance)?;
+        let key = guidance_key(guidance);
+        self.cpu.scope(|| {
+            for j in 0..guidance.steps.len() {
+                self.adapted(guidance, key, j).map_err(|e| backend_err(&self.name, e))?;
+            }
+            Ok(())
+        })
+    }
 }
 
 impl FastActionHead {
+    /// A guidance must export one K/V per layer the head reads.
+    fn check_layers(&self, gd: &Guidance) -> std::result::Result<(), ModelError> {
+        let want = self.dit.cfg.guidance_layers;
+        if gd.layers() != want {
+            return Err(ModelError::Invalid {
+                model: self.name.clone(),
+                message: format!("guidance from '{}' has {} layers, expected {want}", gd.model, gd.layers()),
+            });
+        }
+        Ok(())
+    }
+
     /// [`ActionHead::predict`] inside the device's [`Cpu::scope`].
     fn predict_on_device(
         &self,
@@ -619,17 +659,7 @@ impl FastActionHead {
         let p = hr.prefix.len() / A;
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
         if let Some(gd) = req.guidance {
-            if gd.layers() != cfg.guidance_layers {
-                return Err(ModelError::Invalid {
-                    model: self.name.clone(),
-                    message: format!(
-                        "guidance from '{}' has {} layers, expected {}",
-                        gd.model,
-                        gd.layers(),
-                        cfg.guidance_layers
-                    ),
-                });
-            }
+            self.check_layers(gd)?;
         }
         let plan = self.plan(&view_valid, req.guidance).map_err(|e| backend_err(&self.name, e))?;
         let text_kv = self.text_kv(&hr.text).map_err(|e| backend_err(&self.name, e))?;
