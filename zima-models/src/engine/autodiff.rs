@@ -309,6 +309,15 @@ impl Graph {
         Ok(self.push_leaf(t, false, None, "constant"))
     }
 
+    /// A constant that an earlier pass of the same model produced (a K/V cache reused across
+    /// denoising steps or chunks). Unlike [`Graph::constant`] it is not scanned for NaN/Inf:
+    /// it was computed from checked inputs, and a non-finite value in it would still reach the
+    /// pass's output, which the models check before returning it.
+    pub fn cached(&mut self, name: &str, t: Tensor) -> Result<Var> {
+        let _ = name; // named like the constants, for symmetry with [`Graph::constant`]
+        Ok(self.push_leaf(t, false, None, "constant"))
+    }
+
     /// An input whose gradient [`Graph::backward`] returns in [`Grads`].
     pub fn leaf(&mut self, name: &str, t: Tensor) -> Result<Var> {
         t.check_finite(name, "graph input")?;

@@ -30,6 +30,11 @@ pub trait ForwardOps {
     fn param(&mut self, store: &ParamStore, id: ParamId) -> Result<Var>;
     /// A constant input.
     fn constant(&mut self, name: &str, t: Tensor) -> Result<Var>;
+    /// A constant that an earlier pass of the same model produced (a K/V cache): see
+    /// [`Graph::cached`]. Default: [`ForwardOps::constant`].
+    fn cached(&mut self, name: &str, t: Tensor) -> Result<Var> {
+        self.constant(name, t)
+    }
     /// The shape of a value.
     fn shape_of(&self, v: Var) -> Result<Vec<usize>>;
     /// See [`Graph::linear`].
@@ -90,6 +95,9 @@ impl ForwardOps for Graph {
     }
     fn constant(&mut self, name: &str, t: Tensor) -> Result<Var> {
         Graph::constant(self, name, t)
+    }
+    fn cached(&mut self, name: &str, t: Tensor) -> Result<Var> {
+        Graph::cached(self, name, t)
     }
     fn shape_of(&self, v: Var) -> Result<Vec<usize>> {
         Ok(self.value(v)?.shape().to_vec())

@@ -824,7 +824,7 @@ impl FastChunk<'_> {
             let extra = match &adapted {
                 Some(a) => a
                     .iter()
-                    .map(|(k, v)| Ok(Some((g.constant("guidance_k", k.clone())?, g.constant("guidance_v", v.clone())?))))
+                    .map(|(k, v)| Ok(Some((g.cached("guidance_k", k.clone())?, g.cached("guidance_v", v.clone())?))))
                     .collect::<Result<Vec<_>>>()?,
                 None => Vec::new(),
             };
@@ -875,7 +875,7 @@ impl FastChunk<'_> {
                 Some((gk, gv)) => (Tensor::concat(&[sk, gk], 1)?, Tensor::concat(&[sv, gv], 1)?),
                 None => (sk.clone(), sv.clone()),
             };
-            extra.push(Some((g.constant("cache_k", k)?, g.constant("cache_v", v)?)));
+            extra.push(Some((g.cached("cache_k", k)?, g.cached("cache_v", v)?)));
         }
         let mut ts = vec![1000.0 * sigma; h];
         for t in ts.iter_mut().take(prefix) {

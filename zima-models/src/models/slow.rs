@@ -511,7 +511,7 @@ impl<'a> Rollout<'a> {
             .cache
             .layers
             .iter()
-            .map(|(k, v)| Ok(Some((g.constant("cache_k", k.clone())?, g.constant("cache_v", v.clone())?))))
+            .map(|(k, v)| Ok(Some((g.cached("cache_k", k.clone())?, g.cached("cache_v", v.clone())?))))
             .collect::<Result<Vec<_>>>()?;
         let inp = SlowInputs {
             layout: &self.dynamic.layout,

@@ -236,7 +236,7 @@ impl DitTower {
         let cross: Vec<Cross> = match inp.text_kv {
             Some(kv) if kv.len() == self.blocks.len() => kv
                 .iter()
-                .map(|(k, v)| Ok(Cross::Cached { k: g.constant("text_k", k.clone())?, v: g.constant("text_v", v.clone())? }))
+                .map(|(k, v)| Ok(Cross::Cached { k: g.cached("text_k", k.clone())?, v: g.cached("text_v", v.clone())? }))
                 .collect::<Result<_>>()?,
             Some(kv) => {
                 return Err(shape_err("DitTower", "text_kv", format!("{} blocks", self.blocks.len()), &[kv.len()]));
