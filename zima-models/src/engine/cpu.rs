@@ -503,6 +503,33 @@ mod tests {
     }
 
     #[test]
+    fn every_simd_build_of_the_exponential_loops_matches_the_scalar_code() {
+        // whichever build runs here (AVX-512, AVX2 or baseline) agrees with the plain loop,
+        // remainders included
+        let gelu = crate::engine::ops::elementwise::gelu_tanh_scalar;
+        for n in [1usize, 7, 8, 15, 16, 17, 33, 100, 1000] {
+            let x: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.13).collect();
+            let mut out = vec![0.0; n];
+            simd::map1(&mut out, &x, gelu);
+            for (o, v) in out.iter().zip(&x) {
+                assert!((o - gelu(*v)).abs() <= 1e-6 * (1.0 + o.abs()), "gelu({v}): {o}");
+            }
+            let y: Vec<f32> = x.iter().map(|v| v * 0.5 + 1.0).collect();
+            simd::map2(&mut out, &x, &y, |a, b| a * fast_exp(-b));
+            for ((o, a), b) in out.iter().zip(&x).zip(&y) {
+                assert!((o - a * fast_exp(-b)).abs() <= 1e-6 * (1.0 + o.abs()));
+            }
+            let mut row = x.clone();
+            let sum = simd::exp_shift(&mut row, 2.0);
+            let want: f64 = x.iter().map(|v| fast_exp(v - 2.0) as f64).sum();
+            assert!((sum as f64 - want).abs() <= 1e-5 * want, "n {n}: {sum} vs {want}");
+            for (r, v) in row.iter().zip(&x) {
+                assert!((r - fast_exp(v - 2.0)).abs() <= 1e-6 * (1.0 + r.abs()));
+            }
+        }
+    }
+
+    #[test]
     fn fast_exp_accuracy() {
         for i in -1000..1000 {
             let x = i as f32 * 0.087;
@@ -516,7 +543,8 @@ mod tests {
 /// Runtime SIMD dispatch for the elementwise hot loops. The loop bodies are ordinary Rust that
 /// LLVM vectorises; compiling them inside `#[target_feature(enable = "avx2,fma")]` functions lets
 /// the same code use 8-wide AVX2+FMA when the CPU has it, although the crate is built for
-/// baseline x86-64 (SSE2). (AVX-512 variants would need Rust 1.89; the workspace MSRV is 1.85.)
+/// baseline x86-64 (SSE2). The exponential-heavy loops (`map1`, `map2`, `exp_shift`: GELU, SiLU,
+/// softmax) also have 16-wide AVX-512 builds, chosen first when the CPU has AVX-512F/VL/DQ/BW.
 pub mod simd {
     #[inline(always)]
     fn map1_body(out: &mut [f32], x: &[f32], f: &impl Fn(f32) -> f32) {
@@ -534,10 +562,15 @@ pub mod simd {
 
     #[inline(always)]
     fn exp_shift_body(row: &mut [f32], m: f32) -> f32 {
-        // 8 independent partial sums: a single running sum is a loop-carried dependency that
-        // keeps LLVM from vectorising the exponentials at all
-        let mut acc = [0.0f32; 8];
-        let mut chunks = row.chunks_exact_mut(8);
+        exp_shift_lanes::<8>(row, m)
+    }
+
+    #[inline(always)]
+    fn exp_shift_lanes<const N: usize>(row: &mut [f32], m: f32) -> f32 {
+        // N independent partial sums (one vector): a single running sum is a loop-carried
+        // dependency that keeps LLVM from vectorising the exponentials at all
+        let mut acc = [0.0f32; N];
+        let mut chunks = row.chunks_exact_mut(N);
         for c in &mut chunks {
             for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
                 *v = super::fast_exp(*v - m);
@@ -636,6 +669,33 @@ pub mod simd {
         pub(super) unsafe fn exp_256(row: &mut [f32], m: f32) -> f32 {
             super::exp_shift_body(row, m)
         }
+        // 16-wide builds of the exponential-heavy loops (GELU, SiLU, softmax): the same code,
+        // twice the lanes of the AVX2 build on CPUs with AVX-512F.
+        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,fma")]
+        pub(super) unsafe fn map1_512(out: &mut [f32], x: &[f32], f: &impl Fn(f32) -> f32) {
+            super::map1_body(out, x, f)
+        }
+        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,fma")]
+        pub(super) unsafe fn map2_512(
+            out: &mut [f32],
+            x: &[f32],
+            y: &[f32],
+            f: &impl Fn(f32, f32) -> f32,
+        ) {
+            super::map2_body(out, x, y, f)
+        }
+        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,fma")]
+        pub(super) unsafe fn exp_512(row: &mut [f32], m: f32) -> f32 {
+            super::exp_shift_lanes::<16>(row, m)
+        }
+        /// Whether the 16-wide builds run here.
+        pub(super) fn has_512() -> bool {
+            std::is_x86_feature_detected!("avx512f")
+                && std::is_x86_feature_detected!("avx512vl")
+                && std::is_x86_feature_detected!("avx512dq")
+                && std::is_x86_feature_detected!("avx512bw")
+                && std::is_x86_feature_detected!("fma")
+        }
     }
 
     /// `out[i] = f(x[i])`.
@@ -643,6 +703,10 @@ pub mod simd {
     pub fn map1(out: &mut [f32], x: &[f32], f: impl Fn(f32) -> f32) {
         #[cfg(target_arch = "x86_64")]
         {
+            if x86::has_512() {
+                // SAFETY: the CPU supports AVX-512F/VL/DQ/BW and FMA (checked just above).
+                return unsafe { x86::map1_512(out, x, &f) };
+            }
             if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                 // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                 return unsafe { x86::map1_256(out, x, &f) };
@@ -656,6 +720,10 @@ pub mod simd {
     pub fn map2(out: &mut [f32], x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> f32) {
         #[cfg(target_arch = "x86_64")]
         {
+            if x86::has_512() {
+                // SAFETY: the CPU supports AVX-512F/VL/DQ/BW and FMA (checked just above).
+                return unsafe { x86::map2_512(out, x, y, &f) };
+            }
             if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                 // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                 return unsafe { x86::map2_256(out, x, y, &f) };
@@ -709,6 +777,10 @@ pub mod simd {
     pub fn exp_shift(row: &mut [f32], m: f32) -> f32 {
         #[cfg(target_arch = "x86_64")]
         {
+            if x86::has_512() {
+                // SAFETY: the CPU supports AVX-512F/VL/DQ/BW and FMA (checked just above).
+                return unsafe { x86::exp_512(row, m) };
+            }
             if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                 // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                 return unsafe { x86::exp_256(row, m) };
