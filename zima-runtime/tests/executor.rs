@@ -303,17 +303,23 @@ impl FastBranch for GuidanceSpy {
     }
 }
 
-#[test]
-fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
-    // The first rollout takes 300 ms: until it lands, no chunk is made (a Fast head without
-    // guidance is outside what it was trained on) and the robot holds its start.
+/// Runs a [`GuidanceSpy`] for `secs` at 50 Hz from q = 0.1, the Slow rollout taking `slow_delay`.
+fn run_spy(slow_delay: Duration, secs: Duration) -> (Arc<GuidanceSpy>, SimRobot, zima_runtime::executor::ExecutorReport) {
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: vec![0.1; 3], sent: vec![] };
     let spy = Arc::new(GuidanceSpy::default());
-    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: Duration::from_millis(300) })), spy.clone(), safety, cfg).expect("start");
-    std::thread::sleep(Duration::from_millis(900));
+    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), spy.clone(), safety, cfg).expect("start");
+    std::thread::sleep(secs);
     let (robot, report) = exec.stop().expect("stop");
+    (spy, robot, report)
+}
+
+#[test]
+fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
+    // The first rollout takes 300 ms: until it lands, no chunk is made (a Fast head without
+    // guidance is outside what it was trained on) and the robot holds its start.
+    let (spy, robot, report) = run_spy(Duration::from_millis(300), Duration::from_millis(900));
     assert_eq!(spy.without.load(Ordering::Relaxed), 0, "chunks made without guidance");
     assert!(spy.with.load(Ordering::Relaxed) > 5, "{} chunks with guidance", spy.with.load(Ordering::Relaxed));
     // the first ticks (well inside the first rollout's 300 ms) held the start exactly
@@ -327,13 +333,7 @@ fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
 fn each_guidance_is_prepared_on_the_slow_thread_before_fast_reads_it() {
     // Fast derives per-guidance state (its adapted K/V); the Slow thread does that work before
     // it publishes a guidance, so the first chunk with it costs no more than the others.
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
-    let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
-    let robot = SimRobot { q: vec![0.1; 3], sent: vec![] };
-    let spy = Arc::new(GuidanceSpy::default());
-    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: Duration::from_millis(30) })), spy.clone(), safety, cfg).expect("start");
-    std::thread::sleep(Duration::from_millis(700));
-    let (_robot, report) = exec.stop().expect("stop");
+    let (spy, _robot, report) = run_spy(Duration::from_millis(30), Duration::from_millis(700));
     let prepared = spy.prepared.lock().expect("lock").clone();
     assert!(prepared.len() >= 3, "{} guidances prepared", prepared.len());
     assert_eq!(prepared.len(), report.slow_latency_ms.len(), "one preparation per rollout");

@@ -688,14 +688,39 @@ pub mod simd {
         pub(super) unsafe fn exp_512(row: &mut [f32], m: f32) -> f32 {
             super::exp_shift_lanes::<16>(row, m)
         }
-        /// Whether the 16-wide builds run here.
-        pub(super) fn has_512() -> bool {
-            std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("avx512vl")
-                && std::is_x86_feature_detected!("avx512dq")
-                && std::is_x86_feature_detected!("avx512bw")
-                && std::is_x86_feature_detected!("fma")
-        }
+    }
+
+    /// The widest build of the loops this CPU runs (detected once).
+    #[derive(Clone, Copy, PartialEq, Eq, Debug)]
+    pub enum Level {
+        /// Baseline x86-64 / other targets: the plain loops.
+        Base,
+        /// AVX2 + FMA: the 8-wide builds.
+        Avx2,
+        /// AVX-512F/VL/DQ/BW (+ AVX2, FMA): also the 16-wide builds of the exponential loops.
+        Avx512,
+    }
+
+    /// See [`Level`].
+    pub fn level() -> Level {
+        static LEVEL: std::sync::OnceLock<Level> = std::sync::OnceLock::new();
+        *LEVEL.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+                let avx512 = std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512vl")
+                    && std::is_x86_feature_detected!("avx512dq")
+                    && std::is_x86_feature_detected!("avx512bw");
+                if avx2 && avx512 {
+                    return Level::Avx512;
+                }
+                if avx2 {
+                    return Level::Avx2;
+                }
+            }
+            Level::Base
+        })
     }
 
     /// `out[i] = f(x[i])`.
@@ -703,13 +728,12 @@ pub mod simd {
     pub fn map1(out: &mut [f32], x: &[f32], f: impl Fn(f32) -> f32) {
         #[cfg(target_arch = "x86_64")]
         {
-            if x86::has_512() {
-                // SAFETY: the CPU supports AVX-512F/VL/DQ/BW and FMA (checked just above).
-                return unsafe { x86::map1_512(out, x, &f) };
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-                return unsafe { x86::map1_256(out, x, &f) };
+            match level() {
+                // SAFETY: `level` found AVX-512F/VL/DQ/BW, AVX2 and FMA on this CPU.
+                Level::Avx512 => return unsafe { x86::map1_512(out, x, &f) },
+                // SAFETY: `level` found AVX2 and FMA on this CPU.
+                Level::Avx2 => return unsafe { x86::map1_256(out, x, &f) },
+                Level::Base => {}
             }
         }
         map1_body(out, x, &f)
@@ -720,13 +744,12 @@ pub mod simd {
     pub fn map2(out: &mut [f32], x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> f32) {
         #[cfg(target_arch = "x86_64")]
         {
-            if x86::has_512() {
-                // SAFETY: the CPU supports AVX-512F/VL/DQ/BW and FMA (checked just above).
-                return unsafe { x86::map2_512(out, x, y, &f) };
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-                return unsafe { x86::map2_256(out, x, y, &f) };
+            match level() {
+                // SAFETY: `level` found AVX-512F/VL/DQ/BW, AVX2 and FMA on this CPU.
+                Level::Avx512 => return unsafe { x86::map2_512(out, x, y, &f) },
+                // SAFETY: `level` found AVX2 and FMA on this CPU.
+                Level::Avx2 => return unsafe { x86::map2_256(out, x, y, &f) },
+                Level::Base => {}
             }
         }
         map2_body(out, x, y, &f)
@@ -738,8 +761,8 @@ pub mod simd {
     pub fn sum_shifted(row: &[f32], shift: f32, square: bool) -> f32 {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            if level() != Level::Base {
+                // SAFETY: `level` found AVX2 and FMA on this CPU (every level above `Base`).
                 return unsafe { x86::sum_256(row, shift, square) };
             }
         }
@@ -751,8 +774,8 @@ pub mod simd {
     pub fn all_finite(x: &[f32]) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            if level() != Level::Base {
+                // SAFETY: `level` found AVX2 and FMA on this CPU (every level above `Base`).
                 return unsafe { x86::finite_256(x) };
             }
         }
@@ -764,8 +787,8 @@ pub mod simd {
     pub fn row_max(row: &[f32]) -> f32 {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            if level() != Level::Base {
+                // SAFETY: `level` found AVX2 and FMA on this CPU (every level above `Base`).
                 return unsafe { x86::max_256(row) };
             }
         }
@@ -777,13 +800,12 @@ pub mod simd {
     pub fn exp_shift(row: &mut [f32], m: f32) -> f32 {
         #[cfg(target_arch = "x86_64")]
         {
-            if x86::has_512() {
-                // SAFETY: the CPU supports AVX-512F/VL/DQ/BW and FMA (checked just above).
-                return unsafe { x86::exp_512(row, m) };
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-                return unsafe { x86::exp_256(row, m) };
+            match level() {
+                // SAFETY: `level` found AVX-512F/VL/DQ/BW, AVX2 and FMA on this CPU.
+                Level::Avx512 => return unsafe { x86::exp_512(row, m) },
+                // SAFETY: `level` found AVX2 and FMA on this CPU.
+                Level::Avx2 => return unsafe { x86::exp_256(row, m) },
+                Level::Base => {}
             }
         }
         exp_shift_body(row, m)
