@@ -266,6 +266,18 @@ fn modulation_embedding_mse() {
         vec![rn(&[2, 1, 6, 4], 77), rn(&[1, 6, 4], 78)],
         &|g, v| g.adaln_chunk(v[0], v[1], 0),
     );
+    for (label, te) in [("per-token", 3), ("per-sample", 1)] {
+        gradcheck(
+            &format!("adaln_modulate {label}"),
+            vec![rn(&[2, 3, 4], 90), rn(&[2, te, 6, 4], 91), rn(&[1, 6, 4], 92)],
+            &|g, v| g.adaln_modulate(v[0], v[1], v[2], 3, 1e-6),
+        );
+        gradcheck(
+            &format!("adaln_gated_add {label}"),
+            vec![rn(&[2, 3, 4], 93), rn(&[2, te, 6, 4], 94), rn(&[1, 6, 4], 95), rn(&[2, 3, 4], 96)],
+            &|g, v| g.adaln_gated_add(v[0], v[1], v[2], 5, v[3]),
+        );
+    }
     gradcheck("embedding", vec![rn(&[5, 3], 72)], &|g, v| {
         g.embedding(v[0], &[4, 0, 4, 2], &[2, 2])
     });
@@ -495,4 +507,79 @@ fn attention_memory_is_linear_in_tokens() {
         ratio < 6.0,
         "memory grew {ratio:.1}x for 4x tokens ({a} -> {b} bytes)"
     );
+}
+
+/// Values and gradients of the tape's op and of the same function written with other ops.
+fn values_and_grads(inputs: &[Tensor], f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>) -> Vec<Vec<f32>> {
+    let cpu = Cpu::new(2);
+    let mut g = Graph::new(&cpu);
+    let vars: Vec<Var> = inputs
+        .iter()
+        .enumerate()
+        .map(|(i, t)| g.leaf(&format!("in{i}"), t.clone()).unwrap())
+        .collect();
+    let y = f(&mut g, &vars).unwrap();
+    let mut out = vec![g.value(y).unwrap().to_vec()];
+    let r = Tensor::randn(g.value(y).unwrap().shape(), 1.0, &mut Rng::new(5));
+    let rv = g.constant("R", r).unwrap();
+    let prod = g.mul(y, rv).unwrap();
+    let loss = g.sum_all(prod).unwrap();
+    let grads = g.backward(loss, &mut ParamStore::new()).unwrap();
+    out.extend(vars.iter().map(|v| grads.get(*v).unwrap().to_vec()));
+    out
+}
+
+#[test]
+fn fused_adaln_ops_equal_their_unfused_sequences() {
+    // sizes past one parallel task so the row-parallel paths run
+    for te in [300, 1] {
+        let x = rn(&[2, 300, 40], 1);
+        let e = rn(&[2, te, 6, 40], 2);
+        let m = rn(&[1, 6, 40], 3);
+        let y = rn(&[2, 300, 40], 4);
+        let pairs: [(&str, Vec<Vec<f32>>, Vec<Vec<f32>>); 2] = [
+            (
+                "adaln_modulate",
+                values_and_grads(&[x.clone(), e.clone(), m.clone()], &|g, v| g.adaln_modulate(v[0], v[1], v[2], 0, 1e-6)),
+                values_and_grads(&[x.clone(), e.clone(), m.clone()], &|g, v| {
+                    let sh = g.adaln_chunk(v[1], v[2], 0)?;
+                    let sc = g.adaln_chunk(v[1], v[2], 1)?;
+                    let n = g.layer_norm(v[0], None, None, 1e-6)?;
+                    g.modulate(n, sh, sc)
+                }),
+            ),
+            (
+                "adaln_gated_add",
+                values_and_grads(&[x.clone(), e.clone(), m.clone(), y.clone()], &|g, v| g.adaln_gated_add(v[0], v[1], v[2], 2, v[3])),
+                values_and_grads(&[x.clone(), e.clone(), m.clone(), y.clone()], &|g, v| {
+                    let gate = g.adaln_chunk(v[1], v[2], 2)?;
+                    g.gated_add(v[0], gate, v[3])
+                }),
+            ),
+        ];
+        for (name, fused, plain) in pairs {
+            for (k, (a, b)) in fused.iter().zip(&plain).enumerate() {
+                assert_eq!(a.len(), b.len(), "{name} te={te} output {k}");
+                for (j, (p, q)) in a.iter().zip(b).enumerate() {
+                    assert!((p - q).abs() <= 1e-4 * (1.0 + q.abs()), "{name} te={te} output {k}[{j}]: {p} vs {q}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_adaln_ops_refuse_bad_shapes() {
+    let cpu = Cpu::new(1);
+    let mut g = Graph::no_grad(&cpu);
+    let x = g.constant("x", rn(&[2, 3, 4], 1)).unwrap();
+    let e = g.constant("e", rn(&[2, 3, 6, 4], 2)).unwrap();
+    let e_bad = g.constant("e_bad", rn(&[2, 2, 6, 4], 3)).unwrap();
+    let m = g.constant("m", rn(&[1, 6, 4], 4)).unwrap();
+    let y = g.constant("y", rn(&[2, 3, 5], 5)).unwrap();
+    let msg = |r: Result<Var>| r.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(msg(g.adaln_modulate(x, e_bad, m, 0, 1e-6)).contains("adaln_modulate"));
+    assert!(msg(g.adaln_modulate(x, e, m, 5, 1e-6)).contains("chunks 5..7 of 6"));
+    assert!(msg(g.adaln_gated_add(x, e, m, 2, y)).contains("y"));
+    assert!(msg(g.adaln_gated_add(x, e, x, 2, x)).contains("modulation"));
 }

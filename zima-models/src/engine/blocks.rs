@@ -84,6 +84,20 @@ pub trait ForwardOps {
             self.linear(x, w[2], Some(b[2]))?,
         ])
     }
+    /// See [`Graph::adaln_modulate`]. The default composes `adaln_chunk`, `layer_norm` and
+    /// `modulate`; the CPU tape runs it as one fused op.
+    fn adaln_modulate(&mut self, x: Var, e: Var, m: Var, i: usize, eps: f32) -> Result<Var> {
+        let shift = self.adaln_chunk(e, m, i)?;
+        let scale = self.adaln_chunk(e, m, i + 1)?;
+        let n = self.layer_norm(x, None, None, eps)?;
+        self.modulate(n, shift, scale)
+    }
+    /// See [`Graph::adaln_gated_add`]. The default composes `adaln_chunk` and `gated_add`; the
+    /// CPU tape runs it as one fused op.
+    fn adaln_gated_add(&mut self, x: Var, e: Var, m: Var, i: usize, y: Var) -> Result<Var> {
+        let gate = self.adaln_chunk(e, m, i)?;
+        self.gated_add(x, gate, y)
+    }
 }
 
 /// Rows from which [`ForwardOps::linear3`] on the CPU tape fuses q/k/v into one GEMM.
@@ -148,6 +162,12 @@ impl ForwardOps for Graph {
     }
     fn adaln_chunk(&mut self, e: Var, modulation: Var, i: usize) -> Result<Var> {
         Graph::adaln_chunk(self, e, modulation, i)
+    }
+    fn adaln_modulate(&mut self, x: Var, e: Var, m: Var, i: usize, eps: f32) -> Result<Var> {
+        Graph::adaln_modulate(self, x, e, m, i, eps)
+    }
+    fn adaln_gated_add(&mut self, x: Var, e: Var, m: Var, i: usize, y: Var) -> Result<Var> {
+        Graph::adaln_gated_add(self, x, e, m, i, y)
     }
     fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
         Graph::concat(self, xs, axis)
@@ -486,13 +506,8 @@ impl DitBlock {
             ));
         }
         let m = g.param(store, self.modulation)?;
-        let mut chunks = Vec::with_capacity(6);
-        for i in 0..6 {
-            chunks.push(g.adaln_chunk(e, m, i)?);
-        }
         // self-attention
-        let n1 = g.layer_norm(x, None, None, eps)?;
-        let hmod = g.modulate(n1, chunks[0], chunks[1])?;
+        let hmod = g.adaln_modulate(x, e, m, 0, eps)?;
         let mut ws = [x; 3];
         let mut bs = [x; 3];
         for i in 0..3 {
@@ -506,20 +521,16 @@ impl DitBlock {
         let k = g.rms_norm(k, Some(wk), eps)?;
         let (k_pre, v_own) = (k, v);
         // from here on, only the wanted rows (every row by default)
-        let (x, q, q_rope, self_mask) = match queries {
-            None => (x, q, inp.rope, inp.self_mask),
+        let (x, e, q, q_rope, self_mask) = match queries {
+            None => (x, e, q, inp.rope, inp.self_mask),
             Some(qr) => {
                 if !matches!(inp.cross_mask, AttnMask::None) {
                     return Err(invalid("DitBlock", "query rows need an unmasked cross-attention"));
                 }
                 let rows = |g: &mut O, v: Var| gather_rows(g, v, qr.runs);
                 // per-token modulation (a `[B, 1, …]` one broadcasts to any rows)
-                if es[1] != 1 {
-                    for c in chunks.iter_mut().skip(2) {
-                        *c = rows(g, *c)?;
-                    }
-                }
-                (rows(g, x)?, rows(g, q)?, qr.rope, qr.self_mask)
+                let e = if es[1] != 1 { rows(g, e)? } else { e };
+                (rows(g, x)?, e, rows(g, q)?, qr.rope, qr.self_mask)
             }
         };
         let q = g.rope(q, h, q_rope)?;
@@ -530,7 +541,7 @@ impl DitBlock {
         };
         let a = g.attention(q, k, v, h, self_mask, None)?;
         let y = self.sa[3].forward(g, store, a)?;
-        let x = g.gated_add(x, chunks[2], y)?;
+        let x = g.adaln_gated_add(x, e, m, 2, y)?;
         // cross-attention
         let c = match self.norm3 {
             Some((w, b)) => {
@@ -551,12 +562,11 @@ impl DitBlock {
         let y = self.ca[3].forward(g, store, a)?;
         let x = g.add(x, y)?;
         // FFN
-        let n2 = g.layer_norm(x, None, None, eps)?;
-        let hmod = g.modulate(n2, chunks[3], chunks[4])?;
+        let hmod = g.adaln_modulate(x, e, m, 3, eps)?;
         let f = self.ffn0.forward(g, store, hmod)?;
         let f = g.gelu_tanh(f)?;
         let f = self.ffn2.forward(g, store, f)?;
-        let x = g.gated_add(x, chunks[5], f)?;
+        let x = g.adaln_gated_add(x, e, m, 5, f)?;
         Ok(BlockOutput {
             x,
             k: k_pre,

@@ -495,6 +495,15 @@ impl Tensor {
 
     /// Concatenate along `dim` (a copy). All other dims must agree.
     pub fn concat(tensors: &[&Tensor], dim: isize) -> Result<Tensor> {
+        Self::concat_impl(tensors, dim, None)
+    }
+
+    /// [`Tensor::concat`] into a buffer of `pool` (graph ops).
+    pub(crate) fn concat_in(tensors: &[&Tensor], dim: isize, pool: &Arc<BufferPool>) -> Result<Tensor> {
+        Self::concat_impl(tensors, dim, Some(pool))
+    }
+
+    fn concat_impl(tensors: &[&Tensor], dim: isize, pool: Option<&Arc<BufferPool>>) -> Result<Tensor> {
         let Some(first) = tensors.first() else {
             return Err(invalid("concat", "no tensors"));
         };
@@ -519,7 +528,11 @@ impl Tensor {
             shape[d] += t.shape[d];
         }
         let outer: usize = shape[..d].iter().product();
-        let mut out = Vec::with_capacity(numel_of(&shape));
+        let total = numel_of(&shape);
+        let mut out = match pool {
+            Some(p) => p.take(total),
+            None => vec![0.0; total],
+        };
         // contiguous parts are read in place; only strided views are copied first
         let parts: Vec<std::borrow::Cow<'_, [f32]>> = tensors
             .iter()
@@ -528,13 +541,15 @@ impl Tensor {
                 None => std::borrow::Cow::Owned(t.to_vec()),
             })
             .collect();
+        let mut at = 0;
         for o in 0..outer {
             for (t, p) in tensors.iter().zip(&parts) {
                 let inner: usize = t.shape[d..].iter().product();
-                out.extend_from_slice(&p[o * inner..(o + 1) * inner]);
+                out[at..at + inner].copy_from_slice(&p[o * inner..(o + 1) * inner]);
+                at += inner;
             }
         }
-        Ok(Self::from_parts(out, &shape, None))
+        Ok(Self::from_parts(out, &shape, pool.cloned()))
     }
 
     /// First non-finite element, if any (index in logical order).

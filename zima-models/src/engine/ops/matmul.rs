@@ -101,13 +101,12 @@ impl Graph {
             }
             if let Some(b) = b {
                 if ctx.needs(b) {
-                    let mut db = pool.take_zeroed(dout);
-                    for row in gs.chunks(dout) {
-                        for (d, v) in db.iter_mut().zip(row) {
+                    let db = super::column_sums(n, dout, |r, acc| {
+                        for (d, v) in acc.iter_mut().zip(&gs[r * dout..(r + 1) * dout]) {
                             *d += *v;
                         }
-                    }
-                    ctx.accum(b, Tensor::pooled(db, &[dout], &pool))?;
+                    });
+                    ctx.accum(b, Tensor::from_vec(db, &[dout])?)?;
                 }
             }
             Ok(())

@@ -3,6 +3,7 @@
 //! One file per family. Every graph op validates shapes first and returns a typed error naming
 //! the op and the argument; kernels after validation cannot fail on input.
 
+pub mod adaln;
 pub mod attention;
 pub mod elementwise;
 pub mod matmul;
@@ -58,4 +59,25 @@ pub(crate) fn par_flat(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync + S
     out.par_chunks_mut(CH)
         .enumerate()
         .for_each(|(c, chunk)| f(c * CH, chunk));
+}
+
+/// `Σ_r row(r)` over `n` rows of width `d`, where `add(r, acc)` adds row `r` into `acc`: blocks
+/// of rows summed on the worker threads, the block sums then added in block order (a weight's
+/// or bias's gradient, reduced over every token).
+pub(crate) fn column_sums(n: usize, d: usize, add: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
+    const BLOCK: usize = 256;
+    let blocks: Vec<Vec<f32>> = map_tasks(n.div_ceil(BLOCK), |k| {
+        let mut acc = vec![0.0f32; d];
+        for r in k * BLOCK..((k + 1) * BLOCK).min(n) {
+            add(r, &mut acc);
+        }
+        acc
+    });
+    let mut out = vec![0.0f32; d];
+    for b in &blocks {
+        for (o, v) in out.iter_mut().zip(b) {
+            *o += v;
+        }
+    }
+    out
 }

@@ -148,7 +148,7 @@ impl Graph {
                 ctx.accum(x, Tensor::pooled(dx, tx.shape(), &pool))?;
             }
             if let Some(w) = w.filter(|w| ctx.needs(*w)) {
-                let dw = column_sums(n, d, |r, acc| {
+                let dw = super::column_sums(n, d, |r, acc| {
                     let (xr, gr) = (&xs[r * d..(r + 1) * d], &gs[r * d..(r + 1) * d]);
                     let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
                     for ((a, g), x) in acc.iter_mut().zip(gr).zip(xr) {
@@ -158,7 +158,7 @@ impl Graph {
                 ctx.accum(w, Tensor::from_vec(dw, &[d])?)?;
             }
             if let Some(b) = b.filter(|b| ctx.needs(*b)) {
-                let db = column_sums(n, d, |r, acc| {
+                let db = super::column_sums(n, d, |r, acc| {
                     for (a, v) in acc.iter_mut().zip(&gs[r * d..(r + 1) * d]) {
                         *a += *v;
                     }
@@ -196,25 +196,4 @@ fn backward_row_sums(gr: &[f32], xr: &[f32], ws: Option<&[f32]>, mean: f32, rstd
         s2 += dxh * xh;
     }
     (s1, s2)
-}
-
-/// `Σ_r row(r)` over `n` rows of width `d`, where `add(r, acc)` adds row `r` into `acc`: blocks
-/// of rows summed on the worker threads, the block sums then added in block order (a weight's
-/// or bias's gradient, reduced over every token).
-fn column_sums(n: usize, d: usize, add: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
-    const BLOCK: usize = 256;
-    let blocks: Vec<Vec<f32>> = super::map_tasks(n.div_ceil(BLOCK), |k| {
-        let mut acc = vec![0.0f32; d];
-        for r in k * BLOCK..((k + 1) * BLOCK).min(n) {
-            add(r, &mut acc);
-        }
-        acc
-    });
-    let mut out = vec![0.0f32; d];
-    for b in &blocks {
-        for (o, v) in out.iter_mut().zip(b) {
-            *o += v;
-        }
-    }
-    out
 }

@@ -6,6 +6,8 @@
 //! `pos_axis · θ^(−j/c_a)` (θ = 10000), the same frequencies as Wan's `rope_params`.
 //! Angles are computed in f64, the rotation in f32.
 
+use std::sync::Arc;
+
 use super::par_rows;
 use crate::engine::autodiff::{Graph, Var};
 use crate::engine::error::{invalid, shape_err, Result};
@@ -14,8 +16,9 @@ use crate::engine::tensor::Tensor;
 /// Precomputed cos/sin tables for a token sequence with (time, height, width) positions.
 #[derive(Clone, Debug)]
 pub struct Rope3d {
-    cos: Vec<f32>,
-    sin: Vec<f32>,
+    // shared: a graph op keeps the tables for its backward without copying them
+    cos: Arc<[f32]>,
+    sin: Arc<[f32]>,
     tokens: usize,
     head_dim: usize,
 }
@@ -58,8 +61,8 @@ impl Rope3d {
             }
         }
         Ok(Self {
-            cos,
-            sin,
+            cos: cos.into(),
+            sin: sin.into(),
             tokens: positions.len(),
             head_dim,
         })
@@ -100,25 +103,38 @@ impl Rope3d {
 
     /// Rotate rows of `x: [B·T, H·Dh]` in place by `sign · angle`.
     pub(crate) fn apply(&self, data: &mut [f32], t: usize, heads: usize, sign: f32) {
-        let dh = self.head_dim;
-        let c = dh / 2;
-        let width = heads * dh;
-        par_rows(data, width, |r, row| {
-            let tok = r % t;
-            let (cs, sn) = (
-                &self.cos[tok * c..(tok + 1) * c],
-                &self.sin[tok * c..(tok + 1) * c],
-            );
-            for h in 0..heads {
-                let hd = &mut row[h * dh..(h + 1) * dh];
-                for j in 0..c {
-                    let (a, b) = (hd[2 * j], hd[2 * j + 1]);
-                    let (co, si) = (cs[j], sign * sn[j]);
-                    hd[2 * j] = a * co - b * si;
-                    hd[2 * j + 1] = a * si + b * co;
+        par_rows(data, heads * self.head_dim, |r, row| {
+            let (cs, sn) = self.tables(r % t);
+            for hd in row.chunks_exact_mut(self.head_dim) {
+                for ((p, co), si) in hd.chunks_exact_mut(2).zip(cs).zip(sn) {
+                    let (a, b, si) = (p[0], p[1], sign * si);
+                    p[0] = a * co - b * si;
+                    p[1] = a * si + b * co;
                 }
             }
         });
+    }
+
+    /// `out = x` rotated by `sign · angle` (rows of `[B·T, H·Dh]`): one pass, no copy first.
+    pub(crate) fn apply_from(&self, out: &mut [f32], x: &[f32], t: usize, heads: usize, sign: f32) {
+        let width = heads * self.head_dim;
+        par_rows(out, width, |r, row| {
+            let (cs, sn) = self.tables(r % t);
+            let src = &x[r * width..(r + 1) * width];
+            for (hd, sh) in row.chunks_exact_mut(self.head_dim).zip(src.chunks_exact(self.head_dim)) {
+                for (((p, q), co), si) in hd.chunks_exact_mut(2).zip(sh.chunks_exact(2)).zip(cs).zip(sn) {
+                    let (a, b, si) = (q[0], q[1], sign * si);
+                    p[0] = a * co - b * si;
+                    p[1] = a * si + b * co;
+                }
+            }
+        });
+    }
+
+    /// The cos and sin rows of token `tok`.
+    fn tables(&self, tok: usize) -> (&[f32], &[f32]) {
+        let c = self.head_dim / 2;
+        (&self.cos[tok * c..(tok + 1) * c], &self.sin[tok * c..(tok + 1) * c])
     }
 }
 
@@ -139,17 +155,15 @@ impl Graph {
                 &s,
             ));
         }
-        let tx = self.value(x)?;
+        let tx = self.value(x)?.contiguous_in(self.pool());
         let mut out = self.pool().take(tx.numel());
-        out.copy_from_slice(tx.contiguous_in(self.pool()).as_slice().unwrap_or(&[]));
-        rope.apply(&mut out, t, heads, 1.0);
+        rope.apply_from(&mut out, tx.as_slice().unwrap_or(&[]), t, heads, 1.0);
         let y = Tensor::pooled(out, &s, self.pool());
         let rope = rope.clone();
         self.push_op("rope", y, &[x], move |ctx, g| {
             let pool = ctx.pool().clone();
             let mut d = pool.take(g.numel());
-            d.copy_from_slice(g.contiguous_in(&pool).as_slice().unwrap_or(&[]));
-            rope.apply(&mut d, t, heads, -1.0);
+            rope.apply_from(&mut d, g.contiguous_in(&pool).as_slice().unwrap_or(&[]), t, heads, -1.0);
             ctx.accum(x, Tensor::pooled(d, &s, &pool))
         })
     }

@@ -67,7 +67,7 @@ impl Graph {
             .map(|v| self.value(*v).cloned())
             .collect::<Result<_>>()?;
         let refs: Vec<&Tensor> = ts.iter().collect();
-        let y = Tensor::concat(&refs, axis)?;
+        let y = Tensor::concat_in(&refs, axis, self.pool())?;
         let a = y.axis("concat", axis)?;
         let lens: Vec<usize> = ts.iter().map(|t| t.shape()[a]).collect();
         let vars = xs.to_vec();
