@@ -369,14 +369,14 @@ fn attention_cross_source_kv() {
 #[test]
 fn attention_matches_naive_softmax() {
     // Fused streaming attention equals softmax(QKᵀ/√d + mask)·V computed with plain ops:
-    // keys in one tile (≤ 512: the forward scores them at once), and 600 keys in five tiles of
-    // 128 with blocks straddling tile edges (the running-max rescaling across tiles).
+    // keys in one tile (≤ 1024: the forward scores them at once), and 1100 keys in nine tiles
+    // of 128 with blocks straddling tile edges (the running-max rescaling across tiles).
     let causal = |t: usize, block: usize| {
         let q_block: Vec<u32> = (0..t).map(|i| (i / block) as u32).collect();
         AttnMask::block_causal(q_block.clone(), q_block).unwrap()
     };
     naive_attention_case(70, causal(70, 30));
-    naive_attention_case(600, causal(600, 150));
+    naive_attention_case(1100, causal(1100, 275));
     // groups whose allowed keys are not one span (group 1 skips its own keys; group 3 sees none)
     let ids: Vec<u32> = (0..70).map(|i| [0, 1, 2, 1, 3][i % 5]).collect();
     #[rustfmt::skip]

@@ -205,7 +205,9 @@ fn forward_key_tile(tk: usize) -> usize {
 }
 
 /// Keys up to which the forward scores every key in one tile (see [`forward_key_tile`]).
-pub const ONE_TILE_KEYS: usize = 512;
+/// 1024 covers the engine bench's 536 keys, whose block-causal query groups then score only
+/// their allowed key span: 10–15% faster than 128-key tiles there (`examples/attn_probe.rs`).
+pub const ONE_TILE_KEYS: usize = 1024;
 
 /// Classify every (query tile, key tile of `bk` keys) pair. Cost O(Tq + Tk + tiles·g²) for
 /// group masks.
