@@ -120,12 +120,13 @@ impl AdamW {
                 .zip(v.par_chunks_mut(CH))
                 .zip(g.par_chunks(CH))
                 .for_each(|(((p, m), v), g)| {
-                    for i in 0..p.len() {
-                        p[i] *= wd;
-                        m[i] = c.beta1 * m[i] + (1.0 - c.beta1) * g[i];
-                        v[i] = c.beta2 * v[i] + (1.0 - c.beta2) * g[i] * g[i];
-                        let denom = v[i].sqrt() / bc2_sqrt + c.eps;
-                        p[i] -= step_size * m[i] / denom;
+                    // zipped (no per-index bounds checks), so the update vectorises
+                    for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                        *p *= wd;
+                        *m = c.beta1 * *m + (1.0 - c.beta1) * g;
+                        *v = c.beta2 * *v + (1.0 - c.beta2) * g * g;
+                        let denom = v.sqrt() / bc2_sqrt + c.eps;
+                        *p -= step_size * *m / denom;
                     }
                 });
         }
@@ -232,13 +233,26 @@ impl AdamW {
 
 /// Global L2 norm of all trainable gradients (computed in f64).
 pub fn grad_global_norm(store: &ParamStore) -> f32 {
-    let s: f64 = store
-        .grad_buckets()
-        .iter()
-        .flat_map(|b| b.iter())
-        .map(|v| (*v as f64) * (*v as f64))
-        .sum();
-    s.sqrt() as f32
+    use rayon::prelude::*;
+    // fixed chunks summed in parallel, then in chunk order: the same f64 result for any thread
+    // count; 8 lanes per chunk so the squares vectorise
+    const CH: usize = 1 << 15;
+    let chunks: Vec<&[f32]> = store.grad_buckets().iter().flat_map(|b| b.chunks(CH)).collect();
+    let partial: Vec<f64> = chunks
+        .par_iter()
+        .map(|c| {
+            let mut acc = [0.0f64; 8];
+            let mut it = c.chunks_exact(8);
+            for v in &mut it {
+                for (a, x) in acc.iter_mut().zip(v) {
+                    *a += (*x as f64) * (*x as f64);
+                }
+            }
+            let tail: f64 = it.remainder().iter().map(|x| (*x as f64) * (*x as f64)).sum();
+            acc.iter().sum::<f64>() + tail
+        })
+        .collect();
+    partial.iter().sum::<f64>().sqrt() as f32
 }
 
 /// Clip gradients to global norm `max_norm` (PyTorch `clip_grad_norm_`: scale by

@@ -311,10 +311,9 @@ impl ParamStore {
     /// Multiply every gradient by `s` (e.g. `1/world_size` after an all-reduce sum, or
     /// `1/micro_batches` after accumulation).
     pub fn scale_grads(&mut self, s: f32) {
+        use rayon::prelude::*;
         for b in &mut self.buckets {
-            for v in b.iter_mut() {
-                *v *= s;
-            }
+            b.par_chunks_mut(1 << 15).for_each(|c| c.iter_mut().for_each(|v| *v *= s));
         }
     }
 
