@@ -43,15 +43,6 @@ impl Graph {
         };
         let n = tx.numel() / din.max(1);
         let mut out = self.pool().take(n * dout);
-        match &tb {
-            Some(bt) => {
-                let bs = bt.as_slice().unwrap_or(&[]);
-                for row in out.chunks_mut(dout) {
-                    row.copy_from_slice(bs);
-                }
-            }
-            None => out.fill(0.0),
-        }
         let xs = tx.as_slice().unwrap_or(&[]);
         let ws = tw.as_slice().unwrap_or(&[]);
         gemm(
@@ -61,10 +52,19 @@ impl Graph {
             dout,
             MatView::new(xs, n, din),
             MatView::new(ws, dout, din).t(),
-            true,
+            false,
             1.0,
             self.cpu().par(),
         )?;
+        // the bias after the product: one vectorised add per row (pre-filling the output with
+        // it made a `memcpy` call per row, 5% of a Fast chunk)
+        if let Some(bs) = tb.as_ref().and_then(|t| t.as_slice()) {
+            super::par_rows(&mut out, dout, |_, row| {
+                for (o, b) in row.iter_mut().zip(bs) {
+                    *o += *b;
+                }
+            });
+        }
         let mut oshape = tx.shape().to_vec();
         if let Some(l) = oshape.last_mut() {
             *l = dout;
