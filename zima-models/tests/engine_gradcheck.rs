@@ -509,8 +509,11 @@ fn attention_memory_is_linear_in_tokens() {
     );
 }
 
+/// The output's values, then each input's gradient.
+type Outputs = Vec<Vec<f32>>;
+
 /// Values and gradients of the tape's op and of the same function written with other ops.
-fn values_and_grads(inputs: &[Tensor], f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>) -> Vec<Vec<f32>> {
+fn values_and_grads(inputs: &[Tensor], f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>) -> Outputs {
     let cpu = Cpu::new(2);
     let mut g = Graph::new(&cpu);
     let vars: Vec<Var> = inputs
@@ -537,7 +540,7 @@ fn fused_adaln_ops_equal_their_unfused_sequences() {
         let e = rn(&[2, te, 6, 40], 2);
         let m = rn(&[1, 6, 40], 3);
         let y = rn(&[2, 300, 40], 4);
-        let pairs: [(&str, Vec<Vec<f32>>, Vec<Vec<f32>>); 2] = [
+        let pairs: [(&str, Outputs, Outputs); 2] = [
             (
                 "adaln_modulate",
                 values_and_grads(&[x.clone(), e.clone(), m.clone()], &|g, v| g.adaln_modulate(v[0], v[1], v[2], 0, 1e-6)),
