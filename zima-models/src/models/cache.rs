@@ -1,7 +1,7 @@
 //! The static-token cache of a denoising loop (inference).
 //!
 //! Clean context and state tokens have σ = 0 and attend only to each other
-//! ([`SequenceLayout::split_static`]), so their hidden states and per-layer K/V are the same at
+//! ([`SequenceLayout::split_static`](crate::sequence::SequenceLayout::split_static)), so their hidden states and per-layer K/V are the same at
 //! every denoising step. A sampler runs them once ([`StaticKv`]), then each step runs only the
 //! dynamic tokens (noised targets/actions) with the cached keys appended after their own
 //! ([`crate::engine::blocks::DitBlock::forward_ext`]) under the parent layout's mask restricted

@@ -204,7 +204,7 @@ fn forward_key_tile(tk: usize) -> usize {
     }
 }
 
-/// Keys up to which the forward scores every key in one tile (see [`forward_key_tile`]).
+/// Keys up to which the forward scores every key in one tile (see `forward_key_tile`).
 /// 1024 covers the engine bench's 536 keys, whose block-causal query groups then score only
 /// their allowed key span: 10–15% faster than 128-key tiles there (`examples/attn_probe.rs`).
 pub const ONE_TILE_KEYS: usize = 1024;
