@@ -200,8 +200,31 @@ fn accept_loop(listener: TcpListener, policy: Arc<dyn ServedPolicy>, config: Ser
 }
 
 fn http_reply(mut stream: TcpStream, status: &str, body: &str) -> std::io::Result<()> {
+    drain_request_head(&mut stream);
     write!(stream, "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len())?;
-    stream.flush()
+    stream.flush()?;
+    stream.shutdown(std::net::Shutdown::Write)
+}
+
+/// Reads the request head (to its blank line, at most 8 KiB) before a plain HTTP reply: closing
+/// a socket with unread bytes makes the kernel reset the connection, and the client can then
+/// lose the reply ("connection reset by peer").
+fn drain_request_head(stream: &mut TcpStream) {
+    use std::io::Read;
+    // bounded: a client that sends nothing cannot hold the caller
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
+    let (mut buf, mut seen) = ([0u8; 1024], Vec::new());
+    while seen.len() < 8192 {
+        match stream.read(&mut buf) {
+            Ok(0) | Err(_) => return,
+            Ok(n) => {
+                seen.extend_from_slice(&buf[..n]);
+                if seen.windows(4).any(|w| w == b"\r\n\r\n") {
+                    return;
+                }
+            }
+        }
+    }
 }
 
 fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, stop: &AtomicBool) {
