@@ -153,13 +153,7 @@ impl Graph {
                     }
                 });
                 if nm {
-                    let mut dm = vec![0.0f32; c * d];
-                    for row in de.chunks_exact(2 * d) {
-                        for (a, v) in dm[i * d..(i + 2) * d].iter_mut().zip(row) {
-                            *a += *v;
-                        }
-                    }
-                    ctx.accum(m, Tensor::from_vec(dm, &[1, c, d])?)?;
+                    ctx.accum(m, Tensor::from_vec(table_grad(&de, c, d, i, 2), &[1, c, d])?)?;
                 }
                 if ne {
                     let de = Tensor::pooled(de, &[b, te, 2, d], &pool);
@@ -238,13 +232,7 @@ impl Graph {
                     }
                 });
                 if nm {
-                    let mut dm = vec![0.0f32; c * d];
-                    for row in de.chunks_exact(d) {
-                        for (a, v) in dm[i * d..(i + 1) * d].iter_mut().zip(row) {
-                            *a += *v;
-                        }
-                    }
-                    ctx.accum(m, Tensor::from_vec(dm, &[1, c, d])?)?;
+                    ctx.accum(m, Tensor::from_vec(table_grad(&de, c, d, i, 1), &[1, c, d])?)?;
                 }
                 if ne {
                     let de = Tensor::pooled(de, &[b, te, 1, d], &pool);
@@ -271,4 +259,16 @@ fn dot_xhat(a: &[f32], x: &[f32], mean: f32, rstd: f32) -> f32 {
         s += a[j] * (x[j] - mean) * rstd;
     }
     s
+}
+
+/// The modulation table's gradient `[C, D]` from per-row chunk gradients `de: [rows, k, D]` of
+/// chunks `i..i + k` (summed over the rows; the other chunks get 0).
+fn table_grad(de: &[f32], c: usize, d: usize, i: usize, k: usize) -> Vec<f32> {
+    let mut dm = vec![0.0f32; c * d];
+    for row in de.chunks_exact(k * d) {
+        for (a, v) in dm[i * d..(i + k) * d].iter_mut().zip(row) {
+            *a += *v;
+        }
+    }
+    dm
 }
