@@ -58,9 +58,10 @@ fn main() {
     };
     println!("small preset, 2 threads, {seconds:.0} s on the simulator, 30 Hz clock, Slow at ≤ 2 Hz");
     println!(
-        "control {:.1} Hz (target ≥ 30), held ticks {}; Fast p50 {:.1} ms, p99 {:.1} ms (target ≤ 20; alone p99 {:.1} ms, ratio {:.2}); guidance {:.2} Hz (target ≥ 1); QP p99 {:.2} ms",
+        "control {:.1} Hz (target ≥ 30), held ticks {} ({} at the start, waiting for the first guidance); Fast p50 {:.1} ms, p99 {:.1} ms (target ≤ 20; alone p99 {:.1} ms, ratio {:.2}); guidance {:.2} Hz (target ≥ 1); QP p99 {:.2} ms",
         r.control_hz,
         r.held_ticks,
+        r.startup_held_ticks,
         r.fast_p50_ms,
         r.fast_p99_ms,
         alone.fast_p99_ms,
@@ -81,6 +82,7 @@ fn main() {
             "encode_p50_ms": encode_ms,
             "fast_model_p50_ms": model_ms,
             "held_ticks": r.held_ticks,
+            "startup_held_ticks": r.startup_held_ticks,
             "errors": r.errors,
         })
     );

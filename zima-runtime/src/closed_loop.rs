@@ -68,8 +68,11 @@ pub struct EpisodeResult {
     pub fast_p99_ms: f64,
     /// Guidance refreshes per second.
     pub guidance_hz: f64,
-    /// Ticks that held the last command (missed deadlines).
+    /// Ticks that held the last command (missed deadlines), startup holds included.
     pub held_ticks: usize,
+    /// Of `held_ticks`, those before the first command: the robot holding its start while the
+    /// first chunk (and guidance) is computed.
+    pub startup_held_ticks: usize,
     /// Chunks the safety projection had to replace by its fallback.
     pub fallbacks: usize,
     /// Safety projection p99 (ms).
@@ -152,6 +155,7 @@ pub fn run_episode(
         fast_p99_ms: report.fast_latency_percentile(0.99),
         guidance_hz: report.guidance_hz(),
         held_ticks: report.deadline_misses(),
+        startup_held_ticks: report.startup_holds(),
         fallbacks: report
             .chunks
             .iter()

@@ -223,6 +223,12 @@ impl ExecutorReport {
     pub fn deadline_misses(&self) -> usize {
         self.ticks.iter().filter(|t| t.held).count()
     }
+    /// Of [`Self::deadline_misses`], the held ticks before the first chunk's command: the
+    /// robot holding its start while the first chunk (with a Slow branch, the first guidance
+    /// too) is computed. The rest are misses while running.
+    pub fn startup_holds(&self) -> usize {
+        self.ticks.iter().take_while(|t| t.held).count()
+    }
     /// Percentile of Fast latency (ms).
     pub fn fast_latency_percentile(&self, p: f64) -> f64 {
         let mut v: Vec<f64> = self.chunks.iter().filter(|c| c.error.is_none()).map(|c| c.latency_ms).collect();

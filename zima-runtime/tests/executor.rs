@@ -327,6 +327,10 @@ fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
         assert!(t.command.iter().all(|v| (v - 0.1).abs() < 1e-12), "tick {} sent {:?} before any guidance", t.tick, t.command);
     }
     assert!(robot.q[0] > 0.1, "moved once guidance came: {:?}", robot.q);
+    // those holds are counted as startup holds, apart from any miss while running
+    let (startup, all) = (report.startup_holds(), report.deadline_misses());
+    assert!(startup >= 8 && startup <= all, "startup holds {startup}, all holds {all}");
+    assert!(!report.ticks[startup].held, "the tick after the startup holds ran a command");
 }
 
 #[test]

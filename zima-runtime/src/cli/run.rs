@@ -75,6 +75,7 @@ fn report_json(report: &ExecutorReport) -> serde_json::Value {
         "fast_p99_ms": report.fast_latency_percentile(0.99),
         "guidance_hz": report.guidance_hz(),
         "held_ticks": report.deadline_misses(),
+        "startup_held_ticks": report.startup_holds(),
         "chunks": report.chunks.len(),
         "model_errors": report.chunks.iter().filter(|c| c.error.is_some()).count() + report.slow_errors.len(),
         "io_errors": report.io_errors.len(),
