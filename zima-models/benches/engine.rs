@@ -37,6 +37,17 @@ const TV: usize = 512;
 const TA: usize = 24;
 const TC: usize = 16;
 
+/// Minor page faults of this process so far (Linux `/proc/self/stat`; 0 elsewhere): a step
+/// that reuses its buffers faults no fresh pages in.
+fn minor_faults() -> u64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // the fields after the parenthesised command name; minflt is the 10th field overall
+    s.rsplit_once(')')
+        .and_then(|(_, rest)| rest.split_whitespace().nth(7))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
 fn peak_rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines()
@@ -325,6 +336,7 @@ fn main() {
     }
     train(&mut store);
     let (fresh0, _) = cpu.pool().stats();
+    let faults0 = minor_faults();
     let mut train_ms = f64::INFINITY;
     for _ in 0..reps {
         let t0 = Instant::now();
@@ -332,6 +344,7 @@ fn main() {
         train_ms = train_ms.min(t0.elapsed().as_secs_f64() * 1e3);
     }
     let (fresh1, reused1) = cpu.pool().stats();
+    let faults = minor_faults() - faults0;
     // measured after the model so the AVX-512 probe cannot lower the clock during model timing
     let gemm = gemm_gflops(&cpu);
     let peak = fma_peak(THREADS);
@@ -360,9 +373,10 @@ fn main() {
         3.0 * flops / 1e9
     );
     println!(
-        "  buffer pool        {} fresh allocations during {reps} steady train steps ({} reuses)",
+        "  buffer pool        {} fresh allocations during {reps} steady train steps ({} reuses), {} minor page faults",
         fresh1 - fresh0,
-        reused1
+        reused1,
+        faults
     );
     println!("  peak RSS           {rss:8.1} MB");
     let torch = torch_twin();

@@ -75,8 +75,11 @@ pub trait ForwardOps {
     fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var>;
     /// See [`Graph::embedding`].
     fn embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var>;
-    /// Three linears of the same input (q, k, v). The default runs them one by one; the CPU
-    /// tape fuses them into one wider GEMM.
+    /// Three linears of the same input (q, k, v), one by one on every device here. (The CPU
+    /// tape once fused them into one `[N, 3·Dout]` GEMM; its outputs were strided column views
+    /// that the norms and attention then copied, and alternating engine-bench runs measured the
+    /// fused train step about 5% slower, so a device overrides this only where it measures a
+    /// gain.)
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
         Ok([
             self.linear(x, w[0], Some(b[0]))?,
@@ -99,9 +102,6 @@ pub trait ForwardOps {
         self.gated_add(x, gate, y)
     }
 }
-
-/// Rows from which [`ForwardOps::linear3`] on the CPU tape fuses q/k/v into one GEMM.
-const FUSE_QKV_MIN_ROWS: usize = 128;
 
 impl ForwardOps for Graph {
     fn param(&mut self, store: &ParamStore, id: ParamId) -> Result<Var> {
@@ -174,39 +174,6 @@ impl ForwardOps for Graph {
     }
     fn embedding(&mut self, table: Var, ids: &[usize], ids_shape: &[usize]) -> Result<Var> {
         Graph::embedding(self, table, ids, ids_shape)
-    }
-    fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
-        // one [N, 3·Dout] GEMM instead of three [N, Dout] ones; the weights are concatenated
-        // per call, which costs about as much as the GEMM itself below ~128 rows (a Fast step's
-        // 24–73 tokens), so short inputs take three plain linears
-        let rows = {
-            let s = self.value(x)?.shape();
-            s.iter().product::<usize>() / s.last().copied().unwrap_or(1).max(1)
-        };
-        if rows < FUSE_QKV_MIN_ROWS {
-            return Ok([
-                Graph::linear(self, x, w[0], Some(b[0]))?,
-                Graph::linear(self, x, w[1], Some(b[1]))?,
-                Graph::linear(self, x, w[2], Some(b[2]))?,
-            ]);
-        }
-        let douts: Vec<usize> = w
-            .iter()
-            .map(|v| {
-                self.value(*v)
-                    .map(|t| t.shape().first().copied().unwrap_or(0))
-            })
-            .collect::<Result<_>>()?;
-        let wc = self.concat(&w, 0)?;
-        let bc = self.concat(&b, 0)?;
-        let y = Graph::linear(self, x, wc, Some(bc))?;
-        let mut start = 0;
-        let mut out = [y; 3];
-        for (i, d) in douts.iter().enumerate() {
-            out[i] = self.narrow(y, -1, start, *d)?;
-            start += d;
-        }
-        Ok(out)
     }
 }
 

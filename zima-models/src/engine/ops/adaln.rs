@@ -116,34 +116,65 @@ impl Graph {
                 stats.as_slice().unwrap_or(&[]),
             );
             let msc = &ms[(i + 1) * d..(i + 2) * d];
-            if ctx.needs(x) {
-                let mut dx = pool.take(n * d);
-                par_rows(&mut dx, d, |r, o| {
-                    let eb = sz.erow(r) * c * d + (i + 1) * d;
-                    let (gr, esc) = (&gs[r * d..(r + 1) * d], &es[eb..eb + d]);
-                    let (xr, mean, rstd) = (&xs[r * d..(r + 1) * d], st[2 * r], st[2 * r + 1]);
-                    // dx̂ = g·(1 + scale); dx = rstd·(dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂))
-                    for (((v, g), a), b) in o.iter_mut().zip(gr).zip(esc).zip(msc) {
-                        *v = g * (1.0 + a + b);
-                    }
-                    let m1 = simd::sum_shifted(o, 0.0, false) / d as f32;
-                    let m2 = dot_xhat(o, xr, mean, rstd) / d as f32;
-                    for (v, x) in o.iter_mut().zip(xr) {
-                        *v = rstd * (*v - m1 - (x - mean) * rstd * m2);
-                    }
-                });
-                ctx.accum(x, Tensor::pooled(dx, &[b, t, d], &pool))?;
-            }
             let (ne, nm) = (ctx.needs(e), ctx.needs(m));
-            if ne || nm {
-                // [B·Te, 2, D]: d shift = g, d scale = g·x̂ (summed over a sample's tokens when
-                // one embedding serves them all)
+            // per-token embeddings (the rows of e's gradient are x's rows): one pass writes dx,
+            // adds d shift = g and d scale = g·x̂ into e's gradient and sums both for the table
+            let (fused_e, eshape) = (te == t, [b, te, c, d]);
+            let (gx, ge) = ctx.grads_mut2(
+                (x, &[b, t, d], false),
+                fused_e.then_some((e, &eshape[..], true)),
+            )?;
+            let accx = gx.as_ref().is_some_and(|g| g.1);
+            let (dx, wx) = gx.map(|g| (g.0, d)).unwrap_or((&mut [][..], 0));
+            let (dev, we) = match ge {
+                Some(g) if fused_e => (g.0, c * d),
+                _ => (&mut [][..], 0),
+            };
+            let sum_w = if nm && fused_e { 2 * d } else { 0 };
+            let sums = super::par_rows2_sums(n, dx, wx, dev, we, sum_w, |r, o, erow, acc| {
+                let eb = sz.erow(r) * c * d + (i + 1) * d;
+                let (gr, esc) = (&gs[r * d..(r + 1) * d], &es[eb..eb + d]);
+                let (xr, mean, rstd) = (&xs[r * d..(r + 1) * d], st[2 * r], st[2 * r + 1]);
+                if !o.is_empty() {
+                    // dx̂ = g·(1 + scale); dx = rstd·(dx̂ − mean(dx̂) − x̂·mean(dx̂·x̂))
+                    let (s1, s2) = modulated_sums(gr, esc, msc, xr, mean, rstd);
+                    let (m1, m2) = (s1 / d as f32, s2 / d as f32);
+                    let it = o.iter_mut().zip(gr).zip(esc).zip(msc).zip(xr);
+                    if accx {
+                        for ((((v, g), a), b), x) in it {
+                            *v += rstd * (g * (1.0 + a + b) - m1 - (x - mean) * rstd * m2);
+                        }
+                    } else {
+                        for ((((v, g), a), b), x) in it {
+                            *v = rstd * (g * (1.0 + a + b) - m1 - (x - mean) * rstd * m2);
+                        }
+                    }
+                }
+                if !erow.is_empty() {
+                    let (dsh, dsc) = erow[i * d..(i + 2) * d].split_at_mut(d);
+                    for (((a, s), g), x) in dsh.iter_mut().zip(dsc.iter_mut()).zip(gr).zip(xr) {
+                        *a += g;
+                        *s += g * (x - mean) * rstd;
+                    }
+                }
+                if !acc.is_empty() {
+                    let (dsh, dsc) = acc.split_at_mut(d);
+                    for (((a, s), g), x) in dsh.iter_mut().zip(dsc.iter_mut()).zip(gr).zip(xr) {
+                        *a += g;
+                        *s += g * (x - mean) * rstd;
+                    }
+                }
+            });
+            if nm && fused_e {
+                ctx.accum(m, Tensor::from_vec(table_grad(&sums, c, d, i, 2), &[1, c, d])?)?;
+            }
+            if (ne || nm) && !fused_e {
+                // one embedding row per sample: [B, 2, D] sums over each sample's tokens
                 let mut de = pool.take(b * te * 2 * d);
                 par_rows(&mut de, 2 * d, |q, o| {
-                    let rows = if te == t { q..q + 1 } else { q * t..(q + 1) * t };
                     o.fill(0.0);
                     let (dsh, dsc) = o.split_at_mut(d);
-                    for r in rows {
+                    for r in q * t..(q + 1) * t {
                         let (gr, xr) = (&gs[r * d..(r + 1) * d], &xs[r * d..(r + 1) * d]);
                         let (mean, rstd) = (st[2 * r], st[2 * r + 1]);
                         for (((a, s), g), x) in dsh.iter_mut().zip(dsc.iter_mut()).zip(gr).zip(xr) {
@@ -207,25 +238,56 @@ impl Graph {
             );
             let mg = &ms[i * d..(i + 1) * d];
             ctx.accum(x, g.clone())?;
-            if ctx.needs(y) {
-                let mut dy = pool.take(n * d);
-                par_rows(&mut dy, d, |r, o| {
-                    let eb = sz.erow(r) * c * d + i * d;
-                    let (gr, eg) = (&gs[r * d..(r + 1) * d], &es[eb..eb + d]);
-                    for j in 0..d {
-                        o[j] = gr[j] * (eg[j] + mg[j]);
-                    }
-                });
-                ctx.accum(y, Tensor::pooled(dy, &[b, t, d], &pool))?;
-            }
             let (ne, nm) = (ctx.needs(e), ctx.needs(m));
-            if ne || nm {
-                // d gate = g·y, [B·Te, 1, D]
+            // per-token embeddings: one pass writes dy, adds d gate = g·y into e's gradient and
+            // sums it for the table
+            let (fused_e, eshape) = (te == t, [b, te, c, d]);
+            let (gy, ge) = ctx.grads_mut2(
+                (y, &[b, t, d], false),
+                fused_e.then_some((e, &eshape[..], true)),
+            )?;
+            let accy = gy.as_ref().is_some_and(|g| g.1);
+            let (dy, wy) = gy.map(|g| (g.0, d)).unwrap_or((&mut [][..], 0));
+            let (dev, we) = match ge {
+                Some(g) if fused_e => (g.0, c * d),
+                _ => (&mut [][..], 0),
+            };
+            let sum_w = if nm && fused_e { d } else { 0 };
+            let sums = super::par_rows2_sums(n, dy, wy, dev, we, sum_w, |r, o, erow, acc| {
+                let eb = sz.erow(r) * c * d + i * d;
+                let (gr, yr, eg) = (&gs[r * d..(r + 1) * d], &ys[r * d..(r + 1) * d], &es[eb..eb + d]);
+                if !o.is_empty() {
+                    let it = o.iter_mut().zip(gr).zip(eg).zip(mg);
+                    if accy {
+                        for (((v, g), a), b) in it {
+                            *v += g * (a + b);
+                        }
+                    } else {
+                        for (((v, g), a), b) in it {
+                            *v = g * (a + b);
+                        }
+                    }
+                }
+                if !erow.is_empty() {
+                    for ((a, g), y) in erow[i * d..(i + 1) * d].iter_mut().zip(gr).zip(yr) {
+                        *a += g * y;
+                    }
+                }
+                if !acc.is_empty() {
+                    for ((a, g), y) in acc.iter_mut().zip(gr).zip(yr) {
+                        *a += g * y;
+                    }
+                }
+            });
+            if nm && fused_e {
+                ctx.accum(m, Tensor::from_vec(table_grad(&sums, c, d, i, 1), &[1, c, d])?)?;
+            }
+            if (ne || nm) && !fused_e {
+                // d gate = g·y summed over each sample's tokens, [B, 1, D]
                 let mut de = pool.take(b * te * d);
                 par_rows(&mut de, d, |q, o| {
-                    let rows = if te == t { q..q + 1 } else { q * t..(q + 1) * t };
                     o.fill(0.0);
-                    for r in rows {
+                    for r in q * t..(q + 1) * t {
                         for ((a, g), y) in o.iter_mut().zip(&gs[r * d..(r + 1) * d]).zip(&ys[r * d..(r + 1) * d]) {
                             *a += g * y;
                         }
@@ -244,22 +306,29 @@ impl Graph {
     }
 }
 
-/// `Σ_j a[j]·(x[j] − mean)·rstd` in 8 independent lanes (so it vectorises).
-fn dot_xhat(a: &[f32], x: &[f32], mean: f32, rstd: f32) -> f32 {
+/// `(Σ_j u[j], Σ_j u[j]·x̂[j])` with `u = g·(1 + a + b)` and `x̂ = (x − mean)·rstd`, in 8
+/// independent lanes (so it vectorises): the two row means of LayerNorm's backward.
+fn modulated_sums(g: &[f32], a: &[f32], b: &[f32], x: &[f32], mean: f32, rstd: f32) -> (f32, f32) {
     const L: usize = 8;
-    let mut acc = [0.0f32; L];
-    let full = a.len().min(x.len()) / L * L;
+    let n = g.len().min(a.len()).min(b.len()).min(x.len());
+    let (mut s1, mut s2) = ([0.0f32; L], [0.0f32; L]);
+    let full = n / L * L;
     for c in (0..full).step_by(L) {
         for l in 0..L {
-            acc[l] += a[c + l] * (x[c + l] - mean) * rstd;
+            let u = g[c + l] * (1.0 + a[c + l] + b[c + l]);
+            s1[l] += u;
+            s2[l] += u * (x[c + l] - mean) * rstd;
         }
     }
-    let mut s: f32 = acc.iter().sum();
-    for j in full..a.len().min(x.len()) {
-        s += a[j] * (x[j] - mean) * rstd;
+    let (mut t1, mut t2): (f32, f32) = (s1.iter().sum(), s2.iter().sum());
+    for j in full..n {
+        let u = g[j] * (1.0 + a[j] + b[j]);
+        t1 += u;
+        t2 += u * (x[j] - mean) * rstd;
     }
-    s
+    (t1, t2)
 }
+
 
 /// The modulation table's gradient `[C, D]` from per-row chunk gradients `de: [rows, k, D]` of
 /// chunks `i..i + k` (summed over the rows; the other chunks get 0).
