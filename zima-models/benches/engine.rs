@@ -318,11 +318,18 @@ fn main() {
         if let Some(p) = g.profile() {
             println!("{}", p.table());
         }
-        let t0 = Instant::now();
-        clip_grad_norm(&mut store, 1.0).unwrap();
+        // the second step of a fresh optimiser: the first also allocates its moments
         let mut opt = AdamW::new(AdamWConfig::default());
         opt.step(&mut store, 1e-4).unwrap();
-        println!("clip + AdamW {:.1} ms", t0.elapsed().as_secs_f64() * 1e3);
+        let t0 = Instant::now();
+        clip_grad_norm(&mut store, 1.0).unwrap();
+        let t1 = Instant::now();
+        opt.step(&mut store, 1e-4).unwrap();
+        println!(
+            "clip {:.1} ms + AdamW {:.1} ms",
+            (t1 - t0).as_secs_f64() * 1e3,
+            t1.elapsed().as_secs_f64() * 1e3
+        );
         return;
     }
     // best of `reps` timed runs after one warm-up (robust to other processes on a shared box;

@@ -78,26 +78,25 @@ impl Graph {
             let gs = g.as_slice().unwrap_or(&[]);
             let xs = tx.as_slice().unwrap_or(&[]);
             let ws = tw.as_slice().unwrap_or(&[]);
-            if ctx.needs(x) {
-                let mut dx = pool.take(n * din);
+            // dX = G·W and dW = Gᵀ·X straight into the gradients (added when a gradient is
+            // there already: an input shared by several linears, such as q/k/v's)
+            if let (Some((dx, acc)), _) = ctx.grads_mut2((x, &xshape, false), None)? {
                 gemm(
-                    &mut dx,
+                    dx,
                     n,
                     din,
                     din,
                     MatView::new(gs, n, dout),
                     MatView::new(ws, dout, din),
-                    false,
+                    acc,
                     1.0,
                     par,
                 )?;
-                ctx.accum(x, Tensor::pooled(dx, &xshape, &pool))?;
             }
-            if ctx.needs(w) {
-                // dW = Gᵀ·X with the long N = B·T inner dimension split across threads
-                let mut dw = pool.take(dout * din);
-                gemm_tn_splitk(&mut dw, gs, xs, dout, din, n, false, ctx.cpu())?;
-                ctx.accum(w, Tensor::pooled(dw, &[dout, din], &pool))?;
+            let cpu = ctx.cpu().clone();
+            if let (Some((dw, acc)), _) = ctx.grads_mut2((w, &[dout, din], false), None)? {
+                // the long N = B·T inner dimension split across threads
+                gemm_tn_splitk(dw, gs, xs, dout, din, n, acc, &cpu)?;
             }
             if let Some(b) = b {
                 if ctx.needs(b) {
