@@ -28,4 +28,20 @@ fn main() {
         std::hint::black_box(g.value(a).unwrap().numel());
     }
     println!("attention forward, best of 10: {best:.2} ms");
+    // the cross-attention of the same blocks: every query against 16 text tokens, no mask
+    let kc = Tensor::randn(&[b, 16, w], 1.0, &mut rng);
+    let vc = Tensor::randn(&[b, 16, w], 1.0, &mut rng);
+    let mut best = f64::MAX;
+    let reps = std::env::var("PROBE_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+    for _ in 0..reps {
+        let mut g = Graph::no_grad(&cpu);
+        let qv = g.constant("q", q.clone()).unwrap();
+        let kv = g.constant("k", kc.clone()).unwrap();
+        let vv = g.constant("v", vc.clone()).unwrap();
+        let t0 = Instant::now();
+        let a = g.attention(qv, kv, vv, h, &AttnMask::None, None).unwrap();
+        best = best.min(t0.elapsed().as_secs_f64() * 1e3);
+        std::hint::black_box(g.value(a).unwrap().numel());
+    }
+    println!("cross-attention forward (16 keys), best of 10: {best:.2} ms");
 }

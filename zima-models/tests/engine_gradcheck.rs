@@ -315,6 +315,10 @@ fn attention_unmasked_and_dense() {
     gradcheck("attention none", attn_inputs(2, 5, 5, 8, 90), &|g, v| {
         g.attention(v[0], v[1], v[2], 2, &AttnMask::None, None)
     });
+    // few keys (a cross-attention's text): 300 queries in one query tile, forward and backward
+    gradcheck("attention few keys", attn_inputs(1, 300, 3, 4, 95), &|g, v| {
+        g.attention(v[0], v[1], v[2], 2, &AttnMask::None, None)
+    });
     let mut rng = Rng::new(3);
     let mut allowed: Vec<bool> = (0..6 * 9).map(|_| rng.uniform() < 0.6).collect();
     // one fully masked query row: output 0, no gradient
@@ -387,12 +391,21 @@ fn attention_matches_naive_softmax() {
         false, false, false, false,
     ];
     naive_attention_case(70, AttnMask::groups(ids.clone(), ids, 4, table).unwrap());
+    // a cross-attention's few keys, no mask: 600 queries go in runs longer than one query
+    // tile (the span path sizes runs by the key count), and 600 queries over 700 keys
+    naive_attention_qk(600, 16, AttnMask::None);
+    naive_attention_qk(600, 700, AttnMask::None);
 }
 
 fn naive_attention_case(t: usize, mask: AttnMask) {
+    naive_attention_qk(t, t, mask);
+}
+
+/// The fused attention of `tq` queries over `tk` keys against the f64 reference.
+fn naive_attention_qk(tq: usize, tk: usize, mask: AttnMask) {
     let (b, w, h) = (2, 8, 2);
-    let dense = mask.to_dense(t, t);
-    let ins = attn_inputs(b, t, t, w, 130);
+    let dense = mask.to_dense(tq, tk);
+    let ins = attn_inputs(b, tq, tk, w, 130);
     let cpu = Cpu::new(1);
     let mut g = Graph::no_grad(&cpu);
     let v: Vec<Var> = ins
@@ -405,16 +418,16 @@ fn naive_attention_case(t: usize, mask: AttnMask) {
     let dh = w / h;
     for bi in 0..b {
         for hh in 0..h {
-            for i in 0..t {
-                let mut s: Vec<f64> = (0..t)
+            for i in 0..tq {
+                let mut s: Vec<f64> = (0..tk)
                     .map(|j| {
-                        if !dense[i * t + j] {
+                        if !dense[i * tk + j] {
                             return f64::NEG_INFINITY;
                         }
                         (0..dh)
                             .map(|c| {
-                                q[(bi * t + i) * w + hh * dh + c] as f64
-                                    * k[(bi * t + j) * w + hh * dh + c] as f64
+                                q[(bi * tq + i) * w + hh * dh + c] as f64
+                                    * k[(bi * tk + j) * w + hh * dh + c] as f64
                             })
                             .sum::<f64>()
                             / (dh as f64).sqrt()
@@ -433,10 +446,10 @@ fn naive_attention_case(t: usize, mask: AttnMask) {
                     let o: f64 = if m == f64::NEG_INFINITY {
                         0.0
                     } else {
-                        (0..t).map(|j| s[j] / z * vv[(bi * t + j) * w + hh * dh + c] as f64).sum()
+                        (0..tk).map(|j| s[j] / z * vv[(bi * tk + j) * w + hh * dh + c] as f64).sum()
                     };
-                    let f = fused[(bi * t + i) * w + hh * dh + c] as f64;
-                    assert!((o - f).abs() < 1e-5, "t{t} b{bi} h{hh} q{i} c{c}: {o} vs {f}");
+                    let f = fused[(bi * tq + i) * w + hh * dh + c] as f64;
+                    assert!((o - f).abs() < 1e-5, "tq{tq} tk{tk} b{bi} h{hh} q{i} c{c}: {o} vs {f}");
                 }
             }
         }

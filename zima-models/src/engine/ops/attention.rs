@@ -28,6 +28,11 @@ pub const SEQ_ATTENTION_MACS: usize = 1 << 22;
 
 /// Query tile size.
 pub const BQ: usize = 128;
+
+/// Score elements one query run of the span path may hold: runs grow past [`BQ`] rows when the
+/// key span is short (`SCORE_ROWS_BUDGET / span` rows; 256 KB of scores).
+const SCORE_ROWS_BUDGET: usize = 65_536;
+
 /// Key tile size.
 pub const BK: usize = 128;
 
@@ -421,30 +426,37 @@ fn group_spans(k_group: &[u32], groups: usize, table: &[bool]) -> Vec<Option<(us
         .collect()
 }
 
-/// Forward for one (batch, head) under a group mask with all keys in one tile: the queries go
-/// in runs of one group (≤ [`BQ`] rows), each scored against its group's key span only. A Fast
+/// Forward for one (batch, head) under a group mask (or none: `q_group` `None`, one group) with
+/// all keys in one tile: the queries go in runs of one group (≤ [`BQ`] rows, more when the span
+/// is short), each scored against its group's key span only. A Fast
 /// chunk's observation rows see only their own 48 of 217 keys, so this halves its first step's
 /// attention work. Same `(out, lse)` as [`forward_head`].
 fn forward_head_spans(
     p: &Problem<'_>,
     bi: usize,
     h: usize,
-    q_group: &[u32],
+    q_group: Option<&[u32]>,
     spans: &[Option<(usize, usize, bool)>],
 ) -> Result<(Vec<f32>, Vec<f32>)> {
     let (tq, dh) = (p.tq, p.dh);
+    let group = |i: usize| q_group.map_or(0, |g| g[i]);
     let mut out = vec![0.0f32; tq * dh];
     let mut lse = vec![f32::INFINITY; tq];
     let mut s = Vec::new();
+    let mut inv = Vec::new();
     let mut i0 = 0;
     while i0 < tq {
-        let gq = q_group[i0];
+        let gq = group(i0);
+        let span = spans.get(gq as usize).copied().flatten();
+        // runs of BQ rows, longer when the span is short (a cross-attention's 16 text keys:
+        // a few large GEMMs instead of many tiny ones)
+        let max_rows = span.map_or(BQ, |(lo, hi, _)| (SCORE_ROWS_BUDGET / (hi - lo).max(1)).max(BQ));
         let mut i1 = i0 + 1;
-        while i1 < tq && q_group[i1] == gq && i1 - i0 < BQ {
+        while i1 < tq && group(i1) == gq && i1 - i0 < max_rows {
             i1 += 1;
         }
         let mq = i1 - i0;
-        if let Some(&Some((lo, hi, full))) = spans.get(gq as usize) {
+        if let Some((lo, hi, full)) = span {
             let nk = hi - lo;
             s.resize(mq * nk, 0.0);
             let st = &mut s[..mq * nk];
@@ -452,7 +464,8 @@ fn forward_head_spans(
             if !full {
                 p.apply_mask(st, i0, mq, lo, nk);
             }
-            let mut inv = [0.0f32; BQ];
+            inv.clear();
+            inv.resize(mq, 0.0);
             for i in 0..mq {
                 let row = &mut st[i * nk..(i + 1) * nk];
                 let m = simd::row_max(row);
@@ -511,17 +524,27 @@ fn backward_head(
     } else {
         (vec![], vec![])
     };
-    let mut s = vec![0.0f32; BQ * BK];
-    let mut dp = vec![0.0f32; BQ * BK];
+    // with no mask every tile is full, so query tiles grow past BQ rows when the keys are few
+    // (a cross-attention's 16 text keys: a few large GEMMs instead of many tiny ones)
+    let kt = BK.min(tk.max(1));
+    let bq = match p.mask {
+        AttnMask::None => (SCORE_ROWS_BUDGET / kt).max(BQ),
+        _ => BQ,
+    };
+    let mut s = vec![0.0f32; bq.min(tq.max(1)) * kt];
+    let mut dp = vec![0.0f32; bq.min(tq.max(1)) * kt];
     let lse_b = &lse[bi * p.heads * tq + h * tq..bi * p.heads * tq + (h + 1) * tq];
     for (ki, j0) in (0..tk).step_by(BK).enumerate() {
         let nk = BK.min(tk - j0);
-        for (qi, i0) in (0..tq).step_by(BQ).enumerate() {
-            let tile = p.plan[qi * nk_tiles + ki];
+        for (qi, i0) in (0..tq).step_by(bq).enumerate() {
+            let tile = match p.mask {
+                AttnMask::None => Tile::Full,
+                _ => p.plan[qi * nk_tiles + ki],
+            };
             if tile == Tile::Empty {
                 continue;
             }
-            let mq = BQ.min(tq - i0);
+            let mq = bq.min(tq - i0);
             let st = &mut s[..mq * nk];
             let qv = p.view(p.q, tq, bi, h, i0, mq);
             let kv = p.view(p.k, tk, bi, h, j0, nk);
@@ -633,8 +656,10 @@ pub fn attention_forward(
     mask.check(tq, tk)?;
     let bk = forward_key_tile(tk);
     // a group mask over one key tile: query runs against their group's key span (no tile plan)
+    // no mask over one key tile: one group that sees every key
     let spans = match mask {
         AttnMask::Groups { k_group, groups, table, .. } if bk == tk => Some(group_spans(k_group, *groups, table)),
+        AttnMask::None if bk == tk && tk > 0 => Some(vec![Some((0, tk, true))]),
         _ => None,
     };
     let plan = if spans.is_some() { Vec::new() } else { tile_plan(mask, tq, tk, bk) };
@@ -654,7 +679,8 @@ pub fn attention_forward(
     };
     // small problems (one Fast step) run on the calling thread: waking rayon costs more
     let head = |task: usize| match (mask, &spans) {
-        (AttnMask::Groups { q_group, .. }, Some(sp)) => forward_head_spans(&p, task / heads, task % heads, q_group, sp),
+        (AttnMask::Groups { q_group, .. }, Some(sp)) => forward_head_spans(&p, task / heads, task % heads, Some(q_group), sp),
+        (AttnMask::None, Some(sp)) => forward_head_spans(&p, task / heads, task % heads, None, sp),
         _ => forward_head(&p, task / heads, task % heads),
     };
     let results: Vec<(Vec<f32>, Vec<f32>)> = if b * heads * tq * tk * dh < SEQ_ATTENTION_MACS {
