@@ -16,7 +16,7 @@
 //! two agree, values and gradients.
 
 use super::par_rows;
-use crate::engine::autodiff::{Graph, Var};
+use crate::engine::autodiff::{BackCtx, Graph, Var};
 use crate::engine::cpu::simd;
 use crate::engine::error::{invalid, shape_err, Result};
 use crate::engine::tensor::Tensor;
@@ -119,17 +119,8 @@ impl Graph {
             let (ne, nm) = (ctx.needs(e), ctx.needs(m));
             // per-token embeddings (the rows of e's gradient are x's rows): one pass writes dx,
             // adds d shift = g and d scale = g·x̂ into e's gradient and sums both for the table
-            let (fused_e, eshape) = (te == t, [b, te, c, d]);
-            let (gx, ge) = ctx.grads_mut2(
-                (x, &[b, t, d], false),
-                fused_e.then_some((e, &eshape[..], true)),
-            )?;
-            let accx = gx.as_ref().is_some_and(|g| g.1);
-            let (dx, wx) = gx.map(|g| (g.0, d)).unwrap_or((&mut [][..], 0));
-            let (dev, we) = match ge {
-                Some(g) if fused_e => (g.0, c * d),
-                _ => (&mut [][..], 0),
-            };
+            let fused_e = te == t;
+            let FusedOut { dv: dx, wv: wx, acc: accx, de: dev, we } = fused_outputs(ctx, x, e, sz)?;
             let sum_w = if nm && fused_e { 2 * d } else { 0 };
             let sums = super::par_rows2_sums(n, dx, wx, dev, we, sum_w, |r, o, erow, acc| {
                 let eb = sz.erow(r) * c * d + (i + 1) * d;
@@ -241,17 +232,8 @@ impl Graph {
             let (ne, nm) = (ctx.needs(e), ctx.needs(m));
             // per-token embeddings: one pass writes dy, adds d gate = g·y into e's gradient and
             // sums it for the table
-            let (fused_e, eshape) = (te == t, [b, te, c, d]);
-            let (gy, ge) = ctx.grads_mut2(
-                (y, &[b, t, d], false),
-                fused_e.then_some((e, &eshape[..], true)),
-            )?;
-            let accy = gy.as_ref().is_some_and(|g| g.1);
-            let (dy, wy) = gy.map(|g| (g.0, d)).unwrap_or((&mut [][..], 0));
-            let (dev, we) = match ge {
-                Some(g) if fused_e => (g.0, c * d),
-                _ => (&mut [][..], 0),
-            };
+            let fused_e = te == t;
+            let FusedOut { dv: dy, wv: wy, acc: accy, de: dev, we } = fused_outputs(ctx, y, e, sz)?;
             let sum_w = if nm && fused_e { d } else { 0 };
             let sums = super::par_rows2_sums(n, dy, wy, dev, we, sum_w, |r, o, erow, acc| {
                 let eb = sz.erow(r) * c * d + i * d;
@@ -329,6 +311,27 @@ fn modulated_sums(g: &[f32], a: &[f32], b: &[f32], x: &[f32], mean: f32, rstd: f
     (t1, t2)
 }
 
+
+/// Where a fused adaLN backward writes: the gradient of its input `v` (`[B, T, D]`, rows `wv`
+/// wide, 0 when `v` needs none; `acc`: add to what is there) and, with per-token embeddings,
+/// the rows of the shared embedding's gradient (`we = C·D` wide, 0 when not written here).
+struct FusedOut<'a> {
+    dv: &'a mut [f32],
+    wv: usize,
+    acc: bool,
+    de: &'a mut [f32],
+    we: usize,
+}
+
+fn fused_outputs<'a>(ctx: &'a mut BackCtx<'_>, v: Var, e: Var, sz: Sizes) -> Result<FusedOut<'a>> {
+    let Sizes { b, t, d, te, c } = sz;
+    let eshape = [b, te, c, d];
+    let (gv, ge) = ctx.grads_mut2((v, &[b, t, d], false), (te == t).then_some((e, &eshape[..], true)))?;
+    let acc = gv.as_ref().is_some_and(|g| g.1);
+    let (dv, wv) = gv.map(|g| (g.0, d)).unwrap_or((&mut [][..], 0));
+    let (de, we) = ge.map(|g| (g.0, c * d)).unwrap_or((&mut [][..], 0));
+    Ok(FusedOut { dv, wv, acc, de, we })
+}
 
 /// The modulation table's gradient `[C, D]` from per-row chunk gradients `de: [rows, k, D]` of
 /// chunks `i..i + k` (summed over the rows; the other chunks get 0).
