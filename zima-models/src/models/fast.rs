@@ -330,17 +330,38 @@ pub struct FastActionHead {
 /// Every block's cross-attention `(K, V)` `[1, L, Df]` of one instruction.
 type TextKv = std::sync::Arc<Vec<(Tensor, Tensor)>>;
 
+/// The cache keys' hash: a multiply–rotate mix of 64-bit words (not cryptographic; the caches
+/// only need distinct inputs to give distinct keys in practice).
+struct KeyHash(u64);
+
+impl KeyHash {
+    fn mix(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+    /// A guidance's token layout: positions and validity.
+    fn mix_layout(&mut self, g: &Guidance) {
+        self.mix(g.positions.len() as u64);
+        for p in &g.positions {
+            self.mix(((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
+            self.mix(p[2].to_bits() as u64);
+        }
+        self.mix(g.valid.len() as u64);
+        for v in &g.valid {
+            self.mix(*v as u64);
+        }
+    }
+}
+
 /// Identity of a text-feature tensor (its shape and every value).
 fn text_key(t: &Tensor) -> u64 {
-    let mut h: u64 = 0x2545_f491_4f6c_dd1d;
-    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
+    let mut h = KeyHash(0x2545_f491_4f6c_dd1d);
     for d in t.shape() {
-        mix(*d as u64);
+        h.mix(*d as u64);
     }
     for x in t.as_slice().unwrap_or(&[]) {
-        mix(x.to_bits() as u64);
+        h.mix(x.to_bits() as u64);
     }
-    h
+    h.0
 }
 
 /// Per layer `(K rotated, V)` `[1, Tg, Df]` of one Slow step, adapted to Fast's head space.
@@ -358,34 +379,27 @@ struct AdaptedCache {
 /// exported K and V. A new rollout changes every value, so this distinguishes guidances without
 /// hashing all of them (0.3 ms per chunk at `small`); a [`Guidance`] is immutable once shared.
 fn guidance_key(g: &Guidance) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
+    let mut h = KeyHash(0xcbf2_9ce4_8422_2325);
     for b in g.model.bytes() {
-        mix(b as u64);
+        h.mix(b as u64);
     }
-    mix(g.sequence);
-    mix(g.observed_at.0);
-    mix(g.steps.len() as u64);
-    for p in &g.positions {
-        mix(((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
-        mix(p[2].to_bits() as u64);
-    }
-    for v in &g.valid {
-        mix(*v as u64);
-    }
+    h.mix(g.sequence);
+    h.mix(g.observed_at.0);
+    h.mix(g.steps.len() as u64);
+    h.mix_layout(g);
     for step in &g.steps {
         for kv in step {
             for a in [&kv.k, &kv.v] {
                 let d = a.data();
-                mix(d.len() as u64);
+                h.mix(d.len() as u64);
                 let stride = (d.len() / 64).max(1);
                 for x in d.iter().step_by(stride) {
-                    mix(x.to_bits() as u64);
+                    h.mix(x.to_bits() as u64);
                 }
             }
         }
     }
-    h
+    h.0
 }
 
 impl FastActionHead {
@@ -699,26 +713,15 @@ struct ChunkPlan {
 
 /// Key of a plan: view validity and the guidance's token positions/validity.
 fn plan_key(view_valid: &[bool], g: Option<&Guidance>) -> u64 {
-    let mut h: u64 = 0x9e37_79b9_7f4a_7c15;
-    let mut mix = |v: u64| h = (h.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
+    let mut h = KeyHash(0x9e37_79b9_7f4a_7c15);
     for v in view_valid {
-        mix(*v as u64);
+        h.mix(*v as u64);
     }
     match g {
-        None => mix(u64::MAX),
-        Some(g) => {
-            mix(g.positions.len() as u64);
-            for p in &g.positions {
-                mix(((p[0].to_bits() as u64) << 32) | p[1].to_bits() as u64);
-                mix(p[2].to_bits() as u64);
-            }
-            mix(g.valid.len() as u64);
-            for v in &g.valid {
-                mix(*v as u64);
-            }
-        }
+        None => h.mix(u64::MAX),
+        Some(g) => h.mix_layout(g),
     }
-    h
+    h.0
 }
 
 impl FastActionHead {
