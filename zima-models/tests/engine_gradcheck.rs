@@ -598,4 +598,19 @@ fn fused_adaln_ops_refuse_bad_shapes() {
     assert!(msg(g.adaln_modulate(x, e, m, 5, 1e-6)).contains("chunks 5..7 of 6"));
     assert!(msg(g.adaln_gated_add(x, e, m, 2, y)).contains("y"));
     assert!(msg(g.adaln_gated_add(x, e, x, 2, x)).contains("modulation"));
+    // zero width: a typed error naming the op and `x` (not a zero-width chunking in the table
+    // gradient), with every input needing a gradient
+    let mut g = Graph::new(&cpu);
+    let z = |g: &mut Graph, n: &str, s: &[usize]| g.leaf(n, Tensor::zeros(s)).unwrap();
+    let (x0, y0) = (z(&mut g, "x", &[1, 2, 0]), z(&mut g, "y", &[1, 2, 0]));
+    let (e0, m0) = (z(&mut g, "e", &[1, 2, 1, 0]), z(&mut g, "m", &[1, 1, 0]));
+    let e2 = z(&mut g, "e2", &[1, 2, 2, 0]);
+    let m2 = z(&mut g, "m2", &[1, 2, 0]);
+    for (op, r) in [
+        ("adaln_gated_add", g.adaln_gated_add(x0, e0, m0, 0, y0)),
+        ("adaln_modulate", g.adaln_modulate(x0, e2, m2, 0, 1e-6)),
+    ] {
+        let m = msg(r);
+        assert!(m.contains(op) && m.contains("`x`"), "{m}");
+    }
 }

@@ -50,6 +50,9 @@ impl Graph {
         let xs = self.expect_rank(op, "x", x, 3)?;
         let es = self.expect_rank(op, "e", e, 4)?;
         let (b, t, d) = (xs[0], xs[1], xs[2]);
+        if d == 0 {
+            return Err(shape_err(op, "x", "[B, T, D] with D > 0", &xs));
+        }
         if es[0] != b || (es[1] != t && es[1] != 1) || es[3] != d {
             return Err(shape_err(op, "e", format!("[{b}, {t} or 1, C, {d}]"), &es));
         }
@@ -71,9 +74,6 @@ impl Graph {
         let sz = self.adaln_sizes(op, x, e, m, 2, i)?;
         let Sizes { b, t, d, te, c } = sz;
         let n = b * t;
-        if d == 0 {
-            return Err(shape_err(op, "x", "[B, T, D] with D > 0", &[b, t, d]));
-        }
         let tx = self.value(x)?.contiguous_in(self.pool());
         let tee = self.value(e)?.contiguous_in(self.pool());
         let tm = self.value(m)?.contiguous_in(self.pool());
