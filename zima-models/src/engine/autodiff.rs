@@ -144,17 +144,25 @@ impl BackCtx<'_> {
 
 impl BackCtx<'_> {
     /// The gradient buffers of two different vars at once, for kernels that write both in one
-    /// pass. Each request is `(v, shape, zeroed)` (the second is optional); the answer for it is
-    /// `None` when `v` needs no gradient (or was not asked for), else `(buffer, accumulate)`: `accumulate` is true when `v` had a gradient
-    /// (add to it), false when the buffer is fresh. A fresh buffer is zero-filled when `zeroed`
-    /// (for kernels that add into part of it), else left as the pool gives it (the kernel
-    /// overwrites it all).
+    /// pass. Each request is `(v, shape, zeroed)` (the second is optional). The answer for a
+    /// request is `None` when `v` needs no gradient (or was not asked for), else
+    /// `(buffer, accumulate)`: `accumulate` is true when `v` had a gradient (add to it), false
+    /// when the buffer is fresh. A fresh buffer is zero-filled when `zeroed` (for kernels that
+    /// add into part of it), else left as the pool gives it (the kernel overwrites it all).
     #[allow(clippy::type_complexity)]
     pub fn grads_mut2(
         &mut self,
         a: (Var, &[usize], bool),
         b: Option<(Var, &[usize], bool)>,
     ) -> Result<(Option<(&mut [f32], bool)>, Option<(&mut [f32], bool)>)> {
+        if let Some(b) = &b {
+            if a.0 == b.0 {
+                if self.needs(a.0) {
+                    return Err(invalid("backward", format!("var {} asked for twice", a.0 .0)));
+                }
+                return Ok((None, None));
+            }
+        }
         let fa = self.prepare_grad(a.0, a.1, a.2)?;
         let Some(b) = b else {
             let ga = match (fa, self.grads.get_mut(a.0 .0).and_then(|s| s.as_mut())) {
@@ -163,14 +171,12 @@ impl BackCtx<'_> {
             };
             return Ok((ga, None));
         };
-        if a.0 == b.0 && self.needs(a.0) {
-            return Err(invalid("backward", format!("var {} asked for twice", a.0 .0)));
-        }
         let fb = self.prepare_grad(b.0, b.1, b.2)?;
+        // two distinct slots: split between them (lo < hi)
         let (lo, hi, swap) = if a.0 .0 < b.0 .0 { (a.0 .0, b.0 .0, false) } else { (b.0 .0, a.0 .0, true) };
-        let (head, tail) = self.grads.split_at_mut(hi.max(lo + 1).min(self.grads.len()));
+        let (head, tail) = self.grads.split_at_mut(hi.min(self.grads.len()));
         let first = head.get_mut(lo).and_then(|s| s.as_mut()).map(|t| t.data_mut());
-        let second = if hi > lo { tail.first_mut().and_then(|s| s.as_mut()).map(|t| t.data_mut()) } else { None };
+        let second = tail.first_mut().and_then(|s| s.as_mut()).map(|t| t.data_mut());
         let (ga, gb) = if swap { (second, first) } else { (first, second) };
         Ok((ga.zip(fa).map(|(g, f)| (g, !f)), gb.zip(fb).map(|(g, f)| (g, !f))))
     }

@@ -311,7 +311,6 @@ fn modulated_sums(g: &[f32], a: &[f32], b: &[f32], x: &[f32], mean: f32, rstd: f
     (t1, t2)
 }
 
-
 /// Where a fused adaLN backward writes: the gradient of its input `v` (`[B, T, D]`, rows `wv`
 /// wide, 0 when `v` needs none; `acc`: add to what is there) and, with per-token embeddings,
 /// the rows of the shared embedding's gradient (`we = C·D` wide, 0 when not written here).

@@ -655,8 +655,8 @@ pub fn attention_forward(
     }
     mask.check(tq, tk)?;
     let bk = forward_key_tile(tk);
-    // a group mask over one key tile: query runs against their group's key span (no tile plan)
-    // no mask over one key tile: one group that sees every key
+    // one key tile: under a group mask, query runs against their group's key span; with no
+    // mask, one group that sees every key (no tile plan either way)
     let spans = match mask {
         AttnMask::Groups { k_group, groups, table, .. } if bk == tk => Some(group_spans(k_group, *groups, table)),
         AttnMask::None if bk == tk && tk > 0 => Some(vec![Some((0, tk, true))]),

@@ -80,13 +80,12 @@ pub(crate) fn par_rows2_sums(
     let nb = n.div_ceil(BLOCK);
     let mut a_blocks: Vec<&mut [f32]> = Vec::with_capacity(nb);
     let mut b_blocks: Vec<&mut [f32]> = Vec::with_capacity(nb);
-    let (la, lb) = ((n * wa).min(a.len()), (n * wb).min(b.len()));
-    let (mut ra, mut rb) = (&mut a[..la], &mut b[..lb]);
+    // the callers size both outputs `n · width` (an internal invariant, not input)
+    let (mut ra, mut rb) = (&mut a[..n * wa], &mut b[..n * wb]);
     for k in 0..nb {
         let rows = BLOCK.min(n - k * BLOCK);
-        let (ka, kb) = ((rows * wa).min(ra.len()), (rows * wb).min(rb.len()));
-        let (ha, ta) = std::mem::take(&mut ra).split_at_mut(ka);
-        let (hb, tb) = std::mem::take(&mut rb).split_at_mut(kb);
+        let (ha, ta) = std::mem::take(&mut ra).split_at_mut(rows * wa);
+        let (hb, tb) = std::mem::take(&mut rb).split_at_mut(rows * wb);
         a_blocks.push(ha);
         b_blocks.push(hb);
         (ra, rb) = (ta, tb);
