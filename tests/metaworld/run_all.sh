@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
 # The whole Meta-World pipeline in one command (see the README's "Meta-World" section):
-#   harness venv → expert demonstrations (MCAP, cached) → normaliser → stages I, II, III (Slow),
-#   Fast, DMD of the Fast head → closed-loop evaluation of the expert, a random policy and the
-#   served zima policies (Slow + Fast 8 steps, distilled 2 steps) on the training tasks and the
-#   held-out ML10 test tasks. Results: runs/metaworld/results/<policy>.json (one JSON object
-#   each, the harness's last line) and runs/metaworld/results/summary.md (the README table).
+#   harness venv → expert demonstrations of the training tasks (MCAP, cached) and expert videos
+#   of the held-out tasks (frames + instruction, no states or actions) → normaliser → stages I,
+#   II, III (Slow), Fast, DMD of the Fast head, and the no-world-model baseline (the Fast DiT
+#   without guidance, trained for the wall time of stages I–III + Fast) → closed-loop evaluation
+#   of the expert, a random policy and the served policies (Slow only, Slow + Fast 8 steps,
+#   distilled 2 steps, baseline) on the training tasks (`seen`) and the held-out ML10 test
+#   tasks (`video_only`). Results: runs/metaworld/results/<policy>.json (one JSON object each,
+#   the harness's last line), runs/metaworld/results/summary.md (the table of docs/results.md)
+#   and runs/metaworld/results/summary.json (per variant and split: task_macro_success,
+#   episodes, ci95, mean_goal_distance_m; train_minutes).
 #
 # Knobs (environment): VENV (default /work/venv-mw, made if missing), TRAIN_TASKS (ml10-train),
 # HELDOUT (ml10-test), DEMOS (10 per task), EPISODES (evaluation episodes per task, 10),
@@ -39,8 +44,8 @@ mw() { (cd "$ROOT/tests/metaworld" && "$PY" -m zima_metaworld "$@"); }
 
 if [ "${SKIP_BASELINES:-0}" != 1 ]; then
 step "baselines: scripted expert and random policy"
-mw expert --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/expert.json"
-mw random --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" --seed 0 | tail -n 1 > "$RES/random.json"
+mw expert --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --heldout-split video_only --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/expert.json"
+mw random --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --heldout-split video_only --episodes "$EPISODES" --max-steps "$MAX_STEPS" --seed 0 | tail -n 1 > "$RES/random.json"
 fi
 if [ "${ONLY_BASELINES:-0}" = 1 ]; then
   echo "baselines written to $RES"; exit 0
@@ -59,14 +64,16 @@ print(" ".join(t for t in resolve(sys.argv[1]) if os.path.exists(os.path.join(sy
 if [ -n "$leak" ]; then
   echo "run_all: held-out task(s) in $RUN/data (the configs train on every file there): $leak" >&2; exit 1
 fi
+step "expert videos of the held-out tasks ($HELDOUT x $DEMOS, no states or actions, cached)"
+timed mw gen --video-only --tasks "$HELDOUT" --episodes "$DEMOS" --out "$RUN/data_video" | tail -n 1 > "$RES/gen_video.json"
 
 if [ "${SKIP_TRAIN:-0}" != 1 ]; then
   # Each stage resumes from its run folder (a crashed run goes on where it stopped); folders
   # trained on another task list or demo count are cleared first.
-  key="tasks=$TRAIN_TASKS demos=$DEMOS"
+  key="tasks=$TRAIN_TASKS demos=$DEMOS video=$HELDOUT"
   if [ -f "$RUN/trained_on.txt" ] && [ "$(cat "$RUN/trained_on.txt")" != "$key" ]; then
     echo "stage folders were trained on '$(cat "$RUN/trained_on.txt")', not '$key': starting the stages afresh"
-    rm -rf "$RUN"/stage1_video "$RUN"/stage2_video_action "$RUN"/stage3_post "$RUN"/stage3_fast "$RUN"/dmd_fast
+    rm -rf "$RUN"/stage1_video "$RUN"/stage2_video_action "$RUN"/stage3_post "$RUN"/stage3_fast "$RUN"/dmd_fast "$RUN"/baseline_fast
   fi
   echo "$key" > "$RUN/trained_on.txt"
   step "normaliser"
@@ -75,20 +82,26 @@ if [ "${SKIP_TRAIN:-0}" != 1 ]; then
     step "train $s"
     timed "$ZIMA" train --quiet --config "configs/metaworld/$s.toml" | tail -n 1 > "$RES/train_$s.json"
   done
+  # the baseline gets the wall time the world model's stages I-III and its Fast head took
+  budget=$("$PY" -c 'import json, sys
+print(sum(json.loads(open(f).read().strip().splitlines()[-1])["train_seconds"] for f in sys.argv[1:]) / 60.0)' \
+    "$RES"/train_stage1_video.json "$RES"/train_stage2_video_action.json "$RES"/train_stage3_post.json "$RES"/train_stage3_fast.json)
+  step "train baseline_fast (no world model, $budget min)"
+  timed "$ZIMA" train --quiet --config configs/metaworld/baseline_fast.toml --max-minutes "$budget" | tail -n 1 > "$RES/train_baseline_fast.json"
 fi
 
-for p in policy_slow_only policy_slow_fast policy_distilled; do
+for p in policy_slow_only policy_slow_fast policy_distilled policy_baseline; do
   step "evaluate $p through zima serve"
   "$ZIMA" serve --config "configs/metaworld/$p.toml" --port "$PORT" > "$RES/serve_$p.log" 2>&1 &
   pid=$!
   trap 'kill $pid 2>/dev/null || true' EXIT
-  mw eval --port "$PORT" --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/$p.json"
+  mw eval --port "$PORT" --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --heldout-split video_only --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/$p.json"
   kill "$pid" 2>/dev/null || true
   wait "$pid" 2>/dev/null || true
   trap - EXIT
 done
 
 step "summary"
-"$PY" tests/metaworld/summarize.py "$RES" > "$RES/summary.md"
+"$PY" tests/metaworld/summarize.py "$RES" --json "$RES/summary.json" > "$RES/summary.md"
 cat "$RES/summary.md"
 echo "total $(( $(date +%s) - t_start )) s"

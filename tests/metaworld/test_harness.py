@@ -68,6 +68,34 @@ class Tasks(unittest.TestCase):
         self.assertEqual(sorted(ml10.test_classes), sorted(tasks.ML10_TEST))
 
 
+class Intervals(unittest.TestCase):
+    def test_wilson_matches_reference_values(self):
+        from zima_metaworld.evaluate import wilson95
+
+        # statsmodels 0.15 proportion_confint(k, n, method="wilson")
+        for (k, n), (lo, hi) in {(0, 10): (0.0, 0.27753), (10, 10): (0.72247, 1.0), (5, 10): (0.23659, 0.76341),
+                                 (66, 110): (0.50657, 0.68668)}.items():
+            got = wilson95(k, n)
+            self.assertAlmostEqual(got[0], lo, places=4)
+            self.assertAlmostEqual(got[1], hi, places=4)
+        self.assertEqual(wilson95(0, 0), [0.0, 1.0])
+
+    def test_split_summary_pools_a_split(self):
+        from zima_metaworld.evaluate import split_summary, wilson95
+
+        results = {
+            "a": {"split": "train", "successes": 3, "attempts": 4, "success_rate": 0.75, "mean_goal_distance_m": 0.1},
+            "b": {"split": "train", "successes": 0, "attempts": 4, "success_rate": 0.0, "mean_goal_distance_m": None},
+            "c": {"split": "heldout", "successes": 1, "attempts": 4, "success_rate": 0.25, "mean_goal_distance_m": 0.3},
+        }
+        s = split_summary(results, "train")
+        self.assertEqual((s["episodes"], s["successes"]), (8, 3))
+        self.assertAlmostEqual(s["task_macro_success"], 0.375)
+        self.assertEqual(s["ci95"], wilson95(3, 8))
+        self.assertAlmostEqual(s["mean_goal_distance_m"], 0.1)
+        self.assertEqual(s["tasks"], {"a": [3, 4], "b": [0, 4]})
+
+
 class RealEnv(unittest.TestCase):
     def test_render_and_record(self):
         from mcap_ros2.reader import read_ros2_messages
@@ -98,6 +126,13 @@ class RealEnv(unittest.TestCase):
             # a second call with the same settings is served from the cache
             again = gen.generate(["reach-v3"], Args, log=lambda m: None)
             self.assertTrue(again["tasks"]["reach-v3"]["cached"])
+            # video only: frames and the instruction, no state and no action of any kind
+            Args.video_only = True
+            gen.generate(["reach-v3"], Args, log=lambda m: None)
+            vtopics = {m.channel.topic for m in read_ros2_messages(os.path.join(d, "video__reach-v3.mcap"))}
+            self.assertIn("/wrist/image_raw/compressed", vtopics)
+            self.assertIn("/instruction", vtopics)
+            self.assertFalse({"/joint_states", "/action", "/metaworld/env_action"} & vtopics, vtopics)
 
 
 if __name__ == "__main__":

@@ -60,7 +60,7 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 4] = ["tiny", "mini", "small", "paper"];
+pub const PRESETS: [&str; 7] = ["tiny", "mini", "mini-px", "mini-px64", "base", "small", "paper"];
 
 /// Configuration errors, naming the key and what was expected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -76,7 +76,7 @@ pub enum ConfigError {
         got: String,
     },
     /// Not one of [`PRESETS`].
-    #[error("unknown model preset `{0}` (known: tiny, mini, small, paper)")]
+    #[error("unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px64, base, small, paper)")]
     UnknownPreset(String),
     /// The JSON text did not parse into a [`Config`].
     #[error("config JSON: {0}")]
@@ -375,6 +375,41 @@ impl Config {
         c
     }
 
+    /// [`Config::mini`] on raw pixels: the latents are those of the parameter-free `patch`
+    /// tokenizer (space-to-depth at stride 4×4×4, `3·4·4·4 = 192` channels), so the towers see
+    /// every pixel of the 32×32 views — a learned tokenizer this small drops objects of a pixel
+    /// or two.
+    pub fn mini_px() -> Self {
+        let mut c = Self::mini();
+        c.name = "mini-px".into();
+        c.video.latent_channels = 3 * 4 * 4 * 4;
+        c
+    }
+
+    /// [`Config::mini_px`] on 64×64 views: `patch` stride 4×8×8 (`3·4·8·8 = 768` channels), the
+    /// same 4×4 tokens per view and latent frame.
+    pub fn mini_px64() -> Self {
+        let mut c = Self::mini_px();
+        c.name = "mini-px64".into();
+        c.video.view_height = 64;
+        c.video.view_width = 64;
+        c.video.stride = [4, 8, 8];
+        c.video.latent_channels = 3 * 4 * 8 * 8;
+        c
+    }
+
+    /// [`Config::mini`]'s geometry (32×32 views, stride 4, text width 16) with both towers 64
+    /// wide and 4 blocks deep (4 heads of 16, FFN 256; guidance from all 4 Slow layers): about
+    /// 8× `mini`'s compute per token, still CPU-trainable in minutes.
+    pub fn base() -> Self {
+        let mut c = Self::mini();
+        c.name = "base".into();
+        c.slow = DitConfig { dim: 64, heads: 4, layers: 4, ffn_dim: 256, ..c.slow };
+        c.fast = DitConfig { dim: 64, heads: 4, layers: 4, ffn_dim: 256, ..c.fast };
+        c.guidance_layers = 4;
+        c
+    }
+
     /// Workstation-sized (fixed by the issue): Slow 256 wide, 4 heads, 8 layers, FFN 1024;
     /// Fast 128 wide, 4 layers; three 64×64 views; stride 4×8×8; K = 2 (17 frames); H = 24.
     /// Decisions: 16 latent channels, text width 256, Fast FFN 512 and 4 heads.
@@ -471,6 +506,9 @@ impl Config {
         let c = match name {
             "tiny" => Self::tiny(),
             "mini" => Self::mini(),
+            "mini-px" => Self::mini_px(),
+            "mini-px64" => Self::mini_px64(),
+            "base" => Self::base(),
             "small" => Self::small(),
             "paper" => Self::paper(),
             other => return Err(ConfigError::UnknownPreset(other.to_string())),

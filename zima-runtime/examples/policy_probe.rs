@@ -8,12 +8,17 @@
 //! as the runtime does, `ticks_per_action` = 2) and prints the closest horizontal distance to
 //! the first target disc and the TCP after each chunk. With `PROBE_QP` set, each chunk first
 //! passes the safety projection (from the measured state and last tick's velocity).
+//! `… <task> <seeds> follow` asks whether the policy uses what it sees: over scene seeds
+//! `1000..1000+seeds` (never recorded) it fits, per horizontal axis, the TCP at the end of the
+//! first chunk (open loop) against the named disc's position, for the policy and for the
+//! expert after as many ticks. A policy that follows the disc has a slope near the expert's and
+//! an R² near 1; one that replays an average motion has a slope and R² near 0.
 #![allow(missing_docs)]
 use anyhow::{bail, Context};
 use zima_runtime::policy::{PipelinePolicy, PolicyInput};
 use zima_sim_tabletop::{tasks, Expert, SimConfig, SimObservation, TabletopSim};
 
-const USAGE: &str = "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks>]";
+const USAGE: &str = "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks> | follow]";
 
 fn input(obs: &SimObservation) -> PolicyInput<'_> {
     PolicyInput { images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(), state: &obs.state, prompt: &obs.instruction, stamp: obs.stamp }
@@ -38,6 +43,45 @@ fn main() -> anyhow::Result<()> {
     let chain = kin.chains().first().cloned().context("the embodiment has no chain")?;
     let d = emb.action_spec().len().max(1);
     let tcp = |q: &[f64]| kin.fk(&chain, q).map(|p| p.p);
+    if args.get(4).map(|s| s.as_str()) == Some("follow") {
+        let (mut goals, mut pol, mut exp) = (vec![], vec![], vec![]);
+        for seed in 1000..1000 + seeds {
+            let mut sim = TabletopSim::new(SimConfig::default())?;
+            sim.reset(&task, seed);
+            let goal = sim.world().targets.first().map(|t| t.xy).context("follow mode needs a task with a target disc (reach, push, place on target)")?;
+            let obs = sim.observe()?;
+            let chunk = policy.act(&input(&obs))?;
+            let last = chunk.chunks(d).last().context("empty chunk")?;
+            let ticks = zima_runtime::policy::action_ticks(chunk.len() / d, 2).last().copied().unwrap_or(0);
+            let mut expert = Expert::new();
+            for _ in 0..ticks {
+                let a = expert.act(&sim)?;
+                sim.step(&a)?;
+            }
+            let e = sim.tcp().translation.vector;
+            goals.push([goal.x, goal.y]);
+            let p = tcp(last)?;
+            pol.push([p.x, p.y]);
+            exp.push([e.x, e.y]);
+        }
+        // least squares y = a + b·x and its R²
+        let fit = |x: &[f64], y: &[f64]| {
+            let n = x.len() as f64;
+            let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+            let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+            let sxx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
+            let syy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
+            let b = sxy / sxx.max(1e-12);
+            (b, if syy > 0.0 { sxy * sxy / (sxx * syy).max(1e-24) } else { 0.0 })
+        };
+        for (axis, i) in [("x", 0), ("y", 1)] {
+            let g: Vec<f64> = goals.iter().map(|v| v[i]).collect();
+            let (bp, rp) = fit(&g, &pol.iter().map(|v| v[i]).collect::<Vec<_>>());
+            let (be, re) = fit(&g, &exp.iter().map(|v| v[i]).collect::<Vec<_>>());
+            println!("{axis}: policy slope {bp:.3} R² {rp:.3} | expert slope {be:.3} R² {re:.3} ({} scenes)", g.len());
+        }
+        return Ok(());
+    }
     if args.get(4).map(|s| s.as_str()) == Some("closed") {
         let exec: usize = arg(&args, 5, "ticks", 8)?;
         for seed in 0..seeds {

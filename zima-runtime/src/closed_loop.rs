@@ -30,6 +30,10 @@ pub struct EpisodeSettings {
     pub record: Option<PathBuf>,
     /// Simulator settings (render size etc.).
     pub sim: SimConfig,
+    /// Episodes [`evaluate`] runs at once, each with its own simulator and executor threads
+    /// (1: one after the other). The policies' caches are keyed by content, so episodes may
+    /// share one policy.
+    pub workers: usize,
 }
 
 impl Default for EpisodeSettings {
@@ -40,6 +44,7 @@ impl Default for EpisodeSettings {
             max_steps: None,
             record: None,
             sim: SimConfig::default(),
+            workers: 1,
         }
     }
 }
@@ -237,13 +242,40 @@ impl FastBranch for RandomPolicy {
     }
 }
 
+/// z of the two-sided 95% normal interval.
+const Z95: f64 = 1.959_963_984_540_054;
+
+/// The 95% Wilson score interval `[low, high]` of `successes` in `trials` Bernoulli trials
+/// (`[0, 1]` for no trials): unlike the normal approximation it stays inside `[0, 1]` and is
+/// not empty at 0 or `trials` successes, which is where small evaluations mostly land.
+pub fn wilson95(successes: usize, trials: usize) -> [f64; 2] {
+    if trials == 0 {
+        return [0.0, 1.0];
+    }
+    let n = trials as f64;
+    let p = successes.min(trials) as f64 / n;
+    let z2 = Z95 * Z95;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = Z95 / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
 /// Success counts of one split.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct SplitResult {
     /// Mean over tasks of the per-task success rate.
     pub task_macro_success: f64,
+    /// Episodes run (all tasks).
+    pub episodes: usize,
+    /// Episodes that succeeded (all tasks).
+    pub successes: usize,
+    /// 95% Wilson interval of the split's success rate over all its episodes ([`wilson95`]);
+    /// with as many episodes per task, that rate is the task-macro success.
+    pub ci95: [f64; 2],
     /// Per task: `[successes, attempts]`.
     pub tasks: std::collections::BTreeMap<String, [usize; 2]>,
+    /// Per task: the 95% Wilson interval of its success rate.
+    pub task_ci95: std::collections::BTreeMap<String, [f64; 2]>,
     /// Mean achieved control rate over the episodes (Hz).
     pub control_hz: f64,
     /// Mean Fast p50 latency (ms).
@@ -252,9 +284,52 @@ pub struct SplitResult {
     pub mean_goal_distance_m: f64,
     /// Mean over episodes of the goal distance at the start.
     pub mean_start_goal_distance_m: f64,
+    /// Deadline misses while running (held ticks after the first command), all episodes.
+    pub held_ticks: usize,
 }
 
-/// Runs `episodes` episodes (seeds `seed..seed+episodes`) of every task and tallies success.
+impl SplitResult {
+    /// Tallies finished episodes (in any order; tasks are keyed by name).
+    pub fn tally<'a>(results: impl IntoIterator<Item = &'a EpisodeResult>) -> SplitResult {
+        let mut out = SplitResult::default();
+        let (mut hz, mut lat, mut dist, mut start, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        for r in results {
+            let t = out.tasks.entry(r.task.clone()).or_insert([0, 0]);
+            t[0] += r.success as usize;
+            t[1] += 1;
+            hz += r.control_hz;
+            dist += r.goal_distance;
+            start += r.start_goal_distance;
+            if r.fast_p50_ms.is_finite() {
+                lat += r.fast_p50_ms;
+            }
+            out.held_ticks += r.held_ticks.saturating_sub(r.startup_held_ticks);
+            n += 1;
+        }
+        let rates: Vec<f64> = out.tasks.values().map(|[w, a]| *w as f64 / (*a).max(1) as f64).collect();
+        // (an empty split is 0, not the −0.0 an empty float sum starts from)
+        out.task_macro_success = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
+        out.episodes = n;
+        out.successes = out.tasks.values().map(|t| t[0]).sum();
+        out.ci95 = wilson95(out.successes, n);
+        out.task_ci95 = out.tasks.iter().map(|(k, [w, a])| (k.clone(), wilson95(*w, *a))).collect();
+        let d = n.max(1) as f64;
+        out.control_hz = hz / d;
+        out.fast_p50_ms = lat / d;
+        out.mean_goal_distance_m = dist / d;
+        out.mean_start_goal_distance_m = start / d;
+        out
+    }
+}
+
+/// Where episode `e` of `task` is recorded when a split records to `record`: the first episode
+/// of every task, one MCAP each, in the folder named by `record` without its extension.
+fn episode_record(record: &std::path::Path, task: &TaskSpec, e: usize) -> Option<PathBuf> {
+    (e == 0).then(|| record.with_extension("").join(format!("{}.mcap", task.name.replace('/', "__"))))
+}
+
+/// Runs `episodes` episodes (seeds `seed..seed+episodes`) of every task and tallies success,
+/// [`EpisodeSettings::workers`] episodes at a time; `on_episode` sees each result as it ends.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     embodiment: &dyn Embodiment,
@@ -264,32 +339,147 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
     settings: &EpisodeSettings,
-    mut on_episode: impl FnMut(&EpisodeResult),
+    on_episode: impl FnMut(&EpisodeResult) + Send,
 ) -> anyhow::Result<SplitResult> {
-    let mut out = SplitResult::default();
-    let (mut hz, mut lat, mut dist, mut start, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    for task in tasks {
-        let mut wins = 0;
-        for e in 0..episodes {
-            let r = run_episode(embodiment, slow.clone(), fast.clone(), task, seed + e as u64, settings)?;
-            wins += r.success as usize;
-            hz += r.control_hz;
-            dist += r.goal_distance;
-            start += r.start_goal_distance;
-            if r.fast_p50_ms.is_finite() {
-                lat += r.fast_p50_ms;
-            }
-            n += 1.0;
-            on_episode(&r);
-        }
-        out.tasks.insert(task.name.clone(), [wins, episodes]);
+    let jobs: Vec<(&TaskSpec, usize)> = tasks.iter().flat_map(|t| (0..episodes).map(move |e| (t, e))).collect();
+    if let Some(dir) = settings.record.as_ref().map(|r| r.with_extension("")) {
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let rates: Vec<f64> = out.tasks.values().map(|[w, a]| *w as f64 / (*a).max(1) as f64).collect();
-    // (an empty split is 0, not the −0.0 an empty float sum starts from)
-    out.task_macro_success = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
-    out.control_hz = hz / f64::max(n, 1.0);
-    out.fast_p50_ms = lat / f64::max(n, 1.0);
-    out.mean_goal_distance_m = dist / f64::max(n, 1.0);
-    out.mean_start_goal_distance_m = start / f64::max(n, 1.0);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<anyhow::Result<EpisodeResult>>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let on_episode = Mutex::new(on_episode);
+    let worker = || loop {
+        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let Some(&(task, e)) = jobs.get(i) else { break };
+        let s = EpisodeSettings { record: settings.record.as_deref().and_then(|r| episode_record(r, task, e)), ..settings.clone() };
+        let r = run_episode(embodiment, slow.clone(), fast.clone(), task, seed + e as u64, &s);
+        if let (Ok(r), Ok(mut f)) = (&r, on_episode.lock()) {
+            (*f)(r);
+        }
+        let failed = r.is_err();
+        if let Ok(mut all) = results.lock() {
+            all[i] = Some(r);
+        }
+        if failed {
+            // the first error ends the evaluation: no worker starts another episode
+            next.store(jobs.len(), std::sync::atomic::Ordering::Relaxed);
+        }
+    };
+    std::thread::scope(|scope| {
+        for _ in 1..settings.workers.clamp(1, jobs.len().max(1)) {
+            scope.spawn(worker);
+        }
+        worker();
+    });
+    let all = results.into_inner().map_err(|_| anyhow::anyhow!("an evaluation worker panicked"))?;
+    let mut done = Vec::with_capacity(all.len());
+    for r in all.into_iter().flatten() {
+        done.push(r?);
+    }
+    let mut out = SplitResult::tally(&done);
+    // tasks with no episode still appear, with no attempts
+    for t in tasks {
+        out.tasks.entry(t.name.clone()).or_insert([0, 0]);
+        out.task_ci95.entry(t.name.clone()).or_insert([0.0, 1.0]);
+    }
     Ok(out)
+}
+
+/// The scripted expert on the same scenes as [`evaluate`] (the reference row of the success
+/// tables): it reads the simulator's world state, so it runs without the executor, rendering or
+/// a wall clock, one episode after the other.
+pub fn evaluate_expert(tasks: &[TaskSpec], episodes: usize, seed: u64, sim: SimConfig) -> anyhow::Result<SplitResult> {
+    let mut s = TabletopSim::new(sim).context("simulator")?;
+    let mut done = Vec::with_capacity(tasks.len() * episodes);
+    for task in tasks {
+        for e in 0..episodes {
+            let scene = seed + e as u64;
+            s.reset(task, scene);
+            let start_goal_distance = s.goal_distance();
+            let r = zima_sim_tabletop::run_episode(&mut s, task, scene)?;
+            done.push(EpisodeResult {
+                task: task.name.clone(),
+                seed: scene,
+                success: r.success,
+                goal_distance: s.goal_distance(),
+                start_goal_distance,
+                steps: r.steps,
+                control_hz: 0.0,
+                fast_p50_ms: f64::NAN,
+                fast_p99_ms: f64::NAN,
+                guidance_hz: 0.0,
+                held_ticks: 0,
+                startup_held_ticks: 0,
+                fallbacks: 0,
+                qp_p99_ms: 0.0,
+                errors: 0,
+            });
+        }
+    }
+    Ok(SplitResult::tally(&done))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_reference_values() {
+        // reference values: statsmodels 0.15 `proportion_confint(k, n, method="wilson")`
+        let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4;
+        assert!(close(wilson95(0, 10), [0.0, 0.277_53]), "{:?}", wilson95(0, 10));
+        assert!(close(wilson95(10, 10), [0.722_47, 1.0]), "{:?}", wilson95(10, 10));
+        assert!(close(wilson95(5, 10), [0.236_59, 0.763_41]), "{:?}", wilson95(5, 10));
+        assert!(close(wilson95(1, 4), [0.045_59, 0.699_37]), "{:?}", wilson95(1, 4));
+        assert!(close(wilson95(66, 110), [0.506_57, 0.686_68]), "{:?}", wilson95(66, 110));
+        assert_eq!(wilson95(0, 0), [0.0, 1.0]);
+        // more successes than trials are clamped, never outside [0, 1]
+        assert_eq!(wilson95(12, 10), wilson95(10, 10));
+        for n in 1..40 {
+            for k in 0..=n {
+                let [lo, hi] = wilson95(k, n);
+                let p = k as f64 / n as f64;
+                assert!(0.0 <= lo && lo <= p + 1e-12 && p <= hi + 1e-12 && hi <= 1.0, "{k}/{n}: {lo} {hi}");
+            }
+        }
+    }
+
+    fn ep(task: &str, success: bool, d: f64) -> EpisodeResult {
+        EpisodeResult {
+            task: task.into(),
+            seed: 0,
+            success,
+            goal_distance: d,
+            start_goal_distance: 2.0 * d,
+            steps: 10,
+            control_hz: 60.0,
+            fast_p50_ms: f64::NAN,
+            fast_p99_ms: f64::NAN,
+            guidance_hz: 0.0,
+            held_ticks: 3,
+            startup_held_ticks: 2,
+            fallbacks: 0,
+            qp_p99_ms: 0.0,
+            errors: 0,
+        }
+    }
+
+    #[test]
+    fn a_split_tallies_per_task_and_pools_its_interval() {
+        let eps = [ep("a", true, 0.1), ep("a", false, 0.3), ep("b", false, 0.2), ep("b", false, 0.2)];
+        let r = SplitResult::tally(&eps);
+        assert_eq!(r.tasks["a"], [1, 2]);
+        assert_eq!(r.tasks["b"], [0, 2]);
+        assert_eq!((r.episodes, r.successes), (4, 1));
+        assert!((r.task_macro_success - 0.25).abs() < 1e-12);
+        assert_eq!(r.ci95, wilson95(1, 4));
+        assert_eq!(r.task_ci95["b"], wilson95(0, 2));
+        assert!((r.mean_goal_distance_m - 0.2).abs() < 1e-12);
+        assert!((r.mean_start_goal_distance_m - 0.4).abs() < 1e-12);
+        // NaN latencies (no Fast chunk) do not poison the mean; startup holds are not misses
+        assert_eq!(r.fast_p50_ms, 0.0);
+        assert_eq!(r.held_ticks, 4);
+        let empty = SplitResult::tally(&[]);
+        assert_eq!((empty.task_macro_success, empty.episodes, empty.ci95), (0.0, 0, [0.0, 1.0]));
+    }
 }

@@ -195,7 +195,8 @@ impl PipelinePolicy {
             (pipeline.embodiment.is_some(), "embodiment"),
             (pipeline.tokenizer.is_some(), "tokenizer"),
             (pipeline.text_encoder.is_some(), "text_encoder"),
-            (pipeline.world_model.is_some(), "world_model"),
+            // without a world model the head acts without guidance (the no-world-model baseline)
+            (pipeline.world_model.is_some() || !settings.slow_only, "world_model"),
             (pipeline.action_head.is_some(), "action_head"),
             (pipeline.scheduler.is_some(), "scheduler"),
         ] {
@@ -482,8 +483,11 @@ impl PipelinePolicy {
         if self.settings.slow_only {
             return Ok(self.slow_chunk(&prep, input.state, &[], seed)?.values);
         }
-        let guidance = self.rollout(&prep, seed)?;
-        let native = self.chunk(&prep, input.state, Some(&guidance), &[], seed ^ 0x9e37_79b9_7f4a_7c15)?;
+        let guidance = match self.pipeline.world_model {
+            Some(_) => Some(self.rollout(&prep, seed)?),
+            None => None,
+        };
+        let native = self.chunk(&prep, input.state, guidance.as_deref(), &[], seed ^ 0x9e37_79b9_7f4a_7c15)?;
         Ok(native.values)
     }
 

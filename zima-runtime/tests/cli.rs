@@ -87,35 +87,57 @@ fn demo_smoke_ends_with_a_json_line() {
     assert_eq!(d["episodes"], 4);
     assert_eq!(d["expert_successes"], 4);
     assert!(d["chunks"].as_u64().expect("chunks") > 0);
-    // every training stage ran and wrote its model
-    let stages: Vec<&str> = v["stages"].as_array().expect("stages").iter().map(|s| s["stage"].as_str().expect("stage")).collect();
-    assert_eq!(stages, ["tokenizer", "video", "video_action", "post", "fast", "distill_slow", "distill_fast"]);
+    // every training stage ran and wrote its model (the tokenizer stage: when it is the VAE)
+    let stages: Vec<&str> = v["stages"].as_array().expect("stages").iter().map(|s| s["name"].as_str().expect("name")).collect();
+    let trained = ["stage1_video", "stage2_video_action", "stage3_post", "stage3_fast", "baseline_fast", "dmd_slow", "dmd_fast"];
+    assert_eq!(stages.iter().filter(|s| **s != "tokenizer").copied().collect::<Vec<_>>(), trained, "{stages:?}");
+    let baseline = v["stages"].as_array().expect("stages").iter().find(|s| s["name"] == "baseline_fast").expect("baseline");
+    assert_eq!(baseline["budget_reached"], true, "{baseline}");
     for s in v["stages"].as_array().expect("stages") {
         assert!(s["last_loss"].as_f64().expect("loss").is_finite());
         assert!(std::path::Path::new(s["model"].as_str().expect("model")).exists());
     }
-    // the machine-readable result: seen/unseen tables for every variant and the random baseline
-    for split in ["seen", "unseen"] {
+    // the machine-readable result: the three splits for every variant and the baselines
+    for split in ["seen", "video_only", "unseen"] {
         assert!(v[split]["task_macro_success"].as_f64().is_some(), "{v}");
         assert!(!v[split]["tasks"].as_object().expect("tasks").is_empty());
         assert!(v["random"][split]["task_macro_success"].as_f64().is_some());
-        for variant in ["slow_only", "slow_fast", "distilled", "random"] {
-            let t = &v["variants"][variant][split]["tasks"];
+        for variant in ["slow_only", "slow_fast", "distilled", "baseline", "random", "expert"] {
+            let r = &v["variants"][variant][split];
             let attempts = if split == "seen" { 2 } else { 1 };
+            let t = &r["tasks"];
             assert!(t.as_object().expect("tasks").values().all(|st| st[1].as_u64() == Some(attempts)), "{t}");
+            let [lo, hi] = [r["ci95"][0].as_f64().expect("ci"), r["ci95"][1].as_f64().expect("ci")];
+            let p = r["task_macro_success"].as_f64().expect("rate");
+            assert!(lo <= p && p <= hi && r["episodes"].as_u64().expect("episodes") > 0, "{r}");
+            assert!(r["mean_goal_distance_m"].as_f64().expect("distance").is_finite(), "{r}");
         }
     }
+    // the video-only split's task was recorded as video and nowhere as action data
+    let video_task = v["variants"]["slow_fast"]["video_only"]["tasks"].as_object().expect("tasks").keys().next().expect("task").clone();
+    assert!(video_task.starts_with("video/"), "{video_task}");
+    let file = format!("video__{}.mcap", video_task.replace('/', "__"));
+    assert!(out_dir.join("demo/data_video").join(&file).exists(), "{file}");
+    let kind = video_task.trim_start_matches("video/").replace('/', "__");
+    let robot_files: Vec<String> = std::fs::read_dir(out_dir.join("demo/data")).expect("data").filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    assert!(robot_files.iter().all(|f| !f.contains(&kind)), "{robot_files:?}");
+    // every variant names the training time behind it; the baseline had the world model's
+    let minutes = |k: &str| v["variants"][k]["train_minutes"].as_f64().expect("minutes");
+    assert!(minutes("slow_fast") > minutes("slow_only") && minutes("distilled") > minutes("slow_fast"), "{v}");
+    assert!(minutes("baseline") > 0.0 && v["train_minutes"].as_f64().expect("total") >= minutes("distilled"));
     assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
+    // the learning curve ends with the final evaluation, plotted in the run folder
+    let curve = v["learning_curve"].as_array().expect("curve");
+    assert_eq!(curve.last().expect("point")["slow_fast"]["seen"], v["variants"]["slow_fast"]["seen"]["task_macro_success"]);
+    assert!(out_dir.join("demo/learning_curve.png").exists());
     // The learning check: the smoke evaluates its two reach tasks on their two training scenes
-    // each; the trained Slow + Fast policy must beat the random one there (more successes, or
-    // as many, closer to the goals than random, and at most 3/4 of the start distance away).
+    // each; the trained Slow + Fast policy must solve more of them than the random one.
     let seen = v["variants"]["slow_fast"]["seen"]["tasks"].as_object().expect("tasks");
     assert_eq!(seen.keys().collect::<Vec<_>>(), ["reach/blue_disc", "reach/red_disc"], "{v}");
     assert!(seen.values().all(|st| st[1].as_u64() == Some(2)), "{v}");
     let check = &v["learning_check"];
     assert_eq!(check["passed"], true, "{check}");
-    let (dist, random_dist) = (check["goal_distance_m"].as_f64().expect("dist"), check["random_goal_distance_m"].as_f64().expect("random dist"));
-    assert!(check["successes"].as_u64() > check["random_successes"].as_u64() || dist < random_dist, "{check}");
+    assert!(check["successes"].as_u64() > check["random_successes"].as_u64(), "{check}");
     // a second run resumes: every stage is already complete
     let (ok, out, err) = demo();
     assert!(ok, "{err}");
@@ -150,14 +172,20 @@ fn model_info_counts_the_paper_preset_by_shape() {
 
 #[test]
 fn eval_prints_the_success_tables_with_the_random_baseline() {
-    let (ok, out, err) = zima(&["eval", "--config", &root("configs/tiny_models.toml"), "--only", "reach/red", "--episodes", "1"]);
+    let (ok, out, err) = zima(&["eval", "--config", &root("configs/tiny_models.toml"), "--only", "reach/red", "--episodes", "2", "--workers", "2"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("line")).expect("json");
     let tasks = v["seen"]["tasks"].as_object().expect("tasks");
     assert_eq!(tasks.len(), 1, "{v}");
-    assert_eq!(tasks["reach/red_disc"][1], 1);
+    assert_eq!(tasks["reach/red_disc"][1], 2);
+    assert_eq!(v["seen"]["episodes"], 2);
+    assert!(v["seen"]["ci95"][1].as_f64().expect("ci") > 0.0);
     assert!(v["random"]["seen"]["task_macro_success"].as_f64().is_some());
-    assert!(v["unseen"]["tasks"].as_object().is_some());
+    // the expert solves the same scenes
+    assert_eq!(v["expert"]["seen"]["tasks"]["reach/red_disc"], serde_json::json!([2, 2]), "{v}");
+    assert!(v["unseen"]["tasks"].as_object().is_some() && v["video_only"]["tasks"].as_object().is_some());
+    // random weights come from no training run
+    assert!(v["train_minutes"].is_null());
     assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
 }
 

@@ -356,6 +356,27 @@ fn count_colour(img: &image::RgbImage, c: [u8; 3], x0: u32, y0: u32, x1: u32, y1
 }
 
 #[test]
+fn xy_plot_keeps_a_fixed_linear_range() {
+    let d = tmp("xy");
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join("curve.png");
+    // success rates over a decade: a loss plot would go logarithmic, a fixed [0, 1] range does not
+    let pts = [(1.0, 0.05), (5.0, 0.3), (10.0, 0.6)];
+    zima_train::run::plot_xy(&p, &[("a", &pts)], "success", zima_train::run::XyAxes { x_label: "training minutes", y_range: Some((0.0, 1.0)) }).unwrap();
+    let img = image::open(&p).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), zima_train::run::plot::DEFAULT_SIZE);
+    let (w, h) = img.dimensions();
+    let blue = PALETTE[0];
+    // the left half of the curve stays below 0.3 of the [0, 1] range: nothing of it in the top
+    // third there (the legend sits top right)
+    assert!(count_colour(&img, blue, 0, 0, w, h) > 50);
+    assert_eq!(count_colour(&img, blue, 0, 0, w / 2, h / 3), 0);
+    // the same points on the loss plot's automatic (log) axis draw a different picture
+    let log = render_losses(&[("a", &pts)], "success", w, h).unwrap();
+    assert_ne!(log.as_raw(), img.as_raw());
+}
+
+#[test]
 fn loss_plot_png() {
     let d = tmp("plot");
     let run = RunDir::create_or_open(&d).unwrap();

@@ -120,17 +120,61 @@ fn mixed_batches_of_video_only_and_action_clips_train() {
     assert!(e.contains("sample 1") && e.contains("latents"), "{e}");
 }
 
+/// The video-only split's guarantee: a clip without states and actions (a `video_only` data
+/// entry, or stage I) reaches the video loss only — no action loss, no gradient into the
+/// state/action embeddings or the action head, no action estimate.
 #[test]
-fn fast_training_with_frozen_slow_lowers_the_action_loss() {
+fn video_only_clips_never_reach_an_action_loss() {
     let cfg = Config::tiny();
-    let slow = SlowDit::new(&cfg, 1).unwrap();
-    let fast = FastDit::from_slow(&slow).unwrap();
+    let mut tr = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), SlowTrainConfig::default(), 1);
+    let video = vec![clip(&cfg, 0, true), clip(&cfg, 1, true)];
+    let r = tr.step(&video, 0).unwrap();
+    assert!(r.loss_vid > 0.0 && r.grad_norm > 0.0, "{r:?}");
+    assert_eq!(r.loss_act, 0.0);
+    let action_params: Vec<_> = tr.dit.store().ids().filter(|&id| {
+        let n = tr.dit.store().name(id).unwrap();
+        n.starts_with("action_") || n.starts_with("state_embedding")
+    }).collect();
+    assert!(action_params.len() >= 3);
+    for &id in &action_params {
+        let g = tr.dit.store().grad(id);
+        assert!(g.is_none_or(|g| g.iter().all(|x| *x == 0.0)), "{} has a gradient", tr.dit.store().name(id).unwrap());
+    }
+    assert!(tr.estimates(&video, 1).unwrap().iter().all(|e| e.is_empty()));
+    // the same clips with actions do reach them
+    let acted = vec![clip(&cfg, 0, false), clip(&cfg, 1, false)];
+    let r = tr.step(&acted, 1).unwrap();
+    assert!(r.loss_act > 0.0);
+    assert!(action_params.iter().any(|&id| tr.dit.store().grad(id).is_some_and(|g| g.iter().any(|x| *x != 0.0))));
+}
 
+/// The no-world-model baseline: the Fast head trained with no Slow (no guidance) learns too.
+#[test]
+fn fast_training_without_a_world_model_lowers_the_action_loss() {
+    let cfg = Config::tiny();
+    let fast = FastDit::new(&cfg, 4).unwrap();
+    let data = fast_linear_data(&cfg);
+    let tc = FastTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, max_prefix: 3, seed: 5, ..Default::default() };
+    let mut tr = FastTrainer::new(fast, None, tc, 1);
+    assert!(tr.guidance(&data[0], 0).unwrap().is_none());
+    let before = tr.eval(&data, 9).unwrap().loss;
+    for step in 0..120 {
+        let batch: Vec<FastSample> = (0..3).map(|i| data[((step * 3 + i) % data.len()) as usize].clone()).collect();
+        tr.step(&batch, step as u64).unwrap();
+    }
+    let after = tr.eval(&data, 9).unwrap().loss;
+    eprintln!("guidance-free fast loss {before} → {after}");
+    assert!(after < 0.6 * before, "fast loss {before} → {after}");
+}
+
+/// Fast samples whose chunk is a linear function of the state (odd samples with an RTC offset
+/// of one step: the last step is padding).
+fn fast_linear_data(cfg: &Config) -> Vec<FastSample> {
     let h = cfg.action.horizon;
     let m = mask();
-    let data: Vec<FastSample> = (0..6u64)
+    (0..6u64)
         .map(|n| {
-            let c = clip(&cfg, n, false);
+            let c = clip(cfg, n, false);
             let frame = |t: usize| latent_frame(&c.latents, t);
             let st = c.states.as_ref().unwrap()[0].clone();
             let mut chunk = ActionChunk::zeros(h, m);
@@ -145,14 +189,23 @@ fn fast_training_with_frozen_slow_lowers_the_action_loss() {
             }
             FastSample { slow_context: frame(0), slow_state: st.clone(), obs: frame(1), view_mask: ViewMask::ALL, state: st, actions: chunk, text: c.text.clone() }
         })
-        .collect();
+        .collect()
+}
+
+#[test]
+fn fast_training_with_frozen_slow_lowers_the_action_loss() {
+    let cfg = Config::tiny();
+    let slow = SlowDit::new(&cfg, 1).unwrap();
+    let fast = FastDit::from_slow(&slow).unwrap();
+
+    let data = fast_linear_data(&cfg);
     let tc = FastTrainConfig {
         schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 },
         max_prefix: 3,
         seed: 5,
         ..Default::default()
     };
-    let mut tr = FastTrainer::new(fast, SlowWorldModel::new("slow-dit", slow, 1), tc, 1);
+    let mut tr = FastTrainer::new(fast, Some(SlowWorldModel::new("slow-dit", slow, 1)), tc, 1);
     let before = tr.eval(&data, 9).unwrap().loss;
     for step in 0..120 {
         let batch: Vec<FastSample> = (0..3).map(|i| data[((step * 3 + i) % data.len()) as usize].clone()).collect();
@@ -210,7 +263,7 @@ fn distance_to_teacher(student: &FastDit, teacher: &FastDit, tr: &FastTrainer, h
     let mut acc = 0.0;
     let mut n = 0.0;
     for (i, smp) in held.iter().enumerate() {
-        let gd = tr.guidance(smp, 1000 + i as u64).unwrap();
+        let gd = tr.guidance(smp, 1000 + i as u64).unwrap().expect("a Slow gives guidance");
         for seed in 0..4u64 {
             let req = |steps| FastRequest { observation: &smp.obs, view_mask: smp.view_mask, state: &smp.state, text: &smp.text, guidance: Some(&gd), prefix: &[], steps, seed };
             let a = s.predict(&req(2), &sched).unwrap();
@@ -235,7 +288,7 @@ fn dmd_two_step_student_beats_the_undistilled_model_at_two_steps() {
     let data = fast_data(&cfg, 0..8);
     let held = fast_data(&cfg, 20..22);
     let tc = FastTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, max_prefix: 0, seed: 5, ..Default::default() };
-    let mut tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), SlowWorldModel::new("slow-dit", slow, 1), tc, 1);
+    let mut tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), Some(SlowWorldModel::new("slow-dit", slow, 1)), tc, 1);
     for step in 0..400u64 {
         let batch: Vec<FastSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
         tr.step(&batch, step).unwrap();
@@ -351,11 +404,11 @@ fn fast_step_j_reads_the_guidance_slow_exported_at_its_step_j() {
     let cfg = Config::tiny();
     let slow = SlowDit::new(&cfg, 1).unwrap();
     let smp = fast_data(&cfg, 0..1).remove(0);
-    let tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), SlowWorldModel::new("slow-dit", slow, 1), FastTrainConfig { guidance_steps: 8, ..Default::default() }, 1);
+    let tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), Some(SlowWorldModel::new("slow-dit", slow, 1)), FastTrainConfig { guidance_steps: 8, ..Default::default() }, 1);
     let head = FastActionHead::new("fast", tr.fast.clone(), 1);
     // DMD rolls the Slow out with the student's step count: one guidance per step
     let dmd = FastDmd::new(tr, DmdConfig::default());
-    let gd = dmd.student.guidance(&smp, 3).unwrap();
+    let gd = dmd.student.guidance(&smp, 3).unwrap().expect("a Slow gives guidance");
     assert_eq!(gd.steps.len(), 2, "one exported guidance per Slow step");
     assert_ne!(gd.steps[0][0].k.data(), gd.steps[1][0].k.data(), "the two Slow steps export different K/V");
     let sched = UniPcScheduler::new(5.0).unwrap();

@@ -18,6 +18,8 @@
 //! separate stream, so switching them on or off never changes the physical scene.
 //!
 //! **Seen split** (training): unperturbed scenes, one set of object/colour/goal compositions.
+//! **Video-only split** (`video/…`): other compositions, unperturbed, that training may see as
+//! video only (frames and the instruction, no states or actions).
 //! **Unseen split** (zero-shot evaluation): compositions that never occur in the seen split
 //! (pushing cubes, cylinders into the box, cubes onto targets, reversed and new stacking pairs,
 //! new colours for each role), and every unseen scene is visually perturbed (lighting,
@@ -254,14 +256,36 @@ pub fn unseen() -> Vec<TaskSpec> {
     .collect()
 }
 
-/// Every task of both splits.
+/// The video-only split: tasks a policy may see as video (frames and the instruction, no
+/// states, no actions) but never as action data — new compositions of the seen kinds, on
+/// unperturbed scenes like the seen split's. Evaluating on them measures what a world model
+/// pre-trained on video transfers to tasks without action data (SPEC §5, stage I).
+pub fn video_only() -> Vec<TaskSpec> {
+    [
+        TaskKind::Reach { disc: Green },
+        TaskKind::Push { object: ObjectRef::new(Cylinder, Yellow), target: Green },
+        TaskKind::PlaceInBox { object: ObjectRef::new(Cube, Yellow) },
+        TaskKind::PlaceOnTarget { object: ObjectRef::new(Cylinder, Green), target: Red },
+        TaskKind::Stack { top: Purple, bottom: Yellow },
+    ]
+    .into_iter()
+    .map(|k| {
+        let mut t = TaskSpec::new(k);
+        t.name = format!("video/{}", t.name);
+        t
+    })
+    .collect()
+}
+
+/// Every task of the three splits (seen, video-only, unseen).
 pub fn all() -> Vec<TaskSpec> {
     let mut v = seen();
+    v.extend(video_only());
     v.extend(unseen());
     v
 }
 
-/// Looks a task up by name in both splits.
+/// Looks a task up by name in the three splits.
 pub fn by_name(name: &str) -> Result<TaskSpec, SimError> {
     let all = all();
     all.iter().find(|t| t.name == name).cloned().ok_or_else(|| SimError::UnknownTask { name: name.into(), known: all.iter().map(|t| t.name.clone()).collect() })
@@ -514,6 +538,11 @@ mod tests {
         for t in &u {
             assert!(!s.iter().any(|x| x.kind == t.kind && x.perturbations == t.perturbations), "{}", t.name);
             assert_ne!(t.perturbations, Perturbations::default());
+        }
+        // the video-only split shares no task kind with the other two
+        for t in &video_only() {
+            assert!(t.name.starts_with("video/"), "{}", t.name);
+            assert!(!s.iter().chain(&u).any(|x| x.kind == t.kind), "{}", t.name);
         }
         let mut names: Vec<String> = all().into_iter().map(|t| t.name).collect();
         let n = names.len();

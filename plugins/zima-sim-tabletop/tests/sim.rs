@@ -38,6 +38,14 @@ fn expert_succeeds_on_unseen_tasks() {
 }
 
 #[test]
+fn expert_succeeds_on_video_only_tasks() {
+    for (name, rate) in success_rates(&tasks::video_only()) {
+        println!("{name}: {:.1}%", rate * 100.0);
+        assert!(rate >= 0.95, "{name}: expert success {rate}");
+    }
+}
+
+#[test]
 fn no_task_starts_solved_and_idling_does_not_solve() {
     let mut s = sim();
     for t in tasks::all() {

@@ -11,6 +11,9 @@ def _common_eval(p):
     p.add_argument("--max-steps", type=int, default=200, help="control steps per episode (Meta-World's own cap is 500)")
     p.add_argument("--benchmark-seed", type=int, default=0, help="seed of metaworld.MT1 (which 50 variants)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random policy")
+    p.add_argument("--heldout-split", choices=["unseen", "video_only"], default="unseen",
+                   help="how the held-out tasks are reported: video_only when their expert videos "
+                        "(no states, no actions) were in the training data")
 
 
 def parser():
@@ -27,6 +30,9 @@ def parser():
     g.add_argument("--max-steps", type=int, default=300)
     g.add_argument("--benchmark-seed", type=int, default=0)
     g.add_argument("--force", action="store_true", help="regenerate even when cached")
+    g.add_argument("--video-only", action="store_true",
+                   help="record the cameras and the instruction only (no joint states, no actions): "
+                        "video for stage I of tasks that get no action data")
 
     e = sub.add_parser("eval", help="evaluate a policy served by `zima serve`")
     _common_eval(e)

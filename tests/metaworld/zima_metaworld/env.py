@@ -41,6 +41,7 @@ class TaskEnv:
             raise RuntimeError(f"{env_name}: action_scale {self.env.action_scale} / dt {self.env.dt} differ from "
                                f"the sawyer_metaworld embodiment's {ACTION_SCALE} / {CONTROL_DT}")
         self._renderer = None
+        self.last_goal_distance = None
 
     def reset(self, variant):
         """Resets to variant ``variant`` (0..49); returns the 39-D observation."""
@@ -52,8 +53,12 @@ class TaskEnv:
         return obs
 
     def step(self, env_action):
-        """One control step; returns ``(obs, success)``."""
+        """One control step; returns ``(obs, success)``. ``last_goal_distance`` is then the
+        environment's ``info["obj_to_target"]`` (metres: the object, or for reach the hand, to
+        its goal), or None when the environment does not report it."""
         obs, _reward, _term, _trunc, info = self.env.step(np.asarray(env_action, dtype=np.float64))
+        d = info.get("obj_to_target")
+        self.last_goal_distance = None if d is None else float(d)
         return obs, bool(info.get("success", 0.0))
 
     def expert(self):

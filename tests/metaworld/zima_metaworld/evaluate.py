@@ -17,12 +17,14 @@ Policies:
 - ``expert`` — Meta-World's scripted policy (the upper reference).
 - ``random`` — uniform actions in ``[-1, 1]^4`` (seeded).
 
-Success is Meta-World's ``info["success"]`` at any step within ``--max-steps``. Episode ``i``
+Success is Meta-World's ``info["success"]`` at any step within ``--max-steps``; the goal
+distance is ``info["obj_to_target"]`` when the episode ends. Episode ``i``
 of a task uses variant ``EVAL_VARIANT_START + i`` (goal/object positions never demonstrated).
 The last stdout line is one JSON object (see :func:`summarise`).
 """
 
 import json
+import math
 import sys
 import time
 import urllib.error
@@ -183,7 +185,7 @@ def run(policy, tasks, heldout, episodes, max_steps, benchmark_seed, log):
         for task in names:
             te = mwenv.TaskEnv(task, benchmark_seed)
             t0 = time.perf_counter()
-            succ, lengths = 0, []
+            succ, lengths, dists = 0, [], []
             for i in range(episodes):
                 obs = te.reset(EVAL_VARIANT_START + i)
                 policy.reset(te, obs)
@@ -195,23 +197,64 @@ def run(policy, tasks, heldout, episodes, max_steps, benchmark_seed, log):
                         break
                 succ += int(ok)
                 lengths.append(k + 1)
+                if te.last_goal_distance is not None:
+                    dists.append(te.last_goal_distance)
             te.close()
             results[task] = {"split": split, "successes": succ, "attempts": episodes,
-                             "success_rate": succ / episodes, "mean_steps": float(np.mean(lengths)),
+                             "success_rate": succ / episodes, "ci95": wilson95(succ, episodes),
+                             "mean_goal_distance_m": float(np.mean(dists)) if dists else None,
+                             "mean_steps": float(np.mean(lengths)),
                              "wall_s": round(time.perf_counter() - t0, 2)}
             log(f"  {policy.name:<7} {split:<7} {task:<26} {succ}/{episodes}  ({time.perf_counter() - t0:.1f} s)")
     return results
 
 
+Z95 = 1.959963984540054
+
+
+def wilson95(successes, trials):
+    """The 95% Wilson score interval ``[low, high]`` of ``successes`` in ``trials`` (``[0, 1]``
+    for no trials) — the same arithmetic as ``zima_runtime::closed_loop::wilson95``."""
+    if trials <= 0:
+        return [0.0, 1.0]
+    n = float(trials)
+    p = min(successes, trials) / n
+    z2 = Z95 * Z95
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = Z95 / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
+def split_summary(results, split):
+    """One split's figures, the keys `zima demo` reports per split: task-macro success, episodes,
+    successes, the pooled 95% Wilson interval and the mean goal distance (None when unknown)."""
+    rows = [r for r in results.values() if r["split"] == split]
+    episodes = sum(r["attempts"] for r in rows)
+    successes = sum(r["successes"] for r in rows)
+    dists = [r["mean_goal_distance_m"] for r in rows if r.get("mean_goal_distance_m") is not None]
+    return {
+        "task_macro_success": round(float(np.mean([r["success_rate"] for r in rows])), 4) if rows else 0.0,
+        "episodes": episodes,
+        "successes": successes,
+        "ci95": wilson95(successes, episodes),
+        "mean_goal_distance_m": float(np.mean(dists)) if dists else None,
+        "tasks": {t: [r["successes"], r["attempts"]] for t, r in results.items() if r["split"] == split},
+    }
+
+
 def summarise(policy, results, args, wall_s):
-    """The final JSON object: per-task successes/attempts, task-macro averages, server latency."""
+    """The final JSON object: per-task successes/attempts, task-macro averages, server latency,
+    and ``splits`` (``seen`` = the training tasks; the held-out tasks as ``video_only`` when
+    ``--heldout-split video_only`` says their videos were in the training data, else ``unseen``)."""
     def macro(split=None):
         rates = [r["success_rate"] for r in results.values() if split is None or r["split"] == split]
         return round(float(np.mean(rates)), 4) if rates else None
 
+    heldout_name = getattr(args, "heldout_split", "unseen")
     out = {
         "policy": policy.name,
         "tasks": results,
+        "splits": {"seen": split_summary(results, "train"), heldout_name: split_summary(results, "heldout")},
         "task_macro": macro(),
         "task_macro_train": macro("train"),
         "task_macro_heldout": macro("heldout"),

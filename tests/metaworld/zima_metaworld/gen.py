@@ -9,6 +9,10 @@ written to a temporary name and renamed, so an interrupted run leaves no half fi
 Each episode: the expert acts until Meta-World reports success, then ``post_success`` more
 steps (so clips can end after the goal is reached), at most ``max_steps`` steps; states and
 actions at every 80 Hz step, the three cameras every ``frame_every`` steps.
+
+``--video-only`` records the same episodes as frames and the instruction only — no joint
+states, no actions — as ``<out>/video__<task>.mcap``: video of a task that no action data
+covers (stage I and the video part of stage II read it; no action loss ever sees it).
 """
 
 import json
@@ -34,6 +38,7 @@ def settings_of(args):
         "max_steps": args.max_steps,
         "benchmark_seed": args.benchmark_seed,
         "episodes": args.episodes,
+        "video_only": bool(getattr(args, "video_only", False)),
         "format": 1,
     }
 
@@ -74,9 +79,11 @@ def generate(tasks, args, log=print):
     want = settings_of(args)
     summary = {"out": os.path.abspath(args.out), "settings": want, "tasks": {}}
     t_all = time.perf_counter()
+    video_only = bool(getattr(args, "video_only", False))
+    prefix = "video__" if video_only else ""
     for task in tasks:
-        path = os.path.join(args.out, f"{task}.mcap")
-        side = os.path.join(args.out, f"{task}.json")
+        path = os.path.join(args.out, f"{prefix}{task}.mcap")
+        side = os.path.join(args.out, f"{prefix}{task}.json")
         if not args.force and os.path.exists(path) and os.path.exists(side):
             try:
                 with open(side) as fh:
@@ -116,9 +123,11 @@ def generate(tasks, args, log=print):
                 for kind, off, payload in msgs:
                     t = start + off
                     if kind == "state":
-                        w.state(payload, t)
+                        if not video_only:
+                            w.state(payload, t)
                     elif kind == "action":
-                        w.action(payload[0], payload[1], t)
+                        if not video_only:
+                            w.action(payload[0], payload[1], t)
                     else:
                         frames += 1
                         for cam, role in mwenv.CAMERAS:

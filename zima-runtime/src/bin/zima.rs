@@ -84,6 +84,9 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// A wall-time budget in minutes, in place of the config's `[train] max_minutes`.
+        #[arg(long)]
+        max_minutes: Option<f64>,
     },
     /// DMD step distillation (SPEC §6), one stage per config: the `zima train` runner for a
     /// config whose `train.stage` is `distill_slow` or `distill_fast` (any other stage is an
@@ -154,16 +157,21 @@ enum Command {
         #[arg(long, default_value_t = 1e-9)]
         tolerance: f64,
     },
-    /// Evaluate a policy config closed-loop on the simulator's seen and unseen splits (N
-    /// episodes per task, scene seeds from `--seed`), with a random-policy baseline; ends with
-    /// one JSON line `{"seen": …, "unseen": …, "random": {"seen": …, "unseen": …}, "control_hz": x}`.
+    /// Evaluate a policy config closed-loop on the simulator's seen, video-only and unseen
+    /// splits (N episodes per task, scene seeds from `--seed`), with the random policy and the
+    /// scripted expert on the same scenes; ends with one JSON line `{"seen": …, "video_only": …,
+    /// "unseen": …, "random": {…}, "expert": {…}, "control_hz": x}` (per split: task-macro
+    /// success, episodes, 95% Wilson interval, mean goal distance, per-task counts).
     Eval {
         /// The policy's pipeline config (TOML) with every model role and a `[policy]` section.
         #[arg(long)]
         config: PathBuf,
         /// Episodes per task.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 10)]
         episodes: usize,
+        /// Episodes run at once (each with its own simulator and runtime threads).
+        #[arg(long, default_value_t = 4)]
+        workers: usize,
         /// First scene seed.
         #[arg(long, default_value_t = 1000)]
         seed: u64,
@@ -192,9 +200,12 @@ enum Command {
         /// Seed of the generated data.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Evaluation episodes per task.
-        #[arg(long, default_value_t = 1)]
+        /// Evaluation episodes per task (new scenes; the smoke: its own training scenes).
+        #[arg(long, default_value_t = 10)]
         episodes: usize,
+        /// Evaluation episodes run at once (each with its own simulator and runtime threads).
+        #[arg(long, default_value_t = 4)]
+        eval_workers: usize,
         /// Multiply every training stage's step count (longer runs).
         #[arg(long, default_value_t = 1.0)]
         steps_scale: f64,
@@ -205,6 +216,15 @@ enum Command {
         /// Scene seeds of scripted data per task (default: 2 for --smoke, 8 otherwise).
         #[arg(long)]
         data_seeds: Option<u64>,
+        /// The models' preset (`zima model info --preset P` counts it; default: the demo's).
+        #[arg(long)]
+        preset: Option<String>,
+        /// The tokenizer: `vae` (trained by the demo) or `patch` (raw pixels, with a `-px` preset).
+        #[arg(long, value_parser = ["vae", "patch"])]
+        tokenizer: Option<String>,
+        /// Gaussian noise on the normalised state the Fast heads read in training.
+        #[arg(long)]
+        state_noise: Option<f32>,
     },
 }
 
@@ -297,9 +317,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             zima_runtime::say!("listening on {}", server.addr());
             server.wait();
         }
-        Command::Train { config, quiet } => {
+        Command::Train { config, quiet, max_minutes } => {
             let reg = builtin_registry()?;
-            let summary = cli::train::train(&reg, &config, !quiet)?;
+            let summary = cli::train::train_budgeted(&reg, &config, !quiet, max_minutes)?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
         Command::Distill { config, quiet } => {
@@ -321,17 +341,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 anyhow::bail!("{}: the replayed actions do not match the recording ({} mismatches, {} compared)", file.display(), report.mismatches.len(), report.compared);
             }
         }
-        Command::Eval { config, episodes, seed, control_hz, only, max_steps } => {
+        Command::Eval { config, episodes, workers, seed, control_hz, only, max_steps } => {
             let reg = builtin_registry()?;
-            let summary = cli::eval::eval(&reg, &config, episodes, seed, control_hz, only.as_deref(), max_steps)?;
+            let summary = cli::eval::eval(&reg, &config, &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Demo { smoke, out, seed, episodes, steps_scale, tasks, data_seeds } => {
+        Command::Demo { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise } => {
             let reg = builtin_registry()?;
-            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, steps_scale, tasks, data_seeds })?;
+            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
             if smoke && summary["learning_check"]["passed"] != true {
-                anyhow::bail!("the smoke's learning check failed: the trained policy did not beat the random one on its training scenes ({})", summary["learning_check"]);
+                anyhow::bail!("the smoke's learning check failed: the trained Slow + Fast policy did not solve more of its training scenes than the random one ({})", summary["learning_check"]);
             }
         }
     }

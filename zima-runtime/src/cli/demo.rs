@@ -2,23 +2,28 @@
 //!
 //! The whole pipeline on the built-in tabletop simulator with the DROID Franka, in one run
 //! folder (`runs/demo/`): data → statistics → the tokenizer (causal VAE) → stage I → II → III
-//! (Slow, then Fast) → DMD of the Slow, then of the Fast head reading the distilled Slow's
-//! per-step guidance → closed-loop evaluation through the asynchronous runtime with the safety
-//! projection on.
+//! (Slow, then Fast) and the no-world-model baseline → DMD of the Slow, then of the Fast head
+//! reading the distilled Slow's per-step guidance → closed-loop evaluation through the
+//! asynchronous runtime with the safety projection on.
 //!
-//! * **data** — the scripted experts of the seen tasks recorded as MCAP episodes
-//!   (`data/`), and a video-only set of the same motions without states/actions
-//!   (`data_video/`, the stage-I "human video");
+//! * **data** — the scripted experts of the seen tasks recorded as MCAP episodes (`data/`), and
+//!   a video set without states/actions (`data_video/`): other scenes of the seen tasks and
+//!   the tasks of the video-only split, which no action data covers;
 //! * **stats** — the normaliser over states and chunk-relative actions (with a round-trip check);
 //! * **stages** — each stage is an ordinary `zima train` config written into the run folder
 //!   (`stage*.toml`) and run by the same code, so it can be re-run or edited by hand; a stage
-//!   resumes from its last checkpoint, a finished stage is skipped;
-//! * **eval** — per-task success on the seen and the unseen split for the Slow-only baseline,
-//!   Slow + Fast (8 steps), the distilled policy (2 steps) and a random policy.
+//!   resumes from its last checkpoint, a finished stage is skipped. The Fast head and the
+//!   baseline (the same Fast DiT from random weights, no guidance, trained for the wall time
+//!   of the world model's stages) train in [`CURVE_POINTS`] segments, each but the last
+//!   followed by a short evaluation: the learning curve (`learning_curve.png`);
+//! * **eval** — per-task success with 95% Wilson intervals on the `seen`, `video_only` and
+//!   `unseen` splits for Slow only, Slow + Fast (8 steps), the distilled policy (2 steps), the
+//!   baseline and a random policy, with the scripted expert on the same scenes.
 //!
 //! The tokenizer is the causal VAE trained by the demo's first stage (`tokenizer/`, on the robot
-//! and the video-only clips) and named by every later stage; the text encoder is the byte
-//! encoder with random weights (a fixed feature map of the instruction).
+//! and the video clips) and named by every later stage (or, with `--tokenizer patch`, the
+//! parameter-free patch tokenizer); the text encoder is the byte encoder with random weights (a
+//! fixed feature map of the instruction).
 
 use anyhow::Context;
 use serde_json::json;
@@ -49,8 +54,10 @@ pub struct DemoOptions {
     pub out: PathBuf,
     /// Seed of the scripted data.
     pub seed: u64,
-    /// Evaluation episodes per task (default 1; the smoke run uses 1).
+    /// Evaluation episodes per task (on new scenes; the smoke evaluates its training scenes).
     pub episodes: usize,
+    /// Evaluation episodes run at once ([`crate::closed_loop::EpisodeSettings::workers`]).
+    pub eval_workers: usize,
     /// Multiply every stage's step count (longer runs).
     pub steps_scale: f64,
     /// Only the task kinds whose names start with one of these (e.g. `reach`, `drawer`), for
@@ -58,12 +65,21 @@ pub struct DemoOptions {
     pub tasks: Option<Vec<String>>,
     /// Scene seeds of scripted data per task (`None`: 2 for the smoke, 8 for the full run).
     pub data_seeds: Option<u64>,
+    /// The models' preset (`None`: [`MODEL_PRESET`]).
+    pub preset: Option<String>,
+    /// The tokenizer: `vae` (the causal VAE, trained by the demo's first stage) or `patch` (the
+    /// parameter-free space-to-depth tokenizer at the preset's stride; no tokenizer stage).
+    /// `None`: [`TOKENIZER`].
+    pub tokenizer: Option<String>,
+    /// Gaussian noise on the normalised state the Fast heads (and the baseline) read in
+    /// training ([`zima_train::train::FastTrainConfig::state_noise`]); `None`: [`STATE_NOISE`].
+    pub state_noise: Option<f32>,
 }
 
 impl DemoOptions {
     /// Whether a task passes the `tasks` filter (a split prefix such as `unseen/` is ignored).
     fn keeps(&self, task: &str) -> bool {
-        let kind = task.strip_prefix("unseen/").unwrap_or(task);
+        let kind = task.strip_prefix("unseen/").or_else(|| task.strip_prefix("video/")).unwrap_or(task);
         self.tasks.as_ref().is_none_or(|ks| ks.iter().any(|k| kind.starts_with(k.as_str())))
     }
 }
@@ -73,11 +89,61 @@ impl DemoOptions {
 /// width).
 pub const MODEL_PRESET: &str = "mini";
 
-/// The view size of [`MODEL_PRESET`] (the clips' and the policies' canvas rows).
-fn view_size() -> anyhow::Result<[usize; 2]> {
-    let v = zima_models::config::Config::preset(MODEL_PRESET)?.video;
+impl DemoOptions {
+    /// The models' preset of the run.
+    fn preset(&self) -> &str {
+        self.preset.as_deref().unwrap_or(MODEL_PRESET)
+    }
+
+    /// Whether the run trains and uses the causal VAE (else the patch tokenizer).
+    fn vae(&self) -> bool {
+        self.tokenizer.as_deref().unwrap_or(TOKENIZER) == "vae"
+    }
+}
+
+/// The demo's tokenizer (see [`DemoOptions::tokenizer`]).
+pub const TOKENIZER: &str = "vae";
+
+/// The demo's state noise in Fast training (see [`DemoOptions::state_noise`]).
+pub const STATE_NOISE: f32 = 0.0;
+
+/// The view size of a preset (the clips' and the policies' canvas rows).
+fn view_size(preset: &str) -> anyhow::Result<[usize; 2]> {
+    let v = zima_models::config::Config::preset(preset)?.video;
     Ok([v.view_height, v.view_width])
 }
+
+/// The video-only split the run trains on as video and evaluates: the `--tasks` filter's, the
+/// smoke's first (the green disc), or all of them.
+fn video_only_tasks(opts: &DemoOptions) -> Vec<zima_sim_tabletop::tasks::TaskSpec> {
+    let all = zima_sim_tabletop::tasks::video_only();
+    match (&opts.tasks, opts.smoke) {
+        (Some(_), _) => all.into_iter().filter(|t| opts.keeps(&t.name)).collect(),
+        (None, true) => all.into_iter().take(1).collect(),
+        (None, false) => all,
+    }
+}
+
+/// What the training stages produced: each stage's report, and the training wall time behind
+/// each policy variant.
+struct Stages {
+    reports: Vec<serde_json::Value>,
+    /// Minutes of each stage's optimiser loop (over all its runs), by stage file name.
+    minutes: std::collections::BTreeMap<String, f64>,
+}
+
+impl Stages {
+    /// Minutes of training behind the stages named (those that ran).
+    fn minutes_of(&self, stages: &[&str]) -> f64 {
+        stages.iter().filter_map(|s| self.minutes.get(*s)).sum()
+    }
+}
+
+/// The stages behind each evaluated variant (the tokenizer is shared by all).
+const SLOW_ONLY_STAGES: [&str; 4] = ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post"];
+const SLOW_FAST_STAGES: [&str; 5] = ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post", "stage3_fast"];
+const DISTILLED_STAGES: [&str; 7] = ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post", "stage3_fast", "dmd_slow", "dmd_fast"];
+const BASELINE_STAGES: [&str; 2] = ["tokenizer", "baseline_fast"];
 
 /// Stages of the full demo that are not part of this build yet.
 const PENDING: [(&str, &str); 0] = [];
@@ -194,10 +260,33 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         "fraction_in_unit_range": frac,
         "round_trip_max_abs_error": max_err,
     });
-    let video = crate::datagen::generate_video_only(&tasks, opts.seed + 100..opts.seed + 100 + n_seeds, &run_dir.join("data_video"), zima_sim_tabletop::SimConfig::default())?;
-    crate::say!("  video-only set: {} episodes without states or actions → {}", video.episodes, run_dir.join("data_video").display());
-    let stages = train_stages(registry, opts, &emb_section, &run_dir, &data.files, &video.files, &norm_path)?;
-    let eval = evaluate(registry, opts, &emb_section, &run_dir, &norm_path, emb.as_ref(), &tasks, n_seeds)?;
+    // The video set: other scenes of the seen tasks, and the video-only split's tasks, which
+    // no action data has (the paper's claim: what video alone teaches transfers to them).
+    let video_tasks = video_only_tasks(opts);
+    let mut video_set: Vec<_> = tasks.clone();
+    video_set.extend(video_tasks.iter().cloned());
+    let video = crate::datagen::generate_video_only(&video_set, opts.seed + 100..opts.seed + 100 + n_seeds, &run_dir.join("data_video"), zima_sim_tabletop::SimConfig::default())?;
+    crate::say!(
+        "  video-only set: {} episodes without states or actions ({} of them of the {} video-only tasks) → {}",
+        video.episodes,
+        video_tasks.len() as u64 * n_seeds,
+        video_tasks.len(),
+        run_dir.join("data_video").display()
+    );
+    let data_minutes = t0.elapsed().as_secs_f64() / 60.0;
+    let ctx = RunCtx { registry, opts, embodiment: &emb_section, emb: emb.as_ref(), run_dir: &run_dir, norm: &norm_path };
+    let mut curve = Vec::new();
+    let stages = train_stages(&ctx, &data.files, &video.files, &mut |st: &Stages| {
+        curve.push(curve_point(&ctx, &tasks, st)?);
+        Ok(())
+    })?;
+    let eval = evaluate(&ctx, &tasks, &video_tasks, n_seeds, &stages)?;
+    // the last point of the learning curve is the final evaluation
+    let last = |v: &str| json!({"train_minutes": eval["variants"][v]["train_minutes"], "seen": eval["variants"][v]["seen"]["task_macro_success"], "ci95": eval["variants"][v]["seen"]["ci95"], "episodes": eval["variants"][v]["seen"]["episodes"]});
+    curve.push(json!({"slow_fast": last("slow_fast"), "baseline": last("baseline")}));
+    let curve_png = run_dir.join("learning_curve.png");
+    plot_curve(&curve_png, &curve)?;
+    crate::say!("  learning curve → {}", curve_png.display());
     if !PENDING.is_empty() {
         crate::say!("  not in this build yet:");
         for (stage, what) in PENDING {
@@ -207,7 +296,9 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let mut summary = eval;
     if let Some(m) = summary.as_object_mut() {
         m.insert("data".into(), stats);
-        m.insert("stages".into(), stages);
+        m.insert("data_minutes".into(), json!(data_minutes));
+        m.insert("learning_curve".into(), json!(curve));
+        m.insert("stages".into(), json!(stages.reports));
         m.insert("stages_pending".into(), json!(PENDING.iter().map(|(s, _)| *s).collect::<Vec<_>>()));
         m.insert("embodiment".into(), json!(name));
     }
@@ -216,14 +307,25 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
 
 /// The model sections of the demo's configs: the robot (`embodiment`, the built-in config's
 /// section), the causal VAE (at `tokenizer`: the tokenizer stage's output; `None`:
-/// random initialisation, the tokenizer stage's start, at [`MODEL_PRESET`]'s geometry), random
+/// random initialisation, the tokenizer stage's start, at `preset`'s geometry), random
 /// byte text encoder.
-fn models(embodiment: &str, tokenizer: Option<&Path>) -> String {
-    let vae = match tokenizer {
-        Some(p) => format!("checkpoint = \"{}\"", p.display()),
-        None => format!("preset = \"{MODEL_PRESET}\"\nhidden = 32"),
+fn models(embodiment: &str, tokenizer: Option<&Path>, opts: &DemoOptions) -> anyhow::Result<String> {
+    let preset = opts.preset();
+    let tok = match (opts.vae(), tokenizer) {
+        (true, Some(p)) => format!("component = \"causal-vae\"\ncheckpoint = \"{}\"", p.display()),
+        (true, None) => format!("component = \"causal-vae\"\npreset = \"{preset}\"\nhidden = 32"),
+        (false, _) => {
+            let v = zima_models::config::Config::preset(preset)?.video;
+            anyhow::ensure!(
+                v.latent_channels == 3 * v.stride.iter().product::<usize>(),
+                "preset '{preset}' has {} latent channels, not the patch tokenizer's 3·{:?} (use a '-px' preset or --tokenizer vae)",
+                v.latent_channels,
+                v.stride
+            );
+            format!("component = \"patch\"\nstride = {:?}", v.stride)
+        }
     };
-    format!("{embodiment}\n[tokenizer]\ncomponent = \"causal-vae\"\n{vae}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n")
+    Ok(format!("{embodiment}\n[tokenizer]\n{tok}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n"))
 }
 
 /// The tokenizer the demo's stages and policies use (written by its tokenizer stage).
@@ -236,48 +338,58 @@ fn quoted(files: &[PathBuf]) -> String {
 }
 
 /// Runs the training stages in order; each writes its model into its own run folder.
-fn train_stages(
-    registry: &Registry,
-    opts: &DemoOptions,
-    embodiment: &str,
-    run_dir: &Path,
-    robot: &[PathBuf],
-    video: &[PathBuf],
-    norm: &Path,
-) -> anyhow::Result<serde_json::Value> {
+fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>) -> anyhow::Result<Stages> {
+    let (registry, opts, embodiment, run_dir, norm) = (c.registry, c.opts, c.embodiment, c.run_dir, c.norm);
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
     // the smoke trains the action stages (III, Fast) longest: they decide its learning check
     let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(1200), scale(1200), scale(3200), scale(4800), scale(240), 4) };
+    let preset = opts.preset();
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
-        None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{MODEL_PRESET}\"\nthreads = 2\n"),
+        None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{preset}\"\nthreads = 2\n"),
     };
-    let [vh, vw] = view_size()?;
+    let [vh, vw] = view_size(opts.preset())?;
     let clip = format!("clip = {{ chunks = 2, frames_per_chunk = 8, horizon = 8, view = [{vh}, {vw}] }}");
-    let mut reports = Vec::new();
+    let mut stages = Stages { reports: Vec::new(), minutes: Default::default() };
+    let run = |stages: &mut Stages, name: &str, text: &str| -> anyhow::Result<()> {
+        let mut r = run_stage_file(registry, run_dir, name, text)?;
+        stages.minutes.insert(name.to_string(), r["train_seconds"].as_f64().unwrap_or(0.0) / 60.0);
+        r["name"] = json!(name);
+        // a stage trained in segments (the learning curve) reports its last segment
+        stages.reports.retain(|x| x["name"] != name);
+        stages.reports.push(r);
+        Ok(())
+    };
     // the tokenizer first: the causal VAE by reconstruction on robot and video-only clips
     let text = format!(
         "# written by `zima demo`; run again with `zima train --config tokenizer.toml`\n[pipeline]\nname = \"demo-tokenizer\"\n\n{}\n[train]\nstage = \"tokenizer\"\nsteps = {st}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"tokenizer\"\nseed = {}\ntokenizer = {{ schedule = {{ kind = \"warmup_constant\", peak = 2e-3, warmup = 10 }} }}\ndata = [{{ files = [{}] }}, {{ files = [{}], video_only = true }}]\n{clip}\n",
-        models(embodiment, None),
+        models(embodiment, None, opts)?,
         opts.seed,
         quoted(robot),
         quoted(video)
     );
-    reports.push(run_stage_file(registry, run_dir, "tokenizer", &text)?);
-    let models = models(embodiment, Some(&tokenizer_path(run_dir)));
+    if opts.vae() {
+        run(&mut stages, "tokenizer", &text)?;
+    }
+    let models = models(embodiment, Some(&tokenizer_path(run_dir)), opts)?;
     let models = models.as_str();
     let mut prev: Option<PathBuf> = None;
-    let slow_stages: [(&str, &str, u64, &[PathBuf], bool); 3] =
-        [("stage1_video", "video", s1, video, true), ("stage2_video_action", "video_action", s2, robot, false), ("stage3_post", "post", s3, robot, false)];
-    for (file, stage, steps, files, vo) in slow_stages {
+    // Stage I: video only; stage II: the robot data and the video set (the video-only tasks'
+    // clips reach the video loss only: they have no state or action stream); stage III and
+    // every later stage: the robot data.
+    let robot_data = format!("{{ files = [{}] }}", quoted(robot));
+    let video_data = format!("{{ files = [{}], video_only = true }}", quoted(video));
+    let both = format!("{robot_data}, {video_data}");
+    let slow_stages: [(&str, &str, u64, &str); 3] =
+        [("stage1_video", "video", s1, &video_data), ("stage2_video_action", "video_action", s2, &both), ("stage3_post", "post", s3, &robot_data)];
+    for (file, stage, steps, data) in slow_stages {
         let text = format!(
-            "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{models}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{{ files = [{}], video_only = {vo} }}]\n{clip}\n",
+            "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{models}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{data}]\n{clip}\n",
             slow(prev.as_deref()),
             norm.display(),
             opts.seed,
-            quoted(files)
         );
-        reports.push(run_stage_file(registry, run_dir, file, &text)?);
+        run(&mut stages, file, &text)?;
         prev = Some(run_dir.join(file).join("slow.safetensors"));
     }
     let slow_ck = prev.unwrap_or_default();
@@ -286,13 +398,35 @@ fn train_stages(
         slow(Some(&slow_ck)),
         slow_ck.display()
     );
-    let text = format!(
-        "[pipeline]\nname = \"demo-fast\"\n\n{models}\n{fast_models}\n[train]\nstage = \"fast\"\nsteps = {sf}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"stage3_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2 }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
-        norm.display(),
-        opts.seed,
-        quoted(robot)
-    );
-    reports.push(run_stage_file(registry, run_dir, "stage3_fast", &text)?);
+    // The Fast head and the baseline without a world model (the same Fast DiT from random
+    // weights, no guidance: state, current observation and instruction only, on the same action
+    // data for the wall time the world model's stages I–III and its Fast head took), trained in
+    // segments: after each but the last, `curve` evaluates both (the learning curve).
+    let points = curve_points(opts);
+    let noise = opts.state_noise.unwrap_or(STATE_NOISE);
+    for (k, f) in points.iter().enumerate() {
+        let steps = ((sf as f64 * f).round() as u64).max(1);
+        let text = format!(
+            "[pipeline]\nname = \"demo-fast\"\n\n{models}\n{fast_models}\n[train]\nstage = \"fast\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"stage3_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
+            norm.display(),
+            opts.seed,
+        );
+        run(&mut stages, "stage3_fast", &text)?;
+        let wam_minutes = stages.minutes_of(&SLOW_FAST_STAGES[1..]);
+        let text = format!(
+            "# written by `zima demo`: the no-world-model baseline\n[pipeline]\nname = \"demo-baseline\"\n\n{models}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n\n[train]\nstage = \"fast\"\nsteps = {}\nmax_minutes = {:.4}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"baseline_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
+            opts.seed,
+            // the budget ends it: without Slow rollouts a step is cheaper
+            sf * 20,
+            wam_minutes.max(0.05),
+            norm.display(),
+            opts.seed,
+        );
+        run(&mut stages, "baseline_fast", &text)?;
+        if k + 1 < points.len() {
+            curve(&stages)?;
+        }
+    }
     // SPEC §6, sequential: the Slow distilled 8 → 2 first …
     let text = format!(
         "[pipeline]\nname = \"demo-dmd-slow\"\n\n{models}\n{}\n[train]\nstage = \"distill_slow\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_slow\"\nstats = \"{}\"\nseed = {}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
@@ -301,7 +435,7 @@ fn train_stages(
         opts.seed,
         quoted(robot)
     );
-    reports.push(run_stage_file(registry, run_dir, "dmd_slow", &text)?);
+    run(&mut stages, "dmd_slow", &text)?;
     // … then frozen, supplying the per-step guidance of its 2-step rollout to the Fast DMD
     let fast_ck = run_dir.join("stage3_fast/fast.safetensors");
     let dmd_models = format!(
@@ -315,8 +449,8 @@ fn train_stages(
         opts.seed,
         quoted(robot)
     );
-    reports.push(run_stage_file(registry, run_dir, "dmd_fast", &text)?);
-    Ok(json!(reports))
+    run(&mut stages, "dmd_fast", &text)?;
+    Ok(stages)
 }
 
 fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -> anyhow::Result<serde_json::Value> {
@@ -325,105 +459,228 @@ fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -
     let t0 = std::time::Instant::now();
     let r = crate::cli::train::train(registry, &path, true).with_context(|| format!("stage {name} ({})", path.display()))?;
     crate::say!(
-        "  {name}: {} steps (resumed from {}), loss {:.4} → {:.4}, {:.1} samples/s, {:.1} s → {}",
+        "  {name}: {} steps (resumed from {}{}), loss {:.4} → {:.4}, {:.1} samples/s, {:.1} s ({:.1} s of training in all) → {}",
         r.steps,
         r.resumed_from,
+        if r.budget_reached { "; ended on its time budget" } else { "" },
         r.first_loss,
         r.last_loss,
         r.samples_per_s,
         t0.elapsed().as_secs_f64(),
+        r.train_seconds,
         r.model
     );
     Ok(serde_json::to_value(&r)?)
 }
 
-/// Closed-loop success of every policy variant on the seen and unseen splits (the smoke: the
-/// training tasks on their `n_seeds` training scenes, and the first unseen task), with the
-/// smoke's learning check.
-#[allow(clippy::too_many_arguments)]
-fn evaluate(
-    registry: &Registry,
-    opts: &DemoOptions,
-    embodiment: &str,
-    run_dir: &Path,
-    norm: &Path,
-    emb: &dyn Embodiment,
-    trained: &[zima_sim_tabletop::tasks::TaskSpec],
-    n_seeds: u64,
-) -> anyhow::Result<serde_json::Value> {
-    use crate::closed_loop::{evaluate as eval_split, EpisodeSettings, RandomPolicy};
-    use crate::executor::{ExecutorConfig, FastBranch, SlowBranch};
-    use crate::policy::{PipelinePolicy, SlowOnly};
-    use std::sync::Arc;
-    let pick = |all: Vec<zima_sim_tabletop::tasks::TaskSpec>, n: usize| -> Vec<_> {
-        if opts.tasks.is_some() {
-            return all.into_iter().filter(|t| opts.keeps(&t.name)).collect();
-        }
-        let mut kinds = std::collections::BTreeSet::new();
-        let mut out: Vec<_> = all.iter().filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string())).cloned().collect();
-        out.truncate(n);
-        if !opts.smoke {
-            return all;
-        }
-        out
-    };
-    let seen = if opts.smoke { trained.to_vec() } else { pick(zima_sim_tabletop::tasks::seen(), 2) };
-    let unseen = pick(zima_sim_tabletop::tasks::unseen(), 1);
-    // the smoke's seen split is its training scenes; every other split has new scenes
-    let (seen_seed, seen_episodes) = if opts.smoke { (opts.seed, n_seeds as usize) } else { (opts.seed + 1000, opts.episodes.max(1)) };
-    let settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, replan_ticks: REPLAN_TICKS, seed: opts.seed },
+/// What the evaluation of a run needs: the registry, the options, the robot (its config
+/// section and the built embodiment), the run folder and the normaliser.
+struct RunCtx<'a> {
+    registry: &'a Registry,
+    opts: &'a DemoOptions,
+    embodiment: &'a str,
+    emb: &'a dyn Embodiment,
+    run_dir: &'a Path,
+    norm: &'a Path,
+}
+
+/// Writes the policy configs of the run folder (`policy_<name>.toml`) and builds them.
+struct PolicyMaker<'a> {
+    registry: &'a Registry,
+    opts: &'a DemoOptions,
+    run_dir: &'a Path,
+    norm: &'a Path,
+    models: String,
+    view: [usize; 2],
+}
+
+impl<'a> PolicyMaker<'a> {
+    fn new(c: &RunCtx<'a>) -> anyhow::Result<Self> {
+        Ok(Self {
+            registry: c.registry,
+            opts: c.opts,
+            run_dir: c.run_dir,
+            norm: c.norm,
+            models: models(c.embodiment, Some(&tokenizer_path(c.run_dir)), c.opts)?,
+            view: view_size(c.opts.preset())?,
+        })
+    }
+
+    /// The policy `name`: the Slow at `slow` (`None`: no world model, the head acts without
+    /// guidance) and the Fast head at `fast`, sampled in `steps` steps.
+    fn make(&self, name: &str, slow: Option<&Path>, fast: &Path, steps: usize) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
+        let [vh, vw] = self.view;
+        let world_model = match slow {
+            Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n", p.display()),
+            None => "# no [world_model]: the head acts without guidance\n".to_string(),
+        };
+        let text = format!(
+            "[pipeline]\nname = \"demo-{name}\"\n\n{}\n{world_model}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [{vh}, {vw}]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n# a new chunk every {REPLAN_TICKS} ticks (each executes about half of its 17)\nreplan_ticks = {REPLAN_TICKS}\n",
+            self.models,
+            fast.display(),
+            self.norm.display(),
+            self.opts.seed
+        );
+        let path = self.run_dir.join(format!("policy_{name}.toml"));
+        std::fs::write(&path, text)?;
+        Ok(std::sync::Arc::new(crate::policy::PipelinePolicy::from_config(self.registry, &path)?))
+    }
+
+    /// The post-trained Slow with the Fast head (8 steps).
+    fn slow_fast(&self) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
+        self.make("slow_fast", Some(&self.run_dir.join("stage3_post/slow.safetensors")), &self.run_dir.join("stage3_fast/fast.safetensors"), 8)
+    }
+
+    /// The no-world-model baseline (8 steps).
+    fn baseline(&self) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
+        self.make("baseline", None, &self.run_dir.join("baseline_fast/fast.safetensors"), 8)
+    }
+}
+
+/// The fractions of the Fast head's steps (and of the world model's training time, for the
+/// baseline) at which the learning curve is measured; the last is the whole run.
+fn curve_points(opts: &DemoOptions) -> Vec<f64> {
+    let n = if opts.smoke { 1 } else { CURVE_POINTS };
+    (1..=n).map(|k| k as f64 / n as f64).collect()
+}
+
+/// Points of the learning curve of the full run (the last one is the final evaluation).
+pub const CURVE_POINTS: usize = 3;
+
+/// Episodes per seen task at an intermediate point of the learning curve.
+pub const CURVE_EPISODES: usize = 3;
+
+/// The settings of the demo's closed-loop episodes.
+fn episode_settings(opts: &DemoOptions) -> crate::closed_loop::EpisodeSettings {
+    crate::closed_loop::EpisodeSettings {
+        executor: crate::executor::ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, replan_ticks: REPLAN_TICKS, seed: opts.seed },
         max_steps: opts.smoke.then_some(60),
         wall_limit_s: 120.0,
-        record: Some(run_dir.join("eval_rollouts.mcap")),
+        workers: opts.eval_workers.max(1),
         ..Default::default()
+    }
+}
+
+/// One intermediate point of the learning curve: Slow + Fast and the baseline as trained so
+/// far, [`CURVE_EPISODES`] new scenes per seen task each.
+fn curve_point(c: &RunCtx<'_>, tasks: &[zima_sim_tabletop::tasks::TaskSpec], stages: &Stages) -> anyhow::Result<serde_json::Value> {
+    let (opts, emb) = (c.opts, c.emb);
+    let maker = PolicyMaker::new(c)?;
+    let settings = episode_settings(opts);
+    let (dual, base) = (maker.slow_fast()?, maker.baseline()?);
+    let slow: std::sync::Arc<dyn crate::executor::SlowBranch> = dual.clone();
+    let sf = crate::closed_loop::evaluate(emb, Some(slow), dual, tasks, CURVE_EPISODES, opts.seed + 1000, &settings, |_| {})?;
+    let bl = crate::closed_loop::evaluate(emb, None, base, tasks, CURVE_EPISODES, opts.seed + 1000, &settings, |_| {})?;
+    let point = json!({
+        "slow_fast": {"train_minutes": stages.minutes_of(&SLOW_FAST_STAGES), "seen": sf.task_macro_success, "ci95": sf.ci95, "episodes": sf.episodes},
+        "baseline": {"train_minutes": stages.minutes_of(&BASELINE_STAGES), "seen": bl.task_macro_success, "ci95": bl.ci95, "episodes": bl.episodes},
+    });
+    crate::say!(
+        "  learning curve: Slow + Fast {:.2} after {:.1} min, baseline {:.2} after {:.1} min (seen, {} episodes each)",
+        sf.task_macro_success,
+        point["slow_fast"]["train_minutes"].as_f64().unwrap_or(0.0),
+        bl.task_macro_success,
+        point["baseline"]["train_minutes"].as_f64().unwrap_or(0.0),
+        sf.episodes
+    );
+    Ok(point)
+}
+
+/// The learning curve's PNG (`learning_curve.png`: seen success against training minutes).
+fn plot_curve(path: &Path, points: &[serde_json::Value]) -> anyhow::Result<()> {
+    let series = |k: &str| -> Vec<(f64, f64)> {
+        points.iter().filter_map(|p| Some((p[k]["train_minutes"].as_f64()?, p[k]["seen"].as_f64()?))).collect()
     };
-    let slow_ck = run_dir.join("stage3_post/slow.safetensors");
-    let models = models(embodiment, Some(&tokenizer_path(run_dir)));
-    let [vh, vw] = view_size()?;
-    let policy_config = |name: &str, slow: &Path, fast: &Path, steps: usize| -> anyhow::Result<Arc<PipelinePolicy>> {
-        let text = format!(
-            "[pipeline]\nname = \"demo-{name}\"\n\n{models}\n[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [{vh}, {vw}]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n# a new chunk every {REPLAN_TICKS} ticks (each executes about half of its 17)\nreplan_ticks = {REPLAN_TICKS}\n",
-            slow.display(),
-            fast.display(),
-            norm.display(),
-            opts.seed
-        );
-        let path = run_dir.join(format!("policy_{name}.toml"));
-        std::fs::write(&path, text)?;
-        Ok(Arc::new(PipelinePolicy::from_config(registry, &path)?))
+    let (a, b) = (series("slow_fast"), series("baseline"));
+    zima_train::run::plot_xy(
+        path,
+        &[("Slow + Fast", &a), ("no world model", &b)],
+        "seen tasks, new scenes: task-macro success",
+        zima_train::run::XyAxes { x_label: "training minutes", y_range: Some((0.0, 1.0)) },
+    )?;
+    Ok(())
+}
+
+/// Closed-loop success of every policy variant and baseline on the three splits — `seen` (the
+/// trained tasks on new scenes; the smoke: on its training scenes), `video_only` (tasks the
+/// training saw as video only) and `unseen` (no data at all) — with the scripted expert on the
+/// same scenes, and the smoke's learning check.
+fn evaluate(
+    c: &RunCtx<'_>,
+    trained: &[zima_sim_tabletop::tasks::TaskSpec],
+    video_tasks: &[zima_sim_tabletop::tasks::TaskSpec],
+    n_seeds: u64,
+    stages: &Stages,
+) -> anyhow::Result<serde_json::Value> {
+    let (opts, emb, run_dir) = (c.opts, c.emb, c.run_dir);
+    use crate::closed_loop::{evaluate as eval_split, evaluate_expert, EpisodeSettings, RandomPolicy};
+    use crate::executor::{FastBranch, SlowBranch};
+    use crate::policy::SlowOnly;
+    use std::sync::Arc;
+    let unseen: Vec<_> = match (&opts.tasks, opts.smoke) {
+        (Some(_), _) => zima_sim_tabletop::tasks::unseen().into_iter().filter(|t| opts.keeps(&t.name)).collect(),
+        (None, true) => zima_sim_tabletop::tasks::unseen().into_iter().take(1).collect(),
+        (None, false) => zima_sim_tabletop::tasks::unseen(),
     };
-    let dual = policy_config("slow_fast", &slow_ck, &run_dir.join("stage3_fast/fast.safetensors"), 8)?;
+    // (seed, episodes) per split: the smoke's seen split is its training scenes; every other
+    // split has new scenes (seeds 1000+, never recorded)
+    let new_scenes = (opts.seed + 1000, opts.episodes.max(1));
+    let (seen_scenes, other_scenes) = if opts.smoke { ((opts.seed, n_seeds as usize), (opts.seed + 1000, 1)) } else { (new_scenes, new_scenes) };
+    let splits: [(&str, &[zima_sim_tabletop::tasks::TaskSpec], (u64, usize)); 3] =
+        [("seen", trained, seen_scenes), ("video_only", video_tasks, other_scenes), ("unseen", &unseen, other_scenes)];
+    let settings = episode_settings(opts);
+    let maker = PolicyMaker::new(c)?;
+    let dual = maker.slow_fast()?;
     // the distilled policy: the distilled Slow (2 steps) and the Fast head distilled on its guidance
-    let distilled = policy_config("distilled", &run_dir.join("dmd_slow/slow.safetensors"), &run_dir.join("dmd_fast/fast.safetensors"), 2)?;
+    let distilled = maker.make("distilled", Some(&run_dir.join("dmd_slow/slow.safetensors")), &run_dir.join("dmd_fast/fast.safetensors"), 2)?;
+    let baseline = maker.baseline()?;
     let horizon = dual.parts().action_head.as_ref().map(|h| h.horizon()).unwrap_or(8);
-    type Variant = (&'static str, Option<Arc<dyn SlowBranch>>, Arc<dyn FastBranch>);
+    type Variant = (&'static str, Option<Arc<dyn SlowBranch>>, Arc<dyn FastBranch>, f64);
     let variants: Vec<Variant> = vec![
-        ("slow_only", None, Arc::new(SlowOnly(dual.clone()))),
-        ("slow_fast", Some(dual.clone()), dual.clone()),
-        ("distilled", Some(distilled.clone()), distilled.clone()),
-        ("random", None, Arc::new(RandomPolicy::new(emb, horizon, opts.seed))),
+        ("slow_only", None, Arc::new(SlowOnly(dual.clone())), stages.minutes_of(&SLOW_ONLY_STAGES)),
+        ("slow_fast", Some(dual.clone()), dual.clone(), stages.minutes_of(&SLOW_FAST_STAGES)),
+        ("distilled", Some(distilled.clone()), distilled.clone(), stages.minutes_of(&DISTILLED_STAGES)),
+        ("baseline", None, baseline.clone(), stages.minutes_of(&BASELINE_STAGES)),
+        ("random", None, Arc::new(RandomPolicy::new(emb, horizon, opts.seed)), 0.0),
     ];
+    let t_eval = std::time::Instant::now();
     let mut results = serde_json::Map::new();
-    // the per-episode rollouts go to one MCAP per variant and split
-    for (name, slow, fast) in variants {
+    let report = |name: &str, split: &str, r: &crate::closed_loop::SplitResult, secs: f64| {
+        crate::say!(
+            "  eval {name:<10} {split:<10}: task-macro success {:.2} [{:.2}, {:.2}] over {} tasks ({} of {} episodes), mean goal distance {:.3} m ({:.0} Hz control, Fast p50 {:.1} ms, {} held ticks, {:.0} s)",
+            r.task_macro_success,
+            r.ci95[0],
+            r.ci95[1],
+            r.tasks.len(),
+            r.successes,
+            r.episodes,
+            r.mean_goal_distance_m,
+            r.control_hz,
+            r.fast_p50_ms,
+            r.held_ticks,
+            secs
+        );
+    };
+    // the scripted expert on the same scenes, without the runtime
+    let mut expert = serde_json::Map::new();
+    for (split, tasks, (seed, episodes)) in &splits {
+        let t0 = std::time::Instant::now();
+        let r = evaluate_expert(tasks, *episodes, *seed, zima_sim_tabletop::SimConfig::default())?;
+        report("expert", split, &r, t0.elapsed().as_secs_f64());
+        expert.insert(split.to_string(), serde_json::to_value(&r)?);
+    }
+    results.insert("expert".into(), serde_json::Value::Object(expert));
+    // the first episode of every task goes to an MCAP per variant and split
+    for (name, slow, fast, minutes) in variants {
         let mut per = serde_json::Map::new();
-        for (split, tasks) in [("seen", &seen), ("unseen", &unseen)] {
+        for (split, tasks, (seed, episodes)) in &splits {
             let s = EpisodeSettings { record: Some(run_dir.join(format!("eval_{name}_{split}.mcap"))), ..settings.clone() };
             let t0 = std::time::Instant::now();
-            let (seed, episodes) = if split == "seen" { (seen_seed, seen_episodes) } else { (opts.seed + 1000, opts.episodes.max(1)) };
-            let r = eval_split(emb, slow.clone(), fast.clone(), tasks, episodes, seed, &s, |_| {})?;
-            crate::say!(
-                "  eval {name:<10} {split:<6}: task-macro success {:.2} over {} tasks, mean goal distance {:.3} m ({:.0} Hz control, Fast p50 {:.1} ms, {:.0} s)",
-                r.task_macro_success,
-                r.tasks.len(),
-                r.mean_goal_distance_m,
-                r.control_hz,
-                r.fast_p50_ms,
-                t0.elapsed().as_secs_f64()
-            );
+            let r = eval_split(emb, slow.clone(), fast.clone(), tasks, *episodes, *seed, &s, |_| {})?;
+            report(name, split, &r, t0.elapsed().as_secs_f64());
             per.insert(split.to_string(), serde_json::to_value(&r)?);
         }
+        per.insert("train_minutes".into(), json!(minutes));
         results.insert(name.to_string(), serde_json::Value::Object(per));
     }
     let take = |v: &str, s: &str| results.get(v).and_then(|x| x.get(s)).cloned().unwrap_or(serde_json::Value::Null);
@@ -431,38 +688,32 @@ fn evaluate(
     let check = learning_check(&take("slow_fast", "seen"), &take("random", "seen"));
     if opts.smoke {
         crate::say!(
-            "  learning check (Slow + Fast against random on the training scenes): {} successes against {}, mean goal distance {:.3} m against {:.3} m (from {:.3} m) → {}",
+            "  learning check (Slow + Fast against random on the training scenes): {} successes against {} → {}",
             check["successes"],
             check["random_successes"],
-            check["goal_distance_m"].as_f64().unwrap_or(f64::NAN),
-            check["random_goal_distance_m"].as_f64().unwrap_or(f64::NAN),
-            check["start_goal_distance_m"].as_f64().unwrap_or(f64::NAN),
             if check["passed"] == true { "passed" } else { "FAILED" }
         );
     }
     Ok(json!({
         "learning_check": check,
         "seen": take("distilled", "seen"),
+        "video_only": take("distilled", "video_only"),
         "unseen": take("distilled", "unseen"),
-        "random": {"seen": take("random", "seen"), "unseen": take("random", "unseen")},
+        "random": {"seen": take("random", "seen"), "video_only": take("random", "video_only"), "unseen": take("random", "unseen")},
         "control_hz": control,
+        "train_minutes": stages.minutes.values().sum::<f64>(),
+        "eval_minutes": t_eval.elapsed().as_secs_f64() / 60.0,
         "variants": results,
     }))
 }
 
-/// Whether a policy's split result beats a random policy's: more successes, or as many, a
-/// smaller mean goal distance at the end of the episodes than random's, and at most three
-/// quarters of the distance the episodes started at (the policy went towards the goals, where
-/// a random walk drifts away).
+/// Whether a policy's split result beats a random policy's: strictly more successes (a
+/// smaller goal distance alone does not count).
 fn learning_check(policy: &serde_json::Value, random: &serde_json::Value) -> serde_json::Value {
-    let wins = |v: &serde_json::Value| -> u64 {
-        v["tasks"].as_object().map(|t| t.values().filter_map(|c| c[0].as_u64()).sum()).unwrap_or(0)
-    };
+    let wins = |v: &serde_json::Value| -> u64 { v["successes"].as_u64().unwrap_or(0) };
     let dist = |v: &serde_json::Value| v["mean_goal_distance_m"].as_f64().unwrap_or(f64::INFINITY);
-    let (w, rw, d, rd) = (wins(policy), wins(random), dist(policy), dist(random));
-    let d0 = policy["mean_start_goal_distance_m"].as_f64().unwrap_or(0.0);
-    let passed = w > rw || (w == rw && d < rd && d <= 0.75 * d0);
-    json!({"policy": "slow_fast", "successes": w, "random_successes": rw, "goal_distance_m": d, "random_goal_distance_m": rd, "start_goal_distance_m": d0, "passed": passed})
+    let (w, rw) = (wins(policy), wins(random));
+    json!({"policy": "slow_fast", "successes": w, "random_successes": rw, "goal_distance_m": dist(policy), "random_goal_distance_m": dist(random), "start_goal_distance_m": policy["mean_start_goal_distance_m"], "passed": w > rw})
 }
 
 fn path_str(p: &Path) -> String {

@@ -1,5 +1,6 @@
-//! `zima eval`: closed-loop success of a policy config on the simulator's seen and unseen
-//! splits, with the random baseline, through the asynchronous runtime (safety projection on).
+//! `zima eval`: closed-loop success of a policy config on the simulator's seen, video-only and
+//! unseen splits, with the random policy and the scripted expert on the same scenes, through the
+//! asynchronous runtime (safety projection on).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -7,52 +8,85 @@ use std::sync::Arc;
 use serde_json::json;
 use zima_core::plugin::Registry;
 
-use crate::closed_loop::{evaluate, EpisodeSettings, RandomPolicy};
+use crate::closed_loop::{evaluate, evaluate_expert, EpisodeSettings, RandomPolicy, SplitResult};
 use crate::executor::{ExecutorConfig, FastBranch, SlowBranch};
 use crate::policy::PipelinePolicy;
 
-/// Evaluates `config` (`episodes` per task from scene seed `seed`); `only` filters task names,
-/// `max_steps` overrides the tasks' episode lengths.
-pub fn eval(
-    registry: &Registry,
-    config: &Path,
-    episodes: usize,
-    seed: u64,
-    control_hz: f64,
-    only: Option<&str>,
-    max_steps: Option<usize>,
-) -> anyhow::Result<serde_json::Value> {
+/// Options of `zima eval`.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Episodes per task (scene seeds `seed..seed + episodes`).
+    pub episodes: usize,
+    /// Episodes run at once.
+    pub workers: usize,
+    /// First scene seed.
+    pub seed: u64,
+    /// Control rate (Hz).
+    pub control_hz: f64,
+    /// Only tasks whose name starts with this (split prefixes included: `unseen/`, `video/`).
+    pub only: Option<String>,
+    /// Episode length override (simulator steps).
+    pub max_steps: Option<usize>,
+}
+
+/// Evaluates `config`; a config without `[world_model]` runs its head without guidance.
+pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::Result<serde_json::Value> {
     let policy = Arc::new(PipelinePolicy::from_config(registry, config)?);
+    let lineage = super::train::lineage(&zima_core::config::PipelineConfig::from_file(config)?);
     let emb = policy.parts().embodiment.as_deref().ok_or_else(|| anyhow::anyhow!("no embodiment"))?;
-    let keep = |t: &zima_sim_tabletop::tasks::TaskSpec| only.map(|p| t.name.starts_with(p)).unwrap_or(true);
-    let seen: Vec<_> = zima_sim_tabletop::tasks::seen().into_iter().filter(keep).collect();
-    let unseen: Vec<_> = zima_sim_tabletop::tasks::unseen().into_iter().filter(keep).collect();
+    let keep = |t: &zima_sim_tabletop::tasks::TaskSpec| opts.only.as_deref().map(|p| t.name.starts_with(p)).unwrap_or(true);
+    let splits = [
+        ("seen", zima_sim_tabletop::tasks::seen()),
+        ("video_only", zima_sim_tabletop::tasks::video_only()),
+        ("unseen", zima_sim_tabletop::tasks::unseen()),
+    ]
+    .map(|(n, ts)| (n, ts.into_iter().filter(keep).collect::<Vec<_>>()));
     let settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz, slow_hz: 4.0, prefix_steps: 2, replan_ticks: policy.settings().replan_ticks, seed: policy.settings().seed },
-        max_steps,
+        executor: ExecutorConfig { control_hz: opts.control_hz, slow_hz: 4.0, prefix_steps: 2, replan_ticks: policy.settings().replan_ticks, seed: policy.settings().seed },
+        max_steps: opts.max_steps,
+        workers: opts.workers.max(1),
         ..Default::default()
     };
-    let slow: Arc<dyn SlowBranch> = policy.clone();
+    let slow: Option<Arc<dyn SlowBranch>> = match policy.parts().world_model {
+        Some(_) => Some(policy.clone()),
+        None => None,
+    };
     let fast: Arc<dyn FastBranch> = policy.clone();
-    let random: Arc<dyn FastBranch> = Arc::new(RandomPolicy::new(emb, FastBranch::horizon(policy.as_ref()), seed));
-    let n = episodes.max(1);
+    let random: Arc<dyn FastBranch> = Arc::new(RandomPolicy::new(emb, FastBranch::horizon(policy.as_ref()), opts.seed));
+    let n = opts.episodes.max(1);
     let run = |s: Option<Arc<dyn SlowBranch>>, f: Arc<dyn FastBranch>, tasks: &[zima_sim_tabletop::tasks::TaskSpec]| {
-        evaluate(emb, s, f, tasks, n, seed, &settings, |r| {
+        evaluate(emb, s, f, tasks, n, opts.seed, &settings, |r| {
             crate::say!("  {} seed {}: success {} in {} steps, {:.3} m from the goal (from {:.3} m)", r.task, r.seed, r.success, r.steps, r.goal_distance, r.start_goal_distance);
         })
     };
-    let s = run(Some(slow.clone()), fast.clone(), &seen)?;
-    let u = run(Some(slow), fast, &unseen)?;
-    let rs = run(None, random.clone(), &seen)?;
-    let ru = run(None, random, &unseen)?;
-    Ok(json!({
-        "seen": {"task_macro_success": s.task_macro_success, "tasks": s.tasks},
-        "unseen": {"task_macro_success": u.task_macro_success, "tasks": u.tasks},
-        "random": {
-            "seen": {"task_macro_success": rs.task_macro_success, "tasks": rs.tasks},
-            "unseen": {"task_macro_success": ru.task_macro_success, "tasks": ru.tasks},
-        },
-        "control_hz": s.control_hz,
-        "fast_p50_ms": s.fast_p50_ms,
-    }))
+    let (mut out, mut rand, mut expert) = (serde_json::Map::new(), serde_json::Map::new(), serde_json::Map::new());
+    let mut first: Option<SplitResult> = None;
+    for (name, tasks) in &splits {
+        let p = run(slow.clone(), fast.clone(), tasks)?;
+        let r = run(None, random.clone(), tasks)?;
+        let e = evaluate_expert(tasks, n, opts.seed, settings.sim)?;
+        crate::say!(
+            "  {name}: policy {:.2} [{:.2}, {:.2}], random {:.2}, expert {:.2} over {} episodes",
+            p.task_macro_success,
+            p.ci95[0],
+            p.ci95[1],
+            r.task_macro_success,
+            e.task_macro_success,
+            p.episodes
+        );
+        first.get_or_insert_with(|| p.clone());
+        out.insert(name.to_string(), serde_json::to_value(&p)?);
+        rand.insert(name.to_string(), serde_json::to_value(&r)?);
+        expert.insert(name.to_string(), serde_json::to_value(&e)?);
+    }
+    let first = first.unwrap_or_default();
+    out.insert("random".into(), serde_json::Value::Object(rand));
+    out.insert("expert".into(), serde_json::Value::Object(expert));
+    out.insert("control_hz".into(), json!(first.control_hz));
+    out.insert("fast_p50_ms".into(), json!(first.fast_p50_ms));
+    // the training wall time behind the policy's checkpoints (null when no `zima train` run
+    // folder recorded it)
+    let minutes = (!lineage.is_empty()).then(|| lineage.values().sum::<f64>() / 60.0);
+    out.insert("train_minutes".into(), json!(minutes));
+    Ok(serde_json::Value::Object(out))
 }

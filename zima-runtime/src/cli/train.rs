@@ -17,14 +17,19 @@ use zima_train::train::{run_stage, Stage, StageInputs, StageSummary, TrainSectio
 
 /// Runs the stage the config describes; `progress` shows a progress bar on a terminal.
 pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
-    run(registry, config, progress, |_| Ok(()))
+    train_budgeted(registry, config, progress, None)
+}
+
+/// [`train`] with `max_minutes` (when given) in place of the config's `[train] max_minutes`.
+pub fn train_budgeted(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f64>) -> anyhow::Result<StageSummary> {
+    run(registry, config, progress, max_minutes, |_| Ok(()))
 }
 
 /// `zima distill`: [`train`] for a config whose stage is `distill_slow` or `distill_fast`
 /// (SPEC §6: the Slow first, then the Fast head reading the distilled Slow's per-step
 /// guidance); any other stage is an error naming it.
 pub fn distill(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
-    run(registry, config, progress, |stage| {
+    run(registry, config, progress, None, |stage| {
         anyhow::ensure!(
             matches!(stage, Stage::DistillSlow | Stage::DistillFast),
             "{}: `zima distill` runs stage 'distill_slow' or 'distill_fast', but train.stage is '{}' (use `zima train` for it)",
@@ -36,10 +41,13 @@ pub fn distill(registry: &Registry, config: &Path, progress: bool) -> anyhow::Re
 }
 
 /// Loads the config, checks its stage with `allow`, runs it.
-fn run(registry: &Registry, config: &Path, progress: bool, allow: impl Fn(Stage) -> anyhow::Result<()>) -> anyhow::Result<StageSummary> {
+fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f64>, allow: impl Fn(Stage) -> anyhow::Result<()>) -> anyhow::Result<StageSummary> {
     let cfg = PipelineConfig::from_file(config)?;
     cfg.check_sections(&["train", "policy", "topics", "eval"])?;
-    let section: TrainSection = cfg.require("train", "what to train")?.parse()?;
+    let mut section: TrainSection = cfg.require("train", "what to train")?.parse()?;
+    if max_minutes.is_some() {
+        section.max_minutes = max_minutes;
+    }
     allow(section.stage)?;
     let ctx = BuildContext::default();
     let tokenizer = registry.build::<dyn Tokenizer>(&cfg.require("tokenizer", "images → latents")?, &ctx)?;
@@ -48,9 +56,10 @@ fn run(registry: &Registry, config: &Path, progress: bool, allow: impl Fn(Stage)
         Some(p) => Some(registry.build::<dyn Embodiment>(&p, &ctx)?),
         None => None,
     };
-    let slow = match section.stage.needs_slow() {
-        true => Some(zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?),
-        false => None,
+    // stage `fast` without a [world_model] trains the head without guidance (the baseline)
+    let slow = match (section.stage.needs_slow(), section.stage.uses_slow() && cfg.section("world_model").is_some()) {
+        (true, _) | (false, true) => Some(zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?),
+        (false, false) => None,
     };
     let fast = match section.stage.trains_fast() {
         true => Some(zima_models::plugin::build_fast_dit(&cfg.require("action_head", "the Fast DiT")?, &ctx)?),
@@ -117,5 +126,48 @@ fn run(registry: &Registry, config: &Path, progress: bool, allow: impl Fn(Stage)
         sampler,
         out: cfg.dir().join(&section.out),
     };
-    Ok(run_stage(&section, inputs, progress)?)
+    let out = inputs.out.clone();
+    let summary = run_stage(&section, inputs, progress)?;
+    // The training time behind the stage's model: its own, and that of every stage whose model
+    // it started from (each counted once: a union of run folders).
+    let mut lineage = lineage(&cfg);
+    lineage.insert(run_key(&out), summary.train_seconds);
+    let text = serde_json::json!({
+        "summary": summary,
+        "lineage_seconds": lineage,
+        "train_minutes_total": lineage.values().sum::<f64>() / 60.0,
+    });
+    let path = out.join(LINEAGE_FILE);
+    std::fs::write(&path, serde_json::to_string_pretty(&text)?).with_context(|| format!("writing {}", path.display()))?;
+    Ok(summary)
+}
+
+/// The file a stage writes into its run folder: its summary and the training seconds of every
+/// run folder behind its model (`lineage_seconds`, keyed by folder).
+pub const LINEAGE_FILE: &str = "training_time.json";
+
+fn run_key(dir: &Path) -> String {
+    std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf()).display().to_string()
+}
+
+/// The training seconds of every run folder behind the checkpoints a config names
+/// (`[tokenizer]`, `[world_model]` and `[action_head]` `checkpoint`s, the Fast head's
+/// `slow_checkpoint`), read from the [`LINEAGE_FILE`] next to each; checkpoints without one
+/// (not written by `zima train`) contribute nothing.
+pub fn lineage(cfg: &PipelineConfig) -> std::collections::BTreeMap<String, f64> {
+    let mut out = std::collections::BTreeMap::new();
+    for (section, key) in [("tokenizer", "checkpoint"), ("world_model", "checkpoint"), ("action_head", "checkpoint"), ("action_head", "slow_checkpoint")] {
+        let Some(p) = cfg.section(section).and_then(|s| s.opt::<String>(key).ok().flatten()) else { continue };
+        let Some(dir) = cfg.dir().join(p).parent().map(Path::to_path_buf) else { continue };
+        let Ok(text) = std::fs::read_to_string(dir.join(LINEAGE_FILE)) else { continue };
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
+        if let Some(m) = v["lineage_seconds"].as_object() {
+            for (k, s) in m {
+                if let Some(s) = s.as_f64() {
+                    out.insert(k.clone(), s);
+                }
+            }
+        }
+    }
+    out
 }

@@ -41,7 +41,7 @@ use std::path::{Path, PathBuf};
 
 pub use checkpoint::{Checkpoint, CheckpointRef, CheckpointScan, CHECKPOINT_FORMAT};
 pub use metrics::{read_metrics, series, MetricsLog};
-pub use plot::{plot_losses, plot_losses_sized, render_losses};
+pub use plot::{plot_losses, plot_losses_sized, plot_xy, render_losses, XyAxes};
 pub use progress::{Progress, ProgressMode, ProgressOptions};
 
 /// Everything that can go wrong in run management. Every variant names the file involved.

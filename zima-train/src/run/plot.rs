@@ -67,14 +67,7 @@ pub fn plot_losses_sized(
         path: path.to_path_buf(),
         msg,
     })?;
-    let mut png = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut png)
-        .write_image(img.as_raw(), width, height, image::ExtendedColorType::Rgb8)
-        .map_err(|source| RunError::Image {
-            path: path.to_path_buf(),
-            source,
-        })?;
-    zima_core::io::write_atomic(path, &png).map_err(io_err(path))
+    write_png(path, &img, width, height)
 }
 
 /// Render the plot of [`plot_losses`] in memory.
@@ -327,9 +320,50 @@ fn text_w(s: &str, scale: i64) -> i64 {
 
 const GLYPH_H: i64 = 7;
 
+/// Axes of a plot other than a loss curve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct XyAxes<'a> {
+    /// The x axis's label.
+    pub x_label: &'a str,
+    /// A fixed linear y range (`None`: the loss-plot rule of the [module docs](self)).
+    pub y_range: Option<(f64, f64)>,
+}
+
+const LOSS_AXES: XyAxes<'static> = XyAxes { x_label: "step", y_range: None };
+
+/// Write a PNG of `series` (`(name, [(x, y)])`) at [`DEFAULT_SIZE`] with the given axes (e.g.
+/// success rate against training minutes, y fixed to `[0, 1]`), atomically.
+pub fn plot_xy(path: impl AsRef<Path>, series: &[(&str, &[(f64, f64)])], title: &str, axes: XyAxes<'_>) -> Result<()> {
+    let path = path.as_ref();
+    let (width, height) = DEFAULT_SIZE;
+    let img = render_with(series, title, axes, width, height).map_err(|msg| RunError::Invalid { path: path.to_path_buf(), msg })?;
+    write_png(path, &img, width, height)
+}
+
+fn write_png(path: &Path, img: &RgbImage, width: u32, height: u32) -> Result<()> {
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut png)
+        .write_image(img.as_raw(), width, height, image::ExtendedColorType::Rgb8)
+        .map_err(|source| RunError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    zima_core::io::write_atomic(path, &png).map_err(io_err(path))
+}
+
 fn render(
     series: &[(&str, &[(f64, f64)])],
     title: &str,
+    width: u32,
+    height: u32,
+) -> std::result::Result<RgbImage, String> {
+    render_with(series, title, LOSS_AXES, width, height)
+}
+
+fn render_with(
+    series: &[(&str, &[(f64, f64)])],
+    title: &str,
+    axes: XyAxes<'_>,
     width: u32,
     height: u32,
 ) -> std::result::Result<RgbImage, String> {
@@ -372,10 +406,10 @@ fn render(
         (xmin, xmax, ymin, ymax) = (0.0, 1.0, 0.0, 1.0);
     }
     let xa = linear_axis(xmin, xmax, false, 6);
-    let ya = if ymin > 0.0 && ymax / ymin > 10.0 {
-        log_axis(ymin, ymax)
-    } else {
-        linear_axis(ymin, ymax, true, 5)
+    let ya = match axes.y_range {
+        Some((lo, hi)) if lo.is_finite() && hi.is_finite() && hi > lo => linear_axis(lo.min(ymin), hi.max(ymax), false, 5),
+        _ if ymin > 0.0 && ymax / ymin > 10.0 => log_axis(ymin, ymax),
+        _ => linear_axis(ymin, ymax, true, 5),
     };
 
     // Layout.
@@ -431,7 +465,7 @@ fn render(
         let lw = text_w(label, s);
         cv.text(label, left - tick - 2 * s - lw, y - GLYPH_H * s / 2, s, FG);
     }
-    let xl = "step";
+    let xl = axes.x_label;
     cv.text(
         xl,
         left + (right - left - text_w(xl, s)) / 2,

@@ -32,6 +32,10 @@ pub struct FastTrainConfig {
     pub max_prefix: usize,
     /// Denoising steps of the Slow rollout that supplies the guidance (one of its steps is drawn).
     pub guidance_steps: usize,
+    /// Standard deviation of Gaussian noise added to the normalised state the head reads (0: none).
+    /// Exact state values identify a training scene, so a head can replay it without looking;
+    /// noise makes the state a coarse cue and leaves the scene to the observation.
+    pub state_noise: f32,
     /// Seed of the per-step randomness.
     pub seed: u64,
 }
@@ -48,17 +52,20 @@ impl Default for FastTrainConfig {
             weight_decay: 0.01,
             max_prefix: 8,
             guidance_steps: 2,
+            state_noise: 0.0,
             seed: 0,
         }
     }
 }
 
-/// Trains a [`FastDit`] against a frozen Slow world model.
+/// Trains a [`FastDit`] against a frozen Slow world model, or without one.
 pub struct FastTrainer {
     /// The network being trained.
     pub fast: FastDit,
-    /// The frozen Slow branch (inference only; no gradient reaches it).
-    pub slow: SlowWorldModel,
+    /// The frozen Slow branch (inference only; no gradient reaches it). `None`: the head is
+    /// trained without guidance — the no-world-model baseline, which sees only the state, the
+    /// current observation and the instruction.
+    pub slow: Option<SlowWorldModel>,
     /// Its optimiser.
     pub opt: AdamW,
     /// Settings.
@@ -78,7 +85,8 @@ pub(crate) struct FastGroup {
     pub supervised: Tensor,
     pub prefix: Vec<usize>,
     pub masks: Vec<zima_core::slots::Mask>,
-    pub guidance: Vec<Guidance>,
+    /// Per sample, the Slow guidance (none without a Slow: every sample of a trainer alike).
+    pub guidance: Vec<Option<Guidance>>,
     pub valid: usize,
     pub b: usize,
     pub h: usize,
@@ -113,7 +121,12 @@ pub(crate) fn velocity(
             *v = 0.0;
         }
         ts.extend(t);
-        guides.push(FastGuidance::from_guidance(&grp.guidance[s], js[s])?);
+        if let Some(gd) = &grp.guidance[s] {
+            guides.push(FastGuidance::from_guidance(gd, js[s])?);
+        }
+    }
+    if !guides.is_empty() && guides.len() != b {
+        return Err(bad(0, "a group mixes samples with and without guidance"));
     }
     let inp = FastInputs {
         layout: &grp.layout,
@@ -123,8 +136,8 @@ pub(crate) fn velocity(
         timesteps: &ts,
         text: grp.text.clone(),
     };
-    let gd = stack_guidance(&guides)?;
-    Ok(dit.forward(g, &inp, Some(&gd))?)
+    let gd = if guides.is_empty() { None } else { Some(stack_guidance(&guides)?) };
+    Ok(dit.forward(g, &inp, gd.as_ref())?)
 }
 
 fn bad(index: usize, message: impl Into<String>) -> TrainError {
@@ -151,8 +164,9 @@ fn stack_guidance(parts: &[FastGuidance]) -> Result<FastGuidance, TrainError> {
 }
 
 impl FastTrainer {
-    /// A trainer for `fast` reading the guidance of `slow`; `threads` CPU threads.
-    pub fn new(fast: FastDit, slow: SlowWorldModel, cfg: FastTrainConfig, threads: usize) -> Self {
+    /// A trainer for `fast` reading the guidance of `slow` (`None`: no guidance); `threads` CPU
+    /// threads.
+    pub fn new(fast: FastDit, slow: Option<SlowWorldModel>, cfg: FastTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig {
             weight_decay: cfg.weight_decay,
             ..AdamWConfig::default()
@@ -166,10 +180,12 @@ impl FastTrainer {
         }
     }
 
-    /// The guidance of the frozen Slow for one sample (a rollout from its context).
-    pub fn guidance(&self, s: &FastSample, seed: u64) -> Result<Guidance, TrainError> {
+    /// The guidance of the frozen Slow for one sample (a rollout from its context); `None`
+    /// without a Slow.
+    pub fn guidance(&self, s: &FastSample, seed: u64) -> Result<Option<Guidance>, TrainError> {
+        let Some(slow) = &self.slow else { return Ok(None) };
         let sched = UniPcScheduler::new(self.cfg.shift).map_err(|e| bad(0, e.to_string()))?;
-        let out = self.slow.rollout(
+        let out = slow.rollout(
             &SlowRequest {
                 context: &s.slow_context,
                 view_mask: s.view_mask,
@@ -181,7 +197,7 @@ impl FastTrainer {
             },
             &sched,
         )?;
-        Ok((*out.guidance).clone())
+        Ok(Some((*out.guidance).clone()))
     }
 
     pub(crate) fn groups(&self, batch: &[FastSample]) -> Vec<Vec<usize>> {
@@ -229,7 +245,15 @@ impl FastTrainer {
                 return Err(bad(i, "non-finite input"));
             }
             geo.patchify(s.obs.data(), 1, 0..1, &mut obs)?;
-            vector_token(&s.state.values, s.state.mask, &mut state);
+            if self.cfg.state_noise > 0.0 {
+                let mut noisy = s.state.values.clone();
+                for d in s.state.mask.indices() {
+                    noisy[d] += self.cfg.state_noise * rng.normal() as f32;
+                }
+                vector_token(&noisy, s.state.mask, &mut state);
+            } else {
+                vector_token(&s.state.values, s.state.mask, &mut state);
+            }
             let p = rng.below((self.cfg.max_prefix.min(valid - 1) + 1) as u64) as usize;
             for k in 0..h {
                 for (d, x) in s.actions.step(k).iter().enumerate() {
@@ -287,7 +311,7 @@ impl FastTrainer {
         let js: Vec<usize> = grp
             .guidance
             .iter()
-            .map(|gd| rng.below(gd.steps.len().max(1) as u64) as usize)
+            .map(|gd| gd.as_ref().map_or(0, |gd| rng.below(gd.steps.len().max(1) as u64) as usize))
             .collect();
         let v = velocity(dit, g, grp, &x, &sigma, &js)?;
         let t = g.constant("target", Tensor::from_vec(target, &[b, h, A])?)?;

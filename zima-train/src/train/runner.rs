@@ -114,6 +114,13 @@ impl Stage {
 
     /// Whether the stage needs a `[world_model]` Slow DiT.
     pub fn needs_slow(self) -> bool {
+        !matches!(self, Stage::Tokenizer | Stage::Fast)
+    }
+
+    /// Whether the stage reads a `[world_model]` Slow DiT when the config has one: every stage
+    /// that needs one, and `fast`, whose head is trained without guidance (the no-world-model
+    /// baseline) when the config has none.
+    pub fn uses_slow(self) -> bool {
         self != Stage::Tokenizer
     }
 }
@@ -176,6 +183,12 @@ pub struct TrainSection {
     /// Stage `post` for a new embodiment: the learned native ↔ unified adapter (module docs).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adapter: Option<AdapterSection>,
+    /// A wall-time budget: the stage ends, with a checkpoint, once its optimiser loop has run
+    /// this many minutes over all its runs (a resumed run counts the time before), even short of
+    /// `steps`; a later run trains further only with a larger budget (or none). Which step the
+    /// budget ends at depends on the machine, so two runs need not stop at the same step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_minutes: Option<f64>,
 }
 
 /// `[train] adapter = { … }` (see the [module docs](self) for every key).
@@ -336,6 +349,10 @@ pub struct StageSummary {
     pub last_loss: f32,
     /// Training samples per second of this process.
     pub samples_per_s: f64,
+    /// Wall time of the stage's optimiser loop over all its runs (seconds).
+    pub train_seconds: f64,
+    /// Whether the stage ended on its `max_minutes` budget before `steps`.
+    pub budget_reached: bool,
     /// The model written at the end.
     pub model: String,
     /// The adapter written at the end (stage `post` with `adapter`).
@@ -642,9 +659,10 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         (None, true) => return Err(RunnerError::Config(format!("stage '{}' needs a [world_model] slow-dit", stage.name()))),
         (None, false) => None,
     };
-    let cfg = match &slow_dit {
-        Some(s) => s.config().clone(),
-        None => zima_models::config::Config::tiny(),
+    let cfg = match (&slow_dit, &inputs.fast) {
+        (Some(s), _) => s.config().clone(),
+        (None, Some(f)) => f.config().clone(),
+        (None, None) => zima_models::config::Config::tiny(),
     };
     let video_only = stage == Stage::Video;
     let mut slow_cfg = section.slow.clone();
@@ -691,7 +709,7 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
                 .fast
                 .clone()
                 .ok_or_else(|| RunnerError::Config(format!("stage '{}' needs an [action_head] fast-dit", stage.name())))?;
-            let frozen = SlowWorldModel::new("slow-dit", slow_of()?, 1);
+            let frozen = slow_dit.clone().map(|s| SlowWorldModel::new("slow-dit", s, 1));
             let tr = FastTrainer::new(fast, frozen, fast_cfg, section.threads);
             if stage == Stage::DistillFast {
                 section.dmd.validate()?;
@@ -705,8 +723,11 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     };
     // resume
     let mut start = 0u64;
+    // the training time as of the checkpoint resumed from
+    let mut prior_s = 0.0f64;
     if let Some(ck) = latest {
         start = ck.step;
+        prior_s = ck.extra.get("train_seconds").and_then(|v| v.as_f64()).unwrap_or(0.0);
         for (group, store, opt) in trainer.groups() {
             ck.load_group_into(group, store)?;
             if let Some(b) = ck.optimizer(group) {
@@ -753,7 +774,19 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         _ => None,
     };
     let fpb = section.clip.frames_per_chunk;
+    if let Some(m) = section.max_minutes {
+        if !(m.is_finite() && m > 0.0) {
+            return Err(RunnerError::Config(format!("train.max_minutes must be a positive number of minutes, got {m}")));
+        }
+    }
+    let budget_s = section.max_minutes.map(|m| m * 60.0);
+    // a budget already spent by the runs before ends the stage where they left it
+    let mut budget_reached = budget_s.is_some_and(|b| prior_s >= b) && start < section.steps;
+    let mut done_steps = start;
     for step in start..section.steps {
+        if budget_reached {
+            break;
+        }
         let mut clips = Vec::with_capacity(section.batch);
         for _ in 0..section.batch {
             clips.push(prefetch.next()?);
@@ -809,12 +842,16 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             metrics.log(step, &row)?;
         }
         let done = step + 1;
-        if done % section.checkpoint_every.max(1) == 0 || done == section.steps {
+        done_steps = done;
+        let trained_s = prior_s + t0.elapsed().as_secs_f64();
+        budget_reached = budget_s.is_some_and(|b| trained_s >= b) && done < section.steps;
+        if done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached {
             let mut ck = Checkpoint::new(done);
             ck.config = serde_json::to_value(&cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
             ck.normalizer = Some(inputs.normalizer.to_json());
+            ck.extra = serde_json::json!({ "train_seconds": trained_s, "budget_reached": budget_reached });
             if let Trainer::Adapted(t) = &trainer {
-                ck.extra = serde_json::json!({ "adapter": t.adapter.config() });
+                ck.extra["adapter"] = serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
             }
             for (group, store, opt) in trainer.groups() {
                 ck.add_store(group, store);
@@ -841,14 +878,17 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         }
         _ => (None, None, None),
     };
-    let done = section.steps.saturating_sub(start);
+    let done = done_steps.saturating_sub(start);
+    let this_run_s = t0.elapsed().as_secs_f64();
     Ok(StageSummary {
         stage: stage.name().to_string(),
-        steps: section.steps,
+        steps: done_steps,
         resumed_from: start,
         first_loss: first,
         last_loss: last,
-        samples_per_s: (done as usize * section.batch) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        samples_per_s: (done as usize * section.batch) as f64 / this_run_s.max(1e-9),
+        train_seconds: if done > 0 { prior_s + this_run_s } else { prior_s },
+        budget_reached,
         model: model.display().to_string(),
         adapter,
         native_before,
