@@ -14,7 +14,7 @@
 //!   (`stage*.toml`) and run by the same code, so it can be re-run or edited by hand; a stage
 //!   resumes from its last checkpoint, a finished stage is skipped. The Fast head and the
 //!   baseline (the same Fast DiT from random weights, no guidance, trained for the wall time
-//!   of the world model's stages) train in [`CURVE_POINTS`] segments, each but the last
+//!   of the world model's stages) train in [`CURVE_POINTS`] segments, each but the last (unless a resumed run is past it)
 //!   followed by a short evaluation: the learning curve (`learning_curve.png`);
 //! * **eval** — per-task success with 95% Wilson intervals on the `seen`, `video_only` and
 //!   `unseen` splits for Slow only, Slow + Fast (8 steps), the distilled policy (2 steps), the
@@ -412,6 +412,8 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
             opts.seed,
         );
         run(&mut stages, "stage3_fast", &text)?;
+        // a run resumed past this segment has no model of it left to evaluate
+        let past = stages.reports.last().and_then(|r| r["resumed_from"].as_u64()).is_some_and(|r| r > steps);
         let wam_minutes = stages.minutes_of(&SLOW_FAST_STAGES[1..]);
         let text = format!(
             "# written by `zima demo`: the no-world-model baseline\n[pipeline]\nname = \"demo-baseline\"\n\n{models}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n\n[train]\nstage = \"fast\"\nsteps = {}\nmax_minutes = {:.4}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"baseline_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
@@ -423,7 +425,7 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
             opts.seed,
         );
         run(&mut stages, "baseline_fast", &text)?;
-        if k + 1 < points.len() {
+        if k + 1 < points.len() && !past {
             curve(&stages)?;
         }
     }
