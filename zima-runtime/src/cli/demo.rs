@@ -14,8 +14,9 @@
 //!   (`stage*.toml`) and run by the same code, so it can be re-run or edited by hand; a stage
 //!   resumes from its last checkpoint, a finished stage is skipped. The Fast head and the
 //!   baseline (the same Fast DiT from random weights, no guidance, trained for the wall time
-//!   of the world model's stages) train in [`CURVE_POINTS`] segments, each but the last (unless a resumed run is past it)
-//!   followed by a short evaluation: the learning curve (`learning_curve.png`);
+//!   of the world model's stages) train in [`CURVE_POINTS`] segments, each but the last
+//!   followed by a short evaluation (skipped when a resumed run is past it): the learning
+//!   curve (`learning_curve.png`);
 //! * **eval** — per-task success with 95% Wilson intervals on the `seen`, `video_only` and
 //!   `unseen` splits for Slow only, Slow + Fast (8 steps), the distilled policy (2 steps), the
 //!   baseline and a random policy, with the scripted expert on the same scenes.
