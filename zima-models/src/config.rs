@@ -60,7 +60,7 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 7] = ["tiny", "mini", "mini-px", "mini-px64", "base", "small", "paper"];
+pub const PRESETS: [&str; 8] = ["tiny", "mini", "mini-px", "mini-px8", "mini-px64", "base", "small", "paper"];
 
 /// Configuration errors, naming the key and what was expected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -76,7 +76,7 @@ pub enum ConfigError {
         got: String,
     },
     /// Not one of [`PRESETS`].
-    #[error("unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px64, base, small, paper)")]
+    #[error("unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px8, mini-px64, base, small, paper)")]
     UnknownPreset(String),
     /// The JSON text did not parse into a [`Config`].
     #[error("config JSON: {0}")]
@@ -289,6 +289,41 @@ pub struct ActionConfig {
     /// Action horizon `H` of a clip (24); the Slow branch gives each transition `H / K` steps,
     /// the Fast branch predicts all `H`.
     pub horizon: usize,
+    /// Whether the Fast head reads the robot state token. `false`: the state token is zero in
+    /// training and at inference, so the chunk depends on the observation (and text, guidance)
+    /// alone — a recorded trajectory cannot be recalled from the start pose.
+    #[serde(default = "state_input_default")]
+    pub state_input: bool,
+}
+
+fn state_input_default() -> bool {
+    true
+}
+
+/// Sizes of the Fast head's keypoint encoder ([`crate::models::keypoints`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeypointConfig {
+    /// Hidden channels `C1` of the first convolution.
+    pub hidden: usize,
+    /// Keypoints `K` per view (channels of the second convolution).
+    pub keypoints: usize,
+}
+
+impl Default for KeypointConfig {
+    fn default() -> Self {
+        Self { hidden: 32, keypoints: 16 }
+    }
+}
+
+impl KeypointConfig {
+    /// Both sizes positive.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.hidden == 0 || self.keypoints < 2 {
+            return Err(format!("keypoint encoder: hidden ≥ 1 and keypoints ≥ 2, got {self:?}"));
+        }
+        Ok(())
+    }
 }
 
 /// The whole model family: Slow, Fast and the geometry they share.
@@ -312,6 +347,10 @@ pub struct Config {
     /// one truncated, so training batches and inference see the same context. 0 = as given.
     #[serde(default)]
     pub text_len: usize,
+    /// The Fast head's keypoint encoder of the latest observation; `None`: the head sees the
+    /// observation through its patch tokens only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fast_keypoints: Option<KeypointConfig>,
 }
 
 impl Config {
@@ -352,9 +391,11 @@ impl Config {
             action: ActionConfig {
                 dim: UNIFIED_DIM,
                 horizon: 8,
+                state_input: true,
             },
             guidance_layers: 1,
             text_len: 16,
+            fast_keypoints: None,
         }
     }
 
@@ -383,6 +424,15 @@ impl Config {
         let mut c = Self::mini();
         c.name = "mini-px".into();
         c.video.latent_channels = 3 * 4 * 4 * 4;
+        c
+    }
+
+    /// [`Config::mini_px`] with 1×1 DiT patches: 8×8 tokens per view and latent frame, each
+    /// 4×4 pixels (192 values), 4× the tokens of `mini-px`.
+    pub fn mini_px8() -> Self {
+        let mut c = Self::mini_px();
+        c.name = "mini-px8".into();
+        c.video.patch = [1, 1, 1];
         c
     }
 
@@ -449,9 +499,11 @@ impl Config {
             action: ActionConfig {
                 dim: UNIFIED_DIM,
                 horizon: 24,
+                state_input: true,
             },
             guidance_layers: 4,
             text_len: 32,
+            fast_keypoints: None,
         }
     }
 
@@ -495,9 +547,11 @@ impl Config {
             action: ActionConfig {
                 dim: UNIFIED_DIM,
                 horizon: 24,
+                state_input: true,
             },
             guidance_layers: 12,
             text_len: 512,
+            fast_keypoints: None,
         }
     }
 
@@ -507,6 +561,7 @@ impl Config {
             "tiny" => Self::tiny(),
             "mini" => Self::mini(),
             "mini-px" => Self::mini_px(),
+            "mini-px8" => Self::mini_px8(),
             "mini-px64" => Self::mini_px64(),
             "base" => Self::base(),
             "small" => Self::small(),
@@ -529,6 +584,9 @@ impl Config {
         self.slow.validate("slow")?;
         self.fast.validate("fast")?;
         self.video.validate()?;
+        if let Some(k) = &self.fast_keypoints {
+            k.validate().map_err(|e| invalid("fast_keypoints", "hidden ≥ 1, keypoints ≥ 2", e))?;
+        }
         if self.action.dim == 0 || self.action.horizon == 0 {
             return Err(invalid(
                 "action.dim / action.horizon",

@@ -3,7 +3,7 @@
 //! | section | component | keys (all optional) |
 //! |---|---|---|
 //! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
-//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads` |
+//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none) |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
 //! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed`, `threads` (default: rayon's pool) |
@@ -101,10 +101,15 @@ pub fn build_slow_dit(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
     Ok(dit)
 }
 
+/// The keypoint encoder of `k` keypoints per view (hidden width: the default's).
+fn keypoint_config(k: usize) -> crate::config::KeypointConfig {
+    crate::config::KeypointConfig { keypoints: k, ..Default::default() }
+}
+
 /// The Fast DiT an `[action_head]` section of component `fast-dit` describes.
 pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<FastDit, ConfigError> {
-    p.check_keys(&["preset", "checkpoint", "init", "slow_checkpoint", "seed", "threads"])?;
-    let dit = match path(p, "checkpoint")? {
+    p.check_keys(&["preset", "checkpoint", "init", "slow_checkpoint", "seed", "threads", "state_input", "keypoints"])?;
+    let mut dit = match path(p, "checkpoint")? {
         Some(ck) => {
             let d = FastDit::load(&ck).map_err(|e| p.invalid("checkpoint", e))?;
             agree(p, d.config())?;
@@ -136,6 +141,22 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
             }
         }
     };
+    if let Some(k) = p.opt::<usize>("keypoints")? {
+        if path(p, "checkpoint")?.is_some() {
+            if dit.config().fast_keypoints.map(|c| c.keypoints) != Some(k) {
+                return Err(p.invalid("keypoints", "disagrees with the checkpoint's configuration"));
+            }
+        } else {
+            let kc = keypoint_config(k);
+            dit.enable_keypoints(kc, p.get_or("seed", 0u64)?.wrapping_add(1)).map_err(|e| p.invalid("keypoints", e))?;
+        }
+    }
+    if let Some(on) = p.opt::<bool>("state_input")? {
+        if path(p, "checkpoint")?.is_some() && on != dit.config().action.state_input {
+            return Err(p.invalid("state_input", "disagrees with the checkpoint's configuration"));
+        }
+        dit.set_state_input(on);
+    }
     if let Some(wm) = ctx.world_model {
         if wm.guidance_layers() != dit.config().guidance_layers {
             return Err(p.invalid(

@@ -18,7 +18,7 @@ use anyhow::{bail, Context};
 use zima_runtime::policy::{PipelinePolicy, PolicyInput};
 use zima_sim_tabletop::{tasks, Expert, SimConfig, SimObservation, TabletopSim};
 
-const USAGE: &str = "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks> | follow]";
+const USAGE: &str = "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks> | follow [first seed, default 1000]]";
 
 fn input(obs: &SimObservation) -> PolicyInput<'_> {
     PolicyInput { images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(), state: &obs.state, prompt: &obs.instruction, stamp: obs.stamp }
@@ -44,8 +44,9 @@ fn main() -> anyhow::Result<()> {
     let d = emb.action_spec().len().max(1);
     let tcp = |q: &[f64]| kin.fk(&chain, q).map(|p| p.p);
     if args.get(4).map(|s| s.as_str()) == Some("follow") {
-        let (mut goals, mut pol, mut exp) = (vec![], vec![], vec![]);
-        for seed in 1000..1000 + seeds {
+        let (mut goals, mut pol, mut exp, mut others) = (vec![], vec![], vec![], vec![]);
+        let first: u64 = arg(&args, 5, "first seed", 1000)?;
+        for seed in first..first + seeds {
             let mut sim = TabletopSim::new(SimConfig::default())?;
             sim.reset(&task, seed);
             let goal = sim.world().targets.first().map(|t| t.xy).context("follow mode needs a task with a target disc (reach, push, place on target)")?;
@@ -60,6 +61,9 @@ fn main() -> anyhow::Result<()> {
             }
             let e = sim.tcp().translation.vector;
             goals.push([goal.x, goal.y]);
+            // the nearest other disc (a distractor), if any
+            let other = sim.world().targets.get(1).map(|t| t.xy).unwrap_or(goal);
+            others.push([other.x, other.y]);
             let p = tcp(last)?;
             pol.push([p.x, p.y]);
             exp.push([e.x, e.y]);
@@ -78,7 +82,9 @@ fn main() -> anyhow::Result<()> {
             let g: Vec<f64> = goals.iter().map(|v| v[i]).collect();
             let (bp, rp) = fit(&g, &pol.iter().map(|v| v[i]).collect::<Vec<_>>());
             let (be, re) = fit(&g, &exp.iter().map(|v| v[i]).collect::<Vec<_>>());
-            println!("{axis}: policy slope {bp:.3} R² {rp:.3} | expert slope {be:.3} R² {re:.3} ({} scenes)", g.len());
+            let o: Vec<f64> = others.iter().map(|v| v[i]).collect();
+            let (bo, ro) = fit(&o, &pol.iter().map(|v| v[i]).collect::<Vec<_>>());
+            println!("{axis}: policy slope {bp:.3} R² {rp:.3} | expert slope {be:.3} R² {re:.3} | policy against the other disc: slope {bo:.3} R² {ro:.3} ({} scenes)", g.len());
         }
         return Ok(());
     }

@@ -31,6 +31,7 @@ use crate::engine::{Cpu, Graph, ParamId, ParamStore, Result, Rng, Rope3d, Tensor
 use crate::sequence::{FastSpec, SequenceLayout};
 
 use super::slow::{geometry, SlowDit};
+use super::keypoints::{KeypointConfig, KeypointEncoder};
 use super::tokens::{self, PatchGeometry, A};
 use super::tower::{DitTower, Export, TowerInputs, TowerOutput};
 use crate::engine::blocks::QueryRows;
@@ -43,6 +44,7 @@ pub struct FastDit {
     store: ParamStore,
     tower: DitTower,
     adapters: Vec<(ParamId, ParamId)>,
+    keypoints: Option<KeypointEncoder>,
 }
 
 /// Inputs of one Fast pass.
@@ -140,12 +142,40 @@ impl FastDit {
             let v = one("v")?;
             adapters.push((k, v));
         }
-        Ok(Self {
+        let mut fast = Self {
             cfg: cfg.clone(),
             store,
             tower,
             adapters,
-        })
+            keypoints: None,
+        };
+        if let Some(k) = cfg.fast_keypoints {
+            fast.cfg.fast_keypoints = None;
+            fast.enable_keypoints(k, rng.next_u64())?;
+        }
+        Ok(fast)
+    }
+
+    /// Add the keypoint encoder ([`super::keypoints`]) with fresh weights from `seed`; the
+    /// configuration records it, so checkpoints bring it back. An error if it has one.
+    pub fn enable_keypoints(&mut self, k: KeypointConfig, seed: u64) -> Result<()> {
+        if self.keypoints.is_some() {
+            return Err(invalid("FastDit", "the keypoint encoder is already enabled"));
+        }
+        let mut rng = Rng::new(seed);
+        let geo = self.geometry();
+        let enc = KeypointEncoder::init(&mut self.store, k, &geo, self.cfg.video.views, self.cfg.fast.dim, &mut rng)?;
+        self.keypoints = Some(enc);
+        self.cfg.fast_keypoints = Some(k);
+        Ok(())
+    }
+
+    /// The keypoint feature `[B, 1, D]` of the obs tokens `[B, To, Cz·P]`, if the head has
+    /// the encoder.
+    fn keypoint_feature<O: ForwardOps + ?Sized>(&self, g: &mut O, obs: &Tensor) -> Result<Option<Var>> {
+        let Some(enc) = &self.keypoints else { return Ok(None) };
+        let b = obs.shape().first().copied().unwrap_or(0);
+        Ok(Some(enc.forward(g, &self.store, &obs.to_vec(), b)?))
     }
 
     /// A Fast DiT initialised from the first `N` blocks of `slow` (see the module docs).
@@ -176,6 +206,12 @@ impl FastDit {
     /// The configuration.
     pub fn config(&self) -> &Config {
         &self.cfg
+    }
+
+    /// Whether the head reads the state token ([`crate::config::ActionConfig::state_input`]);
+    /// set before training, saved with the checkpoint.
+    pub fn set_state_input(&mut self, on: bool) {
+        self.cfg.action.state_input = on;
     }
 
     /// The parameters.
@@ -244,10 +280,12 @@ impl FastDit {
                     .mask,
             ),
         };
+        let state_extra = self.keypoint_feature(g, &inp.obs)?;
         let ti = TowerInputs {
             layout,
             video: Some(inp.obs.clone()),
             state: Some(inp.state.clone()),
+            state_extra,
             action: Some(inp.action.clone()),
             timesteps: inp.timesteps,
             text: inp.text.clone(),
@@ -513,6 +551,7 @@ pub(crate) fn head_request(
     text_dim: usize,
     text_len: usize,
     horizon: usize,
+    state_input: bool,
 ) -> std::result::Result<HeadRequest, ModelError> {
     let os = req.observation.shape();
     if os.len() != 4 || os[0] != geo.channels || os[2] != geo.height || os[3] != geo.width || os[1] == 0 {
@@ -552,7 +591,11 @@ pub(crate) fn head_request(
     geo.patchify(req.observation.data(), t, t - 1..t, &mut obs)
         .map_err(|e| backend_err(name, e))?;
     let mut state = Vec::with_capacity(2 * A);
-    tokens::vector_token(&req.state.values, req.state.mask, &mut state);
+    if state_input {
+        tokens::vector_token(&req.state.values, req.state.mask, &mut state);
+    } else {
+        state.resize(2 * A, 0.0);
+    }
     Ok(HeadRequest {
         obs,
         obs_tokens: geo.tokens_per_frame(),
@@ -669,7 +712,7 @@ impl FastActionHead {
         let cfg = &self.dit.cfg;
         let h = cfg.action.horizon;
         let geo = self.dit.geometry();
-        let hr = head_request(&self.name, req, &geo, cfg.fast.text_dim, cfg.text_len, h)?;
+        let hr = head_request(&self.name, req, &geo, cfg.fast.text_dim, cfg.text_len, h, cfg.action.state_input)?;
         let p = hr.prefix.len() / A;
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
         if let Some(gd) = req.guidance {
@@ -838,10 +881,13 @@ impl FastChunk<'_> {
                     *t = 1000.0 * sigma;
                 }
             }
+            let obs = tokens::batch1(self.hr.obs.clone(), self.hr.obs_tokens, dit.geometry().token_dim(), "obs")?;
+            let state_extra = dit.keypoint_feature(&mut g, &obs)?;
             let ti = TowerInputs {
                 layout: &self.plan.layout,
-                video: Some(tokens::batch1(self.hr.obs.clone(), self.hr.obs_tokens, dit.geometry().token_dim(), "obs")?),
+                video: Some(obs),
                 state: Some(tokens::batch1(self.hr.state.clone(), 1, 2 * A, "state")?),
+                state_extra,
                 action: Some(action),
                 timesteps: &ts,
                 text: self.hr.text.clone(),
@@ -888,6 +934,7 @@ impl FastChunk<'_> {
             layout: &self.plan.dynamic.layout,
             video: None,
             state: None,
+            state_extra: None,
             action: Some(action),
             timesteps: &ts,
             text: self.hr.text.clone(),

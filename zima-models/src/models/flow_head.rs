@@ -639,7 +639,7 @@ impl ActionHead for FlowActionHead {
         let c = &self.head.cfg;
         let h = c.horizon;
         let geo = c.geometry();
-        let hr = head_request(&self.name, req, &geo, c.text_dim, self.head.family().text_len, h)?;
+        let hr = head_request(&self.name, req, &geo, c.text_dim, self.head.family().text_len, h, true)?;
         let p = hr.prefix.len() / A;
         let view_valid: Vec<bool> = (0..c.views).map(|v| req.view_mask.get(v)).collect();
         let be = |e| backend_err(&self.name, e);

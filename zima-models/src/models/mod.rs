@@ -6,12 +6,14 @@
 //! * [`slow`] — [`SlowDit`] (trainable) and [`SlowWorldModel`] (the `WorldModel` plugin).
 //! * [`fast`] — [`FastDit`] and [`FastActionHead`] (the `ActionHead` plugin reading the Slow
 //!   cache); [`interp`] is the channel interpolation that initialises Fast from Slow.
+//! * [`keypoints`] — the Fast head's optional spatial-softmax keypoint encoder.
 
 pub mod cache;
 pub mod checkpoint;
 pub mod fast;
 pub mod flow_head;
 pub mod interp;
+pub mod keypoints;
 pub mod slow;
 pub mod tokens;
 pub mod tower;

@@ -214,6 +214,7 @@ impl SlowDit {
             layout,
             video: Some(inp.video.clone()),
             state: inp.state.clone(),
+            state_extra: None,
             action: inp.action.clone(),
             timesteps: inp.timesteps,
             text: inp.text.clone(),

@@ -45,6 +45,8 @@ pub struct TowerInputs<'a> {
     pub video: Option<Tensor>,
     /// `[B, Ns, 2A]` state tokens (values·mask ‖ mask).
     pub state: Option<Tensor>,
+    /// `[B, Ns, D]` added to the embedded state tokens (the Fast head's keypoint feature).
+    pub state_extra: Option<Var>,
     /// `[B, Na, 2A]` action tokens (noised values·mask ‖ mask).
     pub action: Option<Tensor>,
     /// `[B·T]` per-token timesteps (σ·1000; 0 for clean tokens).
@@ -204,7 +206,13 @@ impl DitTower {
         };
         let n_state = layout.stream_len(Stream::State);
         let state = match embed(g, &inp.state, n_state, 2 * A, "state")? {
-            Some(v) => Some(self.state.forward(g, store, v)?),
+            Some(v) => {
+                let s = self.state.forward(g, store, v)?;
+                Some(match inp.state_extra {
+                    Some(x) => g.add(s, x)?,
+                    None => s,
+                })
+            }
             None => None,
         };
         let n_action = layout.stream_len(Stream::Action);

@@ -245,7 +245,9 @@ impl FastTrainer {
                 return Err(bad(i, "non-finite input"));
             }
             geo.patchify(s.obs.data(), 1, 0..1, &mut obs)?;
-            if self.cfg.state_noise > 0.0 {
+            if !cfg.action.state_input {
+                state.resize(state.len() + 2 * A, 0.0);
+            } else if self.cfg.state_noise > 0.0 {
                 let mut noisy = s.state.values.clone();
                 for d in s.state.mask.indices() {
                     noisy[d] += self.cfg.state_noise * rng.normal() as f32;
