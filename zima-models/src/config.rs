@@ -777,6 +777,13 @@ pub fn fast_param_shapes(cfg: &Config) -> Vec<ParamShape> {
             );
         }
     }
+    if let Some(k) = &cfg.fast_keypoints {
+        let cz = cfg.video.latent_channels;
+        for (n, out, inp) in [("conv1", k.hidden, 9 * cz), ("conv2", k.keypoints, 9 * k.hidden), ("proj", cfg.fast.dim, cfg.video.views * 2 * k.keypoints)] {
+            s.add("obs_keypoints", format!("obs_keypoints.{n}.weight"), &[out, inp]);
+            s.add("obs_keypoints", format!("obs_keypoints.{n}.bias"), &[out]);
+        }
+    }
     s.0
 }
 

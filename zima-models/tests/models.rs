@@ -34,7 +34,9 @@ fn names_shapes(store: &zima_models::engine::ParamStore) -> Vec<(String, Vec<usi
 
 #[test]
 fn constructed_models_match_the_shape_only_layout() {
-    for cfg in [Config::tiny(), Config::small()] {
+    let mut with_keypoints = Config::tiny();
+    with_keypoints.fast_keypoints = Some(zima_models::config::KeypointConfig::default());
+    for cfg in [Config::tiny(), Config::small(), with_keypoints] {
         let slow = SlowDit::new(&cfg, 1).unwrap();
         let mut want: Vec<_> = slow_param_shapes(&cfg)
             .into_iter()

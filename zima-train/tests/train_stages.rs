@@ -217,6 +217,27 @@ fn fast_training_with_frozen_slow_lowers_the_action_loss() {
 }
 
 #[test]
+fn a_head_without_state_input_trains_blind_to_the_state() {
+    let cfg = Config::tiny();
+    let slow = SlowDit::new(&cfg, 1).unwrap();
+    let data = fast_linear_data(&cfg);
+    let mut moved = data.clone();
+    for s in &mut moved {
+        for d in s.state.mask.indices() {
+            s.state.values[d] += 0.7;
+        }
+    }
+    let loss = |on: bool, batch: &[FastSample]| {
+        let mut fast = FastDit::from_slow(&slow).unwrap();
+        fast.set_state_input(on);
+        let tr = FastTrainer::new(fast, None, FastTrainConfig { state_noise: 0.3, ..Default::default() }, 1);
+        tr.eval(batch, 9).unwrap().loss
+    };
+    assert_eq!(loss(false, &data), loss(false, &moved), "the state reached the loss of a head that does not read it");
+    assert_ne!(loss(true, &data), loss(true, &moved));
+}
+
+#[test]
 fn a_step_is_a_pure_function_of_weights_batch_and_step() {
     let cfg = Config::tiny();
     let data: Vec<SlowSample> = (0..2).map(|n| clip(&cfg, n, false)).collect();

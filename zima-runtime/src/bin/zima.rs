@@ -225,6 +225,12 @@ enum Command {
         /// Gaussian noise on the normalised state the Fast heads read in training.
         #[arg(long)]
         state_noise: Option<f32>,
+        /// Keypoints per view of the Fast heads' spatial-softmax encoder (0: none; default 16).
+        #[arg(long)]
+        keypoints: Option<usize>,
+        /// Whether the Fast heads read the robot state (default false).
+        #[arg(long)]
+        fast_state: Option<bool>,
     },
 }
 
@@ -346,9 +352,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let summary = cli::eval::eval(&reg, &config, &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Demo { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise } => {
+        Command::Demo { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise, keypoints, fast_state } => {
             let reg = builtin_registry()?;
-            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise })?;
+            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise, keypoints, fast_state })?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
             if smoke && summary["learning_check"]["passed"] != true {
                 anyhow::bail!("the smoke's learning check failed: the trained Slow + Fast policy did not solve more of its training scenes than the random one ({})", summary["learning_check"]);

@@ -75,6 +75,12 @@ pub struct DemoOptions {
     /// Gaussian noise on the normalised state the Fast heads (and the baseline) read in
     /// training ([`zima_train::train::FastTrainConfig::state_noise`]); `None`: [`STATE_NOISE`].
     pub state_noise: Option<f32>,
+    /// Keypoints per view of the Fast heads' spatial-softmax encoder
+    /// ([`zima_models::models::keypoints`]); `0`: none; `None`: [`KEYPOINTS`].
+    pub keypoints: Option<usize>,
+    /// Whether the Fast heads read the robot state ([`zima_models::config::ActionConfig::state_input`]);
+    /// `None`: [`FAST_STATE`].
+    pub fast_state: Option<bool>,
 }
 
 impl DemoOptions {
@@ -88,7 +94,7 @@ impl DemoOptions {
 /// The models' size: `mini` (the `tiny` Slow with a Fast head as wide as it and one block per
 /// Slow layer, 32×32 views at tokenizer stride 4; the text encoder is the `tiny` one, the same
 /// width).
-pub const MODEL_PRESET: &str = "mini";
+pub const MODEL_PRESET: &str = "mini-px";
 
 impl DemoOptions {
     /// The models' preset of the run.
@@ -100,13 +106,35 @@ impl DemoOptions {
     fn vae(&self) -> bool {
         self.tokenizer.as_deref().unwrap_or(TOKENIZER) == "vae"
     }
+
+    /// The `[action_head]` keys of the Fast heads' perception (keypoints, state input). The
+    /// smoke's heads read the state unless told otherwise: it checks that the pipeline learns
+    /// its two training scenes, which the start pose tells apart at once.
+    fn fast_head_keys(&self) -> String {
+        let state = self.fast_state.unwrap_or(self.smoke || FAST_STATE);
+        let mut s = format!("state_input = {state}\n");
+        match self.keypoints.unwrap_or(KEYPOINTS) {
+            0 => {}
+            k => s.push_str(&format!("keypoints = {k}\n")),
+        }
+        s
+    }
 }
 
 /// The demo's tokenizer (see [`DemoOptions::tokenizer`]).
-pub const TOKENIZER: &str = "vae";
+pub const TOKENIZER: &str = "patch";
 
 /// The demo's state noise in Fast training (see [`DemoOptions::state_noise`]).
 pub const STATE_NOISE: f32 = 0.0;
+
+/// The Fast heads' keypoints per view (see [`DemoOptions::keypoints`]).
+pub const KEYPOINTS: usize = 16;
+
+/// Whether the demo's Fast heads read the robot state (see [`DemoOptions::fast_state`]): they
+/// do not — with the start pose in their input, heads this small recall their training scenes'
+/// trajectories instead of looking where the object is.
+pub const FAST_STATE: bool = false;
+
 
 /// The view size of a preset (the clips' and the policies' canvas rows).
 fn view_size(preset: &str) -> anyhow::Result<[usize; 2]> {
@@ -343,7 +371,7 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
     let (registry, opts, embodiment, run_dir, norm) = (c.registry, c.opts, c.embodiment, c.run_dir, c.norm);
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
     // the smoke trains the action stages (III, Fast) longest: they decide its learning check
-    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(1200), scale(1200), scale(3200), scale(4800), scale(240), 4) };
+    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(600), scale(600), scale(1600), scale(3600), scale(240), 4) };
     let preset = opts.preset();
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
@@ -395,9 +423,10 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
     }
     let slow_ck = prev.unwrap_or_default();
     let fast_models = format!(
-        "{}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 2\n",
+        "{}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 2\n{}",
         slow(Some(&slow_ck)),
-        slow_ck.display()
+        slow_ck.display(),
+        opts.fast_head_keys()
     );
     // The Fast head and the baseline without a world model (the same Fast DiT from random
     // weights, no guidance: state, current observation and instruction only, on the same action
@@ -417,8 +446,9 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
         let past = stages.reports.last().and_then(|r| r["resumed_from"].as_u64()).is_some_and(|r| r > steps);
         let wam_minutes = stages.minutes_of(&SLOW_FAST_STAGES[1..]);
         let text = format!(
-            "# written by `zima demo`: the no-world-model baseline\n[pipeline]\nname = \"demo-baseline\"\n\n{models}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n\n[train]\nstage = \"fast\"\nsteps = {}\nmax_minutes = {:.4}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"baseline_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
+            "# written by `zima demo`: the no-world-model baseline\n[pipeline]\nname = \"demo-baseline\"\n\n{models}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n{}\n[train]\nstage = \"fast\"\nsteps = {}\nmax_minutes = {:.4}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"baseline_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
             opts.seed,
+            opts.fast_head_keys(),
             // the budget ends it: without Slow rollouts a step is cheaper
             sf * 20,
             wam_minutes.max(0.05),
