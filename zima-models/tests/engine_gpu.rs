@@ -317,3 +317,24 @@ fn gpu_rejects_bad_shapes() {
     let e = gg.linear(x, wt, None).unwrap_err().to_string();
     assert!(e.contains("input"), "{e}");
 }
+
+#[test]
+fn keypoint_encoder_forward_matches_cpu() {
+    use zima_models::config::KeypointConfig;
+    use zima_models::models::keypoints::KeypointEncoder;
+    use zima_models::models::tokens::PatchGeometry;
+    let Some(dev) = device() else { return };
+    let geo = PatchGeometry { channels: 4, height: 12, width: 4, patch: [2, 2] };
+    let mut store = ParamStore::new();
+    let enc = KeypointEncoder::init(&mut store, KeypointConfig { hidden: 8, keypoints: 4 }, &geo, 3, 16, &mut Rng::new(5)).unwrap();
+    let b = 2;
+    let tokens = rn(&[b * 4 * 12 * 4], 7).to_vec();
+    let cpu = Cpu::new(1);
+    let mut g = Graph::no_grad(&cpu);
+    let y = enc.forward(&mut g, &store, &tokens, b).unwrap();
+    let want = g.value(y).unwrap().clone();
+    let weights = GpuWeights::upload(&dev, &store).unwrap();
+    let mut gg = GpuGraph::new(&dev, &weights);
+    let y = enc.forward(&mut gg, &store, &tokens, b).unwrap();
+    close("keypoint encoder", &gg.value(y).unwrap(), &want, 1e-3, 1e-3);
+}
