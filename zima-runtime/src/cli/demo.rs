@@ -96,24 +96,29 @@ impl DemoOptions {
 /// width).
 pub const MODEL_PRESET: &str = "mini-px";
 
+/// The smoke's models: `mini` on the causal VAE, Fast heads that read the state and have no
+/// keypoints. The smoke checks that the pipeline learns its two training scenes per task, which
+/// the start pose tells apart at once; this configuration does so reliably in its short run.
+pub const SMOKE_PRESET: &str = "mini";
+
 impl DemoOptions {
     /// The models' preset of the run.
     fn preset(&self) -> &str {
-        self.preset.as_deref().unwrap_or(MODEL_PRESET)
+        self.preset.as_deref().unwrap_or(if self.smoke { SMOKE_PRESET } else { MODEL_PRESET })
     }
 
     /// Whether the run trains and uses the causal VAE (else the patch tokenizer).
     fn vae(&self) -> bool {
-        self.tokenizer.as_deref().unwrap_or(TOKENIZER) == "vae"
+        self.tokenizer.as_deref().unwrap_or(if self.smoke { "vae" } else { TOKENIZER }) == "vae"
     }
 
     /// The `[action_head]` keys of the Fast heads' perception (keypoints, state input). The
-    /// smoke's heads read the state unless told otherwise: it checks that the pipeline learns
-    /// its two training scenes, which the start pose tells apart at once.
+    /// smoke's heads read the state and have no keypoints unless told otherwise (see
+    /// [`SMOKE_PRESET`]).
     fn fast_head_keys(&self) -> String {
         let state = self.fast_state.unwrap_or(self.smoke || FAST_STATE);
         let mut s = format!("state_input = {state}\n");
-        match self.keypoints.unwrap_or(KEYPOINTS) {
+        match self.keypoints.unwrap_or(if self.smoke { 0 } else { KEYPOINTS }) {
             0 => {}
             k => s.push_str(&format!("keypoints = {k}\n")),
         }
