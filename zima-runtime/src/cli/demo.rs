@@ -1,7 +1,7 @@
 //! `zima demo`: the main job on the built-in default.
 //!
 //! The whole pipeline on the built-in tabletop simulator with the DROID Franka, in one run
-//! folder (`runs/demo/`): data → statistics → the tokenizer (causal VAE) → stage I → II → III
+//! folder (`runs/demo/`): data → statistics → (with `--tokenizer vae` the causal VAE) → stage I → II → III
 //! (Slow, then Fast) and the no-world-model baseline → DMD of the Slow, then of the Fast head
 //! reading the distilled Slow's per-step guidance → closed-loop evaluation through the
 //! asynchronous runtime with the safety projection on.
@@ -21,10 +21,11 @@
 //!   `unseen` splits for Slow only, Slow + Fast (8 steps), the distilled policy (2 steps), the
 //!   baseline and a random policy, with the scripted expert on the same scenes.
 //!
-//! The tokenizer is the causal VAE trained by the demo's first stage (`tokenizer/`, on the robot
-//! and the video clips) and named by every later stage (or, with `--tokenizer patch`, the
-//! parameter-free patch tokenizer); the text encoder is the byte encoder with random weights (a
-//! fixed feature map of the instruction).
+//! The tokenizer is the parameter-free patch tokenizer (raw pixels; or, with `--tokenizer vae`,
+//! the causal VAE trained by the demo's first stage on the robot and the video clips, as the
+//! smoke does); the Fast heads add a keypoint encoder and do not read the state ([`KEYPOINTS`],
+//! [`FAST_STATE`]); the text encoder is the byte encoder with random weights (a fixed feature
+//! map of the instruction).
 
 use anyhow::Context;
 use serde_json::json;
@@ -91,9 +92,9 @@ impl DemoOptions {
     }
 }
 
-/// The models' size: `mini` (the `tiny` Slow with a Fast head as wide as it and one block per
-/// Slow layer, 32×32 views at tokenizer stride 4; the text encoder is the `tiny` one, the same
-/// width).
+/// The models' size: `mini-px` (`mini` — the `tiny` Slow with a Fast head as wide as it and
+/// one block per Slow layer, 32×32 views at tokenizer stride 4, the `tiny` text encoder — on
+/// the patch tokenizer's raw-pixel latents).
 pub const MODEL_PRESET: &str = "mini-px";
 
 /// The smoke's models: `mini` on the causal VAE, Fast heads that read the state and have no
