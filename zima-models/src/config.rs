@@ -60,7 +60,7 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 8] = ["tiny", "mini", "mini-px", "mini-px8", "mini-px64", "base", "small", "paper"];
+pub const PRESETS: [&str; 9] = ["tiny", "mini", "mini-px", "mini-px8", "mini-px64", "wide-px", "base", "small", "paper"];
 
 /// Configuration errors, naming the key and what was expected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -76,7 +76,7 @@ pub enum ConfigError {
         got: String,
     },
     /// Not one of [`PRESETS`].
-    #[error("unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px8, mini-px64, base, small, paper)")]
+    #[error("unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px8, mini-px64, wide-px, base, small, paper)")]
     UnknownPreset(String),
     /// The JSON text did not parse into a [`Config`].
     #[error("config JSON: {0}")]
@@ -448,6 +448,16 @@ impl Config {
         c
     }
 
+    /// [`Config::mini_px`] with both towers 64 wide (4 heads of 16, FFN 256), still 2 blocks
+    /// deep: about 4× `mini-px`'s compute per token, on the same 32×32 raw-pixel views.
+    pub fn wide_px() -> Self {
+        let mut c = Self::mini_px();
+        c.name = "wide-px".into();
+        c.slow = DitConfig { dim: 64, heads: 4, layers: 2, ffn_dim: 256, ..c.slow };
+        c.fast = DitConfig { dim: 64, heads: 4, layers: 2, ffn_dim: 256, ..c.fast };
+        c
+    }
+
     /// [`Config::mini`]'s geometry (32×32 views, stride 4, text width 16) with both towers 64
     /// wide and 4 blocks deep (4 heads of 16, FFN 256; guidance from all 4 Slow layers): about
     /// 8× `mini`'s compute per token, still CPU-trainable in minutes.
@@ -563,6 +573,7 @@ impl Config {
             "mini-px" => Self::mini_px(),
             "mini-px8" => Self::mini_px8(),
             "mini-px64" => Self::mini_px64(),
+            "wide-px" => Self::wide_px(),
             "base" => Self::base(),
             "small" => Self::small(),
             "paper" => Self::paper(),

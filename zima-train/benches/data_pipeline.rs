@@ -2,8 +2,10 @@
 //! clips (17 frames) of three 64×64 cameras into a 3×64×64 canvas, through a [`Prefetcher`]
 //! with 1 and 2 workers, against the consumer it feeds: one Slow training step of the `small`
 //! preset (batch 4, stage II: video + actions; 2 threads), measured in the same run. Prints
-//! clips/s, training samples/s and their ratio (> 1: the pipeline is not the bottleneck), then
-//! one JSON line `{"clips_per_s_1": …, "clips_per_s_2": …, "train_samples_per_s_small": …}`.
+//! clips/s, training samples/s and their ratio (> 1: the pipeline is not the bottleneck), the
+//! rate of the Fast stages' clips (only the chunk starts decoded) against full clips, then one
+//! JSON line `{"clips_per_s_1": …, "clips_per_s_2": …, "fast_clips_per_s_1": …,
+//! "train_samples_per_s_small": …}`.
 //!
 //! `ZIMA_BENCH_CLIPS` sets the clips per measurement (default 300).
 
@@ -85,8 +87,14 @@ fn main() -> Result<(), Box<dyn Error>> {
     write(&path, &topics)?;
     let set = load_episodes(&path, &topics)?;
     let spec = ClipSpec { chunks: 2, view: [SIDE, SIDE], ..ClipSpec::default() };
-    let ds = Dataset::new("bench", "bench_arm", 1.0, set.episodes);
+    let ds = Dataset::new("bench", "bench_arm", 1.0, set.episodes.clone());
     let sampler = Arc::new(ClipSampler::new(vec![ds], spec, AugmentConfig::default(), 1)?);
+    // what the Fast stages decode: the chunk starts only
+    let fast_frames = zima_train::train::Stage::Fast.frames_read(&spec).unwrap_or_default();
+    let fast = Arc::new(
+        ClipSampler::new(vec![Dataset::new("bench", "bench_arm", 1.0, set.episodes)], spec, AugmentConfig::default(), 1)?
+            .with_frames_read(&fast_frames)?,
+    );
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     println!(
         "data_pipeline: K=2 clips ({} frames) of {} cameras {SIDE}x{SIDE} JPEG -> canvas [3, {}, {SIDE}], {clips} clips per run, {cores} cores",
@@ -115,6 +123,8 @@ fn main() -> Result<(), Box<dyn Error>> {
     let r2 = measure(&sampler, 2, clips, 1_000_000)?;
     println!("  2 workers: {r2:8.1} clips/s ({:.2} ms/clip)", 1e3 / r2);
     println!("  ratio 2/1: {:.2}", r2 / r1);
+    let rf = measure(&fast, 1, clips, 3_000_000)?;
+    println!("  Fast-stage clips (frames {fast_frames:?} decoded), 1 worker: {rf:8.1} clips/s; ratio to full clips: {:.2}", rf / r1);
     let _ = std::fs::remove_dir_all(&dir);
     let train = small_train_samples_per_s()?;
     println!(
@@ -123,7 +133,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     );
     println!(
         "{}",
-        serde_json::json!({"clips_per_s_1": r1, "clips_per_s_2": r2, "train_samples_per_s_small": train})
+        serde_json::json!({"clips_per_s_1": r1, "clips_per_s_2": r2, "fast_clips_per_s_1": rf, "train_samples_per_s_small": train})
     );
     Ok(())
 }

@@ -584,3 +584,39 @@ fn decode_errors_propagate_through_the_prefetcher() {
         assert!(matches!(pf.next(), Err(ClipError::Decode { index, .. }) if index == i));
     }
 }
+
+#[test]
+fn frames_read_decodes_only_those_frames_and_changes_nothing_else() {
+    let path = dataset_file("clips-frames-read");
+    let eps = load(&path);
+    let make = || ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())], spec(2, 1), AugmentConfig::default(), 42).expect("sampler");
+    let full = make();
+    let spec = *full.spec();
+    let read = zima_train::train::Stage::Fast.frames_read(&spec).expect("the Fast stage reads some frames");
+    assert_eq!(read, vec![0, 8], "the chunk starts");
+    assert_eq!(zima_train::train::Stage::Post.frames_read(&spec), None, "the Slow reads every frame");
+    // frame 0 is read even when not asked for (it fixes the contrast pivots)
+    let few = make().with_frames_read(&[8]).expect("frames");
+    assert!(few.reads_frame(0) && few.reads_frame(8) && !few.reads_frame(1) && !few.reads_frame(16));
+    assert!(full.reads_frame(16));
+    let mut jittered = 0;
+    for index in 0..8 {
+        let a = full.sample_packed(index).expect("clip");
+        let b = few.sample_packed(index).expect("clip");
+        assert_eq!(
+            (a.start, a.num_frames, &a.states, &a.actions, &a.augment, a.view_mask, &a.instruction, &a.frame_times),
+            (b.start, b.num_frames, &b.states, &b.actions, &b.augment, b.view_mask, &b.instruction, &b.frame_times),
+            "clip {index}"
+        );
+        jittered += usize::from(!a.augment.jitter.is_identity());
+        for t in 0..a.num_frames {
+            if t == 0 || t == 8 {
+                assert_eq!(a.frame(t), b.frame(t), "clip {index}: read frame {t} is bit-identical");
+            } else {
+                assert!(b.frame(t).iter().all(|v| *v == -1.0), "clip {index}: frame {t} is not read, so it is padding");
+            }
+        }
+    }
+    assert!(jittered > 0, "the comparison covers augmented clips");
+    assert!(make().with_frames_read(&[17]).is_err(), "a clip of 17 frames has no frame 17");
+}

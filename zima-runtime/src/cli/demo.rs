@@ -37,9 +37,10 @@ use zima_core::plugin::{BuildContext, Registry};
 use zima_core::vectors::DEFAULT_HORIZON;
 
 /// Control ticks between chunk starts in the demo's closed loop (the execution horizon; see
-/// [`ExecutorConfig::replan_ticks`]). A chunk spans 17 ticks; replanning at every tick made the
-/// arm creep (each tick ran only a fresh chunk's first uncommitted step, and a small model's
-/// first steps lag its demonstrations), replanning every 8 let the policies reach their goals.
+/// [`crate::executor::ExecutorConfig::replan_ticks`]). A chunk spans 17 ticks; replanning at
+/// every tick made the arm creep (each tick ran only a fresh chunk's first uncommitted step,
+/// and a small model's first steps lag its demonstrations), replanning every 8 let the
+/// policies reach their goals.
 pub const REPLAN_TICKS: usize = 8;
 
 /// The built-in default pipeline of the demo.

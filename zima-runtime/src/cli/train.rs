@@ -111,10 +111,13 @@ fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f
         datasets.push(ds);
     }
     anyhow::ensure!(!datasets.is_empty(), "{}: [train] names no data", cfg.file);
-    let sampler = Arc::new(
-        ClipSampler::new(datasets, section.clip, section.augment, section.seed)
-            .with_context(|| format!("{}: the datasets of [train]", cfg.file))?,
-    );
+    let mut sampler = ClipSampler::new(datasets, section.clip, section.augment, section.seed)
+        .with_context(|| format!("{}: the datasets of [train]", cfg.file))?;
+    // the Fast stages read a few frames of each clip: decode no other
+    if let Some(frames) = section.stage.frames_read(sampler.spec()) {
+        sampler = sampler.with_frames_read(&frames).with_context(|| format!("{}: the frames stage '{}' reads", cfg.file, section.stage.name()))?;
+    }
+    let sampler = Arc::new(sampler);
     let inputs = StageInputs {
         tokenizer: tokenizer.as_ref(),
         text: text.as_ref(),

@@ -463,6 +463,9 @@ pub struct ClipSampler {
     augment: AugmentConfig,
     seed: u64,
     skipped: Vec<SkippedEpisode>,
+    /// When set, only these clip frames are decoded and packed (see
+    /// [`ClipSampler::with_frames_read`]).
+    frames_read: Option<Vec<bool>>,
 }
 
 fn last_at_or_before(stamps: &[Timestamp], t: Timestamp) -> usize {
@@ -649,7 +652,31 @@ impl ClipSampler {
         for d in datasets {
             plans.push(plan_dataset(d, &spec, &mut skipped)?);
         }
-        Ok(ClipSampler { datasets: plans, weight_cum, spec, augment, seed, skipped })
+        Ok(ClipSampler { datasets: plans, weight_cum, spec, augment, seed, skipped, frames_read: None })
+    }
+
+    /// A sampler that decodes and packs only clip frames `frames` (indices into the clip's
+    /// [`ClipSpec::frames`]) and frame 0, which fixes the clip's contrast jitter; every other
+    /// frame of a [`PackedClip`] holds the pad value and is not read from the file. For stages
+    /// that read a few frames of each clip (the Fast head reads the chunk starts): their
+    /// frames, states, actions and augmentation are those of the full sampler bit for bit, at
+    /// a fraction of the image decoding.
+    ///
+    /// Errors: an index outside the clip.
+    pub fn with_frames_read(mut self, frames: &[usize]) -> Result<ClipSampler, ClipError> {
+        let t = self.spec.frames();
+        let mut read = vec![false; t];
+        read[0] = true;
+        for &f in frames {
+            *read.get_mut(f).ok_or_else(|| ClipError::Config(format!("frames_read: frame {f} outside a clip of {t} frames")))? = true;
+        }
+        self.frames_read = Some(read);
+        Ok(self)
+    }
+
+    /// Whether clip frame `t` is decoded (every frame unless [`ClipSampler::with_frames_read`]).
+    pub fn reads_frame(&self, t: usize) -> bool {
+        self.frames_read.as_ref().is_none_or(|r| r.get(t).copied().unwrap_or(false))
     }
 
     /// The clip spec.
@@ -787,11 +814,15 @@ impl ClipSampler {
             // A slower camera repeats a frame: decode it once and copy it.
             let mut j = 0;
             while j < indices.len() {
+                if !self.reads_frame(j) {
+                    j += 1;
+                    continue;
+                }
                 let fi = indices[j];
                 let mut view = ep.frame(ci, fi).map_err(decode_err)?;
                 view.role = plan.roles[ci];
                 let mut k = j + 1;
-                while k < indices.len() && indices[k] == fi {
+                while k < indices.len() && indices[k] == fi && self.reads_frame(k) {
                     views[k].push(view.clone());
                     k += 1;
                 }
@@ -831,7 +862,8 @@ impl ClipSampler {
     /// every frame into the three-row canvas.
     pub fn pack(&self, clip: Clip) -> Result<PackedClip, ClipError> {
         let index = clip.location.index;
-        let cameras = clip.views.first().map(Vec::len).unwrap_or(0);
+        // (the largest frame: with `with_frames_read` the unread frames have no views)
+        let cameras = clip.views.iter().map(Vec::len).max().unwrap_or(0);
         let params = self.augment.draw(&mut SampleRng::new(self.seed, index, STREAM_AUGMENT), cameras);
         let canvas = self.spec.canvas();
         let t = clip.views.len();
@@ -840,6 +872,11 @@ impl ClipSampler {
         let mut view_mask = ViewMask::default();
         let mut pivots = [None; CANVAS_ROWS];
         for (views, out) in clip.views.iter().zip(frames.chunks_exact_mut(n)) {
+            if views.is_empty() && cameras > 0 {
+                // a frame the sampler does not read (`with_frames_read`)
+                out.fill(canvas.pad_value);
+                continue;
+            }
             view_mask = pack_frame(views, &params.crops, &canvas, out).map_err(|source| ClipError::Canvas {
                 index,
                 dataset: clip.dataset.clone(),

@@ -112,6 +112,14 @@ impl Stage {
         matches!(self, Stage::Fast | Stage::DistillFast)
     }
 
+    /// The clip frames the stage reads, when it reads only some of them: the Fast stages read
+    /// the observation at each chunk start ([`ClipEncoder::fast_sample`]; frame 0 is also the
+    /// Slow context). `None`: every frame. Pass it to
+    /// [`crate::data::ClipSampler::with_frames_read`] to decode no other frame.
+    pub fn frames_read(self, clip: &ClipSpec) -> Option<Vec<usize>> {
+        self.trains_fast().then(|| (0..clip.chunks).map(|i| i * clip.frames_per_chunk).collect())
+    }
+
     /// Whether the stage needs a `[world_model]` Slow DiT.
     pub fn needs_slow(self) -> bool {
         !matches!(self, Stage::Tokenizer | Stage::Fast)
