@@ -1,10 +1,10 @@
 //! `zima demo`: the main job on the built-in default.
 //!
 //! The whole pipeline on the built-in tabletop simulator with the DROID Franka, in one run
-//! folder (`runs/demo/`): data → statistics → (with `--tokenizer vae` the causal VAE) → stage I → II → III
-//! (Slow, then Fast) and the no-world-model baseline → DMD of the Slow, then of the Fast head
-//! reading the distilled Slow's per-step guidance → closed-loop evaluation through the
-//! asynchronous runtime with the safety projection on.
+//! folder (`runs/demo/`): data → statistics → (with `--tokenizer vae` the causal VAE) →
+//! stage I → II → III (Slow, then Fast) and the no-world-model baseline → DMD of the Slow,
+//! then of the Fast head reading the distilled Slow's per-step guidance → closed-loop
+//! evaluation through the asynchronous runtime with the safety projection on.
 //!
 //! * **data** — the scripted experts of the seen tasks recorded as MCAP episodes (`data/`), and
 //!   a video set without states/actions (`data_video/`): other scenes of the seen tasks and
