@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zima_core::embodiment::{Embodiment, NativeChunk};
 use zima_core::model::Guidance;
-use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, RobotObservation};
+use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, RobotObservation, RuntimeError};
 use zima_runtime::recorder::Recorder;
 use zima_runtime::safety::{SafetyConfig, SafetyProjector};
 use zima_runtime::sim::{SharedSim, SimRobot};
@@ -45,8 +45,14 @@ impl FastBranch for ExpertPlanner {
     fn horizon(&self) -> usize {
         self.horizon
     }
-    fn chunk(&self, _obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
-        let executed = self.sim.lock().map_err(|_| "lock")?.steps();
+    fn chunk(
+        &self,
+        _obs: &RobotObservation,
+        _g: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+        _seed: u64,
+    ) -> Result<NativeChunk, RuntimeError> {
+        let executed = self.sim.lock().map_err(|_| RuntimeError::robot("lock"))?.steps();
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
         let last = self.commands.len() - 1;
         for k in prefix.len()..self.horizon {
@@ -63,7 +69,10 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
     std::fs::create_dir_all(&dir).expect("dir");
     // One task of each kind the seen split has (reach, push, pick-and-place, stack, drawer).
     let mut kinds = std::collections::BTreeSet::new();
-    let chosen: Vec<_> = tasks::seen().into_iter().filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string())).collect();
+    let chosen: Vec<_> = tasks::seen()
+        .into_iter()
+        .filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string()))
+        .collect();
     assert!(chosen.len() >= 4, "{:?}", kinds);
     let mut successes = 0;
     let episodes = chosen.len();
@@ -73,13 +82,16 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
         sim.reset(task, seed);
         let shared: SharedSim = Arc::new(Mutex::new(sim));
         let rate = emb.control_rate_hz();
-        let safety = SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / rate, ..Default::default() }).expect("safety");
+        let safety = SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / rate, ..Default::default() })
+            .expect("safety");
         let path = dir.join(format!("ep{seed}.mcap"));
-        let rec = Recorder::start(&path, &format!("ep{seed}"), emb.name(), emb.state_names(), 1.0 / rate).expect("recorder");
+        let rec =
+            Recorder::start(&path, &format!("ep{seed}"), emb.name(), emb.state_names(), 1.0 / rate).expect("recorder");
         // Run faster than real time (the simulator has no clock): 60 Hz control.
         let cfg = ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
         let planner = Arc::new(ExpertPlanner::new(shared.clone(), 16));
-        let exec = Executor::start_recording(SimRobot::new(shared.clone()), None, planner, safety, cfg, rec.sink()).expect("start");
+        let exec = Executor::start_recording(SimRobot::new(shared.clone()), None, planner, safety, cfg, rec.sink())
+            .expect("start");
         let t0 = Instant::now();
         let mut done = false;
         while t0.elapsed() < Duration::from_secs(20) {
@@ -90,7 +102,11 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
             }
         }
         let (_robot, report) = exec.stop().expect("stop");
-        let fallbacks = report.chunks.iter().filter(|c| matches!(c.outcome, zima_runtime::safety::Outcome::Fallback { .. })).count();
+        let fallbacks = report
+            .chunks
+            .iter()
+            .filter(|c| matches!(c.outcome, zima_runtime::safety::Outcome::Fallback { .. }))
+            .count();
         eprintln!(
             "{} seed {seed}: success {done}, ticks {}, held {}, chunks {}, fallbacks {fallbacks}, fast p50 {:.1} ms, sim steps {}",
             task.name,
@@ -100,13 +116,19 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
             report.fast_latency_percentile(0.5),
             shared.lock().expect("lock").steps()
         );
-        if let Some(c) = report.chunks.iter().find(|c| matches!(c.outcome, zima_runtime::safety::Outcome::Fallback { .. })) {
+        if let Some(c) =
+            report.chunks.iter().find(|c| matches!(c.outcome, zima_runtime::safety::Outcome::Fallback { .. }))
+        {
             eprintln!("  first fallback: {:?}", c.outcome);
         }
         let summary = rec.finish().expect("recording");
         assert!(summary.written > 0);
         assert!(report.io_errors.is_empty(), "{:?}", report.io_errors.first());
-        assert!(report.chunks.iter().all(|c| c.error.is_none()), "{:?}", report.chunks.iter().find(|c| c.error.is_some()));
+        assert!(
+            report.chunks.iter().all(|c| c.error.is_none()),
+            "{:?}",
+            report.chunks.iter().find(|c| c.error.is_some())
+        );
         let set = zima_train::data::load_episodes(&path, &zima_train::data::TopicMap::default()).expect("read back");
         assert_eq!(set.episodes.len(), 1);
         assert_eq!(set.episodes[0].cameras.len(), 3, "three views recorded");

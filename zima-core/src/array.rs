@@ -45,12 +45,7 @@ impl Array {
     pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Result<Array, ArrayError> {
         let expected: usize = shape.iter().product();
         if expected != data.len() {
-            return Err(ArrayError::Shape {
-                what: "Array::new".into(),
-                shape,
-                expected,
-                got: data.len(),
-            });
+            return Err(ArrayError::Shape { what: "Array::new".into(), shape, expected, got: data.len() });
         }
         Ok(Array { shape, data })
     }
@@ -100,11 +95,7 @@ impl Array {
         if self.shape == expected {
             Ok(())
         } else {
-            Err(ArrayError::Mismatch {
-                what: what.into(),
-                expected: expected.to_vec(),
-                got: self.shape.clone(),
-            })
+            Err(ArrayError::Mismatch { what: what.into(), expected: expected.to_vec(), got: self.shape.clone() })
         }
     }
 

@@ -23,15 +23,8 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 /// The role sections a pipeline can fill, in build order.
-pub const ROLE_SECTIONS: [&str; 7] = [
-    "embodiment",
-    "tokenizer",
-    "text_encoder",
-    "world_model",
-    "action_head",
-    "scheduler",
-    "distiller",
-];
+pub const ROLE_SECTIONS: [&str; 7] =
+    ["embodiment", "tokenizer", "text_encoder", "world_model", "action_head", "scheduler", "distiller"];
 
 /// Errors of reading a configuration. Every variant names the file (or `<string>`).
 #[derive(Debug, thiserror::Error)]
@@ -141,12 +134,7 @@ pub struct ComponentParams {
 impl ComponentParams {
     /// Parameters from a table (for tests and programmatic pipelines).
     pub fn new(file: &str, section: &str, table: toml::Table) -> ComponentParams {
-        ComponentParams {
-            file: file.into(),
-            section: section.into(),
-            table,
-            dir: PathBuf::from("."),
-        }
+        ComponentParams { file: file.into(), section: section.into(), table, dir: PathBuf::from(".") }
     }
 
     /// The section name.
@@ -272,7 +260,8 @@ impl ComponentParams {
                 if let Some(field) = msg.strip_prefix("missing field `") {
                     let field = field.trim_end_matches('`');
                     // a field of a nested table: its path inside the section
-                    let field = if path == "." || path.is_empty() { field.to_string() } else { format!("{path}.{field}") };
+                    let field =
+                        if path == "." || path.is_empty() { field.to_string() } else { format!("{path}.{field}") };
                     Err(ConfigError::MissingKey {
                         file: self.file.clone(),
                         key: self.key_path(&field),
@@ -313,8 +302,7 @@ impl PipelineConfig {
     /// Reads and parses a TOML file.
     pub fn from_file(path: &Path) -> Result<PipelineConfig, ConfigError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Io { file: file.clone(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: file.clone(), source })?;
         let mut cfg = PipelineConfig::from_str_named(&text, &file)?;
         cfg.dir = path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
         if cfg.name.is_empty() {
@@ -326,10 +314,7 @@ impl PipelineConfig {
     /// Parses TOML text; `file` names it in errors.
     pub fn from_str_named(text: &str, file: &str) -> Result<PipelineConfig, ConfigError> {
         let root: toml::Table = toml::from_str(text).map_err(|e| {
-            let (line, column) = e
-                .span()
-                .map(|s| line_col(text, s.start))
-                .unwrap_or((1, 1));
+            let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((1, 1));
             ConfigError::Syntax { file: file.into(), line, column, message: e.message().to_string() }
         })?;
         for (k, v) in &root {
@@ -386,7 +371,12 @@ impl PipelineConfig {
     pub fn check_sections(&self, extra: &[&str]) -> Result<(), ConfigError> {
         for k in self.root.keys() {
             if k != "pipeline" && !ROLE_SECTIONS.contains(&k.as_str()) && !extra.contains(&k.as_str()) {
-                let mut allowed: Vec<String> = ["pipeline"].iter().chain(ROLE_SECTIONS.iter()).chain(extra.iter()).map(|s| s.to_string()).collect();
+                let mut allowed: Vec<String> = ["pipeline"]
+                    .iter()
+                    .chain(ROLE_SECTIONS.iter())
+                    .chain(extra.iter())
+                    .map(|s| s.to_string())
+                    .collect();
                 allowed.dedup();
                 return Err(ConfigError::UnknownKey { file: self.file.clone(), key: k.clone(), allowed });
             }
@@ -423,7 +413,9 @@ mod tests {
         let err = s.get::<usize>("order").expect_err("missing");
         assert!(matches!(err, ConfigError::MissingKey { ref key, .. } if key == "scheduler.order"));
         assert_eq!(s.get_or("order", 2usize).expect("default"), 2);
-        assert!(matches!(s.check_keys(&["steps"]), Err(ConfigError::UnknownKey { ref key, .. }) if key == "scheduler.shift"));
+        assert!(
+            matches!(s.check_keys(&["steps"]), Err(ConfigError::UnknownKey { ref key, .. }) if key == "scheduler.shift")
+        );
     }
 
     #[test]
@@ -454,11 +446,8 @@ mod tests {
         struct Inner {
             width: usize,
         }
-        let cfg = PipelineConfig::from_str_named(
-            "[m]\ncomponent=\"x\"\nsteps = 3\ninner = { width = -1 }\n",
-            "m.toml",
-        )
-        .expect("parse");
+        let cfg = PipelineConfig::from_str_named("[m]\ncomponent=\"x\"\nsteps = 3\ninner = { width = -1 }\n", "m.toml")
+            .expect("parse");
         let err = cfg.section("m").expect("m").parse::<P>().expect_err("bad width");
         assert!(err.to_string().contains("`m.inner.width`"), "{err}");
         let cfg = PipelineConfig::from_str_named("[m]\ninner = { width = 1 }\n", "m.toml").expect("parse");

@@ -1,4 +1,4 @@
-//! The `Distiller` trait: turns a many-step teacher into a few-step student (SPEC §6, DMD).
+//! The `Distiller` trait: turns a many-step teacher into a few-step student (docs/design.md §6, DMD).
 //!
 //! A distiller owns its student, frozen real-score (teacher copy) and online fake-score networks;
 //! the training crate feeds it batches. One [`Distiller::update`] is one generator update

@@ -10,7 +10,7 @@
 //!   radians/metres; base pose channels where the robot has a mobile base).
 //! - native action chunk: [`NativeChunk`] `[H, A]` in the order of [`Embodiment::action_spec`].
 //! - unified: [`StateVec`] `[100]` + mask, [`ActionChunk`] `[H, 100]` + masks, absolute
-//!   physical units; [`Embodiment::encode_actions_relative`] applies SPEC §1's chunk-relative
+//!   physical units; [`Embodiment::encode_actions_relative`] applies docs/design.md §1's chunk-relative
 //!   transform on top.
 
 use crate::geometry::{decode_chunk_relative, encode_chunk_relative, GeometryError, Pose};
@@ -229,19 +229,11 @@ pub trait Embodiment: Send + Sync {
 
     /// Native action chunk → unified absolute chunk; `current` is the native state at the chunk's
     /// first frame (needed for delta actions and FK).
-    fn encode_actions(
-        &self,
-        native: &NativeChunk,
-        current: &[f64],
-    ) -> Result<ActionChunk, EmbodimentError>;
+    fn encode_actions(&self, native: &NativeChunk, current: &[f64]) -> Result<ActionChunk, EmbodimentError>;
 
     /// Unified absolute chunk → native actions, given the current native state (IK seeds,
     /// delta actions).
-    fn decode_actions(
-        &self,
-        chunk: &ActionChunk,
-        current: &[f64],
-    ) -> Result<NativeChunk, EmbodimentError>;
+    fn decode_actions(&self, chunk: &ActionChunk, current: &[f64]) -> Result<NativeChunk, EmbodimentError>;
 
     /// Limits for the safety projection.
     fn limits(&self) -> Limits;
@@ -258,13 +250,9 @@ pub trait Embodiment: Send + Sync {
         None
     }
 
-    /// Native chunk → unified chunk relative to the current state (SPEC §1): what training
+    /// Native chunk → unified chunk relative to the current state (docs/design.md §1): what training
     /// targets are.
-    fn encode_actions_relative(
-        &self,
-        native: &NativeChunk,
-        current: &[f64],
-    ) -> Result<ActionChunk, EmbodimentError> {
+    fn encode_actions_relative(&self, native: &NativeChunk, current: &[f64]) -> Result<ActionChunk, EmbodimentError> {
         let abs = self.encode_actions(native, current)?;
         let anchor = self.encode_state(current)?;
         Ok(encode_chunk_relative(&abs, &anchor)?)
@@ -272,11 +260,7 @@ pub trait Embodiment: Send + Sync {
 
     /// Relative unified chunk (a model's output, denormalised) → native actions, composing with
     /// the current state.
-    fn decode_actions_relative(
-        &self,
-        relative: &ActionChunk,
-        current: &[f64],
-    ) -> Result<NativeChunk, EmbodimentError> {
+    fn decode_actions_relative(&self, relative: &ActionChunk, current: &[f64]) -> Result<NativeChunk, EmbodimentError> {
         let anchor = self.encode_state(current)?;
         let abs = decode_chunk_relative(relative, &anchor)?;
         self.decode_actions(&abs, current)
@@ -291,12 +275,7 @@ pub fn check_native(
     expected: usize,
 ) -> Result<(), EmbodimentError> {
     if values.len() != expected {
-        return Err(EmbodimentError::Length {
-            embodiment: embodiment.into(),
-            what,
-            expected,
-            got: values.len(),
-        });
+        return Err(EmbodimentError::Length { embodiment: embodiment.into(), what, expected, got: values.len() });
     }
     if let Some(index) = values.iter().position(|v| !v.is_finite()) {
         return Err(EmbodimentError::NonFinite { embodiment: embodiment.into(), what, index });

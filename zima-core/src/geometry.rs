@@ -1,4 +1,4 @@
-//! Rotation and chunk-relative geometry on nalgebra (SPEC §1).
+//! Rotation and chunk-relative geometry on nalgebra (docs/design.md §1).
 //!
 //! - **rot6d** is the first two columns of the rotation matrix, stored column by column:
 //!   `[r00, r10, r20, r01, r11, r21]`.
@@ -145,8 +145,7 @@ impl<T: RealField + Copy> Pose<T> {
 /// Slots whose coordinates are a pose (translation + rot6d).
 pub const POSE_SLOTS: [Slot; 2] = [Slot::LeftEef, Slot::RightEef];
 /// Slots whose coordinates are joints and are encoded as `q_h − q0`.
-pub const JOINT_SLOTS: [Slot; 5] =
-    [Slot::LeftArm, Slot::RightArm, Slot::Torso, Slot::LeftHand, Slot::RightHand];
+pub const JOINT_SLOTS: [Slot; 5] = [Slot::LeftArm, Slot::RightArm, Slot::Torso, Slot::LeftHand, Slot::RightHand];
 
 fn pose_f64(values: &[f32]) -> Result<Pose<f64>, GeometryError> {
     let v: Vec<f64> = values.iter().map(|&x| x as f64).collect();
@@ -168,11 +167,7 @@ enum Direction {
     Decode,
 }
 
-fn chunk_relative(
-    chunk: &ActionChunk,
-    anchor: &StateVec,
-    dir: Direction,
-) -> Result<ActionChunk, GeometryError> {
+fn chunk_relative(chunk: &ActionChunk, anchor: &StateVec, dir: Direction) -> Result<ActionChunk, GeometryError> {
     let mut out = chunk.clone();
     for slot in POSE_SLOTS {
         if !chunk.mask.has_slot(slot) {
@@ -222,27 +217,19 @@ fn chunk_relative(
 ///
 /// Pose slots become `(R0⁻¹(p_h − p0), R0⁻¹R_h)`, joint slots `q_h − q0`; grippers and base
 /// channels are copied. Padded steps (step mask false) are copied unchanged.
-pub fn encode_chunk_relative(
-    chunk: &ActionChunk,
-    anchor: &StateVec,
-) -> Result<ActionChunk, GeometryError> {
+pub fn encode_chunk_relative(chunk: &ActionChunk, anchor: &StateVec) -> Result<ActionChunk, GeometryError> {
     chunk_relative(chunk, anchor, Direction::Encode)
 }
 
 /// Composes a relative chunk with the current state: the exact inverse of
 /// [`encode_chunk_relative`].
-pub fn decode_chunk_relative(
-    relative: &ActionChunk,
-    current: &StateVec,
-) -> Result<ActionChunk, GeometryError> {
+pub fn decode_chunk_relative(relative: &ActionChunk, current: &StateVec) -> Result<ActionChunk, GeometryError> {
     chunk_relative(relative, current, Direction::Decode)
 }
 
 /// True for coordinates that the normaliser must leave unscaled (rot6d).
 pub fn is_rot6d(index: usize) -> bool {
-    Slot::of_index(index)
-        .map(|s| s.channel_kind(index - s.range().start) == ChannelKind::Rot6d)
-        .unwrap_or(false)
+    Slot::of_index(index).map(|s| s.channel_kind(index - s.range().start) == ChannelKind::Rot6d).unwrap_or(false)
 }
 
 #[cfg(test)]
@@ -253,15 +240,13 @@ mod tests {
     use proptest::prelude::*;
 
     fn rot_strategy() -> impl Strategy<Value = Rotation3<f64>> {
-        (
-            prop::array::uniform3(-1.0f64..1.0),
-            -std::f64::consts::PI..std::f64::consts::PI,
-        )
-            .prop_filter_map("axis", |(a, ang)| {
+        (prop::array::uniform3(-1.0f64..1.0), -std::f64::consts::PI..std::f64::consts::PI).prop_filter_map(
+            "axis",
+            |(a, ang)| {
                 let v = Vector3::new(a[0], a[1], a[2]);
-                (v.norm() > 1e-3)
-                    .then(|| Rotation3::from_axis_angle(&Unit::new_normalize(v), ang))
-            })
+                (v.norm() > 1e-3).then(|| Rotation3::from_axis_angle(&Unit::new_normalize(v), ang))
+            },
+        )
     }
 
     fn assert_proper<T: RealField + Copy>(r: &Rotation3<T>, tol: T) {
@@ -369,10 +354,7 @@ mod tests {
     fn anchor_must_have_the_slots() {
         let chunk = ActionChunk::zeros(3, Mask::from_slot(Slot::RightEef));
         let anchor = StateVec::zeros(Mask::from_slot(Slot::LeftEef));
-        assert_eq!(
-            encode_chunk_relative(&chunk, &anchor),
-            Err(GeometryError::AnchorMissing { slot: Slot::RightEef })
-        );
+        assert_eq!(encode_chunk_relative(&chunk, &anchor), Err(GeometryError::AnchorMissing { slot: Slot::RightEef }));
         assert!(is_rot6d(5) && !is_rot6d(2) && is_rot6d(18) && !is_rot6d(19) && !is_rot6d(100));
     }
 

@@ -1,6 +1,6 @@
 //! # zima-core — the vocabulary every zima crate speaks
 //!
-//! - [`slots`]: the unified 100-D state-action layout (SPEC §1), [`slots::Mask`].
+//! - [`slots`]: the unified 100-D state-action layout (docs/design.md §1), [`slots::Mask`].
 //! - [`vectors`]: [`StateVec`] and [`ActionChunk`] (H × 100, H = 24 by default).
 //! - [`geometry`]: rot6d ⇄ SO(3) (Gram–Schmidt), chunk-relative encoding and its inverse.
 //! - [`normalizer`] / [`quantile`]: robust-percentile normalisation fitted in bounded memory.

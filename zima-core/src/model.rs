@@ -141,7 +141,7 @@ pub struct LayerKv {
     pub v: Array,
 }
 
-/// The guidance cache: what the Slow branch exports for the Fast branch (SPEC §3, §8).
+/// The guidance cache: what the Slow branch exports for the Fast branch (docs/design.md §3, §8).
 ///
 /// `steps[j][l]` is layer `l`'s video K/V at Slow denoising step `j` (DMD's Fast distillation
 /// feeds Fast step j from Slow step j; deployment uses the last step by default).
@@ -218,11 +218,7 @@ pub trait WorldModel: Send + Sync {
     /// Action horizon H of its auxiliary action stream (0 for video-only models).
     fn horizon(&self) -> usize;
     /// Denoises the next chunk from context with `scheduler` and exports the guidance.
-    fn rollout(
-        &self,
-        request: &SlowRequest<'_>,
-        scheduler: &dyn Scheduler,
-    ) -> Result<SlowOutput, ModelError>;
+    fn rollout(&self, request: &SlowRequest<'_>, scheduler: &dyn Scheduler) -> Result<SlowOutput, ModelError>;
 }
 
 /// What the Fast branch gets for one action chunk.
@@ -256,11 +252,7 @@ pub trait ActionHead: Send + Sync {
     /// Whether it reads Slow guidance (false for guidance-free heads).
     fn uses_guidance(&self) -> bool;
     /// Predicts a horizon-H chunk whose first `prefix.len()` steps equal the prefix.
-    fn predict(
-        &self,
-        request: &FastRequest<'_>,
-        scheduler: &dyn Scheduler,
-    ) -> Result<ActionChunk, ModelError>;
+    fn predict(&self, request: &FastRequest<'_>, scheduler: &dyn Scheduler) -> Result<ActionChunk, ModelError>;
     /// Precompute what the head derives from a guidance alone (e.g. its adapted K/V), so that
     /// [`ActionHead::predict`] with this guidance finds it ready. The runtime calls this on the
     /// Slow thread as each guidance is produced, off the control path. Default: nothing.

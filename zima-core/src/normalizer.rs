@@ -1,4 +1,4 @@
-//! Per-embodiment normalisation of unified states and actions (SPEC §1).
+//! Per-embodiment normalisation of unified states and actions (docs/design.md §1).
 //!
 //! Statistics: per coordinate, the robust bounds `lo = P_low`, `hi = P_high` (default the 1st and
 //! 99th percentiles) estimated with a [`QuantileSketch`] (rank error ε, default 1e-3 — see
@@ -229,10 +229,7 @@ impl Normalizer {
         if self.embodiment == embodiment {
             Ok(())
         } else {
-            Err(NormalizerError::Embodiment {
-                expected: embodiment.to_string(),
-                found: self.embodiment.clone(),
-            })
+            Err(NormalizerError::Embodiment { expected: embodiment.to_string(), found: self.embodiment.clone() })
         }
     }
 
@@ -247,11 +244,7 @@ impl Normalizer {
             .map_err(|e| NormalizerError::Parse { place: place.into(), message: e.to_string() })?;
         let found = value.get("schema_version").and_then(|v| v.as_u64()).unwrap_or(0) as u32;
         if found != NORMALIZER_SCHEMA_VERSION {
-            return Err(NormalizerError::Version {
-                place: place.into(),
-                found,
-                expected: NORMALIZER_SCHEMA_VERSION,
-            });
+            return Err(NormalizerError::Version { place: place.into(), found, expected: NORMALIZER_SCHEMA_VERSION });
         }
         let n: Normalizer = serde_json::from_value(value)
             .map_err(|e| NormalizerError::Parse { place: place.into(), message: e.to_string() })?;
@@ -262,16 +255,15 @@ impl Normalizer {
 
     /// Writes JSON atomically (temporary file in the same folder, then rename).
     pub fn save(&self, path: &Path) -> Result<(), NormalizerError> {
-        crate::io::write_atomic(path, self.to_json().as_bytes()).map_err(|source| {
-            NormalizerError::Io { place: path.display().to_string(), source }
-        })
+        crate::io::write_atomic(path, self.to_json().as_bytes())
+            .map_err(|source| NormalizerError::Io { place: path.display().to_string(), source })
     }
 
     /// Reads and validates a JSON file.
     pub fn load(path: &Path) -> Result<Normalizer, NormalizerError> {
         let place = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| NormalizerError::Io { place: place.clone(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| NormalizerError::Io { place: place.clone(), source })?;
         Normalizer::from_json(&text, &place)
     }
 }
@@ -324,9 +316,7 @@ impl NormalizerFitter {
             if is_rot6d(i) {
                 continue;
             }
-            sketches[i]
-                .get_or_insert_with(|| QuantileSketch::new(eps))
-                .insert(values[i] as f64);
+            sketches[i].get_or_insert_with(|| QuantileSketch::new(eps)).insert(values[i] as f64);
         }
     }
 
@@ -348,8 +338,7 @@ impl NormalizerFitter {
         let mut b = ChannelBounds::identity();
         for (i, sk) in sketches.iter_mut().enumerate() {
             let Some(sk) = sk else { continue };
-            let (Some(lo), Some(hi)) = (sk.quantile(self.config.low), sk.quantile(self.config.high))
-            else {
+            let (Some(lo), Some(hi)) = (sk.quantile(self.config.low), sk.quantile(self.config.high)) else {
                 continue;
             };
             let (mut lo, mut hi) = (lo as f32, hi as f32);
@@ -406,11 +395,7 @@ mod tests {
     }
 
     fn droid_mask() -> Mask {
-        mask_of(&[
-            SlotUse::full(Slot::LeftEef),
-            SlotUse::full(Slot::LeftGripper),
-            SlotUse::full(Slot::LeftArm),
-        ])
+        mask_of(&[SlotUse::full(Slot::LeftEef), SlotUse::full(Slot::LeftGripper), SlotUse::full(Slot::LeftArm)])
     }
 
     #[test]
@@ -510,18 +495,14 @@ mod tests {
         assert!(back.check_embodiment("droid").is_ok());
         assert!(matches!(back.check_embodiment("aloha"), Err(NormalizerError::Embodiment { .. })));
         let v2 = json.replace("\"schema_version\": 1", "\"schema_version\": 2");
-        assert!(matches!(
-            Normalizer::from_json(&v2, "x.json"),
-            Err(NormalizerError::Version { found: 2, .. })
-        ));
+        assert!(matches!(Normalizer::from_json(&v2, "x.json"), Err(NormalizerError::Version { found: 2, .. })));
         assert!(matches!(Normalizer::from_json("{", "x.json"), Err(NormalizerError::Parse { .. })));
         let mut broken = norm.clone();
         broken.state.lo.pop();
-        let err = Normalizer::from_json(&serde_json::to_string(&broken).expect("ser"), "b.json")
-            .expect_err("short vector");
+        let err =
+            Normalizer::from_json(&serde_json::to_string(&broken).expect("ser"), "b.json").expect_err("short vector");
         assert!(err.to_string().contains("state.lo has 99 entries"), "{err}");
-        assert!(NormalizerFitter::new("x", FitConfig { low: 0.9, high: 0.1, ..Default::default() })
-            .is_err());
+        assert!(NormalizerFitter::new("x", FitConfig { low: 0.9, high: 0.1, ..Default::default() }).is_err());
         let empty = NormalizerFitter::new("x", FitConfig::default()).expect("cfg");
         assert!(matches!(empty.finish(), Err(NormalizerError::NoSamples(_))));
     }

@@ -1,5 +1,5 @@
 //! Observations: camera views with roles, the three-row vertical canvas and its view mask,
-//! instructions and timestamps (SPEC §2).
+//! instructions and timestamps (docs/design.md §2).
 //!
 //! The canvas stacks up to three views vertically, one per row; each role has a canonical row so
 //! the model always sees, e.g., the head/top/first exterior camera in row 0:
@@ -165,13 +165,7 @@ impl Image {
     pub fn new(name: &str, width: usize, height: usize, data: Vec<u8>) -> Result<Image, ObservationError> {
         let expected = width * height * 3;
         if data.len() != expected || width == 0 || height == 0 {
-            return Err(ObservationError::ImageSize {
-                name: name.into(),
-                width,
-                height,
-                expected,
-                got: data.len(),
-            });
+            return Err(ObservationError::ImageSize { name: name.into(), width, height, expected, got: data.len() });
         }
         Ok(Image { width, height, data })
     }
@@ -184,7 +178,6 @@ impl Image {
         }
         Image { width, height, data }
     }
-
 }
 
 /// One camera's image at a time.
@@ -294,11 +287,7 @@ impl Canvas {
         for v in views {
             let row = v.role.canonical_row();
             if let Some(first) = owner[row] {
-                return Err(ObservationError::RowConflict {
-                    first: first.to_string(),
-                    second: v.name.clone(),
-                    row,
-                });
+                return Err(ObservationError::RowConflict { first: first.to_string(), second: v.name.clone(), row });
             }
             owner[row] = Some(&v.name);
         }
@@ -390,7 +379,8 @@ mod tests {
         for (iw, ih) in [(8, 4), (13, 7), (5, 3), (40, 21)] {
             let data: Vec<u8> = (0..iw * ih * 3).map(|_| byte()).collect();
             let img = Image::new("cam", iw, ih, data).unwrap();
-            let views = [CameraView { name: "cam".into(), role: CameraRole::Wrist, image: img.clone(), stamp: Timestamp(0) }];
+            let views =
+                [CameraView { name: "cam".into(), role: CameraRole::Wrist, image: img.clone(), stamp: Timestamp(0) }];
             let c = Canvas::pack(SPEC, &views).unwrap();
             let row = CameraRole::Wrist.canonical_row();
             let (w, h) = (SPEC.width, SPEC.row_height);
@@ -419,8 +409,7 @@ mod tests {
 
     #[test]
     fn one_view() {
-        let c = Canvas::pack(SPEC, &[view("wrist", CameraRole::Wrist, 8, 4, [255, 0, 255])])
-            .expect("pack");
+        let c = Canvas::pack(SPEC, &[view("wrist", CameraRole::Wrist, 8, 4, [255, 0, 255])]).expect("pack");
         assert_eq!(c.view_mask, ViewMask([false, false, true]));
         assert_eq!(c.pixels.len(), 3 * 12 * 8);
         assert_eq!(c.at(0, 9, 3), 1.0);
@@ -457,12 +446,9 @@ mod tests {
         for (row, v) in [(0, 10.0f32), (1, 20.0), (2, 30.0)] {
             assert!((c.at(0, row * 4 + 1, 1) - (v / 255.0 * 2.0 - 1.0)).abs() < 1e-6);
         }
-        let err = Canvas::pack(SPEC, &[views[0].clone(), view("top", CameraRole::Top, 8, 4, [0; 3])])
-            .expect_err("conflict");
-        assert_eq!(
-            err,
-            ObservationError::RowConflict { first: "e1".into(), second: "top".into(), row: 0 }
-        );
+        let err =
+            Canvas::pack(SPEC, &[views[0].clone(), view("top", CameraRole::Top, 8, 4, [0; 3])]).expect_err("conflict");
+        assert_eq!(err, ObservationError::RowConflict { first: "e1".into(), second: "top".into(), row: 0 });
         assert!(Canvas::pack(CanvasSpec { width: 0, row_height: 1, pad_value: 0.0 }, &[]).is_err());
         assert!(Image::new("cam", 2, 2, vec![0; 11]).is_err());
     }

@@ -141,8 +141,7 @@ pub struct BuildContext<'a> {
 }
 
 /// A factory of one component kind `T` (a trait object type).
-pub type Factory<T> =
-    Arc<dyn Fn(&ComponentParams, &BuildContext<'_>) -> Result<Box<T>, ConfigError> + Send + Sync>;
+pub type Factory<T> = Arc<dyn Fn(&ComponentParams, &BuildContext<'_>) -> Result<Box<T>, ConfigError> + Send + Sync>;
 
 /// Named factories of one kind, with the plugin that registered each.
 pub struct Factories<T: ?Sized> {
@@ -223,8 +222,7 @@ impl Registry {
                 return Err(RegistryError::DuplicatePlugin(n));
             }
         }
-        let available: Vec<String> =
-            self.plugins.iter().cloned().chain(by_name.keys().cloned()).collect();
+        let available: Vec<String> = self.plugins.iter().cloned().chain(by_name.keys().cloned()).collect();
         let mut topo = Topo {
             plugins: &plugins,
             by_name: &by_name,
@@ -257,10 +255,7 @@ impl Registry {
     pub fn register<T: ComponentKind + ?Sized>(
         &mut self,
         name: &str,
-        factory: impl Fn(&ComponentParams, &BuildContext<'_>) -> Result<Box<T>, ConfigError>
-            + Send
-            + Sync
-            + 'static,
+        factory: impl Fn(&ComponentParams, &BuildContext<'_>) -> Result<Box<T>, ConfigError> + Send + Sync + 'static,
     ) -> Result<(), RegistryError> {
         let plugin = if self.building.is_empty() { "<direct>".to_string() } else { self.building.clone() };
         let f = T::factories_mut(self);

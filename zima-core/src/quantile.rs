@@ -203,7 +203,13 @@ mod tests {
             // The ranks q occupies in the data (ties give a range).
             let lo = sorted.partition_point(|&x| x < q) as f64 + 1.0;
             let hi = sorted.partition_point(|&x| x <= q) as f64;
-            let err = if r < lo { lo - r } else if r > hi { r - hi } else { 0.0 };
+            let err = if r < lo {
+                lo - r
+            } else if r > hi {
+                r - hi
+            } else {
+                0.0
+            };
             assert!(err <= eps * n + 1.0, "phi {phi}: rank error {err} > {}", eps * n);
         }
         assert_eq!(s.quantile(0.0), sorted.first().copied(), "min exact");

@@ -1,4 +1,4 @@
-//! The `Scheduler` trait: σ schedules and sampler steps for flow matching (SPEC §5, §7).
+//! The `Scheduler` trait: σ schedules and sampler steps for flow matching (docs/design.md §5, §7).
 //!
 //! Convention (rectified flow): `x_σ = (1 − σ) x₀ + σ ε`, the model predicts the velocity
 //! `v = ε − x₀`, sampling integrates from σ ≈ 1 (noise) to σ = 0 (data). A scheduler hands out a
@@ -90,12 +90,7 @@ where
 }
 
 /// Checks lengths and finiteness of a velocity (a helper for implementations).
-pub fn check_velocity(
-    scheduler: &str,
-    step: usize,
-    velocity: &[f32],
-    sample: &[f32],
-) -> Result<(), SchedulerError> {
+pub fn check_velocity(scheduler: &str, step: usize, velocity: &[f32], sample: &[f32]) -> Result<(), SchedulerError> {
     if velocity.len() != sample.len() {
         return Err(SchedulerError::Length {
             scheduler: scheduler.into(),

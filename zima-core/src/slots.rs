@@ -1,4 +1,4 @@
-//! The unified 100-D state-action slot layout (SPEC §1) and validity masks.
+//! The unified 100-D state-action slot layout (docs/design.md §1) and validity masks.
 //!
 //! Every embodiment writes its state and actions into the same 100 coordinates; the slots it
 //! does not have stay zero and are masked out of attention inputs and losses.
@@ -159,9 +159,7 @@ impl Slot {
                 }
             }
             Slot::LeftGripper | Slot::RightGripper => ChannelKind::Gripper,
-            Slot::LeftArm | Slot::RightArm | Slot::Torso | Slot::LeftHand | Slot::RightHand => {
-                ChannelKind::Joint
-            }
+            Slot::LeftArm | Slot::RightArm | Slot::Torso | Slot::LeftHand | Slot::RightHand => ChannelKind::Joint,
             Slot::Base => ChannelKind::Base,
         }
     }
@@ -380,16 +378,15 @@ impl SlotUse {
 /// assert_eq!(droid.count(), 17);
 /// ```
 pub fn mask_of(uses: &[SlotUse]) -> Mask {
-    uses.iter()
-        .fold(Mask::EMPTY, |m, u| m.union(Mask::from_slot_prefix(u.slot, u.used)))
+    uses.iter().fold(Mask::EMPTY, |m, u| m.union(Mask::from_slot_prefix(u.slot, u.used)))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// SPEC §1's table, written out by hand: (name, start, len).
-    const SPEC_TABLE: [(&str, usize, usize); 10] = [
+    /// docs/design.md §1's table, written out by hand: (name, start, len).
+    const LAYOUT_TABLE: [(&str, usize, usize); 10] = [
         ("left_eef", 0, 9),
         ("left_gripper", 9, 1),
         ("right_eef", 10, 9),
@@ -404,9 +401,9 @@ mod tests {
 
     #[test]
     fn slot_table_matches_spec() {
-        assert_eq!(Slot::ALL.len(), SPEC_TABLE.len());
+        assert_eq!(Slot::ALL.len(), LAYOUT_TABLE.len());
         let mut next = 0;
-        for (slot, (name, start, len)) in Slot::ALL.iter().zip(SPEC_TABLE) {
+        for (slot, (name, start, len)) in Slot::ALL.iter().zip(LAYOUT_TABLE) {
             assert_eq!(slot.name(), name);
             assert_eq!(slot.range(), start..start + len, "{name}");
             assert_eq!(slot.len(), len);

@@ -7,7 +7,7 @@
 use crate::slots::{Mask, Slot, SLOT_DIM};
 use serde::{Deserialize, Serialize};
 
-/// Default action horizon H (SPEC §2: a 24-step chunk).
+/// Default action horizon H (docs/design.md §2: a 24-step chunk).
 pub const DEFAULT_HORIZON: usize = 24;
 
 /// Errors of vector construction and access.
@@ -111,11 +111,7 @@ pub struct ActionChunk {
 impl ActionChunk {
     /// `horizon` zero steps, all steps valid.
     pub fn zeros(horizon: usize, mask: Mask) -> ActionChunk {
-        ActionChunk {
-            values: vec![0.0; horizon * SLOT_DIM],
-            mask,
-            step_mask: vec![true; horizon],
-        }
+        ActionChunk { values: vec![0.0; horizon * SLOT_DIM], mask, step_mask: vec![true; horizon] }
     }
 
     /// From row-major `[H, 100]` values; masked coordinates are zeroed, all steps valid.
@@ -201,11 +197,7 @@ impl ActionChunk {
     }
 }
 
-fn check_finite(
-    what: &'static str,
-    values: &[f32],
-    valid: impl Fn(usize) -> bool,
-) -> Result<(), VectorError> {
+fn check_finite(what: &'static str, values: &[f32], valid: impl Fn(usize) -> bool) -> Result<(), VectorError> {
     for (index, &value) in values.iter().enumerate() {
         if valid(index) && !value.is_finite() {
             return Err(VectorError::NonFinite { what, index, value });
@@ -226,9 +218,7 @@ mod array100 {
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f32; SLOT_DIM], D::Error> {
         let v = Vec::<f32>::deserialize(d)?;
         let n = v.len();
-        v.try_into().map_err(|_| {
-            serde::de::Error::custom(format!("expected {SLOT_DIM} values, got {n}"))
-        })
+        v.try_into().map_err(|_| serde::de::Error::custom(format!("expected {SLOT_DIM} values, got {n}")))
     }
 }
 

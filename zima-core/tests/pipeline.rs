@@ -8,12 +8,10 @@ use zima_core::array::Array;
 use zima_core::config::{ComponentParams, ConfigError, PipelineConfig};
 use zima_core::distill::{Branch, DistillReport, DistillSchedule, Distiller, TrainBatch};
 use zima_core::embodiment::{
-    check_native, ActionKind, ActionSpec, DimLimit, Embodiment, EmbodimentError, Limits,
-    NativeChunk,
+    check_native, ActionKind, ActionSpec, DimLimit, Embodiment, EmbodimentError, Limits, NativeChunk,
 };
 use zima_core::model::{
-    ActionHead, FastRequest, Guidance, LayerKv, ModelError, SlowOutput, SlowRequest, TextEncoder,
-    Tokenizer, WorldModel,
+    ActionHead, FastRequest, Guidance, LayerKv, ModelError, SlowOutput, SlowRequest, TextEncoder, Tokenizer, WorldModel,
 };
 use zima_core::observation::{CameraRole, Timestamp, ViewMask};
 use zima_core::plugin::{BuildContext, Plugin, Registry, RegistryError};
@@ -65,12 +63,9 @@ impl Embodiment for Planar2 {
         Ok(vec![s.values[20] as f64, s.values[21] as f64, s.values[9] as f64])
     }
     fn encode_actions(&self, native: &NativeChunk, _cur: &[f64]) -> Result<ActionChunk, EmbodimentError> {
-        let states: Result<Vec<_>, _> =
-            (0..native.horizon()).map(|h| self.encode_state(native.step(h))).collect();
-        ActionChunk::from_states(&states?).map_err(|e| EmbodimentError::Other {
-            embodiment: "planar2".into(),
-            message: e.to_string(),
-        })
+        let states: Result<Vec<_>, _> = (0..native.horizon()).map(|h| self.encode_state(native.step(h))).collect();
+        ActionChunk::from_states(&states?)
+            .map_err(|e| EmbodimentError::Other { embodiment: "planar2".into(), message: e.to_string() })
     }
     fn decode_actions(&self, c: &ActionChunk, _cur: &[f64]) -> Result<NativeChunk, EmbodimentError> {
         let mut values = Vec::new();
@@ -188,7 +183,8 @@ impl WorldModel for Persistence {
     fn rollout(&self, req: &SlowRequest<'_>, sched: &dyn Scheduler) -> Result<SlowOutput, ModelError> {
         let target = req.context.data().to_vec();
         // Flow matching towards the context: v = ε − x₀ with x₀ = context.
-        let mut x: Vec<f32> = (0..target.len()).map(|i| ((i * 7919 + req.seed as usize) % 13) as f32 / 6.0 - 1.0).collect();
+        let mut x: Vec<f32> =
+            (0..target.len()).map(|i| ((i * 7919 + req.seed as usize) % 13) as f32 / 6.0 - 1.0).collect();
         let mut steps = Vec::new();
         scheduler::sample(sched, req.steps, &mut x, |xt, sigma| {
             let kv = Array::new(vec![1, xt.len()], xt.to_vec()).map_err(|e| e.to_string())?;
@@ -202,7 +198,14 @@ impl WorldModel for Persistence {
         Ok(SlowOutput {
             video,
             actions: None,
-            guidance: Arc::new(Guidance { model: "persistence".into(), steps, positions: vec![], valid: vec![], observed_at: req.observed_at, sequence: 0 }),
+            guidance: Arc::new(Guidance {
+                model: "persistence".into(),
+                steps,
+                positions: vec![],
+                valid: vec![],
+                observed_at: req.observed_at,
+                sequence: 0,
+            }),
         })
     }
 }
@@ -223,7 +226,10 @@ impl ActionHead for Hold {
     fn predict(&self, req: &FastRequest<'_>, _s: &dyn Scheduler) -> Result<ActionChunk, ModelError> {
         if let Some(g) = req.guidance {
             if g.model != "persistence" {
-                return Err(ModelError::Invalid { model: "hold".into(), message: format!("guidance from {}", g.model) });
+                return Err(ModelError::Invalid {
+                    model: "hold".into(),
+                    message: format!("guidance from {}", g.model),
+                });
             }
         }
         let mut c = ActionChunk::zeros(self.horizon(), req.state.mask);
@@ -380,7 +386,10 @@ fn builds_every_role_from_toml_and_runs_it() {
     assert_eq!(emb.mask().count(), 3);
     let native = [0.3, -0.2, 0.7];
     let s = emb.encode_state(&native).expect("encode");
-    assert_eq!(emb.decode_state(&s).expect("decode"), vec![0.30000001192092896, -0.20000000298023224, 0.699999988079071]);
+    assert_eq!(
+        emb.decode_state(&s).expect("decode"),
+        vec![0.30000001192092896, -0.20000000298023224, 0.699999988079071]
+    );
     assert!(matches!(emb.encode_state(&[0.0, f64::NAN, 0.0]), Err(EmbodimentError::NonFinite { index: 1, .. })));
     // Relative round trip through the provided methods.
     let chunk = NativeChunk { dim: 3, values: vec![0.5, 0.1, 1.0, 0.6, 0.0, 1.0] };
@@ -405,7 +414,15 @@ fn builds_every_role_from_toml_and_runs_it() {
     let sched = p.scheduler.as_deref().expect("scheduler");
     let out = wm
         .rollout(
-            &SlowRequest { context: &lat, view_mask: ViewMask::ALL, state: Some(&s), text: &text, steps: 4, seed: 1, observed_at: Timestamp(5) },
+            &SlowRequest {
+                context: &lat,
+                view_mask: ViewMask::ALL,
+                state: Some(&s),
+                text: &text,
+                steps: 4,
+                seed: 1,
+                observed_at: Timestamp(5),
+            },
             sched,
         )
         .expect("rollout");
@@ -421,7 +438,16 @@ fn builds_every_role_from_toml_and_runs_it() {
     let prefix = vec![s.clone()];
     let chunk = head
         .predict(
-            &FastRequest { observation: &lat, view_mask: ViewMask::ALL, state: &s, text: &text, guidance: Some(&out.guidance), prefix: &prefix, steps: 2, seed: 0 },
+            &FastRequest {
+                observation: &lat,
+                view_mask: ViewMask::ALL,
+                state: &s,
+                text: &text,
+                guidance: Some(&out.guidance),
+                prefix: &prefix,
+                steps: 2,
+                seed: 0,
+            },
             sched,
         )
         .expect("predict");
@@ -449,8 +475,11 @@ fn err_of(name: &str) -> ConfigError {
 fn unknown_component_lists_the_registered_ones() {
     let e = err_of("unknown_component.toml");
     let msg = e.to_string();
-    assert!(matches!(e, ConfigError::UnknownComponent { ref name, ref registered, .. }
-        if name == "unipc" && registered == &["euler".to_string()]), "{msg}");
+    assert!(
+        matches!(e, ConfigError::UnknownComponent { ref name, ref registered, .. }
+        if name == "unipc" && registered == &["euler".to_string()]),
+        "{msg}"
+    );
     assert!(msg.contains("unknown_component.toml") && msg.contains("`scheduler.component`"), "{msg}");
     assert!(msg.contains("registered: [euler]"), "{msg}");
 }
@@ -470,11 +499,13 @@ fn missing_keys_and_sections() {
     let e = err_of("missing_component.toml");
     assert!(matches!(e, ConfigError::MissingKey { ref key, .. } if key == "tokenizer.component"), "{e}");
     // The world model refuses to build without a tokenizer (context check).
-    let cfg = PipelineConfig::from_str_named("[world_model]\ncomponent = \"persistence\"\nlayers = 1\n", "wm.toml").expect("parse");
+    let cfg = PipelineConfig::from_str_named("[world_model]\ncomponent = \"persistence\"\nlayers = 1\n", "wm.toml")
+        .expect("parse");
     let e = registry().build_pipeline(&cfg).err().expect("needs tokenizer");
     assert!(e.to_string().contains("persistence needs a [tokenizer]"), "{e}");
     // A command requiring a role the config lacks.
-    let p = registry().build_pipeline(&PipelineConfig::from_str_named("", "empty.toml").expect("parse")).expect("empty");
+    let p =
+        registry().build_pipeline(&PipelineConfig::from_str_named("", "empty.toml").expect("parse")).expect("empty");
     let e = p.require(&p.action_head, "action_head", "`zima run` needs a Fast head").err().expect("missing");
     assert!(e.to_string().contains("empty.toml: missing key `action_head`"), "{e}");
 }
@@ -517,9 +548,13 @@ fn plugin_dependency_errors() {
     .err()
     .expect("cycle");
     assert_eq!(e, RegistryError::DependencyCycle(vec!["a".into(), "b".into(), "c".into(), "a".into()]));
-    let e = Registry::with_plugins(vec![Box::new(Named("a", vec![])), Box::new(Named("a", vec![]))]).err().expect("dup");
+    let e =
+        Registry::with_plugins(vec![Box::new(Named("a", vec![])), Box::new(Named("a", vec![]))]).err().expect("dup");
     assert_eq!(e, RegistryError::DuplicatePlugin("a".into()));
     let mut reg = registry();
     let e = reg.add_plugins(vec![Box::new(Named("dup", vec!["test-models".into()]))]).expect_err("dup component");
-    assert!(matches!(e, RegistryError::DuplicateComponent { kind: "scheduler", ref first, .. } if first == "test-models"), "{e}");
+    assert!(
+        matches!(e, RegistryError::DuplicateComponent { kind: "scheduler", ref first, .. } if first == "test-models"),
+        "{e}"
+    );
 }

@@ -76,10 +76,28 @@ fn main() {
     }
     let iters = 200_000;
     let mut i = 0;
-    let fk = median_ns(|| { i = (i + 1) & 63; chain.fk_unchecked(&qs[i]).translation.x }, iters);
+    let fk = median_ns(
+        || {
+            i = (i + 1) & 63;
+            chain.fk_unchecked(&qs[i]).translation.x
+        },
+        iters,
+    );
     let mut jac = [0.0; 42];
-    let fkj = median_ns(|| { i = (i + 1) & 63; chain.fk_jacobian_into(&qs[i], &mut jac).map(|t| t.translation.x + jac[5]).unwrap_or(0.0) }, iters);
-    let base = median_ns(|| { i = (i + 1) & 63; naive.fk(&qs[i])[(0, 3)] }, iters);
+    let fkj = median_ns(
+        || {
+            i = (i + 1) & 63;
+            chain.fk_jacobian_into(&qs[i], &mut jac).map(|t| t.translation.x + jac[5]).unwrap_or(0.0)
+        },
+        iters,
+    );
+    let base = median_ns(
+        || {
+            i = (i + 1) & 63;
+            naive.fk(&qs[i])[(0, 3)]
+        },
+        iters,
+    );
     println!("panda 7-DoF chain (median of 15 batches × {iters} calls):");
     println!("  FK                      {:7.3} µs/call", fk / 1e3);
     println!("  FK + Jacobian (one pass){:7.3} µs/call   (target ≤ 3 µs; k crate: 2.6 + 1.4 µs)", fkj / 1e3);

@@ -42,16 +42,39 @@ pub struct BuiltinRobot {
 
 /// Every built-in robot.
 pub const BUILTIN_ROBOTS: [BuiltinRobot; 5] = [
-    BuiltinRobot { name: "franka_droid", urdf: include_str!("../robots/panda.urdf"), mapping: include_str!("../robots/franka_droid.toml") },
-    BuiltinRobot { name: "franka_dual", urdf: include_str!("../robots/franka_dual.urdf"), mapping: include_str!("../robots/franka_dual.toml") },
-    BuiltinRobot { name: "mobile_bimanual", urdf: include_str!("../robots/mobile_bimanual.urdf"), mapping: include_str!("../robots/mobile_bimanual.toml") },
-    BuiltinRobot { name: "fetch", urdf: include_str!("../robots/fetch.urdf"), mapping: include_str!("../robots/fetch.toml") },
-    BuiltinRobot { name: "allegro_right", urdf: include_str!("../robots/allegro_right.urdf"), mapping: include_str!("../robots/allegro_right.toml") },
+    BuiltinRobot {
+        name: "franka_droid",
+        urdf: include_str!("../robots/panda.urdf"),
+        mapping: include_str!("../robots/franka_droid.toml"),
+    },
+    BuiltinRobot {
+        name: "franka_dual",
+        urdf: include_str!("../robots/franka_dual.urdf"),
+        mapping: include_str!("../robots/franka_dual.toml"),
+    },
+    BuiltinRobot {
+        name: "mobile_bimanual",
+        urdf: include_str!("../robots/mobile_bimanual.urdf"),
+        mapping: include_str!("../robots/mobile_bimanual.toml"),
+    },
+    BuiltinRobot {
+        name: "fetch",
+        urdf: include_str!("../robots/fetch.urdf"),
+        mapping: include_str!("../robots/fetch.toml"),
+    },
+    BuiltinRobot {
+        name: "allegro_right",
+        urdf: include_str!("../robots/allegro_right.urdf"),
+        mapping: include_str!("../robots/allegro_right.toml"),
+    },
 ];
 
 /// Builds a built-in robot with its compiled-in files.
 pub fn builtin(name: &str) -> Result<UrdfEmbodiment, EmbodimentsError> {
-    let r = BUILTIN_ROBOTS.iter().find(|r| r.name == name).ok_or_else(|| EmbodimentsError::Unknown { kind: "built-in embodiment", name: name.into() })?;
+    let r = BUILTIN_ROBOTS
+        .iter()
+        .find(|r| r.name == name)
+        .ok_or_else(|| EmbodimentsError::Unknown { kind: "built-in embodiment", name: name.into() })?;
     let m = Mapping::from_toml(r.mapping, &format!("{}.toml", r.name))?;
     Ok(UrdfEmbodiment::from_urdf_str(r.urdf, Some(&m))?.with_name(r.name))
 }
@@ -59,20 +82,27 @@ pub fn builtin(name: &str) -> Result<UrdfEmbodiment, EmbodimentsError> {
 /// Builds a URDF embodiment from config parameters, with compiled-in defaults: the factory
 /// behind every built-in, public so that plugin crates register their robot in one line
 /// ([`register_urdf_embodiment`]).
-pub fn build_from_params(params: &ComponentParams, name: &str, urdf: &str, mapping: &str) -> Result<UrdfEmbodiment, ConfigError> {
+pub fn build_from_params(
+    params: &ComponentParams,
+    name: &str,
+    urdf: &str,
+    mapping: &str,
+) -> Result<UrdfEmbodiment, ConfigError> {
     params.check_keys(&["urdf", "mapping", "action", "decode_from"])?;
     let read = |key: &str| -> Result<Option<(String, String)>, ConfigError> {
         match params.opt::<String>(key)? {
             Some(p) => {
                 let path = params.resolve_path(&p);
-                let text = std::fs::read_to_string(&path).map_err(|e| params.invalid(key, format!("cannot read {}: {e}", path.display())))?;
+                let text = std::fs::read_to_string(&path)
+                    .map_err(|e| params.invalid(key, format!("cannot read {}: {e}", path.display())))?;
                 Ok(Some((text, path.display().to_string())))
             }
             None => Ok(None),
         }
     };
     let urdf_text = read("urdf")?.map(|t| t.0).unwrap_or_else(|| urdf.to_string());
-    let (map_text, map_file) = read("mapping")?.unwrap_or_else(|| (mapping.to_string(), format!("{name}.toml (built in)")));
+    let (map_text, map_file) =
+        read("mapping")?.unwrap_or_else(|| (mapping.to_string(), format!("{name}.toml (built in)")));
     let mut m = Mapping::from_toml(&map_text, &map_file).map_err(|e| params.invalid("mapping", e))?;
     if let Some(a) = params.opt::<ActionMode>("action")? {
         m.action = Some(a);
@@ -87,7 +117,12 @@ pub fn build_from_params(params: &ComponentParams, name: &str, urdf: &str, mappi
 /// Registers a URDF embodiment `name` whose URDF and mapping are `urdf` / `mapping` text
 /// (usually `include_str!`), overridable by the config keys `urdf`, `mapping`, `action`, `decode_from`
 /// (`"joints"` | `"eef"`: arm joints by IK of the EEF slot).
-pub fn register_urdf_embodiment(registry: &mut Registry, name: &'static str, urdf: &'static str, mapping: &'static str) -> Result<(), RegistryError> {
+pub fn register_urdf_embodiment(
+    registry: &mut Registry,
+    name: &'static str,
+    urdf: &'static str,
+    mapping: &'static str,
+) -> Result<(), RegistryError> {
     registry.register::<dyn Embodiment>(name, move |params, _ctx| {
         let e = build_from_params(params, name, urdf, mapping)?;
         Ok(Box::new(e) as Box<dyn Embodiment>)

@@ -9,7 +9,7 @@
 //! 3. **Action round trip** native → 100-D → native for a 24-step chunk (built by decoding a
 //!    smooth unified trajectory, so every action kind gets valid values), within `2e-4` (EEF
 //!    and velocity dims accumulate f32 rounding); the encoded chunk honours the mask.
-//! 4. **Chunk-relative round trip** (SPEC §1): `decode_actions_relative(encode_actions_relative(a))`
+//! 4. **Chunk-relative round trip** (docs/design.md §1): `decode_actions_relative(encode_actions_relative(a))`
 //!    ≈ `a` within `2e-4`.
 //! 5. **Limits** present for every action dimension (same order, finite, `lower ≤ upper`,
 //!    positive velocity and acceleration), a workspace box for every kinematic chain.
@@ -75,7 +75,10 @@ pub fn run_suite_cases(e: &dyn Embodiment, seed: u64, cases: usize) -> Result<Su
     // 1. layout
     let mask = e.mask();
     if mask != mask_of(&e.slot_uses()) {
-        return Err(fail("mask", format!("mask() {mask:?} differs from mask_of(slot_uses()) {:?}", mask_of(&e.slot_uses()))));
+        return Err(fail(
+            "mask",
+            format!("mask() {mask:?} differs from mask_of(slot_uses()) {:?}", mask_of(&e.slot_uses())),
+        ));
     }
     if mask.count() == 0 {
         return Err(fail("mask", "no active coordinate".into()));
@@ -89,26 +92,7 @@ pub fn run_suite_cases(e: &dyn Embodiment, seed: u64, cases: usize) -> Result<Su
     if !(e.control_rate_hz() > 0.0 && e.control_rate_hz().is_finite()) {
         return Err(fail("layout", format!("control rate {}", e.control_rate_hz())));
     }
-    // 5. limits
-    if limits.dims.len() != spec.len() {
-        return Err(fail("limits", format!("{} limit entries for {} action dims", limits.dims.len(), spec.len())));
-    }
-    for (i, (l, k)) in limits.dims.iter().zip(&spec.dims).enumerate() {
-        let ok = [l.lower, l.upper, l.velocity, l.acceleration].iter().all(|x| x.is_finite()) && l.lower <= l.upper && l.velocity > 0.0 && l.acceleration > 0.0;
-        if !ok {
-            return Err(fail("limits", format!("action dim {i} ({k:?}): bad limit {l:?}")));
-        }
-        let expected = match k {
-            ActionKind::JointPosition { joint } | ActionKind::JointVelocity { joint } => Some(joint.clone()),
-            ActionKind::Gripper { gripper } => Some(gripper.clone()),
-            _ => None,
-        };
-        if let Some(n) = expected {
-            if l.name != n {
-                return Err(fail("limits", format!("action dim {i}: limit named '{}' but the dim commands '{n}'", l.name)));
-            }
-        }
-    }
+    check_limits(e, &fail)?;
     // State limits by name (to sample inside joint ranges).
     let range_of = |s: &str| -> (f64, f64) {
         limits
@@ -120,16 +104,12 @@ pub fn run_suite_cases(e: &dyn Embodiment, seed: u64, cases: usize) -> Result<Su
             .unwrap_or((-0.5, 0.5))
     };
     let ranges: Vec<(f64, f64)> = names.iter().map(|n| range_of(n)).collect();
-    if let Some(k) = e.kinematics() {
-        for c in k.chains() {
-            if !limits.workspace.iter().any(|(n, _)| *n == c) {
-                return Err(fail("limits", format!("no workspace box for chain '{c}'")));
-            }
-        }
-    }
     let mut rng = SplitMix(seed);
     let sample = |rng: &mut SplitMix| -> Vec<f64> {
-        ranges.iter().map(|&(lo, hi)| if lo < hi { rng.range(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo)) } else { lo }).collect()
+        ranges
+            .iter()
+            .map(|&(lo, hi)| if lo < hi { rng.range(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo)) } else { lo })
+            .collect()
     };
     // 7. bad input
     if e.encode_state(&vec![0.0; names.len() + 1]).is_ok() {
@@ -142,40 +122,32 @@ pub fn run_suite_cases(e: &dyn Embodiment, seed: u64, cases: usize) -> Result<Su
     }
     for case in 0..cases {
         let s = sample(&mut rng);
-        // 1 + 2. state
-        let u = e.encode_state(&s).map_err(|er| fail("state", er.to_string()))?;
-        if u.mask != mask {
-            return Err(fail("state", "encoded state mask differs from mask()".into()));
-        }
-        for i in 0..SLOT_DIM {
-            if !mask.get(i) && u.values[i] != 0.0 {
-                return Err(fail("state", format!("masked coordinate {i} is {}", u.values[i])));
-            }
-            if mask.get(i) && !u.values[i].is_finite() {
-                return Err(fail("state", format!("coordinate {i} is not finite")));
-            }
-        }
-        let back = e.decode_state(&u).map_err(|er| fail("state", er.to_string()))?;
-        if back.len() != s.len() {
-            return Err(fail("state", format!("decoded {} values, expected {}", back.len(), s.len())));
-        }
-        for (i, (a, b)) in s.iter().zip(&back).enumerate() {
-            rep.state_error = rep.state_error.max((a - b).abs());
-            if !close(*a, *b, 1e-4) {
-                return Err(fail("state round trip", format!("case {case}: '{}' {a} → {b}", names[i])));
-            }
-        }
+        check_state_round_trip(e, &s, case, &mut rep, &fail)?;
         // 3. actions: a smooth trajectory of states around s, as a unified chunk, decoded.
         let mut states = Vec::with_capacity(SUITE_HORIZON);
         let dir: Vec<f64> = ranges.iter().map(|&(lo, hi)| rng.range(-1.0, 1.0) * 0.004 * (hi - lo).max(0.1)).collect();
         for h in 0..SUITE_HORIZON {
-            let sh: Vec<f64> = s.iter().zip(&dir).zip(&ranges).map(|((x, d), &(lo, hi))| (x + d * (h + 1) as f64).clamp(lo.min(hi), hi.max(lo))).collect();
+            let sh: Vec<f64> = s
+                .iter()
+                .zip(&dir)
+                .zip(&ranges)
+                .map(|((x, d), &(lo, hi))| (x + d * (h + 1) as f64).clamp(lo.min(hi), hi.max(lo)))
+                .collect();
             states.push(e.encode_state(&sh).map_err(|er| fail("actions", er.to_string()))?);
         }
         let unified = ActionChunk::from_states(&states).map_err(|er| fail("actions", er.to_string()))?;
         let native = e.decode_actions(&unified, &s).map_err(|er| fail("actions", er.to_string()))?;
         if native.dim != spec.len() || native.horizon() != SUITE_HORIZON {
-            return Err(fail("actions", format!("decoded chunk is {}×{}, expected {}×{}", native.horizon(), native.dim, SUITE_HORIZON, spec.len())));
+            return Err(fail(
+                "actions",
+                format!(
+                    "decoded chunk is {}×{}, expected {}×{}",
+                    native.horizon(),
+                    native.dim,
+                    SUITE_HORIZON,
+                    spec.len()
+                ),
+            ));
         }
         let enc = e.encode_actions(&native, &s).map_err(|er| fail("actions", er.to_string()))?;
         if enc.mask != mask || enc.horizon() != SUITE_HORIZON {
@@ -183,49 +155,158 @@ pub fn run_suite_cases(e: &dyn Embodiment, seed: u64, cases: usize) -> Result<Su
         }
         check_chunk_masked(&enc).map_err(|m| fail("actions", m))?;
         let native2 = e.decode_actions(&enc, &s).map_err(|er| fail("actions", er.to_string()))?;
-        rep.action_error = rep.action_error.max(compare(&native, &native2, &spec.dims).map_err(|m| fail("action round trip", format!("case {case}: {m}")))?);
+        rep.action_error = rep.action_error.max(
+            compare(&native, &native2, &spec.dims)
+                .map_err(|m| fail("action round trip", format!("case {case}: {m}")))?,
+        );
         // 4. chunk-relative
         let rel = e.encode_actions_relative(&native, &s).map_err(|er| fail("relative", er.to_string()))?;
         check_chunk_masked(&rel).map_err(|m| fail("relative", m))?;
         let native3 = e.decode_actions_relative(&rel, &s).map_err(|er| fail("relative", er.to_string()))?;
-        rep.relative_error = rep.relative_error.max(compare(&native, &native3, &spec.dims).map_err(|m| fail("chunk-relative round trip", format!("case {case}: {m}")))?);
-        // 6. kinematics
-        if let Some(k) = e.kinematics() {
-            for c in k.chains() {
-                let joints = k.chain_joints(&c).ok_or_else(|| fail("kinematics", format!("chain '{c}' has no joints")))?;
-                if joints.iter().any(|&j| j >= names.len()) {
-                    return Err(fail("kinematics", format!("chain '{c}' joint index out of range")));
-                }
-                let jac = k.jacobian(&c, &s).map_err(|er| fail("kinematics", er.to_string()))?;
-                let n = joints.len();
-                if jac.len() != 6 * n {
-                    return Err(fail("kinematics", format!("Jacobian has {} values, expected {}", jac.len(), 6 * n)));
-                }
-                let h = 1e-6;
-                for (col, &j) in joints.iter().enumerate() {
-                    let mut qp = s.clone();
-                    let mut qm = s.clone();
-                    qp[j] += h;
-                    qm[j] -= h;
-                    let (pp, pm) = (k.fk(&c, &qp).map_err(|er| fail("kinematics", er.to_string()))?, k.fk(&c, &qm).map_err(|er| fail("kinematics", er.to_string()))?);
-                    let lin = (pp.p - pm.p) / (2.0 * h);
-                    // Small-angle log of the relative rotation: vee((R − Rᵀ)/2), accurate to
-                    // O(θ³); acos-based axis-angle loses digits at θ ≈ 1e-6.
-                    let rel = (pp.r * pm.r.inverse()).into_inner();
-                    let ang = nalgebra::Vector3::new(rel[(2, 1)] - rel[(1, 2)], rel[(0, 2)] - rel[(2, 0)], rel[(1, 0)] - rel[(0, 1)]) / (4.0 * h);
-                    for r in 0..3 {
-                        let el = (jac[r * n + col] - lin[r]).abs();
-                        let ea = (jac[(r + 3) * n + col] - ang[r]).abs();
-                        rep.jacobian_error = rep.jacobian_error.max(el.max(ea));
-                        if el.max(ea) > 1e-5 {
-                            return Err(fail("jacobian", format!("chain '{c}' column {col} row {r}: analytic vs finite difference differ by {:.2e}", el.max(ea))));
-                        }
+        rep.relative_error = rep.relative_error.max(
+            compare(&native, &native3, &spec.dims)
+                .map_err(|m| fail("chunk-relative round trip", format!("case {case}: {m}")))?,
+        );
+        check_jacobians(e, &s, names.len(), &mut rep, &fail)?;
+    }
+    Ok(rep)
+}
+
+/// Check 5: one finite, ordered limit per action dim, named after the joint or gripper the dim
+/// commands, and a workspace box for every kinematic chain.
+fn check_limits(
+    e: &dyn Embodiment,
+    fail: &dyn Fn(&'static str, String) -> ConformanceError,
+) -> Result<(), ConformanceError> {
+    let spec = e.action_spec();
+    let limits = e.limits();
+    if limits.dims.len() != spec.len() {
+        return Err(fail("limits", format!("{} limit entries for {} action dims", limits.dims.len(), spec.len())));
+    }
+    for (i, (l, k)) in limits.dims.iter().zip(&spec.dims).enumerate() {
+        let ok = [l.lower, l.upper, l.velocity, l.acceleration].iter().all(|x| x.is_finite())
+            && l.lower <= l.upper
+            && l.velocity > 0.0
+            && l.acceleration > 0.0;
+        if !ok {
+            return Err(fail("limits", format!("action dim {i} ({k:?}): bad limit {l:?}")));
+        }
+        let expected = match k {
+            ActionKind::JointPosition { joint } | ActionKind::JointVelocity { joint } => Some(joint.clone()),
+            ActionKind::Gripper { gripper } => Some(gripper.clone()),
+            _ => None,
+        };
+        if let Some(n) = expected {
+            if l.name != n {
+                return Err(fail(
+                    "limits",
+                    format!("action dim {i}: limit named '{}' but the dim commands '{n}'", l.name),
+                ));
+            }
+        }
+    }
+    if let Some(k) = e.kinematics() {
+        for c in k.chains() {
+            if !limits.workspace.iter().any(|(n, _)| *n == c) {
+                return Err(fail("limits", format!("no workspace box for chain '{c}'")));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Check 6 at state `s`: every chain's joints exist and its analytic Jacobian matches central
+/// finite differences of its forward kinematics (the largest error goes into `rep`).
+fn check_jacobians(
+    e: &dyn Embodiment,
+    s: &[f64],
+    state_len: usize,
+    rep: &mut SuiteReport,
+    fail: &dyn Fn(&'static str, String) -> ConformanceError,
+) -> Result<(), ConformanceError> {
+    if let Some(k) = e.kinematics() {
+        for c in k.chains() {
+            let joints = k.chain_joints(&c).ok_or_else(|| fail("kinematics", format!("chain '{c}' has no joints")))?;
+            if joints.iter().any(|&j| j >= state_len) {
+                return Err(fail("kinematics", format!("chain '{c}' joint index out of range")));
+            }
+            let jac = k.jacobian(&c, s).map_err(|er| fail("kinematics", er.to_string()))?;
+            let n = joints.len();
+            if jac.len() != 6 * n {
+                return Err(fail("kinematics", format!("Jacobian has {} values, expected {}", jac.len(), 6 * n)));
+            }
+            let h = 1e-6;
+            for (col, &j) in joints.iter().enumerate() {
+                let mut qp = s.to_vec();
+                let mut qm = s.to_vec();
+                qp[j] += h;
+                qm[j] -= h;
+                let (pp, pm) = (
+                    k.fk(&c, &qp).map_err(|er| fail("kinematics", er.to_string()))?,
+                    k.fk(&c, &qm).map_err(|er| fail("kinematics", er.to_string()))?,
+                );
+                let lin = (pp.p - pm.p) / (2.0 * h);
+                // Small-angle log of the relative rotation: vee((R − Rᵀ)/2), accurate to
+                // O(θ³); acos-based axis-angle loses digits at θ ≈ 1e-6.
+                let rel = (pp.r * pm.r.inverse()).into_inner();
+                let ang = nalgebra::Vector3::new(
+                    rel[(2, 1)] - rel[(1, 2)],
+                    rel[(0, 2)] - rel[(2, 0)],
+                    rel[(1, 0)] - rel[(0, 1)],
+                ) / (4.0 * h);
+                for r in 0..3 {
+                    let el = (jac[r * n + col] - lin[r]).abs();
+                    let ea = (jac[(r + 3) * n + col] - ang[r]).abs();
+                    rep.jacobian_error = rep.jacobian_error.max(el.max(ea));
+                    if el.max(ea) > 1e-5 {
+                        return Err(fail(
+                            "jacobian",
+                            format!(
+                                "chain '{c}' column {col} row {r}: analytic vs finite difference differ by {:.2e}",
+                                el.max(ea)
+                            ),
+                        ));
                     }
                 }
             }
         }
     }
-    Ok(rep)
+    Ok(())
+}
+
+/// Checks 1 and 2 at state `s`: the unified state has the embodiment's mask, zeros outside it,
+/// finite values inside, and decodes back to `s` (the largest error goes into `rep`).
+fn check_state_round_trip(
+    e: &dyn Embodiment,
+    s: &[f64],
+    case: usize,
+    rep: &mut SuiteReport,
+    fail: &dyn Fn(&'static str, String) -> ConformanceError,
+) -> Result<(), ConformanceError> {
+    let (mask, names) = (e.mask(), e.state_names());
+    let u = e.encode_state(s).map_err(|er| fail("state", er.to_string()))?;
+    if u.mask != mask {
+        return Err(fail("state", "encoded state mask differs from mask()".into()));
+    }
+    for i in 0..SLOT_DIM {
+        if !mask.get(i) && u.values[i] != 0.0 {
+            return Err(fail("state", format!("masked coordinate {i} is {}", u.values[i])));
+        }
+        if mask.get(i) && !u.values[i].is_finite() {
+            return Err(fail("state", format!("coordinate {i} is not finite")));
+        }
+    }
+    let back = e.decode_state(&u).map_err(|er| fail("state", er.to_string()))?;
+    if back.len() != s.len() {
+        return Err(fail("state", format!("decoded {} values, expected {}", back.len(), s.len())));
+    }
+    for (i, (a, b)) in s.iter().zip(&back).enumerate() {
+        rep.state_error = rep.state_error.max((a - b).abs());
+        if !close(*a, *b, 1e-4) {
+            return Err(fail("state round trip", format!("case {case}: '{}' {a} → {b}", names[i])));
+        }
+    }
+    Ok(())
 }
 
 fn check_chunk_masked(c: &ActionChunk) -> Result<(), String> {
@@ -256,7 +337,8 @@ fn compare(a: &NativeChunk, b: &NativeChunk, dims: &[ActionKind]) -> Result<f64,
                 if k + 9 <= dims.len() {
                     let (pa, pb) = (pose9(&x[k..k + 9])?, pose9(&y[k..k + 9])?);
                     let ep = (pa.translation.vector - pb.translation.vector).norm();
-                    let er = rotation_angle_between(&pa.rotation.to_rotation_matrix(), &pb.rotation.to_rotation_matrix());
+                    let er =
+                        rotation_angle_between(&pa.rotation.to_rotation_matrix(), &pb.rotation.to_rotation_matrix());
                     worst = worst.max(ep).max(er);
                     if ep > 2e-4 || er > 2e-4 {
                         return Err(format!("step {h}: EEF dims {k}..{}: {ep:.2e} m, {er:.2e} rad", k + 9));
@@ -288,7 +370,12 @@ pub fn check_urdf_mapping(e: &UrdfEmbodiment) -> Result<(), ConformanceError> {
     let mask = e.mask();
     for a in &m.arms {
         if mask.count_in(a.side.arm()) != a.joints.len() || mask.count_in(a.side.eef()) != 9 {
-            return Err(fail(format!("{}: mask has {} joints, mapping {}", a.side.arm(), mask.count_in(a.side.arm()), a.joints.len())));
+            return Err(fail(format!(
+                "{}: mask has {} joints, mapping {}",
+                a.side.arm(),
+                mask.count_in(a.side.arm()),
+                a.joints.len()
+            )));
         }
     }
     for g in &m.grippers {
@@ -298,14 +385,23 @@ pub fn check_urdf_mapping(e: &UrdfEmbodiment) -> Result<(), ConformanceError> {
     }
     for h in &m.hands {
         if mask.count_in(h.side.hand()) != h.joints.len() {
-            return Err(fail(format!("{}: mask {} vs {} joints", h.side.hand(), mask.count_in(h.side.hand()), h.joints.len())));
+            return Err(fail(format!(
+                "{}: mask {} vs {} joints",
+                h.side.hand(),
+                mask.count_in(h.side.hand()),
+                h.joints.len()
+            )));
         }
     }
     if mask.count_in(Slot::Torso) != m.torso.len() {
         return Err(fail("torso count differs".into()));
     }
     let state_count: usize = e.state_names().len();
-    let mapped = m.arms.iter().map(|a| a.joints.len()).sum::<usize>() + m.grippers.len() + m.hands.iter().map(|h| h.joints.len()).sum::<usize>() + m.torso.len() + mask.count_in(Slot::Base);
+    let mapped = m.arms.iter().map(|a| a.joints.len()).sum::<usize>()
+        + m.grippers.len()
+        + m.hands.iter().map(|h| h.joints.len()).sum::<usize>()
+        + m.torso.len()
+        + mask.count_in(Slot::Base);
     if state_count != mapped {
         return Err(fail(format!("{state_count} state entries but {mapped} mapped joints/channels")));
     }

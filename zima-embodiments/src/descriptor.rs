@@ -116,10 +116,9 @@ impl JointInfo {
             JointKind::Revolute | JointKind::Continuous => {
                 Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&self.axis, q))
             }
-            JointKind::Prismatic => Isometry3::from_parts(
-                Translation3::from(self.axis.into_inner() * q),
-                UnitQuaternion::identity(),
-            ),
+            JointKind::Prismatic => {
+                Isometry3::from_parts(Translation3::from(self.axis.into_inner() * q), UnitQuaternion::identity())
+            }
             JointKind::Fixed => Isometry3::identity(),
         }
     }
@@ -243,7 +242,11 @@ impl RobotDescriptor {
             let l = &j.limit;
             for (name, v) in [("lower", l.lower), ("upper", l.upper), ("effort", l.effort), ("velocity", l.velocity)] {
                 if v.is_nan() {
-                    return Err(EmbodimentsError::BadNumber { element: el("limit"), attribute: name.into(), value: v.to_string() });
+                    return Err(EmbodimentsError::BadNumber {
+                        element: el("limit"),
+                        attribute: name.into(),
+                        value: v.to_string(),
+                    });
                 }
             }
             let (lower, upper) = match kind {
@@ -342,7 +345,10 @@ impl RobotDescriptor {
             for &ji in &links[l].child_joints {
                 let c = joints[ji].child;
                 if seen[c] {
-                    return Err(EmbodimentsError::Cycle { link: links[c].name.clone(), joint: joints[ji].name.clone() });
+                    return Err(EmbodimentsError::Cycle {
+                        link: links[c].name.clone(),
+                        joint: joints[ji].name.clone(),
+                    });
                 }
                 seen[c] = true;
                 topo.push(ji);
@@ -350,7 +356,10 @@ impl RobotDescriptor {
             }
         }
         if let Some(ji) = (0..joints.len()).find(|&ji| !seen[joints[ji].child]) {
-            return Err(EmbodimentsError::Cycle { link: links[joints[ji].child].name.clone(), joint: joints[ji].name.clone() });
+            return Err(EmbodimentsError::Cycle {
+                link: links[joints[ji].child].name.clone(),
+                joint: joints[ji].name.clone(),
+            });
         }
         let mut movable = Vec::new();
         for (ji, j) in joints.iter_mut().enumerate() {
@@ -409,7 +418,11 @@ impl RobotDescriptor {
     /// [`Self::apply_mimic`] first to enforce mimic rules). Errors if `q.len() != dof()`.
     pub fn link_poses(&self, q: &[f64]) -> Result<Vec<Isometry3<f64>>, EmbodimentsError> {
         if q.len() != self.dof() {
-            return Err(EmbodimentsError::Length { what: "movable joint positions", expected: self.dof(), got: q.len() });
+            return Err(EmbodimentsError::Length {
+                what: "movable joint positions",
+                expected: self.dof(),
+                got: q.len(),
+            });
         }
         let mut poses = vec![Isometry3::identity(); self.links.len()];
         for &ji in &self.topo {
@@ -484,7 +497,10 @@ mod tests {
     #[test]
     fn malformed_is_typed() {
         let e = RobotDescriptor::from_urdf_str(&TWO.replace("<child link=\"l2\"/>", "<child link=\"l9\"/>"));
-        assert!(matches!(e, Err(EmbodimentsError::MissingLink { ref joint, role: "child", .. }) if joint == "j2"), "{e:?}");
+        assert!(
+            matches!(e, Err(EmbodimentsError::MissingLink { ref joint, role: "child", .. }) if joint == "j2"),
+            "{e:?}"
+        );
         let e = RobotDescriptor::from_urdf_str(&TWO.replace("mimic joint=\"j1\"", "mimic joint=\"j7\""));
         assert!(matches!(e, Err(EmbodimentsError::BadMimic { ref joint, .. }) if joint == "j2"), "{e:?}");
         let e = RobotDescriptor::from_urdf_str("  \n");

@@ -74,9 +74,20 @@ pub fn mutate(text: &str, rng: &mut SplitMix) -> String {
                 return text.to_string();
             }
             let i = at[pick(rng, at.len())];
-            let close = if tag == "<joint" { "</joint>" } else if tag == "<link" { "</link>" } else { "/>" };
+            let close = if tag == "<joint" {
+                "</joint>"
+            } else if tag == "<link" {
+                "</link>"
+            } else {
+                "/>"
+            };
             let end = text[i..].find(close).map(|e| i + e + close.len()).unwrap_or(text.len());
-            let end = text[i..end].find("/>").filter(|_| tag == "<link").map(|e| i + e + 2).filter(|&e| e < end).unwrap_or(end);
+            let end = text[i..end]
+                .find("/>")
+                .filter(|_| tag == "<link")
+                .map(|e| i + e + 2)
+                .filter(|&e| e < end)
+                .unwrap_or(end);
             if pick(rng, 2) == 0 {
                 format!("{}{}{}", &text[..end], &text[i..end], &text[end..])
             } else {

@@ -83,7 +83,14 @@ pub struct IkOptions {
 
 impl Default for IkOptions {
     fn default() -> Self {
-        IkOptions { position_tolerance: 1e-6, rotation_tolerance: 1e-6, max_iterations: 200, restarts: 8, damping: 1e-2, max_step: 0.5 }
+        IkOptions {
+            position_tolerance: 1e-6,
+            rotation_tolerance: 1e-6,
+            max_iterations: 200,
+            restarts: 8,
+            damping: 1e-2,
+            max_step: 0.5,
+        }
     }
 }
 
@@ -135,7 +142,9 @@ impl Chain {
                 Some(m) => (m.joint, m.multiplier, m.offset),
                 None => (ji, 1.0, 0.0),
             };
-            let mi = desc.joints[src].movable_index.ok_or_else(|| bad(format!("joint '{}' has no coordinate", desc.joints[src].name)))?;
+            let mi = desc.joints[src]
+                .movable_index
+                .ok_or_else(|| bad(format!("joint '{}' has no coordinate", desc.joints[src].name)))?;
             let var = match vars.iter().position(|&v| v == mi) {
                 Some(v) => v,
                 None => {
@@ -151,7 +160,16 @@ impl Chain {
         }
         let lower = vars.iter().map(|&m| desc.joints[desc.movable[m]].limits.lower).collect();
         let upper = vars.iter().map(|&m| desc.joints[desc.movable[m]].limits.upper).collect();
-        Ok(Chain { name: name.into(), base_link: base_link.into(), tip_link: tip_link.into(), links, tip: pre, vars, lower, upper })
+        Ok(Chain {
+            name: name.into(),
+            base_link: base_link.into(),
+            tip_link: tip_link.into(),
+            links,
+            tip: pre,
+            vars,
+            lower,
+            upper,
+        })
     }
 
     /// Movable-joint indices (in the descriptor) of the chain's variables.
@@ -251,7 +269,13 @@ impl Chain {
     /// `free[i] = false` holds variable `i` at its seed value (e.g. a torso joint on an arm
     /// chain). Iterates `Δq = Jᵀ (J Jᵀ + λ² I)⁻¹ e` (6 × 6 Cholesky solve) with
     /// Levenberg–Marquardt damping and joint-limit clamping; restarts from deterministic seeds.
-    pub fn ik(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<Vec<f64>, EmbodimentsError> {
+    pub fn ik(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &[f64],
+        free: Option<&[bool]>,
+        opts: &IkOptions,
+    ) -> Result<Vec<f64>, EmbodimentsError> {
         let n = self.dof();
         let free = &self.ik_free(seed, free)?;
         let mut rng = SplitMix(0x5EED ^ n as u64);
@@ -262,7 +286,8 @@ impl Chain {
             if attempt > 0 {
                 for i in 0..n {
                     if free[i] {
-                        let (lo, hi) = (self.lower[i].max(-std::f64::consts::PI), self.upper[i].min(std::f64::consts::PI));
+                        let (lo, hi) =
+                            (self.lower[i].max(-std::f64::consts::PI), self.upper[i].min(std::f64::consts::PI));
                         q[i] = if lo < hi { rng.range(lo, hi) } else { lo };
                     }
                 }
@@ -277,12 +302,23 @@ impl Chain {
                 best = (ep, er, qs);
             }
         }
-        Err(EmbodimentsError::IkFailed { chain: self.name.clone(), position_error: best.0, rotation_error: best.1, iterations })
+        Err(EmbodimentsError::IkFailed {
+            chain: self.name.clone(),
+            position_error: best.0,
+            rotation_error: best.1,
+            iterations,
+        })
     }
 
     /// Like [`Self::ik`] (restarts included), but when every attempt fails it returns the seeded
     /// attempt's end point with its errors ([`Self::ik_near`]) instead of an error.
-    pub fn ik_best_effort(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
+    pub fn ik_best_effort(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &[f64],
+        free: Option<&[bool]>,
+        opts: &IkOptions,
+    ) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
         match self.ik(target, seed, free, opts) {
             Ok(q) => {
                 let t = self.fk(&q)?;
@@ -301,7 +337,13 @@ impl Chain {
     /// of a redundant arm's solutions, a jump of several radians between consecutive steps,
     /// where this stays next to the seed and, for a pose out of reach, stops at the closest
     /// point the descent finds.
-    pub fn ik_near(&self, target: &Isometry3<f64>, seed: &[f64], free: Option<&[bool]>, opts: &IkOptions) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
+    pub fn ik_near(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &[f64],
+        free: Option<&[bool]>,
+        opts: &IkOptions,
+    ) -> Result<(Vec<f64>, f64, f64), EmbodimentsError> {
         let free = self.ik_free(seed, free)?;
         let mut q = seed.to_vec();
         self.clamp(&mut q);
@@ -320,7 +362,13 @@ impl Chain {
         Ok(free)
     }
 
-    fn ik_attempt(&self, target: &Isometry3<f64>, mut q: Vec<f64>, free: &[bool], opts: &IkOptions) -> (f64, f64, Vec<f64>, usize) {
+    fn ik_attempt(
+        &self,
+        target: &Isometry3<f64>,
+        mut q: Vec<f64>,
+        free: &[bool],
+        opts: &IkOptions,
+    ) -> (f64, f64, Vec<f64>, usize) {
         let n = self.dof();
         let mut jac = vec![0.0; 6 * n];
         let mut lambda = opts.damping;

@@ -97,19 +97,35 @@ impl Side {
     }
     /// EEF slot.
     pub fn eef(self) -> Slot {
-        if self == Side::Left { Slot::LeftEef } else { Slot::RightEef }
+        if self == Side::Left {
+            Slot::LeftEef
+        } else {
+            Slot::RightEef
+        }
     }
     /// Gripper slot.
     pub fn gripper(self) -> Slot {
-        if self == Side::Left { Slot::LeftGripper } else { Slot::RightGripper }
+        if self == Side::Left {
+            Slot::LeftGripper
+        } else {
+            Slot::RightGripper
+        }
     }
     /// Arm joints slot.
     pub fn arm(self) -> Slot {
-        if self == Side::Left { Slot::LeftArm } else { Slot::RightArm }
+        if self == Side::Left {
+            Slot::LeftArm
+        } else {
+            Slot::RightArm
+        }
     }
     /// Hand slot.
     pub fn hand(self) -> Slot {
-        if self == Side::Left { Slot::LeftHand } else { Slot::RightHand }
+        if self == Side::Left {
+            Slot::LeftHand
+        } else {
+            Slot::RightHand
+        }
     }
 }
 
@@ -247,7 +263,8 @@ pub struct Mapping {
 impl Mapping {
     /// Parses a mapping file's TOML text; `file` names it in errors.
     pub fn from_toml(text: &str, file: &str) -> Result<Mapping, EmbodimentsError> {
-        let mut m: Mapping = toml::from_str(text).map_err(|e| EmbodimentsError::Mapping { file: file.into(), message: e.to_string().replace('\n', " ") })?;
+        let mut m: Mapping = toml::from_str(text)
+            .map_err(|e| EmbodimentsError::Mapping { file: file.into(), message: e.to_string().replace('\n', " ") })?;
         m.source = Some(file.into());
         Ok(m)
     }
@@ -292,7 +309,11 @@ impl GripperAssign {
     /// Driver position → opening in [0, 1] (0 open, 1 closed); not clamped.
     pub fn normalise(&self, q: f64) -> f64 {
         let span = self.closed - self.open;
-        if span.abs() < 1e-12 { 0.0 } else { (q - self.open) / span }
+        if span.abs() < 1e-12 {
+            0.0
+        } else {
+            (q - self.open) / span
+        }
     }
     /// Opening → driver position (the inverse of [`Self::normalise`]).
     pub fn denormalise(&self, g: f64) -> f64 {
@@ -385,6 +406,7 @@ const GRIPPER_WORDS: [&str; 5] = ["finger", "gripper", "jaw", "claw", "grip"];
 const TCP_WORDS: [&str; 6] = ["tcp", "grasp", "ee", "tool", "tip", "eef"];
 const MAX_ARM: usize = 7;
 
+#[derive(Default)]
 struct Proposal {
     arms: Vec<ArmAssign>,
     grippers: Vec<GripperAssign>,
@@ -395,7 +417,13 @@ struct Proposal {
     reasons: Vec<(String, String)>,
 }
 
-fn gripper_for(d: &RobotDescriptor, side: Side, joints: &[usize], open: Option<f64>, closed: Option<f64>) -> Option<GripperAssign> {
+fn gripper_for(
+    d: &RobotDescriptor,
+    side: Side,
+    joints: &[usize],
+    open: Option<f64>,
+    closed: Option<f64>,
+) -> Option<GripperAssign> {
     let driver = *joints.iter().find(|&&j| d.joints[j].mimic.is_none())?;
     let lim = d.joints[driver].limits;
     let coupled = joints
@@ -410,6 +438,222 @@ fn names(d: &RobotDescriptor, js: &[usize]) -> String {
     js.iter().map(|&j| d.joints[j].name.as_str()).collect::<Vec<_>>().join(", ")
 }
 
+/// Step 1 of [`propose`]: movable joints with only fixed or base joints above them, named like
+/// a base (at most the base slot's width), claimed; sorted.
+fn claim_base(d: &RobotDescriptor, claimed: &mut [bool]) -> Vec<usize> {
+    let movable = |j: usize| d.joints[j].kind.is_movable();
+    let mut base = Vec::new();
+    for &j in &d.topo {
+        if !movable(j)
+            || claimed[j]
+            || !has_any(&d.joints[j].name, &BASE_WORDS)
+            || has_any(&d.joints[j].name, &["wheel"])
+        {
+            continue;
+        }
+        let above_ok = d
+            .path(d.root, d.joints[j].parent)
+            .map(|p| p.iter().all(|&a| !movable(a) || base.contains(&a)))
+            .unwrap_or(false);
+        if above_ok && base.len() < Slot::Base.len() {
+            base.push(j);
+            claimed[j] = true;
+        }
+    }
+    base.sort();
+    base
+}
+
+/// Step 4 of [`propose`]: hands, the deepest links with at least 3 movable branches and 6
+/// movable joints below them; every joint below a palm is claimed. Per palm: the palm link and
+/// its non-mimic joints (at most a hand slot's width).
+fn claim_hands(d: &RobotDescriptor, claimed: &mut [bool]) -> Vec<(usize, Vec<usize>)> {
+    let movable = |j: usize| d.joints[j].kind.is_movable();
+    let mut palms: Vec<usize> = Vec::new();
+    for li in (0..d.links.len()).rev() {
+        let branches = d.links[li]
+            .child_joints
+            .iter()
+            .filter(|&&cj| {
+                (movable(cj) && !claimed[cj]) || d.movable_below(d.joints[cj].child).iter().any(|&x| !claimed[x])
+            })
+            .count();
+        let below: Vec<usize> = d.movable_below(li).into_iter().filter(|&x| !claimed[x]).collect();
+        if branches >= 3 && below.len() >= 6 && !palms.iter().any(|&p| d.path(li, p).is_some()) {
+            palms.push(li);
+        }
+    }
+    // Keep only the deepest palms (drop ancestors of other palms).
+    let palms: Vec<usize> =
+        palms.iter().copied().filter(|&p| !palms.iter().any(|&q| q != p && d.path(p, q).is_some())).collect();
+    let mut hand_sets: Vec<(usize, Vec<usize>)> = Vec::new();
+    for &p in &palms {
+        let js: Vec<usize> = d
+            .movable_below(p)
+            .into_iter()
+            .filter(|&x| !claimed[x] && d.joints[x].mimic.is_none())
+            .take(Slot::LeftHand.len())
+            .collect();
+        for &x in &d.movable_below(p) {
+            claimed[x] = true;
+        }
+        hand_sets.push((p, js));
+    }
+    hand_sets
+}
+
+/// Step 5 of [`propose`]: grippers, leaf movable joints named like fingers, grouped by their
+/// parent link and claimed.
+fn claim_grippers(d: &RobotDescriptor, claimed: &mut [bool]) -> BTreeMap<usize, Vec<usize>> {
+    let movable = |j: usize| d.joints[j].kind.is_movable();
+    let mut gripper_groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for &j in &d.topo {
+        if !movable(j) || claimed[j] || !has_any(&d.joints[j].name, &GRIPPER_WORDS) {
+            continue;
+        }
+        if d.movable_below(d.joints[j].child).iter().any(|&x| !claimed[x]) {
+            continue;
+        }
+        gripper_groups.entry(d.joints[j].parent).or_default().push(j);
+    }
+    for js in gripper_groups.values() {
+        for &j in js {
+            claimed[j] = true;
+        }
+    }
+    gripper_groups
+}
+
+/// The tip of an arm ending at link `end`: its first TCP-like fixed descendant, else `end`.
+fn tcp_tip(d: &RobotDescriptor, end: usize) -> usize {
+    let mut tip = end;
+    let mut stack = vec![end];
+    while let Some(l) = stack.pop() {
+        for &cj in &d.links[l].child_joints {
+            if d.joints[cj].kind == JointKind::Fixed {
+                let c = d.joints[cj].child;
+                let nm = lname(&d.links[c].name);
+                if TCP_WORDS.iter().any(|w| nm.contains(w)) && !has_any(&nm, &HEAD_WORDS) && tip == end {
+                    tip = c;
+                }
+                stack.push(c);
+            }
+        }
+    }
+    tip
+}
+
+/// Step 6 of [`propose`]: the end links arms are traced to, each with its gripper group key or
+/// hand index: the grippers' and hands' links, or without either, the children of the last free
+/// joint on every path that passes at least 3 unclaimed movable joints.
+fn arm_ends(
+    d: &RobotDescriptor,
+    claimed: &[bool],
+    gripper_groups: &BTreeMap<usize, Vec<usize>>,
+    hand_sets: &[(usize, Vec<usize>)],
+) -> Vec<(usize, Option<usize>, Option<usize>)> {
+    let movable = |j: usize| d.joints[j].kind.is_movable();
+    let mut ends: Vec<(usize, Option<usize>, Option<usize>)> = Vec::new(); // (end link, gripper key, hand idx)
+    for &l in gripper_groups.keys() {
+        ends.push((l, Some(l), None));
+    }
+    for (i, (p, _)) in hand_sets.iter().enumerate() {
+        ends.push((*p, None, Some(i)));
+    }
+    if ends.is_empty() {
+        // Leaves reached through >= 3 unclaimed movable joints: the child of the last movable
+        // joint on the path.
+        for li in 0..d.links.len() {
+            if d.links[li].child_joints.iter().any(|&cj| movable(cj) && !claimed[cj])
+                || !d.movable_below(li).iter().all(|&x| claimed[x])
+            {
+                continue;
+            }
+            let Some(path) = d.path(d.root, li) else { continue };
+            let free: Vec<usize> = path.iter().copied().filter(|&j| movable(j) && !claimed[j]).collect();
+            if free.len() >= 3 {
+                if let Some(&last) = free.last() {
+                    let end = d.joints[last].child;
+                    if !ends.iter().any(|e| e.0 == end) {
+                        ends.push((end, None, None));
+                    }
+                }
+            }
+        }
+    }
+    ends
+}
+
+/// The movable joints no step of [`propose`] claimed, each with the reason it is left out.
+fn ignore_leftovers(d: &RobotDescriptor, claimed: &[bool], ignored: &mut Vec<(usize, String)>) {
+    for &j in &d.movable {
+        if !claimed[j] && d.joints[j].mimic.is_none() {
+            ignored.push((
+                j,
+                "not recognised as base, torso, arm, gripper or hand joint (map it in the mapping file)".into(),
+            ));
+        } else if !claimed[j] {
+            ignored.push((
+                j,
+                format!("mimic joint following '{}'", d.joints[d.joints[j].mimic.map(|m| m.joint).unwrap_or(j)].name),
+            ));
+        }
+    }
+}
+
+/// Why a gripper was proposed: its finger joints under link `k` (`js`), driver and range.
+fn gripper_reason(d: &RobotDescriptor, k: usize, js: &[usize], g: &GripperAssign) -> String {
+    let others: String = js
+        .iter()
+        .filter(|&&j| j != g.driver)
+        .map(|&j| {
+            if d.joints[j].mimic.is_some() {
+                format!(", {} mimics it", d.joints[j].name)
+            } else {
+                format!(", {} coupled", d.joints[j].name)
+            }
+        })
+        .collect();
+    format!(
+        "joints named like fingers under link '{}': driver {}{}; 0 = open (q = {}), 1 = closed (q = {})",
+        d.links[k].name, d.joints[g.driver].name, others, g.open, g.closed
+    )
+}
+
+/// Why a hand was proposed: its palm `p`, finger branches and joints `js`.
+fn hand_reason(d: &RobotDescriptor, p: usize, js: &[usize]) -> String {
+    let movable = |j: usize| d.joints[j].kind.is_movable();
+    let branches = d.links[p]
+        .child_joints
+        .iter()
+        .filter(|&&cj| movable(cj) || !d.movable_below(d.joints[cj].child).is_empty())
+        .count();
+    format!(
+        "palm '{}' with {} movable finger branches: {} joints ({})",
+        d.links[p].name,
+        branches,
+        js.len(),
+        names(d, js)
+    )
+}
+
+/// Why an arm and its end-effector slot were proposed.
+fn arm_reasons(d: &RobotDescriptor, side: Side, arm: &ArmAssign) -> [(String, String); 2] {
+    let (base, tip) = (&d.links[arm.base_link].name, &d.links[arm.tip_link].name);
+    let masked = if arm.joints.len() < MAX_ARM {
+        format!("; coordinates {}..7 masked", arm.joints.len())
+    } else {
+        String::new()
+    };
+    [
+        (
+            side.arm().name().into(),
+            format!("chain '{base}' → '{tip}': {} arm joints ({}){masked}", arm.joints.len(), names(d, &arm.joints)),
+        ),
+        (side.eef().name().into(), format!("FK of chain '{base}' → '{tip}' (xyz + rot6d in the frame of '{base}')")),
+    ]
+}
+
 fn propose(d: &RobotDescriptor, ignore: &[usize]) -> Proposal {
     let n = d.joints.len();
     let movable = |j: usize| d.joints[j].kind.is_movable();
@@ -419,21 +663,12 @@ fn propose(d: &RobotDescriptor, ignore: &[usize]) -> Proposal {
     }
     let mut reasons = Vec::new();
     let mut ignored = Vec::new();
-    // 1. base: movable joints with only fixed/base joints above them, named like a base.
-    let mut base = Vec::new();
-    for &j in &d.topo {
-        if !movable(j) || claimed[j] || !has_any(&d.joints[j].name, &BASE_WORDS) || has_any(&d.joints[j].name, &["wheel"]) {
-            continue;
-        }
-        let above_ok = d.path(d.root, d.joints[j].parent).map(|p| p.iter().all(|&a| !movable(a) || base.contains(&a))).unwrap_or(false);
-        if above_ok && base.len() < Slot::Base.len() {
-            base.push(j);
-            claimed[j] = true;
-        }
-    }
-    base.sort();
+    let base = claim_base(d, &mut claimed);
     if !base.is_empty() {
-        reasons.push(("base".into(), format!("virtual base joints hanging from the root, named like a base: {}", names(d, &base))));
+        reasons.push((
+            "base".into(),
+            format!("virtual base joints hanging from the root, named like a base: {}", names(d, &base)),
+        ));
     }
     // 2. torso, 3. head.
     let mut torso = Vec::new();
@@ -456,93 +691,23 @@ fn propose(d: &RobotDescriptor, ignore: &[usize]) -> Proposal {
     for &j in ignore {
         ignored.push((j, "listed in `ignore` of the mapping".to_string()));
     }
-    // 4. hands: deepest link with >= 3 movable branches and >= 6 movable joints below.
-    let mut palms: Vec<usize> = Vec::new();
-    for li in (0..d.links.len()).rev() {
-        let branches = d.links[li]
-            .child_joints
-            .iter()
-            .filter(|&&cj| (movable(cj) && !claimed[cj]) || d.movable_below(d.joints[cj].child).iter().any(|&x| !claimed[x]))
-            .count();
-        let below: Vec<usize> = d.movable_below(li).into_iter().filter(|&x| !claimed[x]).collect();
-        if branches >= 3 && below.len() >= 6 && !palms.iter().any(|&p| d.path(li, p).is_some()) {
-            palms.push(li);
-        }
-    }
-    // Keep only the deepest palms (drop ancestors of other palms).
-    let palms: Vec<usize> = palms.iter().copied().filter(|&p| !palms.iter().any(|&q| q != p && d.path(p, q).is_some())).collect();
-    let mut hand_sets: Vec<(usize, Vec<usize>)> = Vec::new();
-    for &p in &palms {
-        let js: Vec<usize> = d.movable_below(p).into_iter().filter(|&x| !claimed[x] && d.joints[x].mimic.is_none()).take(Slot::LeftHand.len()).collect();
-        for &x in &d.movable_below(p) {
-            claimed[x] = true;
-        }
-        hand_sets.push((p, js));
-    }
-    // 5. grippers: leaf movable joints named like fingers, grouped by parent link.
-    let mut gripper_groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
-    for &j in &d.topo {
-        if !movable(j) || claimed[j] || !has_any(&d.joints[j].name, &GRIPPER_WORDS) {
-            continue;
-        }
-        if d.movable_below(d.joints[j].child).iter().any(|&x| !claimed[x]) {
-            continue;
-        }
-        gripper_groups.entry(d.joints[j].parent).or_default().push(j);
-    }
-    for js in gripper_groups.values() {
-        for &j in js {
-            claimed[j] = true;
-        }
-    }
+    let hand_sets = claim_hands(d, &mut claimed);
+    let gripper_groups = claim_grippers(d, &mut claimed);
     // 6. arms from end links.
-    let mut ends: Vec<(usize, Option<usize>, Option<usize>)> = Vec::new(); // (end link, gripper key, hand idx)
-    for &l in gripper_groups.keys() {
-        ends.push((l, Some(l), None));
-    }
-    for (i, (p, _)) in hand_sets.iter().enumerate() {
-        ends.push((*p, None, Some(i)));
-    }
-    if ends.is_empty() {
-        // Leaves reached through >= 3 unclaimed movable joints: the child of the last movable
-        // joint on the path.
-        for li in 0..d.links.len() {
-            if d.links[li].child_joints.iter().any(|&cj| movable(cj) && !claimed[cj]) || !d.movable_below(li).iter().all(|&x| claimed[x]) {
-                continue;
-            }
-            let Some(path) = d.path(d.root, li) else { continue };
-            let free: Vec<usize> = path.iter().copied().filter(|&j| movable(j) && !claimed[j]).collect();
-            if free.len() >= 3 {
-                if let Some(&last) = free.last() {
-                    let end = d.joints[last].child;
-                    if !ends.iter().any(|e| e.0 == end) {
-                        ends.push((end, None, None));
-                    }
-                }
-            }
-        }
-    }
-    let chain_base = base.iter().copied().max_by_key(|j| d.topo.iter().position(|t| t == j)).map(|j| d.joints[j].child).unwrap_or(d.root);
+    let ends = arm_ends(d, &claimed, &gripper_groups, &hand_sets);
+    let chain_base = base
+        .iter()
+        .copied()
+        .max_by_key(|j| d.topo.iter().position(|t| t == j))
+        .map(|j| d.joints[j].child)
+        .unwrap_or(d.root);
     let mut arms: Vec<(ArmAssign, Option<usize>, Option<usize>)> = Vec::new();
     for (end, gkey, hidx) in ends {
         let Some(path) = d.path(d.root, end) else { continue };
-        let js: Vec<usize> = path.iter().copied().filter(|&j| movable(j) && !claimed[j] && d.joints[j].mimic.is_none()).collect();
+        let js: Vec<usize> =
+            path.iter().copied().filter(|&j| movable(j) && !claimed[j] && d.joints[j].mimic.is_none()).collect();
         let base_link = if d.path(chain_base, end).is_some() { chain_base } else { d.root };
-        // Prefer a TCP-like fixed descendant of the end link.
-        let mut tip = end;
-        let mut stack = vec![end];
-        while let Some(l) = stack.pop() {
-            for &cj in &d.links[l].child_joints {
-                if d.joints[cj].kind == JointKind::Fixed {
-                    let c = d.joints[cj].child;
-                    let nm = lname(&d.links[c].name);
-                    if TCP_WORDS.iter().any(|w| nm.contains(w)) && !has_any(&nm, &HEAD_WORDS) && tip == end {
-                        tip = c;
-                    }
-                    stack.push(c);
-                }
-            }
-        }
+        let tip = tcp_tip(d, end);
         if js.is_empty() {
             if let Some(h) = hidx {
                 arms.push((ArmAssign { side: Side::Right, base_link, tip_link: tip, joints: vec![] }, gkey, Some(h)));
@@ -562,7 +727,11 @@ fn propose(d: &RobotDescriptor, ignore: &[usize]) -> Proposal {
     let mut grippers = Vec::new();
     let mut hands = Vec::new();
     for (mut arm, gkey, hidx) in arms {
-        let hint = arm.joints.iter().find_map(|&j| side_hint(&d.joints[j].name)).or_else(|| side_hint(&d.links[arm.tip_link].name));
+        let hint = arm
+            .joints
+            .iter()
+            .find_map(|&j| side_hint(&d.joints[j].name))
+            .or_else(|| side_hint(&d.links[arm.tip_link].name));
         let side = if arm.joints.is_empty() {
             side_hint(&d.name).or(hint).unwrap_or(Side::Right)
         } else if real_arms == 1 {
@@ -576,45 +745,180 @@ fn propose(d: &RobotDescriptor, ignore: &[usize]) -> Proposal {
         arm.side = side;
         if let Some(k) = gkey {
             if let Some(g) = gripper_groups.get(&k).and_then(|js| gripper_for(d, side, js, None, None)) {
-                reasons.push((
-                    side.gripper().name().into(),
-                    format!(
-                        "joints named like fingers under link '{}': driver {}{}; 0 = open (q = {}), 1 = closed (q = {})",
-                        d.links[k].name,
-                        d.joints[g.driver].name,
-                        gripper_groups.get(&k).map(|js| js.iter().filter(|&&j| j != g.driver).map(|&j| {
-                            if d.joints[j].mimic.is_some() { format!(", {} mimics it", d.joints[j].name) } else { format!(", {} coupled", d.joints[j].name) }
-                        }).collect::<String>()).unwrap_or_default(),
-                        g.open, g.closed
-                    ),
-                ));
+                let js = gripper_groups.get(&k).map(Vec::as_slice).unwrap_or_default();
+                reasons.push((side.gripper().name().into(), gripper_reason(d, k, js, &g)));
                 grippers.push(g);
             }
         }
         if let Some(h) = hidx {
             let (p, js) = &hand_sets[h];
-            reasons.push((side.hand().name().into(), format!("palm '{}' with {} movable finger branches: {} joints ({})", d.links[*p].name, d.links[*p].child_joints.iter().filter(|&&cj| movable(cj) || !d.movable_below(d.joints[cj].child).is_empty()).count(), js.len(), names(d, js))));
+            reasons.push((side.hand().name().into(), hand_reason(d, *p, js)));
             hands.push(HandAssign { side, joints: js.clone() });
         }
         if !arm.joints.is_empty() {
-            reasons.push((
-                side.arm().name().into(),
-                format!("chain '{}' → '{}': {} arm joints ({}){}", d.links[arm.base_link].name, d.links[arm.tip_link].name, arm.joints.len(), names(d, &arm.joints),
-                    if arm.joints.len() < MAX_ARM { format!("; coordinates {}..7 masked", arm.joints.len()) } else { String::new() }),
-            ));
-            reasons.push((side.eef().name().into(), format!("FK of chain '{}' → '{}' (xyz + rot6d in the frame of '{}')", d.links[arm.base_link].name, d.links[arm.tip_link].name, d.links[arm.base_link].name)));
+            reasons.extend(arm_reasons(d, side, &arm));
             out_arms.push(arm);
         }
     }
-    // Leftover movable joints.
-    for &j in &d.movable {
-        if !claimed[j] && d.joints[j].mimic.is_none() {
-            ignored.push((j, "not recognised as base, torso, arm, gripper or hand joint (map it in the mapping file)".into()));
-        } else if !claimed[j] {
-            ignored.push((j, format!("mimic joint following '{}'", d.joints[d.joints[j].mimic.map(|m| m.joint).unwrap_or(j)].name)));
+    ignore_leftovers(d, &claimed, &mut ignored);
+    Proposal { arms: out_arms, grippers, hands, torso, base, ignored, reasons }
+}
+
+/// The checks of a resolved assignment: slot capacities, one arm, gripper and hand per side, no
+/// joint twice, finite distinct gripper ranges. Returns which part uses each joint.
+fn validate_assignment(
+    d: &RobotDescriptor,
+    arms: &[ArmAssign],
+    grippers: &[GripperAssign],
+    hands: &[HandAssign],
+    torso: &[usize],
+    base: &BaseAssign,
+    err: &dyn Fn(String) -> EmbodimentsError,
+) -> Result<BTreeMap<usize, String>, EmbodimentsError> {
+    let mut used: BTreeMap<usize, String> = BTreeMap::new();
+    let mut claim = |j: usize, what: String| -> Result<(), EmbodimentsError> {
+        if let Some(prev) = used.insert(j, what.clone()) {
+            return Err(err(format!("joint '{}' is assigned twice: {prev} and {what}", d.joints[j].name)));
+        }
+        Ok(())
+    };
+    for a in arms {
+        if a.joints.len() > MAX_ARM {
+            return Err(err(format!("{} has {} joints; the slot holds 7", a.side.arm().name(), a.joints.len())));
+        }
+        for &j in &a.joints {
+            claim(j, a.side.arm().name().into())?;
         }
     }
-    Proposal { arms: out_arms, grippers, hands, torso, base, ignored, reasons }
+    for g in grippers {
+        claim(g.driver, g.side.gripper().name().into())?;
+        for &(j, _, _) in &g.coupled {
+            claim(j, g.side.gripper().name().into())?;
+        }
+    }
+    for h in hands {
+        if h.joints.len() > Slot::LeftHand.len() {
+            return Err(err(format!("{} has {} joints; the slot holds 23", h.side.hand().name(), h.joints.len())));
+        }
+        for &j in &h.joints {
+            claim(j, h.side.hand().name().into())?;
+        }
+    }
+    if torso.len() > Slot::Torso.len() {
+        return Err(err(format!("torso has {} joints; the slot holds 4", torso.len())));
+    }
+    for &j in torso {
+        claim(j, "torso".into())?;
+    }
+    match base {
+        BaseAssign::Joints(js) => {
+            if js.len() > Slot::Base.len() {
+                return Err(err(format!("base has {} channels; the slot holds 16", js.len())));
+            }
+            for &j in js {
+                claim(j, "base".into())?;
+            }
+        }
+        BaseAssign::Controller { channels, .. } if channels.len() > Slot::Base.len() || channels.is_empty() => {
+            return Err(err(format!("base controller has {} channels; the slot holds 1..=16", channels.len())));
+        }
+        _ => {}
+    }
+    for (what, list) in [
+        ("arms", arms.iter().map(|a| a.side).collect::<Vec<_>>()),
+        ("grippers", grippers.iter().map(|g| g.side).collect()),
+        ("hands", hands.iter().map(|h| h.side).collect()),
+    ] {
+        let mut l = list.clone();
+        l.sort();
+        l.dedup();
+        if l.len() != list.len() {
+            return Err(err(format!("two {what} on the same side")));
+        }
+    }
+    for g in grippers {
+        if !g.open.is_finite() || !g.closed.is_finite() || (g.open - g.closed).abs() < 1e-12 {
+            return Err(err(format!(
+                "{}: open ({}) and closed ({}) must be finite and differ",
+                g.side.gripper().name(),
+                g.open,
+                g.closed
+            )));
+        }
+    }
+    Ok(used)
+}
+
+/// The movable joints no part uses: those the proposal ignored (with its reasons), then the
+/// rest as mimic joints or unmapped.
+fn unused_joints(
+    d: &RobotDescriptor,
+    proposed: &[(usize, String)],
+    used: &BTreeMap<usize, String>,
+) -> Vec<(usize, String)> {
+    let mut ignored: Vec<(usize, String)> = proposed.iter().filter(|(j, _)| !used.contains_key(j)).cloned().collect();
+    for &j in &d.movable {
+        if !used.contains_key(&j) && !ignored.iter().any(|(i, _)| *i == j) {
+            ignored.push((
+                j,
+                match d.joints[j].mimic {
+                    Some(m) => format!("mimic joint: follows '{}'", d.joints[m.joint].name),
+                    None => "not mapped".into(),
+                },
+            ));
+        }
+    }
+    ignored
+}
+
+/// Arm `i` of a mapping file: its chain, its joints (given, or the chain's movable non-mimic
+/// joints outside the torso and the base) and the reasons for its arm and end-effector slots.
+#[allow(clippy::too_many_arguments)]
+fn explicit_arm(
+    d: &RobotDescriptor,
+    i: usize,
+    a: &ArmMap,
+    torso: &[usize],
+    base: &BaseAssign,
+    joint: &dyn Fn(&str, &str) -> Result<usize, EmbodimentsError>,
+    link: &dyn Fn(&str, &str) -> Result<usize, EmbodimentsError>,
+    err: &dyn Fn(String) -> EmbodimentsError,
+) -> Result<(ArmAssign, [(String, String); 2]), EmbodimentsError> {
+    let key = format!("arms[{i}]");
+    let b = link(&a.base_link, &format!("{key}.base_link"))?;
+    let t = link(&a.tip_link, &format!("{key}.tip_link"))?;
+    let path = d
+        .path(b, t)
+        .ok_or_else(|| err(format!("`{key}`: tip link '{}' is not below base link '{}'", a.tip_link, a.base_link)))?;
+    let js: Vec<usize> = match &a.joints {
+        Some(js) => js.iter().map(|n| joint(n, &format!("{key}.joints"))).collect::<Result<_, _>>()?,
+        None => path
+            .iter()
+            .copied()
+            .filter(|&j| {
+                d.joints[j].kind.is_movable()
+                    && d.joints[j].mimic.is_none()
+                    && !torso.contains(&j)
+                    && !matches!(base, BaseAssign::Joints(bj) if bj.contains(&j))
+            })
+            .collect(),
+    };
+    for &j in &js {
+        if !path.contains(&j) {
+            return Err(err(format!(
+                "`{key}.joints`: '{}' is not on the chain '{}' → '{}'",
+                d.joints[j].name, a.base_link, a.tip_link
+            )));
+        }
+    }
+    let why = [
+        (
+            a.side.arm().name().into(),
+            format!("mapping file: chain '{}' → '{}': {}", a.base_link, a.tip_link, names(d, &js)),
+        ),
+        (a.side.eef().name().into(), format!("mapping file: FK of chain '{}' → '{}'", a.base_link, a.tip_link)),
+    ];
+    Ok((ArmAssign { side: a.side, base_link: b, tip_link: t, joints: js }, why))
 }
 
 impl SlotMapping {
@@ -638,9 +942,9 @@ impl SlotMapping {
         let mut p = if auto {
             propose(d, &ignore)
         } else {
-            Proposal { arms: vec![], grippers: vec![], hands: vec![], torso: vec![], base: vec![], ignored: ignore.iter().map(|&j| (j, "listed in `ignore`".into())).collect(), reasons: vec![] }
+            let ignored = ignore.iter().map(|&j| (j, "listed in `ignore`".into())).collect();
+            Proposal { ignored, ..Proposal::default() }
         };
-        let mut explicit: Vec<usize> = Vec::new();
         let mut base = BaseAssign::None;
         if let Some(b) = &m.base {
             match (&b.joints, &b.controller) {
@@ -648,13 +952,15 @@ impl SlotMapping {
                     let js: Vec<usize> = js.iter().map(|n| joint(n, "base.joints")).collect::<Result<_, _>>()?;
                     p.reasons.retain(|r| r.0 != "base");
                     p.reasons.push(("base".into(), format!("mapping file: base joints {}", names(d, &js))));
-                    explicit.extend(&js);
                     base = BaseAssign::Joints(js);
                 }
                 (None, Some(c)) => {
                     let channels = b.channels.clone().unwrap_or_else(|| vec!["vx".into(), "vy".into(), "wz".into()]);
                     p.reasons.retain(|r| r.0 != "base");
-                    p.reasons.push(("base".into(), format!("mapping file: base controller '{c}' with channels {}", channels.join(", "))));
+                    p.reasons.push((
+                        "base".into(),
+                        format!("mapping file: base controller '{c}' with channels {}", channels.join(", ")),
+                    ));
                     base = BaseAssign::Controller { controller: c.clone(), channels };
                 }
                 _ => return Err(err("`base`: give exactly one of `joints` or `controller`".into())),
@@ -667,30 +973,15 @@ impl SlotMapping {
             torso = t.joints.iter().map(|n| joint(n, "torso.joints")).collect::<Result<_, _>>()?;
             p.reasons.retain(|r| r.0 != "torso");
             p.reasons.push(("torso".into(), format!("mapping file: {}", names(d, &torso))));
-            explicit.extend(&torso);
         }
         let mut arms = p.arms.clone();
         if let Some(am) = &m.arms {
             arms.clear();
             p.reasons.retain(|r| !r.0.ends_with("_arm") && !r.0.ends_with("_eef"));
             for (i, a) in am.iter().enumerate() {
-                let key = format!("arms[{i}]");
-                let b = link(&a.base_link, &format!("{key}.base_link"))?;
-                let t = link(&a.tip_link, &format!("{key}.tip_link"))?;
-                let path = d.path(b, t).ok_or_else(|| err(format!("`{key}`: tip link '{}' is not below base link '{}'", a.tip_link, a.base_link)))?;
-                let js: Vec<usize> = match &a.joints {
-                    Some(js) => js.iter().map(|n| joint(n, &format!("{key}.joints"))).collect::<Result<_, _>>()?,
-                    None => path.iter().copied().filter(|&j| d.joints[j].kind.is_movable() && d.joints[j].mimic.is_none() && !torso.contains(&j) && !matches!(&base, BaseAssign::Joints(bj) if bj.contains(&j))).collect(),
-                };
-                for &j in &js {
-                    if !path.contains(&j) {
-                        return Err(err(format!("`{key}.joints`: '{}' is not on the chain '{}' → '{}'", d.joints[j].name, a.base_link, a.tip_link)));
-                    }
-                }
-                p.reasons.push((a.side.arm().name().into(), format!("mapping file: chain '{}' → '{}': {}", a.base_link, a.tip_link, names(d, &js))));
-                p.reasons.push((a.side.eef().name().into(), format!("mapping file: FK of chain '{}' → '{}'", a.base_link, a.tip_link)));
-                explicit.extend(&js);
-                arms.push(ArmAssign { side: a.side, base_link: b, tip_link: t, joints: js });
+                let (arm, why) = explicit_arm(d, i, a, &torso, &base, &joint, &link, &err)?;
+                p.reasons.extend(why);
+                arms.push(arm);
             }
         }
         let mut grippers = p.grippers.clone();
@@ -700,9 +991,13 @@ impl SlotMapping {
             for (i, g) in gm.iter().enumerate() {
                 let key = format!("grippers[{i}].joints");
                 let js: Vec<usize> = g.joints.iter().map(|n| joint(n, &key)).collect::<Result<_, _>>()?;
-                let ga = gripper_for(d, g.side, &js, g.open, g.closed).ok_or_else(|| err(format!("`{key}`: needs at least one non-mimic joint")))?;
-                p.reasons.push((g.side.gripper().name().into(), format!("mapping file: driver {}; 0 = open (q = {}), 1 = closed (q = {})", d.joints[ga.driver].name, ga.open, ga.closed)));
-                explicit.extend(&js);
+                let ga = gripper_for(d, g.side, &js, g.open, g.closed)
+                    .ok_or_else(|| err(format!("`{key}`: needs at least one non-mimic joint")))?;
+                let why = format!(
+                    "mapping file: driver {}; 0 = open (q = {}), 1 = closed (q = {})",
+                    d.joints[ga.driver].name, ga.open, ga.closed
+                );
+                p.reasons.push((g.side.gripper().name().into(), why));
                 grippers.push(ga);
             }
         }
@@ -711,89 +1006,17 @@ impl SlotMapping {
             hands.clear();
             p.reasons.retain(|r| !r.0.ends_with("_hand"));
             for (i, h) in hm.iter().enumerate() {
-                let js: Vec<usize> = h.joints.iter().map(|n| joint(n, &format!("hands[{i}].joints"))).collect::<Result<_, _>>()?;
+                let js: Vec<usize> =
+                    h.joints.iter().map(|n| joint(n, &format!("hands[{i}].joints"))).collect::<Result<_, _>>()?;
                 p.reasons.push((h.side.hand().name().into(), format!("mapping file: {} joints", js.len())));
-                explicit.extend(&js);
                 hands.push(HandAssign { side: h.side, joints: js });
             }
         }
-        // Validation: capacities, sides unique, no joint twice.
-        let mut used: BTreeMap<usize, String> = BTreeMap::new();
-        let mut claim = |j: usize, what: String| -> Result<(), EmbodimentsError> {
-            if let Some(prev) = used.insert(j, what.clone()) {
-                return Err(err(format!("joint '{}' is assigned twice: {prev} and {what}", d.joints[j].name)));
-            }
-            Ok(())
-        };
-        for a in &arms {
-            if a.joints.len() > MAX_ARM {
-                return Err(err(format!("{} has {} joints; the slot holds 7", a.side.arm().name(), a.joints.len())));
-            }
-            for &j in &a.joints {
-                claim(j, a.side.arm().name().into())?;
-            }
-        }
-        for g in &grippers {
-            claim(g.driver, g.side.gripper().name().into())?;
-            for &(j, _, _) in &g.coupled {
-                claim(j, g.side.gripper().name().into())?;
-            }
-        }
-        for h in &hands {
-            if h.joints.len() > Slot::LeftHand.len() {
-                return Err(err(format!("{} has {} joints; the slot holds 23", h.side.hand().name(), h.joints.len())));
-            }
-            for &j in &h.joints {
-                claim(j, h.side.hand().name().into())?;
-            }
-        }
-        if torso.len() > Slot::Torso.len() {
-            return Err(err(format!("torso has {} joints; the slot holds 4", torso.len())));
-        }
-        for &j in &torso {
-            claim(j, "torso".into())?;
-        }
-        match &base {
-            BaseAssign::Joints(js) => {
-                if js.len() > Slot::Base.len() {
-                    return Err(err(format!("base has {} channels; the slot holds 16", js.len())));
-                }
-                for &j in js {
-                    claim(j, "base".into())?;
-                }
-            }
-            BaseAssign::Controller { channels, .. } if channels.len() > Slot::Base.len() || channels.is_empty() => {
-                return Err(err(format!("base controller has {} channels; the slot holds 1..=16", channels.len())));
-            }
-            _ => {}
-        }
-        for (what, list) in [("arms", arms.iter().map(|a| a.side).collect::<Vec<_>>()), ("grippers", grippers.iter().map(|g| g.side).collect()), ("hands", hands.iter().map(|h| h.side).collect())] {
-            let mut l = list.clone();
-            l.sort();
-            l.dedup();
-            if l.len() != list.len() {
-                return Err(err(format!("two {what} on the same side")));
-            }
-        }
-        for g in &grippers {
-            if !g.open.is_finite() || !g.closed.is_finite() || (g.open - g.closed).abs() < 1e-12 {
-                return Err(err(format!("{}: open ({}) and closed ({}) must be finite and differ", g.side.gripper().name(), g.open, g.closed)));
-            }
-        }
+        let used = validate_assignment(d, &arms, &grippers, &hands, &torso, &base, &err)?;
         arms.sort_by_key(|a| a.side);
         grippers.sort_by_key(|g| g.side);
         hands.sort_by_key(|h| h.side);
-        // Recompute ignored: movable, non-mimic joints not used.
-        let mut ignored: Vec<(usize, String)> = p.ignored.iter().filter(|(j, _)| !used.contains_key(j)).cloned().collect();
-        for &j in &d.movable {
-            if !used.contains_key(&j) && !ignored.iter().any(|(i, _)| *i == j) {
-                ignored.push((j, match d.joints[j].mimic {
-                    Some(m) => format!("mimic joint: follows '{}'", d.joints[m.joint].name),
-                    None => "not mapped".into(),
-                }));
-            }
-        }
-        let _ = explicit;
+        let ignored = unused_joints(d, &p.ignored, &used);
         let control_rate_hz = m.control_rate_hz.unwrap_or(15.0);
         if !(control_rate_hz.is_finite() && control_rate_hz > 0.0) {
             return Err(err(format!("`control_rate_hz` must be positive, got {control_rate_hz}")));
@@ -866,17 +1089,29 @@ impl SlotMapping {
             slots.insert(g.side.gripper().name().into(), json!({"range": range(g.side.gripper()), "driver": jn(&g.driver), "coupled": g.coupled.iter().map(|c| jn(&c.0)).collect::<Vec<_>>(), "open": g.open, "closed": g.closed, "normalisation": "0 = open, 1 = closed"}));
         }
         for h in &self.hands {
-            slots.insert(h.side.hand().name().into(), json!({"range": range(h.side.hand()), "joints": h.joints.iter().map(jn).collect::<Vec<_>>()}));
+            slots.insert(
+                h.side.hand().name().into(),
+                json!({"range": range(h.side.hand()), "joints": h.joints.iter().map(jn).collect::<Vec<_>>()}),
+            );
         }
         if !self.torso.is_empty() {
-            slots.insert("torso".into(), json!({"range": range(Slot::Torso), "joints": self.torso.iter().map(jn).collect::<Vec<_>>()}));
+            slots.insert(
+                "torso".into(),
+                json!({"range": range(Slot::Torso), "joints": self.torso.iter().map(jn).collect::<Vec<_>>()}),
+            );
         }
         match &self.base {
             BaseAssign::Joints(js) => {
-                slots.insert("base".into(), json!({"range": range(Slot::Base), "joints": js.iter().map(jn).collect::<Vec<_>>()}));
+                slots.insert(
+                    "base".into(),
+                    json!({"range": range(Slot::Base), "joints": js.iter().map(jn).collect::<Vec<_>>()}),
+                );
             }
             BaseAssign::Controller { controller, channels } => {
-                slots.insert("base".into(), json!({"range": range(Slot::Base), "controller": controller, "channels": channels}));
+                slots.insert(
+                    "base".into(),
+                    json!({"range": range(Slot::Base), "controller": controller, "channels": channels}),
+                );
             }
             BaseAssign::None => {}
         }

@@ -26,7 +26,10 @@ pub fn joints_from_json(desc: &RobotDescriptor, joints_json: &str) -> Result<Vec
             Some(_) => bad(format!("'{name}' is a fixed joint")),
             None => bad(format!("unknown joint '{name}'")),
         })?;
-        let x = val.as_f64().filter(|x| x.is_finite()).ok_or_else(|| bad(format!("joint '{name}': expected a finite number, got {val}")))?;
+        let x = val
+            .as_f64()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| bad(format!("joint '{name}': expected a finite number, got {val}")))?;
         q[i] = x;
         given[i] = true;
     }

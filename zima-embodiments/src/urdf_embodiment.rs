@@ -22,7 +22,7 @@
 //!   starting from FK of the current state.
 //!
 //! Unified action chunks are absolute targets in the state layout; the trait's default
-//! `encode_actions_relative` / `decode_actions_relative` apply SPEC §1's chunk-relative form.
+//! `encode_actions_relative` / `decode_actions_relative` apply docs/design.md §1's chunk-relative form.
 //! With `decode_from = "eef"`, joint-commanded robots decode arm joints by IK of the EEF slot
 //! (seeded at the previous step; best effort: a pose out of reach decodes to the joints of the
 //! closest pose the damped-least-squares solve reaches, inside the joint limits — a policy's
@@ -43,7 +43,9 @@ use crate::error::EmbodimentsError;
 use crate::kinematics::{Chain, IkOptions};
 use crate::mapping::{ActionMode, BaseAssign, DecodeFrom, Mapping, Side, SlotMapping};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use zima_core::embodiment::{check_native, ActionKind, ActionSpec, Aabb, DimLimit, Embodiment, EmbodimentError, Kinematics, Limits, NativeChunk};
+use zima_core::embodiment::{
+    check_native, Aabb, ActionKind, ActionSpec, DimLimit, Embodiment, EmbodimentError, Kinematics, Limits, NativeChunk,
+};
 use zima_core::geometry::Pose;
 use zima_core::observation::CameraRole;
 use zima_core::slots::{Mask, Slot, SlotUse, SLOT_DIM};
@@ -128,7 +130,10 @@ impl UrdfEmbodiment {
     }
 
     /// From a URDF file and an optional mapping file.
-    pub fn from_files(urdf: &std::path::Path, mapping: Option<&std::path::Path>) -> Result<UrdfEmbodiment, EmbodimentsError> {
+    pub fn from_files(
+        urdf: &std::path::Path,
+        mapping: Option<&std::path::Path>,
+    ) -> Result<UrdfEmbodiment, EmbodimentsError> {
         let desc = RobotDescriptor::from_urdf_file(urdf)?;
         let m = mapping.map(Mapping::from_file).transpose()?;
         let map = SlotMapping::resolve(&desc, m.as_ref())?;
@@ -139,7 +144,11 @@ impl UrdfEmbodiment {
     pub fn new(desc: RobotDescriptor, map: SlotMapping) -> Result<UrdfEmbodiment, EmbodimentsError> {
         let mut targets = Vec::new();
         let mut state_names = Vec::new();
-        let mv = |j: usize| desc.joints[j].movable_index.ok_or_else(|| EmbodimentsError::Unknown { kind: "movable joint", name: desc.joints[j].name.clone() });
+        let mv = |j: usize| {
+            desc.joints[j]
+                .movable_index
+                .ok_or_else(|| EmbodimentsError::Unknown { kind: "movable joint", name: desc.joints[j].name.clone() })
+        };
         for a in &map.arms {
             for (k, &j) in a.joints.iter().enumerate() {
                 targets.push(Target::Joint { movable: mv(j)?, coord: a.side.arm().range().start + k });
@@ -192,7 +201,11 @@ impl UrdfEmbodiment {
                 .iter()
                 .map(|&m| targets.iter().position(|t| matches!(t, Target::Joint { movable, .. } if *movable == m)))
                 .collect();
-            let free = chain.vars().iter().map(|&m| a.joints.iter().any(|&j| desc.joints[j].movable_index == Some(m))).collect();
+            let free = chain
+                .vars()
+                .iter()
+                .map(|&m| a.joints.iter().any(|&j| desc.joints[j].movable_index == Some(m)))
+                .collect();
             arms.push(ArmChain { side: a.side, chain, var_state, free });
         }
         let mut dims = Vec::new();
@@ -206,7 +219,10 @@ impl UrdfEmbodiment {
                 let coord = t.coord();
                 let side = if Slot::LeftArm.range().contains(&coord) { Side::Left } else { Side::Right };
                 if coord == side.arm().range().start {
-                    let ai = arms.iter().position(|a| a.side == side).ok_or_else(|| EmbodimentsError::BadChain { chain: side.name().into(), message: "no chain".into() })?;
+                    let ai = arms.iter().position(|a| a.side == side).ok_or_else(|| EmbodimentsError::BadChain {
+                        chain: side.name().into(),
+                        message: "no chain".into(),
+                    })?;
                     for c in 0..9 {
                         dims.push(Dim::Eef { arm: ai, coord: c });
                     }
@@ -333,7 +349,13 @@ impl UrdfEmbodiment {
     }
 
     /// Solves IK for arm `ai` to `target`, writing the arm joints into `state` (seeded from it).
-    fn ik_into(&self, ai: usize, target: &Isometry3<f64>, state: &mut [f64], strict: bool) -> Result<(), EmbodimentsError> {
+    fn ik_into(
+        &self,
+        ai: usize,
+        target: &Isometry3<f64>,
+        state: &mut [f64],
+        strict: bool,
+    ) -> Result<(), EmbodimentsError> {
         let a = &self.arms[ai];
         let full = self.full_joints(state);
         let seed = self.chain_vars(a, &full);
@@ -373,9 +395,21 @@ impl UrdfEmbodiment {
         let l = self.desc.joints[self.desc.movable[movable]].limits;
         let acc = if l.acceleration.is_finite() { l.acceleration } else { ACCEL_FACTOR * l.velocity };
         if velocity_cmd {
-            DimLimit { name: name.into(), lower: -l.velocity, upper: l.velocity, velocity: acc, acceleration: ACCEL_FACTOR * acc }
+            DimLimit {
+                name: name.into(),
+                lower: -l.velocity,
+                upper: l.velocity,
+                velocity: acc,
+                acceleration: ACCEL_FACTOR * acc,
+            }
         } else {
-            DimLimit { name: name.into(), lower: l.lower.max(-UNBOUNDED), upper: l.upper.min(UNBOUNDED), velocity: l.velocity, acceleration: acc }
+            DimLimit {
+                name: name.into(),
+                lower: l.lower.max(-UNBOUNDED),
+                upper: l.upper.min(UNBOUNDED),
+                velocity: l.velocity,
+                acceleration: acc,
+            }
         }
     }
 }
@@ -386,7 +420,8 @@ fn write_pose(p: &Isometry3<f64>, out: &mut [f64]) {
 }
 
 fn read_pose(v: &[f64]) -> Result<Isometry3<f64>, EmbodimentsError> {
-    let p = Pose::from_slot_values(v).map_err(|e| EmbodimentsError::BadChain { chain: "eef".into(), message: e.to_string() })?;
+    let p = Pose::from_slot_values(v)
+        .map_err(|e| EmbodimentsError::BadChain { chain: "eef".into(), message: e.to_string() })?;
     Ok(Isometry3::from_parts(Translation3::from(p.p), UnitQuaternion::from_rotation_matrix(&p.r)))
 }
 
@@ -402,7 +437,11 @@ impl Kinematics for UrdfEmbodiment {
 
     fn fk(&self, chain: &str, q: &[f64]) -> Result<Pose<f64>, EmbodimentError> {
         check_native(self.name(), "native state", q, self.targets.len())?;
-        let a = self.arms.iter().find(|a| a.chain.name == chain).ok_or_else(|| err(self.name(), EmbodimentsError::Unknown { kind: "chain", name: chain.into() }))?;
+        let a = self
+            .arms
+            .iter()
+            .find(|a| a.chain.name == chain)
+            .ok_or_else(|| err(self.name(), EmbodimentsError::Unknown { kind: "chain", name: chain.into() }))?;
         let full = self.full_joints(q);
         let t = a.chain.fk_unchecked(&self.chain_vars(a, &full));
         Ok(Pose { p: t.translation.vector, r: t.rotation.to_rotation_matrix() })
@@ -410,7 +449,11 @@ impl Kinematics for UrdfEmbodiment {
 
     fn jacobian(&self, chain: &str, q: &[f64]) -> Result<Vec<f64>, EmbodimentError> {
         check_native(self.name(), "native state", q, self.targets.len())?;
-        let a = self.arms.iter().find(|a| a.chain.name == chain).ok_or_else(|| err(self.name(), EmbodimentsError::Unknown { kind: "chain", name: chain.into() }))?;
+        let a = self
+            .arms
+            .iter()
+            .find(|a| a.chain.name == chain)
+            .ok_or_else(|| err(self.name(), EmbodimentsError::Unknown { kind: "chain", name: chain.into() }))?;
         let full = self.full_joints(q);
         let j = a.chain.jacobian(&self.chain_vars(a, &full)).map_err(|e| err(self.name(), e))?;
         let n = a.chain.dof();
@@ -456,10 +499,14 @@ impl Embodiment for UrdfEmbodiment {
             .dims
             .iter()
             .map(|d| match *d {
-                Dim::Eef { arm, coord } => ActionKind::EefPose { chain: self.arms[arm].chain.name.clone(), coordinate: coord, delta },
+                Dim::Eef { arm, coord } => {
+                    ActionKind::EefPose { chain: self.arms[arm].chain.name.clone(), coordinate: coord, delta }
+                }
                 Dim::Velocity { state } => ActionKind::JointVelocity { joint: self.state_names[state].clone() },
                 Dim::Position { state } => match self.targets[state] {
-                    Target::Gripper { gripper, .. } => ActionKind::Gripper { gripper: self.map.grippers[gripper].side.gripper().name().into() },
+                    Target::Gripper { gripper, .. } => {
+                        ActionKind::Gripper { gripper: self.map.grippers[gripper].side.gripper().name().into() }
+                    }
                     Target::Channel { .. } => ActionKind::Base { channel: self.state_names[state].clone() },
                     Target::Joint { .. } => ActionKind::JointPosition { joint: self.state_names[state].clone() },
                 },
@@ -482,7 +529,12 @@ impl Embodiment for UrdfEmbodiment {
         check_native(self.name(), "native state", current, self.targets.len())?;
         let a = self.dims.len();
         if native.dim != a || native.values.is_empty() || !native.values.len().is_multiple_of(a.max(1)) {
-            return Err(EmbodimentError::Length { embodiment: self.name().into(), what: "native action chunk", expected: a, got: native.dim });
+            return Err(EmbodimentError::Length {
+                embodiment: self.name().into(),
+                what: "native action chunk",
+                expected: a,
+                got: native.dim,
+            });
         }
         check_native(self.name(), "native action chunk", &native.values, native.values.len())?;
         let h_n = native.horizon();
@@ -541,7 +593,12 @@ impl Embodiment for UrdfEmbodiment {
     fn decode_actions(&self, chunk: &ActionChunk, current: &[f64]) -> Result<NativeChunk, EmbodimentError> {
         check_native(self.name(), "native state", current, self.targets.len())?;
         if chunk.values.len() != chunk.horizon() * SLOT_DIM {
-            return Err(EmbodimentError::Length { embodiment: self.name().into(), what: "action chunk", expected: chunk.horizon() * SLOT_DIM, got: chunk.values.len() });
+            return Err(EmbodimentError::Length {
+                embodiment: self.name().into(),
+                what: "action chunk",
+                expected: chunk.horizon() * SLOT_DIM,
+                got: chunk.values.len(),
+            });
         }
         chunk.check_finite().map_err(|e| err(self.name(), EmbodimentsError::JointsJson { message: e.to_string() }))?;
         let a = self.dims.len();
@@ -549,7 +606,8 @@ impl Embodiment for UrdfEmbodiment {
         let mut prev = current.to_vec();
         let mut prev_pose = self.eef_poses(current);
         let dt = self.dt();
-        let ik_decode = self.map.decode_from == DecodeFrom::Eef && matches!(self.map.action, ActionMode::JointPosition | ActionMode::JointVelocity);
+        let ik_decode = self.map.decode_from == DecodeFrom::Eef
+            && matches!(self.map.action, ActionMode::JointPosition | ActionMode::JointVelocity);
         for h in 0..chunk.horizon() {
             let step = chunk.step(h);
             let mut s = self.native_of(step);
@@ -607,13 +665,27 @@ impl Embodiment for UrdfEmbodiment {
                 Dim::Position { state } | Dim::Velocity { state } => {
                     let name = &self.state_names[state];
                     match self.targets[state] {
-                        Target::Joint { movable, .. } => self.joint_limit(name, movable, matches!(d, Dim::Velocity { .. })),
+                        Target::Joint { movable, .. } => {
+                            self.joint_limit(name, movable, matches!(d, Dim::Velocity { .. }))
+                        }
                         Target::Gripper { gripper, .. } => {
                             let g = &self.map.grippers[gripper];
                             let v = self.desc.joints[g.driver].limits.velocity / (g.closed - g.open).abs().max(1e-9);
-                            DimLimit { name: g.side.gripper().name().into(), lower: 0.0, upper: 1.0, velocity: v, acceleration: ACCEL_FACTOR * v }
+                            DimLimit {
+                                name: g.side.gripper().name().into(),
+                                lower: 0.0,
+                                upper: 1.0,
+                                velocity: v,
+                                acceleration: ACCEL_FACTOR * v,
+                            }
                         }
-                        Target::Channel { .. } => DimLimit { name: name.clone(), lower: -BASE_CHANNEL_LIMIT, upper: BASE_CHANNEL_LIMIT, velocity: BASE_CHANNEL_LIMIT * ACCEL_FACTOR, acceleration: BASE_CHANNEL_LIMIT * ACCEL_FACTOR * ACCEL_FACTOR },
+                        Target::Channel { .. } => DimLimit {
+                            name: name.clone(),
+                            lower: -BASE_CHANNEL_LIMIT,
+                            upper: BASE_CHANNEL_LIMIT,
+                            velocity: BASE_CHANNEL_LIMIT * ACCEL_FACTOR,
+                            acceleration: BASE_CHANNEL_LIMIT * ACCEL_FACTOR * ACCEL_FACTOR,
+                        },
                     }
                 }
                 Dim::Eef { arm, coord } => {
@@ -621,9 +693,21 @@ impl Embodiment for UrdfEmbodiment {
                     let name = format!("{}[{coord}]", a.chain.name);
                     if coord < 3 {
                         let b = self.workspace_box(a);
-                        DimLimit { name, lower: b.min[coord], upper: b.max[coord], velocity: EEF_LINEAR_SPEED, acceleration: ACCEL_FACTOR * EEF_LINEAR_SPEED }
+                        DimLimit {
+                            name,
+                            lower: b.min[coord],
+                            upper: b.max[coord],
+                            velocity: EEF_LINEAR_SPEED,
+                            acceleration: ACCEL_FACTOR * EEF_LINEAR_SPEED,
+                        }
                     } else {
-                        DimLimit { name, lower: -1.0, upper: 1.0, velocity: EEF_ANGULAR_SPEED, acceleration: ACCEL_FACTOR * EEF_ANGULAR_SPEED }
+                        DimLimit {
+                            name,
+                            lower: -1.0,
+                            upper: 1.0,
+                            velocity: EEF_ANGULAR_SPEED,
+                            acceleration: ACCEL_FACTOR * EEF_ANGULAR_SPEED,
+                        }
                     }
                 }
             });
@@ -633,10 +717,18 @@ impl Embodiment for UrdfEmbodiment {
     }
 
     fn kinematics(&self) -> Option<&dyn Kinematics> {
-        if self.arms.is_empty() { None } else { Some(self) }
+        if self.arms.is_empty() {
+            None
+        } else {
+            Some(self)
+        }
     }
 
     fn shared_kinematics(&self) -> Option<std::sync::Arc<dyn Kinematics>> {
-        if self.arms.is_empty() { None } else { Some(std::sync::Arc::new(self.clone())) }
+        if self.arms.is_empty() {
+            None
+        } else {
+            Some(std::sync::Arc::new(self.clone()))
+        }
     }
 }

@@ -106,8 +106,7 @@ fn check_numbers(element: &str, attribute: &str, value: &str, n: usize) -> Resul
     Ok(())
 }
 
-const JOINT_TYPES: [&str; 7] =
-    ["revolute", "continuous", "prismatic", "fixed", "floating", "planar", "spherical"];
+const JOINT_TYPES: [&str; 7] = ["revolute", "continuous", "prismatic", "fixed", "floating", "planar", "spherical"];
 
 /// Pre-scans URDF text; returns the first problem it can name, if any.
 pub fn diagnose(text: &str) -> Result<(), EmbodimentsError> {
@@ -135,12 +134,8 @@ pub fn diagnose(text: &str) -> Result<(), EmbodimentsError> {
             let name = attr(&t, "name").unwrap_or("<unnamed>").to_string();
             match attr(&t, "type") {
                 Some(k) if JOINT_TYPES.contains(&k) => {}
-                Some(k) => {
-                    return Err(EmbodimentsError::UnknownJointType { joint: name, kind: k.to_string() })
-                }
-                None => {
-                    return Err(EmbodimentsError::UnknownJointType { joint: name, kind: String::new() })
-                }
+                Some(k) => return Err(EmbodimentsError::UnknownJointType { joint: name, kind: k.to_string() }),
+                None => return Err(EmbodimentsError::UnknownJointType { joint: name, kind: String::new() }),
             }
             if t.self_closing {
                 return Err(EmbodimentsError::MissingJointElement { joint: name, element: "parent" });
@@ -199,7 +194,9 @@ mod tests {
             <joint name="j1" type="revolut"><parent link="a"/><child link="b"/></joint></robot>"#;
         assert!(matches!(diagnose(u), Err(EmbodimentsError::UnknownJointType { joint, .. }) if joint == "j1"));
         let u = r#"<robot><joint name="j2" type="fixed"><child link="b"/></joint></robot>"#;
-        assert!(matches!(diagnose(u), Err(EmbodimentsError::MissingJointElement { joint, element: "parent" }) if joint == "j2"));
+        assert!(
+            matches!(diagnose(u), Err(EmbodimentsError::MissingJointElement { joint, element: "parent" }) if joint == "j2")
+        );
         let u = r#"<robot><joint name="j3" type="fixed"><parent link="a"/><child link="b"/><origin xyz="0 1e 0"/></joint></robot>"#;
         assert!(matches!(diagnose(u), Err(EmbodimentsError::BadNumber { element, .. }) if element.contains("j3")));
         // transmission joints are not robot joints

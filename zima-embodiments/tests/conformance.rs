@@ -11,7 +11,8 @@ use zima_embodiments::{BuiltinEmbodiments, UrdfEmbodiment};
 
 #[test]
 fn every_builtin_passes_the_suite() {
-    let expected = [("franka_droid", 17), ("franka_dual", 34), ("mobile_bimanual", 68), ("fetch", 21), ("allegro_right", 16)];
+    let expected =
+        [("franka_droid", 17), ("franka_dual", 34), ("mobile_bimanual", 68), ("fetch", 21), ("allegro_right", 16)];
     for (name, count) in expected {
         let e = builtin(name).expect(name);
         assert_eq!(e.mask().count(), count, "{name}");
@@ -33,7 +34,8 @@ fn variant(name: &str, action: ActionMode, decode_from: DecodeFrom) -> UrdfEmbod
 #[test]
 fn every_action_mode_passes_the_suite() {
     for name in ["franka_droid", "franka_dual", "fetch"] {
-        for action in [ActionMode::JointPosition, ActionMode::JointVelocity, ActionMode::EefPose, ActionMode::EefDelta] {
+        for action in [ActionMode::JointPosition, ActionMode::JointVelocity, ActionMode::EefPose, ActionMode::EefDelta]
+        {
             let e = variant(name, action, DecodeFrom::Joints);
             let rep = run_suite(&e, 11).unwrap_or_else(|err| panic!("{name} {action:?}: {err}"));
             println!("{name} {action:?}: {rep:?}");
@@ -47,7 +49,8 @@ fn every_action_mode_passes_the_suite() {
 #[test]
 fn base_controller_mapping() {
     let r = BUILTIN_ROBOTS.iter().find(|r| r.name == "franka_droid").expect("robot");
-    let m = Mapping::from_toml(&format!("{}\n[base]\ncontroller = \"planar_velocity\"\n", r.mapping), "m").expect("mapping");
+    let m = Mapping::from_toml(&format!("{}\n[base]\ncontroller = \"planar_velocity\"\n", r.mapping), "m")
+        .expect("mapping");
     let e = UrdfEmbodiment::from_urdf_str(r.urdf, Some(&m)).expect("build");
     assert_eq!(e.mask().count(), 20);
     assert!(e.state_names().ends_with(&["base_vx".to_string(), "base_vy".into(), "base_wz".into()]));
@@ -70,16 +73,26 @@ fn droid_layout_and_gripper_normalisation() {
 #[test]
 fn registry_builds_from_a_pipeline_config() {
     let reg = Registry::with_plugins(vec![Box::new(BuiltinEmbodiments)]).expect("registry");
-    assert_eq!(reg.names::<dyn Embodiment>(), ["allegro_right", "fetch", "franka_droid", "franka_dual", "mobile_bimanual"]);
-    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_dual\"\naction = \"eef_delta\"\n", "p.toml").expect("cfg");
+    assert_eq!(
+        reg.names::<dyn Embodiment>(),
+        ["allegro_right", "fetch", "franka_droid", "franka_dual", "mobile_bimanual"]
+    );
+    let cfg =
+        PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_dual\"\naction = \"eef_delta\"\n", "p.toml")
+            .expect("cfg");
     let p = reg.build_pipeline(&cfg).expect("pipeline");
     let e = p.embodiment.expect("embodiment");
     assert_eq!(e.name(), "franka_dual");
     assert_eq!(e.action_spec().len(), 2 * (9 + 1));
-    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"fetch\"\nurdf_path = \"x\"\n", "p.toml").expect("cfg");
+    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"fetch\"\nurdf_path = \"x\"\n", "p.toml")
+        .expect("cfg");
     let err = reg.build_pipeline(&cfg).err().expect("typo rejected").to_string();
     assert!(err.contains("embodiment.urdf_path"), "{err}");
-    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"fetch\"\nmapping = \"/nonexistent.toml\"\n", "p.toml").expect("cfg");
+    let cfg = PipelineConfig::from_str_named(
+        "[embodiment]\ncomponent = \"fetch\"\nmapping = \"/nonexistent.toml\"\n",
+        "p.toml",
+    )
+    .expect("cfg");
     let err = reg.build_pipeline(&cfg).err().expect("missing file").to_string();
     assert!(err.contains("embodiment.mapping"), "{err}");
 }
@@ -89,7 +102,9 @@ fn decode_from_eef_is_a_config_key() {
     use zima_core::embodiment::NativeChunk;
     let reg = Registry::with_plugins(vec![Box::new(BuiltinEmbodiments)]).expect("registry");
     let build = |extra: &str| {
-        let cfg = PipelineConfig::from_str_named(&format!("[embodiment]\ncomponent = \"franka_droid\"\n{extra}"), "p.toml").expect("cfg");
+        let cfg =
+            PipelineConfig::from_str_named(&format!("[embodiment]\ncomponent = \"franka_droid\"\n{extra}"), "p.toml")
+                .expect("cfg");
         reg.build_pipeline(&cfg).expect("pipeline").embodiment.expect("embodiment")
     };
     let (joints, eef) = (build(""), build("decode_from = \"eef\"\n"));
@@ -110,7 +125,9 @@ fn decode_from_eef_is_a_config_key() {
     let got = kin.fk(&chain, &from_eef.values[..8]).expect("fk");
     assert!((want.p - got.p).norm() < 1e-4, "IK of the EEF slot reaches the target: {:?} vs {:?}", got.p, want.p);
     assert!((from_eef.values[7] - target[7]).abs() < 1e-6, "gripper unchanged");
-    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_droid\"\ndecode_from = \"ik\"\n", "p.toml").expect("cfg");
+    let cfg =
+        PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_droid\"\ndecode_from = \"ik\"\n", "p.toml")
+            .expect("cfg");
     let err = reg.build_pipeline(&cfg).err().expect("bad value").to_string();
     assert!(err.contains("embodiment.decode_from"), "{err}");
 }

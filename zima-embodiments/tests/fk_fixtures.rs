@@ -11,7 +11,8 @@ const ROBOTS: [&str; 4] = ["panda", "fetch", "so100", "allegro_right"];
 fn load(robot: &str) -> (String, Value) {
     let dir = env!("CARGO_MANIFEST_DIR");
     let urdf = std::fs::read_to_string(format!("{dir}/robots/{robot}.urdf")).expect("urdf");
-    let reference = std::fs::read_to_string(format!("{dir}/tests/fixtures/{robot}/fk_reference.json")).expect("reference");
+    let reference =
+        std::fs::read_to_string(format!("{dir}/tests/fixtures/{robot}/fk_reference.json")).expect("reference");
     (urdf, serde_json::from_str(&reference).expect("json"))
 }
 
@@ -48,7 +49,10 @@ fn fk_matches_pybullet_reference() {
                 let dr = q.angle_to(&qr);
                 worst_p = worst_p.max(dp);
                 worst_r = worst_r.max(dr);
-                assert!(dp < 1e-5 && dr < 1e-5, "{robot} link {link}: position error {dp:.2e} m, rotation error {dr:.2e} rad");
+                assert!(
+                    dp < 1e-5 && dr < 1e-5,
+                    "{robot} link {link}: position error {dp:.2e} m, rotation error {dr:.2e} rad"
+                );
                 checked += 1;
             }
         }

@@ -13,7 +13,8 @@ fn chains() -> Vec<(String, Chain)> {
         let d = RobotDescriptor::from_urdf_str(&text).expect("parse");
         let m = SlotMapping::resolve(&d, None).expect("map");
         for a in &m.arms {
-            let c = Chain::new(&d, a.side.arm().name(), &d.links[a.base_link].name, &d.links[a.tip_link].name).expect("chain");
+            let c = Chain::new(&d, a.side.arm().name(), &d.links[a.base_link].name, &d.links[a.tip_link].name)
+                .expect("chain");
             out.push((format!("{robot}/{}", c.name), c));
         }
     }
@@ -41,7 +42,8 @@ fn jacobian_matches_finite_differences() {
                 let (tp, tm) = (c.fk(&qp).expect("fk"), c.fk(&qm).expect("fk"));
                 let lin = (tp.translation.vector - tm.translation.vector) / (2.0 * h);
                 let r = (tp.rotation * tm.rotation.inverse()).to_rotation_matrix().into_inner();
-                let ang = nalgebra::Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]) / (4.0 * h);
+                let ang = nalgebra::Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)])
+                    / (4.0 * h);
                 for row in 0..3 {
                     assert!((j[row * n + k] - lin[row]).abs() < 1e-6, "{name} linear row {row} col {k}");
                     assert!((j[(row + 3) * n + k] - ang[row]).abs() < 1e-6, "{name} angular row {row} col {k}");

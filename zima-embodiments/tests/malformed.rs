@@ -24,7 +24,10 @@ fn good_parses() {
 #[test]
 fn missing_parent_link() {
     let e = parse(&GOOD.replace(r#"<parent link="l1"/>"#, r#"<parent link="nowhere"/>"#)).expect_err("bad");
-    assert!(matches!(&e, EmbodimentsError::MissingLink { joint, role: "parent", link } if joint == "j2" && link == "nowhere"), "{e}");
+    assert!(
+        matches!(&e, EmbodimentsError::MissingLink { joint, role: "parent", link } if joint == "j2" && link == "nowhere"),
+        "{e}"
+    );
     assert!(e.to_string().contains("j2") && e.to_string().contains("nowhere"));
     let e = parse(&GOOD.replace(r#"<parent link="l1"/>"#, "")).expect_err("bad");
     assert!(matches!(&e, EmbodimentsError::MissingJointElement { joint, element: "parent" } if joint == "j2"), "{e}");
@@ -33,17 +36,26 @@ fn missing_parent_link() {
 #[test]
 fn cycles() {
     // j3 closes a loop: l2 -> base makes base a child (no root left).
-    let cyc = GOOD.replace("</robot>", r#"<joint name="j3" type="fixed"><parent link="l2"/><child link="base"/></joint></robot>"#);
+    let cyc = GOOD.replace(
+        "</robot>",
+        r#"<joint name="j3" type="fixed"><parent link="l2"/><child link="base"/></joint></robot>"#,
+    );
     let e = parse(&cyc).expect_err("cycle");
     assert!(matches!(&e, EmbodimentsError::Cycle { .. }), "{e}");
     // A detached loop beside a valid tree: l3 <-> l4.
-    let cyc = GOOD.replace("</robot>", r#"<link name="l3"/><link name="l4"/>
+    let cyc = GOOD.replace(
+        "</robot>",
+        r#"<link name="l3"/><link name="l4"/>
         <joint name="a" type="fixed"><parent link="l3"/><child link="l4"/></joint>
-        <joint name="b" type="fixed"><parent link="l4"/><child link="l3"/></joint></robot>"#);
+        <joint name="b" type="fixed"><parent link="l4"/><child link="l3"/></joint></robot>"#,
+    );
     let e = parse(&cyc).expect_err("cycle");
     assert!(matches!(&e, EmbodimentsError::Cycle { joint, .. } if joint == "a" || joint == "b"), "{e}");
     // Two parents.
-    let two = GOOD.replace("</robot>", r#"<joint name="j4" type="fixed"><parent link="base"/><child link="l2"/></joint></robot>"#);
+    let two = GOOD.replace(
+        "</robot>",
+        r#"<joint name="j4" type="fixed"><parent link="base"/><child link="l2"/></joint></robot>"#,
+    );
     let e = parse(&two).expect_err("two parents");
     assert!(matches!(&e, EmbodimentsError::MultipleParents { link, .. } if link == "l2"), "{e}");
 }
@@ -58,7 +70,10 @@ fn bad_numbers() {
         (r#"<axis xyz="0 0 1"/>"#, r#"<axis xyz="0 0 inf"/>"#, "xyz"),
     ] {
         let e = parse(&GOOD.replacen(from, to, 1)).expect_err(to);
-        assert!(matches!(&e, EmbodimentsError::BadNumber { element, attribute, .. } if element.contains("j1") && attribute == attr), "{to}: {e}");
+        assert!(
+            matches!(&e, EmbodimentsError::BadNumber { element, attribute, .. } if element.contains("j1") && attribute == attr),
+            "{to}: {e}"
+        );
     }
     let e = parse(&GOOD.replace(r#"<axis xyz="0 0 1"/>"#, r#"<axis xyz="0 0 0"/>"#)).expect_err("zero axis");
     assert!(matches!(&e, EmbodimentsError::ZeroAxis { joint } if joint == "j1"), "{e}");
@@ -69,7 +84,10 @@ fn bad_numbers() {
 #[test]
 fn unknown_joint_type() {
     let e = parse(&GOOD.replace(r#"type="prismatic""#, r#"type="telescopic""#)).expect_err("type");
-    assert!(matches!(&e, EmbodimentsError::UnknownJointType { joint, kind } if joint == "j2" && kind == "telescopic"), "{e}");
+    assert!(
+        matches!(&e, EmbodimentsError::UnknownJointType { joint, kind } if joint == "j2" && kind == "telescopic"),
+        "{e}"
+    );
     let e = parse(&GOOD.replace(r#"type="prismatic""#, r#"type="floating""#)).expect_err("type");
     assert!(matches!(&e, EmbodimentsError::UnsupportedJointType { joint, .. } if joint == "j2"), "{e}");
 }

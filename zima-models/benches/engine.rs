@@ -17,12 +17,7 @@
 //!
 //! The FMA-peak probe uses AVX-512 intrinsics (Rust ≥ 1.89), so this bench target needs a newer
 //! toolchain than the library's MSRV (1.85).
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::incompatible_msrv,
-    missing_docs
-)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::incompatible_msrv, missing_docs)]
 
 use std::time::Instant;
 
@@ -42,10 +37,7 @@ const TC: usize = 16;
 fn minor_faults() -> u64 {
     let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
     // the fields after the parenthesised command name; minflt is the 10th field overall
-    s.rsplit_once(')')
-        .and_then(|(_, rest)| rest.split_whitespace().nth(7))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0)
+    s.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(7)).and_then(|v| v.parse().ok()).unwrap_or(0)
 }
 
 fn peak_rss_mb() -> f64 {
@@ -135,33 +127,12 @@ fn gemm_gflops(cpu: &Cpu) -> f64 {
         let a = Tensor::randn(&[m, k], 1.0, &mut rng).to_vec();
         let b = Tensor::randn(&[nn, k], 1.0, &mut rng).to_vec();
         let mut c = vec![0.0f32; m * nn];
-        gemm(
-            &mut c,
-            m,
-            nn,
-            nn,
-            MatView::new(&a, m, k),
-            MatView::new(&b, nn, k).t(),
-            false,
-            1.0,
-            cpu.par(),
-        )
-        .unwrap();
+        gemm(&mut c, m, nn, nn, MatView::new(&a, m, k), MatView::new(&b, nn, k).t(), false, 1.0, cpu.par()).unwrap();
         let reps = 5;
         let t0 = Instant::now();
         for _ in 0..reps {
-            gemm(
-                &mut c,
-                m,
-                nn,
-                nn,
-                MatView::new(&a, m, k),
-                MatView::new(&b, nn, k).t(),
-                false,
-                1.0,
-                cpu.par(),
-            )
-            .unwrap();
+            gemm(&mut c, m, nn, nn, MatView::new(&a, m, k), MatView::new(&b, nn, k).t(), false, 1.0, cpu.par())
+                .unwrap();
         }
         secs += t0.elapsed().as_secs_f64();
         flops += (reps * 2 * m * nn * k) as f64;
@@ -180,8 +151,7 @@ fn model_flops(cfg: &DitStackConfig, allowed_pairs: usize) -> f64 {
         + 2.0 * n * d * f * 2.0 // ffn
         + 4.0 * (B as f64) * d * allowed_pairs as f64 // self-attn QK and PV (all heads)
         + 4.0 * n * d * TC as f64; // cross-attn
-    let embed =
-        2.0 * n * (cfg.in_dim as f64 * d * 2.0 + cfg.freq_dim as f64 * d + d * d + 6.0 * d * d);
+    let embed = 2.0 * n * (cfg.in_dim as f64 * d * 2.0 + cfg.freq_dim as f64 * d + d * d + 6.0 * d * d);
     per_layer * cfg.layers as f64 + embed
 }
 
@@ -207,35 +177,20 @@ fn torch_twin() -> Option<(f64, f64)> {
         }
         let reps = std::env::var("ZIMA_BENCH_REPS").unwrap_or_else(|_| "3".into());
         let out = std::process::Command::new(&py)
-            .args([
-                script,
-                "bench",
-                "--threads",
-                &THREADS.to_string(),
-                "--reps",
-                &reps,
-            ])
+            .args([script, "bench", "--threads", &THREADS.to_string(), "--reps", &reps])
             .output()
             .ok()?;
         let text = String::from_utf8_lossy(&out.stdout);
         let line = text.lines().rev().find(|l| l.starts_with('{'))?;
         let v: serde_json::Value = serde_json::from_str(line).ok()?;
-        return Some((
-            v["torch_fwd_ms"].as_f64()?,
-            v["torch_train_step_ms"].as_f64()?,
-        ));
+        return Some((v["torch_fwd_ms"].as_f64()?, v["torch_train_step_ms"].as_f64()?));
     }
     None
 }
 
 fn main() {
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(THREADS)
-        .build_global();
-    let reps: usize = std::env::var("ZIMA_BENCH_REPS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(3);
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(THREADS).build_global();
+    let reps: usize = std::env::var("ZIMA_BENCH_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
     let cpu = Cpu::new(THREADS);
     let cfg = DitStackConfig::bench();
     let mut store = ParamStore::new();
@@ -245,17 +200,11 @@ fn main() {
     let mut pos = Rope3d::grid_positions(4, 8, 16);
     pos.extend((0..TA).map(|i| [3.0, 0.0, i as f32]));
     let rope = Rope3d::new(&pos, cfg.block.dim / cfg.block.heads, 10000.0).unwrap();
-    let block: Vec<u32> = (0..t)
-        .map(|i| if i < TV { (i / 128) as u32 } else { 3 })
-        .collect();
+    let block: Vec<u32> = (0..t).map(|i| if i < TV { (i / 128) as u32 } else { 3 }).collect();
     let smask = AttnMask::block_causal(block.clone(), block).unwrap();
     let allowed = smask.to_dense(t, t).iter().filter(|a| **a).count();
     let cmask = AttnMask::None;
-    let inp = BlockInputs {
-        rope: &rope,
-        self_mask: &smask,
-        cross_mask: &cmask,
-    };
+    let inp = BlockInputs { rope: &rope, self_mask: &smask, cross_mask: &cmask };
     let x = Tensor::randn(&[B, t, cfg.in_dim], 1.0, &mut rng);
     let ctx = Tensor::randn(&[B, TC, cfg.block.dim], 1.0, &mut rng);
     let target = Tensor::randn(&[B, t, cfg.in_dim], 1.0, &mut rng);
@@ -295,15 +244,9 @@ fn main() {
             let y = model.forward(&mut g, &store, xv, &ts, cv, &inp).unwrap();
             let loss = g.masked_mse(y, tv, &mask).unwrap();
             let t1 = Instant::now();
-            let (_, prof) = g
-                .backward_profiled(loss, Tensor::scalar(1.0), &mut store)
-                .unwrap();
+            let (_, prof) = g.backward_profiled(loss, Tensor::scalar(1.0), &mut store).unwrap();
             let t2 = Instant::now();
-            println!(
-                "fwd {:.1} ms, bwd {:.1} ms",
-                (t1 - t0).as_secs_f64() * 1e3,
-                (t2 - t1).as_secs_f64() * 1e3
-            );
+            println!("fwd {:.1} ms, bwd {:.1} ms", (t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3);
             if let Some(p) = prof {
                 println!("{}", p.table());
             }
@@ -325,11 +268,7 @@ fn main() {
         clip_grad_norm(&mut store, 1.0).unwrap();
         let t1 = Instant::now();
         opt.step(&mut store, 1e-4).unwrap();
-        println!(
-            "clip {:.1} ms + AdamW {:.1} ms",
-            (t1 - t0).as_secs_f64() * 1e3,
-            t1.elapsed().as_secs_f64() * 1e3
-        );
+        println!("clip {:.1} ms + AdamW {:.1} ms", (t1 - t0).as_secs_f64() * 1e3, t1.elapsed().as_secs_f64() * 1e3);
         return;
     }
     // best of `reps` timed runs after one warm-up (robust to other processes on a shared box;
@@ -362,10 +301,7 @@ fn main() {
     println!("engine bench: B={B} T={t} (video {TV} + action {TA}, block-causal, {:.1}% pairs allowed) Tc={TC} D={} H={} L={} threads={THREADS}",
         100.0 * allowed as f64 / (t * t) as f64, cfg.block.dim, cfg.block.heads, cfg.layers);
     println!("  FMA peak           {peak:8.1} GFLOP/s");
-    println!(
-        "  faer GEMM          {gemm:8.1} GFLOP/s ({:.0}% of peak)",
-        100.0 * gemm / peak
-    );
+    println!("  faer GEMM          {gemm:8.1} GFLOP/s ({:.0}% of peak)", 100.0 * gemm / peak);
     println!(
         "  forward            {fwd_ms:8.1} ms  {fwd_gflops:7.1} GFLOP/s ({:.0}% of GEMM)",
         100.0 * fwd_gflops / gemm
@@ -374,11 +310,7 @@ fn main() {
         "  train step         {train_ms:8.1} ms  {train_gflops:7.1} GFLOP/s ({:.0}% of GEMM)",
         100.0 * train_gflops / gemm
     );
-    println!(
-        "  model GFLOP        fwd {:.1}, train {:.1}",
-        flops / 1e9,
-        3.0 * flops / 1e9
-    );
+    println!("  model GFLOP        fwd {:.1}, train {:.1}", flops / 1e9, 3.0 * flops / 1e9);
     println!(
         "  buffer pool        {} fresh allocations during {reps} steady train steps ({} reuses), {} minor page faults",
         fresh1 - fresh0,
@@ -389,14 +321,8 @@ fn main() {
     let torch = torch_twin();
     match torch {
         Some((tf, tt)) => {
-            println!(
-                "  torch forward      {tf:8.1} ms  -> zima/torch = {:.2}",
-                fwd_ms / tf
-            );
-            println!(
-                "  torch train step   {tt:8.1} ms  -> zima/torch = {:.2}",
-                train_ms / tt
-            );
+            println!("  torch forward      {tf:8.1} ms  -> zima/torch = {:.2}", fwd_ms / tf);
+            println!("  torch train step   {tt:8.1} ms  -> zima/torch = {:.2}", train_ms / tt);
         }
         None => println!("  torch              not importable (set ZIMA_TORCH_PYTHON)"),
     }

@@ -9,9 +9,7 @@ use zima_models::engine::cpu::{gemm, MatView};
 use zima_models::engine::{Cpu, Rng, Tensor};
 
 fn main() {
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build_global();
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(2).build_global();
     let cpu = Cpu::new(2);
     let mut rng = Rng::new(0);
     let n = 4288;
@@ -45,18 +43,8 @@ fn main() {
         });
         let mut dx = vec![0.0; n * din];
         let bx = time(&mut || {
-            gemm(
-                &mut dx,
-                n,
-                din,
-                din,
-                MatView::new(&g, n, dout),
-                MatView::new(&w, dout, din),
-                false,
-                1.0,
-                cpu.par(),
-            )
-            .unwrap()
+            gemm(&mut dx, n, din, din, MatView::new(&g, n, dout), MatView::new(&w, dout, din), false, 1.0, cpu.par())
+                .unwrap()
         });
         let mut dw = vec![0.0; dout * din];
         let bw = time(&mut || {
@@ -89,10 +77,8 @@ fn main() {
             )
             .unwrap()
         });
-        let sk = time(&mut || {
-            zima_models::engine::cpu::gemm_tn_splitk(&mut dw, &g, &x, dout, din, n, false, &cpu)
-                .unwrap()
-        });
+        let sk =
+            time(&mut || zima_models::engine::cpu::gemm_tn_splitk(&mut dw, &g, &x, dout, din, n, false, &cpu).unwrap());
         let mut gt = vec![0.0; n * dout];
         let tr = time(&mut || {
             // transpose G into [dout, n] blocks, then a plain row-major GEMM
@@ -103,38 +89,22 @@ fn main() {
                     }
                 }
             }
-            gemm(
-                &mut dw,
-                dout,
-                din,
-                din,
-                MatView::new(&gt, dout, n),
-                MatView::new(&x, n, din),
-                false,
-                1.0,
-                cpu.par(),
-            )
-            .unwrap()
+            gemm(&mut dw, dout, din, din, MatView::new(&gt, dout, n), MatView::new(&x, n, din), false, 1.0, cpu.par())
+                .unwrap()
         });
         println!("  transpose+GEMM {tr:6.1}");
         println!("din {din:5} dout {dout:5}: X·Wᵀ {fwd:6.1}  G·W {bx:6.1}  Gᵀ·X {bw:6.1}  Xᵀ·G {bwt:6.1}  Gᵀ·X split-K {sk:6.1} GFLOP/s");
     }
     // fused attention forward at the reference size (block-causal)
     let (b, t, h, dh) = (8, 536, 6, 64);
-    let block: Vec<u32> = (0..t)
-        .map(|i| if i < 512 { (i / 128) as u32 } else { 3 })
-        .collect();
+    let block: Vec<u32> = (0..t).map(|i| if i < 512 { (i / 128) as u32 } else { 3 }).collect();
     let mask = zima_models::engine::AttnMask::block_causal(block.clone(), block).unwrap();
     let allowed = mask.to_dense(t, t).iter().filter(|a| **a).count();
     let q = Tensor::randn(&[b, t, h * dh], 1.0, &mut rng).to_vec();
     let k = Tensor::randn(&[b, t, h * dh], 1.0, &mut rng).to_vec();
     let v = Tensor::randn(&[b, t, h * dh], 1.0, &mut rng).to_vec();
-    let run = || {
-        zima_models::engine::ops::attention::attention_forward(
-            &q, &k, &v, b, t, t, h, dh, 0.125, &mask,
-        )
-        .unwrap()
-    };
+    let run =
+        || zima_models::engine::ops::attention::attention_forward(&q, &k, &v, b, t, t, h, dh, 0.125, &mask).unwrap();
     run();
     let t0 = Instant::now();
     for _ in 0..5 {

@@ -57,10 +57,7 @@ fn randn(shape: Vec<usize>, seed: u64) -> Array {
 }
 
 fn main() {
-    let runs: usize = std::env::var("ZIMA_BENCH_RUNS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(20);
+    let runs: usize = std::env::var("ZIMA_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
     let cfg = Config::small();
     let geo = geometry(&cfg);
     let slow_dit = SlowDit::new(&cfg, 1).unwrap();

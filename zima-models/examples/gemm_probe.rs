@@ -5,14 +5,18 @@
 //! engine's linears can reach on this machine.
 //! `cargo run --release -p zima-models --example gemm_probe`
 #![allow(clippy::unwrap_used, missing_docs)]
-use std::time::Instant;
 use faer::Par;
+use std::time::Instant;
 use zima_models::engine::cpu::{gemm, gemm_tn_splitk, MatView};
 use zima_models::engine::{Cpu, Graph, Rng, Tensor};
 
 fn best<F: FnMut()>(mut f: F) -> f64 {
     let mut b = f64::MAX;
-    for _ in 0..5 { let t = Instant::now(); f(); b = b.min(t.elapsed().as_secs_f64()); }
+    for _ in 0..5 {
+        let t = Instant::now();
+        f();
+        b = b.min(t.elapsed().as_secs_f64());
+    }
     b
 }
 
@@ -28,18 +32,37 @@ fn main() {
         let g = Tensor::randn(&[n, dout], 1.0, &mut rng).to_vec();
         let fl = 2.0 * (n * din * dout) as f64 / 1e9;
         let mut y = vec![0f32; n * dout];
-        let tf = best(|| gemm(&mut y, n, dout, dout, MatView::new(&x, n, din), MatView::new(&w, dout, din).t(), false, 1.0, par).unwrap());
+        let tf = best(|| {
+            gemm(&mut y, n, dout, dout, MatView::new(&x, n, din), MatView::new(&w, dout, din).t(), false, 1.0, par)
+                .unwrap()
+        });
         let mut dx = vec![0f32; n * din];
-        let tdx = best(|| gemm(&mut dx, n, din, din, MatView::new(&g, n, dout), MatView::new(&w, dout, din), false, 1.0, par).unwrap());
+        let tdx = best(|| {
+            gemm(&mut dx, n, din, din, MatView::new(&g, n, dout), MatView::new(&w, dout, din), false, 1.0, par).unwrap()
+        });
         let mut dw = vec![0f32; dout * din];
         let tdw = best(|| gemm_tn_splitk(&mut dw, &g, &x, dout, din, n, false, &cpu).unwrap());
-        let tdw2 = best(|| gemm(&mut dw, dout, din, din, MatView::new(&g, n, dout).t(), MatView::new(&x, n, din), false, 1.0, par).unwrap());
+        let tdw2 = best(|| {
+            gemm(&mut dw, dout, din, din, MatView::new(&g, n, dout).t(), MatView::new(&x, n, din), false, 1.0, par)
+                .unwrap()
+        });
         let mut dwt = vec![0f32; dout * din];
-        let tdwt = best(|| gemm(&mut dwt, din, dout, dout, MatView::new(&x, n, din).t(), MatView::new(&g, n, dout), false, 1.0, par).unwrap());
-        let (xt, wt, bt) = (Tensor::from_vec(x.clone(), &[8, n / 8, din]).unwrap(), Tensor::from_vec(w.clone(), &[dout, din]).unwrap(), Tensor::zeros(&[dout]));
+        let tdwt = best(|| {
+            gemm(&mut dwt, din, dout, dout, MatView::new(&x, n, din).t(), MatView::new(&g, n, dout), false, 1.0, par)
+                .unwrap()
+        });
+        let (xt, wt, bt) = (
+            Tensor::from_vec(x.clone(), &[8, n / 8, din]).unwrap(),
+            Tensor::from_vec(w.clone(), &[dout, din]).unwrap(),
+            Tensor::zeros(&[dout]),
+        );
         let tlin = best(|| {
             let mut gr = Graph::no_grad(&cpu);
-            let (a, b, c) = (gr.constant("x", xt.clone()).unwrap(), gr.constant("w", wt.clone()).unwrap(), gr.constant("b", bt.clone()).unwrap());
+            let (a, b, c) = (
+                gr.constant("x", xt.clone()).unwrap(),
+                gr.constant("w", wt.clone()).unwrap(),
+                gr.constant("b", bt.clone()).unwrap(),
+            );
             let y = gr.linear(a, b, Some(c)).unwrap();
             std::hint::black_box(gr.value(y).unwrap().numel());
         });
@@ -47,15 +70,24 @@ fn main() {
         let mut junk = vec![1f32; 16 << 20];
         let mut tcold = f64::MAX;
         for _ in 0..5 {
-            for v in junk.iter_mut() { *v += 1.0; }
+            for v in junk.iter_mut() {
+                *v += 1.0;
+            }
             std::hint::black_box(&junk);
             let t = Instant::now();
-            gemm(&mut y, n, dout, dout, MatView::new(&x, n, din), MatView::new(&w, dout, din).t(), false, 1.0, par).unwrap();
+            gemm(&mut y, n, dout, dout, MatView::new(&x, n, din), MatView::new(&w, dout, din).t(), false, 1.0, par)
+                .unwrap();
             tcold = tcold.min(t.elapsed().as_secs_f64());
         }
         println!("  fwd after a cache flush {:6.1} GFLOP/s", fl / tcold);
         println!("  Graph::linear with bias {:6.1} GFLOP/s", fl / tlin);
-        println!("{din:>4}->{dout:<4} fwd {:6.1}  dx {:6.1}  dw splitk {:6.1}  dw par {:6.1}  dwT par {:6.1} GFLOP/s",
-            fl / tf, fl / tdx, fl / tdw, fl / tdw2, fl / tdwt);
+        println!(
+            "{din:>4}->{dout:<4} fwd {:6.1}  dx {:6.1}  dw splitk {:6.1}  dw par {:6.1}  dwT par {:6.1} GFLOP/s",
+            fl / tf,
+            fl / tdx,
+            fl / tdw,
+            fl / tdw2,
+            fl / tdwt
+        );
     }
 }

@@ -32,7 +32,7 @@
 //! The noise level of every token (video, action; 0 for clean context, state and an RTC
 //! prefix) enters through the shared per-token adaLN (`time_embedding`/`time_projection`).
 //!
-//! # Fast branch (SPEC §4)
+//! # Fast branch (docs/design.md §4)
 //! `L_fast = N = 12` blocks initialised from the first 12 Slow blocks with weights linearly
 //! interpolated along channel dims. **Decision**: width `D = 1536` (half of 3072), `F = 7168`
 //! (half of 14336), and the **same head count** as Slow (24), so `Dh = 64`: every Fast head is
@@ -56,11 +56,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 
-/// Width of the unified state/action space (SPEC §1).
+/// Width of the unified state/action space (docs/design.md §1).
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 9] = ["tiny", "mini", "mini-px", "mini-px8", "mini-px64", "wide-px", "base", "small", "paper"];
+pub const PRESETS: [&str; 9] =
+    ["tiny", "mini", "mini-px", "mini-px8", "mini-px64", "wide-px", "base", "small", "paper"];
 
 /// Configuration errors, naming the key and what was expected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -76,7 +77,9 @@ pub enum ConfigError {
         got: String,
     },
     /// Not one of [`PRESETS`].
-    #[error("unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px8, mini-px64, wide-px, base, small, paper)")]
+    #[error(
+        "unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px8, mini-px64, wide-px, base, small, paper)"
+    )]
     UnknownPreset(String),
     /// The JSON text did not parse into a [`Config`].
     #[error("config JSON: {0}")]
@@ -84,11 +87,7 @@ pub enum ConfigError {
 }
 
 fn invalid(key: impl Into<String>, expected: impl Into<String>, got: impl ToString) -> ConfigError {
-    ConfigError::Invalid {
-        key: key.into(),
-        expected: expected.into(),
-        got: got.to_string(),
-    }
+    ConfigError::Invalid { key: key.into(), expected: expected.into(), got: got.to_string() }
 }
 
 /// One Wan-style DiT tower.
@@ -149,25 +148,13 @@ impl DitConfig {
             ));
         }
         if !self.freq_dim.is_multiple_of(2) {
-            return Err(invalid(
-                format!("{prefix}.freq_dim"),
-                "an even number",
-                self.freq_dim,
-            ));
+            return Err(invalid(format!("{prefix}.freq_dim"), "an even number", self.freq_dim));
         }
         if !(self.eps > 0.0 && self.eps.is_finite()) {
-            return Err(invalid(
-                format!("{prefix}.eps"),
-                "a finite value > 0",
-                self.eps,
-            ));
+            return Err(invalid(format!("{prefix}.eps"), "a finite value > 0", self.eps));
         }
         if !(self.rope_theta > 1.0 && self.rope_theta.is_finite()) {
-            return Err(invalid(
-                format!("{prefix}.rope_theta"),
-                "a finite value > 1",
-                self.rope_theta,
-            ));
+            return Err(invalid(format!("{prefix}.rope_theta"), "a finite value > 1", self.rope_theta));
         }
         Ok(())
     }
@@ -241,11 +228,7 @@ impl VideoConfig {
             ));
         }
         if self.patch[0] != 1 {
-            return Err(invalid(
-                "video.patch[0]",
-                "1 (the first latent block is a single frame)",
-                self.patch[0],
-            ));
+            return Err(invalid("video.patch[0]", "1 (the first latent block is a single frame)", self.patch[0]));
         }
         if !self.frames_per_chunk.is_multiple_of(self.stride[0]) {
             return Err(invalid(
@@ -255,25 +238,11 @@ impl VideoConfig {
             ));
         }
         for (k, px, s, p) in [
-            (
-                "video.view_height",
-                self.view_height,
-                self.stride[1],
-                self.patch[1],
-            ),
-            (
-                "video.view_width",
-                self.view_width,
-                self.stride[2],
-                self.patch[2],
-            ),
+            ("video.view_height", self.view_height, self.stride[1], self.patch[1]),
+            ("video.view_width", self.view_width, self.stride[2], self.patch[2]),
         ] {
             if px % (s * p) != 0 {
-                return Err(invalid(
-                    k,
-                    format!("a multiple of stride·patch = {}", s * p),
-                    px,
-                ));
+                return Err(invalid(k, format!("a multiple of stride·patch = {}", s * p), px));
             }
         }
         Ok(())
@@ -284,7 +253,7 @@ impl VideoConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActionConfig {
-    /// Unified slot width `A` (100, SPEC §1).
+    /// Unified slot width `A` (100, docs/design.md §1).
     pub dim: usize,
     /// Action horizon `H` of a clip (24); the Slow branch gives each transition `H / K` steps,
     /// the Fast branch predicts all `H`.
@@ -388,11 +357,7 @@ impl Config {
                 chunks: 2,
                 frames_per_chunk: 8,
             },
-            action: ActionConfig {
-                dim: UNIFIED_DIM,
-                horizon: 8,
-                state_input: true,
-            },
+            action: ActionConfig { dim: UNIFIED_DIM, horizon: 8, state_input: true },
             guidance_layers: 1,
             text_len: 16,
             fast_keypoints: None,
@@ -506,11 +471,7 @@ impl Config {
                 chunks: 2,
                 frames_per_chunk: 8,
             },
-            action: ActionConfig {
-                dim: UNIFIED_DIM,
-                horizon: 24,
-                state_input: true,
-            },
+            action: ActionConfig { dim: UNIFIED_DIM, horizon: 24, state_input: true },
             guidance_layers: 4,
             text_len: 32,
             fast_keypoints: None,
@@ -554,11 +515,7 @@ impl Config {
                 chunks: 4,
                 frames_per_chunk: 8,
             },
-            action: ActionConfig {
-                dim: UNIFIED_DIM,
-                horizon: 24,
-                state_input: true,
-            },
+            action: ActionConfig { dim: UNIFIED_DIM, horizon: 24, state_input: true },
             guidance_layers: 12,
             text_len: 512,
             fast_keypoints: None,
@@ -615,50 +572,35 @@ impl Config {
         if self.fast.layers > self.slow.layers {
             return Err(invalid(
                 "fast.layers",
-                format!(
-                    "≤ slow.layers = {} (Fast starts from the first Slow blocks)",
-                    self.slow.layers
-                ),
+                format!("≤ slow.layers = {} (Fast starts from the first Slow blocks)", self.slow.layers),
                 self.fast.layers,
             ));
         }
         if self.guidance_layers != self.fast.layers {
             return Err(invalid(
                 "guidance_layers",
-                format!(
-                    "= fast.layers = {} (one Slow cache layer per Fast block)",
-                    self.fast.layers
-                ),
+                format!("= fast.layers = {} (one Slow cache layer per Fast block)", self.fast.layers),
                 self.guidance_layers,
             ));
         }
         if self.fast.heads != self.slow.heads {
             return Err(invalid(
                 "fast.heads",
-                format!(
-                    "= slow.heads = {} (per-head guidance adapter)",
-                    self.slow.heads
-                ),
+                format!("= slow.heads = {} (per-head guidance adapter)", self.slow.heads),
                 self.fast.heads,
             ));
         }
         if self.fast.dim > self.slow.dim {
             return Err(invalid(
                 "fast.dim",
-                format!(
-                    "≤ slow.dim = {} (Fast is the narrower tower)",
-                    self.slow.dim
-                ),
+                format!("≤ slow.dim = {} (Fast is the narrower tower)", self.slow.dim),
                 self.fast.dim,
             ));
         }
         if self.fast.text_dim != self.slow.text_dim {
             return Err(invalid(
                 "fast.text_dim",
-                format!(
-                    "= slow.text_dim = {} (shared text encoder)",
-                    self.slow.text_dim
-                ),
+                format!("= slow.text_dim = {} (shared text encoder)", self.slow.text_dim),
                 self.fast.text_dim,
             ));
         }
@@ -711,11 +653,7 @@ struct Shapes(Vec<ParamShape>);
 
 impl Shapes {
     fn add(&mut self, group: &'static str, name: String, shape: &[usize]) {
-        self.0.push(ParamShape {
-            name,
-            shape: shape.to_vec(),
-            group,
-        });
+        self.0.push(ParamShape { name, shape: shape.to_vec(), group });
     }
     fn linear(&mut self, group: &'static str, name: &str, din: usize, dout: usize) {
         self.add(group, format!("{name}.weight"), &[dout, din]);
@@ -727,11 +665,7 @@ impl Shapes {
 fn tower(s: &mut Shapes, d: &DitConfig, v: &VideoConfig, a: &ActionConfig) {
     let dim = d.dim;
     let [pt, ph, pw] = v.patch;
-    s.add(
-        "patch_embedding",
-        "patch_embedding.weight".into(),
-        &[dim, v.latent_channels, pt, ph, pw],
-    );
+    s.add("patch_embedding", "patch_embedding.weight".into(), &[dim, v.latent_channels, pt, ph, pw]);
     s.add("patch_embedding", "patch_embedding.bias".into(), &[dim]);
     s.linear("text_embedding", "text_embedding.0", d.text_dim, dim);
     s.linear("text_embedding", "text_embedding.2", dim, dim);
@@ -781,16 +715,16 @@ pub fn fast_param_shapes(cfg: &Config) -> Vec<ParamShape> {
     let (h, dhf, dhs) = (cfg.fast.heads, cfg.fast.head_dim(), cfg.slow.head_dim());
     for l in 0..cfg.fast.layers {
         for n in ["k", "v"] {
-            s.add(
-                "guidance_adapter",
-                format!("blocks.{l}.guidance.{n}.weight"),
-                &[h, dhf, dhs],
-            );
+            s.add("guidance_adapter", format!("blocks.{l}.guidance.{n}.weight"), &[h, dhf, dhs]);
         }
     }
     if let Some(k) = &cfg.fast_keypoints {
         let cz = cfg.video.latent_channels;
-        for (n, out, inp) in [("conv1", k.hidden, 9 * cz), ("conv2", k.keypoints, 9 * k.hidden), ("proj", cfg.fast.dim, cfg.video.views * 2 * k.keypoints)] {
+        for (n, out, inp) in [
+            ("conv1", k.hidden, 9 * cz),
+            ("conv2", k.keypoints, 9 * k.hidden),
+            ("proj", cfg.fast.dim, cfg.video.views * 2 * k.keypoints),
+        ] {
             s.add("obs_keypoints", format!("obs_keypoints.{n}.weight"), &[out, inp]);
             s.add("obs_keypoints", format!("obs_keypoints.{n}.bias"), &[out]);
         }
@@ -816,11 +750,7 @@ pub fn count(shapes: &[ParamShape], layers: usize) -> ParamCount {
         *groups.entry(p.group.to_string()).or_insert(0u64) += p.numel();
     }
     let blocks = groups.get("blocks").copied().unwrap_or(0);
-    ParamCount {
-        total: shapes.iter().map(ParamShape::numel).sum(),
-        per_block: blocks / layers.max(1) as u64,
-        groups,
-    }
+    ParamCount { total: shapes.iter().map(ParamShape::numel).sum(), per_block: blocks / layers.max(1) as u64, groups }
 }
 
 /// Model facts for `zima model info --preset NAME`: parameter counts (total, per group, per
@@ -836,22 +766,11 @@ pub fn config_info(cfg: &Config) -> Result<serde_json::Value, ConfigError> {
     let slow = count(&slow_param_shapes(cfg), cfg.slow.layers);
     let fast = count(&fast_param_shapes(cfg), cfg.fast.layers);
     let ours = ["state_embedding", "action_embedding", "action_head"];
-    let wan: u64 = slow
-        .groups
-        .iter()
-        .filter(|(k, _)| !ours.contains(&k.as_str()))
-        .map(|(_, v)| *v)
-        .sum();
+    let wan: u64 = slow.groups.iter().filter(|(k, _)| !ours.contains(&k.as_str())).map(|(_, v)| *v).sum();
     let seq_err = |e: crate::sequence::SequenceError| invalid("video", "a valid token layout", e);
-    let slow_tokens = crate::sequence::SequenceLayout::slow(&cfg.slow_spec(false))
-        .map_err(seq_err)?
-        .len();
-    let slow_video_only = crate::sequence::SequenceLayout::slow(&cfg.slow_spec(true))
-        .map_err(seq_err)?
-        .len();
-    let fast_tokens = crate::sequence::SequenceLayout::fast(&cfg.fast_spec())
-        .map_err(seq_err)?
-        .len();
+    let slow_tokens = crate::sequence::SequenceLayout::slow(&cfg.slow_spec(false)).map_err(seq_err)?.len();
+    let slow_video_only = crate::sequence::SequenceLayout::slow(&cfg.slow_spec(true)).map_err(seq_err)?.len();
+    let fast_tokens = crate::sequence::SequenceLayout::fast(&cfg.fast_spec()).map_err(seq_err)?.len();
     let config = serde_json::to_value(cfg).map_err(|e| ConfigError::Parse(e.to_string()))?;
     Ok(serde_json::json!({
         "preset": cfg.name,
@@ -888,10 +807,7 @@ mod tests {
             let text = serde_json::to_string(&c).unwrap();
             assert_eq!(Config::from_json(&text).unwrap(), c);
         }
-        assert!(matches!(
-            Config::preset("huge"),
-            Err(ConfigError::UnknownPreset(_))
-        ));
+        assert!(matches!(Config::preset("huge"), Err(ConfigError::UnknownPreset(_))));
     }
 
     #[test]
@@ -904,16 +820,8 @@ mod tests {
         assert_eq!(slow.per_block, 163_656_704);
         let info = model_info("paper").unwrap();
         assert_eq!(info["slow_wan_params"].as_u64().unwrap(), 4_999_787_712);
-        assert!(
-            (slow.total as f64 / 5.0e9 - 1.0).abs() < 0.02,
-            "{}",
-            slow.total
-        );
-        assert!(
-            (fast.total as f64 / 0.5e9 - 1.0).abs() < 0.1,
-            "{}",
-            fast.total
-        );
+        assert!((slow.total as f64 / 5.0e9 - 1.0).abs() < 0.02, "{}", slow.total);
+        assert!((fast.total as f64 / 0.5e9 - 1.0).abs() < 0.1, "{}", fast.total);
         assert_eq!(info["slow_params"].as_u64().unwrap(), slow.total);
         assert_eq!(info["fast_params"].as_u64().unwrap(), fast.total);
         // names follow Wan keys
@@ -933,10 +841,7 @@ mod tests {
         }
         let unique: std::collections::BTreeSet<_> = names.iter().collect();
         assert_eq!(unique.len(), names.len());
-        let pe = slow_param_shapes(&c)
-            .into_iter()
-            .find(|p| p.name == "patch_embedding.weight")
-            .unwrap();
+        let pe = slow_param_shapes(&c).into_iter().find(|p| p.name == "patch_embedding.weight").unwrap();
         assert_eq!(pe.shape, vec![3072, 48, 1, 2, 2]);
     }
 
@@ -982,28 +887,13 @@ mod tests {
         assert!(e.contains("slow.heads") && e.contains("RoPE"), "{e}");
         let mut c = Config::tiny();
         c.action.horizon = 7;
-        assert!(c
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("action.horizon"));
+        assert!(c.validate().unwrap_err().to_string().contains("action.horizon"));
         let mut c = Config::tiny();
         c.video.view_height = 20;
-        assert!(c
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("video.view_height"));
+        assert!(c.validate().unwrap_err().to_string().contains("video.view_height"));
         let mut c = Config::tiny();
         c.guidance_layers = 2;
-        assert!(c
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("guidance_layers"));
-        assert!(matches!(
-            Config::from_json("{\"name\": 1}"),
-            Err(ConfigError::Parse(_))
-        ));
+        assert!(c.validate().unwrap_err().to_string().contains("guidance_layers"));
+        assert!(matches!(Config::from_json("{\"name\": 1}"), Err(ConfigError::Parse(_))));
     }
 }

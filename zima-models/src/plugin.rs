@@ -3,7 +3,7 @@
 //! | section | component | keys (all optional) |
 //! |---|---|---|
 //! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
-//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none) |
+//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none), `noise_scale` (the sampler's initial noise scale in [0, 1], default 1; serving only) |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
 //! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed`, `threads` (default: rayon's pool) |
@@ -13,7 +13,7 @@
 //! Paths are relative to the config file. A `checkpoint` carries its own configuration; a
 //! `preset` given with it must agree. `paper` without a checkpoint is refused (random 5B
 //! weights would allocate ~20 GB for nothing). `fast-dit` with `init = "from_slow"` starts from
-//! the Slow DiT of the same preset and seed (or `slow_checkpoint`), as SPEC §4 prescribes, and
+//! the Slow DiT of the same preset and seed (or `slow_checkpoint`), as docs/design.md §4 prescribes, and
 //! checks the pipeline's world model exports as many guidance layers as it reads.
 
 use std::path::PathBuf;
@@ -23,9 +23,7 @@ use zima_core::model::{ActionHead, TextEncoder, Tokenizer, WorldModel};
 use zima_core::plugin::{BuildContext, Plugin, Registry, RegistryError};
 
 use crate::config::Config;
-use crate::models::{
-    FastActionHead, FastDit, FlowActionHead, FlowHead, FlowHeadConfig, SlowDit, SlowWorldModel,
-};
+use crate::models::{FastActionHead, FastDit, FlowActionHead, FlowHead, FlowHeadConfig, SlowDit, SlowWorldModel};
 use crate::text::{ByteTextConfig, ByteTextEncoder, PrecomputedText};
 use crate::tokenizers::{CausalVae, PatchTokenizer, VaeConfig};
 
@@ -69,10 +67,9 @@ fn agree(p: &ComponentParams, loaded: &Config) -> Result<(), ConfigError> {
 
 fn refuse_paper(p: &ComponentParams, cfg: &Config) -> Result<(), ConfigError> {
     if cfg.name == "paper" {
-        return Err(p.invalid(
-            "preset",
-            "'paper' needs a trained `checkpoint` (random 5B weights would allocate ~20 GB)",
-        ));
+        return Err(
+            p.invalid("preset", "'paper' needs a trained `checkpoint` (random 5B weights would allocate ~20 GB)")
+        );
     }
     Ok(())
 }
@@ -108,7 +105,17 @@ fn keypoint_config(k: usize) -> crate::config::KeypointConfig {
 
 /// The Fast DiT an `[action_head]` section of component `fast-dit` describes.
 pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<FastDit, ConfigError> {
-    p.check_keys(&["preset", "checkpoint", "init", "slow_checkpoint", "seed", "threads", "state_input", "keypoints"])?;
+    p.check_keys(&[
+        "preset",
+        "checkpoint",
+        "init",
+        "slow_checkpoint",
+        "seed",
+        "threads",
+        "state_input",
+        "keypoints",
+        "noise_scale",
+    ])?;
     let mut dit = match path(p, "checkpoint")? {
         Some(ck) => {
             let d = FastDit::load(&ck).map_err(|e| p.invalid("checkpoint", e))?;
@@ -124,8 +131,7 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
                         None => {
                             let cfg = preset(p)?;
                             refuse_paper(p, &cfg)?;
-                            SlowDit::new(&cfg, p.get_or("seed", 0u64)?)
-                                .map_err(|e| p.invalid("preset", e))?
+                            SlowDit::new(&cfg, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
                         }
                     };
                     FastDit::from_slow(&slow).map_err(|e| p.invalid("init", e))?
@@ -135,9 +141,7 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
                     refuse_paper(p, &cfg)?;
                     FastDit::new(&cfg, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
                 }
-                other => {
-                    return Err(p.invalid("init", format!("'{other}': expected from_slow or random")))
-                }
+                other => return Err(p.invalid("init", format!("'{other}': expected from_slow or random"))),
             }
         }
     };
@@ -204,7 +208,10 @@ impl Plugin for ModelsPlugin {
         })?;
         registry.register::<dyn ActionHead>("fast-dit", |p, ctx| {
             let dit = build_fast_dit(p, ctx)?;
-            Ok(Box::new(FastActionHead::new("fast-dit", dit, threads(p)?)))
+            let head = FastActionHead::new("fast-dit", dit, threads(p)?)
+                .with_noise_scale(p.get_or("noise_scale", 1.0f32)?)
+                .map_err(|e| p.invalid("noise_scale", e))?;
+            Ok(Box::new(head))
         })?;
         registry.register::<dyn ActionHead>("flow-head", |p, _ctx| {
             p.check_keys(&["preset", "checkpoint", "seed", "threads"])?;
@@ -231,9 +238,7 @@ impl Plugin for ModelsPlugin {
         registry.register::<dyn TextEncoder>("byte-text", |p, _ctx| {
             p.check_keys(&["preset", "checkpoint", "seed"])?;
             if let Some(ck) = path(p, "checkpoint")? {
-                return Ok(Box::new(
-                    ByteTextEncoder::load(&ck).map_err(|e| p.invalid("checkpoint", e))?,
-                ));
+                return Ok(Box::new(ByteTextEncoder::load(&ck).map_err(|e| p.invalid("checkpoint", e))?));
             }
             let cfg = preset(p)?;
             let tc = ByteTextConfig::with_width(cfg.slow.text_dim);

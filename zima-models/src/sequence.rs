@@ -1,5 +1,5 @@
 //! Token sequences of the Slow and Fast DiTs and their self-attention masks
-//! (SPEC §3–4; paper, Appendix "Attention Masks").
+//! (docs/design.md §3–4; paper, Appendix "Attention Masks").
 //!
 //! Legend: `T` tokens of one sequence, `K` transitions (temporal chunks), `V` canvas views
 //! (rows of the vertical canvas), `Hv`×`W` token grid of one view in one latent frame,
@@ -19,7 +19,7 @@
 //! its patch grid; the canvas stacks the views vertically, so the view of a token is
 //! `row / Hv`.
 //!
-//! # Slow rule (SPEC §3)
+//! # Slow rule (docs/design.md §3)
 //! * `c_i` → `c_j` for `j ≤ i`.
 //! * `z_i`, `a_i` → `c_j` (`j ≤ i`), `s_i`, `z_i`, `a_i`. Never another block's `z`/`a`/`s`, never
 //!   `c_{>i}` (that would leak the clean outcome of transition `i` or later).
@@ -36,7 +36,7 @@
 //! * An optional clean `c_K` ([`SlowSpec::include_final_context`]) is attended by nobody but
 //!   itself (teacher-forcing "clean future target" of the paper's Stage II text); off by default.
 //!
-//! # Fast rule (SPEC §4)
+//! # Fast rule (docs/design.md §4)
 //! Streams `c` (updated observation latents), `s` (current state), `a` (the prefix-conditioned
 //! action chunk, non-causal). Action queries → `c`, `s`, `a` (all valid tokens); observation
 //! queries → `c`; state queries → `s`. Action positions beyond the trajectory (RTC offset
@@ -167,11 +167,7 @@ impl VideoGrid {
     }
 
     fn check(&self) -> Result<()> {
-        for (field, v) in [
-            ("views", self.views),
-            ("view_rows", self.view_rows),
-            ("cols", self.cols),
-        ] {
+        for (field, v) in [("views", self.views), ("view_rows", self.view_rows), ("cols", self.cols)] {
             if v == 0 {
                 return Err(SequenceError::Zero { field });
             }
@@ -299,11 +295,7 @@ pub struct SlowSpec {
 
 impl SlowSpec {
     /// Defaults: `B_0` one frame, blocks of 2 latent frames, all views valid, no `c_K`.
-    pub fn new(
-        grid: VideoGrid,
-        transitions: usize,
-        action_tokens_per_block: Option<usize>,
-    ) -> Self {
+    pub fn new(grid: VideoGrid, transitions: usize, action_tokens_per_block: Option<usize>) -> Self {
         Self {
             grid,
             transitions,
@@ -335,13 +327,7 @@ pub struct FastSpec {
 impl FastSpec {
     /// One observation frame, every action step and view valid.
     pub fn new(grid: VideoGrid, horizon: usize) -> Self {
-        Self {
-            grid,
-            obs_frames: 1,
-            horizon,
-            action_valid: horizon,
-            view_valid: vec![true; grid.views],
-        }
+        Self { grid, obs_frames: 1, horizon, action_valid: horizon, view_valid: vec![true; grid.views] }
     }
 }
 
@@ -374,13 +360,9 @@ fn rule(branch: Branch, state: StateAttention, q: (Stream, u32), k: (Stream, u32
     match branch {
         Branch::Slow => match qs {
             Context => ks == Context && ki <= qi,
-            Target | Action => {
-                (ks == Context && ki <= qi) || (matches!(ks, Target | Action | State) && ki == qi)
-            }
+            Target | Action => (ks == Context && ki <= qi) || (matches!(ks, Target | Action | State) && ki == qi),
             State => match state {
-                StateAttention::CleanHistory => {
-                    (ks == Context && ki <= qi) || (ks == State && ki == qi)
-                }
+                StateAttention::CleanHistory => (ks == Context && ki <= qi) || (ks == State && ki == qi),
                 StateAttention::Local => ks == State && ki == qi,
             },
         },
@@ -404,10 +386,7 @@ impl SequenceLayout {
     ) -> Result<Self> {
         grid.check()?;
         if view_valid.len() != grid.views {
-            return Err(SequenceError::ViewCount {
-                views: grid.views,
-                got: view_valid.len(),
-            });
+            return Err(SequenceError::ViewCount { views: grid.views, got: view_valid.len() });
         }
         let mut offsets = Vec::with_capacity(segments.len() + 1);
         offsets.push(0usize);
@@ -433,17 +412,10 @@ impl SequenceLayout {
             let last = offsets[offsets.len() - 1];
             offsets.push(last + s.len(&grid));
         }
-        Ok(Self {
-            branch,
-            grid,
-            view_valid,
-            state_attention,
-            segments,
-            offsets,
-        })
+        Ok(Self { branch, grid, view_valid, state_attention, segments, offsets })
     }
 
-    /// The Slow layout of SPEC §3 (see the module docs for the order and the rule).
+    /// The Slow layout of docs/design.md §3 (see the module docs for the order and the rule).
     pub fn slow(spec: &SlowSpec) -> Result<Self> {
         for (field, v) in [
             ("transitions", spec.transitions),
@@ -455,9 +427,7 @@ impl SequenceLayout {
             }
         }
         if spec.action_tokens_per_block == Some(0) {
-            return Err(SequenceError::Zero {
-                field: "action_tokens_per_block",
-            });
+            return Err(SequenceError::Zero { field: "action_tokens_per_block" });
         }
         let start = |b: usize| {
             if b == 0 {
@@ -476,10 +446,7 @@ impl SequenceLayout {
         let video = |stream, block: usize, latent: usize| Segment {
             stream,
             block: block as u32,
-            kind: SegmentKind::Video {
-                first_frame: start(latent),
-                frames: frames(latent),
-            },
+            kind: SegmentKind::Video { first_frame: start(latent), frames: frames(latent) },
         };
         let k = spec.transitions;
         let mut segs = Vec::new();
@@ -502,16 +469,10 @@ impl SequenceLayout {
                 });
             }
         }
-        Self::from_segments(
-            Branch::Slow,
-            spec.grid,
-            spec.view_valid.clone(),
-            spec.state_attention,
-            segs,
-        )
+        Self::from_segments(Branch::Slow, spec.grid, spec.view_valid.clone(), spec.state_attention, segs)
     }
 
-    /// The Fast layout of SPEC §4: `c`, `s`, `a_0..a_{H−1}` (all block 0).
+    /// The Fast layout of docs/design.md §4: `c`, `s`, `a_0..a_{H−1}` (all block 0).
     pub fn fast(spec: &FastSpec) -> Result<Self> {
         for (field, v) in [("obs_frames", spec.obs_frames), ("horizon", spec.horizon)] {
             if v == 0 {
@@ -528,32 +489,16 @@ impl SequenceLayout {
             Segment {
                 stream: Stream::Context,
                 block: 0,
-                kind: SegmentKind::Video {
-                    first_frame: 0,
-                    frames: spec.obs_frames,
-                },
+                kind: SegmentKind::Video { first_frame: 0, frames: spec.obs_frames },
             },
-            Segment {
-                stream: Stream::State,
-                block: 0,
-                kind: SegmentKind::Vector { len: 1, valid: 1 },
-            },
+            Segment { stream: Stream::State, block: 0, kind: SegmentKind::Vector { len: 1, valid: 1 } },
             Segment {
                 stream: Stream::Action,
                 block: 0,
-                kind: SegmentKind::Vector {
-                    len: spec.horizon,
-                    valid: spec.action_valid,
-                },
+                kind: SegmentKind::Vector { len: spec.horizon, valid: spec.action_valid },
             },
         ];
-        Self::from_segments(
-            Branch::Fast,
-            spec.grid,
-            spec.view_valid.clone(),
-            StateAttention::Local,
-            segs,
-        )
+        Self::from_segments(Branch::Fast, spec.grid, spec.view_valid.clone(), StateAttention::Local, segs)
     }
 
     /// The branch whose rule applies.
@@ -582,9 +527,8 @@ impl SequenceLayout {
         let is_static = |s: &Segment| matches!(s.stream, Stream::Context | Stream::State);
         let tokens = self.tokens();
         for q in tokens.iter().filter(|t| matches!(t.stream, Stream::Context | Stream::State)) {
-            if let Some(k) = tokens
-                .iter()
-                .find(|k| !matches!(k.stream, Stream::Context | Stream::State) && self.allows(q, k))
+            if let Some(k) =
+                tokens.iter().find(|k| !matches!(k.stream, Stream::Context | Stream::State) && self.allows(q, k))
             {
                 return Err(SequenceError::Invalid(format!(
                     "static query {}_{} may attend to dynamic key {}_{}",
@@ -604,13 +548,8 @@ impl SequenceLayout {
                     rows.extend(self.offsets[n]..self.offsets[n + 1]);
                 }
             }
-            let layout = Self::from_segments(
-                self.branch,
-                self.grid,
-                self.view_valid.clone(),
-                self.state_attention,
-                segs,
-            )?;
+            let layout =
+                Self::from_segments(self.branch, self.grid, self.view_valid.clone(), self.state_attention, segs)?;
             Ok(SubLayout { layout, rows })
         };
         Ok((part(true)?, part(false)?))
@@ -638,11 +577,7 @@ impl SequenceLayout {
 
     /// Tokens of one stream (all blocks).
     pub fn stream_len(&self, stream: Stream) -> usize {
-        self.segments
-            .iter()
-            .filter(|s| s.stream == stream)
-            .map(|s| s.len(&self.grid))
-            .sum()
+        self.segments.iter().filter(|s| s.stream == stream).map(|s| s.len(&self.grid)).sum()
     }
 
     /// Everything about token `t`.
@@ -708,23 +643,12 @@ impl SequenceLayout {
     /// `[Ts]` — validity of this (Slow) layout's video tokens in sequence order: the key
     /// validity of the guidance K/V it exports (the cache holds its video tokens only).
     pub fn video_token_validity(&self) -> Vec<bool> {
-        self.tokens()
-            .iter()
-            .filter(|t| t.stream.is_video())
-            .map(|t| t.valid)
-            .collect()
+        self.tokens().iter().filter(|t| t.stream.is_video()).map(|t| t.valid).collect()
     }
 
     /// May query token `q` attend to key token `k` (token-level rule)?
     pub fn allows(&self, q: &TokenInfo, k: &TokenInfo) -> bool {
-        q.valid
-            && k.valid
-            && rule(
-                self.branch,
-                self.state_attention,
-                (q.stream, q.block),
-                (k.stream, k.block),
-            )
+        q.valid && k.valid && rule(self.branch, self.state_attention, (q.stream, q.block), (k.stream, k.block))
     }
 
     /// The mask expanded token by token (O(T²); tests and small problems).
@@ -744,10 +668,7 @@ impl SequenceLayout {
     fn group_ids(&self) -> (Vec<u32>, Vec<GroupLabel>) {
         let mut labels: Vec<GroupLabel> = Vec::new();
         for s in &self.segments {
-            let l = GroupLabel::Tokens {
-                stream: s.stream,
-                block: s.block,
-            };
+            let l = GroupLabel::Tokens { stream: s.stream, block: s.block };
             if !labels.contains(&l) {
                 labels.push(l);
             }
@@ -761,10 +682,7 @@ impl SequenceLayout {
                 if !t.valid {
                     return pad;
                 }
-                let l = GroupLabel::Tokens {
-                    stream: t.stream,
-                    block: t.block,
-                };
+                let l = GroupLabel::Tokens { stream: t.stream, block: t.block };
                 labels.iter().position(|x| *x == l).unwrap_or(pad as usize) as u32
             })
             .collect();
@@ -773,16 +691,9 @@ impl SequenceLayout {
 
     fn label_allows(&self, q: GroupLabel, k: GroupLabel) -> bool {
         match (q, k) {
-            (
-                GroupLabel::Tokens {
-                    stream: qs,
-                    block: qb,
-                },
-                GroupLabel::Tokens {
-                    stream: ks,
-                    block: kb,
-                },
-            ) => rule(self.branch, self.state_attention, (qs, qb), (ks, kb)),
+            (GroupLabel::Tokens { stream: qs, block: qb }, GroupLabel::Tokens { stream: ks, block: kb }) => {
+                rule(self.branch, self.state_attention, (qs, qb), (ks, kb))
+            }
             (GroupLabel::Tokens { stream, .. }, GroupLabel::Guidance) => {
                 self.branch == Branch::Fast && stream == Stream::Action
             }
@@ -807,8 +718,7 @@ impl SequenceLayout {
         let (ids, labels) = self.group_ids();
         let g = labels.len();
         let table = self.table(&labels);
-        let mask = AttnMask::groups(ids.clone(), ids, g, table)
-            .map_err(|e| SequenceError::Mask(e.to_string()))?;
+        let mask = AttnMask::groups(ids.clone(), ids, g, table).map_err(|e| SequenceError::Mask(e.to_string()))?;
         Ok(GroupMask { mask, labels })
     }
 
@@ -818,9 +728,7 @@ impl SequenceLayout {
     /// the valid guidance keys.
     pub fn fast_mask_with_guidance(&self, guidance_valid: &[bool]) -> Result<GroupMask> {
         if self.branch != Branch::Fast {
-            return Err(SequenceError::Invalid(
-                "fast_mask_with_guidance needs a Fast layout".into(),
-            ));
+            return Err(SequenceError::Invalid("fast_mask_with_guidance needs a Fast layout".into()));
         }
         let (q_ids, mut labels) = self.group_ids();
         let pad = (labels.len() - 1) as u32;
@@ -830,8 +738,7 @@ impl SequenceLayout {
         k_ids.extend(guidance_valid.iter().map(|&v| if v { guid } else { pad }));
         let g = labels.len();
         let table = self.table(&labels);
-        let mask = AttnMask::groups(q_ids, k_ids, g, table)
-            .map_err(|e| SequenceError::Mask(e.to_string()))?;
+        let mask = AttnMask::groups(q_ids, k_ids, g, table).map_err(|e| SequenceError::Mask(e.to_string()))?;
         Ok(GroupMask { mask, labels })
     }
 
@@ -842,18 +749,12 @@ impl SequenceLayout {
         if !qi.valid {
             return Ok(Vec::new());
         }
-        let ql = GroupLabel::Tokens {
-            stream: qi.stream,
-            block: qi.block,
-        };
+        let ql = GroupLabel::Tokens { stream: qi.stream, block: qi.block };
         let (_, mut labels) = self.group_ids();
         if self.branch == Branch::Fast {
             labels.push(GroupLabel::Guidance);
         }
-        Ok(labels
-            .into_iter()
-            .filter(|&k| self.label_allows(ql, k))
-            .collect())
+        Ok(labels.into_iter().filter(|&k| self.label_allows(ql, k)).collect())
     }
 
     /// One line for error messages and tests, e.g.
@@ -870,11 +771,7 @@ impl SequenceLayout {
         if !t.valid {
             return Ok(format!("{head} is padding and attends to nothing"));
         }
-        let keys: Vec<String> = self
-            .allowed_keys(q)?
-            .iter()
-            .map(|l| l.to_string())
-            .collect();
+        let keys: Vec<String> = self.allowed_keys(q)?.iter().map(|l| l.to_string()).collect();
         Ok(format!("{head} may attend to: {}", keys.join(", ")))
     }
 }
@@ -888,11 +785,7 @@ mod tests {
     use Stream::*;
 
     fn grid() -> VideoGrid {
-        VideoGrid {
-            views: 3,
-            view_rows: 1,
-            cols: 2,
-        }
+        VideoGrid { views: 3, view_rows: 1, cols: 2 }
     }
 
     /// The set of (query stream/block, key stream/block) pairs with at least one allowed
@@ -921,7 +814,7 @@ mod tests {
     #[test]
     fn slow_k2_every_pair_matches_hand_table() {
         let layout = SequenceLayout::slow(&SlowSpec::new(grid(), 2, Some(3))).unwrap();
-        // Hand-written from SPEC §3 (K = 2): rows are queries.
+        // Hand-written from docs/design.md §3 (K = 2): rows are queries.
         let expect = set(&[
             // c_0 → c_0;  c_1 → c_0, c_1
             ((Context, 0), (Context, 0)),
@@ -1004,9 +897,7 @@ mod tests {
             }
         }
         // c_3 (the final clean outcome) is seen only by itself.
-        assert!(p
-            .iter()
-            .all(|(q, k)| *k != (Context, 3) || *q == (Context, 3)));
+        assert!(p.iter().all(|(q, k)| *k != (Context, 3) || *q == (Context, 3)));
     }
 
     #[test]
@@ -1046,10 +937,7 @@ mod tests {
             if q.view == Some(1) {
                 padded += 1;
                 assert!(!q.valid);
-                assert!(
-                    (0..t).all(|j| !d[i * t + j]),
-                    "padded query {i} sees something"
-                );
+                assert!((0..t).all(|j| !d[i * t + j]), "padded query {i} sees something");
                 assert!((0..t).all(|j| !d[j * t + i]), "padded key {i} is seen");
                 assert_eq!(
                     layout.describe_query(i).unwrap(),
@@ -1067,10 +955,7 @@ mod tests {
         assert_eq!(layout.query_valid().iter().filter(|v| !**v).count(), padded);
         assert_eq!(gm.labels.last(), Some(&GroupLabel::Padding));
         // valid tokens still follow the rule
-        assert_eq!(
-            pairs(&layout),
-            pairs(&SequenceLayout::slow(&SlowSpec::new(grid(), 2, Some(2))).unwrap())
-        );
+        assert_eq!(pairs(&layout), pairs(&SequenceLayout::slow(&SlowSpec::new(grid(), 2, Some(2))).unwrap()));
     }
 
     #[test]
@@ -1114,14 +999,8 @@ mod tests {
                 assert_eq!(full[i * tk + j], d[i * t + j]);
             }
         }
-        assert_eq!(
-            layout.describe_query(7).unwrap(),
-            "query 7 (a_0, step 0) may attend to: c_0, s_0, a_0, K_slow"
-        );
-        assert_eq!(
-            layout.describe_query(6).unwrap(),
-            "query 6 (s_0, step 0) may attend to: s_0"
-        );
+        assert_eq!(layout.describe_query(7).unwrap(), "query 7 (a_0, step 0) may attend to: c_0, s_0, a_0, K_slow");
+        assert_eq!(layout.describe_query(6).unwrap(), "query 6 (s_0, step 0) may attend to: s_0");
         assert!(slow.fast_mask_with_guidance(&gv).is_err());
     }
 
@@ -1129,33 +1008,20 @@ mod tests {
     fn bad_input_is_an_error() {
         let mut spec = SlowSpec::new(grid(), 2, Some(2));
         spec.view_valid = vec![true];
-        assert!(matches!(
-            SequenceLayout::slow(&spec),
-            Err(SequenceError::ViewCount { views: 3, got: 1 })
-        ));
+        assert!(matches!(SequenceLayout::slow(&spec), Err(SequenceError::ViewCount { views: 3, got: 1 })));
         assert!(SequenceLayout::slow(&SlowSpec::new(grid(), 0, None)).is_err());
         assert!(SequenceLayout::slow(&SlowSpec::new(grid(), 2, Some(0))).is_err());
         let mut f = FastSpec::new(grid(), 4);
         f.action_valid = 5;
         assert!(SequenceLayout::fast(&f).is_err());
         let l = SequenceLayout::fast(&FastSpec::new(grid(), 4)).unwrap();
-        assert!(matches!(
-            l.token(l.len()),
-            Err(SequenceError::TokenOutOfRange { .. })
-        ));
+        assert!(matches!(l.token(l.len()), Err(SequenceError::TokenOutOfRange { .. })));
         assert!(SequenceLayout::from_segments(
             Branch::Fast,
             grid(),
             vec![true; 3],
             StateAttention::Local,
-            vec![Segment {
-                stream: Target,
-                block: 0,
-                kind: SegmentKind::Video {
-                    first_frame: 0,
-                    frames: 1
-                }
-            }]
+            vec![Segment { stream: Target, block: 0, kind: SegmentKind::Video { first_frame: 0, frames: 1 } }]
         )
         .is_err());
     }
@@ -1173,22 +1039,14 @@ mod tests {
             any::<bool>(),
         )
             .prop_map(|(k, views, rows, cols, fpb, na, fin, vv, local)| SlowSpec {
-                grid: VideoGrid {
-                    views,
-                    view_rows: rows,
-                    cols,
-                },
+                grid: VideoGrid { views, view_rows: rows, cols },
                 transitions: k,
                 first_block_frames: 1,
                 frames_per_block: fpb,
                 action_tokens_per_block: na,
                 include_final_context: fin,
                 view_valid: vv[..views].to_vec(),
-                state_attention: if local {
-                    StateAttention::Local
-                } else {
-                    StateAttention::CleanHistory
-                },
+                state_attention: if local { StateAttention::Local } else { StateAttention::CleanHistory },
             })
     }
 

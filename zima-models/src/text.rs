@@ -104,14 +104,7 @@ impl ByteTextConfig {
             .into_iter()
             .find(|h| width.is_multiple_of(*h) && width / h >= 64)
             .unwrap_or(if width.is_multiple_of(2) { 2 } else { 1 });
-        Self {
-            width,
-            heads,
-            layers: 2,
-            ffn_dim: 4 * width,
-            max_len: 64,
-            eps: 1e-5,
-        }
+        Self { width, heads, layers: 2, ffn_dim: 4 * width, max_len: 64, eps: 1e-5 }
     }
 
     /// Checks every constraint, naming the field.
@@ -120,22 +113,14 @@ impl ByteTextConfig {
             model: NAME.into(),
             message: format!("config `{field}`: expected {expected}, got {got}"),
         };
-        for (k, v) in [
-            ("width", self.width),
-            ("heads", self.heads),
-            ("layers", self.layers),
-            ("ffn_dim", self.ffn_dim),
-        ] {
+        for (k, v) in [("width", self.width), ("heads", self.heads), ("layers", self.layers), ("ffn_dim", self.ffn_dim)]
+        {
             if v == 0 {
                 return Err(bad(k, "a positive integer", "0".into()));
             }
         }
         if !self.width.is_multiple_of(self.heads) {
-            return Err(bad(
-                "heads",
-                &format!("a divisor of width {}", self.width),
-                self.heads.to_string(),
-            ));
+            return Err(bad("heads", &format!("a divisor of width {}", self.width), self.heads.to_string()));
         }
         if self.max_len < 2 {
             return Err(bad("max_len", "≥ 2 (BOS and EOS)", self.max_len.to_string()));
@@ -162,13 +147,7 @@ impl NormIds {
         Ok(Self { weight, bias })
     }
 
-    fn forward(
-        &self,
-        g: &mut Graph,
-        store: &ParamStore,
-        x: Var,
-        eps: f32,
-    ) -> crate::engine::Result<Var> {
+    fn forward(&self, g: &mut Graph, store: &ParamStore, x: Var, eps: f32) -> crate::engine::Result<Var> {
         let w = g.param(store, self.weight)?;
         let b = g.param(store, self.bias)?;
         g.layer_norm(x, Some(w), Some(b), eps)
@@ -186,12 +165,7 @@ struct TextLayer {
 }
 
 impl TextLayer {
-    fn init(
-        store: &mut ParamStore,
-        prefix: &str,
-        cfg: &ByteTextConfig,
-        rng: &mut Rng,
-    ) -> crate::engine::Result<Self> {
+    fn init(store: &mut ParamStore, prefix: &str, cfg: &ByteTextConfig, rng: &mut Rng) -> crate::engine::Result<Self> {
         let e = cfg.width;
         let mut lin = |store: &mut ParamStore, n: &str, din: usize, dout: usize| {
             LinearIds::init(store, &format!("{prefix}.{n}"), din, dout, rng)
@@ -206,13 +180,7 @@ impl TextLayer {
         let norm2 = NormIds::init(store, &format!("{prefix}.norm2"), e)?;
         let mlp0 = lin(store, "mlp.0", e, cfg.ffn_dim)?;
         let mlp2 = lin(store, "mlp.2", cfg.ffn_dim, e)?;
-        Ok(Self {
-            norm1,
-            attn,
-            norm2,
-            mlp0,
-            mlp2,
-        })
+        Ok(Self { norm1, attn, norm2, mlp0, mlp2 })
     }
 
     /// `x + o(attn(LN1 x))`, then `x + mlp.2(gelu(mlp.0(LN2 x)))`.
@@ -274,32 +242,16 @@ impl ByteTextEncoder {
         let mut store = ParamStore::new();
         let mut rng = Rng::new(seed);
         let w = cfg.width;
-        let token_embedding = store
-            .add(
-                "token_embedding.weight",
-                Tensor::randn(&[VOCAB, w], 0.02, &mut rng),
-            )
-            .map_err(e)?;
-        let position_embedding = store
-            .add(
-                "position_embedding.weight",
-                Tensor::randn(&[cfg.max_len, w], 0.02, &mut rng),
-            )
-            .map_err(e)?;
+        let token_embedding =
+            store.add("token_embedding.weight", Tensor::randn(&[VOCAB, w], 0.02, &mut rng)).map_err(e)?;
+        let position_embedding =
+            store.add("position_embedding.weight", Tensor::randn(&[cfg.max_len, w], 0.02, &mut rng)).map_err(e)?;
         let layers = (0..cfg.layers)
             .map(|i| TextLayer::init(&mut store, &format!("layers.{i}"), &cfg, &mut rng))
             .collect::<crate::engine::Result<Vec<_>>>()
             .map_err(e)?;
         let norm = NormIds::init(&mut store, "norm", w).map_err(e)?;
-        Ok(Self {
-            cfg,
-            store,
-            token_embedding,
-            position_embedding,
-            layers,
-            norm,
-            cpu: Cpu::default(),
-        })
+        Ok(Self { cfg, store, token_embedding, position_embedding, layers, norm, cpu: Cpu::default() })
     }
 
     /// The sizes.
@@ -343,11 +295,7 @@ impl ByteTextEncoder {
     ///
     /// # Shapes
     /// `texts: B` strings → `[B, Lmax, E]`, `Lmax = max_b L_b ≤ max_len`.
-    pub fn encode_graph(
-        &self,
-        g: &mut Graph,
-        texts: &[&str],
-    ) -> crate::engine::Result<(Var, Vec<usize>)> {
+    pub fn encode_graph(&self, g: &mut Graph, texts: &[&str]) -> crate::engine::Result<(Var, Vec<usize>)> {
         if texts.is_empty() {
             return Err(invalid("ByteTextEncoder::encode_graph", "no instructions"));
         }
@@ -384,10 +332,8 @@ impl ByteTextEncoder {
         }
         let mut y = self.norm.forward(g, &self.store, x, self.cfg.eps)?;
         if padded {
-            let valid: Vec<f32> = lens
-                .iter()
-                .flat_map(|&l| (0..lmax).map(move |i| if i < l { 1.0 } else { 0.0 }))
-                .collect();
+            let valid: Vec<f32> =
+                lens.iter().flat_map(|&l| (0..lmax).map(move |i| if i < l { 1.0 } else { 0.0 })).collect();
             let m = g.constant("text_valid", Tensor::from_vec(valid, &[b, lmax, 1])?)?;
             y = g.mul(y, m)?;
         }
@@ -411,9 +357,7 @@ impl ByteTextEncoder {
     pub fn from_file(file: &TensorFile) -> Result<Self, ModelError> {
         let cfg = read_config(file)?;
         let mut enc = Self::new(cfg, 0)?;
-        enc.store
-            .load_from(file, false)
-            .map_err(|e| model_err(NAME, e))?;
+        enc.store.load_from(file, false).map_err(|e| model_err(NAME, e))?;
         Ok(enc)
     }
 
@@ -431,15 +375,14 @@ impl ByteTextEncoder {
                 ),
             });
         }
-        self.store
-            .load_from(&file, false)
-            .map_err(|e| model_err(NAME, e))
+        self.store.load_from(&file, false).map_err(|e| model_err(NAME, e))
     }
 }
 
 /// The [`ByteTextConfig`] in a checkpoint's metadata (format checked, validated).
 fn read_config(file: &TensorFile) -> Result<ByteTextConfig, ModelError> {
-    let cfg: ByteTextConfig = crate::models::checkpoint::config_from(file, BYTE_TEXT_FORMAT).map_err(|e| model_err(NAME, e))?;
+    let cfg: ByteTextConfig =
+        crate::models::checkpoint::config_from(file, BYTE_TEXT_FORMAT).map_err(|e| model_err(NAME, e))?;
     cfg.validate()?;
     Ok(cfg)
 }
@@ -460,17 +403,10 @@ impl TextEncoder for ByteTextEncoder {
         let mut g = Graph::no_grad(&self.cpu);
         let (y, lens) = self.encode_graph(&mut g, &[text]).map_err(e)?;
         let l = lens.first().copied().unwrap_or(0);
-        let t = g
-            .value(y)
-            .map_err(e)?
-            .reshape(&[l, self.cfg.width])
-            .map_err(e)?;
+        let t = g.value(y).map_err(e)?.reshape(&[l, self.cfg.width]).map_err(e)?;
         let out = tensor_to_array(NAME, &t)?;
         if !out.all_finite() {
-            return Err(ModelError::NonFinite {
-                model: NAME.into(),
-                tensor: "text embedding (output)".into(),
-            });
+            return Err(ModelError::NonFinite { model: NAME.into(), tensor: "text embedding (output)".into() });
         }
         Ok(out)
     }
@@ -511,17 +447,9 @@ impl PrecomputedText {
                 Some((e, first)) => format!("[L, {e}] (the width of `{first}`) in `{source}`"),
                 None => format!("[L, E] with L, E > 0 in `{source}`"),
             };
-            let ok = s.len() == 2
-                && s[0] > 0
-                && s[1] > 0
-                && width.as_ref().is_none_or(|(e, _)| *e == s[1]);
+            let ok = s.len() == 2 && s[0] > 0 && s[1] > 0 && width.as_ref().is_none_or(|(e, _)| *e == s[1]);
             if !ok {
-                return Err(ModelError::Shape {
-                    model: PRECOMPUTED.into(),
-                    input: name,
-                    got: s,
-                    expected,
-                });
+                return Err(ModelError::Shape { model: PRECOMPUTED.into(), input: name, got: s, expected });
             }
             if width.is_none() {
                 width = Some((s[1], name.clone()));
@@ -541,21 +469,14 @@ impl PrecomputedText {
                 message: format!("safetensors `{source}` holds no instruction embeddings"),
             });
         };
-        Ok(Self {
-            table,
-            width,
-            source,
-        })
+        Ok(Self { table, width, source })
     }
 
     /// Writes `(instruction, [L, E])` entries as f32 to a safetensors file this type loads
     /// (a helper for tests and for exporting embeddings). Errors on an empty list, a duplicate
     /// or reserved (`__metadata__`) instruction, or a non-`[L, E]` array.
     pub fn write(path: impl AsRef<Path>, entries: &[(&str, &Array)]) -> Result<(), ModelError> {
-        let invalid_entry = |message: String| ModelError::Invalid {
-            model: PRECOMPUTED.into(),
-            message,
-        };
+        let invalid_entry = |message: String| ModelError::Invalid { model: PRECOMPUTED.into(), message };
         if entries.is_empty() {
             return Err(invalid_entry("no entries to write".into()));
         }
@@ -563,9 +484,7 @@ impl PrecomputedText {
         let mut tensors = Vec::with_capacity(entries.len());
         for (name, a) in entries {
             if *name == "__metadata__" {
-                return Err(invalid_entry(
-                    "`__metadata__` is reserved by safetensors".into(),
-                ));
+                return Err(invalid_entry("`__metadata__` is reserved by safetensors".into()));
             }
             if !seen.insert(*name) {
                 return Err(invalid_entry(format!("duplicate instruction `{name}`")));
@@ -578,8 +497,7 @@ impl PrecomputedText {
                     expected: "[L, E]".into(),
                 });
             }
-            let t = Tensor::from_vec(a.data().to_vec(), a.shape())
-                .map_err(|e| model_err(PRECOMPUTED, e))?;
+            let t = Tensor::from_vec(a.data().to_vec(), a.shape()).map_err(|e| model_err(PRECOMPUTED, e))?;
             tensors.push((name.to_string(), t));
         }
         save_safetensors(path, &tensors, DType::F32, None).map_err(|e| model_err(PRECOMPUTED, e))
@@ -618,16 +536,13 @@ impl TextEncoder for PrecomputedText {
     /// The stored `[L, E]` embedding; an unknown instruction is [`ModelError::Invalid`] naming
     /// it and the file.
     fn encode(&self, text: &str) -> Result<Array, ModelError> {
-        self.table
-            .get(text)
-            .cloned()
-            .ok_or_else(|| ModelError::Invalid {
-                model: PRECOMPUTED.into(),
-                message: format!(
-                    "instruction {text:?} has no precomputed embedding in `{}` ({} known)",
-                    self.source,
-                    self.table.len()
-                ),
-            })
+        self.table.get(text).cloned().ok_or_else(|| ModelError::Invalid {
+            model: PRECOMPUTED.into(),
+            message: format!(
+                "instruction {text:?} has no precomputed embedding in `{}` ({} known)",
+                self.source,
+                self.table.len()
+            ),
+        })
     }
 }

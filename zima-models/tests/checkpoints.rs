@@ -28,11 +28,8 @@ impl Drop for Dir {
 fn dir() -> Dir {
     use std::sync::atomic::{AtomicUsize, Ordering};
     static N: AtomicUsize = AtomicUsize::new(0);
-    let p = std::env::temp_dir().join(format!(
-        "zima-ckpt-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    ));
+    let p =
+        std::env::temp_dir().join(format!("zima-ckpt-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
     std::fs::create_dir_all(&p).unwrap();
     Dir(p)
 }
@@ -100,7 +97,9 @@ fn strict_loading_names_the_offending_tensor() {
     let p = t.path().join("shape.safetensors");
     let bad: Vec<_> = all
         .iter()
-        .map(|(n, v)| if n == "head.head.weight" { (n.clone(), Tensor::zeros(&[3, 3])) } else { (n.clone(), v.clone()) })
+        .map(
+            |(n, v)| if n == "head.head.weight" { (n.clone(), Tensor::zeros(&[3, 3])) } else { (n.clone(), v.clone()) },
+        )
         .collect();
     save_safetensors(&p, &bad, DType::F32, Some(meta(&cfg))).unwrap();
     let e = SlowDit::load(&p).unwrap_err().to_string();
@@ -129,10 +128,8 @@ fn wan_layout_loads_by_name_and_shape() {
     let t = dir();
     let cfg = Config::tiny();
     let donor = SlowDit::new(&cfg, 9).unwrap();
-    let wan: Vec<_> = named(&donor)
-        .into_iter()
-        .filter(|(n, _)| !NON_WAN_PREFIXES.iter().any(|p| n.starts_with(p)))
-        .collect();
+    let wan: Vec<_> =
+        named(&donor).into_iter().filter(|(n, _)| !NON_WAN_PREFIXES.iter().any(|p| n.starts_with(p))).collect();
     // two shards
     let (a, b) = wan.split_at(wan.len() / 2);
     let pa = t.path().join("wan-00001.safetensors");

@@ -9,33 +9,17 @@
 
 use zima_models::engine::{AttnMask, Cpu, Graph, ParamStore, Result, Rng, Rope3d, Tensor, Var};
 
-fn loss_of(
-    cpu: &Cpu,
-    inputs: &[Tensor],
-    r: &Tensor,
-    f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>,
-) -> f64 {
+fn loss_of(cpu: &Cpu, inputs: &[Tensor], r: &Tensor, f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>) -> f64 {
     let mut g = Graph::no_grad(cpu);
-    let vars: Vec<Var> = inputs
-        .iter()
-        .enumerate()
-        .map(|(i, t)| g.constant(&format!("in{i}"), t.clone()).unwrap())
-        .collect();
+    let vars: Vec<Var> =
+        inputs.iter().enumerate().map(|(i, t)| g.constant(&format!("in{i}"), t.clone()).unwrap()).collect();
     let y = f(&mut g, &vars).unwrap();
     let yv = g.value(y).unwrap().to_vec();
-    yv.iter()
-        .zip(r.to_vec())
-        .map(|(a, b)| *a as f64 * b as f64)
-        .sum()
+    yv.iter().zip(r.to_vec()).map(|(a, b)| *a as f64 * b as f64).sum()
 }
 
 /// Check gradients of all inputs whose index is in `check` (others are constants).
-fn gradcheck_sel(
-    name: &str,
-    inputs: Vec<Tensor>,
-    check: &[usize],
-    f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>,
-) {
+fn gradcheck_sel(name: &str, inputs: Vec<Tensor>, check: &[usize], f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>) {
     let cpu = Cpu::new(1);
     let mut rng = Rng::new(99);
     // analytic
@@ -61,39 +45,26 @@ fn gradcheck_sel(
     let grads = g.backward(loss, &mut store).unwrap();
     let h = 1e-2f32;
     for &i in check {
-        let a = grads
-            .get(vars[i])
-            .map(|t| t.to_vec())
-            .unwrap_or_else(|| vec![0.0; inputs[i].numel()]);
+        let a = grads.get(vars[i]).map(|t| t.to_vec()).unwrap_or_else(|| vec![0.0; inputs[i].numel()]);
         let n = inputs[i].numel();
-        let idx: Vec<usize> = if n <= 48 {
-            (0..n).collect()
-        } else {
-            (0..48).map(|_| rng.below(n as u64) as usize).collect()
-        };
+        let idx: Vec<usize> =
+            if n <= 48 { (0..n).collect() } else { (0..48).map(|_| rng.below(n as u64) as usize).collect() };
         let (mut num2, mut diff2, mut an2) = (0.0f64, 0.0f64, 0.0f64);
         for &j in &idx {
             let mut plus = inputs.clone();
             let mut minus = inputs.clone();
             plus[i].data_mut()[j] += h;
             minus[i].data_mut()[j] -= h;
-            let nd =
-                (loss_of(&cpu, &plus, &r, f) - loss_of(&cpu, &minus, &r, f)) / (2.0 * h as f64);
+            let nd = (loss_of(&cpu, &plus, &r, f) - loss_of(&cpu, &minus, &r, f)) / (2.0 * h as f64);
             let ad = a[j] as f64;
             let tol = 3e-3 + 3e-2 * ad.abs().max(nd.abs());
-            assert!(
-                (ad - nd).abs() <= tol,
-                "{name}: input {i} element {j}: analytic {ad} vs numeric {nd}"
-            );
+            assert!((ad - nd).abs() <= tol, "{name}: input {i} element {j}: analytic {ad} vs numeric {nd}");
             num2 += nd * nd;
             an2 += ad * ad;
             diff2 += (ad - nd) * (ad - nd);
         }
         let rel = diff2.sqrt() / num2.sqrt().max(an2.sqrt()).max(1e-3);
-        assert!(
-            rel <= 1e-2,
-            "{name}: input {i}: relative gradient error {rel}"
-        );
+        assert!(rel <= 1e-2, "{name}: input {i}: relative gradient error {rel}");
     }
 }
 
@@ -108,164 +79,80 @@ fn rn(shape: &[usize], seed: u64) -> Tensor {
 
 #[test]
 fn elementwise_and_broadcast() {
-    gradcheck("add", vec![rn(&[2, 3, 4], 1), rn(&[3, 1], 2)], &|g, v| {
-        g.add(v[0], v[1])
-    });
-    gradcheck("sub", vec![rn(&[2, 3, 4], 1), rn(&[4], 2)], &|g, v| {
-        g.sub(v[0], v[1])
-    });
-    gradcheck(
-        "mul",
-        vec![rn(&[2, 3, 4], 3), rn(&[2, 1, 4], 4)],
-        &|g, v| g.mul(v[0], v[1]),
-    );
+    gradcheck("add", vec![rn(&[2, 3, 4], 1), rn(&[3, 1], 2)], &|g, v| g.add(v[0], v[1]));
+    gradcheck("sub", vec![rn(&[2, 3, 4], 1), rn(&[4], 2)], &|g, v| g.sub(v[0], v[1]));
+    gradcheck("mul", vec![rn(&[2, 3, 4], 3), rn(&[2, 1, 4], 4)], &|g, v| g.mul(v[0], v[1]));
     let mut den = Tensor::rand_uniform(&[3, 4], 0.5, 2.0, &mut Rng::new(5));
     den.data_mut()[0] = -1.3;
-    gradcheck("div", vec![rn(&[2, 3, 4], 6), den], &|g, v| {
-        g.div(v[0], v[1])
-    });
-    gradcheck("affine_scalar", vec![rn(&[5], 7)], &|g, v| {
-        g.affine_scalar(v[0], -1.5, 0.3)
-    });
-    gradcheck(
-        "gelu_tanh",
-        vec![Tensor::randn(&[40], 2.0, &mut Rng::new(8))],
-        &|g, v| g.gelu_tanh(v[0]),
-    );
-    gradcheck(
-        "silu",
-        vec![Tensor::randn(&[40], 2.0, &mut Rng::new(9))],
-        &|g, v| g.silu(v[0]),
-    );
+    gradcheck("div", vec![rn(&[2, 3, 4], 6), den], &|g, v| g.div(v[0], v[1]));
+    gradcheck("affine_scalar", vec![rn(&[5], 7)], &|g, v| g.affine_scalar(v[0], -1.5, 0.3));
+    gradcheck("gelu_tanh", vec![Tensor::randn(&[40], 2.0, &mut Rng::new(8))], &|g, v| g.gelu_tanh(v[0]));
+    gradcheck("silu", vec![Tensor::randn(&[40], 2.0, &mut Rng::new(9))], &|g, v| g.silu(v[0]));
 }
 
 #[test]
 fn reductions_and_softmax() {
-    gradcheck("sum axis", vec![rn(&[2, 3, 4], 10)], &|g, v| {
-        g.sum(v[0], 1, false)
-    });
-    gradcheck("mean axis keepdim", vec![rn(&[2, 3, 4], 11)], &|g, v| {
-        g.mean(v[0], -1, true)
-    });
+    gradcheck("sum axis", vec![rn(&[2, 3, 4], 10)], &|g, v| g.sum(v[0], 1, false));
+    gradcheck("mean axis keepdim", vec![rn(&[2, 3, 4], 11)], &|g, v| g.mean(v[0], -1, true));
     gradcheck("sum_all", vec![rn(&[3, 4], 12)], &|g, v| g.sum_all(v[0]));
     gradcheck("mean_all", vec![rn(&[3, 4], 13)], &|g, v| g.mean_all(v[0]));
-    gradcheck(
-        "softmax",
-        vec![Tensor::randn(&[3, 7], 2.0, &mut Rng::new(14))],
-        &|g, v| g.softmax(v[0]),
-    );
+    gradcheck("softmax", vec![Tensor::randn(&[3, 7], 2.0, &mut Rng::new(14))], &|g, v| g.softmax(v[0]));
 }
 
 #[test]
 fn shape_ops() {
-    gradcheck("reshape", vec![rn(&[2, 6], 20)], &|g, v| {
-        g.reshape(v[0], &[3, 4])
-    });
-    gradcheck("permute", vec![rn(&[2, 3, 4], 21)], &|g, v| {
-        g.permute(v[0], &[2, 0, 1])
-    });
-    gradcheck("narrow", vec![rn(&[2, 5, 3], 22)], &|g, v| {
-        g.narrow(v[0], 1, 1, 3)
-    });
-    gradcheck(
-        "concat",
-        vec![rn(&[2, 2, 3], 23), rn(&[2, 1, 3], 24)],
-        &|g, v| g.concat(&[v[0], v[1]], 1),
-    );
-    gradcheck("broadcast_to", vec![rn(&[3, 1], 25)], &|g, v| {
-        g.broadcast_to(v[0], &[2, 3, 4])
-    });
+    gradcheck("reshape", vec![rn(&[2, 6], 20)], &|g, v| g.reshape(v[0], &[3, 4]));
+    gradcheck("permute", vec![rn(&[2, 3, 4], 21)], &|g, v| g.permute(v[0], &[2, 0, 1]));
+    gradcheck("narrow", vec![rn(&[2, 5, 3], 22)], &|g, v| g.narrow(v[0], 1, 1, 3));
+    gradcheck("concat", vec![rn(&[2, 2, 3], 23), rn(&[2, 1, 3], 24)], &|g, v| g.concat(&[v[0], v[1]], 1));
+    gradcheck("broadcast_to", vec![rn(&[3, 1], 25)], &|g, v| g.broadcast_to(v[0], &[2, 3, 4]));
 }
 
 #[test]
 fn matmul_all_transposes_and_linear() {
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-        let a = if ta {
-            rn(&[2, 5, 3], 30)
-        } else {
-            rn(&[2, 3, 5], 30)
-        };
-        let b = if tb {
-            rn(&[2, 4, 5], 31)
-        } else {
-            rn(&[2, 5, 4], 31)
-        };
-        gradcheck(&format!("bmm ta={ta} tb={tb}"), vec![a, b], &move |g, v| {
-            g.matmul(v[0], v[1], ta, tb)
-        });
+        let a = if ta { rn(&[2, 5, 3], 30) } else { rn(&[2, 3, 5], 30) };
+        let b = if tb { rn(&[2, 4, 5], 31) } else { rn(&[2, 5, 4], 31) };
+        gradcheck(&format!("bmm ta={ta} tb={tb}"), vec![a, b], &move |g, v| g.matmul(v[0], v[1], ta, tb));
     }
-    gradcheck(
-        "matmul shared rhs",
-        vec![rn(&[3, 2, 5], 32), rn(&[5, 4], 33)],
-        &|g, v| g.matmul(v[0], v[1], false, false),
-    );
-    gradcheck(
-        "matmul 2d",
-        vec![rn(&[3, 5], 34), rn(&[5, 2], 35)],
-        &|g, v| g.matmul(v[0], v[1], false, false),
-    );
-    gradcheck(
-        "linear+bias",
-        vec![rn(&[2, 3, 5], 36), rn(&[4, 5], 37), rn(&[4], 38)],
-        &|g, v| g.linear(v[0], v[1], Some(v[2])),
-    );
-    gradcheck("linear", vec![rn(&[7, 5], 39), rn(&[4, 5], 40)], &|g, v| {
-        g.linear(v[0], v[1], None)
+    gradcheck("matmul shared rhs", vec![rn(&[3, 2, 5], 32), rn(&[5, 4], 33)], &|g, v| {
+        g.matmul(v[0], v[1], false, false)
     });
+    gradcheck("matmul 2d", vec![rn(&[3, 5], 34), rn(&[5, 2], 35)], &|g, v| g.matmul(v[0], v[1], false, false));
+    gradcheck("linear+bias", vec![rn(&[2, 3, 5], 36), rn(&[4, 5], 37), rn(&[4], 38)], &|g, v| {
+        g.linear(v[0], v[1], Some(v[2]))
+    });
+    gradcheck("linear", vec![rn(&[7, 5], 39), rn(&[4, 5], 40)], &|g, v| g.linear(v[0], v[1], None));
 }
 
 #[test]
 fn norms() {
-    gradcheck(
-        "layer_norm affine",
-        vec![rn(&[2, 3, 8], 50), rn(&[8], 51), rn(&[8], 52)],
-        &|g, v| g.layer_norm(v[0], Some(v[1]), Some(v[2]), 1e-6),
-    );
-    gradcheck("layer_norm plain", vec![rn(&[4, 8], 53)], &|g, v| {
-        g.layer_norm(v[0], None, None, 1e-6)
+    gradcheck("layer_norm affine", vec![rn(&[2, 3, 8], 50), rn(&[8], 51), rn(&[8], 52)], &|g, v| {
+        g.layer_norm(v[0], Some(v[1]), Some(v[2]), 1e-6)
     });
-    gradcheck(
-        "rms_norm affine",
-        vec![rn(&[2, 3, 8], 54), rn(&[8], 55)],
-        &|g, v| g.rms_norm(v[0], Some(v[1]), 1e-6),
-    );
-    gradcheck("rms_norm plain", vec![rn(&[4, 8], 56)], &|g, v| {
-        g.rms_norm(v[0], None, 1e-6)
-    });
+    gradcheck("layer_norm plain", vec![rn(&[4, 8], 53)], &|g, v| g.layer_norm(v[0], None, None, 1e-6));
+    gradcheck("rms_norm affine", vec![rn(&[2, 3, 8], 54), rn(&[8], 55)], &|g, v| g.rms_norm(v[0], Some(v[1]), 1e-6));
+    gradcheck("rms_norm plain", vec![rn(&[4, 8], 56)], &|g, v| g.rms_norm(v[0], None, 1e-6));
 }
 
 #[test]
 fn modulation_embedding_mse() {
-    gradcheck(
-        "modulate per-token",
-        vec![rn(&[2, 3, 4], 60), rn(&[2, 3, 4], 61), rn(&[2, 3, 4], 62)],
-        &|g, v| g.modulate(v[0], v[1], v[2]),
-    );
-    gradcheck(
-        "modulate per-sample",
-        vec![rn(&[2, 3, 4], 63), rn(&[2, 1, 4], 64), rn(&[2, 1, 4], 65)],
-        &|g, v| g.modulate(v[0], v[1], v[2]),
-    );
-    gradcheck(
-        "gated_add per-token",
-        vec![rn(&[2, 3, 4], 66), rn(&[2, 3, 4], 67), rn(&[2, 3, 4], 68)],
-        &|g, v| g.gated_add(v[0], v[1], v[2]),
-    );
-    gradcheck(
-        "gated_add per-sample",
-        vec![rn(&[2, 3, 4], 69), rn(&[2, 1, 4], 70), rn(&[2, 3, 4], 71)],
-        &|g, v| g.gated_add(v[0], v[1], v[2]),
-    );
-    gradcheck(
-        "adaln_chunk",
-        vec![rn(&[2, 3, 6, 4], 75), rn(&[1, 6, 4], 76)],
-        &|g, v| g.adaln_chunk(v[0], v[1], 4),
-    );
-    gradcheck(
-        "adaln_chunk per-sample",
-        vec![rn(&[2, 1, 6, 4], 77), rn(&[1, 6, 4], 78)],
-        &|g, v| g.adaln_chunk(v[0], v[1], 0),
-    );
+    gradcheck("modulate per-token", vec![rn(&[2, 3, 4], 60), rn(&[2, 3, 4], 61), rn(&[2, 3, 4], 62)], &|g, v| {
+        g.modulate(v[0], v[1], v[2])
+    });
+    gradcheck("modulate per-sample", vec![rn(&[2, 3, 4], 63), rn(&[2, 1, 4], 64), rn(&[2, 1, 4], 65)], &|g, v| {
+        g.modulate(v[0], v[1], v[2])
+    });
+    gradcheck("gated_add per-token", vec![rn(&[2, 3, 4], 66), rn(&[2, 3, 4], 67), rn(&[2, 3, 4], 68)], &|g, v| {
+        g.gated_add(v[0], v[1], v[2])
+    });
+    gradcheck("gated_add per-sample", vec![rn(&[2, 3, 4], 69), rn(&[2, 1, 4], 70), rn(&[2, 3, 4], 71)], &|g, v| {
+        g.gated_add(v[0], v[1], v[2])
+    });
+    gradcheck("adaln_chunk", vec![rn(&[2, 3, 6, 4], 75), rn(&[1, 6, 4], 76)], &|g, v| g.adaln_chunk(v[0], v[1], 4));
+    gradcheck("adaln_chunk per-sample", vec![rn(&[2, 1, 6, 4], 77), rn(&[1, 6, 4], 78)], &|g, v| {
+        g.adaln_chunk(v[0], v[1], 0)
+    });
     for (label, te) in [("per-token", 3), ("per-sample", 1)] {
         gradcheck(
             &format!("adaln_modulate {label}"),
@@ -278,36 +165,24 @@ fn modulation_embedding_mse() {
             &|g, v| g.adaln_gated_add(v[0], v[1], v[2], 5, v[3]),
         );
     }
-    gradcheck("embedding", vec![rn(&[5, 3], 72)], &|g, v| {
-        g.embedding(v[0], &[4, 0, 4, 2], &[2, 2])
-    });
+    gradcheck("embedding", vec![rn(&[5, 3], 72)], &|g, v| g.embedding(v[0], &[4, 0, 4, 2], &[2, 2]));
     let mut mask = Tensor::ones(&[2, 3, 1]);
     mask.data_mut()[1] = 0.0;
-    gradcheck(
-        "masked_mse",
-        vec![rn(&[2, 3, 4], 73), rn(&[2, 3, 4], 74)],
-        &move |g, v| {
-            let l = g.masked_mse(v[0], v[1], &mask)?;
-            g.reshape(l, &[1])
-        },
-    );
+    gradcheck("masked_mse", vec![rn(&[2, 3, 4], 73), rn(&[2, 3, 4], 74)], &move |g, v| {
+        let l = g.masked_mse(v[0], v[1], &mask)?;
+        g.reshape(l, &[1])
+    });
 }
 
 #[test]
 fn rope_3axis() {
     let pos = Rope3d::grid_positions(2, 2, 3);
     let rope = Rope3d::new(&pos, 12, 10000.0).unwrap();
-    gradcheck("rope", vec![rn(&[2, 12, 24], 80)], &move |g, v| {
-        g.rope(v[0], 2, &rope)
-    });
+    gradcheck("rope", vec![rn(&[2, 12, 24], 80)], &move |g, v| g.rope(v[0], 2, &rope));
 }
 
 fn attn_inputs(b: usize, tq: usize, tk: usize, w: usize, seed: u64) -> Vec<Tensor> {
-    vec![
-        rn(&[b, tq, w], seed),
-        rn(&[b, tk, w], seed + 1),
-        rn(&[b, tk, w], seed + 2),
-    ]
+    vec![rn(&[b, tq, w], seed), rn(&[b, tk, w], seed + 1), rn(&[b, tk, w], seed + 2)]
 }
 
 #[test]
@@ -326,26 +201,20 @@ fn attention_unmasked_and_dense() {
         allowed[2 * 9 + j] = false;
     }
     let mask = AttnMask::dense(allowed, 6, 9).unwrap();
-    gradcheck(
-        "attention dense cross",
-        attn_inputs(2, 6, 9, 8, 93),
-        &move |g, v| g.attention(v[0], v[1], v[2], 2, &mask, Some(0.5)),
-    );
+    gradcheck("attention dense cross", attn_inputs(2, 6, 9, 8, 93), &move |g, v| {
+        g.attention(v[0], v[1], v[2], 2, &mask, Some(0.5))
+    });
 }
 
 #[test]
 fn attention_block_causal_multi_tile() {
     // 70 video + 6 action tokens (> one 64-wide tile, partial tiles on both axes).
     let t = 76;
-    let q_block: Vec<u32> = (0..t)
-        .map(|i| if i < 70 { (i / 20) as u32 } else { 3 })
-        .collect();
+    let q_block: Vec<u32> = (0..t).map(|i| if i < 70 { (i / 20) as u32 } else { 3 }).collect();
     let mask = AttnMask::block_causal(q_block.clone(), q_block).unwrap();
-    gradcheck(
-        "attention block-causal",
-        attn_inputs(1, t, t, 8, 100),
-        &move |g, v| g.attention(v[0], v[1], v[2], 2, &mask, None),
-    );
+    gradcheck("attention block-causal", attn_inputs(1, t, t, 8, 100), &move |g, v| {
+        g.attention(v[0], v[1], v[2], 2, &mask, None)
+    });
 }
 
 #[test]
@@ -356,18 +225,13 @@ fn attention_cross_source_kv() {
     let kg: Vec<u32> = (0..tk).map(|j| (j % 3 == 0) as u32).collect();
     let mask = AttnMask::groups(qg, kg, 2, vec![true, false, true, true]).unwrap();
     let m2 = mask.clone();
-    gradcheck(
-        "attention cross-source",
-        attn_inputs(2, tq, tk, 12, 110),
-        &move |g, v| g.attention(v[0], v[1], v[2], 3, &mask, None),
-    );
+    gradcheck("attention cross-source", attn_inputs(2, tq, tk, 12, 110), &move |g, v| {
+        g.attention(v[0], v[1], v[2], 3, &mask, None)
+    });
     // K/V frozen (constants): only q gets a gradient, and it is still correct.
-    gradcheck_sel(
-        "attention frozen kv",
-        attn_inputs(2, tq, tk, 12, 120),
-        &[0],
-        &move |g, v| g.attention(v[0], v[1], v[2], 3, &m2, None),
-    );
+    gradcheck_sel("attention frozen kv", attn_inputs(2, tq, tk, 12, 120), &[0], &move |g, v| {
+        g.attention(v[0], v[1], v[2], 3, &m2, None)
+    });
 }
 
 #[test]
@@ -408,10 +272,7 @@ fn naive_attention_qk(tq: usize, tk: usize, mask: AttnMask) {
     let ins = attn_inputs(b, tq, tk, w, 130);
     let cpu = Cpu::new(1);
     let mut g = Graph::no_grad(&cpu);
-    let v: Vec<Var> = ins
-        .iter()
-        .map(|x| g.constant("x", x.clone()).unwrap())
-        .collect();
+    let v: Vec<Var> = ins.iter().map(|x| g.constant("x", x.clone()).unwrap()).collect();
     let fused = g.attention(v[0], v[1], v[2], h, &mask, None).unwrap();
     let fused = g.value(fused).unwrap().to_vec();
     let (q, k, vv) = (ins[0].to_vec(), ins[1].to_vec(), ins[2].to_vec());
@@ -426,8 +287,7 @@ fn naive_attention_qk(tq: usize, tk: usize, mask: AttnMask) {
                         }
                         (0..dh)
                             .map(|c| {
-                                q[(bi * tq + i) * w + hh * dh + c] as f64
-                                    * k[(bi * tk + j) * w + hh * dh + c] as f64
+                                q[(bi * tq + i) * w + hh * dh + c] as f64 * k[(bi * tk + j) * w + hh * dh + c] as f64
                             })
                             .sum::<f64>()
                             / (dh as f64).sqrt()
@@ -459,14 +319,7 @@ fn naive_attention_qk(tq: usize, tk: usize, mask: AttnMask) {
 #[test]
 fn dit_block_end_to_end() {
     use zima_models::engine::blocks::{BlockInputs, DitBlock, DitBlockConfig};
-    let cfg = DitBlockConfig {
-        dim: 12,
-        heads: 2,
-        ffn_dim: 16,
-        context_dim: 8,
-        eps: 1e-6,
-        cross_attn_norm: true,
-    };
+    let cfg = DitBlockConfig { dim: 12, heads: 2, ffn_dim: 16, context_dim: 8, eps: 1e-6, cross_attn_norm: true };
     let mut store = ParamStore::new();
     let blk = DitBlock::init(&mut store, "blocks.0", cfg, &mut Rng::new(1)).unwrap();
     // parameters are checked against PyTorch in the parity test; here they act as constants
@@ -476,20 +329,12 @@ fn dit_block_end_to_end() {
     let smask = AttnMask::block_causal(qb.clone(), qb).unwrap();
     let cmask = AttnMask::None;
     let f = move |g: &mut Graph, v: &[Var]| {
-        let inp = BlockInputs {
-            rope: &rope,
-            self_mask: &smask,
-            cross_mask: &cmask,
-        };
+        let inp = BlockInputs { rope: &rope, self_mask: &smask, cross_mask: &cmask };
         blk.forward(g, &store, v[0], v[1], v[2], &inp)
     };
     gradcheck(
         "dit block",
-        vec![
-            rn(&[2, 6, 12], 140),
-            Tensor::randn(&[2, 6, 6, 12], 0.3, &mut Rng::new(141)),
-            rn(&[2, 4, 8], 142),
-        ],
+        vec![rn(&[2, 6, 12], 140), Tensor::randn(&[2, 6, 6, 12], 0.3, &mut Rng::new(141)), rn(&[2, 4, 8], 142)],
         &f,
     );
 }
@@ -504,10 +349,7 @@ fn attention_memory_is_linear_in_tokens() {
         let mask = AttnMask::block_causal(blocks.clone(), blocks).unwrap();
         let mut store = ParamStore::new();
         let mut g = Graph::new(&cpu);
-        let v: Vec<Var> = attn_inputs(1, t, t, 16, 7)
-            .into_iter()
-            .map(|x| g.leaf("x", x).unwrap())
-            .collect();
+        let v: Vec<Var> = attn_inputs(1, t, t, 16, 7).into_iter().map(|x| g.leaf("x", x).unwrap()).collect();
         cpu.pool().reset_peak();
         let y = g.attention(v[0], v[1], v[2], 2, &mask, None).unwrap();
         let l = g.sum_all(y).unwrap();
@@ -516,10 +358,7 @@ fn attention_memory_is_linear_in_tokens() {
     };
     let (a, b) = (peak(256), peak(1024));
     let ratio = b as f64 / a as f64;
-    assert!(
-        ratio < 6.0,
-        "memory grew {ratio:.1}x for 4x tokens ({a} -> {b} bytes)"
-    );
+    assert!(ratio < 6.0, "memory grew {ratio:.1}x for 4x tokens ({a} -> {b} bytes)");
 }
 
 /// The output's values, then each input's gradient.
@@ -529,11 +368,8 @@ type Outputs = Vec<Vec<f32>>;
 fn values_and_grads(inputs: &[Tensor], f: &dyn Fn(&mut Graph, &[Var]) -> Result<Var>) -> Outputs {
     let cpu = Cpu::new(2);
     let mut g = Graph::new(&cpu);
-    let vars: Vec<Var> = inputs
-        .iter()
-        .enumerate()
-        .map(|(i, t)| g.leaf(&format!("in{i}"), t.clone()).unwrap())
-        .collect();
+    let vars: Vec<Var> =
+        inputs.iter().enumerate().map(|(i, t)| g.leaf(&format!("in{i}"), t.clone()).unwrap()).collect();
     let y = f(&mut g, &vars).unwrap();
     let mut out = vec![g.value(y).unwrap().to_vec()];
     let r = Tensor::randn(g.value(y).unwrap().shape(), 1.0, &mut Rng::new(5));
@@ -556,7 +392,9 @@ fn fused_adaln_ops_equal_their_unfused_sequences() {
         let pairs: [(&str, Outputs, Outputs); 2] = [
             (
                 "adaln_modulate",
-                values_and_grads(&[x.clone(), e.clone(), m.clone()], &|g, v| g.adaln_modulate(v[0], v[1], v[2], 0, 1e-6)),
+                values_and_grads(&[x.clone(), e.clone(), m.clone()], &|g, v| {
+                    g.adaln_modulate(v[0], v[1], v[2], 0, 1e-6)
+                }),
                 values_and_grads(&[x.clone(), e.clone(), m.clone()], &|g, v| {
                     let sh = g.adaln_chunk(v[1], v[2], 0)?;
                     let sc = g.adaln_chunk(v[1], v[2], 1)?;
@@ -566,7 +404,9 @@ fn fused_adaln_ops_equal_their_unfused_sequences() {
             ),
             (
                 "adaln_gated_add",
-                values_and_grads(&[x.clone(), e.clone(), m.clone(), y.clone()], &|g, v| g.adaln_gated_add(v[0], v[1], v[2], 2, v[3])),
+                values_and_grads(&[x.clone(), e.clone(), m.clone(), y.clone()], &|g, v| {
+                    g.adaln_gated_add(v[0], v[1], v[2], 2, v[3])
+                }),
                 values_and_grads(&[x.clone(), e.clone(), m.clone(), y.clone()], &|g, v| {
                     let gate = g.adaln_chunk(v[1], v[2], 2)?;
                     g.gated_add(v[0], gate, v[3])

@@ -19,10 +19,7 @@ use zima_models::engine::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use zima_models::engine::{AttnMask, Cpu, Graph, ParamStore, Rng, Rope3d, Tensor};
 
 const FIXTURE_VERSION: &str = "1";
-const FIXTURE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/tests/fixtures/engine_block_v1.safetensors"
-);
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/engine_block_v1.safetensors");
 
 fn fixture() -> TensorFile {
     let f = load_safetensors(FIXTURE).expect("fixture missing");
@@ -35,26 +32,16 @@ fn fixture() -> TensorFile {
 }
 
 fn prefixed(f: &TensorFile, prefix: &str) -> TensorFile {
-    let tensors: BTreeMap<String, Tensor> = f
-        .tensors
-        .iter()
-        .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
-        .collect();
-    TensorFile {
-        tensors,
-        metadata: f.metadata.clone(),
-        source: format!("{}[{prefix}*]", f.source),
-    }
+    let tensors: BTreeMap<String, Tensor> =
+        f.tensors.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone()))).collect();
+    TensorFile { tensors, metadata: f.metadata.clone(), source: format!("{}[{prefix}*]", f.source) }
 }
 
 fn close(name: &str, a: &Tensor, b: &Tensor, atol: f32, rtol: f32) -> f32 {
     assert_eq!(a.shape(), b.shape(), "{name}: shape");
     let (av, bv) = (a.to_vec(), b.to_vec());
     for (i, (x, y)) in av.iter().zip(&bv).enumerate() {
-        assert!(
-            (x - y).abs() <= atol + rtol * y.abs(),
-            "{name}[{i}]: rust {x} vs torch {y}"
-        );
+        assert!((x - y).abs() <= atol + rtol * y.abs(), "{name}[{i}]: rust {x} vs torch {y}");
     }
     a.max_abs_diff(b).unwrap_or(f32::INFINITY)
 }
@@ -76,44 +63,22 @@ fn setup() -> Setup {
     let pos = f.get("in.positions").unwrap().to_vec();
     let pos: Vec<[f32; 3]> = pos.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     let rope = Rope3d::new(&pos, 12, 10000.0).unwrap();
-    let block: Vec<u32> = f
-        .get("in.block")
-        .unwrap()
-        .to_vec()
-        .iter()
-        .map(|v| *v as u32)
-        .collect();
+    let block: Vec<u32> = f.get("in.block").unwrap().to_vec().iter().map(|v| *v as u32).collect();
     let smask = AttnMask::block_causal(block.clone(), block).unwrap();
-    Setup {
-        store,
-        model,
-        f,
-        rope,
-        smask,
-    }
+    Setup { store, model, f, rope, smask }
 }
 
 /// Forward + loss + backward; returns (y, loss).
 fn step(s: &mut Setup, cpu: &Cpu) -> (Tensor, f32) {
     let mut g = Graph::new(cpu);
     let x = g.constant("x", s.f.get("in.x").unwrap().clone()).unwrap();
-    let ctx = g
-        .constant("context", s.f.get("in.context").unwrap().clone())
-        .unwrap();
+    let ctx = g.constant("context", s.f.get("in.context").unwrap().clone()).unwrap();
     let t = s.f.get("in.t").unwrap().to_vec();
     let cmask = AttnMask::None;
-    let inp = BlockInputs {
-        rope: &s.rope,
-        self_mask: &s.smask,
-        cross_mask: &cmask,
-    };
+    let inp = BlockInputs { rope: &s.rope, self_mask: &s.smask, cross_mask: &cmask };
     let y = s.model.forward(&mut g, &s.store, x, &t, ctx, &inp).unwrap();
-    let target = g
-        .constant("target", s.f.get("in.target").unwrap().clone())
-        .unwrap();
-    let loss = g
-        .masked_mse(y, target, s.f.get("in.mask").unwrap())
-        .unwrap();
+    let target = g.constant("target", s.f.get("in.target").unwrap().clone()).unwrap();
+    let loss = g.masked_mse(y, target, s.f.get("in.mask").unwrap()).unwrap();
     let yv = g.value(y).unwrap().clone();
     let lv = g.value(loss).unwrap().item().unwrap();
     g.backward(loss, &mut s.store).unwrap();
@@ -129,10 +94,7 @@ fn forward_loss_gradients_and_adamw_match_torch() {
     let ey = close("out.y", &y, s.f.get("out.y").unwrap(), 1e-5, 1e-4);
     eprintln!("max |Δy| = {ey:e}");
     let tl = s.f.get("out.loss").unwrap().to_vec()[0];
-    assert!(
-        (loss - tl).abs() <= 1e-5 + 1e-4 * tl.abs(),
-        "loss {loss} vs torch {tl}"
-    );
+    assert!((loss - tl).abs() <= 1e-5 + 1e-4 * tl.abs(), "loss {loss} vs torch {tl}");
     let mut checked = 0;
     let mut worst = 0.0f32;
     for id in s.store.ids().collect::<Vec<_>>() {
@@ -141,31 +103,14 @@ fn forward_loss_gradients_and_adamw_match_torch() {
         let got = s.store.grad_tensor(id).unwrap();
         let scale = want.to_vec().iter().fold(0.0f32, |m, v| m.max(v.abs()));
         let err = got.max_abs_diff(want).unwrap();
-        assert!(
-            err <= 1e-5 + 1e-3 * scale,
-            "grad.{name}: max err {err} (max |g| {scale})"
-        );
+        assert!(err <= 1e-5 + 1e-3 * scale, "grad.{name}: max err {err} (max |g| {scale})");
         worst = worst.max(err / scale.max(1e-12));
         checked += 1;
     }
-    assert_eq!(
-        checked,
-        s.f.tensors
-            .keys()
-            .filter(|k| k.starts_with("grad."))
-            .count()
-    );
-    eprintln!(
-        "loss rust {loss} torch {tl}; worst relative grad error {worst:e} over {checked} tensors"
-    );
+    assert_eq!(checked, s.f.tensors.keys().filter(|k| k.starts_with("grad.")).count());
+    eprintln!("loss rust {loss} torch {tl}; worst relative grad error {worst:e} over {checked} tensors");
     // 3 AdamW steps with clipping, recomputing the gradient each step (torch recipe)
-    let mut opt = AdamW::new(AdamWConfig {
-        lr: 1e-3,
-        beta1: 0.9,
-        beta2: 0.999,
-        eps: 1e-8,
-        weight_decay: 0.01,
-    });
+    let mut opt = AdamW::new(AdamWConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 });
     for _ in 0..3 {
         s.store.zero_grad();
         step(&mut s, &cpu);
@@ -207,18 +152,12 @@ fn gradient_accumulation_and_freezing() {
     for id in s.store.ids().collect::<Vec<_>>() {
         let name = s.store.name(id).unwrap().to_string();
         if name.starts_with("blocks.0.") {
-            assert!(
-                s.store.grad(id).is_none(),
-                "{name} is frozen but has a gradient"
-            );
+            assert!(s.store.grad(id).is_none(), "{name} is frozen but has a gradient");
         } else {
             let want = s.f.get(&format!("grad.{name}")).unwrap();
             let got = s.store.grad_tensor(id).unwrap();
             let scale = want.to_vec().iter().fold(0.0f32, |m, v| m.max(v.abs()));
-            assert!(
-                got.max_abs_diff(want).unwrap() <= 1e-5 + 1e-3 * scale,
-                "{name}"
-            );
+            assert!(got.max_abs_diff(want).unwrap() <= 1e-5 + 1e-3 * scale, "{name}");
         }
     }
     let total: usize = s.store.grad_buckets().iter().map(|b| b.len()).sum();

@@ -34,7 +34,8 @@ fn randn(n: usize, seed: u64) -> Vec<f32> {
 
 fn obs(cfg: &Config, seed: u64) -> Array {
     let geo = zima_models::models::slow::geometry(cfg);
-    Array::new(vec![geo.channels, 1, geo.height, geo.width], randn(geo.channels * geo.height * geo.width, seed)).unwrap()
+    Array::new(vec![geo.channels, 1, geo.height, geo.width], randn(geo.channels * geo.height * geo.width, seed))
+        .unwrap()
 }
 
 fn text(cfg: &Config) -> Array {
@@ -89,7 +90,16 @@ fn the_keypoint_encoder_learns_and_moves_the_chunk() {
     let (a, b) = (FastActionHead::new("fast-dit", fast, 1), FastActionHead::new("fast-dit", loaded, 1));
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));
     let sched = UniPcScheduler::new(5.0).unwrap();
-    let req = FastRequest { observation: &o, view_mask: ViewMask::ALL, state: &st, text: &txt, guidance: None, prefix: &[], steps: 2, seed: 3 };
+    let req = FastRequest {
+        observation: &o,
+        view_mask: ViewMask::ALL,
+        state: &st,
+        text: &txt,
+        guidance: None,
+        prefix: &[],
+        steps: 2,
+        seed: 3,
+    };
     let chunk = a.predict(&req, &sched).unwrap();
     assert_eq!(b.predict(&req, &sched).unwrap(), chunk);
     // another observation moves the chunk
@@ -106,7 +116,16 @@ fn cached_sampling_with_keypoints_equals_the_full_pass() {
     let head = FastActionHead::new("fast-dit", fast_dit.clone(), 1);
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));
     let sched = UniPcScheduler::new(5.0).unwrap();
-    let req = FastRequest { observation: &o, view_mask: ViewMask::ALL, state: &st, text: &txt, guidance: None, prefix: &[], steps: 3, seed: 4 };
+    let req = FastRequest {
+        observation: &o,
+        view_mask: ViewMask::ALL,
+        state: &st,
+        text: &txt,
+        guidance: None,
+        prefix: &[],
+        steps: 3,
+        seed: 4,
+    };
     let chunk = head.predict(&req, &sched).unwrap();
     let h = cfg.action.horizon;
     let layout = fast_dit.layout(h, &[true; 3]).unwrap();
@@ -132,7 +151,11 @@ fn cached_sampling_with_keypoints_equals_the_full_pass() {
             state: Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap(),
             action: Tensor::from_vec(a, &[1, h, 2 * A]).unwrap(),
             timesteps: &ts,
-            text: Tensor::from_vec(zima_models::models::pad_text(txt.data(), 3, cfg.fast.text_dim, cfg.text_len), &[1, cfg.text_len, cfg.fast.text_dim]).unwrap(),
+            text: Tensor::from_vec(
+                zima_models::models::pad_text(txt.data(), 3, cfg.fast.text_dim, cfg.text_len),
+                &[1, cfg.text_len, cfg.fast.text_dim],
+            )
+            .unwrap(),
         };
         let v = fast_dit.forward(&mut g, &inp, None).unwrap();
         Ok(g.value(v).unwrap().to_vec())
@@ -157,7 +180,16 @@ fn without_state_input_the_chunk_ignores_the_state() {
         let mut dit = FastDit::from_slow(&slow).unwrap();
         dit.set_state_input(on);
         let head = FastActionHead::new("fast-dit", dit, 1);
-        let req = |s| FastRequest { observation: &o, view_mask: ViewMask::ALL, state: s, text: &txt, guidance: None, prefix: &[], steps: 2, seed: 3 };
+        let req = |s| FastRequest {
+            observation: &o,
+            view_mask: ViewMask::ALL,
+            state: s,
+            text: &txt,
+            guidance: None,
+            prefix: &[],
+            steps: 2,
+            seed: 3,
+        };
         (head.predict(&req(&s1), &sched).unwrap(), head.predict(&req(&s2), &sched).unwrap())
     };
     let (a, b) = chunks(false);

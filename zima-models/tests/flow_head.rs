@@ -31,10 +31,7 @@ use zima_models::schedulers::UniPcScheduler;
 
 const A: usize = 100;
 const FIXTURE_VERSION: &str = "1";
-const FIXTURE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/tests/fixtures/flow_head_v1.safetensors"
-);
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/flow_head_v1.safetensors");
 const OUT_RTOL: f32 = 1e-5;
 const LOSS_RTOL: f32 = 1e-5;
 const GRAD_RTOL: f32 = 1e-4;
@@ -50,14 +47,7 @@ fn family() -> Config {
 
 /// Small sizes for the tests (the default 128-wide head works the same, just slower).
 fn small_cfg(family: &Config) -> FlowHeadConfig {
-    FlowHeadConfig {
-        dim: 32,
-        heads: 2,
-        layers: 2,
-        ffn_dim: 64,
-        freq_dim: 32,
-        ..FlowHeadConfig::for_config(family)
-    }
+    FlowHeadConfig { dim: 32, heads: 2, layers: 2, ffn_dim: 64, freq_dim: 32, ..FlowHeadConfig::for_config(family) }
 }
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {
@@ -83,22 +73,11 @@ fn state() -> StateVec {
 }
 
 fn observation(cfg: &FlowHeadConfig, frames: usize, seed: u64) -> Array {
-    rand_array(
-        &[
-            cfg.latent_channels,
-            frames,
-            cfg.latent_height,
-            cfg.latent_width,
-        ],
-        seed,
-    )
+    rand_array(&[cfg.latent_channels, frames, cfg.latent_height, cfg.latent_width], seed)
 }
 
 fn guidance() -> Guidance {
-    let kv = LayerKv {
-        k: rand_array(&[6, 32], 1),
-        v: rand_array(&[6, 32], 2),
-    };
+    let kv = LayerKv { k: rand_array(&[6, 32], 1), v: rand_array(&[6, 32], 2) };
     Guidance {
         model: "slow-dit".into(),
         steps: vec![vec![kv]],
@@ -127,9 +106,7 @@ fn batch(cfg: &FlowHeadConfig, b: usize, seed: u64) -> Batch {
         obs: randn(&[b, geo.tokens_per_frame(), geo.token_dim()], seed),
         state: randn(&[b, 1, 2 * A], seed + 1),
         action: randn(&[b, h, 2 * A], seed + 2),
-        timesteps: (0..b * h)
-            .map(|_| (rng.uniform() * 1000.0) as f32)
-            .collect(),
+        timesteps: (0..b * h).map(|_| (rng.uniform() * 1000.0) as f32).collect(),
         text: randn(&[b, 3, cfg.text_dim], seed + 3),
     }
 }
@@ -148,10 +125,7 @@ fn run(head: &FlowHead, bt: &Batch, view_valid: &[bool], action_valid: usize) ->
     };
     let v = head.forward(&mut g, &inp).unwrap();
     let out = g.value(v).unwrap();
-    assert_eq!(
-        out.shape(),
-        &[bt.action.shape()[0], head.config().horizon, A]
-    );
+    assert_eq!(out.shape(), &[bt.action.shape()[0], head.config().horizon, A]);
     out.to_vec()
 }
 
@@ -171,19 +145,14 @@ fn perturb_rows(t: &Tensor, rows: std::ops::Range<usize>, seed: u64) -> Tensor {
 }
 
 fn rows_of(v: &[f32], b: usize, h: usize, rows: std::ops::Range<usize>) -> Vec<f32> {
-    (0..b)
-        .flat_map(|i| v[(i * h + rows.start) * A..(i * h + rows.end) * A].to_vec())
-        .collect()
+    (0..b).flat_map(|i| v[(i * h + rows.start) * A..(i * h + rows.end) * A].to_vec()).collect()
 }
 
 #[test]
 fn config_follows_the_family_and_is_checked() {
     let fam = Config::small();
     let c = FlowHeadConfig::for_config(&fam);
-    assert_eq!(
-        (c.dim, c.heads, c.layers, c.ffn_dim, c.freq_dim),
-        (128, 4, 2, 512, 128)
-    );
+    assert_eq!((c.dim, c.heads, c.layers, c.ffn_dim, c.freq_dim), (128, 4, 2, 512, 128));
     assert_eq!(c.text_dim, fam.fast.text_dim);
     assert_eq!(c.horizon, fam.action.horizon);
     assert_eq!(c.geometry(), zima_models::models::slow::geometry(&fam));
@@ -192,10 +161,7 @@ fn config_follows_the_family_and_is_checked() {
     let back: FlowHeadConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
     assert_eq!(back, c);
     // disagreeing with the family names the field
-    let bad = FlowHeadConfig {
-        horizon: 7,
-        ..c.clone()
-    };
+    let bad = FlowHeadConfig { horizon: 7, ..c.clone() };
     let e = FlowHead::new(&bad, &fam, 0).unwrap_err().to_string();
     assert!(e.contains("horizon"), "{e}");
     let bad = FlowHeadConfig { heads: 5, ..c };
@@ -236,11 +202,7 @@ fn plugin_keeps_the_prefix_ignores_guidance_and_is_seeded() {
     let chunk = head.predict(&req, &unipc).unwrap();
     assert_eq!(chunk.horizon(), cfg.horizon);
     for (k, p) in prefix.iter().enumerate() {
-        assert_eq!(
-            chunk.step(k),
-            &p.values[..],
-            "prefix step {k} not kept exactly"
-        );
+        assert_eq!(chunk.step(k), &p.values[..], "prefix step {k} not kept exactly");
     }
     assert!(chunk.check_finite().is_ok());
     for k in 0..chunk.horizon() {
@@ -253,27 +215,11 @@ fn plugin_keeps_the_prefix_ignores_guidance_and_is_seeded() {
     // the suffix was sampled (not the prefix repeated, not zero)
     assert!(chunk.step(cfg.horizon - 1).iter().any(|v| *v != 0.0));
     // guidance is ignored bit-for-bit
-    let with = head
-        .predict(
-            &FastRequest {
-                guidance: Some(&gd),
-                ..req.clone()
-            },
-            &unipc,
-        )
-        .unwrap();
+    let with = head.predict(&FastRequest { guidance: Some(&gd), ..req.clone() }, &unipc).unwrap();
     assert_eq!(with.values, chunk.values);
     // deterministic in the seed, different for another seed
     assert_eq!(head.predict(&req, &unipc).unwrap().values, chunk.values);
-    let other = head
-        .predict(
-            &FastRequest {
-                seed: 4,
-                ..req.clone()
-            },
-            &unipc,
-        )
-        .unwrap();
+    let other = head.predict(&FastRequest { seed: 4, ..req.clone() }, &unipc).unwrap();
     assert_ne!(other.values, chunk.values);
     // the same network seed gives the same network; another seed another one
     let twin = FlowActionHead::new("flow-head", FlowHead::new(&cfg, &fam, 5).unwrap(), 2);
@@ -289,37 +235,13 @@ fn plugin_keeps_the_prefix_ignores_guidance_and_is_seeded() {
         }
     }
     let obs2 = Array::new(obs.shape().to_vec(), two).unwrap();
-    let same = head
-        .predict(
-            &FastRequest {
-                observation: &obs2,
-                ..req.clone()
-            },
-            &unipc,
-        )
-        .unwrap();
+    let same = head.predict(&FastRequest { observation: &obs2, ..req.clone() }, &unipc).unwrap();
     assert_eq!(same.values, chunk.values);
     // bad inputs are errors, not panics
     let wrong = observation(&FlowHeadConfig::for_config(&Config::tiny()), 1, 1);
-    assert!(head
-        .predict(
-            &FastRequest {
-                observation: &wrong,
-                ..req.clone()
-            },
-            &unipc
-        )
-        .is_err());
+    assert!(head.predict(&FastRequest { observation: &wrong, ..req.clone() }, &unipc).is_err());
     let long: Vec<StateVec> = vec![st.clone(); cfg.horizon + 1];
-    assert!(head
-        .predict(
-            &FastRequest {
-                prefix: &long,
-                ..req.clone()
-            },
-            &unipc
-        )
-        .is_err());
+    assert!(head.predict(&FastRequest { prefix: &long, ..req.clone() }, &unipc).is_err());
 }
 
 #[test]
@@ -332,15 +254,9 @@ fn padded_actions_do_not_reach_valid_outputs() {
     let bt = batch(&cfg, b, 10);
     let base = run(&head, &bt, &vv, valid);
     // padded action values changed: valid rows identical bit-for-bit
-    let mut other = Batch {
-        action: perturb_rows(&bt.action, valid..h, 77),
-        ..bt
-    };
+    let mut other = Batch { action: perturb_rows(&bt.action, valid..h, 77), ..bt };
     let out = run(&head, &other, &vv, valid);
-    assert_eq!(
-        rows_of(&out, b, h, 0..valid),
-        rows_of(&base, b, h, 0..valid)
-    );
+    assert_eq!(rows_of(&out, b, h, 0..valid), rows_of(&base, b, h, 0..valid));
     // padded timesteps changed too
     for i in 0..b {
         for k in valid..h {
@@ -348,15 +264,9 @@ fn padded_actions_do_not_reach_valid_outputs() {
         }
     }
     let out = run(&head, &other, &vv, valid);
-    assert_eq!(
-        rows_of(&out, b, h, 0..valid),
-        rows_of(&base, b, h, 0..valid)
-    );
+    assert_eq!(rows_of(&out, b, h, 0..valid), rows_of(&base, b, h, 0..valid));
     // a valid action does influence the others (non-causal chunk)
-    let moved = Batch {
-        action: perturb_rows(&other.action, valid - 1..valid, 78),
-        ..other
-    };
+    let moved = Batch { action: perturb_rows(&other.action, valid - 1..valid, 78), ..other };
     let out = run(&head, &moved, &vv, valid);
     assert_ne!(rows_of(&out, b, h, 0..1), rows_of(&base, b, h, 0..1));
     // action_valid out of range is an error
@@ -387,20 +297,11 @@ fn an_invalid_view_influences_nothing() {
     let vv = [true, false, true];
     let base = run(&head, &bt, &vv, cfg.horizon);
     let bt2 = bt.clone();
-    let other = Batch {
-        obs: perturb_rows(&bt.obs, per_view..2 * per_view, 5),
-        ..bt
-    };
+    let other = Batch { obs: perturb_rows(&bt.obs, per_view..2 * per_view, 5), ..bt };
     assert_eq!(run(&head, &other, &vv, cfg.horizon), base);
     // … while the same view counts once it is valid, and a valid view's latents count
-    assert_ne!(
-        run(&head, &other, &[true; 3], cfg.horizon),
-        run(&head, &bt2, &[true; 3], cfg.horizon)
-    );
-    let moved = Batch {
-        obs: perturb_rows(&other.obs, 0..per_view, 6),
-        ..other
-    };
+    assert_ne!(run(&head, &other, &[true; 3], cfg.horizon), run(&head, &bt2, &[true; 3], cfg.horizon));
+    let moved = Batch { obs: perturb_rows(&other.obs, 0..per_view, 6), ..other };
     assert_ne!(run(&head, &moved, &vv, cfg.horizon), base);
     // through the plugin: the view mask drops the row
     let plugin = FlowActionHead::new("flow-head", head, 1);
@@ -411,8 +312,7 @@ fn an_invalid_view_influences_nothing() {
     let row0 = cfg.latent_height / cfg.views; // latent rows of a view
     for c in 0..cfg.latent_channels {
         for r in row0..2 * row0 {
-            for x in &mut data[(c * cfg.latent_height + r) * cfg.latent_width..][..cfg.latent_width]
-            {
+            for x in &mut data[(c * cfg.latent_height + r) * cfg.latent_width..][..cfg.latent_width] {
                 *x = -*x + 2.0;
             }
         }
@@ -430,35 +330,11 @@ fn an_invalid_view_influences_nothing() {
         seed: 1,
     };
     let a = plugin.predict(&req, &unipc).unwrap();
-    let b = plugin
-        .predict(
-            &FastRequest {
-                observation: &obs2,
-                ..req.clone()
-            },
-            &unipc,
-        )
-        .unwrap();
+    let b = plugin.predict(&FastRequest { observation: &obs2, ..req.clone() }, &unipc).unwrap();
     assert_eq!(a.values, b.values);
-    let c = plugin
-        .predict(
-            &FastRequest {
-                observation: &obs2,
-                view_mask: ViewMask::ALL,
-                ..req.clone()
-            },
-            &unipc,
-        )
-        .unwrap();
-    let d = plugin
-        .predict(
-            &FastRequest {
-                view_mask: ViewMask::ALL,
-                ..req
-            },
-            &unipc,
-        )
-        .unwrap();
+    let c =
+        plugin.predict(&FastRequest { observation: &obs2, view_mask: ViewMask::ALL, ..req.clone() }, &unipc).unwrap();
+    let d = plugin.predict(&FastRequest { view_mask: ViewMask::ALL, ..req }, &unipc).unwrap();
     assert_ne!(c.values, d.values);
 }
 
@@ -516,10 +392,7 @@ fn forty_adamw_steps_reduce_the_flow_matching_loss() {
     let mut head = FlowHead::new(&cfg, &fam, 3).unwrap();
     let fm = flow_matching_batch(&cfg, 4, 2);
     let cpu = Cpu::new(2);
-    let mut opt = AdamW::new(AdamWConfig {
-        lr: 2e-3,
-        ..AdamWConfig::default()
-    });
+    let mut opt = AdamW::new(AdamWConfig { lr: 2e-3, ..AdamWConfig::default() });
     let vv = [true, true, false];
     let mut losses = Vec::new();
     for _ in 0..40 {
@@ -544,10 +417,7 @@ fn forty_adamw_steps_reduce_the_flow_matching_loss() {
     let (first, last) = (losses[0], *losses.last().unwrap());
     eprintln!("flow-matching loss: {first:.4} → {last:.4}");
     assert!(losses.iter().all(|l| l.is_finite()));
-    assert!(
-        last < 0.5 * first,
-        "loss {first} → {last} did not drop clearly: {losses:?}"
-    );
+    assert!(last < 0.5 * first, "loss {first} → {last} did not drop clearly: {losses:?}");
 }
 
 #[test]
@@ -563,10 +433,7 @@ fn checkpoint_round_trip_and_strict_load() {
     assert_eq!(loaded.config(), &cfg);
     assert_eq!(loaded.family(), &fam);
     let bt = batch(&cfg, 2, 30);
-    assert_eq!(
-        run(&loaded, &bt, &[true; 3], 6),
-        run(&head, &bt, &[true; 3], 6)
-    );
+    assert_eq!(run(&loaded, &bt, &[true; 3], 6), run(&head, &bt, &[true; 3], 6));
     // the plugin predicts the same chunk
     let st = state();
     let txt = rand_array(&[3, cfg.text_dim], 9);
@@ -582,23 +449,15 @@ fn checkpoint_round_trip_and_strict_load() {
         seed: 7,
     };
     let unipc = UniPcScheduler::new(5.0).unwrap();
-    let a = FlowActionHead::new("a", head, 1)
-        .predict(&req, &unipc)
-        .unwrap();
-    let b = FlowActionHead::new("b", loaded, 1)
-        .predict(&req, &unipc)
-        .unwrap();
+    let a = FlowActionHead::new("a", head, 1).predict(&req, &unipc).unwrap();
+    let b = FlowActionHead::new("b", loaded, 1).predict(&req, &unipc).unwrap();
     assert_eq!(a.values, b.values);
 
     // a missing key fails naming it
     let file = load_safetensors(&path).unwrap();
     let missing = "blocks.1.cross_attn.k.weight";
-    let kept: Vec<(String, Tensor)> = file
-        .tensors
-        .iter()
-        .filter(|(k, _)| k.as_str() != missing)
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let kept: Vec<(String, Tensor)> =
+        file.tensors.iter().filter(|(k, _)| k.as_str() != missing).map(|(k, v)| (k.clone(), v.clone())).collect();
     let bad = dir.join("missing.safetensors");
     save_safetensors(&bad, &kept, DType::F32, Some(file.metadata.clone())).unwrap();
     let e = FlowHead::load(&bad).unwrap_err().to_string();
@@ -615,17 +474,10 @@ fn checkpoint_round_trip_and_strict_load() {
     let mut meta = file.metadata.clone();
     meta.insert("format".into(), "zima.fast_dit.v1".into());
     let bad = dir.join("format.safetensors");
-    let all: Vec<(String, Tensor)> = file
-        .tensors
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let all: Vec<(String, Tensor)> = file.tensors.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     save_safetensors(&bad, &all, DType::F32, Some(meta)).unwrap();
     let e = FlowHead::load(&bad).unwrap_err().to_string();
-    assert!(
-        e.contains("format") && e.contains("zima.fast_dit.v1"),
-        "{e}"
-    );
+    assert!(e.contains("format") && e.contains("zima.fast_dit.v1"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -657,14 +509,7 @@ fn forward_loss_and_gradients_match_torch() {
     let fam = family();
     assert_eq!(
         cfg,
-        FlowHeadConfig {
-            dim: 16,
-            heads: 2,
-            layers: 2,
-            ffn_dim: 32,
-            freq_dim: 16,
-            ..FlowHeadConfig::for_config(&fam)
-        }
+        FlowHeadConfig { dim: 16, heads: 2, layers: 2, ffn_dim: 32, freq_dim: 16, ..FlowHeadConfig::for_config(&fam) }
     );
     let mut head = FlowHead::new(&cfg, &fam, 0).unwrap();
     // strict: every parameter present with its shape, no extra keys
@@ -678,12 +523,7 @@ fn forward_loss_and_gradients_match_torch() {
         source: format!("{FIXTURE}[w.*]"),
     };
     head.store_mut().load_from(&weights, false).unwrap();
-    let view_valid: Vec<bool> = case["view_valid"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_bool().unwrap())
-        .collect();
+    let view_valid: Vec<bool> = case["view_valid"].as_array().unwrap().iter().map(|v| v.as_bool().unwrap()).collect();
     let action_valid = case["action_valid"].as_u64().unwrap() as usize;
     let ts = get(&f, "in.timesteps").to_vec();
     let cpu = Cpu::new(2);
@@ -703,22 +543,13 @@ fn forward_loss_and_gradients_match_torch() {
     assert_eq!(got.shape(), want.shape());
     let err = got.max_abs_diff(want).unwrap();
     let scale = max_abs(want).max(1.0);
-    assert!(
-        err <= OUT_RTOL * scale,
-        "velocity: max |Δ| = {err:e} > {OUT_RTOL:e}·{scale}"
-    );
-    eprintln!(
-        "velocity: max |Δ| = {err:e} ({:e} of its scale)",
-        err / scale
-    );
+    assert!(err <= OUT_RTOL * scale, "velocity: max |Δ| = {err:e} > {OUT_RTOL:e}·{scale}");
+    eprintln!("velocity: max |Δ| = {err:e} ({:e} of its scale)", err / scale);
     let t = g.constant("target", get(&f, "in.target").clone()).unwrap();
     let loss = g.masked_mse(v, t, get(&f, "in.loss_mask")).unwrap();
     let l = g.value(loss).unwrap().item().unwrap();
     let lw = get(&f, "out.loss").to_vec()[0];
-    assert!(
-        (l - lw).abs() <= LOSS_RTOL * lw.abs().max(1.0),
-        "loss: rust {l} vs torch {lw}"
-    );
+    assert!((l - lw).abs() <= LOSS_RTOL * lw.abs().max(1.0), "loss: rust {l} vs torch {lw}");
     eprintln!("loss: rust {l} torch {lw} |Δ| = {:e}", (l - lw).abs());
     head.store_mut().zero_grad();
     g.backward(loss, head.store_mut()).unwrap();
@@ -727,16 +558,11 @@ fn forward_loss_and_gradients_match_torch() {
     for id in store.ids().collect::<Vec<_>>() {
         let name = store.name(id).unwrap().to_string();
         let want = get(&f, &format!("grad.{name}"));
-        let got = store
-            .grad_tensor(id)
-            .unwrap_or_else(|| panic!("{name}: no gradient"));
+        let got = store.grad_tensor(id).unwrap_or_else(|| panic!("{name}: no gradient"));
         assert_eq!(got.shape(), want.shape(), "grad.{name}: shape");
         let scale = max_abs(want);
         let err = got.max_abs_diff(want).unwrap();
-        assert!(
-            err <= GRAD_RTOL * scale + 1e-8,
-            "grad.{name}: max |Δ| = {err:e} (max |g| {scale:e})"
-        );
+        assert!(err <= GRAD_RTOL * scale + 1e-8, "grad.{name}: max |Δ| = {err:e} (max |g| {scale:e})");
         let rel = err / scale.max(1e-12);
         if rel >= worst {
             worst = rel;
@@ -753,11 +579,8 @@ fn forward_loss_and_gradients_match_torch() {
 #[test]
 fn is_an_action_head_object() {
     let fam = family();
-    let head: Arc<dyn ActionHead> = Arc::new(FlowActionHead::new(
-        "flow-head",
-        FlowHead::new(&small_cfg(&fam), &fam, 0).unwrap(),
-        1,
-    ));
+    let head: Arc<dyn ActionHead> =
+        Arc::new(FlowActionHead::new("flow-head", FlowHead::new(&small_cfg(&fam), &fam, 0).unwrap(), 1));
     assert_eq!(head.name(), "flow-head");
     assert!(!head.uses_guidance());
 }

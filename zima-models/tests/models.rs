@@ -10,9 +10,7 @@ use zima_core::vectors::StateVec;
 use zima_models::config::{fast_param_shapes, slow_param_shapes, Config};
 use zima_models::engine::{Cpu, Graph, Rng, Tensor};
 use zima_models::models::slow::layout_timesteps;
-use zima_models::models::{
-    FastActionHead, FastDit, FastGuidance, FastInputs, SlowDit, SlowInputs, SlowWorldModel,
-};
+use zima_models::models::{FastActionHead, FastDit, FastGuidance, FastInputs, SlowDit, SlowInputs, SlowWorldModel};
 use zima_models::schedulers::{EulerScheduler, UniPcScheduler};
 use zima_models::sequence::{SequenceLayout, Stream};
 
@@ -21,12 +19,7 @@ const A: usize = 100;
 fn names_shapes(store: &zima_models::engine::ParamStore) -> Vec<(String, Vec<usize>)> {
     let mut v: Vec<_> = store
         .ids()
-        .map(|id| {
-            (
-                store.name(id).unwrap().to_string(),
-                store.value(id).unwrap().shape().to_vec(),
-            )
-        })
+        .map(|id| (store.name(id).unwrap().to_string(), store.value(id).unwrap().shape().to_vec()))
         .collect();
     v.sort();
     v
@@ -38,17 +31,11 @@ fn constructed_models_match_the_shape_only_layout() {
     with_keypoints.fast_keypoints = Some(zima_models::config::KeypointConfig::default());
     for cfg in [Config::tiny(), Config::small(), with_keypoints] {
         let slow = SlowDit::new(&cfg, 1).unwrap();
-        let mut want: Vec<_> = slow_param_shapes(&cfg)
-            .into_iter()
-            .map(|p| (p.name, p.shape))
-            .collect();
+        let mut want: Vec<_> = slow_param_shapes(&cfg).into_iter().map(|p| (p.name, p.shape)).collect();
         want.sort();
         assert_eq!(names_shapes(slow.store()), want, "slow {}", cfg.name);
         let fast = FastDit::new(&cfg, 1).unwrap();
-        let mut want: Vec<_> = fast_param_shapes(&cfg)
-            .into_iter()
-            .map(|p| (p.name, p.shape))
-            .collect();
+        let mut want: Vec<_> = fast_param_shapes(&cfg).into_iter().map(|p| (p.name, p.shape)).collect();
         want.sort();
         assert_eq!(names_shapes(fast.store()), want, "fast {}", cfg.name);
     }
@@ -81,16 +68,7 @@ fn slow_case(view_valid: [bool; 3]) -> SlowCase {
         Stream::Target | Stream::Action => 0.3 + 0.4 * b as f32,
         _ => 0.0,
     });
-    SlowCase {
-        cfg,
-        slow,
-        layout,
-        video,
-        state,
-        action,
-        text,
-        ts,
-    }
+    SlowCase { cfg, slow, layout, video, state, action, text, ts }
 }
 
 /// Final hidden state of every token of the layout, as rows.
@@ -117,10 +95,7 @@ fn slow_outputs(c: &SlowCase) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         .unwrap();
     let h = g.value(pass.hidden).unwrap().to_vec();
     let a = g.value(pass.action.unwrap()).unwrap().to_vec();
-    (
-        h.chunks(c.cfg.slow.dim).map(|r| r.to_vec()).collect(),
-        a.chunks(A).map(|r| r.to_vec()).collect(),
-    )
+    (h.chunks(c.cfg.slow.dim).map(|r| r.to_vec()).collect(), a.chunks(A).map(|r| r.to_vec()).collect())
 }
 
 /// `(rows in the stream's input tensor, rows in the layout)` of segment (stream, block).
@@ -256,11 +231,7 @@ fn padded_views_do_not_influence_anything() {
 
 fn text(cfg: &Config) -> Array {
     let mut rng = Rng::new(4);
-    Array::new(
-        vec![3, cfg.slow.text_dim],
-        (0..3 * cfg.slow.text_dim).map(|_| rng.normal() as f32).collect(),
-    )
-    .unwrap()
+    Array::new(vec![3, cfg.slow.text_dim], (0..3 * cfg.slow.text_dim).map(|_| rng.normal() as f32).collect()).unwrap()
 }
 
 fn state() -> StateVec {
@@ -277,11 +248,117 @@ fn latents(cfg: &Config, frames: usize, seed: u64) -> Array {
     let geo = zima_models::models::slow::geometry(cfg);
     let n = geo.channels * frames * geo.height * geo.width;
     let mut rng = Rng::new(seed);
-    Array::new(
-        vec![geo.channels, frames, geo.height, geo.width],
-        (0..n).map(|_| rng.normal() as f32).collect(),
-    )
-    .unwrap()
+    Array::new(vec![geo.channels, frames, geo.height, geo.width], (0..n).map(|_| rng.normal() as f32).collect())
+        .unwrap()
+}
+
+/// The largest absolute difference of two equal-length slices.
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn batched_rollouts_equal_one_rollout_per_request() {
+    let cfg = Config::tiny();
+    let slow = SlowWorldModel::new("slow-dit", SlowDit::new(&cfg, 5).unwrap(), 1);
+    let unipc = UniPcScheduler::new(5.0).unwrap();
+    let txt = text(&cfg);
+    let mut other_txt = txt.clone();
+    other_txt.data_mut()[0] += 1.0;
+    let states: Vec<StateVec> = (0..3)
+        .map(|i| {
+            let mut s = state();
+            s.values[0] += 0.3 * i as f32;
+            s
+        })
+        .collect();
+    // history context (3 latent frames) and a one-frame context; with and without state
+    for frames in [1, 1 + cfg.video.latent_frames_per_chunk()] {
+        let ctxs: Vec<Array> = (0..3).map(|i| latents(&cfg, frames, 20 + i)).collect();
+        for with_state in [true, false] {
+            let reqs: Vec<SlowRequest> = (0..3)
+                .map(|i| SlowRequest {
+                    context: &ctxs[i],
+                    view_mask: ViewMask::ALL,
+                    state: with_state.then(|| &states[i]),
+                    text: if i == 1 { &other_txt } else { &txt },
+                    steps: 2,
+                    seed: 40 + i as u64,
+                    observed_at: Timestamp(i as u64),
+                })
+                .collect();
+            let batched = slow.rollout_batch(&reqs, &unipc).unwrap();
+            assert_eq!(batched.len(), 3);
+            for (req, b) in reqs.iter().zip(&batched) {
+                let one = slow.rollout(req, &unipc).unwrap();
+                assert!(max_diff(one.video.data(), b.video.data()) < 1e-4, "video");
+                match (&one.actions, &b.actions) {
+                    (Some(x), Some(y)) => assert!(max_diff(&x.values, &y.values) < 1e-4, "actions"),
+                    (None, None) => {}
+                    _ => panic!("actions present in one rollout only"),
+                }
+                let (g1, gb) = (&one.guidance, &b.guidance);
+                assert_eq!(g1.positions, gb.positions);
+                assert_eq!(g1.valid, gb.valid);
+                assert_eq!(g1.observed_at, gb.observed_at);
+                assert_eq!(g1.steps.len(), gb.steps.len());
+                for (s1, sb) in g1.steps.iter().zip(&gb.steps) {
+                    for (l1, lb) in s1.iter().zip(sb) {
+                        assert_eq!(l1.k.shape(), lb.k.shape());
+                        assert!(max_diff(l1.k.data(), lb.k.data()) < 1e-4, "guidance K");
+                        assert!(max_diff(l1.v.data(), lb.v.data()) < 1e-4, "guidance V");
+                    }
+                }
+            }
+            // the requests differ, and so do their rollouts
+            assert!(max_diff(batched[0].video.data(), batched[1].video.data()) > 1e-3);
+        }
+    }
+    // requests that cannot share a batch are refused, not mixed
+    let (c1, c3) = (latents(&cfg, 1, 1), latents(&cfg, 1 + cfg.video.latent_frames_per_chunk(), 2));
+    let st = state();
+    let req = |c| SlowRequest {
+        context: c,
+        view_mask: ViewMask::ALL,
+        state: Some(&st),
+        text: &txt,
+        steps: 2,
+        seed: 1,
+        observed_at: Timestamp(0),
+    };
+    assert!(slow.rollout_batch(&[req(&c1), req(&c3)], &unipc).is_err());
+    assert!(slow.rollout_batch(&[req(&c1), SlowRequest { steps: 3, ..req(&c1) }], &unipc).is_err());
+    assert!(slow.rollout_batch(&[], &unipc).unwrap().is_empty());
+}
+
+#[test]
+fn noise_scale_zero_gives_one_chunk_per_input_whatever_the_seed() {
+    let cfg = Config::tiny();
+    let slow = SlowWorldModel::new("slow-dit", SlowDit::new(&cfg, 5).unwrap(), 1);
+    let dit = || FastDit::from_slow(slow.dit()).unwrap();
+    let unipc = UniPcScheduler::new(5.0).unwrap();
+    let (txt, st, obs) = (text(&cfg), state(), latents(&cfg, 1, 8));
+    let req = |seed| FastRequest {
+        observation: &obs,
+        view_mask: ViewMask::ALL,
+        state: &st,
+        text: &txt,
+        guidance: None,
+        prefix: &[],
+        steps: 2,
+        seed,
+    };
+    let cold = FastActionHead::new("fast-dit", dit(), 1).with_noise_scale(0.0).unwrap();
+    let (a, b) = (cold.predict(&req(1), &unipc).unwrap(), cold.predict(&req(2), &unipc).unwrap());
+    assert_eq!(a.values, b.values, "scale 0: the seed must not matter");
+    let warm = FastActionHead::new("fast-dit", dit(), 1);
+    let (c, d) = (warm.predict(&req(1), &unipc).unwrap(), warm.predict(&req(2), &unipc).unwrap());
+    assert_ne!(c.values, d.values, "scale 1: the seed draws the chunk");
+    assert_ne!(a.values, c.values);
+    for bad in [-0.1, 1.5, f32::NAN] {
+        assert!(FastActionHead::new("fast-dit", dit(), 1).with_noise_scale(bad).is_err(), "{bad}");
+    }
 }
 
 #[test]
@@ -380,12 +457,29 @@ fn a_prepared_guidance_is_ready_and_the_current_one_stays_cached() {
     let (txt, st, ctx, obs) = (text(&cfg), state(), latents(&cfg, 1, 7), latents(&cfg, 1, 8));
     let unipc = UniPcScheduler::new(5.0).unwrap();
     let rollout = |seed: u64| {
-        let req = SlowRequest { context: &ctx, view_mask: ViewMask::ALL, state: Some(&st), text: &txt, steps: 2, seed, observed_at: Timestamp(seed) };
+        let req = SlowRequest {
+            context: &ctx,
+            view_mask: ViewMask::ALL,
+            state: Some(&st),
+            text: &txt,
+            steps: 2,
+            seed,
+            observed_at: Timestamp(seed),
+        };
         slow.rollout(&req, &unipc).unwrap().guidance
     };
     let (g1, g2) = (rollout(11), rollout(12));
     fn req<'a>(obs: &'a Array, st: &'a StateVec, txt: &'a Array, g: &'a Guidance) -> FastRequest<'a> {
-        FastRequest { observation: obs, view_mask: ViewMask::ALL, state: st, text: txt, guidance: Some(g), prefix: &[], steps: 2, seed: 3 }
+        FastRequest {
+            observation: obs,
+            view_mask: ViewMask::ALL,
+            state: st,
+            text: txt,
+            guidance: Some(g),
+            prefix: &[],
+            steps: 2,
+            seed: 3,
+        }
     }
     let req = |g| req(&obs, &st, &txt, g);
     let c1 = fast.predict(&req(&g1), &unipc).unwrap();
@@ -435,10 +529,7 @@ fn fast_hidden(
     let hv = g.value(out.h).unwrap().to_vec();
     let v = fast.forward(&mut g, &inp, guidance).unwrap();
     let av = g.value(v).unwrap().to_vec();
-    (
-        hv.chunks(cfg.fast.dim).map(|r| r.to_vec()).collect(),
-        av.chunks(A).map(|r| r.to_vec()).collect(),
-    )
+    (hv.chunks(cfg.fast.dim).map(|r| r.to_vec()).collect(), av.chunks(A).map(|r| r.to_vec()).collect())
 }
 
 #[test]
@@ -614,7 +705,8 @@ fn cached_sampling_equals_the_full_pass() {
         for k in 0..na {
             zima_models::models::tokens::vector_token(&xs[tz * dz + k * A..tz * dz + (k + 1) * A], st.mask, &mut a);
         }
-        let ts = layout_timesteps(&layout, |s, _| if matches!(s, Stream::Target | Stream::Action) { sigma } else { 0.0 });
+        let ts =
+            layout_timesteps(&layout, |s, _| if matches!(s, Stream::Target | Stream::Action) { sigma } else { 0.0 });
         let mut g = Graph::no_grad(&cpu);
         let pass = dit
             .forward(
@@ -625,7 +717,11 @@ fn cached_sampling_equals_the_full_pass() {
                     state: Some(Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap()),
                     action: Some(Tensor::from_vec(a, &[1, na, 2 * A]).unwrap()),
                     timesteps: &ts,
-                    text: Tensor::from_vec(zima_models::models::pad_text(txt.data(), 3, cfg.slow.text_dim, cfg.text_len), &[1, cfg.text_len, cfg.slow.text_dim]).unwrap(),
+                    text: Tensor::from_vec(
+                        zima_models::models::pad_text(txt.data(), 3, cfg.slow.text_dim, cfg.text_len),
+                        &[1, cfg.text_len, cfg.slow.text_dim],
+                    )
+                    .unwrap(),
                 },
                 cfg.guidance_layers,
             )
@@ -692,7 +788,11 @@ fn cached_sampling_equals_the_full_pass() {
             state: Tensor::from_vec(st_tok, &[1, 1, 2 * A]).unwrap(),
             action: Tensor::from_vec(a, &[1, h, 2 * A]).unwrap(),
             timesteps: &ts,
-            text: Tensor::from_vec(zima_models::models::pad_text(txt.data(), 3, cfg.fast.text_dim, cfg.text_len), &[1, cfg.text_len, cfg.fast.text_dim]).unwrap(),
+            text: Tensor::from_vec(
+                zima_models::models::pad_text(txt.data(), 3, cfg.fast.text_dim, cfg.text_len),
+                &[1, cfg.text_len, cfg.fast.text_dim],
+            )
+            .unwrap(),
         };
         let v = fast_dit.forward(&mut g, &inp, Some(&gd)).unwrap();
         Ok(g.value(v).unwrap().to_vec()[A..].to_vec())
@@ -708,7 +808,10 @@ fn cached_sampling_equals_the_full_pass() {
     // the previous one's, and the first one again gives the same chunk bit for bit
     let other_txt = Array::new(txt.shape().to_vec(), txt.data().iter().map(|v| -v).collect()).unwrap();
     let other = fast.predict(&FastRequest { text: &other_txt, ..freq.clone() }, &sched).unwrap();
-    let moved = (1..h).flat_map(|k| st.mask.indices().map(move |i| (k, i))).map(|(k, i)| (other.step(k)[i] - chunk.step(k)[i]).abs()).fold(0.0f32, f32::max);
+    let moved = (1..h)
+        .flat_map(|k| st.mask.indices().map(move |i| (k, i)))
+        .map(|(k, i)| (other.step(k)[i] - chunk.step(k)[i]).abs())
+        .fold(0.0f32, f32::max);
     assert!(moved > 1e-5, "another instruction gave the same chunk (max difference {moved})");
     let again = fast.predict(&freq, &sched).unwrap();
     assert_eq!(again, chunk, "the same request after another instruction changed the chunk");

@@ -52,19 +52,37 @@ fn run(text: &str) -> (usize, bool) {
     let head = p.action_head.as_deref().unwrap();
     let sched = p.scheduler.as_deref().unwrap();
     // one canvas frame: 3 views of 16×16
-    let frame = Array::new(vec![1, 3, 48, 16], (0..3 * 48 * 16).map(|i| ((i % 17) as f32 / 8.0) - 1.0).collect()).unwrap();
+    let frame =
+        Array::new(vec![1, 3, 48, 16], (0..3 * 48 * 16).map(|i| ((i % 17) as f32 / 8.0) - 1.0).collect()).unwrap();
     let lat = tok.encode_views(&frame, ViewMask::ALL).unwrap();
     let text = txt.encode("put the red block in the bowl").unwrap();
     let state = StateVec::zeros(Mask::from_slot(Slot::of_index(0).unwrap()));
     let out = wm
         .rollout(
-            &SlowRequest { context: &lat, view_mask: ViewMask::ALL, state: Some(&state), text: &text, steps: 2, seed: 1, observed_at: Timestamp(0) },
+            &SlowRequest {
+                context: &lat,
+                view_mask: ViewMask::ALL,
+                state: Some(&state),
+                text: &text,
+                steps: 2,
+                seed: 1,
+                observed_at: Timestamp(0),
+            },
             sched,
         )
         .unwrap();
     let chunk = head
         .predict(
-            &FastRequest { observation: &lat, view_mask: ViewMask::ALL, state: &state, text: &text, guidance: Some(&out.guidance), prefix: &[], steps: 2, seed: 2 },
+            &FastRequest {
+                observation: &lat,
+                view_mask: ViewMask::ALL,
+                state: &state,
+                text: &text,
+                guidance: Some(&out.guidance),
+                prefix: &[],
+                steps: 2,
+                seed: 2,
+            },
             sched,
         )
         .unwrap();
@@ -96,15 +114,27 @@ fn build_err(text: &str) -> String {
 
 #[test]
 fn bad_model_configs_are_named() {
-    let e = build_err(&BASE.replace("preset = \"tiny\"\nthreads = 1\n\n[action_head]", "preset = \"huge\"\nthreads = 1\n\n[action_head]"));
+    let e =
+        build_err(&BASE.replace(
+            "preset = \"tiny\"\nthreads = 1\n\n[action_head]",
+            "preset = \"huge\"\nthreads = 1\n\n[action_head]",
+        ));
     assert!(e.contains("world_model.preset") && e.contains("huge"), "{e}");
-    let e = build_err(&BASE.replace("preset = \"tiny\"\nthreads = 1\n\n[action_head]", "preset = \"paper\"\nthreads = 1\n\n[action_head]"));
+    let e = build_err(&BASE.replace(
+        "preset = \"tiny\"\nthreads = 1\n\n[action_head]",
+        "preset = \"paper\"\nthreads = 1\n\n[action_head]",
+    ));
     assert!(e.contains("checkpoint"), "{e}");
     // a Fast head of another size than the world model's guidance
-    let e = build_err(&BASE.replace("component = \"fast-dit\"\npreset = \"tiny\"", "component = \"fast-dit\"\npreset = \"small\""));
+    let e = build_err(
+        &BASE.replace("component = \"fast-dit\"\npreset = \"tiny\"", "component = \"fast-dit\"\npreset = \"small\""),
+    );
     assert!(e.contains("guidance layers"), "{e}");
     let e = build_err(&BASE.replace("threads = 1\n\n[action_head]", "threads = 1\nlayers = 3\n\n[action_head]"));
     assert!(e.contains("world_model.layers"), "{e}");
-    let e = build_err(&BASE.replace("component = \"fast-dit\"\npreset = \"tiny\"", "component = \"fast-dit\"\npreset = \"tiny\"\ncheckpoint = \"nowhere.safetensors\""));
+    let e = build_err(&BASE.replace(
+        "component = \"fast-dit\"\npreset = \"tiny\"",
+        "component = \"fast-dit\"\npreset = \"tiny\"\ncheckpoint = \"nowhere.safetensors\"",
+    ));
     assert!(e.contains("action_head.checkpoint") && e.contains("nowhere.safetensors"), "{e}");
 }

@@ -67,9 +67,7 @@ impl Fixture {
     fn i64s(&self, key: &str) -> Vec<i64> {
         let (dt, _, data) = self.tensor(key);
         assert_eq!(dt, Dtype::I64, "{key}");
-        data.chunks_exact(8)
-            .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-            .collect()
+        data.chunks_exact(8).map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect()
     }
 }
 

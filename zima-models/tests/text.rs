@@ -77,18 +77,9 @@ fn byte_encoder_is_deterministic_per_seed() {
 #[test]
 fn byte_encoder_rejects_bad_configs() {
     for cfg in [
-        ByteTextConfig {
-            heads: 3,
-            ..ByteTextConfig::tiny()
-        },
-        ByteTextConfig {
-            max_len: 1,
-            ..ByteTextConfig::tiny()
-        },
-        ByteTextConfig {
-            width: 0,
-            ..ByteTextConfig::tiny()
-        },
+        ByteTextConfig { heads: 3, ..ByteTextConfig::tiny() },
+        ByteTextConfig { max_len: 1, ..ByteTextConfig::tiny() },
+        ByteTextConfig { width: 0, ..ByteTextConfig::tiny() },
     ] {
         let err = ByteTextEncoder::new(cfg, 0).expect_err("bad config");
         assert!(matches!(err, ModelError::Invalid { .. }), "{err}");
@@ -129,24 +120,13 @@ fn byte_encoder_save_load_and_strict_keys() {
     let loaded = ByteTextEncoder::load(&path).expect("load");
     assert_eq!(loaded.config(), enc.config());
     let text = "wipe the table";
-    assert_eq!(
-        bits(&enc.encode(text).expect("a")),
-        bits(&loaded.encode(text).expect("b"))
-    );
+    assert_eq!(bits(&enc.encode(text).expect("a")), bits(&loaded.encode(text).expect("b")));
     let mut other = ByteTextEncoder::new(ByteTextConfig::tiny(), 77).expect("other");
     other.load_weights(&path).expect("load_weights");
-    assert_eq!(
-        bits(&enc.encode(text).expect("a")),
-        bits(&other.encode(text).expect("c"))
-    );
+    assert_eq!(bits(&enc.encode(text).expect("a")), bits(&other.encode(text).expect("c")));
 
     let base = load_safetensors(&path).expect("read");
-    let tensors = || -> Vec<(String, Tensor)> {
-        base.tensors
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect()
-    };
+    let tensors = || -> Vec<(String, Tensor)> { base.tensors.iter().map(|(k, v)| (k.clone(), v.clone())).collect() };
     let p = tmp("byte_bad.safetensors");
     let mut t = tensors();
     t.retain(|(k, _)| k != "layers.1.attn.v.bias");
@@ -183,10 +163,7 @@ fn byte_encoder_trains_jointly_backward_reaches_embeddings() {
     let mut rng = Rng::new(1);
     let target = Tensor::randn(&[2, 1, 16], 1.0, &mut rng);
     let cpu = Cpu::new(1);
-    let mut opt = AdamW::new(AdamWConfig {
-        weight_decay: 0.0,
-        ..AdamWConfig::default()
-    });
+    let mut opt = AdamW::new(AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() });
     let mut losses = vec![];
     for step in 0..30 {
         let mut g = Graph::new(&cpu);
@@ -202,9 +179,7 @@ fn byte_encoder_trains_jointly_backward_reaches_embeddings() {
             let grad = enc.store().grad(id).expect("grad");
             // BOS row got a gradient, an unused byte's row did not
             assert!(grad[BOS * 16..(BOS + 1) * 16].iter().any(|v| *v != 0.0));
-            assert!(grad[usize::from(b'Q') * 16..(usize::from(b'Q') + 1) * 16]
-                .iter()
-                .all(|v| *v == 0.0));
+            assert!(grad[usize::from(b'Q') * 16..(usize::from(b'Q') + 1) * 16].iter().all(|v| *v == 0.0));
         }
         opt.step(enc.store_mut(), 1e-2).expect("step");
     }
@@ -216,15 +191,11 @@ fn precomputed_table_round_trip_and_lookup() {
     let a = Array::new(vec![3, 4], (0..12).map(|v| v as f32 * 0.5).collect()).expect("a");
     let b = Array::new(vec![5, 4], (0..20).map(|v| -(v as f32)).collect()).expect("b");
     let path = tmp("umt5.safetensors");
-    PrecomputedText::write(&path, &[("pick up the cup", &a), ("open the drawer", &b)])
-        .expect("write");
+    PrecomputedText::write(&path, &[("pick up the cup", &a), ("open the drawer", &b)]).expect("write");
     let table = PrecomputedText::load(&path).expect("load");
     assert_eq!(table.width(), 4);
     assert_eq!(table.len(), 2);
-    assert_eq!(
-        table.instructions().collect::<Vec<_>>(),
-        vec!["open the drawer", "pick up the cup"]
-    );
+    assert_eq!(table.instructions().collect::<Vec<_>>(), vec!["open the drawer", "pick up the cup"]);
     assert_eq!(table.encode("pick up the cup").expect("a"), a);
     assert_eq!(table.encode("open the drawer").expect("b"), b);
     let err = table.encode("close the drawer").expect_err("unknown");
@@ -259,8 +230,7 @@ fn precomputed_table_reads_bf16_and_rejects_bad_files() {
     }
     // not [L, E]
     let p = tmp("rank3.safetensors");
-    save_safetensors(&p, &[("x".into(), Tensor::zeros(&[1, 2, 3]))], DType::F32, None)
-        .expect("write");
+    save_safetensors(&p, &[("x".into(), Tensor::zeros(&[1, 2, 3]))], DType::F32, None).expect("write");
     assert!(matches!(
         PrecomputedText::load(&p),
         Err(ModelError::Shape { input, .. }) if input == "x"
@@ -273,10 +243,7 @@ fn precomputed_table_reads_bf16_and_rejects_bad_files() {
     let p = tmp("nan.safetensors");
     let t = Tensor::from_vec(vec![f32::NAN, 0.0], &[1, 2]).expect("t");
     save_safetensors(&p, &[("bad".into(), t)], DType::F32, None).expect("write");
-    assert!(matches!(
-        PrecomputedText::load(&p),
-        Err(ModelError::NonFinite { .. })
-    ));
+    assert!(matches!(PrecomputedText::load(&p), Err(ModelError::NonFinite { .. })));
     // writer checks
     let e = Array::zeros(&[2, 2]);
     assert!(PrecomputedText::write(tmp("w.safetensors"), &[]).is_err());

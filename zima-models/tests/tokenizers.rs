@@ -161,10 +161,7 @@ fn check_view_mask(tok: &dyn Tokenizer, shape: &[usize]) {
     let mut other = video.clone();
     fill_view(&mut other, 1, 0.37);
     // the plain encoding does see the padded view (so the masked check can fail)
-    assert_ne!(
-        bits(&tok.encode(&video).expect("encode")),
-        bits(&tok.encode(&other).expect("encode"))
-    );
+    assert_ne!(bits(&tok.encode(&video).expect("encode")), bits(&tok.encode(&other).expect("encode")));
     let a = tok.encode_views(&video, mask).expect("encode_views");
     let b = tok.encode_views(&other, mask).expect("encode_views");
     assert_eq!(bits(&a), bits(&b), "a padded view's pixels changed a latent");
@@ -194,9 +191,7 @@ fn patch_encode_views_ignores_and_zeroes_padded_views() {
     let tok = PatchTokenizer::new([4, 8, 8]).expect("tokenizer");
     check_view_mask(&tok, &[5, 3, 48, 16]);
     // h = 4 does not split into 3 rows
-    let err = tok
-        .encode_views(&Array::zeros(&[1, 3, 32, 8]), ViewMask::ALL)
-        .expect_err("h % 3");
+    let err = tok.encode_views(&Array::zeros(&[1, 3, 32, 8]), ViewMask::ALL).expect_err("h % 3");
     assert!(matches!(err, ModelError::Shape { .. }), "{err}");
 }
 
@@ -223,11 +218,7 @@ fn vae_shapes_and_finite_round_trip() {
     assert_eq!(z1.shape(), &[4, 1, 3, 1]);
     assert_eq!(vae.decode(&z1).expect("decode").shape(), &[1, 3, 24, 8]);
     // spatial stride 16 and 16 latent channels
-    let cfg = VaeConfig {
-        spatial_stride: 16,
-        latent_channels: 16,
-        ..VaeConfig::tiny()
-    };
+    let cfg = VaeConfig { spatial_stride: 16, latent_channels: 16, ..VaeConfig::tiny() };
     let vae16 = CausalVae::new(cfg, 1).expect("vae16");
     let z = vae16.encode(&random_video(&[5, 3, 48, 32], 4)).expect("encode");
     assert_eq!(z.shape(), &[16, 2, 3, 2]);
@@ -245,18 +236,9 @@ fn vae_rejects_bad_inputs_and_configs() {
     v.data_mut()[0] = f32::INFINITY;
     assert!(matches!(vae.encode(&v), Err(ModelError::NonFinite { .. })));
     for cfg in [
-        VaeConfig {
-            spatial_stride: 12,
-            ..VaeConfig::tiny()
-        },
-        VaeConfig {
-            latent_channels: 0,
-            ..VaeConfig::tiny()
-        },
-        VaeConfig {
-            temporal_kernel: 0,
-            ..VaeConfig::tiny()
-        },
+        VaeConfig { spatial_stride: 12, ..VaeConfig::tiny() },
+        VaeConfig { latent_channels: 0, ..VaeConfig::tiny() },
+        VaeConfig { temporal_kernel: 0, ..VaeConfig::tiny() },
     ] {
         let err = CausalVae::new(cfg, 0).expect_err("bad config");
         assert!(matches!(err, ModelError::Invalid { .. }), "{err}");
@@ -331,10 +313,7 @@ fn vae_save_load_gives_identical_outputs() {
     let video = random_video(&[5, 3, 24, 16], 7);
     let z = vae.encode(&video).expect("encode");
     assert_eq!(bits(&z), bits(&loaded.encode(&video).expect("encode")));
-    assert_eq!(
-        bits(&vae.decode(&z).expect("decode")),
-        bits(&loaded.decode(&z).expect("decode"))
-    );
+    assert_eq!(bits(&vae.decode(&z).expect("decode")), bits(&loaded.decode(&z).expect("decode")));
     // load_weights into a differently seeded VAE of the same config
     let mut other = CausalVae::new(VaeConfig::tiny(), 99).expect("other");
     assert_ne!(bits(&other.encode(&video).expect("encode")), bits(&z));
@@ -353,26 +332,18 @@ fn vae_load_is_strict_and_names_the_key() {
     vae.save(&path).expect("save");
     let base = load_safetensors(&path).expect("read");
     let write = |name: &str, edit: Edit<'_>| -> PathBuf {
-        let mut tensors: Vec<(String, Tensor)> = base
-            .tensors
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let mut tensors: Vec<(String, Tensor)> = base.tensors.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         edit(&mut tensors);
         let p = tmp(name);
         save_safetensors(&p, &tensors, DType::F32, Some(base.metadata.clone())).expect("write");
         p
     };
-    let missing = write("missing.safetensors", &|t| {
-        t.retain(|(k, _)| k != "decoder.mix.0.weight")
-    });
+    let missing = write("missing.safetensors", &|t| t.retain(|(k, _)| k != "decoder.mix.0.weight"));
     let err = CausalVae::load(&missing).expect_err("missing");
     assert!(err.to_string().contains("decoder.mix.0.weight"), "{err}");
     assert!(err.to_string().contains("missing"), "{err}");
 
-    let extra = write("extra.safetensors", &|t| {
-        t.push(("encoder.surplus".into(), Tensor::zeros(&[2])))
-    });
+    let extra = write("extra.safetensors", &|t| t.push(("encoder.surplus".into(), Tensor::zeros(&[2]))));
     let err = CausalVae::load(&extra).expect_err("extra");
     assert!(err.to_string().contains("encoder.surplus"), "{err}");
 
@@ -388,11 +359,7 @@ fn vae_load_is_strict_and_names_the_key() {
     assert!(matches!(err, ModelError::Invalid { .. }), "{err}");
 
     // metadata: no config, or another format
-    let tensors: Vec<(String, Tensor)> = base
-        .tensors
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let tensors: Vec<(String, Tensor)> = base.tensors.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     let p = tmp("nometa.safetensors");
     save_safetensors(&p, &tensors, DType::F32, None).expect("write");
     let err = CausalVae::load(&p).expect_err("no metadata");
@@ -421,11 +388,7 @@ fn vae_trains_loss_decreases_over_30_adamw_steps() {
         }
     }
     let clip = Tensor::from_vec(data, &[1, t, 3, h, w]).expect("clip");
-    let mut opt = AdamW::new(AdamWConfig {
-        lr: 3e-3,
-        weight_decay: 0.0,
-        ..AdamWConfig::default()
-    });
+    let mut opt = AdamW::new(AdamWConfig { lr: 3e-3, weight_decay: 0.0, ..AdamWConfig::default() });
     let mut losses = vec![];
     for _ in 0..30 {
         let cpu = vae.cpu().clone();

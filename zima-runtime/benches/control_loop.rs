@@ -34,7 +34,15 @@ fn main() {
     let slow: Arc<dyn SlowBranch> = policy.clone();
     let fast: Arc<dyn FastBranch> = policy.clone();
     // baseline: the Fast loop alone
-    let alone = run_episode(emb, None, fast.clone(), &task, 0, &EpisodeSettings { wall_limit_s: seconds / 3.0, ..settings.clone() }).unwrap();
+    let alone = run_episode(
+        emb,
+        None,
+        fast.clone(),
+        &task,
+        0,
+        &EpisodeSettings { wall_limit_s: seconds / 3.0, ..settings.clone() },
+    )
+    .unwrap();
     settings.max_steps = Some(usize::MAX);
     let r = run_episode(emb, Some(slow), fast, &task, 0, &settings).unwrap();
     // Where a Fast chunk's time goes (no Slow competing): observation encoding vs model + decoding.

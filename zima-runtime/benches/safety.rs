@@ -55,7 +55,14 @@ fn main() {
     let (as50, as99, n_as) = run(true, true, &chunks);
     let (sep50, sep99, n_sep) = run(true, false, &chunks);
     let (cpl50, cpl99, n_cpl) = run(false, false, &chunks);
-    println!("24x7 chunk projection over {} chunks ({} / {} / {} needed a QP), {:.1} s", chunks.len(), n_as, n_sep, n_cpl, t.elapsed().as_secs_f64());
+    println!(
+        "24x7 chunk projection over {} chunks ({} / {} / {} needed a QP), {:.1} s",
+        chunks.len(),
+        n_as,
+        n_sep,
+        n_cpl,
+        t.elapsed().as_secs_f64()
+    );
     println!("  per-joint dual active set (default): p50 {as50:.3} ms, p99 {as99:.3} ms");
     println!("  per-joint clarabel QPs:              p50 {sep50:.3} ms, p99 {sep99:.3} ms");
     println!("  coupled clarabel QP (baseline):      p50 {cpl50:.3} ms, p99 {cpl99:.3} ms");

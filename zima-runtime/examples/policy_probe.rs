@@ -18,10 +18,16 @@ use anyhow::{bail, Context};
 use zima_runtime::policy::{PipelinePolicy, PolicyInput};
 use zima_sim_tabletop::{tasks, Expert, SimConfig, SimObservation, TabletopSim};
 
-const USAGE: &str = "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks> | follow [first seed, default 1000]]";
+const USAGE: &str =
+    "usage: policy_probe <policy.toml> <task> [seeds] [closed <ticks> | follow [first seed, default 1000]]";
 
 fn input(obs: &SimObservation) -> PolicyInput<'_> {
-    PolicyInput { images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(), state: &obs.state, prompt: &obs.instruction, stamp: obs.stamp }
+    PolicyInput {
+        images: obs.views.iter().map(|v| (v.role, v.image.clone())).collect(),
+        state: &obs.state,
+        prompt: &obs.instruction,
+        stamp: obs.stamp,
+    }
 }
 
 fn arg<T: std::str::FromStr>(args: &[String], i: usize, name: &str, default: T) -> anyhow::Result<T> {
@@ -49,7 +55,12 @@ fn main() -> anyhow::Result<()> {
         for seed in first..first + seeds {
             let mut sim = TabletopSim::new(SimConfig::default())?;
             sim.reset(&task, seed);
-            let goal = sim.world().targets.first().map(|t| t.xy).context("follow mode needs a task with a target disc (reach, push, place on target)")?;
+            let goal = sim
+                .world()
+                .targets
+                .first()
+                .map(|t| t.xy)
+                .context("follow mode needs a task with a target disc (reach, push, place on target)")?;
             let obs = sim.observe()?;
             let chunk = policy.act(&input(&obs))?;
             let last = chunk.chunks(d).last().context("empty chunk")?;
@@ -93,7 +104,12 @@ fn main() -> anyhow::Result<()> {
         for seed in 0..seeds {
             let mut sim = TabletopSim::new(SimConfig::default())?;
             sim.reset(&task, seed);
-            let goal = sim.world().targets.first().map(|t| t.xy).context("closed mode needs a task with a target disc (reach, push, place on target)")?;
+            let goal = sim
+                .world()
+                .targets
+                .first()
+                .map(|t| t.xy)
+                .context("closed mode needs a task with a target disc (reach, push, place on target)")?;
             let mut best = f64::MAX;
             let mut ok = false;
             let mut trace = vec![];
@@ -102,7 +118,8 @@ fn main() -> anyhow::Result<()> {
                 let obs = sim.observe()?;
                 let chunk = policy.act(&input(&obs))?;
                 let h = chunk.len() / d;
-                let ticks = zima_runtime::policy::spread_over_ticks(&chunk, d, &zima_runtime::policy::action_ticks(h, 2));
+                let ticks =
+                    zima_runtime::policy::spread_over_ticks(&chunk, d, &zima_runtime::policy::action_ticks(h, 2));
                 let ticks = if std::env::var("PROBE_QP").is_ok() {
                     let mut safety = zima_runtime::closed_loop::projector_for(emb)?;
                     let qd: Vec<f64> = obs.state.iter().zip(&prev_state).map(|(a, b)| (a - b) / safety.dt()).collect();
@@ -133,7 +150,13 @@ fn main() -> anyhow::Result<()> {
                 let p = sim.tcp().translation.vector;
                 trace.push(format!("[{:.2} {:.2} {:.2}]", p.x, p.y, p.z));
             }
-            println!("seed {seed}: success {ok}, goal ({:.3},{:.3}), closest xy {:.3}; trace {}", goal.x, goal.y, best, trace.join(" "));
+            println!(
+                "seed {seed}: success {ok}, goal ({:.3},{:.3}), closest xy {:.3}; trace {}",
+                goal.x,
+                goal.y,
+                best,
+                trace.join(" ")
+            );
         }
         return Ok(());
     }
@@ -151,14 +174,28 @@ fn main() -> anyhow::Result<()> {
             ex.step(&a)?;
             ex_tcp.push(ex.tcp().translation.vector);
         }
-        let t: Vec<String> = sim.world().targets.iter().map(|t| format!("{:?}({:.3},{:.3})", t.colour, t.xy.x, t.xy.y)).collect();
+        let t: Vec<String> =
+            sim.world().targets.iter().map(|t| format!("{:?}({:.3},{:.3})", t.colour, t.xy.x, t.xy.y)).collect();
         let start = tcp(&obs.state)?;
-        println!("seed {seed}: '{}' targets {t:?} start tcp [{:.3} {:.3} {:.3}]", obs.instruction, start.x, start.y, start.z);
+        println!(
+            "seed {seed}: '{}' targets {t:?} start tcp [{:.3} {:.3} {:.3}]",
+            obs.instruction, start.x, start.y, start.z
+        );
         for (k, step) in chunk.chunks(d).enumerate() {
             let p = tcp(step)?;
             let e = ex_tcp[(2 * k + 1).min(ex_tcp.len() - 1)];
             let grip = step.last().copied().unwrap_or(f64::NAN);
-            println!("  k{k}: policy tcp [{:.3} {:.3} {:.3}] grip {grip:.2} | expert tick {} [{:.3} {:.3} {:.3}]  dq0 {:.3}", p.x, p.y, p.z, 2 * (k + 1), e.x, e.y, e.z, step[0] - obs.state[0]);
+            println!(
+                "  k{k}: policy tcp [{:.3} {:.3} {:.3}] grip {grip:.2} | expert tick {} [{:.3} {:.3} {:.3}]  dq0 {:.3}",
+                p.x,
+                p.y,
+                p.z,
+                2 * (k + 1),
+                e.x,
+                e.y,
+                e.z,
+                step[0] - obs.state[0]
+            );
         }
         let e = ex_tcp[ex_tcp.len() - 1];
         println!("  expert end tick 40 [{:.3} {:.3} {:.3}]", e.x, e.y, e.z);

@@ -89,7 +89,10 @@ pub struct EpisodeResult {
 /// The safety projector every run of `embodiment` uses: its limits and workspace boxes over
 /// its control period.
 pub fn projector_for(embodiment: &dyn Embodiment) -> Result<SafetyProjector, crate::safety::SafetyError> {
-    SafetyProjector::for_embodiment(embodiment, &SafetyConfig { dt: 1.0 / embodiment.control_rate_hz(), ..Default::default() })
+    SafetyProjector::for_embodiment(
+        embodiment,
+        &SafetyConfig { dt: 1.0 / embodiment.control_rate_hz(), ..Default::default() },
+    )
 }
 
 /// Runs `task` (scene `seed`) with `slow`/`fast` through the executor.
@@ -127,8 +130,7 @@ pub fn run_episode(
         // Each scene draws its own model noise; the seeds are recorded for `zima replay`.
         ExecutorConfig { seed: settings.executor.seed.wrapping_add(seed), ..settings.executor.clone() },
         sink,
-    )
-    .map_err(|e| anyhow::anyhow!(e))?;
+    )?;
     let t0 = Instant::now();
     let mut success = false;
     while t0.elapsed().as_secs_f64() < settings.wall_limit_s {
@@ -142,7 +144,7 @@ pub fn run_episode(
             break;
         }
     }
-    let (_robot, report) = exec.stop().map_err(|e| anyhow::anyhow!(e))?;
+    let (_robot, report) = exec.stop()?;
     if let Some(r) = recorder {
         r.finish()?;
     }
@@ -161,11 +163,7 @@ pub fn run_episode(
         guidance_hz: report.guidance_hz(),
         held_ticks: report.deadline_misses(),
         startup_held_ticks: report.startup_holds(),
-        fallbacks: report
-            .chunks
-            .iter()
-            .filter(|c| matches!(c.outcome, Outcome::Fallback { .. }))
-            .count(),
+        fallbacks: report.chunks.iter().filter(|c| matches!(c.outcome, Outcome::Fallback { .. })).count(),
         qp_p99_ms: percentile(&mut qp, 0.99),
         errors: report.chunks.iter().filter(|c| c.error.is_some()).count() + report.slow_errors.len(),
     })
@@ -226,7 +224,7 @@ impl FastBranch for RandomPolicy {
         _guidance: Option<&zima_core::model::Guidance>,
         prefix: &[Vec<f64>],
         seed: u64,
-    ) -> Result<zima_core::embodiment::NativeChunk, String> {
+    ) -> Result<zima_core::embodiment::NativeChunk, crate::error::RuntimeError> {
         let dim = self.limits.len();
         let mut rng = NormalStream(self.seed ^ seed);
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
@@ -346,12 +344,16 @@ pub fn evaluate(
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<anyhow::Result<EpisodeResult>>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let results: Mutex<Vec<Option<anyhow::Result<EpisodeResult>>>> =
+        Mutex::new((0..jobs.len()).map(|_| None).collect());
     let on_episode = Mutex::new(on_episode);
     let worker = || loop {
         let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let Some(&(task, e)) = jobs.get(i) else { break };
-        let s = EpisodeSettings { record: settings.record.as_deref().and_then(|r| episode_record(r, task, e)), ..settings.clone() };
+        let s = EpisodeSettings {
+            record: settings.record.as_deref().and_then(|r| episode_record(r, task, e)),
+            ..settings.clone()
+        };
         let r = run_episode(embodiment, slow.clone(), fast.clone(), task, seed + e as u64, &s);
         if let (Ok(r), Ok(mut f)) = (&r, on_episode.lock()) {
             (*f)(r);

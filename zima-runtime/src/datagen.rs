@@ -31,18 +31,34 @@ pub struct DatagenReport {
 pub const POST_SUCCESS_STEPS: usize = 16;
 
 /// Records `seeds` expert episodes of every task in `tasks` under `out`.
-pub fn generate(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig) -> anyhow::Result<DatagenReport> {
+pub fn generate(
+    tasks: &[TaskSpec],
+    seeds: std::ops::Range<u64>,
+    out: &Path,
+    config: SimConfig,
+) -> anyhow::Result<DatagenReport> {
     record(tasks, seeds, out, config, true)
 }
 
 /// A video-only set for stage I: the same scripted motions recorded as camera frames and the
 /// instruction only (no joint states, no actions — like egocentric human video), one MCAP file
 /// per task named `video__<task>.mcap`.
-pub fn generate_video_only(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig) -> anyhow::Result<DatagenReport> {
+pub fn generate_video_only(
+    tasks: &[TaskSpec],
+    seeds: std::ops::Range<u64>,
+    out: &Path,
+    config: SimConfig,
+) -> anyhow::Result<DatagenReport> {
     record(tasks, seeds, out, config, false)
 }
 
-fn record(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: SimConfig, robot: bool) -> anyhow::Result<DatagenReport> {
+fn record(
+    tasks: &[TaskSpec],
+    seeds: std::ops::Range<u64>,
+    out: &Path,
+    config: SimConfig,
+    robot: bool,
+) -> anyhow::Result<DatagenReport> {
     std::fs::create_dir_all(out)?;
     let mut sim = TabletopSim::new(config)?;
     let mut report = DatagenReport { files: vec![], episodes: 0, successes: 0, steps: 0 };
@@ -64,7 +80,17 @@ fn record(tasks: &[TaskSpec], seeds: std::ops::Range<u64>, out: &Path, config: S
                 let obs = sim.observe()?;
                 let stamp = Header { stamp: Time::from_nanos(t), frame_id: String::new() };
                 if robot {
-                    w.write("/joint_states", t, &JointState { header: stamp, name: names.clone(), position: obs.state.clone(), velocity: vec![], effort: vec![] })?;
+                    w.write(
+                        "/joint_states",
+                        t,
+                        &JointState {
+                            header: stamp,
+                            name: names.clone(),
+                            position: obs.state.clone(),
+                            velocity: vec![],
+                            effort: vec![],
+                        },
+                    )?;
                 }
                 for v in &obs.views {
                     w.write_rgb_image(&format!("/{}/image_raw", v.name), t, &v.name, &v.image)?;

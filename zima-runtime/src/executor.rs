@@ -1,4 +1,4 @@
-//! The asynchronous Slow/Fast executor with inference-time real-time chunking (SPEC §8).
+//! The asynchronous Slow/Fast executor with inference-time real-time chunking (docs/design.md §8).
 //!
 //! Three threads share the newest observation, the newest guidance and an action queue indexed
 //! by control tick:
@@ -39,6 +39,8 @@ use zima_core::embodiment::NativeChunk;
 use zima_core::model::Guidance;
 use zima_core::observation::{CameraView, Timestamp};
 
+pub use crate::error::RuntimeError;
+
 /// What the robot reports at a control tick.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RobotObservation {
@@ -57,16 +59,16 @@ pub struct RobotObservation {
 /// Robot I/O as the executor drives it.
 pub trait Robot: Send {
     /// Reads the current observation (the executor sets `stamp`).
-    fn observe(&mut self) -> Result<RobotObservation, String>;
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError>;
     /// Sends one command (native action dims).
-    fn command(&mut self, command: &[f64]) -> Result<(), String>;
+    fn command(&mut self, command: &[f64]) -> Result<(), RuntimeError>;
 }
 
 /// The Slow branch as the executor calls it.
 pub trait SlowBranch: Send + Sync {
     /// Observation → guidance, drawing its noise from `seed` (the executor derives it from
     /// [`ExecutorConfig::seed`] and the rollout's sequence number; see [`slow_seed`]).
-    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, String>;
+    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, RuntimeError>;
 }
 
 /// The Fast branch as the executor calls it.
@@ -85,11 +87,11 @@ pub trait FastBranch: Send + Sync {
         guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
         seed: u64,
-    ) -> Result<NativeChunk, String>;
+    ) -> Result<NativeChunk, RuntimeError>;
     /// Precompute what [`FastBranch::chunk`] derives from `guidance` alone. The executor calls
     /// it on the Slow thread before publishing each guidance, so the first chunk with a new
     /// guidance costs no more than the others. Default: nothing.
-    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), String> {
+    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), RuntimeError> {
         let _ = guidance;
         Ok(())
     }
@@ -308,7 +310,7 @@ impl<R: Robot + 'static> Executor<R> {
         fast: Arc<dyn FastBranch>,
         safety: SafetyProjector,
         config: ExecutorConfig,
-    ) -> Result<Executor<R>, String> {
+    ) -> Result<Executor<R>, RuntimeError> {
         Executor::start_recording(robot, slow, fast, safety, config, RecordSink::none())
     }
 
@@ -318,20 +320,20 @@ impl<R: Robot + 'static> Executor<R> {
         mut robot: R,
         slow: Option<Arc<dyn SlowBranch>>,
         fast: Arc<dyn FastBranch>,
-        mut safety: SafetyProjector,
+        safety: SafetyProjector,
         config: ExecutorConfig,
         record: RecordSink,
-    ) -> Result<Executor<R>, String> {
+    ) -> Result<Executor<R>, RuntimeError> {
         if !(config.control_hz.is_finite() && config.control_hz > 0.0) {
-            return Err(format!("control_hz must be positive, got {}", config.control_hz));
+            return Err(RuntimeError::Settings(format!("control_hz must be positive, got {}", config.control_hz)));
         }
         let first = robot.observe()?;
         if first.state.len() != safety.dims() || first.state.iter().any(|v| !v.is_finite()) {
-            return Err(format!(
+            return Err(RuntimeError::Settings(format!(
                 "initial robot state must be {} finite values, got {:?}",
                 safety.dims(),
                 first.state
-            ));
+            )));
         }
         let shared = Arc::new(Shared {
             stop: AtomicBool::new(false),
@@ -367,40 +369,7 @@ impl<R: Robot + 'static> Executor<R> {
             let period = Duration::from_secs_f64(1.0 / config.slow_hz.max(1e-3));
             let base_seed = config.seed;
             let fast_for_slow = fast.clone();
-            workers.push(std::thread::spawn(move || {
-                let mut seq = 0u64;
-                while !sh.stop.load(Ordering::Relaxed) {
-                    let t0 = Instant::now();
-                    let Some(obs) = sh.latest_obs() else {
-                        std::thread::sleep(Duration::from_millis(1));
-                        continue;
-                    };
-                    let seed = slow_seed(base_seed, seq + 1);
-                    match slow.rollout(&obs, seed) {
-                        Ok(mut g) => {
-                            seq += 1;
-                            g.sequence = seq;
-                            g.observed_at = obs.stamp;
-                            if let Err(e) = fast_for_slow.prepare_guidance(&g) {
-                                sh.record(|r| r.slow_errors.push(format!("preparing the guidance for Fast: {e}")));
-                            }
-                            if let Ok(mut slot) = sh.guidance.lock() {
-                                *slot = Some((Arc::new(g), seq));
-                            }
-                            let ms = t0.elapsed().as_secs_f64() * 1e3;
-                            sh.record(|r| r.slow_latency_ms.push(ms));
-                            rec.send(RecordEvent::Timing {
-                                t_ns: sh.now().0,
-                                json: serde_json::json!({"slow_rollout": {"sequence": seq, "latency_ms": ms, "seed": seed, "obs_t_ns": obs.stamp.0}}).to_string(),
-                            });
-                        }
-                        Err(e) => sh.record(|r| r.slow_errors.push(e)),
-                    }
-                    if let Some(rest) = period.checked_sub(t0.elapsed()) {
-                        sleep_unless_stopped(&sh.stop, rest);
-                    }
-                }
-            }));
+            workers.push(std::thread::spawn(move || slow_loop(sh, rec, slow, fast_for_slow, period, base_seed)));
         }
 
         {
@@ -411,208 +380,299 @@ impl<R: Robot + 'static> Executor<R> {
             let replan = config.replan_ticks.clamp(1, fast.horizon().saturating_sub(d).max(1)) as u64;
             let base_seed = config.seed;
             workers.push(std::thread::spawn(move || {
-                let mut last_tick = u64::MAX;
-                while !sh.stop.load(Ordering::Relaxed) {
-                    let Some((obs, t)) = sh.latest_obs_tick() else {
-                        std::thread::sleep(Duration::from_millis(1));
-                        continue;
-                    };
-                    if last_tick != u64::MAX && t < last_tick.saturating_add(replan) {
-                        std::thread::sleep(Duration::from_micros(200));
-                        continue;
-                    }
-                    if needs_guidance && sh.latest_guidance().is_none() {
-                        std::thread::sleep(Duration::from_millis(1));
-                        continue;
-                    }
-                    // Commit the prefix: the commands of ticks t … t+d−1, sent or queued.
-                    let (start_tick, prefix) = {
-                        let Ok(mut q) = sh.queue.lock() else { return };
-                        let next = q.next_tick;
-                        let mut prefix = Vec::new();
-                        for k in t..t + d as u64 {
-                            let a = if k < next {
-                                q.sent.get(&k).cloned()
-                            } else {
-                                q.actions.get_mut(&k).map(|(a, committed)| {
-                                    *committed = true;
-                                    a.clone()
-                                })
-                            };
-                            match a {
-                                Some(a) => prefix.push(a),
-                                None => break,
-                            }
-                        }
-                        (t, prefix)
-                    };
-                    last_tick = start_tick;
-                    let committed: Vec<(u64, Vec<f64>)> =
-                        prefix.iter().enumerate().map(|(i, a)| (start_tick + i as u64, a.clone())).collect();
-                    sh.record(|r| r.committed.extend(committed));
-                    let guidance = sh.latest_guidance();
-                    let obs_age_ms = sh.age_ms(obs.stamp);
-                    let t0 = Instant::now();
-                    let seed = fast_seed(base_seed, start_tick);
-                    let result = fast.chunk(&obs, guidance.as_ref().map(|(g, _)| g.as_ref()), &prefix, seed);
-                    let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
-                    let g_age = guidance.as_ref().map(|(g, _)| sh.age_ms(g.observed_at));
-                    let g_seq = guidance.as_ref().map(|(_, s)| *s);
-                    let chunk = match result {
-                        Ok(c) if c.dim == safety.dims() && c.horizon() > prefix.len() => c,
-                        Ok(c) => {
-                            let error = Some(format!("chunk of {}×{} does not extend the {}-step prefix", c.horizon(), c.dim, prefix.len()));
-                            sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error }));
-                            continue;
-                        }
-                        Err(e) => {
-                            sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error: Some(e) }));
-                            std::thread::sleep(Duration::from_millis(1));
-                            continue;
-                        }
-                    };
-                    let n = chunk.dim;
-                    let p = prefix.len();
-                    let (suffix, projected) = project_suffix(&mut safety, &chunk, &prefix, &obs);
-                    let projected = match projected {
-                        Ok(pr) => pr,
-                        Err(e) => {
-                            sh.record(|r| r.chunks.push(ChunkRecord { start_tick, latency_ms, projection_ms: 0.0, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written: 0, outcome: Outcome::Unchanged, error: Some(e.to_string()) }));
-                            continue;
-                        }
-                    };
-                    let mut written = 0;
-                    if let Ok(mut q) = sh.queue.lock() {
-                        let next = q.next_tick;
-                        for (i, step) in projected.chunk.values.chunks(n).enumerate() {
-                            let tick = start_tick + (p + i) as u64;
-                            if tick < next {
-                                continue; // already executed
-                            }
-                            match q.actions.get(&tick) {
-                                Some((_, true)) => continue, // committed: never replaced
-                                _ => {
-                                    q.actions.insert(tick, (step.to_vec(), false));
-                                    written += 1;
-                                }
-                            }
-                        }
-                    }
-                    let projection_ms = projected.micros / 1e3;
-                    let record_entry = ChunkRecord { start_tick, latency_ms, projection_ms, obs_age_ms, guidance_age_ms: g_age, guidance_sequence: g_seq, written, outcome: projected.outcome, error: None };
-                    if rec.active() {
-                        rec.send(RecordEvent::Chunk {
-                            t_ns: sh.now().0,
-                            raw: suffix.values.clone(),
-                            projected: projected.chunk.values.clone(),
-                            timing: serde_json::json!({
-                                "fast_chunk": &record_entry,
-                                "seed": seed,
-                                "obs_t_ns": obs.stamp.0,
-                                "prefix": &prefix,
-                            })
-                            .to_string(),
-                        });
-                    }
-                    sh.record(|r| r.chunks.push(record_entry));
-                }
+                fast_loop(FastLoop { sh, rec, fast, safety, d, replan, base_seed, needs_guidance })
             }));
         }
 
         let sh = shared.clone();
         let rec = record;
-        let control = std::thread::spawn(move || {
-            let mut last_safe = first.state.clone();
-            let mut deadline = Instant::now();
-            let mut tick = 0u64;
-            while !sh.stop.load(Ordering::Relaxed) {
-                let now = Instant::now();
-                if now < deadline {
-                    std::thread::sleep(deadline - now);
-                }
-                let lateness_ms = Instant::now().saturating_duration_since(deadline).as_secs_f64() * 1e3;
-                let observed = match robot.observe() {
-                    Ok(mut o) => {
-                        o.stamp = sh.now();
-                        if rec.active() {
-                            rec.send(RecordEvent::Observation {
-                                t_ns: o.stamp.0,
-                                state: o.state.clone(),
-                                velocity: o.velocity.clone(),
-                                views: Arc::new(o.views.clone()),
-                                instruction: o.instruction.clone(),
-                            });
-                        }
-                        Some(o)
-                    }
-                    Err(e) => {
-                        sh.record(|r| r.io_errors.push(e));
-                        None
-                    }
-                };
-                let mut queue = sh.queue.lock().ok();
-                let action = queue.as_mut().and_then(|q| {
-                    q.next_tick = tick + 1;
-                    let a = q.actions.remove(&tick).map(|(a, _)| a);
-                    // Drop anything older (cannot be executed any more).
-                    let stale: Vec<u64> = q.actions.range(..tick).map(|(k, _)| *k).collect();
-                    for k in stale {
-                        q.actions.remove(&k);
-                    }
-                    a
-                });
-                let (command, held) = match action {
-                    Some(a) if a.len() == last_safe.len() && a.iter().all(|v| v.is_finite()) => (a, false),
-                    _ => (last_safe.clone(), true),
-                };
-                if let Some(q) = queue.as_mut() {
-                    q.sent.insert(tick, command.clone());
-                    if tick >= SENT_KEPT {
-                        q.sent.remove(&(tick - SENT_KEPT));
-                    }
-                }
-                drop(queue);
-                // Published once this tick's command is decided, so a prefix starting at this
-                // tick always finds it.
-                if let (Some(o), Ok(mut slot)) = (observed, sh.obs.lock()) {
-                    *slot = Some((Arc::new(o), tick));
-                }
-                if let Err(e) = robot.command(&command) {
-                    sh.record(|r| r.io_errors.push(e));
-                }
-                rec.send(RecordEvent::Command { t_ns: sh.now().0, command: command.clone() });
-                last_safe = command.clone();
-                let g_age = sh.latest_guidance().map(|(g, _)| sh.age_ms(g.observed_at));
-                let at_ms = sh.start.elapsed().as_secs_f64() * 1e3;
-                sh.record(|r| r.ticks.push(TickRecord { tick, command, held, lateness_ms, guidance_age_ms: g_age, at_ms }));
-                tick += 1;
-                deadline += dt;
-                // After a long stall, do not try to catch up with a burst of ticks.
-                if Instant::now() > deadline + dt * 4 {
-                    deadline = Instant::now();
-                }
-            }
-            robot
-        });
+        let control = std::thread::spawn(move || control_loop(sh, rec, robot, first.state, dt));
         Ok(Executor { shared, control: Some(control), workers })
     }
 
     /// Stops every thread and returns the robot and the report.
-    pub fn stop(mut self) -> Result<(R, ExecutorReport), String> {
+    pub fn stop(mut self) -> Result<(R, ExecutorReport), RuntimeError> {
         self.shared.stop.store(true, Ordering::Relaxed);
+        let failed = |what: &str| RuntimeError::Executor(what.into());
         let robot = self
             .control
             .take()
-            .ok_or("control thread already joined")?
+            .ok_or_else(|| failed("control thread already joined"))?
             .join()
-            .map_err(|_| "control thread panicked".to_string())?;
+            .map_err(|_| failed("control thread panicked"))?;
         for w in self.workers.drain(..) {
-            w.join().map_err(|_| "worker thread panicked".to_string())?;
+            w.join().map_err(|_| failed("worker thread panicked"))?;
         }
-        let mut report = self.shared.report.lock().map_err(|_| "report lock poisoned")?.clone();
+        let mut report = self.shared.report.lock().map_err(|_| failed("report lock poisoned"))?.clone();
         report.seconds = self.shared.start.elapsed().as_secs_f64();
         Ok((robot, report))
     }
+}
+
+/// The Slow thread: a rollout from the newest observation every `period` (at most), its
+/// guidance prepared by the Fast branch and published as the newest one.
+fn slow_loop(
+    sh: Arc<Shared>,
+    rec: RecordSink,
+    slow: Arc<dyn SlowBranch>,
+    fast_for_slow: Arc<dyn FastBranch>,
+    period: Duration,
+    base_seed: u64,
+) {
+    let mut seq = 0u64;
+    while !sh.stop.load(Ordering::Relaxed) {
+        let t0 = Instant::now();
+        let Some(obs) = sh.latest_obs() else {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        };
+        let seed = slow_seed(base_seed, seq + 1);
+        match slow.rollout(&obs, seed) {
+            Ok(mut g) => {
+                seq += 1;
+                g.sequence = seq;
+                g.observed_at = obs.stamp;
+                if let Err(e) = fast_for_slow.prepare_guidance(&g) {
+                    sh.record(|r| r.slow_errors.push(format!("preparing the guidance for Fast: {e}")));
+                }
+                if let Ok(mut slot) = sh.guidance.lock() {
+                    *slot = Some((Arc::new(g), seq));
+                }
+                let ms = t0.elapsed().as_secs_f64() * 1e3;
+                sh.record(|r| r.slow_latency_ms.push(ms));
+                rec.send(RecordEvent::Timing {
+                    t_ns: sh.now().0,
+                    json: serde_json::json!({"slow_rollout": {"sequence": seq, "latency_ms": ms, "seed": seed, "obs_t_ns": obs.stamp.0}}).to_string(),
+                });
+            }
+            Err(e) => sh.record(|r| r.slow_errors.push(e.to_string())),
+        }
+        if let Some(rest) = period.checked_sub(t0.elapsed()) {
+            sleep_unless_stopped(&sh.stop, rest);
+        }
+    }
+}
+
+/// What the Fast thread owns.
+struct FastLoop {
+    sh: Arc<Shared>,
+    rec: RecordSink,
+    fast: Arc<dyn FastBranch>,
+    safety: SafetyProjector,
+    /// Committed prefix length.
+    d: usize,
+    /// Ticks between the observations of consecutive chunks.
+    replan: u64,
+    base_seed: u64,
+    /// Wait for the first guidance before the first chunk.
+    needs_guidance: bool,
+}
+
+/// The Fast thread: commits the prefix, makes a chunk from the newest observation and guidance,
+/// projects it and writes its not-yet-executed, uncommitted steps into the queue.
+fn fast_loop(state: FastLoop) {
+    let FastLoop { sh, rec, fast, mut safety, d, replan, base_seed, needs_guidance } = state;
+    let mut last_tick = u64::MAX;
+    while !sh.stop.load(Ordering::Relaxed) {
+        let Some((obs, t)) = sh.latest_obs_tick() else {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        };
+        if last_tick != u64::MAX && t < last_tick.saturating_add(replan) {
+            std::thread::sleep(Duration::from_micros(200));
+            continue;
+        }
+        if needs_guidance && sh.latest_guidance().is_none() {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
+        let Some(prefix) = commit_prefix(&sh, t, d) else { return };
+        let start_tick = t;
+        last_tick = start_tick;
+        let committed: Vec<(u64, Vec<f64>)> =
+            prefix.iter().enumerate().map(|(i, a)| (start_tick + i as u64, a.clone())).collect();
+        sh.record(|r| r.committed.extend(committed));
+        let guidance = sh.latest_guidance();
+        let obs_age_ms = sh.age_ms(obs.stamp);
+        let t0 = Instant::now();
+        let seed = fast_seed(base_seed, start_tick);
+        let result = fast.chunk(&obs, guidance.as_ref().map(|(g, _)| g.as_ref()), &prefix, seed);
+        let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let g_age = guidance.as_ref().map(|(g, _)| sh.age_ms(g.observed_at));
+        let g_seq = guidance.as_ref().map(|(_, s)| *s);
+        let entry = |projection_ms: f64, written: usize, outcome: Outcome, error: Option<String>| ChunkRecord {
+            start_tick,
+            latency_ms,
+            projection_ms,
+            obs_age_ms,
+            guidance_age_ms: g_age,
+            guidance_sequence: g_seq,
+            written,
+            outcome,
+            error,
+        };
+        // a chunk that cannot be used changes nothing in the queue; its record says why
+        let refused = |error: String| sh.record(|r| r.chunks.push(entry(0.0, 0, Outcome::Unchanged, Some(error))));
+        let chunk = match result {
+            Ok(c) if c.dim == safety.dims() && c.horizon() > prefix.len() => c,
+            Ok(c) => {
+                refused(format!("chunk of {}×{} does not extend the {}-step prefix", c.horizon(), c.dim, prefix.len()));
+                continue;
+            }
+            Err(e) => {
+                refused(e.to_string());
+                std::thread::sleep(Duration::from_millis(1));
+                continue;
+            }
+        };
+        let (suffix, projected) = project_suffix(&mut safety, &chunk, &prefix, &obs);
+        let projected = match projected {
+            Ok(pr) => pr,
+            Err(e) => {
+                refused(e.to_string());
+                continue;
+            }
+        };
+        let written = write_suffix(&sh, start_tick + prefix.len() as u64, chunk.dim, &projected.chunk.values);
+        let record_entry = entry(projected.micros / 1e3, written, projected.outcome, None);
+        if rec.active() {
+            rec.send(RecordEvent::Chunk {
+                t_ns: sh.now().0,
+                raw: suffix.values.clone(),
+                projected: projected.chunk.values.clone(),
+                timing: serde_json::json!({
+                    "fast_chunk": &record_entry,
+                    "seed": seed,
+                    "obs_t_ns": obs.stamp.0,
+                    "prefix": &prefix,
+                })
+                .to_string(),
+            });
+        }
+        sh.record(|r| r.chunks.push(record_entry));
+    }
+}
+
+/// Commits the prefix of a chunk observed at tick `t`: the commands of ticks `t … t+d−1`,
+/// sent (from the record of sent commands) or queued (marked committed, never replaced), up to
+/// the first tick that has none. `None` when the queue's lock is poisoned.
+fn commit_prefix(sh: &Shared, t: u64, d: usize) -> Option<Vec<Vec<f64>>> {
+    let mut q = sh.queue.lock().ok()?;
+    let next = q.next_tick;
+    let mut prefix = Vec::new();
+    for k in t..t + d as u64 {
+        let a = if k < next {
+            q.sent.get(&k).cloned()
+        } else {
+            q.actions.get_mut(&k).map(|(a, committed)| {
+                *committed = true;
+                a.clone()
+            })
+        };
+        match a {
+            Some(a) => prefix.push(a),
+            None => break,
+        }
+    }
+    Some(prefix)
+}
+
+/// Writes the steps of `values` (`n` per tick, the first at tick `first_tick`) into the queue,
+/// except for ticks already executed and committed ones; returns how many it wrote.
+fn write_suffix(sh: &Shared, first_tick: u64, n: usize, values: &[f64]) -> usize {
+    let Ok(mut q) = sh.queue.lock() else { return 0 };
+    let next = q.next_tick;
+    let mut written = 0;
+    for (i, step) in values.chunks(n.max(1)).enumerate() {
+        let tick = first_tick + i as u64;
+        if tick < next {
+            continue; // already executed
+        }
+        match q.actions.get(&tick) {
+            Some((_, true)) => continue, // committed: never replaced
+            _ => {
+                q.actions.insert(tick, (step.to_vec(), false));
+                written += 1;
+            }
+        }
+    }
+    written
+}
+
+/// The control thread: every `dt`, reads the robot, publishes the observation, sends the
+/// queued action of the tick (or holds the last safe command); returns the robot when stopped.
+fn control_loop<R: Robot>(sh: Arc<Shared>, rec: RecordSink, mut robot: R, start_state: Vec<f64>, dt: Duration) -> R {
+    let mut last_safe = start_state;
+    let mut deadline = Instant::now();
+    let mut tick = 0u64;
+    while !sh.stop.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        if now < deadline {
+            std::thread::sleep(deadline - now);
+        }
+        let lateness_ms = Instant::now().saturating_duration_since(deadline).as_secs_f64() * 1e3;
+        let observed = match robot.observe() {
+            Ok(mut o) => {
+                o.stamp = sh.now();
+                if rec.active() {
+                    rec.send(RecordEvent::Observation {
+                        t_ns: o.stamp.0,
+                        state: o.state.clone(),
+                        velocity: o.velocity.clone(),
+                        views: Arc::new(o.views.clone()),
+                        instruction: o.instruction.clone(),
+                    });
+                }
+                Some(o)
+            }
+            Err(e) => {
+                sh.record(|r| r.io_errors.push(e.to_string()));
+                None
+            }
+        };
+        let mut queue = sh.queue.lock().ok();
+        let action = queue.as_mut().and_then(|q| {
+            q.next_tick = tick + 1;
+            let a = q.actions.remove(&tick).map(|(a, _)| a);
+            // Drop anything older (cannot be executed any more).
+            let stale: Vec<u64> = q.actions.range(..tick).map(|(k, _)| *k).collect();
+            for k in stale {
+                q.actions.remove(&k);
+            }
+            a
+        });
+        let (command, held) = match action {
+            Some(a) if a.len() == last_safe.len() && a.iter().all(|v| v.is_finite()) => (a, false),
+            _ => (last_safe.clone(), true),
+        };
+        if let Some(q) = queue.as_mut() {
+            q.sent.insert(tick, command.clone());
+            if tick >= SENT_KEPT {
+                q.sent.remove(&(tick - SENT_KEPT));
+            }
+        }
+        drop(queue);
+        // Published once this tick's command is decided, so a prefix starting at this
+        // tick always finds it.
+        if let (Some(o), Ok(mut slot)) = (observed, sh.obs.lock()) {
+            *slot = Some((Arc::new(o), tick));
+        }
+        if let Err(e) = robot.command(&command) {
+            sh.record(|r| r.io_errors.push(e.to_string()));
+        }
+        rec.send(RecordEvent::Command { t_ns: sh.now().0, command: command.clone() });
+        last_safe = command.clone();
+        let g_age = sh.latest_guidance().map(|(g, _)| sh.age_ms(g.observed_at));
+        let at_ms = sh.start.elapsed().as_secs_f64() * 1e3;
+        sh.record(|r| r.ticks.push(TickRecord { tick, command, held, lateness_ms, guidance_age_ms: g_age, at_ms }));
+        tick += 1;
+        deadline += dt;
+        // After a long stall, do not try to catch up with a burst of ticks.
+        if Instant::now() > deadline + dt * 4 {
+            deadline = Instant::now();
+        }
+    }
+    robot
 }
 
 impl<R: Robot + 'static> Drop for Executor<R> {

@@ -10,18 +10,20 @@
 //! * [`server`] — the openpi-protocol websocket policy server (`zima serve`);
 //! * [`recorder`] — MCAP recording; `ros2` (feature) — the ROS 2 bridge;
 //! * [`sim`] / [`datagen`] — the built-in simulator as a robot, expert data generation;
+//! * [`error`] — [`error::RuntimeError`], what robots, policy branches and the executor return;
 //! * [`closed_loop`] — policy episodes on the simulator through the executor (`zima run`).
 #![warn(missing_docs)]
 
 pub mod cli;
 pub mod closed_loop;
 pub mod datagen;
+pub mod error;
 pub mod executor;
 pub mod policy;
-#[cfg(feature = "ros2")]
-pub mod ros2;
 pub mod qp;
 pub mod recorder;
+#[cfg(feature = "ros2")]
+pub mod ros2;
 pub mod safety;
 pub mod server;
 pub mod sim;

@@ -45,7 +45,7 @@ use zima_core::plugin::{Pipeline, Registry};
 use zima_core::vectors::{ActionChunk, StateVec};
 use zima_train::train::NativeAdapter;
 
-use crate::executor::{FastBranch, RobotObservation, SlowBranch};
+use crate::executor::{FastBranch, RobotObservation, RuntimeError, SlowBranch};
 use crate::server::{ArraySpec, ObsValue, ServedPolicy, ServerMetadata, SpecDtype};
 
 /// `[policy]` settings.
@@ -96,6 +96,21 @@ fn default_view() -> [usize; 2] {
 
 fn two() -> usize {
     2
+}
+
+impl PolicySettings {
+    /// The executor settings that run this policy at `control_hz` with the Slow refreshed at
+    /// `slow_hz` and `prefix_steps` committed steps: the execution horizon (`replan_ticks`) and
+    /// the seed are the policy section's.
+    pub fn executor(&self, control_hz: f64, slow_hz: f64, prefix_steps: usize) -> crate::executor::ExecutorConfig {
+        crate::executor::ExecutorConfig {
+            control_hz,
+            slow_hz,
+            prefix_steps,
+            replan_ticks: self.replan_ticks,
+            seed: self.seed,
+        }
+    }
 }
 
 impl Default for PolicySettings {
@@ -187,10 +202,8 @@ impl PipelinePolicy {
             Some(p) => p.parse()?,
             None => PolicySettings::default(),
         };
-        let pipeline: PolicyParts = registry
-            .build_pipeline(&cfg)
-            .with_context(|| format!("building pipeline '{}'", cfg.name))?
-            .into();
+        let pipeline: PolicyParts =
+            registry.build_pipeline(&cfg).with_context(|| format!("building pipeline '{}'", cfg.name))?.into();
         for (part, what) in [
             (pipeline.embodiment.is_some(), "embodiment"),
             (pipeline.tokenizer.is_some(), "tokenizer"),
@@ -217,7 +230,8 @@ impl PipelinePolicy {
         let adapter = match (&settings.adapter, pipeline.embodiment.as_deref()) {
             (Some(a), Some(emb)) => {
                 let path = cfg.dir().join(a);
-                let adapter = NativeAdapter::load(&path).with_context(|| format!("{}: policy.adapter '{}'", cfg.file, path.display()))?;
+                let adapter = NativeAdapter::load(&path)
+                    .with_context(|| format!("{}: policy.adapter '{}'", cfg.file, path.display()))?;
                 zima_train::train::check_native_dims(adapter.config(), emb)
                     .map_err(|e| anyhow::anyhow!("{}: policy.adapter '{}': {e}", cfg.file, path.display()))?;
                 Some(adapter)
@@ -246,12 +260,7 @@ impl PipelinePolicy {
             .map(|r| Ok((r, Image::new("dry", w, h, vec![0; h * w * 3])?)))
             .collect::<anyhow::Result<Vec<_>>>()?;
         let state = vec![0.0; emb.state_names().len()];
-        self.act(&PolicyInput {
-            images,
-            state: &state,
-            prompt: "dry run",
-            stamp: Timestamp(0),
-        })?;
+        self.act(&PolicyInput { images, state: &state, prompt: "dry run", stamp: Timestamp(0) })?;
         Ok(())
     }
 
@@ -288,11 +297,7 @@ impl PipelinePolicy {
                 }
             }
         }
-        let enc = self
-            .pipeline
-            .text_encoder
-            .as_deref()
-            .context("no text encoder")?;
+        let enc = self.pipeline.text_encoder.as_deref().context("no text encoder")?;
         let a = enc.encode(prompt)?;
         if let Ok(mut guard) = self.text_cache.lock() {
             *guard = Some((prompt.to_string(), a.clone()));
@@ -317,24 +322,11 @@ impl PipelinePolicy {
                 stamp: input.stamp,
             })
             .collect();
-        let canvas = Canvas::pack(
-            CanvasSpec {
-                width: rw,
-                row_height: rh,
-                pad_value: -1.0,
-            },
-            &views,
-        )?;
+        let canvas = Canvas::pack(CanvasSpec { width: rw, row_height: rh, pad_value: -1.0 }, &views)?;
         let frame = Array::new(vec![1, 3, 3 * rh, rw], canvas.pixels.clone())?;
         let latents = tok.encode_views(&frame, canvas.view_mask)?;
         let state = self.encode_state(emb, input.state)?;
-        Ok(Prepared {
-            latents,
-            view_mask: canvas.view_mask,
-            state,
-            text: self.text(input.prompt)?,
-            stamp: input.stamp,
-        })
+        Ok(Prepared { latents, view_mask: canvas.view_mask, state, text: self.text(input.prompt)?, stamp: input.stamp })
     }
 
     /// The adapter, when the policy has one.
@@ -355,7 +347,12 @@ impl PipelinePolicy {
 
     /// A committed native prefix (from native state `current`) → the unified normalised steps
     /// the Fast head conditions on.
-    fn encode_prefix(&self, emb: &dyn zima_core::embodiment::Embodiment, native: &NativeChunk, current: &[f64]) -> anyhow::Result<ActionChunk> {
+    fn encode_prefix(
+        &self,
+        emb: &dyn zima_core::embodiment::Embodiment,
+        native: &NativeChunk,
+        current: &[f64],
+    ) -> anyhow::Result<ActionChunk> {
         if let Some(a) = &self.adapter {
             return Ok(a.encode_actions(native, current)?);
         }
@@ -366,7 +363,13 @@ impl PipelinePolicy {
 
     /// A model's unified normalised chunk → native actions from native state `current`, with
     /// the committed `prefix` steps returned exactly.
-    fn decode_chunk(&self, emb: &dyn zima_core::embodiment::Embodiment, mut chunk: ActionChunk, current: &[f64], prefix: &[Vec<f64>]) -> anyhow::Result<NativeChunk> {
+    fn decode_chunk(
+        &self,
+        emb: &dyn zima_core::embodiment::Embodiment,
+        mut chunk: ActionChunk,
+        current: &[f64],
+        prefix: &[Vec<f64>],
+    ) -> anyhow::Result<NativeChunk> {
         let mut native = match &self.adapter {
             Some(a) => a.decode_actions(&chunk, current)?,
             None => {
@@ -424,11 +427,9 @@ impl PipelinePolicy {
         seed: u64,
     ) -> anyhow::Result<NativeChunk> {
         let p = &self.pipeline;
-        let (Some(emb), Some(head), Some(sched)) = (
-            p.embodiment.as_deref(),
-            p.action_head.as_deref(),
-            p.scheduler.as_deref(),
-        ) else {
+        let (Some(emb), Some(head), Some(sched)) =
+            (p.embodiment.as_deref(), p.action_head.as_deref(), p.scheduler.as_deref())
+        else {
             anyhow::bail!("the pipeline lacks an embodiment, an action head or a scheduler");
         };
         let dim = emb.action_spec().len();
@@ -437,10 +438,7 @@ impl PipelinePolicy {
             if prefix.iter().any(|s| s.len() != dim) {
                 anyhow::bail!("prefix steps must have {dim} values");
             }
-            let native = NativeChunk {
-                dim,
-                values: prefix.iter().flatten().copied().collect(),
-            };
+            let native = NativeChunk { dim, values: prefix.iter().flatten().copied().collect() };
             let rel = self.encode_prefix(emb, &native, current)?;
             unified_prefix = (0..rel.horizon()).map(|h| rel.step_state(h)).collect();
         }
@@ -594,9 +592,9 @@ pub struct Prepared {
 
 /// The Slow branch of the executor: one rollout per refresh, its noise from the executor's seed.
 impl SlowBranch for PipelinePolicy {
-    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, String> {
-        let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
-        let g = PipelinePolicy::rollout(self, &prep, seed).map_err(|e| format!("{e:#}"))?;
+    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, RuntimeError> {
+        let prep = self.prepare(&self.robot_input(obs)).map_err(RuntimeError::policy)?;
+        let g = PipelinePolicy::rollout(self, &prep, seed).map_err(RuntimeError::policy)?;
         Ok((*g).clone())
     }
 }
@@ -608,9 +606,9 @@ impl FastBranch for PipelinePolicy {
         self.tick_horizon(h)
     }
 
-    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), String> {
+    fn prepare_guidance(&self, guidance: &Guidance) -> Result<(), RuntimeError> {
         match self.pipeline.action_head.as_deref() {
-            Some(head) if head.uses_guidance() => head.prepare_guidance(guidance).map_err(|e| e.to_string()),
+            Some(head) if head.uses_guidance() => Ok(head.prepare_guidance(guidance)?),
             _ => Ok(()),
         }
     }
@@ -625,11 +623,11 @@ impl FastBranch for PipelinePolicy {
         guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
         seed: u64,
-    ) -> Result<NativeChunk, String> {
-        let prep = self.prepare(&self.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
+    ) -> Result<NativeChunk, RuntimeError> {
+        let prep = self.prepare(&self.robot_input(obs)).map_err(RuntimeError::policy)?;
         let steps = self.model_prefix(prefix);
-        let native = PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, seed)
-            .map_err(|e| format!("{e:#}"))?;
+        let native =
+            PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, seed).map_err(RuntimeError::policy)?;
         Ok(self.to_ticks(native, prefix))
     }
 }
@@ -643,28 +641,10 @@ impl ServedPolicy for PipelinePolicy {
             None => (Vec::new(), 0, String::new()),
         };
         for role in roles {
-            spec.insert(
-                image_key(role),
-                ArraySpec {
-                    shape: vec![h, w, 3],
-                    dtype: SpecDtype::Uint8,
-                },
-            );
+            spec.insert(image_key(role), ArraySpec { shape: vec![h, w, 3], dtype: SpecDtype::Uint8 });
         }
-        spec.insert(
-            "observation/state".into(),
-            ArraySpec {
-                shape: vec![state_len],
-                dtype: SpecDtype::Float32,
-            },
-        );
-        spec.insert(
-            "prompt".into(),
-            ArraySpec {
-                shape: vec![],
-                dtype: SpecDtype::Str,
-            },
-        );
+        spec.insert("observation/state".into(), ArraySpec { shape: vec![state_len], dtype: SpecDtype::Float32 });
+        spec.insert("prompt".into(), ArraySpec { shape: vec![], dtype: SpecDtype::Str });
         ServerMetadata {
             observation_spec: spec,
             action_shape: self.action_shape(),
@@ -673,36 +653,31 @@ impl ServedPolicy for PipelinePolicy {
         }
     }
 
-    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, String> {
-        let emb = self.embodiment().map_err(|e| e.to_string())?;
+    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, RuntimeError> {
+        let emb = self.embodiment().map_err(RuntimeError::policy)?;
         let mut images = Vec::new();
         for role in emb.camera_roles() {
             let key = image_key(role);
             match obs.get(&key) {
                 Some(ObsValue::U8 { shape, data }) if shape.len() == 3 && shape[2] == 3 => {
-                    let img = Image::new(&key, shape[1], shape[0], data.clone()).map_err(|e| e.to_string())?;
+                    let img = Image::new(&key, shape[1], shape[0], data.clone()).map_err(RuntimeError::policy)?;
                     images.push((role, img));
                 }
-                Some(_) => return Err(format!("'{key}' must be a uint8 [H, W, 3] image")),
+                Some(_) => return Err(RuntimeError::Policy(format!("'{key}' must be a uint8 [H, W, 3] image"))),
                 None => {} // a missing camera is a padded canvas row
             }
         }
         let state: Vec<f64> = match obs.get("observation/state") {
             Some(ObsValue::F32 { data, .. }) => data.iter().map(|v| *v as f64).collect(),
-            _ => return Err("'observation/state' (float32) is required".into()),
+            _ => return Err(RuntimeError::Policy("'observation/state' (float32) is required".into())),
         };
         let prompt = match obs.get("prompt") {
             Some(ObsValue::Str(s)) => s.clone(),
             _ => String::new(),
         };
         let out = self
-            .act(&PolicyInput {
-                images,
-                state: &state,
-                prompt: &prompt,
-                stamp: Timestamp(0),
-            })
-            .map_err(|e| format!("{e:#}"))?;
+            .act(&PolicyInput { images, state: &state, prompt: &prompt, stamp: Timestamp(0) })
+            .map_err(RuntimeError::policy)?;
         Ok(out.into_iter().map(|v| v as f32).collect())
     }
 }
@@ -727,13 +702,10 @@ impl FastBranch for SlowOnly {
         _guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
         seed: u64,
-    ) -> Result<NativeChunk, String> {
-        let prep = self.0.prepare(&self.0.robot_input(obs)).map_err(|e| format!("{e:#}"))?;
+    ) -> Result<NativeChunk, RuntimeError> {
+        let prep = self.0.prepare(&self.0.robot_input(obs)).map_err(RuntimeError::policy)?;
         let steps = self.0.model_prefix(prefix);
-        let native = self
-            .0
-            .slow_chunk(&prep, &obs.state, &steps, seed)
-            .map_err(|e| format!("{e:#}"))?;
+        let native = self.0.slow_chunk(&prep, &obs.state, &steps, seed).map_err(RuntimeError::policy)?;
         Ok(self.0.to_ticks(native, prefix))
     }
 }

@@ -23,7 +23,9 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use zima_core::observation::CameraView;
-use zima_train::data::ros2::{Float64MultiArray, Header, JointState, JointTrajectory, JointTrajectoryPoint, RosString, Time};
+use zima_train::data::ros2::{
+    Float64MultiArray, Header, JointState, JointTrajectory, JointTrajectoryPoint, RosString, Time,
+};
 use zima_train::data::{DataError, EpisodeWriter, WriterOptions};
 
 /// One thing to record.
@@ -111,7 +113,13 @@ fn trajectory(names: &[String], values: &[f64], dt: f64) -> JointTrajectory {
 impl Recorder {
     /// Starts recording episode `episode` of `embodiment` (native joint names `names`, control
     /// period `dt` s) to `path`.
-    pub fn start(path: &Path, episode: &str, embodiment: &str, names: Vec<String>, dt: f64) -> Result<Recorder, DataError> {
+    pub fn start(
+        path: &Path,
+        episode: &str,
+        embodiment: &str,
+        names: Vec<String>,
+        dt: f64,
+    ) -> Result<Recorder, DataError> {
         let mut w = EpisodeWriter::create(path, "/episode", WriterOptions::default())?;
         w.begin_episode(episode, embodiment, 0)?;
         let (tx, rx): (SyncSender<RecordEvent>, Receiver<RecordEvent>) = sync_channel(1024);
@@ -171,7 +179,10 @@ impl Recorder {
     /// Ends the episode, writes the summary and renames the file into place.
     pub fn finish(mut self) -> Result<RecordingSummary, DataError> {
         self.tx.take();
-        let handle = self.thread.take().ok_or_else(|| DataError::Invalid { path: PathBuf::new(), message: "recorder already finished".into() })?;
+        let handle = self
+            .thread
+            .take()
+            .ok_or_else(|| DataError::Invalid { path: PathBuf::new(), message: "recorder already finished".into() })?;
         let (path, written) = handle
             .join()
             .map_err(|_| DataError::Invalid { path: PathBuf::new(), message: "recorder thread panicked".into() })??;

@@ -12,15 +12,17 @@
 //! The message types are zima-train's (`zima_train::data::ros2`), the same ones the MCAP
 //! reader and recorder use.
 
-use crate::executor::{Robot, RobotObservation};
+use crate::executor::{Robot, RobotObservation, RuntimeError};
 use ros2_client::{
     Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile, Subscription,
 };
 use serde::{Deserialize, Serialize};
 use zima_core::observation::{CameraRole, CameraView, Image, Timestamp};
 
-pub use zima_train::data::ros2::{Header, JointState, JointTrajectory, JointTrajectoryPoint, RosCompressedImage, RosImage, Time};
 use zima_train::data::episode::{compressed_to_rgb, raw_to_rgb};
+pub use zima_train::data::ros2::{
+    Header, JointState, JointTrajectory, JointTrajectoryPoint, RosCompressedImage, RosImage, Time,
+};
 
 /// One camera topic.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -179,7 +181,10 @@ impl Ros2Node {
     pub fn new(domain_id: u16, name: &str, depth: usize, reliable: bool) -> Result<Ros2Node, Ros2Error> {
         let context = Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(setup("context"))?;
         let mut node = context
-            .new_node(NodeName::new("/zima", name).map_err(setup("node name"))?, NodeOptions::new().enable_rosout(false))
+            .new_node(
+                NodeName::new("/zima", name).map_err(setup("node name"))?,
+                NodeOptions::new().enable_rosout(false),
+            )
             .map_err(setup("node"))?;
         let spinner = node.spinner().map_err(setup("spinner"))?;
         std::thread::spawn(move || {
@@ -200,14 +205,30 @@ impl Ros2Node {
     }
 
     /// A publisher of `pkg/msg/ty` on `topic`.
-    pub fn publisher<M: ros2_client::Message>(&mut self, topic: &str, pkg: &str, ty: &str) -> Result<Publisher<M>, Ros2Error> {
-        let t = self.node.create_topic(&Self::name(topic)?, MessageTypeName::new(pkg, ty), &self.qos).map_err(setup(topic))?;
+    pub fn publisher<M: ros2_client::Message>(
+        &mut self,
+        topic: &str,
+        pkg: &str,
+        ty: &str,
+    ) -> Result<Publisher<M>, Ros2Error> {
+        let t = self
+            .node
+            .create_topic(&Self::name(topic)?, MessageTypeName::new(pkg, ty), &self.qos)
+            .map_err(setup(topic))?;
         self.node.create_publisher::<M>(&t, None).map_err(setup(topic))
     }
 
     /// A subscription to `pkg/msg/ty` on `topic`.
-    pub fn subscription<M: ros2_client::Message + 'static>(&mut self, topic: &str, pkg: &str, ty: &str) -> Result<Subscription<M>, Ros2Error> {
-        let t = self.node.create_topic(&Self::name(topic)?, MessageTypeName::new(pkg, ty), &self.qos).map_err(setup(topic))?;
+    pub fn subscription<M: ros2_client::Message + 'static>(
+        &mut self,
+        topic: &str,
+        pkg: &str,
+        ty: &str,
+    ) -> Result<Subscription<M>, Ros2Error> {
+        let t = self
+            .node
+            .create_topic(&Self::name(topic)?, MessageTypeName::new(pkg, ty), &self.qos)
+            .map_err(setup(topic))?;
         self.node.create_subscription::<M>(&t, None).map_err(setup(topic))
     }
 }
@@ -234,7 +255,11 @@ impl Ros2Robot {
         let mut cameras = Vec::new();
         for c in &config.cameras {
             let s = if c.compressed {
-                CameraSub::Compressed(node.subscription::<RosCompressedImage>(&c.topic, "sensor_msgs", "CompressedImage")?)
+                CameraSub::Compressed(node.subscription::<RosCompressedImage>(
+                    &c.topic,
+                    "sensor_msgs",
+                    "CompressedImage",
+                )?)
             } else {
                 CameraSub::Raw(node.subscription::<RosImage>(&c.topic, "sensor_msgs", "Image")?)
             };
@@ -288,24 +313,37 @@ impl Ros2Robot {
 }
 
 impl Robot for Ros2Robot {
-    fn observe(&mut self) -> Result<RobotObservation, String> {
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError> {
         self.drain();
-        let js = self.latest.as_ref().ok_or("no JointState received yet")?;
+        let js = self.latest.as_ref().ok_or_else(|| RuntimeError::robot("no JointState received yet"))?;
         if js.name.len() != js.position.len() {
-            return Err(format!("JointState has {} names but {} positions", js.name.len(), js.position.len()));
+            return Err(RuntimeError::robot(format!(
+                "JointState has {} names but {} positions",
+                js.name.len(),
+                js.position.len()
+            )));
         }
         let mut state = Vec::with_capacity(self.joint_names.len());
         let mut velocity = Vec::with_capacity(self.joint_names.len());
         let has_vel = js.velocity.len() == js.name.len();
         for j in &self.joint_names {
-            let i = js.name.iter().position(|n| n == j).ok_or_else(|| format!("JointState lacks joint '{j}'"))?;
+            let i = js
+                .name
+                .iter()
+                .position(|n| n == j)
+                .ok_or_else(|| RuntimeError::robot(format!("JointState lacks joint '{j}'")))?;
             state.push(js.position[i]);
             velocity.push(if has_vel { js.velocity[i] } else { 0.0 });
         }
         let mut views = Vec::new();
         for ((cam, _), img) in self.cameras.iter().zip(&self.images) {
             if let Some(img) = img {
-                views.push(CameraView { name: cam.name.clone(), role: cam.role, image: img.decode(&cam.name)?, stamp: img.stamp() });
+                views.push(CameraView {
+                    name: cam.name.clone(),
+                    role: cam.role,
+                    image: img.decode(&cam.name).map_err(RuntimeError::Robot)?,
+                    stamp: img.stamp(),
+                });
             }
         }
         Ok(RobotObservation {
@@ -317,17 +355,24 @@ impl Robot for Ros2Robot {
         })
     }
 
-    fn command(&mut self, command: &[f64]) -> Result<(), String> {
+    fn command(&mut self, command: &[f64]) -> Result<(), RuntimeError> {
         if command.len() != self.joint_names.len() || command.iter().any(|v| !v.is_finite()) {
-            return Err(format!("refusing command {command:?}: need {} finite values", self.joint_names.len()));
+            return Err(RuntimeError::robot(format!(
+                "refusing command {command:?}: need {} finite values",
+                self.joint_names.len()
+            )));
         }
         let dur = Time { sec: self.period_s.trunc() as i32, nanosec: (self.period_s.fract() * 1e9) as u32 };
         let msg = JointTrajectory {
             header: Header::default(),
             joint_names: self.joint_names.clone(),
-            points: vec![JointTrajectoryPoint { positions: command.to_vec(), time_from_start: dur, ..Default::default() }],
+            points: vec![JointTrajectoryPoint {
+                positions: command.to_vec(),
+                time_from_start: dur,
+                ..Default::default()
+            }],
         };
-        self.command.publish(msg).map_err(|e| format!("publishing the command: {e:?}"))
+        self.command.publish(msg).map_err(|e| RuntimeError::robot(format!("publishing the command: {e:?}")))
     }
 }
 
@@ -344,7 +389,14 @@ mod tests {
 
     #[test]
     fn images_convert_and_bad_ones_error() {
-        let img = RosImage { height: 1, width: 2, encoding: "bgr8".into(), step: 6, data: vec![1, 2, 3, 4, 5, 6], ..Default::default() };
+        let img = RosImage {
+            height: 1,
+            width: 2,
+            encoding: "bgr8".into(),
+            step: 6,
+            data: vec![1, 2, 3, 4, 5, 6],
+            ..Default::default()
+        };
         assert_eq!(Frame::Raw(img.clone()).decode("c").expect("ok").data, vec![3, 2, 1, 6, 5, 4]);
         let short = RosImage { data: vec![1, 2], ..img.clone() };
         assert!(Frame::Raw(short).decode("c").expect_err("short").contains("camera 'c'"));
@@ -357,7 +409,8 @@ mod tests {
         .expect("png");
         let frame = Frame::Compressed(RosCompressedImage { format: "png".into(), data: png, ..Default::default() });
         assert_eq!(frame.decode("c").expect("png").data, vec![3, 2, 1, 6, 5, 4]);
-        let junk = Frame::Compressed(RosCompressedImage { format: "jpeg".into(), data: vec![0; 8], ..Default::default() });
+        let junk =
+            Frame::Compressed(RosCompressedImage { format: "jpeg".into(), data: vec![0; 8], ..Default::default() });
         assert!(junk.decode("c").expect_err("junk").contains("camera 'c'"));
     }
 }

@@ -1,4 +1,4 @@
-//! The QP safety projection (SPEC §8): every outgoing chunk of joint-position commands is
+//! The QP safety projection (docs/design.md §8): every outgoing chunk of joint-position commands is
 //! projected onto the robot's constraints before it reaches the robot.
 //!
 //! # The problem
@@ -219,7 +219,16 @@ impl SafetyProjector {
         if !(config.dt.is_finite() && config.dt > 0.0) {
             return Err(SafetyError::BadLimit { name: "dt".into(), why: "must be positive".into() });
         }
-        Ok(SafetyProjector { dims: limits.dims.clone(), weights, dt: config.dt, chains: Vec::new(), separable: config.separable, solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel }, last_safe: None, kinematics: None })
+        Ok(SafetyProjector {
+            dims: limits.dims.clone(),
+            weights,
+            dt: config.dt,
+            chains: Vec::new(),
+            separable: config.separable,
+            solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel },
+            last_safe: None,
+            kinematics: None,
+        })
     }
 
     /// A projector for an embodiment: its limits and, when enabled, its workspace boxes
@@ -300,7 +309,11 @@ impl SafetyProjector {
             for j in 0..n {
                 let a = raw.values[s * n + j];
                 let d = &self.dims[j];
-                let (t, w) = if a.is_finite() { (a.clamp(d.lower, d.upper), self.weights[j]) } else { (hold[j], 1e-3 * self.weights[j]) };
+                let (t, w) = if a.is_finite() {
+                    (a.clamp(d.lower, d.upper), self.weights[j])
+                } else {
+                    (hold[j], 1e-3 * self.weights[j])
+                };
                 target[s * n + j] = t;
                 weight[s * n + j] = w;
             }
@@ -332,7 +345,15 @@ impl SafetyProjector {
         let mut result = None;
         while solves < MAX_SQP_ITERS {
             solves += 1;
-            match self.solve(&self.dims, &target, &weight, q, qd, if use_ws { Some((&lin, kin, state_vec.as_deref())) } else { None }, Solver::Clarabel) {
+            match self.solve(
+                &self.dims,
+                &target,
+                &weight,
+                q,
+                qd,
+                if use_ws { Some((&lin, kin, state_vec.as_deref())) } else { None },
+                Solver::Clarabel,
+            ) {
                 Ok(mut x) => {
                     self.clamp_box(&mut x);
                     if let Err(what) = self.check(&x, q, qd) {
@@ -368,7 +389,15 @@ impl SafetyProjector {
 
     /// Without workspace rows the QP separates by joint: each joint is an H-variable QP, and a
     /// joint whose targets already satisfy its limits is its own optimum (no solve).
-    fn project_separable(&mut self, t0: Instant, raw: &NativeChunk, target: &[f64], weight: &[f64], q: &[f64], qd: &[f64]) -> Projection {
+    fn project_separable(
+        &mut self,
+        t0: Instant,
+        raw: &NativeChunk,
+        target: &[f64],
+        weight: &[f64],
+        q: &[f64],
+        qd: &[f64],
+    ) -> Projection {
         let n = self.dims.len();
         let h = target.len() / n;
         let mut x = target.to_vec();
@@ -384,10 +413,14 @@ impl SafetyProjector {
             solves += 1;
             let (qj, qdj) = (&q[j..j + 1], &qd[j..j + 1]);
             let solved = match self.solve(dims, &tj, &wj, qj, qdj, None, self.solver) {
-                Ok(xj) if self.solver == Solver::ActiveSet && Self::check_dims(dims, self.dt, &xj, qj, qdj).is_err() => {
+                Ok(xj)
+                    if self.solver == Solver::ActiveSet && Self::check_dims(dims, self.dt, &xj, qj, qdj).is_err() =>
+                {
                     self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel)
                 }
-                Err(_) if self.solver == Solver::ActiveSet => self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel),
+                Err(_) if self.solver == Solver::ActiveSet => {
+                    self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel)
+                }
                 other => other,
             };
             match solved {
@@ -423,7 +456,12 @@ impl SafetyProjector {
         if values.len() >= n && n > 0 {
             self.last_safe = Some(values[..n].to_vec());
         }
-        Projection { chunk: NativeChunk { dim: n, values }, outcome, micros: t0.elapsed().as_secs_f64() * 1e6, max_change }
+        Projection {
+            chunk: NativeChunk { dim: n, values },
+            outcome,
+            micros: t0.elapsed().as_secs_f64() * 1e6,
+            max_change,
+        }
     }
 
     fn clamp_box(&self, x: &mut [f64]) {
@@ -462,7 +500,12 @@ impl SafetyProjector {
                 let ab = d.acceleration * dt * dt;
                 let acc = v - 2.0 * prev + prev2;
                 if acc.abs() > ab + tol(ab) {
-                    return Err(format!("step {s} {}: acceleration {} > {}", d.name, acc.abs() / (dt * dt), d.acceleration));
+                    return Err(format!(
+                        "step {s} {}: acceleration {} > {}",
+                        d.name,
+                        acc.abs() / (dt * dt),
+                        d.acceleration
+                    ));
                 }
             }
         }
@@ -479,7 +522,12 @@ impl SafetyProjector {
         s
     }
 
-    fn workspace_violation(&self, x: &[f64], kin: Option<&dyn Kinematics>, state: Option<&[f64]>) -> Result<(), String> {
+    fn workspace_violation(
+        &self,
+        x: &[f64],
+        kin: Option<&dyn Kinematics>,
+        state: Option<&[f64]>,
+    ) -> Result<(), String> {
         let (Some(kin), Some(state)) = (kin, state) else { return Ok(()) };
         let n = self.dims.len();
         for s in 0..x.len() / n {
@@ -489,7 +537,10 @@ impl SafetyProjector {
                 for a in 0..3 {
                     let p = pose.p[a];
                     if p < c.aabb.min[a] - WORKSPACE_TOL || p > c.aabb.max[a] + WORKSPACE_TOL {
-                        return Err(format!("step {s} chain {}: EEF axis {a} at {p:.4} outside [{}, {}]", c.name, c.aabb.min[a], c.aabb.max[a]));
+                        return Err(format!(
+                            "step {s} chain {}: EEF axis {a} at {p:.4} outside [{}, {}]",
+                            c.name, c.aabb.min[a], c.aabb.max[a]
+                        ));
                     }
                 }
             }
@@ -642,7 +693,8 @@ fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f
             .build()
             .map_err(|e| format!("settings: {e:?}"))?;
         let cones = [NonnegativeConeT(m)];
-        let mut solver = DefaultSolver::new(&p, &lin_q, &a, &b, &cones, settings).map_err(|e| format!("setup: {e:?}"))?;
+        let mut solver =
+            DefaultSolver::new(&p, &lin_q, &a, &b, &cones, settings).map_err(|e| format!("setup: {e:?}"))?;
         solver.solve();
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => Ok(solver.solution.x.clone()),
@@ -652,7 +704,6 @@ fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f
 }
 
 impl SafetyProjector {
-
     /// The fallback: brake every joint at its acceleration limit to a stop, clamped to the box.
     pub fn decelerate(&self, q: &[f64], qd: &[f64], h: usize) -> Vec<f64> {
         let n = self.dims.len();
@@ -723,7 +774,12 @@ mod tests {
                 let vb = d.velocity * p.dt;
                 let mut r = vec![0.0; nv];
                 r[i] = 1.0;
-                let c = if s == 0 { q[j] } else { r[i - n] = -1.0; 0.0 };
+                let c = if s == 0 {
+                    q[j]
+                } else {
+                    r[i - n] = -1.0;
+                    0.0
+                };
                 a_rows.push(r);
                 lo.push(c - vb);
                 up.push(c + vb);
@@ -732,8 +788,15 @@ mod tests {
                 r[i] = 1.0;
                 let c = match s {
                     0 => 2.0 * q[j] - (q[j] - qd[j] * p.dt),
-                    1 => { r[i - n] = -2.0; -q[j] }
-                    _ => { r[i - n] = -2.0; r[i - 2 * n] = 1.0; 0.0 }
+                    1 => {
+                        r[i - n] = -2.0;
+                        -q[j]
+                    }
+                    _ => {
+                        r[i - n] = -2.0;
+                        r[i - 2 * n] = 1.0;
+                        0.0
+                    }
                 };
                 a_rows.push(r);
                 lo.push(c - ab);
@@ -773,7 +836,8 @@ mod tests {
             if !matches!(out.outcome, Outcome::Projected { .. }) {
                 continue;
             }
-            let target: Vec<f64> = raw.iter().enumerate().map(|(i, a)| a.clamp(lim.dims[i % 2].lower, lim.dims[i % 2].upper)).collect();
+            let target: Vec<f64> =
+                raw.iter().enumerate().map(|(i, a)| a.clamp(lim.dims[i % 2].lower, lim.dims[i % 2].upper)).collect();
             let reference = admm(&p, &target, &q, &[0.0, 0.0]);
             for (a, b) in out.chunk.values.iter().zip(&reference) {
                 assert!((a - b).abs() < 1e-4, "clarabel {a} vs ADMM {b}");
@@ -793,7 +857,8 @@ mod tests {
             let h = 24;
             let q = [rng.range(-1.2, 1.2)];
             let qd = [rng.range(-2.0, 2.0)];
-            let target: Vec<f64> = (0..h).map(|s| (q[0] + rng.range(-0.4, 0.4) * s as f64 * 0.3).clamp(-1.0, 1.0)).collect();
+            let target: Vec<f64> =
+                (0..h).map(|s| (q[0] + rng.range(-0.4, 0.4) * s as f64 * 0.3).clamp(-1.0, 1.0)).collect();
             let weight: Vec<f64> = (0..h).map(|_| if case % 7 == 0 { rng.range(1e-3, 2.0) } else { 1.0 }).collect();
             let a = p.solve(&lim.dims, &target, &weight, &q, &qd, None, Solver::ActiveSet);
             let c = p.solve(&lim.dims, &target, &weight, &q, &qd, None, Solver::Clarabel);
@@ -802,7 +867,9 @@ mod tests {
                     // Same optimum: the active-set solution is feasible, no worse than
                     // clarabel's (interior point, tolerance 1e-7), and equal to it within 1e-4.
                     SafetyProjector::check_dims(&lim.dims, p.dt, &a, &q, &qd).expect("active-set solution feasible");
-                    let obj = |x: &[f64]| -> f64 { x.iter().zip(&target).zip(&weight).map(|((x, t), w)| 0.5 * w * (x - t) * (x - t)).sum() };
+                    let obj = |x: &[f64]| -> f64 {
+                        x.iter().zip(&target).zip(&weight).map(|((x, t), w)| 0.5 * w * (x - t) * (x - t)).sum()
+                    };
                     let (fa, fc) = (obj(&a), obj(&c));
                     assert!(fa <= fc + 1e-7 * (1.0 + fc), "case {case}: objective {fa} > clarabel {fc}");
                     // Strong convexity: ‖c − a‖² ≤ 2 (f(c) − f(a)) / w_min when a is optimal.
@@ -823,18 +890,26 @@ mod tests {
     #[test]
     fn never_outside_limits_over_random_and_adversarial_chunks() {
         let lim = limits(7);
-        let mut p = SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("p");
+        let mut p =
+            SafetyProjector::from_limits(&lim, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("p");
         let mut rng = Rng(11);
         let cases = std::env::var("ZIMA_SAFETY_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
         let mut fallbacks = 0;
         let specials = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e300, -1e300, 0.0];
         for case in 0..cases {
             let h = 24;
-            let q: Vec<f64> = (0..7).map(|j| {
-                let d = &lim.dims[j];
-                if case % 17 == 0 { rng.range(d.lower - 0.5, d.upper + 0.5) } else { rng.range(d.lower, d.upper) }
-            }).collect();
-            let qd: Vec<f64> = (0..7).map(|_| if case % 5 == 0 { rng.range(-3.0, 3.0) } else { rng.range(-0.5, 0.5) }).collect();
+            let q: Vec<f64> = (0..7)
+                .map(|j| {
+                    let d = &lim.dims[j];
+                    if case % 17 == 0 {
+                        rng.range(d.lower - 0.5, d.upper + 0.5)
+                    } else {
+                        rng.range(d.lower, d.upper)
+                    }
+                })
+                .collect();
+            let qd: Vec<f64> =
+                (0..7).map(|_| if case % 5 == 0 { rng.range(-3.0, 3.0) } else { rng.range(-0.5, 0.5) }).collect();
             let raw: Vec<f64> = (0..h * 7)
                 .map(|i| match case % 4 {
                     0 => specials[(rng.u() * specials.len() as f64) as usize % specials.len()],
@@ -849,13 +924,17 @@ mod tests {
             }
             // Outside the box by more than one step's travel: no feasible chunk exists.
             let dt = 1.0 / 15.0;
-            let hopeless = q.iter().zip(&lim.dims).any(|(x, d)| *x < d.lower - d.velocity * dt || *x > d.upper + d.velocity * dt);
+            let hopeless =
+                q.iter().zip(&lim.dims).any(|(x, d)| *x < d.lower - d.velocity * dt || *x > d.upper + d.velocity * dt);
             match &out.outcome {
                 Outcome::Fallback { .. } => fallbacks += 1,
                 _ => p.check(&out.chunk.values, &q, &qd).expect("QP output within every limit"),
             }
             if hopeless {
-                assert!(matches!(out.outcome, Outcome::Fallback { .. }), "case {case}: infeasible start must fall back");
+                assert!(
+                    matches!(out.outcome, Outcome::Fallback { .. }),
+                    "case {case}: infeasible start must fall back"
+                );
             }
         }
         assert!(fallbacks > 0 && fallbacks < cases, "fallbacks {fallbacks}");
@@ -877,7 +956,10 @@ mod tests {
         let out = p.project(&raw, &[f64::NAN, 0.0], None, None, None).expect("held");
         assert_eq!(out.outcome, Outcome::Fallback { event: SafetyEvent::HeldLast });
         assert_eq!(out.chunk.values, vec![0.1, 0.2, 0.1, 0.2]);
-        assert!(matches!(p.project(&NativeChunk { dim: 3, values: vec![0.0; 3] }, &q, None, None, None), Err(SafetyError::Dims { .. })));
+        assert!(matches!(
+            p.project(&NativeChunk { dim: 3, values: vec![0.0; 3] }, &q, None, None, None),
+            Err(SafetyError::Dims { .. })
+        ));
         let mut bad = lim.clone();
         bad.dims[0].velocity = f64::NAN;
         assert!(SafetyProjector::from_limits(&bad, &SafetyConfig::default()).is_err());

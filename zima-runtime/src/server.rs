@@ -101,7 +101,7 @@ pub trait ServedPolicy: Send + Sync {
     /// The metadata frame.
     fn metadata(&self) -> ServerMetadata;
     /// One request: validated observation → actions `[H, D]` row-major.
-    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, String>;
+    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, crate::error::RuntimeError>;
 }
 
 /// Server settings.
@@ -121,7 +121,13 @@ pub struct ServerConfig {
 
 impl Default for ServerConfig {
     fn default() -> ServerConfig {
-        ServerConfig { host: "127.0.0.1".into(), port: 8000, api_key: None, max_message_bytes: 16 << 20, max_clients: 16 }
+        ServerConfig {
+            host: "127.0.0.1".into(),
+            port: 8000,
+            api_key: None,
+            max_message_bytes: 16 << 20,
+            max_clients: 16,
+        }
     }
 }
 
@@ -201,7 +207,11 @@ fn accept_loop(listener: TcpListener, policy: Arc<dyn ServedPolicy>, config: Ser
 
 fn http_reply(mut stream: TcpStream, status: &str, body: &str) -> std::io::Result<()> {
     drain_request_head(&mut stream);
-    write!(stream, "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len())?;
+    write!(
+        stream,
+        "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )?;
     stream.flush()?;
     stream.shutdown(std::net::Shutdown::Write)
 }
@@ -262,7 +272,11 @@ fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, s
     while !stop.load(Ordering::Relaxed) {
         let msg = match ws.read() {
             Ok(m) => m,
-            Err(tungstenite::Error::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
+            Err(tungstenite::Error::Io(e))
+                if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) =>
+            {
+                continue
+            }
             Err(tungstenite::Error::Capacity(e)) => {
                 let _ = ws.send(Message::text(format!("zima: message refused: {e}")));
                 let _ = ws.close(None);
@@ -308,7 +322,7 @@ fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, s
 fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Instant) -> Result<Vec<u8>, String> {
     let obs = decode_observation(data, &meta.observation_spec)?;
     let t1 = Instant::now();
-    let actions = policy.infer(&obs)?;
+    let actions = policy.infer(&obs).map_err(|e| e.to_string())?;
     let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
     let [h, d] = meta.action_shape;
     if actions.len() != h * d {
@@ -322,7 +336,10 @@ fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Ins
         (Value::from("actions"), ndarray_f32(&actions, &[h, d])),
         (
             Value::from("server_timing"),
-            Value::Map(vec![(Value::from("infer_ms"), Value::from(infer_ms)), (Value::from("total_ms"), Value::from(total_ms))]),
+            Value::Map(vec![
+                (Value::from("infer_ms"), Value::from(infer_ms)),
+                (Value::from("total_ms"), Value::from(total_ms)),
+            ]),
         ),
     ]);
     let mut out = Vec::new();
@@ -379,7 +396,9 @@ fn key_str<'a>(k: &'a ValueRef<'a>) -> Option<&'a str> {
 
 fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
     match v {
-        ValueRef::String(s) => s.as_str().map(|s| ObsValue::Str(s.to_string())).ok_or_else(|| format!("`{key}`: string is not UTF-8")),
+        ValueRef::String(s) => {
+            s.as_str().map(|s| ObsValue::Str(s.to_string())).ok_or_else(|| format!("`{key}`: string is not UTF-8"))
+        }
         ValueRef::Map(entries) => {
             let mut nd = false;
             let mut data: Option<&[u8]> = None;
@@ -399,7 +418,9 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
                         let ValueRef::Array(dims) = val else { return Err(format!("`{key}`: shape is not an array")) };
                         let mut s = Vec::with_capacity(dims.len());
                         for d in dims {
-                            let n = d.as_u64().ok_or_else(|| format!("`{key}`: shape entries must be non-negative integers"))?;
+                            let n = d
+                                .as_u64()
+                                .ok_or_else(|| format!("`{key}`: shape entries must be non-negative integers"))?;
                             s.push(usize::try_from(n).map_err(|_| format!("`{key}`: shape entry too large"))?);
                         }
                         shape = Some(s);
@@ -422,12 +443,19 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
             }
             let data = data.ok_or_else(|| format!("`{key}`: array without data"))?;
             let shape = shape.ok_or_else(|| format!("`{key}`: array without shape"))?;
-            let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or_else(|| format!("`{key}`: shape overflows"))?;
+            let count = shape
+                .iter()
+                .try_fold(1usize, |a, &d| a.checked_mul(d))
+                .ok_or_else(|| format!("`{key}`: shape overflows"))?;
             let need = |w: usize| -> Result<(), String> {
                 if count.checked_mul(w) == Some(data.len()) {
                     Ok(())
                 } else {
-                    Err(format!("`{key}`: shape {shape:?} of {dtype} needs {} bytes, got {}", count.saturating_mul(w), data.len()))
+                    Err(format!(
+                        "`{key}`: shape {shape:?} of {dtype} needs {} bytes, got {}",
+                        count.saturating_mul(w),
+                        data.len()
+                    ))
                 }
             };
             match dtype {
@@ -437,11 +465,17 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
                 }
                 "<f4" | "float32" => {
                     need(4)?;
-                    Ok(ObsValue::F32 { shape, data: data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect() })
+                    Ok(ObsValue::F32 {
+                        shape,
+                        data: data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+                    })
                 }
                 "<f8" | "float64" => {
                     need(8)?;
-                    let v = data.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32).collect();
+                    let v = data
+                        .chunks_exact(8)
+                        .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
+                        .collect();
                     Ok(ObsValue::F32 { shape, data: v })
                 }
                 other => Err(format!("`{key}`: unsupported dtype {other} (expected |u1, <f4 or <f8)")),
@@ -455,7 +489,10 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
 
 /// Decodes and validates an observation frame against the spec: every spec key present, with
 /// its dtype and shape; other keys are ignored. Errors name the key.
-pub fn decode_observation(data: &[u8], spec: &BTreeMap<String, ArraySpec>) -> Result<BTreeMap<String, ObsValue>, String> {
+pub fn decode_observation(
+    data: &[u8],
+    spec: &BTreeMap<String, ArraySpec>,
+) -> Result<BTreeMap<String, ObsValue>, String> {
     let mut cursor = data;
     let root = rmpv::decode::read_value_ref(&mut cursor).map_err(|e| format!("request is not valid msgpack: {e}"))?;
     if !cursor.is_empty() {
@@ -507,7 +544,11 @@ mod tests {
     }
 
     fn obs(state: Value) -> Vec<u8> {
-        let v = Value::Map(vec![(Value::from("observation/state"), state), (Value::from("prompt"), Value::from("go")), (Value::from("extra"), Value::from(1))]);
+        let v = Value::Map(vec![
+            (Value::from("observation/state"), state),
+            (Value::from("prompt"), Value::from("go")),
+            (Value::from("extra"), Value::from(1)),
+        ]);
         let mut out = Vec::new();
         rmpv::encode::write_value(&mut out, &v).expect("encode");
         out
@@ -535,7 +576,8 @@ mod tests {
         bad.truncate(bad.len() - 3);
         assert!(decode_observation(&bad, &spec()).is_err());
         let mut missing = Vec::new();
-        rmpv::encode::write_value(&mut missing, &Value::Map(vec![(Value::from("prompt"), Value::from("x"))])).expect("enc");
+        rmpv::encode::write_value(&mut missing, &Value::Map(vec![(Value::from("prompt"), Value::from("x"))]))
+            .expect("enc");
         let e = decode_observation(&missing, &spec()).expect_err("missing");
         assert!(e.contains("missing observation key `observation/state`"), "{e}");
     }

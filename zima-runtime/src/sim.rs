@@ -5,7 +5,7 @@
 //! The simulator is shared behind a mutex so that evaluation code (success checks, experts that
 //! plan from privileged state) can look at the same world the executor controls.
 
-use crate::executor::{Robot, RobotObservation};
+use crate::executor::{Robot, RobotObservation, RuntimeError};
 use std::sync::{Arc, Mutex};
 use zima_sim_tabletop::TabletopSim;
 
@@ -30,14 +30,20 @@ impl SimRobot {
 }
 
 impl Robot for SimRobot {
-    fn observe(&mut self) -> Result<RobotObservation, String> {
-        let sim = self.sim.lock().map_err(|_| "simulator lock poisoned".to_string())?;
-        let o = sim.observe().map_err(|e| e.to_string())?;
-        Ok(RobotObservation { views: o.views, state: o.state, velocity: None, instruction: o.instruction, stamp: o.stamp })
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError> {
+        let sim = self.sim.lock().map_err(|_| RuntimeError::robot("simulator lock poisoned"))?;
+        let o = sim.observe().map_err(|e| RuntimeError::robot(e.to_string()))?;
+        Ok(RobotObservation {
+            views: o.views,
+            state: o.state,
+            velocity: None,
+            instruction: o.instruction,
+            stamp: o.stamp,
+        })
     }
 
-    fn command(&mut self, command: &[f64]) -> Result<(), String> {
-        let mut sim = self.sim.lock().map_err(|_| "simulator lock poisoned".to_string())?;
-        sim.step(command).map(|_| ()).map_err(|e| e.to_string())
+    fn command(&mut self, command: &[f64]) -> Result<(), RuntimeError> {
+        let mut sim = self.sim.lock().map_err(|_| RuntimeError::robot("simulator lock poisoned"))?;
+        sim.step(command).map(|_| ()).map_err(|e| RuntimeError::robot(e.to_string()))
     }
 }

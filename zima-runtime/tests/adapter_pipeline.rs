@@ -19,7 +19,13 @@ use zima_runtime::policy::{PipelinePolicy, PolicyInput};
 const ADAPTER: &str = "{ slots = [40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59], lambda_nat = 1.0, lambda_rec = 0.5, schedule = { kind = \"constant\", lr = 1e-2 }, fit_clips = 16 }";
 
 fn post_config(dir: &Path, name: &str, files: &[PathBuf], steps: u64, adapter: &str) -> PathBuf {
-    common::stage_config(dir, name, SLOW, &format!("stage = \"post\"\nsteps = {steps}\ncheckpoint_every = 10\nseed = 5\nadapter = {adapter}"), files)
+    common::stage_config(
+        dir,
+        name,
+        SLOW,
+        &format!("stage = \"post\"\nsteps = {steps}\ncheckpoint_every = 10\nseed = 5\nadapter = {adapter}"),
+        files,
+    )
 }
 
 fn train(config: &Path) -> serde_json::Value {
@@ -51,7 +57,8 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     let native: Vec<f64> = want.iter().map(|r| r["native"].as_f64().expect("native")).collect();
     assert!(native.iter().all(|x| x.is_finite()));
     // the fixed-batch, fixed-noise native error the run reports, and the steps' own values
-    let (before, after) = (summary["native_before"].as_f64().expect("before"), summary["native_after"].as_f64().expect("after"));
+    let (before, after) =
+        (summary["native_before"].as_f64().expect("before"), summary["native_after"].as_f64().expect("after"));
     let (early, late) = (mean(&native[..25]), mean(&native[native.len() - 25..]));
     eprintln!("native-space error on the evaluation batch {before:.4} → {after:.4}; step values, mean of the first 25 {early:.4} → last 25 {late:.4}");
     assert!(after < 0.5 * before, "the native-space error must drop: {before} → {after}");
@@ -62,7 +69,14 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     assert_eq!(acfg.slots.len(), 20);
     // the decoder learned (it starts as the transpose of the identity embedding)
     let init = zima_train::train::NativeAdapter::new(acfg.clone(), 0).expect("init");
-    let dec = |a: &zima_train::train::NativeAdapter| a.store().named_values().into_iter().filter(|(n, _)| n.starts_with("action_dec")).flat_map(|(_, t)| t.to_vec()).collect::<Vec<f32>>();
+    let dec = |a: &zima_train::train::NativeAdapter| {
+        a.store()
+            .named_values()
+            .into_iter()
+            .filter(|(n, _)| n.starts_with("action_dec"))
+            .flat_map(|(_, t)| t.to_vec())
+            .collect::<Vec<f32>>()
+    };
     assert_ne!(dec(&init), dec(&adapter), "the action decoder must move");
 
     // --- exact resume: a run stopped at its step-70 checkpoint and continued repeats run_a
@@ -72,11 +86,17 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     let resumed = train(&b);
     assert_eq!(resumed["resumed_from"], 70);
     let got = rows(&dir.join("run_b"));
-    let key = |r: &serde_json::Value| (r["step"].as_u64(), r["loss"].as_f64(), r["native"].as_f64(), r["adapter"].as_f64());
-    assert_eq!(got.iter().map(key).collect::<Vec<_>>(), want.iter().map(key).collect::<Vec<_>>(), "resumed losses differ");
+    let key =
+        |r: &serde_json::Value| (r["step"].as_u64(), r["loss"].as_f64(), r["native"].as_f64(), r["adapter"].as_f64());
+    assert_eq!(
+        got.iter().map(key).collect::<Vec<_>>(),
+        want.iter().map(key).collect::<Vec<_>>(),
+        "resumed losses differ"
+    );
     let weights = |p: &Path| {
         let a = zima_train::train::NativeAdapter::load(p).expect("load adapter");
-        let values: Vec<(String, Vec<f32>)> = a.store().named_values().into_iter().map(|(n, t)| (n, t.to_vec())).collect();
+        let values: Vec<(String, Vec<f32>)> =
+            a.store().named_values().into_iter().map(|(n, t)| (n, t.to_vec())).collect();
         (a.config().clone(), values)
     };
     assert!(weights(&dir.join("run_b/adapter.safetensors")) == weights(&adapter_path), "the resumed adapter differs");
@@ -108,7 +128,8 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     };
     let reg = zima_runtime::builtin_registry().expect("registry");
     // relative to the config's folder
-    let policy = PipelinePolicy::from_config(&reg, &policy_cfg("policy.toml", "run_a/adapter.safetensors")).expect("policy");
+    let policy =
+        PipelinePolicy::from_config(&reg, &policy_cfg("policy.toml", "run_a/adapter.safetensors")).expect("policy");
     let used = policy.adapter().expect("the policy loaded the adapter");
     let (n, d) = (acfg.state_dim, acfg.action_dim);
     let state: Vec<f64> = acfg.state_shift.iter().enumerate().map(|(i, x)| *x as f64 + 0.01 * i as f64).collect();
@@ -119,7 +140,9 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
         .expect("embodiment")
         .camera_roles()
         .into_iter()
-        .map(|r| (r, Image::new("cam", 16, 16, (0..16 * 16 * 3).map(|i| (i * 7 % 251) as u8).collect()).expect("image")))
+        .map(|r| {
+            (r, Image::new("cam", 16, 16, (0..16 * 16 * 3).map(|i| (i * 7 % 251) as u8).collect()).expect("image"))
+        })
         .collect();
     let input = PolicyInput { images, state: &state, prompt: "reach the blue disc", stamp: Timestamp(0) };
     let prep = policy.prepare(&input).expect("prepare");
@@ -128,7 +151,8 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     assert_eq!(prep.state.mask, used.mask());
     assert_eq!(prep.state.values, code.values);
     // a committed prefix of two native steps, returned exactly
-    let prefix: Vec<Vec<f64>> = (0..2).map(|k| state.iter().take(d).map(|q| q + 0.002 * (k + 1) as f64).collect()).collect();
+    let prefix: Vec<Vec<f64>> =
+        (0..2).map(|k| state.iter().take(d).map(|q| q + 0.002 * (k + 1) as f64).collect()).collect();
     let guidance = policy.rollout(&prep, 3).expect("rollout");
     let fast = policy.chunk(&prep, &state, Some(&guidance), &prefix, 4).expect("fast chunk");
     let [h, dd] = policy.action_shape();
@@ -145,10 +169,13 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     assert!(slow.values.iter().all(|v| v.is_finite()) && slow.dim == d && slow.horizon() > 2);
     // and the adapter changes what the policy does: the same models without it act differently
     let plain_cfg = dir.join("plain.toml");
-    let text = std::fs::read_to_string(dir.join("policy.toml")).expect("read").replace("adapter = \"run_a/adapter.safetensors\"\n", "");
+    let text = std::fs::read_to_string(dir.join("policy.toml"))
+        .expect("read")
+        .replace("adapter = \"run_a/adapter.safetensors\"\n", "");
     std::fs::write(&plain_cfg, text).expect("write");
     let plain = PipelinePolicy::from_config(&reg, &plain_cfg).expect("plain policy");
-    let plain_slow = plain.slow_chunk(&plain.prepare(&input).expect("prepare"), &state, &prefix, 5).expect("plain chunk");
+    let plain_slow =
+        plain.slow_chunk(&plain.prepare(&input).expect("prepare"), &state, &prefix, 5).expect("plain chunk");
     assert_ne!(plain_slow.values[2 * d..], slow.values[2 * d..]);
     // one act through the served path
     let out = policy.act(&input).expect("act");
@@ -163,10 +190,25 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
     other.state_scale.truncate(3);
     other.action_shift.truncate(3);
     other.action_scale.truncate(3);
-    zima_train::train::NativeAdapter::new(other, 0).expect("adapter").save(dir.join("other.safetensors")).expect("save");
-    let e = format!("{:#}", PipelinePolicy::from_config(&reg, &policy_cfg("other.toml", "other.safetensors")).err().expect("must fail"));
-    assert!(e.contains("three_joint_arm") && e.contains("franka_droid") && e.contains("3/3") && e.contains(&format!("{n}/{d}")), "{e}");
-    let e = format!("{:#}", PipelinePolicy::from_config(&reg, &policy_cfg("missing.toml", "nope.safetensors")).err().expect("must fail"));
+    zima_train::train::NativeAdapter::new(other, 0)
+        .expect("adapter")
+        .save(dir.join("other.safetensors"))
+        .expect("save");
+    let e = format!(
+        "{:#}",
+        PipelinePolicy::from_config(&reg, &policy_cfg("other.toml", "other.safetensors")).err().expect("must fail")
+    );
+    assert!(
+        e.contains("three_joint_arm")
+            && e.contains("franka_droid")
+            && e.contains("3/3")
+            && e.contains(&format!("{n}/{d}")),
+        "{e}"
+    );
+    let e = format!(
+        "{:#}",
+        PipelinePolicy::from_config(&reg, &policy_cfg("missing.toml", "nope.safetensors")).err().expect("must fail")
+    );
     assert!(e.contains("policy.adapter") && e.contains("nope.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -4,7 +4,11 @@ use std::process::Command;
 
 fn zima(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_zima")).args(args).output().expect("run zima");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn root(p: &str) -> String {
@@ -22,7 +26,13 @@ fn embodiment_fk_matches_the_reference_and_errors_are_one_line() {
     std::fs::create_dir_all(&dir).expect("dir");
     let joints = dir.join("joints.json");
     std::fs::write(&joints, sample["joint_positions"].to_string()).expect("write");
-    let (ok, out, err) = zima(&["embodiment", "fk", &root("zima-embodiments/robots/panda.urdf"), "--joints", joints.to_str().expect("utf8")]);
+    let (ok, out, err) = zima(&[
+        "embodiment",
+        "fk",
+        &root("zima-embodiments/robots/panda.urdf"),
+        "--joints",
+        joints.to_str().expect("utf8"),
+    ]);
     assert!(ok, "{err}");
     let got: serde_json::Value = serde_json::from_str(&out).expect("fk json");
     let links = sample["link_poses"].as_object().expect("links");
@@ -35,7 +45,13 @@ fn embodiment_fk_matches_the_reference_and_errors_are_one_line() {
         assert_eq!(got["links"][name]["quaternion_xyzw"].as_array().map(|q| q.len()), Some(4));
     }
     std::fs::write(&joints, "{\"panda_joint1\": \"x\"}").expect("write");
-    let (ok, _, err) = zima(&["embodiment", "fk", &root("zima-embodiments/robots/panda.urdf"), "--joints", joints.to_str().expect("utf8")]);
+    let (ok, _, err) = zima(&[
+        "embodiment",
+        "fk",
+        &root("zima-embodiments/robots/panda.urdf"),
+        "--joints",
+        joints.to_str().expect("utf8"),
+    ]);
     assert!(!ok && err.trim().lines().count() == 1 && err.starts_with("zima: error:"), "{err}");
     let (ok, _, err) = zima(&["embodiment", "inspect", "/nonexistent.urdf"]);
     assert!(!ok && err.trim().lines().count() == 1 && err.contains("/nonexistent.urdf"), "{err}");
@@ -55,7 +71,12 @@ fn check_reports_components_and_config_errors() {
     // the shipped Slow/Fast model pipeline builds every role
     let (ok, out, err) = zima(&["check", "--config", &root("configs/tiny_models.toml")]);
     assert!(ok, "{err}");
-    for part in ["\"world_model\": \"slow-dit\"", "\"action_head\": \"fast-dit\"", "\"tokenizer\": \"causal-vae\"", "\"text_encoder\": \"byte-text\""] {
+    for part in [
+        "\"world_model\": \"slow-dit\"",
+        "\"action_head\": \"fast-dit\"",
+        "\"tokenizer\": \"causal-vae\"",
+        "\"text_encoder\": \"byte-text\"",
+    ] {
         assert!(out.contains(part), "{out}");
     }
     let dir = std::env::temp_dir().join(format!("zima-cli-cfg-{}", std::process::id()));
@@ -64,7 +85,10 @@ fn check_reports_components_and_config_errors() {
     std::fs::write(&bad, "[embodiment]\ncomponent = \"franka_quad\"\n").expect("write");
     let (ok, _, err) = zima(&["check", "--config", bad.to_str().expect("utf8")]);
     assert!(!ok, "unknown component must fail");
-    assert!(err.contains("bad.toml") && err.contains("`embodiment.component`") && err.contains("franka_droid"), "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("`embodiment.component`") && err.contains("franka_droid"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -74,8 +98,16 @@ fn demo_smoke_ends_with_a_json_line() {
     let base = std::env::temp_dir().join(format!("zima-demo-{}", std::process::id()));
     std::fs::create_dir_all(&base).expect("dir");
     let demo = || {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_zima")).args(["demo", "--smoke", "--out", "runs"]).current_dir(&base).output().expect("run zima");
-        (o.status.success(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
+            .args(["demo", "--smoke", "--out", "runs"])
+            .current_dir(&base)
+            .output()
+            .expect("run zima");
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
     };
     let out_dir = base.join("runs");
     let (ok, out, err) = demo();
@@ -88,10 +120,13 @@ fn demo_smoke_ends_with_a_json_line() {
     assert_eq!(d["expert_successes"], 4);
     assert!(d["chunks"].as_u64().expect("chunks") > 0);
     // every training stage ran and wrote its model (the tokenizer stage: when it is the VAE)
-    let stages: Vec<&str> = v["stages"].as_array().expect("stages").iter().map(|s| s["name"].as_str().expect("name")).collect();
-    let trained = ["stage1_video", "stage2_video_action", "stage3_post", "stage3_fast", "baseline_fast", "dmd_slow", "dmd_fast"];
+    let stages: Vec<&str> =
+        v["stages"].as_array().expect("stages").iter().map(|s| s["name"].as_str().expect("name")).collect();
+    let trained =
+        ["stage1_video", "stage2_video_action", "stage3_post", "stage3_fast", "baseline_fast", "dmd_slow", "dmd_fast"];
     assert_eq!(stages.iter().filter(|s| **s != "tokenizer").copied().collect::<Vec<_>>(), trained, "{stages:?}");
-    let baseline = v["stages"].as_array().expect("stages").iter().find(|s| s["name"] == "baseline_fast").expect("baseline");
+    let baseline =
+        v["stages"].as_array().expect("stages").iter().find(|s| s["name"] == "baseline_fast").expect("baseline");
     assert_eq!(baseline["budget_reached"], true, "{baseline}");
     for s in v["stages"].as_array().expect("stages") {
         assert!(s["last_loss"].as_f64().expect("loss").is_finite());
@@ -114,12 +149,22 @@ fn demo_smoke_ends_with_a_json_line() {
         }
     }
     // the video-only split's task was recorded as video and nowhere as action data
-    let video_task = v["variants"]["slow_fast"]["video_only"]["tasks"].as_object().expect("tasks").keys().next().expect("task").clone();
+    let video_task = v["variants"]["slow_fast"]["video_only"]["tasks"]
+        .as_object()
+        .expect("tasks")
+        .keys()
+        .next()
+        .expect("task")
+        .clone();
     assert!(video_task.starts_with("video/"), "{video_task}");
     let file = format!("video__{}.mcap", video_task.replace('/', "__"));
     assert!(out_dir.join("demo/data_video").join(&file).exists(), "{file}");
     let kind = video_task.trim_start_matches("video/").replace('/', "__");
-    let robot_files: Vec<String> = std::fs::read_dir(out_dir.join("demo/data")).expect("data").filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    let robot_files: Vec<String> = std::fs::read_dir(out_dir.join("demo/data"))
+        .expect("data")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
     assert!(robot_files.iter().all(|f| !f.contains(&kind)), "{robot_files:?}");
     // every variant names the training time behind it; the baseline had the world model's
     let minutes = |k: &str| v["variants"][k]["train_minutes"].as_f64().expect("minutes");
@@ -128,7 +173,10 @@ fn demo_smoke_ends_with_a_json_line() {
     assert!(v["control_hz"].as_f64().expect("hz") > 10.0);
     // the learning curve ends with the final evaluation, plotted in the run folder
     let curve = v["learning_curve"].as_array().expect("curve");
-    assert_eq!(curve.last().expect("point")["slow_fast"]["seen"], v["variants"]["slow_fast"]["seen"]["task_macro_success"]);
+    assert_eq!(
+        curve.last().expect("point")["slow_fast"]["seen"],
+        v["variants"]["slow_fast"]["seen"]["task_macro_success"]
+    );
     assert!(out_dir.join("demo/learning_curve.png").exists());
     // The learning check: the smoke evaluates its two reach tasks on their two training scenes
     // each; the trained Slow + Fast policy must solve more of them than the random one.
@@ -146,7 +194,11 @@ fn demo_smoke_ends_with_a_json_line() {
         assert_eq!(s["resumed_from"], s["steps"], "{s}");
     }
     // The recorded data reads back as complete episodes with three views.
-    let files: Vec<_> = std::fs::read_dir(out_dir.join("demo/data")).expect("data dir").filter_map(|e| e.ok()).map(|e| e.path()).collect();
+    let files: Vec<_> = std::fs::read_dir(out_dir.join("demo/data"))
+        .expect("data dir")
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .collect();
     assert_eq!(files.len(), 2);
     for f in &files {
         let set = zima_train::data::load_episodes(f, &zima_train::data::TopicMap::default()).expect("episodes");
@@ -172,7 +224,17 @@ fn model_info_counts_the_paper_preset_by_shape() {
 
 #[test]
 fn eval_prints_the_success_tables_with_the_random_baseline() {
-    let (ok, out, err) = zima(&["eval", "--config", &root("configs/tiny_models.toml"), "--only", "reach/red", "--episodes", "2", "--workers", "2"]);
+    let (ok, out, err) = zima(&[
+        "eval",
+        "--config",
+        &root("configs/tiny_models.toml"),
+        "--only",
+        "reach/red",
+        "--episodes",
+        "2",
+        "--workers",
+        "2",
+    ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("line")).expect("json");
     let tasks = v["seen"]["tasks"].as_object().expect("tasks");
@@ -202,10 +264,16 @@ fn distill_refuses_a_non_distill_stage_naming_it() {
     let (ok, out, err) = zima(&["distill", "--config", cfg.to_str().expect("utf8"), "--quiet"]);
     assert!(!ok && out.is_empty(), "{out}");
     assert!(err.trim().lines().count() == 1 && err.starts_with("zima: error:"), "{err}");
-    assert!(err.contains("post.toml") && err.contains("train.stage is 'post'") && err.contains("distill_slow"), "{err}");
+    assert!(
+        err.contains("post.toml") && err.contains("train.stage is 'post'") && err.contains("distill_slow"),
+        "{err}"
+    );
     assert!(!dir.join("run").exists(), "nothing may run");
-    // the help explains the order of SPEC §6
+    // the help explains the order of docs/design.md §6
     let (ok, help, _) = zima(&["distill", "--help"]);
-    assert!(ok && help.contains("distill_slow") && help.contains("distill_fast") && help.contains("guidance"), "{help}");
+    assert!(
+        ok && help.contains("distill_slow") && help.contains("distill_fast") && help.contains("guidance"),
+        "{help}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

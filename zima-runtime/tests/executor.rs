@@ -8,7 +8,7 @@ use zima_core::array::Array;
 use zima_core::embodiment::{DimLimit, Limits, NativeChunk};
 use zima_core::model::{Guidance, LayerKv};
 use zima_core::observation::Timestamp;
-use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, Robot, RobotObservation, SlowBranch};
+use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, Robot, RobotObservation, RuntimeError, SlowBranch};
 use zima_runtime::safety::{SafetyConfig, SafetyProjector};
 
 /// A position-controlled robot that reaches each command exactly.
@@ -18,10 +18,16 @@ struct SimRobot {
 }
 
 impl Robot for SimRobot {
-    fn observe(&mut self) -> Result<RobotObservation, String> {
-        Ok(RobotObservation { views: vec![], state: self.q.clone(), velocity: None, instruction: "reach".into(), stamp: Timestamp(0) })
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError> {
+        Ok(RobotObservation {
+            views: vec![],
+            state: self.q.clone(),
+            velocity: None,
+            instruction: "reach".into(),
+            stamp: Timestamp(0),
+        })
     }
-    fn command(&mut self, c: &[f64]) -> Result<(), String> {
+    fn command(&mut self, c: &[f64]) -> Result<(), RuntimeError> {
         self.q = c.to_vec();
         self.sent.push(c.to_vec());
         Ok(())
@@ -33,10 +39,18 @@ struct SlowSleeper {
 }
 
 impl SlowBranch for SlowSleeper {
-    fn rollout(&self, obs: &RobotObservation, _seed: u64) -> Result<Guidance, String> {
+    fn rollout(&self, obs: &RobotObservation, _seed: u64) -> Result<Guidance, RuntimeError> {
         std::thread::sleep(self.delay);
-        let kv = Array::new(vec![1, obs.state.len()], obs.state.iter().map(|v| *v as f32).collect()).map_err(|e| e.to_string())?;
-        Ok(Guidance { model: "sleeper".into(), steps: vec![vec![LayerKv { k: kv.clone(), v: kv }]], positions: vec![], valid: vec![], observed_at: obs.stamp, sequence: 0 })
+        let kv = Array::new(vec![1, obs.state.len()], obs.state.iter().map(|v| *v as f32).collect())
+            .map_err(|e| RuntimeError::Policy(e.to_string()))?;
+        Ok(Guidance {
+            model: "sleeper".into(),
+            steps: vec![vec![LayerKv { k: kv.clone(), v: kv }]],
+            positions: vec![],
+            valid: vec![],
+            observed_at: obs.stamp,
+            sequence: 0,
+        })
     }
 }
 
@@ -53,11 +67,17 @@ impl FastBranch for Reacher {
     fn horizon(&self) -> usize {
         8
     }
-    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        _g: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+        _seed: u64,
+    ) -> Result<NativeChunk, RuntimeError> {
         std::thread::sleep(self.delay);
         let call = self.calls.fetch_add(1, Ordering::Relaxed);
         if self.mode == "fail" && call % 2 == 1 {
-            return Err("model exploded".into());
+            return Err(RuntimeError::Policy("model exploded".into()));
         }
         let n = obs.state.len();
         let mut values = Vec::new();
@@ -83,21 +103,32 @@ impl FastBranch for Reacher {
 }
 
 fn limits() -> Limits {
-    Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -1.0, upper: 1.0, velocity: 2.0, acceleration: 40.0 }).collect(), workspace: vec![] }
+    Limits {
+        dims: (0..3)
+            .map(|j| DimLimit { name: format!("j{j}"), lower: -1.0, upper: 1.0, velocity: 2.0, acceleration: 40.0 })
+            .collect(),
+        workspace: vec![],
+    }
 }
 
 fn run(fast: Reacher, slow_delay: Duration, secs: f64) -> (SimRobot, zima_runtime::executor::ExecutorReport) {
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
-    let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let safety = SafetyProjector::from_limits(
+        &limits(),
+        &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
+    )
+    .expect("safety");
     let robot = SimRobot { q: vec![0.0; 3], sent: vec![] };
-    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), Arc::new(fast), safety, cfg).expect("start");
+    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), Arc::new(fast), safety, cfg)
+        .expect("start");
     std::thread::sleep(Duration::from_secs_f64(secs));
     exec.stop().expect("stop")
 }
 
 #[test]
 fn control_keeps_rate_with_a_slow_slow_branch_and_committed_actions_never_change() {
-    let fast = Reacher { goal: 0.8, step: 0.02, delay: Duration::from_millis(4), calls: AtomicUsize::new(0), mode: "ok" };
+    let fast =
+        Reacher { goal: 0.8, step: 0.02, delay: Duration::from_millis(4), calls: AtomicUsize::new(0), mode: "ok" };
     let (robot, report) = run(fast, Duration::from_millis(400), 2.0);
     // Control continued at rate while each Slow rollout took 400 ms (8× the control period).
     assert!(report.control_hz() > 40.0, "control at {} Hz", report.control_hz());
@@ -105,7 +136,11 @@ fn control_keeps_rate_with_a_slow_slow_branch_and_committed_actions_never_change
     // Guidance age is reported and reflects the slow branch (≥ its latency once it exists).
     let ages: Vec<f64> = report.ticks.iter().filter_map(|t| t.guidance_age_ms).collect();
     assert!(!ages.is_empty(), "guidance age reported");
-    assert!(ages.iter().cloned().fold(0.0, f64::max) >= 400.0, "max guidance age {:?}", ages.iter().cloned().fold(0.0, f64::max));
+    assert!(
+        ages.iter().cloned().fold(0.0, f64::max) >= 400.0,
+        "max guidance age {:?}",
+        ages.iter().cloned().fold(0.0, f64::max)
+    );
     // Every committed action was executed exactly as committed.
     let executed: HashMap<u64, Vec<f64>> = report.ticks.iter().map(|t| (t.tick, t.command.clone())).collect();
     assert!(report.committed.len() > 20, "committed {}", report.committed.len());
@@ -127,13 +162,15 @@ fn control_keeps_rate_with_a_slow_slow_branch_and_committed_actions_never_change
 
 #[test]
 fn failing_or_nan_fast_holds_safe_commands() {
-    let fast = Reacher { goal: 0.5, step: 0.01, delay: Duration::from_millis(2), calls: AtomicUsize::new(0), mode: "fail" };
+    let fast =
+        Reacher { goal: 0.5, step: 0.01, delay: Duration::from_millis(2), calls: AtomicUsize::new(0), mode: "fail" };
     let (robot, report) = run(fast, Duration::from_millis(50), 0.8);
-    assert!(report.chunks.iter().any(|c| c.error.as_deref() == Some("model exploded")));
+    assert!(report.chunks.iter().any(|c| c.error.as_deref() == Some("policy: model exploded")));
     assert!(robot.sent.iter().flatten().all(|v| v.is_finite()));
     assert!(robot.q[0] > 0.05, "still made progress: {:?}", robot.q);
 
-    let fast = Reacher { goal: 0.5, step: 0.01, delay: Duration::from_millis(2), calls: AtomicUsize::new(0), mode: "nan" };
+    let fast =
+        Reacher { goal: 0.5, step: 0.01, delay: Duration::from_millis(2), calls: AtomicUsize::new(0), mode: "nan" };
     let (robot, report) = run(fast, Duration::from_millis(50), 0.8);
     assert!(robot.sent.iter().flatten().all(|v| v.is_finite() && v.abs() <= 1.0), "NaN never reaches the robot");
     assert!(report.ticks.len() > 30);
@@ -146,9 +183,14 @@ fn failing_or_nan_fast_holds_safe_commands() {
 fn commands_keep_the_eef_inside_the_workspace_box() {
     use zima_core::embodiment::Embodiment;
     use zima_embodiments::{Mapping, UrdfEmbodiment};
-    let urdf = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/panda.urdf")).expect("urdf");
-    let mapping = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/franka_droid.toml")).expect("mapping");
-    let plain = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&mapping, "franka_droid.toml").expect("map"))).expect("emb");
+    let urdf = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/panda.urdf"))
+        .expect("urdf");
+    let mapping =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/franka_droid.toml"))
+            .expect("mapping");
+    let plain =
+        UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&mapping, "franka_droid.toml").expect("map")))
+            .expect("emb");
     let q0: Vec<f64> = plain.limits().dims.iter().map(|d| 0.5 * (d.lower + d.upper)).collect();
     let kin = plain.kinematics().expect("kinematics");
     let chain = kin.chains()[0].clone();
@@ -156,13 +198,21 @@ fn commands_keep_the_eef_inside_the_workspace_box() {
     let r = 0.04;
     let boxed = format!(
         "{mapping}\n[workspace.{chain}]\nmin = [{}, {}, {}]\nmax = [{}, {}, {}]\n",
-        p0.x - r, p0.y - r, p0.z - r, p0.x + r, p0.y + r, p0.z + r
+        p0.x - r,
+        p0.y - r,
+        p0.z - r,
+        p0.x + r,
+        p0.y + r,
+        p0.z + r
     );
-    let emb = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&boxed, "boxed.toml").expect("map"))).expect("emb");
+    let emb = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&boxed, "boxed.toml").expect("map")))
+        .expect("emb");
     let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
-    let safety = SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("safety");
+    let safety =
+        SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: q0.clone(), sent: vec![] };
-    let fast = Reacher { goal: 1.2, step: 0.05, delay: Duration::from_millis(1), calls: AtomicUsize::new(0), mode: "ok" };
+    let fast =
+        Reacher { goal: 1.2, step: 0.05, delay: Duration::from_millis(1), calls: AtomicUsize::new(0), mode: "ok" };
     let exec = Executor::start(robot, None, Arc::new(fast), safety, cfg).expect("start");
     std::thread::sleep(Duration::from_millis(2500));
     let (robot, report) = exec.stop().expect("stop");
@@ -185,10 +235,16 @@ struct Clock {
 }
 
 impl Robot for Clock {
-    fn observe(&mut self) -> Result<RobotObservation, String> {
-        Ok(RobotObservation { views: vec![], state: vec![self.sent.len() as f64 * 0.01, 0.0, 0.0], velocity: None, instruction: String::new(), stamp: Timestamp(0) })
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError> {
+        Ok(RobotObservation {
+            views: vec![],
+            state: vec![self.sent.len() as f64 * 0.01, 0.0, 0.0],
+            velocity: None,
+            instruction: String::new(),
+            stamp: Timestamp(0),
+        })
     }
-    fn command(&mut self, c: &[f64]) -> Result<(), String> {
+    fn command(&mut self, c: &[f64]) -> Result<(), RuntimeError> {
         self.sent.push(c.to_vec());
         Ok(())
     }
@@ -201,7 +257,13 @@ impl FastBranch for TickPlanner {
     fn horizon(&self) -> usize {
         8
     }
-    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        _g: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+        _seed: u64,
+    ) -> Result<NativeChunk, RuntimeError> {
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
         for i in prefix.len()..self.horizon() {
             values.extend([obs.state[0] + i as f64 * 0.01, 0.0, 0.0]);
@@ -217,15 +279,29 @@ fn chunk_steps_run_at_the_ticks_they_were_planned_for() {
     // the next tick instead would make every command one tick late here.
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
     // (limits loose enough that a held tick's catch-up is never projected)
-    let loose = Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 }).collect(), workspace: vec![] };
-    let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let loose = Limits {
+        dims: (0..3)
+            .map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 })
+            .collect(),
+        workspace: vec![],
+    };
+    let safety = SafetyProjector::from_limits(
+        &loose,
+        &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
+    )
+    .expect("safety");
     let exec = Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg).expect("start");
     std::thread::sleep(Duration::from_millis(800));
     let (robot, report) = exec.stop().expect("stop");
     let planned: Vec<_> = report.ticks.iter().filter(|t| !t.held && t.tick > 3).collect();
     assert!(planned.len() > 20, "{} planned ticks", planned.len());
     for t in planned {
-        assert!((t.command[0] - t.tick as f64 * 0.01).abs() < 1e-9, "tick {} ran the command planned for {:.2}", t.tick, t.command[0] / 0.01);
+        assert!(
+            (t.command[0] - t.tick as f64 * 0.01).abs() < 1e-9,
+            "tick {} ran the command planned for {:.2}",
+            t.tick,
+            t.command[0] / 0.01
+        );
     }
     // the committed prefix starts with the command already sent at the observation's tick
     let sent: HashMap<u64, Vec<f64>> = robot.sent.iter().enumerate().map(|(k, c)| (k as u64, c.clone())).collect();
@@ -241,9 +317,19 @@ fn chunks_start_every_replan_ticks_and_still_run_on_time() {
     // An execution horizon of 5 ticks: chunk starts are at least 5 apart, never more than the
     // horizon minus the prefix (8 − 2), and every planned tick still runs its own command.
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 5, seed: 0 };
-    let loose = Limits { dims: (0..3).map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 }).collect(), workspace: vec![] };
-    let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
-    let exec = Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg.clone()).expect("start");
+    let loose = Limits {
+        dims: (0..3)
+            .map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 })
+            .collect(),
+        workspace: vec![],
+    };
+    let safety = SafetyProjector::from_limits(
+        &loose,
+        &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
+    )
+    .expect("safety");
+    let exec =
+        Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg.clone()).expect("start");
     std::thread::sleep(Duration::from_millis(800));
     let (_robot, report) = exec.stop().expect("stop");
     let starts: Vec<u64> = report.chunks.iter().map(|c| c.start_tick).collect();
@@ -254,11 +340,20 @@ fn chunks_start_every_replan_ticks_and_still_run_on_time() {
     let planned: Vec<_> = report.ticks.iter().filter(|t| !t.held && t.tick > 3).collect();
     assert!(planned.len() > 20, "{} planned ticks", planned.len());
     for t in planned {
-        assert!((t.command[0] - t.tick as f64 * 0.01).abs() < 1e-9, "tick {} ran the command planned for {:.2}", t.tick, t.command[0] / 0.01);
+        assert!(
+            (t.command[0] - t.tick as f64 * 0.01).abs() < 1e-9,
+            "tick {} ran the command planned for {:.2}",
+            t.tick,
+            t.command[0] / 0.01
+        );
     }
     // an execution horizon longer than a chunk is capped: chunks still follow each other
     let cfg = ExecutorConfig { replan_ticks: 100, ..cfg };
-    let safety = SafetyProjector::from_limits(&loose, &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let safety = SafetyProjector::from_limits(
+        &loose,
+        &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
+    )
+    .expect("safety");
     let exec = Executor::start(Clock { sent: vec![] }, None, Arc::new(TickPlanner), safety, cfg).expect("start");
     std::thread::sleep(Duration::from_millis(600));
     let (_robot, report) = exec.stop().expect("stop");
@@ -282,19 +377,34 @@ impl FastBranch for GuidanceSpy {
     fn horizon(&self) -> usize {
         8
     }
-    fn prepare_guidance(&self, g: &Guidance) -> Result<(), String> {
-        self.prepared.lock().map_err(|e| e.to_string())?.push((g.sequence, std::thread::current().id()));
+    fn prepare_guidance(&self, g: &Guidance) -> Result<(), RuntimeError> {
+        self.prepared
+            .lock()
+            .map_err(|e| RuntimeError::Policy(e.to_string()))?
+            .push((g.sequence, std::thread::current().id()));
         Ok(())
     }
-    fn chunk(&self, obs: &RobotObservation, g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        g: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+        _seed: u64,
+    ) -> Result<NativeChunk, RuntimeError> {
         let counter = if g.is_some() { &self.with } else { &self.without };
         counter.fetch_add(1, Ordering::Relaxed);
         if let Some(g) = g {
-            if !self.prepared.lock().map_err(|e| e.to_string())?.iter().any(|(s, _)| *s == g.sequence) {
+            if !self
+                .prepared
+                .lock()
+                .map_err(|e| RuntimeError::Policy(e.to_string()))?
+                .iter()
+                .any(|(s, _)| *s == g.sequence)
+            {
                 self.unprepared.fetch_add(1, Ordering::Relaxed);
             }
         }
-        self.chunk_threads.lock().map_err(|e| e.to_string())?.push(std::thread::current().id());
+        self.chunk_threads.lock().map_err(|e| RuntimeError::Policy(e.to_string()))?.push(std::thread::current().id());
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
         for _ in prefix.len()..self.horizon() {
             values.extend(obs.state.iter().map(|v| v + 0.01));
@@ -304,12 +414,20 @@ impl FastBranch for GuidanceSpy {
 }
 
 /// Runs a [`GuidanceSpy`] for `secs` at 50 Hz from q = 0.1, the Slow rollout taking `slow_delay`.
-fn run_spy(slow_delay: Duration, secs: Duration) -> (Arc<GuidanceSpy>, SimRobot, zima_runtime::executor::ExecutorReport) {
+fn run_spy(
+    slow_delay: Duration,
+    secs: Duration,
+) -> (Arc<GuidanceSpy>, SimRobot, zima_runtime::executor::ExecutorReport) {
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
-    let safety = SafetyProjector::from_limits(&limits(), &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() }).expect("safety");
+    let safety = SafetyProjector::from_limits(
+        &limits(),
+        &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
+    )
+    .expect("safety");
     let robot = SimRobot { q: vec![0.1; 3], sent: vec![] };
     let spy = Arc::new(GuidanceSpy::default());
-    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), spy.clone(), safety, cfg).expect("start");
+    let exec = Executor::start(robot, Some(Arc::new(SlowSleeper { delay: slow_delay })), spy.clone(), safety, cfg)
+        .expect("start");
     std::thread::sleep(secs);
     let (robot, report) = exec.stop().expect("stop");
     (spy, robot, report)
@@ -324,7 +442,12 @@ fn fast_waits_for_the_first_guidance_while_the_robot_holds() {
     assert!(spy.with.load(Ordering::Relaxed) > 5, "{} chunks with guidance", spy.with.load(Ordering::Relaxed));
     // the first ticks (well inside the first rollout's 300 ms) held the start exactly
     for t in report.ticks.iter().take(8) {
-        assert!(t.command.iter().all(|v| (v - 0.1).abs() < 1e-12), "tick {} sent {:?} before any guidance", t.tick, t.command);
+        assert!(
+            t.command.iter().all(|v| (v - 0.1).abs() < 1e-12),
+            "tick {} sent {:?} before any guidance",
+            t.tick,
+            t.command
+        );
     }
     assert!(robot.q[0] > 0.1, "moved once guidance came: {:?}", robot.q);
     // those holds are counted as startup holds, apart from any miss while running

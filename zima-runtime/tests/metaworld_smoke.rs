@@ -21,7 +21,9 @@ fn python() -> Option<String> {
                 std::env::var("CI").is_err(),
                 "ZIMA_METAWORLD_PYTHON must point at a Python with tests/metaworld/requirements.txt in CI"
             );
-            eprintln!("skipping: set ZIMA_METAWORLD_PYTHON to a Python with tests/metaworld/requirements.txt installed");
+            eprintln!(
+                "skipping: set ZIMA_METAWORLD_PYTHON to a Python with tests/metaworld/requirements.txt installed"
+            );
             None
         }
     }
@@ -79,7 +81,8 @@ fn metaworld_demo_is_readable_and_an_episode_runs_through_zima_serve() {
     assert_eq!(ep["kind"], "robot", "{ep}");
     assert_eq!(ep["joints"], serde_json::json!(["hand_x", "hand_y", "hand_z", "gripper_distance"]), "{ep}");
     assert_eq!(ep["action_dim"], 4, "{ep}");
-    let roles: Vec<&str> = ep["cameras"].as_array().expect("cameras").iter().filter_map(|c| c["role"].as_str()).collect();
+    let roles: Vec<&str> =
+        ep["cameras"].as_array().expect("cameras").iter().filter_map(|c| c["role"].as_str()).collect();
     for role in ["exterior_1", "exterior_2", "wrist"] {
         assert!(roles.contains(&role), "camera role {role} missing: {ep}");
     }
@@ -114,7 +117,10 @@ fn metaworld_demo_is_readable_and_an_episode_runs_through_zima_serve() {
         panic!("zima serve did not start: {line} {err}");
     }
     let result = std::panic::catch_unwind(|| {
-        harness(&py, &["eval", "--port", &port, "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "20", "--replan", "8"])
+        harness(
+            &py,
+            &["eval", "--port", &port, "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "20", "--replan", "8"],
+        )
     });
     let _ = child.kill();
     let _ = child.wait();

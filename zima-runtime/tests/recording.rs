@@ -5,7 +5,7 @@ use std::time::Duration;
 use zima_core::embodiment::{DimLimit, Limits, NativeChunk};
 use zima_core::model::Guidance;
 use zima_core::observation::{CameraRole, CameraView, Image, Timestamp};
-use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, Robot, RobotObservation};
+use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, Robot, RobotObservation, RuntimeError};
 use zima_runtime::recorder::Recorder;
 use zima_runtime::safety::{SafetyConfig, SafetyProjector};
 use zima_train::data::{load_episodes, TopicMap};
@@ -16,7 +16,7 @@ struct Cam {
 }
 
 impl Robot for Cam {
-    fn observe(&mut self) -> Result<RobotObservation, String> {
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError> {
         self.frame = self.frame.wrapping_add(1);
         let image = Image::filled(8, 8, [self.frame, 10, 20]);
         Ok(RobotObservation {
@@ -27,7 +27,7 @@ impl Robot for Cam {
             stamp: Timestamp(0),
         })
     }
-    fn command(&mut self, c: &[f64]) -> Result<(), String> {
+    fn command(&mut self, c: &[f64]) -> Result<(), RuntimeError> {
         self.q = c.to_vec();
         Ok(())
     }
@@ -39,7 +39,13 @@ impl FastBranch for Wave {
     fn horizon(&self) -> usize {
         6
     }
-    fn chunk(&self, obs: &RobotObservation, _g: Option<&Guidance>, prefix: &[Vec<f64>], _seed: u64) -> Result<NativeChunk, String> {
+    fn chunk(
+        &self,
+        obs: &RobotObservation,
+        _g: Option<&Guidance>,
+        prefix: &[Vec<f64>],
+        _seed: u64,
+    ) -> Result<NativeChunk, RuntimeError> {
         let mut values: Vec<f64> = prefix.iter().flatten().copied().collect();
         let mut x = prefix.last().cloned().unwrap_or_else(|| obs.state.clone());
         for _ in prefix.len()..6 {
@@ -57,10 +63,26 @@ fn a_run_records_to_mcap_that_both_readers_open() {
     let path = dir.join("run.mcap");
     let names = vec!["a".to_string(), "b".to_string()];
     let recorder = Recorder::start(&path, "run0", "test2", names.clone(), 1.0 / 50.0).expect("recorder");
-    let limits = Limits { dims: names.iter().map(|n| DimLimit { name: n.clone(), lower: -1.0, upper: 1.0, velocity: 2.0, acceleration: 50.0 }).collect(), workspace: vec![] };
-    let safety = SafetyProjector::from_limits(&limits, &SafetyConfig { dt: 0.02, workspace: false, ..Default::default() }).expect("safety");
+    let limits = Limits {
+        dims: names
+            .iter()
+            .map(|n| DimLimit { name: n.clone(), lower: -1.0, upper: 1.0, velocity: 2.0, acceleration: 50.0 })
+            .collect(),
+        workspace: vec![],
+    };
+    let safety =
+        SafetyProjector::from_limits(&limits, &SafetyConfig { dt: 0.02, workspace: false, ..Default::default() })
+            .expect("safety");
     let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
-    let exec = Executor::start_recording(Cam { q: vec![0.0, 0.0], frame: 0 }, None, Arc::new(Wave), safety, cfg, recorder.sink()).expect("start");
+    let exec = Executor::start_recording(
+        Cam { q: vec![0.0, 0.0], frame: 0 },
+        None,
+        Arc::new(Wave),
+        safety,
+        cfg,
+        recorder.sink(),
+    )
+    .expect("start");
     std::thread::sleep(Duration::from_millis(600));
     let (_robot, report) = exec.stop().expect("stop");
     let summary = recorder.finish().expect("finish");
@@ -101,6 +123,9 @@ fn a_run_records_to_mcap_that_both_readers_open() {
     // the first timing record is the session's (branch, cameras, executor settings: what
     // `zima replay` rebuilds); chunk records follow
     assert!(v["first"]["/zima/timing"].as_str().unwrap_or("").contains("\"session\""), "{v}");
-    assert!(v["counts"]["/zima/timing"].as_u64().unwrap_or(0) > v["counts"]["/zima/chunk_projected"].as_u64().unwrap_or(0), "{v}");
+    assert!(
+        v["counts"]["/zima/timing"].as_u64().unwrap_or(0) > v["counts"]["/zima/chunk_projected"].as_u64().unwrap_or(0),
+        "{v}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -8,7 +8,11 @@ use std::process::Command;
 
 fn zima(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_zima")).args(args).output().expect("run zima");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn root(p: &str) -> String {
@@ -51,7 +55,10 @@ fn recorded_runs_replay_exactly_and_other_models_do_not() {
     // The same recording against a differently initialised model: the actions differ, and the
     // command says so (non-zero exit, mismatches named).
     let other = dir.join("other.toml");
-    let text = std::fs::read_to_string(&cfg).expect("config").replace("component = \"slow-dit\"\npreset = \"tiny\"", "component = \"slow-dit\"\npreset = \"tiny\"\nseed = 7");
+    let text = std::fs::read_to_string(&cfg).expect("config").replace(
+        "component = \"slow-dit\"\npreset = \"tiny\"",
+        "component = \"slow-dit\"\npreset = \"tiny\"\nseed = 7",
+    );
     assert!(text.contains("seed = 7"));
     std::fs::write(&other, text).expect("write");
     let (ok, out, err) = zima(&["replay", dual.to_str().expect("utf8"), "--config", other.to_str().expect("utf8")]);
@@ -67,7 +74,11 @@ fn recorded_runs_replay_exactly_and_other_models_do_not() {
     let (ok, out, err) = zima(&["replay", slow.to_str().expect("utf8"), "--config", &cfg]);
     assert!(ok, "{out}\n{err}");
     let r = last_json(&out);
-    assert_eq!((r["branch"].as_str(), r["matched"].as_bool(), r["rollouts"].as_u64()), (Some("slow_only"), Some(true), Some(0)), "{r}");
+    assert_eq!(
+        (r["branch"].as_str(), r["matched"].as_bool(), r["rollouts"].as_u64()),
+        (Some("slow_only"), Some(true), Some(0)),
+        "{r}"
+    );
 
     // Not a recording: one line naming the file.
     let junk = dir.join("junk.mcap");

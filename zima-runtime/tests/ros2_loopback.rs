@@ -5,8 +5,10 @@
 
 use std::time::{Duration, Instant};
 use zima_core::observation::CameraRole;
-use zima_runtime::executor::Robot;
-use zima_runtime::ros2::{CameraTopic, Header, JointState, JointTrajectory, RosCompressedImage, RosImage, Ros2Config, Ros2Node, Ros2Robot};
+use zima_runtime::executor::{Robot, RuntimeError};
+use zima_runtime::ros2::{
+    CameraTopic, Header, JointState, JointTrajectory, Ros2Config, Ros2Node, Ros2Robot, RosCompressedImage, RosImage,
+};
 
 fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
     let t0 = Instant::now();
@@ -25,8 +27,18 @@ fn joint_states_in_commands_out_over_dds() {
     let cfg = Ros2Config {
         domain_id: domain,
         cameras: vec![
-            CameraTopic { name: "wrist".into(), role: CameraRole::Wrist, topic: "/wrist/image_raw".into(), compressed: false },
-            CameraTopic { name: "ext".into(), role: CameraRole::Exterior1, topic: "/ext/image_raw/compressed".into(), compressed: true },
+            CameraTopic {
+                name: "wrist".into(),
+                role: CameraRole::Wrist,
+                topic: "/wrist/image_raw".into(),
+                compressed: false,
+            },
+            CameraTopic {
+                name: "ext".into(),
+                role: CameraRole::Exterior1,
+                topic: "/ext/image_raw/compressed".into(),
+                compressed: true,
+            },
         ],
         ..Default::default()
     };
@@ -36,9 +48,12 @@ fn joint_states_in_commands_out_over_dds() {
     let mut driver = Ros2Node::new(domain, "driver", 5, true).expect("driver node");
     let js_pub = driver.publisher::<JointState>("/joint_states", "sensor_msgs", "JointState").expect("pub");
     let img_pub = driver.publisher::<RosImage>("/wrist/image_raw", "sensor_msgs", "Image").expect("pub");
-    let png_pub = driver.publisher::<RosCompressedImage>("/ext/image_raw/compressed", "sensor_msgs", "CompressedImage").expect("pub");
+    let png_pub = driver
+        .publisher::<RosCompressedImage>("/ext/image_raw/compressed", "sensor_msgs", "CompressedImage")
+        .expect("pub");
     let txt_pub = driver.publisher::<String>("/instruction", "std_msgs", "String").expect("pub");
-    let cmd_sub = driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
+    let cmd_sub =
+        driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
     let ext_pixels: Vec<u8> = (0..12).map(|v| 200 - v).collect();
     let png = zima_train::data::encode_compressed(
         &zima_core::observation::Image { width: 2, height: 2, data: ext_pixels.clone() },
@@ -55,7 +70,14 @@ fn joint_states_in_commands_out_over_dds() {
         velocity: vec![0.0, 0.5, 0.0],
         effort: vec![],
     };
-    let image = RosImage { height: 2, width: 2, encoding: "rgb8".into(), step: 6, data: (0..12).collect(), ..Default::default() };
+    let image = RosImage {
+        height: 2,
+        width: 2,
+        encoding: "rgb8".into(),
+        step: 6,
+        data: (0..12).collect(),
+        ..Default::default()
+    };
     let obs = wait_for("JointState through DDS", Duration::from_secs(20), || {
         let _ = js_pub.publish(state.clone());
         let _ = img_pub.publish(image.clone());
@@ -66,7 +88,11 @@ fn joint_states_in_commands_out_over_dds() {
     assert_eq!(obs.state, vec![0.1, 0.2, 0.3]);
     assert_eq!(obs.velocity, Some(vec![0.5, 0.0, 0.0]));
     assert_eq!(obs.views[0].image.data, (0..12).collect::<Vec<u8>>());
-    assert_eq!((obs.views[1].role, &obs.views[1].image.data), (CameraRole::Exterior1, &ext_pixels), "CompressedImage decoded");
+    assert_eq!(
+        (obs.views[1].role, &obs.views[1].image.data),
+        (CameraRole::Exterior1, &ext_pixels),
+        "CompressedImage decoded"
+    );
     assert_eq!(obs.instruction, "stack the cubes");
 
     let cmd = wait_for("JointTrajectory through DDS", Duration::from_secs(20), || {
@@ -83,7 +109,7 @@ fn joint_states_in_commands_out_over_dds() {
         let _ = js_pub.publish(partial.clone());
         robot.observe().err()
     });
-    assert!(err.contains("lacks joint 'j2'"), "{err}");
+    assert!(matches!(&err, RuntimeError::Robot(m) if m.contains("lacks joint 'j2'")), "{err}");
 }
 
 /// `zima run --robot ros2` against a position-controlled "robot" on the other side of DDS: the
@@ -125,7 +151,8 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
         .map(|i| driver.publisher::<RosImage>(&format!("/cam{i}/image_raw"), "sensor_msgs", "Image").expect("pub"))
         .collect();
     let txt_pub = driver.publisher::<String>("/instruction", "std_msgs", "String").expect("pub");
-    let cmd_sub = driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
+    let cmd_sub =
+        driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
     let q: Vec<f64> = limits.dims.iter().map(|d| 0.5 * (d.lower + d.upper)).collect();
     let state = Arc::new(Mutex::new(q));
     let commands = Arc::new(Mutex::new(Vec::<JointTrajectory>::new()));
@@ -142,10 +169,25 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
                     commands.lock().expect("commands").push(m);
                 }
                 let position = state.lock().expect("state").clone();
-                let _ = js_pub.publish(JointState { header: Header::default(), name: names.clone(), position, velocity: vec![], effort: vec![] });
+                let _ = js_pub.publish(JointState {
+                    header: Header::default(),
+                    name: names.clone(),
+                    position,
+                    velocity: vec![],
+                    effort: vec![],
+                });
                 for (i, p) in img_pubs.iter().enumerate() {
-                    let data: Vec<u8> = (0..16 * 16 * 3).map(|j| (j as u8).wrapping_mul(7).wrapping_add(k).wrapping_add(40 * i as u8)).collect();
-                    let _ = p.publish(RosImage { height: 16, width: 16, encoding: "rgb8".into(), step: 48, data, ..Default::default() });
+                    let data: Vec<u8> = (0..16 * 16 * 3)
+                        .map(|j| (j as u8).wrapping_mul(7).wrapping_add(k).wrapping_add(40 * i as u8))
+                        .collect();
+                    let _ = p.publish(RosImage {
+                        height: 16,
+                        width: 16,
+                        encoding: "rgb8".into(),
+                        step: 48,
+                        data,
+                        ..Default::default()
+                    });
                 }
                 let _ = txt_pub.publish("reach the red disc".to_string());
                 k = k.wrapping_add(1);
@@ -155,7 +197,19 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
     };
 
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
-        .args(["run", "--robot", "ros2", "--config", cfg_path.to_str().expect("utf8"), "--seconds", "4", "--wait", "30", "--record", rec.to_str().expect("utf8")])
+        .args([
+            "run",
+            "--robot",
+            "ros2",
+            "--config",
+            cfg_path.to_str().expect("utf8"),
+            "--seconds",
+            "4",
+            "--wait",
+            "30",
+            "--record",
+            rec.to_str().expect("utf8"),
+        ])
         .output()
         .expect("zima run");
     stop.store(true, Ordering::Relaxed);
@@ -173,7 +227,13 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
     for c in commands.iter() {
         assert_eq!(c.joint_names, names);
         for (v, d) in c.points[0].positions.iter().zip(&limits.dims) {
-            assert!(v.is_finite() && *v >= d.lower - 1e-9 && *v <= d.upper + 1e-9, "{} = {v} outside [{}, {}]", d.name, d.lower, d.upper);
+            assert!(
+                v.is_finite() && *v >= d.lower - 1e-9 && *v <= d.upper + 1e-9,
+                "{} = {v} outside [{}, {}]",
+                d.name,
+                d.lower,
+                d.upper
+            );
         }
     }
 

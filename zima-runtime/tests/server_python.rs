@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
+use zima_runtime::error::RuntimeError;
 use zima_runtime::server::{ArraySpec, ObsValue, PolicyServer, ServedPolicy, ServerConfig, ServerMetadata, SpecDtype};
 
 /// Echoes the state into every action step (a deterministic test policy).
@@ -24,8 +25,10 @@ impl ServedPolicy for Echo {
             policy: "echo".into(),
         }
     }
-    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, String> {
-        let Some(ObsValue::F32 { data, .. }) = obs.get("observation/state") else { return Err("no state".into()) };
+    fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, RuntimeError> {
+        let Some(ObsValue::F32 { data, .. }) = obs.get("observation/state") else {
+            return Err(RuntimeError::Policy("no state".into()));
+        };
         Ok((0..24).flat_map(|_| data.iter().copied()).collect())
     }
 }
@@ -43,7 +46,11 @@ fn python() -> Option<String> {
 
 fn run_check(api_key: Option<&str>) {
     let Some(py) = python() else { return };
-    let server = PolicyServer::start(Arc::new(Echo), ServerConfig { port: 0, api_key: api_key.map(String::from), ..Default::default() }).expect("bind");
+    let server = PolicyServer::start(
+        Arc::new(Echo),
+        ServerConfig { port: 0, api_key: api_key.map(String::from), ..Default::default() },
+    )
+    .expect("bind");
     let port = server.addr().port().to_string();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/openpi_client_check.py");
     let mut args = vec![script.to_string(), "127.0.0.1".into(), port];

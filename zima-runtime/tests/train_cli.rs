@@ -10,7 +10,13 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 fn config(dir: &Path, name: &str, files: &[PathBuf], stage: &str, steps: u64, extra: &str) -> PathBuf {
-    common::stage_config(dir, name, extra, &format!("stage = \"{stage}\"\nsteps = {steps}\ncheckpoint_every = 3\nseed = 4"), files)
+    common::stage_config(
+        dir,
+        name,
+        extra,
+        &format!("stage = \"{stage}\"\nsteps = {steps}\ncheckpoint_every = 3\nseed = 4"),
+        files,
+    )
 }
 
 fn losses(run: &Path) -> Vec<(u64, f64)> {
@@ -47,7 +53,9 @@ fn stages_run_and_a_killed_run_resumes_exactly() {
     let ckdir = dir.join("run_b/checkpoints");
     let t0 = Instant::now();
     loop {
-        let any = std::fs::read_dir(&ckdir).map(|d| d.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".safetensors"))).unwrap_or(false);
+        let any = std::fs::read_dir(&ckdir)
+            .map(|d| d.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".safetensors")))
+            .unwrap_or(false);
         if any || t0.elapsed() > Duration::from_secs(120) {
             break;
         }
@@ -86,7 +94,8 @@ fn stages_run_and_a_killed_run_resumes_exactly() {
 
     // a config error names the key
     let bad = dir.join("bad.toml");
-    std::fs::write(&bad, format!("{MODELS}\n{SLOW}\n[train]\nstage = \"warp\"\nsteps = 1\nout = \"x\"\n")).expect("write");
+    std::fs::write(&bad, format!("{MODELS}\n{SLOW}\n[train]\nstage = \"warp\"\nsteps = 1\nout = \"x\"\n"))
+        .expect("write");
     let (ok, _, err) = zima(&["train", "--config", bad.to_str().expect("utf8")]);
     assert!(!ok && err.contains("train.stage"), "{err}");
     std::fs::remove_dir_all(&dir).ok();

@@ -50,7 +50,13 @@ fn write(path: &std::path::Path, topics: &TopicMap) -> Result<(), Box<dyn Error>
             w.write("/action", t + MS, &Float64MultiArray { data: q, ..Default::default() })?;
             for (c, (name, _)) in CAMERAS.iter().enumerate() {
                 let img = frame(c, f);
-                w.write_compressed_image(&TopicMap::compressed_topic(name), t + 2 * MS, name, &img, CompressedFormat::Jpeg(90))?;
+                w.write_compressed_image(
+                    &TopicMap::compressed_topic(name),
+                    t + 2 * MS,
+                    name,
+                    &img,
+                    CompressedFormat::Jpeg(90),
+                )?;
             }
         }
         w.end_episode(s + 150 * 66 * MS)?;
@@ -92,8 +98,13 @@ fn main() -> Result<(), Box<dyn Error>> {
     // what the Fast stages decode: the chunk starts only
     let fast_frames = zima_train::train::Stage::Fast.frames_read(&spec).unwrap_or_default();
     let fast = Arc::new(
-        ClipSampler::new(vec![Dataset::new("bench", "bench_arm", 1.0, set.episodes)], spec, AugmentConfig::default(), 1)?
-            .with_frames_read(&fast_frames)?,
+        ClipSampler::new(
+            vec![Dataset::new("bench", "bench_arm", 1.0, set.episodes)],
+            spec,
+            AugmentConfig::default(),
+            1,
+        )?
+        .with_frames_read(&fast_frames)?,
     );
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     println!(
@@ -124,7 +135,10 @@ fn main() -> Result<(), Box<dyn Error>> {
     println!("  2 workers: {r2:8.1} clips/s ({:.2} ms/clip)", 1e3 / r2);
     println!("  ratio 2/1: {:.2}", r2 / r1);
     let rf = measure(&fast, 1, clips, 3_000_000)?;
-    println!("  Fast-stage clips (frames {fast_frames:?} decoded), 1 worker: {rf:8.1} clips/s; ratio to full clips: {:.2}", rf / r1);
+    println!(
+        "  Fast-stage clips (frames {fast_frames:?} decoded), 1 worker: {rf:8.1} clips/s; ratio to full clips: {:.2}",
+        rf / r1
+    );
     let _ = std::fs::remove_dir_all(&dir);
     let train = small_train_samples_per_s()?;
     println!(
@@ -159,7 +173,10 @@ fn small_train_samples_per_s() -> Result<f64, Box<dyn Error>> {
     let batch: Vec<SlowSample> = (0..4)
         .map(|_| -> Result<SlowSample, Box<dyn Error>> {
             Ok(SlowSample {
-                latents: Array::new(vec![geo.channels, frames, geo.height, geo.width], (0..n).map(|_| rng.normal() as f32).collect())?,
+                latents: Array::new(
+                    vec![geo.channels, frames, geo.height, geo.width],
+                    (0..n).map(|_| rng.normal() as f32).collect(),
+                )?,
                 view_mask: ViewMask::ALL,
                 states: Some(vec![StateVec::zeros(mask); k]),
                 actions: Some(vec![ActionChunk::zeros(na, mask); k]),

@@ -178,8 +178,9 @@ fn types_are_thread_safe() {
 fn clip_frames_states_and_actions() {
     let path = dataset_file("clips-basic");
     let eps = load(&path);
-    let sampler = ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps)], spec(4, 1), AugmentConfig::disabled(), 7)
-        .expect("sampler");
+    let sampler =
+        ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps)], spec(4, 1), AugmentConfig::disabled(), 7)
+            .expect("sampler");
     // `short` (20 frames) cannot hold 33: skipped, named with its reason.
     assert_eq!(sampler.skipped().len(), 1, "{:?}", sampler.skipped());
     let sk = &sampler.skipped()[0];
@@ -292,9 +293,13 @@ fn segment_of(ep: &Episode, t: Timestamp) -> Option<usize> {
 fn clips_never_cross_segments_and_cover_every_valid_start() {
     let path = dataset_file("clips-segments");
     let eps = load(&path);
-    let sampler =
-        ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())], spec(2, 1), AugmentConfig::disabled(), 11)
-            .expect("sampler");
+    let sampler = ClipSampler::new(
+        vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())],
+        spec(2, 1),
+        AugmentConfig::disabled(),
+        11,
+    )
+    .expect("sampler");
     assert!(sampler.skipped().is_empty());
     // Independent enumeration of the valid starts.
     let mut expected = BTreeSet::new();
@@ -366,8 +371,13 @@ fn determinism_and_prefetch_order() {
     let eps = load(&path);
     let make = |seed| {
         Arc::new(
-            ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())], spec(2, 1), AugmentConfig::default(), seed)
-                .expect("sampler"),
+            ClipSampler::new(
+                vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())],
+                spec(2, 1),
+                AugmentConfig::default(),
+                seed,
+            )
+            .expect("sampler"),
         )
     };
     let s = make(42);
@@ -378,8 +388,13 @@ fn determinism_and_prefetch_order() {
     let other = make(43);
     assert!((0..5).any(|i| other.locate(i) != s.locate(i)), "another seed draws other clips");
     // Augmentation has its own stream: the clip choice does not depend on it.
-    let plain = ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())], spec(2, 1), AugmentConfig::disabled(), 42)
-        .expect("sampler");
+    let plain = ClipSampler::new(
+        vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())],
+        spec(2, 1),
+        AugmentConfig::disabled(),
+        42,
+    )
+    .expect("sampler");
     assert_eq!(plain.locate(17), s.locate(17));
 
     let sequential: Vec<PackedClip> = (10..22).map(|i| s.sample_packed(i).expect("clip")).collect();
@@ -422,7 +437,9 @@ fn crop_is_the_same_for_every_frame_of_a_camera() {
         assert_eq!(c.start, p.start);
         assert_eq!(c.augment.crops.len(), 2);
         let crop = c.augment.crops[0];
-        assert!(crop.width >= 0.5 && crop.width < 0.7 && crop.left + crop.width <= 1.0 && crop.top + crop.height <= 1.0);
+        assert!(
+            crop.width >= 0.5 && crop.width < 0.7 && crop.left + crop.width <= 1.0 && crop.top + crop.height <= 1.0
+        );
         assert!(c.augment.jitter.is_identity());
         // R and G encode the pixel position: identical in every frame iff the crop is shared.
         let mut differs_from_full = false;
@@ -460,8 +477,13 @@ fn jitter_changes_pixels_only_within_bounds() {
         21,
     )
     .expect("sampler");
-    let plain = ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())], spec(2, 1), AugmentConfig::disabled(), 21)
-        .expect("sampler");
+    let plain = ClipSampler::new(
+        vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())],
+        spec(2, 1),
+        AugmentConfig::disabled(),
+        21,
+    )
+    .expect("sampler");
     let plane = 3 * FH * FW;
     let mut changed = 0usize;
     for index in 0..6 {
@@ -516,7 +538,12 @@ fn errors_for_datasets_without_clips_and_bad_settings() {
     for needle in ["dataset 'arm'", "65 frames", "clips.mcap", "'long'", "'short'", "'mid'", "holds 59"] {
         assert!(msg.contains(needle), "{needle:?} missing from: {msg}");
     }
-    let empty = ClipSampler::new(vec![Dataset::new("e", "test_arm", 1.0, Vec::new())], spec(2, 1), AugmentConfig::disabled(), 0);
+    let empty = ClipSampler::new(
+        vec![Dataset::new("e", "test_arm", 1.0, Vec::new())],
+        spec(2, 1),
+        AugmentConfig::disabled(),
+        0,
+    );
     assert!(empty.expect_err("empty").to_string().contains("no episodes"));
     let cfg = |r: Result<ClipSampler, ClipError>| matches!(r, Err(ClipError::Config(_)));
     assert!(cfg(ClipSampler::new(vec![ds(-1.0)], spec(2, 1), AugmentConfig::disabled(), 0)));
@@ -548,12 +575,22 @@ fn video_only_clips_have_no_states_or_actions() {
     let set = load_video_episodes(&p, &TopicMap::default()).expect("load");
     assert_eq!(set.episodes.len(), 1);
     assert_eq!(set.episodes[0].cameras[0].role, CameraRole::Egocentric);
-    let s = ClipSampler::new(vec![Dataset::new("ego", "human", 1.0, set.episodes)], spec(1, 1), AugmentConfig::default(), 1);
+    let s = ClipSampler::new(
+        vec![Dataset::new("ego", "human", 1.0, set.episodes)],
+        spec(1, 1),
+        AugmentConfig::default(),
+        1,
+    );
     // The episode is recorded as `test_arm`.
     assert!(s.is_err());
     let set = load_video_episodes(&p, &TopicMap::default()).expect("load");
-    let s = ClipSampler::new(vec![Dataset::new("ego", "test_arm", 1.0, set.episodes)], spec(1, 1), AugmentConfig::default(), 1)
-        .expect("sampler");
+    let s = ClipSampler::new(
+        vec![Dataset::new("ego", "test_arm", 1.0, set.episodes)],
+        spec(1, 1),
+        AugmentConfig::default(),
+        1,
+    )
+    .expect("sampler");
     for index in 0..5 {
         let c = s.sample_packed(index).expect("clip");
         assert_eq!(c.num_frames, 9);
@@ -571,8 +608,13 @@ fn decode_errors_propagate_through_the_prefetcher() {
     write_dataset(&p, &EPISODES[..1], false, true);
     let set = load_episodes(&p, &topics()).expect("load: frames decode lazily");
     let s = Arc::new(
-        ClipSampler::new(vec![Dataset::new("bad", "test_arm", 1.0, set.episodes)], spec(1, 1), AugmentConfig::disabled(), 1)
-            .expect("sampler"),
+        ClipSampler::new(
+            vec![Dataset::new("bad", "test_arm", 1.0, set.episodes)],
+            spec(1, 1),
+            AugmentConfig::disabled(),
+            1,
+        )
+        .expect("sampler"),
     );
     let err = s.sample(0).expect_err("bogus encoding");
     assert!(matches!(err, ClipError::Decode { index: 0, .. }), "{err}");
@@ -589,7 +631,15 @@ fn decode_errors_propagate_through_the_prefetcher() {
 fn frames_read_decodes_only_those_frames_and_changes_nothing_else() {
     let path = dataset_file("clips-frames-read");
     let eps = load(&path);
-    let make = || ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())], spec(2, 1), AugmentConfig::default(), 42).expect("sampler");
+    let make = || {
+        ClipSampler::new(
+            vec![Dataset::new("arm", "test_arm", 1.0, eps.clone())],
+            spec(2, 1),
+            AugmentConfig::default(),
+            42,
+        )
+        .expect("sampler")
+    };
     let full = make();
     let spec = *full.spec();
     let read = zima_train::train::Stage::Fast.frames_read(&spec).expect("the Fast stage reads some frames");

@@ -189,10 +189,14 @@ fn write_dataset(path: &Path, episodes: usize, bgr: bool) -> Written {
         let s = T0 + e as u64 * 5 * SEC;
         w.begin_episode(&format!("run{e}"), "test_arm", s).expect("begin");
         let begin = json!({"event": "begin", "episode": format!("run{e}"), "embodiment": "test_arm"}).to_string();
-        expect.push(json!({"topic": "/episode", "log_time": s, "type": "std_msgs/msg/String", "fields": {"data": begin}}));
+        expect.push(
+            json!({"topic": "/episode", "log_time": s, "type": "std_msgs/msg/String", "fields": {"data": begin}}),
+        );
         let text = format!("task {e}");
         w.write("/instruction", s, &RosString { data: text.clone() }).expect("instr");
-        expect.push(json!({"topic": "/instruction", "log_time": s, "type": "std_msgs/msg/String", "fields": {"data": text}}));
+        expect.push(
+            json!({"topic": "/instruction", "log_time": s, "type": "std_msgs/msg/String", "fields": {"data": text}}),
+        );
         for k in 0..8usize {
             let t = s + k as u64 * 50 * MS;
             let js = JointState {
@@ -263,7 +267,9 @@ fn write_dataset(path: &Path, episodes: usize, bgr: bool) -> Written {
         let end = s + SEC;
         w.end_episode(end).expect("end");
         let endm = json!({"event": "end", "episode": format!("run{e}")}).to_string();
-        expect.push(json!({"topic": "/episode", "log_time": end, "type": "std_msgs/msg/String", "fields": {"data": endm}}));
+        expect.push(
+            json!({"topic": "/episode", "log_time": end, "type": "std_msgs/msg/String", "fields": {"data": endm}}),
+        );
     }
     let out = w.finish().expect("finish");
     assert_eq!(out, path);
@@ -391,10 +397,7 @@ fn mismatched_lengths_name_topic_and_message_index() {
     let p = write("names.mcap", 5, None);
     let err = load_episodes(&p, &TopicMap::default()).expect_err("mismatch");
     let msg = err.to_string();
-    assert!(
-        matches!(&err, DataError::Message { topic, index: 5, .. } if topic == "/joint_states"),
-        "{msg}"
-    );
+    assert!(matches!(&err, DataError::Message { topic, index: 5, .. } if topic == "/joint_states"), "{msg}");
     assert!(msg.contains("names.mcap") && msg.contains("3 joint names but 2 positions"), "{msg}");
     let p = write("actions.mcap", 99, Some(7));
     let err = load_episodes(&p, &TopicMap::default()).expect_err("action dim");
@@ -454,12 +457,14 @@ fn lz4_and_uncompressed_chunks_read_back() {
     let dir = tempdir("compression");
     for (name, compression) in [("lz4.mcap", ChunkCompression::Lz4), ("none.mcap", ChunkCompression::None)] {
         let p = dir.join(name);
-        let mut w = EpisodeWriter::create(&p, "/episode", WriterOptions { chunk_size: 512, compression }).expect("create");
+        let mut w =
+            EpisodeWriter::create(&p, "/episode", WriterOptions { chunk_size: 512, compression }).expect("create");
         w.begin_episode("e", "test_arm", T0).expect("begin");
         for k in 0..20u64 {
             let js = JointState { name: vec!["j1".into()], position: vec![k as f64], ..Default::default() };
             w.write("/joint_states", T0 + k * MS, &js).expect("js");
-            w.write("/action", T0 + k * MS, &Float64MultiArray { data: vec![k as f64], ..Default::default() }).expect("a");
+            w.write("/action", T0 + k * MS, &Float64MultiArray { data: vec![k as f64], ..Default::default() })
+                .expect("a");
             w.write_rgb_image("/head/image_raw", T0 + k * MS, "head", &rgb(0, k as usize, 4, 4)).expect("img");
         }
         w.end_episode(T0 + SEC).expect("end");

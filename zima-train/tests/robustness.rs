@@ -64,7 +64,12 @@ fn truncated_files_keep_complete_episodes_and_name_the_file() {
             assert!(matches!(d, DataError::Damaged { .. }));
             assert!(d.to_string().contains(name), "{d}");
         }
-        eprintln!("{label}: {} complete, incomplete {:?}, damage {:?}", set.episodes.len(), set.incomplete, set.damage.as_ref().map(|d| d.to_string()));
+        eprintln!(
+            "{label}: {} complete, incomplete {:?}, damage {:?}",
+            set.episodes.len(),
+            set.incomplete,
+            set.damage.as_ref().map(|d| d.to_string())
+        );
         match label {
             "10pct" => assert!(set.episodes.is_empty()),
             "50pct" => {

@@ -10,8 +10,8 @@ use zima_models::engine::optim::{AdamW, AdamWConfig};
 use zima_models::engine::{ParamStore, Rng, Tensor};
 use zima_train::run::plot::PALETTE;
 use zima_train::run::{
-    plot_losses_sized, read_metrics, render_losses, series, Checkpoint, MetricsLog, Progress,
-    ProgressMode, ProgressOptions, RunDir, RunError, CHECKPOINT_FORMAT,
+    plot_losses_sized, read_metrics, render_losses, series, Checkpoint, MetricsLog, Progress, ProgressMode,
+    ProgressOptions, RunDir, RunError, CHECKPOINT_FORMAT,
 };
 
 fn tmp(name: &str) -> PathBuf {
@@ -24,12 +24,9 @@ fn tmp(name: &str) -> PathBuf {
 fn store(seed: u64) -> ParamStore {
     let mut rng = Rng::new(seed);
     let mut s = ParamStore::new();
-    s.add("blocks.0.attn.qkv", Tensor::randn(&[4, 12], 0.5, &mut rng))
-        .unwrap();
-    s.add("blocks.0.norm/scale", Tensor::randn(&[4], 1.0, &mut rng))
-        .unwrap();
-    s.add("head", Tensor::randn(&[3, 2, 2], 1.0, &mut rng))
-        .unwrap();
+    s.add("blocks.0.attn.qkv", Tensor::randn(&[4, 12], 0.5, &mut rng)).unwrap();
+    s.add("blocks.0.norm/scale", Tensor::randn(&[4], 1.0, &mut rng)).unwrap();
+    s.add("head", Tensor::randn(&[3, 2, 2], 1.0, &mut rng)).unwrap();
     s
 }
 
@@ -45,14 +42,7 @@ fn checkpoint(step: u64) -> Checkpoint {
     opt.step(&mut s, 1e-3).unwrap();
     // Awkward values must survive bit for bit: -0, subnormal, NaN with payload, inf.
     let odd = Tensor::from_vec(
-        vec![
-            -0.0,
-            f32::from_bits(1),
-            f32::from_bits(0x7fc0_1234),
-            f32::INFINITY,
-            f32::MIN_POSITIVE,
-            1.0 / 3.0,
-        ],
+        vec![-0.0, f32::from_bits(1), f32::from_bits(0x7fc0_1234), f32::INFINITY, f32::MIN_POSITIVE, 1.0 / 3.0],
         &[2, 3],
     )
     .unwrap();
@@ -61,13 +51,7 @@ fn checkpoint(step: u64) -> Checkpoint {
     c.extra = json!({"data_cursor": 1234, "rng": [1, 2, 3]});
     c.normalizer = Some(r#"{"version":1,"mean":[0.5,-0.25]}"#.to_string());
     c.add_store("slow", &slow).add_store("fast", &fast);
-    c.stores.push((
-        "odd".into(),
-        vec![
-            ("vals".into(), odd),
-            ("empty".into(), Tensor::zeros(&[0, 3])),
-        ],
-    ));
+    c.stores.push(("odd".into(), vec![("vals".into(), odd), ("empty".into(), Tensor::zeros(&[0, 3]))]));
     c.add_optimizer("slow", opt.state_to_bytes().unwrap())
         .add_optimizer("empty", vec![])
         .add_optimizer("bytes", (0..=255u8).collect());
@@ -84,10 +68,7 @@ fn checkpoint_round_trip_is_bit_exact() {
 
     let c = checkpoint(1200);
     let path = run.save_checkpoint(&c, 3).unwrap();
-    assert_eq!(
-        path,
-        run.checkpoints_dir().join("step_00001200.safetensors")
-    );
+    assert_eq!(path, run.checkpoints_dir().join("step_00001200.safetensors"));
     let latest = run.latest_checkpoint().unwrap().unwrap();
     assert_eq!((latest.step, latest.path.clone()), (1200, path.clone()));
 
@@ -121,10 +102,7 @@ fn checkpoint_round_trip_is_bit_exact() {
     assert_eq!(meta["format"], CHECKPOINT_FORMAT);
     assert_eq!(meta["step"], "1200");
     assert!(st.tensor("store/slow/blocks.0.norm/scale").is_ok());
-    assert_eq!(
-        st.tensor("optim/bytes").unwrap().dtype(),
-        safetensors::Dtype::U8
-    );
+    assert_eq!(st.tensor("optim/bytes").unwrap().dtype(), safetensors::Dtype::U8);
     // In-memory bytes round trip too.
     let again = Checkpoint::from_bytes(&c.to_bytes().unwrap(), "<test>").unwrap();
     assert_eq!(again.optimizers, c.optimizers);
@@ -158,10 +136,7 @@ fn load_group_into_is_strict() {
         e => panic!("unexpected error {e}"),
     }
     let msg = err.to_string();
-    assert!(
-        msg.contains("not_in_ckpt") && msg.contains("head") && msg.contains("qkv"),
-        "{msg}"
-    );
+    assert!(msg.contains("not_in_ckpt") && msg.contains("head") && msg.contains("qkv"), "{msg}");
     for ((_, a), (_, b)) in before.iter().zip(other.named_values()) {
         assert_eq!(bits(a), bits(&b));
     }
@@ -198,17 +173,12 @@ fn torn_and_temp_files_are_skipped() {
         run.save_checkpoint(&checkpoint(step), 0).unwrap();
     }
     // A crash mid-write leaves a temporary file: never listed.
-    let temp = run
-        .checkpoints_dir()
-        .join(".step_00000400.safetensors.tmp-4242-0");
+    let temp = run.checkpoints_dir().join(".step_00000400.safetensors.tmp-4242-0");
     std::fs::write(&temp, b"half a checkpoint").unwrap();
     // Something else truncated the newest checkpoint.
     let newest = run.checkpoint_path(300);
     let len = std::fs::metadata(&newest).unwrap().len();
-    let f = std::fs::OpenOptions::new()
-        .write(true)
-        .open(&newest)
-        .unwrap();
+    let f = std::fs::OpenOptions::new().write(true).open(&newest).unwrap();
     f.set_len(len / 2).unwrap();
     drop(f);
 
@@ -217,11 +187,7 @@ fn torn_and_temp_files_are_skipped() {
     let scan = run.scan_checkpoints().unwrap();
     assert_eq!(scan.invalid.len(), 1);
     assert_eq!(scan.invalid[0].0.step, 300);
-    assert!(
-        scan.invalid[0].1.to_string().contains("step_00000300"),
-        "{}",
-        scan.invalid[0].1
-    );
+    assert!(scan.invalid[0].1.to_string().contains("step_00000300"), "{}", scan.invalid[0].1);
     assert_eq!(run.latest_checkpoint().unwrap().unwrap().step, 200);
     assert_eq!(run.load_latest().unwrap().unwrap().step, 200);
 
@@ -233,18 +199,11 @@ fn torn_and_temp_files_are_skipped() {
     std::fs::write(&p200, &bytes).unwrap();
     assert_eq!(run.latest_checkpoint().unwrap().unwrap().step, 200);
     let err = Checkpoint::read(&p200).unwrap_err().to_string();
-    assert!(
-        err.contains("CRC") && err.contains("step_00000200"),
-        "{err}"
-    );
+    assert!(err.contains("CRC") && err.contains("step_00000200"), "{err}");
     assert_eq!(run.load_latest().unwrap().unwrap().step, 100);
 
     // A file with a garbage header, a non-checkpoint safetensors and a stray name.
-    std::fs::write(
-        run.checkpoint_path(500),
-        b"\xff\xff\xff\xff\xff\xff\xff\x7fjunk",
-    )
-    .unwrap();
+    std::fs::write(run.checkpoint_path(500), b"\xff\xff\xff\xff\xff\xff\xff\x7fjunk").unwrap();
     std::fs::write(run.checkpoints_dir().join("notes.txt"), b"hi").unwrap();
     assert_eq!(run.latest_checkpoint().unwrap().unwrap().step, 200);
 
@@ -295,8 +254,7 @@ fn metrics_resume_truncates_and_tolerates_a_torn_line() {
     {
         let mut m = run.metrics(None).unwrap();
         for step in 1..=10u64 {
-            m.log(step, &json!({"loss": 1.0 / step as f64, "stage": "slow"}))
-                .unwrap();
+            m.log(step, &json!({"loss": 1.0 / step as f64, "stage": "slow"})).unwrap();
         }
         m.log(10, &json!(null)).unwrap();
         assert!(m.log(11, &json!({"step": 3})).is_err());
@@ -305,10 +263,7 @@ fn metrics_resume_truncates_and_tolerates_a_torn_line() {
     let text = std::fs::read_to_string(&path).unwrap();
     assert!(text.starts_with("{\"step\":1,"), "{text}");
     // A SIGKILL in the middle of a line.
-    let mut f = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&path)
-        .unwrap();
+    let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
     f.write_all(b"{\"step\":11,\"loss\":0.0").unwrap();
     drop(f);
 
@@ -362,7 +317,13 @@ fn xy_plot_keeps_a_fixed_linear_range() {
     let p = d.join("curve.png");
     // success rates over a decade: a loss plot would go logarithmic, a fixed [0, 1] range does not
     let pts = [(1.0, 0.05), (5.0, 0.3), (10.0, 0.6)];
-    zima_train::run::plot_xy(&p, &[("a", &pts)], "success", zima_train::run::XyAxes { x_label: "training minutes", y_range: Some((0.0, 1.0)) }).unwrap();
+    zima_train::run::plot_xy(
+        &p,
+        &[("a", &pts)],
+        "success",
+        zima_train::run::XyAxes { x_label: "training minutes", y_range: Some((0.0, 1.0)) },
+    )
+    .unwrap();
     let img = image::open(&p).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), zima_train::run::plot::DEFAULT_SIZE);
     let (w, h) = img.dimensions();
@@ -381,9 +342,7 @@ fn loss_plot_png() {
     let d = tmp("plot");
     let run = RunDir::create_or_open(&d).unwrap();
     // A rising line: bottom-left to top-right.
-    let rising: Vec<(f64, f64)> = (0..=100)
-        .map(|i| (i as f64 * 10.0, 1.0 + i as f64 / 100.0))
-        .collect();
+    let rising: Vec<(f64, f64)> = (0..=100).map(|i| (i as f64 * 10.0, 1.0 + i as f64 / 100.0)).collect();
     let p = run.loss_plot_path();
     plot_losses_sized(&p, &[("train loss", &rising)], "Slow stage: loss", 640, 400).unwrap();
     let img = image::open(&p).unwrap().to_rgb8();
@@ -408,9 +367,8 @@ fn loss_plot_png() {
     assert!(count_colour(&both, PALETTE[1], 0, 0, w, h) > 200);
 
     // Log scale (values over 3 decades), NaN points, a single point, no data, tiny sizes.
-    let decay: Vec<(f64, f64)> = (1..500)
-        .map(|i| (i as f64, if i == 7 { f64::NAN } else { 10.0 / i as f64 }))
-        .collect();
+    let decay: Vec<(f64, f64)> =
+        (1..500).map(|i| (i as f64, if i == 7 { f64::NAN } else { 10.0 / i as f64 })).collect();
     let lin = render_losses(&[("x", &rising)], "", 300, 200).unwrap();
     let log = render_losses(&[("x", &decay)], "", 300, 200).unwrap();
     assert_ne!(lin.as_raw(), log.as_raw());
@@ -422,8 +380,7 @@ fn loss_plot_png() {
     // From metrics.jsonl.
     let mut m = run.metrics(None).unwrap();
     for (s, l) in &decay {
-        m.log(*s as u64, &json!({"loss": l, "val": l * 1.1}))
-            .unwrap();
+        m.log(*s as u64, &json!({"loss": l, "val": l * 1.1})).unwrap();
     }
     drop(m);
     std::fs::remove_file(&p).unwrap();
@@ -456,11 +413,7 @@ impl Write for Shared {
 fn progress_hidden_modes() {
     // Plain lines every 25 %, then a final line.
     let buf = Shared::default();
-    let opts = ProgressOptions {
-        mode: ProgressMode::Plain,
-        plain_every_percent: 25,
-        ..Default::default()
-    };
+    let opts = ProgressOptions { mode: ProgressMode::Plain, plain_every_percent: 25, ..Default::default() };
     let mut p = Progress::with_options("slow", 100, opts).plain_to(buf.clone());
     assert!(p.is_hidden());
     for step in 1..=100 {
@@ -474,37 +427,20 @@ fn progress_hidden_modes() {
     let out = String::from_utf8(buf.0.lock().unwrap().clone()).unwrap();
     let lines: Vec<&str> = out.lines().collect();
     assert_eq!(lines.len(), 5, "{out}");
-    assert!(
-        lines[0].starts_with("[slow] 25/100 (25%) loss 2.0000"),
-        "{out}"
-    );
+    assert!(lines[0].starts_with("[slow] 25/100 (25%) loss 2.0000"), "{out}");
     assert!(lines[0].contains("it/s"), "{out}");
-    assert!(
-        lines[3] == "note" && lines[4].starts_with("[slow] done 100/100"),
-        "{out}"
-    );
+    assert!(lines[3] == "note" && lines[4].starts_with("[slow] done 100/100"), "{out}");
 
     // A resumed run reports from where it is; total 0 and overshoot do not panic.
     let buf = Shared::default();
-    let opts = ProgressOptions {
-        mode: ProgressMode::Plain,
-        start: 55,
-        ..Default::default()
-    };
+    let opts = ProgressOptions { mode: ProgressMode::Plain, start: 55, ..Default::default() };
     let mut p = Progress::with_options("fast", 100, opts).plain_to(buf.clone());
     p.inc(5);
     p.inc(500);
     drop(p);
     let out = String::from_utf8(buf.0.lock().unwrap().clone()).unwrap();
     assert!(out.starts_with("[fast] 60/100 (60%)"), "{out}");
-    let mut p = Progress::with_options(
-        "x",
-        0,
-        ProgressOptions {
-            mode: ProgressMode::Silent,
-            ..Default::default()
-        },
-    );
+    let mut p = Progress::with_options("x", 0, ProgressOptions { mode: ProgressMode::Silent, ..Default::default() });
     p.step(3, Some(1.0));
     p.finish();
 
@@ -518,14 +454,7 @@ fn progress_hidden_modes() {
     }
     p.finish();
     // An explicit bar in a test harness (stderr captured or not) does not panic either.
-    let mut p = Progress::with_options(
-        "bar",
-        10,
-        ProgressOptions {
-            mode: ProgressMode::Bar,
-            ..Default::default()
-        },
-    );
+    let mut p = Progress::with_options("bar", 10, ProgressOptions { mode: ProgressMode::Bar, ..Default::default() });
     p.step(5, Some(0.5));
     p.println("above the bar");
     p.finish();
@@ -545,10 +474,7 @@ fn data_file_patterns_expand_sorted_and_name_a_pattern_that_matches_nothing() {
         video_only: false,
     };
     let got = entry(&["data/*.mcap", "other/plain.mcap"]).paths(&d).unwrap();
-    assert_eq!(
-        got,
-        vec![d.join("data/a.mcap"), d.join("data/b.mcap"), d.join("other/plain.mcap")]
-    );
+    assert_eq!(got, vec![d.join("data/a.mcap"), d.join("data/b.mcap"), d.join("other/plain.mcap")]);
     let err = entry(&["data/*.bag"]).paths(&d).unwrap_err().to_string();
     assert!(err.contains("data/*.bag") && err.contains("matches no file"), "{err}");
     let err = entry(&["data/[.mcap"]).paths(&d).unwrap_err().to_string();

@@ -59,7 +59,11 @@ fn clip(cfg: &Config, n: u64, video_only: bool) -> SlowSample {
         }
         (Some(st), Some(ac))
     };
-    let text = Array::new(vec![4, cfg.slow.text_dim], (0..4 * cfg.slow.text_dim).map(|i| ((i as f32) * 0.01 + n as f32).sin()).collect()).unwrap();
+    let text = Array::new(
+        vec![4, cfg.slow.text_dim],
+        (0..4 * cfg.slow.text_dim).map(|i| ((i as f32) * 0.01 + n as f32).sin()).collect(),
+    )
+    .unwrap();
     SlowSample { latents, view_mask: ViewMask::ALL, states, actions, text }
 }
 
@@ -131,10 +135,15 @@ fn video_only_clips_never_reach_an_action_loss() {
     let r = tr.step(&video, 0).unwrap();
     assert!(r.loss_vid > 0.0 && r.grad_norm > 0.0, "{r:?}");
     assert_eq!(r.loss_act, 0.0);
-    let action_params: Vec<_> = tr.dit.store().ids().filter(|&id| {
-        let n = tr.dit.store().name(id).unwrap();
-        n.starts_with("action_") || n.starts_with("state_embedding")
-    }).collect();
+    let action_params: Vec<_> = tr
+        .dit
+        .store()
+        .ids()
+        .filter(|&id| {
+            let n = tr.dit.store().name(id).unwrap();
+            n.starts_with("action_") || n.starts_with("state_embedding")
+        })
+        .collect();
     assert!(action_params.len() >= 3);
     for &id in &action_params {
         let g = tr.dit.store().grad(id);
@@ -154,7 +163,12 @@ fn fast_training_without_a_world_model_lowers_the_action_loss() {
     let cfg = Config::tiny();
     let fast = FastDit::new(&cfg, 4).unwrap();
     let data = fast_linear_data(&cfg);
-    let tc = FastTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, max_prefix: 3, seed: 5, ..Default::default() };
+    let tc = FastTrainConfig {
+        schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 },
+        max_prefix: 3,
+        seed: 5,
+        ..Default::default()
+    };
     let mut tr = FastTrainer::new(fast, None, tc, 1);
     assert!(tr.guidance(&data[0], 0).unwrap().is_none());
     let before = tr.eval(&data, 9).unwrap().loss;
@@ -187,7 +201,15 @@ fn fast_linear_data(cfg: &Config) -> Vec<FastSample> {
             if n % 2 == 1 {
                 chunk.step_mask[h - 1] = false;
             }
-            FastSample { slow_context: frame(0), slow_state: st.clone(), obs: frame(1), view_mask: ViewMask::ALL, state: st, actions: chunk, text: c.text.clone() }
+            FastSample {
+                slow_context: frame(0),
+                slow_state: st.clone(),
+                obs: frame(1),
+                view_mask: ViewMask::ALL,
+                state: st,
+                actions: chunk,
+                text: c.text.clone(),
+            }
         })
         .collect()
 }
@@ -252,7 +274,6 @@ fn a_step_is_a_pure_function_of_weights_batch_and_step() {
 /// observation, a hidden coin adds ±0.8):
 /// few-step sampling of such a flow lands between the modes, which is what distillation fixes.
 fn fast_data(cfg: &Config, range: std::ops::Range<u64>) -> Vec<FastSample> {
-
     let h = cfg.action.horizon;
     let m = mask();
     range
@@ -267,7 +288,15 @@ fn fast_data(cfg: &Config, range: std::ops::Range<u64>) -> Vec<FastSample> {
                     chunk.step_mut(k)[d] = 0.3 * st.values[d] + coin + 0.05 * k as f32;
                 }
             }
-            FastSample { slow_context: frame(0), slow_state: st.clone(), obs: frame(1), view_mask: ViewMask::ALL, state: st, actions: chunk, text: c.text.clone() }
+            FastSample {
+                slow_context: frame(0),
+                slow_state: st.clone(),
+                obs: frame(1),
+                view_mask: ViewMask::ALL,
+                state: st,
+                actions: chunk,
+                text: c.text.clone(),
+            }
         })
         .collect()
 }
@@ -286,7 +315,16 @@ fn distance_to_teacher(student: &FastDit, teacher: &FastDit, tr: &FastTrainer, h
     for (i, smp) in held.iter().enumerate() {
         let gd = tr.guidance(smp, 1000 + i as u64).unwrap().expect("a Slow gives guidance");
         for seed in 0..4u64 {
-            let req = |steps| FastRequest { observation: &smp.obs, view_mask: smp.view_mask, state: &smp.state, text: &smp.text, guidance: Some(&gd), prefix: &[], steps, seed };
+            let req = |steps| FastRequest {
+                observation: &smp.obs,
+                view_mask: smp.view_mask,
+                state: &smp.state,
+                text: &smp.text,
+                guidance: Some(&gd),
+                prefix: &[],
+                steps,
+                seed,
+            };
             let a = s.predict(&req(2), &sched).unwrap();
             let b = t.predict(&req(8), &sched).unwrap();
             for k in 0..a.horizon() {
@@ -308,15 +346,29 @@ fn dmd_two_step_student_beats_the_undistilled_model_at_two_steps() {
     let slow = SlowDit::new(&cfg, 1).unwrap();
     let data = fast_data(&cfg, 0..8);
     let held = fast_data(&cfg, 20..22);
-    let tc = FastTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, max_prefix: 0, seed: 5, ..Default::default() };
-    let mut tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), Some(SlowWorldModel::new("slow-dit", slow, 1)), tc, 1);
+    let tc = FastTrainConfig {
+        schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 },
+        max_prefix: 0,
+        seed: 5,
+        ..Default::default()
+    };
+    let mut tr =
+        FastTrainer::new(FastDit::from_slow(&slow).unwrap(), Some(SlowWorldModel::new("slow-dit", slow, 1)), tc, 1);
     for step in 0..400u64 {
         let batch: Vec<FastSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
         tr.step(&batch, step).unwrap();
     }
     let teacher = tr.fast.clone();
     let before = distance_to_teacher(&teacher, &teacher, &tr, &held);
-    let mut dmd = FastDmd::new(tr, DmdConfig { schedule: LrSchedule::Constant { lr: 2e-4 }, fake_schedule: LrSchedule::Constant { lr: 1e-3 }, seed: 8, ..Default::default() });
+    let mut dmd = FastDmd::new(
+        tr,
+        DmdConfig {
+            schedule: LrSchedule::Constant { lr: 2e-4 },
+            fake_schedule: LrSchedule::Constant { lr: 1e-3 },
+            seed: 8,
+            ..Default::default()
+        },
+    );
     for step in 0..80u64 {
         let batch: Vec<FastSample> = (0..4).map(|i| data[((step * 4 + i) % 8) as usize].clone()).collect();
         let r = dmd.step(&batch, step).unwrap();
@@ -360,7 +412,15 @@ fn slow_distance_to_teacher(student: &SlowDit, teacher: &SlowDit, held: &[SlowSa
         let ctx = latent_frame(&smp.latents, 0);
         let st = &smp.states.as_ref().unwrap()[0];
         for seed in 0..4u64 {
-            let req = |steps| SlowRequest { context: &ctx, view_mask: smp.view_mask, state: Some(st), text: &smp.text, steps, seed, observed_at: Timestamp(0) };
+            let req = |steps| SlowRequest {
+                context: &ctx,
+                view_mask: smp.view_mask,
+                state: Some(st),
+                text: &smp.text,
+                steps,
+                seed,
+                observed_at: Timestamp(0),
+            };
             let a = s.rollout(&req(2), &sched).unwrap().actions.unwrap();
             let b = t.rollout(&req(8), &sched).unwrap().actions.unwrap();
             for k in 0..a.horizon() {
@@ -381,7 +441,11 @@ fn slow_dmd_two_step_student_beats_the_undistilled_slow_at_two_steps() {
     let cfg = Config::tiny();
     let data = slow_bimodal(&cfg, 0..8);
     let held = slow_bimodal(&cfg, 20..24);
-    let tc = SlowTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, seed: 3, ..Default::default() };
+    let tc = SlowTrainConfig {
+        schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 },
+        seed: 3,
+        ..Default::default()
+    };
     let mut tr = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), tc, 1);
     let t0 = std::time::Instant::now();
     for step in 0..300u64 {
@@ -391,7 +455,15 @@ fn slow_dmd_two_step_student_beats_the_undistilled_slow_at_two_steps() {
     let teacher = tr.dit.clone();
     let before = slow_distance_to_teacher(&teacher, &teacher, &held);
     let t1 = std::time::Instant::now();
-    let mut dmd = SlowDmd::new(tr, DmdConfig { schedule: LrSchedule::Constant { lr: 2e-4 }, fake_schedule: LrSchedule::Constant { lr: 1e-3 }, seed: 8, ..Default::default() });
+    let mut dmd = SlowDmd::new(
+        tr,
+        DmdConfig {
+            schedule: LrSchedule::Constant { lr: 2e-4 },
+            fake_schedule: LrSchedule::Constant { lr: 1e-3 },
+            seed: 8,
+            ..Default::default()
+        },
+    );
     let mut first = None;
     let mut last = None;
     for step in 0..80u64 {
@@ -425,7 +497,12 @@ fn fast_step_j_reads_the_guidance_slow_exported_at_its_step_j() {
     let cfg = Config::tiny();
     let slow = SlowDit::new(&cfg, 1).unwrap();
     let smp = fast_data(&cfg, 0..1).remove(0);
-    let tr = FastTrainer::new(FastDit::from_slow(&slow).unwrap(), Some(SlowWorldModel::new("slow-dit", slow, 1)), FastTrainConfig { guidance_steps: 8, ..Default::default() }, 1);
+    let tr = FastTrainer::new(
+        FastDit::from_slow(&slow).unwrap(),
+        Some(SlowWorldModel::new("slow-dit", slow, 1)),
+        FastTrainConfig { guidance_steps: 8, ..Default::default() },
+        1,
+    );
     let head = FastActionHead::new("fast", tr.fast.clone(), 1);
     // DMD rolls the Slow out with the student's step count: one guidance per step
     let dmd = FastDmd::new(tr, DmdConfig::default());
@@ -434,7 +511,16 @@ fn fast_step_j_reads_the_guidance_slow_exported_at_its_step_j() {
     assert_ne!(gd.steps[0][0].k.data(), gd.steps[1][0].k.data(), "the two Slow steps export different K/V");
     let sched = UniPcScheduler::new(5.0).unwrap();
     let chunk = |g: &zima_core::model::Guidance| {
-        let req = FastRequest { observation: &smp.obs, view_mask: smp.view_mask, state: &smp.state, text: &smp.text, guidance: Some(g), prefix: &[], steps: 2, seed: 1 };
+        let req = FastRequest {
+            observation: &smp.obs,
+            view_mask: smp.view_mask,
+            state: &smp.state,
+            text: &smp.text,
+            guidance: Some(g),
+            prefix: &[],
+            steps: 2,
+            seed: 1,
+        };
         head.predict(&req, &sched).unwrap().values
     };
     let base = chunk(&gd);
@@ -455,7 +541,12 @@ fn tokenizer_training_lowers_the_reconstruction_loss() {
     // smooth moving canvases [T = 5, 3, 48, 16] in [-1, 1]
     let video = |n: u64| {
         let mut rng = Rng::new(500 + n);
-        let (fx, fy, ph, speed) = (0.2 + 0.3 * rng.uniform() as f32, 0.1 + 0.3 * rng.uniform() as f32, rng.uniform() as f32 * 6.0, 0.3 * rng.normal() as f32);
+        let (fx, fy, ph, speed) = (
+            0.2 + 0.3 * rng.uniform() as f32,
+            0.1 + 0.3 * rng.uniform() as f32,
+            rng.uniform() as f32 * 6.0,
+            0.3 * rng.normal() as f32,
+        );
         let mut v = Vec::with_capacity(5 * 3 * 48 * 16);
         for t in 0..5 {
             for c in 0..3 {
@@ -482,7 +573,10 @@ fn tokenizer_training_lowers_the_reconstruction_loss() {
     eprintln!("tokenizer held-out reconstruction loss {before} → {after}");
     assert!(after < 0.5 * before, "reconstruction {before} → {after}");
     // a mixed-shape batch is a typed error
-    let e = tr.step(&[data[0].clone(), Array::new(vec![1, 3, 48, 16], vec![0.0; 3 * 48 * 16]).unwrap()], 300).unwrap_err().to_string();
+    let e = tr
+        .step(&[data[0].clone(), Array::new(vec![1, 3, 48, 16], vec![0.0; 3 * 48 * 16]).unwrap()], 300)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("sample 1"), "{e}");
 }
 
@@ -525,12 +619,27 @@ fn post_training_with_a_native_adapter_lowers_the_native_error_and_round_trips()
     let acfg = AdapterConfig::from_data("three_joint_arm", vec![20, 21, 22], &pairs).unwrap();
     assert!(acfg.relative);
     let adapter = NativeAdapter::new(acfg, 0).unwrap();
-    let tc = SlowTrainConfig { schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 }, seed: 3, ..Default::default() };
+    let tc = SlowTrainConfig {
+        schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 },
+        seed: 3,
+        ..Default::default()
+    };
     let mut slow = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), tc, 1);
     // frozen model parts as configured: the first block stays fixed
     assert!(slow.dit.store_mut().freeze_prefix("blocks.0.", true) > 0);
-    let frozen_before: Vec<f32> = slow.dit.store().named_values().iter().filter(|(n, _)| n.starts_with("blocks.0.")).flat_map(|(_, t)| t.to_vec()).collect();
-    let mut post = AdaptedPost::new(slow, adapter, AdapterTrainConfig { schedule: LrSchedule::Constant { lr: 2e-3 }, ..Default::default() });
+    let frozen_before: Vec<f32> = slow
+        .dit
+        .store()
+        .named_values()
+        .iter()
+        .filter(|(n, _)| n.starts_with("blocks.0."))
+        .flat_map(|(_, t)| t.to_vec())
+        .collect();
+    let mut post = AdaptedPost::new(
+        slow,
+        adapter,
+        AdapterTrainConfig { schedule: LrSchedule::Constant { lr: 2e-3 }, ..Default::default() },
+    );
     // the native error on the training clips, fixed evaluation noise (as the stage tests do)
     let before = post.eval_native(&data, 7).unwrap();
     for step in 0..150u64 {
@@ -541,12 +650,30 @@ fn post_training_with_a_native_adapter_lowers_the_native_error_and_round_trips()
     let after = post.eval_native(&data, 7).unwrap();
     eprintln!("native-space action error of the adapted Slow {before} → {after}");
     assert!(after < 0.5 * before, "native error {before} → {after}");
-    let frozen_after: Vec<f32> = post.slow.dit.store().named_values().iter().filter(|(n, _)| n.starts_with("blocks.0.")).flat_map(|(_, t)| t.to_vec()).collect();
+    let frozen_after: Vec<f32> = post
+        .slow
+        .dit
+        .store()
+        .named_values()
+        .iter()
+        .filter(|(n, _)| n.starts_with("blocks.0."))
+        .flat_map(|(_, t)| t.to_vec())
+        .collect();
     assert_eq!(frozen_before, frozen_after, "frozen Slow parts must not move");
     // the adapter moved away from its identity start
     let id = NativeAdapter::new(post.adapter.config().clone(), 0).unwrap();
-    let moved: Vec<String> = id.store().named_values().iter().zip(post.adapter.store().named_values()).filter(|(a, b)| a.1.to_vec() != b.1.to_vec()).map(|(a, _)| a.0.clone()).collect();
-    assert!(moved.iter().any(|n| n.starts_with("action_dec")), "the decoder must learn from the native-space loss: moved {moved:?}");
+    let moved: Vec<String> = id
+        .store()
+        .named_values()
+        .iter()
+        .zip(post.adapter.store().named_values())
+        .filter(|(a, b)| a.1.to_vec() != b.1.to_vec())
+        .map(|(a, _)| a.0.clone())
+        .collect();
+    assert!(
+        moved.iter().any(|n| n.starts_with("action_dec")),
+        "the decoder must learn from the native-space loss: moved {moved:?}"
+    );
     // save / load round trip: the same codes and the same native commands
     let dir = std::env::temp_dir().join(format!("zima-adapter-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

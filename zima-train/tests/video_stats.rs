@@ -10,8 +10,8 @@ use zima_core::observation::{CameraRole, Image, Timestamp};
 use zima_core::slots::{Slot, SlotUse};
 use zima_core::{ActionChunk, Embodiment, Normalizer, StateVec};
 use zima_train::data::{
-    encode_compressed, fit_normalizer, fit_normalizer_files, load_episodes, CompressedFormat, DataError,
-    EpisodeWriter, TopicMap, VideoOnlySource, VideoOptions, WriterOptions,
+    encode_compressed, fit_normalizer, fit_normalizer_files, load_episodes, CompressedFormat, DataError, EpisodeWriter,
+    TopicMap, VideoOnlySource, VideoOptions, WriterOptions,
 };
 
 fn img(seed: usize, w: usize, h: usize) -> Image {
@@ -64,7 +64,10 @@ fn video_only_mcap_with_image_topics_only() {
     let src = VideoOnlySource::open(&p, &VideoOptions::default()).expect("open");
     assert_eq!(src.len(), 1);
     let c = &src.clips[0];
-    assert_eq!((c.name.as_str(), c.camera.as_str(), c.role, c.len()), ("ego/ego/ego", "ego", CameraRole::Egocentric, 5));
+    assert_eq!(
+        (c.name.as_str(), c.camera.as_str(), c.role, c.len()),
+        ("ego/ego/ego", "ego", CameraRole::Egocentric, 5)
+    );
     assert!((c.duration_secs() - 0.132).abs() < 1e-9);
     for i in 0..5 {
         assert_eq!(c.frame(i).expect("frame"), img(i, 10, 4));

@@ -25,7 +25,7 @@
 //! which round-trips the expert's actions exactly. The absolute target is what the unified
 //! layout stores ([`Slot::LeftEef`] is an absolute pose), it survives the training clips'
 //! zero-order-hold action sampling (a delta stream would not: a clip keeps `H` of the
-//! `span` actions), and SPEC §1's chunk-relative transform turns it into the displacement from
+//! `span` actions), and docs/design.md §1's chunk-relative transform turns it into the displacement from
 //! the chunk's first state, which is what the model learns.
 //!
 //! # Unified layout (10 of 100 coordinates)
@@ -168,9 +168,8 @@ impl Embodiment for SawyerMetaWorld {
     }
 
     fn action_spec(&self) -> ActionSpec {
-        let mut dims: Vec<ActionKind> = (0..3)
-            .map(|coordinate| ActionKind::EefPose { chain: "hand".into(), coordinate, delta: false })
-            .collect();
+        let mut dims: Vec<ActionKind> =
+            (0..3).map(|coordinate| ActionKind::EefPose { chain: "hand".into(), coordinate, delta: false }).collect();
         dims.push(ActionKind::Gripper { gripper: "gripper".into() });
         ActionSpec { dims }
     }
@@ -190,11 +189,18 @@ impl Embodiment for SawyerMetaWorld {
     fn encode_actions(&self, native: &NativeChunk, current: &[f64]) -> Result<ActionChunk, EmbodimentError> {
         check_native(NAME, "current state", current, STATE_NAMES.len())?;
         if native.dim != 4 {
-            return Err(EmbodimentError::Length { embodiment: NAME.into(), what: "action dimension", expected: 4, got: native.dim });
+            return Err(EmbodimentError::Length {
+                embodiment: NAME.into(),
+                what: "action dimension",
+                expected: 4,
+                got: native.dim,
+            });
         }
         let h = native.horizon();
         if h == 0 || native.values.len() != h * 4 {
-            return Err(self.err(format!("action chunk has {} values, not a positive multiple of 4", native.values.len())));
+            return Err(
+                self.err(format!("action chunk has {} values, not a positive multiple of 4", native.values.len()))
+            );
         }
         check_native(NAME, "action chunk", &native.values, h * 4)?;
         let mut c = ActionChunk::zeros(h, self.mask);
@@ -209,7 +215,9 @@ impl Embodiment for SawyerMetaWorld {
         check_native(NAME, "current state", current, STATE_NAMES.len())?;
         let h = chunk.horizon();
         if h == 0 || chunk.values.len() != h * SLOT_DIM {
-            return Err(self.err(format!("unified chunk has {} values, not a positive multiple of 100", chunk.values.len())));
+            return Err(
+                self.err(format!("unified chunk has {} values, not a positive multiple of 100", chunk.values.len()))
+            );
         }
         let mut values = Vec::with_capacity(h * 4);
         for k in 0..h {
@@ -234,7 +242,13 @@ impl Embodiment for SawyerMetaWorld {
             })
             .collect();
         // The gripper command may jump from open to closed in one step.
-        dims.push(DimLimit { name: "gripper".into(), lower: 0.0, upper: 1.0, velocity: CONTROL_RATE_HZ, acceleration: CONTROL_RATE_HZ * CONTROL_RATE_HZ });
+        dims.push(DimLimit {
+            name: "gripper".into(),
+            lower: 0.0,
+            upper: 1.0,
+            velocity: CONTROL_RATE_HZ,
+            acceleration: CONTROL_RATE_HZ * CONTROL_RATE_HZ,
+        });
         Limits { dims, workspace: vec![("hand".into(), WORKSPACE)] }
     }
 }

@@ -28,11 +28,14 @@ fn conformance_suite() {
 fn builds_from_config_next_to_the_builtins() {
     let reg = Registry::with_plugins(vec![Box::new(BuiltinEmbodiments), Box::new(SawyerPlugin)]).expect("registry");
     assert_eq!(reg.provider::<dyn Embodiment>(NAME), Some("zima-robot-sawyer"));
-    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"sawyer_metaworld\"\n", "p.toml").expect("cfg");
+    let cfg =
+        PipelineConfig::from_str_named("[embodiment]\ncomponent = \"sawyer_metaworld\"\n", "p.toml").expect("cfg");
     let e = reg.build_pipeline(&cfg).expect("pipeline").embodiment.expect("embodiment");
     assert_eq!(e.name(), NAME);
     // Unknown keys are configuration errors, not ignored.
-    let bad = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"sawyer_metaworld\"\nurdf = \"x\"\n", "p.toml").expect("cfg");
+    let bad =
+        PipelineConfig::from_str_named("[embodiment]\ncomponent = \"sawyer_metaworld\"\nurdf = \"x\"\n", "p.toml")
+            .expect("cfg");
     let err = reg.build_pipeline(&bad).err().expect("unknown key rejected").to_string();
     assert!(err.contains("urdf"), "{err}");
 }
@@ -42,7 +45,11 @@ fn state_layout_matches_metaworld_obs() {
     let e = SawyerMetaWorld::new();
     // obs[0:4] of a Meta-World reset: hand at (0, 0.6, 0.2), fingers open (1.0).
     let s = e.encode_state(&[0.0046, 0.6014, 0.1951, 1.0]).expect("state");
-    assert!((s.values[0] - 0.0046).abs() < 1e-6 && (s.values[1] - 0.6014).abs() < 1e-6 && (s.values[2] - 0.1951).abs() < 1e-6);
+    assert!(
+        (s.values[0] - 0.0046).abs() < 1e-6
+            && (s.values[1] - 0.6014).abs() < 1e-6
+            && (s.values[2] - 0.1951).abs() < 1e-6
+    );
     // rot6d of the mocap quaternion (1, 0, 1, 0)/√2 (90° about y): columns (0, 0, -1), (0, 1, 0).
     let r6 = &s.values[3..9];
     for (a, b) in r6.iter().zip([0.0, 0.0, -1.0, 0.0, 1.0, 0.0]) {
@@ -63,7 +70,11 @@ fn chunk_relative_is_the_displacement_in_the_hand_frame() {
     let rel = e.encode_actions_relative(&native, &current).expect("relative");
     // R0 = Ry(90°): R0ᵀ (dx, dy, dz) = (-dz, dy, dx).
     let step1 = rel.step(1);
-    assert!((step1[0] - 0.02).abs() < 1e-6 && step1[1].abs() < 1e-6 && (step1[2] - 0.01).abs() < 1e-6, "{:?}", &step1[..3]);
+    assert!(
+        (step1[0] - 0.02).abs() < 1e-6 && step1[1].abs() < 1e-6 && (step1[2] - 0.01).abs() < 1e-6,
+        "{:?}",
+        &step1[..3]
+    );
     assert_eq!(step1[9], 1.0);
     let back = e.decode_actions_relative(&rel, &current).expect("decode");
     for (a, b) in back.values.iter().zip(&native.values) {
@@ -77,7 +88,8 @@ fn metaworld_delta_round_trip_as_the_harness_does_it() {
     let e = SawyerMetaWorld::new();
     let hand = [0.05, 0.62, 0.15, 0.8];
     let env_action = [0.5, -1.0, 0.25, 1.0];
-    let target: Vec<f64> = (0..3).map(|i| hand[i] + env_action[i] * ACTION_SCALE).chain([(env_action[3] + 1.0) / 2.0]).collect();
+    let target: Vec<f64> =
+        (0..3).map(|i| hand[i] + env_action[i] * ACTION_SCALE).chain([(env_action[3] + 1.0) / 2.0]).collect();
     let chunk = e.encode_actions(&NativeChunk { dim: 4, values: target.clone() }, &hand).expect("encode");
     let native = e.decode_actions(&chunk, &hand).expect("decode");
     for i in 0..3 {

@@ -25,7 +25,11 @@ fn conformance_suite() {
 fn every_action_mode() {
     let reg = Registry::with_plugins(vec![Box::new(So100Plugin)]).expect("registry");
     for action in ["joint_position", "joint_velocity", "eef_pose", "eef_delta"] {
-        let cfg = PipelineConfig::from_str_named(&format!("[embodiment]\ncomponent = \"so100\"\naction = \"{action}\"\n"), "p.toml").expect("cfg");
+        let cfg = PipelineConfig::from_str_named(
+            &format!("[embodiment]\ncomponent = \"so100\"\naction = \"{action}\"\n"),
+            "p.toml",
+        )
+        .expect("cfg");
         let e = reg.build_pipeline(&cfg).expect("pipeline").embodiment.expect("embodiment");
         run_suite(e.as_ref(), 5).unwrap_or_else(|err| panic!("{action}: {err}"));
     }
@@ -34,7 +38,11 @@ fn every_action_mode() {
 
 #[test]
 fn pipeline_config_with_builtins() {
-    let cfg = PipelineConfig::from_file(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/so100_pipeline.toml"))).expect("config");
+    let cfg = PipelineConfig::from_file(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/so100_pipeline.toml"
+    )))
+    .expect("config");
     let reg = Registry::with_plugins(vec![Box::new(BuiltinEmbodiments), Box::new(So100Plugin)]).expect("registry");
     assert_eq!(reg.provider::<dyn Embodiment>("so100"), Some("zima-robot-so100"));
     let p = reg.build_pipeline(&cfg).expect("pipeline");
@@ -49,7 +57,11 @@ fn pipeline_config_with_builtins() {
 #[test]
 fn fk_matches_reference() {
     let reference: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../zima-embodiments/tests/fixtures/so100/fk_reference.json")).expect("reference"),
+        &std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../zima-embodiments/tests/fixtures/so100/fk_reference.json"
+        ))
+        .expect("reference"),
     )
     .expect("json");
     for s in reference["samples"].as_array().expect("samples") {
@@ -57,7 +69,8 @@ fn fk_matches_reference() {
         let r = zima_embodiments::report::fk_report_str(zima_robot_so100::URDF, &joints).expect("fk");
         for (link, pose) in s["link_poses"].as_object().expect("poses") {
             for i in 0..3 {
-                let (a, b) = (r["links"][link]["position"][i].as_f64().expect("a"), pose["position"][i].as_f64().expect("b"));
+                let (a, b) =
+                    (r["links"][link]["position"][i].as_f64().expect("a"), pose["position"][i].as_f64().expect("b"));
                 assert!((a - b).abs() < 1e-5, "{link}");
             }
         }

@@ -14,10 +14,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for seed in 0..seeds {
             let r = run_episode(&mut sim, &task, seed)?;
             steps += r.steps;
-            if r.success { ok += 1 } else { fails.push(seed) }
+            if r.success {
+                ok += 1
+            } else {
+                fails.push(seed)
+            }
         }
         total_steps += steps;
-        println!("{:<45} {:>5.1}%  mean steps {:>5.1}  failed seeds {:?}", task.name, 100.0 * ok as f64 / seeds as f64, steps as f64 / seeds as f64, &fails[..fails.len().min(10)]);
+        println!(
+            "{:<45} {:>5.1}%  mean steps {:>5.1}  failed seeds {:?}",
+            task.name,
+            100.0 * ok as f64 / seeds as f64,
+            steps as f64 / seeds as f64,
+            &fails[..fails.len().min(10)]
+        );
     }
     let dt = t.elapsed().as_secs_f64();
     println!("{} steps in {:.2} s ({:.1} us/step incl. expert IK)", total_steps, dt, dt * 1e6 / total_steps as f64);

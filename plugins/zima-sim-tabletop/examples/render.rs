@@ -84,6 +84,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::hint::black_box(sim.render_views()?);
     }
     let dt = t.elapsed().as_secs_f64() / n as f64;
-    println!("'{}': render 3 views {size}x{size}: {:.3} ms per observation ({} triangles)", obs.instruction, dt * 1e3, sim.scene_mesh()?.tris.len());
+    println!(
+        "'{}': render 3 views {size}x{size}: {:.3} ms per observation ({} triangles)",
+        obs.instruction,
+        dt * 1e3,
+        sim.scene_mesh()?.tris.len()
+    );
     Ok(())
 }

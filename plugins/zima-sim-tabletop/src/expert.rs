@@ -95,7 +95,14 @@ impl Expert {
             grip: 0.0,
             waited: 0,
             base: UnitQuaternion::identity(),
-            ik: IkOptions { position_tolerance: 1e-5, rotation_tolerance: 1e-4, max_iterations: 30, restarts: 0, damping: 1e-2, max_step: 0.3 },
+            ik: IkOptions {
+                position_tolerance: 1e-5,
+                rotation_tolerance: 1e-4,
+                max_iterations: 30,
+                restarts: 0,
+                damping: 1e-2,
+                max_step: 0.3,
+            },
         }
     }
 
@@ -227,7 +234,10 @@ impl Expert {
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.cmd_yaw) * self.base,
         );
         let seed: Vec<f64> = arm.q.to_vec();
-        let (q, _, _) = arm.chain().ik_best_effort(&target, &seed, None, &self.ik).map_err(|e| SimError::Embodiment(e.to_string()))?;
+        let (q, _, _) = arm
+            .chain()
+            .ik_best_effort(&target, &seed, None, &self.ik)
+            .map_err(|e| SimError::Embodiment(e.to_string()))?;
         let mut cmd = Vec::with_capacity(ARM_DOF + 1);
         cmd.extend_from_slice(&q[..ARM_DOF.min(q.len())]);
         cmd.push(self.grip);
@@ -246,7 +256,11 @@ pub struct EpisodeOutcome {
 
 /// Resets `sim` to `task`/`seed` and runs the expert until success or the step limit (no
 /// rendering).
-pub fn run_episode(sim: &mut TabletopSim, task: &crate::tasks::TaskSpec, seed: u64) -> Result<EpisodeOutcome, SimError> {
+pub fn run_episode(
+    sim: &mut TabletopSim,
+    task: &crate::tasks::TaskSpec,
+    seed: u64,
+) -> Result<EpisodeOutcome, SimError> {
     sim.reset(task, seed);
     let mut expert = Expert::new();
     loop {

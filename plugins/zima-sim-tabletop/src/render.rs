@@ -104,7 +104,8 @@ impl Mesh {
         let helper = if x.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
         let y = x.cross(&helper).normalize();
         let z = x.cross(&y);
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
+        let rot =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
         let pose = Isometry3::from_parts(Translation3::from((a + b) / 2.0), rot);
         self.add_box(&pose, [len / 2.0, width / 2.0, width / 2.0], rgb);
     }
@@ -134,7 +135,8 @@ impl Camera {
         let f = (target - eye).try_normalize(1e-12).unwrap_or_else(Vector3::x);
         let x = f.cross(&Vector3::z()).try_normalize(1e-12).unwrap_or_else(Vector3::y);
         let y = f.cross(&x);
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, f])));
+        let rot =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, f])));
         Camera { pose: Isometry3::from_parts(Translation3::from(eye), rot), fov_y_deg }
     }
 
@@ -145,7 +147,8 @@ impl Camera {
         let z = Vector3::new(-0.577, 0.0, 1.0).normalize();
         let x = Vector3::y();
         let y = z.cross(&x);
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
+        let rot =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
         let mount = Isometry3::from_parts(Translation3::new(0.08, 0.0, 0.07), rot);
         Camera { pose: hand * mount, fov_y_deg: 80.0 }
     }
@@ -230,7 +233,11 @@ impl Visuals {
         let inten = rng.range(0.45, 1.05) as f32;
         let amb = rng.range(0.2, 0.5) as f32;
         if p.lighting {
-            v.light = Light { dir: normalize3([(el.cos() * az.cos()) as f32, (el.cos() * az.sin()) as f32, el.sin() as f32]), intensity: inten, ambient: amb };
+            v.light = Light {
+                dir: normalize3([(el.cos() * az.cos()) as f32, (el.cos() * az.sin()) as f32, el.sin() as f32]),
+                intensity: inten,
+                ambient: amb,
+            };
         }
         let table = [rng.range(0.2, 0.8) as f32, rng.range(0.2, 0.8) as f32, rng.range(0.2, 0.8) as f32];
         let bg = [rng.range(0.1, 0.95) as f32, rng.range(0.1, 0.95) as f32, rng.range(0.1, 0.95) as f32];
@@ -245,11 +252,20 @@ impl Visuals {
         if p.camera_jitter {
             let target = Vector3::from(LOOK_AT);
             v.exterior = [
-                Camera::look_at(Vector3::from(EXT1_EYE) + Vector3::new(jit[0], jit[1], jit[2]), target + Vector3::new(jit[3], jit[4], jit[5]), EXT_FOV),
-                Camera::look_at(Vector3::from(EXT2_EYE) + Vector3::new(jit[6], jit[7], jit[8]), target + Vector3::new(jit[9], jit[10], jit[11]), EXT_FOV),
+                Camera::look_at(
+                    Vector3::from(EXT1_EYE) + Vector3::new(jit[0], jit[1], jit[2]),
+                    target + Vector3::new(jit[3], jit[4], jit[5]),
+                    EXT_FOV,
+                ),
+                Camera::look_at(
+                    Vector3::from(EXT2_EYE) + Vector3::new(jit[6], jit[7], jit[8]),
+                    target + Vector3::new(jit[9], jit[10], jit[11]),
+                    EXT_FOV,
+                ),
             ];
         }
-        let mut taken: Vec<(f64, f64, f64)> = world.objects.iter().map(|o| (o.pos.x, o.pos.y, o.shape.footprint_radius())).collect();
+        let mut taken: Vec<(f64, f64, f64)> =
+            world.objects.iter().map(|o| (o.pos.x, o.pos.y, o.shape.footprint_radius())).collect();
         taken.extend(world.targets.iter().map(|t| (t.xy.x, t.xy.y, t.radius)));
         if let Some(c) = &world.container {
             taken.push((c.xy.x, c.xy.y, c.outer_half() * 1.5));
@@ -260,14 +276,24 @@ impl Visuals {
         for _ in 0..p.distractors {
             let colour = Colour::ALL[(rng.next_u64() % Colour::ALL.len() as u64) as usize];
             let cube = rng.unit() < 0.5;
-            let shape = if cube { Shape::Cube { size: rng.range(0.03, 0.05) } } else { Shape::Cylinder { radius: rng.range(0.015, 0.025), height: rng.range(0.03, 0.07) } };
+            let shape = if cube {
+                Shape::Cube { size: rng.range(0.03, 0.05) }
+            } else {
+                Shape::Cylinder { radius: rng.range(0.015, 0.025), height: rng.range(0.03, 0.07) }
+            };
             let yaw = rng.range(-1.0, 1.0);
             let r = shape.footprint_radius();
             for _ in 0..50 {
                 let (x, y) = (rng.range(0.3, 0.75), rng.range(-0.35, 0.35));
                 if taken.iter().all(|&(tx, ty, tr)| ((tx - x).powi(2) + (ty - y).powi(2)).sqrt() > tr + r + 0.03) {
                     taken.push((x, y, r));
-                    v.distractors.push(Object { shape, colour, pos: Vector3::new(x, y, shape.height() / 2.0), yaw, support: None });
+                    v.distractors.push(Object {
+                        shape,
+                        colour,
+                        pos: Vector3::new(x, y, shape.height() / 2.0),
+                        yaw,
+                        support: None,
+                    });
                     break;
                 }
             }
@@ -299,7 +325,15 @@ impl Renderer {
     }
 
     /// Renders `mesh` from `cam` into a `width × height` RGB8 image.
-    pub fn render(&mut self, mesh: &Mesh, cam: &Camera, light: &Light, background: [f32; 3], width: usize, height: usize) -> Image {
+    pub fn render(
+        &mut self,
+        mesh: &Mesh,
+        cam: &Camera,
+        light: &Light,
+        background: [f32; 3],
+        width: usize,
+        height: usize,
+    ) -> Image {
         let bg = [q8(background[0]), q8(background[1]), q8(background[2])];
         let mut img = Image::filled(width.max(1), height.max(1), bg);
         let (width, height) = (img.width, img.height);
@@ -324,7 +358,8 @@ impl Renderer {
             }
             let shade = light.ambient + light.intensity * n.dot(&l).max(0.0);
             let rgb = [q8(t.rgb[0] * shade), q8(t.rgb[1] * shade), q8(t.rgb[2] * shade)];
-            let cv = [CamVert { p: rot * t.v[0] + tr }, CamVert { p: rot * t.v[1] + tr }, CamVert { p: rot * t.v[2] + tr }];
+            let cv =
+                [CamVert { p: rot * t.v[0] + tr }, CamVert { p: rot * t.v[1] + tr }, CamVert { p: rot * t.v[2] + tr }];
             // Near-plane clipping (Sutherland–Hodgman against z ≥ NEAR).
             let mut poly: [Vector3<f32>; 4] = [Vector3::zeros(); 4];
             let mut np = 0;
@@ -368,7 +403,8 @@ impl Renderer {
             return;
         }
         let inv_area = 1.0 / area;
-        let edge = |a: [f32; 3], b: [f32; 3], px: f32, py: f32| (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0]);
+        let edge =
+            |a: [f32; 3], b: [f32; 3], px: f32, py: f32| (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0]);
         for py in miny as usize..maxy as usize {
             let fy = py as f32 + 0.5;
             for px in minx as usize..maxx as usize {

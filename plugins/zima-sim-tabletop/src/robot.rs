@@ -31,8 +31,17 @@ pub const NATIVE_DIM: usize = 8;
 pub const HOME: [f64; ARM_DOF] = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
 
 /// Link names drawn by the renderer, in chain order.
-pub const ARM_LINKS: [&str; 9] =
-    ["panda_link0", "panda_link1", "panda_link2", "panda_link3", "panda_link4", "panda_link5", "panda_link6", "panda_link7", "panda_link8"];
+pub const ARM_LINKS: [&str; 9] = [
+    "panda_link0",
+    "panda_link1",
+    "panda_link2",
+    "panda_link3",
+    "panda_link4",
+    "panda_link5",
+    "panda_link6",
+    "panda_link7",
+    "panda_link8",
+];
 
 /// The simulated arm.
 #[derive(Debug, Clone)]
@@ -95,7 +104,17 @@ impl Arm {
         let link_index = ARM_LINKS.iter().map(|n| find(n)).collect::<Result<Vec<_>, _>>()?;
         let hand_index = find("panda_hand")?;
         let finger_index = [find("panda_leftfinger")?, find("panda_rightfinger")?];
-        Ok(Arm { chain, limits, dt: 1.0 / rate, q: HOME, finger: FINGER_MAX, link_index, hand_index, finger_index, emb })
+        Ok(Arm {
+            chain,
+            limits,
+            dt: 1.0 / rate,
+            q: HOME,
+            finger: FINGER_MAX,
+            link_index,
+            hand_index,
+            finger_index,
+            emb,
+        })
     }
 
     /// The embodiment (state names, action spec, limits, kinematics).

@@ -30,7 +30,9 @@ impl Default for SimConfig {
 impl SimConfig {
     /// Checks the ranges.
     pub fn validate(&self) -> Result<(), SimError> {
-        for (key, v, max) in [("width", self.width, 1024), ("height", self.height, 1024), ("substeps", self.substeps, 64)] {
+        for (key, v, max) in
+            [("width", self.width, 1024), ("height", self.height, 1024), ("substeps", self.substeps, 64)]
+        {
             if v == 0 || v > max {
                 return Err(SimError::Config { key, message: format!("expected 1..={max}, got {v}") });
             }
@@ -83,7 +85,15 @@ impl TabletopSim {
         config.validate()?;
         let arm = Arm::new()?;
         let task = TaskSpec::new(TaskKind::Reach { disc: crate::world::Colour::Red });
-        let mut sim = TabletopSim { config, arm, world: World::default(), task: task.clone(), seed: 0, steps: 0, visuals: Visuals::nominal() };
+        let mut sim = TabletopSim {
+            config,
+            arm,
+            world: World::default(),
+            task: task.clone(),
+            seed: 0,
+            steps: 0,
+            visuals: Visuals::nominal(),
+        };
         sim.reset(&task, 0);
         Ok(sim)
     }
@@ -202,7 +212,12 @@ impl TabletopSim {
 
     /// Renders the three views and reads the state.
     pub fn observe(&self) -> Result<SimObservation, SimError> {
-        Ok(SimObservation { views: self.render_views()?, state: self.state(), instruction: self.task.instruction(), stamp: self.stamp() })
+        Ok(SimObservation {
+            views: self.render_views()?,
+            state: self.state(),
+            instruction: self.task.instruction(),
+            stamp: self.stamp(),
+        })
     }
 
     /// The scene as triangles (table, fixtures, objects, distractors, robot).
@@ -232,7 +247,11 @@ impl TabletopSim {
             let tray = [col[0] * 0.85, col[1] * 0.85, col[2] * 0.85];
             // The tray (visible once pulled out) and the front panel.
             m.add_aabb([f, y - dy / 2.0 + 0.02, 0.015], [f + dx - 0.01, y + dy / 2.0 - 0.02, dz - 0.02], tray);
-            m.add_aabb([f - 0.012, y - dy / 2.0 + 0.01, 0.008], [f, y + dy / 2.0 - 0.01, dz - 0.008], [col[0] * 0.9, col[1] * 0.75, col[2] * 0.6]);
+            m.add_aabb(
+                [f - 0.012, y - dy / 2.0 + 0.01, 0.008],
+                [f, y + dy / 2.0 - 0.01, dz - 0.008],
+                [col[0] * 0.9, col[1] * 0.75, col[2] * 0.6],
+            );
             let h = d.handle();
             let metal = [0.25, 0.25, 0.28];
             let (hx, hy) = (d.handle_size[0] / 2.0, d.handle_size[1] / 2.0);
@@ -248,7 +267,11 @@ impl TabletopSim {
         let links = self.arm.link_poses()?;
         let white = [0.92, 0.92, 0.94];
         let grey = [0.35, 0.36, 0.40];
-        m.add_box(&Isometry3::from_parts(Translation3::new(-0.02, 0.0, 0.06), UnitQuaternion::identity()), [0.09, 0.08, 0.06], grey);
+        m.add_box(
+            &Isometry3::from_parts(Translation3::new(-0.02, 0.0, 0.06), UnitQuaternion::identity()),
+            [0.09, 0.08, 0.06],
+            grey,
+        );
         for w in links.arm.windows(2) {
             m.add_segment(w[0].translation.vector, w[1].translation.vector, 0.075, white);
         }
@@ -279,7 +302,14 @@ impl TabletopSim {
             .iter()
             .zip(roles)
             .map(|(cam, role)| {
-                let image: Image = r.render(&mesh, cam, &self.visuals.light, self.visuals.background, self.config.width, self.config.height);
+                let image: Image = r.render(
+                    &mesh,
+                    cam,
+                    &self.visuals.light,
+                    self.visuals.background,
+                    self.config.width,
+                    self.config.height,
+                );
                 CameraView { name: role.name().into(), role, image, stamp }
             })
             .collect())

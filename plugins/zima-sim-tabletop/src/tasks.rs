@@ -120,7 +120,9 @@ impl TaskKind {
             TaskKind::Reach { disc } => format!("reach the {} disc", disc.name()),
             TaskKind::Push { object, target } => format!("push the {} to the {} target", object.words(), target.name()),
             TaskKind::PlaceInBox { object } => format!("put the {} in the box", object.words()),
-            TaskKind::PlaceOnTarget { object, target } => format!("put the {} on the {} target", object.words(), target.name()),
+            TaskKind::PlaceOnTarget { object, target } => {
+                format!("put the {} on the {} target", object.words(), target.name())
+            }
             TaskKind::Stack { top, bottom } => format!("stack the {} cube on the {} cube", top.name(), bottom.name()),
             TaskKind::OpenDrawer => "open the drawer".into(),
             TaskKind::CloseDrawer => "close the drawer".into(),
@@ -141,7 +143,9 @@ impl TaskKind {
     fn named_colours(&self) -> Vec<Colour> {
         match *self {
             TaskKind::Reach { disc } => vec![disc],
-            TaskKind::Push { object, target } | TaskKind::PlaceOnTarget { object, target } => vec![object.colour, target],
+            TaskKind::Push { object, target } | TaskKind::PlaceOnTarget { object, target } => {
+                vec![object.colour, target]
+            }
             TaskKind::PlaceInBox { object } => vec![object.colour],
             TaskKind::Stack { top, bottom } => vec![top, bottom],
             TaskKind::OpenDrawer | TaskKind::CloseDrawer => vec![],
@@ -168,7 +172,13 @@ pub struct TaskSpec {
 impl TaskSpec {
     /// A task with the default episode limit, 2 foils, no perturbations.
     pub fn new(kind: TaskKind) -> TaskSpec {
-        TaskSpec { name: default_name(&kind), kind, perturbations: Perturbations::default(), foils: 2, max_steps: kind.max_steps() }
+        TaskSpec {
+            name: default_name(&kind),
+            kind,
+            perturbations: Perturbations::default(),
+            foils: 2,
+            max_steps: kind.max_steps(),
+        }
     }
 
     /// The same task with perturbations.
@@ -259,7 +269,7 @@ pub fn unseen() -> Vec<TaskSpec> {
 /// The video-only split: tasks a policy may see as video (frames and the instruction, no
 /// states, no actions) but never as action data — new compositions of the seen kinds, on
 /// unperturbed scenes like the seen split's. Evaluating on them measures what a world model
-/// pre-trained on video transfers to tasks without action data (SPEC §5, stage I).
+/// pre-trained on video transfers to tasks without action data (docs/design.md §5, stage I).
 pub fn video_only() -> Vec<TaskSpec> {
     [
         TaskKind::Reach { disc: Green },
@@ -288,7 +298,10 @@ pub fn all() -> Vec<TaskSpec> {
 /// Looks a task up by name in the three splits.
 pub fn by_name(name: &str) -> Result<TaskSpec, SimError> {
     let all = all();
-    all.iter().find(|t| t.name == name).cloned().ok_or_else(|| SimError::UnknownTask { name: name.into(), known: all.iter().map(|t| t.name.clone()).collect() })
+    all.iter()
+        .find(|t| t.name == name)
+        .cloned()
+        .ok_or_else(|| SimError::UnknownTask { name: name.into(), known: all.iter().map(|t| t.name.clone()).collect() })
 }
 
 /// FNV-1a of a string (stable across platforms and releases).
@@ -386,7 +399,8 @@ pub fn sample_world(kind: &TaskKind, foils: usize, seed: u64) -> World {
                 let d = rng.range(0.12, 0.2);
                 op = tp + Vector2::new(a.cos(), a.sin()) * d;
                 let start = op + (op - tp).normalize() * 0.09;
-                let inside = |p: Vector2<f64>, m: f64| p.x > X_RANGE.0 - m && p.x < X_RANGE.1 + m && p.y.abs() < Y_RANGE.1 + m;
+                let inside =
+                    |p: Vector2<f64>, m: f64| p.x > X_RANGE.0 - m && p.x < X_RANGE.1 + m && p.y.abs() < Y_RANGE.1 + m;
                 if inside(op, 0.0) && inside(start, 0.06) {
                     break;
                 }
@@ -400,7 +414,14 @@ pub fn sample_world(kind: &TaskKind, foils: usize, seed: u64) -> World {
         }
         TaskKind::PlaceInBox { object: o } => {
             let c = pl.place(&mut rng, 0.11, X_RANGE, Y_RANGE);
-            w.container = Some(Container { xy: c, inner_half: 0.065, wall: 0.008, height: 0.05, floor: 0.008, colour: [0.62, 0.58, 0.50] });
+            w.container = Some(Container {
+                xy: c,
+                inner_half: 0.065,
+                wall: 0.008,
+                height: 0.05,
+                floor: 0.008,
+                colour: [0.62, 0.58, 0.50],
+            });
             let p = pl.place(&mut rng, 0.025, X_RANGE, Y_RANGE);
             w.objects.push(object(&mut rng, o.shape, o.colour, p));
         }
@@ -418,7 +439,8 @@ pub fn sample_world(kind: &TaskKind, foils: usize, seed: u64) -> World {
         }
         TaskKind::OpenDrawer | TaskKind::CloseDrawer => {
             let xy = Vector2::new(rng.range(0.62, 0.68), rng.range(-0.15, 0.15));
-            let opening = if matches!(kind, TaskKind::OpenDrawer) { rng.range(0.0, 0.03) } else { rng.range(0.12, 0.2) };
+            let opening =
+                if matches!(kind, TaskKind::OpenDrawer) { rng.range(0.0, 0.03) } else { rng.range(0.12, 0.2) };
             w.drawer = Some(Drawer {
                 xy,
                 size: [0.16, 0.24, 0.1],
@@ -488,15 +510,19 @@ pub fn success(kind: &TaskKind, w: &World, tcp: &Vector3<f64>) -> bool {
         o.support == Some(Support::Table) && (Vector2::new(o.pos.x, o.pos.y) - t.xy).norm() < t.radius
     };
     match *kind {
-        TaskKind::Reach { disc } => w.target(disc).is_some_and(|t| (Vector2::new(tcp.x, tcp.y) - t.xy).norm() < 0.03 && tcp.z < 0.08),
-        TaskKind::Push { object, target } | TaskKind::PlaceOnTarget { object, target } => find(w, &object).is_some_and(|i| on_target(i, target)),
-        TaskKind::PlaceInBox { object } => find(w, &object).is_some_and(|i| w.objects[i].support == Some(Support::ContainerFloor)),
-        TaskKind::Stack { top, bottom } => {
-            match (w.find(top, "cube"), w.find(bottom, "cube")) {
-                (Some(a), Some(b)) => w.objects[a].support == Some(Support::Object(b)),
-                _ => false,
-            }
+        TaskKind::Reach { disc } => {
+            w.target(disc).is_some_and(|t| (Vector2::new(tcp.x, tcp.y) - t.xy).norm() < 0.03 && tcp.z < 0.08)
         }
+        TaskKind::Push { object, target } | TaskKind::PlaceOnTarget { object, target } => {
+            find(w, &object).is_some_and(|i| on_target(i, target))
+        }
+        TaskKind::PlaceInBox { object } => {
+            find(w, &object).is_some_and(|i| w.objects[i].support == Some(Support::ContainerFloor))
+        }
+        TaskKind::Stack { top, bottom } => match (w.find(top, "cube"), w.find(bottom, "cube")) {
+            (Some(a), Some(b)) => w.objects[a].support == Some(Support::Object(b)),
+            _ => false,
+        },
         TaskKind::OpenDrawer => w.drawer.as_ref().is_some_and(|d| d.opening >= 0.15),
         TaskKind::CloseDrawer => w.drawer.as_ref().is_some_and(|d| d.opening <= 0.02),
     }
@@ -555,9 +581,18 @@ mod tests {
 
     #[test]
     fn instructions_read_well() {
-        assert_eq!(TaskKind::Stack { top: Yellow, bottom: Purple }.instruction(), "stack the yellow cube on the purple cube");
-        assert_eq!(TaskKind::PlaceInBox { object: ObjectRef::new(Cube, Red) }.instruction(), "put the red cube in the box");
-        assert_eq!(TaskKind::Push { object: ObjectRef::new(Cylinder, Blue), target: Green }.instruction(), "push the blue cylinder to the green target");
+        assert_eq!(
+            TaskKind::Stack { top: Yellow, bottom: Purple }.instruction(),
+            "stack the yellow cube on the purple cube"
+        );
+        assert_eq!(
+            TaskKind::PlaceInBox { object: ObjectRef::new(Cube, Red) }.instruction(),
+            "put the red cube in the box"
+        );
+        assert_eq!(
+            TaskKind::Push { object: ObjectRef::new(Cylinder, Blue), target: Green }.instruction(),
+            "push the blue cylinder to the green target"
+        );
     }
 
     #[test]

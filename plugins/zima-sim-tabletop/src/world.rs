@@ -71,8 +71,16 @@ pub enum Colour {
 
 impl Colour {
     /// Every palette colour.
-    pub const ALL: [Colour; 8] =
-        [Colour::Red, Colour::Green, Colour::Blue, Colour::Yellow, Colour::Purple, Colour::Orange, Colour::Cyan, Colour::Pink];
+    pub const ALL: [Colour; 8] = [
+        Colour::Red,
+        Colour::Green,
+        Colour::Blue,
+        Colour::Yellow,
+        Colour::Purple,
+        Colour::Orange,
+        Colour::Cyan,
+        Colour::Pink,
+    ];
 
     /// The word used in instructions.
     pub fn name(self) -> &'static str {
@@ -221,7 +229,10 @@ impl Object {
 
     /// Pose (position + yaw).
     pub fn pose(&self) -> Isometry3<f64> {
-        Isometry3::from_parts(Translation3::from(self.pos), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.yaw))
+        Isometry3::from_parts(
+            Translation3::from(self.pos),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.yaw),
+        )
     }
 }
 
@@ -471,7 +482,9 @@ impl World {
                 Some(Support::Object(j)) => {
                     j >= self.objects.len()
                         || self.objects[j].support.is_none()
-                        || !self.objects[j].shape.covers(self.objects[j].yaw, xy(&self.objects[i].pos) - xy(&self.objects[j].pos))
+                        || !self.objects[j]
+                            .shape
+                            .covers(self.objects[j].yaw, xy(&self.objects[i].pos) - xy(&self.objects[j].pos))
                         || (self.objects[j].top() - self.objects[i].bottom()).abs() > 1e-6
                 }
                 Some(Support::ContainerFloor) | Some(Support::ContainerRim) => {
@@ -653,9 +666,9 @@ mod tests {
 
     fn down_tcp(x: f64, y: f64, z: f64) -> Isometry3<f64> {
         // z down, y along world −y (the Panda's home orientation).
-        let r = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
-            1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0,
-        )));
+        let r = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(
+            nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0),
+        ));
         Isometry3::from_parts(Translation3::new(x, y, z), r)
     }
 
@@ -664,7 +677,13 @@ mod tests {
     }
 
     fn cube(x: f64, y: f64, c: Colour) -> Object {
-        Object { shape: Shape::Cube { size: 0.04 }, colour: c, pos: Vector3::new(x, y, 0.02), yaw: 0.0, support: Some(Support::Table) }
+        Object {
+            shape: Shape::Cube { size: 0.04 },
+            colour: c,
+            pos: Vector3::new(x, y, 0.02),
+            yaw: 0.0,
+            support: Some(Support::Table),
+        }
     }
 
     #[test]
@@ -707,7 +726,14 @@ mod tests {
     fn stacking_and_container() {
         let mut w = World {
             objects: vec![cube(0.5, 0.0, Colour::Red), cube(0.6, 0.1, Colour::Blue)],
-            container: Some(Container { xy: Vector2::new(0.4, -0.2), inner_half: 0.06, wall: 0.01, height: 0.05, floor: 0.01, colour: [0.5; 3] }),
+            container: Some(Container {
+                xy: Vector2::new(0.4, -0.2),
+                inner_half: 0.06,
+                wall: 0.01,
+                height: 0.05,
+                floor: 0.01,
+                colour: [0.5; 3],
+            }),
             ..Default::default()
         };
         let f = w.update(&g(0.6, 0.1, 0.02, 0.04), &g(0.6, 0.1, 0.02, 0.0));
@@ -762,7 +788,10 @@ mod tests {
         let h = w.drawer.as_ref().map(|d| d.handle()).unwrap_or_default();
         // Fingers across x: rotate the TCP 90° about z.
         let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
-        let at = |x: f64, f: f64| GripperState { tcp: Isometry3::from_parts(Translation3::new(x, h.y, h.z), rot * down_tcp(0.0, 0.0, 0.0).rotation), finger: f };
+        let at = |x: f64, f: f64| GripperState {
+            tcp: Isometry3::from_parts(Translation3::new(x, h.y, h.z), rot * down_tcp(0.0, 0.0, 0.0).rotation),
+            finger: f,
+        };
         let f = w.update(&at(h.x, 0.02), &at(h.x, 0.0));
         assert!(matches!(w.grasp, Some(Grasp::Handle { .. })));
         assert!((f - 0.008).abs() < 1e-12);

@@ -184,7 +184,11 @@ fn bad_commands_are_typed_errors() {
     }
     assert!((s.state()[7] - 0.04).abs() < 1e-12, "gripper command clamped to open");
     assert!(s.observe().is_ok());
-    for bad in [SimConfig { width: 0, ..SimConfig::default() }, SimConfig { height: 5000, ..SimConfig::default() }, SimConfig { substeps: 0, ..SimConfig::default() }] {
+    for bad in [
+        SimConfig { width: 0, ..SimConfig::default() },
+        SimConfig { height: 5000, ..SimConfig::default() },
+        SimConfig { substeps: 0, ..SimConfig::default() },
+    ] {
         assert!(matches!(TabletopSim::new(bad), Err(SimError::Config { .. })));
     }
 }
@@ -218,7 +222,11 @@ fn observation_matches_the_embodiment() {
 
 #[test]
 fn plugin_registers_nothing_but_needs_the_builtins() {
-    let reg = Registry::with_plugins(vec![Box::new(zima_embodiments::BuiltinEmbodiments), Box::new(zima_sim_tabletop::TabletopPlugin)]).expect("registry");
+    let reg = Registry::with_plugins(vec![
+        Box::new(zima_embodiments::BuiltinEmbodiments),
+        Box::new(zima_sim_tabletop::TabletopPlugin),
+    ])
+    .expect("registry");
     assert_eq!(reg.plugins(), ["builtin-embodiments", "tabletop-sim"]);
     assert!(Registry::with_plugins(vec![Box::new(zima_sim_tabletop::TabletopPlugin)]).is_err());
 }
@@ -232,7 +240,11 @@ fn expert_chunks_decode_from_eef_on_the_same_ik_branch() {
     use zima_core::config::PipelineConfig;
     use zima_core::embodiment::NativeChunk;
     let reg = Registry::with_plugins(vec![Box::new(zima_embodiments::BuiltinEmbodiments)]).expect("registry");
-    let cfg = PipelineConfig::from_str_named("[embodiment]\ncomponent = \"franka_droid\"\ndecode_from = \"eef\"\n", "eef.toml").expect("cfg");
+    let cfg = PipelineConfig::from_str_named(
+        "[embodiment]\ncomponent = \"franka_droid\"\ndecode_from = \"eef\"\n",
+        "eef.toml",
+    )
+    .expect("cfg");
     let emb = reg.build_pipeline(&cfg).expect("pipeline").embodiment.expect("embodiment");
     let h = 24;
     let mut s = sim();
@@ -260,7 +272,10 @@ fn expert_chunks_decode_from_eef_on_the_same_ik_branch() {
             for (k, (a, b)) in back.values.iter().zip(&native.values).enumerate() {
                 // arm joints only (the gripper is decoded from its own slot)
                 if k % d < 7 && (a - b).abs() > worst.0 {
-                    worst = ((a - b).abs(), format!("{} seed {seed}, chunk at step {start}, step {}, joint {}", task.name, k / d, k % d));
+                    worst = (
+                        (a - b).abs(),
+                        format!("{} seed {seed}, chunk at step {start}, step {}, joint {}", task.name, k / d, k % d),
+                    );
                 }
             }
         }

@@ -79,10 +79,7 @@ impl Profile {
     pub fn table(&self) -> String {
         let mut rows = self.rows.clone();
         rows.sort_by(|a, b| (b.1 + b.2).total_cmp(&(a.1 + a.2)));
-        let mut s = format!(
-            "{:<16} {:>10} {:>10} {:>7}\n",
-            "op", "fwd ms", "bwd ms", "calls"
-        );
+        let mut s = format!("{:<16} {:>10} {:>10} {:>7}\n", "op", "fwd ms", "bwd ms", "calls");
         for (op, f, b, n) in rows {
             s += &format!("{op:<16} {:>10.1} {:>10.1} {n:>7}\n", f * 1e3, b * 1e3);
         }
@@ -118,20 +115,12 @@ impl BackCtx<'_> {
         if !self.needs(v) {
             return Ok(());
         }
-        let slot = self
-            .grads
-            .get_mut(v.0)
-            .ok_or(EngineError::UnknownVar(v.0))?;
+        let slot = self.grads.get_mut(v.0).ok_or(EngineError::UnknownVar(v.0))?;
         match slot {
             None => *slot = Some(g),
             Some(acc) => {
                 if acc.shape() != g.shape() {
-                    return Err(shape_err(
-                        "backward",
-                        "gradient",
-                        format!("{:?}", acc.shape()),
-                        g.shape(),
-                    ));
+                    return Err(shape_err("backward", "gradient", format!("{:?}", acc.shape()), g.shape()));
                 }
                 let gs = g.contiguous();
                 let src = gs.as_slice().unwrap_or(&[]);
@@ -208,39 +197,20 @@ impl BackCtx<'_> {
     /// Add `g` into the slice `start..start+len` along `axis` of the gradient of `v` (shape
     /// `full`), creating a zero gradient first if needed: the backward of `narrow`, without a
     /// full-size temporary per slice.
-    pub fn accum_narrow(
-        &mut self,
-        v: Var,
-        full: &[usize],
-        axis: usize,
-        start: usize,
-        g: &Tensor,
-    ) -> Result<()> {
+    pub fn accum_narrow(&mut self, v: Var, full: &[usize], axis: usize, start: usize, g: &Tensor) -> Result<()> {
         if !self.needs(v) {
             return Ok(());
         }
         let pool = self.cpu.pool().clone();
-        let slot = self
-            .grads
-            .get_mut(v.0)
-            .ok_or(EngineError::UnknownVar(v.0))?;
+        let slot = self.grads.get_mut(v.0).ok_or(EngineError::UnknownVar(v.0))?;
         if slot.is_none() {
-            *slot = Some(Tensor::pooled(
-                pool.take_zeroed(full.iter().product()),
-                full,
-                &pool,
-            ));
+            *slot = Some(Tensor::pooled(pool.take_zeroed(full.iter().product()), full, &pool));
         }
         let Some(acc) = slot.as_mut() else {
             return Ok(());
         };
         if acc.shape() != full {
-            return Err(shape_err(
-                "backward",
-                "gradient",
-                format!("{full:?}"),
-                acc.shape(),
-            ));
+            return Err(shape_err("backward", "gradient", format!("{full:?}"), acc.shape()));
         }
         let len = g.shape().get(axis).copied().unwrap_or(0);
         let outer: usize = full[..axis].iter().product();
@@ -290,20 +260,12 @@ impl Grads {
 impl Graph {
     /// A recording tape on `cpu`.
     pub fn new(cpu: &Cpu) -> Self {
-        Self {
-            nodes: Vec::with_capacity(1024),
-            cpu: cpu.clone(),
-            record: true,
-            profile: None,
-        }
+        Self { nodes: Vec::with_capacity(1024), cpu: cpu.clone(), record: true, profile: None }
     }
 
     /// Start recording per-op times (see [`Profile`]).
     pub fn enable_profile(&mut self) {
-        self.profile = Some(Profile {
-            last: Some(std::time::Instant::now()),
-            rows: vec![],
-        });
+        self.profile = Some(Profile { last: Some(std::time::Instant::now()), rows: vec![] });
     }
 
     /// The profile so far (forward part; [`Graph::backward_profiled`] adds the backward part).
@@ -313,12 +275,7 @@ impl Graph {
 
     /// A tape that records nothing (inference): ops only compute values.
     pub fn no_grad(cpu: &Cpu) -> Self {
-        Self {
-            nodes: Vec::with_capacity(1024),
-            cpu: cpu.clone(),
-            record: false,
-            profile: None,
-        }
+        Self { nodes: Vec::with_capacity(1024), cpu: cpu.clone(), record: false, profile: None }
     }
 
     /// The CPU device.
@@ -343,26 +300,17 @@ impl Graph {
 
     /// The value of `v`.
     pub fn value(&self, v: Var) -> Result<&Tensor> {
-        self.nodes
-            .get(v.0)
-            .map(|n| &n.value)
-            .ok_or(EngineError::UnknownVar(v.0))
+        self.nodes.get(v.0).map(|n| &n.value).ok_or(EngineError::UnknownVar(v.0))
     }
 
     /// The op that produced `v`.
     pub fn op_name(&self, v: Var) -> Result<&'static str> {
-        self.nodes
-            .get(v.0)
-            .map(|n| n.op)
-            .ok_or(EngineError::UnknownVar(v.0))
+        self.nodes.get(v.0).map(|n| n.op).ok_or(EngineError::UnknownVar(v.0))
     }
 
     /// Does `v` carry a gradient?
     pub fn requires_grad(&self, v: Var) -> bool {
-        self.nodes
-            .get(v.0)
-            .map(|n| n.requires_grad)
-            .unwrap_or(false)
+        self.nodes.get(v.0).map(|n| n.requires_grad).unwrap_or(false)
     }
 
     /// A constant input (no gradient). Fails, naming `name`, if it holds NaN/Inf.
@@ -400,13 +348,7 @@ impl Graph {
         self.param(store, id)
     }
 
-    fn push_leaf(
-        &mut self,
-        value: Tensor,
-        requires_grad: bool,
-        param: Option<ParamId>,
-        op: &'static str,
-    ) -> Var {
+    fn push_leaf(&mut self, value: Tensor, requires_grad: bool, param: Option<ParamId>, op: &'static str) -> Var {
         self.nodes.push(Node {
             value,
             requires_grad,
@@ -444,14 +386,7 @@ impl Graph {
             p.last = Some(now);
         }
         let bw: Option<BackwardFn> = if rg { Some(Box::new(backward)) } else { None };
-        self.nodes.push(Node {
-            value,
-            requires_grad: rg,
-            param: None,
-            wants_grad: false,
-            backward: bw,
-            op,
-        });
+        self.nodes.push(Node { value, requires_grad: rg, param: None, wants_grad: false, backward: bw, op });
         Ok(Var(self.nodes.len() - 1))
     }
 
@@ -460,12 +395,7 @@ impl Graph {
     pub fn backward(self, loss: Var, store: &mut ParamStore) -> Result<Grads> {
         let lv = self.value(loss)?.clone();
         if lv.numel() != 1 {
-            return Err(shape_err(
-                "backward",
-                "loss",
-                "a single element",
-                lv.shape(),
-            ));
+            return Err(shape_err("backward", "loss", "a single element", lv.shape()));
         }
         lv.check_finite("loss", "backward")?;
         let seed = Tensor::full(lv.shape(), 1.0);
@@ -473,31 +403,16 @@ impl Graph {
     }
 
     /// Backpropagate a given output gradient `seed` (same shape as `out`).
-    pub fn backward_with_seed(
-        self,
-        out: Var,
-        seed: Tensor,
-        store: &mut ParamStore,
-    ) -> Result<Grads> {
+    pub fn backward_with_seed(self, out: Var, seed: Tensor, store: &mut ParamStore) -> Result<Grads> {
         self.backward_profiled(out, seed, store).map(|r| r.0)
     }
 
     /// As [`Graph::backward_with_seed`], also returning the [`Profile`] when enabled.
-    pub fn backward_profiled(
-        self,
-        out: Var,
-        seed: Tensor,
-        store: &mut ParamStore,
-    ) -> Result<(Grads, Option<Profile>)> {
+    pub fn backward_profiled(self, out: Var, seed: Tensor, store: &mut ParamStore) -> Result<(Grads, Option<Profile>)> {
         let mut profile = self.profile.clone();
         let ov = self.value(out)?;
         if ov.shape() != seed.shape() {
-            return Err(shape_err(
-                "backward",
-                "seed",
-                format!("{:?}", ov.shape()),
-                seed.shape(),
-            ));
+            return Err(shape_err("backward", "seed", format!("{:?}", ov.shape()), seed.shape()));
         }
         let n = self.nodes.len();
         let needs: Vec<bool> = self.nodes.iter().map(|n| n.requires_grad).collect();
@@ -519,11 +434,7 @@ impl Graph {
             } else if let Some(bw) = node.backward.take() {
                 // free the forward value early: closures captured what they need
                 node.value = Tensor::scalar(0.0);
-                let mut ctx = BackCtx {
-                    cpu: &cpu,
-                    grads: &mut grads[..i],
-                    needs: &needs[..i],
-                };
+                let mut ctx = BackCtx { cpu: &cpu, grads: &mut grads[..i], needs: &needs[..i] };
                 let t0 = std::time::Instant::now();
                 bw(&mut ctx, g)?;
                 if let Some(p) = &mut profile {

@@ -50,15 +50,7 @@ pub trait ForwardOps {
     /// See [`Graph::rope`].
     fn rope(&mut self, x: Var, heads: usize, rope: &Rope3d) -> Result<Var>;
     /// See [`Graph::attention`].
-    fn attention(
-        &mut self,
-        q: Var,
-        k: Var,
-        v: Var,
-        heads: usize,
-        mask: &AttnMask,
-        scale: Option<f32>,
-    ) -> Result<Var>;
+    fn attention(&mut self, q: Var, k: Var, v: Var, heads: usize, mask: &AttnMask, scale: Option<f32>) -> Result<Var>;
     /// See [`Graph::add`].
     fn add(&mut self, a: Var, b: Var) -> Result<Var>;
     /// See [`Graph::narrow`].
@@ -81,11 +73,7 @@ pub trait ForwardOps {
     /// fused train step about 5% slower, so a device overrides this only where it measures a
     /// gain.)
     fn linear3(&mut self, x: Var, w: [Var; 3], b: [Var; 3]) -> Result<[Var; 3]> {
-        Ok([
-            self.linear(x, w[0], Some(b[0]))?,
-            self.linear(x, w[1], Some(b[1]))?,
-            self.linear(x, w[2], Some(b[2]))?,
-        ])
+        Ok([self.linear(x, w[0], Some(b[0]))?, self.linear(x, w[1], Some(b[1]))?, self.linear(x, w[2], Some(b[2]))?])
     }
     /// See [`Graph::adaln_modulate`]. The default composes `adaln_chunk`, `layer_norm` and
     /// `modulate`; the CPU tape runs it as one fused op.
@@ -134,15 +122,7 @@ impl ForwardOps for Graph {
     fn rope(&mut self, x: Var, heads: usize, rope: &Rope3d) -> Result<Var> {
         Graph::rope(self, x, heads, rope)
     }
-    fn attention(
-        &mut self,
-        q: Var,
-        k: Var,
-        v: Var,
-        heads: usize,
-        mask: &AttnMask,
-        scale: Option<f32>,
-    ) -> Result<Var> {
+    fn attention(&mut self, q: Var, k: Var, v: Var, heads: usize, mask: &AttnMask, scale: Option<f32>) -> Result<Var> {
         Graph::attention(self, q, k, v, heads, mask, scale)
     }
     fn add(&mut self, a: Var, b: Var) -> Result<Var> {
@@ -177,13 +157,7 @@ impl ForwardOps for Graph {
     }
 }
 
-fn expect_rank<O: ForwardOps + ?Sized>(
-    g: &O,
-    op: &'static str,
-    name: &str,
-    v: Var,
-    r: usize,
-) -> Result<Vec<usize>> {
+fn expect_rank<O: ForwardOps + ?Sized>(g: &O, op: &'static str, name: &str, v: Var, r: usize) -> Result<Vec<usize>> {
     let s = g.shape_of(v)?;
     if s.len() != r {
         return Err(super::error::shape_err(op, name, format!("rank {r}"), &s));
@@ -219,31 +193,17 @@ pub struct LinearIds {
 
 impl LinearIds {
     /// Register `{name}.weight` and `{name}.bias` with a scaled-normal init.
-    pub fn init(
-        store: &mut ParamStore,
-        name: &str,
-        din: usize,
-        dout: usize,
-        rng: &mut Rng,
-    ) -> Result<Self> {
+    pub fn init(store: &mut ParamStore, name: &str, din: usize, dout: usize, rng: &mut Rng) -> Result<Self> {
         let w = Tensor::randn(&[dout, din], 1.0 / (din as f32).sqrt(), rng);
         let b = Tensor::randn(&[dout], 0.02, rng);
-        Ok(Self {
-            weight: store.add(&format!("{name}.weight"), w)?,
-            bias: store.add(&format!("{name}.bias"), b)?,
-        })
+        Ok(Self { weight: store.add(&format!("{name}.weight"), w)?, bias: store.add(&format!("{name}.bias"), b)? })
     }
 
     /// `y = x·Wᵀ + b`.
     ///
     /// # Shapes
     /// `x: [.., Din]` → `[.., Dout]`.
-    pub fn forward<O: ForwardOps + ?Sized>(
-        &self,
-        g: &mut O,
-        store: &ParamStore,
-        x: Var,
-    ) -> Result<Var> {
+    pub fn forward<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, x: Var) -> Result<Var> {
         let w = g.param(store, self.weight)?;
         let b = g.param(store, self.bias)?;
         g.linear(x, w, Some(b))
@@ -316,10 +276,7 @@ pub struct QueryRows<'a> {
 
 /// Rows `runs` of `x [B, T, …]` concatenated along tokens.
 pub fn gather_rows<O: ForwardOps + ?Sized>(g: &mut O, x: Var, runs: &[(usize, usize)]) -> Result<Var> {
-    let parts = runs
-        .iter()
-        .map(|&(s, l)| g.narrow(x, 1, s, l))
-        .collect::<Result<Vec<_>>>()?;
+    let parts = runs.iter().map(|&(s, l)| g.narrow(x, 1, s, l)).collect::<Result<Vec<_>>>()?;
     match parts.len() {
         0 => Err(super::error::shape_err("gather_rows", "runs", "at least one run", &[0])),
         1 => Ok(parts[0]),
@@ -340,12 +297,7 @@ pub struct BlockInputs<'a> {
 
 impl DitBlock {
     /// Register the block's parameters under `prefix` (e.g. `blocks.0`).
-    pub fn init(
-        store: &mut ParamStore,
-        prefix: &str,
-        cfg: DitBlockConfig,
-        rng: &mut Rng,
-    ) -> Result<Self> {
+    pub fn init(store: &mut ParamStore, prefix: &str, cfg: DitBlockConfig, rng: &mut Rng) -> Result<Self> {
         let d = cfg.dim;
         if cfg.heads == 0 || !d.is_multiple_of(cfg.heads) || !(d / cfg.heads).is_multiple_of(2) {
             return Err(invalid(
@@ -353,10 +305,8 @@ impl DitBlock {
                 format!("dim {d} must split into {} heads of even width", cfg.heads),
             ));
         }
-        let modulation = store.add(
-            &format!("{prefix}.modulation"),
-            Tensor::randn(&[1, 6, d], 1.0 / (d as f32).sqrt(), rng),
-        )?;
+        let modulation =
+            store.add(&format!("{prefix}.modulation"), Tensor::randn(&[1, 6, d], 1.0 / (d as f32).sqrt(), rng))?;
         let mut lin = |store: &mut ParamStore, n: &str, din: usize, dout: usize| {
             LinearIds::init(store, &format!("{prefix}.{n}"), din, dout, rng)
         };
@@ -390,19 +340,7 @@ impl DitBlock {
         let ca_norm_k = norm_weight(store, &format!("{prefix}.cross_attn.norm_k.weight"), d)?;
         let ffn0 = lin(store, "ffn.0", d, cfg.ffn_dim)?;
         let ffn2 = lin(store, "ffn.2", cfg.ffn_dim, d)?;
-        Ok(Self {
-            cfg,
-            modulation,
-            sa,
-            sa_norm_q,
-            sa_norm_k,
-            norm3,
-            ca,
-            ca_norm_q,
-            ca_norm_k,
-            ffn0,
-            ffn2,
-        })
+        Ok(Self { cfg, modulation, sa, sa_norm_q, sa_norm_k, norm3, ca, ca_norm_q, ca_norm_k, ffn0, ffn2 })
     }
 
     /// Run the block.
@@ -459,18 +397,8 @@ impl DitBlock {
         let (d, h, eps) = (self.cfg.dim, self.cfg.heads, self.cfg.eps);
         let xs = expect_rank(g, "DitBlock", "x", x, 3)?;
         let es = expect_rank(g, "DitBlock", "e", e, 4)?;
-        if es[0] != xs[0]
-            || (es[1] != xs[1] && es[1] != 1)
-            || es[2] != 6
-            || es[3] != d
-            || xs[2] != d
-        {
-            return Err(super::error::shape_err(
-                "DitBlock",
-                "e",
-                format!("[{}, {} or 1, 6, {d}]", xs[0], xs[1]),
-                &es,
-            ));
+        if es[0] != xs[0] || (es[1] != xs[1] && es[1] != 1) || es[2] != 6 || es[3] != d || xs[2] != d {
+            return Err(super::error::shape_err("DitBlock", "e", format!("[{}, {} or 1, 6, {d}]", xs[0], xs[1]), &es));
         }
         let m = g.param(store, self.modulation)?;
         // self-attention
@@ -534,11 +462,7 @@ impl DitBlock {
         let f = g.gelu_tanh(f)?;
         let f = self.ffn2.forward(g, store, f)?;
         let x = g.adaln_gated_add(x, e, m, 5, f)?;
-        Ok(BlockOutput {
-            x,
-            k: k_pre,
-            v: v_own,
-        })
+        Ok(BlockOutput { x, k: k_pre, v: v_own })
     }
 
     /// The parameter ids in a fixed order (for GPU upload).
@@ -554,14 +478,7 @@ impl DitBlock {
         for l in &self.ca {
             v.extend([l.weight, l.bias]);
         }
-        v.extend([
-            self.ca_norm_q,
-            self.ca_norm_k,
-            self.ffn0.weight,
-            self.ffn0.bias,
-            self.ffn2.weight,
-            self.ffn2.bias,
-        ]);
+        v.extend([self.ca_norm_q, self.ca_norm_k, self.ffn0.weight, self.ffn0.bias, self.ffn2.weight, self.ffn2.bias]);
         v
     }
 }
@@ -584,14 +501,7 @@ impl DitStackConfig {
     pub fn tiny() -> Self {
         Self {
             in_dim: 8,
-            block: DitBlockConfig {
-                dim: 24,
-                heads: 2,
-                ffn_dim: 48,
-                context_dim: 24,
-                eps: 1e-6,
-                cross_attn_norm: true,
-            },
+            block: DitBlockConfig { dim: 24, heads: 2, ffn_dim: 48, context_dim: 24, eps: 1e-6, cross_attn_norm: true },
             layers: 2,
             freq_dim: 16,
         }
@@ -651,12 +561,7 @@ impl TimeEmbedding {
         tt: usize,
     ) -> Result<(Var, Var)> {
         if t.len() != b * tt {
-            return Err(super::error::shape_err(
-                "TimeEmbedding",
-                "t",
-                format!("[{b}, {tt}]"),
-                &[t.len()],
-            ));
+            return Err(super::error::shape_err("TimeEmbedding", "t", format!("[{b}, {tt}]"), &[t.len()]));
         }
         // tokens share few distinct timesteps (one per block): run the MLP on the distinct
         // values and gather the rows (exact; the gather's backward sums the gradients)
@@ -687,12 +592,7 @@ impl TimeEmbedding {
         Ok((e, e6))
     }
 
-    fn mlp<O: ForwardOps + ?Sized>(
-        &self,
-        g: &mut O,
-        store: &ParamStore,
-        sin: Var,
-    ) -> Result<(Var, Var)> {
+    fn mlp<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, sin: Var) -> Result<(Var, Var)> {
         let e = self.time0.forward(g, store, sin)?;
         let e = g.silu(e)?;
         let e = self.time2.forward(g, store, e)?;
@@ -714,36 +614,16 @@ pub struct ModulatedHead {
 
 impl ModulatedHead {
     /// Register `{prefix}.modulation [1, 2, D]` and `{prefix}.head` (D → `out`).
-    pub fn init(
-        store: &mut ParamStore,
-        prefix: &str,
-        dim: usize,
-        out: usize,
-        eps: f32,
-        rng: &mut Rng,
-    ) -> Result<Self> {
-        let modulation = store.add(
-            &format!("{prefix}.modulation"),
-            Tensor::randn(&[1, 2, dim], 1.0 / (dim as f32).sqrt(), rng),
-        )?;
+    pub fn init(store: &mut ParamStore, prefix: &str, dim: usize, out: usize, eps: f32, rng: &mut Rng) -> Result<Self> {
+        let modulation =
+            store.add(&format!("{prefix}.modulation"), Tensor::randn(&[1, 2, dim], 1.0 / (dim as f32).sqrt(), rng))?;
         let head = LinearIds::init(store, &format!("{prefix}.head"), dim, out, rng)?;
-        Ok(Self {
-            dim,
-            eps,
-            modulation,
-            head,
-        })
+        Ok(Self { dim, eps, modulation, head })
     }
 
     /// # Shapes
     /// `h: [B, T, D]`, `e: [B, T, D]` → `[B, T, out]`.
-    pub fn forward<O: ForwardOps + ?Sized>(
-        &self,
-        g: &mut O,
-        store: &ParamStore,
-        h: Var,
-        e: Var,
-    ) -> Result<Var> {
+    pub fn forward<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, h: Var, e: Var) -> Result<Var> {
         let s = expect_rank(g, "ModulatedHead", "h", h, 3)?;
         let (b, tt, d) = (s[0], s[1], self.dim);
         let hm = g.param(store, self.modulation)?;
@@ -770,13 +650,7 @@ pub struct Mlp {
 
 impl Mlp {
     /// Register `{prefix}.0` (din → dout) and `{prefix}.2` (dout → dout).
-    pub fn init(
-        store: &mut ParamStore,
-        prefix: &str,
-        din: usize,
-        dout: usize,
-        rng: &mut Rng,
-    ) -> Result<Self> {
+    pub fn init(store: &mut ParamStore, prefix: &str, din: usize, dout: usize, rng: &mut Rng) -> Result<Self> {
         Ok(Self {
             l0: LinearIds::init(store, &format!("{prefix}.0"), din, dout, rng)?,
             l2: LinearIds::init(store, &format!("{prefix}.2"), dout, dout, rng)?,
@@ -784,12 +658,7 @@ impl Mlp {
     }
 
     /// `x: [.., din]` → `[.., dout]`.
-    pub fn forward<O: ForwardOps + ?Sized>(
-        &self,
-        g: &mut O,
-        store: &ParamStore,
-        x: Var,
-    ) -> Result<Var> {
+    pub fn forward<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, x: Var) -> Result<Var> {
         let h = self.l0.forward(g, store, x)?;
         let h = g.gelu_tanh(h)?;
         self.l2.forward(g, store, h)
@@ -819,13 +688,7 @@ impl DitStack {
             .map(|i| DitBlock::init(store, &format!("blocks.{i}"), cfg.block, rng))
             .collect::<Result<Vec<_>>>()?;
         let head = ModulatedHead::init(store, "head", d, cfg.in_dim, cfg.block.eps, rng)?;
-        Ok(Self {
-            cfg,
-            patch,
-            time,
-            blocks,
-            head,
-        })
+        Ok(Self { cfg, patch, time, blocks, head })
     }
 
     /// Per-token adaLN inputs: `(e_emb [B, T, D], e6 [B, T, 6, D])` from timesteps `t [B, T]`.

@@ -72,33 +72,24 @@ impl BufferPool {
         }
         let _ = self
             .outstanding
-            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |v| {
-                Some(v.saturating_sub(b.len() * 4))
-            });
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |v| Some(v.saturating_sub(b.len() * 4)));
         let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
         free.entry(b.len()).or_default().push(b);
     }
 
     /// (fresh allocations, reuses) since creation: steady-state steps should only reuse.
     pub fn stats(&self) -> (usize, usize) {
-        (
-            self.fresh.load(Ordering::Relaxed),
-            self.reused.load(Ordering::Relaxed),
-        )
+        (self.fresh.load(Ordering::Relaxed), self.reused.load(Ordering::Relaxed))
     }
 
     /// Bytes handed out and not yet returned (live tensor buffers), and its high-water mark.
     pub fn outstanding_bytes(&self) -> (usize, usize) {
-        (
-            self.outstanding.load(Ordering::Relaxed),
-            self.peak_outstanding.load(Ordering::Relaxed),
-        )
+        (self.outstanding.load(Ordering::Relaxed), self.peak_outstanding.load(Ordering::Relaxed))
     }
 
     /// Reset the high-water mark of [`BufferPool::outstanding_bytes`] to the current value.
     pub fn reset_peak(&self) {
-        self.peak_outstanding
-            .store(self.outstanding.load(Ordering::Relaxed), Ordering::Relaxed);
+        self.peak_outstanding.store(self.outstanding.load(Ordering::Relaxed), Ordering::Relaxed);
     }
 
     /// Bytes currently held in free lists.
@@ -148,15 +139,8 @@ impl Default for Cpu {
 impl Cpu {
     /// A CPU device using `threads` threads for GEMM (0 = rayon's pool size).
     pub fn new(threads: usize) -> Self {
-        let threads = if threads == 0 {
-            rayon::current_num_threads()
-        } else {
-            threads
-        };
-        Self {
-            pool: Arc::new(BufferPool::new()),
-            threads,
-        }
+        let threads = if threads == 0 { rayon::current_num_threads() } else { threads };
+        Self { pool: Arc::new(BufferPool::new()), threads }
     }
 
     /// The buffer pool.
@@ -208,32 +192,17 @@ pub struct MatView<'a> {
 impl<'a> MatView<'a> {
     /// A dense row-major matrix.
     pub fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Self {
-            data,
-            rows,
-            cols,
-            row_stride: cols,
-            trans: false,
-        }
+        Self { data, rows, cols, row_stride: cols, trans: false }
     }
 
     /// With a row stride.
     pub fn strided(data: &'a [f32], rows: usize, cols: usize, row_stride: usize) -> Self {
-        Self {
-            data,
-            rows,
-            cols,
-            row_stride,
-            trans: false,
-        }
+        Self { data, rows, cols, row_stride, trans: false }
     }
 
     /// The transpose (a view).
     pub fn t(self) -> Self {
-        Self {
-            trans: !self.trans,
-            ..self
-        }
+        Self { trans: !self.trans, ..self }
     }
 
     /// Logical (rows, cols).
@@ -246,18 +215,11 @@ impl<'a> MatView<'a> {
     }
 
     fn fits(&self) -> bool {
-        self.rows == 0
-            || self.cols == 0
-            || (self.rows - 1) * self.row_stride + self.cols <= self.data.len()
+        self.rows == 0 || self.cols == 0 || (self.rows - 1) * self.row_stride + self.cols <= self.data.len()
     }
 
     fn faer(&self) -> MatRef<'a, f32> {
-        let m = MatRef::from_row_major_slice_with_stride(
-            self.data,
-            self.rows,
-            self.cols,
-            self.row_stride,
-        );
+        let m = MatRef::from_row_major_slice_with_stride(self.data, self.rows, self.cols, self.row_stride);
         if self.trans {
             m.transpose()
         } else {
@@ -281,19 +243,10 @@ pub fn gemm(
 ) -> Result<()> {
     let (am, ak) = a.dims();
     let (bk, bn) = b.dims();
-    if am != m
-        || bn != n
-        || ak != bk
-        || !a.fits()
-        || !b.fits()
-        || (m > 0 && n > 0 && (m - 1) * ldc + n > c.len())
-    {
+    if am != m || bn != n || ak != bk || !a.fits() || !b.fits() || (m > 0 && n > 0 && (m - 1) * ldc + n > c.len()) {
         return Err(invalid(
             "gemm",
-            format!(
-                "inconsistent sizes: C {m}x{n} (ldc {ldc}, len {}), A {am}x{ak}, B {bk}x{bn}",
-                c.len()
-            ),
+            format!("inconsistent sizes: C {m}x{n} (ldc {ldc}, len {}), A {am}x{ak}, B {bk}x{bn}", c.len()),
         ));
     }
     if m == 0 || n == 0 {
@@ -311,11 +264,7 @@ pub fn gemm(
     // view (row stride 1) while checking row-major bounds, which writes out of bounds; build the
     // row-major view as the transpose of a column-major one instead.
     let dst = MatMut::from_column_major_slice_with_stride_mut(c, n, m, ldc).transpose_mut();
-    let acc = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
+    let acc = if accumulate { Accum::Add } else { Accum::Replace };
     // small products run on the calling thread: waking the pool costs more than it saves
     let par = if m * n * ak < SEQ_GEMM_MACS { Par::Seq } else { par };
     matmul(dst, acc, a.faer(), b.faer(), alpha, par);
@@ -344,17 +293,7 @@ pub fn gemm_tn_splitk(
 ) -> Result<()> {
     let threads = cpu.threads().max(1);
     if threads == 1 || k < 4 * m.max(n) || a.len() < k * m || b.len() < k * n || c.len() < m * n {
-        return gemm(
-            c,
-            m,
-            n,
-            n,
-            MatView::new(a, k, m).t(),
-            MatView::new(b, k, n),
-            accumulate,
-            1.0,
-            cpu.par(),
-        );
+        return gemm(c, m, n, n, MatView::new(a, k, m).t(), MatView::new(b, k, n), accumulate, 1.0, cpu.par());
     }
     let chunk = k.div_ceil(threads);
     let mut partials: Vec<Vec<f32>> = (1..threads).map(|_| cpu.pool().take(m * n)).collect();
@@ -406,8 +345,7 @@ pub fn fast_exp(x: f32) -> f32 {
     let k = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
     let r = x - k * 0.693_359_4 + k * 2.121_944_4e-4;
     let r2 = r * r;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3_f32) * r + 4.166_579_6e-2)
-        * r
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3_f32) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
         + 0.5;
@@ -477,13 +415,7 @@ mod tests {
     fn gemm_strided_and_transposed_match_naive() {
         let data: Vec<f32> = (0..200).map(|i| ((i * 37) % 17) as f32 - 8.0).collect();
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-            let a = MatView {
-                data: &data[3..],
-                rows: 5,
-                cols: 4,
-                row_stride: 9,
-                trans: ta,
-            };
+            let a = MatView { data: &data[3..], rows: 5, cols: 4, row_stride: 9, trans: ta };
             let b = MatView {
                 data: &data[50..],
                 rows: if ta == tb { 4 } else { 5 },
@@ -657,12 +589,7 @@ pub mod simd {
             super::map1_body(out, x, f)
         }
         #[target_feature(enable = "avx2,fma")]
-        pub(super) unsafe fn map2_256(
-            out: &mut [f32],
-            x: &[f32],
-            y: &[f32],
-            f: &impl Fn(f32, f32) -> f32,
-        ) {
+        pub(super) unsafe fn map2_256(out: &mut [f32], x: &[f32], y: &[f32], f: &impl Fn(f32, f32) -> f32) {
             super::map2_body(out, x, y, f)
         }
         #[target_feature(enable = "avx2,fma")]
@@ -676,12 +603,7 @@ pub mod simd {
             super::map1_body(out, x, f)
         }
         #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,fma")]
-        pub(super) unsafe fn map2_512(
-            out: &mut [f32],
-            x: &[f32],
-            y: &[f32],
-            f: &impl Fn(f32, f32) -> f32,
-        ) {
+        pub(super) unsafe fn map2_512(out: &mut [f32], x: &[f32], y: &[f32], f: &impl Fn(f32, f32) -> f32) {
             super::map2_body(out, x, y, f)
         }
         #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,fma")]

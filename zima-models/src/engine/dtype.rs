@@ -39,10 +39,7 @@ impl CompactTensor {
             DType::F16 => CompactData::F16(v.iter().map(|x| f16::from_f32(*x)).collect()),
             DType::BF16 => CompactData::BF16(v.iter().map(|x| bf16::from_f32(*x)).collect()),
         };
-        Self {
-            shape: t.shape().to_vec(),
-            data,
-        }
+        Self { shape: t.shape().to_vec(), data }
     }
 
     /// From raw little-endian bytes of `dtype`.
@@ -61,29 +58,15 @@ impl CompactTensor {
             ));
         }
         let data = match dtype {
-            DType::F32 => CompactData::F32(
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-            ),
-            DType::F16 => CompactData::F16(
-                bytes
-                    .chunks_exact(2)
-                    .map(|c| f16::from_le_bytes([c[0], c[1]]))
-                    .collect(),
-            ),
-            DType::BF16 => CompactData::BF16(
-                bytes
-                    .chunks_exact(2)
-                    .map(|c| bf16::from_le_bytes([c[0], c[1]]))
-                    .collect(),
-            ),
+            DType::F32 => {
+                CompactData::F32(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            }
+            DType::F16 => CompactData::F16(bytes.chunks_exact(2).map(|c| f16::from_le_bytes([c[0], c[1]])).collect()),
+            DType::BF16 => {
+                CompactData::BF16(bytes.chunks_exact(2).map(|c| bf16::from_le_bytes([c[0], c[1]])).collect())
+            }
         };
-        Ok(Self {
-            shape: shape.to_vec(),
-            data,
-        })
+        Ok(Self { shape: shape.to_vec(), data })
     }
 
     /// The storage dtype.

@@ -115,24 +115,11 @@ pub enum EngineError {
 pub type Result<T> = std::result::Result<T, EngineError>;
 
 /// Shorthand to build an [`EngineError::Shape`].
-pub(crate) fn shape_err(
-    op: &'static str,
-    tensor: &str,
-    expected: impl Into<String>,
-    got: &[usize],
-) -> EngineError {
-    EngineError::Shape {
-        op,
-        tensor: tensor.to_string(),
-        expected: expected.into(),
-        got: got.to_vec(),
-    }
+pub(crate) fn shape_err(op: &'static str, tensor: &str, expected: impl Into<String>, got: &[usize]) -> EngineError {
+    EngineError::Shape { op, tensor: tensor.to_string(), expected: expected.into(), got: got.to_vec() }
 }
 
 /// Shorthand to build an [`EngineError::Invalid`].
 pub(crate) fn invalid(op: &'static str, msg: impl Into<String>) -> EngineError {
-    EngineError::Invalid {
-        op,
-        msg: msg.into(),
-    }
+    EngineError::Invalid { op, msg: msg.into() }
 }

@@ -28,10 +28,7 @@ impl TensorFile {
     pub fn get(&self, name: &str) -> Result<&Tensor> {
         self.tensors
             .get(name)
-            .ok_or_else(|| EngineError::MissingTensor {
-                file: self.source.clone(),
-                name: name.to_string(),
-            })
+            .ok_or_else(|| EngineError::MissingTensor { file: self.source.clone(), name: name.to_string() })
     }
 
     /// A tensor by name with a shape check.
@@ -50,10 +47,7 @@ impl TensorFile {
 }
 
 fn st_err(file: &str) -> impl Fn(safetensors::SafeTensorError) -> EngineError + '_ {
-    move |source| EngineError::Safetensors {
-        file: file.to_string(),
-        source,
-    }
+    move |source| EngineError::Safetensors { file: file.to_string(), source }
 }
 
 fn parse(bytes: &[u8], source: &str) -> Result<TensorFile> {
@@ -74,9 +68,7 @@ fn parse(bytes: &[u8], source: &str) -> Result<TensorFile> {
             Dtype::F64 => {
                 let v: Vec<f32> = data
                     .chunks_exact(8)
-                    .map(|c| {
-                        f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32
-                    })
+                    .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
                     .collect();
                 Tensor::from_vec(v, &shape)?
             }
@@ -101,10 +93,7 @@ pub fn load_safetensors_bytes(bytes: &[u8]) -> Result<TensorFile> {
 /// Read a safetensors file.
 pub fn load_safetensors(path: impl AsRef<Path>) -> Result<TensorFile> {
     let p = path.as_ref();
-    let bytes = std::fs::read(p).map_err(|source| EngineError::Io {
-        path: p.display().to_string(),
-        source,
-    })?;
+    let bytes = std::fs::read(p).map_err(|source| EngineError::Io { path: p.display().to_string(), source })?;
     parse(&bytes, &p.display().to_string())
 }
 
@@ -124,13 +113,7 @@ pub fn save_safetensors_bytes_as(
 ) -> Result<Vec<u8>> {
     let compact: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
-        .map(|(n, t)| {
-            (
-                n.clone(),
-                t.shape().to_vec(),
-                CompactTensor::from_f32(t, dtype).to_le_bytes(),
-            )
-        })
+        .map(|(n, t)| (n.clone(), t.shape().to_vec(), CompactTensor::from_f32(t, dtype).to_le_bytes()))
         .collect();
     let st_dtype = match dtype {
         DType::F32 => Dtype::F32,
@@ -139,11 +122,7 @@ pub fn save_safetensors_bytes_as(
     };
     let views: Vec<(String, TensorView<'_>)> = compact
         .iter()
-        .map(|(n, s, b)| {
-            TensorView::new(st_dtype, s.clone(), b)
-                .map(|v| (n.clone(), v))
-                .map_err(st_err("<bytes>"))
-        })
+        .map(|(n, s, b)| TensorView::new(st_dtype, s.clone(), b).map(|v| (n.clone(), v)).map_err(st_err("<bytes>")))
         .collect::<Result<_>>()?;
     safetensors::serialize(views, metadata).map_err(st_err("<bytes>"))
 }
@@ -158,10 +137,7 @@ pub fn save_safetensors(
 ) -> Result<()> {
     let p = path.as_ref();
     let bytes = save_safetensors_bytes_as(tensors, dtype, metadata)?;
-    zima_core::io::write_atomic(p, &bytes).map_err(|source| EngineError::Io {
-        path: p.display().to_string(),
-        source,
-    })
+    zima_core::io::write_atomic(p, &bytes).map_err(|source| EngineError::Io { path: p.display().to_string(), source })
 }
 
 impl ParamStore {
@@ -178,10 +154,7 @@ impl ParamStore {
         }
         if !allow_extra {
             if let Some(extra) = file.tensors.keys().find(|k| self.id(k).is_err()) {
-                return Err(EngineError::UnexpectedTensor {
-                    file: file.source.clone(),
-                    name: extra.clone(),
-                });
+                return Err(EngineError::UnexpectedTensor { file: file.source.clone(), name: extra.clone() });
             }
         }
         for (id, t) in staged {
@@ -191,12 +164,7 @@ impl ParamStore {
     }
 
     /// Save every parameter to `path` as `dtype`.
-    pub fn save(
-        &self,
-        path: impl AsRef<Path>,
-        dtype: DType,
-        metadata: Option<HashMap<String, String>>,
-    ) -> Result<()> {
+    pub fn save(&self, path: impl AsRef<Path>, dtype: DType, metadata: Option<HashMap<String, String>>) -> Result<()> {
         save_safetensors(path, &self.named_values(), dtype, metadata)
     }
 }

@@ -30,13 +30,7 @@ pub struct AdamWConfig {
 
 impl Default for AdamWConfig {
     fn default() -> Self {
-        Self {
-            lr: 1e-4,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.01,
-        }
+        Self { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
     }
 }
 
@@ -53,12 +47,7 @@ pub struct AdamW {
 impl AdamW {
     /// A fresh optimiser.
     pub fn new(cfg: AdamWConfig) -> Self {
-        Self {
-            cfg,
-            step: 0,
-            m: HashMap::new(),
-            v: HashMap::new(),
-        }
+        Self { cfg, step: 0, m: HashMap::new(), v: HashMap::new() }
     }
 
     /// Steps taken so far.
@@ -69,10 +58,7 @@ impl AdamW {
     /// One update of every trainable parameter with learning rate `lr` using the gradients in
     /// `store`. Fails (before changing anything) if a gradient is NaN/Inf, naming the parameter.
     pub fn step(&mut self, store: &mut ParamStore, lr: f32) -> Result<()> {
-        let ids: Vec<_> = store
-            .ids()
-            .filter(|id| !store.is_frozen(*id).unwrap_or(true))
-            .collect();
+        let ids: Vec<_> = store.ids().filter(|id| !store.is_frozen(*id).unwrap_or(true)).collect();
         for id in &ids {
             if let Some(g) = store.grad(*id) {
                 if super::cpu::simd::all_finite(g) {
@@ -109,17 +95,10 @@ impl AdamW {
             let Some((p, g)) = store.value_and_grad_mut(id) else {
                 continue;
             };
-            let wd = if decay {
-                1.0 - lr * c.weight_decay
-            } else {
-                1.0
-            };
+            let wd = if decay { 1.0 - lr * c.weight_decay } else { 1.0 };
             const CH: usize = 1 << 15;
-            p.par_chunks_mut(CH)
-                .zip(m.par_chunks_mut(CH))
-                .zip(v.par_chunks_mut(CH))
-                .zip(g.par_chunks(CH))
-                .for_each(|(((p, m), v), g)| {
+            p.par_chunks_mut(CH).zip(m.par_chunks_mut(CH)).zip(v.par_chunks_mut(CH)).zip(g.par_chunks(CH)).for_each(
+                |(((p, m), v), g)| {
                     // zipped (no per-index bounds checks), so the update vectorises
                     for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
                         *p *= wd;
@@ -128,7 +107,8 @@ impl AdamW {
                         let denom = v.sqrt() / bc2_sqrt + c.eps;
                         *p -= step_size * *m / denom;
                     }
-                });
+                },
+            );
         }
         Ok(())
     }
@@ -148,10 +128,7 @@ impl AdamW {
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), "zima-adamw-v1".to_string());
         meta.insert("step".to_string(), self.step.to_string());
-        meta.insert(
-            "config".to_string(),
-            serde_json::to_string(&self.cfg).unwrap_or_default(),
-        );
+        meta.insert("config".to_string(), serde_json::to_string(&self.cfg).unwrap_or_default());
         save_safetensors_bytes(&tensors, Some(meta))
     }
 
@@ -160,14 +137,11 @@ impl AdamW {
     pub fn load_state_bytes(bytes: &[u8], store: &ParamStore) -> Result<Self> {
         let file = load_safetensors_bytes(bytes)?;
         let meta = |k: &str| -> Result<String> {
-            file.metadata
-                .get(k)
-                .cloned()
-                .ok_or_else(|| EngineError::Metadata {
-                    file: "<optimizer>".into(),
-                    key: k.into(),
-                    msg: "missing".into(),
-                })
+            file.metadata.get(k).cloned().ok_or_else(|| EngineError::Metadata {
+                file: "<optimizer>".into(),
+                key: k.into(),
+                msg: "missing".into(),
+            })
         };
         if meta("format")? != "zima-adamw-v1" {
             return Err(EngineError::Metadata {
@@ -181,32 +155,20 @@ impl AdamW {
             key: "step".into(),
             msg: "not an integer".into(),
         })?;
-        let cfg: AdamWConfig =
-            serde_json::from_str(&meta("config")?).map_err(|e| EngineError::Metadata {
-                file: "<optimizer>".into(),
-                key: "config".into(),
-                msg: e.to_string(),
-            })?;
-        let mut opt = AdamW {
-            cfg,
-            step,
-            m: HashMap::new(),
-            v: HashMap::new(),
-        };
+        let cfg: AdamWConfig = serde_json::from_str(&meta("config")?).map_err(|e| EngineError::Metadata {
+            file: "<optimizer>".into(),
+            key: "config".into(),
+            msg: e.to_string(),
+        })?;
+        let mut opt = AdamW { cfg, step, m: HashMap::new(), v: HashMap::new() };
         for (key, t) in file.tensors {
             let (kind, name) = match key.split_once('.') {
                 Some(x) => x,
-                None => {
-                    return Err(EngineError::UnexpectedTensor {
-                        file: "<optimizer>".into(),
-                        name: key,
-                    })
-                }
+                None => return Err(EngineError::UnexpectedTensor { file: "<optimizer>".into(), name: key }),
             };
-            let id = store.id(name).map_err(|_| EngineError::UnexpectedTensor {
-                file: "<optimizer>".into(),
-                name: key.clone(),
-            })?;
+            let id = store
+                .id(name)
+                .map_err(|_| EngineError::UnexpectedTensor { file: "<optimizer>".into(), name: key.clone() })?;
             let n = store.value(id)?.numel();
             if t.numel() != n {
                 return Err(EngineError::TensorShape {
@@ -219,12 +181,7 @@ impl AdamW {
             match kind {
                 "m" => opt.m.insert(name.to_string(), t.to_vec()),
                 "v" => opt.v.insert(name.to_string(), t.to_vec()),
-                _ => {
-                    return Err(EngineError::UnexpectedTensor {
-                        file: "<optimizer>".into(),
-                        name: key,
-                    })
-                }
+                _ => return Err(EngineError::UnexpectedTensor { file: "<optimizer>".into(), name: key }),
             };
         }
         Ok(opt)
@@ -318,12 +275,7 @@ impl LrSchedule {
         match *self {
             LrSchedule::Constant { lr } => lr,
             LrSchedule::WarmupConstant { peak, warmup } => warm(peak, warmup).unwrap_or(peak),
-            LrSchedule::WarmupCosine {
-                peak,
-                min_lr,
-                warmup,
-                total,
-            } => {
+            LrSchedule::WarmupCosine { peak, min_lr, warmup, total } => {
                 if let Some(v) = warm(peak, warmup) {
                     return v;
                 }

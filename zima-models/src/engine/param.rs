@@ -101,16 +101,11 @@ impl ParamStore {
 
     /// Look a parameter up by name.
     pub fn id(&self, name: &str) -> Result<ParamId> {
-        self.by_name
-            .get(name)
-            .copied()
-            .ok_or_else(|| EngineError::UnknownParam(name.to_string()))
+        self.by_name.get(name).copied().ok_or_else(|| EngineError::UnknownParam(name.to_string()))
     }
 
     fn entry(&self, id: ParamId) -> Result<&Entry> {
-        self.entries
-            .get(id.0)
-            .ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))
+        self.entries.get(id.0).ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))
     }
 
     /// The parameter's name.
@@ -125,17 +120,9 @@ impl ParamStore {
 
     /// Replace a value (same shape required).
     pub fn set_value(&mut self, id: ParamId, value: Tensor) -> Result<()> {
-        let e = self
-            .entries
-            .get_mut(id.0)
-            .ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
+        let e = self.entries.get_mut(id.0).ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
         if e.value.shape() != value.shape() {
-            return Err(shape_err(
-                "ParamStore::set_value",
-                &e.name,
-                format!("{:?}", e.value.shape()),
-                value.shape(),
-            ));
+            return Err(shape_err("ParamStore::set_value", &e.name, format!("{:?}", e.value.shape()), value.shape()));
         }
         e.value = value.contiguous();
         Ok(())
@@ -148,10 +135,7 @@ impl ParamStore {
 
     /// Freeze or unfreeze one parameter (re-lays out the buckets; gradients are reset).
     pub fn set_frozen(&mut self, id: ParamId, frozen: bool) -> Result<()> {
-        let e = self
-            .entries
-            .get_mut(id.0)
-            .ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
+        let e = self.entries.get_mut(id.0).ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
         if e.frozen != frozen {
             e.frozen = frozen;
             self.layout_valid = false;
@@ -181,21 +165,14 @@ impl ParamStore {
 
     /// Enable or disable weight decay for one parameter (e.g. norms and biases).
     pub fn set_decay(&mut self, id: ParamId, decay: bool) -> Result<()> {
-        let e = self
-            .entries
-            .get_mut(id.0)
-            .ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
+        let e = self.entries.get_mut(id.0).ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
         e.decay = decay;
         Ok(())
     }
 
     /// Total number of trainable scalars.
     pub fn trainable_numel(&self) -> usize {
-        self.entries
-            .iter()
-            .filter(|e| !e.frozen)
-            .map(|e| e.value.numel())
-            .sum()
+        self.entries.iter().filter(|e| !e.frozen).map(|e| e.value.numel()).sum()
     }
 
     /// Lay the gradient buckets out (after registering / freezing). Zeroes all gradients.
@@ -207,19 +184,12 @@ impl ParamStore {
                 continue;
             }
             let len = e.value.numel();
-            let fits = sizes
-                .last()
-                .map(|&s| s + len <= self.bucket_floats)
-                .unwrap_or(false);
+            let fits = sizes.last().map(|&s| s + len <= self.bucket_floats).unwrap_or(false);
             if !fits {
                 sizes.push(0);
             }
             let bucket = sizes.len() - 1;
-            e.slot = Some(Slot {
-                bucket,
-                offset: sizes[bucket],
-                len,
-            });
+            e.slot = Some(Slot { bucket, offset: sizes[bucket], len });
             sizes[bucket] += len;
         }
         self.buckets = sizes.into_iter().map(|s| vec![0.0; s]).collect();
@@ -243,10 +213,7 @@ impl ParamStore {
     /// Add `grad` into the parameter's gradient slot (no-op for frozen parameters).
     pub(crate) fn accumulate_grad(&mut self, id: ParamId, grad: &Tensor) -> Result<()> {
         self.ensure_layout();
-        let e = self
-            .entries
-            .get(id.0)
-            .ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
+        let e = self.entries.get(id.0).ok_or_else(|| EngineError::UnknownParam(format!("#{}", id.0)))?;
         let Some(slot) = e.slot else { return Ok(()) };
         if grad.shape() != e.value.shape() {
             return Err(shape_err(
@@ -272,9 +239,7 @@ impl ParamStore {
         if !self.layout_valid {
             return None;
         }
-        self.buckets
-            .get(s.bucket)
-            .map(|b| &b[s.offset..s.offset + s.len])
+        self.buckets.get(s.bucket).map(|b| &b[s.offset..s.offset + s.len])
     }
 
     /// The gradient as a tensor of the parameter's shape (`None` when frozen).
@@ -290,10 +255,7 @@ impl ParamStore {
         }
         let e = self.entries.get_mut(id.0)?;
         let s = e.slot?;
-        let g = self
-            .buckets
-            .get(s.bucket)
-            .map(|b| &b[s.offset..s.offset + s.len])?;
+        let g = self.buckets.get(s.bucket).map(|b| &b[s.offset..s.offset + s.len])?;
         Some((e.value.data_mut(), g))
     }
 
@@ -319,9 +281,6 @@ impl ParamStore {
 
     /// `(name, value)` of every parameter, in registration order.
     pub fn named_values(&self) -> Vec<(String, Tensor)> {
-        self.entries
-            .iter()
-            .map(|e| (e.name.clone(), e.value.clone()))
-            .collect()
+        self.entries.iter().map(|e| (e.name.clone(), e.value.clone())).collect()
     }
 }

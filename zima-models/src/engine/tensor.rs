@@ -58,16 +58,8 @@ pub fn broadcast_shapes(a: &[usize], b: &[usize]) -> Option<Vec<usize>> {
     let r = a.len().max(b.len());
     let mut out = vec![0; r];
     for i in 0..r {
-        let da = if i + a.len() >= r {
-            a[i + a.len() - r]
-        } else {
-            1
-        };
-        let db = if i + b.len() >= r {
-            b[i + b.len() - r]
-        } else {
-            1
-        };
+        let da = if i + a.len() >= r { a[i + a.len() - r] } else { 1 };
+        let db = if i + b.len() >= r { b[i + b.len() - r] } else { 1 };
         out[i] = if da == db || db == 1 {
             da
         } else if da == 1 {
@@ -99,11 +91,7 @@ impl Tensor {
     }
 
     /// Internal constructor: caller guarantees `data.len() == numel(shape)`.
-    pub(crate) fn from_parts(
-        data: Vec<f32>,
-        shape: &[usize],
-        pool: Option<Arc<BufferPool>>,
-    ) -> Self {
+    pub(crate) fn from_parts(data: Vec<f32>, shape: &[usize], pool: Option<Arc<BufferPool>>) -> Self {
         Self {
             storage: Arc::new(Storage { data, pool }),
             shape: shape.to_vec(),
@@ -139,17 +127,13 @@ impl Tensor {
 
     /// Normal samples with mean 0 and standard deviation `std` (deterministic given `rng`).
     pub fn randn(shape: &[usize], std: f32, rng: &mut Rng) -> Self {
-        let data = (0..numel_of(shape))
-            .map(|_| rng.normal() as f32 * std)
-            .collect();
+        let data = (0..numel_of(shape)).map(|_| rng.normal() as f32 * std).collect();
         Self::from_parts(data, shape, None)
     }
 
     /// Uniform samples in `[lo, hi)`.
     pub fn rand_uniform(shape: &[usize], lo: f32, hi: f32, rng: &mut Rng) -> Self {
-        let data = (0..numel_of(shape))
-            .map(|_| rng.uniform_range(lo, hi))
-            .collect();
+        let data = (0..numel_of(shape)).map(|_| rng.uniform_range(lo, hi)).collect();
         Self::from_parts(data, shape, None)
     }
 
@@ -204,9 +188,7 @@ impl Tensor {
     /// The elements as a slice if the tensor is contiguous.
     pub fn as_slice(&self) -> Option<&[f32]> {
         if self.is_contiguous() {
-            self.storage
-                .data
-                .get(self.offset..self.offset + self.numel())
+            self.storage.data.get(self.offset..self.offset + self.numel())
         } else {
             None
         }
@@ -330,29 +312,16 @@ impl Tensor {
     /// Element at a multi-index.
     pub fn get(&self, idx: &[usize]) -> Result<f32> {
         if idx.len() != self.rank() || idx.iter().zip(&self.shape).any(|(i, s)| i >= s) {
-            return Err(invalid(
-                "Tensor::get",
-                format!("index {idx:?} out of bounds for shape {:?}", self.shape),
-            ));
+            return Err(invalid("Tensor::get", format!("index {idx:?} out of bounds for shape {:?}", self.shape)));
         }
-        let o = self.offset
-            + idx
-                .iter()
-                .zip(&self.strides)
-                .map(|(i, s)| i * s)
-                .sum::<usize>();
+        let o = self.offset + idx.iter().zip(&self.strides).map(|(i, s)| i * s).sum::<usize>();
         Ok(self.storage.data[o])
     }
 
     /// The single value of a one-element tensor.
     pub fn item(&self) -> Result<f32> {
         if self.numel() != 1 {
-            return Err(shape_err(
-                "Tensor::item",
-                "self",
-                "one element",
-                &self.shape,
-            ));
+            return Err(shape_err("Tensor::item", "self", "one element", &self.shape));
         }
         let idx = vec![0; self.rank()];
         self.get(&idx)
@@ -364,19 +333,9 @@ impl Tensor {
         let mut shape = shape.to_vec();
         let n = self.numel();
         if let Some(pos) = shape.iter().position(|&d| d == usize::MAX) {
-            let rest: usize = shape
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| *i != pos)
-                .map(|(_, d)| *d)
-                .product();
+            let rest: usize = shape.iter().enumerate().filter(|(i, _)| *i != pos).map(|(_, d)| *d).product();
             if rest == 0 || !n.is_multiple_of(rest) {
-                return Err(shape_err(
-                    "reshape",
-                    "self",
-                    format!("a shape compatible with {shape:?}"),
-                    &self.shape,
-                ));
+                return Err(shape_err("reshape", "self", format!("a shape compatible with {shape:?}"), &self.shape));
             }
             shape[pos] = n / rest;
         }
@@ -388,32 +347,16 @@ impl Tensor {
                 &self.shape,
             ));
         }
-        let base = if self.is_contiguous() {
-            self.clone()
-        } else {
-            self.contiguous()
-        };
-        Ok(Tensor {
-            storage: base.storage,
-            strides: contiguous_strides(&shape),
-            shape,
-            offset: base.offset,
-        })
+        let base = if self.is_contiguous() { self.clone() } else { self.contiguous() };
+        Ok(Tensor { storage: base.storage, strides: contiguous_strides(&shape), shape, offset: base.offset })
     }
 
     /// Reorder dimensions (a view). `perm` must be a permutation of `0..rank`.
     pub fn permute(&self, perm: &[usize]) -> Result<Tensor> {
         let r = self.rank();
         let mut seen = vec![false; r];
-        if perm.len() != r
-            || perm
-                .iter()
-                .any(|&p| p >= r || std::mem::replace(&mut seen[p], true))
-        {
-            return Err(invalid(
-                "permute",
-                format!("{perm:?} is not a permutation of 0..{r}"),
-            ));
+        if perm.len() != r || perm.iter().any(|&p| p >= r || std::mem::replace(&mut seen[p], true)) {
+            return Err(invalid("permute", format!("{perm:?} is not a permutation of 0..{r}")));
         }
         Ok(Tensor {
             storage: self.storage.clone(),
@@ -438,11 +381,7 @@ impl Tensor {
         if start + len > self.shape[d] {
             return Err(invalid(
                 "narrow",
-                format!(
-                    "range {start}..{} exceeds dim {d} of size {}",
-                    start + len,
-                    self.shape[d]
-                ),
+                format!("range {start}..{} exceeds dim {d} of size {}", start + len, self.shape[d]),
             ));
         }
         let mut shape = self.shape.clone();
@@ -459,12 +398,7 @@ impl Tensor {
     pub fn broadcast_to(&self, shape: &[usize]) -> Result<Tensor> {
         let r = shape.len();
         if r < self.rank() {
-            return Err(shape_err(
-                "broadcast_to",
-                "self",
-                format!("broadcastable to {shape:?}"),
-                &self.shape,
-            ));
+            return Err(shape_err("broadcast_to", "self", format!("broadcastable to {shape:?}"), &self.shape));
         }
         let lead = r - self.rank();
         let mut strides = vec![0usize; r];
@@ -476,21 +410,11 @@ impl Tensor {
                 } else if s == 1 {
                     strides[i] = 0;
                 } else {
-                    return Err(shape_err(
-                        "broadcast_to",
-                        "self",
-                        format!("broadcastable to {shape:?}"),
-                        &self.shape,
-                    ));
+                    return Err(shape_err("broadcast_to", "self", format!("broadcastable to {shape:?}"), &self.shape));
                 }
             }
         }
-        Ok(Tensor {
-            storage: self.storage.clone(),
-            shape: shape.to_vec(),
-            strides,
-            offset: self.offset,
-        })
+        Ok(Tensor { storage: self.storage.clone(), shape: shape.to_vec(), strides, offset: self.offset })
     }
 
     /// Concatenate along `dim` (a copy). All other dims must agree.
@@ -512,11 +436,7 @@ impl Tensor {
         shape[d] = 0;
         for (i, t) in tensors.iter().enumerate() {
             let ok = t.rank() == first.rank()
-                && t.shape
-                    .iter()
-                    .zip(&first.shape)
-                    .enumerate()
-                    .all(|(j, (a, b))| j == d || a == b);
+                && t.shape.iter().zip(&first.shape).enumerate().all(|(j, (a, b))| j == d || a == b);
             if !ok {
                 return Err(shape_err(
                     "concat",
@@ -576,18 +496,8 @@ impl Tensor {
     /// Largest absolute elementwise difference to `other` (shapes must match).
     pub fn max_abs_diff(&self, other: &Tensor) -> Result<f32> {
         if self.shape != other.shape {
-            return Err(shape_err(
-                "max_abs_diff",
-                "other",
-                format!("{:?}", self.shape),
-                &other.shape,
-            ));
+            return Err(shape_err("max_abs_diff", "other", format!("{:?}", self.shape), &other.shape));
         }
-        Ok(self
-            .to_vec()
-            .iter()
-            .zip(other.to_vec())
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f32::max))
+        Ok(self.to_vec().iter().zip(other.to_vec()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max))
     }
 }

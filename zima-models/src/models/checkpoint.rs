@@ -29,38 +29,23 @@ pub const NON_WAN_PREFIXES: [&str; 3] = ["state_embedding.", "action_embedding."
 /// Write `store` with `format` and the configuration `cfg` (JSON) in the metadata, atomically,
 /// as f32. Every model checkpoint of this crate (Slow, Fast, flow head, VAE, text encoder) is
 /// written this way.
-pub fn save_with_config<T: serde::Serialize>(
-    path: &Path,
-    format: &str,
-    cfg: &T,
-    store: &ParamStore,
-) -> Result<()> {
-    let config = serde_json::to_string(cfg)
-        .map_err(|e| invalid("checkpoint::save", format!("config: {e}")))?;
-    let meta = HashMap::from([
-        ("format".to_string(), format.to_string()),
-        ("config".to_string(), config),
-    ]);
+pub fn save_with_config<T: serde::Serialize>(path: &Path, format: &str, cfg: &T, store: &ParamStore) -> Result<()> {
+    let config = serde_json::to_string(cfg).map_err(|e| invalid("checkpoint::save", format!("config: {e}")))?;
+    let meta = HashMap::from([("format".to_string(), format.to_string()), ("config".to_string(), config)]);
     store.save(path, DType::F32, Some(meta))
 }
 
 /// The configuration in a parsed checkpoint's metadata, after checking its `format`; errors
 /// name the file and the metadata key.
 pub fn config_from<T: serde::de::DeserializeOwned>(file: &TensorFile, format: &str) -> Result<T> {
-    let meta_err = |key: &str, msg: String| EngineError::Metadata {
-        file: file.source.clone(),
-        key: key.to_string(),
-        msg,
-    };
+    let meta_err =
+        |key: &str, msg: String| EngineError::Metadata { file: file.source.clone(), key: key.to_string(), msg };
     match file.metadata.get("format") {
         Some(f) if f == format => {}
         Some(f) => return Err(meta_err("format", format!("'{f}', expected '{format}'"))),
         None => return Err(meta_err("format", format!("missing (expected '{format}')"))),
     }
-    let text = file
-        .metadata
-        .get("config")
-        .ok_or_else(|| meta_err("config", "missing".into()))?;
+    let text = file.metadata.get("config").ok_or_else(|| meta_err("config", "missing".into()))?;
     serde_json::from_str(text).map_err(|e| meta_err("config", format!("invalid: {e}")))
 }
 
@@ -73,8 +58,7 @@ pub fn save(path: &Path, format: &str, cfg: &Config, store: &ParamStore) -> Resu
 pub fn read(path: &Path, format: &str) -> Result<(Config, TensorFile)> {
     let file = load_safetensors(path)?;
     let cfg: Config = config_from(&file, format)?;
-    cfg.validate()
-        .map_err(|e| invalid("checkpoint", format!("{}: config: {e}", path.display())))?;
+    cfg.validate().map_err(|e| invalid("checkpoint", format!("{}: config: {e}", path.display())))?;
     Ok((cfg, file))
 }
 
@@ -97,11 +81,7 @@ impl SlowDit {
     /// another shape, or a tensor this model has no parameter for is an error naming it.
     pub fn load_wan(&mut self, shards: &[&Path]) -> Result<()> {
         let mut merged = TensorFile {
-            source: shards
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", "),
+            source: shards.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
             ..TensorFile::default()
         };
         for p in shards {
@@ -129,10 +109,7 @@ impl SlowDit {
             staged.push((id, t.clone()));
         }
         if let Some(extra) = merged.tensors.keys().find(|k| store.id(k).is_err()) {
-            return Err(EngineError::UnexpectedTensor {
-                file: merged.source.clone(),
-                name: extra.clone(),
-            });
+            return Err(EngineError::UnexpectedTensor { file: merged.source.clone(), name: extra.clone() });
         }
         let store = self.store_mut();
         for (id, t) in staged {

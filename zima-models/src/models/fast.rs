@@ -1,4 +1,4 @@
-//! The Fast branch: a narrow action DiT that reads the Slow video K/V cache (SPEC §4).
+//! The Fast branch: a narrow action DiT that reads the Slow video K/V cache (docs/design.md §4).
 //!
 //! Legend: `B` batch, `To` observation tokens, `H` horizon, `Tg` guidance (Slow video) tokens,
 //! `Ds`/`Df` Slow/Fast widths, `Dh_s`/`Dh_f` head widths, `Nh` heads (shared), `A = 100`.
@@ -15,7 +15,7 @@
 //! * **Initialisation from Slow** ([`FastDit::from_slow`]): every parameter of the first `N`
 //!   Slow blocks and of the shared embeddings is resampled to Fast's width by
 //!   [`super::interp`]; the adapters start as the same per-head resampling operator.
-//! * **RTC** (SPEC §4): the first `p` action tokens may be given clean (a committed prefix, σ = 0
+//! * **RTC** (docs/design.md §4): the first `p` action tokens may be given clean (a committed prefix, σ = 0
 //!   on those tokens); the RTC offset δ shortens the valid part of the chunk
 //!   ([`FastDit::layout`] with `action_valid = H − δ`), the rest is padding nobody attends to.
 
@@ -30,12 +30,12 @@ use crate::engine::error::{invalid, shape_err};
 use crate::engine::{Cpu, Graph, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
 use crate::sequence::{FastSpec, SequenceLayout};
 
-use super::slow::{geometry, SlowDit};
 use super::keypoints::{KeypointConfig, KeypointEncoder};
+use super::slow::{geometry, SlowDit};
 use super::tokens::{self, PatchGeometry, A};
 use super::tower::{DitTower, Export, TowerInputs, TowerOutput};
-use crate::engine::blocks::QueryRows;
 use super::{backend_err, cache, check_text, interp};
+use crate::engine::blocks::QueryRows;
 
 /// The trainable Fast DiT.
 #[derive(Clone, Debug)]
@@ -78,9 +78,7 @@ pub struct FastGuidance {
 impl FastGuidance {
     /// The cache of one Slow step of a [`Guidance`] (batch 1).
     pub fn from_guidance(g: &Guidance, step: usize) -> Result<Self> {
-        let layers = g
-            .for_step(step)
-            .ok_or_else(|| invalid("FastGuidance", "the guidance has no steps"))?;
+        let layers = g.for_step(step).ok_or_else(|| invalid("FastGuidance", "the guidance has no steps"))?;
         let tg = g.positions.len();
         let mut out = Vec::with_capacity(layers.len());
         for (l, kv) in layers.iter().enumerate() {
@@ -103,11 +101,7 @@ impl FastGuidance {
         } else {
             return Err(shape_err("FastGuidance", "valid", format!("[{tg}]"), &[g.valid.len()]));
         };
-        Ok(Self {
-            layers: out,
-            positions: g.positions.clone(),
-            valid,
-        })
+        Ok(Self { layers: out, positions: g.positions.clone(), valid })
     }
 }
 
@@ -142,13 +136,7 @@ impl FastDit {
             let v = one("v")?;
             adapters.push((k, v));
         }
-        let mut fast = Self {
-            cfg: cfg.clone(),
-            store,
-            tower,
-            adapters,
-            keypoints: None,
-        };
+        let mut fast = Self { cfg: cfg.clone(), store, tower, adapters, keypoints: None };
         if let Some(k) = cfg.fast_keypoints {
             fast.cfg.fast_keypoints = None;
             fast.enable_keypoints(k, rng.next_u64())?;
@@ -267,18 +255,9 @@ impl FastDit {
         let (extra, mask) = match guidance {
             Some(gd) => (
                 self.adapt_guidance(g, gd)?.into_iter().map(Some).collect(),
-                layout
-                    .fast_mask_with_guidance(&gd.valid)
-                    .map_err(|e| invalid("FastDit", e.to_string()))?
-                    .mask,
+                layout.fast_mask_with_guidance(&gd.valid).map_err(|e| invalid("FastDit", e.to_string()))?.mask,
             ),
-            None => (
-                Vec::new(),
-                layout
-                    .group_mask()
-                    .map_err(|e| invalid("FastDit", e.to_string()))?
-                    .mask,
-            ),
+            None => (Vec::new(), layout.group_mask().map_err(|e| invalid("FastDit", e.to_string()))?.mask),
         };
         let state_extra = self.keypoint_feature(g, &inp.obs)?;
         let ti = TowerInputs {
@@ -299,20 +278,12 @@ impl FastDit {
 
     /// The guidance of every Fast block in Fast's head space: keys adapted and rotated with the
     /// Slow positions, values adapted; `[B, Tg, Df]` each.
-    pub fn adapt_guidance<O: ForwardOps + ?Sized>(
-        &self,
-        g: &mut O,
-        gd: &FastGuidance,
-    ) -> Result<Vec<(Var, Var)>> {
+    pub fn adapt_guidance<O: ForwardOps + ?Sized>(&self, g: &mut O, gd: &FastGuidance) -> Result<Vec<(Var, Var)>> {
         let c = &self.cfg;
         if gd.layers.len() != c.fast.layers {
             return Err(invalid(
                 "FastDit",
-                format!(
-                    "guidance has {} layers, the Fast DiT {} blocks",
-                    gd.layers.len(),
-                    c.fast.layers
-                ),
+                format!("guidance has {} layers, the Fast DiT {} blocks", gd.layers.len(), c.fast.layers),
             ));
         }
         let tg = gd.positions.len();
@@ -363,6 +334,7 @@ pub struct FastActionHead {
     adaptations: std::sync::atomic::AtomicUsize,
     plan: std::sync::Mutex<Option<std::sync::Arc<ChunkPlan>>>,
     text_kv: std::sync::Mutex<Option<(u64, TextKv)>>,
+    noise_scale: f32,
 }
 
 /// Every block's cross-attention `(K, V)` `[1, L, Df]` of one instruction.
@@ -451,7 +423,19 @@ impl FastActionHead {
             adaptations: std::sync::atomic::AtomicUsize::new(0),
             plan: std::sync::Mutex::new(None),
             text_kv: std::sync::Mutex::new(None),
+            noise_scale: 1.0,
         }
+    }
+
+    /// The head with its sampler's initial noise scaled by `scale` (the sampling temperature;
+    /// 1: the training distribution, 0: every chunk integrated from the noise mean, a
+    /// deterministic chunk per input). A scale that is not finite or not in [0, 1] is refused.
+    pub fn with_noise_scale(mut self, scale: f32) -> Result<Self> {
+        if !(scale.is_finite() && (0.0..=1.0).contains(&scale)) {
+            return Err(invalid("FastActionHead", format!("noise_scale must be in [0, 1], got {scale}")));
+        }
+        self.noise_scale = scale;
+        Ok(self)
     }
 
     /// The network.
@@ -468,10 +452,8 @@ impl FastActionHead {
     /// last instruction seen) or computed.
     fn text_kv(&self, text: &Tensor) -> Result<TextKv> {
         let key = text_key(&text.contiguous());
-        let mut guard = self
-            .text_kv
-            .lock()
-            .map_err(|_| invalid("FastActionHead", "the text cache lock is poisoned"))?;
+        let mut guard =
+            self.text_kv.lock().map_err(|_| invalid("FastActionHead", "the text cache lock is poisoned"))?;
         if let Some((k, kv)) = guard.as_ref() {
             if *k == key {
                 return Ok(kv.clone());
@@ -493,11 +475,7 @@ impl FastActionHead {
     /// preparing, [`ActionHead::prepare_guidance`]); the work runs outside the lock, so a
     /// preparation never blocks a chunk.
     fn adapted(&self, gd: &Guidance, key: u64, j: usize) -> Result<AdaptedStep> {
-        let lock = || {
-            self.adapted
-                .lock()
-                .map_err(|_| invalid("FastActionHead", "the guidance cache lock is poisoned"))
-        };
+        let lock = || self.adapted.lock().map_err(|_| invalid("FastActionHead", "the guidance cache lock is poisoned"));
         {
             let guard = lock()?;
             if let Some(Some(a)) = guard.iter().find(|c| c.key == key).and_then(|c| c.steps.get(j)) {
@@ -520,10 +498,7 @@ impl FastActionHead {
                 if guard.len() >= 2 {
                     guard.remove(0);
                 }
-                guard.push(AdaptedCache {
-                    key,
-                    steps: vec![None; gd.steps.len()],
-                });
+                guard.push(AdaptedCache { key, steps: vec![None; gd.steps.len()] });
                 guard.len() - 1
             }
         };
@@ -562,10 +537,7 @@ pub(crate) fn head_request(
             expected: format!("[{}, T ≥ 1, {}, {}]", geo.channels, geo.height, geo.width),
         });
     }
-    let non_finite = |t: &str| ModelError::NonFinite {
-        model: name.into(),
-        tensor: t.into(),
-    };
+    let non_finite = |t: &str| ModelError::NonFinite { model: name.into(), tensor: t.into() };
     if !req.observation.all_finite() {
         return Err(non_finite("observation"));
     }
@@ -588,8 +560,7 @@ pub(crate) fn head_request(
     // the latest observation frame
     let t = os[1];
     let mut obs = Vec::new();
-    geo.patchify(req.observation.data(), t, t - 1..t, &mut obs)
-        .map_err(|e| backend_err(name, e))?;
+    geo.patchify(req.observation.data(), t, t - 1..t, &mut obs).map_err(|e| backend_err(name, e))?;
     let mut state = Vec::with_capacity(2 * A);
     if state_input {
         tokens::vector_token(&req.state.values, req.state.mask, &mut state);
@@ -613,13 +584,14 @@ pub(crate) fn sample_chunk(
     scheduler: &dyn Scheduler,
     steps: usize,
     seed: u64,
+    noise_scale: f32,
     horizon: usize,
     hr: &HeadRequest,
     mut velocity: impl FnMut(usize, &[f32], f32) -> Result<Vec<f32>>,
 ) -> std::result::Result<ActionChunk, ModelError> {
     let p = hr.prefix.len() / A;
     let mut rng = Rng::new(seed);
-    let mut x: Vec<f32> = (0..(horizon - p) * A).map(|_| rng.normal() as f32).collect();
+    let mut x: Vec<f32> = (0..(horizon - p) * A).map(|_| noise_scale * rng.normal() as f32).collect();
     let mut step = 0usize;
     let res = sample(scheduler, steps, &mut x, |xs, sigma| {
         let mut full = hr.prefix.clone();
@@ -628,22 +600,14 @@ pub(crate) fn sample_chunk(
         step += 1;
         Ok(v[p * A..].to_vec())
     });
-    res.map_err(|e| ModelError::Backend {
-        model: name.into(),
-        message: e.to_string(),
-    })?;
+    res.map_err(|e| ModelError::Backend { model: name.into(), message: e.to_string() })?;
     let mut full = hr.prefix.clone();
     full.extend_from_slice(&x);
-    let mut chunk = ActionChunk::from_flat(full, hr.mask).map_err(|e| ModelError::Invalid {
-        model: name.into(),
-        message: e.to_string(),
-    })?;
+    let mut chunk = ActionChunk::from_flat(full, hr.mask)
+        .map_err(|e| ModelError::Invalid { model: name.into(), message: e.to_string() })?;
     chunk.zero_masked();
     if chunk.check_finite().is_err() {
-        return Err(ModelError::NonFinite {
-            model: name.into(),
-            tensor: "actions".into(),
-        });
+        return Err(ModelError::NonFinite { model: name.into(), tensor: "actions".into() });
     }
     Ok(chunk)
 }
@@ -729,7 +693,7 @@ impl FastActionHead {
             plan: &plan,
             static_kv: None,
         };
-        sample_chunk(&self.name, scheduler, req.steps, req.seed, h, &hr, |step, full, sigma| {
+        sample_chunk(&self.name, scheduler, req.steps, req.seed, self.noise_scale, h, &hr, |step, full, sigma| {
             chunk.step(step, full, sigma, p)
         })
     }
@@ -772,10 +736,7 @@ impl FastActionHead {
     fn plan(&self, view_valid: &[bool], guidance: Option<&Guidance>) -> Result<std::sync::Arc<ChunkPlan>> {
         let key = plan_key(view_valid, guidance);
         {
-            let guard = self
-                .plan
-                .lock()
-                .map_err(|_| invalid("FastActionHead", "the plan cache lock is poisoned"))?;
+            let guard = self.plan.lock().map_err(|_| invalid("FastActionHead", "the plan cache lock is poisoned"))?;
             if let Some(p) = guard.as_ref().filter(|p| p.key == key) {
                 return Ok(p.clone());
             }
@@ -783,18 +744,12 @@ impl FastActionHead {
         let dit = &self.dit;
         let c = &dit.cfg;
         let layout = dit.layout(c.action.horizon, view_valid)?;
-        let (st, dy) = layout
-            .split_static()
-            .map_err(|e| invalid("FastActionHead", e.to_string()))?;
+        let (st, dy) = layout.split_static().map_err(|e| invalid("FastActionHead", e.to_string()))?;
         let pos = tokens::positions(&layout, dit.action_span())?;
         let t = layout.len();
         let group = match guidance {
             Some(gd) => {
-                let valid = if gd.valid.is_empty() {
-                    vec![true; gd.positions.len()]
-                } else {
-                    gd.valid.clone()
-                };
+                let valid = if gd.valid.is_empty() { vec![true; gd.positions.len()] } else { gd.valid.clone() };
                 layout.fast_mask_with_guidance(&valid)
             }
             None => layout.group_mask(),

@@ -36,9 +36,9 @@
 //!   guidance keys.
 //! * **One context token per canvas view**: the mean of the view's patch tokens of the latest
 //!   observation frame, with the view's one-hot row index appended before the Linear (a learned
-//!   per-view bias: the canvas row is the camera role, SPEC §2). Invalid views are *dropped*
+//!   per-view bias: the canvas row is the camera role, docs/design.md §2). Invalid views are *dropped*
 //!   from the context, so their latents influence nothing. Earlier frames of the observation
-//!   are ignored (the latest one is the request's observation, SPEC §8).
+//!   are ignored (the latest one is the request's observation, docs/design.md §8).
 //! * **RoPE** (self-attention only; the context carries no positions): action `k` sits at
 //!   `(t, h, w) = (k + 1, −1, −1)` — after the observation at time 0 and off the image grid, as
 //!   the Fast layout places its action tokens (up to the span scale, which is irrelevant here
@@ -181,34 +181,19 @@ impl FlowHeadConfig {
         if !self.dim.is_multiple_of(self.heads) || !hd.is_multiple_of(2) || hd < 6 {
             return Err(bad(
                 "heads",
-                format!(
-                    "dim {} must split into {} heads of even width ≥ 6",
-                    self.dim, self.heads
-                ),
+                format!("dim {} must split into {} heads of even width ≥ 6", self.dim, self.heads),
             ));
         }
         if !self.freq_dim.is_multiple_of(2) {
-            return Err(bad(
-                "freq_dim",
-                format!("expected an even number, got {}", self.freq_dim),
-            ));
+            return Err(bad("freq_dim", format!("expected an even number, got {}", self.freq_dim)));
         }
         if !(self.eps > 0.0 && self.eps.is_finite()) {
-            return Err(bad(
-                "eps",
-                format!("expected a finite value > 0, got {}", self.eps),
-            ));
+            return Err(bad("eps", format!("expected a finite value > 0, got {}", self.eps)));
         }
         if !(self.rope_theta > 1.0 && self.rope_theta.is_finite()) {
-            return Err(bad(
-                "rope_theta",
-                format!("expected a finite value > 1, got {}", self.rope_theta),
-            ));
+            return Err(bad("rope_theta", format!("expected a finite value > 1, got {}", self.rope_theta)));
         }
-        if !self
-            .latent_height
-            .is_multiple_of(self.patch[0] * self.views)
-        {
+        if !self.latent_height.is_multiple_of(self.patch[0] * self.views) {
             return Err(bad(
                 "latent_height",
                 format!(
@@ -221,10 +206,7 @@ impl FlowHeadConfig {
         if !self.latent_width.is_multiple_of(self.patch[1]) {
             return Err(bad(
                 "latent_width",
-                format!(
-                    "expected a multiple of patch[1] = {}, got {}",
-                    self.patch[1], self.latent_width
-                ),
+                format!("expected a multiple of patch[1] = {}, got {}", self.patch[1], self.latent_width),
             ));
         }
         Ok(())
@@ -234,38 +216,14 @@ impl FlowHeadConfig {
     fn family_mismatch(&self, family: &Config) -> Option<(&'static str, String, String)> {
         let f = Self::for_config(family);
         let pairs: [(&'static str, String, String); 8] = [
-            (
-                "text_dim",
-                self.text_dim.to_string(),
-                f.text_dim.to_string(),
-            ),
+            ("text_dim", self.text_dim.to_string(), f.text_dim.to_string()),
             ("horizon", self.horizon.to_string(), f.horizon.to_string()),
             ("views", self.views.to_string(), f.views.to_string()),
-            (
-                "latent_channels",
-                self.latent_channels.to_string(),
-                f.latent_channels.to_string(),
-            ),
-            (
-                "latent_height",
-                self.latent_height.to_string(),
-                f.latent_height.to_string(),
-            ),
-            (
-                "latent_width",
-                self.latent_width.to_string(),
-                f.latent_width.to_string(),
-            ),
-            (
-                "patch",
-                format!("{:?}", self.patch),
-                format!("{:?}", f.patch),
-            ),
-            (
-                "rope_theta",
-                self.rope_theta.to_string(),
-                f.rope_theta.to_string(),
-            ),
+            ("latent_channels", self.latent_channels.to_string(), f.latent_channels.to_string()),
+            ("latent_height", self.latent_height.to_string(), f.latent_height.to_string()),
+            ("latent_width", self.latent_width.to_string(), f.latent_width.to_string()),
+            ("patch", format!("{:?}", self.patch), format!("{:?}", f.patch)),
+            ("rope_theta", self.rope_theta.to_string(), f.rope_theta.to_string()),
         ];
         pairs.into_iter().find(|(_, a, b)| a != b)
     }
@@ -312,29 +270,18 @@ impl FlowHead {
     /// fields of `cfg` must agree with it; the error names the first that does not).
     pub fn new(cfg: &FlowHeadConfig, family: &Config, seed: u64) -> Result<Self> {
         cfg.validate()?;
-        family
-            .validate()
-            .map_err(|e| invalid("FlowHead::new", e.to_string()))?;
+        family.validate().map_err(|e| invalid("FlowHead::new", e.to_string()))?;
         if let Some((k, ours, theirs)) = cfg.family_mismatch(family) {
             return Err(invalid(
                 "FlowHead::new",
-                format!(
-                    "config `{k}` = {ours} but the model family '{}' has {theirs}",
-                    family.name
-                ),
+                format!("config `{k}` = {ours} but the model family '{}' has {theirs}", family.name),
             ));
         }
         let mut rng = Rng::new(seed);
         let mut store = ParamStore::new();
         let d = cfg.dim;
         let geo = cfg.geometry();
-        let obs = LinearIds::init(
-            &mut store,
-            "obs_embedding",
-            geo.token_dim() + cfg.views,
-            d,
-            &mut rng,
-        )?;
+        let obs = LinearIds::init(&mut store, "obs_embedding", geo.token_dim() + cfg.views, d, &mut rng)?;
         let state = Mlp::init(&mut store, "state_embedding", 2 * A, d, &mut rng)?;
         let text = Mlp::init(&mut store, "text_embedding", cfg.text_dim, d, &mut rng)?;
         let action = Mlp::init(&mut store, "action_embedding", 2 * A, d, &mut rng)?;
@@ -351,23 +298,9 @@ impl FlowHead {
             .map(|l| DitBlock::init(&mut store, &format!("blocks.{l}"), bc, &mut rng))
             .collect::<Result<Vec<_>>>()?;
         let head = ModulatedHead::init(&mut store, "action_head", d, A, cfg.eps, &mut rng)?;
-        let pos: Vec<[f32; 3]> = (0..cfg.horizon)
-            .map(|k| [(k + 1) as f32, -1.0, -1.0])
-            .collect();
+        let pos: Vec<[f32; 3]> = (0..cfg.horizon).map(|k| [(k + 1) as f32, -1.0, -1.0]).collect();
         let rope = Arc::new(Rope3d::new(&pos, d / cfg.heads, cfg.rope_theta)?);
-        Ok(Self {
-            cfg: cfg.clone(),
-            family: family.clone(),
-            store,
-            obs,
-            state,
-            text,
-            action,
-            time,
-            blocks,
-            head,
-            rope,
-        })
+        Ok(Self { cfg: cfg.clone(), family: family.clone(), store, obs, state, text, action, time, blocks, head, rope })
     }
 
     /// The sizes.
@@ -392,9 +325,7 @@ impl FlowHead {
 
     /// RoPE positions of the `H` action tokens: `(k + 1, −1, −1)`.
     pub fn positions(&self) -> Vec<[f32; 3]> {
-        (0..self.cfg.horizon)
-            .map(|k| [(k + 1) as f32, -1.0, -1.0])
-            .collect()
+        (0..self.cfg.horizon).map(|k| [(k + 1) as f32, -1.0, -1.0]).collect()
     }
 
     /// The self-attention mask for `action_valid` leading valid actions: valid actions see
@@ -402,10 +333,7 @@ impl FlowHead {
     pub fn self_mask(&self, action_valid: usize) -> Result<AttnMask> {
         let h = self.cfg.horizon;
         if action_valid == 0 || action_valid > h {
-            return Err(invalid(
-                "FlowHead",
-                format!("action_valid {action_valid} is not in 1..={h}"),
-            ));
+            return Err(invalid("FlowHead", format!("action_valid {action_valid} is not in 1..={h}")));
         }
         if action_valid == h {
             return Ok(AttnMask::None);
@@ -425,12 +353,7 @@ impl FlowHead {
             return Err(shape_err("FlowHead", "obs", format!("[B, {to}, {td}]"), s));
         }
         if view_valid.len() != c.views {
-            return Err(shape_err(
-                "FlowHead",
-                "view_valid",
-                format!("[{}]", c.views),
-                &[view_valid.len()],
-            ));
+            return Err(shape_err("FlowHead", "view_valid", format!("[{}]", c.views), &[view_valid.len()]));
         }
         let valid: Vec<usize> = (0..c.views).filter(|v| view_valid[*v]).collect();
         if valid.is_empty() {
@@ -466,45 +389,20 @@ impl FlowHead {
         let b = inp.action.shape().first().copied().unwrap_or(0);
         let want = |n: usize, w: usize| format!("[{b}, {n}, {w}]");
         if inp.action.shape() != [b, h, 2 * A] || b == 0 {
-            return Err(shape_err(
-                "FlowHead",
-                "action",
-                want(h, 2 * A),
-                inp.action.shape(),
-            ));
+            return Err(shape_err("FlowHead", "action", want(h, 2 * A), inp.action.shape()));
         }
         if inp.state.shape() != [b, 1, 2 * A] {
-            return Err(shape_err(
-                "FlowHead",
-                "state",
-                want(1, 2 * A),
-                inp.state.shape(),
-            ));
+            return Err(shape_err("FlowHead", "state", want(1, 2 * A), inp.state.shape()));
         }
         let ts = inp.text.shape();
         if ts.len() != 3 || ts[0] != b || ts[1] == 0 || ts[2] != c.text_dim {
-            return Err(shape_err(
-                "FlowHead",
-                "text",
-                format!("[{b}, L ≥ 1, {}]", c.text_dim),
-                ts,
-            ));
+            return Err(shape_err("FlowHead", "text", format!("[{b}, L ≥ 1, {}]", c.text_dim), ts));
         }
         if inp.obs.shape().first() != Some(&b) {
-            return Err(shape_err(
-                "FlowHead",
-                "obs",
-                format!("[{b}, To, Cz·P]"),
-                inp.obs.shape(),
-            ));
+            return Err(shape_err("FlowHead", "obs", format!("[{b}, To, Cz·P]"), inp.obs.shape()));
         }
         if inp.timesteps.len() != b * h {
-            return Err(shape_err(
-                "FlowHead",
-                "timesteps",
-                format!("[{b}·{h}]"),
-                &[inp.timesteps.len()],
-            ));
+            return Err(shape_err("FlowHead", "timesteps", format!("[{b}·{h}]"), &[inp.timesteps.len()]));
         }
         let self_mask = self.self_mask(inp.action_valid)?;
         // the context: valid views, the state, the text
@@ -523,11 +421,7 @@ impl FlowHead {
         let a = g.constant("action", inp.action.clone())?;
         let mut x = self.action.forward(g, st, a)?;
         let (e, e6) = self.time.forward(g, st, inp.timesteps, b, h)?;
-        let bi = BlockInputs {
-            rope: &self.rope,
-            self_mask: &self_mask,
-            cross_mask: &AttnMask::None,
-        };
+        let bi = BlockInputs { rope: &self.rope, self_mask: &self_mask, cross_mask: &AttnMask::None };
         for blk in &self.blocks {
             x = blk.forward(g, st, x, e6, ctx, &bi)?;
         }
@@ -542,14 +436,8 @@ impl FlowHead {
         };
         let meta = HashMap::from([
             ("format".to_string(), FLOW_HEAD_FORMAT.to_string()),
-            (
-                "config".to_string(),
-                json("config", serde_json::to_string(&self.cfg))?,
-            ),
-            (
-                "family".to_string(),
-                json("family", serde_json::to_string(&self.family))?,
-            ),
+            ("config".to_string(), json("config", serde_json::to_string(&self.cfg))?),
+            ("family".to_string(), json("family", serde_json::to_string(&self.family))?),
         ]);
         self.store.save(path, DType::F32, Some(meta))
     }
@@ -558,35 +446,17 @@ impl FlowHead {
     /// a missing, extra or mis-shaped tensor is an error naming the file and the key.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let file = load_safetensors(path.as_ref())?;
-        let meta_err = |key: &str, msg: String| EngineError::Metadata {
-            file: file.source.clone(),
-            key: key.to_string(),
-            msg,
-        };
+        let meta_err =
+            |key: &str, msg: String| EngineError::Metadata { file: file.source.clone(), key: key.to_string(), msg };
         match file.metadata.get("format") {
             Some(f) if f == FLOW_HEAD_FORMAT => {}
-            Some(f) => {
-                return Err(meta_err(
-                    "format",
-                    format!("'{f}', expected '{FLOW_HEAD_FORMAT}'"),
-                ))
-            }
-            None => {
-                return Err(meta_err(
-                    "format",
-                    format!("absent, expected '{FLOW_HEAD_FORMAT}'"),
-                ))
-            }
+            Some(f) => return Err(meta_err("format", format!("'{f}', expected '{FLOW_HEAD_FORMAT}'"))),
+            None => return Err(meta_err("format", format!("absent, expected '{FLOW_HEAD_FORMAT}'"))),
         }
-        let text = |key: &str| {
-            file.metadata
-                .get(key)
-                .ok_or_else(|| meta_err(key, "absent".into()))
-        };
+        let text = |key: &str| file.metadata.get(key).ok_or_else(|| meta_err(key, "absent".into()));
         let cfg: FlowHeadConfig =
             serde_json::from_str(text("config")?).map_err(|e| meta_err("config", e.to_string()))?;
-        let family =
-            Config::from_json(text("family")?).map_err(|e| meta_err("family", e.to_string()))?;
+        let family = Config::from_json(text("family")?).map_err(|e| meta_err("family", e.to_string()))?;
         let mut head = Self::new(&cfg, &family, 0)?;
         head.store.load_from(&file, false)?;
         Ok(head)
@@ -605,11 +475,7 @@ pub struct FlowActionHead {
 impl FlowActionHead {
     /// Wrap a network; `threads` CPU threads.
     pub fn new(name: &str, head: FlowHead, threads: usize) -> Self {
-        Self {
-            name: name.to_string(),
-            head,
-            cpu: Cpu::new(threads),
-        }
+        Self { name: name.to_string(), head, cpu: Cpu::new(threads) }
     }
 
     /// The network.
@@ -643,23 +509,14 @@ impl ActionHead for FlowActionHead {
         let p = hr.prefix.len() / A;
         let view_valid: Vec<bool> = (0..c.views).map(|v| req.view_mask.get(v)).collect();
         let be = |e| backend_err(&self.name, e);
-        let obs =
-            tokens::batch1(hr.obs.clone(), hr.obs_tokens, geo.token_dim(), "obs").map_err(be)?;
+        let obs = tokens::batch1(hr.obs.clone(), hr.obs_tokens, geo.token_dim(), "obs").map_err(be)?;
         let state = tokens::batch1(hr.state.clone(), 1, 2 * A, "state").map_err(be)?;
         // every model pass runs in the sampling loop: inside the device's scope (one thread:
         // every kernel on this thread, as the Fast DiT head does)
-        self.cpu.scope(|| sample_chunk(
-            &self.name,
-            scheduler,
-            req.steps,
-            req.seed,
-            h,
-            &hr,
-            |_, full, sigma| {
+        self.cpu.scope(|| {
+            sample_chunk(&self.name, scheduler, req.steps, req.seed, 1.0, h, &hr, |_, full, sigma| {
                 let action = tokens::batch1(action_tokens(full, hr.mask), h, 2 * A, "action")?;
-                let ts: Vec<f32> = (0..h)
-                    .map(|k| if k < p { 0.0 } else { 1000.0 * sigma })
-                    .collect();
+                let ts: Vec<f32> = (0..h).map(|k| if k < p { 0.0 } else { 1000.0 * sigma }).collect();
                 let inp = FlowInputs {
                     obs: obs.clone(),
                     view_valid: &view_valid,
@@ -672,7 +529,7 @@ impl ActionHead for FlowActionHead {
                 let mut g = Graph::no_grad(&self.cpu);
                 let v = self.head.forward(&mut g, &inp)?;
                 Ok(g.value(v)?.to_vec())
-            },
-        ))
+            })
+        })
     }
 }

@@ -1,4 +1,4 @@
-//! Channel interpolation: how the Fast DiT is initialised from the wider Slow DiT (SPEC §4).
+//! Channel interpolation: how the Fast DiT is initialised from the wider Slow DiT (docs/design.md §4).
 //!
 //! Every axis whose size differs between a Slow and a Fast parameter of the same name is
 //! resampled by **linear interpolation with aligned end points** (`align_corners = true`):
@@ -23,20 +23,13 @@ use crate::engine::{Result, Tensor};
 /// The `[n_f, n_s]` interpolation matrix of `segments` independent blocks (row-major).
 pub fn matrix(n_f: usize, n_s: usize, segments: usize) -> Result<Vec<f32>> {
     if segments == 0 || !n_f.is_multiple_of(segments) || !n_s.is_multiple_of(segments) {
-        return Err(invalid(
-            "interp::matrix",
-            format!("{n_s} → {n_f} channels do not split into {segments} segments"),
-        ));
+        return Err(invalid("interp::matrix", format!("{n_s} → {n_f} channels do not split into {segments} segments")));
     }
     let (bf, bs) = (n_f / segments, n_s / segments);
     let mut m = vec![0.0f32; n_f * n_s];
     for sgm in 0..segments {
         for i in 0..bf {
-            let x = if bf == 1 {
-                0.0
-            } else {
-                i as f64 * (bs - 1) as f64 / (bf - 1) as f64
-            };
+            let x = if bf == 1 { 0.0 } else { i as f64 * (bs - 1) as f64 / (bf - 1) as f64 };
             let j0 = (x.floor() as usize).min(bs - 1);
             let frac = (x - j0 as f64) as f32;
             let row = (sgm * bf + i) * n_s + sgm * bs;
@@ -65,14 +58,8 @@ pub fn along(t: &Tensor, axis: usize, m: &[f32], n_f: usize) -> Result<Tensor> {
     let inner: usize = s[axis + 1..].iter().product();
     let src = t.to_vec();
     // the operator is sparse (≤ 2 entries per row): keep the non-zeros only
-    let nz: Vec<Vec<(usize, f32)>> = (0..n_f)
-        .map(|i| {
-            (0..n_s)
-                .filter(|&j| m[i * n_s + j] != 0.0)
-                .map(|j| (j, m[i * n_s + j]))
-                .collect()
-        })
-        .collect();
+    let nz: Vec<Vec<(usize, f32)>> =
+        (0..n_f).map(|i| (0..n_s).filter(|&j| m[i * n_s + j] != 0.0).map(|j| (j, m[i * n_s + j])).collect()).collect();
     let mut out = vec![0.0f32; outer * n_f * inner];
     for o in 0..outer {
         for (i, row_nz) in nz.iter().enumerate() {

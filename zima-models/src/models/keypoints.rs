@@ -63,15 +63,32 @@ const TAPS: [(isize, isize); 9] = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 0), 
 impl KeypointEncoder {
     /// Register the parameters: `views` views of `rows × cols` latent cells of `channels`
     /// channels each, feature width `dim`.
-    pub fn init(store: &mut ParamStore, cfg: KeypointConfig, geo: &PatchGeometry, views: usize, dim: usize, rng: &mut Rng) -> Result<Self> {
+    pub fn init(
+        store: &mut ParamStore,
+        cfg: KeypointConfig,
+        geo: &PatchGeometry,
+        views: usize,
+        dim: usize,
+        rng: &mut Rng,
+    ) -> Result<Self> {
         cfg.validate().map_err(|e| invalid("KeypointEncoder", e))?;
         let (channels, cols, [ph, pw]) = (geo.channels, geo.width, geo.patch);
         let rows = geo.height / views.max(1);
-        if views == 0 || rows == 0 || cols == 0 || channels == 0 || rows * views != geo.height || rows % ph != 0 || cols % pw != 0 {
+        if views == 0
+            || rows == 0
+            || cols == 0
+            || channels == 0
+            || rows * views != geo.height
+            || rows % ph != 0
+            || cols % pw != 0
+        {
             return Err(invalid("KeypointEncoder", format!("grid of {views} views in {geo:?}")));
         }
         let mut lin = |name: &str, out: usize, inp: usize, rng: &mut Rng| -> Result<(ParamId, ParamId)> {
-            let w = store.add(&format!("obs_keypoints.{name}.weight"), Tensor::randn(&[out, inp], 1.0 / (inp as f32).sqrt(), rng))?;
+            let w = store.add(
+                &format!("obs_keypoints.{name}.weight"),
+                Tensor::randn(&[out, inp], 1.0 / (inp as f32).sqrt(), rng),
+            )?;
             let b = store.add(&format!("obs_keypoints.{name}.bias"), Tensor::zeros(&[out]))?;
             Ok((w, b))
         };
@@ -165,7 +182,13 @@ impl KeypointEncoder {
     }
 
     /// The keypoints `[B·V, K, 2]` of `frames` (patch tokens as in [`Self::im2col`]).
-    pub fn keypoints<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, tokens: &[f32], batch: usize) -> Result<Var> {
+    pub fn keypoints<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        tokens: &[f32],
+        batch: usize,
+    ) -> Result<Var> {
         let (k, c1, cells) = (self.cfg.keypoints, self.cfg.hidden, self.cells());
         let n = batch * self.views * cells;
         let cols = g.constant("keypoints_im2col", self.im2col(tokens, batch)?)?;
@@ -195,7 +218,13 @@ impl KeypointEncoder {
     }
 
     /// The feature `[B, 1, D]` added to the state token, from the obs tokens `[B, To, Cz·P]`.
-    pub fn forward<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, tokens: &[f32], batch: usize) -> Result<Var> {
+    pub fn forward<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        tokens: &[f32],
+        batch: usize,
+    ) -> Result<Var> {
         let kp = self.keypoints(g, store, tokens, batch)?;
         let kp = g.reshape(kp, &[batch, 1, self.views * 2 * self.cfg.keypoints])?;
         let (w, b) = (g.param(store, self.proj.0)?, g.param(store, self.proj.1)?);
@@ -276,7 +305,11 @@ mod tests {
         let (w1, b1, w2, b2) = (val(e.conv1.0), val(e.conv1.1), val(e.conv2.0), val(e.conv2.1));
         let gelu = |x: f32| 0.5 * x * (1.0 + (0.797_884_6 * (x + 0.044715 * x * x * x)).tanh());
         let f1: Vec<Vec<f32>> = (0..n)
-            .map(|r| (0..4).map(|o| gelu(b1[o] + (0..18).map(|i| w1[o * 18 + i] * cols_v[r * 18 + i]).sum::<f32>())).collect())
+            .map(|r| {
+                (0..4)
+                    .map(|o| gelu(b1[o] + (0..18).map(|i| w1[o * 18 + i] * cols_v[r * 18 + i]).sum::<f32>()))
+                    .collect()
+            })
             .collect();
         let ids = e.neighbour_ids(1);
         for view in 0..2 {
@@ -288,7 +321,9 @@ mod tests {
                             + (0..9)
                                 .map(|t| {
                                     let id = ids[r * 9 + t];
-                                    (0..4).map(|ch| w2[kk * 36 + t * 4 + ch] * if id == n { 0.0 } else { f1[id][ch] }).sum::<f32>()
+                                    (0..4)
+                                        .map(|ch| w2[kk * 36 + t * 4 + ch] * if id == n { 0.0 } else { f1[id][ch] })
+                                        .sum::<f32>()
                                 })
                                 .sum::<f32>()
                     })
@@ -302,7 +337,10 @@ mod tests {
                     ey += p * ((2 * (cell / 6) + 1) as f32 / 4.0 - 1.0);
                 }
                 let got = &kp[(view * 3 + kk) * 2..(view * 3 + kk) * 2 + 2];
-                assert!((got[0] - ex).abs() < 1e-5 && (got[1] - ey).abs() < 1e-5, "view {view} k {kk}: {got:?} vs ({ex}, {ey})");
+                assert!(
+                    (got[0] - ex).abs() < 1e-5 && (got[1] - ey).abs() < 1e-5,
+                    "view {view} k {kk}: {got:?} vs ({ex}, {ey})"
+                );
             }
         }
     }

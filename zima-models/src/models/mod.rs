@@ -1,4 +1,4 @@
-//! The model family (SPEC §3–4): the Slow world-model DiT, the Fast action DiT, a guidance-free
+//! The model family (docs/design.md §3–4): the Slow world-model DiT, the Fast action DiT, a guidance-free
 //! flow head, and their plugin wrappers.
 //!
 //! * [`tokens`] — latent patches ⇄ tokens, state/action tokens, RoPE positions.
@@ -19,7 +19,7 @@ pub mod tokens;
 pub mod tower;
 
 pub use fast::{FastActionHead, FastDit, FastGuidance, FastInputs};
-pub use flow_head::{FlowHead, FlowHeadConfig, FlowActionHead, FlowInputs};
+pub use flow_head::{FlowActionHead, FlowHead, FlowHeadConfig, FlowInputs};
 pub use slow::{SlowDit, SlowInputs, SlowPass, SlowWorldModel};
 
 use zima_core::array::Array;
@@ -29,20 +29,12 @@ use crate::engine::{EngineError, Tensor};
 
 /// An engine error as a model error of `model`.
 pub(crate) fn backend_err(model: &str, e: EngineError) -> ModelError {
-    ModelError::Backend {
-        model: model.into(),
-        message: e.to_string(),
-    }
+    ModelError::Backend { model: model.into(), message: e.to_string() }
 }
 
 /// A `[L, E]` text embedding as a `[1, L', E]` tensor, checked; zero-padded or truncated to
 /// `text_len` tokens when it is non-zero ([`crate::config::Config::text_len`]).
-pub(crate) fn check_text(
-    model: &str,
-    text: &Array,
-    width: usize,
-    text_len: usize,
-) -> Result<Tensor, ModelError> {
+pub(crate) fn check_text(model: &str, text: &Array, width: usize, text_len: usize) -> Result<Tensor, ModelError> {
     let s = text.shape();
     if s.len() != 2 || s[1] != width || s[0] == 0 {
         return Err(ModelError::Shape {
@@ -53,10 +45,7 @@ pub(crate) fn check_text(
         });
     }
     if !text.all_finite() {
-        return Err(ModelError::NonFinite {
-            model: model.into(),
-            tensor: "text".into(),
-        });
+        return Err(ModelError::NonFinite { model: model.into(), tensor: "text".into() });
     }
     let data = pad_text(text.data(), s[0], width, text_len);
     let l = data.len() / width;

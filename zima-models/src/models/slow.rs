@@ -1,4 +1,4 @@
-//! The Slow branch: a block-causal joint video + action flow-matching DiT (SPEC §3).
+//! The Slow branch: a block-causal joint video + action flow-matching DiT (docs/design.md §3).
 //!
 //! Legend: `B` batch, `T` tokens, `Tv` video tokens (context + targets), `Cz·P` values per video
 //! token, `Na` action tokens, `A = 100`, `N` exported layers, `Tc` context latent frames,
@@ -84,20 +84,8 @@ impl SlowDit {
         let mut store = ParamStore::new();
         let v = &cfg.video;
         let tower = DitTower::init(&mut store, &cfg.slow, v.latent_channels, v.patch, &mut rng)?;
-        let head = ModulatedHead::init(
-            &mut store,
-            "head",
-            cfg.slow.dim,
-            tower.token_dim,
-            cfg.slow.eps,
-            &mut rng,
-        )?;
-        Ok(Self {
-            cfg: cfg.clone(),
-            store,
-            tower,
-            head,
-        })
+        let head = ModulatedHead::init(&mut store, "head", cfg.slow.dim, tower.token_dim, cfg.slow.eps, &mut rng)?;
+        Ok(Self { cfg: cfg.clone(), store, tower, head })
     }
 
     /// The configuration.
@@ -177,23 +165,12 @@ impl SlowDit {
     }
 
     /// One pass over the whole layout; `export` leading layers return their video K/V.
-    pub fn forward<O: ForwardOps + ?Sized>(
-        &self,
-        g: &mut O,
-        inp: &SlowInputs<'_>,
-        export: usize,
-    ) -> Result<SlowPass> {
+    pub fn forward<O: ForwardOps + ?Sized>(&self, g: &mut O, inp: &SlowInputs<'_>, export: usize) -> Result<SlowPass> {
         let layout = inp.layout;
         let pos = tokens::positions(layout, 0.0)?;
         let rope = Rope3d::new(&pos, self.cfg.slow.head_dim(), self.cfg.slow.rope_theta)?;
-        let mask = layout
-            .group_mask()
-            .map_err(|e| invalid("SlowDit", e.to_string()))?
-            .mask;
-        let ex = Export {
-            layers: export,
-            runs: tokens::runs(layout, Stream::is_video),
-        };
+        let mask = layout.group_mask().map_err(|e| invalid("SlowDit", e.to_string()))?.mask;
+        let ex = Export { layers: export, runs: tokens::runs(layout, Stream::is_video) };
         let (pass, _) = self.pass(g, inp, &rope, &mask, &[], &ex)?;
         Ok(pass)
     }
@@ -233,20 +210,9 @@ impl SlowDit {
         } else {
             None
         };
-        let action = if has(Stream::Action) {
-            Some(self.tower.action_velocity(g, &self.store, layout, &out)?)
-        } else {
-            None
-        };
-        Ok((
-            SlowPass {
-                video,
-                action,
-                kv: out.kv.clone(),
-                hidden: out.h,
-            },
-            out,
-        ))
+        let action =
+            if has(Stream::Action) { Some(self.tower.action_velocity(g, &self.store, layout, &out)?) } else { None };
+        Ok((SlowPass { video, action, kv: out.kv.clone(), hidden: out.h }, out))
     }
 }
 
@@ -282,11 +248,7 @@ pub struct SlowWorldModel {
 impl SlowWorldModel {
     /// Wrap a network; `threads` CPU threads for its GEMMs.
     pub fn new(name: &str, dit: SlowDit, threads: usize) -> Self {
-        Self {
-            name: name.to_string(),
-            dit,
-            cpu: Cpu::new(threads),
-        }
+        Self { name: name.to_string(), dit, cpu: Cpu::new(threads) }
     }
 
     /// The network.
@@ -312,24 +274,78 @@ impl WorldModel for SlowWorldModel {
         self.dit.cfg.action.horizon / self.dit.cfg.video.chunks
     }
 
-    fn rollout(
-        &self,
-        req: &SlowRequest<'_>,
-        scheduler: &dyn Scheduler,
-    ) -> std::result::Result<SlowOutput, ModelError> {
-        self.cpu.scope(|| self.rollout_on_device(req, scheduler))
+    fn rollout(&self, req: &SlowRequest<'_>, scheduler: &dyn Scheduler) -> std::result::Result<SlowOutput, ModelError> {
+        let mut outs = self.cpu.scope(|| self.rollout_on_device(std::slice::from_ref(req), scheduler))?;
+        outs.pop().ok_or_else(|| ModelError::Invalid {
+            model: self.name.clone(),
+            message: "the rollout returned no output".into(),
+        })
     }
 }
 
 impl SlowWorldModel {
-    /// [`WorldModel::rollout`] inside the device's [`Cpu::scope`].
+    /// Rollouts of several requests as one batch: the same outputs as one
+    /// [`WorldModel::rollout`] per request (up to float summation order, tested), with every
+    /// network pass run once over the batch. The requests share the context shape, the view
+    /// mask, the state's presence and slot mask, the text shape and the step count; their
+    /// contexts, states, texts and seeds may differ.
+    pub fn rollout_batch(
+        &self,
+        reqs: &[SlowRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> std::result::Result<Vec<SlowOutput>, ModelError> {
+        self.cpu.scope(|| self.rollout_on_device(reqs, scheduler))
+    }
+
+    /// [`Self::rollout_batch`] inside the device's [`Cpu::scope`].
     fn rollout_on_device(
         &self,
-        req: &SlowRequest<'_>,
+        reqs: &[SlowRequest<'_>],
         scheduler: &dyn Scheduler,
-    ) -> std::result::Result<SlowOutput, ModelError> {
+    ) -> std::result::Result<Vec<SlowOutput>, ModelError> {
+        let Some(first) = reqs.first() else { return Ok(Vec::new()) };
         let cfg = &self.dit.cfg;
         let geo = self.dit.geometry();
+        let invalid_err = |m: String| ModelError::Invalid { model: self.name.clone(), message: m };
+        let mut texts = Vec::with_capacity(reqs.len());
+        for (i, req) in reqs.iter().enumerate() {
+            self.check_request(req, &geo)?;
+            let same_state = match (req.state, first.state) {
+                (Some(a), Some(b)) => a.mask == b.mask,
+                (None, None) => true,
+                _ => false,
+            };
+            if req.context.shape() != first.context.shape()
+                || req.view_mask != first.view_mask
+                || req.steps != first.steps
+                || !same_state
+            {
+                return Err(invalid_err(format!(
+                    "batched request {i} differs from request 0 in context shape, view mask, state slots or steps"
+                )));
+            }
+            let text = check_text(&self.name, req.text, cfg.slow.text_dim, cfg.text_len)?;
+            if texts.first().is_some_and(|t: &Tensor| t.shape() != text.shape()) {
+                return Err(invalid_err(format!("batched request {i}: text of another length")));
+            }
+            texts.push(text);
+        }
+        let text = Tensor::concat(&texts.iter().collect::<Vec<_>>(), 0).map_err(|e| self.err(e))?;
+        let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| first.view_mask.get(v)).collect();
+        let layout = self
+            .dit
+            .rollout_layout(first.context.shape()[1], first.state.is_some(), &view_valid)
+            .map_err(|e| invalid_err(e.to_string()))?;
+        let mut roll = Rollout::new(&self.dit, &self.cpu, &layout, reqs, text).map_err(|e| self.err(e))?;
+        let mut x = roll.initial_noise(reqs);
+        let result =
+            sample(scheduler, first.steps, &mut x, |xs, sigma| roll.step(xs, sigma).map_err(|e| e.to_string()));
+        result.map_err(|e| ModelError::Backend { model: self.name.clone(), message: e.to_string() })?;
+        roll.finish(&self.name, &x, reqs)
+    }
+
+    /// The checks of one request: context shape, finite inputs.
+    fn check_request(&self, req: &SlowRequest<'_>, geo: &PatchGeometry) -> std::result::Result<(), ModelError> {
         let cs = req.context.shape();
         if cs.len() != 4 || cs[0] != geo.channels || cs[2] != geo.height || cs[3] != geo.width {
             return Err(ModelError::Shape {
@@ -339,10 +355,7 @@ impl SlowWorldModel {
                 expected: format!("[{}, Tc, {}, {}]", geo.channels, geo.height, geo.width),
             });
         }
-        let non_finite = |t: &str| ModelError::NonFinite {
-            model: self.name.clone(),
-            tensor: t.into(),
-        };
+        let non_finite = |t: &str| ModelError::NonFinite { model: self.name.clone(), tensor: t.into() };
         if !req.context.all_finite() {
             return Err(non_finite("context"));
         }
@@ -351,30 +364,13 @@ impl SlowWorldModel {
                 return Err(non_finite("state"));
             }
         }
-        let text = check_text(&self.name, req.text, cfg.slow.text_dim, cfg.text_len)?;
-        let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
-        let layout = self
-            .dit
-            .rollout_layout(cs[1], req.state.is_some(), &view_valid)
-            .map_err(|e| ModelError::Invalid {
-                model: self.name.clone(),
-                message: e.to_string(),
-            })?;
-        let mut roll = Rollout::new(&self.dit, &self.cpu, &layout, req, text)
-            .map_err(|e| self.err(e))?;
-        let mut x = roll.initial_noise(req.seed);
-        let result = sample(scheduler, req.steps, &mut x, |xs, sigma| {
-            roll.step(xs, sigma).map_err(|e| e.to_string())
-        });
-        result.map_err(|e| ModelError::Backend {
-            model: self.name.clone(),
-            message: e.to_string(),
-        })?;
-        roll.finish(&self.name, &x, req)
+        Ok(())
     }
 }
 
-/// One cached rollout: the static pass once, then dynamic passes per step.
+/// One cached rollout of a batch of `B` requests: the static pass once, then dynamic passes
+/// per step. The sampled state is `B` per-request vectors back to back, each its target video
+/// tokens then its actions.
 struct Rollout<'a> {
     dit: &'a SlowDit,
     cpu: &'a Cpu,
@@ -386,12 +382,14 @@ struct Rollout<'a> {
     mask: crate::engine::AttnMask,
     rope: Rope3d,
     cache: cache::StaticKv,
-    /// Static video K/V per exported layer (`[1, Tcv, D]`).
+    /// Static video K/V per exported layer (`[B, Tcv, D]`).
     static_video: Vec<(Tensor, Tensor)>,
     mask_bits: zima_core::slots::Mask,
+    b: usize,
     tz: usize,
     na: usize,
-    steps_kv: Vec<Vec<LayerKv>>,
+    /// Per step, per exported layer, `(K, V)` `[B, Tv, D]`.
+    steps_kv: Vec<Vec<(Tensor, Tensor)>>,
 }
 
 impl<'a> Rollout<'a> {
@@ -399,52 +397,46 @@ impl<'a> Rollout<'a> {
         dit: &'a SlowDit,
         cpu: &'a Cpu,
         layout: &'a SequenceLayout,
-        req: &SlowRequest<'_>,
+        reqs: &[SlowRequest<'_>],
         text: Tensor,
     ) -> Result<Self> {
         let cfg = &dit.cfg;
         let geo = dit.geometry();
-        let (st, dy) = layout
-            .split_static()
-            .map_err(|e| invalid("SlowWorldModel", e.to_string()))?;
+        let b = reqs.len();
+        let (st, dy) = layout.split_static().map_err(|e| invalid("SlowWorldModel", e.to_string()))?;
         let pos = tokens::positions(layout, 0.0)?;
         let t = layout.len();
-        let dense = layout
-            .group_mask()
-            .map_err(|e| invalid("SlowWorldModel", e.to_string()))?
-            .mask
-            .to_dense(t, t);
+        let dense = layout.group_mask().map_err(|e| invalid("SlowWorldModel", e.to_string()))?.mask.to_dense(t, t);
         let (dh, theta) = (cfg.slow.head_dim(), cfg.slow.rope_theta);
         // static pass: clean context (+ state), every layer's K/V kept
-        let tc = req.context.shape()[1];
-        let mut ctx_tokens = Vec::new();
-        geo.patchify(req.context.data(), tc, 0..tc, &mut ctx_tokens)?;
         let tcv = st.layout.stream_len(Stream::Context);
-        let mask_bits = req.state.map(|s| s.mask).unwrap_or(zima_core::slots::Mask::EMPTY);
-        let state = match req.state {
-            Some(s) => {
-                let mut v = Vec::with_capacity(2 * A);
-                tokens::vector_token(&s.values, s.mask, &mut v);
-                Some(tokens::batch1(v, 1, 2 * A, "state")?)
+        let mut ctx_tokens = Vec::new();
+        let mut state_tokens = Vec::new();
+        for req in reqs {
+            let tc = req.context.shape()[1];
+            geo.patchify(req.context.data(), tc, 0..tc, &mut ctx_tokens)?;
+            if let Some(s) = req.state {
+                tokens::vector_token(&s.values, s.mask, &mut state_tokens);
             }
+        }
+        let mask_bits = reqs[0].state.map(|s| s.mask).unwrap_or(zima_core::slots::Mask::EMPTY);
+        let state = match reqs[0].state {
+            Some(_) => Some(Tensor::from_vec(state_tokens, &[b, 1, 2 * A])?),
             None => None,
         };
         let srope = Rope3d::new(&cache::pick(&pos, &st.rows), dh, theta)?;
         let smask = cache::sub_mask(&dense, t, &st.rows, &st.rows)?;
-        let ts = vec![0.0; st.rows.len()];
+        let ts = vec![0.0; b * st.rows.len()];
         let mut g = Graph::no_grad(cpu);
         let inp = SlowInputs {
             layout: &st.layout,
-            video: tokens::batch1(ctx_tokens, tcv, geo.token_dim(), "context")?,
+            video: Tensor::from_vec(ctx_tokens, &[b, tcv, geo.token_dim()])?,
             state,
             action: None,
             timesteps: &ts,
             text: text.clone(),
         };
-        let export = Export {
-            layers: cfg.slow.layers,
-            runs: vec![(0, st.rows.len())],
-        };
+        let export = Export { layers: cfg.slow.layers, runs: vec![(0, st.rows.len())] };
         let (pass, _) = dit.pass(&mut g, &inp, &srope, &smask, &[], &export)?;
         let video_runs = tokens::runs(&st.layout, Stream::is_video);
         let mut layers = Vec::with_capacity(cfg.slow.layers);
@@ -454,10 +446,7 @@ impl<'a> Rollout<'a> {
             let (k, v) = (g.value(*k)?.clone(), g.value(*v)?.clone());
             if l < cfg.guidance_layers {
                 let pick_rows = |x: &Tensor| -> Result<Tensor> {
-                    let parts = video_runs
-                        .iter()
-                        .map(|&(s0, n)| x.narrow(1, s0, n))
-                        .collect::<Result<Vec<_>>>()?;
+                    let parts = video_runs.iter().map(|&(s0, n)| x.narrow(1, s0, n)).collect::<Result<Vec<_>>>()?;
                     Tensor::concat(&parts.iter().collect::<Vec<_>>(), 1)
                 };
                 static_video.push((pick_rows(&k)?, pick_rows(&v)?));
@@ -475,6 +464,7 @@ impl<'a> Rollout<'a> {
             layout,
             geo,
             text,
+            b,
             tz: dy.layout.stream_len(Stream::Target),
             na: dy.layout.stream_len(Stream::Action),
             dynamic: dy,
@@ -487,26 +477,37 @@ impl<'a> Rollout<'a> {
         })
     }
 
-    fn initial_noise(&self, seed: u64) -> Vec<f32> {
-        let mut rng = Rng::new(seed);
-        let n = self.tz * self.geo.token_dim() + self.na * A;
-        (0..n).map(|_| rng.normal() as f32).collect()
+    /// Values of one request's part of the sampled state.
+    fn per_request(&self) -> usize {
+        self.tz * self.geo.token_dim() + self.na * A
+    }
+
+    /// Each request's initial noise, from its own seed.
+    fn initial_noise(&self, reqs: &[SlowRequest<'_>]) -> Vec<f32> {
+        let n = self.per_request();
+        let mut x = Vec::with_capacity(reqs.len() * n);
+        for req in reqs {
+            let mut rng = Rng::new(req.seed);
+            x.extend((0..n).map(|_| rng.normal() as f32));
+        }
+        x
     }
 
     fn step(&mut self, xs: &[f32], sigma: f32) -> Result<Vec<f32>> {
         let cfg = &self.dit.cfg;
+        let (b, n) = (self.b, self.per_request());
         let zdim = self.tz * self.geo.token_dim();
-        let video = tokens::batch1(xs[..zdim].to_vec(), self.tz, self.geo.token_dim(), "video")?;
-        let action = if self.na > 0 {
-            let mut a = Vec::with_capacity(self.na * 2 * A);
+        let mut video = Vec::with_capacity(b * zdim);
+        let mut a = Vec::with_capacity(b * self.na * 2 * A);
+        for x in xs.chunks_exact(n) {
+            video.extend_from_slice(&x[..zdim]);
             for k in 0..self.na {
-                tokens::vector_token(&xs[zdim + k * A..zdim + (k + 1) * A], self.mask_bits, &mut a);
+                tokens::vector_token(&x[zdim + k * A..zdim + (k + 1) * A], self.mask_bits, &mut a);
             }
-            Some(tokens::batch1(a, self.na, 2 * A, "action")?)
-        } else {
-            None
-        };
-        let ts = vec![1000.0 * sigma; self.dynamic.rows.len()];
+        }
+        let video = Tensor::from_vec(video, &[b, self.tz, self.geo.token_dim()])?;
+        let action = if self.na > 0 { Some(Tensor::from_vec(a, &[b, self.na, 2 * A])?) } else { None };
+        let ts = vec![1000.0 * sigma; b * self.dynamic.rows.len()];
         let mut g = Graph::no_grad(self.cpu);
         let extra = self
             .cache
@@ -522,31 +523,29 @@ impl<'a> Rollout<'a> {
             timesteps: &ts,
             text: self.text.clone(),
         };
-        let export = Export {
-            layers: cfg.guidance_layers,
-            runs: tokens::runs(&self.dynamic.layout, Stream::is_video),
-        };
+        let export = Export { layers: cfg.guidance_layers, runs: tokens::runs(&self.dynamic.layout, Stream::is_video) };
         let (pass, _) = self.dit.pass(&mut g, &inp, &self.rope, &self.mask, &extra, &export)?;
         let mut layers = Vec::with_capacity(cfg.guidance_layers);
         for ((k, v), (sk, sv)) in pass.kv.iter().zip(&self.static_video) {
-            let cat = |a: &Tensor, b: &Tensor| -> Result<Array> {
-                let t = Tensor::concat(&[a, b], 1)?;
-                let s = t.shape().to_vec();
-                Array::new(vec![s[1], s[2]], t.to_vec())
-                    .map_err(|e| invalid("SlowWorldModel", e.to_string()))
-            };
-            layers.push(LayerKv {
-                k: cat(sk, g.value(*k)?)?,
-                v: cat(sv, g.value(*v)?)?,
-            });
+            layers.push((Tensor::concat(&[sk, g.value(*k)?], 1)?, Tensor::concat(&[sv, g.value(*v)?], 1)?));
         }
         self.steps_kv.push(layers);
-        let mut vel = match pass.video {
+        let vid = match pass.video {
             Some(v) => g.value(v)?.to_vec(),
             None => return Err(invalid("SlowWorldModel", "the rollout has no target tokens")),
         };
-        if let Some(a) = pass.action {
-            vel.extend(g.value(a)?.to_vec());
+        let act = match pass.action {
+            Some(a) => g.value(a)?.to_vec(),
+            None => Vec::new(),
+        };
+        let per_act = self.na * A;
+        if vid.len() != b * zdim || act.len() != b * per_act {
+            return Err(invalid("SlowWorldModel", "the pass returned velocities of another size"));
+        }
+        let mut vel = Vec::with_capacity(b * n);
+        for s in 0..b {
+            vel.extend_from_slice(&vid[s * zdim..(s + 1) * zdim]);
+            vel.extend_from_slice(&act[s * per_act..(s + 1) * per_act]);
         }
         Ok(vel)
     }
@@ -555,72 +554,89 @@ impl<'a> Rollout<'a> {
         self,
         name: &str,
         x: &[f32],
-        req: &SlowRequest<'_>,
-    ) -> std::result::Result<SlowOutput, ModelError> {
+        reqs: &[SlowRequest<'_>],
+    ) -> std::result::Result<Vec<SlowOutput>, ModelError> {
         let cfg = &self.dit.cfg;
-        let invalid_err = |m: String| ModelError::Invalid {
-            model: name.into(),
-            message: m,
-        };
+        let invalid_err = |m: String| ModelError::Invalid { model: name.into(), message: m };
         let zdim = self.tz * self.geo.token_dim();
         let fpb = cfg.video.latent_frames_per_chunk();
-        let video = self
-            .geo
-            .unpatchify(&x[..zdim], fpb)
-            .map_err(|e| backend_err(name, e))?;
-        let video = Array::new(vec![self.geo.channels, fpb, self.geo.height, self.geo.width], video)
-            .map_err(|e| invalid_err(e.to_string()))?;
-        if !video.all_finite() {
-            return Err(ModelError::NonFinite {
-                model: name.into(),
-                tensor: "video".into(),
-            });
-        }
-        let actions = if self.na > 0 {
-            let mut chunk = ActionChunk::from_flat(x[zdim..].to_vec(), self.mask_bits)
-                .map_err(|e| invalid_err(e.to_string()))?;
-            chunk.zero_masked();
-            if chunk.check_finite().is_err() {
-                return Err(ModelError::NonFinite {
-                    model: name.into(),
-                    tensor: "actions".into(),
-                });
-            }
-            Some(chunk)
-        } else {
-            None
-        };
         let layout = self.layout;
         let pos = tokens::positions(layout, 0.0).map_err(|e| backend_err(name, e))?;
         // exported order: static video tokens, then dynamic video tokens
-        let (st, dy) = layout
-            .split_static()
-            .map_err(|e| invalid_err(e.to_string()))?;
+        let (st, dy) = layout.split_static().map_err(|e| invalid_err(e.to_string()))?;
         let mut rows = Vec::new();
         for part in [&st, &dy] {
             for (s0, n) in tokens::runs(&part.layout, Stream::is_video) {
                 rows.extend(part.rows[s0..s0 + n].iter().copied());
             }
         }
-        let valid = layout.query_valid();
+        let valid = cache::pick(&layout.query_valid(), &rows);
         // time relative to the last observed frame, which is where the Fast branch puts its
         // (newest) observation: the same physical frame then has the same RoPE time in both
-        let last_observed = (req.context.shape()[1] - 1) as f32;
-        let positions = cache::pick(&pos, &rows)
-            .into_iter()
-            .map(|[t, r, c]| [t - last_observed, r, c])
-            .collect();
-        Ok(SlowOutput {
-            video,
-            actions,
-            guidance: Arc::new(Guidance {
-                model: name.into(),
-                steps: self.steps_kv,
-                positions,
-                valid: cache::pick(&valid, &rows),
-                observed_at: req.observed_at,
-                sequence: 0,
-            }),
-        })
+        let last_observed = (reqs[0].context.shape()[1] - 1) as f32;
+        let positions: Vec<[f32; 3]> =
+            cache::pick(&pos, &rows).into_iter().map(|[t, r, c]| [t - last_observed, r, c]).collect();
+        // per step and layer, the batch's K/V as host rows, split per request below
+        let host = |t: &Tensor| -> std::result::Result<(Vec<usize>, Vec<f32>), ModelError> {
+            let s = t.shape().to_vec();
+            if s.len() != 3 || s[0] != self.b {
+                return Err(invalid_err(format!("guidance K/V {s:?}, expected [{}, Tv, D]", self.b)));
+            }
+            Ok((s, t.to_vec()))
+        };
+        let mut steps_host = Vec::with_capacity(self.steps_kv.len());
+        for layers in &self.steps_kv {
+            let mut out = Vec::with_capacity(layers.len());
+            for (k, v) in layers {
+                out.push((host(k)?, host(v)?));
+            }
+            steps_host.push(out);
+        }
+        let n = self.per_request();
+        let mut outs = Vec::with_capacity(reqs.len());
+        for (i, (req, xi)) in reqs.iter().zip(x.chunks_exact(n)).enumerate() {
+            let video = self.geo.unpatchify(&xi[..zdim], fpb).map_err(|e| backend_err(name, e))?;
+            let video = Array::new(vec![self.geo.channels, fpb, self.geo.height, self.geo.width], video)
+                .map_err(|e| invalid_err(e.to_string()))?;
+            if !video.all_finite() {
+                return Err(ModelError::NonFinite { model: name.into(), tensor: "video".into() });
+            }
+            let actions = if self.na > 0 {
+                let mut chunk = ActionChunk::from_flat(xi[zdim..].to_vec(), self.mask_bits)
+                    .map_err(|e| invalid_err(e.to_string()))?;
+                chunk.zero_masked();
+                if chunk.check_finite().is_err() {
+                    return Err(ModelError::NonFinite { model: name.into(), tensor: "actions".into() });
+                }
+                Some(chunk)
+            } else {
+                None
+            };
+            let one = |(s, d): &(Vec<usize>, Vec<f32>)| {
+                let m = s[1] * s[2];
+                Array::new(vec![s[1], s[2]], d[i * m..(i + 1) * m].to_vec()).map_err(|e| invalid_err(e.to_string()))
+            };
+            let mut steps = Vec::with_capacity(steps_host.len());
+            for layers in &steps_host {
+                let mut kvs = Vec::with_capacity(layers.len());
+                for (k, v) in layers {
+                    kvs.push(LayerKv { k: one(k)?, v: one(v)? });
+                }
+                steps.push(kvs);
+            }
+            outs.push(SlowOutput {
+                video,
+                actions,
+                guidance: Arc::new(Guidance {
+                    model: name.into(),
+                    steps,
+                    positions: positions.clone(),
+                    valid: valid.clone(),
+                    observed_at: req.observed_at,
+                    sequence: 0,
+                }),
+            });
+        }
+        Ok(outs)
     }
 }

@@ -20,8 +20,8 @@
 
 use zima_core::slots::Mask;
 
-use crate::engine::{Result, Tensor};
 use crate::engine::error::{invalid, shape_err};
+use crate::engine::{Result, Tensor};
 use crate::sequence::{SegmentKind, SequenceLayout, Stream};
 
 /// Unified slot width `A`.
@@ -150,22 +150,15 @@ pub fn positions(layout: &SequenceLayout, action_span: f32) -> Result<Vec<[f32; 
     }
     let mut out = Vec::with_capacity(layout.len());
     for t in 0..layout.len() {
-        let info = layout
-            .token(t)
-            .map_err(|e| invalid("positions", e.to_string()))?;
+        let info = layout.token(t).map_err(|e| invalid("positions", e.to_string()))?;
         if let (Some(f), Some(r), Some(c)) = (info.frame, info.row, info.col) {
             out.push([f as f32, r as f32, c as f32]);
             continue;
         }
-        let (f0, span) = anchor
-            .get(&info.block)
-            .copied()
-            .unwrap_or((last_context, action_span));
+        let (f0, span) = anchor.get(&info.block).copied().unwrap_or((last_context, action_span));
         let p = match info.stream {
             Stream::Action => {
-                let seg = layout.segments().iter().find(|s| {
-                    s.stream == Stream::Action && s.block == info.block
-                });
+                let seg = layout.segments().iter().find(|s| s.stream == Stream::Action && s.block == info.block);
                 let n = match seg.map(|s| s.kind) {
                     Some(SegmentKind::Vector { len, .. }) => len.max(1) as f32,
                     _ => 1.0,

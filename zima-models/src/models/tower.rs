@@ -9,8 +9,7 @@
 
 use crate::config::DitConfig;
 use crate::engine::blocks::{
-    BlockInputs, Cross, DitBlock, DitBlockConfig, ForwardOps, Mlp, ModulatedHead, QueryRows,
-    TimeEmbedding,
+    BlockInputs, Cross, DitBlock, DitBlockConfig, ForwardOps, Mlp, ModulatedHead, QueryRows, TimeEmbedding,
 };
 use crate::engine::error::shape_err;
 use crate::engine::{AttnMask, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
@@ -108,11 +107,7 @@ impl DitTower {
         let token_dim = latent_channels * patch.iter().product::<usize>();
         let patch_w = store.add(
             "patch_embedding.weight",
-            Tensor::randn(
-                &[d, latent_channels, patch[0], patch[1], patch[2]],
-                1.0 / (token_dim as f32).sqrt(),
-                rng,
-            ),
+            Tensor::randn(&[d, latent_channels, patch[0], patch[1], patch[2]], 1.0 / (token_dim as f32).sqrt(), rng),
         )?;
         let patch_b = store.add("patch_embedding.bias", Tensor::randn(&[d], 0.02, rng))?;
         let text = Mlp::init(store, "text_embedding", cfg.text_dim, d, rng)?;
@@ -131,18 +126,7 @@ impl DitTower {
         let state = Mlp::init(store, "state_embedding", 2 * A, d, rng)?;
         let action = Mlp::init(store, "action_embedding", 2 * A, d, rng)?;
         let action_head = ModulatedHead::init(store, "action_head", d, A, cfg.eps, rng)?;
-        Ok(Self {
-            cfg: cfg.clone(),
-            token_dim,
-            patch_w,
-            patch_b,
-            text,
-            time,
-            blocks,
-            state,
-            action,
-            action_head,
-        })
+        Ok(Self { cfg: cfg.clone(), token_dim, patch_w, patch_b, text, time, blocks, state, action, action_head })
     }
 
     /// The tower pass. `extra[l]` are extra keys/values for block `l` (already in its head
@@ -160,29 +144,14 @@ impl DitTower {
         let t_all = layout.len();
         let b = inp.text.shape().first().copied().unwrap_or(0);
         if inp.text.shape().len() != 3 || inp.text.shape()[2] != self.cfg.text_dim {
-            return Err(shape_err(
-                "DitTower",
-                "text",
-                format!("[B, L, {}]", self.cfg.text_dim),
-                inp.text.shape(),
-            ));
+            return Err(shape_err("DitTower", "text", format!("[B, L, {}]", self.cfg.text_dim), inp.text.shape()));
         }
         if inp.timesteps.len() != b * t_all {
-            return Err(shape_err(
-                "DitTower",
-                "timesteps",
-                format!("[{b}·{t_all}]"),
-                &[inp.timesteps.len()],
-            ));
+            return Err(shape_err("DitTower", "timesteps", format!("[{b}·{t_all}]"), &[inp.timesteps.len()]));
         }
         // embed each stream
         let video_len = layout.stream_len(Stream::Context) + layout.stream_len(Stream::Target);
-        let embed = |g: &mut O,
-                     t: &Option<Tensor>,
-                     n: usize,
-                     width: usize,
-                     name: &str|
-         -> Result<Option<Var>> {
+        let embed = |g: &mut O, t: &Option<Tensor>, n: usize, width: usize, name: &str| -> Result<Option<Var>> {
             if n == 0 {
                 return Ok(None);
             }
@@ -236,15 +205,13 @@ impl DitTower {
             parts.push(g.narrow(src, 1, cursor[c], len)?);
             cursor[c] += len;
         }
-        let mut x = if parts.len() == 1 {
-            parts[0]
-        } else {
-            g.concat(&parts, 1)?
-        };
+        let mut x = if parts.len() == 1 { parts[0] } else { g.concat(&parts, 1)? };
         let cross: Vec<Cross> = match inp.text_kv {
             Some(kv) if kv.len() == self.blocks.len() => kv
                 .iter()
-                .map(|(k, v)| Ok(Cross::Cached { k: g.cached("text_k", k.clone())?, v: g.cached("text_v", v.clone())? }))
+                .map(|(k, v)| {
+                    Ok(Cross::Cached { k: g.cached("text_k", k.clone())?, v: g.cached("text_v", v.clone())? })
+                })
                 .collect::<Result<_>>()?,
             Some(kv) => {
                 return Err(shape_err("DitTower", "text_kv", format!("{} blocks", self.blocks.len()), &[kv.len()]));
@@ -256,11 +223,7 @@ impl DitTower {
             }
         };
         let (e, e6) = self.time.forward(g, store, inp.timesteps, b, t_all)?;
-        let bi = BlockInputs {
-            rope: inp.rope,
-            self_mask: inp.self_mask,
-            cross_mask: &AttnMask::None,
-        };
+        let bi = BlockInputs { rope: inp.rope, self_mask: inp.self_mask, cross_mask: &AttnMask::None };
         let mut kv = Vec::with_capacity(export.layers);
         let last = self.blocks.len().saturating_sub(1);
         for (l, blk) in self.blocks.iter().enumerate() {
@@ -280,7 +243,12 @@ impl DitTower {
 
     /// Every block's cross-attention keys/values of `text` `[B, L, Ct]` (the text embedding,
     /// then each block's projections): pass them as [`TowerInputs::text_kv`] to reuse them.
-    pub fn text_kv<O: ForwardOps + ?Sized>(&self, g: &mut O, store: &ParamStore, text: &Tensor) -> Result<Vec<(Var, Var)>> {
+    pub fn text_kv<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        text: &Tensor,
+    ) -> Result<Vec<(Var, Var)>> {
         if text.shape().len() != 3 || text.shape()[2] != self.cfg.text_dim {
             return Err(shape_err("DitTower", "text", format!("[B, L, {}]", self.cfg.text_dim), text.shape()));
         }

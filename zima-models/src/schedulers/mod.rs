@@ -1,4 +1,4 @@
-//! Flow-matching samplers (SPEC §7): the shifted σ schedule, Euler, and UniPC (flow prediction).
+//! Flow-matching samplers (docs/design.md §7): the shifted σ schedule, Euler, and UniPC (flow prediction).
 //!
 //! Convention (rectified flow, as in [`zima_core::scheduler`]): `x_σ = (1 − σ) x₀ + σ ε`, the
 //! model predicts `v = ε − x₀`, and sampling runs σ from ≈ 1 down to 0. Both schedulers reproduce
@@ -11,7 +11,7 @@
 //! | `unipc` | [`UniPcScheduler`] | `UniPCMultistepScheduler(use_flow_sigmas=True, prediction_type="flow_prediction", flow_shift=s)`, order 2, bh2, `predict_x0`, `lower_order_final` |
 //!
 //! The σ grids ([`sigmas`]) are `shift(σ) = s·σ / (1 + (s − 1)·σ)` applied to an even grid; the
-//! update rules are in [`euler`] and [`unipc`]. SPEC §7 uses 8 evaluations by default and 2 after
+//! update rules are in [`euler`] and [`unipc`]. docs/design.md §7 uses 8 evaluations by default and 2 after
 //! distillation; both work for any step count ≥ 1.
 //!
 //! # Config (`[scheduler]`, through [`SchedulersPlugin`])
@@ -52,7 +52,7 @@ use zima_core::config::{ComponentParams, ConfigError};
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 use zima_core::scheduler::Scheduler;
 
-/// Default number of evaluations (SPEC §7: 8 before distillation, 2 after).
+/// Default number of evaluations (docs/design.md §7: 8 before distillation, 2 after).
 pub const DEFAULT_STEPS: usize = 8;
 
 /// A flow shift that is not a finite positive number.
@@ -294,7 +294,11 @@ mod tests {
         let mut calls = 0;
         let err = sample(&s, 8, &mut x, |xt, _| {
             calls += 1;
-            if calls == 3 { Err("boom".into()) } else { Ok(vec![0.0; xt.len()]) }
+            if calls == 3 {
+                Err("boom".into())
+            } else {
+                Ok(vec![0.0; xt.len()])
+            }
         });
         assert_eq!(err, Err(SchedulerError::Model { step: 2, message: "boom".into() }));
     }

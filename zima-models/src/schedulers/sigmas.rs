@@ -123,10 +123,8 @@ pub fn flow_match_euler_sigmas(steps: usize, shift: f64) -> Vec<f32> {
     let train_min = 1.0f32 / NUM_TRAIN_TIMESTEPS as f32;
     let sigma_min = shift_sigma_f32(train_min, shift) as f64;
     let sigma_max = shift_sigma_f32(1.0, shift) as f64;
-    let mut out: Vec<f32> = linspace(sigma_max * t, sigma_min * t, steps)
-        .into_iter()
-        .map(|ts| shift_sigma(ts / t, shift) as f32)
-        .collect();
+    let mut out: Vec<f32> =
+        linspace(sigma_max * t, sigma_min * t, steps).into_iter().map(|ts| shift_sigma(ts / t, shift) as f32).collect();
     out.push(0.0);
     out
 }

@@ -254,17 +254,12 @@ impl SamplerRun for UniPcRun {
         match self.len {
             Some(len) if len != sample.len() => {
                 // The history belongs to a sample of another length.
-                return Err(SchedulerError::Length {
-                    scheduler: UNIPC.into(),
-                    velocity: len,
-                    sample: sample.len(),
-                });
+                return Err(SchedulerError::Length { scheduler: UNIPC.into(), velocity: len, sample: sample.len() });
             }
             _ => self.len = Some(sample.len()),
         }
         let sigma = self.sigmas[k] as f64;
-        let m_k: Vec<f64> =
-            sample.iter().zip(velocity).map(|(&x, &v)| x as f64 - sigma * v as f64).collect();
+        let m_k: Vec<f64> = sample.iter().zip(velocity).map(|(&x, &v)| x as f64 - sigma * v as f64).collect();
         let x: Vec<f64> = match (self.last_sample.as_deref(), self.m_prev.as_deref()) {
             (Some(x_last), Some(m_prev)) if k >= 1 => self.correct(k, &m_k, x_last, m_prev),
             _ => sample.iter().map(|&x| x as f64).collect(),

@@ -44,43 +44,23 @@ use crate::engine::{EngineError, Tensor};
 /// [`ModelError::Backend`].
 pub(crate) fn model_err(model: &str, e: EngineError) -> ModelError {
     match e {
-        EngineError::Shape {
-            op,
-            tensor,
-            expected,
-            got,
-        } => ModelError::Shape {
-            model: model.to_string(),
-            input: format!("{op}: {tensor}"),
-            got,
-            expected,
-        },
-        EngineError::NonFinite { tensor, context } => ModelError::NonFinite {
-            model: model.to_string(),
-            tensor: format!("{tensor} ({context})"),
-        },
+        EngineError::Shape { op, tensor, expected, got } => {
+            ModelError::Shape { model: model.to_string(), input: format!("{op}: {tensor}"), got, expected }
+        }
+        EngineError::NonFinite { tensor, context } => {
+            ModelError::NonFinite { model: model.to_string(), tensor: format!("{tensor} ({context})") }
+        }
         e @ (EngineError::MissingTensor { .. }
         | EngineError::UnexpectedTensor { .. }
         | EngineError::TensorShape { .. }
         | EngineError::UnsupportedDType { .. }
-        | EngineError::Metadata { .. }) => ModelError::Invalid {
-            model: model.to_string(),
-            message: e.to_string(),
-        },
-        e => ModelError::Backend {
-            model: model.to_string(),
-            message: e.to_string(),
-        },
+        | EngineError::Metadata { .. }) => ModelError::Invalid { model: model.to_string(), message: e.to_string() },
+        e => ModelError::Backend { model: model.to_string(), message: e.to_string() },
     }
 }
 
 /// A [`ModelError::Shape`] for input `input` of `model`.
-pub(crate) fn shape_error(
-    model: &str,
-    input: &str,
-    got: &[usize],
-    expected: impl Into<String>,
-) -> ModelError {
+pub(crate) fn shape_error(model: &str, input: &str, got: &[usize], expected: impl Into<String>) -> ModelError {
     ModelError::Shape {
         model: model.to_string(),
         input: input.to_string(),
@@ -96,10 +76,8 @@ pub(crate) fn array_to_tensor(model: &str, a: &Array) -> Result<Tensor, ModelErr
 
 /// Engine tensor → host array.
 pub(crate) fn tensor_to_array(model: &str, t: &Tensor) -> Result<Array, ModelError> {
-    Array::new(t.shape().to_vec(), t.to_vec()).map_err(|e| ModelError::Backend {
-        model: model.to_string(),
-        message: e.to_string(),
-    })
+    Array::new(t.shape().to_vec(), t.to_vec())
+        .map_err(|e| ModelError::Backend { model: model.to_string(), message: e.to_string() })
 }
 
 /// Errors with [`ModelError::NonFinite`] naming `tensor` if `a` holds NaN/Inf.
@@ -107,10 +85,7 @@ pub(crate) fn check_finite(model: &str, tensor: &str, a: &Array) -> Result<(), M
     if a.all_finite() {
         Ok(())
     } else {
-        Err(ModelError::NonFinite {
-            model: model.to_string(),
-            tensor: tensor.to_string(),
-        })
+        Err(ModelError::NonFinite { model: model.to_string(), tensor: tensor.to_string() })
     }
 }
 
@@ -122,9 +97,7 @@ pub(crate) fn check_video(
     shape: &[usize],
     (st, sh, sw): (usize, usize, usize),
 ) -> Result<(usize, usize, usize), ModelError> {
-    let want = || {
-        format!("[T, 3, H, W] with T = 1 + {st}·n, H a multiple of {sh}, W a multiple of {sw}")
-    };
+    let want = || format!("[T, 3, H, W] with T = 1 + {st}·n, H a multiple of {sh}, W a multiple of {sw}");
     if shape.len() != 4 || shape[1] != 3 {
         return Err(shape_error(model, "video", shape, want()));
     }
@@ -138,12 +111,7 @@ pub(crate) fn check_video(
         ));
     }
     if h == 0 || w == 0 || h % sh != 0 || w % sw != 0 {
-        return Err(shape_error(
-            model,
-            "video",
-            shape,
-            format!("{} (size {h}×{w} does not fit the strides)", want()),
-        ));
+        return Err(shape_error(model, "video", shape, format!("{} (size {h}×{w} does not fit the strides)", want())));
     }
     Ok((t, h, w))
 }
@@ -155,12 +123,7 @@ pub(crate) fn check_latents(
     channels: usize,
 ) -> Result<(usize, usize, usize), ModelError> {
     if shape.len() != 4 || shape[0] != channels || shape[1..].contains(&0) {
-        return Err(shape_error(
-            model,
-            "latents",
-            shape,
-            format!("[{channels}, T', h, w] with T', h, w > 0"),
-        ));
+        return Err(shape_error(model, "latents", shape, format!("[{channels}, T', h, w] with T', h, w > 0")));
     }
     Ok((shape[1], shape[2], shape[3]))
 }

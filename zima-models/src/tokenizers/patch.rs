@@ -46,10 +46,7 @@ impl PatchTokenizer {
                 message: format!("strides must be positive, got {stride:?}"),
             });
         }
-        Ok(Self {
-            stride,
-            name: format!("patch{}x{}x{}", stride[0], stride[1], stride[2]),
-        })
+        Ok(Self { stride, name: format!("patch{}x{}x{}", stride[0], stride[1], stride[2]) })
     }
 
     /// The latent shape `[C, T', h, w]` of a video of shape `[T, 3, H, W]` (errors as
@@ -108,10 +105,8 @@ impl Tokenizer for PatchTokenizer {
                 }
             }
         }
-        Array::new(vec![c, tl, hl, wl], out).map_err(|e| ModelError::Backend {
-            model: self.name.clone(),
-            message: e.to_string(),
-        })
+        Array::new(vec![c, tl, hl, wl], out)
+            .map_err(|e| ModelError::Backend { model: self.name.clone(), message: e.to_string() })
     }
 
     /// # Shapes
@@ -147,9 +142,7 @@ impl Tokenizer for PatchTokenizer {
                 }
             }
         }
-        Array::new(vec![t, 3, hh, ww], out).map_err(|e| ModelError::Backend {
-            model: self.name.clone(),
-            message: e.to_string(),
-        })
+        Array::new(vec![t, 3, hh, ww], out)
+            .map_err(|e| ModelError::Backend { model: self.name.clone(), message: e.to_string() })
     }
 }

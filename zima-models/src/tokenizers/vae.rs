@@ -40,7 +40,6 @@
 //!   `config` = the [`VaeConfig`] as JSON; loading is strict (missing, unused or mis-shaped keys
 //!   are errors naming the key) and checks the config.
 
-
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -54,9 +53,7 @@ use crate::engine::error::shape_err;
 use crate::engine::io::{load_safetensors, TensorFile};
 use crate::engine::{Cpu, Graph, ParamId, ParamStore, Rng, Tensor, Var};
 
-use super::{
-    array_to_tensor, check_finite, check_latents, check_video, model_err, tensor_to_array,
-};
+use super::{array_to_tensor, check_finite, check_latents, check_video, model_err, tensor_to_array};
 
 /// Metadata value of `format` in a VAE checkpoint.
 pub const VAE_FORMAT: &str = "zima.causal_vae.v1";
@@ -82,27 +79,13 @@ pub struct VaeConfig {
 impl VaeConfig {
     /// Test-sized: stride 4×8×8, 4 latent channels (as `Config::tiny`), hidden 32, K = 2.
     pub fn tiny() -> Self {
-        Self {
-            temporal_stride: 4,
-            spatial_stride: 8,
-            latent_channels: 4,
-            hidden: 32,
-            temporal_kernel: 2,
-            eps: 1e-6,
-        }
+        Self { temporal_stride: 4, spatial_stride: 8, latent_channels: 4, hidden: 32, temporal_kernel: 2, eps: 1e-6 }
     }
 
     /// Workstation-sized: stride 4×8×8, 16 latent channels (as `Config::small`), hidden 256,
     /// K = 3 (≈ 1.46M parameters).
     pub fn small() -> Self {
-        Self {
-            temporal_stride: 4,
-            spatial_stride: 8,
-            latent_channels: 16,
-            hidden: 256,
-            temporal_kernel: 3,
-            eps: 1e-6,
-        }
+        Self { temporal_stride: 4, spatial_stride: 8, latent_channels: 16, hidden: 256, temporal_kernel: 3, eps: 1e-6 }
     }
 
     /// The strides and latent channels of a model's [`VideoConfig`] with the given hidden
@@ -174,13 +157,7 @@ impl NormIds {
         Ok(Self { weight, bias })
     }
 
-    fn forward(
-        &self,
-        g: &mut Graph,
-        store: &ParamStore,
-        x: Var,
-        eps: f32,
-    ) -> crate::engine::Result<Var> {
+    fn forward(&self, g: &mut Graph, store: &ParamStore, x: Var, eps: f32) -> crate::engine::Result<Var> {
         let w = g.param(store, self.weight)?;
         let b = g.param(store, self.bias)?;
         g.layer_norm(x, Some(w), Some(b), eps)
@@ -196,13 +173,7 @@ struct CausalMix {
 }
 
 impl CausalMix {
-    fn init(
-        store: &mut ParamStore,
-        prefix: &str,
-        d: usize,
-        k: usize,
-        rng: &mut Rng,
-    ) -> crate::engine::Result<Self> {
+    fn init(store: &mut ParamStore, prefix: &str, d: usize, k: usize, rng: &mut Rng) -> crate::engine::Result<Self> {
         Ok(Self {
             norm: NormIds::init(store, &format!("{prefix}.norm_mix"), d)?,
             mix0: LinearIds::init(store, &format!("{prefix}.mix.0"), k * d, 2 * d, rng)?,
@@ -214,14 +185,7 @@ impl CausalMix {
     ///
     /// # Shapes
     /// `h: [B, T', N, D]` → `[B, T', N, D]`.
-    fn forward(
-        &self,
-        g: &mut Graph,
-        store: &ParamStore,
-        h: Var,
-        k: usize,
-        eps: f32,
-    ) -> crate::engine::Result<Var> {
+    fn forward(&self, g: &mut Graph, store: &ParamStore, h: Var, k: usize, eps: f32) -> crate::engine::Result<Var> {
         let s = g.value(h)?.shape().to_vec();
         let (b, tl, n, d) = (s[0], s[1], s[2], s[3]);
         let u = self.norm.forward(g, store, h, eps)?;
@@ -271,12 +235,7 @@ impl CausalVae {
         cfg.validate()?;
         let mut store = ParamStore::new();
         let mut rng = Rng::new(seed);
-        let (d, c, p, k) = (
-            cfg.hidden,
-            cfg.latent_channels,
-            cfg.patch_values(),
-            cfg.temporal_kernel,
-        );
+        let (d, c, p, k) = (cfg.hidden, cfg.latent_channels, cfg.patch_values(), cfg.temporal_kernel);
         let e = |e| model_err(NAME, e);
         let enc_patch = LinearIds::init(&mut store, "encoder.patch", p, d, &mut rng).map_err(e)?;
         let enc_mix = CausalMix::init(&mut store, "encoder", d, k, &mut rng).map_err(e)?;
@@ -374,9 +333,7 @@ impl CausalVae {
         // per-patch MLP + causal temporal mix
         let h = self.enc_patch.forward(g, &self.store, x)?;
         let h = g.gelu_tanh(h)?;
-        let h = self
-            .enc_mix
-            .forward(g, &self.store, h, self.cfg.temporal_kernel, self.cfg.eps)?;
+        let h = self.enc_mix.forward(g, &self.store, h, self.cfg.temporal_kernel, self.cfg.eps)?;
         let h = self.enc_norm_out.forward(g, &self.store, h, self.cfg.eps)?;
         let z = self.enc_out.forward(g, &self.store, h)?; // [B, T', N, C]
         let z = g.reshape(z, &[b, tl, hl, wl, c])?;
@@ -388,11 +345,7 @@ impl CausalVae {
     /// # Shapes
     /// `z: [B, C, T', h, w]` → `[B, 1 + (T' − 1)·st, 3, h·s, w·s]`.
     pub fn decode_graph(&self, g: &mut Graph, z: Var) -> crate::engine::Result<Var> {
-        let (st, s, c) = (
-            self.cfg.temporal_stride,
-            self.cfg.spatial_stride,
-            self.cfg.latent_channels,
-        );
+        let (st, s, c) = (self.cfg.temporal_stride, self.cfg.spatial_stride, self.cfg.latent_channels);
         let zs = g.value(z)?.shape().to_vec();
         if zs.len() != 5 || zs[1] != c || zs.contains(&0) {
             return Err(shape_err(
@@ -408,12 +361,10 @@ impl CausalVae {
         let x = g.reshape(x, &[b, tl, n, c])?;
         let h = self.dec_inp.forward(g, &self.store, x)?;
         let h = g.gelu_tanh(h)?;
-        let h = self
-            .dec_mix
-            .forward(g, &self.store, h, self.cfg.temporal_kernel, self.cfg.eps)?;
+        let h = self.dec_mix.forward(g, &self.store, h, self.cfg.temporal_kernel, self.cfg.eps)?;
         let h = self.dec_norm_out.forward(g, &self.store, h, self.cfg.eps)?;
         let y = self.dec_out.forward(g, &self.store, h)?; // [B, T', N, P]
-        // unpatchify
+                                                          // unpatchify
         let y = g.reshape(y, &[b, tl, hl, wl, st, 3, s, s])?;
         let first = g.narrow(y, 1, 0, 1)?;
         let first = g.mean(first, 4, true)?; // [B, 1, h, w, 1, 3, s, s]
@@ -455,9 +406,7 @@ impl CausalVae {
     pub fn from_file(file: &TensorFile) -> Result<Self, ModelError> {
         let cfg = read_config(file)?;
         let mut vae = Self::new(cfg, 0)?;
-        vae.store
-            .load_from(file, false)
-            .map_err(|e| model_err(NAME, e))?;
+        vae.store.load_from(file, false).map_err(|e| model_err(NAME, e))?;
         Ok(vae)
     }
 
@@ -475,9 +424,7 @@ impl CausalVae {
                 ),
             });
         }
-        self.store
-            .load_from(&file, false)
-            .map_err(|e| model_err(&self.name, e))
+        self.store.load_from(&file, false).map_err(|e| model_err(&self.name, e))
     }
 }
 
@@ -521,9 +468,7 @@ impl CausalVae {
         let (t, hh, ww) = check_video(&self.name, video.shape(), self.strides())?;
         check_finite(&self.name, "video", video)?;
         let e = |e| model_err(NAME, e);
-        let x = array_to_tensor(&self.name, video)?
-            .reshape(&[1, t, 3, hh, ww])
-            .map_err(e)?;
+        let x = array_to_tensor(&self.name, video)?.reshape(&[1, t, 3, hh, ww]).map_err(e)?;
         let mut g = Graph::no_grad(&self.cpu);
         let xv = g.constant("video", x).map_err(e)?;
         let z = self.encode_graph(&mut g, xv).map_err(e)?;
@@ -541,9 +486,7 @@ impl CausalVae {
         let (tl, hl, wl) = check_latents(&self.name, latents.shape(), c)?;
         check_finite(&self.name, "latents", latents)?;
         let e = |e| model_err(NAME, e);
-        let z = array_to_tensor(&self.name, latents)?
-            .reshape(&[1, c, tl, hl, wl])
-            .map_err(e)?;
+        let z = array_to_tensor(&self.name, latents)?.reshape(&[1, c, tl, hl, wl]).map_err(e)?;
         let mut g = Graph::no_grad(&self.cpu);
         let zv = g.constant("latents", z).map_err(e)?;
         let y = self.decode_graph(&mut g, zv).map_err(e)?;

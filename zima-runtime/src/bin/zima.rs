@@ -8,7 +8,11 @@ use std::process::ExitCode;
 use zima_runtime::{builtin_registry, cli};
 
 #[derive(Parser)]
-#[command(name = "zima", version, about = "World Action Models in Rust: train, evaluate and run Slow/Fast robot policies.")]
+#[command(
+    name = "zima",
+    version,
+    about = "World Action Models in Rust: train, evaluate and run Slow/Fast robot policies."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -88,7 +92,7 @@ enum Command {
         #[arg(long)]
         max_minutes: Option<f64>,
     },
-    /// DMD step distillation (SPEC §6), one stage per config: the `zima train` runner for a
+    /// DMD step distillation (docs/design.md §6), one stage per config: the `zima train` runner for a
     /// config whose `train.stage` is `distill_slow` or `distill_fast` (any other stage is an
     /// error). The order is sequential: first `distill_slow` distils the post-trained Slow
     /// (8 → 2 steps) into `<out>/slow.safetensors`; then `distill_fast`, with
@@ -335,7 +339,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Run { config, robot, task, seed, control_hz, slow_hz, prefix, seconds, wait, slow_only, record } => {
             let reg = builtin_registry()?;
-            let opts = cli::run::RunOptions { config, robot, task, seed, control_hz, slow_hz, prefix, seconds, wait_s: wait, record, slow_only };
+            let opts = cli::run::RunOptions {
+                config,
+                robot,
+                task,
+                seed,
+                control_hz,
+                slow_hz,
+                prefix,
+                seconds,
+                wait_s: wait,
+                record,
+                slow_only,
+            };
             let result = cli::run::run(&reg, &opts)?;
             zima_runtime::say!("{}", serde_json::to_string(&result)?);
         }
@@ -344,17 +360,57 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let report = cli::replay::replay(&reg, &config, &file, tolerance)?;
             zima_runtime::say!("{}", serde_json::to_string(&report)?);
             if !report.matched {
-                anyhow::bail!("{}: the replayed actions do not match the recording ({} mismatches, {} compared)", file.display(), report.mismatches.len(), report.compared);
+                anyhow::bail!(
+                    "{}: the replayed actions do not match the recording ({} mismatches, {} compared)",
+                    file.display(),
+                    report.mismatches.len(),
+                    report.compared
+                );
             }
         }
         Command::Eval { config, episodes, workers, seed, control_hz, only, max_steps } => {
             let reg = builtin_registry()?;
-            let summary = cli::eval::eval(&reg, &config, &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps })?;
+            let summary = cli::eval::eval(
+                &reg,
+                &config,
+                &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps },
+            )?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Demo { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise, keypoints, fast_state } => {
+        Command::Demo {
+            smoke,
+            out,
+            seed,
+            episodes,
+            eval_workers,
+            steps_scale,
+            tasks,
+            data_seeds,
+            preset,
+            tokenizer,
+            state_noise,
+            keypoints,
+            fast_state,
+        } => {
             let reg = builtin_registry()?;
-            let summary = cli::demo::run(&reg, &cli::demo::DemoOptions { smoke, out, seed, episodes, eval_workers, steps_scale, tasks, data_seeds, preset, tokenizer, state_noise, keypoints, fast_state })?;
+            let summary = cli::demo::run(
+                &reg,
+                &cli::demo::DemoOptions {
+                    smoke,
+                    out,
+                    seed,
+                    episodes,
+                    eval_workers,
+                    steps_scale,
+                    tasks,
+                    data_seeds,
+                    preset,
+                    tokenizer,
+                    state_noise,
+                    keypoints,
+                    fast_state,
+                },
+            )?;
             zima_runtime::say!("{}", serde_json::to_string(&summary)?);
             if smoke && summary["learning_check"]["passed"] != true {
                 anyhow::bail!("the smoke's learning check failed: the trained Slow + Fast policy did not solve more of its training scenes than the random one ({})", summary["learning_check"]);

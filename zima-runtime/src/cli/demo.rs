@@ -142,7 +142,6 @@ pub const KEYPOINTS: usize = 16;
 /// trajectories instead of looking where the object is.
 pub const FAST_STATE: bool = false;
 
-
 /// The view size of a preset (the clips' and the policies' canvas rows).
 fn view_size(preset: &str) -> anyhow::Result<[usize; 2]> {
     let v = zima_models::config::Config::preset(preset)?.video;
@@ -178,7 +177,8 @@ impl Stages {
 /// The stages behind each evaluated variant (the tokenizer is shared by all).
 const SLOW_ONLY_STAGES: [&str; 4] = ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post"];
 const SLOW_FAST_STAGES: [&str; 5] = ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post", "stage3_fast"];
-const DISTILLED_STAGES: [&str; 7] = ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post", "stage3_fast", "dmd_slow", "dmd_fast"];
+const DISTILLED_STAGES: [&str; 7] =
+    ["tokenizer", "stage1_video", "stage2_video_action", "stage3_post", "stage3_fast", "dmd_slow", "dmd_fast"];
 const BASELINE_STAGES: [&str; 2] = ["tokenizer", "baseline_fast"];
 
 /// Stages of the full demo that are not part of this build yet.
@@ -198,7 +198,11 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         (None, true) => smoke,
         (None, false) => all_tasks.clone(),
     };
-    anyhow::ensure!(!tasks.is_empty(), "--tasks {:?} names no seen task kind", opts.tasks.as_deref().unwrap_or_default());
+    anyhow::ensure!(
+        !tasks.is_empty(),
+        "--tasks {:?} names no seen task kind",
+        opts.tasks.as_deref().unwrap_or_default()
+    );
     let n_seeds = opts.data_seeds.unwrap_or(if opts.smoke { 2 } else { 8 });
     let seeds = opts.seed..opts.seed + n_seeds;
     // the robot section every stage and policy config of the run repeats
@@ -283,7 +287,11 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         }
     }
     let frac = in_range as f64 / total.max(1) as f64;
-    crate::say!("  stats: {} chunks of {h} steps read back from MCAP; normaliser → {}", samples.len(), norm_path.display());
+    crate::say!(
+        "  stats: {} chunks of {h} steps read back from MCAP; normaliser → {}",
+        samples.len(),
+        norm_path.display()
+    );
     crate::say!("  normalised action values inside [-1, 1]: {:.2}% (1st/99th percentile bounds)", 100.0 * frac);
     crate::say!("  native → 100-D → relative → normalised → native round trip: max |error| = {max_err:.3e}");
     let stats = json!({
@@ -301,7 +309,12 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let video_tasks = video_only_tasks(opts);
     let mut video_set: Vec<_> = tasks.clone();
     video_set.extend(video_tasks.iter().cloned());
-    let video = crate::datagen::generate_video_only(&video_set, opts.seed + 100..opts.seed + 100 + n_seeds, &run_dir.join("data_video"), zima_sim_tabletop::SimConfig::default())?;
+    let video = crate::datagen::generate_video_only(
+        &video_set,
+        opts.seed + 100..opts.seed + 100 + n_seeds,
+        &run_dir.join("data_video"),
+        zima_sim_tabletop::SimConfig::default(),
+    )?;
     crate::say!(
         "  video-only set: {} episodes without states or actions ({} of them of the {} video-only tasks) → {}",
         video.episodes,
@@ -310,7 +323,8 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         run_dir.join("data_video").display()
     );
     let data_minutes = t0.elapsed().as_secs_f64() / 60.0;
-    let ctx = RunCtx { registry, opts, embodiment: &emb_section, emb: emb.as_ref(), run_dir: &run_dir, norm: &norm_path };
+    let ctx =
+        RunCtx { registry, opts, embodiment: &emb_section, emb: emb.as_ref(), run_dir: &run_dir, norm: &norm_path };
     let mut curve = Vec::new();
     let stages = train_stages(&ctx, &data.files, &video.files, &mut |st: &Stages| {
         curve.push(curve_point(&ctx, &tasks, st)?);
@@ -374,11 +388,20 @@ fn quoted(files: &[PathBuf]) -> String {
 }
 
 /// Runs the training stages in order; each writes its model into its own run folder.
-fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>) -> anyhow::Result<Stages> {
+fn train_stages(
+    c: &RunCtx<'_>,
+    robot: &[PathBuf],
+    video: &[PathBuf],
+    curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>,
+) -> anyhow::Result<Stages> {
     let (registry, opts, embodiment, run_dir, norm) = (c.registry, c.opts, c.embodiment, c.run_dir, c.norm);
     let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
     // the smoke trains the action stages (III, Fast) longest: they decide its learning check
-    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke { (40, 10, 10, scale(800), scale(1200), 2, 2) } else { (scale(800), scale(600), scale(600), scale(1600), scale(3600), scale(240), 4) };
+    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke {
+        (40, 10, 10, scale(800), scale(1200), 2, 2)
+    } else {
+        (scale(800), scale(600), scale(600), scale(1600), scale(3600), scale(240), 4)
+    };
     let preset = opts.preset();
     let slow = |ck: Option<&Path>| match ck {
         Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
@@ -416,8 +439,11 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
     let robot_data = format!("{{ files = [{}] }}", quoted(robot));
     let video_data = format!("{{ files = [{}], video_only = true }}", quoted(video));
     let both = format!("{robot_data}, {video_data}");
-    let slow_stages: [(&str, &str, u64, &str); 3] =
-        [("stage1_video", "video", s1, &video_data), ("stage2_video_action", "video_action", s2, &both), ("stage3_post", "post", s3, &robot_data)];
+    let slow_stages: [(&str, &str, u64, &str); 3] = [
+        ("stage1_video", "video", s1, &video_data),
+        ("stage2_video_action", "video_action", s2, &both),
+        ("stage3_post", "post", s3, &robot_data),
+    ];
     for (file, stage, steps, data) in slow_stages {
         let text = format!(
             "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{models}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{data}]\n{clip}\n",
@@ -467,7 +493,7 @@ fn train_stages(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf], curve: &mu
             curve(&stages)?;
         }
     }
-    // SPEC §6, sequential: the Slow distilled 8 → 2 first …
+    // docs/design.md §6, sequential: the Slow distilled 8 → 2 first …
     let text = format!(
         "[pipeline]\nname = \"demo-dmd-slow\"\n\n{models}\n{}\n[train]\nstage = \"distill_slow\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_slow\"\nstats = \"{}\"\nseed = {}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
         slow(Some(&slow_ck)),
@@ -497,7 +523,8 @@ fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -
     let path = run_dir.join(format!("{name}.toml"));
     std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     let t0 = std::time::Instant::now();
-    let r = crate::cli::train::train(registry, &path, true).with_context(|| format!("stage {name} ({})", path.display()))?;
+    let r = crate::cli::train::train(registry, &path, true)
+        .with_context(|| format!("stage {name} ({})", path.display()))?;
     crate::say!(
         "  {name}: {} steps (resumed from {}{}), loss {:.4} → {:.4}, {:.1} samples/s, {:.1} s ({:.1} s of training in all) → {}",
         r.steps,
@@ -548,10 +575,18 @@ impl<'a> PolicyMaker<'a> {
 
     /// The policy `name`: the Slow at `slow` (`None`: no world model, the head acts without
     /// guidance) and the Fast head at `fast`, sampled in `steps` steps.
-    fn make(&self, name: &str, slow: Option<&Path>, fast: &Path, steps: usize) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
+    fn make(
+        &self,
+        name: &str,
+        slow: Option<&Path>,
+        fast: &Path,
+        steps: usize,
+    ) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
         let [vh, vw] = self.view;
         let world_model = match slow {
-            Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n", p.display()),
+            Some(p) => {
+                format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n", p.display())
+            }
             None => "# no [world_model]: the head acts without guidance\n".to_string(),
         };
         let text = format!(
@@ -568,7 +603,12 @@ impl<'a> PolicyMaker<'a> {
 
     /// The post-trained Slow with the Fast head (8 steps).
     fn slow_fast(&self) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
-        self.make("slow_fast", Some(&self.run_dir.join("stage3_post/slow.safetensors")), &self.run_dir.join("stage3_fast/fast.safetensors"), 8)
+        self.make(
+            "slow_fast",
+            Some(&self.run_dir.join("stage3_post/slow.safetensors")),
+            &self.run_dir.join("stage3_fast/fast.safetensors"),
+            8,
+        )
     }
 
     /// The no-world-model baseline (8 steps).
@@ -593,7 +633,13 @@ pub const CURVE_EPISODES: usize = 3;
 /// The settings of the demo's closed-loop episodes.
 fn episode_settings(opts: &DemoOptions) -> crate::closed_loop::EpisodeSettings {
     crate::closed_loop::EpisodeSettings {
-        executor: crate::executor::ExecutorConfig { control_hz: 60.0, slow_hz: 4.0, prefix_steps: 2, replan_ticks: REPLAN_TICKS, seed: opts.seed },
+        executor: crate::executor::ExecutorConfig {
+            control_hz: 60.0,
+            slow_hz: 4.0,
+            prefix_steps: 2,
+            replan_ticks: REPLAN_TICKS,
+            seed: opts.seed,
+        },
         max_steps: opts.smoke.then_some(60),
         wall_limit_s: 120.0,
         workers: opts.eval_workers.max(1),
@@ -603,13 +649,26 @@ fn episode_settings(opts: &DemoOptions) -> crate::closed_loop::EpisodeSettings {
 
 /// One intermediate point of the learning curve: Slow + Fast and the baseline as trained so
 /// far, [`CURVE_EPISODES`] new scenes per seen task each.
-fn curve_point(c: &RunCtx<'_>, tasks: &[zima_sim_tabletop::tasks::TaskSpec], stages: &Stages) -> anyhow::Result<serde_json::Value> {
+fn curve_point(
+    c: &RunCtx<'_>,
+    tasks: &[zima_sim_tabletop::tasks::TaskSpec],
+    stages: &Stages,
+) -> anyhow::Result<serde_json::Value> {
     let (opts, emb) = (c.opts, c.emb);
     let maker = PolicyMaker::new(c)?;
     let settings = episode_settings(opts);
     let (dual, base) = (maker.slow_fast()?, maker.baseline()?);
     let slow: std::sync::Arc<dyn crate::executor::SlowBranch> = dual.clone();
-    let sf = crate::closed_loop::evaluate(emb, Some(slow), dual, tasks, CURVE_EPISODES, opts.seed + 1000, &settings, |_| {})?;
+    let sf = crate::closed_loop::evaluate(
+        emb,
+        Some(slow),
+        dual,
+        tasks,
+        CURVE_EPISODES,
+        opts.seed + 1000,
+        &settings,
+        |_| {},
+    )?;
     let bl = crate::closed_loop::evaluate(emb, None, base, tasks, CURVE_EPISODES, opts.seed + 1000, &settings, |_| {})?;
     let point = json!({
         "slow_fast": {"train_minutes": stages.minutes_of(&SLOW_FAST_STAGES), "seen": sf.task_macro_success, "ci95": sf.ci95, "episodes": sf.episodes},
@@ -665,14 +724,20 @@ fn evaluate(
     // (seed, episodes) per split: the smoke's seen split is its training scenes; every other
     // split has new scenes (seeds 1000+, never recorded)
     let new_scenes = (opts.seed + 1000, opts.episodes.max(1));
-    let (seen_scenes, other_scenes) = if opts.smoke { ((opts.seed, n_seeds as usize), (opts.seed + 1000, 1)) } else { (new_scenes, new_scenes) };
+    let (seen_scenes, other_scenes) =
+        if opts.smoke { ((opts.seed, n_seeds as usize), (opts.seed + 1000, 1)) } else { (new_scenes, new_scenes) };
     let splits: [(&str, &[zima_sim_tabletop::tasks::TaskSpec], (u64, usize)); 3] =
         [("seen", trained, seen_scenes), ("video_only", video_tasks, other_scenes), ("unseen", &unseen, other_scenes)];
     let settings = episode_settings(opts);
     let maker = PolicyMaker::new(c)?;
     let dual = maker.slow_fast()?;
     // the distilled policy: the distilled Slow (2 steps) and the Fast head distilled on its guidance
-    let distilled = maker.make("distilled", Some(&run_dir.join("dmd_slow/slow.safetensors")), &run_dir.join("dmd_fast/fast.safetensors"), 2)?;
+    let distilled = maker.make(
+        "distilled",
+        Some(&run_dir.join("dmd_slow/slow.safetensors")),
+        &run_dir.join("dmd_fast/fast.safetensors"),
+        2,
+    )?;
     let baseline = maker.baseline()?;
     let horizon = dual.parts().action_head.as_ref().map(|h| h.horizon()).unwrap_or(8);
     type Variant = (&'static str, Option<Arc<dyn SlowBranch>>, Arc<dyn FastBranch>, f64);
@@ -714,7 +779,8 @@ fn evaluate(
     for (name, slow, fast, minutes) in variants {
         let mut per = serde_json::Map::new();
         for (split, tasks, (seed, episodes)) in &splits {
-            let s = EpisodeSettings { record: Some(run_dir.join(format!("eval_{name}_{split}.mcap"))), ..settings.clone() };
+            let s =
+                EpisodeSettings { record: Some(run_dir.join(format!("eval_{name}_{split}.mcap"))), ..settings.clone() };
             let t0 = std::time::Instant::now();
             let r = eval_split(emb, slow.clone(), fast.clone(), tasks, *episodes, *seed, &s, |_| {})?;
             report(name, split, &r, t0.elapsed().as_secs_f64());
@@ -724,7 +790,12 @@ fn evaluate(
         results.insert(name.to_string(), serde_json::Value::Object(per));
     }
     let take = |v: &str, s: &str| results.get(v).and_then(|x| x.get(s)).cloned().unwrap_or(serde_json::Value::Null);
-    let control = results.get("distilled").and_then(|x| x.get("seen")).and_then(|x| x.get("control_hz")).cloned().unwrap_or(json!(0.0));
+    let control = results
+        .get("distilled")
+        .and_then(|x| x.get("seen"))
+        .and_then(|x| x.get("control_hz"))
+        .cloned()
+        .unwrap_or(json!(0.0));
     let check = learning_check(&take("slow_fast", "seen"), &take("random", "seen"));
     if opts.smoke {
         crate::say!(

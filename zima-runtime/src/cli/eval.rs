@@ -9,7 +9,7 @@ use serde_json::json;
 use zima_core::plugin::Registry;
 
 use crate::closed_loop::{evaluate, evaluate_expert, EpisodeSettings, RandomPolicy, SplitResult};
-use crate::executor::{ExecutorConfig, FastBranch, SlowBranch};
+use crate::executor::{FastBranch, SlowBranch};
 use crate::policy::PipelinePolicy;
 
 /// Options of `zima eval`.
@@ -34,7 +34,8 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
     let policy = Arc::new(PipelinePolicy::from_config(registry, config)?);
     let lineage = super::train::lineage(&zima_core::config::PipelineConfig::from_file(config)?);
     let emb = policy.parts().embodiment.as_deref().ok_or_else(|| anyhow::anyhow!("no embodiment"))?;
-    let keep = |t: &zima_sim_tabletop::tasks::TaskSpec| opts.only.as_deref().map(|p| t.name.starts_with(p)).unwrap_or(true);
+    let keep =
+        |t: &zima_sim_tabletop::tasks::TaskSpec| opts.only.as_deref().map(|p| t.name.starts_with(p)).unwrap_or(true);
     let splits = [
         ("seen", zima_sim_tabletop::tasks::seen()),
         ("video_only", zima_sim_tabletop::tasks::video_only()),
@@ -42,7 +43,7 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
     ]
     .map(|(n, ts)| (n, ts.into_iter().filter(keep).collect::<Vec<_>>()));
     let settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz: opts.control_hz, slow_hz: 4.0, prefix_steps: 2, replan_ticks: policy.settings().replan_ticks, seed: policy.settings().seed },
+        executor: policy.settings().executor(opts.control_hz, 4.0, 2),
         max_steps: opts.max_steps,
         workers: opts.workers.max(1),
         ..Default::default()
@@ -56,7 +57,15 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
     let n = opts.episodes.max(1);
     let run = |s: Option<Arc<dyn SlowBranch>>, f: Arc<dyn FastBranch>, tasks: &[zima_sim_tabletop::tasks::TaskSpec]| {
         evaluate(emb, s, f, tasks, n, opts.seed, &settings, |r| {
-            crate::say!("  {} seed {}: success {} in {} steps, {:.3} m from the goal (from {:.3} m)", r.task, r.seed, r.success, r.steps, r.goal_distance, r.start_goal_distance);
+            crate::say!(
+                "  {} seed {}: success {} in {} steps, {:.3} m from the goal (from {:.3} m)",
+                r.task,
+                r.seed,
+                r.success,
+                r.steps,
+                r.goal_distance,
+                r.start_goal_distance
+            );
         })
     };
     let (mut out, mut rand, mut expert) = (serde_json::Map::new(), serde_json::Map::new(), serde_json::Map::new());

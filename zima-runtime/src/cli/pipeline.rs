@@ -22,9 +22,7 @@ pub fn check_report(registry: &Registry, config: &Path) -> anyhow::Result<serde_
     let p = registry.build_pipeline(&cfg).with_context(|| format!("building pipeline '{}'", cfg.name))?;
     let name = |present: bool, section: &str| -> serde_json::Value {
         if present {
-            cfg.section(section)
-                .and_then(|s| s.component().ok().map(|c| json!(c)))
-                .unwrap_or(serde_json::Value::Null)
+            cfg.section(section).and_then(|s| s.component().ok().map(|c| json!(c))).unwrap_or(serde_json::Value::Null)
         } else {
             serde_json::Value::Null
         }

@@ -75,7 +75,13 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     if a.len() != b.len() {
         return f64::INFINITY;
     }
-    a.iter().zip(b).map(|(x, y)| if x == y { 0.0 } else { (x - y).abs() }).fold(0.0, |m, d| if d.is_nan() { f64::INFINITY } else { m.max(d) })
+    a.iter().zip(b).map(|(x, y)| if x == y { 0.0 } else { (x - y).abs() }).fold(0.0, |m, d| {
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            m.max(d)
+        }
+    })
 }
 
 fn points(t: &JointTrajectory) -> Vec<f64> {
@@ -93,14 +99,18 @@ struct ChunkCall {
 }
 
 fn field_u64(v: &serde_json::Value, key: &str, what: &str) -> anyhow::Result<u64> {
-    v.get(key).and_then(|x| x.as_u64()).with_context(|| format!("{what} record lacks '{key}' (recorded by an older zima?)"))
+    v.get(key)
+        .and_then(|x| x.as_u64())
+        .with_context(|| format!("{what} record lacks '{key}' (recorded by an older zima?)"))
 }
 
 /// Replays `file` with the policy of `config`.
 pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -> anyhow::Result<ReplayReport> {
     let index = McapIndex::open(file).with_context(|| format!("opening {}", file.display()))?;
     let timing_topic = "/zima/timing";
-    let timing = index.topic(timing_topic).with_context(|| format!("{}: no {timing_topic} topic (not a zima recording)", file.display()))?;
+    let timing = index
+        .topic(timing_topic)
+        .with_context(|| format!("{}: no {timing_topic} topic (not a zima recording)", file.display()))?;
     let mut session = None;
     let mut rollouts: Vec<(u64, u64, u64)> = Vec::new(); // (sequence, seed, obs_t_ns)
     let mut chunk_meta = Vec::new();
@@ -111,7 +121,11 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
         if let Some(s) = v.get("session") {
             session = Some(s.clone());
         } else if let Some(r) = v.get("slow_rollout") {
-            rollouts.push((field_u64(r, "sequence", "slow_rollout")?, field_u64(r, "seed", "slow_rollout")?, field_u64(r, "obs_t_ns", "slow_rollout")?));
+            rollouts.push((
+                field_u64(r, "sequence", "slow_rollout")?,
+                field_u64(r, "seed", "slow_rollout")?,
+                field_u64(r, "obs_t_ns", "slow_rollout")?,
+            ));
         } else if let Some(c) = v.get("fast_chunk") {
             let prefix: Vec<Vec<f64>> = serde_json::from_value(v.get("prefix").cloned().unwrap_or_default())
                 .with_context(|| format!("{}: fast_chunk record {i}: bad 'prefix'", file.display()))?;
@@ -135,7 +149,10 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
         topics = topics.with_camera(name, role);
     }
 
-    let (raw_n, proj_n) = (index.topic("/zima/chunk_raw").map(|t| t.len()).unwrap_or(0), index.topic("/zima/chunk_projected").map(|t| t.len()).unwrap_or(0));
+    let (raw_n, proj_n) = (
+        index.topic("/zima/chunk_raw").map(|t| t.len()).unwrap_or(0),
+        index.topic("/zima/chunk_projected").map(|t| t.len()).unwrap_or(0),
+    );
     if raw_n != chunk_meta.len() || proj_n != chunk_meta.len() {
         bail!("{}: {} chunk records but {raw_n} raw and {proj_n} projected chunks", file.display(), chunk_meta.len());
     }
@@ -143,10 +160,19 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
     for (k, (start_tick, seed, obs_t_ns, guidance, prefix)) in chunk_meta.into_iter().enumerate() {
         let raw: JointTrajectory = index.decode("/zima/chunk_raw", k)?;
         let projected: JointTrajectory = index.decode("/zima/chunk_projected", k)?;
-        calls.push(ChunkCall { start_tick, seed, obs_t_ns, guidance, prefix, raw: points(&raw), projected: points(&projected) });
+        calls.push(ChunkCall {
+            start_tick,
+            seed,
+            obs_t_ns,
+            guidance,
+            prefix,
+            raw: points(&raw),
+            projected: points(&projected),
+        });
     }
 
-    let set = load_episodes(file, &topics).with_context(|| format!("reading the observations of {}", file.display()))?;
+    let set =
+        load_episodes(file, &topics).with_context(|| format!("reading the observations of {}", file.display()))?;
     let episode = set.episodes.first().with_context(|| format!("{}: no complete episode", file.display()))?;
     let observation = |t_ns: u64| -> anyhow::Result<RobotObservation> {
         let t = Timestamp(t_ns);
@@ -165,7 +191,9 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
     let fast: Arc<dyn FastBranch> = match branch.as_str() {
         "pipeline" => policy.clone(),
         "slow_only" => Arc::new(SlowOnly(policy.clone())),
-        other => bail!("{}: the session used Fast branch '{other}', which a policy config cannot rebuild", file.display()),
+        other => {
+            bail!("{}: the session used Fast branch '{other}', which a policy config cannot rebuild", file.display())
+        }
     };
     let emb = policy.parts().embodiment.as_deref().context("no embodiment")?;
     let mut safety = crate::closed_loop::projector_for(emb)?;
@@ -175,7 +203,8 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
         rollouts.sort_by_key(|r| r.0);
         for (seq, seed, t) in &rollouts {
             let obs = observation(*t).with_context(|| format!("slow rollout {seq}"))?;
-            let mut g = SlowBranch::rollout(policy.as_ref(), &obs, *seed).map_err(|e| anyhow::anyhow!("slow rollout {seq}: {e}"))?;
+            let mut g = SlowBranch::rollout(policy.as_ref(), &obs, *seed)
+                .map_err(|e| anyhow::anyhow!("slow rollout {seq}: {e}"))?;
             g.sequence = *seq;
             g.observed_at = obs.stamp;
             guidance.insert(*seq, Arc::new(g));
@@ -200,7 +229,9 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
             Some(seq) => match guidance.get(&seq) {
                 Some(g) => Some(g.clone()),
                 None => {
-                    report.unverifiable.push(format!("chunk at tick {}: guidance {seq} was not recorded", c.start_tick));
+                    report
+                        .unverifiable
+                        .push(format!("chunk at tick {}: guidance {seq} was not recorded", c.start_tick));
                     continue;
                 }
             },

@@ -87,7 +87,7 @@ fn report_json(report: &ExecutorReport) -> serde_json::Value {
 pub fn run(registry: &Registry, opts: &RunOptions) -> anyhow::Result<serde_json::Value> {
     let policy = Arc::new(PipelinePolicy::from_config(registry, &opts.config)?);
     let emb = policy.parts().embodiment.as_deref().context("the config has no embodiment")?;
-    let executor = ExecutorConfig { control_hz: opts.control_hz, slow_hz: opts.slow_hz, prefix_steps: opts.prefix, replan_ticks: policy.settings().replan_ticks, seed: policy.settings().seed };
+    let executor = policy.settings().executor(opts.control_hz, opts.slow_hz, opts.prefix);
     let (slow, fast) = branches(&policy, opts.slow_only);
     match opts.robot {
         RobotKind::Sim => {
@@ -95,7 +95,12 @@ pub fn run(registry: &Registry, opts: &RunOptions) -> anyhow::Result<serde_json:
                 Some(t) => zima_sim_tabletop::tasks::by_name(t)?,
                 None => zima_sim_tabletop::tasks::seen().into_iter().next().context("no tasks")?,
             };
-            let settings = EpisodeSettings { executor, wall_limit_s: opts.seconds, record: opts.record.clone(), ..Default::default() };
+            let settings = EpisodeSettings {
+                executor,
+                wall_limit_s: opts.seconds,
+                record: opts.record.clone(),
+                ..Default::default()
+            };
             let result = run_episode(emb, slow, fast, &task, opts.seed, &settings)?;
             Ok(serde_json::to_value(&result)?)
         }
@@ -124,7 +129,12 @@ fn run_ros2(
     let t0 = Instant::now();
     while !robot.has_state() {
         if t0.elapsed().as_secs_f64() > opts.wait_s {
-            anyhow::bail!("no sensor_msgs/JointState on '{}' (domain {}) within {} s", ros.joint_states, ros.domain_id, opts.wait_s);
+            anyhow::bail!(
+                "no sensor_msgs/JointState on '{}' (domain {}) within {} s",
+                ros.joint_states,
+                ros.domain_id,
+                opts.wait_s
+            );
         }
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -135,12 +145,12 @@ fn run_ros2(
         None => None,
     };
     let sink = recorder.as_ref().map(|r| r.sink()).unwrap_or_else(RecordSink::none);
-    let exec = Executor::start_recording(robot, slow, fast, safety, executor, sink).map_err(|e| anyhow::anyhow!(e))?;
+    let exec = Executor::start_recording(robot, slow, fast, safety, executor, sink)?;
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < opts.seconds && !INTERRUPTED.load(Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    let (_robot, report) = exec.stop().map_err(|e| anyhow::anyhow!(e))?;
+    let (_robot, report) = exec.stop()?;
     let recording = match recorder {
         Some(r) => Some(r.finish()?),
         None => None,

@@ -21,12 +21,17 @@ pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Resu
 }
 
 /// [`train`] with `max_minutes` (when given) in place of the config's `[train] max_minutes`.
-pub fn train_budgeted(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f64>) -> anyhow::Result<StageSummary> {
+pub fn train_budgeted(
+    registry: &Registry,
+    config: &Path,
+    progress: bool,
+    max_minutes: Option<f64>,
+) -> anyhow::Result<StageSummary> {
     run(registry, config, progress, max_minutes, |_| Ok(()))
 }
 
 /// `zima distill`: [`train`] for a config whose stage is `distill_slow` or `distill_fast`
-/// (SPEC §6: the Slow first, then the Fast head reading the distilled Slow's per-step
+/// (docs/design.md §6: the Slow first, then the Fast head reading the distilled Slow's per-step
 /// guidance); any other stage is an error naming it.
 pub fn distill(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
     run(registry, config, progress, None, |stage| {
@@ -41,7 +46,13 @@ pub fn distill(registry: &Registry, config: &Path, progress: bool) -> anyhow::Re
 }
 
 /// Loads the config, checks its stage with `allow`, runs it.
-fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f64>, allow: impl Fn(Stage) -> anyhow::Result<()>) -> anyhow::Result<StageSummary> {
+fn run(
+    registry: &Registry,
+    config: &Path,
+    progress: bool,
+    max_minutes: Option<f64>,
+    allow: impl Fn(Stage) -> anyhow::Result<()>,
+) -> anyhow::Result<StageSummary> {
     let cfg = PipelineConfig::from_file(config)?;
     cfg.check_sections(&["train", "policy", "topics", "eval"])?;
     let mut section: TrainSection = cfg.require("train", "what to train")?.parse()?;
@@ -58,7 +69,9 @@ fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f
     };
     // stage `fast` without a [world_model] trains the head without guidance (the baseline)
     let slow = match (section.stage.needs_slow(), section.stage.uses_slow() && cfg.section("world_model").is_some()) {
-        (true, _) | (false, true) => Some(zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?),
+        (true, _) | (false, true) => {
+            Some(zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?)
+        }
         (false, false) => None,
     };
     let fast = match section.stage.trains_fast() {
@@ -70,7 +83,11 @@ fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f
         Stage::Tokenizer => {
             let p = cfg.require("tokenizer", "the causal VAE to train")?;
             let component: String = p.get("component")?;
-            anyhow::ensure!(component == "causal-vae", "{}: stage 'tokenizer' trains a `causal-vae` [tokenizer], not '{component}'", cfg.file);
+            anyhow::ensure!(
+                component == "causal-vae",
+                "{}: stage 'tokenizer' trains a `causal-vae` [tokenizer], not '{component}'",
+                cfg.file
+            );
             Some(zima_models::plugin::build_causal_vae(&p)?)
         }
         _ => None,
@@ -115,7 +132,9 @@ fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f
         .with_context(|| format!("{}: the datasets of [train]", cfg.file))?;
     // the Fast stages read a few frames of each clip: decode no other
     if let Some(frames) = section.stage.frames_read(sampler.spec()) {
-        sampler = sampler.with_frames_read(&frames).with_context(|| format!("{}: the frames stage '{}' reads", cfg.file, section.stage.name()))?;
+        sampler = sampler
+            .with_frames_read(&frames)
+            .with_context(|| format!("{}: the frames stage '{}' reads", cfg.file, section.stage.name()))?;
     }
     let sampler = Arc::new(sampler);
     let inputs = StageInputs {
@@ -141,7 +160,8 @@ fn run(registry: &Registry, config: &Path, progress: bool, max_minutes: Option<f
         "train_minutes_total": lineage.values().sum::<f64>() / 60.0,
     });
     let path = out.join(LINEAGE_FILE);
-    std::fs::write(&path, serde_json::to_string_pretty(&text)?).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_string_pretty(&text)?)
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(summary)
 }
 
@@ -159,7 +179,12 @@ fn run_key(dir: &Path) -> String {
 /// (not written by `zima train`) contribute nothing.
 pub fn lineage(cfg: &PipelineConfig) -> std::collections::BTreeMap<String, f64> {
     let mut out = std::collections::BTreeMap::new();
-    for (section, key) in [("tokenizer", "checkpoint"), ("world_model", "checkpoint"), ("action_head", "checkpoint"), ("action_head", "slow_checkpoint")] {
+    for (section, key) in [
+        ("tokenizer", "checkpoint"),
+        ("world_model", "checkpoint"),
+        ("action_head", "checkpoint"),
+        ("action_head", "slow_checkpoint"),
+    ] {
         let Some(p) = cfg.section(section).and_then(|s| s.opt::<String>(key).ok().flatten()) else { continue };
         let Some(dir) = cfg.dir().join(p).parent().map(Path::to_path_buf) else { continue };
         let Ok(text) = std::fs::read_to_string(dir.join(LINEAGE_FILE)) else { continue };

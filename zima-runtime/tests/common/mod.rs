@@ -8,13 +8,23 @@ use std::process::Command;
 /// Runs the `zima` binary: (success, stdout, stderr).
 pub fn zima(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_zima")).args(args).output().expect("run zima");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 /// Scripted-expert episodes of two seen tasks (reach, pick & place) × 2 seeds under `dir/data`.
 pub fn sim_data(dir: &Path) -> Vec<PathBuf> {
-    let tasks: Vec<_> = zima_sim_tabletop::tasks::seen().into_iter().filter(|t| t.name.starts_with("reach/") || t.name.starts_with("pick_place/")).take(2).collect();
-    let report = zima_runtime::datagen::generate(&tasks, 0..2, &dir.join("data"), zima_sim_tabletop::SimConfig::default()).expect("datagen");
+    let tasks: Vec<_> = zima_sim_tabletop::tasks::seen()
+        .into_iter()
+        .filter(|t| t.name.starts_with("reach/") || t.name.starts_with("pick_place/"))
+        .take(2)
+        .collect();
+    let report =
+        zima_runtime::datagen::generate(&tasks, 0..2, &dir.join("data"), zima_sim_tabletop::SimConfig::default())
+            .expect("datagen");
     report.files
 }
 

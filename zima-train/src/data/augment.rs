@@ -1,4 +1,4 @@
-//! Clip augmentation (SPEC §2 pre-processing): random crop, resize into the canvas row and
+//! Clip augmentation (docs/design.md §2 pre-processing): random crop, resize into the canvas row and
 //! photometric jitter, all drawn from a [`SampleRng`] so a clip's augmentation is a pure
 //! function of (sampler seed, clip index).
 //!
@@ -238,7 +238,13 @@ impl Jitter {
     /// Jitters the rows of one packed canvas frame (`[3, 3·h, w]` in `[-1, 1]`) that `mask`
     /// marks valid. `pivots` holds each row's contrast pivot: `None` entries are filled from
     /// this frame (pass the same array for every frame of a clip, starting from `[None; 3]`).
-    pub fn apply_canvas(&self, pixels: &mut [f32], spec: &CanvasSpec, mask: ViewMask, pivots: &mut [Option<f32>; CANVAS_ROWS]) {
+    pub fn apply_canvas(
+        &self,
+        pixels: &mut [f32],
+        spec: &CanvasSpec,
+        mask: ViewMask,
+        pivots: &mut [Option<f32>; CANVAS_ROWS],
+    ) {
         if self.is_identity() {
             return;
         }
@@ -444,7 +450,11 @@ mod tests {
             CropBox { left: 0.1, top: 0.2, width: 0.6, height: 0.6 },
             CropBox { left: 0.0, top: 0.5, width: 0.5, height: 0.5 },
         ];
-        for (sizes, crop_set) in [([(16, 12), (8, 8), (40, 30)], [0, 0, 0]), ([(16, 12), (8, 8), (40, 30)], [1, 2, 1]), ([(32, 24), (5, 3), (16, 12)], [2, 0, 1])] {
+        for (sizes, crop_set) in [
+            ([(16, 12), (8, 8), (40, 30)], [0, 0, 0]),
+            ([(16, 12), (8, 8), (40, 30)], [1, 2, 1]),
+            ([(32, 24), (5, 3), (16, 12)], [2, 0, 1]),
+        ] {
             let views = [
                 view("a", CameraRole::Head, pattern(sizes[0].0, sizes[0].1, 1)),
                 view("b", CameraRole::LeftWrist, pattern(sizes[1].0, sizes[1].1, 2)),
@@ -475,7 +485,8 @@ mod tests {
         assert!(AugmentConfig::default().validate().is_ok());
         assert!(AugmentConfig { crop_scale: (0.0, 1.0), ..Default::default() }.validate().is_err());
         assert!(AugmentConfig { crop_scale: (0.9, 0.8), ..Default::default() }.validate().is_err());
-        let bad = AugmentConfig { jitter: JitterConfig { brightness: 1.5, ..Default::default() }, ..Default::default() };
+        let bad =
+            AugmentConfig { jitter: JitterConfig { brightness: 1.5, ..Default::default() }, ..Default::default() };
         assert!(bad.validate().is_err());
         let p = AugmentConfig::disabled().draw(&mut SampleRng::new(0, 0, 0), 2);
         assert_eq!(p.crops, vec![CropBox::FULL; 2]);

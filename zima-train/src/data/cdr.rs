@@ -170,8 +170,7 @@ impl<'a> CdrReader<'a> {
         if nul != [0] {
             return Err(CdrError::BadString { offset, reason: "missing NUL terminator" });
         }
-        String::from_utf8(text.to_vec())
-            .map_err(|_| CdrError::BadString { offset, reason: "not valid UTF-8" })
+        String::from_utf8(text.to_vec()).map_err(|_| CdrError::BadString { offset, reason: "not valid UTF-8" })
     }
 
     /// A `uint8[]` (borrowed).
@@ -325,17 +324,11 @@ mod tests {
         data.extend_from_slice(&u32::MAX.to_le_bytes());
         assert!(matches!(CdrReader::new(&data).expect("h").f64_seq(), Err(CdrError::Length { .. })));
         assert!(matches!(CdrReader::new(&data).expect("h").string(), Err(CdrError::Length { .. })));
-        assert!(matches!(
-            CdrReader::new(&data).expect("h").string_seq(),
-            Err(CdrError::Length { .. })
-        ));
+        assert!(matches!(CdrReader::new(&data).expect("h").string_seq(), Err(CdrError::Length { .. })));
         assert!(matches!(CdrReader::new(&[0, 1]), Err(CdrError::NoHeader(2))));
         assert!(matches!(CdrReader::new(&[0, 7, 0, 0]), Err(CdrError::Encapsulation(0, 7))));
         let no_nul = [0u8, 1, 0, 0, 2, 0, 0, 0, b'a', b'b'];
-        assert!(matches!(
-            CdrReader::new(&no_nul).expect("h").string(),
-            Err(CdrError::BadString { .. })
-        ));
+        assert!(matches!(CdrReader::new(&no_nul).expect("h").string(), Err(CdrError::BadString { .. })));
         assert!(matches!(CdrReader::new(&[0, 1, 0, 0, 1]).expect("h").u32(), Err(CdrError::Eof { .. })));
     }
 }

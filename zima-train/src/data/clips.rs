@@ -1,4 +1,4 @@
-//! Training clips (SPEC §2): [`ClipSpec`] (what a clip is), [`Dataset`] (weighted episode
+//! Training clips (docs/design.md §2): [`ClipSpec`] (what a clip is), [`Dataset`] (weighted episode
 //! collections), [`ClipSampler`] (a deterministic clip per index) and [`PackedClip`] (the
 //! augmented three-row canvas frames with states, actions and instruction).
 //!
@@ -57,9 +57,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use zima_core::embodiment::NativeChunk;
-use zima_core::observation::{
-    CameraRole, CameraView, CanvasSpec, ObservationError, Timestamp, ViewMask, CANVAS_ROWS,
-};
+use zima_core::observation::{CameraRole, CameraView, CanvasSpec, ObservationError, Timestamp, ViewMask, CANVAS_ROWS};
 
 /// [`SampleRng`] stream of the clip choice (dataset and start).
 pub const STREAM_CLIP: u64 = 0;
@@ -629,7 +627,12 @@ impl ClipSampler {
     /// Errors: invalid spec or augmentation, no datasets, a weight that is negative or not
     /// finite, all weights zero, an episode that cannot be used ([`ClipError::Episode`]), or a
     /// dataset without any valid clip ([`ClipError::NoClips`]).
-    pub fn new(datasets: Vec<Dataset>, spec: ClipSpec, augment: AugmentConfig, seed: u64) -> Result<ClipSampler, ClipError> {
+    pub fn new(
+        datasets: Vec<Dataset>,
+        spec: ClipSpec,
+        augment: AugmentConfig,
+        seed: u64,
+    ) -> Result<ClipSampler, ClipError> {
         spec.validate()?;
         augment.validate().map_err(ClipError::Config)?;
         if datasets.is_empty() {
@@ -639,7 +642,10 @@ impl ClipSampler {
         let mut sum = 0.0;
         for d in &datasets {
             if !(d.weight.is_finite() && d.weight >= 0.0) {
-                return Err(ClipError::Config(format!("dataset '{}' has weight {}, expected a finite value >= 0", d.name, d.weight)));
+                return Err(ClipError::Config(format!(
+                    "dataset '{}' has weight {}, expected a finite value >= 0",
+                    d.name, d.weight
+                )));
             }
             sum += d.weight;
             weight_cum.push(sum);
@@ -668,7 +674,10 @@ impl ClipSampler {
         let mut read = vec![false; t];
         read[0] = true;
         for &f in frames {
-            *read.get_mut(f).ok_or_else(|| ClipError::Config(format!("frames_read: frame {f} outside a clip of {t} frames")))? = true;
+            *read
+                .get_mut(f)
+                .ok_or_else(|| ClipError::Config(format!("frames_read: frame {f} outside a clip of {t} frames")))? =
+                true;
         }
         self.frames_read = Some(read);
         Ok(self)
@@ -768,17 +777,12 @@ impl ClipSampler {
                 }
             })
             .collect();
-        let state_indices = plan
-            .robot
-            .then(|| state_times.iter().map(|&st| last_at_or_before(&ep.joints.stamps, st)).collect());
-        let action_indices = plan
-            .robot
-            .then(|| action_times.iter().map(|&at| last_at_or_before(&ep.actions.stamps, at)).collect());
-        let instruction = range
-            .instruction
-            .and_then(|k| ep.instructions.get(k))
-            .map(|i| i.text.clone())
-            .unwrap_or_default();
+        let state_indices =
+            plan.robot.then(|| state_times.iter().map(|&st| last_at_or_before(&ep.joints.stamps, st)).collect());
+        let action_indices =
+            plan.robot.then(|| action_times.iter().map(|&at| last_at_or_before(&ep.actions.stamps, at)).collect());
+        let instruction =
+            range.instruction.and_then(|k| ep.instructions.get(k)).map(|i| i.text.clone()).unwrap_or_default();
         ClipLocation {
             index,
             dataset: di,

@@ -4,8 +4,8 @@
 
 use super::mcap_io::{IndexOptions, McapIndex, TopicIndex};
 use super::ros2::{
-    type_matches, Float64MultiArray, JointState, JointTrajectoryPoint, RosCompressedImage, RosImage,
-    RosMessage, RosString,
+    type_matches, Float64MultiArray, JointState, JointTrajectoryPoint, RosCompressedImage, RosImage, RosMessage,
+    RosString,
 };
 use super::{role_names, DataError};
 use serde::{Deserialize, Serialize};
@@ -29,7 +29,6 @@ pub struct CameraSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub topic: Option<String>,
 }
-
 
 /// Which topic plays which part (a pipeline config section, e.g. `[topics]`).
 ///
@@ -407,20 +406,21 @@ impl Episode {
     /// The frame of camera `name` shown at time `t`: the last one at or before `t` (or the first
     /// when `t` precedes it). Binary search on the index; no scan.
     pub fn frame_at(&self, name: &str, t: Timestamp) -> Result<CameraView, DataError> {
-        let (n, c) = self.cameras.iter().enumerate().find(|(_, c)| c.name == name).ok_or_else(|| {
-            DataError::Episode {
+        let (n, c) =
+            self.cameras.iter().enumerate().find(|(_, c)| c.name == name).ok_or_else(|| DataError::Episode {
                 path: self.path().to_path_buf(),
                 episode: self.id.clone(),
                 message: format!("no camera '{name}'"),
-            }
-        })?;
+            })?;
         let i = c.stamps.partition_point(|s| *s <= t).saturating_sub(1);
         self.frame(n, i)
     }
 
     /// The instruction whose segment contains `t`.
     pub fn instruction_at(&self, t: Timestamp) -> Option<&Instruction> {
-        self.instructions.iter().find(|i| matches!(i.span, Some((a, b)) if a <= t && (t < b || b == self.end && t == b)))
+        self.instructions
+            .iter()
+            .find(|i| matches!(i.span, Some((a, b)) if a <= t && (t < b || b == self.end && t == b)))
     }
 }
 
@@ -476,7 +476,12 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
     for (i, e) in t.entries().iter().enumerate() {
         let s: RosString = index.decode(&topics.episode, i)?;
         let m: Marker = serde_json::from_str(&s.data).map_err(|err| {
-            DataError::msg(path, &topics.episode, i, format!("episode marker is not {{\"event\",\"episode\"}} JSON: {err}"))
+            DataError::msg(
+                path,
+                &topics.episode,
+                i,
+                format!("episode marker is not {{\"event\",\"episode\"}} JSON: {err}"),
+            )
         })?;
         match m.event.as_str() {
             "begin" => {
@@ -520,7 +525,12 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
                 }
             },
             other => {
-                return Err(DataError::msg(path, &topics.episode, i, format!("unknown marker event '{other}' (begin, end)")))
+                return Err(DataError::msg(
+                    path,
+                    &topics.episode,
+                    i,
+                    format!("unknown marker event '{other}' (begin, end)"),
+                ))
             }
         }
     }
@@ -631,7 +641,8 @@ fn load_joints(index: &McapIndex, topic: &str, span: &Span) -> Result<JointSerie
             message: format!("no messages on '{topic}' inside the episode"),
         });
     }
-    let mut s = JointSeries { names: Vec::new(), stamps: Vec::new(), positions: Vec::new(), velocities: Some(Vec::new()) };
+    let mut s =
+        JointSeries { names: Vec::new(), stamps: Vec::new(), positions: Vec::new(), velocities: Some(Vec::new()) };
     for i in r {
         let m: JointState = index.decode(topic, i)?;
         let n = m.name.len();
@@ -649,12 +660,7 @@ fn load_joints(index: &McapIndex, topic: &str, span: &Span) -> Result<JointSerie
             ));
         }
         if m.position.len() != n {
-            return Err(DataError::msg(
-                path,
-                topic,
-                i,
-                format!("{n} joint names but {} positions", m.position.len()),
-            ));
+            return Err(DataError::msg(path, topic, i, format!("{n} joint names but {} positions", m.position.len())));
         }
         if !m.velocity.is_empty() && m.velocity.len() != n {
             return Err(DataError::msg(path, topic, i, format!("{n} joint names but {} velocities", m.velocity.len())));
@@ -701,7 +707,11 @@ fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSer
                         path,
                         topic,
                         i,
-                        format!("layout sizes {:?} (+offset {offset}) do not match {} values", m.dim.iter().map(|d| d.size).collect::<Vec<_>>(), m.data.len()),
+                        format!(
+                            "layout sizes {:?} (+offset {offset}) do not match {} values",
+                            m.dim.iter().map(|d| d.size).collect::<Vec<_>>(),
+                            m.data.len()
+                        ),
                     ));
                 }
                 m.data[offset..].to_vec()
@@ -729,7 +739,12 @@ fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSer
     Ok(s)
 }
 
-fn load_instructions(index: &McapIndex, topics: &TopicMap, span: &Span, require: bool) -> Result<Vec<Instruction>, DataError> {
+fn load_instructions(
+    index: &McapIndex,
+    topics: &TopicMap,
+    span: &Span,
+    require: bool,
+) -> Result<Vec<Instruction>, DataError> {
     let topic = &topics.instruction;
     let Some(t) = index.topic(topic) else {
         if require {
@@ -779,7 +794,11 @@ pub fn load_episodes_from_index(index: Arc<McapIndex>, topics: &TopicMap) -> Res
     episodes_from_index(index, topics, LoadKind::Robot)
 }
 
-pub(crate) fn episodes_from_index(index: Arc<McapIndex>, topics: &TopicMap, kind: LoadKind) -> Result<EpisodeSet, DataError> {
+pub(crate) fn episodes_from_index(
+    index: Arc<McapIndex>,
+    topics: &TopicMap,
+    kind: LoadKind,
+) -> Result<EpisodeSet, DataError> {
     let spans = episode_spans(&index, topics)?;
     let mut set = EpisodeSet {
         path: index.path().to_path_buf(),

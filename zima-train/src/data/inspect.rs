@@ -25,12 +25,12 @@
 //! `null`) go into `warnings`.
 
 use super::episode::{camera_name, episode_spans, image_kind, load_episode, CameraSpec, LoadKind, TopicMap};
-use zima_core::observation::CameraRole;
 use super::mcap_io::{IndexMethod, McapIndex};
 use super::DataError;
 use serde_json::{json, Map, Value};
 use std::path::Path;
 use std::sync::Arc;
+use zima_core::observation::CameraRole;
 
 /// The inspection report of `path` with the default [`TopicMap`].
 pub fn inspect_report(path: &Path) -> Result<Value, DataError> {

@@ -13,7 +13,6 @@
 //! decompressed chunk, or a file offset) and read on demand through a small chunk cache.
 
 use super::ros2::{Header, RosCompressedImage, RosImage, RosMessage, RosString, Time};
-use zima_core::observation::Image;
 use super::DataError;
 use mcap::records::{self, Record};
 use std::borrow::Cow;
@@ -22,6 +21,7 @@ use std::fs::File;
 use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
+use zima_core::observation::Image;
 
 /// Largest decompressed chunk accepted (a corrupt size field beyond it is damage).
 pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
@@ -386,7 +386,8 @@ impl McapIndex {
     /// Decodes message `index` of `topic` as `M`, checking the channel's schema name.
     pub fn decode<M: RosMessage>(&self, topic: &str, index: usize) -> Result<M, DataError> {
         let bytes = self.payload(topic, index)?;
-        M::decode(&bytes).map_err(|e| DataError::msg(&self.path, topic, index, format!("CDR decode as {}: {e}", M::TYPE_NAME)))
+        M::decode(&bytes)
+            .map_err(|e| DataError::msg(&self.path, topic, index, format!("CDR decode as {}: {e}", M::TYPE_NAME)))
     }
 
     fn chunk_data(&self, chunk: u32) -> Result<Arc<Vec<u8>>, String> {
@@ -504,10 +505,9 @@ impl<'a> Builder<'a> {
         let (schema_name, schema_encoding) = if ch.schema_id == 0 {
             (String::new(), String::new())
         } else {
-            self.schemas
-                .get(&ch.schema_id)
-                .cloned()
-                .ok_or_else(|| format!("channel {} ('{}') refers to unknown schema {}", ch.id, ch.topic, ch.schema_id))?
+            self.schemas.get(&ch.schema_id).cloned().ok_or_else(|| {
+                format!("channel {} ('{}') refers to unknown schema {}", ch.id, ch.topic, ch.schema_id)
+            })?
         };
         let info = ChannelInfo {
             id: ch.id,
@@ -805,11 +805,19 @@ pub fn encode_compressed(image: &Image, format: CompressedFormat) -> Result<Vec<
         u32::try_from(image.height).map_err(|_| "image too tall")?,
     );
     if image.data.len() != image.width * image.height * 3 {
-        return Err(format!("{}x{} RGB needs {} bytes, got {}", w, h, image.width * image.height * 3, image.data.len()));
+        return Err(format!(
+            "{}x{} RGB needs {} bytes, got {}",
+            w,
+            h,
+            image.width * image.height * 3,
+            image.data.len()
+        ));
     }
     let mut out = Vec::new();
     let r = match format {
-        CompressedFormat::Png => image::codecs::png::PngEncoder::new(&mut out).write_image(&image.data, w, h, image::ExtendedColorType::Rgb8),
+        CompressedFormat::Png => {
+            image::codecs::png::PngEncoder::new(&mut out).write_image(&image.data, w, h, image::ExtendedColorType::Rgb8)
+        }
         CompressedFormat::Jpeg(q) => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, q.clamp(1, 100))
             .write_image(&image.data, w, h, image::ExtendedColorType::Rgb8),
     };
@@ -1006,7 +1014,8 @@ impl EpisodeWriter {
         if let Some(open) = &self.open_episode {
             return Err(DataError::invalid(&self.partial, format!("episode '{open}' was not ended")));
         }
-        let mut inner = self.inner.take().ok_or_else(|| DataError::invalid(&self.partial, "writer already finished"))?;
+        let mut inner =
+            self.inner.take().ok_or_else(|| DataError::invalid(&self.partial, "writer already finished"))?;
         inner.finish().map_err(|e| self.err(e))?;
         let buf = inner.into_inner();
         let file = buf.into_inner().map_err(|e| DataError::io(&self.partial, e.into_error()))?;

@@ -57,17 +57,19 @@ pub mod ros2;
 pub mod stats;
 pub mod video_only;
 
-pub use episode::{
-    load_episodes, load_episodes_from_index, ActionSeries, CameraSpec, CameraStream, Episode, EpisodeSet, JointSeries,
-    TopicMap,
-};
 pub use augment::{AugmentConfig, AugmentParams, CropBox, Jitter, JitterConfig, SampleRng};
 pub use clips::{
     load_video_episodes, Clip, ClipError, ClipLocation, ClipSampler, ClipSpec, Dataset, PackedClip, SkippedEpisode,
 };
-pub use prefetch::Prefetcher;
+pub use episode::{
+    load_episodes, load_episodes_from_index, ActionSeries, CameraSpec, CameraStream, Episode, EpisodeSet, JointSeries,
+    TopicMap,
+};
 pub use inspect::{inspect_report, inspect_report_with};
-pub use mcap_io::{encode_compressed, ChunkCompression, CompressedFormat, EpisodeWriter, IndexOptions, McapIndex, WriterOptions};
+pub use mcap_io::{
+    encode_compressed, ChunkCompression, CompressedFormat, EpisodeWriter, IndexOptions, McapIndex, WriterOptions,
+};
+pub use prefetch::Prefetcher;
 pub use stats::{fit_normalizer, fit_normalizer_files, FitReport};
 pub use video_only::{VideoClip, VideoOnlySource, VideoOptions};
 
@@ -214,12 +216,7 @@ impl DataError {
     }
 
     pub(crate) fn msg(path: &Path, topic: &str, index: usize, message: impl Into<String>) -> DataError {
-        DataError::Message {
-            path: path.to_path_buf(),
-            topic: topic.to_string(),
-            index,
-            message: message.into(),
-        }
+        DataError::Message { path: path.to_path_buf(), topic: topic.to_string(), index, message: message.into() }
     }
 }
 

@@ -114,7 +114,12 @@ impl Prefetcher {
     /// `queue_capacity` clips in preparation or waiting (use at least `workers`).
     ///
     /// Errors when `workers` or `queue_capacity` is 0 or a thread cannot be spawned.
-    pub fn new(sampler: Arc<ClipSampler>, start_index: u64, workers: usize, queue_capacity: usize) -> Result<Prefetcher, ClipError> {
+    pub fn new(
+        sampler: Arc<ClipSampler>,
+        start_index: u64,
+        workers: usize,
+        queue_capacity: usize,
+    ) -> Result<Prefetcher, ClipError> {
         if workers == 0 {
             return Err(ClipError::Config("the prefetcher needs at least 1 worker".into()));
         }

@@ -157,11 +157,7 @@ impl RosMessage for RosCompressedImage {
     }
     fn decode(data: &[u8]) -> Result<Self, CdrError> {
         let mut r = CdrReader::new(data)?;
-        Ok(RosCompressedImage {
-            header: Header::read(&mut r)?,
-            format: r.string()?,
-            data: r.bytes()?.to_vec(),
-        })
+        Ok(RosCompressedImage { header: Header::read(&mut r)?, format: r.string()?, data: r.bytes()?.to_vec() })
     }
 }
 
@@ -183,9 +179,7 @@ pub struct JointState {
 impl RosMessage for JointState {
     const TYPE_NAME: &'static str = "sensor_msgs/msg/JointState";
     fn schema_text() -> String {
-        with_header(
-            "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n",
-        )
+        with_header("std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n")
     }
     fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::new();
@@ -435,7 +429,11 @@ mod tests {
             header: Header { stamp: Time { sec: 1, nanosec: 2 }, frame_id: String::new() },
             joint_names: vec!["j1".into(), "j2".into()],
             points: vec![
-                JointTrajectoryPoint { positions: vec![0.1, 0.2], time_from_start: Time { sec: 0, nanosec: 66_666_666 }, ..Default::default() },
+                JointTrajectoryPoint {
+                    positions: vec![0.1, 0.2],
+                    time_from_start: Time { sec: 0, nanosec: 66_666_666 },
+                    ..Default::default()
+                },
                 JointTrajectoryPoint { positions: vec![0.3, 0.4], velocities: vec![1.0, 1.0], ..Default::default() },
             ],
         };

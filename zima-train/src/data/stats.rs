@@ -1,4 +1,4 @@
-//! Dataset statistics: the normaliser fit behind `zima stats` (SPEC §1: per-embodiment robust
+//! Dataset statistics: the normaliser fit behind `zima stats` (docs/design.md §1: per-embodiment robust
 //! percentile bounds of unified states and chunk-relative actions).
 //!
 //! For every episode: each joint-state sample is reordered into the embodiment's native state
@@ -112,7 +112,11 @@ fn observe_episode(
         .iter()
         .map(|n| {
             ep.joints.names.iter().position(|m| m == n).ok_or_else(|| {
-                fail(format!("joint '{n}' of embodiment '{}' is not among the joint states {:?}", emb.name(), ep.joints.names))
+                fail(format!(
+                    "joint '{n}' of embodiment '{}' is not among the joint states {:?}",
+                    emb.name(),
+                    ep.joints.names
+                ))
             })
         })
         .collect::<Result<_, _>>()?;

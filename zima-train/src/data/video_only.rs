@@ -1,4 +1,4 @@
-//! Video-only sources (SPEC §2/§3: egocentric and other clips with no state or actions, for
+//! Video-only sources (docs/design.md §2/§3: egocentric and other clips with no state or actions, for
 //! video pre-training): a folder of image sequences or MCAP files with image topics only.
 //!
 //! - **Image-sequence folder**: every sub-folder holding PNG/JPEG files is one clip; frames are
@@ -11,7 +11,7 @@
 //!   ignored; cameras whose name is no [`CameraRole`] get the `egocentric` role. A damaged file
 //!   keeps its complete episodes and gets a warning.
 
-use super::episode::{decode_image, compressed_to_rgb, episodes_from_index, LoadKind, TopicMap};
+use super::episode::{compressed_to_rgb, decode_image, episodes_from_index, LoadKind, TopicMap};
 use super::mcap_io::McapIndex;
 use super::DataError;
 use std::path::{Path, PathBuf};
@@ -80,7 +80,12 @@ impl VideoClip {
             }
             Frames::Mcap { index, topic, first } => {
                 if i >= self.stamps.len() {
-                    return Err(DataError::msg(index.path(), topic, first + i, format!("clip has {} frames", self.stamps.len())));
+                    return Err(DataError::msg(
+                        index.path(),
+                        topic,
+                        first + i,
+                        format!("clip has {} frames", self.stamps.len()),
+                    ));
                 }
                 decode_image(index, topic, first + i)
             }
@@ -150,7 +155,8 @@ impl VideoOnlySource {
             }
             for p in &entries {
                 if p.is_dir() {
-                    let images: Vec<PathBuf> = sorted_entries(p)?.into_iter().filter(|f| f.is_file() && is_image(f)).collect();
+                    let images: Vec<PathBuf> =
+                        sorted_entries(p)?.into_iter().filter(|f| f.is_file() && is_image(f)).collect();
                     if images.is_empty() {
                         src.warnings.push(format!("{}: no PNG/JPEG frames, skipped", p.display()));
                     } else {
@@ -162,13 +168,17 @@ impl VideoOnlySource {
             }
         }
         if src.clips.is_empty() {
-            return Err(DataError::invalid(path, "no video clips found (image-sequence folders or .mcap files with image topics)"));
+            return Err(DataError::invalid(
+                path,
+                "no video clips found (image-sequence folders or .mcap files with image topics)",
+            ));
         }
         Ok(src)
     }
 
     fn add_folder_clip(&mut self, dir: &Path, files: Vec<PathBuf>, options: &VideoOptions) {
-        let name = dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+        let name =
+            dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
         let stamps = (0..files.len()).map(|i| Timestamp::from_secs_f64(i as f64 / options.fps)).collect();
         self.clips.push(VideoClip {
             name: name.clone(),

@@ -134,10 +134,7 @@ struct LayoutBlob {
 }
 
 fn ck_err(path: &Path, msg: impl Into<String>) -> RunError {
-    RunError::Checkpoint {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
+    RunError::Checkpoint { path: path.to_path_buf(), msg: msg.into() }
 }
 
 fn f32_bytes(t: &Tensor) -> Vec<u8> {
@@ -162,11 +159,7 @@ fn check_name(path: &Path, kind: &str, name: &str, allow_slash: bool) -> Result<
             path: path.to_path_buf(),
             msg: format!(
                 "{kind} name `{name}` must be non-empty{}",
-                if allow_slash {
-                    ""
-                } else {
-                    " and contain no `/`"
-                }
+                if allow_slash { "" } else { " and contain no `/`" }
             ),
         });
     }
@@ -176,16 +169,11 @@ fn check_name(path: &Path, kind: &str, name: &str, allow_slash: bool) -> Result<
 impl Checkpoint {
     /// An empty checkpoint at `step` (config and extra `null`).
     pub fn new(step: u64) -> Self {
-        Self {
-            step,
-            ..Self::default()
-        }
+        Self { step, ..Self::default() }
     }
 
     fn source_path(&self) -> PathBuf {
-        self.source
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("<memory>"))
+        self.source.clone().unwrap_or_else(|| PathBuf::from("<memory>"))
     }
 
     /// Add a group holding every parameter of `store` (registration order).
@@ -202,18 +190,12 @@ impl Checkpoint {
 
     /// The tensors of a group, if present.
     pub fn group(&self, group: &str) -> Option<&[(String, Tensor)]> {
-        self.stores
-            .iter()
-            .find(|(g, _)| g == group)
-            .map(|(_, t)| t.as_slice())
+        self.stores.iter().find(|(g, _)| g == group).map(|(_, t)| t.as_slice())
     }
 
     /// An optimiser state, if present.
     pub fn optimizer(&self, name: &str) -> Option<&[u8]> {
-        self.optimizers
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, b)| b.as_slice())
+        self.optimizers.iter().find(|(n, _)| n == name).map(|(_, b)| b.as_slice())
     }
 
     /// Fill every parameter of `store` from group `group`, strictly: the group must hold exactly
@@ -233,47 +215,30 @@ impl Checkpoint {
                 non_finite: vec![],
                 details: format!(
                     "no such group (groups: {:?})",
-                    self.stores
-                        .iter()
-                        .map(|(g, _)| g.as_str())
-                        .collect::<Vec<_>>()
+                    self.stores.iter().map(|(g, _)| g.as_str()).collect::<Vec<_>>()
                 ),
             }))
         })?;
-        let by_name: HashMap<&str, &Tensor> =
-            tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        let by_name: HashMap<&str, &Tensor> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
         let mut missing = vec![];
         let mut mis_shaped = vec![];
         let mut non_finite = vec![];
         let mut staged = Vec::with_capacity(store.len());
         let mut known = BTreeSet::new();
         for id in store.ids() {
-            let engine = |source| RunError::Engine {
-                path: path.clone(),
-                source,
-            };
+            let engine = |source| RunError::Engine { path: path.clone(), source };
             let name = store.name(id).map_err(engine)?.to_string();
             let want = store.value(id).map_err(engine)?.shape().to_vec();
             known.insert(name.clone());
             match by_name.get(name.as_str()) {
                 None => missing.push(name),
-                Some(t) if t.shape() != want.as_slice() => {
-                    mis_shaped.push((name, want, t.shape().to_vec()))
-                }
+                Some(t) if t.shape() != want.as_slice() => mis_shaped.push((name, want, t.shape().to_vec())),
                 Some(t) if t.find_non_finite().is_some() => non_finite.push(name),
                 Some(t) => staged.push((id, (*t).clone())),
             }
         }
-        let extra: Vec<String> = tensors
-            .iter()
-            .filter(|(n, _)| !known.contains(n))
-            .map(|(n, _)| n.clone())
-            .collect();
-        if !(missing.is_empty()
-            && extra.is_empty()
-            && mis_shaped.is_empty()
-            && non_finite.is_empty())
-        {
+        let extra: Vec<String> = tensors.iter().filter(|(n, _)| !known.contains(n)).map(|(n, _)| n.clone()).collect();
+        if !(missing.is_empty() && extra.is_empty() && mis_shaped.is_empty() && non_finite.is_empty()) {
             let mut parts = vec![];
             if !missing.is_empty() {
                 parts.push(format!("missing {missing:?}"));
@@ -298,10 +263,7 @@ impl Checkpoint {
             })));
         }
         for (id, t) in staged {
-            store.set_value(id, t).map_err(|source| RunError::Engine {
-                path: path.clone(),
-                source,
-            })?;
+            store.set_value(id, t).map_err(|source| RunError::Engine { path: path.clone(), source })?;
         }
         Ok(())
     }
@@ -315,24 +277,15 @@ impl Checkpoint {
     fn serialize(&self, path: &Path) -> Result<Vec<u8>> {
         let path = path.to_path_buf();
         let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![];
-        let mut layout = Layout {
-            stores: vec![],
-            optimizers: vec![],
-        };
+        let mut layout = Layout { stores: vec![], optimizers: vec![] };
         let mut seen_groups = BTreeSet::new();
         for (group, tensors) in &self.stores {
             check_name(&path, "group", group, false)?;
             if !seen_groups.insert(group.as_str()) {
-                return Err(RunError::Invalid {
-                    path,
-                    msg: format!("duplicate group `{group}`"),
-                });
+                return Err(RunError::Invalid { path, msg: format!("duplicate group `{group}`") });
             }
             let mut seen = BTreeSet::new();
-            let mut lg = LayoutGroup {
-                group: group.clone(),
-                tensors: vec![],
-            };
+            let mut lg = LayoutGroup { group: group.clone(), tensors: vec![] };
             for (name, t) in tensors {
                 check_name(&path, "tensor", name, true)?;
                 if !seen.insert(name.as_str()) {
@@ -342,16 +295,8 @@ impl Checkpoint {
                     });
                 }
                 let bytes = f32_bytes(t);
-                lg.tensors.push(LayoutTensor {
-                    name: name.clone(),
-                    crc32: crc32fast::hash(&bytes),
-                });
-                owned.push((
-                    format!("{STORE_PREFIX}{group}/{name}"),
-                    Dtype::F32,
-                    t.shape().to_vec(),
-                    bytes,
-                ));
+                lg.tensors.push(LayoutTensor { name: name.clone(), crc32: crc32fast::hash(&bytes) });
+                owned.push((format!("{STORE_PREFIX}{group}/{name}"), Dtype::F32, t.shape().to_vec(), bytes));
             }
             layout.stores.push(lg);
         }
@@ -359,22 +304,10 @@ impl Checkpoint {
         for (name, bytes) in &self.optimizers {
             check_name(&path, "optimizer", name, false)?;
             if !seen_opt.insert(name.as_str()) {
-                return Err(RunError::Invalid {
-                    path,
-                    msg: format!("duplicate optimizer `{name}`"),
-                });
+                return Err(RunError::Invalid { path, msg: format!("duplicate optimizer `{name}`") });
             }
-            layout.optimizers.push(LayoutBlob {
-                name: name.clone(),
-                len: bytes.len(),
-                crc32: crc32fast::hash(bytes),
-            });
-            owned.push((
-                format!("{OPTIM_PREFIX}{name}"),
-                Dtype::U8,
-                vec![bytes.len()],
-                bytes.clone(),
-            ));
+            layout.optimizers.push(LayoutBlob { name: name.clone(), len: bytes.len(), crc32: crc32fast::hash(bytes) });
+            owned.push((format!("{OPTIM_PREFIX}{name}"), Dtype::U8, vec![bytes.len()], bytes.clone()));
         }
         if let Some(n) = &self.normalizer {
             serde_json::from_str::<serde_json::Value>(n).map_err(|e| RunError::Json {
@@ -384,11 +317,7 @@ impl Checkpoint {
             })?;
         }
         let json = |v: &dyn ToJson, what: &str| -> Result<String> {
-            v.to_json().map_err(|e| RunError::Json {
-                path: path.clone(),
-                line: None,
-                msg: format!("{what}: {e}"),
-            })
+            v.to_json().map_err(|e| RunError::Json { path: path.clone(), line: None, msg: format!("{what}: {e}") })
         };
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), CHECKPOINT_FORMAT.to_string());
@@ -403,12 +332,8 @@ impl Checkpoint {
             .iter()
             .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)))
             .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|source| RunError::Safetensors {
-                path: path.clone(),
-                source,
-            })?;
-        safetensors::serialize(views, Some(meta))
-            .map_err(|source| RunError::Safetensors { path, source })
+            .map_err(|source| RunError::Safetensors { path: path.clone(), source })?;
+        safetensors::serialize(views, Some(meta)).map_err(|source| RunError::Safetensors { path, source })
     }
 
     /// Parse a `zima.run_checkpoint.v1` file's bytes; `source` names it in errors and becomes
@@ -416,20 +341,14 @@ impl Checkpoint {
     /// tensors present (nothing missing, nothing extra), dtypes, and the CRC of every tensor.
     pub fn from_bytes(bytes: &[u8], source: impl AsRef<Path>) -> Result<Self> {
         let path = source.as_ref();
-        let st = SafeTensors::deserialize(bytes).map_err(|source| RunError::Safetensors {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let (_, header) =
-            SafeTensors::read_metadata(bytes).map_err(|source| RunError::Safetensors {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|source| RunError::Safetensors { path: path.to_path_buf(), source })?;
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|source| RunError::Safetensors { path: path.to_path_buf(), source })?;
         let meta = header.metadata().clone().unwrap_or_default();
         let step = check_meta(&meta, path)?;
         let get = |k: &str| -> Result<&String> {
-            meta.get(k)
-                .ok_or_else(|| ck_err(path, format!("metadata `{k}` is missing")))
+            meta.get(k).ok_or_else(|| ck_err(path, format!("metadata `{k}` is missing")))
         };
         let parse_json = |k: &str| -> Result<serde_json::Value> {
             serde_json::from_str(get(k)?).map_err(|e| RunError::Json {
@@ -449,17 +368,10 @@ impl Checkpoint {
 
         let mut expected: BTreeSet<String> = BTreeSet::new();
         let tensor = |name: &str, dtype: Dtype| -> Result<TensorView<'_>> {
-            let v = st.tensor(name).map_err(|_| {
-                ck_err(path, format!("tensor `{name}` listed in layout is missing"))
-            })?;
+            let v =
+                st.tensor(name).map_err(|_| ck_err(path, format!("tensor `{name}` listed in layout is missing")))?;
             if v.dtype() != dtype {
-                return Err(ck_err(
-                    path,
-                    format!(
-                        "tensor `{name}` has dtype {:?}, expected {dtype:?}",
-                        v.dtype()
-                    ),
-                ));
+                return Err(ck_err(path, format!("tensor `{name}` has dtype {:?}, expected {dtype:?}", v.dtype())));
             }
             Ok(v)
         };
@@ -470,20 +382,15 @@ impl Checkpoint {
                 let key = format!("{STORE_PREFIX}{}/{}", g.group, lt.name);
                 let v = tensor(&key, Dtype::F32)?;
                 if crc32fast::hash(v.data()) != lt.crc32 {
-                    return Err(ck_err(
-                        path,
-                        format!("tensor `{key}`: CRC-32 mismatch (corrupt data)"),
-                    ));
+                    return Err(ck_err(path, format!("tensor `{key}`: CRC-32 mismatch (corrupt data)")));
                 }
                 let data: Vec<f32> = v
                     .data()
                     .chunks_exact(4)
                     .map(|c| f32::from_bits(u32::from_le_bytes([c[0], c[1], c[2], c[3]])))
                     .collect();
-                let t = Tensor::from_vec(data, v.shape()).map_err(|source| RunError::Engine {
-                    path: path.to_path_buf(),
-                    source,
-                })?;
+                let t = Tensor::from_vec(data, v.shape())
+                    .map_err(|source| RunError::Engine { path: path.to_path_buf(), source })?;
                 tensors.push((lt.name.clone(), t));
                 expected.insert(key);
             }
@@ -494,29 +401,15 @@ impl Checkpoint {
             let key = format!("{OPTIM_PREFIX}{}", lb.name);
             let v = tensor(&key, Dtype::U8)?;
             if v.data().len() != lb.len || crc32fast::hash(v.data()) != lb.crc32 {
-                return Err(ck_err(
-                    path,
-                    format!("optimizer blob `{key}`: length or CRC-32 mismatch (corrupt data)"),
-                ));
+                return Err(ck_err(path, format!("optimizer blob `{key}`: length or CRC-32 mismatch (corrupt data)")));
             }
             optimizers.push((lb.name.clone(), v.data().to_vec()));
             expected.insert(key);
         }
         if let Some(extra_name) = st.names().into_iter().find(|n| !expected.contains(*n)) {
-            return Err(ck_err(
-                path,
-                format!("tensor `{extra_name}` is not listed in the layout metadata"),
-            ));
+            return Err(ck_err(path, format!("tensor `{extra_name}` is not listed in the layout metadata")));
         }
-        Ok(Self {
-            step,
-            config,
-            stores,
-            optimizers,
-            normalizer,
-            extra,
-            source: Some(path.to_path_buf()),
-        })
+        Ok(Self { step, config, stores, optimizers, normalizer, extra, source: Some(path.to_path_buf()) })
     }
 
     /// Read and fully check a checkpoint file.
@@ -538,12 +431,7 @@ impl Checkpoint {
 fn check_meta(meta: &HashMap<String, String>, path: &Path) -> Result<u64> {
     match meta.get("format") {
         Some(f) if f == CHECKPOINT_FORMAT => {}
-        Some(f) => {
-            return Err(ck_err(
-                path,
-                format!("metadata `format` is `{f}`, expected `{CHECKPOINT_FORMAT}`"),
-            ))
-        }
+        Some(f) => return Err(ck_err(path, format!("metadata `format` is `{f}`, expected `{CHECKPOINT_FORMAT}`"))),
         None => return Err(ck_err(path, "metadata `format` is missing")),
     }
     meta.get("step")
@@ -558,8 +446,7 @@ fn check_structure(path: &Path, expect_step: u64) -> Result<()> {
     let mut f = std::fs::File::open(path).map_err(io_err(path))?;
     let len = f.metadata().map_err(io_err(path))?.len();
     let mut n_buf = [0u8; N_LEN];
-    f.read_exact(&mut n_buf)
-        .map_err(|_| ck_err(path, format!("file is {len} bytes, too short for a header")))?;
+    f.read_exact(&mut n_buf).map_err(|_| ck_err(path, format!("file is {len} bytes, too short for a header")))?;
     let n = u64::from_le_bytes(n_buf);
     if n > MAX_HEADER || n + N_LEN as u64 > len {
         return Err(ck_err(
@@ -571,12 +458,7 @@ fn check_structure(path: &Path, expect_step: u64) -> Result<()> {
     f.read_exact(&mut header).map_err(io_err(path))?;
     let meta: Metadata = serde_json::from_slice(&header)
         .map_err(|e| ck_err(path, format!("header is not valid safetensors JSON: {e}")))?;
-    let data_end = meta
-        .tensors()
-        .values()
-        .map(|i| i.data_offsets.1)
-        .max()
-        .unwrap_or(0) as u64;
+    let data_end = meta.tensors().values().map(|i| i.data_offsets.1).max().unwrap_or(0) as u64;
     if N_LEN as u64 + n + data_end != len {
         return Err(ck_err(
             path,
@@ -588,10 +470,7 @@ fn check_structure(path: &Path, expect_step: u64) -> Result<()> {
     }
     let step = check_meta(&meta.metadata().clone().unwrap_or_default(), path)?;
     if step != expect_step {
-        return Err(ck_err(
-            path,
-            format!("metadata step {step} does not match the file name (step {expect_step})"),
-        ));
+        return Err(ck_err(path, format!("metadata step {step} does not match the file name (step {expect_step})")));
     }
     Ok(())
 }
@@ -612,8 +491,7 @@ fn is_checkpoint_temp(name: &str) -> bool {
 impl RunDir {
     /// `<run>/checkpoints/step_<N>.safetensors` (N zero-padded to 8 digits).
     pub fn checkpoint_path(&self, step: u64) -> PathBuf {
-        self.checkpoints_dir()
-            .join(format!("step_{step:08}.safetensors"))
+        self.checkpoints_dir().join(format!("step_{step:08}.safetensors"))
     }
 
     /// Every file named like a checkpoint, oldest step first, unchecked. Temporary files of
@@ -729,11 +607,7 @@ impl RunDir {
             return Ok(());
         }
         // `checkpoints()` is oldest first: keep the newest `keep - 1` older than the new one.
-        let older: Vec<CheckpointRef> = self
-            .checkpoints()?
-            .into_iter()
-            .filter(|c| c.step < just_written)
-            .collect();
+        let older: Vec<CheckpointRef> = self.checkpoints()?.into_iter().filter(|c| c.step < just_written).collect();
         let n_delete = older.len().saturating_sub(keep - 1);
         for c in older.into_iter().take(n_delete) {
             std::fs::remove_file(&c.path).map_err(io_err(&c.path))?;

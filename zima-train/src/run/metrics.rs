@@ -52,11 +52,7 @@ fn parse_lines(text: &str, path: &Path) -> Result<Parsed> {
                 })
             }
             Err(e) if !unterminated => {
-                return Err(RunError::Json {
-                    path: path.to_path_buf(),
-                    line: Some(i + 1),
-                    msg: e.to_string(),
-                })
+                return Err(RunError::Json { path: path.to_path_buf(), line: Some(i + 1), msg: e.to_string() })
             }
             _ => torn = true,
         }
@@ -97,11 +93,7 @@ pub fn series(rows: &[Value], key: &str) -> Vec<(f64, f64)> {
 }
 
 fn open_append(path: &Path) -> Result<File> {
-    std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .map_err(io_err(path))
+    std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(io_err(path))
 }
 
 fn ensure_parent(path: &Path) -> Result<()> {
@@ -134,10 +126,7 @@ impl MetricsLog {
         };
         let parsed = parse_lines(&text, &path)?;
         if parsed.torn {
-            warn(&format!(
-                "`{}`: dropping a torn last line (the previous run was killed mid-write)",
-                path.display()
-            ));
+            warn(&format!("`{}`: dropping a torn last line (the previous run was killed mid-write)", path.display()));
         }
         let kept: Vec<&str> = parsed
             .rows
@@ -172,8 +161,7 @@ impl MetricsLog {
                 if m.contains_key("step") {
                     return Err(RunError::Invalid {
                         path: self.path.clone(),
-                        msg: "metrics fields must not contain `step` (it is the first argument)"
-                            .into(),
+                        msg: "metrics fields must not contain `step` (it is the first argument)".into(),
                     });
                 }
                 let s = serde_json::to_string(fields).map_err(|e| RunError::Json {
@@ -182,9 +170,7 @@ impl MetricsLog {
                     msg: e.to_string(),
                 })?;
                 // `{...}` → `...`
-                s.get(1..s.len().saturating_sub(1))
-                    .unwrap_or("")
-                    .to_string()
+                s.get(1..s.len().saturating_sub(1)).unwrap_or("").to_string()
             }
             other => {
                 return Err(RunError::Invalid {
@@ -193,14 +179,9 @@ impl MetricsLog {
                 })
             }
         };
-        let line = if body.is_empty() {
-            format!("{{\"step\":{step}}}\n")
-        } else {
-            format!("{{\"step\":{step},{body}}}\n")
-        };
-        self.file
-            .write_all(line.as_bytes())
-            .map_err(io_err(&self.path))
+        let line =
+            if body.is_empty() { format!("{{\"step\":{step}}}\n") } else { format!("{{\"step\":{step},{body}}}\n") };
+        self.file.write_all(line.as_bytes()).map_err(io_err(&self.path))
     }
 
     /// `fsync` the file (rows logged so far survive a power loss).

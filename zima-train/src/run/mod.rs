@@ -139,10 +139,7 @@ pub struct GroupMismatch {
 pub type Result<T> = std::result::Result<T, RunError>;
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
-    move |source| RunError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    move |source| RunError::Io { path: path.to_path_buf(), source }
 }
 
 pub(crate) fn warn(msg: &str) {
@@ -219,13 +216,11 @@ impl RunDir {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(e) => return Err(io_err(&path)(e)),
         };
-        serde_json::from_str(&text)
-            .map(Some)
-            .map_err(|e| RunError::Json {
-                path,
-                line: Some(e.line()),
-                msg: e.to_string(),
-            })
+        serde_json::from_str(&text).map(Some).map_err(|e| RunError::Json {
+            path,
+            line: Some(e.line()),
+            msg: e.to_string(),
+        })
     }
 
     /// Open `metrics.jsonl` for writing: `None` starts it afresh (truncating), `Some(step)`
@@ -241,10 +236,8 @@ impl RunDir {
     /// key are skipped), x = `step`.
     pub fn plot_metrics(&self, keys: &[&str], title: &str) -> Result<()> {
         let rows = read_metrics(self.metrics_path())?;
-        let data: Vec<(&str, Vec<(f64, f64)>)> =
-            keys.iter().map(|k| (*k, series(&rows, k))).collect();
-        let refs: Vec<(&str, &[(f64, f64)])> =
-            data.iter().map(|(k, v)| (*k, v.as_slice())).collect();
+        let data: Vec<(&str, Vec<(f64, f64)>)> = keys.iter().map(|k| (*k, series(&rows, k))).collect();
+        let refs: Vec<(&str, &[(f64, f64)])> = data.iter().map(|(k, v)| (*k, v.as_slice())).collect();
         plot_losses(self.loss_plot_path(), &refs, title)
     }
 }

@@ -46,11 +46,7 @@ const GRID: Rgb<u8> = Rgb([225, 225, 225]);
 const MUTED: Rgb<u8> = Rgb([90, 90, 90]);
 
 /// Write a PNG of `series` (`(name, [(step, value)])`) at [`DEFAULT_SIZE`] to `path`, atomically.
-pub fn plot_losses(
-    path: impl AsRef<Path>,
-    series: &[(&str, &[(f64, f64)])],
-    title: &str,
-) -> Result<()> {
+pub fn plot_losses(path: impl AsRef<Path>, series: &[(&str, &[(f64, f64)])], title: &str) -> Result<()> {
     plot_losses_sized(path, series, title, DEFAULT_SIZE.0, DEFAULT_SIZE.1)
 }
 
@@ -63,24 +59,14 @@ pub fn plot_losses_sized(
     height: u32,
 ) -> Result<()> {
     let path = path.as_ref();
-    let img = render(series, title, width, height).map_err(|msg| RunError::Invalid {
-        path: path.to_path_buf(),
-        msg,
-    })?;
+    let img =
+        render(series, title, width, height).map_err(|msg| RunError::Invalid { path: path.to_path_buf(), msg })?;
     write_png(path, &img, width, height)
 }
 
 /// Render the plot of [`plot_losses`] in memory.
-pub fn render_losses(
-    series: &[(&str, &[(f64, f64)])],
-    title: &str,
-    width: u32,
-    height: u32,
-) -> Result<RgbImage> {
-    render(series, title, width, height).map_err(|msg| RunError::Invalid {
-        path: "<memory>".into(),
-        msg,
-    })
+pub fn render_losses(series: &[(&str, &[(f64, f64)])], title: &str, width: u32, height: u32) -> Result<RgbImage> {
+    render(series, title, width, height).map_err(|msg| RunError::Invalid { path: "<memory>".into(), msg })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -144,11 +130,7 @@ fn fmt_num(v: f64, step: f64) -> String {
             }
         }
     }
-    let decimals = if step > 0.0 {
-        (-step.log10().floor()).clamp(0.0, 6.0) as usize
-    } else {
-        2
-    };
+    let decimals = if step > 0.0 { (-step.log10().floor()).clamp(0.0, 6.0) as usize } else { 2 };
     format!("{v:.decimals$}")
 }
 
@@ -195,12 +177,7 @@ fn linear_axis(mut lo: f64, mut hi: f64, pad: bool, target: usize) -> Axis {
             }
         }
     }
-    Axis {
-        lo,
-        hi,
-        log: false,
-        ticks,
-    }
+    Axis { lo, hi, log: false, ticks }
 }
 
 fn log_axis(lo: f64, hi: f64) -> Axis {
@@ -224,22 +201,13 @@ fn log_axis(lo: f64, hi: f64) -> Axis {
         for &m in mults {
             let v = base * m;
             if v >= lo && v <= hi && (m != 1.0 || k.rem_euclid(every) == 0) {
-                let label = if (-3..=4).contains(&k) {
-                    fmt_num(v, base)
-                } else {
-                    fmt_sci(v)
-                };
+                let label = if (-3..=4).contains(&k) { fmt_num(v, base) } else { fmt_sci(v) };
                 ticks.push((v, label));
             }
         }
         k += 1;
     }
-    Axis {
-        lo,
-        hi,
-        log: true,
-        ticks,
-    }
+    Axis { lo, hi, log: true, ticks }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -265,14 +233,7 @@ impl Canvas {
     }
 
     /// A line of thickness `w`, pixels outside `clip` (x0, y0, x1, y1) skipped.
-    fn line(
-        &mut self,
-        a: (f64, f64),
-        b: (f64, f64),
-        w: i64,
-        c: Rgb<u8>,
-        clip: (i64, i64, i64, i64),
-    ) {
+    fn line(&mut self, a: (f64, f64), b: (f64, f64), w: i64, c: Rgb<u8>, clip: (i64, i64, i64, i64)) {
         let (dx, dy) = (b.0 - a.0, b.1 - a.1);
         let n = dx.abs().max(dy.abs()).ceil().max(1.0) as i64;
         let h0 = -(w - 1) / 2;
@@ -336,7 +297,8 @@ const LOSS_AXES: XyAxes<'static> = XyAxes { x_label: "step", y_range: None };
 pub fn plot_xy(path: impl AsRef<Path>, series: &[(&str, &[(f64, f64)])], title: &str, axes: XyAxes<'_>) -> Result<()> {
     let path = path.as_ref();
     let (width, height) = DEFAULT_SIZE;
-    let img = render_with(series, title, axes, width, height).map_err(|msg| RunError::Invalid { path: path.to_path_buf(), msg })?;
+    let img = render_with(series, title, axes, width, height)
+        .map_err(|msg| RunError::Invalid { path: path.to_path_buf(), msg })?;
     write_png(path, &img, width, height)
 }
 
@@ -344,10 +306,7 @@ fn write_png(path: &Path, img: &RgbImage, width: u32, height: u32) -> Result<()>
     let mut png = Vec::new();
     image::codecs::png::PngEncoder::new(&mut png)
         .write_image(img.as_raw(), width, height, image::ExtendedColorType::Rgb8)
-        .map_err(|source| RunError::Image {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        .map_err(|source| RunError::Image { path: path.to_path_buf(), source })?;
     zima_core::io::write_atomic(path, &png).map_err(io_err(path))
 }
 
@@ -368,13 +327,9 @@ fn render_with(
     height: u32,
 ) -> std::result::Result<RgbImage, String> {
     if width == 0 || height == 0 || width > 16384 || height > 16384 {
-        return Err(format!(
-            "plot size {width}x{height} is out of range (each side 1..=16384)"
-        ));
+        return Err(format!("plot size {width}x{height} is out of range (each side 1..=16384)"));
     }
-    let mut cv = Canvas {
-        img: RgbImage::from_pixel(width, height, BG),
-    };
+    let mut cv = Canvas { img: RgbImage::from_pixel(width, height, BG) };
     let (w, h) = (width as i64, height as i64);
     let s = ((height as f64 / 250.0).round() as i64).max(1);
     let ts = s + 1;
@@ -382,15 +337,7 @@ fn render_with(
     // Finite points and ranges.
     let clean: Vec<(&str, Vec<(f64, f64)>)> = series
         .iter()
-        .map(|(n, pts)| {
-            (
-                *n,
-                pts.iter()
-                    .copied()
-                    .filter(|(x, y)| x.is_finite() && y.is_finite())
-                    .collect(),
-            )
-        })
+        .map(|(n, pts)| (*n, pts.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect()))
         .collect();
     let all = clean.iter().flat_map(|(_, p)| p.iter());
     let (mut xmin, mut xmax, mut ymin, mut ymax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
@@ -407,23 +354,16 @@ fn render_with(
     }
     let xa = linear_axis(xmin, xmax, false, 6);
     let ya = match axes.y_range {
-        Some((lo, hi)) if lo.is_finite() && hi.is_finite() && hi > lo => linear_axis(lo.min(ymin), hi.max(ymax), false, 5),
+        Some((lo, hi)) if lo.is_finite() && hi.is_finite() && hi > lo => {
+            linear_axis(lo.min(ymin), hi.max(ymax), false, 5)
+        }
         _ if ymin > 0.0 && ymax / ymin > 10.0 => log_axis(ymin, ymax),
         _ => linear_axis(ymin, ymax, true, 5),
     };
 
     // Layout.
-    let title_h = if title.is_empty() {
-        0
-    } else {
-        GLYPH_H * ts + 6 * s
-    };
-    let label_w = ya
-        .ticks
-        .iter()
-        .map(|(_, l)| text_w(l, s))
-        .max()
-        .unwrap_or(0);
+    let title_h = if title.is_empty() { 0 } else { GLYPH_H * ts + 6 * s };
+    let label_w = ya.ticks.iter().map(|(_, l)| text_w(l, s)).max().unwrap_or(0);
     let left = label_w + 8 * s;
     let right = w - 12 * s.max(1);
     let top = 6 * s + title_h + if ya.log { GLYPH_H * s + 4 * s } else { 0 };
@@ -466,13 +406,7 @@ fn render_with(
         cv.text(label, left - tick - 2 * s - lw, y - GLYPH_H * s / 2, s, FG);
     }
     let xl = axes.x_label;
-    cv.text(
-        xl,
-        left + (right - left - text_w(xl, s)) / 2,
-        h - GLYPH_H * s - 3 * s,
-        s,
-        MUTED,
-    );
+    cv.text(xl, left + (right - left - text_w(xl, s)) / 2, h - GLYPH_H * s - 3 * s, s, MUTED);
     if ya.log {
         cv.text("log scale", left, top - GLYPH_H * s - 3 * s, s, MUTED);
     }
@@ -500,12 +434,8 @@ fn render_with(
     cv.fill(right, top, right, bottom, FG);
 
     // Legend.
-    let named: Vec<(usize, &str)> = clean
-        .iter()
-        .enumerate()
-        .map(|(i, (n, _))| (i, *n))
-        .filter(|(_, n)| !n.is_empty())
-        .collect();
+    let named: Vec<(usize, &str)> =
+        clean.iter().enumerate().map(|(i, (n, _))| (i, *n)).filter(|(_, n)| !n.is_empty()).collect();
     if !named.is_empty() {
         let row_h = GLYPH_H * s + 4 * s;
         let swatch = 14 * s;
@@ -525,26 +455,14 @@ fn render_with(
                 let c = Rgb(PALETTE[i % PALETTE.len()]);
                 let y = by0 + 4 * s + row as i64 * row_h;
                 let mid = y + GLYPH_H * s / 2;
-                cv.fill(
-                    bx0 + 4 * s,
-                    mid - lw / 2,
-                    bx0 + 4 * s + swatch,
-                    mid + (lw - 1) / 2,
-                    c,
-                );
+                cv.fill(bx0 + 4 * s, mid - lw / 2, bx0 + 4 * s + swatch, mid + (lw - 1) / 2, c);
                 cv.text(name, bx0 + 8 * s + swatch, y, s, FG);
             }
         }
     }
     if !any {
         let msg = "no data";
-        cv.text(
-            msg,
-            left + (right - left - text_w(msg, s)) / 2,
-            top + (bottom - top) / 2,
-            s,
-            MUTED,
-        );
+        cv.text(msg, left + (right - left - text_w(msg, s)) / 2, top + (bottom - top) / 2, s, MUTED);
     }
     Ok(cv.img)
 }

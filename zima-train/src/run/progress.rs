@@ -42,10 +42,7 @@ impl ProgressMode {
     /// [`ProgressMode::Plain`] when `ZIMA_NO_PROGRESS` is set or stderr is not a terminal,
     /// else [`ProgressMode::Bar`].
     pub fn resolve(self) -> ProgressMode {
-        self.resolve_with(
-            std::env::var_os(NO_PROGRESS_ENV).is_some(),
-            std::io::stderr().is_terminal(),
-        )
+        self.resolve_with(std::env::var_os(NO_PROGRESS_ENV).is_some(), std::io::stderr().is_terminal())
     }
 
     fn resolve_with(self, no_progress_set: bool, stderr_is_terminal: bool) -> ProgressMode {
@@ -72,12 +69,7 @@ pub struct ProgressOptions {
 
 impl Default for ProgressOptions {
     fn default() -> Self {
-        Self {
-            mode: ProgressMode::Auto,
-            plain_every_percent: 10,
-            ema_alpha: 0.05,
-            start: 0,
-        }
+        Self { mode: ProgressMode::Auto, plain_every_percent: 10, ema_alpha: 0.05, start: 0 }
     }
 }
 
@@ -146,11 +138,9 @@ impl Progress {
         let mode = opts.mode.resolve();
         let sink = match mode {
             ProgressMode::Bar => {
-                let style = ProgressStyle::with_template(
-                    "{prefix:.bold} [{bar:30.cyan/blue}] {pos}/{len} {msg}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("█▉▊▋▌▍▎▏ ");
+                let style = ProgressStyle::with_template("{prefix:.bold} [{bar:30.cyan/blue}] {pos}/{len} {msg}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("█▉▊▋▌▍▎▏ ");
                 let pb = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr())
                     .with_style(style)
                     .with_prefix(stage.to_string())
@@ -169,11 +159,7 @@ impl Progress {
             start: opts.start,
             started: Instant::now(),
             ema: None,
-            alpha: if opts.ema_alpha > 0.0 && opts.ema_alpha <= 1.0 {
-                opts.ema_alpha
-            } else {
-                0.05
-            },
+            alpha: if opts.ema_alpha > 0.0 && opts.ema_alpha <= 1.0 { opts.ema_alpha } else { 0.05 },
             every_pct: every,
             next_pct: 0,
             last_msg: None,
@@ -261,10 +247,7 @@ impl Progress {
                 pb.set_position(pos.min(self.total));
                 // Re-format the message at most 10 times a second.
                 let now = Instant::now();
-                if self
-                    .last_msg
-                    .is_none_or(|t| now.duration_since(t) >= Duration::from_millis(100))
-                {
+                if self.last_msg.is_none_or(|t| now.duration_since(t) >= Duration::from_millis(100)) {
                     self.last_msg = Some(now);
                     let msg = self.status();
                     if let Sink::Bar(pb) = &self.sink {
@@ -293,10 +276,7 @@ impl Progress {
         if rate > 0.0 && self.total > self.pos {
             let eta = (self.total - self.pos) as f64 / rate;
             if eta.is_finite() && eta < 1e9 {
-                parts.push(format!(
-                    "ETA {}",
-                    fmt_duration(Duration::from_secs_f64(eta))
-                ));
+                parts.push(format!("ETA {}", fmt_duration(Duration::from_secs_f64(eta))));
             }
         }
         parts.join(" · ")
@@ -304,14 +284,7 @@ impl Progress {
 
     fn plain_line(&mut self) {
         let line = if self.total > 0 {
-            format!(
-                "[{}] {}/{} ({}%) {}\n",
-                self.stage,
-                self.pos,
-                self.total,
-                self.percent(),
-                self.status()
-            )
+            format!("[{}] {}/{} ({}%) {}\n", self.stage, self.pos, self.total, self.percent(), self.status())
         } else {
             format!("[{}] {} {}\n", self.stage, self.pos, self.status())
         };
@@ -348,9 +321,7 @@ impl Progress {
             self.stage,
             self.pos,
             self.total,
-            self.ema
-                .map(|e| format!(" · loss {}", fmt_loss(e)))
-                .unwrap_or_default()
+            self.ema.map(|e| format!(" · loss {}", fmt_loss(e))).unwrap_or_default()
         );
         match &mut self.sink {
             Sink::Bar(pb) => pb.finish_with_message(bar_msg),
@@ -384,10 +355,7 @@ mod tests {
         assert_eq!(auto.resolve_with(false, true), ProgressMode::Bar);
         assert_eq!(auto.resolve_with(true, true), ProgressMode::Plain);
         assert_eq!(auto.resolve_with(false, false), ProgressMode::Plain);
-        assert_eq!(
-            ProgressMode::Silent.resolve_with(false, true),
-            ProgressMode::Silent
-        );
+        assert_eq!(ProgressMode::Silent.resolve_with(false, true), ProgressMode::Silent);
         assert_eq!(fmt_duration(Duration::from_secs(3725)), "1h02m");
         assert_eq!(fmt_duration(Duration::from_secs(185)), "3m05s");
     }

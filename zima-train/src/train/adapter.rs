@@ -1,4 +1,4 @@
-//! Learned lightweight encoders/decoders for an embodiment new to the model (SPEC §5, stage III):
+//! Learned lightweight encoders/decoders for an embodiment new to the model (docs/design.md §5, stage III):
 //! a per-embodiment [`NativeAdapter`] between the robot's native control space and the model's
 //! unified 100-D slots, trained jointly with the Slow specialisation ([`AdaptedPost`]).
 //!
@@ -88,10 +88,7 @@ pub struct AdapterConfig {
 }
 
 fn err(message: impl Into<String>) -> TrainError {
-    TrainError::Sample {
-        index: 0,
-        message: format!("native adapter: {}", message.into()),
-    }
+    TrainError::Sample { index: 0, message: format!("native adapter: {}", message.into()) }
 }
 
 /// Mean and spread (std, at least 1e-3) per dim of rows.
@@ -115,13 +112,22 @@ fn stats(rows: &[Vec<f64>], dim: usize) -> (Vec<f32>, Vec<f32>) {
 impl AdapterConfig {
     /// A config with statistics from native `(state, action chunk)` pairs (`relative` when the
     /// dimensions agree).
-    pub fn from_data(embodiment: &str, slots: Vec<usize>, data: &[(Vec<f64>, NativeChunk)]) -> Result<Self, TrainError> {
+    pub fn from_data(
+        embodiment: &str,
+        slots: Vec<usize>,
+        data: &[(Vec<f64>, NativeChunk)],
+    ) -> Result<Self, TrainError> {
         Self::from_data_with(embodiment, slots, None, data)
     }
 
     /// [`AdapterConfig::from_data`] with the action convention chosen: `relative = Some(r)`
     /// forces it (relative needs `d == n`), `None` picks relative when the dimensions agree.
-    pub fn from_data_with(embodiment: &str, slots: Vec<usize>, relative: Option<bool>, data: &[(Vec<f64>, NativeChunk)]) -> Result<Self, TrainError> {
+    pub fn from_data_with(
+        embodiment: &str,
+        slots: Vec<usize>,
+        relative: Option<bool>,
+        data: &[(Vec<f64>, NativeChunk)],
+    ) -> Result<Self, TrainError> {
         let (q0, c0) = data.first().ok_or_else(|| err("no data to fit the statistics"))?;
         let (n, d) = (q0.len(), c0.dim);
         let relative = relative.unwrap_or(n == d);
@@ -140,7 +146,17 @@ impl AdapterConfig {
         }
         let (state_shift, state_scale) = stats(&states, n);
         let (action_shift, action_scale) = stats(&acts, d);
-        let cfg = Self { embodiment: embodiment.into(), state_dim: n, action_dim: d, slots, relative, state_shift, state_scale, action_shift, action_scale };
+        let cfg = Self {
+            embodiment: embodiment.into(),
+            state_dim: n,
+            action_dim: d,
+            slots,
+            relative,
+            state_shift,
+            state_scale,
+            action_shift,
+            action_scale,
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -248,7 +264,11 @@ impl NativeAdapter {
     pub fn norm_actions(&self, chunk: &NativeChunk, q: &[f64]) -> Result<Vec<f32>, TrainError> {
         let d = self.cfg.action_dim;
         if chunk.dim != d || !chunk.values.len().is_multiple_of(d) || chunk.values.iter().any(|x| !x.is_finite()) {
-            return Err(err(format!("native chunk of dim {} ({} values), expected dim {d}", chunk.dim, chunk.values.len())));
+            return Err(err(format!(
+                "native chunk of dim {} ({} values), expected dim {d}",
+                chunk.dim,
+                chunk.values.len()
+            )));
         }
         self.check("native state", q, self.cfg.state_dim)?;
         Ok(chunk
@@ -311,7 +331,8 @@ impl NativeAdapter {
         }
         let w = self.cfg.slots.len();
         let d = self.cfg.action_dim;
-        let rows: Vec<f32> = (0..chunk.horizon()).flat_map(|k| self.cfg.slots.iter().map(move |s| chunk.step(k)[*s])).collect();
+        let rows: Vec<f32> =
+            (0..chunk.horizon()).flat_map(|k| self.cfg.slots.iter().map(move |s| chunk.step(k)[*s])).collect();
         let bar = self.apply(self.action_dec, rows, w)?;
         let values = bar
             .iter()
@@ -319,7 +340,11 @@ impl NativeAdapter {
             .map(|(i, x)| {
                 let k = i % d;
                 let a = (x * self.cfg.action_scale[k] + self.cfg.action_shift[k]) as f64;
-                if self.cfg.relative { a + q[k] } else { a }
+                if self.cfg.relative {
+                    a + q[k]
+                } else {
+                    a
+                }
             })
             .collect();
         Ok(NativeChunk { dim: d, values })
@@ -328,7 +353,15 @@ impl NativeAdapter {
     /// The adapter loss on `g` (see the module docs): `λ_nat·mse(dec(û), ā) + λ_rec·(…)`;
     /// `states [N, n]`, `actions [M, d]` normalised native rows, `estimates [M, w]` the Slow's
     /// clean action estimates on the slots. Returns `(loss, native part)`.
-    pub fn loss(&self, g: &mut Graph, states: Tensor, actions: Tensor, estimates: Tensor, lambda_nat: f32, lambda_rec: f32) -> Result<(Var, f32), TrainError> {
+    pub fn loss(
+        &self,
+        g: &mut Graph,
+        states: Tensor,
+        actions: Tensor,
+        estimates: Tensor,
+        lambda_nat: f32,
+        lambda_rec: f32,
+    ) -> Result<(Var, f32), TrainError> {
         let one = Tensor::scalar(1.0);
         let q = g.constant("native_states", states)?;
         let a = g.constant("native_actions", actions)?;
@@ -427,7 +460,13 @@ pub struct AdaptedPost {
 impl AdaptedPost {
     /// Joint training of `slow` and `adapter`.
     pub fn new(slow: SlowTrainer, adapter: NativeAdapter, cfg: AdapterTrainConfig) -> Self {
-        Self { slow, adapter, opt: AdamW::new(AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() }), cfg, cpu: Cpu::new(1) }
+        Self {
+            slow,
+            adapter,
+            opt: AdamW::new(AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() }),
+            cfg,
+            cpu: Cpu::new(1),
+        }
     }
 
     /// The Slow sample of a native clip through the current adapter (codes detached).
@@ -438,7 +477,13 @@ impl AdaptedPost {
             states.push(self.adapter.encode_state(q)?);
             actions.push(self.adapter.encode_actions(c, q)?);
         }
-        Ok(SlowSample { latents: clip.latents.clone(), view_mask: clip.view_mask, states: Some(states), actions: Some(actions), text: clip.text.clone() })
+        Ok(SlowSample {
+            latents: clip.latents.clone(),
+            view_mask: clip.view_mask,
+            states: Some(states),
+            actions: Some(actions),
+            text: clip.text.clone(),
+        })
     }
 
     /// One joint step: the Slow on the adapter's codes, then the adapter on the Slow's clean
@@ -472,10 +517,19 @@ impl AdaptedPost {
             }
         }
         let m = acts.len() / d;
-        Ok((Tensor::from_vec(qs.clone(), &[qs.len() / n, n])?, Tensor::from_vec(acts, &[m, d])?, Tensor::from_vec(est, &[m, w])?))
+        Ok((
+            Tensor::from_vec(qs.clone(), &[qs.len() / n, n])?,
+            Tensor::from_vec(acts, &[m, d])?,
+            Tensor::from_vec(est, &[m, w])?,
+        ))
     }
 
-    fn adapter_step(&mut self, batch: &[NativeClip], estimates: &[Vec<f32>], step: u64) -> Result<(f32, f32), TrainError> {
+    fn adapter_step(
+        &mut self,
+        batch: &[NativeClip],
+        estimates: &[Vec<f32>],
+        step: u64,
+    ) -> Result<(f32, f32), TrainError> {
         let (q, a, u) = self.rows(batch, estimates)?;
         self.adapter.store_mut().zero_grad();
         let mut g = Graph::new(&self.cpu);

@@ -1,4 +1,4 @@
-//! Distribution-matching step distillation (DMD, SPEC §6), 8 → 2 evaluations, of either branch:
+//! Distribution-matching step distillation (DMD, docs/design.md §6), 8 → 2 evaluations, of either branch:
 //! [`SlowDmd`](super::slow_dmd::SlowDmd) (video + action terms) and [`FastDmd`] (action term,
 //! each Fast step reading the Slow guidance of the same Slow step).
 //!
@@ -161,7 +161,15 @@ pub(crate) trait DmdNets {
     fn len(&self, grp: &Self::Group) -> usize;
     /// Velocities (one `Var` per part, the part's shape) of `net` at the per-sample `sigma`,
     /// at denoising step `step` of the student's schedule.
-    fn velocity(&self, net: Net, g: &mut Graph, grp: &Self::Group, x: &[Vec<f32>], sigma: &[f32], step: usize) -> Result<Vec<Var>, TrainError>;
+    fn velocity(
+        &self,
+        net: Net,
+        g: &mut Graph,
+        grp: &Self::Group,
+        x: &[Vec<f32>],
+        sigma: &[f32],
+        step: usize,
+    ) -> Result<Vec<Var>, TrainError>;
     /// The student's supervised flow-matching loss on the group: `(loss, value)`.
     fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError>;
     /// A network's parameters and optimiser (`Real` has none: it is frozen).
@@ -185,7 +193,13 @@ fn hold(parts: &[Part], x: &mut [Vec<f32>]) {
 
 /// `x_σ = (1 − σ_s)·x + σ_s·ε` on the generated entries (σ per sample), the clean value
 /// elsewhere; with `target` also the flow-matching target `ε − x` (0 elsewhere).
-fn noise_parts(parts: &[Part], x: &[Vec<f32>], sigma: &[f32], rng: &mut Rng, mut target: Option<&mut Vec<Vec<f32>>>) -> Vec<Vec<f32>> {
+fn noise_parts(
+    parts: &[Part],
+    x: &[Vec<f32>],
+    sigma: &[f32],
+    rng: &mut Rng,
+    mut target: Option<&mut Vec<Vec<f32>>>,
+) -> Vec<Vec<f32>> {
     let mut out = Vec::with_capacity(parts.len());
     for (pi, (p, xs)) in parts.iter().zip(x).enumerate() {
         let per = p.per_sample().max(1);
@@ -215,7 +229,13 @@ fn clean_estimate(x: &[f32], v: &[f32], sigma: &[f32], per: usize) -> Vec<f32> {
 }
 
 /// The student's truncated rollout up to step `j`: the parts at `σ_j`, and `σ_j`.
-fn rollout_to<N: DmdNets>(nets: &N, cfg: &DmdConfig, grp: &N::Group, j: usize, rng: &mut Rng) -> Result<(Vec<Vec<f32>>, f32), TrainError> {
+fn rollout_to<N: DmdNets>(
+    nets: &N,
+    cfg: &DmdConfig,
+    grp: &N::Group,
+    j: usize,
+    rng: &mut Rng,
+) -> Result<(Vec<Vec<f32>>, f32), TrainError> {
     let sched = UniPcScheduler::new(nets.shift()).map_err(|e| bad(e.to_string()))?;
     let sigmas = sched.sigmas(cfg.student_steps);
     let parts = nets.parts(grp);
@@ -255,7 +275,12 @@ struct FakeItem<G> {
 }
 
 /// One generator update and `fake_updates` fake-score updates (see the module docs).
-pub(crate) fn dmd_update<N: DmdNets>(nets: &mut N, cfg: &DmdConfig, batch: &[N::Sample], step: u64) -> Result<DmdReport, TrainError> {
+pub(crate) fn dmd_update<N: DmdNets>(
+    nets: &mut N,
+    cfg: &DmdConfig,
+    batch: &[N::Sample],
+    step: u64,
+) -> Result<DmdReport, TrainError> {
     if batch.is_empty() {
         return Err(bad("empty batch"));
     }
@@ -358,12 +383,7 @@ pub(crate) fn dmd_update<N: DmdNets>(nets: &mut N, cfg: &DmdConfig, batch: &[N::
         clip_grad_norm(store, cfg.clip_norm)?;
         opt.step(store, cfg.fake_schedule.lr(step * cfg.fake_updates as u64 + u as u64))?;
     }
-    let report = DmdReport {
-        loss,
-        anchor: anchor_sum,
-        dmd: dmd_sum,
-        fake: fake_sum / cfg.fake_updates.max(1) as f32,
-    };
+    let report = DmdReport { loss, anchor: anchor_sum, dmd: dmd_sum, fake: fake_sum / cfg.fake_updates.max(1) as f32 };
     if !(report.loss.is_finite() && report.fake.is_finite()) {
         return Err(bad(format!("non-finite DMD losses {report:?}")));
     }
@@ -397,7 +417,7 @@ fn dmd_target(p: &Part, xg: &[f32], x_real: &[f32], x_fake: &[f32], eps: f32) ->
 /// distilled — Slow that supplies the guidance), the frozen teacher and the online fake score.
 ///
 /// Fast step `j` of the student's rollout reads the guidance the Slow exported at its step `j`
-/// (the Slow rollout runs `student_steps` steps too), as SPEC §6 prescribes; with a distilled
+/// (the Slow rollout runs `student_steps` steps too), as docs/design.md §6 prescribes; with a distilled
 /// Slow in the trainer this is the guidance of the distilled 2-step rollout that is deployed.
 pub struct FastDmd {
     /// The student and its optimiser (its `slow` supplies the guidance).
@@ -420,13 +440,7 @@ impl FastDmd {
         student.cfg.schedule = cfg.schedule;
         let real = student.fast.clone();
         let fake = student.fast.clone();
-        Self {
-            student,
-            real,
-            fake,
-            fake_opt: AdamW::new(AdamWConfig::default()),
-            cfg,
-        }
+        Self { student, real, fake, fake_opt: AdamW::new(AdamWConfig::default()), cfg }
     }
 
     /// One generator update and `fake_updates` fake-score updates.
@@ -471,7 +485,15 @@ impl DmdNets for FastDmd {
         grp.0.b
     }
 
-    fn velocity(&self, net: Net, g: &mut Graph, grp: &Self::Group, x: &[Vec<f32>], sigma: &[f32], step: usize) -> Result<Vec<Var>, TrainError> {
+    fn velocity(
+        &self,
+        net: Net,
+        g: &mut Graph,
+        grp: &Self::Group,
+        x: &[Vec<f32>],
+        sigma: &[f32],
+        step: usize,
+    ) -> Result<Vec<Var>, TrainError> {
         let dit = match net {
             Net::Student => &self.student.fast,
             Net::Real => &self.real,
@@ -528,11 +550,7 @@ impl Distiller for FastDmd {
             .map_err(|e| distill_err("dmd-fast", e))?;
         let step = self.student.opt.steps();
         let r = self.step(&samples, step).map_err(|e| distill_err("dmd-fast", e))?;
-        Ok(DistillReport {
-            step: step + 1,
-            generator_loss: r.loss,
-            fake_score_loss: r.fake,
-        })
+        Ok(DistillReport { step: step + 1, generator_loss: r.loss, fake_score_loss: r.fake })
     }
 }
 
@@ -569,15 +587,9 @@ fn fast_sample_of(i: usize, s: &zima_core::distill::TrainSample, horizon: usize)
 
 /// A training error as the [`Distiller`] trait reports it.
 pub(crate) fn distill_err(name: &str, e: TrainError) -> ModelError {
-    ModelError::Invalid {
-        model: name.into(),
-        message: e.to_string(),
-    }
+    ModelError::Invalid { model: name.into(), message: e.to_string() }
 }
 
 pub(crate) fn bad(message: impl Into<String>) -> TrainError {
-    TrainError::Sample {
-        index: 0,
-        message: message.into(),
-    }
+    TrainError::Sample { index: 0, message: message.into() }
 }

@@ -1,9 +1,9 @@
-//! Fast action-head training (SPEC §4–5, stage III): Slow frozen, action-only flow matching
+//! Fast action-head training (docs/design.md §4–5, stage III): Slow frozen, action-only flow matching
 //! with the RTC offset (already applied to the sample) and a committed clean prefix.
 
 use std::collections::BTreeMap;
 
-use zima_core::model::{Guidance, SlowRequest, WorldModel};
+use zima_core::model::{Guidance, SlowRequest};
 use zima_core::observation::Timestamp;
 use zima_models::engine::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use zima_models::engine::{Cpu, Graph, Tensor};
@@ -43,10 +43,7 @@ pub struct FastTrainConfig {
 impl Default for FastTrainConfig {
     fn default() -> Self {
         Self {
-            schedule: LrSchedule::WarmupConstant {
-                peak: 1e-4,
-                warmup: 100,
-            },
+            schedule: LrSchedule::WarmupConstant { peak: 1e-4, warmup: 100 },
             shift: 5.0,
             clip_norm: 1.0,
             weight_decay: 0.01,
@@ -141,10 +138,7 @@ pub(crate) fn velocity(
 }
 
 fn bad(index: usize, message: impl Into<String>) -> TrainError {
-    TrainError::Sample {
-        index,
-        message: message.into(),
-    }
+    TrainError::Sample { index, message: message.into() }
 }
 
 /// A batch-1 guidance concatenated over a group into `[B, Tg, Ds]` per layer.
@@ -156,48 +150,74 @@ fn stack_guidance(parts: &[FastGuidance]) -> Result<FastGuidance, TrainError> {
         let vs: Vec<&Tensor> = parts.iter().map(|p| &p.layers[l].1).collect();
         layers.push((Tensor::concat(&ks, 0)?, Tensor::concat(&vs, 0)?));
     }
-    Ok(FastGuidance {
-        layers,
-        positions: first.positions.clone(),
-        valid: first.valid.clone(),
-    })
+    Ok(FastGuidance { layers, positions: first.positions.clone(), valid: first.valid.clone() })
 }
 
 impl FastTrainer {
     /// A trainer for `fast` reading the guidance of `slow` (`None`: no guidance); `threads` CPU
     /// threads.
     pub fn new(fast: FastDit, slow: Option<SlowWorldModel>, cfg: FastTrainConfig, threads: usize) -> Self {
-        let opt = AdamW::new(AdamWConfig {
-            weight_decay: cfg.weight_decay,
-            ..AdamWConfig::default()
-        });
-        Self {
-            fast,
-            slow,
-            opt,
-            cfg,
-            cpu: Cpu::new(threads),
-        }
+        let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
+        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads) }
     }
 
-    /// The guidance of the frozen Slow for one sample (a rollout from its context); `None`
-    /// without a Slow.
+    /// The guidance of the frozen Slow for one sample, rolled out with noise seed `seed`
+    /// ([`Self::guidance_batch`] of that sample alone); `None` without a Slow.
     pub fn guidance(&self, s: &FastSample, seed: u64) -> Result<Option<Guidance>, TrainError> {
-        let Some(slow) = &self.slow else { return Ok(None) };
+        Ok(self.guidance_batch(std::slice::from_ref(s), &[0], &[seed])?.pop().flatten())
+    }
+
+    /// The guidance of the frozen Slow for the samples `idx` of `batch`, the sample `idx[i]`
+    /// rolled out from its context with noise seed `seeds[i]`: one batched rollout per run of
+    /// samples that can share one (same context length, state slots and text shape), equal to
+    /// one rollout per sample up to float summation order. `None` for each without a Slow.
+    pub fn guidance_batch(
+        &self,
+        batch: &[FastSample],
+        idx: &[usize],
+        seeds: &[u64],
+    ) -> Result<Vec<Option<Guidance>>, TrainError> {
+        let Some(slow) = &self.slow else { return Ok(vec![None; idx.len()]) };
+        if seeds.len() != idx.len() {
+            return Err(bad(0, format!("{} seeds for {} samples", seeds.len(), idx.len())));
+        }
         let sched = UniPcScheduler::new(self.cfg.shift).map_err(|e| bad(0, e.to_string()))?;
-        let out = slow.rollout(
-            &SlowRequest {
-                context: &s.slow_context,
-                view_mask: s.view_mask,
-                state: Some(&s.slow_state),
-                text: &s.text,
-                steps: self.cfg.guidance_steps.max(1),
-                seed,
-                observed_at: Timestamp(0),
-            },
-            &sched,
-        )?;
-        Ok(Some((*out.guidance).clone()))
+        let reqs: Vec<SlowRequest> = idx
+            .iter()
+            .zip(seeds)
+            .map(|(&i, &seed)| {
+                let s = &batch[i];
+                SlowRequest {
+                    context: &s.slow_context,
+                    view_mask: s.view_mask,
+                    state: Some(&s.slow_state),
+                    text: &s.text,
+                    steps: self.cfg.guidance_steps.max(1),
+                    seed,
+                    observed_at: Timestamp(0),
+                }
+            })
+            .collect();
+        let key = |r: &SlowRequest| {
+            (r.context.shape().to_vec(), r.view_mask, r.state.map(|s| s.mask), r.text.shape().to_vec())
+        };
+        let mut runs: Vec<(_, Vec<usize>)> = Vec::new();
+        for (i, r) in reqs.iter().enumerate() {
+            let k = key(r);
+            match runs.iter_mut().find(|(rk, _)| *rk == k) {
+                Some((_, members)) => members.push(i),
+                None => runs.push((k, vec![i])),
+            }
+        }
+        let mut out = vec![None; idx.len()];
+        for (_, members) in runs {
+            let part: Vec<SlowRequest> = members.iter().map(|&i| reqs[i].clone()).collect();
+            let rolled = slow.rollout_batch(&part, &sched)?;
+            for (&i, o) in members.iter().zip(rolled) {
+                out[i] = Some((*o.guidance).clone());
+            }
+        }
+        Ok(out)
     }
 
     pub(crate) fn groups(&self, batch: &[FastSample]) -> Vec<Vec<usize>> {
@@ -231,12 +251,15 @@ impl FastTrainer {
         let layout = self.fast.layout(valid, &view_valid)?;
         let b = idx.len();
         let (mut obs, mut state, mut clean, mut slots) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let (mut prefix, mut guidance, mut masks) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut prefix, mut seeds, mut masks) = (Vec::new(), Vec::new(), Vec::new());
         for &i in idx {
             let s = &batch[i];
             let os = s.obs.shape();
             if os != [geo.channels, 1, geo.height, geo.width] {
-                return Err(bad(i, format!("observation {os:?}, expected [{}, 1, {}, {}]", geo.channels, geo.height, geo.width)));
+                return Err(bad(
+                    i,
+                    format!("observation {os:?}, expected [{}, 1, {}, {}]", geo.channels, geo.height, geo.width),
+                ));
             }
             if s.actions.horizon() != h {
                 return Err(bad(i, format!("{} actions, expected {h}", s.actions.horizon())));
@@ -265,9 +288,9 @@ impl FastTrainer {
             }
             prefix.push(p);
             masks.push(s.actions.mask);
-            let gseed = rng.next_u64();
-            guidance.push(self.guidance(s, gseed)?);
+            seeds.push(rng.next_u64());
         }
+        let guidance = self.guidance_batch(batch, idx, &seeds)?;
         let to = geo.tokens_per_frame();
         let texts: Vec<(usize, &zima_core::array::Array)> = idx.iter().map(|&i| (i, &batch[i].text)).collect();
         Ok(FastGroup {
@@ -342,13 +365,7 @@ impl FastTrainer {
         let grad_norm = clip_grad_norm(self.fast.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
         self.opt.step(self.fast.store_mut(), lr)?;
-        Ok(StepReport {
-            loss: total,
-            loss_vid: 0.0,
-            loss_act: total,
-            grad_norm,
-            lr,
-        })
+        Ok(StepReport { loss: total, loss_vid: 0.0, loss_act: total, grad_norm, lr })
     }
 
     /// The loss on `batch` without updating (noise of `seed`).
@@ -362,12 +379,6 @@ impl FastTrainer {
             let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;
         }
-        Ok(StepReport {
-            loss: total,
-            loss_vid: 0.0,
-            loss_act: total,
-            grad_norm: 0.0,
-            lr: 0.0,
-        })
+        Ok(StepReport { loss: total, loss_vid: 0.0, loss_act: total, grad_norm: 0.0, lr: 0.0 })
     }
 }

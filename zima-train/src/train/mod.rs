@@ -1,10 +1,10 @@
-//! The training loops of SPEC §5: flow matching for the Slow world model (stages I–III) and
+//! The training loops of docs/design.md §5: flow matching for the Slow world model (stages I–III) and
 //! for the Fast action head (Slow frozen, RTC offset + committed prefix).
 //!
 //! Legend: `B` batch, `K` transitions of a clip, `fpb` latent frames per block, `Cz` latent
 //! channels, `H` action horizon, `na = H/K` actions per transition, `A = 100`.
 //!
-//! # Flow matching (SPEC §5)
+//! # Flow matching (docs/design.md §5)
 //! `x_σ = (1 − σ)·x + σ·ε`, target velocity `v = ε − x`, masked MSE. The noise level of a
 //! training block is `σ = s·u / (1 + (s − 1)·u)` with `u ~ U(0, 1)` and the sampler's shift `s`
 //! (**decision**: the same shifted distribution the σ schedule uses at inference, so training
@@ -23,7 +23,7 @@
 //! Batches mix samples of different view validity or padding: they are grouped by layout and
 //! the groups' gradients accumulated (each weighted by its share of the batch).
 //!
-//! * **DMD** (SPEC §6, [`dmd`]): [`slow_dmd::SlowDmd`] distils the Slow world model 8 → 2
+//! * **DMD** (docs/design.md §6, [`dmd`]): [`slow_dmd::SlowDmd`] distils the Slow world model 8 → 2
 //!   evaluations (video + action terms), then [`dmd::FastDmd`] the Fast head reading the
 //!   (distilled) Slow's guidance step by step; one shared generator/fake-score loop, both
 //!   [`zima_core::distill::Distiller`]s.
@@ -47,7 +47,10 @@ pub mod tokenizer;
 pub use adapter::{AdaptedPost, AdaptedReport, AdapterConfig, AdapterTrainConfig, NativeAdapter, NativeClip};
 pub use dmd::{DmdConfig, DmdReport, FastDmd};
 pub use fast::{FastTrainConfig, FastTrainer};
-pub use runner::{check_native_dims, run_stage, AdapterSection, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary, TrainSection};
+pub use runner::{
+    check_native_dims, run_stage, AdapterSection, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary,
+    TrainSection,
+};
 pub use sample::{FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
 pub use slow_dmd::{latent_frame, SlowDmd};

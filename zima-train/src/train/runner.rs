@@ -1,7 +1,7 @@
 //! A training run of one stage from a `[train]` config section: data → samples → steps, with
 //! atomic checkpoints, exact resume, metrics, a progress bar and a loss plot (`zima train`).
 //!
-//! Stages (SPEC §5–6): `tokenizer` (the causal VAE by reconstruction, [`super::tokenizer`]),
+//! Stages (docs/design.md §5–6): `tokenizer` (the causal VAE by reconstruction, [`super::tokenizer`]),
 //! `video` (I, video-only Slow), `video_action` (II, Slow with states and actions), `post` (III,
 //! Slow on the target robot), `fast` (III, Fast with the Slow frozen), `distill_slow` (DMD of the
 //! Slow, [`super::slow_dmd`]), `distill_fast` (DMD of the Fast head, reading the guidance of
@@ -10,7 +10,7 @@
 //! `<out>/tokenizer.safetensors`, `<out>/slow.safetensors` or `<out>/fast.safetensors` at the
 //! end.
 //!
-//! The sequential distillation of SPEC §6 is `post → distill_slow → fast (on the distilled
+//! The sequential distillation of docs/design.md §6 is `post → distill_slow → fast (on the distilled
 //! Slow) or an existing Fast → distill_fast` with `[world_model] checkpoint` naming the
 //! distilled Slow: the Fast student's step `j` then consumes the guidance the distilled Slow
 //! exported at its step `j` of its 2-step rollout.
@@ -244,7 +244,12 @@ impl AdapterSection {
 
     /// The joint-training settings.
     pub fn train_config(&self) -> AdapterTrainConfig {
-        AdapterTrainConfig { lambda_native: self.lambda_native, lambda_rec: self.lambda_rec, schedule: self.schedule, clip_norm: self.clip_norm }
+        AdapterTrainConfig {
+            lambda_native: self.lambda_native,
+            lambda_rec: self.lambda_rec,
+            schedule: self.schedule,
+            clip_norm: self.clip_norm,
+        }
     }
 
     /// Checks every value, naming the key (`train.adapter.<key>`).
@@ -254,9 +259,16 @@ impl AdapterSection {
             return bad("slots", "must name at least one unified slot".into());
         }
         if self.slots.windows(2).any(|w| w[0] >= w[1]) || self.slots.iter().any(|s| *s >= zima_core::slots::SLOT_DIM) {
-            return bad("slots", format!("must be ascending unified coordinates < {}, got {:?}", zima_core::slots::SLOT_DIM, self.slots));
+            return bad(
+                "slots",
+                format!("must be ascending unified coordinates < {}, got {:?}", zima_core::slots::SLOT_DIM, self.slots),
+            );
         }
-        for (key, v, zero_ok) in [("lambda_native", self.lambda_native, true), ("lambda_rec", self.lambda_rec, true), ("clip_norm", self.clip_norm, false)] {
+        for (key, v, zero_ok) in [
+            ("lambda_native", self.lambda_native, true),
+            ("lambda_rec", self.lambda_rec, true),
+            ("clip_norm", self.clip_norm, false),
+        ] {
             if !v.is_finite() || v < 0.0 || (!zero_ok && v == 0.0) {
                 return bad(key, format!("must be a finite number {} 0, got {v}", if zero_ok { "≥" } else { ">" }));
             }
@@ -326,14 +338,17 @@ impl DataEntry {
                 continue;
             }
             let pattern = path.to_string_lossy().into_owned();
-            let entries = glob::glob(&pattern)
-                .map_err(|e| RunnerError::Config(format!("data file pattern '{f}': {e}")))?;
+            let entries =
+                glob::glob(&pattern).map_err(|e| RunnerError::Config(format!("data file pattern '{f}': {e}")))?;
             let mut matched = Vec::new();
             for e in entries {
                 matched.push(e.map_err(|e| RunnerError::Config(format!("data file pattern '{f}': {e}")))?);
             }
             if matched.is_empty() {
-                return Err(RunnerError::Config(format!("data file pattern '{f}' matches no file (in {})", dir.display())));
+                return Err(RunnerError::Config(format!(
+                    "data file pattern '{f}' matches no file (in {})",
+                    dir.display()
+                )));
             }
             matched.sort();
             out.extend(matched);
@@ -441,15 +456,7 @@ impl<'a> ClipEncoder<'a> {
         chunks: usize,
         horizon: usize,
     ) -> Self {
-        Self {
-            tokenizer,
-            text,
-            embodiment,
-            normalizer,
-            chunks,
-            horizon,
-            cache: Mutex::new(HashMap::new()),
-        }
+        Self { tokenizer, text, embodiment, normalizer, chunks, horizon, cache: Mutex::new(HashMap::new()) }
     }
 
     fn text(&self, s: &str) -> Result<Array, RunnerError> {
@@ -475,13 +482,12 @@ impl<'a> ClipEncoder<'a> {
     }
 
     fn relative(&self, clip: &PackedClip, from: usize, to: usize, state: &[f64]) -> Result<ActionChunk, RunnerError> {
-        let emb = self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
-        let acts = clip.actions.as_ref().ok_or_else(|| RunnerError::Config(format!("clip {} has no actions", clip.index)))?;
+        let emb =
+            self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
+        let acts =
+            clip.actions.as_ref().ok_or_else(|| RunnerError::Config(format!("clip {} has no actions", clip.index)))?;
         let d = acts.dim;
-        let native = NativeChunk {
-            dim: d,
-            values: acts.values[from * d..to * d].to_vec(),
-        };
+        let native = NativeChunk { dim: d, values: acts.values[from * d..to * d].to_vec() };
         let mut rel = emb
             .encode_actions_relative(&native, state)
             .map_err(|e| RunnerError::Config(format!("clip {} ({}): {e}", clip.index, clip.path.display())))?;
@@ -490,7 +496,8 @@ impl<'a> ClipEncoder<'a> {
     }
 
     fn state(&self, clip: &PackedClip, native: &[f64]) -> Result<zima_core::vectors::StateVec, RunnerError> {
-        let emb = self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
+        let emb =
+            self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
         let mut s = emb
             .encode_state(native)
             .map_err(|e| RunnerError::Config(format!("clip {} ({}): {e}", clip.index, clip.path.display())))?;
@@ -508,7 +515,9 @@ impl<'a> ClipEncoder<'a> {
                 let mut ss = Vec::with_capacity(self.chunks);
                 let mut aa = Vec::with_capacity(self.chunks);
                 for i in 0..self.chunks {
-                    let native = st.get(i).ok_or_else(|| RunnerError::Config(format!("clip {}: {} states", clip.index, st.len())))?;
+                    let native = st
+                        .get(i)
+                        .ok_or_else(|| RunnerError::Config(format!("clip {}: {} states", clip.index, st.len())))?;
                     ss.push(self.state(clip, native)?);
                     aa.push(self.relative(clip, i * na, (i + 1) * na, native)?);
                 }
@@ -516,19 +525,20 @@ impl<'a> ClipEncoder<'a> {
             }
             _ => (None, None),
         };
-        Ok(SlowSample {
-            latents,
-            view_mask: clip.view_mask,
-            states,
-            actions,
-            text,
-        })
+        Ok(SlowSample { latents, view_mask: clip.view_mask, states, actions, text })
     }
 
     /// A native clip for [`AdaptedPost`]: latents, text, the `K` native chunk-start states and
     /// their `H/K`-step native chunks (no embodiment mapping, no normaliser).
     pub fn native_clip(&self, clip: &PackedClip) -> Result<NativeClip, RunnerError> {
-        let (states, actions) = native_steps(clip.index, &clip.path, clip.states.as_deref(), clip.actions.as_ref(), self.chunks, self.horizon)?;
+        let (states, actions) = native_steps(
+            clip.index,
+            &clip.path,
+            clip.states.as_deref(),
+            clip.actions.as_ref(),
+            self.chunks,
+            self.horizon,
+        )?;
         Ok(NativeClip {
             latents: self.frames(clip, 0..clip.num_frames)?,
             view_mask: clip.view_mask,
@@ -542,12 +552,14 @@ impl<'a> ClipEncoder<'a> {
     /// transition `i` (RTC offset δ = i·H/K), the chunk from there padded to H; the Slow
     /// context is the clip's first frame.
     pub fn fast_sample(&self, clip: &PackedClip, i: usize, frames_per_chunk: usize) -> Result<FastSample, RunnerError> {
-        let st = clip.states.as_ref().ok_or_else(|| RunnerError::Config(format!("clip {} has no states", clip.index)))?;
+        let st =
+            clip.states.as_ref().ok_or_else(|| RunnerError::Config(format!("clip {} has no states", clip.index)))?;
         let na = self.horizon / self.chunks.max(1);
         let i = i.min(self.chunks - 1);
         let delta = i * na;
         let f = i * frames_per_chunk;
-        let native = st.get(i).ok_or_else(|| RunnerError::Config(format!("clip {}: {} states", clip.index, st.len())))?;
+        let native =
+            st.get(i).ok_or_else(|| RunnerError::Config(format!("clip {}: {} states", clip.index, st.len())))?;
         let mut chunk = self.relative(clip, delta, self.horizon, native)?;
         // pad to H: the δ padded steps are masked out
         let valid = chunk.horizon();
@@ -594,22 +606,31 @@ fn native_steps(
             acts.values.len()
         )));
     }
-    let chunked = (0..chunks).map(|i| NativeChunk { dim: d, values: acts.values[i * na * d..(i + 1) * na * d].to_vec() }).collect();
+    let chunked = (0..chunks)
+        .map(|i| NativeChunk { dim: d, values: acts.values[i * na * d..(i + 1) * na * d].to_vec() })
+        .collect();
     Ok((st[..chunks].to_vec(), chunked))
 }
 
 /// A fresh adapter for stage `post`: its statistics from clips `0 … fit_clips − 1` of the
 /// sampler; with an embodiment, the native dims must match it.
-fn fit_adapter(a: &AdapterSection, inputs: &StageInputs<'_>, chunks: usize, horizon: usize) -> Result<AdapterConfig, RunnerError> {
+fn fit_adapter(
+    a: &AdapterSection,
+    inputs: &StageInputs<'_>,
+    chunks: usize,
+    horizon: usize,
+) -> Result<AdapterConfig, RunnerError> {
     let mut pairs = Vec::new();
     for i in 0..a.fit_clips as u64 {
         let clip = inputs.sampler.sample(i)?;
-        let (states, actions) = native_steps(i, &clip.path, clip.states.as_deref(), clip.actions.as_ref(), chunks, horizon)?;
+        let (states, actions) =
+            native_steps(i, &clip.path, clip.states.as_deref(), clip.actions.as_ref(), chunks, horizon)?;
         pairs.extend(states.into_iter().zip(actions));
     }
     let name = inputs.embodiment.map(|e| e.name().to_string()).unwrap_or_else(|| "native".into());
-    let cfg = AdapterConfig::from_data_with(&name, a.slots.clone(), a.relative, &pairs)
-        .map_err(|e| RunnerError::Config(format!("train.adapter{}: {e}", if a.relative.is_some() { ".relative" } else { "" })))?;
+    let cfg = AdapterConfig::from_data_with(&name, a.slots.clone(), a.relative, &pairs).map_err(|e| {
+        RunnerError::Config(format!("train.adapter{}: {e}", if a.relative.is_some() { ".relative" } else { "" }))
+    })?;
     if let Some(emb) = inputs.embodiment {
         check_native_dims(&cfg, emb).map_err(|e| RunnerError::Config(format!("train.adapter: {e}")))?;
     }
@@ -645,57 +666,63 @@ impl Trainer {
     fn groups(&mut self) -> Vec<(&'static str, &mut zima_models::engine::ParamStore, &mut AdamW)> {
         match self {
             Trainer::Slow(t) => vec![("slow", t.dit.store_mut(), &mut t.opt)],
-            Trainer::Adapted(t) => vec![("slow", t.slow.dit.store_mut(), &mut t.slow.opt), ("adapter", t.adapter.store_mut(), &mut t.opt)],
+            Trainer::Adapted(t) => {
+                vec![("slow", t.slow.dit.store_mut(), &mut t.slow.opt), ("adapter", t.adapter.store_mut(), &mut t.opt)]
+            }
             Trainer::Fast(t) => vec![("fast", t.fast.store_mut(), &mut t.opt)],
-            Trainer::Dmd(d) => vec![("fast", d.student.fast.store_mut(), &mut d.student.opt), ("fake", d.fake.store_mut(), &mut d.fake_opt)],
-            Trainer::SlowDmd(d) => vec![("slow", d.student.dit.store_mut(), &mut d.student.opt), ("fake", d.fake.store_mut(), &mut d.fake_opt)],
+            Trainer::Dmd(d) => vec![
+                ("fast", d.student.fast.store_mut(), &mut d.student.opt),
+                ("fake", d.fake.store_mut(), &mut d.fake_opt),
+            ],
+            Trainer::SlowDmd(d) => vec![
+                ("slow", d.student.dit.store_mut(), &mut d.student.opt),
+                ("fake", d.fake.store_mut(), &mut d.fake_opt),
+            ],
             Trainer::Vae(t) => vec![("tokenizer", t.vae.store_mut(), &mut t.opt)],
         }
     }
 }
 
-/// Runs (or resumes) one stage; `progress` selects how progress is shown.
-pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool) -> Result<StageSummary, RunnerError> {
+/// The trainer of `section`'s stage from its inputs (a tokenizer stage takes the VAE out of
+/// `inputs`); `latest` is the checkpoint the stage resumes from, if any.
+fn build_trainer(
+    section: &TrainSection,
+    inputs: &mut StageInputs<'_>,
+    slow_dit: Option<&SlowDit>,
+    cfg: &zima_models::config::Config,
+    latest: Option<&Checkpoint>,
+) -> Result<Trainer, RunnerError> {
     let stage = section.stage;
-    if section.batch == 0 || section.steps == 0 {
-        return Err(RunnerError::Config("train.batch and train.steps must be > 0".into()));
-    }
-    let run = RunDir::create_or_open(&inputs.out)?;
-    run.write_config(&serde_json::to_value(section).map_err(|e| RunnerError::Config(e.to_string()))?)?;
-    let slow_dit = match (&inputs.slow, stage.needs_slow()) {
-        (Some(s), _) => Some(s.clone()),
-        (None, true) => return Err(RunnerError::Config(format!("stage '{}' needs a [world_model] slow-dit", stage.name()))),
-        (None, false) => None,
-    };
-    let cfg = match (&slow_dit, &inputs.fast) {
-        (Some(s), _) => s.config().clone(),
-        (None, Some(f)) => f.config().clone(),
-        (None, None) => zima_models::config::Config::tiny(),
-    };
-    let video_only = stage == Stage::Video;
     let mut slow_cfg = section.slow.clone();
-    slow_cfg.video_only = video_only;
+    slow_cfg.video_only = stage == Stage::Video;
     slow_cfg.seed = section.seed;
     let mut fast_cfg = section.fast.clone();
     fast_cfg.seed = section.seed;
-    let slow_of = || slow_dit.clone().ok_or_else(|| RunnerError::Config("no Slow DiT".into()));
-    let latest = run.load_latest()?;
+    let slow_of = || slow_dit.cloned().ok_or_else(|| RunnerError::Config("no Slow DiT".into()));
     if let Some(a) = &section.adapter {
         if stage != Stage::Post {
-            return Err(RunnerError::Config(format!("train.adapter: only stage 'post' trains an adapter, this config's stage is '{}'", stage.name())));
+            return Err(RunnerError::Config(format!(
+                "train.adapter: only stage 'post' trains an adapter, this config's stage is '{}'",
+                stage.name()
+            )));
         }
         a.validate()?;
     }
-    let mut trainer = match (stage, &section.adapter) {
+    Ok(match (stage, &section.adapter) {
         (Stage::Post, Some(a)) => {
             // a resumed run keeps the statistics it started with
             let resumed = latest.as_ref().and_then(|ck| ck.extra.get("adapter")).cloned();
             let acfg = match resumed {
-                Some(v) => serde_json::from_value(v).map_err(|e| RunnerError::Config(format!("the checkpoint's extra.adapter: {e}")))?,
-                None => fit_adapter(a, &inputs, cfg.video.chunks, cfg.action.horizon)?,
+                Some(v) => serde_json::from_value(v)
+                    .map_err(|e| RunnerError::Config(format!("the checkpoint's extra.adapter: {e}")))?,
+                None => fit_adapter(a, inputs, cfg.video.chunks, cfg.action.horizon)?,
             };
             let slow = SlowTrainer::new(slow_of()?, slow_cfg, section.threads);
-            Trainer::Adapted(Box::new(AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config())))
+            Trainer::Adapted(Box::new(AdaptedPost::new(
+                slow,
+                NativeAdapter::new(acfg, section.seed)?,
+                a.train_config(),
+            )))
         }
         (Stage::Video | Stage::VideoAction | Stage::Post, _) => {
             Trainer::Slow(Box::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads)))
@@ -709,15 +736,15 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         (Stage::Tokenizer, _) => {
             let vae = inputs
                 .vae
+                .take()
                 .ok_or_else(|| RunnerError::Config("stage 'tokenizer' needs a [tokenizer] causal-vae".into()))?;
             Trainer::Vae(Box::new(VaeTrainer::new(vae, section.tokenizer.clone(), section.threads)))
         }
         (Stage::Fast | Stage::DistillFast, _) => {
-            let fast = inputs
-                .fast
-                .clone()
-                .ok_or_else(|| RunnerError::Config(format!("stage '{}' needs an [action_head] fast-dit", stage.name())))?;
-            let frozen = slow_dit.clone().map(|s| SlowWorldModel::new("slow-dit", s, 1));
+            let fast = inputs.fast.clone().ok_or_else(|| {
+                RunnerError::Config(format!("stage '{}' needs an [action_head] fast-dit", stage.name()))
+            })?;
+            let frozen = slow_dit.cloned().map(|s| SlowWorldModel::new("slow-dit", s, 1));
             let tr = FastTrainer::new(fast, frozen, fast_cfg, section.threads);
             if stage == Stage::DistillFast {
                 section.dmd.validate()?;
@@ -728,7 +755,91 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
                 Trainer::Fast(Box::new(tr))
             }
         }
+    })
+}
+
+/// One optimiser step of `trainer` on `clips` (encoded for its stage): the loss and the metrics
+/// row. A Fast sample of clip `i` uses chunk `i mod chunks` (`fpb` frames each).
+fn train_step(
+    trainer: &mut Trainer,
+    clips: &[PackedClip],
+    encoder: &ClipEncoder<'_>,
+    video_only: bool,
+    chunks: usize,
+    fpb: usize,
+    step: u64,
+) -> Result<(f32, serde_json::Value), RunnerError> {
+    Ok(match trainer {
+        Trainer::Slow(t) => {
+            let batch = clips.iter().map(|c| encoder.slow_sample(c, video_only)).collect::<Result<Vec<_>, _>>()?;
+            let r = t.step(&batch, step)?;
+            (
+                r.loss,
+                serde_json::json!({"loss": r.loss, "loss_vid": r.loss_vid, "loss_act": r.loss_act, "grad_norm": r.grad_norm, "lr": r.lr}),
+            )
+        }
+        Trainer::Adapted(t) => {
+            let batch = clips.iter().map(|c| encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
+            let r = t.step(&batch, step)?;
+            let s = r.slow;
+            (
+                s.loss,
+                serde_json::json!({"loss": s.loss, "loss_vid": s.loss_vid, "loss_act": s.loss_act, "grad_norm": s.grad_norm, "lr": s.lr, "adapter": r.adapter, "native": r.native}),
+            )
+        }
+        Trainer::Fast(t) => {
+            let batch = clips
+                .iter()
+                .map(|c| encoder.fast_sample(c, (c.index % chunks as u64) as usize, fpb))
+                .collect::<Result<Vec<_>, _>>()?;
+            let r = t.step(&batch, step)?;
+            (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
+        }
+        Trainer::Dmd(d) => {
+            let batch = clips
+                .iter()
+                .map(|c| encoder.fast_sample(c, (c.index % chunks as u64) as usize, fpb))
+                .collect::<Result<Vec<_>, _>>()?;
+            let r = d.step(&batch, step)?;
+            (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
+        }
+        Trainer::SlowDmd(d) => {
+            let batch = clips.iter().map(|c| encoder.slow_sample(c, false)).collect::<Result<Vec<_>, _>>()?;
+            let r = d.step(&batch, step)?;
+            (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
+        }
+        Trainer::Vae(t) => {
+            let batch = clips.iter().map(canvas_video).collect::<Result<Vec<_>, _>>()?;
+            let r = t.step(&batch, step)?;
+            (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
+        }
+    })
+}
+
+/// Runs (or resumes) one stage; `progress` selects how progress is shown.
+pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool) -> Result<StageSummary, RunnerError> {
+    let stage = section.stage;
+    if section.batch == 0 || section.steps == 0 {
+        return Err(RunnerError::Config("train.batch and train.steps must be > 0".into()));
+    }
+    let run = RunDir::create_or_open(&inputs.out)?;
+    run.write_config(&serde_json::to_value(section).map_err(|e| RunnerError::Config(e.to_string()))?)?;
+    let slow_dit = match (&inputs.slow, stage.needs_slow()) {
+        (Some(s), _) => Some(s.clone()),
+        (None, true) => {
+            return Err(RunnerError::Config(format!("stage '{}' needs a [world_model] slow-dit", stage.name())))
+        }
+        (None, false) => None,
     };
+    let cfg = match (&slow_dit, &inputs.fast) {
+        (Some(s), _) => s.config().clone(),
+        (None, Some(f)) => f.config().clone(),
+        (None, None) => zima_models::config::Config::tiny(),
+    };
+    let video_only = stage == Stage::Video;
+    let latest = run.load_latest()?;
+    let mut inputs = inputs;
+    let mut trainer = build_trainer(section, &mut inputs, slow_dit.as_ref(), &cfg, latest.as_ref())?;
     // resume
     let mut start = 0u64;
     // the training time as of the checkpoint resumed from
@@ -755,16 +866,18 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         cfg.video.chunks,
         cfg.action.horizon,
     );
-    let mut prefetch = Prefetcher::new(inputs.sampler.clone(), start * section.batch as u64, section.workers.max(1), 2 * section.batch)?;
+    let mut prefetch = Prefetcher::new(
+        inputs.sampler.clone(),
+        start * section.batch as u64,
+        section.workers.max(1),
+        2 * section.batch,
+    )?;
     let mut bar = Progress::new(stage.name(), section.steps);
     if !progress {
         bar = Progress::with_options(
             stage.name(),
             section.steps,
-            crate::run::ProgressOptions {
-                mode: crate::run::ProgressMode::Silent,
-                ..Default::default()
-            },
+            crate::run::ProgressOptions { mode: crate::run::ProgressMode::Silent, ..Default::default() },
         );
     }
     bar.set_position(start);
@@ -784,7 +897,9 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     let fpb = section.clip.frames_per_chunk;
     if let Some(m) = section.max_minutes {
         if !(m.is_finite() && m > 0.0) {
-            return Err(RunnerError::Config(format!("train.max_minutes must be a positive number of minutes, got {m}")));
+            return Err(RunnerError::Config(format!(
+                "train.max_minutes must be a positive number of minutes, got {m}"
+            )));
         }
     }
     let budget_s = section.max_minutes.map(|m| m * 60.0);
@@ -799,48 +914,7 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         for _ in 0..section.batch {
             clips.push(prefetch.next()?);
         }
-        let (loss, row) = match &mut trainer {
-            Trainer::Slow(t) => {
-                let batch = clips
-                    .iter()
-                    .map(|c| encoder.slow_sample(c, video_only))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let r = t.step(&batch, step)?;
-                (r.loss, serde_json::json!({"loss": r.loss, "loss_vid": r.loss_vid, "loss_act": r.loss_act, "grad_norm": r.grad_norm, "lr": r.lr}))
-            }
-            Trainer::Adapted(t) => {
-                let batch = clips.iter().map(|c| encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
-                let r = t.step(&batch, step)?;
-                let s = r.slow;
-                (s.loss, serde_json::json!({"loss": s.loss, "loss_vid": s.loss_vid, "loss_act": s.loss_act, "grad_norm": s.grad_norm, "lr": s.lr, "adapter": r.adapter, "native": r.native}))
-            }
-            Trainer::Fast(t) => {
-                let batch = clips
-                    .iter()
-                    .map(|c| encoder.fast_sample(c, (c.index % cfg.video.chunks as u64) as usize, fpb))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let r = t.step(&batch, step)?;
-                (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
-            }
-            Trainer::Dmd(d) => {
-                let batch = clips
-                    .iter()
-                    .map(|c| encoder.fast_sample(c, (c.index % cfg.video.chunks as u64) as usize, fpb))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let r = d.step(&batch, step)?;
-                (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
-            }
-            Trainer::SlowDmd(d) => {
-                let batch = clips.iter().map(|c| encoder.slow_sample(c, false)).collect::<Result<Vec<_>, _>>()?;
-                let r = d.step(&batch, step)?;
-                (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
-            }
-            Trainer::Vae(t) => {
-                let batch = clips.iter().map(canvas_video).collect::<Result<Vec<_>, _>>()?;
-                let r = t.step(&batch, step)?;
-                (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
-            }
-        };
+        let (loss, row) = train_step(&mut trainer, &clips, &encoder, video_only, cfg.video.chunks, fpb, step)?;
         if first.is_nan() {
             first = loss;
         }
@@ -859,7 +933,8 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             ck.normalizer = Some(inputs.normalizer.to_json());
             ck.extra = serde_json::json!({ "train_seconds": trained_s, "budget_reached": budget_reached });
             if let Trainer::Adapted(t) = &trainer {
-                ck.extra["adapter"] = serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
+                ck.extra["adapter"] =
+                    serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
             }
             for (group, store, opt) in trainer.groups() {
                 ck.add_store(group, store);
@@ -905,7 +980,10 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
 }
 
 /// Writes a model with `write` and returns its path.
-fn save<E: Into<RunnerError>>(p: PathBuf, write: impl FnOnce(&std::path::Path) -> Result<(), E>) -> Result<PathBuf, RunnerError> {
+fn save<E: Into<RunnerError>>(
+    p: PathBuf,
+    write: impl FnOnce(&std::path::Path) -> Result<(), E>,
+) -> Result<PathBuf, RunnerError> {
     write(&p).map_err(Into::into)?;
     Ok(p)
 }
@@ -913,5 +991,6 @@ fn save<E: Into<RunnerError>>(p: PathBuf, write: impl FnOnce(&std::path::Path) -
 /// A clip's canvas frames as `[T, 3, 3·Hrow, W]` (the tokenizer stage's input).
 fn canvas_video(clip: &PackedClip) -> Result<Array, RunnerError> {
     let (h, w) = (3 * clip.canvas.row_height, clip.canvas.width);
-    Array::new(vec![clip.num_frames, 3, h, w], clip.frames.clone()).map_err(|e| RunnerError::Config(format!("clip {}: {e}", clip.index)))
+    Array::new(vec![clip.num_frames, 3, h, w], clip.frames.clone())
+        .map_err(|e| RunnerError::Config(format!("clip {}: {e}", clip.index)))
 }

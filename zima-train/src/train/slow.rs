@@ -1,4 +1,4 @@
-//! Slow world-model training (SPEC §5, stages I–III): block-causal teacher forcing of all `K`
+//! Slow world-model training (docs/design.md §5, stages I–III): block-causal teacher forcing of all `K`
 //! transitions of a clip with per-block, video/action-coupled noise.
 
 use std::collections::BTreeMap;
@@ -38,10 +38,7 @@ pub struct SlowTrainConfig {
 impl Default for SlowTrainConfig {
     fn default() -> Self {
         Self {
-            schedule: LrSchedule::WarmupConstant {
-                peak: 1e-4,
-                warmup: 100,
-            },
+            schedule: LrSchedule::WarmupConstant { peak: 1e-4, warmup: 100 },
             lambda_vid: 1.0,
             lambda_act: 1.0,
             shift: 5.0,
@@ -121,7 +118,12 @@ impl SlowGroup {
     }
 
     /// The Slow inputs with noised targets `xz [B·Tz·Cz·P]` and actions `xa [B·Na·A]`.
-    fn inputs<'a>(&'a self, xz: &[f32], xa: Option<&[f32]>, timesteps: &'a [f32]) -> Result<SlowInputs<'a>, TrainError> {
+    fn inputs<'a>(
+        &'a self,
+        xz: &[f32],
+        xa: Option<&[f32]>,
+        timesteps: &'a [f32],
+    ) -> Result<SlowInputs<'a>, TrainError> {
         let tz = self.tz();
         if xz.len() != self.b * tz * self.dz {
             return Err(bad(0, format!("{} target values, expected {}", xz.len(), self.b * tz * self.dz)));
@@ -137,7 +139,10 @@ impl SlowGroup {
         let action = match (xa, self.clean_actions.is_some()) {
             (Some(xa), true) => {
                 if xa.len() != self.b * self.na_tokens * A {
-                    return Err(bad(0, format!("{} action values, expected {}", xa.len(), self.b * self.na_tokens * A)));
+                    return Err(bad(
+                        0,
+                        format!("{} action values, expected {}", xa.len(), self.b * self.na_tokens * A),
+                    ));
                 }
                 let mut acts = Vec::with_capacity(self.b * self.na_tokens * 2 * A);
                 for s in 0..self.b {
@@ -182,10 +187,7 @@ pub(crate) fn slow_velocity(
 }
 
 fn bad(index: usize, message: impl Into<String>) -> TrainError {
-    TrainError::Sample {
-        index,
-        message: message.into(),
-    }
+    TrainError::Sample { index, message: message.into() }
 }
 
 /// Text embeddings of a group as `[B, L, E]` (padded to `text_len`, or to the longest).
@@ -210,16 +212,8 @@ pub(crate) fn text_batch(
 impl SlowTrainer {
     /// A trainer for `dit`; `threads` CPU threads.
     pub fn new(dit: SlowDit, cfg: SlowTrainConfig, threads: usize) -> Self {
-        let opt = AdamW::new(AdamWConfig {
-            weight_decay: cfg.weight_decay,
-            ..AdamWConfig::default()
-        });
-        Self {
-            dit,
-            opt,
-            cfg,
-            cpu: Cpu::new(threads),
-        }
+        let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
+        Self { dit, opt, cfg, cpu: Cpu::new(threads) }
     }
 
     fn model_cfg(&self) -> &Config {
@@ -257,7 +251,10 @@ impl SlowTrainer {
             let s = &batch[i];
             let ls = s.latents.shape();
             if ls != [geo.channels, frames, geo.height, geo.width] {
-                return Err(bad(i, format!("latents {ls:?}, expected [{}, {frames}, {}, {}]", geo.channels, geo.height, geo.width)));
+                return Err(bad(
+                    i,
+                    format!("latents {ls:?}, expected [{}, {frames}, {}, {}]", geo.channels, geo.height, geo.width),
+                ));
             }
             if !s.latents.all_finite() {
                 return Err(bad(i, "non-finite latents"));
@@ -337,14 +334,26 @@ impl SlowTrainer {
 
     /// The flow-matching loss of a group on `g` for `dit` (noise from `rng`): per-block σ shared
     /// by a transition's video target and its actions; `(total, video, action)`.
-    pub(crate) fn group_loss(&self, dit: &SlowDit, g: &mut Graph, gr: &SlowGroup, rng: &mut Rng) -> Result<(Var, f32, f32), TrainError> {
+    pub(crate) fn group_loss(
+        &self,
+        dit: &SlowDit,
+        g: &mut Graph,
+        gr: &SlowGroup,
+        rng: &mut Rng,
+    ) -> Result<(Var, f32, f32), TrainError> {
         let (l, v, a, _) = self.group_loss_estimates(dit, g, gr, rng)?;
         Ok((l, v, a))
     }
 
     /// [`Self::group_loss`] and the clean action estimates `x_σ − σ·v̂` `[B·Na·A]` of the pass
     /// (None for video-only groups).
-    fn group_loss_estimates(&self, dit: &SlowDit, g: &mut Graph, gr: &SlowGroup, rng: &mut Rng) -> Result<(Var, f32, f32, Option<Vec<f32>>), TrainError> {
+    fn group_loss_estimates(
+        &self,
+        dit: &SlowDit,
+        g: &mut Graph,
+        gr: &SlowGroup,
+        rng: &mut Rng,
+    ) -> Result<(Var, f32, f32, Option<Vec<f32>>), TrainError> {
         let k = self.model_cfg().video.chunks;
         let sig: Vec<Vec<f32>> = (0..gr.b).map(|_| (0..k).map(|_| draw_sigma(rng, self.cfg.shift)).collect()).collect();
         let sigma_of = |s: usize, blk: u32| sig[s].get(blk as usize).copied().unwrap_or(0.0);
@@ -372,7 +381,11 @@ impl SlowTrainer {
         if let (Some(pa), Some((xs, ta)), Some(ma)) = (pa, xa, &gr.mask_a) {
             let v = g.value(pa)?.to_vec();
             let per = gr.na_tokens * A;
-            estimates = Some((0..v.len()).map(|i| xs[i] - sigma_of(i / per.max(1), gr.action_blocks[(i % per.max(1)) / A]) * v[i]).collect());
+            estimates = Some(
+                (0..v.len())
+                    .map(|i| xs[i] - sigma_of(i / per.max(1), gr.action_blocks[(i % per.max(1)) / A]) * v[i])
+                    .collect(),
+            );
             let ta = g.constant("target_a", Tensor::from_vec(ta, &[gr.b, gr.na_tokens, A])?)?;
             let la = g.masked_mse(pa, ta, ma)?;
             la_val = g.value(la)?.item()?;
@@ -414,7 +427,11 @@ impl SlowTrainer {
 
     /// [`Self::step`], also returning the pass's clean action estimates per sample (what the
     /// adapter's native-space loss reads, [`super::adapter`]).
-    pub fn step_with_estimates(&mut self, batch: &[SlowSample], step: u64) -> Result<(StepReport, Vec<Vec<f32>>), TrainError> {
+    pub fn step_with_estimates(
+        &mut self,
+        batch: &[SlowSample],
+        step: u64,
+    ) -> Result<(StepReport, Vec<Vec<f32>>), TrainError> {
         if batch.is_empty() {
             return Err(bad(0, "empty batch"));
         }
@@ -437,13 +454,7 @@ impl SlowTrainer {
         let grad_norm = clip_grad_norm(self.dit.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
         self.opt.step(self.dit.store_mut(), lr)?;
-        let report = StepReport {
-            loss,
-            loss_vid: lv,
-            loss_act: la,
-            grad_norm,
-            lr,
-        };
+        let report = StepReport { loss, loss_vid: lv, loss_act: la, grad_norm, lr };
         Ok((report, est))
     }
 
@@ -460,13 +471,7 @@ impl SlowTrainer {
             lv += w * v;
             la += w * a;
         }
-        Ok(StepReport {
-            loss,
-            loss_vid: lv,
-            loss_act: la,
-            grad_norm: 0.0,
-            lr: 0.0,
-        })
+        Ok(StepReport { loss, loss_vid: lv, loss_act: la, grad_norm: 0.0, lr: 0.0 })
     }
 }
 

@@ -1,4 +1,4 @@
-//! DMD of the Slow world model (SPEC §6), 8 → 2 evaluations: the first half of the sequential
+//! DMD of the Slow world model (docs/design.md §6), 8 → 2 evaluations: the first half of the sequential
 //! distillation (Slow first, frozen, then the Fast head reading its per-step guidance).
 //!
 //! The machinery (truncated rollout with one step drawn for the gradient, re-noising, the
@@ -50,13 +50,7 @@ impl SlowDmd {
         student.cfg.video_only = false;
         let real = student.dit.clone();
         let fake = student.dit.clone();
-        Self {
-            student,
-            real,
-            fake,
-            fake_opt: AdamW::new(AdamWConfig::default()),
-            cfg,
-        }
+        Self { student, real, fake, fake_opt: AdamW::new(AdamWConfig::default()), cfg }
     }
 
     /// One generator update and `fake_updates` fake-score updates.
@@ -111,7 +105,15 @@ impl DmdNets for SlowDmd {
         grp.0.b
     }
 
-    fn velocity(&self, net: Net, g: &mut Graph, grp: &Self::Group, x: &[Vec<f32>], sigma: &[f32], _step: usize) -> Result<Vec<Var>, TrainError> {
+    fn velocity(
+        &self,
+        net: Net,
+        g: &mut Graph,
+        grp: &Self::Group,
+        x: &[Vec<f32>],
+        sigma: &[f32],
+        _step: usize,
+    ) -> Result<Vec<Var>, TrainError> {
         let dit = match net {
             Net::Student => &self.student.dit,
             Net::Real => &self.real,
@@ -176,11 +178,7 @@ impl Distiller for SlowDmd {
             .collect();
         let step = self.student.opt.steps();
         let r = self.step(&samples, step).map_err(|e| distill_err("dmd-slow", e))?;
-        Ok(DistillReport {
-            step: step + 1,
-            generator_loss: r.loss,
-            fake_score_loss: r.fake,
-        })
+        Ok(DistillReport { step: step + 1, generator_loss: r.loss, fake_score_loss: r.fake })
     }
 }
 

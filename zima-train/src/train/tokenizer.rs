@@ -35,11 +35,7 @@ pub struct VaeTrainConfig {
 
 impl Default for VaeTrainConfig {
     fn default() -> Self {
-        Self {
-            schedule: LrSchedule::WarmupConstant { peak: 1e-3, warmup: 20 },
-            clip_norm: 1.0,
-            weight_decay: 0.0,
-        }
+        Self { schedule: LrSchedule::WarmupConstant { peak: 1e-3, warmup: 20 }, clip_norm: 1.0, weight_decay: 0.0 }
     }
 }
 
@@ -57,10 +53,7 @@ pub struct VaeTrainer {
 impl VaeTrainer {
     /// A trainer for `vae`; `threads` CPU threads.
     pub fn new(vae: CausalVae, cfg: VaeTrainConfig, threads: usize) -> Self {
-        let opt = AdamW::new(AdamWConfig {
-            weight_decay: cfg.weight_decay,
-            ..AdamWConfig::default()
-        });
+        let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
         Self { vae, opt, cfg, cpu: Cpu::new(threads) }
     }
 
@@ -74,7 +67,10 @@ impl VaeTrainer {
         let mut data = Vec::with_capacity(clips.len() * first.len());
         for (i, c) in clips.iter().enumerate() {
             if c.shape() != shape.as_slice() {
-                return Err(TrainError::Sample { index: i, message: format!("clip {:?} in a batch of {shape:?}", c.shape()) });
+                return Err(TrainError::Sample {
+                    index: i,
+                    message: format!("clip {:?} in a batch of {shape:?}", c.shape()),
+                });
             }
             if !c.all_finite() {
                 return Err(TrainError::Sample { index: i, message: "non-finite pixels".into() });

@@ -83,12 +83,10 @@ impl GpuDevice {
     }
 
     async fn new_async() -> Result<Self> {
-        let instance =
-            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let adapter = instance
-            .request_adapter(&wgpu::RequestAdapterOptions::default())
-            .await
-            .map_err(|e| EngineError::Gpu(format!("no GPU adapter found ({e}); on Debian install mesa-vulkan-drivers for lavapipe")))?;
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = instance.request_adapter(&wgpu::RequestAdapterOptions::default()).await.map_err(|e| {
+            EngineError::Gpu(format!("no GPU adapter found ({e}); on Debian install mesa-vulkan-drivers for lavapipe"))
+        })?;
         let ai = adapter.get_info();
         let info = format!("{} ({:?}, {:?})", ai.name, ai.backend, ai.device_type);
         let (device, queue) = adapter
@@ -102,9 +100,7 @@ impl GpuDevice {
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
-            sink.lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .push(e.to_string());
+            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
         }));
         let mut pipelines = HashMap::new();
         let mut build = |name: &'static str, src: &str, entry: &str| {
@@ -128,13 +124,7 @@ impl GpuDevice {
         for (name, entry) in EXTRA {
             build(name, include_str!("misc.wgsl"), entry);
         }
-        let dev = Self {
-            device,
-            queue,
-            pipelines,
-            errors,
-            info,
-        };
+        let dev = Self { device, queue, pipelines, errors, info };
         dev.check_errors("compiling kernels")?;
         Ok(dev)
     }
@@ -158,40 +148,27 @@ impl GpuDevice {
     fn storage(&self, bytes: &[u8]) -> Arc<wgpu::Buffer> {
         let pad = [0u8; 4];
         let contents = if bytes.is_empty() { &pad[..] } else { bytes };
-        Arc::new(
-            self.device
-                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: None,
-                    contents,
-                    usage: wgpu::BufferUsages::STORAGE
-                        | wgpu::BufferUsages::COPY_SRC
-                        | wgpu::BufferUsages::COPY_DST,
-                }),
-        )
+        Arc::new(self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: None,
+            contents,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        }))
     }
 
     fn empty(&self, n: usize, shape: &[usize]) -> GpuTensor {
         let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
             size: (n.max(1) * 4) as u64,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        GpuTensor {
-            buf: Arc::new(buf),
-            shape: shape.to_vec(),
-        }
+        GpuTensor { buf: Arc::new(buf), shape: shape.to_vec() }
     }
 
     /// Copy a tensor to the device.
     pub fn upload(&self, t: &Tensor) -> GpuTensor {
         let v = t.to_vec();
-        GpuTensor {
-            buf: self.storage(bytemuck::cast_slice(&v)),
-            shape: t.shape().to_vec(),
-        }
+        GpuTensor { buf: self.storage(bytemuck::cast_slice(&v)), shape: t.shape().to_vec() }
     }
 
     fn upload_u32(&self, v: &[u32]) -> Arc<wgpu::Buffer> {
@@ -216,9 +193,7 @@ impl GpuDevice {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(gpu_err)?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(gpu_err)?;
         rx.recv().map_err(gpu_err)?.map_err(gpu_err)?;
         let data: Vec<f32> = {
             let view = slice.get_mapped_range().map_err(gpu_err)?;
@@ -239,26 +214,15 @@ impl GpuDevice {
         groups: usize,
         grid: Option<[u32; 3]>,
     ) -> Result<()> {
-        let pipe = self
-            .pipelines
-            .get(kernel)
-            .ok_or_else(|| EngineError::Gpu(format!("no kernel {kernel}")))?;
-        let pbuf = self
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("params"),
-                contents: bytemuck::cast_slice(&params),
-                usage: wgpu::BufferUsages::UNIFORM,
-            });
-        let mut entries = vec![wgpu::BindGroupEntry {
-            binding: 0,
-            resource: pbuf.as_entire_binding(),
-        }];
+        let pipe = self.pipelines.get(kernel).ok_or_else(|| EngineError::Gpu(format!("no kernel {kernel}")))?;
+        let pbuf = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("params"),
+            contents: bytemuck::cast_slice(&params),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: pbuf.as_entire_binding() }];
         for (b, buf) in binds {
-            entries.push(wgpu::BindGroupEntry {
-                binding: *b,
-                resource: buf.as_entire_binding(),
-            });
+            entries.push(wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() });
         }
         let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
@@ -326,11 +290,7 @@ pub struct GpuGraph<'a> {
 impl<'a> GpuGraph<'a> {
     /// A context over `dev` with resident `weights`.
     pub fn new(dev: &'a GpuDevice, weights: &'a GpuWeights) -> Self {
-        Self {
-            dev,
-            weights,
-            vals: Vec::with_capacity(512),
-        }
+        Self { dev, weights, vals: Vec::with_capacity(512) }
     }
 
     fn get(&self, v: Var) -> Result<&GpuTensor> {
@@ -374,12 +334,7 @@ impl<'a> GpuGraph<'a> {
         let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
         let (k2, n) = if tb { (bc, br) } else { (br, bc) };
         if k != k2 || matches!((ba, bb), (Some(x), Some(y)) if x != y) {
-            return Err(shape_err(
-                "gpu matmul",
-                "b",
-                format!("inner {k} / matching batch (a is {sa:?})"),
-                &sb,
-            ));
+            return Err(shape_err("gpu matmul", "b", format!("inner {k} / matching batch (a is {sa:?})"), &sb));
         }
         let bt = ba.or(bb);
         let nb = bt.unwrap_or(1);
@@ -391,16 +346,7 @@ impl<'a> GpuGraph<'a> {
         let (abuf, bbuf) = (self.get(a)?.buf.clone(), self.get(b)?.buf.clone());
         let astep = if ba.is_some() { ar * ac } else { 0 };
         let bstep = if bb.is_some() { br * bc } else { 0 };
-        let p = params(&[
-            u(m),
-            u(n),
-            u(k),
-            u(astep),
-            u(bstep),
-            ta as u32,
-            tb as u32,
-            0,
-        ]);
+        let p = params(&[u(m), u(n), u(k), u(astep), u(bstep), ta as u32, tb as u32, 0]);
         self.dev.dispatch(
             "matmul",
             p,
@@ -413,35 +359,18 @@ impl<'a> GpuGraph<'a> {
 
     fn binary(&mut self, op: u32, a: Var, b: Var) -> Result<Var> {
         let (ta, tb) = (self.get(a)?.clone(), self.get(b)?.clone());
-        let shape = broadcast_shapes(&ta.shape, &tb.shape).ok_or_else(|| {
-            shape_err(
-                "gpu binary",
-                "rhs",
-                format!("broadcastable with {:?}", ta.shape),
-                &tb.shape,
-            )
-        })?;
+        let shape = broadcast_shapes(&ta.shape, &tb.shape)
+            .ok_or_else(|| shape_err("gpu binary", "rhs", format!("broadcastable with {:?}", ta.shape), &tb.shape))?;
         if shape.len() > 4 {
             return Err(invalid("gpu binary", "rank > 4"));
         }
-        let pad = |s: &[usize]| -> Vec<usize> {
-            std::iter::repeat_n(1, 4 - s.len())
-                .chain(s.iter().copied())
-                .collect()
-        };
+        let pad =
+            |s: &[usize]| -> Vec<usize> { std::iter::repeat_n(1, 4 - s.len()).chain(s.iter().copied()).collect() };
         let out4 = pad(&shape);
         let strides = |s: &[usize]| -> Vec<u32> {
             let s4 = pad(s);
             let cs = contiguous_strides(&s4);
-            (0..4)
-                .map(|i| {
-                    if s4[i] == 1 && out4[i] != 1 {
-                        0
-                    } else {
-                        u(cs[i])
-                    }
-                })
-                .collect()
+            (0..4).map(|i| if s4[i] == 1 && out4[i] != 1 { 0 } else { u(cs[i]) }).collect()
         };
         let (sa, sb) = (strides(&ta.shape), strides(&tb.shape));
         let n = numel_of(&shape);
@@ -497,19 +426,10 @@ impl<'a> GpuGraph<'a> {
     /// Softmax over the last axis.
     pub fn softmax(&mut self, x: Var) -> Result<Var> {
         let t = self.get(x)?.clone();
-        let c = *t
-            .shape
-            .last()
-            .ok_or_else(|| shape_err("gpu softmax", "x", "rank >= 1", &t.shape))?;
+        let c = *t.shape.last().ok_or_else(|| shape_err("gpu softmax", "x", "rank >= 1", &t.shape))?;
         let rows = t.numel() / c.max(1);
         let out = self.dev.empty(t.numel(), &t.shape);
-        self.dev.dispatch(
-            "softmax",
-            params(&[u(rows), u(c)]),
-            &[(1, &t.buf), (2, &out.buf)],
-            rows,
-            None,
-        )?;
+        self.dev.dispatch("softmax", params(&[u(rows), u(c)]), &[(1, &t.buf), (2, &out.buf)], rows, None)?;
         Ok(self.push(out))
     }
 
@@ -523,13 +443,7 @@ impl<'a> GpuGraph<'a> {
         let len = t.shape[axis];
         let inner: usize = t.shape[axis + 1..].iter().product();
         let scale = if mean { 1.0 / len.max(1) as f32 } else { 1.0 };
-        let shape: Vec<usize> = t
-            .shape
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| *i != axis)
-            .map(|(_, d)| *d)
-            .collect();
+        let shape: Vec<usize> = t.shape.iter().enumerate().filter(|(i, _)| *i != axis).map(|(_, d)| *d).collect();
         let out = self.dev.empty(outer * inner, &shape);
         self.dev.dispatch(
             "reduce",
@@ -548,10 +462,7 @@ impl<'a> GpuGraph<'a> {
             return Err(shape_err("gpu embedding", "table", "[V, D]", &t.shape));
         };
         if let Some(bad) = ids.iter().find(|i| **i >= v) {
-            return Err(invalid(
-                "gpu embedding",
-                format!("id {bad} out of range for {v} rows"),
-            ));
+            return Err(invalid("gpu embedding", format!("id {bad} out of range for {v} rows")));
         }
         if ids_shape.iter().product::<usize>() != ids.len() {
             return Err(shape_err(
@@ -561,9 +472,7 @@ impl<'a> GpuGraph<'a> {
                 &[ids.len()],
             ));
         }
-        let idb = self
-            .dev
-            .upload_u32(&ids.iter().map(|i| u(*i)).collect::<Vec<_>>());
+        let idb = self.dev.upload_u32(&ids.iter().map(|i| u(*i)).collect::<Vec<_>>());
         let mut shape = ids_shape.to_vec();
         shape.push(d);
         let out = self.dev.empty(ids.len() * d, &shape);
@@ -580,10 +489,7 @@ impl<'a> GpuGraph<'a> {
     /// Sinusoidal timestep embedding computed on the device (f32).
     pub fn timestep_embedding(&mut self, t: &[f32], dim: usize) -> Result<Var> {
         if dim == 0 || dim % 2 != 0 {
-            return Err(invalid(
-                "gpu timestep_embedding",
-                "dim must be even and > 0",
-            ));
+            return Err(invalid("gpu timestep_embedding", "dim must be even and > 0"));
         }
         let tb = self.dev.upload(&Tensor::from_vec(t.to_vec(), &[t.len()])?);
         let out = self.dev.empty(t.len() * dim, &[t.len(), dim]);
@@ -601,20 +507,10 @@ impl<'a> GpuGraph<'a> {
     pub fn masked_mse(&mut self, pred: Var, target: Var, mask: &Tensor) -> Result<Var> {
         let (p, t) = (self.get(pred)?.clone(), self.get(target)?.clone());
         if p.shape != t.shape {
-            return Err(shape_err(
-                "gpu masked_mse",
-                "target",
-                format!("{:?}", p.shape),
-                &t.shape,
-            ));
+            return Err(shape_err("gpu masked_mse", "target", format!("{:?}", p.shape), &t.shape));
         }
         let m = mask.broadcast_to(&p.shape).map_err(|_| {
-            shape_err(
-                "gpu masked_mse",
-                "mask",
-                format!("broadcastable to {:?}", p.shape),
-                mask.shape(),
-            )
+            shape_err("gpu masked_mse", "mask", format!("broadcastable to {:?}", p.shape), mask.shape())
         })?;
         let mb = self.dev.upload(&m.contiguous());
         let out = self.dev.empty(1, &[]);
@@ -628,19 +524,9 @@ impl<'a> GpuGraph<'a> {
         Ok(self.push(out))
     }
 
-    fn norm(
-        &mut self,
-        x: Var,
-        w: Option<Var>,
-        b: Option<Var>,
-        eps: f32,
-        center: bool,
-    ) -> Result<Var> {
+    fn norm(&mut self, x: Var, w: Option<Var>, b: Option<Var>, eps: f32, center: bool) -> Result<Var> {
         let t = self.get(x)?.clone();
-        let d = *t
-            .shape
-            .last()
-            .ok_or_else(|| shape_err("gpu norm", "x", "rank >= 1", &t.shape))?;
+        let d = *t.shape.last().ok_or_else(|| shape_err("gpu norm", "x", "rank >= 1", &t.shape))?;
         let wt = w.map(|w| self.get(w).cloned()).transpose()?;
         let bt = b.map(|b| self.get(b).cloned()).transpose()?;
         for (name, p) in [("weight", &wt), ("bias", &bt)] {
@@ -652,64 +538,25 @@ impl<'a> GpuGraph<'a> {
         }
         let rows = t.numel() / d.max(1);
         let out = self.dev.empty(t.numel(), &t.shape);
-        let wb = wt
-            .as_ref()
-            .map(|x| x.buf.clone())
-            .unwrap_or_else(|| t.buf.clone());
-        let bb = bt
-            .as_ref()
-            .map(|x| x.buf.clone())
-            .unwrap_or_else(|| t.buf.clone());
-        let p = params(&[
-            u(rows),
-            u(d),
-            eps.to_bits(),
-            center as u32,
-            wt.is_some() as u32,
-            bt.is_some() as u32,
-        ]);
-        self.dev.dispatch(
-            "norm",
-            p,
-            &[(1, &t.buf), (2, &wb), (3, &bb), (4, &out.buf)],
-            rows,
-            None,
-        )?;
+        let wb = wt.as_ref().map(|x| x.buf.clone()).unwrap_or_else(|| t.buf.clone());
+        let bb = bt.as_ref().map(|x| x.buf.clone()).unwrap_or_else(|| t.buf.clone());
+        let p = params(&[u(rows), u(d), eps.to_bits(), center as u32, wt.is_some() as u32, bt.is_some() as u32]);
+        self.dev.dispatch("norm", p, &[(1, &t.buf), (2, &wb), (3, &bb), (4, &out.buf)], rows, None)?;
         Ok(self.push(out))
     }
 
     fn modulation(&mut self, mode: u32, x: Var, m1: Var, m2: Var) -> Result<Var> {
-        let (tx, t1, t2) = (
-            self.get(x)?.clone(),
-            self.get(m1)?.clone(),
-            self.get(m2)?.clone(),
-        );
+        let (tx, t1, t2) = (self.get(x)?.clone(), self.get(m1)?.clone(), self.get(m2)?.clone());
         let [b, t, d] = tx.shape[..] else {
             return Err(shape_err("gpu modulate", "x", "[B, T, D]", &tx.shape));
         };
         let mt = match t1.shape[..] {
             [mb, mt, md] if mb == b && md == d && (mt == t || mt == 1) => mt,
-            _ => {
-                return Err(shape_err(
-                    "gpu modulate",
-                    "shift/gate",
-                    format!("[{b}, {t} or 1, {d}]"),
-                    &t1.shape,
-                ))
-            }
+            _ => return Err(shape_err("gpu modulate", "shift/gate", format!("[{b}, {t} or 1, {d}]"), &t1.shape)),
         };
-        let want2 = if mode == 0 {
-            t1.shape.clone()
-        } else {
-            tx.shape.clone()
-        };
+        let want2 = if mode == 0 { t1.shape.clone() } else { tx.shape.clone() };
         if t2.shape != want2 {
-            return Err(shape_err(
-                "gpu modulate",
-                "scale/y",
-                format!("{want2:?}"),
-                &t2.shape,
-            ));
+            return Err(shape_err("gpu modulate", "scale/y", format!("{want2:?}"), &t2.shape));
         }
         let out = self.dev.empty(tx.numel(), &tx.shape);
         self.dev.dispatch(
@@ -725,9 +572,12 @@ impl<'a> GpuGraph<'a> {
 
 impl ForwardOps for GpuGraph<'_> {
     fn param(&mut self, store: &ParamStore, id: ParamId) -> Result<Var> {
-        let t = self.weights.map.get(&id).cloned().ok_or_else(|| {
-            EngineError::UnknownParam(store.name(id).map(|s| s.to_string()).unwrap_or_default())
-        })?;
+        let t = self
+            .weights
+            .map
+            .get(&id)
+            .cloned()
+            .ok_or_else(|| EngineError::UnknownParam(store.name(id).map(|s| s.to_string()).unwrap_or_default()))?;
         Ok(self.push(t))
     }
     fn constant(&mut self, name: &str, t: Tensor) -> Result<Var> {
@@ -744,22 +594,12 @@ impl ForwardOps for GpuGraph<'_> {
             return Err(shape_err("gpu linear", "weight", "[Dout, Din]", &tw.shape));
         };
         if tx.shape.last() != Some(&din) {
-            return Err(shape_err(
-                "gpu linear",
-                "input",
-                format!("[.., {din}]"),
-                &tx.shape,
-            ));
+            return Err(shape_err("gpu linear", "input", format!("[.., {din}]"), &tx.shape));
         }
         let bt = b.map(|b| self.get(b).cloned()).transpose()?;
         if let Some(bt) = &bt {
             if bt.shape != [dout] {
-                return Err(shape_err(
-                    "gpu linear",
-                    "bias",
-                    format!("[{dout}]"),
-                    &bt.shape,
-                ));
+                return Err(shape_err("gpu linear", "bias", format!("[{dout}]"), &bt.shape));
             }
         }
         let n = tx.numel() / din.max(1);
@@ -768,10 +608,7 @@ impl ForwardOps for GpuGraph<'_> {
             *l = dout;
         }
         let out = self.dev.empty(n * dout, &shape);
-        let bb = bt
-            .as_ref()
-            .map(|t| t.buf.clone())
-            .unwrap_or_else(|| tw.buf.clone());
+        let bb = bt.as_ref().map(|t| t.buf.clone()).unwrap_or_else(|| tw.buf.clone());
         let p = params(&[u(n), u(dout), u(din), 0, 0, 0, 1, bt.is_some() as u32]);
         self.dev.dispatch(
             "matmul",
@@ -807,12 +644,8 @@ impl ForwardOps for GpuGraph<'_> {
                 &t.shape,
             ));
         }
-        let cs = self
-            .dev
-            .upload(&Tensor::from_vec(rope.cos().to_vec(), &[rope.cos().len()])?);
-        let sn = self
-            .dev
-            .upload(&Tensor::from_vec(rope.sin().to_vec(), &[rope.sin().len()])?);
+        let cs = self.dev.upload(&Tensor::from_vec(rope.cos().to_vec(), &[rope.cos().len()])?);
+        let sn = self.dev.upload(&Tensor::from_vec(rope.sin().to_vec(), &[rope.sin().len()])?);
         let out = self.dev.empty(t.numel(), &t.shape);
         let n = b * tt * heads * rope.head_dim() / 2;
         self.dev.dispatch(
@@ -824,67 +657,31 @@ impl ForwardOps for GpuGraph<'_> {
         )?;
         Ok(self.push(out))
     }
-    fn attention(
-        &mut self,
-        q: Var,
-        k: Var,
-        v: Var,
-        heads: usize,
-        mask: &AttnMask,
-        scale: Option<f32>,
-    ) -> Result<Var> {
-        let (tq, tk, tv) = (
-            self.get(q)?.clone(),
-            self.get(k)?.clone(),
-            self.get(v)?.clone(),
-        );
+    fn attention(&mut self, q: Var, k: Var, v: Var, heads: usize, mask: &AttnMask, scale: Option<f32>) -> Result<Var> {
+        let (tq, tk, tv) = (self.get(q)?.clone(), self.get(k)?.clone(), self.get(v)?.clone());
         let [b, nq, w] = tq.shape[..] else {
             return Err(shape_err("gpu attention", "q", "[B, Tq, H·Dh]", &tq.shape));
         };
         if heads == 0 || w % heads != 0 || w / heads > 128 {
-            return Err(invalid(
-                "gpu attention",
-                format!("width {w} must split into {heads} heads of at most 128"),
-            ));
+            return Err(invalid("gpu attention", format!("width {w} must split into {heads} heads of at most 128")));
         }
         let dh = w / heads;
         let nk = match tk.shape[..] {
             [kb, nk, kw] if kb == b && kw == w => nk,
-            _ => {
-                return Err(shape_err(
-                    "gpu attention",
-                    "k",
-                    format!("[{b}, Tk, {w}]"),
-                    &tk.shape,
-                ))
-            }
+            _ => return Err(shape_err("gpu attention", "k", format!("[{b}, Tk, {w}]"), &tk.shape)),
         };
         if tv.shape != tk.shape {
-            return Err(shape_err(
-                "gpu attention",
-                "v",
-                format!("{:?}", tk.shape),
-                &tv.shape,
-            ));
+            return Err(shape_err("gpu attention", "v", format!("{:?}", tk.shape), &tv.shape));
         }
         let (mode, groups, words): (u32, usize, Vec<u32>) = match mask {
             AttnMask::None => (0, 0, vec![0]),
-            AttnMask::Dense {
-                tq: a,
-                tk: c,
-                allowed,
-            } => {
+            AttnMask::Dense { tq: a, tk: c, allowed } => {
                 if *a != nq || *c != nk {
                     return Err(invalid("gpu attention", "mask does not match Tq, Tk"));
                 }
                 (1, 0, allowed.iter().map(|x| *x as u32).collect())
             }
-            AttnMask::Groups {
-                q_group,
-                k_group,
-                groups,
-                table,
-            } => {
+            AttnMask::Groups { q_group, k_group, groups, table } => {
                 if q_group.len() != nq || k_group.len() != nk {
                     return Err(invalid("gpu attention", "mask does not match Tq, Tk"));
                 }
@@ -897,26 +694,11 @@ impl ForwardOps for GpuGraph<'_> {
         let mb = self.dev.upload_u32(&words);
         let scale = scale.unwrap_or(1.0 / (dh as f32).sqrt());
         let out = self.dev.empty(tq.numel(), &tq.shape);
-        let p = params(&[
-            u(b),
-            u(nq),
-            u(nk),
-            u(heads),
-            u(dh),
-            scale.to_bits(),
-            mode,
-            u(groups),
-        ]);
+        let p = params(&[u(b), u(nq), u(nk), u(heads), u(dh), scale.to_bits(), mode, u(groups)]);
         self.dev.dispatch(
             "attention",
             p,
-            &[
-                (1, &tq.buf),
-                (2, &tk.buf),
-                (3, &tv.buf),
-                (4, &mb),
-                (5, &out.buf),
-            ],
+            &[(1, &tq.buf), (2, &tk.buf), (3, &tv.buf), (4, &mb), (5, &out.buf)],
             (b * heads * nq).div_ceil(64),
             None,
         )?;
@@ -954,10 +736,7 @@ impl ForwardOps for GpuGraph<'_> {
         self.gpu_embedding(table, ids, ids_shape)
     }
     fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
-        let ts: Vec<GpuTensor> = xs
-            .iter()
-            .map(|v| self.get(*v).cloned())
-            .collect::<Result<_>>()?;
+        let ts: Vec<GpuTensor> = xs.iter().map(|v| self.get(*v).cloned()).collect::<Result<_>>()?;
         let Some(first) = ts.first() else {
             return Err(invalid("gpu concat", "no inputs"));
         };
@@ -971,18 +750,9 @@ impl ForwardOps for GpuGraph<'_> {
         shape[a] = 0;
         for t in &ts {
             let ok = t.shape.len() == first.shape.len()
-                && t.shape
-                    .iter()
-                    .zip(&first.shape)
-                    .enumerate()
-                    .all(|(i, (x, y))| i == a || x == y);
+                && t.shape.iter().zip(&first.shape).enumerate().all(|(i, (x, y))| i == a || x == y);
             if !ok {
-                return Err(shape_err(
-                    "gpu concat",
-                    "xs",
-                    format!("{:?} outside axis {a}", first.shape),
-                    &t.shape,
-                ));
+                return Err(shape_err("gpu concat", "xs", format!("{:?} outside axis {a}", first.shape), &t.shape));
             }
             shape[a] += t.shape[a];
         }
@@ -1008,17 +778,9 @@ impl ForwardOps for GpuGraph<'_> {
     fn reshape(&mut self, x: Var, shape: &[usize]) -> Result<Var> {
         let t = self.get(x)?.clone();
         if numel_of(shape) != t.numel() {
-            return Err(shape_err(
-                "gpu reshape",
-                "x",
-                format!("{} elements", numel_of(shape)),
-                &t.shape,
-            ));
+            return Err(shape_err("gpu reshape", "x", format!("{} elements", numel_of(shape)), &t.shape));
         }
-        Ok(self.push(GpuTensor {
-            buf: t.buf,
-            shape: shape.to_vec(),
-        }))
+        Ok(self.push(GpuTensor { buf: t.buf, shape: shape.to_vec() }))
     }
     fn gelu_tanh(&mut self, x: Var) -> Result<Var> {
         self.unary(0, x, 0.0, 0.0)

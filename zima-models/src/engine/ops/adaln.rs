@@ -77,11 +77,7 @@ impl Graph {
         let tx = self.value(x)?.contiguous_in(self.pool());
         let tee = self.value(e)?.contiguous_in(self.pool());
         let tm = self.value(m)?.contiguous_in(self.pool());
-        let (xs, es, ms) = (
-            tx.as_slice().unwrap_or(&[]),
-            tee.as_slice().unwrap_or(&[]),
-            tm.as_slice().unwrap_or(&[]),
-        );
+        let (xs, es, ms) = (tx.as_slice().unwrap_or(&[]), tee.as_slice().unwrap_or(&[]), tm.as_slice().unwrap_or(&[]));
         let (msh, msc) = (&ms[i * d..(i + 1) * d], &ms[(i + 1) * d..(i + 2) * d]);
         // [mean, rstd] per row
         let mut stats = self.pool().take(2 * n);

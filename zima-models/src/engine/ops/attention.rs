@@ -78,20 +78,11 @@ impl AttnMask {
                 &[allowed.len()],
             ));
         }
-        Ok(Self::Dense {
-            tq,
-            tk,
-            allowed: Arc::new(allowed),
-        })
+        Ok(Self::Dense { tq, tk, allowed: Arc::new(allowed) })
     }
 
     /// A group mask; ids must be `< groups` and `table.len() == groups²`.
-    pub fn groups(
-        q_group: Vec<u32>,
-        k_group: Vec<u32>,
-        groups: usize,
-        table: Vec<bool>,
-    ) -> Result<Self> {
+    pub fn groups(q_group: Vec<u32>, k_group: Vec<u32>, groups: usize, table: Vec<bool>) -> Result<Self> {
         if table.len() != groups * groups {
             return Err(shape_err(
                 "AttnMask::groups",
@@ -102,29 +93,15 @@ impl AttnMask {
         }
         for (name, ids) in [("q_group", &q_group), ("k_group", &k_group)] {
             if let Some((i, g)) = ids.iter().enumerate().find(|(_, g)| **g as usize >= groups) {
-                return Err(invalid(
-                    "AttnMask::groups",
-                    format!("{name}[{i}] = {g} is not < {groups}"),
-                ));
+                return Err(invalid("AttnMask::groups", format!("{name}[{i}] = {g} is not < {groups}")));
             }
         }
-        Ok(Self::Groups {
-            q_group: Arc::new(q_group),
-            k_group: Arc::new(k_group),
-            groups,
-            table: Arc::new(table),
-        })
+        Ok(Self::Groups { q_group: Arc::new(q_group), k_group: Arc::new(k_group), groups, table: Arc::new(table) })
     }
 
     /// Block-causal: a query in block `i` sees keys in blocks `≤ i`.
     pub fn block_causal(q_block: Vec<u32>, k_block: Vec<u32>) -> Result<Self> {
-        let g = q_block
-            .iter()
-            .chain(&k_block)
-            .copied()
-            .max()
-            .map(|m| m as usize + 1)
-            .unwrap_or(1);
+        let g = q_block.iter().chain(&k_block).copied().max().map(|m| m as usize + 1).unwrap_or(1);
         let mut table = vec![false; g * g];
         for i in 0..g {
             for j in 0..=i {
@@ -149,15 +126,10 @@ impl AttnMask {
         let ok = match self {
             AttnMask::None => true,
             AttnMask::Dense { tq: a, tk: b, .. } => *a == tq && *b == tk,
-            AttnMask::Groups {
-                q_group, k_group, ..
-            } => q_group.len() == tq && k_group.len() == tk,
+            AttnMask::Groups { q_group, k_group, .. } => q_group.len() == tq && k_group.len() == tk,
         };
         if !ok {
-            return Err(invalid(
-                "attention",
-                format!("mask does not match Tq = {tq}, Tk = {tk}"),
-            ));
+            return Err(invalid("attention", format!("mask does not match Tq = {tq}, Tk = {tk}")));
         }
         Ok(())
     }
@@ -168,12 +140,9 @@ impl AttnMask {
         match self {
             AttnMask::None => true,
             AttnMask::Dense { tk, allowed, .. } => allowed[i * tk + j],
-            AttnMask::Groups {
-                q_group,
-                k_group,
-                groups,
-                table,
-            } => table[q_group[i] as usize * groups + k_group[j] as usize],
+            AttnMask::Groups { q_group, k_group, groups, table } => {
+                table[q_group[i] as usize * groups + k_group[j] as usize]
+            }
         }
     }
 }
@@ -236,24 +205,15 @@ fn tile_plan(mask: &AttnMask, tq: usize, tk: usize, bk: usize) -> Vec<Tile> {
                 }
             }
         }
-        AttnMask::Groups {
-            q_group,
-            k_group,
-            groups,
-            table,
-        } => {
+        AttnMask::Groups { q_group, k_group, groups, table } => {
             let distinct = |ids: &[u32]| {
                 let mut v = ids.to_vec();
                 v.sort_unstable();
                 v.dedup();
                 v
             };
-            let qsets: Vec<Vec<u32>> = (0..nq)
-                .map(|qi| distinct(&q_group[qi * BQ..((qi + 1) * BQ).min(tq)]))
-                .collect();
-            let ksets: Vec<Vec<u32>> = (0..nk)
-                .map(|ki| distinct(&k_group[ki * bk..((ki + 1) * bk).min(tk)]))
-                .collect();
+            let qsets: Vec<Vec<u32>> = (0..nq).map(|qi| distinct(&q_group[qi * BQ..((qi + 1) * BQ).min(tq)])).collect();
+            let ksets: Vec<Vec<u32>> = (0..nk).map(|ki| distinct(&k_group[ki * bk..((ki + 1) * bk).min(tk)])).collect();
             for qi in 0..nq {
                 for ki in 0..nk {
                     let (mut any, mut all) = (false, true);
@@ -294,15 +254,7 @@ impl Problem<'_> {
         self.heads * self.dh
     }
     /// Rows `r0..r0+n` of head `h` in batch `b` of a `[B, T, D]` buffer with `t` tokens.
-    fn view<'s>(
-        &self,
-        data: &'s [f32],
-        t: usize,
-        bi: usize,
-        h: usize,
-        r0: usize,
-        n: usize,
-    ) -> MatView<'s> {
+    fn view<'s>(&self, data: &'s [f32], t: usize, bi: usize, h: usize, r0: usize, n: usize) -> MatView<'s> {
         let w = self.width();
         let start = (bi * t + r0) * w + h * self.dh;
         let end = start + (n - 1) * w + self.dh;
@@ -387,17 +339,7 @@ fn forward_head(p: &Problem<'_>, bi: usize, h: usize) -> Result<(Vec<f32>, Vec<f
                     }
                 }
             }
-            gemm(
-                acc,
-                mq,
-                dh,
-                dh,
-                MatView::new(st, mq, nk),
-                p.view(p.v, tk, bi, h, j0, nk),
-                true,
-                1.0,
-                Par::Seq,
-            )?;
+            gemm(acc, mq, dh, dh, MatView::new(st, mq, nk), p.view(p.v, tk, bi, h, j0, nk), true, 1.0, Par::Seq)?;
         }
         for i in 0..mq {
             if l[i] > 0.0 {
@@ -460,7 +402,17 @@ fn forward_head_spans(
             let nk = hi - lo;
             s.resize(mq * nk, 0.0);
             let st = &mut s[..mq * nk];
-            gemm(st, mq, nk, nk, p.view(p.q, tq, bi, h, i0, mq), p.view(p.k, p.tk, bi, h, lo, nk).t(), false, p.scale, Par::Seq)?;
+            gemm(
+                st,
+                mq,
+                nk,
+                nk,
+                p.view(p.q, tq, bi, h, i0, mq),
+                p.view(p.k, p.tk, bi, h, lo, nk).t(),
+                false,
+                p.scale,
+                Par::Seq,
+            )?;
             if !full {
                 p.apply_mask(st, i0, mq, lo, nk);
             }
@@ -508,22 +460,10 @@ fn backward_head(
     let mut dvec = vec![0.0f32; tq];
     for (i, dv) in dvec.iter_mut().enumerate() {
         let off = (bi * tq + i) * w + h * dh;
-        *dv = o[off..off + dh]
-            .iter()
-            .zip(&go[off..off + dh])
-            .map(|(a, b)| a * b)
-            .sum();
+        *dv = o[off..off + dh].iter().zip(&go[off..off + dh]).map(|(a, b)| a * b).sum();
     }
-    let mut dq = if need_q {
-        vec![0.0f32; tq * dh]
-    } else {
-        vec![]
-    };
-    let (mut dk, mut dv) = if need_kv {
-        (vec![0.0f32; tk * dh], vec![0.0f32; tk * dh])
-    } else {
-        (vec![], vec![])
-    };
+    let mut dq = if need_q { vec![0.0f32; tq * dh] } else { vec![] };
+    let (mut dk, mut dv) = if need_kv { (vec![0.0f32; tk * dh], vec![0.0f32; tk * dh]) } else { (vec![], vec![]) };
     // with no mask every tile is full, so query tiles grow past BQ rows when the keys are few
     // (a cross-attention's 16 text keys: a few large GEMMs instead of many tiny ones)
     let kt = BK.min(tk.max(1));
@@ -648,10 +588,7 @@ pub fn attention_forward(
 ) -> Result<(Vec<f32>, Vec<f32>)> {
     let w = heads * dh;
     if q.len() != b * tq * w || k.len() != b * tk * w || v.len() != b * tk * w {
-        return Err(invalid(
-            "attention_forward",
-            "slice lengths do not match [B, T, H·Dh]",
-        ));
+        return Err(invalid("attention_forward", "slice lengths do not match [B, T, H·Dh]"));
     }
     mask.check(tq, tk)?;
     let bk = forward_key_tile(tk);
@@ -663,32 +600,19 @@ pub fn attention_forward(
         _ => None,
     };
     let plan = if spans.is_some() { Vec::new() } else { tile_plan(mask, tq, tk, bk) };
-    let p = Problem {
-        q,
-        k,
-        v,
-        b,
-        tq,
-        tk,
-        heads,
-        dh,
-        scale,
-        mask,
-        bk,
-        plan: &plan,
-    };
+    let p = Problem { q, k, v, b, tq, tk, heads, dh, scale, mask, bk, plan: &plan };
     // small problems (one Fast step) run on the calling thread: waking rayon costs more
     let head = |task: usize| match (mask, &spans) {
-        (AttnMask::Groups { q_group, .. }, Some(sp)) => forward_head_spans(&p, task / heads, task % heads, Some(q_group), sp),
+        (AttnMask::Groups { q_group, .. }, Some(sp)) => {
+            forward_head_spans(&p, task / heads, task % heads, Some(q_group), sp)
+        }
         (AttnMask::None, Some(sp)) => forward_head_spans(&p, task / heads, task % heads, None, sp),
         _ => forward_head(&p, task / heads, task % heads),
     };
     let results: Vec<(Vec<f32>, Vec<f32>)> = if b * heads * tq * tk * dh < SEQ_ATTENTION_MACS {
         (0..b * heads).map(head).collect::<Result<_>>()?
     } else {
-        super::map_tasks(b * heads, head)
-            .into_iter()
-            .collect::<Result<_>>()?
+        super::map_tasks(b * heads, head).into_iter().collect::<Result<_>>()?
     };
     let mut out = vec![0.0f32; b * tq * w];
     let mut lse = Vec::with_capacity(b * heads * tq);
@@ -725,10 +649,7 @@ impl Graph {
         let sk = self.expect_rank("attention", "k", k, 3)?;
         let (b, tq, w) = (sq[0], sq[1], sq[2]);
         if heads == 0 || w % heads != 0 || (w / heads) == 0 {
-            return Err(invalid(
-                "attention",
-                format!("width {w} is not divisible into {heads} heads"),
-            ));
+            return Err(invalid("attention", format!("width {w} is not divisible into {heads} heads")));
         }
         let dh = w / heads;
         if sk[0] != b || sk[2] != w {
@@ -740,11 +661,8 @@ impl Graph {
         let tqv = self.value(q)?.contiguous_in(self.pool());
         let tkv = self.value(k)?.contiguous_in(self.pool());
         let tvv = self.value(v)?.contiguous_in(self.pool());
-        let (qs, ks, vs) = (
-            tqv.as_slice().unwrap_or(&[]),
-            tkv.as_slice().unwrap_or(&[]),
-            tvv.as_slice().unwrap_or(&[]),
-        );
+        let (qs, ks, vs) =
+            (tqv.as_slice().unwrap_or(&[]), tkv.as_slice().unwrap_or(&[]), tvv.as_slice().unwrap_or(&[]));
         let (out, lse) = attention_forward(qs, ks, vs, b, tq, tk, heads, dh, scale, mask)?;
         let mut pooled = self.pool().take(out.len());
         pooled.copy_from_slice(&out);
@@ -760,27 +678,11 @@ impl Graph {
             let pool = ctx.pool().clone();
             let g = g.contiguous_in(&pool);
             let gs = g.as_slice().unwrap_or(&[]);
-            let (qs, ks, vs) = (
-                tqv.as_slice().unwrap_or(&[]),
-                tkv.as_slice().unwrap_or(&[]),
-                tvv.as_slice().unwrap_or(&[]),
-            );
+            let (qs, ks, vs) =
+                (tqv.as_slice().unwrap_or(&[]), tkv.as_slice().unwrap_or(&[]), tvv.as_slice().unwrap_or(&[]));
             let os = ysaved.as_slice().unwrap_or(&[]);
             let plan = tile_plan(&mask, tq, tk, BK);
-            let p = Problem {
-                q: qs,
-                k: ks,
-                v: vs,
-                b,
-                tq,
-                tk,
-                heads,
-                dh,
-                scale,
-                mask: &mask,
-                bk: BK,
-                plan: &plan,
-            };
+            let p = Problem { q: qs, k: ks, v: vs, b, tq, tk, heads, dh, scale, mask: &mask, bk: BK, plan: &plan };
             let (need_q, need_kv) = (ctx.needs(q), ctx.needs(k) || ctx.needs(v));
             let lse = lse.as_slice().unwrap_or(&[]);
             let res: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = super::map_tasks(b * heads, |task| {

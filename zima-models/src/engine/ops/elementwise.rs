@@ -19,12 +19,7 @@ pub fn sum_to_shape(g: &Tensor, shape: &[usize], pool: &Arc<BufferPool>) -> Resu
     let gs = g.shape().to_vec();
     let r = gs.len();
     if shape.len() > r {
-        return Err(shape_err(
-            "sum_to_shape",
-            "target",
-            format!("rank <= {r}"),
-            shape,
-        ));
+        return Err(shape_err("sum_to_shape", "target", format!("rank <= {r}"), shape));
     }
     let lead = r - shape.len();
     let tstr = contiguous_strides(shape);
@@ -34,12 +29,7 @@ pub fn sum_to_shape(g: &Tensor, shape: &[usize], pool: &Arc<BufferPool>) -> Resu
         if s == gs[i] {
             strides[i] = tstr[i - lead];
         } else if s != 1 {
-            return Err(shape_err(
-                "sum_to_shape",
-                "target",
-                format!("broadcastable to {gs:?}"),
-                shape,
-            ));
+            return Err(shape_err("sum_to_shape", "target", format!("broadcastable to {gs:?}"), shape));
         }
     }
     let g = g.contiguous_in(pool);
@@ -90,9 +80,7 @@ pub fn sum_to_shape(g: &Tensor, shape: &[usize], pool: &Arc<BufferPool>) -> Resu
 /// contiguous elements repeat with period `numel(small)`.
 fn is_leading_broadcast(small: &[usize], full: &[usize]) -> bool {
     let lead = full.len() - small.len().min(full.len());
-    let s: Vec<usize> = std::iter::repeat_n(1, lead)
-        .chain(small.iter().copied())
-        .collect();
+    let s: Vec<usize> = std::iter::repeat_n(1, lead).chain(small.iter().copied()).collect();
     // find the first dim where s == full and from then on all match
     match (0..full.len()).find(|&i| s[i..] == full[i..]) {
         Some(i) => s[..i].iter().all(|&d| d == 1),
@@ -108,14 +96,8 @@ pub fn binary_forward(
     pool: &Arc<BufferPool>,
     f: impl Fn(f32, f32) -> f32 + Sync + Send,
 ) -> Result<Tensor> {
-    let shape = broadcast_shapes(a.shape(), b.shape()).ok_or_else(|| {
-        shape_err(
-            op,
-            "rhs",
-            format!("broadcastable with lhs {:?}", a.shape()),
-            b.shape(),
-        )
-    })?;
+    let shape = broadcast_shapes(a.shape(), b.shape())
+        .ok_or_else(|| shape_err(op, "rhs", format!("broadcastable with lhs {:?}", a.shape()), b.shape()))?;
     let n = numel_of(&shape);
     if let (Some(x), Some(y)) = (a.as_slice(), b.as_slice()) {
         // fast paths: same shape, or one operand repeating with period = its length
@@ -168,11 +150,7 @@ pub fn binary_forward(
 }
 
 /// Apply `f` elementwise.
-pub fn unary_forward(
-    x: &Tensor,
-    pool: &Arc<BufferPool>,
-    f: impl Fn(f32) -> f32 + Sync + Send,
-) -> Tensor {
+pub fn unary_forward(x: &Tensor, pool: &Arc<BufferPool>, f: impl Fn(f32) -> f32 + Sync + Send) -> Tensor {
     let xv = x.contiguous_in(pool);
     let xs = xv.as_slice().unwrap_or(&[]);
     let mut out = pool.take(xs.len());
@@ -241,11 +219,7 @@ impl Graph {
                 }
                 if ctx.needs(b) {
                     let gb = sum_to_shape(&g, tb.shape(), &pool)?;
-                    let gb = if cb == 1.0 {
-                        gb
-                    } else {
-                        unary_forward(&gb, &pool, move |v| v * cb)
-                    };
+                    let gb = if cb == 1.0 { gb } else { unary_forward(&gb, &pool, move |v| v * cb) };
                     ctx.accum(b, gb)?;
                 }
                 return Ok(());
@@ -260,16 +234,14 @@ impl Graph {
             let mut gb = pool.take(gs.len());
             if na {
                 par_flat(&mut ga, |s0, ch| {
-                    for (((v, a), b), g) in ch.iter_mut().zip(&x[s0..]).zip(&y[s0..]).zip(&gs[s0..])
-                    {
+                    for (((v, a), b), g) in ch.iter_mut().zip(&x[s0..]).zip(&y[s0..]).zip(&gs[s0..]) {
                         *v = grads(*a, *b, *g).0;
                     }
                 });
             }
             if nb {
                 par_flat(&mut gb, |s0, ch| {
-                    for (((v, a), b), g) in ch.iter_mut().zip(&x[s0..]).zip(&y[s0..]).zip(&gs[s0..])
-                    {
+                    for (((v, a), b), g) in ch.iter_mut().zip(&x[s0..]).zip(&y[s0..]).zip(&gs[s0..]) {
                         *v = grads(*a, *b, *g).1;
                     }
                 });
@@ -319,13 +291,7 @@ impl Graph {
     /// # Shapes
     /// `a`, `b` broadcastable → broadcast shape.
     pub fn div(&mut self, a: Var, b: Var) -> Result<Var> {
-        self.binary(
-            "div",
-            a,
-            b,
-            |x, y| x / y,
-            |x, y, g| (g / y, -g * x / (y * y)),
-        )
+        self.binary("div", a, b, |x, y| x / y, |x, y, g| (g / y, -g * x / (y * y)))
     }
 
     fn unary<F, DF>(&mut self, op: &'static str, x: Var, f: F, df: DF) -> Result<Var>

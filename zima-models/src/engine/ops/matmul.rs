@@ -24,12 +24,7 @@ impl Graph {
         }
         let (dout, din) = (tw.shape()[0], tw.shape()[1]);
         if tx.rank() == 0 || tx.shape()[tx.rank() - 1] != din {
-            return Err(shape_err(
-                "linear",
-                "input",
-                format!("[.., {din}] (weight is [{dout}, {din}])"),
-                tx.shape(),
-            ));
+            return Err(shape_err("linear", "input", format!("[.., {din}] (weight is [{dout}, {din}])"), tx.shape()));
         }
         let tb = match b {
             Some(b) => {
@@ -81,17 +76,7 @@ impl Graph {
             // dX = G·W and dW = Gᵀ·X straight into the gradients (added when a gradient is
             // there already: an input shared by several linears, such as q/k/v's)
             if let (Some((dx, acc)), _) = ctx.grads_mut2((x, &xshape, false), None)? {
-                gemm(
-                    dx,
-                    n,
-                    din,
-                    din,
-                    MatView::new(gs, n, dout),
-                    MatView::new(ws, dout, din),
-                    acc,
-                    1.0,
-                    par,
-                )?;
+                gemm(dx, n, din, din, MatView::new(gs, n, dout), MatView::new(ws, dout, din), acc, 1.0, par)?;
             }
             let cpu = ctx.cpu().clone();
             if let (Some((dw, acc)), _) = ctx.grads_mut2((w, &[dout, din], false), None)? {
@@ -133,31 +118,18 @@ impl Graph {
         let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
         let (k2, nn) = if tb { (bc, br) } else { (br, bc) };
         if k != k2 {
-            return Err(shape_err(
-                "matmul",
-                "b",
-                format!("inner size {k} (from a {:?})", tav.shape()),
-                tbv.shape(),
-            ));
+            return Err(shape_err("matmul", "b", format!("inner size {k} (from a {:?})", tav.shape()), tbv.shape()));
         }
         let bt = match (ba, bb) {
             (Some(x), Some(y)) if x != y => {
-                return Err(shape_err(
-                    "matmul",
-                    "b",
-                    format!("batch {x} (from a)"),
-                    tbv.shape(),
-                ));
+                return Err(shape_err("matmul", "b", format!("batch {x} (from a)"), tbv.shape()));
             }
             (Some(x), _) | (None, Some(x)) => Some(x),
             (None, None) => None,
         };
         let nb = bt.unwrap_or(1);
         let (asz, bsz) = (ar * ac, br * bc);
-        let (astep, bstep) = (
-            if ba.is_some() { asz } else { 0 },
-            if bb.is_some() { bsz } else { 0 },
-        );
+        let (astep, bstep) = (if ba.is_some() { asz } else { 0 }, if bb.is_some() { bsz } else { 0 });
         let mut out = self.pool().take(nb * m * nn);
         {
             let (xs, ys) = (tav.as_slice().unwrap_or(&[]), tbv.as_slice().unwrap_or(&[]));
@@ -166,17 +138,7 @@ impl Graph {
                 let bv = MatView::new(&ys[i * bstep..i * bstep + bsz], br, bc);
                 let av = if ta { av.t() } else { av };
                 let bv = if tb { bv.t() } else { bv };
-                gemm(
-                    &mut out[i * m * nn..(i + 1) * m * nn],
-                    m,
-                    nn,
-                    nn,
-                    av,
-                    bv,
-                    false,
-                    1.0,
-                    self.cpu().par(),
-                )?;
+                gemm(&mut out[i * m * nn..(i + 1) * m * nn], m, nn, nn, av, bv, false, 1.0, self.cpu().par())?;
             }
         }
         let oshape: Vec<usize> = match bt {

@@ -11,14 +11,7 @@ use crate::engine::error::{invalid, shape_err, Result};
 use crate::engine::tensor::Tensor;
 
 /// Check a modulation tensor against `x: [B, T, D]`; returns its token count (`T` or 1).
-fn mod_tokens(
-    op: &'static str,
-    name: &str,
-    m: &Tensor,
-    b: usize,
-    t: usize,
-    d: usize,
-) -> Result<usize> {
+fn mod_tokens(op: &'static str, name: &str, m: &Tensor, b: usize, t: usize, d: usize) -> Result<usize> {
     match m.shape() {
         [mb, mt, md] if *mb == b && *md == d && (*mt == t || *mt == 1) => Ok(*mt),
         s => Err(shape_err(op, name, format!("[{b}, {t} or 1, {d}]"), s)),
@@ -66,28 +59,16 @@ impl Graph {
         let tsc = self.value(scale)?.contiguous_in(self.pool());
         let mt = mod_tokens("modulate", "shift", &tsh, b, t, d)?;
         if mod_tokens("modulate", "scale", &tsc, b, t, d)? != mt {
-            return Err(shape_err(
-                "modulate",
-                "scale",
-                format!("same shape as shift {:?}", tsh.shape()),
-                tsc.shape(),
-            ));
+            return Err(shape_err("modulate", "scale", format!("same shape as shift {:?}", tsh.shape()), tsc.shape()));
         }
         let mrow = move |r: usize| if mt == t { r } else { r / t };
         let mut out = self.pool().take(b * t * d);
         {
-            let (xs, shs, scs) = (
-                tx.as_slice().unwrap_or(&[]),
-                tsh.as_slice().unwrap_or(&[]),
-                tsc.as_slice().unwrap_or(&[]),
-            );
+            let (xs, shs, scs) =
+                (tx.as_slice().unwrap_or(&[]), tsh.as_slice().unwrap_or(&[]), tsc.as_slice().unwrap_or(&[]));
             par_rows(&mut out, d, |r, o| {
                 let m = mrow(r);
-                let (xr, sh, sc) = (
-                    &xs[r * d..(r + 1) * d],
-                    &shs[m * d..(m + 1) * d],
-                    &scs[m * d..(m + 1) * d],
-                );
+                let (xr, sh, sc) = (&xs[r * d..(r + 1) * d], &shs[m * d..(m + 1) * d], &scs[m * d..(m + 1) * d]);
                 for j in 0..d {
                     o[j] = xr[j] * (1.0 + sc[j]) + sh[j];
                 }
@@ -141,11 +122,8 @@ impl Graph {
         let mrow = move |r: usize| if mt == t { r } else { r / t };
         let mut out = self.pool().take(b * t * d);
         {
-            let (xs, gts, ys) = (
-                tx.as_slice().unwrap_or(&[]),
-                tg.as_slice().unwrap_or(&[]),
-                ty.as_slice().unwrap_or(&[]),
-            );
+            let (xs, gts, ys) =
+                (tx.as_slice().unwrap_or(&[]), tg.as_slice().unwrap_or(&[]), ty.as_slice().unwrap_or(&[]));
             par_rows(&mut out, d, |r, o| {
                 let m = mrow(r);
                 for j in 0..d {
@@ -236,18 +214,12 @@ impl Graph {
             return Err(shape_err(
                 "embedding",
                 "ids",
-                format!(
-                    "{} ids for shape {ids_shape:?}",
-                    ids_shape.iter().product::<usize>()
-                ),
+                format!("{} ids for shape {ids_shape:?}", ids_shape.iter().product::<usize>()),
                 &[ids.len()],
             ));
         }
         if let Some((i, bad)) = ids.iter().enumerate().find(|(_, id)| **id >= v) {
-            return Err(invalid(
-                "embedding",
-                format!("ids[{i}] = {bad} out of range for a table of {v} rows"),
-            ));
+            return Err(invalid("embedding", format!("ids[{i}] = {bad} out of range for a table of {v} rows")));
         }
         let tt = self.value(table)?.contiguous_in(self.pool());
         let ts = tt.as_slice().unwrap_or(&[]);
@@ -283,67 +255,34 @@ impl Graph {
         let tp = self.value(pred)?.contiguous_in(self.pool());
         let tt = self.value(target)?.contiguous_in(self.pool());
         if tp.shape() != tt.shape() {
-            return Err(shape_err(
-                "masked_mse",
-                "target",
-                format!("{:?} (pred)", tp.shape()),
-                tt.shape(),
-            ));
+            return Err(shape_err("masked_mse", "target", format!("{:?} (pred)", tp.shape()), tt.shape()));
         }
         let tm = mask
             .broadcast_to(tp.shape())
-            .map_err(|_| {
-                shape_err(
-                    "masked_mse",
-                    "mask",
-                    format!("broadcastable to {:?}", tp.shape()),
-                    mask.shape(),
-                )
-            })?
+            .map_err(|_| shape_err("masked_mse", "mask", format!("broadcastable to {:?}", tp.shape()), mask.shape()))?
             .contiguous_in(self.pool());
         mask.check_finite("mask", "masked_mse")?;
-        let (ps, ts, ms) = (
-            tp.as_slice().unwrap_or(&[]),
-            tt.as_slice().unwrap_or(&[]),
-            tm.as_slice().unwrap_or(&[]),
-        );
+        let (ps, ts, ms) = (tp.as_slice().unwrap_or(&[]), tt.as_slice().unwrap_or(&[]), tm.as_slice().unwrap_or(&[]));
         let denom: f64 = ms.iter().map(|m| *m as f64).sum();
-        let num: f64 = ps
-            .iter()
-            .zip(ts)
-            .zip(ms)
-            .map(|((p, t), m)| *m as f64 * ((p - t) as f64).powi(2))
-            .sum();
+        let num: f64 = ps.iter().zip(ts).zip(ms).map(|((p, t), m)| *m as f64 * ((p - t) as f64).powi(2)).sum();
         let loss = if denom > 0.0 { num / denom } else { 0.0 };
         let shape = tp.shape().to_vec();
-        self.push_op(
-            "masked_mse",
-            Tensor::scalar(loss as f32),
-            &[pred, target],
-            move |ctx, g| {
-                let pool = ctx.pool().clone();
-                let gv = g.item()?;
-                let c = if denom > 0.0 {
-                    (2.0 * gv as f64 / denom) as f32
-                } else {
-                    0.0
-                };
-                let (ps, ts, ms) = (
-                    tp.as_slice().unwrap_or(&[]),
-                    tt.as_slice().unwrap_or(&[]),
-                    tm.as_slice().unwrap_or(&[]),
-                );
-                let mut dp = pool.take(ps.len());
-                for i in 0..ps.len() {
-                    dp[i] = c * ms[i] * (ps[i] - ts[i]);
-                }
-                if ctx.needs(target) {
-                    let dt: Vec<f32> = dp.iter().map(|v| -v).collect();
-                    ctx.accum(target, Tensor::from_vec(dt, &shape)?)?;
-                }
-                ctx.accum(pred, Tensor::pooled(dp, &shape, &pool))
-            },
-        )
+        self.push_op("masked_mse", Tensor::scalar(loss as f32), &[pred, target], move |ctx, g| {
+            let pool = ctx.pool().clone();
+            let gv = g.item()?;
+            let c = if denom > 0.0 { (2.0 * gv as f64 / denom) as f32 } else { 0.0 };
+            let (ps, ts, ms) =
+                (tp.as_slice().unwrap_or(&[]), tt.as_slice().unwrap_or(&[]), tm.as_slice().unwrap_or(&[]));
+            let mut dp = pool.take(ps.len());
+            for i in 0..ps.len() {
+                dp[i] = c * ms[i] * (ps[i] - ts[i]);
+            }
+            if ctx.needs(target) {
+                let dt: Vec<f32> = dp.iter().map(|v| -v).collect();
+                ctx.accum(target, Tensor::from_vec(dt, &shape)?)?;
+            }
+            ctx.accum(pred, Tensor::pooled(dp, &shape, &pool))
+        })
     }
 }
 
@@ -355,10 +294,7 @@ impl Graph {
 /// `t: [N]` → `[N, dim]` (`dim` even).
 pub fn timestep_embedding(t: &[f32], dim: usize) -> Result<Tensor> {
     if dim == 0 || !dim.is_multiple_of(2) {
-        return Err(invalid(
-            "timestep_embedding",
-            format!("dim must be even and > 0, got {dim}"),
-        ));
+        return Err(invalid("timestep_embedding", format!("dim must be even and > 0, got {dim}")));
     }
     if let Some(i) = t.iter().position(|v| !v.is_finite()) {
         return Err(crate::engine::error::EngineError::NonFinite {
@@ -367,9 +303,7 @@ pub fn timestep_embedding(t: &[f32], dim: usize) -> Result<Tensor> {
         });
     }
     let half = dim / 2;
-    let freqs: Vec<f64> = (0..half)
-        .map(|i| 10000f64.powf(-(i as f64) / half as f64))
-        .collect();
+    let freqs: Vec<f64> = (0..half).map(|i| 10000f64.powf(-(i as f64) / half as f64)).collect();
     let mut out: Vec<f32> = Vec::with_capacity(t.len() * dim);
     for (n, &tv) in t.iter().enumerate() {
         // tokens of one block share their timestep: reuse the previous row

@@ -30,13 +30,11 @@ pub(crate) fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f3
         }
         return;
     }
-    out.par_chunks_mut(per * width)
-        .enumerate()
-        .for_each(|(c, chunk)| {
-            for (j, row) in chunk.chunks_mut(width).enumerate() {
-                f(c * per + j, row);
-            }
-        });
+    out.par_chunks_mut(per * width).enumerate().for_each(|(c, chunk)| {
+        for (j, row) in chunk.chunks_mut(width).enumerate() {
+            f(c * per + j, row);
+        }
+    });
 }
 
 /// `[f(0), …, f(n − 1)]`, the tasks spread over rayon's pool unless this thread is
@@ -56,9 +54,7 @@ pub(crate) fn par_flat(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync + S
         f(0, out);
         return;
     }
-    out.par_chunks_mut(CH)
-        .enumerate()
-        .for_each(|(c, chunk)| f(c * CH, chunk));
+    out.par_chunks_mut(CH).enumerate().for_each(|(c, chunk)| f(c * CH, chunk));
 }
 
 /// One row-parallel pass over `n` rows writing row `r` of `a` (width `wa`) and of `b` (width

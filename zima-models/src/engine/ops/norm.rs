@@ -4,8 +4,8 @@
 //! one reciprocal std per row (O(N)), backward recomputes the normalised row.
 
 use super::par_rows;
-use crate::engine::cpu::simd;
 use crate::engine::autodiff::{Graph, Var};
+use crate::engine::cpu::simd;
 use crate::engine::error::{shape_err, Result};
 use crate::engine::tensor::Tensor;
 
@@ -73,11 +73,7 @@ impl Graph {
         let mut stats = self.pool().take(2 * n);
         par_rows(&mut stats, 2, |r, st| {
             let row = &xs[r * d..(r + 1) * d];
-            let mean = if center {
-                simd::sum_shifted(row, 0.0, false) / d as f32
-            } else {
-                0.0
-            };
+            let mean = if center { simd::sum_shifted(row, 0.0, false) / d as f32 } else { 0.0 };
             let var = simd::sum_shifted(row, mean, true) / d as f32;
             st[0] = mean;
             st[1] = 1.0 / (var + eps).sqrt();

@@ -24,14 +24,7 @@ impl Graph {
         self.reduce_axis("mean", x, axis, keepdim, 1.0 / n.max(1) as f32)
     }
 
-    fn reduce_axis(
-        &mut self,
-        op: &'static str,
-        x: Var,
-        axis: isize,
-        keepdim: bool,
-        s: f32,
-    ) -> Result<Var> {
+    fn reduce_axis(&mut self, op: &'static str, x: Var, axis: isize, keepdim: bool, s: f32) -> Result<Var> {
         self.check(&[x])?;
         let tx = self.value(x)?.contiguous_in(self.pool());
         let a = tx.axis(op, axis)?;
@@ -57,20 +50,12 @@ impl Graph {
         let oshape: Vec<usize> = if keepdim {
             kshape.clone()
         } else {
-            shape
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| *i != a)
-                .map(|(_, d)| *d)
-                .collect()
+            shape.iter().enumerate().filter(|(i, _)| *i != a).map(|(_, d)| *d).collect()
         };
         let t = Tensor::pooled(out, &oshape, self.pool());
         self.push_op(op, t, &[x], move |ctx, g| {
             let pool = ctx.pool().clone();
-            let g = g
-                .reshape(&kshape)?
-                .broadcast_to(&shape)?
-                .contiguous_in(&pool);
+            let g = g.reshape(&kshape)?.broadcast_to(&shape)?.contiguous_in(&pool);
             let gs = g.as_slice().unwrap_or(&[]);
             let mut o = pool.take(gs.len());
             for (d, v) in o.iter_mut().zip(gs) {
@@ -101,13 +86,7 @@ impl Graph {
         let tx = self.value(x)?.contiguous_in(self.pool());
         let n = tx.numel();
         let s = if mean { 1.0 / n.max(1) as f64 } else { 1.0 };
-        let total: f64 = tx
-            .as_slice()
-            .unwrap_or(&[])
-            .iter()
-            .map(|v| *v as f64)
-            .sum::<f64>()
-            * s;
+        let total: f64 = tx.as_slice().unwrap_or(&[]).iter().map(|v| *v as f64).sum::<f64>() * s;
         let shape = tx.shape().to_vec();
         self.push_op(op, Tensor::scalar(total as f32), &[x], move |ctx, g| {
             let gv = g.item()? * s as f32;

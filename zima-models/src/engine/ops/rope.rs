@@ -27,15 +27,9 @@ impl Rope3d {
     /// Tables for `positions[t] = [f, h, w]` and an even `head_dim`.
     pub fn new(positions: &[[f32; 3]], head_dim: usize, theta: f64) -> Result<Self> {
         if head_dim == 0 || !head_dim.is_multiple_of(2) {
-            return Err(invalid(
-                "Rope3d::new",
-                format!("head_dim must be even and > 0, got {head_dim}"),
-            ));
+            return Err(invalid("Rope3d::new", format!("head_dim must be even and > 0, got {head_dim}")));
         }
-        if let Some(i) = positions
-            .iter()
-            .position(|p| p.iter().any(|v| !v.is_finite()))
-        {
+        if let Some(i) = positions.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
             return Err(crate::engine::error::EngineError::NonFinite {
                 tensor: "positions".into(),
                 context: format!("Rope3d::new, token {i}"),
@@ -60,12 +54,7 @@ impl Rope3d {
                 sin.push(ang.sin() as f32);
             }
         }
-        Ok(Self {
-            cos: cos.into(),
-            sin: sin.into(),
-            tokens: positions.len(),
-            head_dim,
-        })
+        Ok(Self { cos: cos.into(), sin: sin.into(), tokens: positions.len(), head_dim })
     }
 
     /// Positions of an `f × h × w` grid in row-major order (Wan's video token order).
@@ -148,12 +137,7 @@ impl Graph {
         let s = self.expect_rank("rope", "x", x, 3)?;
         let (t, w) = (s[1], s[2]);
         if t != rope.tokens || heads == 0 || w != heads * rope.head_dim {
-            return Err(shape_err(
-                "rope",
-                "x",
-                format!("[B, {}, {heads}·{}]", rope.tokens, rope.head_dim),
-                &s,
-            ));
+            return Err(shape_err("rope", "x", format!("[B, {}, {heads}·{}]", rope.tokens, rope.head_dim), &s));
         }
         let tx = self.value(x)?.contiguous_in(self.pool());
         let mut out = self.pool().take(tx.numel());

@@ -19,9 +19,7 @@ impl Graph {
         let tx = self.value(x)?;
         let old = tx.shape().to_vec();
         let y = tx.contiguous_in(self.pool()).reshape(shape)?;
-        self.push_op("reshape", y, &[x], move |ctx, g| {
-            ctx.accum(x, g.reshape(&old)?)
-        })
+        self.push_op("reshape", y, &[x], move |ctx, g| ctx.accum(x, g.reshape(&old)?))
     }
 
     /// Permute dimensions.
@@ -51,9 +49,7 @@ impl Graph {
         let a = tx.axis("narrow", axis)?;
         let shape = tx.shape().to_vec();
         let y = tx.narrow(axis, start, len)?.contiguous_in(self.pool());
-        self.push_op("narrow", y, &[x], move |ctx, g| {
-            ctx.accum_narrow(x, &shape, a, start, &g)
-        })
+        self.push_op("narrow", y, &[x], move |ctx, g| ctx.accum_narrow(x, &shape, a, start, &g))
     }
 
     /// Concatenate along `axis`.
@@ -62,10 +58,7 @@ impl Graph {
     /// `[.., A_i, ..]` → `[.., ΣA_i, ..]`.
     pub fn concat(&mut self, xs: &[Var], axis: isize) -> Result<Var> {
         self.check(xs)?;
-        let ts: Vec<Tensor> = xs
-            .iter()
-            .map(|v| self.value(*v).cloned())
-            .collect::<Result<_>>()?;
+        let ts: Vec<Tensor> = xs.iter().map(|v| self.value(*v).cloned()).collect::<Result<_>>()?;
         let refs: Vec<&Tensor> = ts.iter().collect();
         let y = Tensor::concat_in(&refs, axis, self.pool())?;
         let a = y.axis("concat", axis)?;
@@ -100,13 +93,7 @@ impl Graph {
     }
 
     /// Error unless `v` has exactly `shape`.
-    pub fn expect_shape(
-        &self,
-        op: &'static str,
-        name: &str,
-        v: Var,
-        shape: &[usize],
-    ) -> Result<()> {
+    pub fn expect_shape(&self, op: &'static str, name: &str, v: Var, shape: &[usize]) -> Result<()> {
         let t = self.value(v)?;
         if t.shape() != shape {
             return Err(shape_err(op, name, format!("{shape:?}"), t.shape()));
@@ -115,13 +102,7 @@ impl Graph {
     }
 
     /// Error unless `v` has rank `r`; returns its shape.
-    pub fn expect_rank(
-        &self,
-        op: &'static str,
-        name: &str,
-        v: Var,
-        r: usize,
-    ) -> Result<Vec<usize>> {
+    pub fn expect_rank(&self, op: &'static str, name: &str, v: Var, r: usize) -> Result<Vec<usize>> {
         let t = self.value(v)?;
         if t.rank() != r {
             return Err(shape_err(op, name, format!("rank {r}"), t.shape()));
