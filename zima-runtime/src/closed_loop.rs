@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
+use crate::error::RuntimeError;
 use serde::Serialize;
 use zima_core::embodiment::Embodiment;
 use zima_sim_tabletop::{tasks::TaskSpec, SimConfig, TabletopSim};
@@ -103,8 +103,8 @@ pub fn run_episode(
     task: &TaskSpec,
     seed: u64,
     settings: &EpisodeSettings,
-) -> anyhow::Result<EpisodeResult> {
-    let mut sim = TabletopSim::new(settings.sim).context("simulator")?;
+) -> Result<EpisodeResult, RuntimeError> {
+    let mut sim = TabletopSim::new(settings.sim)?;
     sim.reset(task, seed);
     let start_goal_distance = sim.goal_distance();
     let shared: SharedSim = Arc::new(Mutex::new(sim));
@@ -135,7 +135,7 @@ pub fn run_episode(
     let mut success = false;
     while t0.elapsed().as_secs_f64() < settings.wall_limit_s {
         std::thread::sleep(Duration::from_millis(20));
-        let s = shared.lock().map_err(|_| anyhow::anyhow!("simulator lock poisoned"))?;
+        let s = shared.lock().map_err(|_| RuntimeError::robot("simulator lock poisoned"))?;
         if s.success() {
             success = true;
             break;
@@ -338,13 +338,13 @@ pub fn evaluate(
     seed: u64,
     settings: &EpisodeSettings,
     on_episode: impl FnMut(&EpisodeResult) + Send,
-) -> anyhow::Result<SplitResult> {
+) -> Result<SplitResult, RuntimeError> {
     let jobs: Vec<(&TaskSpec, usize)> = tasks.iter().flat_map(|t| (0..episodes).map(move |e| (t, e))).collect();
     if let Some(dir) = settings.record.as_ref().map(|r| r.with_extension("")) {
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::create_dir_all(&dir).map_err(|e| RuntimeError::io(format!("creating {}", dir.display()), e))?;
     }
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<anyhow::Result<EpisodeResult>>>> =
+    let results: Mutex<Vec<Option<Result<EpisodeResult, RuntimeError>>>> =
         Mutex::new((0..jobs.len()).map(|_| None).collect());
     let on_episode = Mutex::new(on_episode);
     let worker = || loop {
@@ -373,7 +373,7 @@ pub fn evaluate(
         }
         worker();
     });
-    let all = results.into_inner().map_err(|_| anyhow::anyhow!("an evaluation worker panicked"))?;
+    let all = results.into_inner().map_err(|_| RuntimeError::Executor("an evaluation worker panicked".into()))?;
     let mut done = Vec::with_capacity(all.len());
     for r in all.into_iter().flatten() {
         done.push(r?);
@@ -390,8 +390,13 @@ pub fn evaluate(
 /// The scripted expert on the same scenes as [`evaluate`] (the reference row of the success
 /// tables): it reads the simulator's world state, so it runs without the executor, rendering or
 /// a wall clock, one episode after the other.
-pub fn evaluate_expert(tasks: &[TaskSpec], episodes: usize, seed: u64, sim: SimConfig) -> anyhow::Result<SplitResult> {
-    let mut s = TabletopSim::new(sim).context("simulator")?;
+pub fn evaluate_expert(
+    tasks: &[TaskSpec],
+    episodes: usize,
+    seed: u64,
+    sim: SimConfig,
+) -> Result<SplitResult, RuntimeError> {
+    let mut s = TabletopSim::new(sim)?;
     let mut done = Vec::with_capacity(tasks.len() * episodes);
     for task in tasks {
         for e in 0..episodes {

@@ -10,6 +10,8 @@
 
 use std::path::{Path, PathBuf};
 use zima_core::embodiment::Embodiment;
+
+use crate::error::RuntimeError;
 use zima_sim_tabletop::{Expert, SimConfig, TabletopSim, TaskSpec};
 use zima_train::data::ros2::{Float64MultiArray, Header, JointState, RosString, Time};
 use zima_train::data::{EpisodeWriter, WriterOptions};
@@ -36,7 +38,7 @@ pub fn generate(
     seeds: std::ops::Range<u64>,
     out: &Path,
     config: SimConfig,
-) -> anyhow::Result<DatagenReport> {
+) -> Result<DatagenReport, RuntimeError> {
     record(tasks, seeds, out, config, true)
 }
 
@@ -48,7 +50,7 @@ pub fn generate_video_only(
     seeds: std::ops::Range<u64>,
     out: &Path,
     config: SimConfig,
-) -> anyhow::Result<DatagenReport> {
+) -> Result<DatagenReport, RuntimeError> {
     record(tasks, seeds, out, config, false)
 }
 
@@ -58,8 +60,8 @@ fn record(
     out: &Path,
     config: SimConfig,
     robot: bool,
-) -> anyhow::Result<DatagenReport> {
-    std::fs::create_dir_all(out)?;
+) -> Result<DatagenReport, RuntimeError> {
+    std::fs::create_dir_all(out).map_err(|e| RuntimeError::io(format!("creating {}", out.display()), e))?;
     let mut sim = TabletopSim::new(config)?;
     let mut report = DatagenReport { files: vec![], episodes: 0, successes: 0, steps: 0 };
     let names: Vec<String> = sim.arm().embodiment().state_names();

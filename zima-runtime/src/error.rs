@@ -25,12 +25,35 @@ pub enum RuntimeError {
     /// The executor's own threads failed (a thread panicked, a lock was poisoned).
     #[error("executor: {0}")]
     Executor(String),
+    /// The safety projector could not be built for the embodiment.
+    #[error("safety: {0}")]
+    Safety(#[from] crate::safety::SafetyError),
+    /// The built-in simulator failed.
+    #[error("simulator: {0}")]
+    Simulator(#[from] zima_sim_tabletop::SimError),
+    /// Writing or reading a recording failed.
+    #[error("recording: {0}")]
+    Recording(#[from] zima_train::DataError),
+    /// A file or folder could not be written or read.
+    #[error("{what}: {source}")]
+    Io {
+        /// What was being done, with the path.
+        what: String,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 impl RuntimeError {
     /// A [`RuntimeError::Robot`] from any message.
     pub fn robot(message: impl Into<String>) -> Self {
         Self::Robot(message.into())
+    }
+
+    /// A [`RuntimeError::Io`]: `what` (with the path) failed with `source`.
+    pub fn io(what: impl Into<String>, source: std::io::Error) -> Self {
+        Self::Io { what: what.into(), source }
     }
 
     /// A [`RuntimeError::Policy`] from an error and its chain of causes (`{e:#}`).
