@@ -31,6 +31,50 @@ class Adapter(unittest.TestCase):
         np.testing.assert_allclose(far, [1.0, -1.0, 0.0, 1.0])
 
 
+class Chunking(unittest.TestCase):
+    """Chunk execution of the server policy, with the requests replaced by fixed chunks."""
+
+    def policy(self, ensemble, replan, plans):
+        from zima_metaworld.evaluate import ServerPolicy
+
+        p = object.__new__(ServerPolicy)
+        p.horizon, p.span, p.dt_steps = 3, 4.0, 2.0
+        p.replan, p.ensemble = replan, ensemble
+        it = iter(plans)
+        p._request = lambda te, obs: next(it)
+        p.reset(None, None)
+        return p
+
+    def targets(self, p, steps):
+        obs = np.zeros(39)
+        # env_action_from_target against a zero hand: delta = target / ACTION_SCALE (clipped)
+        return [p.act(None, obs, k)[0] * mwenv.ACTION_SCALE for k in range(steps)]
+
+    def plans(self):
+        # x of the target: chunk A ramps 0 → 0.004, chunk B holds 0.002 (within the clip range)
+        a = np.array([[0.0, 0, 0, 0], [0.002, 0, 0, 0], [0.004, 0, 0, 0]])
+        b = np.array([[0.002, 0, 0, 0]] * 3)
+        return [a, b, b, b]
+
+    def test_newest_chunk_alone_by_default(self):
+        xs = self.targets(self.policy(None, 2, self.plans()), 4)
+        np.testing.assert_allclose(xs, [0.0, 0.001, 0.002, 0.002], atol=1e-12)
+
+    def test_ensemble_averages_the_chunks_that_cover_the_step(self):
+        # step 2: A at u = 1 (0.002) and B at u = 0 (0.002); step 3: A at 0.003, B at 0.002
+        xs = self.targets(self.policy(0.0, 2, self.plans()), 4)
+        np.testing.assert_allclose(xs, [0.0, 0.001, 0.002, 0.0025], atol=1e-12)
+        # weights exp(-M·i), i = 0 for the oldest chunk: M = ln 3 weighs A three times B
+        xs = self.targets(self.policy(np.log(3.0), 2, self.plans()), 4)
+        np.testing.assert_allclose(xs[3], (3 * 0.003 + 0.002) / 4, atol=1e-12)
+
+    def test_a_chunk_stops_voting_past_its_span(self):
+        p = self.policy(0.0, 2, self.plans())
+        self.targets(p, 6)
+        # requests at steps 0, 2 and 4; at step 5, A (step 0) is 5 > 4 steps old: the two B remain
+        self.assertEqual([t0 for _, t0 in p._plans], [2, 4])
+
+
 class Resize(unittest.TestCase):
     def test_identity_and_constant(self):
         img = np.random.default_rng(0).integers(0, 256, size=(16, 16, 3), dtype=np.uint8)

@@ -150,6 +150,8 @@ pub struct RobotDescriptor {
     pub movable: Vec<usize>,
     /// Joint indices in topological order (every joint after the joint of its parent link).
     pub topo: Vec<usize>,
+    /// What the URDF left out and was given its default (`zima embodiment inspect` lists them).
+    pub warnings: Vec<String>,
     link_index: HashMap<String, usize>,
     joint_index: HashMap<String, usize>,
 }
@@ -160,6 +162,48 @@ fn finite3(element: String, attribute: &str, v: [f64; 3]) -> Result<Vector3<f64>
     } else {
         Err(EmbodimentsError::BadNumber { element, attribute: attribute.into(), value: format!("{v:?}") })
     }
+}
+
+/// The mimic rule of joint `ji` against the joint its chain of `<mimic>` elements ends at (a
+/// joint that mimics none): `a` mimics `b` mimics `c` gives
+/// `q_a = m_ab·(m_bc·q_c + o_bc) + o_ab`. `None` when `ji` mimics nothing; an error for a
+/// target that does not exist, a joint that mimics itself, a cycle (naming its joints) or a
+/// multiplier/offset that is not finite.
+fn resolve_mimic(
+    robot: &urdf_rs::Robot,
+    joint_index: &HashMap<String, usize>,
+    ji: usize,
+) -> Result<Option<MimicRule>, EmbodimentsError> {
+    let (mut multiplier, mut offset) = (1.0, 0.0);
+    let mut chain = vec![ji];
+    let mut cur = ji;
+    while let Some(m) = &robot.joints[cur].mimic {
+        let j = &robot.joints[cur];
+        let bad = |why| EmbodimentsError::BadMimic { joint: j.name.clone(), target: m.joint.clone(), why };
+        let target = *joint_index.get(&m.joint).ok_or_else(|| bad("does not exist"))?;
+        if target == cur {
+            return Err(bad("is itself"));
+        }
+        if let Some(at) = chain.iter().position(|&c| c == target) {
+            let mut joints: Vec<String> = chain[at..].iter().map(|&c| robot.joints[c].name.clone()).collect();
+            joints.push(robot.joints[target].name.clone());
+            return Err(EmbodimentsError::MimicCycle { joints });
+        }
+        let (mm, mo) = (m.multiplier.unwrap_or(1.0), m.offset.unwrap_or(0.0));
+        if !mm.is_finite() || !mo.is_finite() {
+            return Err(EmbodimentsError::BadNumber {
+                element: format!("joint '{}' <mimic>", j.name),
+                attribute: "multiplier/offset".into(),
+                value: format!("{mm} / {mo}"),
+            });
+        }
+        // q_ji = multiplier·q_cur + offset and q_cur = mm·q_target + mo
+        offset += multiplier * mo;
+        multiplier *= mm;
+        chain.push(target);
+        cur = target;
+    }
+    Ok((cur != ji).then_some(MimicRule { joint: cur, multiplier, offset }))
 }
 
 /// `xyz` + `rpy` (URDF: fixed-axis roll, pitch, yaw = Rz·Ry·Rx) → isometry.
@@ -181,15 +225,18 @@ impl RobotDescriptor {
             return Err(EmbodimentsError::EmptyUrdf);
         }
         crate::xmlscan::diagnose(text)?;
+        let (text, warnings) = crate::xmlscan::fill_limit_defaults(text);
         // urdf-rs should not panic, but it sits on two XML parsers; a panic there must not
         // cross our API (the fuzz target exercises this path).
-        let parsed = std::panic::catch_unwind(|| urdf_rs::read_from_string(text));
+        let parsed = std::panic::catch_unwind(|| urdf_rs::read_from_string(&text));
         let robot = match parsed {
             Ok(Ok(r)) => r,
             Ok(Err(e)) => return Err(EmbodimentsError::Urdf { message: e.to_string() }),
             Err(_) => return Err(EmbodimentsError::Urdf { message: "the XML parser panicked".into() }),
         };
-        RobotDescriptor::from_urdf(&robot)
+        let mut desc = RobotDescriptor::from_urdf(&robot)?;
+        desc.warnings = warnings;
+        Ok(desc)
     }
 
     /// Builds the descriptor from a parsed urdf-rs robot.
@@ -286,30 +333,19 @@ impl RobotDescriptor {
             });
         }
         // Mimic rules (second pass: targets may come later in the file).
-        for (ji, j) in robot.joints.iter().enumerate() {
-            if let Some(m) = &j.mimic {
-                let bad = |why| EmbodimentsError::BadMimic { joint: j.name.clone(), target: m.joint.clone(), why };
-                let target = *joint_index.get(&m.joint).ok_or_else(|| bad("does not exist"))?;
-                if target == ji {
-                    return Err(bad("is itself"));
-                }
-                if !joints[target].kind.is_movable() {
-                    return Err(bad("is not a movable joint"));
-                }
-                if robot.joints[target].mimic.is_some() {
-                    return Err(bad("is itself a mimic joint (chains of mimic joints are not supported)"));
-                }
-                let multiplier = m.multiplier.unwrap_or(1.0);
-                let offset = m.offset.unwrap_or(0.0);
-                if !multiplier.is_finite() || !offset.is_finite() {
-                    return Err(EmbodimentsError::BadNumber {
-                        element: format!("joint '{}' <mimic>", j.name),
-                        attribute: "multiplier/offset".into(),
-                        value: format!("{multiplier} / {offset}"),
+        for ji in 0..robot.joints.len() {
+            if let Some(rule) = resolve_mimic(robot, &joint_index, ji)? {
+                if !joints[rule.joint].kind.is_movable() {
+                    let j = &robot.joints[ji];
+                    let target = robot.joints[rule.joint].name.clone();
+                    return Err(EmbodimentsError::BadMimic {
+                        joint: j.name.clone(),
+                        target,
+                        why: "is not a movable joint",
                     });
                 }
                 if joints[ji].kind.is_movable() {
-                    joints[ji].mimic = Some(MimicRule { joint: target, multiplier, offset });
+                    joints[ji].mimic = Some(rule);
                 }
             }
         }
@@ -368,7 +404,17 @@ impl RobotDescriptor {
                 movable.push(ji);
             }
         }
-        Ok(RobotDescriptor { name: robot.name.clone(), links, joints, root, movable, topo, link_index, joint_index })
+        Ok(RobotDescriptor {
+            name: robot.name.clone(),
+            links,
+            joints,
+            root,
+            movable,
+            topo,
+            warnings: Vec::new(),
+            link_index,
+            joint_index,
+        })
     }
 
     /// Index of link `name`.
@@ -492,6 +538,51 @@ mod tests {
         let l2 = poses[d.link("l2").expect("l2")];
         // j1 rotates 0.25 about z, then l2 sits at 1 + 1.0 along the rotated x.
         assert!((l2.translation.vector - Vector3::new(2.0 * 0.25f64.cos(), 2.0 * 0.25f64.sin(), 1.0)).norm() < 1e-12);
+    }
+
+    /// base →j1 (revolute) l1 →j2 (prismatic, mimics j1) l2 →j3 (prismatic, mimics j2) l3.
+    const CHAIN: &str = r#"<robot name="chain">
+      <link name="base"/><link name="l1"/><link name="l2"/><link name="l3"/>
+      <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+        <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+      <joint name="j2" type="prismatic"><parent link="l1"/><child link="l2"/>
+        <axis xyz="1 0 0"/><limit lower="0" upper="1" effort="1" velocity="1"/>
+        <mimic joint="j1" multiplier="2" offset="0.5"/></joint>
+      <joint name="j3" type="prismatic"><parent link="l2"/><child link="l3"/>
+        <axis xyz="1 0 0"/><limit lower="0" upper="1"/>
+        <mimic joint="j2" multiplier="-3" offset="0.25"/></joint>
+    </robot>"#;
+
+    #[test]
+    fn mimic_chains_resolve_to_the_joint_they_end_at() {
+        let d = RobotDescriptor::from_urdf_str(CHAIN).expect("a chain of mimic joints loads");
+        let j3 = &d.joints[d.joint("j3").expect("j3")];
+        let rule = j3.mimic.expect("j3 mimics");
+        // q3 = −3·(2·q1 + 0.5) + 0.25 = −6·q1 − 1.25
+        assert_eq!(d.joints[rule.joint].name, "j1");
+        assert_eq!((rule.multiplier, rule.offset), (-6.0, -1.25));
+        let mut q = vec![0.1, 0.0, 0.0];
+        d.apply_mimic(&mut q, None);
+        let (q2, q3) = (2.0 * 0.1 + 0.5, -3.0 * (2.0 * 0.1 + 0.5) + 0.25);
+        assert!((q[1] - q2).abs() < 1e-12 && (q[2] - q3).abs() < 1e-12, "{q:?}");
+        // j3's <limit> has no velocity or effort: defaults, and a warning naming it
+        assert_eq!(j3.limits.velocity, DEFAULT_VELOCITY_PRISMATIC);
+        assert_eq!(d.warnings.len(), 1, "{:?}", d.warnings);
+        assert!(d.warnings[0].contains("'j3'"));
+        // j1 mimicking j3 closes a cycle: refused, naming its joints
+        let cyclic = CHAIN.replace(
+            r#"<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>"#,
+            r#"<limit lower="-1" upper="1" effort="1" velocity="1"/><mimic joint="j3"/></joint>"#,
+        );
+        match RobotDescriptor::from_urdf_str(&cyclic) {
+            Err(EmbodimentsError::MimicCycle { joints }) => {
+                assert_eq!(joints.first(), joints.last());
+                for j in ["j1", "j2", "j3"] {
+                    assert!(joints.iter().any(|n| n == j), "{joints:?}");
+                }
+            }
+            other => panic!("expected a mimic cycle, got {other:?}"),
+        }
     }
 
     #[test]

@@ -123,6 +123,12 @@ pub enum EmbodimentsError {
         /// What is wrong with it.
         why: &'static str,
     },
+    /// `<mimic>` rules that lead back to where they started.
+    #[error("mimic joints form a cycle: {}", joints.join(" → "))]
+    MimicCycle {
+        /// The joints of the cycle, the first repeated at the end.
+        joints: Vec<String>,
+    },
     /// A name was looked up that the robot does not have.
     #[error("unknown {kind} '{name}'")]
     Unknown {

@@ -119,6 +119,7 @@ pub fn inspect_report_str(urdf: &str, mapping_toml: Option<(&str, &str)>) -> Res
         "mapping": sm.to_json(&desc),
         "mask": sm.mask(),
         "active_coordinates": sm.mask().count(),
+        "warnings": desc.warnings,
     }))
 }
 

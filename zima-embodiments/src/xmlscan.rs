@@ -12,6 +12,8 @@ use crate::error::EmbodimentsError;
 /// One start tag: name, attributes, whether it is self-closing.
 struct Tag<'a> {
     name: &'a str,
+    /// Byte offset in the text just past the tag's name (where an attribute can be inserted).
+    name_end: usize,
     attrs: Vec<(&'a str, &'a str)>,
     self_closing: bool,
     closing: bool,
@@ -20,6 +22,7 @@ struct Tag<'a> {
 /// Iterates over the tags of `text` (skipping comments, declarations and CDATA).
 fn tags(text: &str) -> impl Iterator<Item = Tag<'_>> {
     let mut rest = text;
+    let total = text.len();
     std::iter::from_fn(move || loop {
         let start = rest.find('<')?;
         rest = &rest[start + 1..];
@@ -55,8 +58,10 @@ fn tags(text: &str) -> impl Iterator<Item = Tag<'_>> {
         }
         let end = end?;
         let body = &rest[..end];
+        let body_at = total - rest.len();
         rest = &rest[end + 1..];
         let closing = body.starts_with('/');
+        let slashes = body.len() - body.trim_start_matches('/').len();
         let body = body.trim_start_matches('/');
         let self_closing = body.ends_with('/');
         let body = body.trim_end_matches('/');
@@ -77,7 +82,7 @@ fn tags(text: &str) -> impl Iterator<Item = Tag<'_>> {
             attrs.push((key, &after[1..1 + close]));
             a = &after[close + 2..];
         }
-        return Some(Tag { name, attrs, self_closing, closing });
+        return Some(Tag { name, name_end: body_at + slashes + name_end, attrs, self_closing, closing });
     })
 }
 
@@ -184,6 +189,53 @@ pub fn diagnose(text: &str) -> Result<(), EmbodimentsError> {
     Ok(())
 }
 
+/// URDF text with the `<limit>` attributes urdfdom treats as optional filled in where urdf-rs
+/// requires them: a missing `velocity` becomes `velocity="0"` (zima's "not given": the default
+/// joint speed applies, [`crate::descriptor`]). Returns the text (borrowed when nothing was
+/// missing) and one warning per joint that lacked `velocity` or `effort`.
+pub fn fill_limit_defaults(text: &str) -> (std::borrow::Cow<'_, str>, Vec<String>) {
+    let mut inserts = Vec::new();
+    let mut warnings = Vec::new();
+    let mut stack: Vec<&str> = Vec::new();
+    let mut joint = String::new();
+    for t in tags(text) {
+        if t.closing {
+            stack.pop();
+            continue;
+        }
+        if t.name == "joint" && stack.len() == 1 && stack[0] == "robot" {
+            joint = attr(&t, "name").unwrap_or("<unnamed>").to_string();
+        } else if t.name == "limit" && stack.len() == 2 && stack[0] == "robot" && stack[1] == "joint" {
+            let mut missing = Vec::new();
+            if attr(&t, "velocity").is_none() {
+                inserts.push(t.name_end);
+                missing.push("velocity (the default joint speed applies)");
+            }
+            if attr(&t, "effort").is_none() {
+                missing.push("effort (0: unknown)");
+            }
+            if !missing.is_empty() {
+                warnings.push(format!("joint '{joint}' <limit> has no {}", missing.join(" and no ")));
+            }
+        }
+        if !t.self_closing {
+            stack.push(t.name);
+        }
+    }
+    if inserts.is_empty() {
+        return (std::borrow::Cow::Borrowed(text), warnings);
+    }
+    let mut out = String::with_capacity(text.len() + 16 * inserts.len());
+    let mut at = 0;
+    for i in inserts {
+        out.push_str(&text[at..i]);
+        out.push_str(" velocity=\"0\"");
+        at = i;
+    }
+    out.push_str(&text[at..]);
+    (std::borrow::Cow::Owned(out), warnings)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -202,5 +254,23 @@ mod tests {
         // transmission joints are not robot joints
         let u = r#"<robot><transmission><joint name="t"/></transmission></robot>"#;
         assert!(diagnose(u).is_ok());
+    }
+
+    #[test]
+    fn fills_a_missing_limit_velocity_and_warns() {
+        let u = r#"<robot name="r"><joint name="j1" type="revolute"><limit lower="-1" upper="1"/></joint>
+            <joint name="j2" type="revolute"><limit effort="2" velocity="3" lower="0" upper="1"/></joint>
+            <joint name="j3" type="revolute"><limit  effort='1'/></joint></robot>"#;
+        let (text, warnings) = fill_limit_defaults(u);
+        assert!(text.contains(r#"<limit velocity="0" lower="-1" upper="1"/>"#), "{text}");
+        assert!(text.contains(r#"<limit effort="2" velocity="3" lower="0" upper="1"/>"#));
+        assert!(text.contains(r#"<limit velocity="0"  effort='1'/>"#), "{text}");
+        assert_eq!(warnings.len(), 2, "{warnings:?}");
+        assert!(warnings[0].contains("'j1'") && warnings[0].contains("velocity") && warnings[0].contains("effort"));
+        assert!(warnings[1].contains("'j3'") && !warnings[1].contains("effort"));
+        // nothing missing: the text is borrowed unchanged
+        let (same, none) =
+            fill_limit_defaults(r#"<robot><joint name="a"><limit effort="1" velocity="1"/></joint></robot>"#);
+        assert!(matches!(same, std::borrow::Cow::Borrowed(_)) && none.is_empty());
     }
 }

@@ -60,8 +60,19 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 9] =
-    ["tiny", "mini", "mini-px", "mini-px8", "mini-px64", "wide-px", "base", "small", "paper"];
+pub const PRESETS: [&str; 11] = [
+    "tiny",
+    "mini",
+    "mini-px",
+    "mini-px8",
+    "mini-px64",
+    "mini-px-g16",
+    "mini-px64-g16",
+    "wide-px",
+    "base",
+    "small",
+    "paper",
+];
 
 /// Configuration errors, naming the key and what was expected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -77,9 +88,7 @@ pub enum ConfigError {
         got: String,
     },
     /// Not one of [`PRESETS`].
-    #[error(
-        "unknown model preset `{0}` (known: tiny, mini, mini-px, mini-px8, mini-px64, wide-px, base, small, paper)"
-    )]
+    #[error("unknown model preset `{0}` (known: {known})", known = PRESETS.join(", "))]
     UnknownPreset(String),
     /// The JSON text did not parse into a [`Config`].
     #[error("config JSON: {0}")]
@@ -277,11 +286,16 @@ pub struct KeypointConfig {
     pub hidden: usize,
     /// Keypoints `K` per view (channels of the second convolution).
     pub keypoints: usize,
+    /// Latent channels the first convolution reads: the last `channels` of each cell, `0` for
+    /// all. The `patch` tokenizer lays a latent frame's `st` pixel frames out oldest first, so
+    /// its last `3·sh·sw` channels are the newest frame alone.
+    #[serde(default)]
+    pub channels: usize,
 }
 
 impl Default for KeypointConfig {
     fn default() -> Self {
-        Self { hidden: 32, keypoints: 16 }
+        Self { hidden: 32, keypoints: 16, channels: 0 }
     }
 }
 
@@ -413,6 +427,32 @@ impl Config {
         c
     }
 
+    /// [`Config::mini_px`] with a 16×16 latent grid per view: `patch` stride 4×2×2 (`3·4·2·2 =
+    /// 48` channels) and 4×4 DiT patches, so the towers see the same 4×4 tokens of 768 values
+    /// per view and latent frame while the Fast head's keypoint encoder convolves cells of 2×2
+    /// pixels instead of 4×4.
+    pub fn mini_px_g16() -> Self {
+        let mut c = Self::mini_px();
+        c.name = "mini-px-g16".into();
+        c.video.stride = [4, 2, 2];
+        c.video.latent_channels = 3 * 4 * 2 * 2;
+        c.video.patch = [1, 4, 4];
+        c
+    }
+
+    /// [`Config::mini_px`] on 64×64 views at `patch` stride 4×4×4 (192 channels, a 16×16
+    /// latent grid per view) with 4×4 DiT patches: the same 4×4 tokens per view and latent
+    /// frame as `mini-px` (3,072 values each), keypoints on cells of 4×4 pixels of the full
+    /// render.
+    pub fn mini_px64_g16() -> Self {
+        let mut c = Self::mini_px();
+        c.name = "mini-px64-g16".into();
+        c.video.view_height = 64;
+        c.video.view_width = 64;
+        c.video.patch = [1, 4, 4];
+        c
+    }
+
     /// [`Config::mini_px`] with both towers 64 wide (4 heads of 16, FFN 256), still 2 blocks
     /// deep: about 4× `mini-px`'s compute per token, on the same 32×32 raw-pixel views.
     pub fn wide_px() -> Self {
@@ -530,6 +570,8 @@ impl Config {
             "mini-px" => Self::mini_px(),
             "mini-px8" => Self::mini_px8(),
             "mini-px64" => Self::mini_px64(),
+            "mini-px-g16" => Self::mini_px_g16(),
+            "mini-px64-g16" => Self::mini_px64_g16(),
             "wide-px" => Self::wide_px(),
             "base" => Self::base(),
             "small" => Self::small(),
@@ -721,7 +763,7 @@ pub fn fast_param_shapes(cfg: &Config) -> Vec<ParamShape> {
     if let Some(k) = &cfg.fast_keypoints {
         let cz = cfg.video.latent_channels;
         for (n, out, inp) in [
-            ("conv1", k.hidden, 9 * cz),
+            ("conv1", k.hidden, 9 * if k.channels == 0 { cz } else { k.channels }),
             ("conv2", k.keypoints, 9 * k.hidden),
             ("proj", cfg.fast.dim, cfg.video.views * 2 * k.keypoints),
         ] {

@@ -98,9 +98,10 @@ pub fn build_slow_dit(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
     Ok(dit)
 }
 
-/// The keypoint encoder of `k` keypoints per view (hidden width: the default's).
-fn keypoint_config(k: usize) -> crate::config::KeypointConfig {
-    crate::config::KeypointConfig { keypoints: k, ..Default::default() }
+/// The keypoint encoder of `k` keypoints per view reading the last `channels` latent
+/// channels (`0`: all; hidden width: the default's).
+fn keypoint_config(k: usize, channels: usize) -> crate::config::KeypointConfig {
+    crate::config::KeypointConfig { keypoints: k, channels, ..Default::default() }
 }
 
 /// The Fast DiT an `[action_head]` section of component `fast-dit` describes.
@@ -114,6 +115,7 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
         "threads",
         "state_input",
         "keypoints",
+        "keypoint_channels",
         "noise_scale",
     ])?;
     let mut dit = match path(p, "checkpoint")? {
@@ -145,13 +147,21 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
             }
         }
     };
+    let kp_channels = p.opt::<usize>("keypoint_channels")?;
+    if kp_channels.is_some() && p.opt::<usize>("keypoints")?.is_none() {
+        return Err(p.invalid("keypoint_channels", "needs `keypoints`"));
+    }
     if let Some(k) = p.opt::<usize>("keypoints")? {
+        let channels = kp_channels.unwrap_or(0);
         if path(p, "checkpoint")?.is_some() {
-            if dit.config().fast_keypoints.map(|c| c.keypoints) != Some(k) {
+            let have = dit.config().fast_keypoints;
+            if have.map(|c| c.keypoints) != Some(k)
+                || (kp_channels.is_some() && have.map(|c| c.channels) != Some(channels))
+            {
                 return Err(p.invalid("keypoints", "disagrees with the checkpoint's configuration"));
             }
         } else {
-            let kc = keypoint_config(k);
+            let kc = keypoint_config(k, channels);
             dit.enable_keypoints(kc, p.get_or("seed", 0u64)?.wrapping_add(1)).map_err(|e| p.invalid("keypoints", e))?;
         }
     }

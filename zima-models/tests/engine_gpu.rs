@@ -202,9 +202,15 @@ fn keypoint_encoder_forward_matches_cpu() {
     let Some(dev) = device() else { return };
     let geo = PatchGeometry { channels: 4, height: 12, width: 4, patch: [2, 2] };
     let mut store = ParamStore::new();
-    let enc =
-        KeypointEncoder::init(&mut store, KeypointConfig { hidden: 8, keypoints: 4 }, &geo, 3, 16, &mut Rng::new(5))
-            .unwrap();
+    let enc = KeypointEncoder::init(
+        &mut store,
+        KeypointConfig { hidden: 8, keypoints: 4, channels: 0 },
+        &geo,
+        3,
+        16,
+        &mut Rng::new(5),
+    )
+    .unwrap();
     let b = 2;
     let tokens = rn(&[b * 4 * 12 * 4], 7).to_vec();
     let cpu = Cpu::new(1);

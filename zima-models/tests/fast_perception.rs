@@ -45,7 +45,7 @@ fn text(cfg: &Config) -> Array {
 fn with_keypoints() -> FastDit {
     let slow = SlowDit::new(&Config::tiny(), 2).unwrap();
     let mut fast = FastDit::from_slow(&slow).unwrap();
-    fast.enable_keypoints(KeypointConfig { hidden: 8, keypoints: 4 }, 9).unwrap();
+    fast.enable_keypoints(KeypointConfig { hidden: 8, keypoints: 4, channels: 0 }, 9).unwrap();
     fast
 }
 
@@ -85,7 +85,7 @@ fn the_keypoint_encoder_learns_and_moves_the_chunk() {
     let path = dir.join("fast.safetensors");
     fast.save(&path).unwrap();
     let loaded = FastDit::load(&path).unwrap();
-    assert_eq!(loaded.config().fast_keypoints, Some(KeypointConfig { hidden: 8, keypoints: 4 }));
+    assert_eq!(loaded.config().fast_keypoints, Some(KeypointConfig { hidden: 8, keypoints: 4, channels: 0 }));
     let _ = std::fs::remove_dir_all(&dir);
     let (a, b) = (FastActionHead::new("fast-dit", fast, 1), FastActionHead::new("fast-dit", loaded, 1));
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));

@@ -34,7 +34,6 @@ use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-use anyhow::Context;
 use zima_core::array::Array;
 use zima_core::config::PipelineConfig;
 use zima_core::embodiment::NativeChunk;
@@ -195,15 +194,17 @@ pub fn image_key(role: CameraRole) -> String {
 
 impl PipelinePolicy {
     /// Builds the pipeline of `config` with `registry` and checks it with a dry run.
-    pub fn from_config(registry: &Registry, config: &Path) -> anyhow::Result<PipelinePolicy> {
-        let cfg = PipelineConfig::from_file(config)?;
-        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2"])?;
+    pub fn from_config(registry: &Registry, config: &Path) -> Result<PipelinePolicy, RuntimeError> {
+        let cfg = PipelineConfig::from_file(config).map_err(RuntimeError::policy)?;
+        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2"]).map_err(RuntimeError::policy)?;
         let settings: PolicySettings = match cfg.section("policy") {
-            Some(p) => p.parse()?,
+            Some(p) => p.parse().map_err(RuntimeError::policy)?,
             None => PolicySettings::default(),
         };
-        let pipeline: PolicyParts =
-            registry.build_pipeline(&cfg).with_context(|| format!("building pipeline '{}'", cfg.name))?.into();
+        let pipeline: PolicyParts = registry
+            .build_pipeline(&cfg)
+            .map_err(|e| RuntimeError::Policy(format!("building pipeline '{}': {e}", cfg.name)))?
+            .into();
         for (part, what) in [
             (pipeline.embodiment.is_some(), "embodiment"),
             (pipeline.tokenizer.is_some(), "tokenizer"),
@@ -214,15 +215,15 @@ impl PipelinePolicy {
             (pipeline.scheduler.is_some(), "scheduler"),
         ] {
             if !part {
-                anyhow::bail!("{}: a policy needs a [{what}] section", cfg.file);
+                return Err(RuntimeError::Policy(format!("{}: a policy needs a [{what}] section", cfg.file)));
             }
         }
         let emb_name = pipeline.embodiment.as_ref().map(|e| e.name().to_string()).unwrap_or_default();
         let normalizer = match &settings.stats {
             Some(s) => {
                 let path = cfg.dir().join(s);
-                let n = Normalizer::load(&path)?;
-                n.check_embodiment(&emb_name)?;
+                let n = Normalizer::load(&path).map_err(RuntimeError::policy)?;
+                n.check_embodiment(&emb_name).map_err(RuntimeError::policy)?;
                 n
             }
             None => Normalizer::identity(&emb_name),
@@ -230,10 +231,12 @@ impl PipelinePolicy {
         let adapter = match (&settings.adapter, pipeline.embodiment.as_deref()) {
             (Some(a), Some(emb)) => {
                 let path = cfg.dir().join(a);
-                let adapter = NativeAdapter::load(&path)
-                    .with_context(|| format!("{}: policy.adapter '{}'", cfg.file, path.display()))?;
-                zima_train::train::check_native_dims(adapter.config(), emb)
-                    .map_err(|e| anyhow::anyhow!("{}: policy.adapter '{}': {e}", cfg.file, path.display()))?;
+                let adapter = NativeAdapter::load(&path).map_err(|e| {
+                    RuntimeError::Policy(format!("{}: policy.adapter '{}': {e}", cfg.file, path.display()))
+                })?;
+                zima_train::train::check_native_dims(adapter.config(), emb).map_err(|e| {
+                    RuntimeError::Policy(format!("{}: policy.adapter '{}': {e}", cfg.file, path.display()))
+                })?;
                 Some(adapter)
             }
             _ => None,
@@ -246,19 +249,19 @@ impl PipelinePolicy {
             text_cache: Mutex::new(None),
             requests: AtomicU64::new(0),
         };
-        policy.dry_run().with_context(|| format!("{}: the pipeline does not run", cfg.file))?;
+        policy.dry_run().map_err(|e| RuntimeError::Policy(format!("{}: the pipeline does not run: {e}", cfg.file)))?;
         policy.requests.store(0, Ordering::SeqCst);
         Ok(policy)
     }
 
-    fn dry_run(&self) -> anyhow::Result<()> {
+    fn dry_run(&self) -> Result<(), RuntimeError> {
         let emb = self.embodiment()?;
         let [h, w] = self.settings.view_size;
         let images = emb
             .camera_roles()
             .into_iter()
-            .map(|r| Ok((r, Image::new("dry", w, h, vec![0; h * w * 3])?)))
-            .collect::<anyhow::Result<Vec<_>>>()?;
+            .map(|r| Ok((r, Image::new("dry", w, h, vec![0; h * w * 3]).map_err(RuntimeError::policy)?)))
+            .collect::<Result<Vec<_>, RuntimeError>>()?;
         let state = vec![0.0; emb.state_names().len()];
         self.act(&PolicyInput { images, state: &state, prompt: "dry run", stamp: Timestamp(0) })?;
         Ok(())
@@ -274,8 +277,8 @@ impl PipelinePolicy {
         &self.settings
     }
 
-    fn embodiment(&self) -> anyhow::Result<&dyn zima_core::embodiment::Embodiment> {
-        self.pipeline.embodiment.as_deref().context("the pipeline has no embodiment")
+    fn embodiment(&self) -> Result<&dyn zima_core::embodiment::Embodiment, RuntimeError> {
+        self.pipeline.embodiment.as_deref().ok_or_else(|| RuntimeError::Policy("the pipeline has no embodiment".into()))
     }
 
     /// Native action dimension and horizon `[H, D]`.
@@ -289,7 +292,7 @@ impl PipelinePolicy {
         [h, d]
     }
 
-    fn text(&self, prompt: &str) -> anyhow::Result<Array> {
+    fn text(&self, prompt: &str) -> Result<Array, RuntimeError> {
         if let Ok(guard) = self.text_cache.lock() {
             if let Some((p, a)) = guard.as_ref() {
                 if p == prompt {
@@ -297,7 +300,8 @@ impl PipelinePolicy {
                 }
             }
         }
-        let enc = self.pipeline.text_encoder.as_deref().context("no text encoder")?;
+        let enc =
+            self.pipeline.text_encoder.as_deref().ok_or_else(|| RuntimeError::Policy("no text encoder".into()))?;
         let a = enc.encode(prompt)?;
         if let Ok(mut guard) = self.text_cache.lock() {
             *guard = Some((prompt.to_string(), a.clone()));
@@ -306,10 +310,10 @@ impl PipelinePolicy {
     }
 
     /// Encodes one observation: canvas latents, view mask, unified normalised state, text.
-    pub fn prepare(&self, input: &PolicyInput<'_>) -> anyhow::Result<Prepared> {
+    pub fn prepare(&self, input: &PolicyInput<'_>) -> Result<Prepared, RuntimeError> {
         let p = &self.pipeline;
         let (Some(emb), Some(tok)) = (p.embodiment.as_deref(), p.tokenizer.as_deref()) else {
-            anyhow::bail!("the pipeline lacks an embodiment or a tokenizer");
+            return Err(RuntimeError::Policy("the pipeline lacks an embodiment or a tokenizer".into()));
         };
         let [rh, rw] = self.settings.view_size;
         let views: Vec<CameraView> = input
@@ -322,8 +326,9 @@ impl PipelinePolicy {
                 stamp: input.stamp,
             })
             .collect();
-        let canvas = Canvas::pack(CanvasSpec { width: rw, row_height: rh, pad_value: -1.0 }, &views)?;
-        let frame = Array::new(vec![1, 3, 3 * rh, rw], canvas.pixels.clone())?;
+        let canvas = Canvas::pack(CanvasSpec { width: rw, row_height: rh, pad_value: -1.0 }, &views)
+            .map_err(RuntimeError::policy)?;
+        let frame = Array::new(vec![1, 3, 3 * rh, rw], canvas.pixels.clone()).map_err(RuntimeError::policy)?;
         let latents = tok.encode_views(&frame, canvas.view_mask)?;
         let state = self.encode_state(emb, input.state)?;
         Ok(Prepared { latents, view_mask: canvas.view_mask, state, text: self.text(input.prompt)?, stamp: input.stamp })
@@ -336,11 +341,15 @@ impl PipelinePolicy {
 
     /// Native state → unified normalised state (the adapter's code, or the slot mapping and the
     /// normaliser).
-    fn encode_state(&self, emb: &dyn zima_core::embodiment::Embodiment, native: &[f64]) -> anyhow::Result<StateVec> {
+    fn encode_state(
+        &self,
+        emb: &dyn zima_core::embodiment::Embodiment,
+        native: &[f64],
+    ) -> Result<StateVec, RuntimeError> {
         if let Some(a) = &self.adapter {
-            return Ok(a.encode_state(native)?);
+            return a.encode_state(native).map_err(RuntimeError::policy);
         }
-        let mut state = emb.encode_state(native)?;
+        let mut state = emb.encode_state(native).map_err(RuntimeError::policy)?;
         self.normalizer.normalize_state(&mut state);
         Ok(state)
     }
@@ -352,11 +361,11 @@ impl PipelinePolicy {
         emb: &dyn zima_core::embodiment::Embodiment,
         native: &NativeChunk,
         current: &[f64],
-    ) -> anyhow::Result<ActionChunk> {
+    ) -> Result<ActionChunk, RuntimeError> {
         if let Some(a) = &self.adapter {
-            return Ok(a.encode_actions(native, current)?);
+            return a.encode_actions(native, current).map_err(RuntimeError::policy);
         }
-        let mut rel = emb.encode_actions_relative(native, current)?;
+        let mut rel = emb.encode_actions_relative(native, current).map_err(RuntimeError::policy)?;
         self.normalizer.normalize_chunk(&mut rel);
         Ok(rel)
     }
@@ -369,12 +378,12 @@ impl PipelinePolicy {
         mut chunk: ActionChunk,
         current: &[f64],
         prefix: &[Vec<f64>],
-    ) -> anyhow::Result<NativeChunk> {
+    ) -> Result<NativeChunk, RuntimeError> {
         let mut native = match &self.adapter {
-            Some(a) => a.decode_actions(&chunk, current)?,
+            Some(a) => a.decode_actions(&chunk, current).map_err(RuntimeError::policy)?,
             None => {
                 self.normalizer.denormalize_chunk(&mut chunk);
-                emb.decode_actions_relative(&chunk, current)?
+                emb.decode_actions_relative(&chunk, current).map_err(RuntimeError::policy)?
             }
         };
         // the committed steps are returned exactly (no round trip through the unified space)
@@ -385,17 +394,17 @@ impl PipelinePolicy {
             }
         }
         if native.values.iter().any(|v| !v.is_finite()) {
-            anyhow::bail!("the policy produced non-finite actions");
+            return Err(RuntimeError::Policy("the policy produced non-finite actions".into()));
         }
         Ok(native)
     }
 
     /// A Slow rollout from a prepared observation (noise seed `seed`): predicted latents, its
     /// auxiliary actions and the guidance.
-    pub fn slow_output(&self, prep: &Prepared, seed: u64) -> anyhow::Result<zima_core::model::SlowOutput> {
+    pub fn slow_output(&self, prep: &Prepared, seed: u64) -> Result<zima_core::model::SlowOutput, RuntimeError> {
         let p = &self.pipeline;
         let (Some(wm), Some(sched)) = (p.world_model.as_deref(), p.scheduler.as_deref()) else {
-            anyhow::bail!("the pipeline lacks a world model or a scheduler");
+            return Err(RuntimeError::Policy("the pipeline lacks a world model or a scheduler".into()));
         };
         Ok(wm.rollout(
             &SlowRequest {
@@ -412,7 +421,7 @@ impl PipelinePolicy {
     }
 
     /// The guidance of a Slow rollout from a prepared observation (noise seed `seed`).
-    pub fn rollout(&self, prep: &Prepared, seed: u64) -> anyhow::Result<std::sync::Arc<Guidance>> {
+    pub fn rollout(&self, prep: &Prepared, seed: u64) -> Result<std::sync::Arc<Guidance>, RuntimeError> {
         Ok(self.slow_output(prep, seed)?.guidance)
     }
 
@@ -425,18 +434,18 @@ impl PipelinePolicy {
         guidance: Option<&Guidance>,
         prefix: &[Vec<f64>],
         seed: u64,
-    ) -> anyhow::Result<NativeChunk> {
+    ) -> Result<NativeChunk, RuntimeError> {
         let p = &self.pipeline;
         let (Some(emb), Some(head), Some(sched)) =
             (p.embodiment.as_deref(), p.action_head.as_deref(), p.scheduler.as_deref())
         else {
-            anyhow::bail!("the pipeline lacks an embodiment, an action head or a scheduler");
+            return Err(RuntimeError::Policy("the pipeline lacks an embodiment, an action head or a scheduler".into()));
         };
         let dim = emb.action_spec().len();
         let mut unified_prefix = Vec::with_capacity(prefix.len());
         if !prefix.is_empty() {
             if prefix.iter().any(|s| s.len() != dim) {
-                anyhow::bail!("prefix steps must have {dim} values");
+                return Err(RuntimeError::Policy(format!("prefix steps must have {dim} values")));
             }
             let native = NativeChunk { dim, values: prefix.iter().flatten().copied().collect() };
             let rel = self.encode_prefix(emb, &native, current)?;
@@ -466,15 +475,15 @@ impl PipelinePolicy {
         current: &[f64],
         prefix: &[Vec<f64>],
         seed: u64,
-    ) -> anyhow::Result<NativeChunk> {
+    ) -> Result<NativeChunk, RuntimeError> {
         let emb = self.embodiment()?;
         let out = self.slow_output(prep, seed)?;
-        let chunk = out.actions.context("the world model has no action stream")?;
+        let chunk = out.actions.ok_or_else(|| RuntimeError::Policy("the world model has no action stream".into()))?;
         self.decode_chunk(emb, chunk, current, prefix)
     }
 
     /// One observation → a native chunk `[H·D]` (row-major, f64): Slow rollout, then Fast.
-    pub fn act(&self, input: &PolicyInput<'_>) -> anyhow::Result<Vec<f64>> {
+    pub fn act(&self, input: &PolicyInput<'_>) -> Result<Vec<f64>, RuntimeError> {
         let n = self.requests.fetch_add(1, Ordering::SeqCst);
         let seed = self.settings.seed.wrapping_add(n);
         let prep = self.prepare(input)?;
@@ -593,8 +602,8 @@ pub struct Prepared {
 /// The Slow branch of the executor: one rollout per refresh, its noise from the executor's seed.
 impl SlowBranch for PipelinePolicy {
     fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, RuntimeError> {
-        let prep = self.prepare(&self.robot_input(obs)).map_err(RuntimeError::policy)?;
-        let g = PipelinePolicy::rollout(self, &prep, seed).map_err(RuntimeError::policy)?;
+        let prep = self.prepare(&self.robot_input(obs))?;
+        let g = PipelinePolicy::rollout(self, &prep, seed)?;
         Ok((*g).clone())
     }
 }
@@ -624,10 +633,9 @@ impl FastBranch for PipelinePolicy {
         prefix: &[Vec<f64>],
         seed: u64,
     ) -> Result<NativeChunk, RuntimeError> {
-        let prep = self.prepare(&self.robot_input(obs)).map_err(RuntimeError::policy)?;
+        let prep = self.prepare(&self.robot_input(obs))?;
         let steps = self.model_prefix(prefix);
-        let native =
-            PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, seed).map_err(RuntimeError::policy)?;
+        let native = PipelinePolicy::chunk(self, &prep, &obs.state, guidance, &steps, seed)?;
         Ok(self.to_ticks(native, prefix))
     }
 }
@@ -654,7 +662,7 @@ impl ServedPolicy for PipelinePolicy {
     }
 
     fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, RuntimeError> {
-        let emb = self.embodiment().map_err(RuntimeError::policy)?;
+        let emb = self.embodiment()?;
         let mut images = Vec::new();
         for role in emb.camera_roles() {
             let key = image_key(role);
@@ -675,9 +683,7 @@ impl ServedPolicy for PipelinePolicy {
             Some(ObsValue::Str(s)) => s.clone(),
             _ => String::new(),
         };
-        let out = self
-            .act(&PolicyInput { images, state: &state, prompt: &prompt, stamp: Timestamp(0) })
-            .map_err(RuntimeError::policy)?;
+        let out = self.act(&PolicyInput { images, state: &state, prompt: &prompt, stamp: Timestamp(0) })?;
         Ok(out.into_iter().map(|v| v as f32).collect())
     }
 }
@@ -703,9 +709,9 @@ impl FastBranch for SlowOnly {
         prefix: &[Vec<f64>],
         seed: u64,
     ) -> Result<NativeChunk, RuntimeError> {
-        let prep = self.0.prepare(&self.0.robot_input(obs)).map_err(RuntimeError::policy)?;
+        let prep = self.0.prepare(&self.0.robot_input(obs))?;
         let steps = self.0.model_prefix(prefix);
-        let native = self.0.slow_chunk(&prep, &obs.state, &steps, seed).map_err(RuntimeError::policy)?;
+        let native = self.0.slow_chunk(&prep, &obs.state, &steps, seed)?;
         Ok(self.0.to_ticks(native, prefix))
     }
 }

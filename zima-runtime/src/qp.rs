@@ -84,34 +84,13 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
     let mut in_active = vec![false; rows.len()];
     let mut u: Vec<f64> = Vec::new();
     let mut u_plus: Vec<f64> = Vec::with_capacity(n + 1);
-    let (mut np, mut d, mut z, mut rv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let (mut d, mut z, mut rv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let max_iter = 20 * (rows.len() + n) + 100;
     let mut iter = 0;
-    let tol = |b: f64| 1e-10 * (1.0 + b.abs());
     loop {
-        // Most violated inactive constraint (scaled by the row norm).
-        let mut p = None;
-        let mut worst = 0.0;
-        for (k, row) in rows.iter().enumerate() {
-            if in_active[k] {
-                continue;
-            }
-            let viol = dot_row(row, &x) - row.b;
-            if viol > tol(row.b) {
-                let norm: f64 = row.coeffs.iter().map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300);
-                let s = viol / norm;
-                if s > worst {
-                    worst = s;
-                    p = Some(k);
-                }
-            }
-        }
-        let Some(p) = p else { return Ok(x) };
-        // n⁺ = −c_p (dense).
-        np.iter_mut().for_each(|v| *v = 0.0);
-        for &(j, c) in &rows[p].coeffs {
-            np[j] -= c;
-        }
+        let Some(p) = most_violated(rows, &x, &in_active) else { return Ok(x) };
+        // the constraint's normal n⁺ = −c_p, sparse
+        let nz: Vec<(usize, f64)> = rows[p].coeffs.iter().map(|&(j, c)| (j, -c)).collect();
         let beta = -rows[p].b;
         u_plus.clear();
         u_plus.extend_from_slice(&u);
@@ -122,29 +101,7 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
                 return Err(QpError::MaxIterations(max_iter));
             }
             let q = active.len();
-            // d = Jᵀ n⁺ (n⁺ has at most a few non-zeros)
-            let nz: Vec<(usize, f64)> = rows[p].coeffs.iter().map(|&(j, c)| (j, -c)).collect();
-            for (c, dc) in d.iter_mut().enumerate() {
-                *dc = nz.iter().map(|&(i, v)| jm[c * n + i] * v).sum();
-            }
-            // z = Σ_{c ≥ q} d_c J_c
-            z.iter_mut().for_each(|v| *v = 0.0);
-            for c in q..n {
-                if d[c] != 0.0 {
-                    for i in 0..n {
-                        z[i] += d[c] * jm[c * n + i];
-                    }
-                }
-            }
-            // rv = R⁻¹ d[..q] (back substitution)
-            for i in (0..q).rev() {
-                let mut s = d[i];
-                for k in i + 1..q {
-                    s -= r[k * n + i] * rv[k];
-                }
-                let diag = r[i * n + i];
-                rv[i] = if diag.abs() > 1e-300 { s / diag } else { 0.0 };
-            }
+            directions(&nz, &jm, &r, n, q, &mut d, &mut z, &mut rv);
             // Partial step (dual feasibility): t1 = min u⁺_j / rv_j over rv_j > 0.
             let mut t1 = f64::INFINITY;
             let mut l = usize::MAX;
@@ -175,21 +132,7 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
             }
             u_plus[q] += t;
             if t2.is_finite() && t2 <= t1 {
-                // Full step: add p. Rotate d[q..] into d[q] and J's columns alike.
-                for c in (q + 1..n).rev() {
-                    let (a0, b0) = (d[c - 1], d[c]);
-                    if b0 == 0.0 {
-                        continue;
-                    }
-                    let h = a0.hypot(b0);
-                    let (cs, sn) = (a0 / h, b0 / h);
-                    d[c - 1] = h;
-                    d[c] = 0.0;
-                    rotate_columns(&mut jm, n, c - 1, cs, sn);
-                }
-                for i in 0..=q {
-                    r[q * n + i] = d[i];
-                }
+                add_column(&mut d, &mut jm, &mut r, n, q);
                 active.push(p);
                 in_active[p] = true;
                 u.clear();
@@ -200,30 +143,111 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
             // rotations (applied to J's columns too), and try p again.
             in_active[active.remove(l)] = false;
             u_plus.remove(l);
-            for c in l..q - 1 {
-                for i in 0..n {
-                    r[c * n + i] = r[(c + 1) * n + i];
-                }
-            }
-            for i in 0..n {
-                r[(q - 1) * n + i] = 0.0;
-            }
-            for i in l..q - 1 {
-                // Zero R[i+1, i] using R[i, i].
-                let (a0, b0) = (r[i * n + i], r[i * n + i + 1]);
-                if b0 == 0.0 {
-                    continue;
-                }
-                let h = a0.hypot(b0);
-                let (cs, sn) = (a0 / h, b0 / h);
-                for c in i..q - 1 {
-                    let (ra, rb) = (r[c * n + i], r[c * n + i + 1]);
-                    r[c * n + i] = cs * ra + sn * rb;
-                    r[c * n + i + 1] = -sn * ra + cs * rb;
-                }
-                rotate_columns(&mut jm, n, i, cs, sn);
+            drop_column(&mut jm, &mut r, n, q, l);
+        }
+    }
+}
+
+/// The most violated constraint not in the active set (violation scaled by the row norm), or
+/// `None` when `x` satisfies every row to the tolerance.
+fn most_violated(rows: &[Row], x: &[f64], in_active: &[bool]) -> Option<usize> {
+    let mut p = None;
+    let mut worst = 0.0;
+    for (k, row) in rows.iter().enumerate() {
+        if in_active[k] {
+            continue;
+        }
+        let viol = dot_row(row, x) - row.b;
+        if viol > 1e-10 * (1.0 + row.b.abs()) {
+            let norm: f64 = row.coeffs.iter().map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300);
+            let s = viol / norm;
+            if s > worst {
+                worst = s;
+                p = Some(k);
             }
         }
+    }
+    p
+}
+
+/// The step directions of constraint normal `nz` (sparse) with `q` active constraints:
+/// `d = Jᵀ n⁺`, the primal direction `z = Σ_{c ≥ q} d_c J_c` and the dual one `rv = R⁻¹ d[..q]`.
+#[allow(clippy::too_many_arguments)]
+fn directions(
+    nz: &[(usize, f64)],
+    jm: &[f64],
+    r: &[f64],
+    n: usize,
+    q: usize,
+    d: &mut [f64],
+    z: &mut [f64],
+    rv: &mut [f64],
+) {
+    for (c, dc) in d.iter_mut().enumerate() {
+        *dc = nz.iter().map(|&(i, v)| jm[c * n + i] * v).sum();
+    }
+    z.iter_mut().for_each(|v| *v = 0.0);
+    for c in q..n {
+        if d[c] != 0.0 {
+            for i in 0..n {
+                z[i] += d[c] * jm[c * n + i];
+            }
+        }
+    }
+    for i in (0..q).rev() {
+        let mut s = d[i];
+        for k in i + 1..q {
+            s -= r[k * n + i] * rv[k];
+        }
+        let diag = r[i * n + i];
+        rv[i] = if diag.abs() > 1e-300 { s / diag } else { 0.0 };
+    }
+}
+
+/// Full step: the constraint becomes active column `q`. Rotates `d[q..]` into `d[q]` (and J's
+/// columns alike) and stores `d[..=q]` as R's new column.
+fn add_column(d: &mut [f64], jm: &mut [f64], r: &mut [f64], n: usize, q: usize) {
+    for c in (q + 1..n).rev() {
+        let (a0, b0) = (d[c - 1], d[c]);
+        if b0 == 0.0 {
+            continue;
+        }
+        let h = a0.hypot(b0);
+        let (cs, sn) = (a0 / h, b0 / h);
+        d[c - 1] = h;
+        d[c] = 0.0;
+        rotate_columns(jm, n, c - 1, cs, sn);
+    }
+    for i in 0..=q {
+        r[q * n + i] = d[i];
+    }
+}
+
+/// Partial step: active column `l` of `q` leaves. Shifts R's later columns left and restores
+/// its triangle with Givens rotations, applied to J's columns too.
+fn drop_column(jm: &mut [f64], r: &mut [f64], n: usize, q: usize, l: usize) {
+    for c in l..q - 1 {
+        for i in 0..n {
+            r[c * n + i] = r[(c + 1) * n + i];
+        }
+    }
+    for i in 0..n {
+        r[(q - 1) * n + i] = 0.0;
+    }
+    for i in l..q - 1 {
+        // Zero R[i+1, i] using R[i, i].
+        let (a0, b0) = (r[i * n + i], r[i * n + i + 1]);
+        if b0 == 0.0 {
+            continue;
+        }
+        let h = a0.hypot(b0);
+        let (cs, sn) = (a0 / h, b0 / h);
+        for c in i..q - 1 {
+            let (ra, rb) = (r[c * n + i], r[c * n + i + 1]);
+            r[c * n + i] = cs * ra + sn * rb;
+            r[c * n + i + 1] = -sn * ra + cs * rb;
+        }
+        rotate_columns(jm, n, i, cs, sn);
     }
 }
 

@@ -209,6 +209,7 @@ fn fast_linear_data(cfg: &Config) -> Vec<FastSample> {
                 state: st,
                 actions: chunk,
                 text: c.text.clone(),
+                context_key: None,
             }
         })
         .collect()
@@ -296,6 +297,7 @@ fn fast_data(cfg: &Config, range: std::ops::Range<u64>) -> Vec<FastSample> {
                 state: st,
                 actions: chunk,
                 text: c.text.clone(),
+                context_key: None,
             }
         })
         .collect()
@@ -532,6 +534,56 @@ fn fast_step_j_reads_the_guidance_slow_exported_at_its_step_j() {
     only_first.steps[1] = gd.steps[0].clone();
     assert_ne!(chunk(&only_last), base, "Fast step 0 must read Slow step 0");
     assert_ne!(chunk(&only_first), base, "Fast step 1 must read Slow step 1");
+}
+
+#[test]
+fn reused_guidance_serves_its_context_the_set_number_of_times_then_rolls_out_anew() {
+    use std::sync::Arc;
+    let cfg = Config::tiny();
+    let slow = SlowDit::new(&cfg, 1).unwrap();
+    let trainer = |reuse: usize| {
+        FastTrainer::new(
+            FastDit::from_slow(&slow).unwrap(),
+            Some(SlowWorldModel::new("slow-dit", slow.clone(), 1)),
+            FastTrainConfig { guidance_reuse: reuse, ..Default::default() },
+            1,
+        )
+    };
+    let mut data = fast_data(&cfg, 0..3);
+    data[0].context_key = Some(7);
+    data[1].context_key = Some(7); // another sample of the same Slow context
+    data[2].context_key = None;
+    let tr = trainer(3);
+    let one = |i: usize, seed: u64| tr.training_guidance(&data, &[i], &[seed]).unwrap().remove(0).unwrap();
+    let fresh = |i: usize, seed: u64| tr.guidance_batch(&data, &[i], &[seed]).unwrap().remove(0).unwrap();
+    // equal up to float summation order (a rollout may reuse cached plans)
+    let close = |a: &zima_core::model::Guidance, b: &zima_core::model::Guidance| {
+        a.steps.iter().flatten().zip(b.steps.iter().flatten()).all(|(x, y)| {
+            [(&x.k, &y.k), (&x.v, &y.v)]
+                .iter()
+                .all(|(p, q)| p.data().iter().zip(q.data()).all(|(u, v)| (u - v).abs() < 1e-4))
+        })
+    };
+    let g1 = one(0, 10);
+    assert!(close(&g1, &fresh(0, 10)), "a miss is the rollout of the sample's own seed");
+    assert!(Arc::ptr_eq(&one(0, 11), &g1), "second use: kept");
+    assert!(Arc::ptr_eq(&one(1, 12), &g1), "third use, by another sample of the context: kept");
+    let g4 = one(0, 13);
+    assert!(!Arc::ptr_eq(&g4, &g1), "after 3 uses the context is rolled out anew");
+    assert!(close(&g4, &fresh(0, 13)));
+    assert!(!close(&g4, &g1), "with the new seed");
+    // no context key: never shared
+    let n1 = one(2, 20);
+    let n2 = one(2, 21);
+    assert!(!Arc::ptr_eq(&n1, &n2));
+    assert!(close(&n2, &fresh(2, 21)));
+    // reuse 1 (the default): every sample its own rollout
+    let tr1 = trainer(1);
+    let a = tr1.training_guidance(&data, &[0, 1], &[30, 31]).unwrap();
+    let b = tr1.training_guidance(&data, &[0, 1], &[32, 33]).unwrap();
+    let a0 = a[0].as_ref().unwrap();
+    assert!(close(a0, tr1.guidance_batch(&data, &[0], &[30]).unwrap()[0].as_ref().unwrap()));
+    assert!(!close(a0, b[0].as_ref().unwrap()));
 }
 
 #[test]

@@ -42,6 +42,9 @@ def parser():
     e.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the server's /healthz")
     e.add_argument("--size", type=int, default=64, help="render size before resizing to the server's spec")
     e.add_argument("--replan", type=int, default=16, help="control steps executed open-loop per chunk")
+    e.add_argument("--ensemble", type=float, default=None, metavar="M",
+                   help="temporal ensembling: every chunk still covering the step votes, weighted exp(-M*age_in_chunks); "
+                        "off by default (the newest chunk alone)")
     e.add_argument("--clip-span-steps", type=float, default=32.0,
                    help="control steps one training clip spans (frames_per_chunk*chunks*frame_stride*frame_every)")
 

@@ -79,7 +79,7 @@ def wait_for_server(host, port, timeout_s):
 class ServerPolicy:
     name = "server"
 
-    def __init__(self, host, port, api_key, size, replan, clip_span_steps, wait_s):
+    def __init__(self, host, port, api_key, size, replan, clip_span_steps, wait_s, ensemble=None):
         from openpi_client import websocket_client_policy
 
         wait_for_server(host, port, wait_s)
@@ -113,11 +113,15 @@ class ServerPolicy:
         self.size = size
         self.replan = max(1, replan)
         self.dt_steps = clip_span_steps / max(self.horizon - 1, 1)
+        self.span = clip_span_steps
+        self.ensemble = ensemble
         self.infer_ms, self.total_ms, self.roundtrip_ms = [], [], []
 
     def reset(self, te, obs):
         self._plan = None
         self._since = 0
+        self._plans = []  # (plan, control step it was requested at), oldest first
+        self._step = 0
 
     def _request(self, te, obs):
         images = te.render(self.size, [cam for _, cam, _, _ in self.cameras])
@@ -143,19 +147,33 @@ class ServerPolicy:
             raise SystemExit(f"zima_metaworld: bad action chunk from the server: shape {acts.shape}")
         return acts
 
-    def _target(self, s):
+    def _target(self, s, plan=None):
+        plan = self._plan if plan is None else plan
         u = min(s / self.dt_steps, self.horizon - 1)
         h0 = int(np.floor(u))
         h1 = min(h0 + 1, self.horizon - 1)
         w = u - h0
-        return (1.0 - w) * self._plan[h0] + w * self._plan[h1]
+        return (1.0 - w) * plan[h0] + w * plan[h1]
+
+    def _ensembled(self):
+        """ACT's temporal ensembling: the chunks whose span still covers this step, weighted
+        ``exp(-M·i)`` with ``i`` the chunk's age rank (0 the oldest)."""
+        self._plans = [(p, t0) for p, t0 in self._plans if self._step - t0 <= self.span]
+        acc, wsum = 0.0, 0.0
+        for i, (p, t0) in enumerate(self._plans):
+            w = math.exp(-self.ensemble * i)
+            acc = acc + w * self._target(self._step - t0, p)
+            wsum += w
+        return acc / wsum
 
     def act(self, te, obs, step):
         if self._plan is None or self._since >= self.replan:
             self._plan = self._request(te, obs)
+            self._plans.append((self._plan, self._step))
             self._since = 0
-        target = self._target(self._since)
+        target = self._target(self._since) if self.ensemble is None else self._ensembled()
         self._since += 1
+        self._step += 1
         return mwenv.env_action_from_target(obs, target)
 
     def timing(self):
@@ -270,7 +288,8 @@ def summarise(policy, results, args, wall_s):
         out["mean_server_latency_ms"] = t["server_infer_ms_mean"]
         out["latency"] = t
         out["chunking"] = {"action_shape": [policy.horizon, 4], "replan_every_steps": policy.replan,
-                           "action_dt_steps": round(policy.dt_steps, 4), "image_size": policy.size}
+                           "action_dt_steps": round(policy.dt_steps, 4), "image_size": policy.size,
+                           "ensemble": policy.ensemble}
         out["server"] = {k: policy.meta.get(k) for k in ("embodiment", "policy", "zima_version")}
     else:
         out["mean_server_latency_ms"] = None
@@ -286,7 +305,8 @@ def main(args, tasks, heldout, mode):
     elif mode == "random":
         policy = RandomPolicy(args.seed)
     else:
-        policy = ServerPolicy(args.host, args.port, args.api_key, args.size, args.replan, args.clip_span_steps, args.wait)
+        policy = ServerPolicy(args.host, args.port, args.api_key, args.size, args.replan, args.clip_span_steps, args.wait,
+                              getattr(args, "ensemble", None))
         log(f"zima_metaworld eval: server policy {policy.meta.get('policy')!r} ({policy.meta.get('embodiment')}), "
             f"chunk {policy.horizon}x4, replan every {policy.replan} steps")
     t0 = time.perf_counter()

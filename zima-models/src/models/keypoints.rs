@@ -11,7 +11,8 @@
 //! `C1` hidden channels, `K` keypoints, `D` Fast width.
 //!
 //! ```text
-//! x            = latest latent frame, view v: [Cz, h, w]  (zero-padded by 1 at the view's edges)
+//! x            = latest latent frame, view v: [Cr, h, w]  (zero-padded by 1 at the view's edges;
+//!                its last Cr of the Cz channels, KeypointConfig::channels, all by default)
 //! f1           = GELU(conv1(x))      3×3, stride 1                          [B·V·h·w, C1]
 //! f2           = conv2(f1)           3×3, stride 1, zero padding            [B·V·h·w, K]
 //! p[k, ·]      = softmax over the h·w positions of f2[·, k]                 [B·V, K, h·w]
@@ -32,7 +33,10 @@
 //!   `softmax(e_k·f2ᵀ)·coords` is exactly the expected position of channel `k`.
 //! * Every view is encoded, padded ones too (their latents are the constant pad value, so their
 //!   keypoints are a constant the linear absorbs).
-//! * Parameters: `obs_keypoints.conv1.{weight [C1, 9·Cz], bias [C1]}`,
+//! * **The newest frame alone, if asked.** A `patch` latent frame stacks `st` pixel frames;
+//!   where things are *now* is in the last of them, so `channels = 3·sh·sw` reads it alone and
+//!   cuts the first convolution, the encoder's cost, by `st` (the tokens keep all frames).
+//! * Parameters: `obs_keypoints.conv1.{weight [C1, 9·Cr], bias [C1]}`,
 //!   `obs_keypoints.conv2.{weight [K, 9·C1], bias [K]}`, `obs_keypoints.proj.{weight [D, V·2K],
 //!   bias [D]}`; im2col columns are ordered (tap, channel), taps row-major over the 3×3 window.
 
@@ -51,6 +55,8 @@ pub struct KeypointEncoder {
     rows: usize,
     cols: usize,
     channels: usize,
+    /// First channel of each cell the convolution reads (`channels − Cr`).
+    first: usize,
     patch: [usize; 2],
     conv1: (ParamId, ParamId),
     conv2: (ParamId, ParamId),
@@ -92,10 +98,14 @@ impl KeypointEncoder {
             let b = store.add(&format!("obs_keypoints.{name}.bias"), Tensor::zeros(&[out]))?;
             Ok((w, b))
         };
-        let conv1 = lin("conv1", cfg.hidden, 9 * channels, rng)?;
+        if cfg.channels > channels {
+            return Err(invalid("KeypointEncoder", format!("reads {} of {channels} latent channels", cfg.channels)));
+        }
+        let read = if cfg.channels == 0 { channels } else { cfg.channels };
+        let conv1 = lin("conv1", cfg.hidden, 9 * read, rng)?;
         let conv2 = lin("conv2", cfg.keypoints, 9 * cfg.hidden, rng)?;
         let proj = lin("proj", dim, views * 2 * cfg.keypoints, rng)?;
-        Ok(Self { cfg, views, rows, cols, channels, patch: geo.patch, conv1, conv2, proj })
+        Ok(Self { cfg, views, rows, cols, channels, first: channels - read, patch: geo.patch, conv1, conv2, proj })
     }
 
     /// Cells of one view.
@@ -105,9 +115,11 @@ impl KeypointEncoder {
 
     /// im2col of the latest latent frame of each of `batch` samples, read from its patch
     /// tokens `[B, To, Cz·ph·pw]` (the [`PatchGeometry::patchify`] order: tokens row-major over
-    /// the canvas, values (channel, dy, dx)); returns `[B·V·h·w, 9·Cz]`, zero outside each view.
+    /// the canvas, values (channel, dy, dx)); returns `[B·V·h·w, 9·Cr]` (the last `Cr` channels
+    /// of each cell), zero outside each view.
     pub fn im2col(&self, tokens: &[f32], batch: usize) -> Result<Tensor> {
         let (v, h, w, c) = (self.views, self.rows, self.cols, self.channels);
+        let (c0, cr) = (self.first, self.channels - self.first);
         let [ph, pw] = self.patch;
         let (tok_cols, tok_dim) = (w / pw, c * ph * pw);
         let frame = v * h * w * c;
@@ -118,22 +130,22 @@ impl KeypointEncoder {
             let tok = (y / ph) * tok_cols + x / pw;
             f[tok * tok_dim + ch * ph * pw + (y % ph) * pw + x % pw]
         };
-        let mut out = vec![0.0f32; batch * v * h * w * 9 * c];
+        let mut out = vec![0.0f32; batch * v * h * w * 9 * cr];
         let mut row = 0usize;
         for b in 0..batch {
             let f = &tokens[b * frame..(b + 1) * frame];
             for view in 0..v {
                 for y in 0..h {
                     for x in 0..w {
-                        let dst = &mut out[row * 9 * c..(row + 1) * 9 * c];
+                        let dst = &mut out[row * 9 * cr..(row + 1) * 9 * cr];
                         for (t, (dy, dx)) in TAPS.iter().enumerate() {
                             let (yy, xx) = (y as isize + dy, x as isize + dx);
                             if yy < 0 || xx < 0 || yy >= h as isize || xx >= w as isize {
                                 continue;
                             }
                             let yy = view * h + yy as usize;
-                            for ch in 0..c {
-                                dst[t * c + ch] = at(f, ch, yy, xx as usize);
+                            for ch in 0..cr {
+                                dst[t * cr + ch] = at(f, c0 + ch, yy, xx as usize);
                             }
                         }
                         row += 1;
@@ -141,7 +153,7 @@ impl KeypointEncoder {
                 }
             }
         }
-        Tensor::from_vec(out, &[batch * v * h * w, 9 * c])
+        Tensor::from_vec(out, &[batch * v * h * w, 9 * cr])
     }
 
     /// Gather ids of the second convolution: for every cell its 9 neighbours' rows of
@@ -244,7 +256,8 @@ mod tests {
 
     fn encoder(store: &mut ParamStore) -> KeypointEncoder {
         let mut rng = Rng::new(3);
-        KeypointEncoder::init(store, KeypointConfig { hidden: 4, keypoints: 3 }, &geo(), 2, 8, &mut rng).unwrap()
+        KeypointEncoder::init(store, KeypointConfig { hidden: 4, keypoints: 3, channels: 0 }, &geo(), 2, 8, &mut rng)
+            .unwrap()
     }
 
     fn tokens(frame: &[f32]) -> Vec<f32> {
@@ -285,6 +298,22 @@ mod tests {
         let taps = &d[row * 9 * c..(row + 1) * 9 * c];
         assert_eq!(&taps[0..c], &[25.0, 1025.0]);
         assert_eq!(&taps[8 * c..9 * c], &[0.0, 0.0]);
+    }
+
+    #[test]
+    fn im2col_reads_only_the_last_channels_when_asked() {
+        let mut store = ParamStore::new();
+        let last = KeypointConfig { hidden: 4, keypoints: 3, channels: 1 };
+        let e = KeypointEncoder::init(&mut store, last, &geo(), 2, 8, &mut Rng::new(3)).unwrap();
+        let (v, h, w, c) = (2, 4, 6, 2);
+        let f: Vec<f32> = (0..c * v * h * w).map(|i| i as f32 + 1.0).collect();
+        let t = e.im2col(&tokens(&f), 1).unwrap();
+        assert_eq!(t.shape(), &[v * h * w, 9]);
+        assert_eq!(store.value(e.conv1.0).unwrap().shape(), &[4, 9]);
+        // view 1, cell (0, 0): the centre tap is canvas row 4, column 0 of channel 1 alone
+        assert_eq!(t.to_vec()[h * w * 9 + 4], f[(v * h + 4) * w]);
+        let all = KeypointConfig { channels: 3, ..last };
+        assert!(KeypointEncoder::init(&mut ParamStore::new(), all, &geo(), 2, 8, &mut Rng::new(3)).is_err());
     }
 
     #[test]

@@ -559,7 +559,7 @@ impl Distiller for FastDmd {
 fn fast_sample_of(i: usize, s: &zima_core::distill::TrainSample, horizon: usize) -> Result<FastSample, TrainError> {
     let e = |m: String| TrainError::Sample { index: i, message: m };
     let st = s.states.first().ok_or_else(|| e("a Fast sample needs states".into()))?;
-    let first = super::slow_dmd::latent_frame(&s.latents, 0).map_err(|m| e(m.to_string()))?;
+    let first = super::sample::latent_frame(&s.latents, 0).map_err(|m| e(m.to_string()))?;
     let mask = st.mask;
     let mut chunk = zima_core::vectors::ActionChunk::zeros(horizon, mask);
     let mut k = 0;
@@ -582,6 +582,7 @@ fn fast_sample_of(i: usize, s: &zima_core::distill::TrainSample, horizon: usize)
         state: st.clone(),
         actions: chunk,
         text: s.text.clone(),
+        context_key: None,
     })
 }
 

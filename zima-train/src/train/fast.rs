@@ -1,7 +1,8 @@
 //! Fast action-head training (docs/design.md §4–5, stage III): Slow frozen, action-only flow matching
 //! with the RTC offset (already applied to the sample) and a committed clean prefix.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
 
 use zima_core::model::{Guidance, SlowRequest};
 use zima_core::observation::Timestamp;
@@ -32,6 +33,12 @@ pub struct FastTrainConfig {
     pub max_prefix: usize,
     /// Denoising steps of the Slow rollout that supplies the guidance (one of its steps is drawn).
     pub guidance_steps: usize,
+    /// Samples one Slow rollout serves (1: a fresh rollout for every sample). Above 1, the
+    /// guidance of a recorded Slow context (file, episode, first frame) is kept and handed to
+    /// the next `guidance_reuse − 1` samples of the same context, then rolled out anew with a
+    /// new seed: the Slow's cost per sample falls by that factor. Kept entries are bounded by
+    /// [`GUIDANCE_CACHE_BYTES`]; a resumed run starts with none.
+    pub guidance_reuse: usize,
     /// Standard deviation of Gaussian noise added to the normalised state the head reads (0: none).
     /// Exact state values identify a training scene, so a head can replay it without looking;
     /// noise makes the state a coarse cue and leaves the scene to the observation.
@@ -49,9 +56,49 @@ impl Default for FastTrainConfig {
             weight_decay: 0.01,
             max_prefix: 8,
             guidance_steps: 2,
+            guidance_reuse: 1,
             state_noise: 0.0,
             seed: 0,
         }
+    }
+}
+
+/// The most bytes of guidance a [`FastTrainer`] keeps for reuse.
+pub const GUIDANCE_CACHE_BYTES: usize = 2 << 30;
+
+/// Guidance kept for reuse: per context key, the rollout and the samples it may still serve.
+#[derive(Default)]
+struct GuidanceCache {
+    entries: HashMap<u64, (Arc<Guidance>, usize)>,
+    bytes: usize,
+}
+
+fn guidance_bytes(g: &Guidance) -> usize {
+    g.steps.iter().flatten().map(|kv| 4 * (kv.k.data().len() + kv.v.data().len())).sum()
+}
+
+impl GuidanceCache {
+    /// The kept rollout of `key`, one use fewer (dropped at its last).
+    fn take(&mut self, key: u64) -> Option<Arc<Guidance>> {
+        let (g, left) = self.entries.get_mut(&key)?;
+        let g = g.clone();
+        *left -= 1;
+        if *left == 0 {
+            if let Some((old, _)) = self.entries.remove(&key) {
+                self.bytes -= guidance_bytes(&old);
+            }
+        }
+        Some(g)
+    }
+
+    /// Keeps `g` for `uses` more samples of `key`, within the byte budget.
+    fn keep(&mut self, key: u64, g: &Arc<Guidance>, uses: usize) {
+        let size = guidance_bytes(g);
+        if uses == 0 || self.entries.contains_key(&key) || self.bytes + size > GUIDANCE_CACHE_BYTES {
+            return;
+        }
+        self.bytes += size;
+        self.entries.insert(key, (g.clone(), uses));
     }
 }
 
@@ -68,6 +115,7 @@ pub struct FastTrainer {
     /// Settings.
     pub cfg: FastTrainConfig,
     pub(crate) cpu: Cpu,
+    cache: Mutex<GuidanceCache>,
 }
 
 /// The inputs of one layout group of Fast samples.
@@ -83,7 +131,7 @@ pub(crate) struct FastGroup {
     pub prefix: Vec<usize>,
     pub masks: Vec<zima_core::slots::Mask>,
     /// Per sample, the Slow guidance (none without a Slow: every sample of a trainer alike).
-    pub guidance: Vec<Option<Guidance>>,
+    pub guidance: Vec<Option<Arc<Guidance>>>,
     pub valid: usize,
     pub b: usize,
     pub h: usize,
@@ -158,7 +206,7 @@ impl FastTrainer {
     /// threads.
     pub fn new(fast: FastDit, slow: Option<SlowWorldModel>, cfg: FastTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
-        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads) }
+        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads), cache: Mutex::default() }
     }
 
     /// The guidance of the frozen Slow for one sample, rolled out with noise seed `seed`
@@ -177,6 +225,53 @@ impl FastTrainer {
         idx: &[usize],
         seeds: &[u64],
     ) -> Result<Vec<Option<Guidance>>, TrainError> {
+        Ok(self.rollouts(batch, idx, seeds)?.into_iter().map(|g| g.map(|g| (*g).clone())).collect())
+    }
+
+    /// The guidance of the samples `idx` of `batch` as training reads it: kept rollouts of the
+    /// same context where [`FastTrainConfig::guidance_reuse`] allows, fresh ones (noise seed
+    /// `seeds[i]`) for the rest.
+    pub fn training_guidance(
+        &self,
+        batch: &[FastSample],
+        idx: &[usize],
+        seeds: &[u64],
+    ) -> Result<Vec<Option<Arc<Guidance>>>, TrainError> {
+        let reuse = self.cfg.guidance_reuse.max(1);
+        if self.slow.is_none() || reuse == 1 {
+            return self.rollouts(batch, idx, seeds);
+        }
+        let mut out = vec![None; idx.len()];
+        let mut missing = Vec::new();
+        {
+            let mut cache = self.cache.lock().map_err(|_| bad(0, "the guidance cache was poisoned"))?;
+            for (j, &i) in idx.iter().enumerate() {
+                match batch[i].context_key.and_then(|k| cache.take(k)) {
+                    Some(g) => out[j] = Some(g),
+                    None => missing.push(j),
+                }
+            }
+        }
+        let mi: Vec<usize> = missing.iter().map(|&j| idx[j]).collect();
+        let ms: Vec<u64> = missing.iter().map(|&j| seeds[j]).collect();
+        let fresh = self.rollouts(batch, &mi, &ms)?;
+        let mut cache = self.cache.lock().map_err(|_| bad(0, "the guidance cache was poisoned"))?;
+        for (&j, g) in missing.iter().zip(fresh) {
+            if let (Some(k), Some(g)) = (batch[idx[j]].context_key, &g) {
+                cache.keep(k, g, reuse - 1);
+            }
+            out[j] = g;
+        }
+        Ok(out)
+    }
+
+    /// One Slow rollout per sample of `idx`, batched (see [`Self::guidance_batch`]).
+    fn rollouts(
+        &self,
+        batch: &[FastSample],
+        idx: &[usize],
+        seeds: &[u64],
+    ) -> Result<Vec<Option<Arc<Guidance>>>, TrainError> {
         let Some(slow) = &self.slow else { return Ok(vec![None; idx.len()]) };
         if seeds.len() != idx.len() {
             return Err(bad(0, format!("{} seeds for {} samples", seeds.len(), idx.len())));
@@ -214,7 +309,7 @@ impl FastTrainer {
             let part: Vec<SlowRequest> = members.iter().map(|&i| reqs[i].clone()).collect();
             let rolled = slow.rollout_batch(&part, &sched)?;
             for (&i, o) in members.iter().zip(rolled) {
-                out[i] = Some((*o.guidance).clone());
+                out[i] = Some(o.guidance);
             }
         }
         Ok(out)
@@ -290,7 +385,7 @@ impl FastTrainer {
             masks.push(s.actions.mask);
             seeds.push(rng.next_u64());
         }
-        let guidance = self.guidance_batch(batch, idx, &seeds)?;
+        let guidance = self.training_guidance(batch, idx, &seeds)?;
         let to = geo.tokens_per_frame();
         let texts: Vec<(usize, &zima_core::array::Array)> = idx.iter().map(|&i| (i, &batch[i].text)).collect();
         Ok(FastGroup {

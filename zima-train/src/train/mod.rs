@@ -51,9 +51,9 @@ pub use runner::{
     check_native_dims, run_stage, AdapterSection, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary,
     TrainSection,
 };
-pub use sample::{FastSample, SlowSample};
+pub use sample::{latent_frame, FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
-pub use slow_dmd::{latent_frame, SlowDmd};
+pub use slow_dmd::SlowDmd;
 pub use tokenizer::{VaeTrainConfig, VaeTrainer};
 
 use zima_models::engine::Rng;

@@ -577,8 +577,18 @@ impl<'a> ClipEncoder<'a> {
             state: self.state(clip, native)?,
             actions: chunk,
             text: self.text(&clip.instruction)?,
+            context_key: Some(context_key(clip)),
         })
     }
+}
+
+/// The identity of a clip's first frame (file, episode, frame index): what the Fast samples of
+/// one Slow context share.
+fn context_key(clip: &PackedClip) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    (&clip.path, &clip.episode, clip.start).hash(&mut h);
+    h.finish()
 }
 
 /// The `K` chunk-start native states of a clip and their `horizon / K`-step native chunks.
@@ -840,21 +850,10 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     let latest = run.load_latest()?;
     let mut inputs = inputs;
     let mut trainer = build_trainer(section, &mut inputs, slow_dit.as_ref(), &cfg, latest.as_ref())?;
-    // resume
-    let mut start = 0u64;
-    // the training time as of the checkpoint resumed from
-    let mut prior_s = 0.0f64;
-    if let Some(ck) = latest {
-        start = ck.step;
-        prior_s = ck.extra.get("train_seconds").and_then(|v| v.as_f64()).unwrap_or(0.0);
-        for (group, store, opt) in trainer.groups() {
-            ck.load_group_into(group, store)?;
-            if let Some(b) = ck.optimizer(group) {
-                *opt = AdamW::load_state_bytes(b, store)?;
-            }
-        }
-        run.discard_checkpoints_after(start)?;
-    }
+    let (start, prior_s) = match latest {
+        Some(ck) => resume(&mut trainer, &run, &ck)?,
+        None => (0, 0.0),
+    };
     // rows are logged by step index; the checkpoint at `start` covers rows 0..start−1 (a row
     // the killed run wrote for step `start` is dropped, it is redone)
     let mut metrics = if start > 0 { run.metrics(Some(start - 1))? } else { MetricsLog::create(run.metrics_path())? };
@@ -872,37 +871,14 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         section.workers.max(1),
         2 * section.batch,
     )?;
-    let mut bar = Progress::new(stage.name(), section.steps);
-    if !progress {
-        bar = Progress::with_options(
-            stage.name(),
-            section.steps,
-            crate::run::ProgressOptions { mode: crate::run::ProgressMode::Silent, ..Default::default() },
-        );
-    }
+    let mut bar = progress_bar(stage, section.steps, progress);
     bar.set_position(start);
     let t0 = Instant::now();
     let (mut first, mut last) = (f32::NAN, f32::NAN);
     // the adapter's native-space error on a fixed batch, fixed noise: before and after
-    let native_eval = match &trainer {
-        Trainer::Adapted(t) => {
-            let clips = (0..section.batch.max(4) as u64)
-                .map(|i| encoder.native_clip(&inputs.sampler.sample_packed(i)?))
-                .collect::<Result<Vec<_>, RunnerError>>()?;
-            let before = t.eval_native(&clips, section.seed ^ 0x6e61_7469_7665)?;
-            Some((clips, before))
-        }
-        _ => None,
-    };
+    let native_eval = native_eval_before(&trainer, &encoder, &inputs.sampler, section)?;
     let fpb = section.clip.frames_per_chunk;
-    if let Some(m) = section.max_minutes {
-        if !(m.is_finite() && m > 0.0) {
-            return Err(RunnerError::Config(format!(
-                "train.max_minutes must be a positive number of minutes, got {m}"
-            )));
-        }
-    }
-    let budget_s = section.max_minutes.map(|m| m * 60.0);
+    let budget_s = budget_seconds(section.max_minutes)?;
     // a budget already spent by the runs before ends the stage where they left it
     let mut budget_reached = budget_s.is_some_and(|b| prior_s >= b) && start < section.steps;
     let mut done_steps = start;
@@ -932,30 +908,15 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             ck.config = serde_json::to_value(&cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
             ck.normalizer = Some(inputs.normalizer.to_json());
             ck.extra = serde_json::json!({ "train_seconds": trained_s, "budget_reached": budget_reached });
-            if let Trainer::Adapted(t) = &trainer {
-                ck.extra["adapter"] =
-                    serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
-            }
-            for (group, store, opt) in trainer.groups() {
-                ck.add_store(group, store);
-                ck.add_optimizer(group, opt.state_to_bytes()?);
-            }
-            run.save_checkpoint(&ck, section.keep)?;
+            save_checkpoint(&mut trainer, &run, ck, section.keep)?;
         }
     }
     bar.finish();
     let _ = run.plot_metrics(&["loss"], &format!("{} loss", stage.name()));
-    let model = match &trainer {
-        Trainer::Fast(t) => save(run.root().join("fast.safetensors"), |p| t.fast.save(p))?,
-        Trainer::Dmd(d) => save(run.root().join("fast.safetensors"), |p| d.student.fast.save(p))?,
-        Trainer::Slow(t) => save(run.root().join("slow.safetensors"), |p| t.dit.save(p))?,
-        Trainer::Adapted(t) => save(run.root().join("slow.safetensors"), |p| t.slow.dit.save(p))?,
-        Trainer::SlowDmd(d) => save(run.root().join("slow.safetensors"), |p| d.student.dit.save(p))?,
-        Trainer::Vae(t) => save(run.root().join("tokenizer.safetensors"), |p| t.vae.save(p))?,
-    };
+    let model = save_model(&trainer, &run)?;
     let (adapter, native_before, native_after) = match (&trainer, native_eval) {
         (Trainer::Adapted(t), Some((clips, before))) => {
-            let after = t.eval_native(&clips, section.seed ^ 0x6e61_7469_7665)?;
+            let after = t.eval_native(&clips, section.seed ^ NATIVE_EVAL_SEED)?;
             let path = save(run.root().join("adapter.safetensors"), |p| t.adapter.save(p))?;
             (Some(path.display().to_string()), Some(before), Some(after))
         }
@@ -977,6 +938,90 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         native_before,
         native_after,
     })
+}
+
+/// Noise of the adapter's native-space evaluation (before and after training: the same draws).
+const NATIVE_EVAL_SEED: u64 = 0x6e61_7469_7665;
+
+/// The adapter's native-space error on a fixed batch before training (with that batch), for
+/// an adapted `post` stage; `None` for the others.
+fn native_eval_before(
+    trainer: &Trainer,
+    encoder: &ClipEncoder<'_>,
+    sampler: &ClipSampler,
+    section: &TrainSection,
+) -> Result<Option<(Vec<NativeClip>, f32)>, RunnerError> {
+    let Trainer::Adapted(t) = trainer else { return Ok(None) };
+    let clips = (0..section.batch.max(4) as u64)
+        .map(|i| encoder.native_clip(&sampler.sample_packed(i)?))
+        .collect::<Result<Vec<_>, RunnerError>>()?;
+    let before = t.eval_native(&clips, section.seed ^ NATIVE_EVAL_SEED)?;
+    Ok(Some((clips, before)))
+}
+
+/// The stage's progress bar (silent unless `progress`).
+fn progress_bar(stage: Stage, steps: u64, progress: bool) -> Progress {
+    if progress {
+        Progress::new(stage.name(), steps)
+    } else {
+        Progress::with_options(
+            stage.name(),
+            steps,
+            crate::run::ProgressOptions { mode: crate::run::ProgressMode::Silent, ..Default::default() },
+        )
+    }
+}
+
+/// `train.max_minutes` in seconds (an error unless positive and finite).
+fn budget_seconds(max_minutes: Option<f64>) -> Result<Option<f64>, RunnerError> {
+    match max_minutes {
+        Some(m) if !(m.is_finite() && m > 0.0) => {
+            Err(RunnerError::Config(format!("train.max_minutes must be a positive number of minutes, got {m}")))
+        }
+        m => Ok(m.map(|m| m * 60.0)),
+    }
+}
+
+/// Loads the checkpoint `ck` into the trainer's groups (weights and optimiser states) and drops
+/// the run's later checkpoints; returns the step and the training seconds it was saved at.
+fn resume(trainer: &mut Trainer, run: &RunDir, ck: &Checkpoint) -> Result<(u64, f64), RunnerError> {
+    let prior_s = ck.extra.get("train_seconds").and_then(|v| v.as_f64()).unwrap_or(0.0);
+    for (group, store, opt) in trainer.groups() {
+        ck.load_group_into(group, store)?;
+        if let Some(b) = ck.optimizer(group) {
+            *opt = AdamW::load_state_bytes(b, store)?;
+        }
+    }
+    run.discard_checkpoints_after(ck.step)?;
+    Ok((ck.step, prior_s))
+}
+
+/// Completes `ck` with the trainer's groups (and an adapter's configuration) and saves it,
+/// keeping the newest `keep`.
+fn save_checkpoint(trainer: &mut Trainer, run: &RunDir, mut ck: Checkpoint, keep: usize) -> Result<(), RunnerError> {
+    if let Trainer::Adapted(t) = &trainer {
+        ck.extra["adapter"] =
+            serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
+    }
+    for (group, store, opt) in trainer.groups() {
+        ck.add_store(group, store);
+        ck.add_optimizer(group, opt.state_to_bytes()?);
+    }
+    run.save_checkpoint(&ck, keep)?;
+    Ok(())
+}
+
+/// Writes the trained model into the run folder; returns its path.
+fn save_model(trainer: &Trainer, run: &RunDir) -> Result<PathBuf, RunnerError> {
+    let root = run.root();
+    match trainer {
+        Trainer::Fast(t) => save(root.join("fast.safetensors"), |p| t.fast.save(p)),
+        Trainer::Dmd(d) => save(root.join("fast.safetensors"), |p| d.student.fast.save(p)),
+        Trainer::Slow(t) => save(root.join("slow.safetensors"), |p| t.dit.save(p)),
+        Trainer::Adapted(t) => save(root.join("slow.safetensors"), |p| t.slow.dit.save(p)),
+        Trainer::SlowDmd(d) => save(root.join("slow.safetensors"), |p| d.student.dit.save(p)),
+        Trainer::Vae(t) => save(root.join("tokenizer.safetensors"), |p| t.vae.save(p)),
+    }
 }
 
 /// Writes a model with `write` and returns its path.

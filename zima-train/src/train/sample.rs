@@ -8,6 +8,8 @@ use zima_core::array::Array;
 use zima_core::observation::ViewMask;
 use zima_core::vectors::{ActionChunk, StateVec};
 
+use super::TrainError;
+
 /// One Slow training clip.
 #[derive(Debug, Clone)]
 pub struct SlowSample {
@@ -41,4 +43,23 @@ pub struct FastSample {
     pub actions: ActionChunk,
     /// Instruction embedding `[L, E]`.
     pub text: Array,
+    /// Identity of the Slow context when it comes from a recording (a hash of file, episode
+    /// and first frame): samples with one key share one Slow rollout under
+    /// [`super::FastTrainConfig::guidance_reuse`]. `None`: never shared.
+    pub context_key: Option<u64>,
+}
+
+/// Latent frame `t` of `[C, T, h, w]` latents as `[C, 1, h, w]`.
+pub fn latent_frame(latents: &Array, t: usize) -> Result<Array, TrainError> {
+    let s = latents.shape();
+    if s.len() != 4 || t >= s[1] {
+        return Err(TrainError::Sample { index: 0, message: format!("latents {s:?} have no frame {t}") });
+    }
+    let (c, frames, per) = (s[0], s[1], s[2] * s[3]);
+    let mut v = Vec::with_capacity(c * per);
+    for ch in 0..c {
+        let off = (ch * frames + t) * per;
+        v.extend_from_slice(&latents.data()[off..off + per]);
+    }
+    Array::new(vec![c, 1, s[2], s[3]], v).map_err(|e| TrainError::Sample { index: 0, message: e.to_string() })
 }

@@ -16,7 +16,6 @@
 //! * **Networks**: the student is a [`SlowTrainer`] (its optimiser is the generator's), the
 //!   real score a frozen copy of the post-trained Slow, the fake score an online copy.
 
-use zima_core::array::Array;
 use zima_core::distill::{Branch, DistillReport, DistillSchedule, Distiller, TrainBatch};
 use zima_core::model::ModelError;
 use zima_models::engine::optim::{AdamW, AdamWConfig};
@@ -180,19 +179,4 @@ impl Distiller for SlowDmd {
         let r = self.step(&samples, step).map_err(|e| distill_err("dmd-slow", e))?;
         Ok(DistillReport { step: step + 1, generator_loss: r.loss, fake_score_loss: r.fake })
     }
-}
-
-/// Latent frame `t` of `[C, T, h, w]` latents as `[C, 1, h, w]`.
-pub fn latent_frame(latents: &Array, t: usize) -> Result<Array, TrainError> {
-    let s = latents.shape();
-    if s.len() != 4 || t >= s[1] {
-        return Err(bad(format!("latents {s:?} have no frame {t}")));
-    }
-    let (c, frames, per) = (s[0], s[1], s[2] * s[3]);
-    let mut v = Vec::with_capacity(c * per);
-    for ch in 0..c {
-        let off = (ch * frames + t) * per;
-        v.extend_from_slice(&latents.data()[off..off + per]);
-    }
-    Array::new(vec![c, 1, s[2], s[3]], v).map_err(|e| bad(e.to_string()))
 }
