@@ -164,6 +164,185 @@ fn finite3(element: String, attribute: &str, v: [f64; 3]) -> Result<Vector3<f64>
     }
 }
 
+/// The links of `robot`, without their joints yet, and their index by name.
+fn read_links(robot: &urdf_rs::Robot) -> Result<(Vec<LinkInfo>, HashMap<String, usize>), EmbodimentsError> {
+    let mut link_index = HashMap::new();
+    let mut links = Vec::with_capacity(robot.links.len());
+    for l in &robot.links {
+        if link_index.insert(l.name.clone(), links.len()).is_some() {
+            return Err(EmbodimentsError::Duplicate { kind: "link", name: l.name.clone() });
+        }
+        links.push(LinkInfo { name: l.name.clone(), parent_joint: None, child_joints: Vec::new() });
+    }
+    if links.is_empty() {
+        return Err(EmbodimentsError::Roots { roots: Vec::new() });
+    }
+    Ok((links, link_index))
+}
+
+/// One joint: its kind, links, origin, axis and checked limits (no mimic rule yet).
+fn read_joint(j: &urdf_rs::Joint, link_index: &HashMap<String, usize>) -> Result<JointInfo, EmbodimentsError> {
+    let kind = match j.joint_type {
+        urdf_rs::JointType::Revolute => JointKind::Revolute,
+        urdf_rs::JointType::Continuous => JointKind::Continuous,
+        urdf_rs::JointType::Prismatic => JointKind::Prismatic,
+        urdf_rs::JointType::Fixed => JointKind::Fixed,
+        ref other => {
+            let kind = format!("{other:?}").to_lowercase();
+            return Err(EmbodimentsError::UnsupportedJointType { joint: j.name.clone(), kind });
+        }
+    };
+    let find = |role: &'static str, name: &str| {
+        link_index.get(name).copied().ok_or_else(|| EmbodimentsError::MissingLink {
+            joint: j.name.clone(),
+            role,
+            link: name.to_string(),
+        })
+    };
+    let parent = find("parent", &j.parent.link)?;
+    let child = find("child", &j.child.link)?;
+    let el = |e: &str| format!("joint '{}' <{e}>", j.name);
+    let xyz = finite3(el("origin"), "xyz", j.origin.xyz.0)?;
+    let rpy = finite3(el("origin"), "rpy", j.origin.rpy.0)?;
+    let axis_v = finite3(el("axis"), "xyz", j.axis.xyz.0)?;
+    let axis = match Unit::try_new(axis_v, 1e-12) {
+        Some(a) => a,
+        None if kind.is_movable() => return Err(EmbodimentsError::ZeroAxis { joint: j.name.clone() }),
+        None => Vector3::x_axis(),
+    };
+    Ok(JointInfo {
+        name: j.name.clone(),
+        kind,
+        parent,
+        child,
+        origin: origin_isometry(xyz, rpy),
+        axis,
+        limits: read_limits(j, kind)?,
+        mimic: None,
+        movable_index: None,
+    })
+}
+
+/// The checked `<limit>` of joint `j` of kind `kind`: no NaN, `lower ≤ upper` when movable,
+/// no negative velocity or effort; a velocity of 0 or ∞ becomes the kind's default.
+fn read_limits(j: &urdf_rs::Joint, kind: JointKind) -> Result<JointLimits, EmbodimentsError> {
+    let l = &j.limit;
+    for (name, v) in [("lower", l.lower), ("upper", l.upper), ("effort", l.effort), ("velocity", l.velocity)] {
+        if v.is_nan() {
+            return Err(EmbodimentsError::BadNumber {
+                element: format!("joint '{}' <limit>", j.name),
+                attribute: name.into(),
+                value: v.to_string(),
+            });
+        }
+    }
+    let (lower, upper) = match kind {
+        JointKind::Continuous => (f64::NEG_INFINITY, f64::INFINITY),
+        _ => (l.lower, l.upper),
+    };
+    if kind.is_movable() && lower > upper {
+        return Err(EmbodimentsError::BadLimit {
+            joint: j.name.clone(),
+            message: format!("lower {lower} > upper {upper}"),
+        });
+    }
+    if l.velocity < 0.0 || l.effort < 0.0 {
+        return Err(EmbodimentsError::BadLimit {
+            joint: j.name.clone(),
+            message: format!("negative velocity {} or effort {}", l.velocity, l.effort),
+        });
+    }
+    let velocity = if l.velocity > 0.0 && l.velocity.is_finite() {
+        l.velocity
+    } else if kind == JointKind::Prismatic {
+        DEFAULT_VELOCITY_PRISMATIC
+    } else {
+        DEFAULT_VELOCITY_REVOLUTE
+    };
+    let acceleration = if l.acceleration.is_nan() { f64::INFINITY } else { l.acceleration.abs() };
+    Ok(JointLimits { lower, upper, velocity, effort: l.effort, acceleration })
+}
+
+/// Mimic rules, a second pass (targets may come later in the file): a movable joint gets
+/// the rule of the movable joint its chain ends at.
+fn apply_mimics(
+    robot: &urdf_rs::Robot,
+    joint_index: &HashMap<String, usize>,
+    joints: &mut [JointInfo],
+) -> Result<(), EmbodimentsError> {
+    for ji in 0..robot.joints.len() {
+        if let Some(rule) = resolve_mimic(robot, joint_index, ji)? {
+            if !joints[rule.joint].kind.is_movable() {
+                let j = &robot.joints[ji];
+                let target = robot.joints[rule.joint].name.clone();
+                return Err(EmbodimentsError::BadMimic {
+                    joint: j.name.clone(),
+                    target,
+                    why: "is not a movable joint",
+                });
+            }
+            if joints[ji].kind.is_movable() {
+                joints[ji].mimic = Some(rule);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Link each joint's parent and child links; the one root link, or why there is not one.
+fn link_tree(links: &mut [LinkInfo], joints: &[JointInfo]) -> Result<usize, EmbodimentsError> {
+    for (ji, j) in joints.iter().enumerate() {
+        let (p, c) = (j.parent, j.child);
+        if let Some(first) = links[c].parent_joint {
+            return Err(EmbodimentsError::MultipleParents {
+                link: links[c].name.clone(),
+                first: joints[first].name.clone(),
+                second: j.name.clone(),
+            });
+        }
+        links[c].parent_joint = Some(ji);
+        links[p].child_joints.push(ji);
+    }
+    let roots: Vec<usize> = (0..links.len()).filter(|&i| links[i].parent_joint.is_none()).collect();
+    match roots.as_slice() {
+        [root] => Ok(*root),
+        // No parentless link at all means every link is on a cycle.
+        [] => {
+            let j = &joints[0];
+            Err(EmbodimentsError::Cycle { link: links[j.child].name.clone(), joint: j.name.clone() })
+        }
+        _ => Err(EmbodimentsError::Roots { roots: roots.iter().map(|&i| links[i].name.clone()).collect() }),
+    }
+}
+
+/// Joints in topological order by a walk from the root; a link reached twice or not at all
+/// lies on a cycle.
+fn topological_order(links: &[LinkInfo], joints: &[JointInfo], root: usize) -> Result<Vec<usize>, EmbodimentsError> {
+    let cycle = |ji: usize| EmbodimentsError::Cycle {
+        link: links[joints[ji].child].name.clone(),
+        joint: joints[ji].name.clone(),
+    };
+    let mut topo = Vec::with_capacity(joints.len());
+    let mut queue = vec![root];
+    let mut seen = vec![false; links.len()];
+    seen[root] = true;
+    while let Some(l) = queue.pop() {
+        for &ji in &links[l].child_joints {
+            let c = joints[ji].child;
+            if seen[c] {
+                return Err(cycle(ji));
+            }
+            seen[c] = true;
+            topo.push(ji);
+            queue.push(c);
+        }
+    }
+    match (0..joints.len()).find(|&ji| !seen[joints[ji].child]) {
+        Some(ji) => Err(cycle(ji)),
+        None => Ok(topo),
+    }
+}
+
 /// The mimic rule of joint `ji` against the joint its chain of `<mimic>` elements ends at (a
 /// joint that mimics none): `a` mimics `b` mimics `c` gives
 /// `q_a = m_ab·(m_bc·q_c + o_bc) + o_ab`. `None` when `ji` mimics nothing; an error for a
@@ -241,162 +420,18 @@ impl RobotDescriptor {
 
     /// Builds the descriptor from a parsed urdf-rs robot.
     pub fn from_urdf(robot: &urdf_rs::Robot) -> Result<RobotDescriptor, EmbodimentsError> {
-        let mut link_index = HashMap::new();
-        let mut links = Vec::with_capacity(robot.links.len());
-        for l in &robot.links {
-            if link_index.insert(l.name.clone(), links.len()).is_some() {
-                return Err(EmbodimentsError::Duplicate { kind: "link", name: l.name.clone() });
-            }
-            links.push(LinkInfo { name: l.name.clone(), parent_joint: None, child_joints: Vec::new() });
-        }
-        if links.is_empty() {
-            return Err(EmbodimentsError::Roots { roots: Vec::new() });
-        }
+        let (mut links, link_index) = read_links(robot)?;
         let mut joint_index = HashMap::new();
         let mut joints = Vec::with_capacity(robot.joints.len());
         for (ji, j) in robot.joints.iter().enumerate() {
             if joint_index.insert(j.name.clone(), ji).is_some() {
                 return Err(EmbodimentsError::Duplicate { kind: "joint", name: j.name.clone() });
             }
-            let kind = match j.joint_type {
-                urdf_rs::JointType::Revolute => JointKind::Revolute,
-                urdf_rs::JointType::Continuous => JointKind::Continuous,
-                urdf_rs::JointType::Prismatic => JointKind::Prismatic,
-                urdf_rs::JointType::Fixed => JointKind::Fixed,
-                ref other => {
-                    let kind = format!("{other:?}").to_lowercase();
-                    return Err(EmbodimentsError::UnsupportedJointType { joint: j.name.clone(), kind });
-                }
-            };
-            let find = |role: &'static str, name: &str| {
-                link_index.get(name).copied().ok_or_else(|| EmbodimentsError::MissingLink {
-                    joint: j.name.clone(),
-                    role,
-                    link: name.to_string(),
-                })
-            };
-            let parent = find("parent", &j.parent.link)?;
-            let child = find("child", &j.child.link)?;
-            let el = |e: &str| format!("joint '{}' <{e}>", j.name);
-            let xyz = finite3(el("origin"), "xyz", j.origin.xyz.0)?;
-            let rpy = finite3(el("origin"), "rpy", j.origin.rpy.0)?;
-            let axis_v = finite3(el("axis"), "xyz", j.axis.xyz.0)?;
-            let axis = match Unit::try_new(axis_v, 1e-12) {
-                Some(a) => a,
-                None if kind.is_movable() => return Err(EmbodimentsError::ZeroAxis { joint: j.name.clone() }),
-                None => Vector3::x_axis(),
-            };
-            let l = &j.limit;
-            for (name, v) in [("lower", l.lower), ("upper", l.upper), ("effort", l.effort), ("velocity", l.velocity)] {
-                if v.is_nan() {
-                    return Err(EmbodimentsError::BadNumber {
-                        element: el("limit"),
-                        attribute: name.into(),
-                        value: v.to_string(),
-                    });
-                }
-            }
-            let (lower, upper) = match kind {
-                JointKind::Continuous => (f64::NEG_INFINITY, f64::INFINITY),
-                _ => (l.lower, l.upper),
-            };
-            if kind.is_movable() && lower > upper {
-                return Err(EmbodimentsError::BadLimit {
-                    joint: j.name.clone(),
-                    message: format!("lower {lower} > upper {upper}"),
-                });
-            }
-            if l.velocity < 0.0 || l.effort < 0.0 {
-                return Err(EmbodimentsError::BadLimit {
-                    joint: j.name.clone(),
-                    message: format!("negative velocity {} or effort {}", l.velocity, l.effort),
-                });
-            }
-            let velocity = if l.velocity > 0.0 && l.velocity.is_finite() {
-                l.velocity
-            } else if kind == JointKind::Prismatic {
-                DEFAULT_VELOCITY_PRISMATIC
-            } else {
-                DEFAULT_VELOCITY_REVOLUTE
-            };
-            let acceleration = if l.acceleration.is_nan() { f64::INFINITY } else { l.acceleration.abs() };
-            joints.push(JointInfo {
-                name: j.name.clone(),
-                kind,
-                parent,
-                child,
-                origin: origin_isometry(xyz, rpy),
-                axis,
-                limits: JointLimits { lower, upper, velocity, effort: l.effort, acceleration },
-                mimic: None,
-                movable_index: None,
-            });
+            joints.push(read_joint(j, &link_index)?);
         }
-        // Mimic rules (second pass: targets may come later in the file).
-        for ji in 0..robot.joints.len() {
-            if let Some(rule) = resolve_mimic(robot, &joint_index, ji)? {
-                if !joints[rule.joint].kind.is_movable() {
-                    let j = &robot.joints[ji];
-                    let target = robot.joints[rule.joint].name.clone();
-                    return Err(EmbodimentsError::BadMimic {
-                        joint: j.name.clone(),
-                        target,
-                        why: "is not a movable joint",
-                    });
-                }
-                if joints[ji].kind.is_movable() {
-                    joints[ji].mimic = Some(rule);
-                }
-            }
-        }
-        // Tree structure.
-        for ji in 0..joints.len() {
-            let (p, c) = (joints[ji].parent, joints[ji].child);
-            if let Some(first) = links[c].parent_joint {
-                return Err(EmbodimentsError::MultipleParents {
-                    link: links[c].name.clone(),
-                    first: joints[first].name.clone(),
-                    second: joints[ji].name.clone(),
-                });
-            }
-            links[c].parent_joint = Some(ji);
-            links[p].child_joints.push(ji);
-        }
-        let roots: Vec<usize> = (0..links.len()).filter(|&i| links[i].parent_joint.is_none()).collect();
-        if roots.len() != 1 {
-            // No parentless link at all means every link is on a cycle.
-            if roots.is_empty() {
-                let j = &joints[0];
-                return Err(EmbodimentsError::Cycle { link: links[j.child].name.clone(), joint: j.name.clone() });
-            }
-            return Err(EmbodimentsError::Roots { roots: roots.iter().map(|&i| links[i].name.clone()).collect() });
-        }
-        let root = roots[0];
-        // Topological order by BFS from the root; links not reached lie on a cycle.
-        let mut topo = Vec::with_capacity(joints.len());
-        let mut queue = vec![root];
-        let mut seen = vec![false; links.len()];
-        seen[root] = true;
-        while let Some(l) = queue.pop() {
-            for &ji in &links[l].child_joints {
-                let c = joints[ji].child;
-                if seen[c] {
-                    return Err(EmbodimentsError::Cycle {
-                        link: links[c].name.clone(),
-                        joint: joints[ji].name.clone(),
-                    });
-                }
-                seen[c] = true;
-                topo.push(ji);
-                queue.push(c);
-            }
-        }
-        if let Some(ji) = (0..joints.len()).find(|&ji| !seen[joints[ji].child]) {
-            return Err(EmbodimentsError::Cycle {
-                link: links[joints[ji].child].name.clone(),
-                joint: joints[ji].name.clone(),
-            });
-        }
+        apply_mimics(robot, &joint_index, &mut joints)?;
+        let root = link_tree(&mut links, &joints)?;
+        let topo = topological_order(&links, &joints, root)?;
         let mut movable = Vec::new();
         for (ji, j) in joints.iter_mut().enumerate() {
             if j.kind.is_movable() {

@@ -230,6 +230,69 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
         data_dir.display()
     );
 
+    let (stats, norm_path) = fit_normalizer(emb.as_ref(), &data, &run_dir, h)?;
+    // The video set: other scenes of the seen tasks, and the video-only split's tasks, which
+    // no action data has (the paper's claim: what video alone teaches transfers to them).
+    let video_tasks = video_only_tasks(opts);
+    let mut video_set: Vec<_> = tasks.clone();
+    video_set.extend(video_tasks.iter().cloned());
+    let video = crate::datagen::generate_video_only(
+        &video_set,
+        opts.seed + 100..opts.seed + 100 + n_seeds,
+        &run_dir.join("data_video"),
+        zima_sim_tabletop::SimConfig::default(),
+    )?;
+    crate::say!(
+        "  video-only set: {} episodes without states or actions ({} of them of the {} video-only tasks) → {}",
+        video.episodes,
+        video_tasks.len() as u64 * n_seeds,
+        video_tasks.len(),
+        run_dir.join("data_video").display()
+    );
+    let data_minutes = t0.elapsed().as_secs_f64() / 60.0;
+    let ctx =
+        RunCtx { registry, opts, embodiment: &emb_section, emb: emb.as_ref(), run_dir: &run_dir, norm: &norm_path };
+    let mut curve = Vec::new();
+    let stages = train_stages(&ctx, &data.files, &video.files, &mut |st: &Stages| {
+        curve.push(curve_point(&ctx, &tasks, st)?);
+        Ok(())
+    })?;
+    let eval = evaluate(&ctx, &tasks, &video_tasks, n_seeds, &stages)?;
+    // the last point of the learning curve is the final evaluation
+    let last = |v: &str| json!({"train_minutes": eval["variants"][v]["train_minutes"], "seen": eval["variants"][v]["seen"]["task_macro_success"], "ci95": eval["variants"][v]["seen"]["ci95"], "episodes": eval["variants"][v]["seen"]["episodes"]});
+    curve.push(json!({"slow_fast": last("slow_fast"), "baseline": last("baseline")}));
+    let curve_png = run_dir.join("learning_curve.png");
+    plot_curve(&curve_png, &curve)?;
+    crate::say!("  learning curve → {}", curve_png.display());
+    if !PENDING.is_empty() {
+        crate::say!("  not in this build yet:");
+        for (stage, what) in PENDING {
+            crate::say!("    {stage}: {what}");
+        }
+    }
+    let mut summary = eval;
+    if let Some(m) = summary.as_object_mut() {
+        m.insert("data".into(), stats);
+        m.insert("data_minutes".into(), json!(data_minutes));
+        m.insert("learning_curve".into(), json!(curve));
+        m.insert("stages".into(), json!(stages.reports));
+        m.insert("stages_pending".into(), json!(PENDING.iter().map(|(s, _)| *s).collect::<Vec<_>>()));
+        m.insert("embodiment".into(), json!(name));
+    }
+    Ok(summary)
+}
+
+/// Reads the demo's recordings back, cuts them into (anchor state, native chunk) pairs, fits
+/// the normaliser over states and chunk-relative actions (written to
+/// `run_dir/normalizer.json`) and checks the native → 100-D → normalised → native round trip;
+/// returns the `data` entry of the summary and the normaliser's path.
+fn fit_normalizer(
+    emb: &dyn Embodiment,
+    data: &crate::datagen::DatagenReport,
+    run_dir: &Path,
+    h: usize,
+) -> anyhow::Result<(serde_json::Value, PathBuf)> {
+    let name = emb.name().to_string();
     // Read the episodes back and cut them into (anchor state, native chunk) pairs.
     let topics = zima_train::data::TopicMap::default();
     let mut samples = Vec::new();
@@ -294,65 +357,19 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     );
     crate::say!("  normalised action values inside [-1, 1]: {:.2}% (1st/99th percentile bounds)", 100.0 * frac);
     crate::say!("  native → 100-D → relative → normalised → native round trip: max |error| = {max_err:.3e}");
-    let stats = json!({
-        "embodiment": name,
-        "episodes": data.episodes,
-        "expert_successes": data.successes,
-        "data_files": data.files.len(),
-        "chunks": samples.len(),
-        "normalizer": path_str(&norm_path),
-        "fraction_in_unit_range": frac,
-        "round_trip_max_abs_error": max_err,
-    });
-    // The video set: other scenes of the seen tasks, and the video-only split's tasks, which
-    // no action data has (the paper's claim: what video alone teaches transfers to them).
-    let video_tasks = video_only_tasks(opts);
-    let mut video_set: Vec<_> = tasks.clone();
-    video_set.extend(video_tasks.iter().cloned());
-    let video = crate::datagen::generate_video_only(
-        &video_set,
-        opts.seed + 100..opts.seed + 100 + n_seeds,
-        &run_dir.join("data_video"),
-        zima_sim_tabletop::SimConfig::default(),
-    )?;
-    crate::say!(
-        "  video-only set: {} episodes without states or actions ({} of them of the {} video-only tasks) → {}",
-        video.episodes,
-        video_tasks.len() as u64 * n_seeds,
-        video_tasks.len(),
-        run_dir.join("data_video").display()
-    );
-    let data_minutes = t0.elapsed().as_secs_f64() / 60.0;
-    let ctx =
-        RunCtx { registry, opts, embodiment: &emb_section, emb: emb.as_ref(), run_dir: &run_dir, norm: &norm_path };
-    let mut curve = Vec::new();
-    let stages = train_stages(&ctx, &data.files, &video.files, &mut |st: &Stages| {
-        curve.push(curve_point(&ctx, &tasks, st)?);
-        Ok(())
-    })?;
-    let eval = evaluate(&ctx, &tasks, &video_tasks, n_seeds, &stages)?;
-    // the last point of the learning curve is the final evaluation
-    let last = |v: &str| json!({"train_minutes": eval["variants"][v]["train_minutes"], "seen": eval["variants"][v]["seen"]["task_macro_success"], "ci95": eval["variants"][v]["seen"]["ci95"], "episodes": eval["variants"][v]["seen"]["episodes"]});
-    curve.push(json!({"slow_fast": last("slow_fast"), "baseline": last("baseline")}));
-    let curve_png = run_dir.join("learning_curve.png");
-    plot_curve(&curve_png, &curve)?;
-    crate::say!("  learning curve → {}", curve_png.display());
-    if !PENDING.is_empty() {
-        crate::say!("  not in this build yet:");
-        for (stage, what) in PENDING {
-            crate::say!("    {stage}: {what}");
-        }
-    }
-    let mut summary = eval;
-    if let Some(m) = summary.as_object_mut() {
-        m.insert("data".into(), stats);
-        m.insert("data_minutes".into(), json!(data_minutes));
-        m.insert("learning_curve".into(), json!(curve));
-        m.insert("stages".into(), json!(stages.reports));
-        m.insert("stages_pending".into(), json!(PENDING.iter().map(|(s, _)| *s).collect::<Vec<_>>()));
-        m.insert("embodiment".into(), json!(name));
-    }
-    Ok(summary)
+    Ok((
+        json!({
+            "embodiment": name,
+            "episodes": data.episodes,
+            "expert_successes": data.successes,
+            "data_files": data.files.len(),
+            "chunks": samples.len(),
+            "normalizer": path_str(&norm_path),
+            "fraction_in_unit_range": frac,
+            "round_trip_max_abs_error": max_err,
+        }),
+        norm_path,
+    ))
 }
 
 /// The model sections of the demo's configs: the robot (`embodiment`, the built-in config's

@@ -104,9 +104,22 @@ fn field_u64(v: &serde_json::Value, key: &str, what: &str) -> anyhow::Result<u64
         .with_context(|| format!("{what} record lacks '{key}' (recorded by an older zima?)"))
 }
 
-/// Replays `file` with the policy of `config`.
-pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -> anyhow::Result<ReplayReport> {
-    let index = McapIndex::open(file).with_context(|| format!("opening {}", file.display()))?;
+/// A recorded Fast chunk's metadata: start tick, seed, observation stamp, guidance sequence,
+/// committed prefix.
+type ChunkMeta = (u64, u64, u64, Option<u64>, Vec<Vec<f64>>);
+
+/// What a recording's `/zima/timing` topic holds.
+struct TimingRecords {
+    /// The session record.
+    session: serde_json::Value,
+    /// Slow rollouts: (sequence, seed, obs_t_ns).
+    rollouts: Vec<(u64, u64, u64)>,
+    /// One per Fast chunk, in order.
+    chunk_meta: Vec<ChunkMeta>,
+}
+
+/// The session, rollout and chunk records of `/zima/timing`.
+fn read_timing(index: &McapIndex, file: &Path) -> anyhow::Result<TimingRecords> {
     let timing_topic = "/zima/timing";
     let timing = index
         .topic(timing_topic)
@@ -139,16 +152,11 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
         }
     }
     let session = session.with_context(|| format!("{}: no session record on {timing_topic}", file.display()))?;
-    let branch = session.get("fast").and_then(|f| f.as_str()).unwrap_or("custom").to_string();
-    let uses_slow = session.get("slow").and_then(|s| s.as_bool()).unwrap_or(false);
-    let mut topics = TopicMap::default();
-    for c in session.get("cameras").and_then(|c| c.as_array()).cloned().unwrap_or_default() {
-        let name = c.get("name").and_then(|n| n.as_str()).context("session camera without a name")?;
-        let role: CameraRole = serde_json::from_value(c.get("role").cloned().unwrap_or_default())
-            .with_context(|| format!("session camera '{name}': bad role"))?;
-        topics = topics.with_camera(name, role);
-    }
+    Ok(TimingRecords { session, rollouts, chunk_meta })
+}
 
+/// The recorded chunks, raw and projected, with their metadata.
+fn read_chunks(index: &McapIndex, file: &Path, chunk_meta: Vec<ChunkMeta>) -> anyhow::Result<Vec<ChunkCall>> {
     let (raw_n, proj_n) = (
         index.topic("/zima/chunk_raw").map(|t| t.len()).unwrap_or(0),
         index.topic("/zima/chunk_projected").map(|t| t.len()).unwrap_or(0),
@@ -170,6 +178,24 @@ pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -
             projected: points(&projected),
         });
     }
+    Ok(calls)
+}
+
+/// Replays `file` with the policy of `config`.
+pub fn replay(registry: &Registry, config: &Path, file: &Path, tolerance: f64) -> anyhow::Result<ReplayReport> {
+    let index = McapIndex::open(file).with_context(|| format!("opening {}", file.display()))?;
+    let TimingRecords { session, mut rollouts, chunk_meta } = read_timing(&index, file)?;
+    let branch = session.get("fast").and_then(|f| f.as_str()).unwrap_or("custom").to_string();
+    let uses_slow = session.get("slow").and_then(|s| s.as_bool()).unwrap_or(false);
+    let mut topics = TopicMap::default();
+    for c in session.get("cameras").and_then(|c| c.as_array()).cloned().unwrap_or_default() {
+        let name = c.get("name").and_then(|n| n.as_str()).context("session camera without a name")?;
+        let role: CameraRole = serde_json::from_value(c.get("role").cloned().unwrap_or_default())
+            .with_context(|| format!("session camera '{name}': bad role"))?;
+        topics = topics.with_camera(name, role);
+    }
+
+    let calls = read_chunks(&index, file, chunk_meta)?;
 
     let set =
         load_episodes(file, &topics).with_context(|| format!("reading the observations of {}", file.display()))?;

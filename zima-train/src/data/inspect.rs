@@ -24,7 +24,7 @@
 //! not make the data wrong (a camera whose role the topic map does not give: its `role` is
 //! `null`) go into `warnings`.
 
-use super::episode::{camera_name, episode_spans, image_kind, load_episode, CameraSpec, LoadKind, TopicMap};
+use super::episode::{camera_name, episode_spans, image_kind, load_episode, CameraSpec, LoadKind, Span, TopicMap};
 use super::mcap_io::{IndexMethod, McapIndex};
 use super::DataError;
 use serde_json::{json, Map, Value};
@@ -46,22 +46,7 @@ pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, Data
         errors.push(d.to_string());
     }
     errors.extend(index.notes().iter().cloned());
-    let topic_list: Vec<Value> = index
-        .topics()
-        .values()
-        .map(|t| {
-            let first = t.entries().first().map(|e| e.log_time);
-            let last = t.entries().last().map(|e| e.log_time);
-            // Rate from the median interval, so gaps between episodes do not distort it.
-            let mut dts: Vec<u64> = t.entries().windows(2).map(|w| w[1].log_time - w[0].log_time).collect();
-            dts.sort_unstable();
-            let rate = dts.get(dts.len() / 2).filter(|&&d| d > 0).map(|&d| 1e9 / d as f64);
-            json!({
-                "topic": t.topic, "schema": t.schema_name, "encoding": t.message_encoding,
-                "count": t.len(), "first_ns": first, "last_ns": last, "rate_hz": rate,
-            })
-        })
-        .collect();
+    let topic_list = topic_report(&index);
     let mut metadata = Map::new();
     for (name, m) in index.metadata() {
         metadata.insert(name.clone(), json!(m));
@@ -76,71 +61,7 @@ pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, Data
         Err(e) => errors.push(e.to_string()),
         Ok(spans) => {
             for sp in spans {
-                let counts: Map<String, Value> = index
-                    .topics()
-                    .values()
-                    .map(|t| (t.topic.clone(), json!(t.range_inclusive(sp.start, sp.end).len())))
-                    .collect();
-                let mut ep_errors = Vec::new();
-                let mut ep_warnings: Vec<String> = Vec::new();
-                if !sp.complete {
-                    ep_errors.push(format!("episode '{}' has no end marker before the damage or file end", sp.id));
-                }
-                let mut v = json!({
-                    "id": sp.id, "embodiment": sp.embodiment, "complete": sp.complete,
-                    "start_ns": sp.start, "end_ns": sp.end, "duration_s": (sp.end - sp.start) as f64 * 1e-9,
-                    "message_counts": counts,
-                });
-                let has_state = index.topic(&topics.joint_states).is_some() || index.topic(&topics.action).is_some();
-                let kind = if has_state { LoadKind::Robot } else { LoadKind::VideoOnly };
-                let mut unresolved: Vec<String> = Vec::new();
-                let loaded = match load_episode(&index, topics, &sp, kind) {
-                    // Cameras without a known role should not hide the rest of the report: list
-                    // every image topic, unknown roles shown as null.
-                    Err(e @ DataError::CameraRole { .. }) => {
-                        ep_warnings.push(e.to_string());
-                        let mut t = topics.clone();
-                        t.cameras.clear();
-                        for (topic, ti) in index.topics() {
-                            if image_kind(&ti.schema_name).is_some() {
-                                let name = camera_name(topic);
-                                let role = CameraRole::from_name(&name).unwrap_or_else(|| {
-                                    unresolved.push(name.clone());
-                                    CameraRole::Egocentric
-                                });
-                                t.cameras.insert(name, CameraSpec { role, topic: Some(topic.clone()) });
-                            }
-                        }
-                        load_episode(&index, &t, &sp, kind)
-                    }
-                    other => other,
-                };
-                match loaded {
-                    Ok(ep) => {
-                        v["kind"] = json!(if kind == LoadKind::Robot { "robot" } else { "video_only" });
-                        v["cameras"] = ep
-                            .cameras
-                            .iter()
-                            .map(|c| json!({"name": c.name, "role": (!unresolved.contains(&c.name)).then(|| c.role.name()), "topic": c.topic, "kind": c.kind, "frames": c.stamps.len()}))
-                            .collect();
-                        v["joints"] = json!(ep.joints.names);
-                        v["joint_samples"] = json!(ep.joints.len());
-                        v["action_dim"] = json!(ep.actions.dim);
-                        v["actions"] = json!(ep.actions.len());
-                        v["instructions"] = ep
-                            .instructions
-                            .iter()
-                            .map(|i| {
-                                let (a, b) = i.span.unwrap_or_default();
-                                json!({
-                                    "text": i.text, "start_ns": a.0, "end_ns": b.0,
-                                    "start_s": a.seconds_since(ep.start), "end_s": b.seconds_since(ep.start),
-                                })
-                            })
-                            .collect();
-                    }
-                    Err(e) => ep_errors.push(e.to_string()),
-                }
+                let (mut v, ep_errors, ep_warnings) = episode_report(&index, topics, &sp);
                 for e in &ep_errors {
                     if !errors.contains(e) {
                         errors.push(e.clone());
@@ -172,4 +93,91 @@ pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, Data
         "warnings": warnings,
         "ok": errors.is_empty(),
     }))
+}
+
+/// Per topic: schema, encoding, count, first and last stamp, rate (from the median interval,
+/// so gaps between episodes do not distort it).
+fn topic_report(index: &McapIndex) -> Vec<Value> {
+    index
+        .topics()
+        .values()
+        .map(|t| {
+            let first = t.entries().first().map(|e| e.log_time);
+            let last = t.entries().last().map(|e| e.log_time);
+            let mut dts: Vec<u64> = t.entries().windows(2).map(|w| w[1].log_time - w[0].log_time).collect();
+            dts.sort_unstable();
+            let rate = dts.get(dts.len() / 2).filter(|&&d| d > 0).map(|&d| 1e9 / d as f64);
+            json!({
+                "topic": t.topic, "schema": t.schema_name, "encoding": t.message_encoding,
+                "count": t.len(), "first_ns": first, "last_ns": last, "rate_hz": rate,
+            })
+        })
+        .collect()
+}
+
+/// One episode's report (without its `errors` and `warnings` keys), its errors and its warnings.
+fn episode_report(index: &Arc<McapIndex>, topics: &TopicMap, sp: &Span) -> (Value, Vec<String>, Vec<String>) {
+    let counts: Map<String, Value> =
+        index.topics().values().map(|t| (t.topic.clone(), json!(t.range_inclusive(sp.start, sp.end).len()))).collect();
+    let mut ep_errors = Vec::new();
+    let mut ep_warnings: Vec<String> = Vec::new();
+    if !sp.complete {
+        ep_errors.push(format!("episode '{}' has no end marker before the damage or file end", sp.id));
+    }
+    let mut v = json!({
+        "id": sp.id, "embodiment": sp.embodiment, "complete": sp.complete,
+        "start_ns": sp.start, "end_ns": sp.end, "duration_s": (sp.end - sp.start) as f64 * 1e-9,
+        "message_counts": counts,
+    });
+    let has_state = index.topic(&topics.joint_states).is_some() || index.topic(&topics.action).is_some();
+    let kind = if has_state { LoadKind::Robot } else { LoadKind::VideoOnly };
+    let mut unresolved: Vec<String> = Vec::new();
+    let loaded = match load_episode(index, topics, &sp, kind) {
+        // Cameras without a known role should not hide the rest of the report: list
+        // every image topic, unknown roles shown as null.
+        Err(e @ DataError::CameraRole { .. }) => {
+            ep_warnings.push(e.to_string());
+            let mut t = topics.clone();
+            t.cameras.clear();
+            for (topic, ti) in index.topics() {
+                if image_kind(&ti.schema_name).is_some() {
+                    let name = camera_name(topic);
+                    let role = CameraRole::from_name(&name).unwrap_or_else(|| {
+                        unresolved.push(name.clone());
+                        CameraRole::Egocentric
+                    });
+                    t.cameras.insert(name, CameraSpec { role, topic: Some(topic.clone()) });
+                }
+            }
+            load_episode(index, &t, &sp, kind)
+        }
+        other => other,
+    };
+    match loaded {
+        Ok(ep) => {
+            v["kind"] = json!(if kind == LoadKind::Robot { "robot" } else { "video_only" });
+            v["cameras"] = ep
+                .cameras
+                .iter()
+                .map(|c| json!({"name": c.name, "role": (!unresolved.contains(&c.name)).then(|| c.role.name()), "topic": c.topic, "kind": c.kind, "frames": c.stamps.len()}))
+                .collect();
+            v["joints"] = json!(ep.joints.names);
+            v["joint_samples"] = json!(ep.joints.len());
+            v["action_dim"] = json!(ep.actions.dim);
+            v["actions"] = json!(ep.actions.len());
+            v["instructions"] = ep
+                .instructions
+                .iter()
+                .map(|i| {
+                    let (a, b) = i.span.unwrap_or_default();
+                    json!({
+                        "text": i.text, "start_ns": a.0, "end_ns": b.0,
+                        "start_s": a.seconds_since(ep.start), "end_s": b.seconds_since(ep.start),
+                    })
+                })
+                .collect();
+        }
+        Err(e) => ep_errors.push(e.to_string()),
+    }
+    (v, ep_errors, ep_warnings)
 }

@@ -334,24 +334,9 @@ fn render_with(
     let s = ((height as f64 / 250.0).round() as i64).max(1);
     let ts = s + 1;
 
-    // Finite points and ranges.
-    let clean: Vec<(&str, Vec<(f64, f64)>)> = series
-        .iter()
-        .map(|(n, pts)| (*n, pts.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect()))
-        .collect();
-    let all = clean.iter().flat_map(|(_, p)| p.iter());
-    let (mut xmin, mut xmax, mut ymin, mut ymax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    let mut any = false;
-    for &(x, y) in all {
-        any = true;
-        xmin = xmin.min(x);
-        xmax = xmax.max(x);
-        ymin = ymin.min(y);
-        ymax = ymax.max(y);
-    }
-    if !any {
-        (xmin, xmax, ymin, ymax) = (0.0, 1.0, 0.0, 1.0);
-    }
+    let (clean, range) = finite_series(series);
+    let any = range.is_some();
+    let (xmin, xmax, ymin, ymax) = range.unwrap_or((0.0, 1.0, 0.0, 1.0));
     let xa = linear_axis(xmin, xmax, false, 6);
     let ya = match axes.y_range {
         Some((lo, hi)) if lo.is_finite() && hi.is_finite() && hi > lo => {
@@ -369,18 +354,7 @@ fn render_with(
     let top = 6 * s + title_h + if ya.log { GLYPH_H * s + 4 * s } else { 0 };
     let bottom = h - (2 * GLYPH_H * s + 10 * s);
     if !title.is_empty() {
-        // Too wide: the label scale, then cut with "..".
-        let ts = if text_w(title, ts) > w - 4 { s } else { ts };
-        let fit = ((w - 4 + ts) / (6 * ts)).max(0) as usize;
-        let t: String = if title.chars().count() > fit {
-            let mut t: String = title.chars().take(fit.saturating_sub(2)).collect();
-            t.push_str("..");
-            t
-        } else {
-            title.to_string()
-        };
-        let tx = ((w - text_w(&t, ts)) / 2).max(2);
-        cv.text(&t, tx, 6 * s, ts, FG);
+        cv.title(title, w, s, ts);
     }
     if right - left < 10 || bottom - top < 10 {
         return Ok(cv.img);
@@ -433,10 +407,55 @@ fn render_with(
     cv.fill(left, top, left, bottom, FG);
     cv.fill(right, top, right, bottom, FG);
 
-    // Legend.
     let named: Vec<(usize, &str)> =
         clean.iter().enumerate().map(|(i, (n, _))| (i, *n)).filter(|(_, n)| !n.is_empty()).collect();
     if !named.is_empty() {
+        cv.legend(&named, (left, top, right), s, lw);
+    }
+    if !any {
+        let msg = "no data";
+        cv.text(msg, left + (right - left - text_w(msg, s)) / 2, top + (bottom - top) / 2, s, MUTED);
+    }
+    Ok(cv.img)
+}
+
+/// Each series with its non-finite points dropped, and the range `(xmin, xmax, ymin, ymax)`
+/// of what is left (`None`: no finite point at all).
+#[allow(clippy::type_complexity)]
+fn finite_series<'a>(
+    series: &[(&'a str, &[(f64, f64)])],
+) -> (Vec<(&'a str, Vec<(f64, f64)>)>, Option<(f64, f64, f64, f64)>) {
+    let clean: Vec<(&str, Vec<(f64, f64)>)> = series
+        .iter()
+        .map(|(n, pts)| (*n, pts.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect()))
+        .collect();
+    let range = clean.iter().flat_map(|(_, p)| p.iter()).fold(None, |r, &(x, y)| {
+        let (x0, x1, y0, y1) = r.unwrap_or((x, x, y, y));
+        Some((x0.min(x), x1.max(x), y0.min(y), y1.max(y)))
+    });
+    (clean, range)
+}
+
+impl Canvas {
+    /// The title centred at the top of a `w`-wide image; too wide, at the label scale `s`
+    /// instead of `ts`, then cut with "..".
+    fn title(&mut self, title: &str, w: i64, s: i64, ts: i64) {
+        let ts = if text_w(title, ts) > w - 4 { s } else { ts };
+        let fit = ((w - 4 + ts) / (6 * ts)).max(0) as usize;
+        let t: String = if title.chars().count() > fit {
+            let mut t: String = title.chars().take(fit.saturating_sub(2)).collect();
+            t.push_str("..");
+            t
+        } else {
+            title.to_string()
+        };
+        let tx = ((w - text_w(&t, ts)) / 2).max(2);
+        self.text(&t, tx, 6 * s, ts, FG);
+    }
+
+    /// The legend box in the top right corner of the plot area `(left, top, right)`: a swatch
+    /// of line width `lw` and the name of each `(series index, name)`; left out if it does not fit.
+    fn legend(&mut self, named: &[(usize, &str)], (left, top, right): (i64, i64, i64), s: i64, lw: i64) {
         let row_h = GLYPH_H * s + 4 * s;
         let swatch = 14 * s;
         let inner_w = named.iter().map(|(_, n)| text_w(n, s)).max().unwrap_or(0) + swatch + 4 * s;
@@ -445,26 +464,22 @@ fn render_with(
         let bx1 = right - 6 * s;
         let bx0 = bx1 - box_w;
         let by0 = top + 6 * s;
-        if bx0 > left {
-            cv.fill(bx0, by0, bx1, by0 + box_h, BG);
-            cv.fill(bx0, by0, bx1, by0, MUTED);
-            cv.fill(bx0, by0 + box_h, bx1, by0 + box_h, MUTED);
-            cv.fill(bx0, by0, bx0, by0 + box_h, MUTED);
-            cv.fill(bx1, by0, bx1, by0 + box_h, MUTED);
-            for (row, (i, name)) in named.iter().enumerate() {
-                let c = Rgb(PALETTE[i % PALETTE.len()]);
-                let y = by0 + 4 * s + row as i64 * row_h;
-                let mid = y + GLYPH_H * s / 2;
-                cv.fill(bx0 + 4 * s, mid - lw / 2, bx0 + 4 * s + swatch, mid + (lw - 1) / 2, c);
-                cv.text(name, bx0 + 8 * s + swatch, y, s, FG);
-            }
+        if bx0 <= left {
+            return;
+        }
+        self.fill(bx0, by0, bx1, by0 + box_h, BG);
+        self.fill(bx0, by0, bx1, by0, MUTED);
+        self.fill(bx0, by0 + box_h, bx1, by0 + box_h, MUTED);
+        self.fill(bx0, by0, bx0, by0 + box_h, MUTED);
+        self.fill(bx1, by0, bx1, by0 + box_h, MUTED);
+        for (row, (i, name)) in named.iter().enumerate() {
+            let c = Rgb(PALETTE[i % PALETTE.len()]);
+            let y = by0 + 4 * s + row as i64 * row_h;
+            let mid = y + GLYPH_H * s / 2;
+            self.fill(bx0 + 4 * s, mid - lw / 2, bx0 + 4 * s + swatch, mid + (lw - 1) / 2, c);
+            self.text(name, bx0 + 8 * s + swatch, y, s, FG);
         }
     }
-    if !any {
-        let msg = "no data";
-        cv.text(msg, left + (right - left - text_w(msg, s)) / 2, top + (bottom - top) / 2, s, MUTED);
-    }
-    Ok(cv.img)
 }
 
 // ---------------------------------------------------------------------------------------------
