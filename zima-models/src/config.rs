@@ -309,6 +309,34 @@ impl KeypointConfig {
     }
 }
 
+/// Sizes of the Fast head's convolutional stem ([`crate::models::conv_stem`]).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConvStemConfig {
+    /// Output channels of each 3×3 convolution: the first has stride 1, every later one stride 2.
+    pub widths: Vec<usize>,
+    /// Latent channels the first convolution reads: the last `channels` of each cell, `0` for
+    /// all (as [`KeypointConfig::channels`]).
+    #[serde(default)]
+    pub channels: usize,
+}
+
+impl Default for ConvStemConfig {
+    fn default() -> Self {
+        Self { widths: vec![32, 64, 128], channels: 0 }
+    }
+}
+
+impl ConvStemConfig {
+    /// At least one layer, every width positive.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.widths.is_empty() || self.widths.contains(&0) {
+            return Err(format!("conv stem: at least one layer, every width ≥ 1, got {:?}", self.widths));
+        }
+        Ok(())
+    }
+}
+
 /// The whole model family: Slow, Fast and the geometry they share.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -334,6 +362,9 @@ pub struct Config {
     /// observation through its patch tokens only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fast_keypoints: Option<KeypointConfig>,
+    /// The Fast head's convolutional stem over the latest observation; `None`: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fast_conv: Option<ConvStemConfig>,
 }
 
 impl Config {
@@ -375,6 +406,7 @@ impl Config {
             guidance_layers: 1,
             text_len: 16,
             fast_keypoints: None,
+            fast_conv: None,
         }
     }
 
@@ -515,6 +547,7 @@ impl Config {
             guidance_layers: 4,
             text_len: 32,
             fast_keypoints: None,
+            fast_conv: None,
         }
     }
 
@@ -559,6 +592,7 @@ impl Config {
             guidance_layers: 12,
             text_len: 512,
             fast_keypoints: None,
+            fast_conv: None,
         }
     }
 
@@ -596,6 +630,9 @@ impl Config {
         self.video.validate()?;
         if let Some(k) = &self.fast_keypoints {
             k.validate().map_err(|e| invalid("fast_keypoints", "hidden ≥ 1, keypoints ≥ 2", e))?;
+        }
+        if let Some(c) = &self.fast_conv {
+            c.validate().map_err(|e| invalid("fast_conv", "at least one width, each ≥ 1", e))?;
         }
         if self.action.dim == 0 || self.action.horizon == 0 {
             return Err(invalid(
@@ -770,6 +807,21 @@ pub fn fast_param_shapes(cfg: &Config) -> Vec<ParamShape> {
             s.add("obs_keypoints", format!("obs_keypoints.{n}.weight"), &[out, inp]);
             s.add("obs_keypoints", format!("obs_keypoints.{n}.bias"), &[out]);
         }
+    }
+    if let Some(c) = &cfg.fast_conv {
+        let v = &cfg.video;
+        let (mut h, mut w) = (v.view_height / v.stride[1].max(1), v.view_width / v.stride[2].max(1));
+        let mut inp = if c.channels == 0 { v.latent_channels } else { c.channels };
+        for (i, &out) in c.widths.iter().enumerate() {
+            s.add("obs_conv", format!("obs_conv.{i}.weight"), &[out, 9 * inp]);
+            s.add("obs_conv", format!("obs_conv.{i}.bias"), &[out]);
+            if i > 0 {
+                (h, w) = ((h.max(1) - 1) / 2 + 1, (w.max(1) - 1) / 2 + 1);
+            }
+            inp = out;
+        }
+        s.add("obs_conv", "obs_conv.proj.weight".to_string(), &[cfg.fast.dim, v.views * h * w * inp]);
+        s.add("obs_conv", "obs_conv.proj.bias".to_string(), &[cfg.fast.dim]);
     }
     s.0
 }

@@ -104,6 +104,28 @@ fn keypoint_config(k: usize, channels: usize) -> crate::config::KeypointConfig {
     crate::config::KeypointConfig { keypoints: k, channels, ..Default::default() }
 }
 
+/// `conv_stem = [widths]` and `conv_channels` of a `fast-dit` section: add the stem to a new
+/// head, or check a checkpoint has the same one.
+fn conv_stem(p: &ComponentParams, dit: &mut FastDit) -> Result<(), ConfigError> {
+    let channels = p.opt::<usize>("conv_channels")?;
+    let Some(widths) = p.opt::<Vec<usize>>("conv_stem")? else {
+        return match channels {
+            Some(_) => Err(p.invalid("conv_channels", "needs `conv_stem`")),
+            None => Ok(()),
+        };
+    };
+    let want = crate::config::ConvStemConfig { widths, channels: channels.unwrap_or(0) };
+    if path(p, "checkpoint")?.is_some() {
+        let have = dit.config().fast_conv.as_ref();
+        if have.map(|c| &c.widths) != Some(&want.widths) || (channels.is_some() && have.map(|c| c.channels) != channels)
+        {
+            return Err(p.invalid("conv_stem", "disagrees with the checkpoint's configuration"));
+        }
+        return Ok(());
+    }
+    dit.enable_conv_stem(want, p.get_or("seed", 0u64)?.wrapping_add(2)).map_err(|e| p.invalid("conv_stem", e))
+}
+
 /// The Fast DiT an `[action_head]` section of component `fast-dit` describes.
 pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<FastDit, ConfigError> {
     p.check_keys(&[
@@ -116,6 +138,8 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
         "state_input",
         "keypoints",
         "keypoint_channels",
+        "conv_stem",
+        "conv_channels",
         "noise_scale",
     ])?;
     let mut dit = match path(p, "checkpoint")? {
@@ -165,6 +189,7 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
             dit.enable_keypoints(kc, p.get_or("seed", 0u64)?.wrapping_add(1)).map_err(|e| p.invalid("keypoints", e))?;
         }
     }
+    conv_stem(p, &mut dit)?;
     if let Some(on) = p.opt::<bool>("state_input")? {
         if path(p, "checkpoint")?.is_some() && on != dit.config().action.state_input {
             return Err(p.invalid("state_input", "disagrees with the checkpoint's configuration"));

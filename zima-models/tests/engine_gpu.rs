@@ -222,3 +222,32 @@ fn keypoint_encoder_forward_matches_cpu() {
     let y = enc.forward(&mut gg, &store, &tokens, b).unwrap();
     close("keypoint encoder", &gg.value(y).unwrap(), &want, 1e-3, 1e-3);
 }
+
+#[test]
+fn conv_stem_forward_matches_cpu() {
+    use zima_models::config::ConvStemConfig;
+    use zima_models::models::conv_stem::ConvStem;
+    use zima_models::models::tokens::PatchGeometry;
+    let Some(dev) = device() else { return };
+    let geo = PatchGeometry { channels: 4, height: 12, width: 4, patch: [2, 2] };
+    let mut store = ParamStore::new();
+    let enc = ConvStem::init(
+        &mut store,
+        ConvStemConfig { widths: vec![6, 8, 5], channels: 2 },
+        &geo,
+        3,
+        16,
+        &mut Rng::new(5),
+    )
+    .unwrap();
+    let b = 2;
+    let tokens = rn(&[b * 4 * 12 * 4], 7).to_vec();
+    let cpu = Cpu::new(1);
+    let mut g = Graph::no_grad(&cpu);
+    let y = enc.forward(&mut g, &store, &tokens, b).unwrap();
+    let want = g.value(y).unwrap().clone();
+    let weights = GpuWeights::upload(&dev, &store).unwrap();
+    let mut gg = GpuGraph::new(&dev, &weights);
+    let y = enc.forward(&mut gg, &store, &tokens, b).unwrap();
+    close("conv stem", &gg.value(y).unwrap(), &want, 1e-3, 1e-3);
+}

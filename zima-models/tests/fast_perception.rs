@@ -1,6 +1,6 @@
-//! The Fast head's perception switches: the keypoint encoder (it learns, it is what the cached
-//! sampler computes, it survives a checkpoint, it moves the chunk) and the state input (off:
-//! the chunk does not depend on the state at all).
+//! The Fast head's perception switches: the keypoint encoder and the conv stem, alone or
+//! together (they learn, they are what the cached sampler computes, they survive a checkpoint,
+//! they move the chunk) and the state input (off: the chunk does not depend on the state at all).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use zima_core::array::Array;
@@ -8,7 +8,7 @@ use zima_core::model::{ActionHead, FastRequest};
 use zima_core::observation::ViewMask;
 use zima_core::slots::{Mask, Slot};
 use zima_core::vectors::StateVec;
-use zima_models::config::{Config, KeypointConfig};
+use zima_models::config::{Config, ConvStemConfig, KeypointConfig};
 use zima_models::engine::{Cpu, Graph, Rng, Tensor};
 use zima_models::models::slow::layout_timesteps;
 use zima_models::models::{FastActionHead, FastDit, FastInputs, SlowDit};
@@ -42,18 +42,38 @@ fn text(cfg: &Config) -> Array {
     Array::new(vec![3, cfg.fast.text_dim], randn(3 * cfg.fast.text_dim, 4)).unwrap()
 }
 
-fn with_keypoints() -> FastDit {
+const KEYPOINTS: KeypointConfig = KeypointConfig { hidden: 8, keypoints: 4, channels: 0 };
+
+fn stem() -> ConvStemConfig {
+    ConvStemConfig { widths: vec![4, 6], channels: 0 }
+}
+
+/// A Fast head from Slow with the keypoint encoder and/or the conv stem.
+fn perceiving(keypoints: bool, conv: bool) -> FastDit {
     let slow = SlowDit::new(&Config::tiny(), 2).unwrap();
     let mut fast = FastDit::from_slow(&slow).unwrap();
-    fast.enable_keypoints(KeypointConfig { hidden: 8, keypoints: 4, channels: 0 }, 9).unwrap();
+    if keypoints {
+        fast.enable_keypoints(KEYPOINTS, 9).unwrap();
+    }
+    if conv {
+        fast.enable_conv_stem(stem(), 10).unwrap();
+    }
     fast
 }
 
 #[test]
-fn the_keypoint_encoder_learns_and_moves_the_chunk() {
-    let mut fast = with_keypoints();
+fn the_perception_encoders_learn_and_move_the_chunk() {
+    for (keypoints, conv) in [(true, false), (false, true), (true, true)] {
+        perception_learns_and_moves_the_chunk(keypoints, conv);
+    }
+}
+
+fn perception_learns_and_moves_the_chunk(keypoints: bool, conv: bool) {
+    let mut fast = perceiving(keypoints, conv);
     let cfg = fast.config().clone();
-    assert!(fast.enable_keypoints(KeypointConfig::default(), 1).is_err(), "enabled twice");
+    assert!(fast.enable_keypoints(KeypointConfig::default(), 1).is_err() == keypoints, "enabled twice");
+    assert!(fast.enable_conv_stem(ConvStemConfig::default(), 1).is_err() == conv, "enabled twice");
+    let mut fast = perceiving(keypoints, conv);
     let layout = fast.layout(cfg.action.horizon, &[true; 3]).unwrap();
     let dz = fast.geometry().token_dim();
     let to = cfg.video.grid().tokens_per_frame();
@@ -74,18 +94,26 @@ fn the_keypoint_encoder_learns_and_moves_the_chunk() {
     let loss = g.masked_mse(v, t, &Tensor::ones(&[1, h, A])).unwrap();
     let store = fast.store_mut();
     g.backward(loss, store).unwrap();
-    for name in ["obs_keypoints.conv1.weight", "obs_keypoints.conv2.weight", "obs_keypoints.proj.weight"] {
+    let mut names = Vec::new();
+    if keypoints {
+        names.extend(["obs_keypoints.conv1.weight", "obs_keypoints.conv2.weight", "obs_keypoints.proj.weight"]);
+    }
+    if conv {
+        names.extend(["obs_conv.0.weight", "obs_conv.1.weight", "obs_conv.proj.weight"]);
+    }
+    for name in names {
         let gr = store.grad(store.id(name).unwrap()).unwrap();
         assert!(gr.iter().any(|x| *x != 0.0), "no gradient reached {name}");
     }
 
     // the head: a checkpoint brings the encoder back, and the chunk is the same
-    let dir = std::env::temp_dir().join(format!("zima-kp-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("zima-kp-{}-{keypoints}-{conv}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("fast.safetensors");
     fast.save(&path).unwrap();
     let loaded = FastDit::load(&path).unwrap();
-    assert_eq!(loaded.config().fast_keypoints, Some(KeypointConfig { hidden: 8, keypoints: 4, channels: 0 }));
+    assert_eq!(loaded.config().fast_keypoints, keypoints.then_some(KEYPOINTS));
+    assert_eq!(loaded.config().fast_conv, conv.then(stem));
     let _ = std::fs::remove_dir_all(&dir);
     let (a, b) = (FastActionHead::new("fast-dit", fast, 1), FastActionHead::new("fast-dit", loaded, 1));
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));
@@ -109,9 +137,9 @@ fn the_keypoint_encoder_learns_and_moves_the_chunk() {
 }
 
 #[test]
-fn cached_sampling_with_keypoints_equals_the_full_pass() {
+fn cached_sampling_with_keypoints_and_conv_stem_equals_the_full_pass() {
     use zima_core::scheduler::sample;
-    let fast_dit = with_keypoints();
+    let fast_dit = perceiving(true, true);
     let cfg = fast_dit.config().clone();
     let head = FastActionHead::new("fast-dit", fast_dit.clone(), 1);
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));

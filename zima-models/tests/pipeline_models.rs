@@ -138,3 +138,16 @@ fn bad_model_configs_are_named() {
     ));
     assert!(e.contains("action_head.checkpoint") && e.contains("nowhere.safetensors"), "{e}");
 }
+
+#[test]
+fn the_fast_heads_perception_comes_from_its_section() {
+    let head = "component = \"fast-dit\"\npreset = \"tiny\"\nthreads = 1";
+    let with = |keys: &str| BASE.replace(head, &format!("{head}\n{keys}"));
+    assert_eq!(run(&with("conv_stem = [4, 6]\nkeypoints = 3")), (8, true));
+    let e = build_err(&with("conv_channels = 2"));
+    assert!(e.contains("conv_channels") && e.contains("conv_stem"), "{e}");
+    let e = build_err(&with("conv_stem = []"));
+    assert!(e.contains("conv_stem"), "{e}");
+    let e = build_err(&with("keypoint_channels = 2"));
+    assert!(e.contains("keypoint_channels") && e.contains("keypoints"), "{e}");
+}

@@ -153,7 +153,15 @@ fn load(path: &Path) -> Vec<Episode> {
 }
 
 fn spec(chunks: usize, stride: usize) -> ClipSpec {
-    ClipSpec { chunks, frames_per_chunk: 8, horizon: 24, frame_stride: stride, view: [FH, FW], pad_value: -1.0 }
+    ClipSpec {
+        chunks,
+        frames_per_chunk: 8,
+        horizon: 24,
+        frame_stride: stride,
+        view: [FH, FW],
+        pad_value: -1.0,
+        tail: 0,
+    }
 }
 
 fn to_unit(u8v: f64) -> f32 {
@@ -254,6 +262,59 @@ fn clip_frames_states_and_actions() {
         };
         assert_eq!(c.instruction, expect);
     }
+}
+
+#[test]
+fn a_tail_lets_every_frame_of_the_last_segment_start_a_clip_and_holds_the_end() {
+    let path = dataset_file("clips-tail");
+    let eps = load(&path);
+    let tailed = ClipSpec { tail: 32, ..spec(4, 1) };
+    let sampler =
+        ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps)], tailed, AugmentConfig::disabled(), 3)
+            .expect("sampler");
+    // long: segment 1 (not the last) starts 1..=8 as without a tail, segment 2 starts 41..=99;
+    // short (20 frames) is usable: 1..=19 (its frame 0 precedes the first wrist frame); mid:
+    // segment 2 starts 20..=59
+    assert!(sampler.skipped().is_empty(), "{:?}", sampler.skipped());
+    assert_eq!(sampler.valid_starts(0), 8 + 59 + 19 + 40);
+    let mut seen_last = false;
+    for index in 0..2000u64 {
+        let loc = sampler.locate(index);
+        let ep = sampler.episode(&loc).expect("episode");
+        let n = ep.cameras[0].stamps.len();
+        assert!(loc.start < n);
+        if loc.start + 32 < n {
+            continue;
+        }
+        let def = EPISODES.iter().find(|d| d.id == ep.id).expect("def");
+        let s = T0 + def.start_ms * MS;
+        let c = sampler.sample_packed(index).expect("clip");
+        for j in 0..33 {
+            let f = loc.start + j;
+            // frames past the end repeat the last one, at times 100 ms apart as the camera's
+            assert_eq!(loc.frames[0][j], f.min(n - 1));
+            assert_eq!(c.frame_times[j], Timestamp(s + 10 * MS + f as u64 * 100 * MS));
+            assert!(close(c.at(j, 2, 0, 0), to_unit(f.min(n - 1) as f64)), "front B of frame {j}");
+        }
+        // the chunk keeps its nominal spacing; actions past the last one hold it
+        let a = c.actions.as_ref().expect("actions");
+        let last = rel_ms(ep.actions.stamps.last().expect("actions").0);
+        for h in 0..24 {
+            let tq = rel_ms(loc.action_times[h].0);
+            let want = tq.min(last);
+            assert!(a.step(h)[0] <= want + 1e-9 && a.step(h)[0] > want - 20.0, "action {h}: {} at {tq}", a.step(h)[0]);
+        }
+        let states = c.states.as_ref().expect("states");
+        assert!(states[4][0] <= rel_ms(ep.joints.stamps.last().expect("joints").0) + 1e-9);
+        seen_last |= loc.start == n - 1;
+    }
+    assert!(seen_last, "no clip started on an episode's last frame");
+    // a tail as long as the clip would start clips after the episode
+    let bad = ClipSpec { tail: 33, ..spec(4, 1) };
+    let eps = load(&path);
+    assert!(
+        ClipSampler::new(vec![Dataset::new("arm", "test_arm", 1.0, eps)], bad, AugmentConfig::disabled(), 3).is_err()
+    );
 }
 
 #[test]

@@ -30,6 +30,7 @@ use crate::engine::error::{invalid, shape_err};
 use crate::engine::{Cpu, Graph, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
 use crate::sequence::{FastSpec, SequenceLayout};
 
+use super::conv_stem::{ConvStem, ConvStemConfig};
 use super::keypoints::{KeypointConfig, KeypointEncoder};
 use super::slow::{geometry, SlowDit};
 use super::tokens::{self, PatchGeometry, A};
@@ -45,6 +46,7 @@ pub struct FastDit {
     tower: DitTower,
     adapters: Vec<(ParamId, ParamId)>,
     keypoints: Option<KeypointEncoder>,
+    conv: Option<ConvStem>,
 }
 
 /// Inputs of one Fast pass.
@@ -136,10 +138,14 @@ impl FastDit {
             let v = one("v")?;
             adapters.push((k, v));
         }
-        let mut fast = Self { cfg: cfg.clone(), store, tower, adapters, keypoints: None };
+        let mut fast = Self { cfg: cfg.clone(), store, tower, adapters, keypoints: None, conv: None };
         if let Some(k) = cfg.fast_keypoints {
             fast.cfg.fast_keypoints = None;
             fast.enable_keypoints(k, rng.next_u64())?;
+        }
+        if let Some(c) = cfg.fast_conv.clone() {
+            fast.cfg.fast_conv = None;
+            fast.enable_conv_stem(c, rng.next_u64())?;
         }
         Ok(fast)
     }
@@ -158,12 +164,40 @@ impl FastDit {
         Ok(())
     }
 
-    /// The keypoint feature `[B, 1, D]` of the obs tokens `[B, To, Cz·P]`, if the head has
-    /// the encoder.
-    fn keypoint_feature<O: ForwardOps + ?Sized>(&self, g: &mut O, obs: &Tensor) -> Result<Option<Var>> {
-        let Some(enc) = &self.keypoints else { return Ok(None) };
+    /// Add the convolutional stem ([`super::conv_stem`]) with fresh weights from `seed`; the
+    /// configuration records it, so checkpoints bring it back. An error if it has one.
+    pub fn enable_conv_stem(&mut self, c: ConvStemConfig, seed: u64) -> Result<()> {
+        if self.conv.is_some() {
+            return Err(invalid("FastDit", "the conv stem is already enabled"));
+        }
+        let mut rng = Rng::new(seed);
+        let geo = self.geometry();
+        let stem = ConvStem::init(&mut self.store, c.clone(), &geo, self.cfg.video.views, self.cfg.fast.dim, &mut rng)?;
+        self.conv = Some(stem);
+        self.cfg.fast_conv = Some(c);
+        Ok(())
+    }
+
+    /// The perception feature `[B, 1, D]` added to the state token: the keypoint encoder's
+    /// and the conv stem's, summed, of the obs tokens `[B, To, Cz·P]`; `None` without either.
+    fn obs_feature<O: ForwardOps + ?Sized>(&self, g: &mut O, obs: &Tensor) -> Result<Option<Var>> {
+        if self.keypoints.is_none() && self.conv.is_none() {
+            return Ok(None);
+        }
         let b = obs.shape().first().copied().unwrap_or(0);
-        Ok(Some(enc.forward(g, &self.store, &obs.to_vec(), b)?))
+        let tokens = obs.to_vec();
+        let kp = match &self.keypoints {
+            Some(enc) => Some(enc.forward(g, &self.store, &tokens, b)?),
+            None => None,
+        };
+        let cv = match &self.conv {
+            Some(stem) => Some(stem.forward(g, &self.store, &tokens, b)?),
+            None => None,
+        };
+        Ok(match (kp, cv) {
+            (Some(k), Some(c)) => Some(g.add(k, c)?),
+            (k, c) => k.or(c),
+        })
     }
 
     /// A Fast DiT initialised from the first `N` blocks of `slow` (see the module docs).
@@ -259,7 +293,7 @@ impl FastDit {
             ),
             None => (Vec::new(), layout.group_mask().map_err(|e| invalid("FastDit", e.to_string()))?.mask),
         };
-        let state_extra = self.keypoint_feature(g, &inp.obs)?;
+        let state_extra = self.obs_feature(g, &inp.obs)?;
         let ti = TowerInputs {
             layout,
             video: Some(inp.obs.clone()),
@@ -837,7 +871,7 @@ impl FastChunk<'_> {
                 }
             }
             let obs = tokens::batch1(self.hr.obs.clone(), self.hr.obs_tokens, dit.geometry().token_dim(), "obs")?;
-            let state_extra = dit.keypoint_feature(&mut g, &obs)?;
+            let state_extra = dit.obs_feature(&mut g, &obs)?;
             let ti = TowerInputs {
                 layout: &self.plan.layout,
                 video: Some(obs),

@@ -23,11 +23,8 @@
 //! The feature is added to the embedded state token, which every action token attends to.
 //!
 //! # Decisions
-//! * **Convolutions as gathers and linears.** Each convolution is an im2col gather followed
-//!   by one [`ForwardOps::linear`]: the first gathers from the constant latent (plain data
-//!   preparation), the second with [`ForwardOps::embedding`] from `f1` plus one zero row (the
-//!   padding), whose backward scatters the gradient back. No new kernel is needed, so the
-//!   encoder runs wherever the tower runs.
+//! * **Convolutions as gathers and linears** ([`super::conv`]): no new kernel, so the encoder
+//!   runs wherever the tower runs.
 //! * **Spatial softmax as attention.** Query `k` is the one-hot row `e_k`, the keys are `f2`'s
 //!   rows and the values the positions' coordinates (padded to `K` columns): with scale 1,
 //!   `softmax(e_k·f2ᵀ)·coords` is exactly the expected position of channel `k`.
@@ -42,29 +39,21 @@
 
 pub use crate::config::KeypointConfig;
 use crate::engine::blocks::ForwardOps;
-use crate::engine::error::{invalid, shape_err};
+use crate::engine::error::invalid;
 use crate::engine::{AttnMask, ParamId, ParamStore, Result, Rng, Tensor, Var};
 
+use super::conv::{apply_linear, conv3x3, linear_params, LatentGrid};
 use super::tokens::PatchGeometry;
 
 /// The encoder's parameters and grid.
 #[derive(Clone, Debug)]
 pub struct KeypointEncoder {
     cfg: KeypointConfig,
-    views: usize,
-    rows: usize,
-    cols: usize,
-    channels: usize,
-    /// First channel of each cell the convolution reads (`channels − Cr`).
-    first: usize,
-    patch: [usize; 2],
+    grid: LatentGrid,
     conv1: (ParamId, ParamId),
     conv2: (ParamId, ParamId),
     proj: (ParamId, ParamId),
 }
-
-/// Offsets of the 3×3 taps, row-major.
-const TAPS: [(isize, isize); 9] = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 0), (0, 1), (1, -1), (1, 0), (1, 1)];
 
 impl KeypointEncoder {
     /// Register the parameters: `views` views of `rows × cols` latent cells of `channels`
@@ -78,110 +67,21 @@ impl KeypointEncoder {
         rng: &mut Rng,
     ) -> Result<Self> {
         cfg.validate().map_err(|e| invalid("KeypointEncoder", e))?;
-        let (channels, cols, [ph, pw]) = (geo.channels, geo.width, geo.patch);
-        let rows = geo.height / views.max(1);
-        if views == 0
-            || rows == 0
-            || cols == 0
-            || channels == 0
-            || rows * views != geo.height
-            || rows % ph != 0
-            || cols % pw != 0
-        {
-            return Err(invalid("KeypointEncoder", format!("grid of {views} views in {geo:?}")));
-        }
-        let mut lin = |name: &str, out: usize, inp: usize, rng: &mut Rng| -> Result<(ParamId, ParamId)> {
-            let w = store.add(
-                &format!("obs_keypoints.{name}.weight"),
-                Tensor::randn(&[out, inp], 1.0 / (inp as f32).sqrt(), rng),
-            )?;
-            let b = store.add(&format!("obs_keypoints.{name}.bias"), Tensor::zeros(&[out]))?;
-            Ok((w, b))
-        };
-        if cfg.channels > channels {
-            return Err(invalid("KeypointEncoder", format!("reads {} of {channels} latent channels", cfg.channels)));
-        }
-        let read = if cfg.channels == 0 { channels } else { cfg.channels };
-        let conv1 = lin("conv1", cfg.hidden, 9 * read, rng)?;
-        let conv2 = lin("conv2", cfg.keypoints, 9 * cfg.hidden, rng)?;
-        let proj = lin("proj", dim, views * 2 * cfg.keypoints, rng)?;
-        Ok(Self { cfg, views, rows, cols, channels, first: channels - read, patch: geo.patch, conv1, conv2, proj })
+        let grid = LatentGrid::new(geo, views, cfg.channels, "KeypointEncoder")?;
+        let conv1 = linear_params(store, "obs_keypoints.conv1", cfg.hidden, 9 * grid.read(), rng)?;
+        let conv2 = linear_params(store, "obs_keypoints.conv2", cfg.keypoints, 9 * cfg.hidden, rng)?;
+        let proj = linear_params(store, "obs_keypoints.proj", dim, views * 2 * cfg.keypoints, rng)?;
+        Ok(Self { cfg, grid, conv1, conv2, proj })
     }
 
-    /// Cells of one view.
-    fn cells(&self) -> usize {
-        self.rows * self.cols
-    }
-
-    /// im2col of the latest latent frame of each of `batch` samples, read from its patch
-    /// tokens `[B, To, Cz·ph·pw]` (the [`PatchGeometry::patchify`] order: tokens row-major over
-    /// the canvas, values (channel, dy, dx)); returns `[B·V·h·w, 9·Cr]` (the last `Cr` channels
-    /// of each cell), zero outside each view.
+    /// im2col of the latest latent frame ([`LatentGrid::im2col`]): `[B·V·h·w, 9·Cr]`.
     pub fn im2col(&self, tokens: &[f32], batch: usize) -> Result<Tensor> {
-        let (v, h, w, c) = (self.views, self.rows, self.cols, self.channels);
-        let (c0, cr) = (self.first, self.channels - self.first);
-        let [ph, pw] = self.patch;
-        let (tok_cols, tok_dim) = (w / pw, c * ph * pw);
-        let frame = v * h * w * c;
-        if tokens.len() != batch * frame {
-            return Err(shape_err("KeypointEncoder", "obs tokens", format!("{batch}·{frame} values"), &[tokens.len()]));
-        }
-        let at = |f: &[f32], ch: usize, y: usize, x: usize| {
-            let tok = (y / ph) * tok_cols + x / pw;
-            f[tok * tok_dim + ch * ph * pw + (y % ph) * pw + x % pw]
-        };
-        let mut out = vec![0.0f32; batch * v * h * w * 9 * cr];
-        let mut row = 0usize;
-        for b in 0..batch {
-            let f = &tokens[b * frame..(b + 1) * frame];
-            for view in 0..v {
-                for y in 0..h {
-                    for x in 0..w {
-                        let dst = &mut out[row * 9 * cr..(row + 1) * 9 * cr];
-                        for (t, (dy, dx)) in TAPS.iter().enumerate() {
-                            let (yy, xx) = (y as isize + dy, x as isize + dx);
-                            if yy < 0 || xx < 0 || yy >= h as isize || xx >= w as isize {
-                                continue;
-                            }
-                            let yy = view * h + yy as usize;
-                            for ch in 0..cr {
-                                dst[t * cr + ch] = at(f, c0 + ch, yy, xx as usize);
-                            }
-                        }
-                        row += 1;
-                    }
-                }
-            }
-        }
-        Tensor::from_vec(out, &[batch * v * h * w, 9 * cr])
-    }
-
-    /// Gather ids of the second convolution: for every cell its 9 neighbours' rows of
-    /// `f1 [N, C1]`, or `N` (the appended zero row) outside the view.
-    fn neighbour_ids(&self, batch: usize) -> Vec<usize> {
-        let (v, h, w) = (self.views, self.rows, self.cols);
-        let n = batch * v * h * w;
-        let mut ids = Vec::with_capacity(n * 9);
-        for bv in 0..batch * v {
-            for y in 0..h {
-                for x in 0..w {
-                    for (dy, dx) in TAPS {
-                        let (yy, xx) = (y as isize + dy, x as isize + dx);
-                        ids.push(if yy < 0 || xx < 0 || yy >= h as isize || xx >= w as isize {
-                            n
-                        } else {
-                            (bv * h + yy as usize) * w + xx as usize
-                        });
-                    }
-                }
-            }
-        }
-        ids
+        self.grid.im2col(tokens, batch)
     }
 
     /// Cell centres in `[−1, 1]`, `[h·w, K]` (x, y in the first two columns, zeros after).
     fn coords(&self) -> Vec<f32> {
-        let (h, w, k) = (self.rows, self.cols, self.cfg.keypoints);
+        let (h, w, k) = (self.grid.rows, self.grid.cols, self.cfg.keypoints);
         let mut c = vec![0.0f32; h * w * k];
         for y in 0..h {
             for x in 0..w {
@@ -201,30 +101,23 @@ impl KeypointEncoder {
         tokens: &[f32],
         batch: usize,
     ) -> Result<Var> {
-        let (k, c1, cells) = (self.cfg.keypoints, self.cfg.hidden, self.cells());
-        let n = batch * self.views * cells;
+        let (k, c1, cells, views) = (self.cfg.keypoints, self.cfg.hidden, self.grid.cells(), self.grid.views);
         let cols = g.constant("keypoints_im2col", self.im2col(tokens, batch)?)?;
-        let (w1, b1) = (g.param(store, self.conv1.0)?, g.param(store, self.conv1.1)?);
-        let f1 = g.linear(cols, w1, Some(b1))?;
+        let f1 = apply_linear(g, store, cols, self.conv1)?;
         let f1 = g.gelu_tanh(f1)?;
-        let zero = g.constant("keypoints_pad", Tensor::zeros(&[1, c1]))?;
-        let table = g.concat(&[f1, zero], 0)?;
-        let ids = self.neighbour_ids(batch);
-        let f1n = g.embedding(table, &ids, &[n, 9])?;
-        let f1n = g.reshape(f1n, &[n, 9 * c1])?;
-        let (w2, b2) = (g.param(store, self.conv2.0)?, g.param(store, self.conv2.1)?);
-        let f2 = g.linear(f1n, w2, Some(b2))?;
-        let keys = g.reshape(f2, &[batch * self.views, cells, k])?;
+        let maps = (batch * views, self.grid.rows, self.grid.cols);
+        let f2 = conv3x3(g, store, f1, c1, maps, 1, self.conv2, "keypoints_pad")?;
+        let keys = g.reshape(f2, &[batch * views, cells, k])?;
         let eye: Vec<f32> = (0..k * k).map(|i| if i / k == i % k { 1.0 } else { 0.0 }).collect();
-        let mut q = Vec::with_capacity(batch * self.views * k * k);
-        let mut vals = Vec::with_capacity(batch * self.views * cells * k);
+        let mut q = Vec::with_capacity(batch * views * k * k);
+        let mut vals = Vec::with_capacity(batch * views * cells * k);
         let coords = self.coords();
-        for _ in 0..batch * self.views {
+        for _ in 0..batch * views {
             q.extend_from_slice(&eye);
             vals.extend_from_slice(&coords);
         }
-        let q = g.constant("keypoints_query", Tensor::from_vec(q, &[batch * self.views, k, k])?)?;
-        let vals = g.constant("keypoints_coords", Tensor::from_vec(vals, &[batch * self.views, cells, k])?)?;
+        let q = g.constant("keypoints_query", Tensor::from_vec(q, &[batch * views, k, k])?)?;
+        let vals = g.constant("keypoints_coords", Tensor::from_vec(vals, &[batch * views, cells, k])?)?;
         let p = g.attention(q, keys, vals, 1, &AttnMask::None, Some(1.0))?;
         g.narrow(p, -1, 0, 2)
     }
@@ -238,9 +131,8 @@ impl KeypointEncoder {
         batch: usize,
     ) -> Result<Var> {
         let kp = self.keypoints(g, store, tokens, batch)?;
-        let kp = g.reshape(kp, &[batch, 1, self.views * 2 * self.cfg.keypoints])?;
-        let (w, b) = (g.param(store, self.proj.0)?, g.param(store, self.proj.1)?);
-        g.linear(kp, w, Some(b))
+        let kp = g.reshape(kp, &[batch, 1, self.grid.views * 2 * self.cfg.keypoints])?;
+        apply_linear(g, store, kp, self.proj)
     }
 }
 
@@ -340,7 +232,7 @@ mod tests {
                     .collect()
             })
             .collect();
-        let ids = e.neighbour_ids(1);
+        let ids = crate::models::conv::tap_ids(2, 4, 6, 1);
         for view in 0..2 {
             for kk in 0..3 {
                 let logits: Vec<f32> = (0..cells)

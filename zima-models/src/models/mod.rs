@@ -6,10 +6,13 @@
 //! * [`slow`] — [`SlowDit`] (trainable) and [`SlowWorldModel`] (the `WorldModel` plugin).
 //! * [`fast`] — [`FastDit`] and [`FastActionHead`] (the `ActionHead` plugin reading the Slow
 //!   cache); [`interp`] is the channel interpolation that initialises Fast from Slow.
-//! * [`keypoints`] — the Fast head's optional spatial-softmax keypoint encoder.
+//! * [`keypoints`] — the Fast head's optional spatial-softmax keypoint encoder; [`conv_stem`]
+//!   its optional CNN over the latest observation; [`conv`] the gathered convolutions both use.
 
 pub mod cache;
 pub mod checkpoint;
+pub(crate) mod conv;
+pub mod conv_stem;
 pub mod fast;
 pub mod flow_head;
 pub mod interp;

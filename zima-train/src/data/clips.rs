@@ -36,6 +36,17 @@
 //! [`ClipSampler::skipped`]; a dataset without any valid start is an error
 //! ([`ClipError::NoClips`]) that names every episode and why.
 //!
+//! # Clips that run past the end
+//!
+//! With [`ClipSpec::tail`] `= n > 0` a clip of the episode's last instruction segment may
+//! start up to `n` reference frames closer to the segment's end than a whole clip allows (it
+//! still starts inside the episode), so every recorded frame can be the clip's first — the
+//! observation a policy acts from — down to the last `span − n` frames. Frames past the end
+//! repeat the last one at times extrapolated with the reference camera's mean frame period;
+//! the states and actions at those times are the last recorded ones (the zero-order hold above:
+//! the robot stays where it ended). Episodes with too few frames for a whole clip are then
+//! usable too, from `span − n` frames on.
+//!
 //! # Sampling
 //!
 //! [`ClipSampler::sample`]`(index)` depends only on the sampler's seed and `index`: a
@@ -161,11 +172,22 @@ pub struct ClipSpec {
     pub view: [usize; 2],
     /// Value of padded canvas rows in `[-1, 1]` units (default −1, black).
     pub pad_value: f32,
+    /// Reference frames a clip may run past the end of its episode (default 0; see "Clips
+    /// that run past the end" in the module docs).
+    pub tail: usize,
 }
 
 impl Default for ClipSpec {
     fn default() -> Self {
-        ClipSpec { chunks: 4, frames_per_chunk: 8, horizon: 24, frame_stride: 1, view: [160, 256], pad_value: -1.0 }
+        ClipSpec {
+            chunks: 4,
+            frames_per_chunk: 8,
+            horizon: 24,
+            frame_stride: 1,
+            view: [160, 256],
+            pad_value: -1.0,
+            tail: 0,
+        }
     }
 }
 
@@ -208,6 +230,13 @@ impl ClipSpec {
             if v == 0 {
                 return Err(ClipError::Config(format!("clip {name} must be at least 1")));
             }
+        }
+        if self.tail >= self.camera_span() {
+            return Err(ClipError::Config(format!(
+                "clip tail {} must be below the clip's span of {} reference frames (a clip starts inside its episode)",
+                self.tail,
+                self.camera_span()
+            )));
         }
         if !(self.pad_value.is_finite() && (-1.0..=1.0).contains(&self.pad_value)) {
             return Err(ClipError::Config(format!("pad_value must be in [-1, 1], got {}", self.pad_value)));
@@ -424,6 +453,8 @@ impl PackedClip {
 struct StartRange {
     lo: usize,
     hi: usize,
+    /// One past the segment's last reference frame: clip frames from here on are the tail.
+    end: usize,
     segment: (Timestamp, Timestamp),
     instruction: Option<usize>,
 }
@@ -466,6 +497,17 @@ pub struct ClipSampler {
     frames_read: Option<Vec<bool>>,
 }
 
+/// Times of the reference frames `nominal`: their stamps up to `end` (exclusive), and past it
+/// the last stamp plus the camera's mean frame period per frame.
+fn tail_times(stamps: &[Timestamp], nominal: &[usize], end: usize) -> Vec<Timestamp> {
+    let last = stamps[end - 1].0;
+    let period = if end > 1 { (last - stamps[0].0) / (end as u64 - 1) } else { 0 };
+    nominal
+        .iter()
+        .map(|&i| if i < end { stamps[i] } else { Timestamp(last + (i - (end - 1)) as u64 * period) })
+        .collect()
+}
+
 fn last_at_or_before(stamps: &[Timestamp], t: Timestamp) -> usize {
     stamps.partition_point(|s| *s <= t).saturating_sub(1)
 }
@@ -475,12 +517,14 @@ fn valid_starts(ep: &Episode, spec: &ClipSpec, robot: bool) -> Result<Vec<StartR
     let Some(reference) = ep.cameras.first() else { return Err("the episode has no cameras".into()) };
     let n = reference.stamps.len();
     let span = spec.camera_span();
-    if n < span {
+    if n + spec.tail < span {
         return Err(format!(
-            "{n} frames on camera '{}', a clip of {} frames at stride {} needs {span}",
+            "{n} frames on camera '{}', a clip of {} frames at stride {} with a tail of {} needs {}",
             reference.name,
             spec.frames(),
-            spec.frame_stride
+            spec.frame_stride,
+            spec.tail,
+            span - spec.tail
         ));
     }
     let mut required = Timestamp(0);
@@ -512,8 +556,10 @@ fn valid_starts(ep: &Episode, spec: &ClipSpec, robot: bool) -> Result<Vec<StartR
         let lo = st.partition_point(|s| *s < from);
         let end = if inclusive { st.partition_point(|s| *s <= b) } else { st.partition_point(|s| *s < b) };
         longest = longest.max(end.saturating_sub(lo));
-        if end >= lo + span {
-            ranges.push(StartRange { lo, hi: end - span + 1, segment: (a, b), instruction });
+        // only the episode's last segment may run past its end (nothing follows it)
+        let tail = if inclusive { spec.tail } else { 0 };
+        if end + tail >= lo + span && end > lo {
+            ranges.push(StartRange { lo, hi: end + tail + 1 - span, end, segment: (a, b), instruction });
         }
     }
     if ranges.is_empty() {
@@ -751,8 +797,9 @@ impl ClipSampler {
         let ep = &d.data.episodes[ei];
         let spec = &self.spec;
         let t = spec.frames();
-        let reference: Vec<usize> = (0..t).map(|j| start + j * spec.frame_stride).collect();
-        let frame_times: Vec<Timestamp> = reference.iter().map(|&i| ep.cameras[0].stamps[i]).collect();
+        let nominal: Vec<usize> = (0..t).map(|j| start + j * spec.frame_stride).collect();
+        let reference: Vec<usize> = nominal.iter().map(|&i| i.min(range.end - 1)).collect();
+        let frame_times = tail_times(&ep.cameras[0].stamps, &nominal, range.end);
         let frames = ep
             .cameras
             .iter()
