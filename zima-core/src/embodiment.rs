@@ -196,6 +196,30 @@ pub trait Kinematics: Send + Sync {
     fn jacobian(&self, chain: &str, q: &[f64]) -> Result<Vec<f64>, EmbodimentError>;
 }
 
+/// The joint one native action dim commands and the map from the action value into that
+/// joint's units ([`Embodiment::joint_targets`]): `position = offset + scale · action`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JointTarget {
+    /// The joint's name (as its `JointState` / URDF names it).
+    pub joint: String,
+    /// The joint position at action 0.
+    pub offset: f64,
+    /// Joint units per action unit.
+    pub scale: f64,
+}
+
+impl JointTarget {
+    /// An action that is the joint's position itself.
+    pub fn identity(joint: &str) -> Self {
+        Self { joint: joint.to_string(), offset: 0.0, scale: 1.0 }
+    }
+
+    /// The joint position action value `a` commands.
+    pub fn position(&self, a: f64) -> f64 {
+        self.offset + self.scale * a
+    }
+}
+
 /// A robot as the rest of zima sees it.
 pub trait Embodiment: Send + Sync {
     /// Unique name (e.g. `franka_droid`), also the normaliser's key.
@@ -237,6 +261,22 @@ pub trait Embodiment: Send + Sync {
 
     /// Limits for the safety projection.
     fn limits(&self) -> Limits;
+
+    /// What a joint-position controller is sent for each native action dim: the joint it
+    /// names and the map from the action value into that joint's units (a gripper's 0–1
+    /// opening to its driver joint's position). `None` when some action dim is no joint
+    /// position (EEF poses, velocities, base channels). Default: every dim a
+    /// [`ActionKind::JointPosition`], sent as is.
+    fn joint_targets(&self) -> Option<Vec<JointTarget>> {
+        self.action_spec()
+            .dims
+            .iter()
+            .map(|d| match d {
+                ActionKind::JointPosition { joint } => Some(JointTarget::identity(joint)),
+                _ => None,
+            })
+            .collect()
+    }
 
     /// Kinematics of its end-effector chains, when it has any.
     fn kinematics(&self) -> Option<&dyn Kinematics> {

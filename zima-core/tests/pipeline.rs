@@ -109,7 +109,7 @@ impl Tokenizer for Pool {
             got: s.to_vec(),
             expected: format!("[T, 3, H, W] with H, W divisible by {}", self.stride),
         };
-        if s.len() != 4 || s[1] != 3 || s[2] % self.stride != 0 || s[3] % self.stride != 0 {
+        if s.len() != 4 || s[1] != 3 || !s[2].is_multiple_of(self.stride) || !s[3].is_multiple_of(self.stride) {
             return Err(bad());
         }
         let (t, h, w, k) = (s[0], s[2] / self.stride, s[3] / self.stride, self.stride);

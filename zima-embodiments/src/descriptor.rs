@@ -269,8 +269,18 @@ fn apply_mimics(
     robot: &urdf_rs::Robot,
     joint_index: &HashMap<String, usize>,
     joints: &mut [JointInfo],
-) -> Result<(), EmbodimentsError> {
+) -> Result<Vec<String>, EmbodimentsError> {
+    let mut warnings = Vec::new();
     for ji in 0..robot.joints.len() {
+        if let Some(m) = &robot.joints[ji].mimic {
+            if !joint_index.contains_key(&m.joint) {
+                // urdfdom, pybullet and Pinocchio load such a file: the joint moves on its own
+                warnings.push(format!(
+                    "joint '{}' mimics '{}', which does not exist: it is an independent joint",
+                    robot.joints[ji].name, m.joint
+                ));
+            }
+        }
         if let Some(rule) = resolve_mimic(robot, joint_index, ji)? {
             if !joints[rule.joint].kind.is_movable() {
                 let j = &robot.joints[ji];
@@ -286,7 +296,7 @@ fn apply_mimics(
             }
         }
     }
-    Ok(())
+    Ok(warnings)
 }
 
 /// Link each joint's parent and child links; the one root link, or why there is not one.
@@ -345,9 +355,10 @@ fn topological_order(links: &[LinkInfo], joints: &[JointInfo], root: usize) -> R
 
 /// The mimic rule of joint `ji` against the joint its chain of `<mimic>` elements ends at (a
 /// joint that mimics none): `a` mimics `b` mimics `c` gives
-/// `q_a = m_ab·(m_bc·q_c + o_bc) + o_ab`. `None` when `ji` mimics nothing; an error for a
-/// target that does not exist, a joint that mimics itself, a cycle (naming its joints) or a
-/// multiplier/offset that is not finite.
+/// `q_a = m_ab·(m_bc·q_c + o_bc) + o_ab`. A chain ends at a joint whose target does not exist
+/// (that joint is independent: [`apply_mimics`] warns). `None` when `ji` mimics nothing; an
+/// error for a joint that mimics itself, a cycle (naming its joints) or a multiplier/offset
+/// that is not finite.
 fn resolve_mimic(
     robot: &urdf_rs::Robot,
     joint_index: &HashMap<String, usize>,
@@ -359,7 +370,7 @@ fn resolve_mimic(
     while let Some(m) = &robot.joints[cur].mimic {
         let j = &robot.joints[cur];
         let bad = |why| EmbodimentsError::BadMimic { joint: j.name.clone(), target: m.joint.clone(), why };
-        let target = *joint_index.get(&m.joint).ok_or_else(|| bad("does not exist"))?;
+        let Some(&target) = joint_index.get(&m.joint) else { break };
         if target == cur {
             return Err(bad("is itself"));
         }
@@ -404,7 +415,8 @@ impl RobotDescriptor {
             return Err(EmbodimentsError::EmptyUrdf);
         }
         crate::xmlscan::diagnose(text)?;
-        let (text, warnings) = crate::xmlscan::fill_limit_defaults(text);
+        let text = crate::xmlscan::strip_appearance(text);
+        let (text, warnings) = crate::xmlscan::fill_limit_defaults(&text);
         // urdf-rs should not panic, but it sits on two XML parsers; a panic there must not
         // cross our API (the fuzz target exercises this path).
         let parsed = std::panic::catch_unwind(|| urdf_rs::read_from_string(&text));
@@ -414,7 +426,7 @@ impl RobotDescriptor {
             Err(_) => return Err(EmbodimentsError::Urdf { message: "the XML parser panicked".into() }),
         };
         let mut desc = RobotDescriptor::from_urdf(&robot)?;
-        desc.warnings = warnings;
+        desc.warnings.splice(0..0, warnings);
         Ok(desc)
     }
 
@@ -429,7 +441,7 @@ impl RobotDescriptor {
             }
             joints.push(read_joint(j, &link_index)?);
         }
-        apply_mimics(robot, &joint_index, &mut joints)?;
+        let warnings = apply_mimics(robot, &joint_index, &mut joints)?;
         let root = link_tree(&mut links, &joints)?;
         let topo = topological_order(&links, &joints, root)?;
         let mut movable = Vec::new();
@@ -446,7 +458,7 @@ impl RobotDescriptor {
             root,
             movable,
             topo,
-            warnings: Vec::new(),
+            warnings,
             link_index,
             joint_index,
         })
@@ -627,7 +639,7 @@ mod tests {
             matches!(e, Err(EmbodimentsError::MissingLink { ref joint, role: "child", .. }) if joint == "j2"),
             "{e:?}"
         );
-        let e = RobotDescriptor::from_urdf_str(&TWO.replace("mimic joint=\"j1\"", "mimic joint=\"j7\""));
+        let e = RobotDescriptor::from_urdf_str(&TWO.replace("mimic joint=\"j1\"", "mimic joint=\"j2\""));
         assert!(matches!(e, Err(EmbodimentsError::BadMimic { ref joint, .. }) if joint == "j2"), "{e:?}");
         let e = RobotDescriptor::from_urdf_str("  \n");
         assert!(matches!(e, Err(EmbodimentsError::EmptyUrdf)));

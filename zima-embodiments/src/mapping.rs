@@ -921,6 +921,70 @@ fn explicit_arm(
     Ok((ArmAssign { side: a.side, base_link: b, tip_link: t, joints: js }, why))
 }
 
+/// The base a mapping file's `[base]` names (joints or a velocity controller) and why.
+fn explicit_base(
+    d: &RobotDescriptor,
+    b: &BaseMap,
+    joint: &dyn Fn(&str, &str) -> Result<usize, EmbodimentsError>,
+    err: &dyn Fn(String) -> EmbodimentsError,
+) -> Result<(BaseAssign, String), EmbodimentsError> {
+    match (&b.joints, &b.controller) {
+        (Some(js), None) => {
+            let js: Vec<usize> = js.iter().map(|n| joint(n, "base.joints")).collect::<Result<_, _>>()?;
+            let why = format!("mapping file: base joints {}", names(d, &js));
+            Ok((BaseAssign::Joints(js), why))
+        }
+        (None, Some(c)) => {
+            let channels = b.channels.clone().unwrap_or_else(|| vec!["vx".into(), "vy".into(), "wz".into()]);
+            let why = format!("mapping file: base controller '{c}' with channels {}", channels.join(", "));
+            Ok((BaseAssign::Controller { controller: c.clone(), channels }, why))
+        }
+        _ => Err(err("`base`: give exactly one of `joints` or `controller`".into())),
+    }
+}
+
+/// Gripper `i` of a mapping file's `[[grippers]]` and why.
+fn explicit_gripper(
+    d: &RobotDescriptor,
+    i: usize,
+    g: &GripperMap,
+    joint: &dyn Fn(&str, &str) -> Result<usize, EmbodimentsError>,
+    err: &dyn Fn(String) -> EmbodimentsError,
+) -> Result<(GripperAssign, String), EmbodimentsError> {
+    let key = format!("grippers[{i}].joints");
+    let js: Vec<usize> = g.joints.iter().map(|n| joint(n, &key)).collect::<Result<_, _>>()?;
+    let ga = gripper_for(d, g.side, &js, g.open, g.closed)
+        .ok_or_else(|| err(format!("`{key}`: needs at least one non-mimic joint")))?;
+    let why = format!(
+        "mapping file: driver {}; 0 = open (q = {}), 1 = closed (q = {})",
+        d.joints[ga.driver].name, ga.open, ga.closed
+    );
+    Ok((ga, why))
+}
+
+/// A mapping file's control rate (default 15 Hz) and action mode, checked: a positive rate,
+/// finite workspace boxes, an EEF mode only with an arm chain.
+fn check_settings(
+    m: &Mapping,
+    has_arm: bool,
+    err: &dyn Fn(String) -> EmbodimentsError,
+) -> Result<(f64, ActionMode), EmbodimentsError> {
+    let control_rate_hz = m.control_rate_hz.unwrap_or(15.0);
+    if !(control_rate_hz.is_finite() && control_rate_hz > 0.0) {
+        return Err(err(format!("`control_rate_hz` must be positive, got {control_rate_hz}")));
+    }
+    for (k, b) in &m.workspace {
+        if !(0..3).all(|i| b.min[i].is_finite() && b.max[i].is_finite() && b.min[i] <= b.max[i]) {
+            return Err(err(format!("`workspace.{k}`: min must be ≤ max and finite")));
+        }
+    }
+    let action = m.action.unwrap_or_default();
+    if matches!(action, ActionMode::EefPose | ActionMode::EefDelta) && !has_arm {
+        return Err(err("`action` is an EEF mode but the robot has no arm chain".into()));
+    }
+    Ok((control_rate_hz, action))
+}
+
 impl SlotMapping {
     /// Resolves the mapping: the automatic proposal, with the parts given in `mapping`
     /// replacing the proposed ones. Validates every name and slot capacity.
@@ -945,29 +1009,16 @@ impl SlotMapping {
             let ignored = ignore.iter().map(|&j| (j, "listed in `ignore`".into())).collect();
             Proposal { ignored, ..Proposal::default() }
         };
-        let mut base = BaseAssign::None;
-        if let Some(b) = &m.base {
-            match (&b.joints, &b.controller) {
-                (Some(js), None) => {
-                    let js: Vec<usize> = js.iter().map(|n| joint(n, "base.joints")).collect::<Result<_, _>>()?;
-                    p.reasons.retain(|r| r.0 != "base");
-                    p.reasons.push(("base".into(), format!("mapping file: base joints {}", names(d, &js))));
-                    base = BaseAssign::Joints(js);
-                }
-                (None, Some(c)) => {
-                    let channels = b.channels.clone().unwrap_or_else(|| vec!["vx".into(), "vy".into(), "wz".into()]);
-                    p.reasons.retain(|r| r.0 != "base");
-                    p.reasons.push((
-                        "base".into(),
-                        format!("mapping file: base controller '{c}' with channels {}", channels.join(", ")),
-                    ));
-                    base = BaseAssign::Controller { controller: c.clone(), channels };
-                }
-                _ => return Err(err("`base`: give exactly one of `joints` or `controller`".into())),
+        let base = match &m.base {
+            Some(b) => {
+                let (base, why) = explicit_base(d, b, &joint, &err)?;
+                p.reasons.retain(|r| r.0 != "base");
+                p.reasons.push(("base".into(), why));
+                base
             }
-        } else if !p.base.is_empty() {
-            base = BaseAssign::Joints(p.base.clone());
-        }
+            None if !p.base.is_empty() => BaseAssign::Joints(p.base.clone()),
+            None => BaseAssign::None,
+        };
         let mut torso = p.torso.clone();
         if let Some(t) = &m.torso {
             torso = t.joints.iter().map(|n| joint(n, "torso.joints")).collect::<Result<_, _>>()?;
@@ -989,14 +1040,7 @@ impl SlotMapping {
             grippers.clear();
             p.reasons.retain(|r| !r.0.ends_with("_gripper"));
             for (i, g) in gm.iter().enumerate() {
-                let key = format!("grippers[{i}].joints");
-                let js: Vec<usize> = g.joints.iter().map(|n| joint(n, &key)).collect::<Result<_, _>>()?;
-                let ga = gripper_for(d, g.side, &js, g.open, g.closed)
-                    .ok_or_else(|| err(format!("`{key}`: needs at least one non-mimic joint")))?;
-                let why = format!(
-                    "mapping file: driver {}; 0 = open (q = {}), 1 = closed (q = {})",
-                    d.joints[ga.driver].name, ga.open, ga.closed
-                );
+                let (ga, why) = explicit_gripper(d, i, g, &joint, &err)?;
                 p.reasons.push((g.side.gripper().name().into(), why));
                 grippers.push(ga);
             }
@@ -1017,19 +1061,7 @@ impl SlotMapping {
         grippers.sort_by_key(|g| g.side);
         hands.sort_by_key(|h| h.side);
         let ignored = unused_joints(d, &p.ignored, &used);
-        let control_rate_hz = m.control_rate_hz.unwrap_or(15.0);
-        if !(control_rate_hz.is_finite() && control_rate_hz > 0.0) {
-            return Err(err(format!("`control_rate_hz` must be positive, got {control_rate_hz}")));
-        }
-        for (k, b) in &m.workspace {
-            if !(0..3).all(|i| b.min[i].is_finite() && b.max[i].is_finite() && b.min[i] <= b.max[i]) {
-                return Err(err(format!("`workspace.{k}`: min must be ≤ max and finite")));
-            }
-        }
-        let action = m.action.unwrap_or_default();
-        if matches!(action, ActionMode::EefPose | ActionMode::EefDelta) && arms.is_empty() {
-            return Err(err("`action` is an EEF mode but the robot has no arm chain".into()));
-        }
+        let (control_rate_hz, action) = check_settings(m, !arms.is_empty(), &err)?;
         Ok(SlotMapping {
             name: m.name.clone().unwrap_or_else(|| d.name.clone()),
             control_rate_hz,

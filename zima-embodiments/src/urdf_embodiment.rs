@@ -44,7 +44,8 @@ use crate::kinematics::{Chain, IkOptions};
 use crate::mapping::{ActionMode, BaseAssign, DecodeFrom, Mapping, Side, SlotMapping};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use zima_core::embodiment::{
-    check_native, Aabb, ActionKind, ActionSpec, DimLimit, Embodiment, EmbodimentError, Kinematics, Limits, NativeChunk,
+    check_native, Aabb, ActionKind, ActionSpec, DimLimit, Embodiment, EmbodimentError, JointTarget, Kinematics, Limits,
+    NativeChunk,
 };
 use zima_core::geometry::Pose;
 use zima_core::observation::CameraRole;
@@ -656,6 +657,27 @@ impl Embodiment for UrdfEmbodiment {
             prev_pose = poses;
         }
         Ok(NativeChunk { dim: a, values: out })
+    }
+
+    fn joint_targets(&self) -> Option<Vec<JointTarget>> {
+        self.dims
+            .iter()
+            .map(|d| match *d {
+                Dim::Position { state } => match self.targets[state] {
+                    Target::Joint { .. } => Some(JointTarget::identity(&self.state_names[state])),
+                    Target::Gripper { gripper, .. } => {
+                        let g = &self.map.grippers[gripper];
+                        Some(JointTarget {
+                            joint: self.desc.joints[g.driver].name.clone(),
+                            offset: g.open,
+                            scale: g.closed - g.open,
+                        })
+                    }
+                    Target::Channel { .. } => None,
+                },
+                Dim::Velocity { .. } | Dim::Eef { .. } => None,
+            })
+            .collect()
     }
 
     fn limits(&self) -> Limits {

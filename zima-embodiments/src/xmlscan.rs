@@ -12,6 +12,9 @@ use crate::error::EmbodimentsError;
 /// One start tag: name, attributes, whether it is self-closing.
 struct Tag<'a> {
     name: &'a str,
+    /// Byte offsets of the tag's `<` and just past its `>`.
+    start: usize,
+    end: usize,
     /// Byte offset in the text just past the tag's name (where an attribute can be inserted).
     name_end: usize,
     attrs: Vec<(&'a str, &'a str)>,
@@ -25,6 +28,7 @@ fn tags(text: &str) -> impl Iterator<Item = Tag<'_>> {
     let total = text.len();
     std::iter::from_fn(move || loop {
         let start = rest.find('<')?;
+        let tag_start = total - rest.len() + start;
         rest = &rest[start + 1..];
         if let Some(r) = rest.strip_prefix("!--") {
             let end = r.find("-->")?;
@@ -82,7 +86,15 @@ fn tags(text: &str) -> impl Iterator<Item = Tag<'_>> {
             attrs.push((key, &after[1..1 + close]));
             a = &after[close + 2..];
         }
-        return Some(Tag { name, name_end: body_at + slashes + name_end, attrs, self_closing, closing });
+        return Some(Tag {
+            name,
+            start: tag_start,
+            end: body_at + end + 1,
+            name_end: body_at + slashes + name_end,
+            attrs,
+            self_closing,
+            closing,
+        });
     })
 }
 
@@ -189,6 +201,51 @@ pub fn diagnose(text: &str) -> Result<(), EmbodimentsError> {
     Ok(())
 }
 
+/// URDF text without what kinematics never reads: every `<visual>`, `<collision>` and
+/// `<material>` element with its content. urdf-rs is stricter about appearance than urdfdom (a
+/// `<texture/>` without `filename` refuses the whole file); zima reads no mesh, colour or
+/// collision shape, so they are dropped before parsing. Borrowed when there is none.
+pub fn strip_appearance(text: &str) -> std::borrow::Cow<'_, str> {
+    const DROPPED: [&str; 3] = ["visual", "collision", "material"];
+    let mut ranges: Vec<(usize, usize)> = Vec::new();
+    let mut depth = 0usize;
+    // (depth of the dropped element's parent, its start)
+    let mut open: Option<(usize, usize)> = None;
+    for t in tags(text) {
+        if t.closing {
+            depth = depth.saturating_sub(1);
+            if let Some((d, start)) = open {
+                if depth == d {
+                    ranges.push((start, t.end));
+                    open = None;
+                }
+            }
+            continue;
+        }
+        if open.is_none() && DROPPED.contains(&t.name) {
+            if t.self_closing {
+                ranges.push((t.start, t.end));
+            } else {
+                open = Some((depth, t.start));
+            }
+        }
+        if !t.self_closing {
+            depth += 1;
+        }
+    }
+    if ranges.is_empty() {
+        return std::borrow::Cow::Borrowed(text);
+    }
+    let mut out = String::with_capacity(text.len());
+    let mut at = 0;
+    for (a, b) in ranges {
+        out.push_str(&text[at..a]);
+        at = b;
+    }
+    out.push_str(&text[at..]);
+    std::borrow::Cow::Owned(out)
+}
+
 /// URDF text with the `<limit>` attributes urdfdom treats as optional filled in where urdf-rs
 /// requires them: a missing `velocity` becomes `velocity="0"` (zima's "not given": the default
 /// joint speed applies, [`crate::descriptor`]). Returns the text (borrowed when nothing was
@@ -254,6 +311,22 @@ mod tests {
         // transmission joints are not robot joints
         let u = r#"<robot><transmission><joint name="t"/></transmission></robot>"#;
         assert!(diagnose(u).is_ok());
+    }
+
+    #[test]
+    fn appearance_is_dropped_and_kinematics_kept() {
+        let u = r#"<robot name="r"><material name="m"><texture/></material>
+            <link name="a"><visual><geometry><mesh filename="package://x.dae"/></geometry><material name="m"><texture /></material></visual>
+            <collision/><inertial><mass value="1"/></inertial></link>
+            <joint name="j" type="fixed"><parent link="a"/><child link="b"/></joint><link name="b"/></robot>"#;
+        let s = strip_appearance(u);
+        assert!(
+            !s.contains("visual") && !s.contains("texture") && !s.contains("collision") && !s.contains("material"),
+            "{s}"
+        );
+        assert!(s.contains(r#"<inertial><mass value="1"/></inertial>"#) && s.contains(r#"<joint name="j""#), "{s}");
+        let plain = r#"<robot name="r"><link name="a"/></robot>"#;
+        assert!(matches!(strip_appearance(plain), std::borrow::Cow::Borrowed(_)));
     }
 
     #[test]

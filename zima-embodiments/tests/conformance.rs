@@ -131,3 +131,40 @@ fn decode_from_eef_is_a_config_key() {
     let err = reg.build_pipeline(&cfg).err().expect("bad value").to_string();
     assert!(err.contains("embodiment.decode_from"), "{err}");
 }
+
+#[test]
+fn joint_targets_command_each_joint_in_its_urdf_units() {
+    for r in BUILTIN_ROBOTS {
+        let e = builtin(r.name).expect(r.name);
+        let desc = zima_embodiments::RobotDescriptor::from_urdf_str(r.urdf).expect("urdf");
+        let Some(targets) = e.joint_targets() else {
+            // a base controller channel is no joint: such robots are refused, not mis-sent
+            assert!(e.state_names().iter().any(|n| desc.joint(n).is_none()), "{}: no joint targets", r.name);
+            continue;
+        };
+        let limits = e.limits();
+        assert_eq!(targets.len(), limits.dims.len(), "{}", r.name);
+        for (t, d) in targets.iter().zip(&limits.dims) {
+            let j = desc.joint(&t.joint).unwrap_or_else(|| panic!("{}: '{}' is no URDF joint", r.name, t.joint));
+            let (lo, hi) = (desc.joints[j].limits.lower, desc.joints[j].limits.upper);
+            // both ends of the action's safe range land inside the joint's URDF range
+            for a in [d.lower, d.upper] {
+                let q = t.position(a);
+                assert!(
+                    q >= lo - 1e-12 && q <= hi + 1e-12,
+                    "{}: {} action {a} → {q} outside [{lo}, {hi}]",
+                    r.name,
+                    t.joint
+                );
+            }
+        }
+    }
+    // The Franka hand: 0 = open commands the finger 4 cm out, 1 = closed commands 0.
+    let e = builtin("franka_droid").expect("franka");
+    let targets = e.joint_targets().expect("joint targets");
+    let g = targets.iter().find(|t| t.joint == "panda_finger_joint1").expect("finger");
+    assert_eq!((g.position(0.0), g.position(1.0)), (0.04, 0.0));
+    assert_eq!(targets.iter().filter(|t| t.scale == 1.0 && t.offset == 0.0).count(), 7);
+    // A velocity-controlled variant has no joint-position targets.
+    assert!(variant("franka_droid", ActionMode::JointVelocity, DecodeFrom::Joints).joint_targets().is_none());
+}

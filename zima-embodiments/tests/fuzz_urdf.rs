@@ -24,7 +24,7 @@ fn mutated_urdfs_never_panic() {
     for i in 0..cases {
         let base = SEEDS[i % SEEDS.len()];
         let mut text = mutate(base, &mut rng);
-        if rng.next_u64() % 3 == 0 {
+        if rng.next_u64().is_multiple_of(3) {
             text = mutate(&text, &mut rng);
         }
         if fuzz_urdf_bytes(text.as_bytes()) {

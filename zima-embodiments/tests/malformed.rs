@@ -94,8 +94,12 @@ fn unknown_joint_type() {
 
 #[test]
 fn mimic_of_missing_joint() {
-    let e = parse(&GOOD.replace(r#"<mimic joint="j1"/>"#, r#"<mimic joint="j9"/>"#)).expect_err("mimic");
-    assert!(matches!(&e, EmbodimentsError::BadMimic { joint, target, .. } if joint == "j2" && target == "j9"), "{e}");
+    // urdfdom, pybullet and Pinocchio load it: the joint is independent, with a warning
+    let d = parse(&GOOD.replace(r#"<mimic joint="j1"/>"#, r#"<mimic joint="j9"/>"#)).expect("loads");
+    assert_eq!(d.dof(), 2);
+    let j2 = d.joint("j2").expect("j2");
+    assert!(d.joints[j2].mimic.is_none());
+    assert!(d.warnings.iter().any(|w| w.contains("'j2'") && w.contains("'j9'")), "{:?}", d.warnings);
     let e = parse(&GOOD.replace(r#"<mimic joint="j1"/>"#, r#"<mimic joint="j2"/>"#)).expect_err("self");
     assert!(matches!(&e, EmbodimentsError::BadMimic { .. }), "{e}");
 }
@@ -116,7 +120,7 @@ fn report_errors_are_one_line() {
     let dir = std::env::temp_dir().join(format!("zima-malformed-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let bad = dir.join("bad.urdf");
-    std::fs::write(&bad, GOOD.replace(r#"<mimic joint="j1"/>"#, r#"<mimic joint="j9"/>"#)).expect("write");
+    std::fs::write(&bad, GOOD.replace(r#"<mimic joint="j1"/>"#, r#"<mimic joint="j2"/>"#)).expect("write");
     let e = zima_embodiments::fk_report(&bad, "{}").expect_err("bad urdf");
     assert!(!e.to_string().contains('\n'));
     let good = dir.join("good.urdf");

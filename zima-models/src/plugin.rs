@@ -3,7 +3,7 @@
 //! | section | component | keys (all optional) |
 //! |---|---|---|
 //! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
-//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none), `noise_scale` (the sampler's initial noise scale in [0, 1], default 1; serving only) |
+//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none), `keypoint_channels`, `conv_stem` (widths of the conv stem, [`crate::models::conv_stem`]; default none), `conv_channels`, `noise_scale` (the sampler's initial noise scale in [0, 1], default 1; serving only) |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
 //! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed`, `threads` (default: rayon's pool) |

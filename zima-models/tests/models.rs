@@ -504,6 +504,7 @@ fn a_prepared_guidance_is_ready_and_the_current_one_stays_cached() {
 }
 
 /// Fast hidden states of every token as rows.
+#[allow(clippy::too_many_arguments)]
 fn fast_hidden(
     fast: &FastDit,
     layout: &SequenceLayout,

@@ -21,7 +21,7 @@ use zima_runtime::policy::PipelinePolicy;
 fn main() {
     let seconds: f64 = std::env::var("ZIMA_BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(12.0);
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/small_models.toml");
-    let reg = zima_runtime::builtin_registry().unwrap();
+    let reg = zima_runtime::core_registry().unwrap();
     let policy = Arc::new(PipelinePolicy::from_config(&reg, std::path::Path::new(config)).unwrap());
     let emb = policy.parts().embodiment.as_deref().unwrap();
     let task = zima_sim_tabletop::tasks::seen().into_iter().next().unwrap();

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use zima_runtime::executor::{Executor, ExecutorConfig, FastBranch, SlowBranch};
 fn main() {
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/small_models.toml");
-    let reg = zima_runtime::builtin_registry().unwrap();
+    let reg = zima_runtime::core_registry().unwrap();
     let policy =
         Arc::new(zima_runtime::policy::PipelinePolicy::from_config(&reg, std::path::Path::new(config)).unwrap());
     let emb = policy.parts().embodiment.as_deref().unwrap();

@@ -42,7 +42,7 @@ fn main() -> anyhow::Result<()> {
     let (Some(cfg), Some(task)) = (args.get(1), args.get(2)) else { bail!(USAGE) };
     let task = tasks::by_name(task)?;
     let seeds: u64 = arg(&args, 3, "seeds", 3)?;
-    let reg = zima_runtime::builtin_registry()?;
+    let reg = zima_runtime::core_registry()?;
     let policy = PipelinePolicy::from_config(&reg, std::path::Path::new(cfg))?;
     let emb = policy.parts().embodiment.as_deref().context("the policy has no embodiment")?;
     let kin = emb.kinematics().context("the embodiment has no kinematics")?;

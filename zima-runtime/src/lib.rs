@@ -1,8 +1,9 @@
 //! # zima-runtime
 //!
-//! The program that runs a policy: the plugin registry of everything built in
-//! ([`builtin_registry`]), pipelines from config files, and the `zima` command-line tool
-//! (`src/bin/zima.rs`, subcommands in [`cli`]).
+//! The program that runs a policy: the core plugins ([`core_plugins`]), pipelines from config
+//! files, and the `zima` command line over any plugin set ([`cli::app::main`]; subcommands in
+//! [`cli`]). The library names no robot crate: the default binary (`src/bin/zima.rs`) adds
+//! those of `plugins/`, and a robot crate can ship its own binary in a few lines.
 //!
 //! * [`executor`] — the asynchronous Slow/Fast executor with real-time chunking;
 //! * [`safety`] / [`qp`] — the QP safety projection;
@@ -30,20 +31,19 @@ pub mod sim;
 
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 
-/// Every plugin compiled into this build, in no particular order (the registry orders them by
-/// their declared dependencies). The SO-100 and Meta-World Sawyer plugin crates are linked the
-/// way a third party links its own robot crate into its binary.
-pub fn builtin_plugins() -> Vec<Box<dyn Plugin>> {
+/// The plugins every zima binary starts from, in no particular order (the registry orders them
+/// by their declared dependencies): the built-in embodiments, the schedulers and the models. A
+/// binary adds its robot crates' plugins to these ([`cli::app::main`]; the default `zima`
+/// adds the SO-100 and Meta-World Sawyer crates).
+pub fn core_plugins() -> Vec<Box<dyn Plugin>> {
     vec![
         Box::new(zima_embodiments::BuiltinEmbodiments),
         Box::new(zima_models::schedulers::SchedulersPlugin),
         Box::new(zima_models::plugin::ModelsPlugin),
-        Box::new(zima_robot_so100::So100Plugin),
-        Box::new(zima_robot_sawyer::SawyerPlugin),
     ]
 }
 
-/// A registry holding every built-in plugin.
-pub fn builtin_registry() -> Result<Registry, RegistryError> {
-    Registry::with_plugins(builtin_plugins())
+/// A registry holding the [`core_plugins`].
+pub fn core_registry() -> Result<Registry, RegistryError> {
+    Registry::with_plugins(core_plugins())
 }

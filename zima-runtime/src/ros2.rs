@@ -17,6 +17,7 @@ use ros2_client::{
     Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile, Subscription,
 };
 use serde::{Deserialize, Serialize};
+use zima_core::embodiment::JointTarget;
 use zima_core::observation::{CameraRole, CameraView, Image, Timestamp};
 
 use zima_train::data::episode::{compressed_to_rgb, raw_to_rgb};
@@ -61,12 +62,12 @@ impl Frame {
         Timestamp(h.stamp.sec.max(0) as u64 * 1_000_000_000 + h.stamp.nanosec as u64)
     }
 
-    fn decode(&self, camera: &str) -> Result<Image, String> {
+    fn decode(&self, camera: &str) -> Result<Image, RuntimeError> {
         match self {
             Frame::Raw(m) => raw_to_rgb(m),
             Frame::Compressed(m) => compressed_to_rgb(&m.data),
         }
-        .map_err(|e| format!("camera '{camera}': {e}"))
+        .map_err(|e| RuntimeError::robot(format!("camera '{camera}': {e}")))
     }
 }
 
@@ -237,6 +238,7 @@ impl Ros2Node {
 pub struct Ros2Robot {
     _node: Ros2Node,
     joint_names: Vec<String>,
+    targets: Vec<JointTarget>,
     states: Subscription<JointState>,
     cameras: Vec<(CameraTopic, CameraSub)>,
     instruction_sub: Subscription<String>,
@@ -248,8 +250,17 @@ pub struct Ros2Robot {
 }
 
 impl Ros2Robot {
-    /// Connects with `joint_names` = the embodiment's state order (also the command order).
-    pub fn new(config: &Ros2Config, joint_names: Vec<String>) -> Result<Ros2Robot, Ros2Error> {
+    /// Connects with `joint_names` = the embodiment's state order (read from `JointState` by
+    /// name, in the joints' units) and `targets` = per native action dim, the joint it commands
+    /// and the map into that joint's units ([`Embodiment::joint_targets`]): every command is
+    /// one `JointTrajectory` naming those joints, in their units.
+    ///
+    /// [`Embodiment::joint_targets`]: zima_core::embodiment::Embodiment::joint_targets
+    pub fn new(
+        config: &Ros2Config,
+        joint_names: Vec<String>,
+        targets: Vec<JointTarget>,
+    ) -> Result<Ros2Robot, Ros2Error> {
         let mut node = Ros2Node::new(config.domain_id, &config.node, config.depth, config.reliable)?;
         let states = node.subscription::<JointState>(&config.joint_states, "sensor_msgs", "JointState")?;
         let mut cameras = Vec::new();
@@ -271,6 +282,7 @@ impl Ros2Robot {
         Ok(Ros2Robot {
             _node: node,
             joint_names,
+            targets,
             states,
             cameras,
             instruction_sub,
@@ -341,7 +353,7 @@ impl Robot for Ros2Robot {
                 views.push(CameraView {
                     name: cam.name.clone(),
                     role: cam.role,
-                    image: img.decode(&cam.name).map_err(RuntimeError::Robot)?,
+                    image: img.decode(&cam.name)?,
                     stamp: img.stamp(),
                 });
             }
@@ -356,29 +368,48 @@ impl Robot for Ros2Robot {
     }
 
     fn command(&mut self, command: &[f64]) -> Result<(), RuntimeError> {
-        if command.len() != self.joint_names.len() || command.iter().any(|v| !v.is_finite()) {
-            return Err(RuntimeError::robot(format!(
-                "refusing command {command:?}: need {} finite values",
-                self.joint_names.len()
-            )));
-        }
+        let positions = joint_positions(&self.targets, command)?;
         let dur = Time { sec: self.period_s.trunc() as i32, nanosec: (self.period_s.fract() * 1e9) as u32 };
         let msg = JointTrajectory {
             header: Header::default(),
-            joint_names: self.joint_names.clone(),
-            points: vec![JointTrajectoryPoint {
-                positions: command.to_vec(),
-                time_from_start: dur,
-                ..Default::default()
-            }],
+            joint_names: self.targets.iter().map(|t| t.joint.clone()).collect(),
+            points: vec![JointTrajectoryPoint { positions, time_from_start: dur, ..Default::default() }],
         };
         self.command.publish(msg).map_err(|e| RuntimeError::robot(format!("publishing the command: {e:?}")))
     }
 }
 
+/// The joint positions (in the joints' units) one native action step commands; refused
+/// unless it has one finite value per target and every position is finite.
+pub fn joint_positions(targets: &[JointTarget], command: &[f64]) -> Result<Vec<f64>, RuntimeError> {
+    if command.len() != targets.len() || command.iter().any(|v| !v.is_finite()) {
+        return Err(RuntimeError::robot(format!("refusing command {command:?}: need {} finite values", targets.len())));
+    }
+    let positions: Vec<f64> = targets.iter().zip(command).map(|(t, &a)| t.position(a)).collect();
+    if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+        return Err(RuntimeError::robot(format!(
+            "refusing command: joint '{}' would get {}",
+            targets[i].joint, positions[i]
+        )));
+    }
+    Ok(positions)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn commands_reach_each_joint_in_its_units() {
+        let targets =
+            vec![JointTarget::identity("j1"), JointTarget { joint: "finger".into(), offset: 0.04, scale: -0.04 }];
+        assert_eq!(joint_positions(&targets, &[0.3, 0.0]).expect("ok"), vec![0.3, 0.04]);
+        assert_eq!(joint_positions(&targets, &[0.3, 1.0]).expect("ok"), vec![0.3, 0.0]);
+        assert!(joint_positions(&targets, &[0.3]).is_err());
+        assert!(joint_positions(&targets, &[f64::NAN, 0.5]).is_err());
+        let huge = vec![JointTarget { joint: "j".into(), offset: 0.0, scale: f64::MAX }];
+        assert!(joint_positions(&huge, &[2.0]).expect_err("overflow").to_string().contains("'j'"));
+    }
 
     #[test]
     fn topics_split_into_namespace_and_name() {
@@ -399,9 +430,9 @@ mod tests {
         };
         assert_eq!(Frame::Raw(img.clone()).decode("c").expect("ok").data, vec![3, 2, 1, 6, 5, 4]);
         let short = RosImage { data: vec![1, 2], ..img.clone() };
-        assert!(Frame::Raw(short).decode("c").expect_err("short").contains("camera 'c'"));
+        assert!(Frame::Raw(short).decode("c").expect_err("short").to_string().contains("camera 'c'"));
         let yuv = RosImage { encoding: "yuv422".into(), ..img };
-        assert!(Frame::Raw(yuv).decode("c").expect_err("enc").contains("yuv422"));
+        assert!(Frame::Raw(yuv).decode("c").expect_err("enc").to_string().contains("yuv422"));
         let png = zima_train::data::encode_compressed(
             &Image { width: 2, height: 1, data: vec![3, 2, 1, 6, 5, 4] },
             zima_train::data::CompressedFormat::Png,
@@ -411,6 +442,6 @@ mod tests {
         assert_eq!(frame.decode("c").expect("png").data, vec![3, 2, 1, 6, 5, 4]);
         let junk =
             Frame::Compressed(RosCompressedImage { format: "jpeg".into(), data: vec![0; 8], ..Default::default() });
-        assert!(junk.decode("c").expect_err("junk").contains("camera 'c'"));
+        assert!(junk.decode("c").expect_err("junk").to_string().contains("camera 'c'"));
     }
 }

@@ -127,6 +127,88 @@ pub enum Outcome {
     },
 }
 
+/// A limit a chunk breaks, or why its workspace could not be evaluated
+/// ([`SafetyProjector::check`]; its text is [`SafetyEvent::CheckFailed`]'s).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Violation {
+    /// A position outside the joint's range (or not finite).
+    #[error("step {step} {name}: position {value} outside [{lower}, {upper}]")]
+    Position {
+        /// Chunk step.
+        step: usize,
+        /// Dim name.
+        name: String,
+        /// The commanded position.
+        value: f64,
+        /// Lower limit.
+        lower: f64,
+        /// Upper limit.
+        upper: f64,
+    },
+    /// A velocity above the joint's limit.
+    #[error("step {step} {name}: velocity {value} > {limit}")]
+    Velocity {
+        /// Chunk step.
+        step: usize,
+        /// Dim name.
+        name: String,
+        /// The commanded speed.
+        value: f64,
+        /// Its limit.
+        limit: f64,
+    },
+    /// An acceleration above the joint's limit.
+    #[error("step {step} {name}: acceleration {value} > {limit}")]
+    Acceleration {
+        /// Chunk step.
+        step: usize,
+        /// Dim name.
+        name: String,
+        /// The commanded acceleration's magnitude.
+        value: f64,
+        /// Its limit.
+        limit: f64,
+    },
+    /// An end effector outside its workspace box.
+    #[error("step {step} chain {chain}: EEF axis {axis} at {value:.4} outside [{lower}, {upper}]")]
+    Workspace {
+        /// Chunk step.
+        step: usize,
+        /// Chain name.
+        chain: String,
+        /// Axis (0 x, 1 y, 2 z).
+        axis: usize,
+        /// The end effector's coordinate.
+        value: f64,
+        /// Box minimum on that axis.
+        lower: f64,
+        /// Box maximum.
+        upper: f64,
+    },
+    /// The chain's kinematics failed (forward kinematics or its Jacobian).
+    #[error("kinematics of chain {chain}: {message}")]
+    Kinematics {
+        /// Chain name.
+        chain: String,
+        /// What failed.
+        message: String,
+    },
+}
+
+/// Why a QP solve gave no solution (its text is [`SafetyEvent::Infeasible`]'s).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+enum SolveError {
+    /// The active-set solver failed.
+    #[error(transparent)]
+    ActiveSet(#[from] qp::QpError),
+    /// clarabel failed to set up or stopped without a solution.
+    #[error("clarabel: {0}")]
+    Clarabel(String),
+    /// The workspace rows could not be linearised.
+    #[error(transparent)]
+    Rows(#[from] Violation),
+}
+
 /// A projected chunk.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Projection {
@@ -322,7 +404,7 @@ impl SafetyProjector {
         let owned = self.kinematics.clone();
         let kin = kin.or(owned.as_deref());
         let use_ws = !self.chains.is_empty() && kin.is_some() && state_vec.is_some();
-        let ws_ok = |this: &Self, x: &[f64]| -> Result<(), String> {
+        let ws_ok = |this: &Self, x: &[f64]| -> Result<(), Violation> {
             if !use_ws {
                 return Ok(());
             }
@@ -356,8 +438,8 @@ impl SafetyProjector {
             ) {
                 Ok(mut x) => {
                     self.clamp_box(&mut x);
-                    if let Err(what) = self.check(&x, q, qd) {
-                        event = Some(SafetyEvent::CheckFailed { what });
+                    if let Err(v) = self.check(&x, q, qd) {
+                        event = Some(SafetyEvent::CheckFailed { what: v.to_string() });
                         break;
                     }
                     match ws_ok(self, &x) {
@@ -365,14 +447,14 @@ impl SafetyProjector {
                             result = Some(x);
                             break;
                         }
-                        Err(what) => {
-                            event = Some(SafetyEvent::CheckFailed { what });
+                        Err(v) => {
+                            event = Some(SafetyEvent::CheckFailed { what: v.to_string() });
                             lin = x;
                         }
                     }
                 }
-                Err(status) => {
-                    event = Some(SafetyEvent::Infeasible { status });
+                Err(e) => {
+                    event = Some(SafetyEvent::Infeasible { status: e.to_string() });
                     break;
                 }
             }
@@ -439,7 +521,7 @@ impl SafetyProjector {
             self.clamp_box(&mut x);
             match self.check(&x, q, qd) {
                 Ok(()) => return self.finish(t0, x, raw, Outcome::Projected { solves }, n),
-                Err(what) => failure = Some(SafetyEvent::CheckFailed { what }),
+                Err(v) => failure = Some(SafetyEvent::CheckFailed { what: v.to_string() }),
             }
         }
         let fb = self.decelerate(q, qd, h);
@@ -473,11 +555,11 @@ impl SafetyProjector {
     }
 
     /// Checks position, velocity and acceleration limits of `x` from `(q, qd)`.
-    pub fn check(&self, x: &[f64], q: &[f64], qd: &[f64]) -> Result<(), String> {
+    pub fn check(&self, x: &[f64], q: &[f64], qd: &[f64]) -> Result<(), Violation> {
         Self::check_dims(&self.dims, self.dt, x, q, qd)
     }
 
-    fn check_dims(dims: &[DimLimit], dt: f64, x: &[f64], q: &[f64], qd: &[f64]) -> Result<(), String> {
+    fn check_dims(dims: &[DimLimit], dt: f64, x: &[f64], q: &[f64], qd: &[f64]) -> Result<(), Violation> {
         let n = dims.len();
         let h = x.len() / n.max(1);
         let tol = |b: f64| b * CHECK_TOL + 1e-9;
@@ -485,7 +567,13 @@ impl SafetyProjector {
             for (j, d) in dims.iter().enumerate() {
                 let v = x[s * n + j];
                 if !v.is_finite() || v < d.lower || v > d.upper {
-                    return Err(format!("step {s} {}: position {v} outside [{}, {}]", d.name, d.lower, d.upper));
+                    return Err(Violation::Position {
+                        step: s,
+                        name: d.name.clone(),
+                        value: v,
+                        lower: d.lower,
+                        upper: d.upper,
+                    });
                 }
                 let prev = if s == 0 { q[j] } else { x[(s - 1) * n + j] };
                 let prev2 = match s {
@@ -495,17 +583,22 @@ impl SafetyProjector {
                 };
                 let vb = d.velocity * dt;
                 if (v - prev).abs() > vb + tol(vb) {
-                    return Err(format!("step {s} {}: velocity {} > {}", d.name, (v - prev).abs() / dt, d.velocity));
+                    return Err(Violation::Velocity {
+                        step: s,
+                        name: d.name.clone(),
+                        value: (v - prev).abs() / dt,
+                        limit: d.velocity,
+                    });
                 }
                 let ab = d.acceleration * dt * dt;
                 let acc = v - 2.0 * prev + prev2;
                 if acc.abs() > ab + tol(ab) {
-                    return Err(format!(
-                        "step {s} {}: acceleration {} > {}",
-                        d.name,
-                        acc.abs() / (dt * dt),
-                        d.acceleration
-                    ));
+                    return Err(Violation::Acceleration {
+                        step: s,
+                        name: d.name.clone(),
+                        value: acc.abs() / (dt * dt),
+                        limit: d.acceleration,
+                    });
                 }
             }
         }
@@ -527,20 +620,24 @@ impl SafetyProjector {
         x: &[f64],
         kin: Option<&dyn Kinematics>,
         state: Option<&[f64]>,
-    ) -> Result<(), String> {
+    ) -> Result<(), Violation> {
         let (Some(kin), Some(state)) = (kin, state) else { return Ok(()) };
         let n = self.dims.len();
         for s in 0..x.len() / n {
             for c in &self.chains {
                 let full = self.full_state(c, &x[s * n..(s + 1) * n], state);
-                let pose = kin.fk(&c.name, &full).map_err(|e| e.to_string())?;
+                let pose = kin.fk(&c.name, &full).map_err(|e| kinematics(c, e))?;
                 for a in 0..3 {
                     let p = pose.p[a];
                     if p < c.aabb.min[a] - WORKSPACE_TOL || p > c.aabb.max[a] + WORKSPACE_TOL {
-                        return Err(format!(
-                            "step {s} chain {}: EEF axis {a} at {p:.4} outside [{}, {}]",
-                            c.name, c.aabb.min[a], c.aabb.max[a]
-                        ));
+                        return Err(Violation::Workspace {
+                            step: s,
+                            chain: c.name.clone(),
+                            axis: a,
+                            value: p,
+                            lower: c.aabb.min[a],
+                            upper: c.aabb.max[a],
+                        });
                     }
                 }
             }
@@ -559,12 +656,12 @@ impl SafetyProjector {
         qd: &[f64],
         ws: Option<Linearisation<'_>>,
         solver: Solver,
-    ) -> Result<Vec<f64>, String> {
+    ) -> Result<Vec<f64>, SolveError> {
         let rows = self.rows(dims, target.len() / dims.len().max(1), q, qd, ws)?;
         match solver {
             Solver::ActiveSet => {
                 let qrows: Vec<qp::Row> = rows.into_iter().map(|(coeffs, b)| qp::Row { coeffs, b }).collect();
-                qp::solve(weight, target, &qrows).map_err(|e| e.to_string())
+                Ok(qp::solve(weight, target, &qrows)?)
             }
             Solver::Clarabel => solve_clarabel(&rows, target, weight),
         }
@@ -578,7 +675,7 @@ impl SafetyProjector {
         q: &[f64],
         qd: &[f64],
         ws: Option<Linearisation<'_>>,
-    ) -> Result<SparseRows, String> {
+    ) -> Result<SparseRows, Violation> {
         let n = dims.len();
         let nv = h * n;
         // Rows as sparse (col, value) lists with a right-hand side: row·x ≤ b.
@@ -615,11 +712,11 @@ impl SafetyProjector {
             for s in 0..h {
                 for c in &self.chains {
                     let full = self.full_state(c, &lin[s * n..(s + 1) * n], state);
-                    let pose = kin.fk(&c.name, &full).map_err(|e| e.to_string())?;
-                    let jac = kin.jacobian(&c.name, &full).map_err(|e| e.to_string())?;
+                    let pose = kin.fk(&c.name, &full).map_err(|e| kinematics(c, e))?;
+                    let jac = kin.jacobian(&c.name, &full).map_err(|e| kinematics(c, e))?;
                     let nj = c.joints.len();
                     if jac.len() != 6 * nj {
-                        return Err(format!("jacobian of {} has {} entries, expected {}", c.name, jac.len(), 6 * nj));
+                        return Err(kinematics(c, format!("jacobian has {} entries, expected {}", jac.len(), 6 * nj)));
                     }
                     for a in 0..3 {
                         // p + J (x − x_lin) ≤ max  and  ≥ min
@@ -641,6 +738,11 @@ impl SafetyProjector {
     }
 }
 
+/// A kinematics failure of `chain`.
+fn kinematics(chain: &Chain, e: impl std::fmt::Display) -> Violation {
+    Violation::Kinematics { chain: chain.name.clone(), message: e.to_string() }
+}
+
 /// Workspace linearisation point: `(x_lin [H, n], kinematics, full native state)`.
 type Linearisation<'a> = (&'a [f64], Option<&'a dyn Kinematics>, Option<&'a [f64]>);
 /// Constraint rows `Σ coeff·x ≤ b` as `(non-zeros, b)`.
@@ -656,7 +758,7 @@ enum Solver {
 }
 
 /// Solves `min ½ Σ w (x − t)²` s.t. `rows` with clarabel.
-fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f64]) -> Result<Vec<f64>, String> {
+fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f64]) -> Result<Vec<f64>, SolveError> {
     {
         let nv = target.len();
         let m = rows.len();
@@ -691,14 +793,14 @@ fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f
             .equilibrate_enable(false)
             .iterative_refinement_enable(false)
             .build()
-            .map_err(|e| format!("settings: {e:?}"))?;
+            .map_err(|e| SolveError::Clarabel(format!("settings: {e:?}")))?;
         let cones = [NonnegativeConeT(m)];
-        let mut solver =
-            DefaultSolver::new(&p, &lin_q, &a, &b, &cones, settings).map_err(|e| format!("setup: {e:?}"))?;
+        let mut solver = DefaultSolver::new(&p, &lin_q, &a, &b, &cones, settings)
+            .map_err(|e| SolveError::Clarabel(format!("setup: {e:?}")))?;
         solver.solve();
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => Ok(solver.solution.x.clone()),
-            other => Err(format!("{other:?}")),
+            other => Err(SolveError::Clarabel(format!("{other:?}"))),
         }
     }
 }

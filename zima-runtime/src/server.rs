@@ -319,17 +319,17 @@ fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, s
     }
 }
 
-fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Instant) -> Result<Vec<u8>, String> {
+fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Instant) -> Result<Vec<u8>, RequestError> {
     let obs = decode_observation(data, &meta.observation_spec)?;
     let t1 = Instant::now();
-    let actions = policy.infer(&obs).map_err(|e| e.to_string())?;
+    let actions = policy.infer(&obs).map_err(|e| RequestError::Policy(e.to_string()))?;
     let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
     let [h, d] = meta.action_shape;
     if actions.len() != h * d {
-        return Err(format!("policy returned {} values, expected {h}x{d}", actions.len()));
+        return Err(RequestError::Policy(format!("policy returned {} values, expected {h}x{d}", actions.len())));
     }
     if let Some(i) = actions.iter().position(|v| !v.is_finite()) {
-        return Err(format!("policy produced a non-finite action at index {i}"));
+        return Err(RequestError::Policy(format!("policy produced a non-finite action at index {i}")));
     }
     let total_ms = t0.elapsed().as_secs_f64() * 1e3;
     let resp = Value::Map(vec![
@@ -343,7 +343,7 @@ fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Ins
         ),
     ]);
     let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, &resp).map_err(|e| format!("encoding the response: {e}"))?;
+    rmpv::encode::write_value(&mut out, &resp).map_err(|e| RequestError::Encode(e.to_string()))?;
     Ok(out)
 }
 
@@ -386,6 +386,43 @@ pub fn ndarray_f32(data: &[f32], shape: &[usize]) -> Value {
     ])
 }
 
+/// Why a request was refused: the text sent back to the client (`zima: …`) before the server
+/// closes the connection.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RequestError {
+    /// The frame is not one msgpack map.
+    #[error("request {0}")]
+    Frame(String),
+    /// An observation key's value is malformed or disagrees with the spec.
+    #[error("`{key}`: {problem}")]
+    Key {
+        /// The observation key.
+        key: String,
+        /// What is wrong with its value.
+        problem: String,
+    },
+    /// A key of the observation spec is absent.
+    #[error("missing observation key `{key}` (expected {expected})")]
+    Missing {
+        /// The observation key.
+        key: String,
+        /// Its spec: dtype and shape.
+        expected: String,
+    },
+    /// The policy failed on a well-formed observation, or its actions are unusable.
+    #[error("{0}")]
+    Policy(String),
+    /// The response could not be encoded.
+    #[error("encoding the response: {0}")]
+    Encode(String),
+}
+
+impl RequestError {
+    fn key(key: &str, problem: impl Into<String>) -> Self {
+        Self::Key { key: key.to_string(), problem: problem.into() }
+    }
+}
+
 fn key_str<'a>(k: &'a ValueRef<'a>) -> Option<&'a str> {
     match k {
         ValueRef::String(s) => s.as_str(),
@@ -394,11 +431,12 @@ fn key_str<'a>(k: &'a ValueRef<'a>) -> Option<&'a str> {
     }
 }
 
-fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
+fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, RequestError> {
     match v {
-        ValueRef::String(s) => {
-            s.as_str().map(|s| ObsValue::Str(s.to_string())).ok_or_else(|| format!("`{key}`: string is not UTF-8"))
-        }
+        ValueRef::String(s) => s
+            .as_str()
+            .map(|s| ObsValue::Str(s.to_string()))
+            .ok_or_else(|| RequestError::key(key, "string is not UTF-8".to_string())),
         ValueRef::Map(entries) => {
             let mut nd = false;
             let mut data: Option<&[u8]> = None;
@@ -415,46 +453,56 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
                     },
                     Some("dtype") => dtype = key_str(val),
                     Some("shape") => {
-                        let ValueRef::Array(dims) = val else { return Err(format!("`{key}`: shape is not an array")) };
+                        let ValueRef::Array(dims) = val else {
+                            return Err(RequestError::key(key, "shape is not an array".to_string()));
+                        };
                         let mut s = Vec::with_capacity(dims.len());
                         for d in dims {
-                            let n = d
-                                .as_u64()
-                                .ok_or_else(|| format!("`{key}`: shape entries must be non-negative integers"))?;
-                            s.push(usize::try_from(n).map_err(|_| format!("`{key}`: shape entry too large"))?);
+                            let n = d.as_u64().ok_or_else(|| {
+                                RequestError::key(key, "shape entries must be non-negative integers".to_string())
+                            })?;
+                            s.push(
+                                usize::try_from(n)
+                                    .map_err(|_| RequestError::key(key, "shape entry too large".to_string()))?,
+                            );
                         }
                         shape = Some(s);
                     }
                     _ => {}
                 }
             }
-            let dtype = dtype.ok_or_else(|| format!("`{key}`: array without dtype"))?;
+            let dtype = dtype.ok_or_else(|| RequestError::key(key, "array without dtype".to_string()))?;
             if !nd {
                 // numpy scalar
-                let s = scalar.ok_or_else(|| format!("`{key}`: scalar without data"))?;
+                let s = scalar.ok_or_else(|| RequestError::key(key, "scalar without data".to_string()))?;
                 let x = match s {
                     ValueRef::F64(x) => *x,
                     ValueRef::F32(x) => *x as f64,
-                    ValueRef::Integer(i) => i.as_f64().ok_or_else(|| format!("`{key}`: scalar is not a number"))?,
+                    ValueRef::Integer(i) => {
+                        i.as_f64().ok_or_else(|| RequestError::key(key, "scalar is not a number".to_string()))?
+                    }
                     ValueRef::Boolean(b) => f64::from(u8::from(*b)),
-                    _ => return Err(format!("`{key}`: scalar is not a number")),
+                    _ => return Err(RequestError::key(key, "scalar is not a number".to_string())),
                 };
                 return Ok(ObsValue::F32 { shape: vec![], data: vec![x as f32] });
             }
-            let data = data.ok_or_else(|| format!("`{key}`: array without data"))?;
-            let shape = shape.ok_or_else(|| format!("`{key}`: array without shape"))?;
+            let data = data.ok_or_else(|| RequestError::key(key, "array without data".to_string()))?;
+            let shape = shape.ok_or_else(|| RequestError::key(key, "array without shape".to_string()))?;
             let count = shape
                 .iter()
                 .try_fold(1usize, |a, &d| a.checked_mul(d))
-                .ok_or_else(|| format!("`{key}`: shape overflows"))?;
-            let need = |w: usize| -> Result<(), String> {
+                .ok_or_else(|| RequestError::key(key, "shape overflows".to_string()))?;
+            let need = |w: usize| -> Result<(), RequestError> {
                 if count.checked_mul(w) == Some(data.len()) {
                     Ok(())
                 } else {
-                    Err(format!(
-                        "`{key}`: shape {shape:?} of {dtype} needs {} bytes, got {}",
-                        count.saturating_mul(w),
-                        data.len()
+                    Err(RequestError::key(
+                        key,
+                        format!(
+                            "shape {shape:?} of {dtype} needs {} bytes, got {}",
+                            count.saturating_mul(w),
+                            data.len()
+                        ),
                     ))
                 }
             };
@@ -478,12 +526,12 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
                         .collect();
                     Ok(ObsValue::F32 { shape, data: v })
                 }
-                other => Err(format!("`{key}`: unsupported dtype {other} (expected |u1, <f4 or <f8)")),
+                other => Err(RequestError::key(key, format!("unsupported dtype {other} (expected |u1, <f4 or <f8)"))),
             }
         }
         ValueRef::F32(x) => Ok(ObsValue::F32 { shape: vec![], data: vec![*x] }),
         ValueRef::F64(x) => Ok(ObsValue::F32 { shape: vec![], data: vec![*x as f32] }),
-        other => Err(format!("`{key}`: unsupported value {other}")),
+        other => Err(RequestError::key(key, format!("unsupported value {other}"))),
     }
 }
 
@@ -492,13 +540,16 @@ fn decode_value(key: &str, v: &ValueRef<'_>) -> Result<ObsValue, String> {
 pub fn decode_observation(
     data: &[u8],
     spec: &BTreeMap<String, ArraySpec>,
-) -> Result<BTreeMap<String, ObsValue>, String> {
+) -> Result<BTreeMap<String, ObsValue>, RequestError> {
     let mut cursor = data;
-    let root = rmpv::decode::read_value_ref(&mut cursor).map_err(|e| format!("request is not valid msgpack: {e}"))?;
+    let root = rmpv::decode::read_value_ref(&mut cursor)
+        .map_err(|e| RequestError::Frame(format!("not valid msgpack: {e}")))?;
     if !cursor.is_empty() {
-        return Err(format!("request has {} trailing bytes after the msgpack value", cursor.len()));
+        return Err(RequestError::Frame(format!("{} trailing bytes after the msgpack value", cursor.len())));
     }
-    let ValueRef::Map(entries) = root else { return Err("request must be a msgpack map of observation keys".into()) };
+    let ValueRef::Map(entries) = root else {
+        return Err(RequestError::Frame("not a msgpack map of observation keys".into()));
+    };
     let mut out = BTreeMap::new();
     for (k, v) in &entries {
         let Some(name) = key_str(k) else { continue };
@@ -507,7 +558,7 @@ pub fn decode_observation(
         let ok = match (&val, s.dtype) {
             (ObsValue::U8 { shape, .. }, SpecDtype::Uint8) | (ObsValue::F32 { shape, .. }, SpecDtype::Float32) => {
                 if shape != &s.shape {
-                    return Err(format!("`{name}`: shape {shape:?}, expected {:?}", s.shape));
+                    return Err(RequestError::key(name, format!("shape {shape:?}, expected {:?}", s.shape)));
                 }
                 true
             }
@@ -515,18 +566,21 @@ pub fn decode_observation(
             _ => false,
         };
         if !ok {
-            return Err(format!("`{name}`: expected {} {:?}", s.dtype.name(), s.shape));
+            return Err(RequestError::key(name, format!("expected {} {:?}", s.dtype.name(), s.shape)));
         }
         if let ObsValue::F32 { data, .. } = &val {
             if let Some(i) = data.iter().position(|x| !x.is_finite()) {
-                return Err(format!("`{name}`: non-finite value at index {i}"));
+                return Err(RequestError::key(name, format!("non-finite value at index {i}")));
             }
         }
         out.insert(name.to_string(), val);
     }
     for (k, s) in spec {
         if !out.contains_key(k) {
-            return Err(format!("missing observation key `{k}` (expected {} {:?})", s.dtype.name(), s.shape));
+            return Err(RequestError::Missing {
+                key: k.clone(),
+                expected: format!("{} {:?}", s.dtype.name(), s.shape),
+            });
         }
     }
     Ok(out)
@@ -559,18 +613,19 @@ mod tests {
         let ok = decode_observation(&obs(ndarray_f32(&[1.0, 2.0, 3.0], &[3])), &spec()).expect("ok");
         assert_eq!(ok["observation/state"], ObsValue::F32 { shape: vec![3], data: vec![1.0, 2.0, 3.0] });
         assert_eq!(ok["prompt"], ObsValue::Str("go".into()));
-        let e = decode_observation(&obs(ndarray_f32(&[1.0, 2.0], &[2])), &spec()).expect_err("shape");
+        let e = decode_observation(&obs(ndarray_f32(&[1.0, 2.0], &[2])), &spec()).expect_err("shape").to_string();
         assert!(e.contains("`observation/state`: shape [2], expected [3]"), "{e}");
-        let e = decode_observation(&obs(ndarray_f32(&[1.0, f32::NAN, 3.0], &[3])), &spec()).expect_err("nan");
+        let e =
+            decode_observation(&obs(ndarray_f32(&[1.0, f32::NAN, 3.0], &[3])), &spec()).expect_err("nan").to_string();
         assert!(e.contains("non-finite"), "{e}");
-        let e = decode_observation(&obs(Value::from("nope")), &spec()).expect_err("type");
+        let e = decode_observation(&obs(Value::from("nope")), &spec()).expect_err("type").to_string();
         assert!(e.contains("expected float32"), "{e}");
-        let e = decode_observation(b"\xc1garbage", &spec()).expect_err("msgpack");
+        let e = decode_observation(b"\xc1garbage", &spec()).expect_err("msgpack").to_string();
         assert!(e.contains("trailing bytes") || e.contains("not valid msgpack"), "{e}");
-        let e = decode_observation(b"\x92\x01", &spec()).expect_err("truncated");
+        let e = decode_observation(b"\x92\x01", &spec()).expect_err("truncated").to_string();
         assert!(e.contains("not valid msgpack"), "{e}");
         // A length prefix far beyond the data must not allocate or panic.
-        let e = decode_observation(b"\x81\xa1k\xc6\xff\xff\xff\xff", &spec()).expect_err("huge");
+        let e = decode_observation(b"\x81\xa1k\xc6\xff\xff\xff\xff", &spec()).expect_err("huge").to_string();
         assert!(e.contains("not valid msgpack"), "{e}");
         let mut bad = obs(ndarray_f32(&[1.0, 2.0, 3.0], &[3]));
         bad.truncate(bad.len() - 3);
@@ -579,7 +634,8 @@ mod tests {
         rmpv::encode::write_value(&mut missing, &Value::Map(vec![(Value::from("prompt"), Value::from("x"))]))
             .expect("enc");
         let e = decode_observation(&missing, &spec()).expect_err("missing");
-        assert!(e.contains("missing observation key `observation/state`"), "{e}");
+        assert!(matches!(&e, RequestError::Missing { key, .. } if key == "observation/state"), "{e}");
+        assert!(e.to_string().contains("missing observation key `observation/state`"), "{e}");
     }
 
     #[test]

@@ -126,7 +126,7 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
         std::fs::write(&p, text).expect("write policy config");
         p
     };
-    let reg = zima_runtime::builtin_registry().expect("registry");
+    let reg = zima_runtime::core_registry().expect("registry");
     // relative to the config's folder
     let policy =
         PipelinePolicy::from_config(&reg, &policy_cfg("policy.toml", "run_a/adapter.safetensors")).expect("policy");

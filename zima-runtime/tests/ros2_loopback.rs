@@ -4,6 +4,7 @@
 #![cfg(feature = "ros2")]
 
 use std::time::{Duration, Instant};
+use zima_core::embodiment::JointTarget;
 use zima_core::observation::CameraRole;
 use zima_runtime::executor::{Robot, RuntimeError};
 use zima_runtime::ros2::{
@@ -43,7 +44,8 @@ fn joint_states_in_commands_out_over_dds() {
         ..Default::default()
     };
     let names: Vec<String> = ["j1", "j2", "j3"].iter().map(|s| s.to_string()).collect();
-    let mut robot = Ros2Robot::new(&cfg, names.clone()).expect("bridge");
+    let targets = names.iter().map(|n| JointTarget::identity(n)).collect();
+    let mut robot = Ros2Robot::new(&cfg, names.clone(), targets).expect("bridge");
 
     let mut driver = Ros2Node::new(domain, "driver", 5, true).expect("driver node");
     let js_pub = driver.publisher::<JointState>("/joint_states", "sensor_msgs", "JointState").expect("pub");
@@ -124,12 +126,21 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
 
     let root = |p: &str| format!("{}/../{p}", env!("CARGO_MANIFEST_DIR"));
     let tiny = root("configs/tiny_models.toml");
-    let reg = zima_runtime::builtin_registry().expect("registry");
+    let reg = zima_runtime::core_registry().expect("registry");
     let policy = zima_runtime::policy::PipelinePolicy::from_config(&reg, std::path::Path::new(&tiny)).expect("policy");
     let emb: &dyn Embodiment = policy.parts().embodiment.as_deref().expect("embodiment");
     let names = emb.state_names();
-    let limits = emb.limits();
     let roles = emb.camera_roles();
+    // the robot's own description: every joint's range in its URDF units
+    let urdf = zima_embodiments::RobotDescriptor::from_urdf_file(std::path::Path::new(&format!(
+        "{}/../zima-embodiments/robots/panda.urdf",
+        env!("CARGO_MANIFEST_DIR")
+    )))
+    .expect("panda.urdf");
+    let range = |joint: &str| {
+        let j = urdf.joint(joint).unwrap_or_else(|| panic!("'{joint}' is no joint of panda.urdf"));
+        (urdf.joints[j].limits.lower, urdf.joints[j].limits.upper)
+    };
 
     let domain = 200 + (std::process::id() % 30) as u16;
     let dir = std::env::temp_dir().join(format!("zima-ros2-run-{}", std::process::id()));
@@ -153,7 +164,7 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
     let txt_pub = driver.publisher::<String>("/instruction", "std_msgs", "String").expect("pub");
     let cmd_sub =
         driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
-    let q: Vec<f64> = limits.dims.iter().map(|d| 0.5 * (d.lower + d.upper)).collect();
+    let q: Vec<f64> = names.iter().map(|n| 0.5 * (range(n).0 + range(n).1)).collect();
     let state = Arc::new(Mutex::new(q));
     let commands = Arc::new(Mutex::new(Vec::<JointTrajectory>::new()));
     let stop = Arc::new(AtomicBool::new(false));
@@ -164,7 +175,13 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
             while !stop.load(Ordering::Relaxed) {
                 while let Ok(Some((m, _))) = cmd_sub.take() {
                     if let Some(p) = m.points.first() {
-                        *state.lock().expect("state") = p.positions.clone();
+                        // a position controller: each named joint goes where it is sent
+                        let mut s = state.lock().expect("state");
+                        for (j, v) in m.joint_names.iter().zip(&p.positions) {
+                            if let Some(i) = names.iter().position(|n| n == j) {
+                                s[i] = *v;
+                            }
+                        }
                     }
                     commands.lock().expect("commands").push(m);
                 }
@@ -224,18 +241,20 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
 
     let commands = commands.lock().expect("commands");
     assert!(commands.len() > 30, "only {} commands arrived over DDS", commands.len());
+    let mut gripper_seen = false;
     for c in commands.iter() {
-        assert_eq!(c.joint_names, names);
-        for (v, d) in c.points[0].positions.iter().zip(&limits.dims) {
+        assert_eq!(c.joint_names.len(), c.points[0].positions.len());
+        for (j, v) in c.joint_names.iter().zip(&c.points[0].positions) {
+            // in the named joint's URDF units and range (the gripper: its driver finger, metres)
+            let (lo, hi) = range(j);
             assert!(
-                v.is_finite() && *v >= d.lower - 1e-9 && *v <= d.upper + 1e-9,
-                "{} = {v} outside [{}, {}]",
-                d.name,
-                d.lower,
-                d.upper
+                v.is_finite() && *v >= lo - 1e-9 && *v <= hi + 1e-9,
+                "{j} = {v} outside its URDF range [{lo}, {hi}]"
             );
+            gripper_seen |= j == "panda_finger_joint1";
         }
     }
+    assert!(gripper_seen, "no command named the gripper's driver joint");
 
     let replay = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
         .args(["replay", rec.to_str().expect("utf8"), "--config", cfg_path.to_str().expect("utf8")])

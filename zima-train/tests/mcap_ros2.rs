@@ -15,8 +15,8 @@ use zima_train::data::ros2::{
     Float64MultiArray, Header, JointState, MultiArrayDimension, RosCompressedImage, RosImage, RosString, Time,
 };
 use zima_train::data::{
-    encode_compressed, inspect_report, inspect_report_with, load_episodes, load_episodes_from_index, CompressedFormat,
-    DataError, EpisodeSet, EpisodeWriter, McapIndex, TopicMap, WriterOptions,
+    encode_compressed, inspect_report, inspect_report_with, load_episodes, load_episodes_from_index, ActionSource,
+    CompressedFormat, DataError, EpisodeSet, EpisodeWriter, McapIndex, TopicMap, WriterOptions,
 };
 
 fn check_fixture_set(set: &EpisodeSet) {
@@ -479,4 +479,45 @@ fn lz4_and_uncompressed_chunks_read_back() {
         }
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn actions_from_the_next_joint_state_without_an_action_topic() {
+    // The fixture's recorded action at k is the joint position at k + 1: with the action topic
+    // pointed nowhere, actions taken from the next joint state must give them back exactly.
+    let next = TopicMap { action: "/no_such_topic".into(), action_source: ActionSource::NextState, ..topics() };
+    let set = load_episodes(&fixture(), &next).expect("next-state actions");
+    let recorded = load_episodes(&fixture(), &topics()).expect("fixture");
+    assert_eq!(set.episodes.len(), 2);
+    for (ep, rec) in set.episodes.iter().zip(&recorded.episodes) {
+        assert_eq!((ep.actions.dim, ep.actions.len()), (3, 19));
+        for k in 0..19 {
+            assert_eq!(ep.actions.stamps[k], rec.actions.stamps[k]);
+            assert_eq!(ep.actions.action(k), rec.actions.action(k), "{} k{k}", ep.id);
+        }
+        assert_eq!(ep.instructions.len(), 2);
+    }
+    // The default source names the missing topic and the way out.
+    let missing = TopicMap { action: "/no_such_topic".into(), ..topics() };
+    let err = load_episodes(&fixture(), &missing).expect_err("no action topic");
+    assert!(err.to_string().contains("action_source = \"next_state\""), "{err}");
+    // Inspection: unusable episodes still list their instructions; next_state states its lag.
+    let r = inspect_report_with(&fixture(), &missing).expect("report");
+    assert_eq!(r["ok"], json!(false));
+    assert_eq!(r["episodes"][1]["instructions"][1]["text"], json!("close the drawer"));
+    assert_eq!(r["episodes"][1]["instructions"][1]["start_ns"], json!(start(1) + 1200 * MS));
+    let r = inspect_report_with(&fixture(), &next).expect("report");
+    assert_eq!(r["ok"], json!(true), "{r:#}");
+    let src = &r["episodes"][0]["action_source"];
+    assert_eq!((&src["kind"], &src["lag_samples"]), (&json!("next_state"), &json!(1)));
+    assert!((src["lag_s"].as_f64().expect("lag_s") - 0.1).abs() < 1e-9, "{src}");
+    assert_eq!(r["episodes"][0]["actions"], json!(19));
+    let r = inspect_report_with(&fixture(), &topics()).expect("report");
+    assert_eq!(r["episodes"][0]["action_source"], json!({"kind": "topic", "topic": "/action"}));
+    // A lag of 0 is refused; a lag past every joint state names the episode.
+    let zero = TopicMap { action_lag: 0, ..next.clone() };
+    assert!(load_episodes(&fixture(), &zero).expect_err("lag 0").to_string().contains("action_lag"));
+    let long = TopicMap { action_lag: 20, ..next };
+    let err = load_episodes(&fixture(), &long).expect_err("lag 20");
+    assert!(err.to_string().contains("ep0") && err.to_string().contains("20 joint states"), "{err}");
 }

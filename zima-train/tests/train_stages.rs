@@ -25,11 +25,11 @@ fn clip(cfg: &Config, n: u64, video_only: bool) -> SlowSample {
     let base: Vec<f32> = (0..geo.channels).map(|_| rng.normal() as f32).collect();
     let drift = rng.normal() as f32 * 0.3;
     let mut lat = Vec::with_capacity(geo.channels * frames * geo.height * geo.width);
-    for c in 0..geo.channels {
+    for (c, b) in base.iter().enumerate() {
         for t in 0..frames {
             for y in 0..geo.height {
                 for x in 0..geo.width {
-                    lat.push(base[c] + drift * t as f32 + 0.2 * ((y + x + c) as f32).sin());
+                    lat.push(b + drift * t as f32 + 0.2 * ((y + x + c) as f32).sin());
                 }
             }
         }
@@ -84,7 +84,7 @@ fn train_slow(video_only: bool) -> (f32, f32, f32, f32) {
     let mut tr = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), tc, 1);
     let before = tr.eval(&data, 77).unwrap();
     for step in 0..150 {
-        let batch: Vec<SlowSample> = (0..3).map(|i| data[((step * 3 + i) % data.len()) as usize].clone()).collect();
+        let batch: Vec<SlowSample> = (0..3).map(|i| data[(step * 3 + i) % data.len()].clone()).collect();
         let r = tr.step(&batch, step as u64).unwrap();
         assert!(r.loss.is_finite() && r.grad_norm.is_finite());
     }
@@ -173,7 +173,7 @@ fn fast_training_without_a_world_model_lowers_the_action_loss() {
     assert!(tr.guidance(&data[0], 0).unwrap().is_none());
     let before = tr.eval(&data, 9).unwrap().loss;
     for step in 0..120 {
-        let batch: Vec<FastSample> = (0..3).map(|i| data[((step * 3 + i) % data.len()) as usize].clone()).collect();
+        let batch: Vec<FastSample> = (0..3).map(|i| data[(step * 3 + i) % data.len()].clone()).collect();
         tr.step(&batch, step as u64).unwrap();
     }
     let after = tr.eval(&data, 9).unwrap().loss;
@@ -231,7 +231,7 @@ fn fast_training_with_frozen_slow_lowers_the_action_loss() {
     let mut tr = FastTrainer::new(fast, Some(SlowWorldModel::new("slow-dit", slow, 1)), tc, 1);
     let before = tr.eval(&data, 9).unwrap().loss;
     for step in 0..120 {
-        let batch: Vec<FastSample> = (0..3).map(|i| data[((step * 3 + i) % data.len()) as usize].clone()).collect();
+        let batch: Vec<FastSample> = (0..3).map(|i| data[(step * 3 + i) % data.len()].clone()).collect();
         tr.step(&batch, step as u64).unwrap();
     }
     let after = tr.eval(&data, 9).unwrap().loss;

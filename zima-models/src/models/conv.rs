@@ -54,7 +54,7 @@ impl LatentGrid {
             || cols == 0
             || channels == 0
             || rows * views != geo.height
-            || rows % ph != 0
+            || !rows.is_multiple_of(ph)
             || cols % pw != 0
         {
             return Err(invalid(who, format!("grid of {views} views in {geo:?}")));

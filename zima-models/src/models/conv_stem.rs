@@ -103,6 +103,7 @@ impl ConvStem {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::engine::{Cpu, Graph};

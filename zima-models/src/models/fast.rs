@@ -613,6 +613,7 @@ pub(crate) fn head_request(
 
 /// Integrate the suffix of a chunk with `scheduler`; `velocity(step, sample_of_full_chunk, σ)`
 /// returns the `[H, A]` velocity. The prefix is held fixed. Returns the finished chunk.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn sample_chunk(
     name: &str,
     scheduler: &dyn Scheduler,

@@ -137,6 +137,7 @@ impl KeypointEncoder {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::engine::{Cpu, Graph};

@@ -404,6 +404,66 @@ fn quoted(files: &[PathBuf]) -> String {
     files.iter().map(|f| format!("\"{}\"", f.display())).collect::<Vec<_>>().join(", ")
 }
 
+/// What every training stage of a run shares: step counts, batch, clip, the model sections.
+struct StagePlan {
+    /// Steps of the tokenizer, stages I–III, the Fast head and each DMD stage.
+    steps: [u64; 6],
+    batch: usize,
+    preset: String,
+    /// The `clip = { … }` line.
+    clip: String,
+    /// The `[tokenizer]` + `[text_encoder]` sections after the tokenizer stage.
+    models: String,
+    /// `{ files = [robot recordings] }`.
+    robot_data: String,
+}
+
+impl StagePlan {
+    fn new(c: &RunCtx<'_>, robot: &[PathBuf]) -> anyhow::Result<Self> {
+        let opts = c.opts;
+        let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
+        // the smoke trains the action stages (III, Fast) longest: they decide its learning check
+        let (steps, batch) = if opts.smoke {
+            ([40, 10, 10, scale(800), scale(1200), 2], 2)
+        } else {
+            ([scale(800), scale(600), scale(600), scale(1600), scale(3600), scale(240)], 4)
+        };
+        let [vh, vw] = view_size(opts.preset())?;
+        Ok(Self {
+            steps,
+            batch,
+            preset: opts.preset().to_string(),
+            clip: format!("clip = {{ chunks = 2, frames_per_chunk = 8, horizon = 8, view = [{vh}, {vw}] }}"),
+            models: models(c.embodiment, Some(&tokenizer_path(c.run_dir)), opts)?,
+            robot_data: format!("{{ files = [{}] }}", quoted(robot)),
+        })
+    }
+
+    /// The `[world_model]` section: a checkpoint, or a fresh Slow of the preset.
+    fn slow(&self, ck: Option<&Path>) -> String {
+        match ck {
+            Some(p) => {
+                format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display())
+            }
+            None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{}\"\nthreads = 2\n", self.preset),
+        }
+    }
+}
+
+impl Stages {
+    /// Trains the stage `name` from its config text (written to `<run_dir>/<name>.toml`) and
+    /// records its report and minutes; a stage trained in segments (the learning curve) keeps
+    /// its last segment's report.
+    fn run(&mut self, c: &RunCtx<'_>, name: &str, text: &str) -> anyhow::Result<()> {
+        let mut r = run_stage_file(c.registry, c.run_dir, name, text)?;
+        self.minutes.insert(name.to_string(), r["train_seconds"].as_f64().unwrap_or(0.0) / 60.0);
+        r["name"] = json!(name);
+        self.reports.retain(|x| x["name"] != name);
+        self.reports.push(r);
+        Ok(())
+    }
+}
+
 /// Runs the training stages in order; each writes its model into its own run folder.
 fn train_stages(
     c: &RunCtx<'_>,
@@ -411,77 +471,71 @@ fn train_stages(
     video: &[PathBuf],
     curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>,
 ) -> anyhow::Result<Stages> {
-    let (registry, opts, embodiment, run_dir, norm) = (c.registry, c.opts, c.embodiment, c.run_dir, c.norm);
-    let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
-    // the smoke trains the action stages (III, Fast) longest: they decide its learning check
-    let (st, s1, s2, s3, sf, sd, batch) = if opts.smoke {
-        (40, 10, 10, scale(800), scale(1200), 2, 2)
-    } else {
-        (scale(800), scale(600), scale(600), scale(1600), scale(3600), scale(240), 4)
-    };
-    let preset = opts.preset();
-    let slow = |ck: Option<&Path>| match ck {
-        Some(p) => format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display()),
-        None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{preset}\"\nthreads = 2\n"),
-    };
-    let [vh, vw] = view_size(opts.preset())?;
-    let clip = format!("clip = {{ chunks = 2, frames_per_chunk = 8, horizon = 8, view = [{vh}, {vw}] }}");
+    let (opts, norm) = (c.opts, c.norm);
+    let plan = StagePlan::new(c, robot)?;
+    let (clip, batch) = (&plan.clip, plan.batch);
     let mut stages = Stages { reports: Vec::new(), minutes: Default::default() };
-    let run = |stages: &mut Stages, name: &str, text: &str| -> anyhow::Result<()> {
-        let mut r = run_stage_file(registry, run_dir, name, text)?;
-        stages.minutes.insert(name.to_string(), r["train_seconds"].as_f64().unwrap_or(0.0) / 60.0);
-        r["name"] = json!(name);
-        // a stage trained in segments (the learning curve) reports its last segment
-        stages.reports.retain(|x| x["name"] != name);
-        stages.reports.push(r);
-        Ok(())
-    };
     // the tokenizer first: the causal VAE by reconstruction on robot and video-only clips
-    let text = format!(
-        "# written by `zima demo`; run again with `zima train --config tokenizer.toml`\n[pipeline]\nname = \"demo-tokenizer\"\n\n{}\n[train]\nstage = \"tokenizer\"\nsteps = {st}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"tokenizer\"\nseed = {}\ntokenizer = {{ schedule = {{ kind = \"warmup_constant\", peak = 2e-3, warmup = 10 }} }}\ndata = [{{ files = [{}] }}, {{ files = [{}], video_only = true }}]\n{clip}\n",
-        models(embodiment, None, opts)?,
-        opts.seed,
-        quoted(robot),
-        quoted(video)
-    );
     if opts.vae() {
-        run(&mut stages, "tokenizer", &text)?;
+        let text = format!(
+            "# written by `zima demo`; run again with `zima train --config tokenizer.toml`\n[pipeline]\nname = \"demo-tokenizer\"\n\n{}\n[train]\nstage = \"tokenizer\"\nsteps = {}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"tokenizer\"\nseed = {}\ntokenizer = {{ schedule = {{ kind = \"warmup_constant\", peak = 2e-3, warmup = 10 }} }}\ndata = [{{ files = [{}] }}, {{ files = [{}], video_only = true }}]\n{clip}\n",
+            models(c.embodiment, None, opts)?,
+            plan.steps[0],
+            opts.seed,
+            quoted(robot),
+            quoted(video)
+        );
+        stages.run(c, "tokenizer", &text)?;
     }
-    let models = models(embodiment, Some(&tokenizer_path(run_dir)), opts)?;
-    let models = models.as_str();
-    let mut prev: Option<PathBuf> = None;
     // Stage I: video only; stage II: the robot data and the video set (the video-only tasks'
     // clips reach the video loss only: they have no state or action stream); stage III and
     // every later stage: the robot data.
-    let robot_data = format!("{{ files = [{}] }}", quoted(robot));
+    let (models, robot_data) = (&plan.models, &plan.robot_data);
     let video_data = format!("{{ files = [{}], video_only = true }}", quoted(video));
     let both = format!("{robot_data}, {video_data}");
     let slow_stages: [(&str, &str, u64, &str); 3] = [
-        ("stage1_video", "video", s1, &video_data),
-        ("stage2_video_action", "video_action", s2, &both),
-        ("stage3_post", "post", s3, &robot_data),
+        ("stage1_video", "video", plan.steps[1], &video_data),
+        ("stage2_video_action", "video_action", plan.steps[2], &both),
+        ("stage3_post", "post", plan.steps[3], robot_data),
     ];
+    let mut prev: Option<PathBuf> = None;
     for (file, stage, steps, data) in slow_stages {
         let text = format!(
             "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{models}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{data}]\n{clip}\n",
-            slow(prev.as_deref()),
+            plan.slow(prev.as_deref()),
             norm.display(),
             opts.seed,
         );
-        run(&mut stages, file, &text)?;
-        prev = Some(run_dir.join(file).join("slow.safetensors"));
+        stages.run(c, file, &text)?;
+        prev = Some(c.run_dir.join(file).join("slow.safetensors"));
     }
     let slow_ck = prev.unwrap_or_default();
+    train_fast_heads(c, &plan, &slow_ck, &mut stages, curve)?;
+    distill(c, &plan, &slow_ck, &mut stages)?;
+    Ok(stages)
+}
+
+/// The Fast head and the baseline without a world model (the same Fast DiT from random
+/// weights, no guidance: state, current observation and instruction only, on the same action
+/// data for the wall time the world model's stages I–III and its Fast head took), trained in
+/// segments: after each but the last, `curve` evaluates both (the learning curve).
+fn train_fast_heads(
+    c: &RunCtx<'_>,
+    plan: &StagePlan,
+    slow_ck: &Path,
+    stages: &mut Stages,
+    curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let (opts, norm) = (c.opts, c.norm);
+    let (models, robot_data, clip, batch, preset) =
+        (&plan.models, &plan.robot_data, &plan.clip, plan.batch, &plan.preset);
+    let sf = plan.steps[4];
     let fast_models = format!(
         "{}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 2\n{}",
-        slow(Some(&slow_ck)),
+        plan.slow(Some(slow_ck)),
         slow_ck.display(),
         opts.fast_head_keys()
     );
-    // The Fast head and the baseline without a world model (the same Fast DiT from random
-    // weights, no guidance: state, current observation and instruction only, on the same action
-    // data for the wall time the world model's stages I–III and its Fast head took), trained in
-    // segments: after each but the last, `curve` evaluates both (the learning curve).
     let points = curve_points(opts);
     let noise = opts.state_noise.unwrap_or(STATE_NOISE);
     for (k, f) in points.iter().enumerate() {
@@ -491,7 +545,7 @@ fn train_stages(
             norm.display(),
             opts.seed,
         );
-        run(&mut stages, "stage3_fast", &text)?;
+        stages.run(c, "stage3_fast", &text)?;
         // a run resumed past this segment has no model of it left to evaluate
         let past = stages.reports.last().and_then(|r| r["resumed_from"].as_u64()).is_some_and(|r| r > steps);
         let wam_minutes = stages.minutes_of(&SLOW_FAST_STAGES[1..]);
@@ -505,35 +559,38 @@ fn train_stages(
             norm.display(),
             opts.seed,
         );
-        run(&mut stages, "baseline_fast", &text)?;
+        stages.run(c, "baseline_fast", &text)?;
         if k + 1 < points.len() && !past {
-            curve(&stages)?;
+            curve(stages)?;
         }
     }
-    // docs/design.md §6, sequential: the Slow distilled 8 → 2 first …
+    Ok(())
+}
+
+/// docs/design.md §6, sequential: the Slow distilled 8 → 2 first, then frozen, supplying the
+/// per-step guidance of its 2-step rollout to the Fast DMD.
+fn distill(c: &RunCtx<'_>, plan: &StagePlan, slow_ck: &Path, stages: &mut Stages) -> anyhow::Result<()> {
+    let (opts, norm, run_dir) = (c.opts, c.norm, c.run_dir);
+    let (models, robot_data, clip, batch, sd) = (&plan.models, &plan.robot_data, &plan.clip, plan.batch, plan.steps[5]);
     let text = format!(
-        "[pipeline]\nname = \"demo-dmd-slow\"\n\n{models}\n{}\n[train]\nstage = \"distill_slow\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_slow\"\nstats = \"{}\"\nseed = {}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
-        slow(Some(&slow_ck)),
+        "[pipeline]\nname = \"demo-dmd-slow\"\n\n{models}\n{}\n[train]\nstage = \"distill_slow\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_slow\"\nstats = \"{}\"\nseed = {}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{robot_data}]\n{clip}\n",
+        plan.slow(Some(slow_ck)),
         norm.display(),
         opts.seed,
-        quoted(robot)
     );
-    run(&mut stages, "dmd_slow", &text)?;
-    // … then frozen, supplying the per-step guidance of its 2-step rollout to the Fast DMD
+    stages.run(c, "dmd_slow", &text)?;
     let fast_ck = run_dir.join("stage3_fast/fast.safetensors");
     let dmd_models = format!(
         "{}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n",
-        slow(Some(&run_dir.join("dmd_slow/slow.safetensors"))),
+        plan.slow(Some(&run_dir.join("dmd_slow/slow.safetensors"))),
         fast_ck.display()
     );
     let text = format!(
-        "[pipeline]\nname = \"demo-dmd\"\n\n{models}\n{dmd_models}\n[train]\nstage = \"distill_fast\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ max_prefix = 2 }}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{{ files = [{}] }}]\n{clip}\n",
+        "[pipeline]\nname = \"demo-dmd\"\n\n{models}\n{dmd_models}\n[train]\nstage = \"distill_fast\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ max_prefix = 2 }}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{robot_data}]\n{clip}\n",
         norm.display(),
         opts.seed,
-        quoted(robot)
     );
-    run(&mut stages, "dmd_fast", &text)?;
-    Ok(stages)
+    stages.run(c, "dmd_fast", &text)
 }
 
 fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -> anyhow::Result<serde_json::Value> {

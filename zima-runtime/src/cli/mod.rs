@@ -1,6 +1,7 @@
 //! Subcommands of the `zima` binary. Each returns `anyhow::Result<serde_json::Value>` or prints
 //! its own output; `main` turns errors into one line on stderr and a non-zero exit code.
 
+pub mod app;
 pub mod demo;
 pub mod eval;
 pub mod pipeline;

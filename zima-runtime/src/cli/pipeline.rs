@@ -53,10 +53,7 @@ pub fn stats(
     let cfg = PipelineConfig::from_file(config)?;
     let params = cfg.require("embodiment", "the robot whose statistics are fitted")?;
     let emb = registry.build::<dyn Embodiment>(&params, &zima_core::plugin::BuildContext::default())?;
-    let topics = match cfg.section("topics") {
-        Some(p) => zima_train::data::TopicMap::from_params(&p)?,
-        None => zima_train::data::TopicMap::default(),
-    };
+    let topics = zima_train::data::TopicMap::from_config(&cfg)?;
     let report = zima_train::data::fit_normalizer_files(files, &topics, emb.as_ref(), horizon, Default::default())?;
     report.normalizer.save(out)?;
     Ok(json!({

@@ -125,7 +125,14 @@ fn run_ros2(
         None => Ros2Config::default(),
     };
     let names = emb.state_names();
-    let mut robot = Ros2Robot::new(&ros, names.clone())?;
+    let targets = emb.joint_targets().ok_or_else(|| {
+        anyhow::anyhow!(
+            "embodiment '{}' has action dims that are no joint positions (EEF poses, velocities or base channels): \
+             a ROS 2 JointTrajectory cannot carry them",
+            emb.name()
+        )
+    })?;
+    let mut robot = Ros2Robot::new(&ros, names.clone(), targets)?;
     let t0 = Instant::now();
     while !robot.has_state() {
         if t0.elapsed().as_secs_f64() > opts.wait_s {

@@ -101,10 +101,7 @@ fn run(
         }
         None => Normalizer::identity(&emb_name),
     };
-    let topics = match cfg.section("topics") {
-        Some(p) => TopicMap::from_params(&p)?,
-        None => TopicMap::default(),
-    };
+    let topics = TopicMap::from_config(&cfg)?;
     let mut datasets = Vec::new();
     for (i, d) in section.data.iter().enumerate() {
         let name = format!("data[{i}]");

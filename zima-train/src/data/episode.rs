@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use zima_core::config::{ComponentParams, ConfigError};
+use zima_core::config::{ComponentParams, ConfigError, PipelineConfig};
 use zima_core::observation::{CameraRole, CameraView, Image, Instruction, Timestamp};
 
 /// Largest image side accepted when decoding (larger is treated as corrupt data).
@@ -57,6 +57,26 @@ pub struct TopicMap {
     /// Whether a robot episode without instructions is an error (default false: an episode
     /// without instructions gets none).
     pub require_instruction: bool,
+    /// Where a robot episode's actions come from (default: the `action` topic).
+    pub action_source: ActionSource,
+    /// With [`ActionSource::NextState`]: how many joint-state messages later the position
+    /// taken as the action lies (default 1, the next message).
+    pub action_lag: usize,
+}
+
+/// Where a robot episode's actions come from (`[topics] action_source`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSource {
+    /// The action topic ([`TopicMap::action`]): `Float64MultiArray` or `JointTrajectoryPoint`.
+    #[default]
+    Topic,
+    /// The recorded joint states themselves, for recordings without a command topic (many
+    /// teleoperation bags): the action at joint-state message `i` is the joint positions of
+    /// message `i + action_lag`, in the joint-state message's joint order; the last
+    /// `action_lag` messages have none. The action then lags the command the robot was given
+    /// by the controller's tracking delay; `zima dataset inspect` reports the lag in seconds.
+    NextState,
 }
 
 impl Default for TopicMap {
@@ -68,6 +88,8 @@ impl Default for TopicMap {
             episode: "/episode".into(),
             cameras: BTreeMap::new(),
             require_instruction: false,
+            action_source: ActionSource::Topic,
+            action_lag: 1,
         }
     }
 }
@@ -76,6 +98,14 @@ impl TopicMap {
     /// From a pipeline config section (unknown keys are rejected with their key path).
     pub fn from_params(params: &ComponentParams) -> Result<TopicMap, ConfigError> {
         params.parse()
+    }
+
+    /// The `[topics]` section of a pipeline config; the defaults without one.
+    pub fn from_config(cfg: &PipelineConfig) -> Result<TopicMap, ConfigError> {
+        match cfg.section("topics") {
+            Some(p) => Self::from_params(&p),
+            None => Ok(TopicMap::default()),
+        }
     }
 
     /// The default raw image topic of `camera`: `/<camera>/image_raw`.
@@ -609,7 +639,10 @@ pub(crate) fn load_episode(
         return Ok(ep);
     }
     ep.joints = load_joints(index, &topics.joint_states, span)?;
-    ep.actions = load_actions(index, &topics.action, span)?;
+    ep.actions = match topics.action_source {
+        ActionSource::Topic => load_actions(index, &topics.action, span)?,
+        ActionSource::NextState => actions_from_states(path, span, &ep.joints, topics.action_lag)?,
+    };
     ep.instructions = load_instructions(index, topics, span, topics.require_instruction)?;
     Ok(ep)
 }
@@ -680,9 +713,34 @@ fn load_joints(index: &McapIndex, topic: &str, span: &Span) -> Result<JointSerie
     Ok(s)
 }
 
+/// What an action topic is needed for (the message of a missing one).
+const ACTIONS_NEEDED: &str = "actions (std_msgs/msg/Float64MultiArray or trajectory_msgs/msg/JointTrajectoryPoint; \
+                              without a command topic, `[topics] action_source = \"next_state\"` takes them from the \
+                              joint states)";
+
+/// [`ActionSource::NextState`]: the action at joint state `i` is the position at `i + lag`.
+fn actions_from_states(path: &Path, span: &Span, joints: &JointSeries, lag: usize) -> Result<ActionSeries, DataError> {
+    if lag == 0 {
+        return Err(DataError::Invalid {
+            path: path.to_path_buf(),
+            message: "`action_lag` must be at least 1 (an action is a later joint state)".into(),
+        });
+    }
+    let n = joints.len();
+    if n <= lag {
+        return Err(DataError::Episode {
+            path: path.to_path_buf(),
+            episode: span.id.clone(),
+            message: format!("{n} joint states: actions from the joint state {lag} later need more"),
+        });
+    }
+    let dim = joints.names.len();
+    Ok(ActionSeries { dim, stamps: joints.stamps[..n - lag].to_vec(), values: joints.positions[lag * dim..].to_vec() })
+}
+
 fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSeries, DataError> {
     let path = index.path();
-    let t = required(index, topic, "actions (std_msgs/msg/Float64MultiArray)")?;
+    let t = required(index, topic, ACTIONS_NEEDED)?;
     check_schema(index, t, &[Float64MultiArray::TYPE_NAME, JointTrajectoryPoint::TYPE_NAME])?;
     let is_point = type_matches(&t.schema_name, JointTrajectoryPoint::TYPE_NAME);
     let r = t.range_inclusive(span.start, span.end);
@@ -739,7 +797,7 @@ fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSer
     Ok(s)
 }
 
-fn load_instructions(
+pub(crate) fn load_instructions(
     index: &McapIndex,
     topics: &TopicMap,
     span: &Span,
@@ -812,7 +870,9 @@ pub(crate) fn episodes_from_index(
         // Missing required topics are reported even for a file without episodes (a damaged
         // file may have lost them with the damage: then only its complete episodes count).
         required(&index, &topics.joint_states, "joint states (sensor_msgs/msg/JointState)")?;
-        required(&index, &topics.action, "actions (std_msgs/msg/Float64MultiArray)")?;
+        if topics.action_source == ActionSource::Topic {
+            required(&index, &topics.action, ACTIONS_NEEDED)?;
+        }
     }
     for sp in &spans {
         if sp.complete {

@@ -12,25 +12,33 @@
 //!                 "end_ns": …, "duration_s": 2.0, "message_counts": {"/joint_states": 20},
 //!                 "cameras": [{"name": "front", "role": "exterior_1", "topic": "…", "frames": 10}],
 //!                 "joints": ["j1", …], "action_dim": 3,
+//!                 "action_source": {"kind": "topic", "topic": "/action"},
 //!                 "instructions": [{"text": "…", "start_ns": …, "end_ns": …,
 //!                                   "start_s": 0.0, "end_s": 1.0}],
 //!                 "errors": []}],
 //!   "errors": ["…"], "warnings": ["…"], "ok": true
 //! }
 //! ```
-//! Episode times `start_s`/`end_s` of instructions are relative to the episode start. Problems
+//! Episode times `start_s`/`end_s` of instructions are relative to the episode start; an
+//! episode that cannot be used still lists its instructions. `action_source` says where the
+//! actions come from: `{"kind": "topic", "topic"}` or, with `[topics] action_source =
+//! "next_state"`, `{"kind": "next_state", "lag_samples", "lag_s"}` (`lag_s`: the mean time
+//! from a joint state to the one its action is taken from). Problems
 //! (damage, missing topics, malformed messages) go into `errors` (and make `ok` false) rather
 //! than failing the report; only an unreadable file is an `Err`. Configuration gaps that do
 //! not make the data wrong (a camera whose role the topic map does not give: its `role` is
 //! `null`) go into `warnings`.
 
-use super::episode::{camera_name, episode_spans, image_kind, load_episode, CameraSpec, LoadKind, Span, TopicMap};
+use super::episode::{
+    camera_name, episode_spans, image_kind, load_episode, load_instructions, ActionSource, CameraSpec, Episode,
+    LoadKind, Span, TopicMap,
+};
 use super::mcap_io::{IndexMethod, McapIndex};
 use super::DataError;
 use serde_json::{json, Map, Value};
 use std::path::Path;
 use std::sync::Arc;
-use zima_core::observation::CameraRole;
+use zima_core::observation::{CameraRole, Instruction, Timestamp};
 
 /// The inspection report of `path` with the default [`TopicMap`].
 pub fn inspect_report(path: &Path) -> Result<Value, DataError> {
@@ -129,10 +137,11 @@ fn episode_report(index: &Arc<McapIndex>, topics: &TopicMap, sp: &Span) -> (Valu
         "start_ns": sp.start, "end_ns": sp.end, "duration_s": (sp.end - sp.start) as f64 * 1e-9,
         "message_counts": counts,
     });
-    let has_state = index.topic(&topics.joint_states).is_some() || index.topic(&topics.action).is_some();
+    let has_state = index.topic(&topics.joint_states).is_some()
+        || (topics.action_source == ActionSource::Topic && index.topic(&topics.action).is_some());
     let kind = if has_state { LoadKind::Robot } else { LoadKind::VideoOnly };
     let mut unresolved: Vec<String> = Vec::new();
-    let loaded = match load_episode(index, topics, &sp, kind) {
+    let loaded = match load_episode(index, topics, sp, kind) {
         // Cameras without a known role should not hide the rest of the report: list
         // every image topic, unknown roles shown as null.
         Err(e @ DataError::CameraRole { .. }) => {
@@ -149,7 +158,7 @@ fn episode_report(index: &Arc<McapIndex>, topics: &TopicMap, sp: &Span) -> (Valu
                     t.cameras.insert(name, CameraSpec { role, topic: Some(topic.clone()) });
                 }
             }
-            load_episode(index, &t, &sp, kind)
+            load_episode(index, &t, sp, kind)
         }
         other => other,
     };
@@ -165,19 +174,46 @@ fn episode_report(index: &Arc<McapIndex>, topics: &TopicMap, sp: &Span) -> (Valu
             v["joint_samples"] = json!(ep.joints.len());
             v["action_dim"] = json!(ep.actions.dim);
             v["actions"] = json!(ep.actions.len());
-            v["instructions"] = ep
-                .instructions
-                .iter()
-                .map(|i| {
-                    let (a, b) = i.span.unwrap_or_default();
-                    json!({
-                        "text": i.text, "start_ns": a.0, "end_ns": b.0,
-                        "start_s": a.seconds_since(ep.start), "end_s": b.seconds_since(ep.start),
-                    })
-                })
-                .collect();
+            if kind == LoadKind::Robot {
+                v["action_source"] = action_source(topics, &ep);
+            }
+            v["instructions"] = instructions(&ep.instructions, ep.start);
         }
-        Err(e) => ep_errors.push(e.to_string()),
+        Err(e) => {
+            ep_errors.push(e.to_string());
+            // the instructions of an unusable episode are still listed when they can be read
+            match load_instructions(index, topics, sp, false) {
+                Ok(ins) => v["instructions"] = instructions(&ins, Timestamp(sp.start)),
+                Err(e) => ep_errors.push(e.to_string()),
+            }
+        }
     }
     (v, ep_errors, ep_warnings)
+}
+
+/// Instruction segments as JSON, their `start_s`/`end_s` relative to `start`.
+fn instructions(ins: &[Instruction], start: Timestamp) -> Value {
+    ins.iter()
+        .map(|i| {
+            let (a, b) = i.span.unwrap_or_default();
+            json!({
+                "text": i.text, "start_ns": a.0, "end_ns": b.0,
+                "start_s": a.seconds_since(start), "end_s": b.seconds_since(start),
+            })
+        })
+        .collect()
+}
+
+/// Where the episode's actions came from; for actions from later joint states, the lag.
+fn action_source(topics: &TopicMap, ep: &Episode) -> Value {
+    match topics.action_source {
+        ActionSource::Topic => json!({"kind": "topic", "topic": topics.action}),
+        ActionSource::NextState => {
+            let lag = topics.action_lag;
+            let s = &ep.joints.stamps;
+            let gaps: Vec<f64> = (0..s.len().saturating_sub(lag)).map(|i| s[i + lag].seconds_since(s[i])).collect();
+            let lag_s = (!gaps.is_empty()).then(|| gaps.iter().sum::<f64>() / gaps.len() as f64);
+            json!({"kind": "next_state", "lag_samples": lag, "lag_s": lag_s})
+        }
+    }
 }

@@ -62,8 +62,8 @@ pub use clips::{
     load_video_episodes, Clip, ClipError, ClipLocation, ClipSampler, ClipSpec, Dataset, PackedClip, SkippedEpisode,
 };
 pub use episode::{
-    load_episodes, load_episodes_from_index, ActionSeries, CameraSpec, CameraStream, Episode, EpisodeSet, JointSeries,
-    TopicMap,
+    load_episodes, load_episodes_from_index, ActionSeries, ActionSource, CameraSpec, CameraStream, Episode, EpisodeSet,
+    JointSeries, TopicMap,
 };
 pub use inspect::{inspect_report, inspect_report_with};
 pub use mcap_io::{

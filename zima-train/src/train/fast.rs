@@ -366,7 +366,7 @@ impl FastTrainer {
             if !cfg.action.state_input {
                 state.resize(state.len() + 2 * A, 0.0);
             } else if self.cfg.state_noise > 0.0 {
-                let mut noisy = s.state.values.clone();
+                let mut noisy = s.state.values;
                 for d in s.state.mask.indices() {
                     noisy[d] += self.cfg.state_noise * rng.normal() as f32;
                 }

@@ -209,6 +209,10 @@ pub(crate) fn text_batch(
     Ok(Tensor::from_vec(data, &[texts.len(), l, width])?)
 }
 
+/// A group's loss estimates: the loss to differentiate, its value, the action part, and the
+/// per-sample losses when asked for.
+type LossEstimates = (Var, f32, f32, Option<Vec<f32>>);
+
 impl SlowTrainer {
     /// A trainer for `dit`; `threads` CPU threads.
     pub fn new(dit: SlowDit, cfg: SlowTrainConfig, threads: usize) -> Self {
@@ -353,7 +357,7 @@ impl SlowTrainer {
         g: &mut Graph,
         gr: &SlowGroup,
         rng: &mut Rng,
-    ) -> Result<(Var, f32, f32, Option<Vec<f32>>), TrainError> {
+    ) -> Result<LossEstimates, TrainError> {
         let k = self.model_cfg().video.chunks;
         let sig: Vec<Vec<f32>> = (0..gr.b).map(|_| (0..k).map(|_| draw_sigma(rng, self.cfg.shift)).collect()).collect();
         let sigma_of = |s: usize, blk: u32| sig[s].get(blk as usize).copied().unwrap_or(0.0);

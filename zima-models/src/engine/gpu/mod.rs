@@ -488,7 +488,7 @@ impl<'a> GpuGraph<'a> {
 
     /// Sinusoidal timestep embedding computed on the device (f32).
     pub fn timestep_embedding(&mut self, t: &[f32], dim: usize) -> Result<Var> {
-        if dim == 0 || dim % 2 != 0 {
+        if dim == 0 || !dim.is_multiple_of(2) {
             return Err(invalid("gpu timestep_embedding", "dim must be even and > 0"));
         }
         let tb = self.dev.upload(&Tensor::from_vec(t.to_vec(), &[t.len()])?);
