@@ -52,7 +52,8 @@ def sample(model, rules, rng):
         if j.nq == 2:  # continuous: (cos, sin)
             lo, hi = -math.pi, math.pi
         elif not (np.isfinite(lo) and np.isfinite(hi)) or hi - lo > 1e6:
-            lo, hi = (-1.0, 1.0) if "Prismatic" in shortname or "P" == shortname[-1:] else (-math.pi, math.pi)
+            # JointModelPX/PY/PZ and JointModelPrismaticUnaligned are the prismatic joints
+            lo, hi = (-1.0, 1.0) if shortname.startswith("JointModelP") else (-math.pi, math.pi)
         values[name] = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
     # mimic joints follow their targets (targets that are not joints of the model are ignored)
     for _ in range(len(rules) + 1):
