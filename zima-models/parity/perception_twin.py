@@ -15,15 +15,18 @@ softmax, not the gathers of the Rust code:
 * a Rust convolution weight `[C', 9·C]` has its columns ordered (tap, channel), taps row-major
   over the 3×3 window: as a PyTorch weight it is `w.view(C', 3, 3, C).permute(0, 3, 1, 2)`;
 * conv stem: GELU(tanh) after every convolution, stride 1 then 2; the last maps flattened in
-  (view, y, x, channel) order per sample, then `obs_conv.proj`;
+  (view, y, x, channel) order per sample, then `obs_conv.proj`; with `tokens`, the first map
+  on the DiT token grid (`rows/ph × cols/pw`), one row per (view, y, x), through
+  `obs_conv.tokens`;
 * keypoints: conv1 → GELU(tanh) → conv2 (both stride 1); per channel a softmax over the `h·w`
   positions and the expected cell centre `((2x + 1)/w − 1, (2y + 1)/h − 1)`; flattened in
   (view, keypoint, (x, y)) order, then `obs_keypoints.proj`.
 
 The twin computes in float64 from float32 weights and inputs. Fixture keys: `w.*` weights,
-`in.tokens`, `in.target_conv`, `in.target_kp`, `out.conv`, `out.kp` (`[B, 1, D]` features),
-`out.loss_conv`, `out.loss_kp` (mean squared error against the targets) and `grad.*` every
-parameter gradient of the two losses. Metadata: `version` (FIXTURE_VERSION in
+`in.tokens`, `in.target_conv`, `in.target_kp`, `in.target_tok`, `out.conv`, `out.kp` (`[B, 1, D]`
+features), `out.tok` (`[B, To, D]` per-token features), `out.loss_conv`, `out.loss_kp`,
+`out.loss_tok` (mean squared error against the targets) and `grad.*` every parameter gradient
+of the three losses. Metadata: `version` (FIXTURE_VERSION in
 `tests/perception_parity.rs`), `case` (the geometry and both configs, JSON).
 """
 import json
@@ -33,11 +36,11 @@ import sys
 import torch
 import torch.nn.functional as F
 
-FIXTURE_VERSION = "1"
+FIXTURE_VERSION = "2"
 
 # views of 4×6 latent cells, 6 channels, 2×2 DiT patches; the encoders read the last 3
 CASE = {"batch": 2, "views": 3, "rows": 4, "cols": 6, "channels": 6, "patch": [2, 2], "dim": 5,
-        "conv": {"widths": [4, 6, 3], "channels": 3},
+        "conv": {"widths": [4, 6, 3], "channels": 3, "tokens": True},
         "keypoints": {"hidden": 4, "keypoints": 3, "channels": 3}}
 
 
@@ -60,13 +63,22 @@ def gelu(x):
     return F.gelu(x, approximate="tanh")
 
 
+def token_grid(c):
+    return c["rows"] // c["patch"][0], c["cols"] // c["patch"][1]
+
+
 def conv_stem(w, tokens, c):
+    """(feature [B, 1, D], per-token features [B, V·h_t·w_t, D] of the first layer on the token grid)."""
     cfg = c["conv"]
     x = canvas_views(tokens, c)[:, -cfg["channels"]:]
+    per_token = None
     for i in range(len(cfg["widths"])):
         x = gelu(conv(x, w[f"obs_conv.{i}.weight"], w[f"obs_conv.{i}.bias"], 1 if i == 0 else 2))
+        if cfg.get("tokens") and per_token is None and tuple(x.shape[2:]) == token_grid(c):
+            cells = x.permute(0, 2, 3, 1).reshape(c["batch"], -1, x.shape[1])  # (view, y, x) per sample
+            per_token = cells @ w["obs_conv.tokens.weight"].T + w["obs_conv.tokens.bias"]
     flat = x.permute(0, 2, 3, 1).reshape(c["batch"], 1, -1)
-    return flat @ w["obs_conv.proj.weight"].T + w["obs_conv.proj.bias"]
+    return flat @ w["obs_conv.proj.weight"].T + w["obs_conv.proj.bias"], per_token
 
 
 def keypoints(w, tokens, c):
@@ -92,6 +104,8 @@ def shapes(c):
         s[f"obs_conv.{i}.weight"], s[f"obs_conv.{i}.bias"] = [cout, 9 * cin], [cout]
         if i > 0:
             h, w = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+        if c["conv"].get("tokens") and (h, w) == token_grid(c) and "obs_conv.tokens.weight" not in s:
+            s["obs_conv.tokens.weight"], s["obs_conv.tokens.bias"] = [c["dim"], cout], [c["dim"]]
         cin = cout
     s["obs_conv.proj.weight"], s["obs_conv.proj.bias"] = [c["dim"], c["views"] * h * w * cin], [c["dim"]]
     k = c["keypoints"]
@@ -118,20 +132,23 @@ def fixture(path):
     tokens = torch.randn(c["batch"], to, c["channels"] * c["patch"][0] * c["patch"][1], generator=gen)
     t_conv = torch.randn(c["batch"], 1, c["dim"], generator=gen)
     t_kp = torch.randn(c["batch"], 1, c["dim"], generator=gen)
+    t_tok = torch.randn(c["batch"], to, c["dim"], generator=gen)
     wd = {n: v.double().requires_grad_(True) for n, v in w32.items()}
-    y_conv = conv_stem(wd, tokens.double(), c)
+    y_conv, y_tok = conv_stem(wd, tokens.double(), c)
     y_kp = keypoints(wd, tokens.double(), c)
     l_conv = ((y_conv - t_conv.double()) ** 2).mean()
     l_kp = ((y_kp - t_kp.double()) ** 2).mean()
-    (l_conv + l_kp).backward()
+    l_tok = ((y_tok - t_tok.double()) ** 2).mean()
+    (l_conv + l_kp + l_tok).backward()
     out = {}
     for n, v in w32.items():
         assert wd[n].grad is not None, n
         out["w." + n] = v
         out["grad." + n] = f32(wd[n].grad)
     out.update({"in.tokens": f32(tokens), "in.target_conv": f32(t_conv), "in.target_kp": f32(t_kp),
-                "out.conv": f32(y_conv), "out.kp": f32(y_kp), "out.loss_conv": f32(l_conv.reshape(1)),
-                "out.loss_kp": f32(l_kp.reshape(1))})
+                "in.target_tok": f32(t_tok), "out.conv": f32(y_conv), "out.kp": f32(y_kp), "out.tok": f32(y_tok),
+                "out.loss_conv": f32(l_conv.reshape(1)), "out.loss_kp": f32(l_kp.reshape(1)),
+                "out.loss_tok": f32(l_tok.reshape(1))})
     meta = {"version": FIXTURE_VERSION, "torch": torch.__version__, "case": json.dumps(c)}
     save_file(out, path, metadata=meta)
     print(f"wrote {path}: {len(out)} tensors ({os.path.getsize(path) / 1024:.0f} KiB), "

@@ -272,6 +272,13 @@ pub struct ActionConfig {
     /// alone — a recorded trajectory cannot be recalled from the start pose.
     #[serde(default = "state_input_default")]
     pub state_input: bool,
+    /// Whether the Fast head's sequence holds the observation's patch tokens. `false`: only the
+    /// state token and the actions (plus text and guidance) are attended to, and the
+    /// observation reaches the head through its perception encoders alone (conv stem or
+    /// keypoints on the state token) — a fraction of the tokens, so several times the samples
+    /// per second.
+    #[serde(default = "state_input_default")]
+    pub obs_tokens: bool,
 }
 
 fn state_input_default() -> bool {
@@ -319,11 +326,15 @@ pub struct ConvStemConfig {
     /// all (as [`KeypointConfig::channels`]).
     #[serde(default)]
     pub channels: usize,
+    /// Whether the stem also feeds every observation token: the map of the first layer on the
+    /// tokens' grid, projected per cell and added to that token's patch embedding.
+    #[serde(default)]
+    pub tokens: bool,
 }
 
 impl Default for ConvStemConfig {
     fn default() -> Self {
-        Self { widths: vec![32, 64, 128], channels: 0 }
+        Self { widths: vec![32, 64, 128], channels: 0, tokens: false }
     }
 }
 
@@ -402,7 +413,7 @@ impl Config {
                 chunks: 2,
                 frames_per_chunk: 8,
             },
-            action: ActionConfig { dim: UNIFIED_DIM, horizon: 8, state_input: true },
+            action: ActionConfig { dim: UNIFIED_DIM, horizon: 8, state_input: true, obs_tokens: true },
             guidance_layers: 1,
             text_len: 16,
             fast_keypoints: None,
@@ -543,7 +554,7 @@ impl Config {
                 chunks: 2,
                 frames_per_chunk: 8,
             },
-            action: ActionConfig { dim: UNIFIED_DIM, horizon: 24, state_input: true },
+            action: ActionConfig { dim: UNIFIED_DIM, horizon: 24, state_input: true, obs_tokens: true },
             guidance_layers: 4,
             text_len: 32,
             fast_keypoints: None,
@@ -588,7 +599,7 @@ impl Config {
                 chunks: 4,
                 frames_per_chunk: 8,
             },
-            action: ActionConfig { dim: UNIFIED_DIM, horizon: 24, state_input: true },
+            action: ActionConfig { dim: UNIFIED_DIM, horizon: 24, state_input: true, obs_tokens: true },
             guidance_layers: 12,
             text_len: 512,
             fast_keypoints: None,
@@ -706,7 +717,9 @@ impl Config {
 
     /// The Fast sequence spec (one observation frame, the whole horizon valid).
     pub fn fast_spec(&self) -> FastSpec {
-        FastSpec::new(self.video.grid(), self.action.horizon)
+        let mut spec = FastSpec::new(self.video.grid(), self.action.horizon);
+        spec.obs_frames = usize::from(self.action.obs_tokens);
+        spec
     }
 }
 

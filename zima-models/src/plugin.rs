@@ -3,7 +3,7 @@
 //! | section | component | keys (all optional) |
 //! |---|---|---|
 //! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
-//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none), `keypoint_channels`, `conv_stem` (widths of the conv stem, [`crate::models::conv_stem`]; default none), `conv_channels`, `noise_scale` (the sampler's initial noise scale in [0, 1], default 1; serving only) |
+//! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `obs_tokens` (default true: the observation's patch tokens are in the head's sequence; false: it sees the observation through `conv_stem`/`keypoints` alone), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none), `keypoint_channels`, `conv_stem` (widths of the conv stem, [`crate::models::conv_stem`]; default none), `conv_channels`, `conv_tokens` (the stem's per-cell features added to the observation tokens; default false), `noise_scale` (the sampler's initial noise scale in [0, 1], default 1; serving only) |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
 //! | `[tokenizer]` | `causal-vae` | `preset`, `hidden`, `checkpoint`, `seed`, `threads` (default: rayon's pool) |
@@ -108,16 +108,21 @@ fn keypoint_config(k: usize, channels: usize) -> crate::config::KeypointConfig {
 /// head, or check a checkpoint has the same one.
 fn conv_stem(p: &ComponentParams, dit: &mut FastDit) -> Result<(), ConfigError> {
     let channels = p.opt::<usize>("conv_channels")?;
+    let tokens = p.opt::<bool>("conv_tokens")?;
     let Some(widths) = p.opt::<Vec<usize>>("conv_stem")? else {
-        return match channels {
-            Some(_) => Err(p.invalid("conv_channels", "needs `conv_stem`")),
-            None => Ok(()),
+        return match (channels, tokens) {
+            (Some(_), _) => Err(p.invalid("conv_channels", "needs `conv_stem`")),
+            (_, Some(_)) => Err(p.invalid("conv_tokens", "needs `conv_stem`")),
+            (None, None) => Ok(()),
         };
     };
-    let want = crate::config::ConvStemConfig { widths, channels: channels.unwrap_or(0) };
+    let want =
+        crate::config::ConvStemConfig { widths, channels: channels.unwrap_or(0), tokens: tokens.unwrap_or(false) };
     if path(p, "checkpoint")?.is_some() {
         let have = dit.config().fast_conv.as_ref();
-        if have.map(|c| &c.widths) != Some(&want.widths) || (channels.is_some() && have.map(|c| c.channels) != channels)
+        if have.map(|c| &c.widths) != Some(&want.widths)
+            || (channels.is_some() && have.map(|c| c.channels) != channels)
+            || (tokens.is_some() && have.map(|c| c.tokens) != tokens)
         {
             return Err(p.invalid("conv_stem", "disagrees with the checkpoint's configuration"));
         }
@@ -136,10 +141,12 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
         "seed",
         "threads",
         "state_input",
+        "obs_tokens",
         "keypoints",
         "keypoint_channels",
         "conv_stem",
         "conv_channels",
+        "conv_tokens",
         "noise_scale",
     ])?;
     let mut dit = match path(p, "checkpoint")? {
@@ -195,6 +202,12 @@ pub fn build_fast_dit(p: &ComponentParams, ctx: &BuildContext<'_>) -> Result<Fas
             return Err(p.invalid("state_input", "disagrees with the checkpoint's configuration"));
         }
         dit.set_state_input(on);
+    }
+    if let Some(on) = p.opt::<bool>("obs_tokens")? {
+        if path(p, "checkpoint")?.is_some() && on != dit.config().action.obs_tokens {
+            return Err(p.invalid("obs_tokens", "disagrees with the checkpoint's configuration"));
+        }
+        dit.set_obs_tokens(on).map_err(|e| p.invalid("obs_tokens", e))?;
     }
     if let Some(wm) = ctx.world_model {
         if wm.guidance_layers() != dit.config().guidance_layers {

@@ -314,7 +314,8 @@ impl SlowSpec {
 pub struct FastSpec {
     /// Canvas token grid.
     pub grid: VideoGrid,
-    /// Latent frames of the observation (1 by default).
+    /// Latent frames of the observation (1 by default; 0: no observation tokens, the head
+    /// sees the observation through its perception encoders only).
     pub obs_frames: usize,
     /// Action horizon `H`.
     pub horizon: usize,
@@ -474,10 +475,8 @@ impl SequenceLayout {
 
     /// The Fast layout of docs/design.md §4: `c`, `s`, `a_0..a_{H−1}` (all block 0).
     pub fn fast(spec: &FastSpec) -> Result<Self> {
-        for (field, v) in [("obs_frames", spec.obs_frames), ("horizon", spec.horizon)] {
-            if v == 0 {
-                return Err(SequenceError::Zero { field });
-            }
+        if spec.horizon == 0 {
+            return Err(SequenceError::Zero { field: "horizon" });
         }
         if spec.action_valid > spec.horizon {
             return Err(SequenceError::Invalid(format!(
@@ -485,19 +484,22 @@ impl SequenceLayout {
                 spec.action_valid, spec.horizon
             )));
         }
-        let segs = vec![
-            Segment {
+        let mut segs = Vec::with_capacity(3);
+        if spec.obs_frames > 0 {
+            segs.push(Segment {
                 stream: Stream::Context,
                 block: 0,
                 kind: SegmentKind::Video { first_frame: 0, frames: spec.obs_frames },
-            },
+            });
+        }
+        segs.extend([
             Segment { stream: Stream::State, block: 0, kind: SegmentKind::Vector { len: 1, valid: 1 } },
             Segment {
                 stream: Stream::Action,
                 block: 0,
                 kind: SegmentKind::Vector { len: spec.horizon, valid: spec.action_valid },
             },
-        ];
+        ]);
         Self::from_segments(Branch::Fast, spec.grid, spec.view_valid.clone(), StateAttention::Local, segs)
     }
 

@@ -233,7 +233,7 @@ fn conv_stem_forward_matches_cpu() {
     let mut store = ParamStore::new();
     let enc = ConvStem::init(
         &mut store,
-        ConvStemConfig { widths: vec![6, 8, 5], channels: 2 },
+        ConvStemConfig { widths: vec![6, 8, 5], channels: 2, tokens: true },
         &geo,
         3,
         16,
@@ -244,10 +244,12 @@ fn conv_stem_forward_matches_cpu() {
     let tokens = rn(&[b * 4 * 12 * 4], 7).to_vec();
     let cpu = Cpu::new(1);
     let mut g = Graph::no_grad(&cpu);
-    let y = enc.forward(&mut g, &store, &tokens, b).unwrap();
-    let want = g.value(y).unwrap().clone();
+    let y = enc.forward_all(&mut g, &store, &tokens, b).unwrap();
+    let want = g.value(y.feature).unwrap().clone();
+    let want_tokens = g.value(y.tokens.unwrap()).unwrap().clone();
     let weights = GpuWeights::upload(&dev, &store).unwrap();
     let mut gg = GpuGraph::new(&dev, &weights);
-    let y = enc.forward(&mut gg, &store, &tokens, b).unwrap();
-    close("conv stem", &gg.value(y).unwrap(), &want, 1e-3, 1e-3);
+    let y = enc.forward_all(&mut gg, &store, &tokens, b).unwrap();
+    close("conv stem", &gg.value(y.feature).unwrap(), &want, 1e-3, 1e-3);
+    close("conv stem tokens", &gg.value(y.tokens.unwrap()).unwrap(), &want_tokens, 1e-3, 1e-3);
 }

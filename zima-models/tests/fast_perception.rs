@@ -45,7 +45,8 @@ fn text(cfg: &Config) -> Array {
 const KEYPOINTS: KeypointConfig = KeypointConfig { hidden: 8, keypoints: 4, channels: 0 };
 
 fn stem() -> ConvStemConfig {
-    ConvStemConfig { widths: vec![4, 6], channels: 0 }
+    // tiny: 2×2 cells per view, one token: the second layer's 1×1 map feeds the tokens
+    ConvStemConfig { widths: vec![4, 6], channels: 0, tokens: true }
 }
 
 /// A Fast head from Slow with the keypoint encoder and/or the conv stem.
@@ -99,7 +100,7 @@ fn perception_learns_and_moves_the_chunk(keypoints: bool, conv: bool) {
         names.extend(["obs_keypoints.conv1.weight", "obs_keypoints.conv2.weight", "obs_keypoints.proj.weight"]);
     }
     if conv {
-        names.extend(["obs_conv.0.weight", "obs_conv.1.weight", "obs_conv.proj.weight"]);
+        names.extend(["obs_conv.0.weight", "obs_conv.1.weight", "obs_conv.proj.weight", "obs_conv.tokens.weight"]);
     }
     for name in names {
         let gr = store.grad(store.id(name).unwrap()).unwrap();
@@ -138,8 +139,47 @@ fn perception_learns_and_moves_the_chunk(keypoints: bool, conv: bool) {
 
 #[test]
 fn cached_sampling_with_keypoints_and_conv_stem_equals_the_full_pass() {
+    cached_sampling_equals_the_full_pass(perceiving(true, true));
+}
+
+#[test]
+fn without_patch_tokens_the_stem_alone_moves_the_chunk() {
+    let slow = SlowDit::new(&Config::tiny(), 2).unwrap();
+    let mut fast = FastDit::from_slow(&slow).unwrap();
+    fast.enable_conv_stem(ConvStemConfig { tokens: false, ..stem() }, 10).unwrap();
+    fast.set_obs_tokens(false).unwrap();
+    let cfg = fast.config().clone();
+    // the state token and the actions only
+    assert_eq!(fast.layout(cfg.action.horizon, &[true; 3]).unwrap().len(), 1 + cfg.action.horizon);
+    let head = FastActionHead::new("fast-dit", fast.clone(), 1);
+    let (st, txt) = (state(0.0), text(&cfg));
+    let sched = UniPcScheduler::new(5.0).unwrap();
+    let (o1, o2) = (obs(&cfg, 8), obs(&cfg, 18));
+    let req = |o| FastRequest {
+        observation: o,
+        view_mask: ViewMask::ALL,
+        state: &st,
+        text: &txt,
+        guidance: None,
+        prefix: &[],
+        steps: 2,
+        seed: 3,
+    };
+    assert_ne!(head.predict(&req(&o1), &sched).unwrap(), head.predict(&req(&o2), &sched).unwrap());
+    // saved and loaded without them; conv tokens need them
+    let dir = std::env::temp_dir().join(format!("zima-noobs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("fast.safetensors");
+    fast.save(&path).unwrap();
+    assert!(!FastDit::load(&path).unwrap().config().action.obs_tokens);
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut with_tokens = perceiving(false, true);
+    assert!(with_tokens.set_obs_tokens(false).is_err());
+    cached_sampling_equals_the_full_pass(fast);
+}
+
+fn cached_sampling_equals_the_full_pass(fast_dit: FastDit) {
     use zima_core::scheduler::sample;
-    let fast_dit = perceiving(true, true);
     let cfg = fast_dit.config().clone();
     let head = FastActionHead::new("fast-dit", fast_dit.clone(), 1);
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));

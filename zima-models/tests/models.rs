@@ -30,7 +30,8 @@ fn constructed_models_match_the_shape_only_layout() {
     let mut with_keypoints = Config::tiny();
     with_keypoints.fast_keypoints = Some(zima_models::config::KeypointConfig::default());
     let mut with_conv = Config::mini_px();
-    with_conv.fast_conv = Some(zima_models::config::ConvStemConfig { widths: vec![8, 16, 12], channels: 48 });
+    with_conv.fast_conv =
+        Some(zima_models::config::ConvStemConfig { widths: vec![8, 16, 12], channels: 48, tokens: false });
     for cfg in [Config::tiny(), Config::small(), with_keypoints, with_conv] {
         let slow = SlowDit::new(&cfg, 1).unwrap();
         let mut want: Vec<_> = slow_param_shapes(&cfg).into_iter().map(|p| (p.name, p.shape)).collect();

@@ -2,7 +2,7 @@
 //! twin: features, losses and every parameter gradient.
 //!
 //! Regenerate the fixture (needs PyTorch and safetensors) with
-//! `python zima-models/parity/perception_twin.py fixture zima-models/tests/fixtures/perception_v1.safetensors`.
+//! `python zima-models/parity/perception_twin.py fixture zima-models/tests/fixtures/perception_v2.safetensors`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::BTreeMap;
@@ -14,8 +14,8 @@ use zima_models::models::conv_stem::ConvStem;
 use zima_models::models::keypoints::KeypointEncoder;
 use zima_models::models::tokens::PatchGeometry;
 
-const FIXTURE_VERSION: &str = "1";
-const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/perception_v1.safetensors");
+const FIXTURE_VERSION: &str = "2";
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/perception_v2.safetensors");
 const OUT_RTOL: f32 = 1e-5;
 const GRAD_RTOL: f32 = 1e-4;
 
@@ -74,20 +74,29 @@ fn conv_stem_and_keypoints_match_torch() {
     let tokens = get(&f, "in.tokens").to_vec();
     let cpu = Cpu::new(2);
     let mut g = Graph::new(&cpu);
-    let y_conv = stem.forward(&mut g, &store, &tokens, batch).unwrap();
+    let conv_out = stem.forward_all(&mut g, &store, &tokens, batch).unwrap();
+    let (y_conv, y_tok) = (conv_out.feature, conv_out.tokens.expect("the case has conv tokens"));
     let y_kp = enc.forward(&mut g, &store, &tokens, batch).unwrap();
     close("conv stem feature", g.value(y_conv).unwrap(), get(&f, "out.conv"), OUT_RTOL);
+    close("conv stem tokens", g.value(y_tok).unwrap(), get(&f, "out.tok"), OUT_RTOL);
     close("keypoint feature", g.value(y_kp).unwrap(), get(&f, "out.kp"), OUT_RTOL);
     let ones = Tensor::ones(&[batch, 1, dim]);
     let t_conv = g.constant("target_conv", get(&f, "in.target_conv").clone()).unwrap();
     let t_kp = g.constant("target_kp", get(&f, "in.target_kp").clone()).unwrap();
     let l_conv = g.masked_mse(y_conv, t_conv, &ones).unwrap();
     let l_kp = g.masked_mse(y_kp, t_kp, &ones).unwrap();
-    for (name, l, key) in [("conv", l_conv, "out.loss_conv"), ("keypoints", l_kp, "out.loss_kp")] {
+    let t_tok = get(&f, "in.target_tok").clone();
+    let ones_tok = Tensor::ones(t_tok.shape());
+    let t_tok = g.constant("target_tok", t_tok).unwrap();
+    let l_tok = g.masked_mse(y_tok, t_tok, &ones_tok).unwrap();
+    for (name, l, key) in
+        [("conv", l_conv, "out.loss_conv"), ("keypoints", l_kp, "out.loss_kp"), ("conv tokens", l_tok, "out.loss_tok")]
+    {
         let (got, want) = (g.value(l).unwrap().item().unwrap(), get(&f, key).to_vec()[0]);
         assert!((got - want).abs() <= OUT_RTOL * want.abs().max(1.0), "{name} loss: rust {got} vs torch {want}");
     }
     let loss = g.add(l_conv, l_kp).unwrap();
+    let loss = g.add(loss, l_tok).unwrap();
     store.zero_grad();
     g.backward(loss, &mut store).unwrap();
     let mut checked = 0;

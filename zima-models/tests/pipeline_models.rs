@@ -144,6 +144,12 @@ fn the_fast_heads_perception_comes_from_its_section() {
     let head = "component = \"fast-dit\"\npreset = \"tiny\"\nthreads = 1";
     let with = |keys: &str| BASE.replace(head, &format!("{head}\n{keys}"));
     assert_eq!(run(&with("conv_stem = [4, 6]\nkeypoints = 3")), (8, true));
+    assert_eq!(run(&with("conv_stem = [4, 6]\nconv_tokens = true")), (8, true));
+    let e = build_err(&with("conv_tokens = true"));
+    assert!(e.contains("conv_tokens") && e.contains("conv_stem"), "{e}");
+    // tiny's 2×2 cells per view never shrink to its 1×1 token grid in one stride-1 layer
+    let e = build_err(&with("conv_stem = [4]\nconv_tokens = true"));
+    assert!(e.contains("token grid"), "{e}");
     let e = build_err(&with("conv_channels = 2"));
     assert!(e.contains("conv_channels") && e.contains("conv_stem"), "{e}");
     let e = build_err(&with("conv_stem = []"));

@@ -69,6 +69,8 @@ fn check_fixture_set(set: &EpisodeSet) {
             assert_eq!(wrist.stamps[f], Timestamp(s + f as u64 * 200 * MS + 100 * MS));
             let fv = ep.frame(0, f).expect("front frame");
             let wv = ep.frame(1, f).expect("wrist frame");
+            // a second read comes from the frame cache: the same image
+            assert_eq!(ep.frame(0, f).expect("front frame again").image, fv.image);
             assert_eq!((fv.image.width, fv.image.height, wv.image.width), (16, 16, 16));
             for y in 0..16 {
                 for x in 0..16 {
@@ -520,4 +522,59 @@ fn actions_from_the_next_joint_state_without_an_action_topic() {
     let long = TopicMap { action_lag: 20, ..next };
     let err = load_episodes(&fixture(), &long).expect_err("lag 20");
     assert!(err.to_string().contains("ep0") && err.to_string().contains("20 joint states"), "{err}");
+}
+
+#[test]
+fn a_trajectory_controllers_command_topic_is_an_action_source() {
+    use zima_train::data::ros2::{JointTrajectory, JointTrajectoryPoint};
+    let dir = tempdir("trajectory");
+    let p = dir.join("traj.mcap");
+    let mut w = EpisodeWriter::create(&p, "/episode", WriterOptions::default()).expect("create");
+    let names = ["j1", "j2", "finger"];
+    w.begin_episode("e", "test_arm", T0).expect("begin");
+    for k in 0..10u64 {
+        let t = T0 + k * 10 * MS;
+        let js = JointState {
+            name: names.iter().map(|s| s.to_string()).collect(),
+            position: vec![k as f64, 10.0 + k as f64, 0.01 * k as f64],
+            ..Default::default()
+        };
+        w.write("/joint_states", t, &js).expect("js");
+        // the arm controller names its joints in its own order and not the gripper
+        let cmd = JointTrajectory {
+            joint_names: vec!["j2".into(), "j1".into()],
+            points: vec![JointTrajectoryPoint {
+                positions: vec![20.0 + k as f64, 5.0 + k as f64],
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        w.write("/arm_controller/joint_trajectory", t + MS, &cmd).expect("cmd");
+    }
+    w.end_episode(T0 + SEC).expect("end");
+    w.finish().expect("finish");
+    let map = TopicMap { action: "/arm_controller/joint_trajectory".into(), ..TopicMap::default() };
+    let set = load_episodes(&p, &map).expect("trajectory actions");
+    let a = &set.episodes[0].actions;
+    assert_eq!((a.dim, a.len()), (3, 10));
+    for k in 0..10 {
+        // (j1, j2) from the command, the finger at its joint state at the command's time
+        assert_eq!(a.action(k), [5.0 + k as f64, 20.0 + k as f64, 0.01 * k as f64], "k{k}");
+    }
+    // a command naming none of the joints is refused, naming the topic and message
+    let mut w = EpisodeWriter::create(&dir.join("other.mcap"), "/episode", WriterOptions::default()).expect("create");
+    w.begin_episode("e", "test_arm", T0).expect("begin");
+    let js = JointState { name: vec!["j1".into()], position: vec![0.0], ..Default::default() };
+    w.write("/joint_states", T0, &js).expect("js");
+    let cmd = JointTrajectory {
+        joint_names: vec!["wheel".into()],
+        points: vec![JointTrajectoryPoint { positions: vec![1.0], ..Default::default() }],
+        ..Default::default()
+    };
+    w.write("/arm_controller/joint_trajectory", T0, &cmd).expect("cmd");
+    w.end_episode(T0 + SEC).expect("end");
+    let other = w.finish().expect("finish");
+    let err = load_episodes(&other, &map).expect_err("no named joint");
+    assert!(err.to_string().contains("names none of") && err.to_string().contains("joint_trajectory"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -8,7 +8,7 @@ use common::*;
 use std::path::Path;
 use std::sync::Arc;
 use zima_train::data::mcap_io::IndexOptions;
-use zima_train::data::{load_episodes, load_episodes_from_index, DataError, Episode, EpisodeSet, McapIndex};
+use zima_train::data::{load_episodes, load_episodes_from_index, DataError, Episode, EpisodeSet, McapIndex, TopicMap};
 
 fn same_episode(a: &Episode, b: &Episode) {
     assert_eq!(a.id, b.id);
@@ -23,9 +23,13 @@ fn same_episode(a: &Episode, b: &Episode) {
 }
 
 fn load_bytes(name: &str, bytes: Vec<u8>, linear: bool) -> Result<EpisodeSet, DataError> {
+    load_with(name, bytes, linear, &topics())
+}
+
+fn load_with(name: &str, bytes: Vec<u8>, linear: bool, topics: &TopicMap) -> Result<EpisodeSet, DataError> {
     let opts = IndexOptions { force_linear_scan: linear, ..Default::default() };
     let index = Arc::new(McapIndex::from_bytes(Path::new(name), bytes, &opts)?);
-    load_episodes_from_index(index, &topics())
+    load_episodes_from_index(index, topics)
 }
 
 /// Decodes every frame of every episode; errors are fine, panics are not.
@@ -220,4 +224,119 @@ fn fuzz_reader_with_mutations() {
         }
     }
     eprintln!("fuzz: {cases} cases, {errors} load errors");
+}
+
+/// Three episodes of several small chunks each (the writer also closes a chunk at every episode
+/// end); returns the file's bytes and each chunk record's `(offset, length, first, last log time)`.
+/// A chunk record: `(offset, length, first log time, last log time)`.
+type ChunkSpan = (usize, usize, u64, u64);
+
+fn three_episode_file(dir: &Path) -> (Vec<u8>, Vec<ChunkSpan>) {
+    use zima_train::data::ros2::{Float64MultiArray, JointState};
+    use zima_train::data::{EpisodeWriter, WriterOptions};
+    let p = dir.join("three.mcap");
+    let mut w =
+        EpisodeWriter::create(&p, "/episode", WriterOptions { chunk_size: 512, ..Default::default() }).expect("create");
+    for e in 0..3u64 {
+        let t0 = T0 + e * SEC;
+        w.begin_episode(&format!("ep{e}"), "test_arm", t0).expect("begin");
+        for k in 0..40u64 {
+            let js = JointState { name: vec!["j1".into()], position: vec![(e * 100 + k) as f64], ..Default::default() };
+            w.write("/joint_states", t0 + k * MS, &js).expect("js");
+            w.write("/action", t0 + k * MS, &Float64MultiArray { data: vec![k as f64], ..Default::default() })
+                .expect("action");
+        }
+        w.end_episode(t0 + 50 * MS).expect("end");
+    }
+    let p = w.finish().expect("finish");
+    let bytes = std::fs::read(&p).expect("read");
+    let summary = mcap::Summary::read(&bytes).expect("summary").expect("has a summary");
+    let mut chunks: Vec<_> = summary
+        .chunk_indexes
+        .iter()
+        .map(|c| (c.chunk_start_offset as usize, c.chunk_length as usize, c.message_start_time, c.message_end_time))
+        .collect();
+    chunks.sort_unstable();
+    (bytes, chunks)
+}
+
+/// [`load_bytes`] with the default topics (no cameras).
+fn load_plain(name: &str, bytes: Vec<u8>, linear: bool) -> Result<EpisodeSet, DataError> {
+    load_with(name, bytes, linear, &TopicMap::default())
+}
+
+#[test]
+fn a_damaged_chunk_is_read_past() {
+    let dir = tempdir("skip");
+    let (bytes, chunks) = three_episode_file(&dir);
+    let plain = load_plain("three.mcap", bytes.clone(), false).expect("clean");
+    assert_eq!(plain.episodes.len(), 3);
+    // ep1's chunks: its first holds the begin marker, its last the end marker
+    let ep1: Vec<usize> =
+        (0..chunks.len()).filter(|&i| chunks[i].2 >= T0 + SEC && chunks[i].3 <= T0 + SEC + 50 * MS).collect();
+    assert!(ep1.len() >= 3, "ep1 spans several chunks: {chunks:?}");
+    let (first, middle, last) = (ep1[0], ep1[ep1.len() / 2], ep1[ep1.len() - 1]);
+    // (label, damaged chunk, how): a flipped byte in the compressed records (CRC / zstd), a
+    // garbage record length (the framing itself lost), the whole chunk zeroed.
+    for (label, c, how) in [
+        ("crc", middle, 0u8),
+        ("length", middle, 1),
+        ("zeroed", middle, 2),
+        ("begin_marker", first, 0),
+        ("end_marker", last, 0),
+        ("end_marker_length", last, 1),
+    ] {
+        let (off, len, _, _) = chunks[c];
+        let mut b = bytes.clone();
+        match how {
+            0 => b[off + len - 20] ^= 0x5a,
+            1 => b[off + 1..off + 9].copy_from_slice(&(1u64 << 40).to_le_bytes()),
+            _ => b[off..off + len].fill(0),
+        }
+        for linear in [false, true] {
+            let name = format!("{label}.mcap");
+            let set = load_plain(&name, b.clone(), linear).unwrap_or_else(|e| panic!("{label}: {e}"));
+            let ids: Vec<&str> = set.episodes.iter().map(|e| e.id.as_str()).collect();
+            if how == 1 && !linear {
+                // the summary's chunk index frames the chunk itself: its bad length field is never read
+                assert_eq!(ids, ["ep0", "ep1", "ep2"], "{label}");
+                assert!(set.skipped.is_empty() && set.damage.is_none(), "{label}");
+                continue;
+            }
+            assert_eq!(
+                ids,
+                ["ep0", "ep2"],
+                "{label} (linear {linear}): incomplete {:?}, {:?}",
+                set.incomplete,
+                set.skipped
+            );
+            for ep in &set.episodes {
+                let full = plain.episodes.iter().find(|p| p.id == ep.id).expect("same id");
+                same_episode(ep, full);
+            }
+            assert_eq!(set.incomplete, ["ep1"], "{label}");
+            assert!(set.damage.is_none(), "{label}: {:?}", set.damage);
+            assert_eq!(set.skipped.len(), 1, "{label}: {:?}", set.skipped);
+            let s = set.skipped[0].to_string();
+            assert!(matches!(set.skipped[0], DataError::Skipped { offset, .. } if offset as usize == off), "{s}");
+            assert!(s.contains(&name) && s.contains("may be lost"), "{s}");
+            assert!(set.losses().iter().any(|l| l.contains("incomplete episodes skipped: ep1")), "{:?}", set.losses());
+        }
+    }
+    // inspect names the stretch and the cut episode, and keeps the others' reports.
+    let mut b = bytes.clone();
+    let (off, len, _, _) = chunks[middle];
+    b[off + len - 20] ^= 0x5a;
+    let p = dir.join("inspect.mcap");
+    std::fs::write(&p, &b).expect("write");
+    let r = zima_train::data::inspect_report_with(&p, &TopicMap::default()).expect("report");
+    assert_eq!(r["ok"], serde_json::json!(false));
+    let errors = r["errors"].as_array().cloned().unwrap_or_default();
+    assert!(errors.iter().any(|e| e.as_str().unwrap_or("").contains("skipped")), "{r:#}");
+    let complete: Vec<bool> = r["episodes"]
+        .as_array()
+        .map(|v| v.iter().map(|e| e["complete"] == serde_json::json!(true)).collect())
+        .unwrap_or_default();
+    assert_eq!(complete, [true, false, true], "{r:#}");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -15,6 +15,9 @@
 //! f_0    = GELU(conv_0(x))        3×3, stride 1                       [B·V·h·w, C_0]
 //! f_i    = GELU(conv_i(f_{i−1}))  3×3, stride 2, i ≥ 1                [B·V·h_i·w_i, C_i]
 //! feat   = Linear(flatten of every view's last map)                   [B, 1, D]
+//! tok    = Linear(f_t per cell)   (`tokens = true`)                   [B, V·h_t·w_t, D]
+//!          t: the first layer whose map is the DiT token grid (h/ph × w/pw), added to the
+//!          observation tokens' patch embeddings (same (view, row, column) order)
 //! ```
 //!
 //! With the `mini-px` geometry (32×32 views, 8×8 cells of 4×4 pixels, `Cr = 48`) and the
@@ -25,8 +28,13 @@
 //! * Convolutions are gathers and linears ([`super::conv`]): no new kernel, every backend.
 //! * **Flatten, not pool.** The last map keeps where things are (a 2×2 or 4×4 grid per view);
 //!   global pooling would discard it.
+//! * **Tokens see local features too** (`tokens = true`): the global feature reaches the action
+//!   tokens through the state token alone; with tokens, each observation token also carries the
+//!   CNN's features of its own cells, so attention can pick *where* to look among features
+//!   that already encode *what* is there.
 //! * Parameters: `obs_conv.{i}.{weight [C_i, 9·C_{i−1}], bias [C_i]}` (`C_{−1} = Cr`),
-//!   `obs_conv.proj.{weight [D, V·h_L·w_L·C_L], bias [D]}`.
+//!   `obs_conv.proj.{weight [D, V·h_L·w_L·C_L], bias [D]}`, with tokens
+//!   `obs_conv.tokens.{weight [D, C_t], bias [D]}`.
 
 pub use crate::config::ConvStemConfig;
 use crate::engine::blocks::ForwardOps;
@@ -43,6 +51,17 @@ pub struct ConvStem {
     grid: LatentGrid,
     layers: Vec<(ParamId, ParamId)>,
     proj: (ParamId, ParamId),
+    /// With `tokens`: the layer whose map is the token grid, and its per-cell projection.
+    tokens: Option<(usize, (ParamId, ParamId))>,
+}
+
+/// What the stem computes from one batch of observations.
+#[derive(Clone, Copy, Debug)]
+pub struct StemOutput {
+    /// `[B, 1, D]`, added to the state token.
+    pub feature: Var,
+    /// `[B, V·h_t·w_t, D]`, added to the observation tokens (`tokens = true`).
+    pub tokens: Option<Var>,
 }
 
 impl ConvStem {
@@ -65,7 +84,33 @@ impl ConvStem {
         }
         let flat = views * Self::last_cells(&cfg, grid.rows, grid.cols) * inp;
         let proj = linear_params(store, "obs_conv.proj", dim, flat, rng)?;
-        Ok(Self { cfg, grid, layers, proj })
+        let tokens = match cfg.tokens {
+            false => None,
+            true => {
+                let want = (grid.rows / geo.patch[0], grid.cols / geo.patch[1]);
+                let layer = Self::sides(&cfg, grid.rows, grid.cols).position(|s| s == want).ok_or_else(|| {
+                    invalid(
+                        "ConvStem",
+                        format!(
+                            "tokens: no layer's map is the {}×{} token grid (cells {}×{}, widths {:?})",
+                            want.0, want.1, grid.rows, grid.cols, cfg.widths
+                        ),
+                    )
+                })?;
+                Some((layer, linear_params(store, "obs_conv.tokens", dim, cfg.widths[layer], rng)?))
+            }
+        };
+        Ok(Self { cfg, grid, layers, proj, tokens })
+    }
+
+    /// The map side after each layer (stride 1 first, 2 after).
+    fn sides(cfg: &ConvStemConfig, rows: usize, cols: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        (0..cfg.widths.len()).scan((rows, cols), |s, i| {
+            if i > 0 {
+                *s = (out_side(s.0, 2), out_side(s.1, 2));
+            }
+            Some(*s)
+        })
     }
 
     /// Cells of one view's last map (stride 1 first, 2 after).
@@ -85,20 +130,39 @@ impl ConvStem {
         tokens: &[f32],
         batch: usize,
     ) -> Result<Var> {
+        Ok(self.forward_all(g, store, tokens, batch)?.feature)
+    }
+
+    /// The feature and, with `tokens`, the per-token features ([`StemOutput`]).
+    pub fn forward_all<O: ForwardOps + ?Sized>(
+        &self,
+        g: &mut O,
+        store: &ParamStore,
+        tokens: &[f32],
+        batch: usize,
+    ) -> Result<StemOutput> {
         let maps = batch * self.grid.views;
         let (mut h, mut w) = (self.grid.rows, self.grid.cols);
         let first = self.layers.first().copied().ok_or_else(|| invalid("ConvStem", "no layers"))?;
         let cols = g.constant("conv_stem_im2col", self.grid.im2col(tokens, batch)?)?;
         let f = apply_linear(g, store, cols, first)?;
         let mut f = g.gelu_tanh(f)?;
-        for (i, &weights) in self.layers.iter().enumerate().skip(1) {
-            let y = conv3x3(g, store, f, self.cfg.widths[i - 1], (maps, h, w), 2, weights, "conv_stem_pad")?;
-            (h, w) = (out_side(h, 2), out_side(w, 2));
-            f = g.gelu_tanh(y)?;
+        let mut per_token = None;
+        for i in 0..self.layers.len() {
+            if i > 0 {
+                let y = conv3x3(g, store, f, self.cfg.widths[i - 1], (maps, h, w), 2, self.layers[i], "conv_stem_pad")?;
+                (h, w) = (out_side(h, 2), out_side(w, 2));
+                f = g.gelu_tanh(y)?;
+            }
+            if let Some((layer, weights)) = self.tokens.filter(|(l, _)| *l == i) {
+                // rows (sample, view, y, x) = the observation tokens' canvas order
+                let cells = g.reshape(f, &[batch, self.grid.views * h * w, self.cfg.widths[layer]])?;
+                per_token = Some(apply_linear(g, store, cells, weights)?);
+            }
         }
         let last = self.cfg.widths.last().copied().unwrap_or(0);
         let flat = g.reshape(f, &[batch, 1, self.grid.views * h * w * last])?;
-        apply_linear(g, store, flat, self.proj)
+        Ok(StemOutput { feature: apply_linear(g, store, flat, self.proj)?, tokens: per_token })
     }
 }
 
@@ -116,7 +180,7 @@ mod tests {
     #[test]
     fn the_stem_equals_its_convolutions_written_out() {
         let mut store = ParamStore::new();
-        let cfg = ConvStemConfig { widths: vec![3, 2], channels: 1 };
+        let cfg = ConvStemConfig { widths: vec![3, 2], channels: 1, tokens: false };
         let stem = ConvStem::init(&mut store, cfg, &geo(), 2, 5, &mut Rng::new(4)).unwrap();
         // last map: 2×2 per view, 2 channels → proj reads 2·4·2
         assert_eq!(store.value(stem.proj.0).unwrap().shape(), &[5, 16]);
@@ -180,9 +244,13 @@ mod tests {
 
     #[test]
     fn a_stem_without_layers_or_reading_too_many_channels_is_refused() {
-        let none = ConvStemConfig { widths: vec![], channels: 0 };
+        let none = ConvStemConfig { widths: vec![], channels: 0, tokens: false };
         assert!(ConvStem::init(&mut ParamStore::new(), none, &geo(), 2, 5, &mut Rng::new(0)).is_err());
-        let wide = ConvStemConfig { widths: vec![4], channels: 3 };
+        let wide = ConvStemConfig { widths: vec![4], channels: 3, tokens: false };
         assert!(ConvStem::init(&mut ParamStore::new(), wide, &geo(), 2, 5, &mut Rng::new(0)).is_err());
+        // 4×4 cells of 2×2 patches: a 2×2 token grid; one stride-1 layer never reaches it
+        let off_grid = ConvStemConfig { widths: vec![4], channels: 1, tokens: true };
+        let e = ConvStem::init(&mut ParamStore::new(), off_grid, &geo(), 2, 5, &mut Rng::new(0)).unwrap_err();
+        assert!(e.to_string().contains("token grid"), "{e}");
     }
 }

@@ -28,7 +28,7 @@ use crate::config::Config;
 use crate::engine::blocks::ForwardOps;
 use crate::engine::error::{invalid, shape_err};
 use crate::engine::{Cpu, Graph, ParamId, ParamStore, Result, Rng, Rope3d, Tensor, Var};
-use crate::sequence::{FastSpec, SequenceLayout};
+use crate::sequence::SequenceLayout;
 
 use super::conv_stem::{ConvStem, ConvStemConfig};
 use super::keypoints::{KeypointConfig, KeypointEncoder};
@@ -178,11 +178,13 @@ impl FastDit {
         Ok(())
     }
 
-    /// The perception feature `[B, 1, D]` added to the state token: the keypoint encoder's
-    /// and the conv stem's, summed, of the obs tokens `[B, To, Cz·P]`; `None` without either.
-    fn obs_feature<O: ForwardOps + ?Sized>(&self, g: &mut O, obs: &Tensor) -> Result<Option<Var>> {
+    /// The perception features of the obs tokens `[B, To, Cz·P]`: `[B, 1, D]` added to the
+    /// state token (the keypoint encoder's and the conv stem's, summed; `None` without either)
+    /// and `[B, To, D]` added to the obs tokens (the conv stem's per-token features, with
+    /// `tokens`).
+    fn obs_feature<O: ForwardOps + ?Sized>(&self, g: &mut O, obs: &Tensor) -> Result<(Option<Var>, Option<Var>)> {
         if self.keypoints.is_none() && self.conv.is_none() {
-            return Ok(None);
+            return Ok((None, None));
         }
         let b = obs.shape().first().copied().unwrap_or(0);
         let tokens = obs.to_vec();
@@ -190,14 +192,18 @@ impl FastDit {
             Some(enc) => Some(enc.forward(g, &self.store, &tokens, b)?),
             None => None,
         };
-        let cv = match &self.conv {
-            Some(stem) => Some(stem.forward(g, &self.store, &tokens, b)?),
-            None => None,
+        let (cv, per_token) = match &self.conv {
+            Some(stem) => {
+                let out = stem.forward_all(g, &self.store, &tokens, b)?;
+                (Some(out.feature), out.tokens)
+            }
+            None => (None, None),
         };
-        Ok(match (kp, cv) {
+        let state = match (kp, cv) {
             (Some(k), Some(c)) => Some(g.add(k, c)?),
             (k, c) => k.or(c),
-        })
+        };
+        Ok((state, per_token))
     }
 
     /// A Fast DiT initialised from the first `N` blocks of `slow` (see the module docs).
@@ -236,6 +242,17 @@ impl FastDit {
         self.cfg.action.state_input = on;
     }
 
+    /// Whether the sequence holds the observation's patch tokens
+    /// ([`crate::config::ActionConfig::obs_tokens`]); set before training, saved with the
+    /// checkpoint. Without them the conv stem's per-token features have nowhere to go.
+    pub fn set_obs_tokens(&mut self, on: bool) -> Result<()> {
+        if !on && self.cfg.fast_conv.as_ref().is_some_and(|c| c.tokens) {
+            return Err(invalid("FastDit", "conv stem tokens need the observation tokens (obs_tokens = true)"));
+        }
+        self.cfg.action.obs_tokens = on;
+        Ok(())
+    }
+
     /// The parameters.
     pub fn store(&self) -> &ParamStore {
         &self.store
@@ -253,7 +270,7 @@ impl FastDit {
 
     /// The Fast layout: one observation frame, `action_valid` leading valid actions of `H`.
     pub fn layout(&self, action_valid: usize, view_valid: &[bool]) -> Result<SequenceLayout> {
-        let mut spec = FastSpec::new(self.cfg.video.grid(), self.cfg.action.horizon);
+        let mut spec = self.cfg.fast_spec();
         spec.action_valid = action_valid;
         spec.view_valid = view_valid.to_vec();
         SequenceLayout::fast(&spec).map_err(|e| invalid("FastDit::layout", e.to_string()))
@@ -293,12 +310,13 @@ impl FastDit {
             ),
             None => (Vec::new(), layout.group_mask().map_err(|e| invalid("FastDit", e.to_string()))?.mask),
         };
-        let state_extra = self.obs_feature(g, &inp.obs)?;
+        let (state_extra, video_extra) = self.obs_feature(g, &inp.obs)?;
         let ti = TowerInputs {
             layout,
             video: Some(inp.obs.clone()),
             state: Some(inp.state.clone()),
             state_extra,
+            video_extra,
             action: Some(inp.action.clone()),
             timesteps: inp.timesteps,
             text: inp.text.clone(),
@@ -872,12 +890,13 @@ impl FastChunk<'_> {
                 }
             }
             let obs = tokens::batch1(self.hr.obs.clone(), self.hr.obs_tokens, dit.geometry().token_dim(), "obs")?;
-            let state_extra = dit.obs_feature(&mut g, &obs)?;
+            let (state_extra, video_extra) = dit.obs_feature(&mut g, &obs)?;
             let ti = TowerInputs {
                 layout: &self.plan.layout,
                 video: Some(obs),
                 state: Some(tokens::batch1(self.hr.state.clone(), 1, 2 * A, "state")?),
                 state_extra,
+                video_extra,
                 action: Some(action),
                 timesteps: &ts,
                 text: self.hr.text.clone(),
@@ -925,6 +944,7 @@ impl FastChunk<'_> {
             video: None,
             state: None,
             state_extra: None,
+            video_extra: None,
             action: Some(action),
             timesteps: &ts,
             text: self.hr.text.clone(),

@@ -192,6 +192,7 @@ impl SlowDit {
             video: Some(inp.video.clone()),
             state: inp.state.clone(),
             state_extra: None,
+            video_extra: None,
             action: inp.action.clone(),
             timesteps: inp.timesteps,
             text: inp.text.clone(),

@@ -46,6 +46,8 @@ pub struct TowerInputs<'a> {
     pub state: Option<Tensor>,
     /// `[B, Ns, D]` added to the embedded state tokens (the Fast head's keypoint feature).
     pub state_extra: Option<Var>,
+    /// `[B, Tv, D]` added to the embedded video tokens (the Fast head's per-token conv features).
+    pub video_extra: Option<Var>,
     /// `[B, Na, 2A]` action tokens (noised values·mask ‖ mask).
     pub action: Option<Tensor>,
     /// `[B·T]` per-token timesteps (σ·1000; 0 for clean tokens).
@@ -169,7 +171,11 @@ impl DitTower {
                 let w = g.param(store, self.patch_w)?;
                 let w = g.reshape(w, &[self.cfg.dim, self.token_dim])?;
                 let bias = g.param(store, self.patch_b)?;
-                Some(g.linear(v, w, Some(bias))?)
+                let v = g.linear(v, w, Some(bias))?;
+                Some(match inp.video_extra {
+                    Some(x) => g.add(v, x)?,
+                    None => v,
+                })
             }
             None => None,
         };

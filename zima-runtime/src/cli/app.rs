@@ -418,9 +418,25 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Keeps freed heap memory in the process (glibc): a training step allocates and frees the
+/// same large activation buffers every step, and glibc's defaults hand every block above
+/// 128 KiB back to the kernel on free, so the next step page-faults and zeroes it again (a
+/// tenth of the CPU samples of a Meta-World Fast training run under `perf`, none with these
+/// thresholds). Raising the mmap and trim thresholds keeps those blocks for reuse.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called before any other thread
+    // exists and takes no pointers.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 /// Runs the `zima` command line with `plugins` in its registry: parses the process arguments,
 /// runs the command, and turns an error into one line on stderr and a failing exit code.
 pub fn main(plugins: Vec<Box<dyn Plugin>>) -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     let result = Registry::with_plugins(plugins).map_err(anyhow::Error::from).and_then(|reg| run(cli, &reg));
     match result {

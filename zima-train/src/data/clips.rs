@@ -310,12 +310,7 @@ impl Dataset {
 
 fn set_warnings(set: &EpisodeSet) -> Vec<String> {
     let mut w = set.warnings.clone();
-    if let Some(d) = &set.damage {
-        w.push(d.to_string());
-    }
-    if !set.incomplete.is_empty() {
-        w.push(format!("{}: incomplete episodes skipped: {}", set.path.display(), set.incomplete.join(", ")));
-    }
+    w.extend(set.losses());
     w
 }
 

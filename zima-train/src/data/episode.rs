@@ -4,8 +4,8 @@
 
 use super::mcap_io::{IndexOptions, McapIndex, TopicIndex};
 use super::ros2::{
-    type_matches, Float64MultiArray, JointState, JointTrajectoryPoint, RosCompressedImage, RosImage, RosMessage,
-    RosString,
+    type_matches, Float64MultiArray, JointState, JointTrajectory, JointTrajectoryPoint, RosCompressedImage, RosImage,
+    RosMessage, RosString,
 };
 use super::{role_names, DataError};
 use serde::{Deserialize, Serialize};
@@ -45,8 +45,11 @@ pub struct CameraSpec {
 pub struct TopicMap {
     /// `sensor_msgs/msg/JointState` topic (default `/joint_states`).
     pub joint_states: String,
-    /// Action topic (default `/action`): `std_msgs/msg/Float64MultiArray` or
-    /// `trajectory_msgs/msg/JointTrajectoryPoint`.
+    /// Action topic (default `/action`): `std_msgs/msg/Float64MultiArray`,
+    /// `trajectory_msgs/msg/JointTrajectoryPoint`, or a commanded
+    /// `trajectory_msgs/msg/JointTrajectory` (a trajectory controller's command topic: its first
+    /// point, in the joint states' order; joints it does not name keep their joint-state
+    /// position).
     pub action: String,
     /// `std_msgs/msg/String` instruction topic (default `/instruction`).
     pub instruction: String,
@@ -68,7 +71,8 @@ pub struct TopicMap {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ActionSource {
-    /// The action topic ([`TopicMap::action`]): `Float64MultiArray` or `JointTrajectoryPoint`.
+    /// The action topic ([`TopicMap::action`]): `Float64MultiArray`, `JointTrajectoryPoint` or
+    /// `JointTrajectory`.
     #[default]
     Topic,
     /// The recorded joint states themselves, for recordings without a command topic (many
@@ -429,8 +433,9 @@ impl Episode {
         let stamp = *c.stamps.get(i).ok_or_else(|| {
             DataError::msg(self.path(), &c.topic, i, format!("episode '{}' has {} frames", self.id, c.stamps.len()))
         })?;
-        let image = decode_image(&self.index, &c.topic, c.first + i)?;
-        Ok(CameraView { name: c.name.clone(), role: c.role, image, stamp })
+        let at = c.first + i;
+        let image = self.index.cached_image(&c.topic, at, || decode_image(&self.index, &c.topic, at))?;
+        Ok(CameraView { name: c.name.clone(), role: c.role, image: Image::clone(&image), stamp })
     }
 
     /// The frame of camera `name` shown at time `t`: the last one at or before `t` (or the first
@@ -465,11 +470,26 @@ pub struct EpisodeSet {
     pub incomplete: Vec<String>,
     /// The damage that stopped reading, if any ([`DataError::Damaged`]).
     pub damage: Option<DataError>,
+    /// Damaged stretches read past ([`DataError::Skipped`]); the episodes they may have cut
+    /// are in `incomplete`.
+    pub skipped: Vec<DataError>,
     /// Notes about the file that are no damage of its data (e.g. an unusable summary or a
     /// missing end magic, after which the data section was scanned instead), naming the file.
     pub warnings: Vec<String>,
     /// The index (for inspection and further random access).
     pub index: Arc<McapIndex>,
+}
+
+impl EpisodeSet {
+    /// What was lost, one line each: the damage that stopped reading, the stretches read past,
+    /// the incomplete episodes dropped; every line names the file.
+    pub fn losses(&self) -> Vec<String> {
+        let mut out: Vec<String> = self.damage.iter().chain(&self.skipped).map(|d| d.to_string()).collect();
+        if !self.incomplete.is_empty() {
+            out.push(format!("{}: incomplete episodes skipped: {}", self.path.display(), self.incomplete.join(", ")));
+        }
+        out
+    }
 }
 
 /// An episode's time span as found from the markers.
@@ -497,10 +517,16 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
     let Some(t) = index.topic(&topics.episode) else {
         let Some((start, end)) = index.time_range() else { return Ok(Vec::new()) };
         let id = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "episode".into());
-        return Ok(vec![Span { id, embodiment: file_embodiment, start, end, complete: index.damage().is_none() }]);
+        let complete = index.damage().is_none() && index.lost_windows().is_empty();
+        return Ok(vec![Span { id, embodiment: file_embodiment, start, end, complete }]);
     };
     check_schema(index, t, &[RosString::TYPE_NAME])?;
     let last_time = index.time_range().map(|r| r.1).unwrap_or(0);
+    // Markers and messages of a skipped stretch may be lost: an episode overlapping one of its
+    // windows is incomplete, and a marker sequence broken across one is no error.
+    let lost = index.lost_windows();
+    let lost_between = |from: u64, to: u64| lost.iter().any(|&(a, b)| a < to && b > from);
+    let lost_span = |id: String, t: u64| Span { id, embodiment: None, start: t, end: t, complete: false };
     let mut spans = Vec::new();
     let mut open: Option<Span> = None;
     for (i, e) in t.entries().iter().enumerate() {
@@ -516,12 +542,17 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
         match m.event.as_str() {
             "begin" => {
                 if let Some(prev) = open.take() {
-                    return Err(DataError::msg(
-                        path,
-                        &topics.episode,
-                        i,
-                        format!("episode '{}' begins while '{}' is still open", m.episode, prev.id),
-                    ));
+                    if lost_between(prev.start, e.log_time) {
+                        // its end marker was in a skipped stretch
+                        spans.push(prev);
+                    } else {
+                        return Err(DataError::msg(
+                            path,
+                            &topics.episode,
+                            i,
+                            format!("episode '{}' begins while '{}' is still open", m.episode, prev.id),
+                        ));
+                    }
                 }
                 open = Some(Span {
                     id: m.episode,
@@ -537,6 +568,11 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
                     sp.complete = true;
                     spans.push(sp);
                 }
+                Some(sp) if lost_between(sp.start, e.log_time) => {
+                    // the end of `sp` and the begin of this one were in a skipped stretch
+                    spans.push(sp);
+                    spans.push(lost_span(m.episode, e.log_time));
+                }
                 Some(sp) => {
                     return Err(DataError::msg(
                         path,
@@ -544,6 +580,9 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
                         i,
                         format!("end of episode '{}' while '{}' is open", m.episode, sp.id),
                     ))
+                }
+                None if lost_between(spans.last().map_or(0, |p: &Span| p.end), e.log_time) => {
+                    spans.push(lost_span(m.episode, e.log_time));
                 }
                 None => {
                     return Err(DataError::msg(
@@ -567,6 +606,11 @@ pub(crate) fn episode_spans(index: &McapIndex, topics: &TopicMap) -> Result<Vec<
     if let Some(mut sp) = open {
         sp.end = last_time.max(sp.start);
         spans.push(sp);
+    }
+    for sp in &mut spans {
+        if lost_between(sp.start, sp.end) {
+            sp.complete = false;
+        }
     }
     Ok(spans)
 }
@@ -640,7 +684,7 @@ pub(crate) fn load_episode(
     }
     ep.joints = load_joints(index, &topics.joint_states, span)?;
     ep.actions = match topics.action_source {
-        ActionSource::Topic => load_actions(index, &topics.action, span)?,
+        ActionSource::Topic => load_actions(index, &topics.action, span, &ep.joints)?,
         ActionSource::NextState => actions_from_states(path, span, &ep.joints, topics.action_lag)?,
     };
     ep.instructions = load_instructions(index, topics, span, topics.require_instruction)?;
@@ -714,7 +758,8 @@ fn load_joints(index: &McapIndex, topic: &str, span: &Span) -> Result<JointSerie
 }
 
 /// What an action topic is needed for (the message of a missing one).
-const ACTIONS_NEEDED: &str = "actions (std_msgs/msg/Float64MultiArray or trajectory_msgs/msg/JointTrajectoryPoint; \
+const ACTIONS_NEEDED: &str = "actions (std_msgs/msg/Float64MultiArray, trajectory_msgs/msg/JointTrajectoryPoint or \
+                              trajectory_msgs/msg/JointTrajectory; \
                               without a command topic, `[topics] action_source = \"next_state\"` takes them from the \
                               joint states)";
 
@@ -738,11 +783,44 @@ fn actions_from_states(path: &Path, span: &Span, joints: &JointSeries, lag: usiz
     Ok(ActionSeries { dim, stamps: joints.stamps[..n - lag].to_vec(), values: joints.positions[lag * dim..].to_vec() })
 }
 
-fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSeries, DataError> {
+/// The action of a commanded `JointTrajectory` at log time `t`, in the joint states' order: the
+/// positions of its first point (the target a trajectory controller is sent) for the joints it
+/// names; a joint it does not name (a gripper driven by another controller) keeps its
+/// joint-state position at `t`. A command naming none of the joints is an error.
+fn trajectory_command(m: &JointTrajectory, joints: &JointSeries, t: u64) -> Result<Vec<f64>, String> {
+    let point = m.points.first().ok_or("a JointTrajectory without points")?;
+    if point.positions.len() != m.joint_names.len() {
+        return Err(format!("{} joint names but {} positions", m.joint_names.len(), point.positions.len()));
+    }
+    if !joints.names.iter().any(|j| m.joint_names.contains(j)) {
+        return Err(format!(
+            "the command names none of the joint states' joints {:?} (it names {:?})",
+            joints.names, m.joint_names
+        ));
+    }
+    let k = joints.stamps.partition_point(|s| s.0 <= t).saturating_sub(1);
+    let state = joints.position(k.min(joints.len().saturating_sub(1)));
+    Ok(joints
+        .names
+        .iter()
+        .enumerate()
+        .map(|(j, name)| match m.joint_names.iter().position(|n| n == name) {
+            Some(c) => point.positions[c],
+            None => state.get(j).copied().unwrap_or(0.0),
+        })
+        .collect())
+}
+
+fn load_actions(index: &McapIndex, topic: &str, span: &Span, joints: &JointSeries) -> Result<ActionSeries, DataError> {
     let path = index.path();
     let t = required(index, topic, ACTIONS_NEEDED)?;
-    check_schema(index, t, &[Float64MultiArray::TYPE_NAME, JointTrajectoryPoint::TYPE_NAME])?;
+    check_schema(
+        index,
+        t,
+        &[Float64MultiArray::TYPE_NAME, JointTrajectoryPoint::TYPE_NAME, JointTrajectory::TYPE_NAME],
+    )?;
     let is_point = type_matches(&t.schema_name, JointTrajectoryPoint::TYPE_NAME);
+    let is_trajectory = type_matches(&t.schema_name, JointTrajectory::TYPE_NAME);
     let r = t.range_inclusive(span.start, span.end);
     if r.is_empty() {
         return Err(DataError::Episode {
@@ -755,6 +833,9 @@ fn load_actions(index: &McapIndex, topic: &str, span: &Span) -> Result<ActionSer
     for i in r {
         let v = if is_point {
             index.decode::<JointTrajectoryPoint>(topic, i)?.positions
+        } else if is_trajectory {
+            let m: JointTrajectory = index.decode(topic, i)?;
+            trajectory_command(&m, joints, t.entries()[i].log_time).map_err(|e| DataError::msg(path, topic, i, e))?
         } else {
             let m: Float64MultiArray = index.decode(topic, i)?;
             if !m.dim.is_empty() {
@@ -863,10 +944,11 @@ pub(crate) fn episodes_from_index(
         episodes: Vec::new(),
         incomplete: Vec::new(),
         damage: index.damage(),
+        skipped: index.skipped(),
         warnings: index.notes().to_vec(),
         index: index.clone(),
     };
-    if kind == LoadKind::Robot && set.damage.is_none() {
+    if kind == LoadKind::Robot && set.damage.is_none() && set.skipped.is_empty() {
         // Missing required topics are reported even for a file without episodes (a damaged
         // file may have lost them with the damage: then only its complete episodes count).
         required(&index, &topics.joint_states, "joint states (sensor_msgs/msg/JointState)")?;

@@ -50,9 +50,7 @@ pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, Data
     let index = Arc::new(McapIndex::open(path)?);
     let mut errors: Vec<String> = Vec::new();
     let mut warnings: Vec<String> = Vec::new();
-    if let Some(d) = index.damage() {
-        errors.push(d.to_string());
-    }
+    errors.extend(index.damage().iter().chain(&index.skipped()).map(|d| d.to_string()));
     errors.extend(index.notes().iter().cloned());
     let topic_list = topic_report(&index);
     let mut metadata = Map::new();
@@ -130,7 +128,10 @@ fn episode_report(index: &Arc<McapIndex>, topics: &TopicMap, sp: &Span) -> (Valu
     let mut ep_errors = Vec::new();
     let mut ep_warnings: Vec<String> = Vec::new();
     if !sp.complete {
-        ep_errors.push(format!("episode '{}' has no end marker before the damage or file end", sp.id));
+        ep_errors.push(format!(
+            "episode '{}' is incomplete: no end marker before the damage or file end, or part of it in a damaged stretch",
+            sp.id
+        ));
     }
     let mut v = json!({
         "id": sp.id, "embodiment": sp.embodiment, "complete": sp.complete,

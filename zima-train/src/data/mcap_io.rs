@@ -5,8 +5,13 @@
 //! # Indexing
 //! The file is memory-mapped. When it has a summary section with chunk indexes and statistics,
 //! the chunks are visited through the chunk indexes; otherwise (no summary, a damaged summary,
-//! messages outside chunks, or any inconsistency) the data section is scanned linearly, which
-//! stops at the first damaged record and keeps everything before it ([`McapIndex::damage`]).
+//! messages outside chunks, or any inconsistency) the data section is scanned linearly. A
+//! damaged record there (a chunk whose CRC, compression or records are bad, or bytes that frame
+//! no record) is skipped up to the next chunk that reads whole, and reported with the log-time
+//! window it may have held ([`McapIndex::skipped`]); only when no readable chunk follows does the
+//! scan stop, keeping everything before the damage ([`McapIndex::damage`]). Channels and schemas
+//! are taken from the summary when it is readable, so a lost chunk that declared them does not
+//! orphan the messages after it.
 //! Each chunk is decompressed once while indexing (its CRC is checked when the writer stored
 //! one). Small messages (everything but images, up to [`IndexOptions::inline_max_bytes`]) are
 //! kept in the index; images are kept as a location (chunk number + offset of the record in the
@@ -20,13 +25,27 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{BufWriter, Read};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use zima_core::observation::Image;
 
 /// Largest decompressed chunk accepted (a corrupt size field beyond it is damage).
 pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
+/// The most bytes of decoded camera frames all open indexes keep together
+/// ([`McapIndex::cached_image`]); frames beyond it are decoded on every read.
+pub const FRAME_CACHE_BYTES: usize = 2 << 30;
+static FRAME_CACHE_USED: AtomicUsize = AtomicUsize::new(0);
 const CACHE_CHUNKS: usize = 4;
 const OP_CHUNK: u8 = 0x06;
+const OP_MESSAGE: u8 = 0x05;
+
+/// What the linear scan does after a record.
+enum Step {
+    /// Go on at this offset.
+    Next(usize),
+    /// The DataEnd record ends at this offset.
+    DataEnd(usize),
+}
 
 /// How a file is indexed.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -172,6 +191,33 @@ struct Damage {
     kept: u64,
 }
 
+/// Decoded frames of one index, by (topic, message index); their bytes count against
+/// [`FRAME_CACHE_BYTES`] until the index is dropped.
+#[derive(Debug, Default)]
+struct FrameCache {
+    frames: HashMap<(String, usize), Arc<Image>>,
+    bytes: usize,
+}
+
+impl Drop for FrameCache {
+    fn drop(&mut self) {
+        FRAME_CACHE_USED.fetch_sub(self.bytes, Ordering::Relaxed);
+    }
+}
+
+/// A damaged stretch `[offset, end)` of the data section that the linear scan read past.
+#[derive(Debug, Clone)]
+struct Skip {
+    offset: u64,
+    end: u64,
+    message: String,
+    /// Latest log time indexed before the stretch, earliest after it (`None`: none).
+    before: Option<u64>,
+    after: Option<u64>,
+    /// Whether `after` is still being found (the first readable record after the stretch).
+    open: bool,
+}
+
 /// A memory-mapped MCAP file indexed once: channels, metadata records and, per topic, every
 /// message's log time and location.
 #[derive(Debug)]
@@ -186,9 +232,11 @@ pub struct McapIndex {
     metadata: Vec<(String, BTreeMap<String, String>)>,
     chunks: Vec<ChunkLoc>,
     damage: Option<Damage>,
+    skips: Vec<Skip>,
     notes: Vec<String>,
     message_count: u64,
     cache: Mutex<Vec<(u32, Arc<Vec<u8>>)>>,
+    frames: Mutex<FrameCache>,
 }
 
 impl McapIndex {
@@ -252,7 +300,7 @@ impl McapIndex {
                 return Err(DataError::NotMcap { path, message: d.message.clone() });
             }
         }
-        let Builder { channels, mut topics, metadata, chunks, damage, profile, library, message_count, .. } = b;
+        let Builder { channels, mut topics, metadata, chunks, damage, skips, profile, library, message_count, .. } = b;
         for t in topics.values_mut() {
             t.entries.sort_by_key(|e| (e.log_time, e.file_order));
         }
@@ -266,10 +314,12 @@ impl McapIndex {
             metadata,
             chunks,
             damage,
+            skips,
             notes,
             message_count,
             storage,
             cache: Mutex::new(Vec::new()),
+            frames: Mutex::new(FrameCache::default()),
         })
     }
 
@@ -344,6 +394,29 @@ impl McapIndex {
         })
     }
 
+    /// The damaged stretches the scan read past (the messages on both sides are indexed), each
+    /// as an error naming the file, the bytes and the log-time window it may have held.
+    pub fn skipped(&self) -> Vec<DataError> {
+        self.skips
+            .iter()
+            .map(|s| DataError::Skipped {
+                path: self.path.clone(),
+                offset: s.offset,
+                end: s.end,
+                message: s.message.clone(),
+                window: window_text(s.before, s.after),
+            })
+            .collect()
+    }
+
+    /// The log-time windows `(a, b)` (ns, exclusive) whose messages may have been lost in the
+    /// skipped stretches: strictly after the latest message read before each and before the
+    /// earliest read after it (0 and `u64::MAX` where there is none). Anything reaching into
+    /// one of them may be incomplete.
+    pub fn lost_windows(&self) -> Vec<(u64, u64)> {
+        self.skips.iter().map(|s| (s.before.unwrap_or(0), s.after.unwrap_or(u64::MAX))).collect()
+    }
+
     /// Log time range `(first, last)` over all messages, if any.
     pub fn time_range(&self) -> Option<(u64, u64)> {
         let first = self.topics.values().filter_map(|t| t.entries.first()).map(|e| e.log_time).min()?;
@@ -388,6 +461,48 @@ impl McapIndex {
         let bytes = self.payload(topic, index)?;
         M::decode(&bytes)
             .map_err(|e| DataError::msg(&self.path, topic, index, format!("CDR decode as {}: {e}", M::TYPE_NAME)))
+    }
+
+    /// The decoded frame of message `index` of `topic`, from the frame cache, or `decode`d and
+    /// kept while all indexes together hold less than [`FRAME_CACHE_BYTES`]. Training reads
+    /// every frame many times; without the cache each read decompresses its chunk and decodes
+    /// the PNG/JPEG again (an eighth of the CPU samples of a Meta-World Fast training run
+    /// under `perf`).
+    pub fn cached_image<E>(
+        &self,
+        topic: &str,
+        index: usize,
+        decode: impl FnOnce() -> Result<Image, E>,
+    ) -> Result<Arc<Image>, E> {
+        let key = (topic.to_string(), index);
+        if let Ok(cache) = self.frames.lock() {
+            if let Some(img) = cache.frames.get(&key) {
+                return Ok(img.clone());
+            }
+        }
+        let img = Arc::new(decode()?);
+        let bytes = img.data.len() + std::mem::size_of::<Image>() + topic.len() + 32;
+        let reserved = FRAME_CACHE_USED
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |used| {
+                (used + bytes <= FRAME_CACHE_BYTES).then_some(used + bytes)
+            })
+            .is_ok();
+        if reserved {
+            match self.frames.lock() {
+                Ok(mut cache) => {
+                    if cache.frames.insert(key, img.clone()).is_some() {
+                        // another thread decoded it too: count one copy
+                        FRAME_CACHE_USED.fetch_sub(bytes, Ordering::Relaxed);
+                    } else {
+                        cache.bytes += bytes;
+                    }
+                }
+                Err(_) => {
+                    FRAME_CACHE_USED.fetch_sub(bytes, Ordering::Relaxed);
+                }
+            }
+        }
+        Ok(img)
     }
 
     fn chunk_data(&self, chunk: u32) -> Result<Arc<Vec<u8>>, String> {
@@ -458,6 +573,47 @@ fn record_at(buf: &[u8], off: usize) -> Result<(u8, &[u8]), String> {
     Ok((op, &buf[start..start + len as usize]))
 }
 
+fn window_text(before: Option<u64>, after: Option<u64>) -> String {
+    match (before, after) {
+        (Some(a), Some(b)) => format!("log times {a}..{b} ns"),
+        (Some(a), None) => format!("log times after {a} ns"),
+        (None, Some(b)) => format!("log times before {b} ns"),
+        (None, None) => "any log time".into(),
+    }
+}
+
+/// Whether a whole, readable chunk record starts at `at`: framed inside the file, its header
+/// parsed, decompressed to its stated size with a matching CRC, its records framed exactly.
+fn chunk_at(buf: &[u8], at: usize) -> bool {
+    let Ok((op, body)) = record_at(buf, at) else { return false };
+    if op != OP_CHUNK {
+        return false;
+    }
+    let Ok(Record::Chunk { header, data }) = mcap::parse_record(op, body) else { return false };
+    let Ok(records) = decompress_chunk(&header, &data) else { return false };
+    let mut off = 0usize;
+    while off < records.len() {
+        match record_at(&records, off) {
+            Ok((_, b)) => off += 9 + b.len(),
+            Err(_) => return false,
+        }
+    }
+    true
+}
+
+/// The first offset in `from..` where a readable chunk starts ([`chunk_at`]).
+fn next_chunk(buf: &[u8], from: usize) -> Option<usize> {
+    let mut o = from;
+    while let Some(p) = buf.get(o..).and_then(|rest| rest.iter().position(|&c| c == OP_CHUNK)) {
+        let at = o + p;
+        if chunk_at(buf, at) {
+            return Some(at);
+        }
+        o = at + 1;
+    }
+    None
+}
+
 /// Offset of `inner` inside `outer`, if it is a sub-slice.
 fn offset_in(outer: &[u8], inner: &[u8]) -> Option<usize> {
     let (o, i) = (outer.as_ptr() as usize, inner.as_ptr() as usize);
@@ -475,6 +631,8 @@ struct Builder<'a> {
     metadata: Vec<(String, BTreeMap<String, String>)>,
     chunks: Vec<ChunkLoc>,
     damage: Option<Damage>,
+    skips: Vec<Skip>,
+    max_time: Option<u64>,
     message_count: u64,
     last_good: u64,
 }
@@ -492,6 +650,8 @@ impl<'a> Builder<'a> {
             metadata: Vec::new(),
             chunks: Vec::new(),
             damage: None,
+            skips: Vec::new(),
+            max_time: None,
             message_count: 0,
             last_good: 8,
         }
@@ -553,6 +713,11 @@ impl<'a> Builder<'a> {
         let payload = if self.is_lazy(ch, data.len()) { loc } else { Payload::Inline(Arc::from(data)) };
         let topic = ch.topic.clone();
         let order = self.message_count;
+        let t = header.log_time;
+        self.max_time = Some(self.max_time.map_or(t, |m| m.max(t)));
+        if let Some(s) = self.skips.last_mut().filter(|s| s.open) {
+            s.after = Some(s.after.map_or(t, |a| a.min(t)));
+        }
         if let Some(t) = self.topics.get_mut(&topic) {
             t.entries.push(MessageEntry {
                 log_time: header.log_time,
@@ -608,11 +773,63 @@ impl<'a> Builder<'a> {
         self.damage = Some(Damage { offset: self.last_good, message, kept: self.message_count });
     }
 
-    /// Linear scan of the data section; stops at the first damaged record. The record framing
+    /// The damaged record at `off`: skip to the next readable chunk (`Some(offset)`), or, when
+    /// none follows, record the damage that ends the scan (`None`).
+    fn skip_damage(&mut self, off: usize, message: String) -> Option<usize> {
+        let next = next_chunk(self.buf, off + 1)?;
+        self.skips.push(Skip {
+            offset: off as u64,
+            end: next as u64,
+            message,
+            before: self.max_time,
+            after: None,
+            open: true,
+        });
+        Some(next)
+    }
+
+    /// Channels and schemas of a readable summary (the linear scan's fallback declarations; a
+    /// summary that contradicts itself declares nothing more, the data section's own records
+    /// still count).
+    fn declare_from_summary(&mut self) {
+        if let Ok(Some(summary)) = mcap::Summary::read(self.buf) {
+            let _ = self.declare(&summary);
+        }
+    }
+
+    /// Registers the summary's schemas and channels, in id order.
+    fn declare(&mut self, summary: &mcap::Summary) -> Result<(), String> {
+        let mut schema_ids: Vec<_> = summary.schemas.keys().copied().collect();
+        schema_ids.sort_unstable();
+        for id in schema_ids {
+            if let Some(s) = summary.schemas.get(&id) {
+                self.schemas.insert(id, (s.name.clone(), s.encoding.clone()));
+            }
+        }
+        let mut channel_ids: Vec<_> = summary.channels.keys().copied().collect();
+        channel_ids.sort_unstable();
+        for id in channel_ids {
+            if let Some(c) = summary.channels.get(&id) {
+                let rec = records::Channel {
+                    id,
+                    schema_id: c.schema.as_ref().map(|s| s.id).unwrap_or(0),
+                    topic: c.topic.clone(),
+                    message_encoding: c.message_encoding.clone(),
+                    metadata: c.metadata.clone(),
+                };
+                self.add_channel(&rec)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Linear scan of the data section. A damaged record is skipped up to the next readable
+    /// chunk; the scan stops at a damaged record no readable chunk follows. The record framing
     /// (opcode, u64 length) is walked here so offsets are exact and record bodies borrow from
     /// the file; `mcap::parse_record` parses each body.
     fn linear(buf: &'a [u8], options: &'a IndexOptions) -> Builder<'a> {
         let mut b = Builder::new(buf, options);
+        b.declare_from_summary();
         let mut off = mcap::MAGIC.len();
         loop {
             b.last_good = off as u64;
@@ -620,63 +837,77 @@ impl<'a> Builder<'a> {
                 b.set_damage("the file ends without a DataEnd record (truncated)".into());
                 return b;
             }
-            let (op, body) = match record_at(buf, off) {
-                Ok(x) => x,
-                Err(e) => {
-                    b.set_damage(format!("{e} (truncated or corrupt record)"));
-                    return b;
+            let problem = match b.linear_record(off) {
+                Ok(Step::Next(end)) => {
+                    off = end;
+                    continue;
                 }
-            };
-            let end = off + 9 + body.len();
-            let rec = match mcap::parse_record(op, body) {
-                Ok(r) => r,
-                Err(e) => {
-                    b.set_damage(format!("record 0x{op:02x} at byte {off}: {e}"));
-                    return b;
-                }
-            };
-            let result = match rec {
-                Record::Header(h) => {
-                    b.profile = Some(h.profile);
-                    b.library = h.library;
-                    Ok(())
-                }
-                Record::Schema { header, .. } => {
-                    b.add_schema(&header);
-                    Ok(())
-                }
-                Record::Channel(ch) => b.add_channel(&ch),
-                Record::Message { header, data } => {
-                    let loc = match offset_in(buf, &data) {
-                        Some(o) => Payload::File { offset: o as u64, len: data.len() as u64 },
-                        None => Payload::Inline(Arc::from(&data[..])),
-                    };
-                    b.add_message(&header, &data, loc)
-                }
-                Record::Chunk { header, data } => {
-                    let loc = match offset_in(buf, &data) {
-                        Some(o) => ChunkData::File { offset: o, len: data.len() },
-                        None => ChunkData::Owned(Arc::from(&data[..])),
-                    };
-                    b.add_chunk(header, loc)
-                }
-                Record::Metadata(m) => {
-                    b.metadata.push((m.name, m.metadata));
-                    Ok(())
-                }
-                Record::DataEnd(_) => {
+                Ok(Step::DataEnd(end)) => {
                     b.last_good = end as u64;
                     return b;
                 }
-                Record::Footer(_) => Err("footer before the DataEnd record".to_string()),
-                _ => Ok(()),
+                Err(p) => p,
             };
-            if let Err(e) = result {
-                b.set_damage(format!("record 0x{op:02x} at byte {off}: {e}"));
-                return b;
+            match b.skip_damage(off, problem.clone()) {
+                Some(next) => off = next,
+                None => {
+                    b.set_damage(problem);
+                    return b;
+                }
             }
-            off = end;
         }
+    }
+
+    /// Reads the record at `off` of the data section into the index.
+    fn linear_record(&mut self, off: usize) -> Result<Step, String> {
+        let buf = self.buf;
+        let (op, body) = record_at(buf, off).map_err(|e| format!("{e} (truncated or corrupt record)"))?;
+        if op == 0 {
+            // no record has opcode 0: zeroed or overwritten bytes
+            return Err(format!("record opcode 0x00 at byte {off} (zeroed or corrupt bytes)"));
+        }
+        let end = off + 9 + body.len();
+        let rec = mcap::parse_record(op, body).map_err(|e| format!("record 0x{op:02x} at byte {off}: {e}"))?;
+        let result = match rec {
+            Record::Header(h) => {
+                self.profile = Some(h.profile);
+                self.library = h.library;
+                Ok(())
+            }
+            Record::Schema { header, .. } => {
+                self.add_schema(&header);
+                Ok(())
+            }
+            Record::Channel(ch) => self.add_channel(&ch),
+            Record::Message { header, data } => {
+                let loc = match offset_in(buf, &data) {
+                    Some(o) => Payload::File { offset: o as u64, len: data.len() as u64 },
+                    None => Payload::Inline(Arc::from(&data[..])),
+                };
+                self.add_message(&header, &data, loc)
+            }
+            Record::Chunk { header, data } => {
+                let loc = match offset_in(buf, &data) {
+                    Some(o) => ChunkData::File { offset: o, len: data.len() },
+                    None => ChunkData::Owned(Arc::from(&data[..])),
+                };
+                self.add_chunk(header, loc)
+            }
+            Record::Metadata(m) => {
+                self.metadata.push((m.name, m.metadata));
+                Ok(())
+            }
+            Record::DataEnd(_) => return Ok(Step::DataEnd(end)),
+            Record::Footer(_) => Err("footer before the DataEnd record".to_string()),
+            _ => Ok(()),
+        };
+        result.map_err(|e| format!("record 0x{op:02x} at byte {off}: {e}"))?;
+        if matches!(op, OP_CHUNK | OP_MESSAGE) {
+            if let Some(s) = self.skips.last_mut().filter(|s| s.open && s.after.is_some()) {
+                s.open = false;
+            }
+        }
+        Ok(Step::Next(end))
     }
 
     /// Index through the summary's chunk indexes. `Ok(None)` when there is no usable summary
@@ -699,27 +930,7 @@ impl<'a> Builder<'a> {
             }
             _ => return Err("no header record".into()),
         }
-        let mut schema_ids: Vec<_> = summary.schemas.keys().copied().collect();
-        schema_ids.sort_unstable();
-        for id in schema_ids {
-            if let Some(s) = summary.schemas.get(&id) {
-                b.schemas.insert(id, (s.name.clone(), s.encoding.clone()));
-            }
-        }
-        let mut channel_ids: Vec<_> = summary.channels.keys().copied().collect();
-        channel_ids.sort_unstable();
-        for id in channel_ids {
-            if let Some(c) = summary.channels.get(&id) {
-                let rec = records::Channel {
-                    id,
-                    schema_id: c.schema.as_ref().map(|s| s.id).unwrap_or(0),
-                    topic: c.topic.clone(),
-                    message_encoding: c.message_encoding.clone(),
-                    metadata: c.metadata.clone(),
-                };
-                b.add_channel(&rec)?;
-            }
-        }
+        b.declare(&summary)?;
         let mut indexes = summary.chunk_indexes.clone();
         indexes.sort_by_key(|c| c.chunk_start_offset);
         for ci in &indexes {

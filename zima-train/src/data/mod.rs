@@ -13,7 +13,7 @@
 //! | `/<camera>/image_raw` | `sensor_msgs/msg/Image` | raw frames; encodings `rgb8`, `bgr8`, `rgba8`, `bgra8`, `mono8` |
 //! | `/<camera>/image_raw/compressed` | `sensor_msgs/msg/CompressedImage` | PNG or JPEG frames (detected from the bytes) |
 //! | `/joint_states` | `sensor_msgs/msg/JointState` | native state: `position` (and `velocity`) per `name`; the names must stay the same in an episode |
-//! | `/action` | `std_msgs/msg/Float64MultiArray` | one native action vector per message in `data`, in the embodiment's action order (`trajectory_msgs/msg/JointTrajectoryPoint` is also accepted: its `positions`) |
+//! | `/action` | `std_msgs/msg/Float64MultiArray` | one native action vector per message in `data`, in the embodiment's action order (`trajectory_msgs/msg/JointTrajectoryPoint` is also accepted: its `positions`; and a commanded `trajectory_msgs/msg/JointTrajectory`, a trajectory controller's command topic: its first point's positions in the joint states' order, joints it does not name at their joint-state position) |
 //! | `/instruction` | `std_msgs/msg/String` | each message starts a language segment that lasts until the next instruction or the episode's end |
 //! | `/episode` | `std_msgs/msg/String` | episode boundary markers, see below |
 //!
@@ -34,9 +34,12 @@
 //! comes from the begin marker, else from the file's MCAP metadata record `zima` (key
 //! `embodiment`).
 //!
-//! **Damage.** A truncated or corrupt file is indexed up to the first damaged record; the
-//! damage is reported ([`DataError::Damaged`], with the byte offset) next to the complete
-//! episodes that precede it ([`EpisodeSet`]).
+//! **Damage.** A damaged chunk (or damaged bytes) between readable chunks is read past: the
+//! stretch is reported ([`DataError::Skipped`], with its bytes and the log-time window it may
+//! have held) and every episode that overlaps that window is dropped as incomplete, while the
+//! episodes before and after it are kept. Where no readable chunk follows (a truncated file),
+//! the file is indexed up to the damage, which is reported ([`DataError::Damaged`], with the
+//! byte offset) next to the complete episodes that precede it ([`EpisodeSet`]).
 //!
 //! # Modules
 //! - [`cdr`]: the CDR (XCDR1) codec; [`ros2`]: the message types and schema texts.
@@ -109,6 +112,21 @@ pub enum DataError {
         message: String,
         /// Messages indexed before the damage.
         kept: u64,
+    },
+    /// Bytes `offset..end` are damaged and were read past: the messages before and after them
+    /// are kept, those of `window` may be lost.
+    #[error("{}: damaged bytes {offset}..{end} skipped ({message}); messages of {window} may be lost, the rest was read", .path.display())]
+    Skipped {
+        /// The file.
+        path: PathBuf,
+        /// First damaged byte.
+        offset: u64,
+        /// Where reading resumed (the next readable chunk).
+        end: u64,
+        /// The reader's message.
+        message: String,
+        /// The log-time window the stretch may have held.
+        window: String,
     },
     /// A required topic is absent.
     #[error("{}: topic '{topic}' is missing ({what})", .path.display())]
@@ -196,6 +214,7 @@ impl DataError {
             DataError::Io { path, .. }
             | DataError::NotMcap { path, .. }
             | DataError::Damaged { path, .. }
+            | DataError::Skipped { path, .. }
             | DataError::MissingTopic { path, .. }
             | DataError::Schema { path, .. }
             | DataError::Message { path, .. }

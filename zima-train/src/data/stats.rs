@@ -72,12 +72,7 @@ pub fn fit_normalizer_files(
     let mut warnings = Vec::new();
     for p in paths {
         let set = load_episodes(p, topics)?;
-        if let Some(d) = &set.damage {
-            warnings.push(d.to_string());
-        }
-        if !set.incomplete.is_empty() {
-            warnings.push(format!("{}: incomplete episodes skipped: {}", p.display(), set.incomplete.join(", ")));
-        }
+        warnings.extend(set.losses());
         for ep in &set.episodes {
             observe_episode(&mut fitter, ep, embodiment, horizon, &mut counts)?;
             episodes += 1;

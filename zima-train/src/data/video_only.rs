@@ -87,7 +87,8 @@ impl VideoClip {
                         format!("clip has {} frames", self.stamps.len()),
                     ));
                 }
-                decode_image(index, topic, first + i)
+                let at = first + i;
+                Ok(Image::clone(&*index.cached_image(topic, at, || decode_image(index, topic, at))?))
             }
         }
     }
@@ -193,9 +194,7 @@ impl VideoOnlySource {
     fn add_mcap(&mut self, path: &Path, options: &VideoOptions) -> Result<(), DataError> {
         let index = Arc::new(McapIndex::open(path)?);
         let set = episodes_from_index(index.clone(), &options.topics, LoadKind::VideoOnly)?;
-        if let Some(d) = &set.damage {
-            self.warnings.push(d.to_string());
-        }
+        self.warnings.extend(set.losses());
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         for ep in &set.episodes {
             for c in &ep.cameras {
