@@ -60,7 +60,7 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 pub const UNIFIED_DIM: usize = 100;
 
 /// The preset names.
-pub const PRESETS: [&str; 11] = [
+pub const PRESETS: [&str; 12] = [
     "tiny",
     "mini",
     "mini-px",
@@ -69,6 +69,7 @@ pub const PRESETS: [&str; 11] = [
     "mini-px-g16",
     "mini-px64-g16",
     "wide-px",
+    "mini-px-f128",
     "base",
     "small",
     "paper",
@@ -506,6 +507,17 @@ impl Config {
         c
     }
 
+    /// [`Config::mini_px`] with a Fast tower 128 wide (2 heads of 64, FFN 512, 2 blocks) beside
+    /// the 32-wide Slow: the head's width where its sequence is short (`obs_tokens = false`:
+    /// the state token, the actions, the text), and its guidance adapters map the Slow's 2
+    /// heads of 16 onto 2 heads of 64.
+    pub fn mini_px_f128() -> Self {
+        let mut c = Self::mini_px();
+        c.name = "mini-px-f128".into();
+        c.fast = DitConfig { dim: 128, heads: 2, layers: 2, ffn_dim: 512, ..c.fast };
+        c
+    }
+
     /// [`Config::mini`]'s geometry (32×32 views, stride 4, text width 16) with both towers 64
     /// wide and 4 blocks deep (4 heads of 16, FFN 256; guidance from all 4 Slow layers): about
     /// 8× `mini`'s compute per token, still CPU-trainable in minutes.
@@ -618,6 +630,7 @@ impl Config {
             "mini-px-g16" => Self::mini_px_g16(),
             "mini-px64-g16" => Self::mini_px64_g16(),
             "wide-px" => Self::wide_px(),
+            "mini-px-f128" => Self::mini_px_f128(),
             "base" => Self::base(),
             "small" => Self::small(),
             "paper" => Self::paper(),
@@ -680,13 +693,8 @@ impl Config {
                 self.fast.heads,
             ));
         }
-        if self.fast.dim > self.slow.dim {
-            return Err(invalid(
-                "fast.dim",
-                format!("≤ slow.dim = {} (Fast is the narrower tower)", self.slow.dim),
-                self.fast.dim,
-            ));
-        }
+        // no width constraint between the towers: the guidance adapters map each Slow head onto
+        // a Fast head of any width, and `from_slow` resamples either way
         if self.fast.text_dim != self.slow.text_dim {
             return Err(invalid(
                 "fast.text_dim",

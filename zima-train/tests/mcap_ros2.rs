@@ -578,3 +578,92 @@ fn a_trajectory_controllers_command_topic_is_an_action_source() {
     assert!(err.to_string().contains("names none of") && err.to_string().contains("joint_trajectory"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A rosbag2 folder written by the Python `rosbags` package (`scripts/make_rosbag2_fixture.py`):
+/// `metadata.yaml` + one MCAP file, no action topic, no episode markers.
+fn bag(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+#[test]
+fn a_rosbag2_folder_reads_as_its_mcap_files() {
+    use zima_train::data::rosbag2;
+    let dir = bag("ros2_bag");
+    assert!(rosbag2::is_bag(&dir) && !rosbag2::is_bag(&fixture()));
+    let info = rosbag2::open(&dir).expect("metadata.yaml");
+    assert_eq!((info.storage.as_str(), info.version, info.message_count), ("mcap", Some(9), Some(31)));
+    assert_eq!(info.files, vec![dir.join("ros2_bag.mcap")]);
+    assert_eq!(rosbag2::expand(&[fixture(), dir.clone()]).expect("expand"), vec![fixture(), dir.join("ros2_bag.mcap")]);
+    // the file is one episode; its actions are the next joint states
+    let topics = TopicMap { action_source: ActionSource::NextState, ..TopicMap::default() }
+        .with_camera("front", CameraRole::Exterior1);
+    let set = load_episodes(&info.files[0], &topics).expect("episodes");
+    assert_eq!(set.episodes.len(), 1);
+    let ep = &set.episodes[0];
+    assert_eq!(
+        (ep.joints.names.clone(), ep.joints.len(), ep.actions.len()),
+        (vec!["j1".into(), "j2".into(), "j3".into()], 20, 19)
+    );
+    for k in 0..19 {
+        for j in 0..3 {
+            assert_eq!(ep.joints.position(k)[j], 0.01 * k as f64 + 0.1 * j as f64, "k{k} j{j}");
+            assert_eq!(ep.actions.action(k)[j], 0.01 * (k + 1) as f64 + 0.1 * j as f64, "k{k} j{j}");
+        }
+    }
+    assert_eq!(ep.instructions.len(), 1);
+    assert_eq!(ep.instructions[0].text, "wipe the table");
+    let front = ep.camera("front").expect("front");
+    assert_eq!(front.stamps.len(), 10);
+    for f in 0..10 {
+        let v = ep.frame(0, f).expect("frame");
+        assert_eq!((v.image.width, v.image.height), (16, 16));
+        for (x, y) in [(0, 0), (3, 7), (15, 15)] {
+            let i = 3 * (16 * y + x);
+            let want = [((16 * x + f) % 256) as u8, ((16 * y) % 256) as u8, ((x + y + 10 * f) % 256) as u8];
+            assert_eq!(v.image.data[i..i + 3], want, "f{f} ({x},{y})");
+        }
+    }
+    // inspection of the folder: its files, their episodes (naming the file), the instruction
+    let r = inspect_report_with(&dir, &topics).expect("report");
+    assert_eq!(r["ok"], json!(true), "{r:#}");
+    assert_eq!(r["rosbag2"]["storage"], json!("mcap"));
+    assert_eq!(r["files"].as_array().map(Vec::len), Some(1));
+    assert_eq!(r["episodes"][0]["instructions"][0]["text"], json!("wipe the table"));
+    assert_eq!(r["episodes"][0]["file"], json!(dir.join("ros2_bag.mcap").display().to_string()));
+    assert_eq!(r["episodes"][0]["action_source"]["kind"], json!("next_state"));
+    // without an action source the folder's report is not ok, and still lists the instruction
+    let r =
+        inspect_report_with(&dir, &TopicMap::default().with_camera("front", CameraRole::Exterior1)).expect("report");
+    assert_eq!(r["ok"], json!(false));
+    assert_eq!(r["episodes"][0]["instructions"][0]["text"], json!("wipe the table"));
+}
+
+#[test]
+fn a_rosbag2_folder_zima_cannot_read_is_refused_by_name() {
+    use zima_train::data::rosbag2;
+    // the SQLite storage, written by `rosbags`
+    let err = rosbag2::open(&bag("ros2_bag_sqlite3")).expect_err("sqlite3");
+    assert!(err.to_string().contains("storage 'sqlite3'") && err.to_string().contains("ros2 bag convert"), "{err}");
+    let err = inspect_report(&bag("ros2_bag_sqlite3")).expect_err("sqlite3 inspect");
+    assert!(err.to_string().contains("sqlite3"), "{err}");
+    // rosbag2's own compression, a listed file that is missing, and a file that is not YAML
+    let dir = tempdir("rosbag2-refused");
+    let meta = std::fs::read_to_string(bag("ros2_bag").join("metadata.yaml")).expect("metadata");
+    std::fs::copy(bag("ros2_bag").join("ros2_bag.mcap"), dir.join("ros2_bag.mcap")).expect("copy");
+    let cases = [
+        (
+            meta.replace("compression_mode: ''", "compression_mode: FILE")
+                .replace("compression_format: ''", "compression_format: zstd"),
+            "compression_mode 'file' (zstd)",
+        ),
+        (meta.replace("- ros2_bag.mcap", "- ros2_bag_1.mcap"), "lists 'ros2_bag_1.mcap'"),
+        ("rosbag2_bagfile_information: [unclosed".to_string(), "not readable YAML"),
+        ("other: 1\n".to_string(), "not a rosbag2 metadata file"),
+    ];
+    for (text, want) in cases {
+        std::fs::write(dir.join("metadata.yaml"), &text).expect("write");
+        let err = rosbag2::open(&dir).expect_err(want);
+        assert!(err.to_string().contains(want), "{want}: {err}");
+        assert!(err.to_string().contains("metadata.yaml"), "{err}");
+    }
+}

@@ -747,3 +747,30 @@ fn post_training_with_a_native_adapter_lowers_the_native_error_and_round_trips()
     assert!(NativeAdapter::load(&path).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `TrainSection::new` is what a config naming only `stage`, `steps` and `out` reads as, and a
+/// section written by `to_toml` reads back field for field (the demo writes its stages so).
+#[test]
+fn a_train_section_written_by_a_program_reads_back_as_written() {
+    use zima_train::train::{DataEntry, Stage, TrainSection};
+    #[derive(serde::Deserialize)]
+    struct File {
+        train: TrainSection,
+    }
+    let minimal: File = toml::from_str("[train]\nstage = \"fast\"\nsteps = 7\nout = \"x\"\n").unwrap();
+    assert_eq!(minimal.train, TrainSection::new(Stage::Fast, 7, "x"));
+    let mut t = TrainSection::new(Stage::Post, 12, "run");
+    t.batch = 32;
+    t.stats = Some("normalizer.json".into());
+    t.data = vec![DataEntry::new(vec!["a.mcap".into()], false), DataEntry::new(vec!["v/*.mcap".into()], true)];
+    t.clip.chunks = 2;
+    t.fast.schedule = LrSchedule::WarmupConstant { peak: 1e-3, warmup: 20 };
+    t.dmd.fake_schedule = LrSchedule::Constant { lr: 2e-4 };
+    t.max_minutes = Some(1.5);
+    let text = t.to_toml().unwrap();
+    let back: File = toml::from_str(&text).unwrap();
+    assert_eq!(back.train, t, "{text}");
+    // f32 settings in their shortest decimals
+    assert!(text.contains("peak = 0.001\n") && text.contains("weight_decay = 0.01\n"), "{text}");
+    assert_ne!(back.train, TrainSection::new(Stage::Post, 12, "run"));
+}

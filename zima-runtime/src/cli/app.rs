@@ -60,7 +60,7 @@ enum Command {
         /// Action horizon H of the chunks.
         #[arg(long, default_value_t = 24)]
         horizon: usize,
-        /// MCAP files.
+        /// MCAP files or rosbag2 folders (`metadata.yaml` + MCAP files).
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
@@ -235,7 +235,7 @@ enum DatasetCommand {
     /// Episodes, per-topic message counts, duration, instructions with their time spans and
     /// the errors found, as JSON.
     Inspect {
-        /// The MCAP file.
+        /// The MCAP file, or a rosbag2 folder (`metadata.yaml` + MCAP files).
         file: PathBuf,
         /// A pipeline config whose `[topics]` section names the topics (and the action source).
         #[arg(long)]
@@ -282,7 +282,12 @@ struct DemoArgs {
     /// Gaussian noise on the normalised state the Fast heads read in training.
     #[arg(long)]
     state_noise: Option<f32>,
-    /// Keypoints per view of the Fast heads' spatial-softmax encoder (0: none; default 16).
+    /// How the Fast heads see the frames: `conv` (a CNN on the newest frame, no patch tokens;
+    /// the default), `keypoints` (spatial-softmax keypoints and the patch tokens) or `tokens`
+    /// (the patch tokens alone; the smoke's default).
+    #[arg(long, value_parser = ["conv", "keypoints", "tokens"])]
+    perception: Option<String>,
+    /// Keypoints per view of `--perception keypoints` (0: none; default 16).
     #[arg(long)]
     keypoints: Option<usize>,
     /// Whether the Fast heads read the robot state (default false).
@@ -304,6 +309,7 @@ impl DemoArgs {
             preset: self.preset,
             tokenizer: self.tokenizer,
             state_noise: self.state_noise,
+            perception: self.perception,
             keypoints: self.keypoints,
             fast_state: self.fast_state,
         }

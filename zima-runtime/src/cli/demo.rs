@@ -23,9 +23,10 @@
 //!
 //! The tokenizer is the parameter-free patch tokenizer (raw pixels; or, with `--tokenizer vae`,
 //! the causal VAE trained by the demo's first stage on the robot and the video clips, as the
-//! smoke does); the Fast heads add a keypoint encoder and do not read the state ([`KEYPOINTS`],
-//! [`FAST_STATE`]); the text encoder is the byte encoder with random weights (a fixed feature
-//! map of the instruction).
+//! smoke does); the Fast heads see the frames through a convolutional stem alone, without their
+//! patch tokens, and do not read the state ([`PERCEPTION`], [`FAST_STATE`]); both heads start
+//! from random weights; the text encoder is the byte encoder with random weights (a fixed
+//! feature map of the instruction).
 
 use anyhow::Context;
 use serde_json::json;
@@ -35,6 +36,9 @@ use zima_core::embodiment::{Embodiment, NativeChunk};
 use zima_core::normalizer::{FitConfig, NormalizerFitter};
 use zima_core::plugin::{BuildContext, Registry};
 use zima_core::vectors::DEFAULT_HORIZON;
+use zima_models::engine::optim::LrSchedule;
+use zima_train::data::ClipSpec;
+use zima_train::train::{DataEntry, Stage, TrainSection};
 
 /// Control ticks between chunk starts in the demo's closed loop (the execution horizon; see
 /// [`crate::executor::ExecutorConfig::replan_ticks`]). A chunk spans 17 ticks; replanning at
@@ -77,7 +81,11 @@ pub struct DemoOptions {
     /// Gaussian noise on the normalised state the Fast heads (and the baseline) read in
     /// training ([`zima_train::train::FastTrainConfig::state_noise`]); `None`: [`STATE_NOISE`].
     pub state_noise: Option<f32>,
-    /// Keypoints per view of the Fast heads' spatial-softmax encoder
+    /// How the Fast heads see the frames: `conv` (the convolutional stem on the newest frame,
+    /// no patch tokens in the head's sequence) or `keypoints` (the spatial-softmax encoder and
+    /// the patch tokens); `None`: [`PERCEPTION`] (the smoke: patch tokens alone).
+    pub perception: Option<String>,
+    /// Keypoints per view of the `keypoints` perception
     /// ([`zima_models::models::keypoints`]); `0`: none; `None`: [`KEYPOINTS`].
     pub keypoints: Option<usize>,
     /// Whether the Fast heads read the robot state ([`zima_models::config::ActionConfig::state_input`]);
@@ -114,17 +122,39 @@ impl DemoOptions {
         self.tokenizer.as_deref().unwrap_or(if self.smoke { "vae" } else { TOKENIZER }) == "vae"
     }
 
-    /// The `[action_head]` keys of the Fast heads' perception (keypoints, state input). The
-    /// smoke's heads read the state and have no keypoints unless told otherwise (see
-    /// [`SMOKE_PRESET`]).
-    fn fast_head_keys(&self) -> String {
+    /// The `[action_head]` keys of the Fast heads' perception (conv stem or keypoints, state
+    /// input). The smoke's heads read the state and see the patch tokens alone unless told
+    /// otherwise (see [`SMOKE_PRESET`]).
+    fn fast_head_keys(&self) -> anyhow::Result<String> {
         let state = self.fast_state.unwrap_or(self.smoke || FAST_STATE);
         let mut s = format!("state_input = {state}\n");
-        match self.keypoints.unwrap_or(if self.smoke { 0 } else { KEYPOINTS }) {
-            0 => {}
-            k => s.push_str(&format!("keypoints = {k}\n")),
+        let perception = self.perception.as_deref().unwrap_or(if self.smoke { "tokens" } else { PERCEPTION });
+        match perception {
+            "conv" => {
+                // the patch tokenizer's newest pixel frame (its last 3·sh·sw channels); every
+                // channel of the VAE's latents
+                let [_, sh, sw] = zima_models::config::Config::preset(self.preset())?.video.stride;
+                let channels = if self.vae() { 0 } else { 3 * sh * sw };
+                s.push_str(&format!("conv_stem = {CONV_STEM:?}\nconv_channels = {channels}\nobs_tokens = false\n"));
+            }
+            "keypoints" | "tokens" => {
+                match self.keypoints.unwrap_or(if perception == "tokens" { 0 } else { KEYPOINTS }) {
+                    0 => {}
+                    k => s.push_str(&format!("keypoints = {k}\n")),
+                }
+            }
+            other => anyhow::bail!("unknown perception '{other}' (conv, keypoints or tokens)"),
         }
-        s
+        Ok(s)
+    }
+
+    /// The batch of the Fast heads' stages (the smoke's: the run's).
+    fn fast_batch(&self, batch: usize) -> usize {
+        if self.smoke {
+            batch
+        } else {
+            FAST_BATCH
+        }
     }
 }
 
@@ -134,7 +164,22 @@ pub const TOKENIZER: &str = "patch";
 /// The demo's state noise in Fast training (see [`DemoOptions::state_noise`]).
 pub const STATE_NOISE: f32 = 0.0;
 
-/// The Fast heads' keypoints per view (see [`DemoOptions::keypoints`]).
+/// How the full run's Fast heads see the frames (see [`DemoOptions::perception`]): the conv
+/// stem alone. On Meta-World the stem without patch tokens trains at 1.6× the samples per
+/// second of the head with them and reaches 0.47 against 0.31–0.39 of ML10 train
+/// (docs/results.md "Where the Fast head's limit is").
+pub const PERCEPTION: &str = "conv";
+
+/// The conv stem's widths (see [`zima_models::config::ConvStemConfig::widths`]): on 32×32
+/// views at stride 4 a 2×2×128 map per view.
+pub const CONV_STEM: [usize; 3] = [32, 64, 128];
+
+/// The Fast heads' batch in the full run (the Slow stages keep the run's batch of 4): on
+/// Meta-World batch 32 over 4 at the same wall time took drawer-close and button-press from
+/// half the episodes to 9–10 of 10 (docs/results.md "What the Fast head needs on Meta-World").
+pub const FAST_BATCH: usize = 32;
+
+/// The keypoints per view of the `keypoints` perception (see [`DemoOptions::keypoints`]).
 pub const KEYPOINTS: usize = 16;
 
 /// Whether the demo's Fast heads read the robot state (see [`DemoOptions::fast_state`]): they
@@ -400,8 +445,8 @@ fn tokenizer_path(run_dir: &Path) -> PathBuf {
     run_dir.join("tokenizer/tokenizer.safetensors")
 }
 
-fn quoted(files: &[PathBuf]) -> String {
-    files.iter().map(|f| format!("\"{}\"", f.display())).collect::<Vec<_>>().join(", ")
+fn file_names(files: &[PathBuf]) -> Vec<String> {
+    files.iter().map(|f| f.display().to_string()).collect()
 }
 
 /// What every training stage of a run shares: step counts, batch, clip, the model sections.
@@ -410,33 +455,48 @@ struct StagePlan {
     steps: [u64; 6],
     batch: usize,
     preset: String,
-    /// The `clip = { … }` line.
-    clip: String,
     /// The `[tokenizer]` + `[text_encoder]` sections after the tokenizer stage.
     models: String,
-    /// `{ files = [robot recordings] }`.
-    robot_data: String,
+    /// The `[train]` section every stage starts from (seed, normaliser, clip, batch, logging).
+    base: TrainSection,
+    /// The robot recordings; the video set (frames only).
+    robot_data: DataEntry,
+    video_data: DataEntry,
 }
 
 impl StagePlan {
-    fn new(c: &RunCtx<'_>, robot: &[PathBuf]) -> anyhow::Result<Self> {
+    fn new(c: &RunCtx<'_>, robot: &[PathBuf], video: &[PathBuf]) -> anyhow::Result<Self> {
         let opts = c.opts;
         let scale = |n: u64| ((n as f64 * opts.steps_scale).round() as u64).max(1);
         // the smoke trains the action stages (III, Fast) longest: they decide its learning check
         let (steps, batch) = if opts.smoke {
             ([40, 10, 10, scale(800), scale(1200), 2], 2)
         } else {
-            ([scale(800), scale(600), scale(600), scale(1600), scale(3600), scale(240)], 4)
+            // the Fast head's 1,500 steps at batch 32 (FAST_BATCH): 48,000 samples
+            ([scale(800), scale(600), scale(600), scale(1600), scale(1500), scale(240)], 4)
         };
         let [vh, vw] = view_size(opts.preset())?;
+        let mut base = TrainSection::new(Stage::Video, 0, "");
+        base.batch = batch;
+        base.checkpoint_every = 50;
+        base.log_every = 5;
+        base.seed = opts.seed;
+        base.stats = Some(c.norm.display().to_string());
+        base.clip = ClipSpec { chunks: 2, frames_per_chunk: 8, horizon: 8, view: [vh, vw], ..ClipSpec::default() };
         Ok(Self {
             steps,
             batch,
             preset: opts.preset().to_string(),
-            clip: format!("clip = {{ chunks = 2, frames_per_chunk = 8, horizon = 8, view = [{vh}, {vw}] }}"),
             models: models(c.embodiment, Some(&tokenizer_path(c.run_dir)), opts)?,
-            robot_data: format!("{{ files = [{}] }}", quoted(robot)),
+            base,
+            robot_data: DataEntry::new(file_names(robot), false),
+            video_data: DataEntry::new(file_names(video), true),
         })
+    }
+
+    /// The `[train]` section of a stage: `stage`, `steps` and `out` on the run's base.
+    fn train(&self, stage: Stage, steps: u64, out: &str, data: Vec<DataEntry>) -> TrainSection {
+        TrainSection { stage, steps, out: out.to_string(), data, ..self.base.clone() }
     }
 
     /// The `[world_model]` section: a checkpoint, or a fresh Slow of the preset.
@@ -448,6 +508,16 @@ impl StagePlan {
             None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{}\"\nthreads = 2\n", self.preset),
         }
     }
+}
+
+/// A stage's config file: a comment, `[pipeline]`, the model sections and `[train]`.
+fn stage_text(comment: &str, name: &str, models: &str, train: &TrainSection) -> anyhow::Result<String> {
+    Ok(format!("# {comment}\n[pipeline]\nname = \"{name}\"\n\n{models}\n{}", train.to_toml()?))
+}
+
+/// Warmup over `warmup` steps to a constant `peak`.
+fn warmup(peak: f32, warmup: u64) -> LrSchedule {
+    LrSchedule::WarmupConstant { peak, warmup }
 }
 
 impl Stages {
@@ -471,41 +541,42 @@ fn train_stages(
     video: &[PathBuf],
     curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>,
 ) -> anyhow::Result<Stages> {
-    let (opts, norm) = (c.opts, c.norm);
-    let plan = StagePlan::new(c, robot)?;
-    let (clip, batch) = (&plan.clip, plan.batch);
+    let opts = c.opts;
+    let plan = StagePlan::new(c, robot, video)?;
     let mut stages = Stages { reports: Vec::new(), minutes: Default::default() };
+    let (robot_data, video_data) = (&plan.robot_data, &plan.video_data);
     // the tokenizer first: the causal VAE by reconstruction on robot and video-only clips
     if opts.vae() {
-        let text = format!(
-            "# written by `zima demo`; run again with `zima train --config tokenizer.toml`\n[pipeline]\nname = \"demo-tokenizer\"\n\n{}\n[train]\nstage = \"tokenizer\"\nsteps = {}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"tokenizer\"\nseed = {}\ntokenizer = {{ schedule = {{ kind = \"warmup_constant\", peak = 2e-3, warmup = 10 }} }}\ndata = [{{ files = [{}] }}, {{ files = [{}], video_only = true }}]\n{clip}\n",
-            models(c.embodiment, None, opts)?,
-            plan.steps[0],
-            opts.seed,
-            quoted(robot),
-            quoted(video)
-        );
+        let mut t =
+            plan.train(Stage::Tokenizer, plan.steps[0], "tokenizer", vec![robot_data.clone(), video_data.clone()]);
+        t.stats = None;
+        t.tokenizer.schedule = warmup(2e-3, 10);
+        let text = stage_text(
+            "written by `zima demo`; run again with `zima train --config tokenizer.toml`",
+            "demo-tokenizer",
+            &models(c.embodiment, None, opts)?,
+            &t,
+        )?;
         stages.run(c, "tokenizer", &text)?;
     }
     // Stage I: video only; stage II: the robot data and the video set (the video-only tasks'
     // clips reach the video loss only: they have no state or action stream); stage III and
     // every later stage: the robot data.
-    let (models, robot_data) = (&plan.models, &plan.robot_data);
-    let video_data = format!("{{ files = [{}], video_only = true }}", quoted(video));
-    let both = format!("{robot_data}, {video_data}");
-    let slow_stages: [(&str, &str, u64, &str); 3] = [
-        ("stage1_video", "video", plan.steps[1], &video_data),
-        ("stage2_video_action", "video_action", plan.steps[2], &both),
-        ("stage3_post", "post", plan.steps[3], robot_data),
+    let slow_stages = [
+        ("stage1_video", Stage::Video, plan.steps[1], vec![video_data.clone()]),
+        ("stage2_video_action", Stage::VideoAction, plan.steps[2], vec![robot_data.clone(), video_data.clone()]),
+        ("stage3_post", Stage::Post, plan.steps[3], vec![robot_data.clone()]),
     ];
     let mut prev: Option<PathBuf> = None;
     for (file, stage, steps, data) in slow_stages {
-        let text = format!(
-            "# written by `zima demo`; run again with `zima train --config {file}.toml`\n[pipeline]\nname = \"demo-{stage}\"\n\n{models}\n{}\n[train]\nstage = \"{stage}\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"{file}\"\nstats = \"{}\"\nseed = {}\nslow = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }} }}\ndata = [{data}]\n{clip}\n",
-            plan.slow(prev.as_deref()),
-            norm.display(),
-            opts.seed,
-        );
+        let mut t = plan.train(stage, steps, file, data);
+        t.slow.schedule = warmup(1e-3, 20);
+        let text = stage_text(
+            &format!("written by `zima demo`; run again with `zima train --config {file}.toml`"),
+            &format!("demo-{}", stage.name()),
+            &format!("{}\n{}", plan.models, plan.slow(prev.as_deref())),
+            &t,
+        )?;
         stages.run(c, file, &text)?;
         prev = Some(c.run_dir.join(file).join("slow.safetensors"));
     }
@@ -526,39 +597,54 @@ fn train_fast_heads(
     stages: &mut Stages,
     curve: &mut dyn FnMut(&Stages) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
-    let (opts, norm) = (c.opts, c.norm);
-    let (models, robot_data, clip, batch, preset) =
-        (&plan.models, &plan.robot_data, &plan.clip, plan.batch, &plan.preset);
+    let opts = c.opts;
+    let preset = &plan.preset;
     let sf = plan.steps[4];
+    let head_keys = opts.fast_head_keys()?;
+    // The full run's guided head starts from random weights (on Meta-World 0.35 of ML10 train
+    // against 0.17 resampled from the Slow, docs/results.md "What the guided head needs on
+    // Meta-World") and lets one Slow rollout serve 8 samples of its clip start; the smoke's
+    // is resampled from its Slow, which learns its two scenes per task in its short run.
+    let (init, reuse) = if opts.smoke {
+        (format!("slow_checkpoint = \"{}\"", slow_ck.display()), 1)
+    } else {
+        (format!("preset = \"{preset}\"\ninit = \"random\"\nseed = {}", opts.seed), 8)
+    };
     let fast_models = format!(
-        "{}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 2\n{}",
+        "{}\n{}\n[action_head]\ncomponent = \"fast-dit\"\n{init}\nthreads = 2\n{head_keys}",
+        plan.models,
         plan.slow(Some(slow_ck)),
-        slow_ck.display(),
-        opts.fast_head_keys()
     );
+    let baseline_models = format!(
+        "{}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n{head_keys}",
+        plan.models, opts.seed,
+    );
+    let fast = |steps: u64, out: &str| {
+        let mut t = plan.train(Stage::Fast, steps, out, vec![plan.robot_data.clone()]);
+        t.batch = opts.fast_batch(plan.batch);
+        t.fast.schedule = warmup(1e-3, 20);
+        t.fast.max_prefix = 2;
+        t.fast.state_noise = opts.state_noise.unwrap_or(STATE_NOISE);
+        t
+    };
     let points = curve_points(opts);
-    let noise = opts.state_noise.unwrap_or(STATE_NOISE);
     for (k, f) in points.iter().enumerate() {
         let steps = ((sf as f64 * f).round() as u64).max(1);
-        let text = format!(
-            "[pipeline]\nname = \"demo-fast\"\n\n{models}\n{fast_models}\n[train]\nstage = \"fast\"\nsteps = {steps}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"stage3_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
-            norm.display(),
-            opts.seed,
-        );
-        stages.run(c, "stage3_fast", &text)?;
+        let mut t = fast(steps, "stage3_fast");
+        t.fast.guidance_reuse = reuse;
+        stages.run(
+            c,
+            "stage3_fast",
+            &stage_text("written by `zima demo`: the Fast head", "demo-fast", &fast_models, &t)?,
+        )?;
         // a run resumed past this segment has no model of it left to evaluate
         let past = stages.reports.last().and_then(|r| r["resumed_from"].as_u64()).is_some_and(|r| r > steps);
-        let wam_minutes = stages.minutes_of(&SLOW_FAST_STAGES[1..]);
-        let text = format!(
-            "# written by `zima demo`: the no-world-model baseline\n[pipeline]\nname = \"demo-baseline\"\n\n{models}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n{}\n[train]\nstage = \"fast\"\nsteps = {}\nmax_minutes = {:.4}\nbatch = {batch}\ncheckpoint_every = 50\nlog_every = 5\nout = \"baseline_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ schedule = {{ kind = \"warmup_constant\", peak = 1e-3, warmup = 20 }}, max_prefix = 2, state_noise = {noise} }}\ndata = [{robot_data}]\n{clip}\n",
-            opts.seed,
-            opts.fast_head_keys(),
-            // the budget ends it: without Slow rollouts a step is cheaper
-            sf * 20,
-            wam_minutes.max(0.05),
-            norm.display(),
-            opts.seed,
-        );
+        // the budget ends it (the world model's stages' minutes): without Slow rollouts a
+        // step is cheaper
+        let mut t = fast(sf * 20, "baseline_fast");
+        t.max_minutes = Some(stages.minutes_of(&SLOW_FAST_STAGES[1..]).max(0.05));
+        let text =
+            stage_text("written by `zima demo`: the no-world-model baseline", "demo-baseline", &baseline_models, &t)?;
         stages.run(c, "baseline_fast", &text)?;
         if k + 1 < points.len() && !past {
             curve(stages)?;
@@ -570,27 +656,28 @@ fn train_fast_heads(
 /// docs/design.md §6, sequential: the Slow distilled 8 → 2 first, then frozen, supplying the
 /// per-step guidance of its 2-step rollout to the Fast DMD.
 fn distill(c: &RunCtx<'_>, plan: &StagePlan, slow_ck: &Path, stages: &mut Stages) -> anyhow::Result<()> {
-    let (opts, norm, run_dir) = (c.opts, c.norm, c.run_dir);
-    let (models, robot_data, clip, batch, sd) = (&plan.models, &plan.robot_data, &plan.clip, plan.batch, plan.steps[5]);
-    let text = format!(
-        "[pipeline]\nname = \"demo-dmd-slow\"\n\n{models}\n{}\n[train]\nstage = \"distill_slow\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_slow\"\nstats = \"{}\"\nseed = {}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{robot_data}]\n{clip}\n",
-        plan.slow(Some(slow_ck)),
-        norm.display(),
-        opts.seed,
-    );
-    stages.run(c, "dmd_slow", &text)?;
+    let run_dir = c.run_dir;
+    let dmd = |stage: Stage, out: &str| {
+        let mut t = plan.train(stage, plan.steps[5], out, vec![plan.robot_data.clone()]);
+        t.checkpoint_every = 20;
+        t.log_every = 2;
+        t.dmd.schedule = LrSchedule::Constant { lr: 2e-4 };
+        t.dmd.fake_schedule = LrSchedule::Constant { lr: 1e-3 };
+        t
+    };
+    let t = dmd(Stage::DistillSlow, "dmd_slow");
+    let models = format!("{}\n{}", plan.models, plan.slow(Some(slow_ck)));
+    stages.run(c, "dmd_slow", &stage_text("written by `zima demo`: DMD of the Slow", "demo-dmd-slow", &models, &t)?)?;
     let fast_ck = run_dir.join("stage3_fast/fast.safetensors");
-    let dmd_models = format!(
-        "{}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n",
+    let models = format!(
+        "{}\n{}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n",
+        plan.models,
         plan.slow(Some(&run_dir.join("dmd_slow/slow.safetensors"))),
         fast_ck.display()
     );
-    let text = format!(
-        "[pipeline]\nname = \"demo-dmd\"\n\n{models}\n{dmd_models}\n[train]\nstage = \"distill_fast\"\nsteps = {sd}\nbatch = {batch}\ncheckpoint_every = 20\nlog_every = 2\nout = \"dmd_fast\"\nstats = \"{}\"\nseed = {}\nfast = {{ max_prefix = 2 }}\ndmd = {{ schedule = {{ kind = \"constant\", lr = 2e-4 }}, fake_schedule = {{ kind = \"constant\", lr = 1e-3 }} }}\ndata = [{robot_data}]\n{clip}\n",
-        norm.display(),
-        opts.seed,
-    );
-    stages.run(c, "dmd_fast", &text)
+    let mut t = dmd(Stage::DistillFast, "dmd_fast");
+    t.fast.max_prefix = 2;
+    stages.run(c, "dmd_fast", &stage_text("written by `zima demo`: DMD of the Fast head", "demo-dmd", &models, &t)?)
 }
 
 fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -> anyhow::Result<serde_json::Value> {

@@ -45,8 +45,45 @@ pub fn inspect_report(path: &Path) -> Result<Value, DataError> {
     inspect_report_with(path, &TopicMap::default())
 }
 
-/// The inspection report of `path` with the given topic map.
+/// The inspection report of `path` with the given topic map. A rosbag2 folder
+/// ([`super::rosbag2`]) is reported as its files: `rosbag2` (storage, version, distribution,
+/// files), `files` (each file's report), `episodes`, `errors` and `warnings` of all files
+/// together (each episode names its `file`), and `ok` when every file is.
 pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, DataError> {
+    if !super::rosbag2::is_bag(path) {
+        return file_report(path, topics);
+    }
+    let bag = super::rosbag2::open(path)?;
+    let mut files = Vec::with_capacity(bag.files.len());
+    let (mut episodes, mut errors, mut warnings) = (Vec::new(), Vec::new(), Vec::new());
+    for f in &bag.files {
+        let r = file_report(f, topics)?;
+        for ep in r["episodes"].as_array().into_iter().flatten() {
+            let mut ep = ep.clone();
+            ep["file"] = json!(f.display().to_string());
+            episodes.push(ep);
+        }
+        errors.extend(r["errors"].as_array().into_iter().flatten().cloned());
+        warnings.extend(r["warnings"].as_array().into_iter().flatten().cloned());
+        files.push(r);
+    }
+    Ok(json!({
+        "bag": path.display().to_string(),
+        "rosbag2": {
+            "storage": bag.storage, "version": bag.version, "ros_distro": bag.ros_distro,
+            "message_count": bag.message_count,
+            "files": bag.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
+        },
+        "files": files,
+        "episodes": episodes,
+        "errors": errors,
+        "warnings": warnings,
+        "ok": errors.is_empty(),
+    }))
+}
+
+/// The inspection report of one MCAP file.
+fn file_report(path: &Path, topics: &TopicMap) -> Result<Value, DataError> {
     let index = Arc::new(McapIndex::open(path)?);
     let mut errors: Vec<String> = Vec::new();
     let mut warnings: Vec<String> = Vec::new();

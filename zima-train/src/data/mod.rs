@@ -44,6 +44,7 @@
 //! # Modules
 //! - [`cdr`]: the CDR (XCDR1) codec; [`ros2`]: the message types and schema texts.
 //! - [`mcap_io`]: [`McapIndex`] (index once, random access by time) and [`EpisodeWriter`].
+//! - [`rosbag2`]: rosbag2 folders (`metadata.yaml` + MCAP files), read as their files.
 //! - [`episode`]: [`TopicMap`], [`Episode`], [`load_episodes`].
 //! - [`video_only`]: [`VideoOnlySource`] (image-sequence folders and image-only MCAP files).
 //! - [`stats`]: [`fit_normalizer`], the library side of `zima stats`.
@@ -57,6 +58,7 @@ pub mod inspect;
 pub mod mcap_io;
 pub mod prefetch;
 pub mod ros2;
+pub mod rosbag2;
 pub mod stats;
 pub mod video_only;
 

@@ -199,6 +199,65 @@ pub struct TrainSection {
     pub max_minutes: Option<f64>,
 }
 
+impl TrainSection {
+    /// The section with every optional key at its default (what a config that names only
+    /// `stage`, `steps` and `out` reads as): a program writing configs sets the rest by field.
+    pub fn new(stage: Stage, steps: u64, out: impl Into<String>) -> Self {
+        Self {
+            stage,
+            steps,
+            batch: four(),
+            checkpoint_every: hundred(),
+            log_every: ten(),
+            keep: three(),
+            seed: 0,
+            workers: one(),
+            threads: two(),
+            out: out.into(),
+            stats: None,
+            data: Vec::new(),
+            clip: ClipSpec::default(),
+            augment: AugmentConfig::default(),
+            slow: SlowTrainConfig::default(),
+            fast: FastTrainConfig::default(),
+            dmd: DmdConfig::default(),
+            tokenizer: VaeTrainConfig::default(),
+            adapter: None,
+            max_minutes: None,
+        }
+    }
+
+    /// The section as the text of a config file's `[train]` table (and its sub-tables). A
+    /// float that is exactly an `f32` is written as that `f32`'s shortest decimal (`0.01`,
+    /// not `0.009999999776482582`), which reads back as the same `f32`.
+    pub fn to_toml(&self) -> Result<String, RunnerError> {
+        let err = |e: &dyn std::fmt::Display| RunnerError::Config(format!("[train]: {e}"));
+        let mut train = toml::Value::try_from(self).map_err(|e| err(&e))?;
+        shortest_floats(&mut train);
+        let mut file = toml::Table::new();
+        file.insert("train".into(), train);
+        toml::to_string(&file).map_err(|e| err(&e))
+    }
+}
+
+/// Rewrites every float of `v` that an `f32` represents exactly as that `f32`'s shortest
+/// decimal (see [`TrainSection::to_toml`]).
+fn shortest_floats(v: &mut toml::Value) {
+    match v {
+        toml::Value::Float(x) => {
+            let narrow = *x as f32;
+            if f64::from(narrow) == *x && narrow.is_finite() {
+                if let Ok(short) = narrow.to_string().parse::<f64>() {
+                    *x = short;
+                }
+            }
+        }
+        toml::Value::Array(items) => items.iter_mut().for_each(shortest_floats),
+        toml::Value::Table(t) => t.iter_mut().for_each(|(_, v)| shortest_floats(v)),
+        _ => {}
+    }
+}
+
 /// `[train] adapter = { … }` (see the [module docs](self) for every key).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -326,10 +385,21 @@ fn unit() -> f64 {
 }
 
 impl DataEntry {
+    /// An entry of these files at weight 1; `video_only`: frames only.
+    pub fn new(files: Vec<String>, video_only: bool) -> Self {
+        Self { files, weight: unit(), video_only }
+    }
+
     /// The files of this entry, relative to `dir` (the config file's folder), with glob patterns
-    /// expanded in sorted order. A pattern that matches no file, or is malformed, is an error
+    /// expanded in sorted order and rosbag2 folders replaced by their MCAP files
+    /// ([`crate::data::rosbag2`]). A pattern that matches no file, or is malformed, is an error
     /// naming it; a plain name is passed through (a missing file is reported when it is opened).
     pub fn paths(&self, dir: &std::path::Path) -> Result<Vec<PathBuf>, RunnerError> {
+        let out = self.matched(dir)?;
+        crate::data::rosbag2::expand(&out).map_err(|e| RunnerError::Config(e.to_string()))
+    }
+
+    fn matched(&self, dir: &std::path::Path) -> Result<Vec<PathBuf>, RunnerError> {
         let mut out = Vec::new();
         for f in &self.files {
             let path = dir.join(f);
