@@ -118,54 +118,97 @@ fn joint_states_in_commands_out_over_dds() {
 /// driver here publishes the Franka's joint states, three camera images and an instruction,
 /// and follows every command it receives. The run controls at rate, every command is finite
 /// and inside the joint limits, and its recording replays exactly.
+/// `zima run --robot ros2` on the tiny models: its config (the tiny pipeline with a `[ros2]`
+/// section on `domain` and one raw camera topic `/cam<i>/image_raw` per camera role), the
+/// robot's joint names and its URDF (every joint's range in its own units).
+struct RunSetup {
+    dir: std::path::PathBuf,
+    cfg_path: std::path::PathBuf,
+    names: Vec<String>,
+    cameras: usize,
+    urdf: zima_embodiments::RobotDescriptor,
+}
+
+impl RunSetup {
+    fn new(tag: &str, domain: u16) -> RunSetup {
+        use zima_core::embodiment::Embodiment;
+        let root = |p: &str| format!("{}/../{p}", env!("CARGO_MANIFEST_DIR"));
+        let tiny = root("configs/tiny_models.toml");
+        let reg = zima_runtime::core_registry().expect("registry");
+        let policy =
+            zima_runtime::policy::PipelinePolicy::from_config(&reg, std::path::Path::new(&tiny)).expect("policy");
+        let emb: &dyn Embodiment = policy.parts().embodiment.as_deref().expect("embodiment");
+        let names = emb.state_names();
+        let roles = emb.camera_roles();
+        let urdf = zima_embodiments::RobotDescriptor::from_urdf_file(std::path::Path::new(&root(
+            "zima-embodiments/robots/panda.urdf",
+        )))
+        .expect("panda.urdf");
+        let dir = std::env::temp_dir().join(format!("zima-ros2-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let mut cfg = std::fs::read_to_string(&tiny).expect("config");
+        cfg.push_str(&format!("\n[ros2]\ndomain_id = {domain}\nnode = \"zima_under_test\"\n"));
+        for (i, role) in roles.iter().enumerate() {
+            let role = serde_json::to_value(role).expect("role");
+            cfg.push_str(&format!(
+                "\n[[ros2.cameras]]\nname = \"cam{i}\"\nrole = {role}\ntopic = \"/cam{i}/image_raw\"\n"
+            ));
+        }
+        let cfg_path = dir.join("ros2_tiny.toml");
+        std::fs::write(&cfg_path, cfg).expect("write config");
+        RunSetup { dir, cfg_path, names, cameras: roles.len(), urdf }
+    }
+
+    /// The URDF range of `joint`.
+    fn range(&self, joint: &str) -> (f64, f64) {
+        let j = self.urdf.joint(joint).unwrap_or_else(|| panic!("'{joint}' is no joint of panda.urdf"));
+        (self.urdf.joints[j].limits.lower, self.urdf.joints[j].limits.upper)
+    }
+
+    /// The middle of every joint's range.
+    fn middle(&self) -> Vec<f64> {
+        self.names.iter().map(|n| 0.5 * (self.range(n).0 + self.range(n).1)).collect()
+    }
+
+    /// Every commanded position is finite and inside its named joint's URDF range, in its units
+    /// (the gripper: its driver finger, metres), and the gripper's driver joint is commanded.
+    fn check_commands<'a>(&self, commands: impl IntoIterator<Item = (&'a [String], &'a [f64])>) {
+        let mut gripper_seen = false;
+        for (names, positions) in commands {
+            assert_eq!(names.len(), positions.len());
+            for (j, v) in names.iter().zip(positions) {
+                let (lo, hi) = self.range(j);
+                assert!(
+                    v.is_finite() && *v >= lo - 1e-9 && *v <= hi + 1e-9,
+                    "{j} = {v} outside its URDF range [{lo}, {hi}]"
+                );
+                gripper_seen |= j == "panda_finger_joint1";
+            }
+        }
+        assert!(gripper_seen, "no command named the gripper's driver joint");
+    }
+}
+
 #[test]
 fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
-    use zima_core::embodiment::Embodiment;
-
-    let root = |p: &str| format!("{}/../{p}", env!("CARGO_MANIFEST_DIR"));
-    let tiny = root("configs/tiny_models.toml");
-    let reg = zima_runtime::core_registry().expect("registry");
-    let policy = zima_runtime::policy::PipelinePolicy::from_config(&reg, std::path::Path::new(&tiny)).expect("policy");
-    let emb: &dyn Embodiment = policy.parts().embodiment.as_deref().expect("embodiment");
-    let names = emb.state_names();
-    let roles = emb.camera_roles();
-    // the robot's own description: every joint's range in its URDF units
-    let urdf = zima_embodiments::RobotDescriptor::from_urdf_file(std::path::Path::new(&format!(
-        "{}/../zima-embodiments/robots/panda.urdf",
-        env!("CARGO_MANIFEST_DIR")
-    )))
-    .expect("panda.urdf");
-    let range = |joint: &str| {
-        let j = urdf.joint(joint).unwrap_or_else(|| panic!("'{joint}' is no joint of panda.urdf"));
-        (urdf.joints[j].limits.lower, urdf.joints[j].limits.upper)
-    };
 
     let domain = 200 + (std::process::id() % 30) as u16;
-    let dir = std::env::temp_dir().join(format!("zima-ros2-run-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    let mut cfg = std::fs::read_to_string(&tiny).expect("config");
-    cfg.push_str(&format!("\n[ros2]\ndomain_id = {domain}\nnode = \"zima_under_test\"\n"));
-    for (i, role) in roles.iter().enumerate() {
-        let role = serde_json::to_value(role).expect("role");
-        cfg.push_str(&format!("\n[[ros2.cameras]]\nname = \"cam{i}\"\nrole = {role}\ntopic = \"/cam{i}/image_raw\"\n"));
-    }
-    let cfg_path = dir.join("ros2_tiny.toml");
-    std::fs::write(&cfg_path, cfg).expect("write config");
+    let setup = RunSetup::new("run", domain);
+    let (names, cfg_path, dir) = (setup.names.clone(), setup.cfg_path.clone(), setup.dir.clone());
     let rec = dir.join("ros2_run.mcap");
 
     // The driver: state follows the last command (a perfect position controller).
     let mut driver = Ros2Node::new(domain, "driver", 5, true).expect("driver node");
     let js_pub = driver.publisher::<JointState>("/joint_states", "sensor_msgs", "JointState").expect("pub");
-    let img_pubs: Vec<_> = (0..roles.len())
+    let img_pubs: Vec<_> = (0..setup.cameras)
         .map(|i| driver.publisher::<RosImage>(&format!("/cam{i}/image_raw"), "sensor_msgs", "Image").expect("pub"))
         .collect();
     let txt_pub = driver.publisher::<String>("/instruction", "std_msgs", "String").expect("pub");
     let cmd_sub =
         driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
-    let q: Vec<f64> = names.iter().map(|n| 0.5 * (range(n).0 + range(n).1)).collect();
-    let state = Arc::new(Mutex::new(q));
+    let state = Arc::new(Mutex::new(setup.middle()));
     let commands = Arc::new(Mutex::new(Vec::<JointTrajectory>::new()));
     let stop = Arc::new(AtomicBool::new(false));
     let driver_thread = {
@@ -241,20 +284,7 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
 
     let commands = commands.lock().expect("commands");
     assert!(commands.len() > 30, "only {} commands arrived over DDS", commands.len());
-    let mut gripper_seen = false;
-    for c in commands.iter() {
-        assert_eq!(c.joint_names.len(), c.points[0].positions.len());
-        for (j, v) in c.joint_names.iter().zip(&c.points[0].positions) {
-            // in the named joint's URDF units and range (the gripper: its driver finger, metres)
-            let (lo, hi) = range(j);
-            assert!(
-                v.is_finite() && *v >= lo - 1e-9 && *v <= hi + 1e-9,
-                "{j} = {v} outside its URDF range [{lo}, {hi}]"
-            );
-            gripper_seen |= j == "panda_finger_joint1";
-        }
-    }
-    assert!(gripper_seen, "no command named the gripper's driver joint");
+    setup.check_commands(commands.iter().map(|c| (c.joint_names.as_slice(), c.points[0].positions.as_slice())));
 
     let replay = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
         .args(["replay", rec.to_str().expect("utf8"), "--config", cfg_path.to_str().expect("utf8")])
@@ -266,4 +296,77 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
     assert_eq!(r["matched"], true, "{r}");
     assert!(r["rollouts"].as_u64().expect("rollouts") >= 1, "{r}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `zima run --robot ros2` driving a robot on another DDS implementation: Eclipse Cyclone DDS
+/// through its Python binding (`tests/python/cyclone_robot.py`, needs `ZIMA_PYTHON` with
+/// `cyclonedds`), speaking ROS 2's wire names and types. Both run inside a network namespace of
+/// their own (`unshare`, loopback up with multicast and a 224.0.0.0/4 route), so discovery
+/// never leaves it. The robot must receive ≥ 30 commands per second, every value finite and
+/// inside its joint's URDF range in its units.
+#[test]
+fn a_cyclone_dds_robot_is_driven_in_joint_units_inside_a_network_namespace() {
+    let Some(python) = std::env::var("ZIMA_PYTHON").ok().filter(|s| !s.is_empty()) else {
+        assert!(std::env::var("CI").is_err(), "CI is set but ZIMA_PYTHON is not (a python with cyclonedds)");
+        eprintln!("skipping: set ZIMA_PYTHON to a python with `cyclonedds`");
+        return;
+    };
+    let has_dds = std::process::Command::new(&python).args(["-c", "import cyclonedds.domain"]).status();
+    if !has_dds.is_ok_and(|s| s.success()) {
+        assert!(std::env::var("CI").is_err(), "CI is set but {python} has no `cyclonedds`");
+        eprintln!("skipping: {python} has no `cyclonedds`");
+        return;
+    }
+    let setup = RunSetup::new("cyclone", 7);
+    let peer = format!("{}/tests/python/cyclone_robot.py", env!("CARGO_MANIFEST_DIR"));
+    let joints = serde_json::to_string(&setup.names).expect("names");
+    let start = serde_json::to_string(&setup.middle()).expect("start");
+    let peer_out = setup.dir.join("peer.json");
+    let script = format!(
+        "set -u\n\
+         ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo || exit 90\n\
+         '{python}' '{peer}' --domain 7 --joints '{joints}' --start '{start}' --cameras {cams} > '{out}' &\n\
+         P=$!\n\
+         '{zima}' run --robot ros2 --config '{cfg}' --seconds 4 --wait 30 --control-hz 50\n\
+         R=$?\n\
+         kill -TERM $P; wait $P\n\
+         exit $R\n",
+        cams = setup.cameras,
+        out = peer_out.display(),
+        zima = env!("CARGO_BIN_EXE_zima"),
+        cfg = setup.cfg_path.display(),
+    );
+    // a network namespace of our own (a user namespace too, so no privilege is needed)
+    let out = std::process::Command::new("unshare")
+        .args(["--map-root-user", "--net", "bash", "-c", &script])
+        .output()
+        .expect("unshare");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "status {:?}\n{stdout}\n{stderr}", out.status);
+    let report: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("line")).expect("json");
+    assert_eq!(
+        (&report["robot"], &report["model_errors"]),
+        (&serde_json::json!("ros2"), &serde_json::json!(0)),
+        "{report}"
+    );
+
+    let peer: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&peer_out).expect("peer output")).expect("peer json");
+    let commands = peer["commands"].as_array().expect("commands");
+    assert!(commands.len() > 60, "the Cyclone DDS robot received {} commands", commands.len());
+    let t = |c: &serde_json::Value| c["t"].as_f64().expect("t");
+    let rate = (commands.len() - 1) as f64 / (t(&commands[commands.len() - 1]) - t(&commands[0]));
+    assert!(rate >= 30.0, "commands at {rate:.1} Hz");
+    let parsed: Vec<(Vec<String>, Vec<f64>)> = commands
+        .iter()
+        .map(|c| {
+            let names = c["names"].as_array().expect("names").iter().map(|n| n.as_str().expect("name").to_string());
+            let pos = c["positions"].as_array().expect("positions").iter().map(|v| v.as_f64().unwrap_or(f64::NAN));
+            (names.collect(), pos.collect())
+        })
+        .collect();
+    assert!(parsed.iter().all(|(n, _)| n == &setup.names), "every command names the robot's joints");
+    setup.check_commands(parsed.iter().map(|(n, p)| (n.as_slice(), p.as_slice())));
+    std::fs::remove_dir_all(&setup.dir).ok();
 }
