@@ -9,8 +9,10 @@
 //! 1. *Base*: movable joints hanging from the root (only fixed or other base joints above them)
 //!    whose names contain `x_axis`, `y_axis`, `z_rotation`, `root`, `base`, `odom`, `world`,
 //!    `virtual` or `mobile` → base channels, in URDF order.
-//! 2. *Torso*: joints named `torso`, `waist`, `spine` or `trunk` → torso slot (≤ 4).
-//! 3. *Head*: joints named `head`, `neck` or `camera` → ignored (not in the unified layout).
+//! 2. *Torso*: joints named `torso`, `waist`, `spine`, `trunk` or `chest` → torso slot (≤ 4).
+//! 3. *Head and legs*: joints named `head`, `neck` or `camera`, and joints named `hip`,
+//!    `knee`, `ankle`, `leg`, `thigh`, `shin`, `calf`, `foot` or `toe` → ignored (not in the unified
+//!    layout; a legged robot's arms and torso still map).
 //! 4. *Hands*: the deepest link with ≥ 3 child branches that carry movable joints and ≥ 6
 //!    movable joints below it is a palm; every non-mimic movable joint below it is a hand joint
 //!    (≤ 23, URDF order).
@@ -21,12 +23,14 @@
 //!    limit and `closed` = its lower limit (Panda fingers: 0.04 m → 0, 0 m → 1). Override
 //!    `open`/`closed` in the file where a robot's sign differs.
 //! 6. *Arms*: from each gripper link or palm (or, failing those, from each leaf reached through
-//!    ≥ 3 unclaimed movable joints) walk up to the root; the unclaimed movable joints on the way
+//!    ≥ 3 unclaimed movable joints, the deepest where several hang off one chain) walk up to the
+//!    root; the unclaimed movable joints on the way
 //!    are the arm joints (≤ 7; a 5–6 DoF arm masks the rest of its 7-joint slot). The chain runs
 //!    from the link after the base joints (the root when there is no base) to the end link, or
 //!    to a fixed child of it named `tcp`, `grasp`, `ee`, `tool` or `tip`. Base and torso joints
 //!    on the way stay in their own slots but still move the chain.
-//! 7. *Sides*: `left`/`l_`/`_l` and `right`/`r_`/`_r` in joint or link names; a single arm goes
+//! 7. *Sides*: `left`/`l_`/`_l` and `right`/`r_`/`_r` in joint or link names (also a side
+//!    letter glued to a body part: `LARM_ELBOW`, `RLEG_KNEE`); a single arm goes
 //!    to the **left** slots (DROID convention), two arms without names go left, right in URDF
 //!    order; grippers and hands take their arm's side; a lone hand takes the robot name's side
 //!    (default right).
@@ -386,12 +390,19 @@ fn has_any(name: &str, words: &[&str]) -> bool {
     words.iter().any(|w| n.contains(w))
 }
 
-/// Side hint from a name: `left`, `l_…`, `…_l`, `_l_` (and the same for right).
+/// Body parts a side letter is glued to in some robots' joint names (`LARM_…`, `RLEG_…`).
+const SIDED_PARTS: [&str; 10] = ["arm", "hand", "leg", "shoulder", "elbow", "wrist", "hip", "knee", "ankle", "foot"];
+
+/// Side hint from a name: `left`, `l_…`, `…_l`, `_l_`, a side letter glued to a body part
+/// (`larm_…`) (and the same for right).
 pub fn side_hint(name: &str) -> Option<Side> {
     let n = lname(name);
     let tokens: Vec<&str> = n.split(|c: char| !c.is_ascii_alphanumeric()).filter(|t| !t.is_empty()).collect();
-    let left = n.contains("left") || tokens.contains(&"l");
-    let right = n.contains("right") || tokens.contains(&"r");
+    // `l`/`r` as a token, or glued to a body part (`LARM_ELBOW`, `rleg_knee`)
+    let sided =
+        |s: &str| tokens.iter().any(|t| *t == s || t.strip_prefix(s).is_some_and(|rest| SIDED_PARTS.contains(&rest)));
+    let left = n.contains("left") || sided("l");
+    let right = n.contains("right") || sided("r");
     match (left, right) {
         (true, false) => Some(Side::Left),
         (false, true) => Some(Side::Right),
@@ -400,8 +411,9 @@ pub fn side_hint(name: &str) -> Option<Side> {
 }
 
 const BASE_WORDS: [&str; 9] = ["x_axis", "y_axis", "z_rotation", "root", "base", "odom", "world", "virtual", "mobile"];
-const TORSO_WORDS: [&str; 4] = ["torso", "waist", "spine", "trunk"];
+const TORSO_WORDS: [&str; 5] = ["torso", "waist", "spine", "trunk", "chest"];
 const HEAD_WORDS: [&str; 3] = ["head", "neck", "camera"];
+const LEG_WORDS: [&str; 9] = ["hip", "knee", "ankle", "leg", "thigh", "shin", "calf", "foot", "toe"];
 const GRIPPER_WORDS: [&str; 5] = ["finger", "gripper", "jaw", "claw", "grip"];
 const TCP_WORDS: [&str; 6] = ["tcp", "grasp", "ee", "tool", "tip", "eef"];
 const MAX_ARM: usize = 7;
@@ -580,6 +592,10 @@ fn arm_ends(
                 }
             }
         }
+        // an end above another one is a side branch of that chain (a frame hung off the
+        // forearm), not an arm of its own: the chain runs to the deepest end
+        let all: Vec<usize> = ends.iter().map(|e| e.0).collect();
+        ends.retain(|e| !all.iter().any(|&o| o != e.0 && d.path(e.0, o).is_some()));
     }
     ends
 }
@@ -686,6 +702,9 @@ fn propose(d: &RobotDescriptor, ignore: &[usize]) -> Proposal {
         if movable(j) && !claimed[j] && has_any(&d.joints[j].name, &HEAD_WORDS) {
             claimed[j] = true;
             ignored.push((j, "head/camera joint: not part of the unified layout (held where it is)".to_string()));
+        } else if movable(j) && !claimed[j] && has_any(&d.joints[j].name, &LEG_WORDS) {
+            claimed[j] = true;
+            ignored.push((j, "leg joint: not part of the unified layout (held where it is)".to_string()));
         }
     }
     for &j in ignore {

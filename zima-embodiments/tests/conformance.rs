@@ -168,3 +168,22 @@ fn joint_targets_command_each_joint_in_its_urdf_units() {
     // A velocity-controlled variant has no joint-position targets.
     assert!(variant("franka_droid", ActionMode::JointVelocity, DecodeFrom::Joints).joint_targets().is_none());
 }
+
+/// Side letters are read as tokens (`l_elbow`) and glued to a body part (`LARM_ELBOW`), not
+/// inside other words (`roll`, `link`).
+#[test]
+fn side_hints_read_side_letters_glued_to_body_parts() {
+    use zima_embodiments::mapping::{side_hint, Side};
+    for (name, want) in [
+        ("l_elbow", Some(Side::Left)),
+        ("arm_right_3_joint", Some(Side::Right)),
+        ("LARM_ELBOW", Some(Side::Left)),
+        ("RLEG_KNEE", Some(Side::Right)),
+        ("rshoulder_pitch", Some(Side::Right)),
+        ("wrist_roll_link", None),
+        ("rarmature", None),
+        ("larm_rarm", None),
+    ] {
+        assert_eq!(side_hint(name), want, "{name}");
+    }
+}

@@ -1,6 +1,6 @@
 //! Every URDF of the `example-robot-data` package (69 files: arms, hands, quadrupeds, humanoids,
 //! mobile manipulators, aerial robots) loads, and forward kinematics of random configurations
-//! matches Pinocchio's, link by link. The files are read from the installed package
+//! matches Pinocchio's, link by link; each gets an automatic slot mapping. The files are read from the installed package
 //! (BSD-3-Clause; each robot description keeps its own licence there), not copied here.
 //!
 //! Needs `ZIMA_PIN_PYTHON`: a Python with `pin` and `example-robot-data` (`.ci/run` installs
@@ -30,7 +30,7 @@ fn every_example_robot_data_urdf_loads_and_its_fk_matches_pinocchio() {
     let root = PathBuf::from(r["robots"].as_str().expect("robots folder"));
     let files = r["files"].as_object().expect("files");
     assert!(files.len() >= 60, "only {} URDFs in example-robot-data", files.len());
-    let (mut loaded_files, mut compared_links) = (0, 0);
+    let (mut loaded_files, mut compared_links, mut mapped_coordinates) = (0, 0, 0);
     for (rel, f) in files {
         let path = root.join(rel);
         let loaded = RobotDescriptor::from_urdf_file(&path);
@@ -40,6 +40,10 @@ fn every_example_robot_data_urdf_loads_and_its_fk_matches_pinocchio() {
             continue;
         }
         let desc = loaded.unwrap_or_else(|e| panic!("{rel}: does not load: {e}"));
+        // the automatic slot mapping is proposed for every robot (legs and heads left out)
+        let mapping = zima_embodiments::SlotMapping::resolve(&desc, None)
+            .unwrap_or_else(|e| panic!("{rel}: no automatic slot mapping: {e}"));
+        mapped_coordinates += mapping.mask().count();
         loaded_files += 1;
         for s in f["samples"].as_array().expect("samples") {
             let ours = zima_embodiments::fk_report(&path, &s["joints"].to_string())
@@ -60,6 +64,8 @@ fn every_example_robot_data_urdf_loads_and_its_fk_matches_pinocchio() {
             }
         }
     }
-    println!("{loaded_files} URDFs loaded, {compared_links} link poses equal to Pinocchio's");
+    println!(
+        "{loaded_files} URDFs loaded and mapped ({mapped_coordinates} unified coordinates), {compared_links} link poses equal to Pinocchio's"
+    );
     assert!(loaded_files >= 60 && compared_links > 1000, "{loaded_files} files, {compared_links} links");
 }
