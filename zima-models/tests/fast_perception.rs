@@ -44,6 +44,17 @@ fn text(cfg: &Config) -> Array {
 
 const KEYPOINTS: KeypointConfig = KeypointConfig { hidden: 8, keypoints: 4, channels: 0 };
 
+/// An unguided request without a committed prefix.
+fn request<'a>(
+    observation: &'a Array,
+    state: &'a StateVec,
+    text: &'a Array,
+    steps: usize,
+    seed: u64,
+) -> FastRequest<'a> {
+    FastRequest { observation, view_mask: ViewMask::ALL, state, text, guidance: None, prefix: &[], steps, seed }
+}
+
 fn stem() -> ConvStemConfig {
     // tiny: 2×2 cells per view, one token: the second layer's 1×1 map feeds the tokens
     ConvStemConfig { widths: vec![4, 6], channels: 0, tokens: true }
@@ -119,16 +130,7 @@ fn perception_learns_and_moves_the_chunk(keypoints: bool, conv: bool) {
     let (a, b) = (FastActionHead::new("fast-dit", fast, 1), FastActionHead::new("fast-dit", loaded, 1));
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));
     let sched = UniPcScheduler::new(5.0).unwrap();
-    let req = FastRequest {
-        observation: &o,
-        view_mask: ViewMask::ALL,
-        state: &st,
-        text: &txt,
-        guidance: None,
-        prefix: &[],
-        steps: 2,
-        seed: 3,
-    };
+    let req = request(&o, &st, &txt, 2, 3);
     let chunk = a.predict(&req, &sched).unwrap();
     assert_eq!(b.predict(&req, &sched).unwrap(), chunk);
     // another observation moves the chunk
@@ -155,16 +157,7 @@ fn without_patch_tokens_the_stem_alone_moves_the_chunk() {
     let (st, txt) = (state(0.0), text(&cfg));
     let sched = UniPcScheduler::new(5.0).unwrap();
     let (o1, o2) = (obs(&cfg, 8), obs(&cfg, 18));
-    let req = |o| FastRequest {
-        observation: o,
-        view_mask: ViewMask::ALL,
-        state: &st,
-        text: &txt,
-        guidance: None,
-        prefix: &[],
-        steps: 2,
-        seed: 3,
-    };
+    let req = |o| request(o, &st, &txt, 2, 3);
     assert_ne!(head.predict(&req(&o1), &sched).unwrap(), head.predict(&req(&o2), &sched).unwrap());
     // saved and loaded without them; conv tokens need them
     let dir = std::env::temp_dir().join(format!("zima-noobs-{}", std::process::id()));
@@ -184,16 +177,7 @@ fn cached_sampling_equals_the_full_pass(fast_dit: FastDit) {
     let head = FastActionHead::new("fast-dit", fast_dit.clone(), 1);
     let (o, st, txt) = (obs(&cfg, 8), state(0.0), text(&cfg));
     let sched = UniPcScheduler::new(5.0).unwrap();
-    let req = FastRequest {
-        observation: &o,
-        view_mask: ViewMask::ALL,
-        state: &st,
-        text: &txt,
-        guidance: None,
-        prefix: &[],
-        steps: 3,
-        seed: 4,
-    };
+    let req = request(&o, &st, &txt, 3, 4);
     let chunk = head.predict(&req, &sched).unwrap();
     let h = cfg.action.horizon;
     let layout = fast_dit.layout(h, &[true; 3]).unwrap();
@@ -248,16 +232,7 @@ fn without_state_input_the_chunk_ignores_the_state() {
         let mut dit = FastDit::from_slow(&slow).unwrap();
         dit.set_state_input(on);
         let head = FastActionHead::new("fast-dit", dit, 1);
-        let req = |s| FastRequest {
-            observation: &o,
-            view_mask: ViewMask::ALL,
-            state: s,
-            text: &txt,
-            guidance: None,
-            prefix: &[],
-            steps: 2,
-            seed: 3,
-        };
+        let req = |s| request(&o, s, &txt, 2, 3);
         (head.predict(&req(&s1), &sched).unwrap(), head.predict(&req(&s2), &sched).unwrap())
     };
     let (a, b) = chunks(false);
