@@ -473,10 +473,10 @@ fn data_file_patterns_expand_sorted_and_name_a_pattern_that_matches_nothing() {
         weight: 1.0,
         video_only: false,
     };
-    let got = entry(&["data/*.mcap", "other/plain.mcap"]).paths(&d).unwrap();
+    let got = entry(&["data/*.mcap", "other/plain.mcap"]).paths(&d, &zima_train::data::TopicMap::default()).unwrap();
     assert_eq!(got, vec![d.join("data/a.mcap"), d.join("data/b.mcap"), d.join("other/plain.mcap")]);
-    let err = entry(&["data/*.bag"]).paths(&d).unwrap_err().to_string();
+    let err = entry(&["data/*.bag"]).paths(&d, &zima_train::data::TopicMap::default()).unwrap_err().to_string();
     assert!(err.contains("data/*.bag") && err.contains("matches no file"), "{err}");
-    let err = entry(&["data/[.mcap"]).paths(&d).unwrap_err().to_string();
+    let err = entry(&["data/[.mcap"]).paths(&d, &zima_train::data::TopicMap::default()).unwrap_err().to_string();
     assert!(err.contains("data/[.mcap"), "{err}");
 }

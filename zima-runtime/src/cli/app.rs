@@ -235,11 +235,31 @@ enum DatasetCommand {
     /// Episodes, per-topic message counts, duration, instructions with their time spans and
     /// the errors found, as JSON.
     Inspect {
-        /// The MCAP file, or a rosbag2 folder (`metadata.yaml` + MCAP files).
+        /// The MCAP file, a rosbag2 folder (`metadata.yaml` + MCAP files) or a LeRobot v3
+        /// dataset folder (`meta/info.json`).
         file: PathBuf,
         /// A pipeline config whose `[topics]` section names the topics (and the action source).
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Writes the complete robot episodes of recordings as a new LeRobot v3 dataset (cameras as
+    /// `image` features) that `lerobot` loads; prints what it wrote as JSON.
+    ExportLerobot {
+        /// MCAP files, rosbag2 folders or LeRobot datasets.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// The new dataset folder (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// A pipeline config whose `[topics]` section names the topics.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Frames per second (default: the first camera's frame rate, rounded).
+        #[arg(long)]
+        fps: Option<f64>,
+        /// `robot_type` in `meta/info.json` (default: the episodes' embodiment).
+        #[arg(long)]
+        robot_type: Option<String>,
     },
 }
 
@@ -317,6 +337,14 @@ impl DemoArgs {
 }
 
 /// `zima demo`: runs it and prints its summary; the smoke fails on its learning check.
+/// The `[topics]` of a pipeline config, or the defaults without one.
+fn topic_map(config: Option<&std::path::Path>) -> anyhow::Result<zima_train::data::TopicMap> {
+    Ok(match config {
+        Some(c) => zima_train::data::TopicMap::from_config(&zima_core::config::PipelineConfig::from_file(c)?)?,
+        None => zima_train::data::TopicMap::default(),
+    })
+}
+
 fn demo(reg: &Registry, args: DemoArgs) -> anyhow::Result<()> {
     let smoke = args.smoke;
     let summary = cli::demo::run(reg, &args.options())?;
@@ -353,12 +381,13 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
             crate::say!("{}", serde_json::to_string_pretty(&info)?);
         }
         Command::Dataset { command: DatasetCommand::Inspect { file, config } } => {
-            let topics = match config {
-                Some(c) => zima_train::data::TopicMap::from_config(&zima_core::config::PipelineConfig::from_file(&c)?)?,
-                None => zima_train::data::TopicMap::default(),
-            };
-            let report = zima_train::data::inspect_report_with(&file, &topics)?;
+            let report = zima_train::data::inspect_report_with(&file, &topic_map(config.as_deref())?)?;
             crate::say!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Dataset { command: DatasetCommand::ExportLerobot { files, out, config, fps, robot_type } } => {
+            let options = zima_train::data::lerobot::ExportOptions { fps, robot_type };
+            let report = zima_train::data::lerobot::export(&files, &topic_map(config.as_deref())?, &out, &options)?;
+            crate::say!("{}", serde_json::to_string(&report)?);
         }
         Command::Stats { config, out, horizon, files } => {
             let report = cli::pipeline::stats(reg, &config, &files, horizon, &out)?;

@@ -105,7 +105,7 @@ fn run(
     let mut datasets = Vec::new();
     for (i, d) in section.data.iter().enumerate() {
         let name = format!("data[{i}]");
-        let files = d.paths(cfg.dir()).with_context(|| format!("{}: [train] {name}", cfg.file))?;
+        let files = d.paths(cfg.dir(), &topics).with_context(|| format!("{}: [train] {name}", cfg.file))?;
         let ds = if d.video_only {
             let mut eps = Vec::new();
             for f in &files {

@@ -40,7 +40,7 @@ pub struct CameraSpec {
 /// assert_eq!(t.action, "/cmd");
 /// assert_eq!(t.joint_states, "/joint_states");
 /// ```
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TopicMap {
     /// `sensor_msgs/msg/JointState` topic (default `/joint_states`).
@@ -65,6 +65,9 @@ pub struct TopicMap {
     /// With [`ActionSource::NextState`]: how many joint-state messages later the position
     /// taken as the action lies (default 1, the next message).
     pub action_lag: usize,
+    /// How the features of a LeRobot dataset map to the embodiment (`[topics.lerobot]`, see
+    /// [`super::lerobot`]).
+    pub lerobot: super::lerobot::LeRobotFeatures,
 }
 
 /// Where a robot episode's actions come from (`[topics] action_source`).
@@ -94,6 +97,7 @@ impl Default for TopicMap {
             require_instruction: false,
             action_source: ActionSource::Topic,
             action_lag: 1,
+            lerobot: Default::default(),
         }
     }
 }

@@ -50,6 +50,9 @@ pub fn inspect_report(path: &Path) -> Result<Value, DataError> {
 /// files), `files` (each file's report), `episodes`, `errors` and `warnings` of all files
 /// together (each episode names its `file`), and `ok` when every file is.
 pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, DataError> {
+    if super::lerobot::is_dataset(path) {
+        return lerobot_report(path, topics);
+    }
     if !super::rosbag2::is_bag(path) {
         return file_report(path, topics);
     }
@@ -74,6 +77,69 @@ pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, Data
             "message_count": bag.message_count,
             "files": bag.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
         },
+        "files": files,
+        "episodes": episodes,
+        "errors": errors,
+        "warnings": warnings,
+        "ok": errors.is_empty(),
+    }))
+}
+
+/// The report of a LeRobot dataset ([`super::lerobot`]): `lerobot` (version, robot type, fps,
+/// counts, features, the cache folder of its converted episodes), `files` and `episodes` of
+/// the converted files as for a rosbag2 folder, each episode naming its `lerobot_episode`.
+/// When the dataset cannot be converted, its episodes are listed from `meta/episodes` (index,
+/// frames, tasks as `instructions`) and the reason is in `errors`.
+fn lerobot_report(path: &Path, topics: &TopicMap) -> Result<Value, DataError> {
+    let info = super::lerobot::open(path)?;
+    let features: Map<String, Value> = info.features.iter().map(|(k, f)| (k.clone(), json!(f))).collect();
+    let mut summary = json!({
+        "codebase_version": info.codebase_version, "robot_type": info.robot_type, "fps": info.fps,
+        "total_episodes": info.total_episodes, "total_frames": info.total_frames, "features": features,
+        "cameras": info.cameras().into_iter().map(|(k, c)| json!({"feature": k, "camera": c})).collect::<Vec<_>>(),
+    });
+    let (mut files, mut episodes, mut errors, mut warnings) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    match super::lerobot::episode_files(path, topics) {
+        Ok(converted) => {
+            if let Some(dir) = converted.first().and_then(|f| f.parent()) {
+                summary["converted"] = json!(dir.display().to_string());
+            }
+            for f in &converted {
+                let r = file_report(f, topics)?;
+                let index = f
+                    .file_stem()
+                    .and_then(|s| s.to_str())
+                    .and_then(|s| s.strip_prefix("episode_"))
+                    .and_then(|s| s.parse::<i64>().ok());
+                for ep in r["episodes"].as_array().into_iter().flatten() {
+                    let mut ep = ep.clone();
+                    ep["file"] = json!(f.display().to_string());
+                    ep["lerobot_episode"] = json!(index);
+                    episodes.push(ep);
+                }
+                errors.extend(r["errors"].as_array().into_iter().flatten().cloned());
+                warnings.extend(r["warnings"].as_array().into_iter().flatten().cloned());
+                files.push(r);
+            }
+        }
+        Err(e) => {
+            errors.push(json!(e.to_string()));
+            // what the tables say, so an unusable dataset still shows its episodes and tasks
+            if let Ok(eps) = super::lerobot::episodes(&info) {
+                for ep in eps {
+                    let instructions: Vec<Value> = ep.tasks.iter().map(|t| json!({"text": t})).collect();
+                    episodes.push(json!({
+                        "id": format!("episode_{:06}", ep.index), "lerobot_episode": ep.index,
+                        "frames": ep.length, "duration_s": ep.length as f64 / info.fps,
+                        "instructions": instructions, "complete": false, "errors": [e.to_string()],
+                    }));
+                }
+            }
+        }
+    }
+    Ok(json!({
+        "dataset": path.display().to_string(),
+        "lerobot": summary,
         "files": files,
         "episodes": episodes,
         "errors": errors,

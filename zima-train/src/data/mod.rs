@@ -45,6 +45,7 @@
 //! - [`cdr`]: the CDR (XCDR1) codec; [`ros2`]: the message types and schema texts.
 //! - [`mcap_io`]: [`McapIndex`] (index once, random access by time) and [`EpisodeWriter`].
 //! - [`rosbag2`]: rosbag2 folders (`metadata.yaml` + MCAP files), read as their files.
+//! - [`lerobot`]: LeRobot v3 datasets (parquet tables + MP4 videos), read as converted episodes.
 //! - [`episode`]: [`TopicMap`], [`Episode`], [`load_episodes`].
 //! - [`video_only`]: [`VideoOnlySource`] (image-sequence folders and image-only MCAP files).
 //! - [`stats`]: [`fit_normalizer`], the library side of `zima stats`.
@@ -55,6 +56,7 @@ pub mod cdr;
 pub mod clips;
 pub mod episode;
 pub mod inspect;
+pub mod lerobot;
 pub mod mcap_io;
 pub mod prefetch;
 pub mod ros2;
@@ -80,6 +82,13 @@ pub use video_only::{VideoClip, VideoOnlySource, VideoOptions};
 
 use std::path::{Path, PathBuf};
 use zima_core::observation::CameraRole;
+
+/// `paths` with every folder that stands for recordings replaced by its MCAP files: a rosbag2
+/// folder by its storage files ([`rosbag2`]), a LeRobot dataset by its converted episodes
+/// ([`lerobot`], which uses `topics`); other paths unchanged.
+pub fn expand_sources(paths: &[PathBuf], topics: &TopicMap) -> Result<Vec<PathBuf>, DataError> {
+    lerobot::expand(&rosbag2::expand(paths)?, topics)
+}
 
 /// Errors of dataset ingest. Each names the file and, where one is involved, the topic and the
 /// message index (0-based, in log-time order on that topic).

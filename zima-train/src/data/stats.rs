@@ -70,7 +70,7 @@ pub fn fit_normalizer_files(
     let mut counts = (0u64, 0u64);
     let mut episodes = 0;
     let mut warnings = Vec::new();
-    for p in &super::rosbag2::expand(paths)? {
+    for p in &super::expand_sources(paths, topics)? {
         let set = load_episodes(p, topics)?;
         warnings.extend(set.losses());
         for ep in &set.episodes {

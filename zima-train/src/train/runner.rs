@@ -391,12 +391,13 @@ impl DataEntry {
     }
 
     /// The files of this entry, relative to `dir` (the config file's folder), with glob patterns
-    /// expanded in sorted order and rosbag2 folders replaced by their MCAP files
-    /// ([`crate::data::rosbag2`]). A pattern that matches no file, or is malformed, is an error
-    /// naming it; a plain name is passed through (a missing file is reported when it is opened).
-    pub fn paths(&self, dir: &std::path::Path) -> Result<Vec<PathBuf>, RunnerError> {
+    /// expanded in sorted order, rosbag2 folders replaced by their MCAP files and LeRobot
+    /// datasets by their converted episodes (with `topics`: [`crate::data::expand_sources`]).
+    /// A pattern that matches no file, or is malformed, is an error naming it; a plain name is
+    /// passed through (a missing file is reported when it is opened).
+    pub fn paths(&self, dir: &std::path::Path, topics: &crate::data::TopicMap) -> Result<Vec<PathBuf>, RunnerError> {
         let out = self.matched(dir)?;
-        crate::data::rosbag2::expand(&out).map_err(|e| RunnerError::Config(e.to_string()))
+        crate::data::expand_sources(&out, topics).map_err(|e| RunnerError::Config(e.to_string()))
     }
 
     fn matched(&self, dir: &std::path::Path) -> Result<Vec<PathBuf>, RunnerError> {
