@@ -6,11 +6,21 @@ use serde_json::Value;
 use zima_embodiments::report::fk_report_str;
 use zima_embodiments::RobotDescriptor;
 
-const ROBOTS: [&str; 4] = ["panda", "fetch", "so100", "allegro_right"];
+/// The built-in robots' URDFs, and the Koch v1.1 follower arm as mani-skill ships it (its
+/// `<limit>`s have no `velocity`: pybullet and MuJoCo load it, urdfdom and Pinocchio refuse it).
+const ROBOTS: [&str; 5] = ["panda", "fetch", "so100", "allegro_right", "koch"];
+
+fn urdf_path(robot: &str) -> String {
+    let dir = env!("CARGO_MANIFEST_DIR");
+    match robot {
+        "koch" => format!("{dir}/tests/fixtures/koch/follower_arm_v1.1.urdf"),
+        _ => format!("{dir}/robots/{robot}.urdf"),
+    }
+}
 
 fn load(robot: &str) -> (String, Value) {
     let dir = env!("CARGO_MANIFEST_DIR");
-    let urdf = std::fs::read_to_string(format!("{dir}/robots/{robot}.urdf")).expect("urdf");
+    let urdf = std::fs::read_to_string(urdf_path(robot)).expect("urdf");
     let reference =
         std::fs::read_to_string(format!("{dir}/tests/fixtures/{robot}/fk_reference.json")).expect("reference");
     (urdf, serde_json::from_str(&reference).expect("json"))
@@ -58,4 +68,13 @@ fn fk_matches_pybullet_reference() {
         }
         println!("{robot}: {checked} link poses, worst {worst_p:.2e} m / {worst_r:.2e} rad");
     }
+}
+
+#[test]
+fn a_urdf_whose_limits_have_no_velocity_loads_with_the_default_and_a_warning() {
+    let (urdf, _) = load("koch");
+    let desc = RobotDescriptor::from_urdf_str(&urdf).expect("koch loads");
+    let j = &desc.joints[desc.joint("joint_1").expect("joint_1")];
+    assert!(j.limits.velocity > 0.0 && j.limits.velocity.is_finite());
+    assert!(desc.warnings.iter().any(|w| w.contains("joint_1") && w.contains("velocity")), "{:?}", desc.warnings);
 }
