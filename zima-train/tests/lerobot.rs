@@ -262,3 +262,45 @@ fn episodes_exported_to_lerobot_read_back_as_they_were() {
         }
     }
 }
+
+#[test]
+fn per_joint_actions_follow_the_states_into_the_embodiments_joint_order() {
+    use zima_core::observation::CameraRole;
+    use zima_train::data::{AugmentConfig, ClipSampler, ClipSpec, Dataset};
+    let s = scratch("order");
+    let topics =
+        TopicMap::default().with_camera("front", CameraRole::Exterior1).with_camera("wrist", CameraRole::Wrist);
+    let files = lerobot::episode_files_in(&fixture("lerobot_so100_av1"), &topics, &s.0).expect("convert");
+    let episodes: Vec<_> = files.iter().map(|f| load_episodes(f, &topics).expect("load").episodes.remove(0)).collect();
+    // one target per joint: the action is named by joint, so it is per joint
+    assert!(episodes.iter().all(|e| e.actions.per_joint));
+    let mut reversed = episodes[0].joints.names.clone();
+    reversed.reverse();
+    let ds = Dataset::new("so100", "", 1.0, episodes.clone()).with_state_names(reversed.clone());
+    let spec = ClipSpec {
+        chunks: 2,
+        frames_per_chunk: 4,
+        horizon: 4,
+        frame_stride: 1,
+        view: [16, 16],
+        pad_value: -1.0,
+        tail: 0,
+    };
+    let sampler = ClipSampler::new(vec![ds], spec, AugmentConfig::disabled(), 3).expect("sampler");
+    for index in 0..8 {
+        let clip = sampler.sample(index).expect("clip");
+        let ep = &episodes[clip.location.episode];
+        let states = clip.states.as_ref().expect("states");
+        let actions = clip.actions.as_ref().expect("actions");
+        let (si, ai) =
+            (clip.location.state_indices.as_ref().expect("si"), clip.location.action_indices.as_ref().expect("ai"));
+        for (k, &i) in si.iter().enumerate() {
+            let want: Vec<f64> = ep.joints.position(i).iter().rev().copied().collect();
+            assert_eq!(states[k], want);
+        }
+        for (k, &i) in ai.iter().enumerate() {
+            let want: Vec<f64> = ep.actions.action(i).iter().rev().copied().collect();
+            assert_eq!(&actions.values[k * 6..(k + 1) * 6], want.as_slice(), "clip {index} action {k}");
+        }
+    }
+}

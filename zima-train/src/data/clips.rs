@@ -887,9 +887,20 @@ impl ClipSampler {
                 })
                 .collect()
         });
+        // actions per joint (next state, a JointTrajectory command) follow the states' reordering
+        let action_order = plan.joint_order.as_ref().filter(|o| ep.actions.per_joint && o.len() == ep.actions.dim);
         let actions = location.action_indices.as_ref().map(|idx| NativeChunk {
             dim: ep.actions.dim,
-            values: idx.iter().flat_map(|&i| ep.actions.action(i).iter().copied()).collect(),
+            values: idx
+                .iter()
+                .flat_map(|&i| {
+                    let row = ep.actions.action(i);
+                    match action_order {
+                        Some(order) => order.iter().map(|&k| row[k]).collect::<Vec<f64>>(),
+                        None => row.to_vec(),
+                    }
+                })
+                .collect(),
         });
         Ok(Clip {
             instruction: location.instruction.clone(),

@@ -365,6 +365,12 @@ pub struct ActionSeries {
     pub stamps: Vec<Timestamp>,
     /// Row-major `[N, A]` values.
     pub values: Vec<f64>,
+    /// Whether each action holds the joint states' joints in the joint-state message's order
+    /// (actions from the next state or from a commanded `JointTrajectory`): a dataset whose
+    /// embodiment lists its joints in another order reorders them with the states. Otherwise
+    /// (`Float64MultiArray`, `JointTrajectoryPoint`) the vector is in the embodiment's native
+    /// action order as recorded.
+    pub per_joint: bool,
 }
 
 impl ActionSeries {
@@ -671,7 +677,7 @@ pub(crate) fn load_episode(
         end: Timestamp(span.end),
         cameras,
         joints: JointSeries { names: Vec::new(), stamps: Vec::new(), positions: Vec::new(), velocities: None },
-        actions: ActionSeries { dim: 0, stamps: Vec::new(), values: Vec::new() },
+        actions: ActionSeries { dim: 0, stamps: Vec::new(), values: Vec::new(), per_joint: false },
         instructions: Vec::new(),
         index: index.clone(),
     };
@@ -784,7 +790,12 @@ fn actions_from_states(path: &Path, span: &Span, joints: &JointSeries, lag: usiz
         });
     }
     let dim = joints.names.len();
-    Ok(ActionSeries { dim, stamps: joints.stamps[..n - lag].to_vec(), values: joints.positions[lag * dim..].to_vec() })
+    Ok(ActionSeries {
+        dim,
+        stamps: joints.stamps[..n - lag].to_vec(),
+        values: joints.positions[lag * dim..].to_vec(),
+        per_joint: true,
+    })
 }
 
 /// The action of a commanded `JointTrajectory` at log time `t`, in the joint states' order: the
@@ -833,7 +844,7 @@ fn load_actions(index: &McapIndex, topic: &str, span: &Span, joints: &JointSerie
             message: format!("no messages on '{topic}' inside the episode"),
         });
     }
-    let mut s = ActionSeries { dim: 0, stamps: Vec::new(), values: Vec::new() };
+    let mut s = ActionSeries { dim: 0, stamps: Vec::new(), values: Vec::new(), per_joint: is_trajectory };
     for i in r {
         let v = if is_point {
             index.decode::<JointTrajectoryPoint>(topic, i)?.positions

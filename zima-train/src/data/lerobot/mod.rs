@@ -19,9 +19,10 @@
 //!   change `{ joint = "gripper", scale = 0.022, offset = -1.1 }` (native = recorded · scale +
 //!   offset). An entry it does not list keeps its name without a trailing `.pos`, unscaled:
 //!   LeRobot's `so_follower` names its motors as the SO-100 URDF names its joints, and records
-//!   degrees with `use_degrees` (`scale = 0.017453292519943295` for radians). The action
-//!   vector is taken in the feature's order, which must be the embodiment's native action
-//!   order (for joint-position robots: the state's joints).
+//!   degrees with `use_degrees` (`scale = 0.017453292519943295` for radians). An action whose
+//!   entries map to exactly the state's joints is one target per joint and follows them by
+//!   name (written as a `JointTrajectory` command); any other action vector is taken in the
+//!   feature's order, which must then be the embodiment's native action order.
 //! * **Cameras.** Every feature of dtype `video` or `image` is a camera named after its key
 //!   without `observation.images.` (`observation.images.front` → `front`), its role looked up
 //!   by that name or given under `[topics.cameras]` as for MCAP recordings. Videos in AV1
@@ -67,7 +68,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::mcap_io::{CompressedFormat, EpisodeWriter, WriterOptions};
-use super::ros2::{Float64MultiArray, Header, JointState, RosCompressedImage, RosString, Time};
+use super::ros2::{
+    Float64MultiArray, Header, JointState, JointTrajectory, JointTrajectoryPoint, RosCompressedImage, RosString, Time,
+};
 use super::{DataError, TopicMap};
 
 /// The metadata file of a LeRobot dataset, relative to its folder.
@@ -667,6 +670,16 @@ pub fn convert(info: &DatasetInfo, topics: &TopicMap, out: &Path) -> Result<Vec<
     let joints: Vec<(String, f64, f64)> = state_names.iter().map(|n| map.joint(n)).collect();
     let action_maps: Option<Vec<(String, f64, f64)>> =
         action_names.as_ref().map(|a| a.iter().map(|n| map.joint(n)).collect());
+    // an action naming exactly the state's joints is one target per joint (a joint-position
+    // robot); it is written as a `JointTrajectory` so that it follows the joints by name
+    let action_joints: Vec<String> = action_maps.iter().flatten().map(|j| j.0.clone()).collect();
+    let per_joint = {
+        let mut a: Vec<&String> = action_joints.iter().collect();
+        let mut s: Vec<&String> = joints.iter().map(|j| &j.0).collect();
+        a.sort();
+        s.sort();
+        !a.is_empty() && a == s
+    };
     let task_names = tasks(info)?;
     let eps = episodes(info)?;
     let rows = read_rows(info, map, &eps)?;
@@ -710,7 +723,24 @@ pub fn convert(info: &DatasetInfo, topics: &TopicMap, out: &Path) -> Result<Vec<
             w.write(&topics.joint_states, t, &msg)?;
             if let (Some(a), Some(m)) = (r.action.get(i), &action_maps) {
                 let data = scaled(a, m, &info_path, &map.action, i)?;
-                w.write(&topics.action, t, &Float64MultiArray { dim: Vec::new(), data_offset: 0, data })?;
+                if per_joint {
+                    // one target per joint: named, so the states' reordering applies to it too
+                    let point = JointTrajectoryPoint {
+                        positions: data,
+                        velocities: Vec::new(),
+                        accelerations: Vec::new(),
+                        effort: Vec::new(),
+                        time_from_start: Time::from_nanos(0),
+                    };
+                    let msg = JointTrajectory {
+                        header: Header { stamp: Time::from_nanos(t), frame_id: String::new() },
+                        joint_names: action_joints.clone(),
+                        points: vec![point],
+                    };
+                    w.write(&topics.action, t, &msg)?;
+                } else {
+                    w.write(&topics.action, t, &Float64MultiArray { dim: Vec::new(), data_offset: 0, data })?;
+                }
             }
         }
         for (key, cam) in &cameras {
