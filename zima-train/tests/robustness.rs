@@ -340,3 +340,50 @@ fn a_damaged_chunk_is_read_past() {
     assert_eq!(complete, [true, false, true], "{r:#}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_chunk_cut_by_the_end_of_the_file_keeps_its_whole_messages() {
+    use zima_train::data::ros2::RosString;
+    use zima_train::data::{ChunkCompression, EpisodeWriter, WriterOptions};
+    let dir = tempdir("cut-chunk");
+    let mut rng = Rng(0x0c0f_fee0);
+    // random letters: every compression leaves several blocks to decode
+    let texts: Vec<String> = (0..4000)
+        .map(|i| format!("{i}:{}", (0..64).map(|_| (b'a' + rng.below(26) as u8) as char).collect::<String>()))
+        .collect();
+    for compression in [ChunkCompression::None, ChunkCompression::Zstd, ChunkCompression::Lz4] {
+        let path = dir.join(format!("{compression:?}.mcap"));
+        // one chunk holds every message: a cut anywhere inside it lost them all before
+        let options = WriterOptions { chunk_size: 1 << 30, compression };
+        let mut w = EpisodeWriter::create(&path, "/episode", options).expect("writer");
+        for (i, t) in texts.iter().enumerate() {
+            w.write("/x", 1_000 + i as u64 * 1_000, &RosString { data: t.clone() }).expect("write");
+        }
+        w.finish().expect("finish");
+        let bytes = std::fs::read(&path).expect("read");
+        let mut last = 0;
+        for frac in [0.2, 0.4, 0.6] {
+            let cut = (bytes.len() as f64 * frac) as usize;
+            let idx = McapIndex::from_bytes(Path::new("cut.mcap"), bytes[..cut].to_vec(), &IndexOptions::default())
+                .expect("index");
+            let n = idx.topic("/x").map(|t| t.len()).unwrap_or(0);
+            eprintln!(
+                "{compression:?}: cut at {:.0} % of the file keeps {n} of {} messages",
+                frac * 100.0,
+                texts.len()
+            );
+            // a compressed chunk gives up whole blocks only: none before its first block ends
+            assert!(n >= last && n < texts.len(), "{compression:?} cut at {frac}: {n} messages kept");
+            assert!(n > 0 || frac < 0.5, "{compression:?} cut at {frac}: nothing kept");
+            last = n;
+            for (k, want) in texts.iter().enumerate().take(n) {
+                let m: RosString = idx.decode("/x", k).expect("decode");
+                assert_eq!(&m.data, want, "{compression:?} message {k}");
+            }
+            let damage = idx.damage().expect("damage").to_string();
+            assert!(damage.contains("cut.mcap"), "{damage}");
+            assert!(n == 0 || damage.contains("partly written chunk"), "{damage}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

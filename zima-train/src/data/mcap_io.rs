@@ -558,6 +558,17 @@ fn decompress_chunk(header: &records::ChunkHeader, data: &[u8]) -> Result<Vec<u8
     Ok(out)
 }
 
+/// Reads `r` into `out` until it ends or fails (a stream cut short keeps what it decoded).
+fn read_until_error(r: &mut impl Read, out: &mut Vec<u8>) {
+    let mut buf = [0u8; 64 * 1024];
+    while let Ok(n) = r.read(&mut buf) {
+        if n == 0 || out.len() as u64 + n as u64 > MAX_CHUNK_BYTES {
+            break;
+        }
+        out.extend_from_slice(&buf[..n]);
+    }
+}
+
 /// The record (opcode, body) starting at `off` of a record stream.
 fn record_at(buf: &[u8], off: usize) -> Result<(u8, &[u8]), String> {
     let head = buf.get(off..off + 9).ok_or_else(|| format!("record header at {off} past the end"))?;
@@ -769,6 +780,61 @@ impl<'a> Builder<'a> {
         Ok(())
     }
 
+    /// The chunk record at `off` that runs past the end of the file: its header, then the
+    /// records of what its written part decompresses to (uncompressed, zstd or lz4, streamed
+    /// up to the cut), up to the last whole record, indexed as a chunk of their own. Returns
+    /// the messages kept; `None` when no chunk header can be read at `off`.
+    fn salvage_cut_chunk(&mut self, off: usize) -> Option<u64> {
+        let buf = self.buf;
+        if *buf.get(off)? != OP_CHUNK {
+            return None;
+        }
+        let body = buf.get(off + 9..)?;
+        let u64_at = |at: usize| body.get(at..at + 8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes);
+        let (start, end) = (u64_at(0)?, u64_at(8)?);
+        let clen = u32::from_le_bytes(body.get(28..32)?.try_into().ok()?) as usize;
+        let compression = std::str::from_utf8(body.get(32..32 + clen)?).ok()?.to_string();
+        let records_len = u64_at(32 + clen)? as usize;
+        let written = body.get(40 + clen..)?;
+        let written = &written[..written.len().min(records_len)];
+        let mut out = Vec::new();
+        match compression.as_str() {
+            "" => out.extend_from_slice(written),
+            "zstd" => {
+                let mut dec = zstd::stream::read::Decoder::new(written).ok()?;
+                read_until_error(&mut dec, &mut out);
+            }
+            "lz4" => {
+                let mut dec = lz4::Decoder::new(written).ok()?;
+                read_until_error(&mut dec, &mut out);
+            }
+            _ => return None,
+        }
+        // the whole records of what was recovered
+        let mut whole = 0usize;
+        while let Ok((op, rec)) = record_at(&out, whole) {
+            if op == 0 || mcap::parse_record(op, rec).is_err() {
+                break;
+            }
+            whole += 9 + rec.len();
+        }
+        out.truncate(whole);
+        if out.is_empty() {
+            return Some(0);
+        }
+        let before = self.message_count;
+        let header = records::ChunkHeader {
+            message_start_time: start,
+            message_end_time: end,
+            uncompressed_size: out.len() as u64,
+            uncompressed_crc: 0,
+            compression: String::new(),
+            compressed_size: out.len() as u64,
+        };
+        self.add_chunk(header, ChunkData::Owned(Arc::from(out))).ok()?;
+        Some(self.message_count - before)
+    }
+
     fn set_damage(&mut self, message: String) {
         self.damage = Some(Damage { offset: self.last_good, message, kept: self.message_count });
     }
@@ -851,6 +917,14 @@ impl<'a> Builder<'a> {
             match b.skip_damage(off, problem.clone()) {
                 Some(next) => off = next,
                 None => {
+                    // a chunk cut by the end of the file (a recorder that stopped mid-write):
+                    // keep the messages whose records are whole in what was written
+                    let problem = match b.salvage_cut_chunk(off) {
+                        Some(kept) if kept > 0 => {
+                            format!("{problem}; {kept} messages of the partly written chunk there were kept")
+                        }
+                        _ => problem,
+                    };
                     b.set_damage(problem);
                     return b;
                 }

@@ -39,7 +39,9 @@
 //! have held) and every episode that overlaps that window is dropped as incomplete, while the
 //! episodes before and after it are kept. Where no readable chunk follows (a truncated file),
 //! the file is indexed up to the damage, which is reported ([`DataError::Damaged`], with the
-//! byte offset) next to the complete episodes that precede it ([`EpisodeSet`]).
+//! byte offset) next to the complete episodes that precede it ([`EpisodeSet`]); a chunk the
+//! end of the file cuts through keeps the whole messages of its written part (decompressed up
+//! to the cut).
 //!
 //! # Modules
 //! - [`cdr`]: the CDR (XCDR1) codec; [`ros2`]: the message types and schema texts.

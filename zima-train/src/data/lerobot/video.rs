@@ -363,6 +363,9 @@ mod av1 {
 
     fn to_rgb(pic: &Dav1dPicture) -> Result<Image, String> {
         let (w, h) = (pic.p.w.max(0) as usize, pic.p.h.max(0) as usize);
+        if w == 0 || h == 0 {
+            return Err(format!("a {w}x{h} picture"));
+        }
         if pic.p.bpc != 8 || pic.p.layout != DAV1D_PIXEL_LAYOUT_I420 {
             return Err(format!("{}-bit pictures in layout {}: zima reads 8-bit 4:2:0 video", pic.p.bpc, pic.p.layout));
         }
@@ -370,6 +373,9 @@ mod av1 {
             return Err("a picture without planes".into());
         };
         let (sy, suv) = (pic.stride[0].max(0) as usize, pic.stride[1].max(0) as usize);
+        if sy < w || suv < w.div_ceil(2) {
+            return Err(format!("strides {sy}/{suv} below the picture's width {w}"));
+        }
         let (ch, cw) = (h.div_ceil(2), w.div_ceil(2));
         // SAFETY: dav1d's planes hold `h` rows of `stride[0]` bytes (luma) and `ceil(h/2)` rows
         // of `stride[1]` bytes (each chroma plane of a 4:2:0 picture), alive while `pic` is.
