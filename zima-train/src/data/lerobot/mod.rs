@@ -657,33 +657,10 @@ fn cache_key(info: &DatasetInfo, topics: &TopicMap) -> Result<u64, DataError> {
 
 /// Converts every episode of `info` into `out/episode_<index>.mcap`; returns the file names.
 pub fn convert(info: &DatasetInfo, topics: &TopicMap, out: &Path) -> Result<Vec<String>, DataError> {
-    let map = &topics.lerobot;
-    let info_path = info.dir.join(INFO);
-    let state_feature = info.features.get(&map.state).ok_or_else(|| {
-        DataError::invalid(&info_path, format!("no state feature '{}' ([topics.lerobot] state)", map.state))
-    })?;
-    let state_names = entry_names(state_feature, &map.state, &info_path)?;
-    let action_names = match info.features.get(&map.action) {
-        Some(f) => Some(entry_names(f, &map.action, &info_path)?),
-        None => None,
-    };
-    let joints: Vec<(String, f64, f64)> = state_names.iter().map(|n| map.joint(n)).collect();
-    let action_maps: Option<Vec<(String, f64, f64)>> =
-        action_names.as_ref().map(|a| a.iter().map(|n| map.joint(n)).collect());
-    // an action naming exactly the state's joints is one target per joint (a joint-position
-    // robot); it is written as a `JointTrajectory` so that it follows the joints by name
-    let action_joints: Vec<String> = action_maps.iter().flatten().map(|j| j.0.clone()).collect();
-    let per_joint = {
-        let mut a: Vec<&String> = action_joints.iter().collect();
-        let mut s: Vec<&String> = joints.iter().map(|j| &j.0).collect();
-        a.sort();
-        s.sort();
-        !a.is_empty() && a == s
-    };
+    let layout = Layout::of(info, &topics.lerobot)?;
     let task_names = tasks(info)?;
     let eps = episodes(info)?;
-    let rows = read_rows(info, map, &eps)?;
-    let cameras = info.cameras();
+    let rows = read_rows(info, &topics.lerobot, &eps)?;
     let mut videos = video::Videos::default();
     std::fs::create_dir_all(out).map_err(|e| DataError::io(out, e))?;
     let mut names = Vec::with_capacity(eps.len());
@@ -692,14 +669,12 @@ pub fn convert(info: &DatasetInfo, topics: &TopicMap, out: &Path) -> Result<Vec<
             return Err(DataError::invalid(&info.dir, format!("episode {} has no rows in its data file", ep.index)));
         };
         let name = format!("episode_{:06}.mcap", ep.index);
-        let path = out.join(&name);
-        let mut w = EpisodeWriter::create(&path, &topics.episode, WriterOptions::default())?;
+        let mut w = EpisodeWriter::create(&out.join(&name), &topics.episode, WriterOptions::default())?;
         let mut meta = BTreeMap::new();
         meta.insert("dataset".to_string(), info.dir.display().to_string());
         meta.insert("episode_index".to_string(), ep.index.to_string());
         meta.insert("robot_type".to_string(), info.robot_type.clone().unwrap_or_default());
         w.write_metadata("lerobot", meta)?;
-        let t_ns = |ts: f64| (ts.max(0.0) * 1e9).round() as u64;
         // instructions: one where the task changes
         let mut last_task = None;
         for (i, task) in r.task.iter().enumerate() {
@@ -709,75 +684,14 @@ pub fn convert(info: &DatasetInfo, topics: &TopicMap, out: &Path) -> Result<Vec<
                 last_task = Some(*task);
             }
         }
-        let joint_names: Vec<String> = joints.iter().map(|j| j.0.clone()).collect();
-        for (i, s) in r.state.iter().enumerate() {
-            let t = t_ns(r.timestamp[i]);
-            let position = scaled(s, &joints, &info_path, &map.state, i)?;
-            let msg = JointState {
-                header: Header { stamp: Time::from_nanos(t), frame_id: String::new() },
-                name: joint_names.clone(),
-                position,
-                velocity: Vec::new(),
-                effort: Vec::new(),
-            };
-            w.write(&topics.joint_states, t, &msg)?;
-            if let (Some(a), Some(m)) = (r.action.get(i), &action_maps) {
-                let data = scaled(a, m, &info_path, &map.action, i)?;
-                if per_joint {
-                    // one target per joint: named, so the states' reordering applies to it too
-                    let point = JointTrajectoryPoint {
-                        positions: data,
-                        velocities: Vec::new(),
-                        accelerations: Vec::new(),
-                        effort: Vec::new(),
-                        time_from_start: Time::from_nanos(0),
-                    };
-                    let msg = JointTrajectory {
-                        header: Header { stamp: Time::from_nanos(t), frame_id: String::new() },
-                        joint_names: action_joints.clone(),
-                        points: vec![point],
-                    };
-                    w.write(&topics.action, t, &msg)?;
-                } else {
-                    w.write(&topics.action, t, &Float64MultiArray { dim: Vec::new(), data_offset: 0, data })?;
-                }
-            }
-        }
-        for (key, cam) in &cameras {
+        layout.write_joints(&mut w, topics, r)?;
+        for (key, cam) in &layout.cameras {
             let topic = topics
                 .cameras
                 .get(cam)
                 .and_then(|c| c.topic.clone())
                 .unwrap_or_else(|| TopicMap::compressed_topic(cam));
-            let frames: Vec<Vec<u8>> = match info.features.get(key).map(|f| f.dtype.as_str()) {
-                Some("image") => r.images.get(key).cloned().unwrap_or_default(),
-                _ => {
-                    let seg = ep.videos.get(key).ok_or_else(|| {
-                        DataError::invalid(&info.dir, format!("episode {}: no video stretch for '{key}'", ep.index))
-                    })?;
-                    let template = info.video_path.as_deref().ok_or_else(|| {
-                        DataError::invalid(&info_path, format!("'{key}' is a video but there is no `video_path`"))
-                    })?;
-                    let video = info.dir.join(fill(template, seg.chunk, seg.file, key));
-                    let images = videos.segment(&video, seg, info.fps, &r.timestamp)?;
-                    images
-                        .iter()
-                        .map(|img| super::mcap_io::encode_compressed(img, CompressedFormat::Jpeg(JPEG_QUALITY)))
-                        .collect::<Result<_, _>>()
-                        .map_err(|e| DataError::invalid(&video, e))?
-                }
-            };
-            if frames.len() != r.timestamp.len() {
-                return Err(DataError::invalid(
-                    &info.dir,
-                    format!(
-                        "episode {} camera '{key}': {} images for {} frames",
-                        ep.index,
-                        frames.len(),
-                        r.timestamp.len()
-                    ),
-                ));
-            }
+            let frames = camera_frames(info, ep, r, key, &mut videos)?;
             for (i, data) in frames.into_iter().enumerate() {
                 let t = t_ns(r.timestamp[i]);
                 let format = if data.starts_with(&[0x89, b'P', b'N', b'G']) { "png" } else { "jpeg" };
@@ -793,6 +707,119 @@ pub fn convert(info: &DatasetInfo, topics: &TopicMap, out: &Path) -> Result<Vec<
         names.push(name);
     }
     Ok(names)
+}
+
+/// Seconds from the episode start → log time (ns).
+fn t_ns(ts: f64) -> u64 {
+    (ts.max(0.0) * 1e9).round() as u64
+}
+
+/// How a dataset's state and action entries become joint states and actions.
+struct Layout {
+    info_path: PathBuf,
+    /// The state's joints with their unit change.
+    joints: Vec<(String, f64, f64)>,
+    /// The action's entries with theirs (no action feature: `None`).
+    action: Option<Vec<(String, f64, f64)>>,
+    /// Whether the action names exactly the state's joints: one target per joint, written as
+    /// a `JointTrajectory` so that it follows the joints by name.
+    per_joint: bool,
+    /// The camera features: `(key, camera name)`.
+    cameras: Vec<(String, String)>,
+}
+
+impl Layout {
+    fn of(info: &DatasetInfo, map: &LeRobotFeatures) -> Result<Layout, DataError> {
+        let info_path = info.dir.join(INFO);
+        let state_feature = info.features.get(&map.state).ok_or_else(|| {
+            DataError::invalid(&info_path, format!("no state feature '{}' ([topics.lerobot] state)", map.state))
+        })?;
+        let joints: Vec<_> = entry_names(state_feature, &map.state, &info_path)?.iter().map(|n| map.joint(n)).collect();
+        let action: Option<Vec<_>> = match info.features.get(&map.action) {
+            Some(f) => Some(entry_names(f, &map.action, &info_path)?.iter().map(|n| map.joint(n)).collect()),
+            None => None,
+        };
+        let sorted = |v: &[(String, f64, f64)]| {
+            let mut n: Vec<String> = v.iter().map(|j| j.0.clone()).collect();
+            n.sort();
+            n
+        };
+        let per_joint = action.as_ref().is_some_and(|a| !a.is_empty() && sorted(a) == sorted(&joints));
+        Ok(Layout { info_path, joints, action, per_joint, cameras: info.cameras() })
+    }
+
+    /// The joint states and actions of one episode's rows.
+    fn write_joints(&self, w: &mut EpisodeWriter, topics: &TopicMap, r: &Rows) -> Result<(), DataError> {
+        let map = &topics.lerobot;
+        let joint_names: Vec<String> = self.joints.iter().map(|j| j.0.clone()).collect();
+        for (i, s) in r.state.iter().enumerate() {
+            let t = t_ns(r.timestamp[i]);
+            let msg = JointState {
+                header: Header { stamp: Time::from_nanos(t), frame_id: String::new() },
+                name: joint_names.clone(),
+                position: scaled(s, &self.joints, &self.info_path, &map.state, i)?,
+                velocity: Vec::new(),
+                effort: Vec::new(),
+            };
+            w.write(&topics.joint_states, t, &msg)?;
+            let (Some(a), Some(m)) = (r.action.get(i), &self.action) else { continue };
+            let data = scaled(a, m, &self.info_path, &map.action, i)?;
+            if self.per_joint {
+                let point = JointTrajectoryPoint {
+                    positions: data,
+                    velocities: Vec::new(),
+                    accelerations: Vec::new(),
+                    effort: Vec::new(),
+                    time_from_start: Time::from_nanos(0),
+                };
+                let msg = JointTrajectory {
+                    header: Header { stamp: Time::from_nanos(t), frame_id: String::new() },
+                    joint_names: m.iter().map(|j| j.0.clone()).collect(),
+                    points: vec![point],
+                };
+                w.write(&topics.action, t, &msg)?;
+            } else {
+                w.write(&topics.action, t, &Float64MultiArray { dim: Vec::new(), data_offset: 0, data })?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One camera's encoded frames for an episode's rows: the `image` feature's bytes, or its
+/// video stretch decoded and JPEG-encoded.
+fn camera_frames(
+    info: &DatasetInfo,
+    ep: &EpisodeMeta,
+    r: &Rows,
+    key: &str,
+    videos: &mut video::Videos,
+) -> Result<Vec<Vec<u8>>, DataError> {
+    let frames: Vec<Vec<u8>> = match info.features.get(key).map(|f| f.dtype.as_str()) {
+        Some("image") => r.images.get(key).cloned().unwrap_or_default(),
+        _ => {
+            let seg = ep.videos.get(key).ok_or_else(|| {
+                DataError::invalid(&info.dir, format!("episode {}: no video stretch for '{key}'", ep.index))
+            })?;
+            let template = info.video_path.as_deref().ok_or_else(|| {
+                DataError::invalid(&info.dir.join(INFO), format!("'{key}' is a video but there is no `video_path`"))
+            })?;
+            let video = info.dir.join(fill(template, seg.chunk, seg.file, key));
+            let images = videos.segment(&video, seg, info.fps, &r.timestamp)?;
+            images
+                .iter()
+                .map(|img| super::mcap_io::encode_compressed(img, CompressedFormat::Jpeg(JPEG_QUALITY)))
+                .collect::<Result<_, _>>()
+                .map_err(|e| DataError::invalid(&video, e))?
+        }
+    };
+    if frames.len() != r.timestamp.len() {
+        return Err(DataError::invalid(
+            &info.dir,
+            format!("episode {} camera '{key}': {} images for {} frames", ep.index, frames.len(), r.timestamp.len()),
+        ));
+    }
+    Ok(frames)
 }
 
 fn entry_names(f: &Feature, key: &str, path: &Path) -> Result<Vec<String>, DataError> {
