@@ -57,32 +57,58 @@ pub fn inspect_report_with(path: &Path, topics: &TopicMap) -> Result<Value, Data
         return file_report(path, topics);
     }
     let bag = super::rosbag2::open(path)?;
-    let mut files = Vec::with_capacity(bag.files.len());
-    let (mut episodes, mut errors, mut warnings) = (Vec::new(), Vec::new(), Vec::new());
+    let mut merged = Merged::default();
     for f in &bag.files {
+        merged.add(f, topics, |_| {})?;
+    }
+    let summary = json!({
+        "storage": bag.storage, "version": bag.version, "ros_distro": bag.ros_distro,
+        "message_count": bag.message_count,
+        "files": bag.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
+    });
+    Ok(merged.report(("bag", path), ("rosbag2", summary)))
+}
+
+/// The reports of several MCAP files that stand for one source (a rosbag2 folder, a converted
+/// LeRobot dataset), merged: every file's report, and the episodes (each naming its `file`),
+/// errors and warnings of all of them.
+#[derive(Default)]
+struct Merged {
+    files: Vec<Value>,
+    episodes: Vec<Value>,
+    errors: Vec<Value>,
+    warnings: Vec<Value>,
+}
+
+impl Merged {
+    /// Adds the report of `f`; `tag` adds keys of the source's own to each of its episodes.
+    fn add(&mut self, f: &Path, topics: &TopicMap, tag: impl Fn(&mut Value)) -> Result<(), DataError> {
         let r = file_report(f, topics)?;
         for ep in r["episodes"].as_array().into_iter().flatten() {
             let mut ep = ep.clone();
             ep["file"] = json!(f.display().to_string());
-            episodes.push(ep);
+            tag(&mut ep);
+            self.episodes.push(ep);
         }
-        errors.extend(r["errors"].as_array().into_iter().flatten().cloned());
-        warnings.extend(r["warnings"].as_array().into_iter().flatten().cloned());
-        files.push(r);
+        self.errors.extend(r["errors"].as_array().into_iter().flatten().cloned());
+        self.warnings.extend(r["warnings"].as_array().into_iter().flatten().cloned());
+        self.files.push(r);
+        Ok(())
     }
-    Ok(json!({
-        "bag": path.display().to_string(),
-        "rosbag2": {
-            "storage": bag.storage, "version": bag.version, "ros_distro": bag.ros_distro,
-            "message_count": bag.message_count,
-            "files": bag.files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
-        },
-        "files": files,
-        "episodes": episodes,
-        "errors": errors,
-        "warnings": warnings,
-        "ok": errors.is_empty(),
-    }))
+
+    /// `{<source key>: path, <summary key>: summary, files, episodes, errors, warnings, ok}`.
+    fn report(self, (source, path): (&str, &Path), (key, summary): (&str, Value)) -> Value {
+        let ok = self.errors.is_empty();
+        let mut out = Map::new();
+        out.insert(source.into(), json!(path.display().to_string()));
+        out.insert(key.into(), summary);
+        out.insert("files".into(), json!(self.files));
+        out.insert("episodes".into(), json!(self.episodes));
+        out.insert("errors".into(), json!(self.errors));
+        out.insert("warnings".into(), json!(self.warnings));
+        out.insert("ok".into(), json!(ok));
+        Value::Object(out)
+    }
 }
 
 /// The report of a LeRobot dataset ([`super::lerobot`]): `lerobot` (version, robot type, fps,
@@ -98,37 +124,28 @@ fn lerobot_report(path: &Path, topics: &TopicMap) -> Result<Value, DataError> {
         "total_episodes": info.total_episodes, "total_frames": info.total_frames, "features": features,
         "cameras": info.cameras().into_iter().map(|(k, c)| json!({"feature": k, "camera": c})).collect::<Vec<_>>(),
     });
-    let (mut files, mut episodes, mut errors, mut warnings) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut merged = Merged::default();
     match super::lerobot::episode_files(path, topics) {
         Ok(converted) => {
             if let Some(dir) = converted.first().and_then(|f| f.parent()) {
                 summary["converted"] = json!(dir.display().to_string());
             }
             for f in &converted {
-                let r = file_report(f, topics)?;
                 let index = f
                     .file_stem()
                     .and_then(|s| s.to_str())
                     .and_then(|s| s.strip_prefix("episode_"))
                     .and_then(|s| s.parse::<i64>().ok());
-                for ep in r["episodes"].as_array().into_iter().flatten() {
-                    let mut ep = ep.clone();
-                    ep["file"] = json!(f.display().to_string());
-                    ep["lerobot_episode"] = json!(index);
-                    episodes.push(ep);
-                }
-                errors.extend(r["errors"].as_array().into_iter().flatten().cloned());
-                warnings.extend(r["warnings"].as_array().into_iter().flatten().cloned());
-                files.push(r);
+                merged.add(f, topics, |ep| ep["lerobot_episode"] = json!(index))?;
             }
         }
         Err(e) => {
-            errors.push(json!(e.to_string()));
+            merged.errors.push(json!(e.to_string()));
             // what the tables say, so an unusable dataset still shows its episodes and tasks
             if let Ok(eps) = super::lerobot::episodes(&info) {
                 for ep in eps {
                     let instructions: Vec<Value> = ep.tasks.iter().map(|t| json!({"text": t})).collect();
-                    episodes.push(json!({
+                    merged.episodes.push(json!({
                         "id": format!("episode_{:06}", ep.index), "lerobot_episode": ep.index,
                         "frames": ep.length, "duration_s": ep.length as f64 / info.fps,
                         "instructions": instructions, "complete": false, "errors": [e.to_string()],
@@ -137,15 +154,7 @@ fn lerobot_report(path: &Path, topics: &TopicMap) -> Result<Value, DataError> {
             }
         }
     }
-    Ok(json!({
-        "dataset": path.display().to_string(),
-        "lerobot": summary,
-        "files": files,
-        "episodes": episodes,
-        "errors": errors,
-        "warnings": warnings,
-        "ok": errors.is_empty(),
-    }))
+    Ok(merged.report(("dataset", path), ("lerobot", summary)))
 }
 
 /// The inspection report of one MCAP file.
