@@ -304,3 +304,23 @@ fn per_joint_actions_follow_the_states_into_the_embodiments_joint_order() {
         }
     }
 }
+
+#[test]
+fn a_cut_or_garbled_video_is_that_files_error() {
+    let s = scratch("bad-video");
+    let topics = TopicMap::default();
+    for (label, damage) in [("cut", 0usize), ("garbled", 1)] {
+        let copy = s.0.join(label);
+        copy_dir(&fixture("lerobot_so100_av1"), &copy);
+        let video = copy.join("videos/observation.images.front/chunk-000/file-000.mp4");
+        let bytes = std::fs::read(&video).expect("video");
+        let bad = if damage == 0 {
+            bytes[..bytes.len() / 2].to_vec()
+        } else {
+            bytes.iter().enumerate().map(|(i, b)| if i > 64 { b ^ 0x5a } else { *b }).collect()
+        };
+        std::fs::write(&video, bad).expect("write");
+        let err = lerobot::episode_files_in(&copy, &topics, &s.0.join("cache")).expect_err(label).to_string();
+        assert!(err.contains("file-000.mp4"), "{label}: {err}");
+    }
+}

@@ -195,6 +195,10 @@ fn camera_rate(ep: &Episode) -> Option<f64> {
 
 const SLACK_NS: u64 = 100_000;
 
+/// Frames of one exported episode at most (a day at 100 fps; log times far apart would
+/// otherwise ask for any amount of memory).
+const MAX_FRAMES: usize = 8_640_000;
+
 fn sample(
     ep: &Episode,
     cameras: &[String],
@@ -218,6 +222,15 @@ fn sample(
     }
     let period = 1e9 / fps;
     let n = ((end - start + SLACK_NS) as f64 / period).floor() as usize + 1;
+    if n > MAX_FRAMES {
+        return Err(DataError::invalid(
+            ep.path(),
+            format!(
+                "episode '{}': {n} frames at {fps} fps (more than {MAX_FRAMES}: check its log times or --fps)",
+                ep.id
+            ),
+        ));
+    }
     let mut s = Sampled {
         state: Vec::with_capacity(n * ep.joints.names.len()),
         action: Vec::with_capacity(n * ep.actions.dim),

@@ -26,8 +26,8 @@
 //! * **Cameras.** Every feature of dtype `video` or `image` is a camera named after its key
 //!   without `observation.images.` (`observation.images.front` → `front`), its role looked up
 //!   by that name or given under `[topics.cameras]` as for MCAP recordings. Videos in AV1
-//!   (LeRobot's default) and H.264 are decoded in pure Rust (`video`); `image` features are
-//!   PNG bytes in the data files.
+//!   (LeRobot's default) and H.264 are decoded without system libraries (`video`); `image`
+//!   features are PNG bytes in the data files.
 //! * **Refused, by name:** a `codebase_version` other than `v3.x` (`lerobot`'s own converter
 //!   upgrades v2.1 datasets), a state or action feature that is missing or not a vector of
 //!   numbers, a camera's video that does not cover its episode's frames.
@@ -45,8 +45,9 @@
 //!   renamed into place, so a crash never leaves a partial cache and two processes converting
 //!   at once agree on one result.
 //! * The parquet tables are read with arrow-rs (`parquet`, `arrow-array`). The videos are
-//!   decoded by crates that need no system library (`re_mp4`, `rav1d`, `openh264`), so every
-//!   build of zima reads LeRobot datasets; FFmpeg (what LeRobot decodes with) would add a
+//!   decoded by crates that need no system library (`re_mp4` and `rav1d` in Rust, `openh264`
+//!   compiling Cisco's C++ decoder from its bundled source), so every build of zima reads
+//!   LeRobot datasets; FFmpeg (what LeRobot decodes with) would add a
 //!   system dependency to every build for the HEVC and VP9 files LeRobot does not write by
 //!   default.
 

@@ -1,7 +1,8 @@
-//! The MP4 camera streams of LeRobot datasets, decoded in pure Rust (no system libraries): the
-//! container by `re_mp4`, AV1 (LeRobot's default, `libsvtav1`) by `rav1d` (the Rust port of
-//! dav1d), H.264 by `openh264` (Cisco's decoder, built from its bundled source). Other codecs
-//! (HEVC, VP9) are refused by name.
+//! The MP4 camera streams of LeRobot datasets, decoded without system libraries: the container
+//! by `re_mp4`, AV1 (LeRobot's default, `libsvtav1`) by `rav1d` (the Rust port of dav1d), H.264
+//! by `openh264` (Cisco's C++ decoder, compiled from the source the crate bundles). Other
+//! codecs (HEVC, VP9) are refused by name. A panic inside any of them on a malformed file is
+//! caught and reported as that file's error.
 //!
 //! An episode's stretch `[from, to)` of a file is decoded from the last key frame before it;
 //! each decoded picture is placed at the episode frame whose timestamp lies within half a frame
@@ -23,6 +24,8 @@ use super::VideoSegment;
 pub(crate) struct Mp4File {
     path: PathBuf,
     file: File,
+    /// The file's size in bytes.
+    len: u64,
     codec: Codec,
     /// The codec configuration record (`av1C` / `avcC`).
     config: Vec<u8>,
@@ -50,14 +53,22 @@ impl Videos {
         fps: f64,
         timestamps: &[f64],
     ) -> Result<Vec<Image>, DataError> {
-        if !self.open.contains_key(video) {
-            let f = Mp4File::open(video)?;
-            self.open.insert(video.to_path_buf(), f);
-        }
-        let Some(f) = self.open.get_mut(video) else {
-            return Err(DataError::invalid(video, "not open"));
-        };
-        f.segment(seg, fps, timestamps)
+        // the container parser and the decoders are third-party code fed with the file's
+        // bytes: a panic in them on a malformed file is that file's error, not the reader's end
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            if !self.open.contains_key(video) {
+                let f = Mp4File::open(video)?;
+                self.open.insert(video.to_path_buf(), f);
+            }
+            let Some(f) = self.open.get_mut(video) else {
+                return Err(DataError::invalid(video, "not open"));
+            };
+            f.segment(seg, fps, timestamps)
+        }));
+        run.unwrap_or_else(|_| {
+            self.open.remove(video);
+            Err(DataError::invalid(video, "the MP4 parser or video decoder failed on this file (malformed video)"))
+        })
     }
 }
 
@@ -86,11 +97,18 @@ impl Mp4File {
         let config = track.raw_codec_config(&mp4).ok_or_else(|| bad("no codec configuration record".into()))?;
         let mut samples = track.samples.clone();
         samples.sort_by_key(|s| s.decode_timestamp);
-        Ok(Mp4File { path: path.to_path_buf(), file, codec, config, samples })
+        Ok(Mp4File { path: path.to_path_buf(), file, len: size, codec, config, samples })
     }
 
     fn sample_bytes(&mut self, s: &re_mp4::Sample) -> Result<Vec<u8>, DataError> {
-        let size = usize::try_from(s.size).map_err(|_| DataError::invalid(&self.path, "sample too large"))?;
+        // a sample must lie inside the file (a corrupt size would ask for any amount of memory)
+        let inside = s.offset.checked_add(s.size).is_some_and(|end| end <= self.len);
+        let size = usize::try_from(s.size).ok().filter(|_| inside).ok_or_else(|| {
+            DataError::invalid(
+                &self.path,
+                format!("sample {} ({} bytes at {}) lies outside the file", s.id, s.size, s.offset),
+            )
+        })?;
         let mut buf = vec![0u8; size];
         self.file.seek(SeekFrom::Start(s.offset)).map_err(|e| DataError::io(&self.path, e))?;
         self.file.read_exact(&mut buf).map_err(|e| DataError::io(&self.path, e))?;
