@@ -125,9 +125,9 @@ impl DemoOptions {
     /// The `[action_head]` keys of the Fast heads' perception (conv stem or keypoints, state
     /// input). The smoke's heads read the state and see the patch tokens alone unless told
     /// otherwise (see [`SMOKE_PRESET`]).
-    fn fast_head_keys(&self) -> anyhow::Result<String> {
+    fn fast_head_keys(&self) -> anyhow::Result<toml::Table> {
         let state = self.fast_state.unwrap_or(self.smoke || FAST_STATE);
-        let mut s = format!("state_input = {state}\n");
+        let mut s = table([("state_input", state.into())]);
         let perception = self.perception.as_deref().unwrap_or(if self.smoke { "tokens" } else { PERCEPTION });
         match perception {
             "conv" => {
@@ -135,12 +135,18 @@ impl DemoOptions {
                 // channel of the VAE's latents
                 let [_, sh, sw] = zima_models::config::Config::preset(self.preset())?.video.stride;
                 let channels = if self.vae() { 0 } else { 3 * sh * sw };
-                s.push_str(&format!("conv_stem = {CONV_STEM:?}\nconv_channels = {channels}\nobs_tokens = false\n"));
+                s.extend(table([
+                    ("conv_stem", ints(&CONV_STEM)),
+                    ("conv_channels", int(channels)),
+                    ("obs_tokens", false.into()),
+                ]));
             }
             "keypoints" | "tokens" => {
                 match self.keypoints.unwrap_or(if perception == "tokens" { 0 } else { KEYPOINTS }) {
                     0 => {}
-                    k => s.push_str(&format!("keypoints = {k}\n")),
+                    k => {
+                        s.insert("keypoints".into(), int(k));
+                    }
                 }
             }
             other => anyhow::bail!("unknown perception '{other}' (conv, keypoints or tokens)"),
@@ -251,7 +257,7 @@ pub fn run(registry: &Registry, opts: &DemoOptions) -> anyhow::Result<serde_json
     let n_seeds = opts.data_seeds.unwrap_or(if opts.smoke { 2 } else { 8 });
     let seeds = opts.seed..opts.seed + n_seeds;
     // the robot section every stage and policy config of the run repeats
-    let emb_section = format!("[embodiment]\n{}", toml::to_string(params.table())?);
+    let emb_section = params.table().clone();
     let h = DEFAULT_HORIZON;
     // absolute: the stage configs written into the run folder name files by path
     std::fs::create_dir_all(opts.out.join("demo")).with_context(|| format!("creating {}", opts.out.display()))?;
@@ -421,11 +427,11 @@ fn fit_normalizer(
 /// section), the causal VAE (at `tokenizer`: the tokenizer stage's output; `None`:
 /// random initialisation, the tokenizer stage's start, at `preset`'s geometry), random
 /// byte text encoder.
-fn models(embodiment: &str, tokenizer: Option<&Path>, opts: &DemoOptions) -> anyhow::Result<String> {
+fn models(embodiment: &toml::Table, tokenizer: Option<&Path>, opts: &DemoOptions) -> anyhow::Result<Doc> {
     let preset = opts.preset();
     let tok = match (opts.vae(), tokenizer) {
-        (true, Some(p)) => format!("component = \"causal-vae\"\ncheckpoint = \"{}\"", p.display()),
-        (true, None) => format!("component = \"causal-vae\"\npreset = \"{preset}\"\nhidden = 32"),
+        (true, Some(p)) => component("causal-vae", [("checkpoint", path(p))]),
+        (true, None) => component("causal-vae", [("preset", preset.into()), ("hidden", int(32))]),
         (false, _) => {
             let v = zima_models::config::Config::preset(preset)?.video;
             anyhow::ensure!(
@@ -434,10 +440,13 @@ fn models(embodiment: &str, tokenizer: Option<&Path>, opts: &DemoOptions) -> any
                 v.latent_channels,
                 v.stride
             );
-            format!("component = \"patch\"\nstride = {:?}", v.stride)
+            component("patch", [("stride", ints(&v.stride))])
         }
     };
-    Ok(format!("{embodiment}\n[tokenizer]\n{tok}\n\n[text_encoder]\ncomponent = \"byte-text\"\npreset = \"tiny\"\n"))
+    Ok(Doc::default()
+        .with("embodiment", embodiment.clone())
+        .with("tokenizer", tok)
+        .with("text_encoder", component("byte-text", [("preset", "tiny".into())])))
 }
 
 /// The tokenizer the demo's stages and policies use (written by its tokenizer stage).
@@ -455,8 +464,8 @@ struct StagePlan {
     steps: [u64; 6],
     batch: usize,
     preset: String,
-    /// The `[tokenizer]` + `[text_encoder]` sections after the tokenizer stage.
-    models: String,
+    /// The `[embodiment]`, `[tokenizer]` and `[text_encoder]` sections after the tokenizer stage.
+    models: Doc,
     /// The `[train]` section every stage starts from (seed, normaliser, clip, batch, logging).
     base: TrainSection,
     /// The robot recordings; the video set (frames only).
@@ -499,20 +508,87 @@ impl StagePlan {
         TrainSection { stage, steps, out: out.to_string(), data, ..self.base.clone() }
     }
 
-    /// The `[world_model]` section: a checkpoint, or a fresh Slow of the preset.
-    fn slow(&self, ck: Option<&Path>) -> String {
-        match ck {
-            Some(p) => {
-                format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n", p.display())
-            }
-            None => format!("[world_model]\ncomponent = \"slow-dit\"\npreset = \"{}\"\nthreads = 2\n", self.preset),
-        }
+    /// The model sections with `[world_model]`: a checkpoint, or a fresh Slow of the preset.
+    fn slow(&self, ck: Option<&Path>) -> Doc {
+        let source = match ck {
+            Some(p) => ("checkpoint", path(p)),
+            None => ("preset", self.preset.as_str().into()),
+        };
+        self.models.clone().with("world_model", component("slow-dit", [source, ("threads", int(2))]))
     }
 }
 
 /// A stage's config file: a comment, `[pipeline]`, the model sections and `[train]`.
-fn stage_text(comment: &str, name: &str, models: &str, train: &TrainSection) -> anyhow::Result<String> {
-    Ok(format!("# {comment}\n[pipeline]\nname = \"{name}\"\n\n{models}\n{}", train.to_toml()?))
+fn stage_text(comment: &str, name: &str, models: &Doc, train: &TrainSection) -> anyhow::Result<String> {
+    Ok(format!("{}\n{}", models.render(comment, name)?, train.to_toml()?))
+}
+
+/// The sections of a config file the demo writes, in order; `toml` serialises every value
+/// (strings and paths quoted and escaped by the serialiser).
+#[derive(Clone, Default)]
+struct Doc {
+    /// Section name, an optional comment above it, its keys.
+    sections: Vec<(String, Option<String>, toml::Table)>,
+}
+
+impl Doc {
+    /// The document with section `name` set to `keys` (replacing one of that name).
+    fn with(self, name: &str, keys: toml::Table) -> Doc {
+        self.noted(name, None, keys)
+    }
+
+    /// [`Doc::with`], with a comment line above the section.
+    fn noted(mut self, name: &str, note: Option<&str>, keys: toml::Table) -> Doc {
+        let entry = (name.to_string(), note.map(str::to_string), keys);
+        match self.sections.iter_mut().find(|(n, _, _)| n == name) {
+            Some(s) => *s = entry,
+            None => self.sections.push(entry),
+        }
+        self
+    }
+
+    /// The file's text: `# comment`, `[pipeline] name`, then every section.
+    fn render(&self, comment: &str, pipeline: &str) -> anyhow::Result<String> {
+        let mut out: String = comment.lines().map(|l| format!("# {l}\n")).collect();
+        let head = std::iter::once(("pipeline".to_string(), None, table([("name", pipeline.into())])));
+        for (name, note, keys) in head.chain(self.sections.iter().cloned()) {
+            out.push('\n');
+            for line in note.iter().flat_map(|n| n.lines()) {
+                out.push_str(&format!("# {line}\n"));
+            }
+            let mut file = toml::Table::new();
+            file.insert(name, toml::Value::Table(keys));
+            out.push_str(&toml::to_string(&file)?);
+        }
+        Ok(out)
+    }
+}
+
+/// A table of `pairs`.
+fn table<const N: usize>(pairs: [(&str, toml::Value); N]) -> toml::Table {
+    pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+}
+
+/// A component section: `component = name` and `pairs`.
+fn component<const N: usize>(name: &str, pairs: [(&str, toml::Value); N]) -> toml::Table {
+    let mut t = table([("component", name.into())]);
+    t.extend(table(pairs));
+    t
+}
+
+/// A TOML integer.
+fn int(n: usize) -> toml::Value {
+    toml::Value::Integer(n as i64)
+}
+
+/// A TOML array of integers.
+fn ints(v: &[usize]) -> toml::Value {
+    toml::Value::Array(v.iter().map(|&n| int(n)).collect())
+}
+
+/// A path as a TOML string.
+fn path(p: &Path) -> toml::Value {
+    p.display().to_string().into()
 }
 
 /// Warmup over `warmup` steps to a constant `peak`.
@@ -574,7 +650,7 @@ fn train_stages(
         let text = stage_text(
             &format!("written by `zima demo`; run again with `zima train --config {file}.toml`"),
             &format!("demo-{}", stage.name()),
-            &format!("{}\n{}", plan.models, plan.slow(prev.as_deref())),
+            &plan.slow(prev.as_deref()),
             &t,
         )?;
         stages.run(c, file, &text)?;
@@ -605,20 +681,18 @@ fn train_fast_heads(
     // against 0.17 resampled from the Slow, docs/results.md "What the guided head needs on
     // Meta-World") and lets one Slow rollout serve 8 samples of its clip start; the smoke's
     // is resampled from its Slow, which learns its two scenes per task in its short run.
-    let (init, reuse) = if opts.smoke {
-        (format!("slow_checkpoint = \"{}\"", slow_ck.display()), 1)
-    } else {
-        (format!("preset = \"{preset}\"\ninit = \"random\"\nseed = {}", opts.seed), 8)
+    let random =
+        table([("preset", preset.as_str().into()), ("init", "random".into()), ("seed", int(opts.seed as usize))]);
+    let head = |init: toml::Table| {
+        let mut t = component("fast-dit", []);
+        t.extend(init);
+        t.insert("threads".into(), int(2));
+        t.extend(head_keys.clone());
+        t
     };
-    let fast_models = format!(
-        "{}\n{}\n[action_head]\ncomponent = \"fast-dit\"\n{init}\nthreads = 2\n{head_keys}",
-        plan.models,
-        plan.slow(Some(slow_ck)),
-    );
-    let baseline_models = format!(
-        "{}\n[action_head]\ncomponent = \"fast-dit\"\npreset = \"{preset}\"\ninit = \"random\"\nseed = {}\nthreads = 2\n{head_keys}",
-        plan.models, opts.seed,
-    );
+    let (init, reuse) = if opts.smoke { (table([("slow_checkpoint", path(slow_ck))]), 1) } else { (random.clone(), 8) };
+    let fast_models = plan.slow(Some(slow_ck)).with("action_head", head(init));
+    let baseline_models = plan.models.clone().with("action_head", head(random));
     let fast = |steps: u64, out: &str| {
         let mut t = plan.train(Stage::Fast, steps, out, vec![plan.robot_data.clone()]);
         t.batch = opts.fast_batch(plan.batch);
@@ -666,15 +740,12 @@ fn distill(c: &RunCtx<'_>, plan: &StagePlan, slow_ck: &Path, stages: &mut Stages
         t
     };
     let t = dmd(Stage::DistillSlow, "dmd_slow");
-    let models = format!("{}\n{}", plan.models, plan.slow(Some(slow_ck)));
+    let models = plan.slow(Some(slow_ck));
     stages.run(c, "dmd_slow", &stage_text("written by `zima demo`: DMD of the Slow", "demo-dmd-slow", &models, &t)?)?;
     let fast_ck = run_dir.join("stage3_fast/fast.safetensors");
-    let models = format!(
-        "{}\n{}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 2\n",
-        plan.models,
-        plan.slow(Some(&run_dir.join("dmd_slow/slow.safetensors"))),
-        fast_ck.display()
-    );
+    let models = plan
+        .slow(Some(&run_dir.join("dmd_slow/slow.safetensors")))
+        .with("action_head", component("fast-dit", [("checkpoint", path(&fast_ck)), ("threads", int(2))]));
     let mut t = dmd(Stage::DistillFast, "dmd_fast");
     t.fast.max_prefix = 2;
     stages.run(c, "dmd_fast", &stage_text("written by `zima demo`: DMD of the Fast head", "demo-dmd", &models, &t)?)
@@ -706,7 +777,7 @@ fn run_stage_file(registry: &Registry, run_dir: &Path, name: &str, text: &str) -
 struct RunCtx<'a> {
     registry: &'a Registry,
     opts: &'a DemoOptions,
-    embodiment: &'a str,
+    embodiment: &'a toml::Table,
     emb: &'a dyn Embodiment,
     run_dir: &'a Path,
     norm: &'a Path,
@@ -718,7 +789,7 @@ struct PolicyMaker<'a> {
     opts: &'a DemoOptions,
     run_dir: &'a Path,
     norm: &'a Path,
-    models: String,
+    models: Doc,
     view: [usize; 2],
 }
 
@@ -744,19 +815,35 @@ impl<'a> PolicyMaker<'a> {
         steps: usize,
     ) -> anyhow::Result<std::sync::Arc<crate::policy::PipelinePolicy>> {
         let [vh, vw] = self.view;
-        let world_model = match slow {
-            Some(p) => {
-                format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n", p.display())
-            }
-            None => "# no [world_model]: the head acts without guidance\n".to_string(),
-        };
-        let text = format!(
-            "[pipeline]\nname = \"demo-{name}\"\n\n{}\n{world_model}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n\n[scheduler]\ncomponent = \"unipc\"\n\n[policy]\nview_size = [{vh}, {vw}]\nstats = \"{}\"\nslow_steps = 2\nfast_steps = {steps}\nseed = {}\n# a training clip spreads its 8 actions over 16 control steps\nticks_per_action = 2\n# a new chunk every {REPLAN_TICKS} ticks (each executes about half of its 17)\nreplan_ticks = {REPLAN_TICKS}\n",
-            self.models,
-            fast.display(),
-            self.norm.display(),
-            self.opts.seed
+        let mut doc = self.models.clone();
+        if let Some(p) = slow {
+            doc = doc.with("world_model", component("slow-dit", [("checkpoint", path(p)), ("threads", int(1))]));
+        }
+        let policy = table([
+            ("view_size", ints(&[vh, vw])),
+            ("stats", path(self.norm)),
+            ("slow_steps", int(2)),
+            ("fast_steps", int(steps)),
+            ("seed", int(self.opts.seed as usize)),
+            ("ticks_per_action", int(2)),
+            ("replan_ticks", int(REPLAN_TICKS)),
+        ]);
+        let note = format!(
+            "a training clip spreads its 8 actions over 16 control steps (ticks_per_action); a new chunk every \
+             {REPLAN_TICKS} ticks, each executing about half of its 17"
         );
+        let text = doc
+            .with("action_head", component("fast-dit", [("checkpoint", path(fast)), ("threads", int(1))]))
+            .with("scheduler", component("unipc", []))
+            .noted("policy", Some(&note), policy)
+            .render(
+                if slow.is_some() {
+                    "written by `zima demo`"
+                } else {
+                    "written by `zima demo`; no [world_model]: the head acts without guidance"
+                },
+                &format!("demo-{name}"),
+            )?;
         let path = self.run_dir.join(format!("policy_{name}.toml"));
         std::fs::write(&path, text)?;
         Ok(std::sync::Arc::new(crate::policy::PipelinePolicy::from_config(self.registry, &path)?))
@@ -990,4 +1077,60 @@ fn learning_check(policy: &serde_json::Value, random: &serde_json::Value) -> ser
 
 fn path_str(p: &Path) -> String {
     p.display().to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_written_config_keeps_every_path_and_section_as_built() {
+        // a path a hand-written TOML string would break: a quote, a backslash, a newline
+        let odd = Path::new("/tmp/a \"b\"\\c\nd/slow.safetensors");
+        let doc = Doc::default()
+            .with("embodiment", component("so100", []))
+            .with("world_model", component("slow-dit", [("checkpoint", path(odd)), ("threads", int(2))]))
+            .noted("policy", Some("two lines\nof note"), table([("view_size", ints(&[32, 32]))]))
+            .with("embodiment", component("sawyer_metaworld", []));
+        let text = doc.render("a comment", "demo-x").unwrap();
+        let parsed: toml::Table = text.parse().unwrap();
+        assert_eq!(parsed["pipeline"]["name"].as_str(), Some("demo-x"));
+        assert_eq!(parsed["world_model"]["checkpoint"].as_str(), Some(odd.to_str().unwrap()));
+        assert_eq!(parsed["embodiment"]["component"].as_str(), Some("sawyer_metaworld"), "replaced, not repeated");
+        assert_eq!(parsed["policy"]["view_size"].as_array().map(Vec::len), Some(2));
+        let order: Vec<&str> = text.lines().filter(|l| l.starts_with('[')).collect();
+        assert_eq!(order, ["[pipeline]", "[embodiment]", "[world_model]", "[policy]"]);
+    }
+
+    fn options(perception: &str, keypoints: Option<usize>) -> DemoOptions {
+        DemoOptions {
+            smoke: false,
+            out: PathBuf::from("runs"),
+            seed: 0,
+            episodes: 1,
+            eval_workers: 1,
+            steps_scale: 1.0,
+            tasks: None,
+            data_seeds: None,
+            preset: None,
+            tokenizer: None,
+            state_noise: None,
+            perception: Some(perception.into()),
+            keypoints,
+            fast_state: None,
+        }
+    }
+
+    #[test]
+    fn the_fast_heads_perception_keys_are_typed_values() {
+        let opts = options("conv", None);
+        let keys = opts.fast_head_keys().unwrap();
+        assert_eq!(keys["obs_tokens"].as_bool(), Some(false));
+        assert_eq!(keys["conv_stem"].as_array().map(Vec::len), Some(CONV_STEM.len()));
+        assert!(keys["conv_channels"].as_integer().is_some_and(|c| c > 0));
+        let opts = options("keypoints", Some(16));
+        assert_eq!(opts.fast_head_keys().unwrap()["keypoints"].as_integer(), Some(16));
+        let opts = options("nope", None);
+        assert!(opts.fast_head_keys().is_err());
+    }
 }
