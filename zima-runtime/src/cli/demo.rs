@@ -1084,7 +1084,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_written_config_keeps_every_path_and_section_as_built() {
+    fn a_written_config_keeps_every_path_and_section_as_built() -> anyhow::Result<()> {
         // a path a hand-written TOML string would break: a quote, a backslash, a newline
         let odd = Path::new("/tmp/a \"b\"\\c\nd/slow.safetensors");
         let doc = Doc::default()
@@ -1092,14 +1092,15 @@ mod tests {
             .with("world_model", component("slow-dit", [("checkpoint", path(odd)), ("threads", int(2))]))
             .noted("policy", Some("two lines\nof note"), table([("view_size", ints(&[32, 32]))]))
             .with("embodiment", component("sawyer_metaworld", []));
-        let text = doc.render("a comment", "demo-x").unwrap();
-        let parsed: toml::Table = text.parse().unwrap();
+        let text = doc.render("a comment", "demo-x")?;
+        let parsed: toml::Table = text.parse()?;
         assert_eq!(parsed["pipeline"]["name"].as_str(), Some("demo-x"));
-        assert_eq!(parsed["world_model"]["checkpoint"].as_str(), Some(odd.to_str().unwrap()));
+        assert_eq!(parsed["world_model"]["checkpoint"].as_str(), Some(odd.display().to_string().as_str()));
         assert_eq!(parsed["embodiment"]["component"].as_str(), Some("sawyer_metaworld"), "replaced, not repeated");
         assert_eq!(parsed["policy"]["view_size"].as_array().map(Vec::len), Some(2));
         let order: Vec<&str> = text.lines().filter(|l| l.starts_with('[')).collect();
         assert_eq!(order, ["[pipeline]", "[embodiment]", "[world_model]", "[policy]"]);
+        Ok(())
     }
 
     fn options(perception: &str, keypoints: Option<usize>) -> DemoOptions {
@@ -1122,15 +1123,16 @@ mod tests {
     }
 
     #[test]
-    fn the_fast_heads_perception_keys_are_typed_values() {
+    fn the_fast_heads_perception_keys_are_typed_values() -> anyhow::Result<()> {
         let opts = options("conv", None);
-        let keys = opts.fast_head_keys().unwrap();
+        let keys = opts.fast_head_keys()?;
         assert_eq!(keys["obs_tokens"].as_bool(), Some(false));
         assert_eq!(keys["conv_stem"].as_array().map(Vec::len), Some(CONV_STEM.len()));
         assert!(keys["conv_channels"].as_integer().is_some_and(|c| c > 0));
         let opts = options("keypoints", Some(16));
-        assert_eq!(opts.fast_head_keys().unwrap()["keypoints"].as_integer(), Some(16));
+        assert_eq!(opts.fast_head_keys()?["keypoints"].as_integer(), Some(16));
         let opts = options("nope", None);
         assert!(opts.fast_head_keys().is_err());
+        Ok(())
     }
 }
