@@ -23,7 +23,7 @@
 //! Batches mix samples of different view validity or padding: they are grouped by layout and
 //! the groups' gradients accumulated (each weighted by its share of the batch).
 //!
-//! * **DMD** (docs/design.md §6, [`dmd`]): [`slow_dmd::SlowDmd`] distils the Slow world model 8 → 2
+//! * **DMD** (docs/design.md §6, [`dmd`]): [`dmd::SlowDmd`] distils the Slow world model 8 → 2
 //!   evaluations (video + action terms), then [`dmd::FastDmd`] the Fast head reading the
 //!   (distilled) Slow's guidance step by step; one shared generator/fake-score loop, both
 //!   [`zima_core::distill::Distiller`]s.
@@ -41,11 +41,10 @@ pub mod fast;
 pub mod runner;
 pub mod sample;
 pub mod slow;
-pub mod slow_dmd;
 pub mod tokenizer;
 
 pub use adapter::{AdaptedPost, AdaptedReport, AdapterConfig, AdapterTrainConfig, NativeAdapter, NativeClip};
-pub use dmd::{DmdConfig, DmdReport, FastDmd};
+pub use dmd::{DmdConfig, DmdReport, FastDmd, SlowDmd};
 pub use fast::{FastTrainConfig, FastTrainer};
 pub use runner::{
     check_native_dims, run_stage, AdapterSection, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary,
@@ -53,7 +52,6 @@ pub use runner::{
 };
 pub use sample::{latent_frame, FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
-pub use slow_dmd::SlowDmd;
 pub use tokenizer::{VaeTrainConfig, VaeTrainer};
 
 use zima_models::engine::Rng;

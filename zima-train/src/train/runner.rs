@@ -4,7 +4,7 @@
 //! Stages (docs/design.md §5–6): `tokenizer` (the causal VAE by reconstruction, [`super::tokenizer`]),
 //! `video` (I, video-only Slow), `video_action` (II, Slow with states and actions), `post` (III,
 //! Slow on the target robot), `fast` (III, Fast with the Slow frozen), `distill_slow` (DMD of the
-//! Slow, [`super::slow_dmd`]), `distill_fast` (DMD of the Fast head, reading the guidance of
+//! Slow, [`super::dmd::SlowDmd`]), `distill_fast` (DMD of the Fast head, reading the guidance of
 //! the Slow the config names — the distilled one — step by step). Each starts from the model
 //! checkpoint the pipeline config names (the previous stage's output) and writes
 //! `<out>/tokenizer.safetensors`, `<out>/slow.safetensors` or `<out>/fast.safetensors` at the

@@ -2,7 +2,7 @@
 //! distillation (Slow first, frozen, then the Fast head reading its per-step guidance).
 //!
 //! The machinery (truncated rollout with one step drawn for the gradient, re-noising, the
-//! normalised direction, the fake-score TTUR loop) is [`super::dmd`]'s; this module supplies the
+//! normalised direction, the fake-score TTUR loop) is [`super`]'s; this module supplies the
 //! Slow specifics:
 //! * **What is generated**: the video targets `z_i` of every transition and their actions `a_i`,
 //!   jointly, in the block-causal training layout (teacher-forced clean contexts `c_≤i`). All
@@ -23,9 +23,9 @@ use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Tensor, Var};
 use zima_models::models::tokens::A;
 use zima_models::models::SlowDit;
 
-use super::dmd::{bad, distill_err, dmd_update, DmdNets, Net, Part};
-use super::slow::{slow_velocity, SlowGroup};
-use super::{DmdConfig, DmdReport, SlowSample, SlowTrainer, TrainError};
+use super::super::slow::{slow_velocity, SlowGroup};
+use super::super::{SlowSample, SlowTrainer, TrainError};
+use super::{bad, distill_err, dmd_update, DmdConfig, DmdNets, DmdReport, Net, Part};
 
 /// DMD of a Slow DiT: the student inside a [`SlowTrainer`], the frozen teacher, the fake score.
 pub struct SlowDmd {
