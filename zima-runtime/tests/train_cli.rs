@@ -100,3 +100,54 @@ fn stages_run_and_a_killed_run_resumes_exactly() {
     assert!(!ok && err.contains("train.stage"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_weight_average_is_the_model_a_stage_writes_and_resumes_with_the_run() {
+    let dir = std::env::temp_dir().join(format!("zima-train-ema-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let files = data(&dir);
+    let head = "[action_head]\ncomponent = \"fast-dit\"\npreset = \"tiny\"\ninit = \"random\"\nthreads = 1\n";
+    let cfg = |name: &str, steps: u64, ema: &str| {
+        common::stage_config(
+            &dir,
+            name,
+            head,
+            &format!("stage = \"fast\"\nsteps = {steps}\ncheckpoint_every = 3\nseed = 4\n{ema}"),
+            &files,
+        )
+    };
+    let train = |p: &Path| {
+        let (ok, _, err) = zima(&["train", "--config", p.to_str().expect("utf8"), "--quiet"]);
+        assert!(ok, "{err}");
+    };
+    train(&cfg("ema_a", 6, "ema = 0.9"));
+    // the same run in two: 3 steps, then resumed to 6
+    train(&cfg("ema_b", 3, "ema = 0.9"));
+    train(&cfg("ema_b", 6, "ema = 0.9"));
+    train(&cfg("plain", 6, ""));
+    let model = |run: &str| -> std::collections::BTreeMap<String, Vec<f32>> {
+        let f = zima_models::engine::io::load_safetensors(dir.join(run).join("fast.safetensors")).expect("model");
+        f.tensors.iter().map(|(n, t)| (n.clone(), t.to_vec())).collect()
+    };
+    assert!(model("ema_a") == model("ema_b"), "the resumed average differs from the uninterrupted one");
+    assert!(model("ema_a") != model("plain"), "the average is the written model, not the last weights");
+    // the last checkpoint keeps the live weights (its `fast` group: the run without an average
+    // writes exactly those) beside the average (its `ema` group: the written model)
+    let ck = zima_train::run::RunDir::create_or_open(dir.join("ema_a")).expect("run").load_latest().expect("ck");
+    let ck = ck.expect("a checkpoint");
+    let written = zima_models::engine::io::load_safetensors(dir.join("ema_a/fast.safetensors")).expect("load");
+    let plain = zima_models::engine::io::load_safetensors(dir.join("plain/fast.safetensors")).expect("load");
+    let group = |g: &str| -> std::collections::BTreeMap<String, Vec<f32>> {
+        ck.group(g).expect("group").iter().map(|(n, t)| (n.clone(), t.to_vec())).collect()
+    };
+    let (avg, live) = (group("ema"), group("fast"));
+    let mut differ = 0;
+    for (name, t) in &written.tensors {
+        let want = avg.get(name).unwrap_or_else(|| panic!("{name} is not in the checkpoint's average"));
+        assert_eq!(&t.to_vec(), want, "{name}");
+        assert_eq!(plain.tensors[name].to_vec(), live[name], "{name}: the live weights of both runs agree");
+        differ += usize::from(live[name] != *want);
+    }
+    assert!(differ > 0, "every averaged tensor equals its live weights");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -37,6 +37,7 @@
 
 pub mod adapter;
 pub mod dmd;
+pub mod ema;
 pub mod fast;
 pub mod runner;
 pub mod sample;
@@ -45,6 +46,7 @@ pub mod tokenizer;
 
 pub use adapter::{AdaptedPost, AdaptedReport, AdapterConfig, AdapterTrainConfig, NativeAdapter, NativeClip};
 pub use dmd::{DmdConfig, DmdReport, FastDmd, SlowDmd};
+pub use ema::Ema;
 pub use fast::{FastTrainConfig, FastTrainer};
 pub use runner::{
     check_native_dims, run_stage, AdapterSection, ClipEncoder, DataEntry, Stage, StageInputs, StageSummary,
@@ -88,6 +90,9 @@ pub enum TrainError {
     /// A model call failed.
     #[error("{0}")]
     Model(#[from] zima_core::model::ModelError),
+    /// A training setting that cannot run.
+    #[error("{0}")]
+    Settings(String),
 }
 
 /// The generator of step `step` of a run seeded with `seed`.

@@ -67,7 +67,7 @@ use crate::run::{Checkpoint, MetricsLog, Progress, RunDir};
 
 use super::tokenizer::{VaeTrainConfig, VaeTrainer};
 use super::{
-    AdaptedPost, AdapterConfig, AdapterTrainConfig, DmdConfig, FastDmd, FastSample, FastTrainConfig, FastTrainer,
+    AdaptedPost, AdapterConfig, AdapterTrainConfig, DmdConfig, Ema, FastDmd, FastSample, FastTrainConfig, FastTrainer,
     NativeAdapter, NativeClip, SlowDmd, SlowSample, SlowTrainConfig, SlowTrainer,
 };
 use zima_models::engine::optim::LrSchedule;
@@ -197,6 +197,11 @@ pub struct TrainSection {
     /// budget ends at depends on the machine, so two runs need not stop at the same step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_minutes: Option<f64>,
+    /// An exponential moving average of the stage's model weights with this decay (e.g.
+    /// `0.999`), written as the stage's model instead of the last weights ([`super::ema`]);
+    /// absent: the last weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema: Option<f32>,
 }
 
 impl TrainSection {
@@ -224,6 +229,7 @@ impl TrainSection {
             tokenizer: VaeTrainConfig::default(),
             adapter: None,
             max_minutes: None,
+            ema: None,
         }
     }
 
@@ -921,9 +927,13 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     let latest = run.load_latest()?;
     let mut inputs = inputs;
     let mut trainer = build_trainer(section, &mut inputs, slow_dit.as_ref(), &cfg, latest.as_ref())?;
-    let (start, prior_s) = match latest {
-        Some(ck) => resume(&mut trainer, &run, &ck)?,
+    let (start, prior_s) = match &latest {
+        Some(ck) => resume(&mut trainer, &run, ck)?,
         None => (0, 0.0),
+    };
+    let mut ema = match section.ema {
+        Some(decay) => Some(start_ema(&mut trainer, decay, latest.as_ref())?),
+        None => None,
     };
     // rows are logged by step index; the checkpoint at `start` covers rows 0..start−1 (a row
     // the killed run wrote for step `start` is dropped, it is redone)
@@ -962,6 +972,9 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             clips.push(prefetch.next()?);
         }
         let (loss, row) = train_step(&mut trainer, &clips, &encoder, video_only, cfg.video.chunks, fpb, step)?;
+        if let Some(e) = &mut ema {
+            e.update(model_store(&mut trainer)?)?;
+        }
         if first.is_nan() {
             first = loss;
         }
@@ -979,11 +992,16 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
             ck.config = serde_json::to_value(&cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
             ck.normalizer = Some(inputs.normalizer.to_json());
             ck.extra = serde_json::json!({ "train_seconds": trained_s, "budget_reached": budget_reached });
-            save_checkpoint(&mut trainer, &run, ck, section.keep)?;
+            save_checkpoint(&mut trainer, ema.as_ref(), &run, ck, section.keep)?;
         }
     }
     bar.finish();
     let _ = run.plot_metrics(&["loss"], &format!("{} loss", stage.name()));
+    // the average becomes the model: written, and what an adapter's evaluation below sees
+    if let Some(e) = &ema {
+        let store = model_store(&mut trainer)?;
+        *store = e.averaged(store)?;
+    }
     let model = save_model(&trainer, &run)?;
     let (adapter, native_before, native_after) = match (&trainer, native_eval) {
         (Trainer::Adapted(t), Some((clips, before))) => {
@@ -1067,12 +1085,44 @@ fn resume(trainer: &mut Trainer, run: &RunDir, ck: &Checkpoint) -> Result<(u64, 
     Ok((ck.step, prior_s))
 }
 
-/// Completes `ck` with the trainer's groups (and an adapter's configuration) and saves it,
-/// keeping the newest `keep`.
-fn save_checkpoint(trainer: &mut Trainer, run: &RunDir, mut ck: Checkpoint, keep: usize) -> Result<(), RunnerError> {
+/// The store of the model a stage writes (the first of the trainer's groups).
+fn model_store(trainer: &mut Trainer) -> Result<&mut zima_models::engine::ParamStore, RunnerError> {
+    trainer.groups().into_iter().next().map(|(_, s, _)| s).ok_or_else(|| RunnerError::Config("no model".into()))
+}
+
+/// Checkpoint group of the weight average ([`super::ema`]).
+const EMA_GROUP: &str = "ema";
+
+/// The weight average of a stage: restored from `latest` when it holds one, else starting at
+/// the model's current weights (a fresh run, or a run resumed from checkpoints without one).
+fn start_ema(trainer: &mut Trainer, decay: f32, latest: Option<&Checkpoint>) -> Result<Ema, RunnerError> {
+    let store = model_store(trainer)?;
+    let mut ema = Ema::new(decay, store)?;
+    if let Some(ck) = latest.filter(|ck| ck.group(EMA_GROUP).is_some()) {
+        let mut saved = store.clone();
+        ck.load_group_into(EMA_GROUP, &mut saved)?;
+        let updates = ck.extra.get("ema_updates").and_then(|v| v.as_u64()).unwrap_or(ck.step);
+        ema.restore(&saved, updates)?;
+    }
+    Ok(ema)
+}
+
+/// Completes `ck` with the trainer's groups (the weight average's, an adapter's
+/// configuration) and saves it, keeping the newest `keep`.
+fn save_checkpoint(
+    trainer: &mut Trainer,
+    ema: Option<&Ema>,
+    run: &RunDir,
+    mut ck: Checkpoint,
+    keep: usize,
+) -> Result<(), RunnerError> {
     if let Trainer::Adapted(t) = &trainer {
         ck.extra["adapter"] =
             serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
+    }
+    if let Some(e) = ema {
+        ck.add_store(EMA_GROUP, &e.averaged(model_store(trainer)?)?);
+        ck.extra["ema_updates"] = serde_json::json!(e.updates());
     }
     for (group, store, opt) in trainer.groups() {
         ck.add_store(group, store);
