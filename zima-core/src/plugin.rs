@@ -23,6 +23,7 @@ use crate::distill::Distiller;
 use crate::embodiment::Embodiment;
 use crate::model::{ActionHead, TextEncoder, Tokenizer, WorldModel};
 use crate::scheduler::Scheduler;
+use std::any::{Any, TypeId};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -154,28 +155,72 @@ impl<T: ?Sized> Default for Factories<T> {
     }
 }
 
-/// A role a component can fill; implemented for each core trait object type.
+/// A role a component can fill; implemented for each core trait object type, and by other
+/// crates for roles of their own (an *extension role*: the runtime's robot I/O is one):
+///
+/// ```
+/// use zima_core::plugin::{ComponentKind, Factories, Registry};
+///
+/// /// A role defined outside zima-core.
+/// pub trait Gripper: Send + Sync {
+///     fn width_m(&self) -> f64;
+/// }
+/// impl ComponentKind for dyn Gripper {
+///     const KIND: &'static str = "gripper";
+///     fn factories(r: &Registry) -> Option<&Factories<Self>> {
+///         r.extension::<Self>()
+///     }
+///     fn factories_mut(r: &mut Registry) -> Option<&mut Factories<Self>> {
+///         r.extension_mut::<Self>()
+///     }
+/// }
+///
+/// struct Parallel;
+/// impl Gripper for Parallel {
+///     fn width_m(&self) -> f64 { 0.08 }
+/// }
+/// let mut reg = Registry::new();
+/// reg.register::<dyn Gripper>("parallel", |_, _| Ok(Box::new(Parallel))).unwrap();
+/// assert_eq!(reg.names::<dyn Gripper>(), ["parallel"]);
+/// assert!(reg.catalogue().iter().any(|(role, name, _)| *role == "gripper" && name == "parallel"));
+/// ```
 pub trait ComponentKind: 'static {
     /// The role's config section / display name.
     const KIND: &'static str;
-    /// The registry's factories of this kind.
-    fn factories(r: &Registry) -> &Factories<Self>;
-    /// The registry's factories of this kind, mutably.
-    fn factories_mut(r: &mut Registry) -> &mut Factories<Self>;
+    /// The registry's factories of this kind (`None`: an extension role nothing registered).
+    fn factories(r: &Registry) -> Option<&Factories<Self>>;
+    /// The registry's factories of this kind, mutably (an extension role's created empty when
+    /// missing; `None` only if the registry's own bookkeeping is broken).
+    fn factories_mut(r: &mut Registry) -> Option<&mut Factories<Self>>;
 }
 
 macro_rules! component_kind {
     ($t:ty, $kind:literal, $field:ident) => {
         impl ComponentKind for $t {
             const KIND: &'static str = $kind;
-            fn factories(r: &Registry) -> &Factories<Self> {
-                &r.$field
+            fn factories(r: &Registry) -> Option<&Factories<Self>> {
+                Some(&r.$field)
             }
-            fn factories_mut(r: &mut Registry) -> &mut Factories<Self> {
-                &mut r.$field
+            fn factories_mut(r: &mut Registry) -> Option<&mut Factories<Self>> {
+                Some(&mut r.$field)
             }
         }
     };
+}
+
+/// The factories of one extension role, type-erased, with what [`Registry::catalogue`] lists.
+struct Extension {
+    kind: &'static str,
+    factories: Box<dyn Any + Send + Sync>,
+    /// `(name, plugin)` of every factory.
+    list: fn(&(dyn Any + Send + Sync)) -> Vec<(String, String)>,
+}
+
+fn list_factories<T: ?Sized + 'static>(f: &(dyn Any + Send + Sync)) -> Vec<(String, String)> {
+    match f.downcast_ref::<Factories<T>>() {
+        Some(f) => f.map.iter().map(|(n, (p, _))| (n.clone(), p.clone())).collect(),
+        None => Vec::new(),
+    }
 }
 
 /// Named factories for every core trait, filled by plugins.
@@ -190,6 +235,8 @@ pub struct Registry {
     action_heads: Factories<dyn ActionHead>,
     schedulers: Factories<dyn Scheduler>,
     distillers: Factories<dyn Distiller>,
+    /// Roles defined outside zima-core, by the role's type.
+    extensions: BTreeMap<TypeId, Extension>,
 }
 
 component_kind!(dyn Embodiment, "embodiment", embodiments);
@@ -258,7 +305,12 @@ impl Registry {
         factory: impl Fn(&ComponentParams, &BuildContext<'_>) -> Result<Box<T>, ConfigError> + Send + Sync + 'static,
     ) -> Result<(), RegistryError> {
         let plugin = if self.building.is_empty() { "<direct>".to_string() } else { self.building.clone() };
-        let f = T::factories_mut(self);
+        let Some(f) = T::factories_mut(self) else {
+            return Err(RegistryError::Build {
+                plugin,
+                message: format!("the registry has no factories of role '{}'", T::KIND),
+            });
+        };
         if let Some((first, _)) = f.map.get(name) {
             return Err(RegistryError::DuplicateComponent {
                 kind: T::KIND,
@@ -273,18 +325,34 @@ impl Registry {
 
     /// Registered names of role `T`, sorted.
     pub fn names<T: ComponentKind + ?Sized>(&self) -> Vec<String> {
-        T::factories(self).map.keys().cloned().collect()
+        T::factories(self).map(|f| f.map.keys().cloned().collect()).unwrap_or_default()
     }
 
     /// The plugin that registered component `name` of role `T`.
     pub fn provider<T: ComponentKind + ?Sized>(&self, name: &str) -> Option<&str> {
-        T::factories(self).map.get(name).map(|(p, _)| p.as_str())
+        T::factories(self)?.map.get(name).map(|(p, _)| p.as_str())
+    }
+
+    /// The factories of the extension role `T` (see [`ComponentKind`]), if any were registered.
+    pub fn extension<T: ComponentKind + ?Sized>(&self) -> Option<&Factories<T>> {
+        self.extensions.get(&TypeId::of::<T>())?.factories.downcast_ref::<Factories<T>>()
+    }
+
+    /// The factories of the extension role `T`, created empty on first use (always `Some`: the
+    /// entry under `T`'s type id is a `Factories<T>`).
+    pub fn extension_mut<T: ComponentKind + ?Sized>(&mut self) -> Option<&mut Factories<T>> {
+        let e = self.extensions.entry(TypeId::of::<T>()).or_insert_with(|| Extension {
+            kind: T::KIND,
+            factories: Box::new(Factories::<T>::default()),
+            list: list_factories::<T>,
+        });
+        e.factories.downcast_mut::<Factories<T>>()
     }
 
     /// Every registered component as `(role, name, plugin)`.
     pub fn catalogue(&self) -> Vec<(&'static str, String, String)> {
         fn add<T: ComponentKind + ?Sized>(r: &Registry, out: &mut Vec<(&'static str, String, String)>) {
-            for (n, (p, _)) in &T::factories(r).map {
+            for (n, (p, _)) in T::factories(r).iter().flat_map(|f| &f.map) {
                 out.push((T::KIND, n.clone(), p.clone()));
             }
         }
@@ -296,6 +364,11 @@ impl Registry {
         add::<dyn ActionHead>(self, &mut out);
         add::<dyn Scheduler>(self, &mut out);
         add::<dyn Distiller>(self, &mut out);
+        let mut ext: Vec<_> = self.extensions.values().collect();
+        ext.sort_by_key(|e| e.kind);
+        for e in ext {
+            out.extend((e.list)(e.factories.as_ref()).into_iter().map(|(n, p)| (e.kind, n, p)));
+        }
         out
     }
 
@@ -306,7 +379,7 @@ impl Registry {
         ctx: &BuildContext<'_>,
     ) -> Result<Box<T>, ConfigError> {
         let name = params.component()?;
-        match T::factories(self).map.get(name) {
+        match T::factories(self).and_then(|f| f.map.get(name)) {
             Some((_, f)) => f(params, ctx),
             None => Err(ConfigError::UnknownComponent {
                 file: params.file().into(),

@@ -558,3 +558,76 @@ fn plugin_dependency_errors() {
         "{e}"
     );
 }
+
+// ---------- extension roles ----------
+
+/// A role this test crate defines (as the runtime defines its robot I/O).
+trait Probe: Send + Sync {
+    fn id(&self) -> u32;
+}
+
+impl zima_core::plugin::ComponentKind for dyn Probe {
+    const KIND: &'static str = "probe";
+    fn factories(r: &Registry) -> Option<&zima_core::plugin::Factories<Self>> {
+        r.extension::<Self>()
+    }
+    fn factories_mut(r: &mut Registry) -> Option<&mut zima_core::plugin::Factories<Self>> {
+        r.extension_mut::<Self>()
+    }
+}
+
+/// A second one, to show that two extension roles do not share factories.
+trait Gauge: Send + Sync {}
+
+impl zima_core::plugin::ComponentKind for dyn Gauge {
+    const KIND: &'static str = "gauge";
+    fn factories(r: &Registry) -> Option<&zima_core::plugin::Factories<Self>> {
+        r.extension::<Self>()
+    }
+    fn factories_mut(r: &mut Registry) -> Option<&mut zima_core::plugin::Factories<Self>> {
+        r.extension_mut::<Self>()
+    }
+}
+
+struct FixedProbe(u32);
+impl Probe for FixedProbe {
+    fn id(&self) -> u32 {
+        self.0
+    }
+}
+
+struct ProbePlugin;
+impl Plugin for ProbePlugin {
+    fn name(&self) -> &str {
+        "probes"
+    }
+    fn build(&self, r: &mut Registry) -> Result<(), RegistryError> {
+        r.register::<dyn Probe>("fixed", |p, _| Ok(Box::new(FixedProbe(p.get_or("id", 7)?))))
+    }
+}
+
+#[test]
+fn an_extension_role_registers_builds_and_lists_like_a_core_role() -> Result<(), Box<dyn std::error::Error>> {
+    let mut reg = Registry::with_plugins(vec![Box::new(ProbePlugin)])?;
+    assert_eq!(reg.names::<dyn Probe>(), ["fixed"]);
+    assert!(reg.names::<dyn Gauge>().is_empty(), "another extension role sees no probe");
+    assert_eq!(reg.provider::<dyn Probe>("fixed"), Some("probes"));
+    assert!(reg.catalogue().contains(&("probe", "fixed".to_string(), "probes".to_string())));
+    let table: toml::Table = "component = \"fixed\"\nid = 3".parse()?;
+    let built = reg.build::<dyn Probe>(&ComponentParams::new("t.toml", "probe", table), &BuildContext::default())?;
+    assert_eq!(built.id(), 3);
+    // an unknown name names the role and what is registered
+    let table: toml::Table = "component = \"laser\"".parse()?;
+    match reg.build::<dyn Probe>(&ComponentParams::new("t.toml", "probe", table), &BuildContext::default()) {
+        Err(e @ ConfigError::UnknownComponent { .. }) => {
+            let m = e.to_string();
+            assert!(m.contains("probe") && m.contains("laser") && m.contains("fixed"), "{m}");
+        }
+        Err(e) => return Err(format!("wrong error: {e}").into()),
+        Ok(_) => return Err("an unknown probe was built".into()),
+    }
+    // a second factory of one name is refused, naming both registrants
+    let again = reg.register::<dyn Probe>("fixed", |_, _| Ok(Box::new(FixedProbe(0))));
+    assert!(matches!(again, Err(RegistryError::DuplicateComponent { kind: "probe", .. })), "{again:?}");
+    Ok(())
+}
