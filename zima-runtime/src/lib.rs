@@ -23,6 +23,7 @@ pub mod executor;
 pub mod policy;
 pub mod qp;
 pub mod recorder;
+pub mod robot_io;
 #[cfg(feature = "ros2")]
 pub mod ros2;
 pub mod safety;
@@ -32,7 +33,8 @@ pub mod sim;
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 
 /// The plugins every zima binary starts from, in no particular order (the registry orders them
-/// by their declared dependencies): the built-in embodiments, the schedulers and the models. A
+/// by their declared dependencies): the built-in embodiments, the schedulers, the models and
+/// the built-in robot I/O (`sim`, `ros2`). A
 /// binary adds its robot crates' plugins to these ([`cli::app::main`]; the default `zima`
 /// adds the SO-100 and Meta-World Sawyer crates).
 pub fn core_plugins() -> Vec<Box<dyn Plugin>> {
@@ -40,6 +42,7 @@ pub fn core_plugins() -> Vec<Box<dyn Plugin>> {
         Box::new(zima_embodiments::BuiltinEmbodiments),
         Box::new(zima_models::schedulers::SchedulersPlugin),
         Box::new(zima_models::plugin::ModelsPlugin),
+        Box::new(robot_io::RobotIoPlugin),
     ]
 }
 

@@ -196,7 +196,7 @@ impl PipelinePolicy {
     /// Builds the pipeline of `config` with `registry` and checks it with a dry run.
     pub fn from_config(registry: &Registry, config: &Path) -> Result<PipelinePolicy, RuntimeError> {
         let cfg = PipelineConfig::from_file(config).map_err(RuntimeError::policy)?;
-        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2"]).map_err(RuntimeError::policy)?;
+        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2", "robot"]).map_err(RuntimeError::policy)?;
         let settings: PolicySettings = match cfg.section("policy") {
             Some(p) => p.parse().map_err(RuntimeError::policy)?,
             None => PolicySettings::default(),

@@ -112,17 +112,20 @@ enum Command {
         quiet: bool,
     },
     /// Run a pipeline's policy on a robot through the asynchronous executor (Slow thread, Fast
-    /// thread, control clock, safety projection): the built-in tabletop simulator (one task
-    /// episode) or a ROS 2 robot (topics, QoS and domain from the config's `[ros2]` section;
-    /// runs until `--seconds` or Ctrl-C). Prints one JSON line: control rate, Fast latency,
-    /// guidance rate, held ticks (and success, steps on the simulator).
+    /// thread, control clock, safety projection). The robot I/O is a registered `robot`
+    /// component (`zima plugins` lists them): the built-in tabletop simulator `sim` (one task
+    /// episode), a ROS 2 robot `ros2` (topics, QoS and domain from the config's `[ros2]`
+    /// section; runs until `--seconds` or Ctrl-C), or a plugin's own. Prints one JSON line:
+    /// control rate, Fast latency, guidance rate, held ticks (and success, steps on the
+    /// simulator).
     Run {
         /// The pipeline config (TOML) with every model role.
         #[arg(long)]
         config: PathBuf,
-        /// The robot.
-        #[arg(long, value_enum, default_value = "sim")]
-        robot: cli::run::RobotKind,
+        /// The robot I/O by its registered name (default: the config's `[robot] component`,
+        /// else `sim`).
+        #[arg(long)]
+        robot: Option<String>,
         /// Simulator task (`zima_sim_tabletop::tasks`); default the first seen task.
         #[arg(long)]
         task: Option<String>,
