@@ -931,10 +931,7 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         Some(ck) => resume(&mut trainer, &run, ck)?,
         None => (0, 0.0),
     };
-    let mut ema = match section.ema {
-        Some(decay) => Some(start_ema(&mut trainer, decay, latest.as_ref())?),
-        None => None,
-    };
+    let mut ema = section.ema.map(|decay| start_ema(&mut trainer, decay, latest.as_ref())).transpose()?;
     // rows are logged by step index; the checkpoint at `start` covers rows 0..start−1 (a row
     // the killed run wrote for step `start` is dropped, it is redone)
     let mut metrics = if start > 0 { run.metrics(Some(start - 1))? } else { MetricsLog::create(run.metrics_path())? };
@@ -988,10 +985,7 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         let trained_s = prior_s + t0.elapsed().as_secs_f64();
         budget_reached = budget_s.is_some_and(|b| trained_s >= b) && done < section.steps;
         if done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached {
-            let mut ck = Checkpoint::new(done);
-            ck.config = serde_json::to_value(&cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
-            ck.normalizer = Some(inputs.normalizer.to_json());
-            ck.extra = serde_json::json!({ "train_seconds": trained_s, "budget_reached": budget_reached });
+            let ck = stage_checkpoint(done, &cfg, &inputs.normalizer, trained_s, budget_reached)?;
             save_checkpoint(&mut trainer, ema.as_ref(), &run, ck, section.keep)?;
         }
     }
@@ -1083,6 +1077,22 @@ fn resume(trainer: &mut Trainer, run: &RunDir, ck: &Checkpoint) -> Result<(u64, 
     }
     run.discard_checkpoints_after(ck.step)?;
     Ok((ck.step, prior_s))
+}
+
+/// A checkpoint at `step` with the model config, the normaliser and the training time (the
+/// trainer's groups are added by [`save_checkpoint`]).
+fn stage_checkpoint(
+    step: u64,
+    cfg: &zima_models::config::Config,
+    normalizer: &Normalizer,
+    trained_s: f64,
+    budget_reached: bool,
+) -> Result<Checkpoint, RunnerError> {
+    let mut ck = Checkpoint::new(step);
+    ck.config = serde_json::to_value(cfg).map_err(|e| RunnerError::Config(e.to_string()))?;
+    ck.normalizer = Some(normalizer.to_json());
+    ck.extra = serde_json::json!({ "train_seconds": trained_s, "budget_reached": budget_reached });
+    Ok(ck)
 }
 
 /// The store of the model a stage writes (the first of the trainer's groups).
