@@ -59,6 +59,10 @@ use crate::sequence::{FastSpec, SlowSpec, StateAttention, VideoGrid};
 /// Width of the unified state/action space (docs/design.md §1).
 pub const UNIFIED_DIM: usize = 100;
 
+/// The preset a model section without `preset` (and `zima model info` without `--preset`)
+/// uses.
+pub const DEFAULT_PRESET: &str = "small";
+
 /// The preset names.
 pub const PRESETS: [&str; 12] = [
     "tiny",

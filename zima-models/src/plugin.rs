@@ -36,7 +36,7 @@ pub const PLUGIN_NAME: &str = "builtin-models";
 pub struct ModelsPlugin;
 
 fn preset(p: &ComponentParams) -> Result<Config, ConfigError> {
-    let name: String = p.get_or("preset", "small".to_string())?;
+    let name: String = p.get_or("preset", crate::config::DEFAULT_PRESET.to_string())?;
     Config::preset(&name).map_err(|e| p.invalid("preset", e))
 }
 

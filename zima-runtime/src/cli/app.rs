@@ -228,7 +228,7 @@ enum ModelCommand {
     /// computed from shapes only (nothing is allocated), with a per-group breakdown, as JSON.
     Info {
         /// The preset.
-        #[arg(long, default_value = "small")]
+        #[arg(long, default_value = zima_models::config::DEFAULT_PRESET)]
         preset: String,
     },
 }
