@@ -185,6 +185,11 @@ pub const CONV_STEM: [usize; 3] = [32, 64, 128];
 /// half the episodes to 9–10 of 10 (docs/results.md "What the Fast head needs on Meta-World").
 pub const FAST_BATCH: usize = 32;
 
+/// The weight-average decay of the full run's Fast heads (the guided head and the baseline;
+/// `[train] ema`, docs/training.md "Weight averaging"): each is served as the moving average of
+/// its weights. The smoke's short runs serve their last weights.
+pub const FAST_EMA: f32 = 0.999;
+
 /// The keypoints per view of the `keypoints` perception (see [`DemoOptions::keypoints`]).
 pub const KEYPOINTS: usize = 16;
 
@@ -699,6 +704,7 @@ fn train_fast_heads(
         t.fast.schedule = warmup(1e-3, 20);
         t.fast.max_prefix = 2;
         t.fast.state_noise = opts.state_noise.unwrap_or(STATE_NOISE);
+        t.ema = (!opts.smoke).then_some(FAST_EMA);
         t
     };
     let points = curve_points(opts);
