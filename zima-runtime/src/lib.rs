@@ -33,8 +33,8 @@ pub mod sim;
 use zima_core::plugin::{Plugin, Registry, RegistryError};
 
 /// The plugins every zima binary starts from, in no particular order (the registry orders them
-/// by their declared dependencies): the built-in embodiments, the schedulers, the models and
-/// the built-in robot I/O (`sim`, `ros2`). A
+/// by their declared dependencies): the built-in embodiments, the schedulers, the models, their
+/// trainers (role `trainer`) and the built-in robot I/O (`sim`, `ros2`). A
 /// binary adds its robot crates' plugins to these ([`cli::app::main`]; the default `zima`
 /// adds the SO-100 and Meta-World Sawyer crates).
 pub fn core_plugins() -> Vec<Box<dyn Plugin>> {
@@ -42,6 +42,7 @@ pub fn core_plugins() -> Vec<Box<dyn Plugin>> {
         Box::new(zima_embodiments::BuiltinEmbodiments),
         Box::new(zima_models::schedulers::SchedulersPlugin),
         Box::new(zima_models::plugin::ModelsPlugin),
+        Box::new(zima_train::train::TrainersPlugin),
         Box::new(robot_io::RobotIoPlugin),
     ]
 }

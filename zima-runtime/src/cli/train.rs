@@ -1,7 +1,8 @@
 //! `zima train --config STAGE.toml`: one training stage from a pipeline config with a `[train]`
-//! section (see `zima_train::train::runner`): builds the tokenizer, text encoder, embodiment and
-//! the Slow (and Fast) DiT — or, for the `tokenizer` stage, the causal VAE to train — from the
-//! config, loads the datasets, runs or resumes the stage. `zima distill --config STAGE.toml` is
+//! section (see `zima_train::train::runner`): builds the tokenizer, text encoder and embodiment
+//! from the config, and the trainer of the model the stage trains from the registry's `trainer`
+//! role (`zima_train::train::trainer`: the factory registered under that model's component
+//! name), loads the datasets, runs or resumes the stage. `zima distill --config STAGE.toml` is
 //! the same runner restricted to the DMD stages ([`distill`]).
 
 use anyhow::Context;
@@ -13,7 +14,7 @@ use zima_core::model::{TextEncoder, Tokenizer};
 use zima_core::normalizer::Normalizer;
 use zima_core::plugin::{BuildContext, Registry};
 use zima_train::data::{ClipSampler, Dataset, TopicMap};
-use zima_train::train::{run_stage, Stage, StageInputs, StageSummary, TrainSection};
+use zima_train::train::{run_stage, ModelTrainer, Stage, StageInputs, StageSummary, TrainSection};
 
 /// Runs the stage the config describes; `progress` shows a progress bar on a terminal.
 pub fn train(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
@@ -67,29 +68,21 @@ fn run(
         Some(p) => Some(registry.build::<dyn Embodiment>(&p, &ctx)?),
         None => None,
     };
-    // stage `fast` without a [world_model] trains the head without guidance (the baseline)
-    let slow = match (section.stage.needs_slow(), section.stage.uses_slow() && cfg.section("world_model").is_some()) {
-        (true, _) | (false, true) => {
-            Some(zima_models::plugin::build_slow_dit(&cfg.require("world_model", "the Slow DiT")?)?)
-        }
-        (false, false) => None,
-    };
-    let fast = match section.stage.trains_fast() {
-        true => Some(zima_models::plugin::build_fast_dit(&cfg.require("action_head", "the Fast DiT")?, &ctx)?),
-        false => None,
-    };
-    // the tokenizer stage trains the `[tokenizer]` causal VAE itself
-    let vae = match section.stage {
-        Stage::Tokenizer => {
-            let p = cfg.require("tokenizer", "the causal VAE to train")?;
-            let component: String = p.get("component")?;
-            anyhow::ensure!(
-                component == "causal-vae",
-                "{}: stage 'tokenizer' trains a `causal-vae` [tokenizer], not '{component}'",
-                cfg.file
-            );
-            Some(zima_models::plugin::build_causal_vae(&p)?)
-        }
+    // the trainer registered under the name of the component the stage trains
+    let role = section.stage.trained_role();
+    let model_params = cfg.require(role, "the model the stage trains")?;
+    let model = registry.build::<dyn ModelTrainer>(&model_params, &ctx).with_context(|| {
+        format!(
+            "{}: stage '{}' trains the [{role}] component through its trainer (registered trainers: {})",
+            cfg.file,
+            section.stage.name(),
+            registry.names::<dyn ModelTrainer>().join(", ")
+        )
+    })?;
+    // a stage training an action head reads the config's world model, if any, frozen (stage
+    // `fast` without one trains the head without guidance: the baseline)
+    let world_model = match role {
+        "action_head" => cfg.section("world_model"),
         _ => None,
     };
     let emb_name = embodiment.as_ref().map(|e| e.name().to_string()).unwrap_or_default();
@@ -139,14 +132,12 @@ fn run(
         text: text.as_ref(),
         embodiment: embodiment.as_deref(),
         normalizer,
-        slow,
-        fast,
-        vae,
+        world_model,
         sampler,
         out: cfg.dir().join(&section.out),
     };
     let out = inputs.out.clone();
-    let summary = run_stage(&section, inputs, progress)?;
+    let summary = run_stage(&section, inputs, model, progress)?;
     // The training time behind the stage's model: its own, and that of every stage whose model
     // it started from (each counted once: a union of run folders).
     let mut lineage = lineage(&cfg);

@@ -43,6 +43,7 @@ pub mod runner;
 pub mod sample;
 pub mod slow;
 pub mod tokenizer;
+pub mod trainer;
 
 pub use adapter::{AdaptedPost, AdaptedReport, AdapterConfig, AdapterTrainConfig, NativeAdapter, NativeClip};
 pub use dmd::{DmdConfig, DmdReport, FastDmd, SlowDmd};
@@ -55,6 +56,7 @@ pub use runner::{
 pub use sample::{latent_frame, FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
 pub use tokenizer::{VaeTrainConfig, VaeTrainer};
+pub use trainer::{ModelTrainer, StageOutputs, StageSetup, StageTrainer, StepData, TrainersPlugin};
 
 use zima_models::engine::Rng;
 

@@ -60,18 +60,18 @@ use zima_core::model::{TextEncoder, Tokenizer};
 use zima_core::normalizer::Normalizer;
 use zima_core::vectors::ActionChunk;
 use zima_models::engine::optim::AdamW;
-use zima_models::models::{FastDit, SlowDit, SlowWorldModel};
 
 use crate::data::{AugmentConfig, ClipSampler, ClipSpec, PackedClip, Prefetcher};
 use crate::run::{Checkpoint, MetricsLog, Progress, RunDir};
 
-use super::tokenizer::{VaeTrainConfig, VaeTrainer};
+use super::tokenizer::VaeTrainConfig;
+use super::trainer::{ModelTrainer, StageSetup, StageTrainer, StepData};
 use super::{
-    AdaptedPost, AdapterConfig, AdapterTrainConfig, DmdConfig, Ema, FastDmd, FastSample, FastTrainConfig, FastTrainer,
-    NativeAdapter, NativeClip, SlowDmd, SlowSample, SlowTrainConfig, SlowTrainer,
+    AdapterConfig, AdapterTrainConfig, DmdConfig, Ema, FastSample, FastTrainConfig, NativeClip, SlowSample,
+    SlowTrainConfig,
 };
+use zima_core::config::ComponentParams;
 use zima_models::engine::optim::LrSchedule;
-use zima_models::tokenizers::CausalVae;
 
 /// Which stage a run trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -107,6 +107,16 @@ impl Stage {
         }
     }
 
+    /// The config section whose component the stage trains (its trainer is registered under
+    /// that component's name, [`super::trainer`]).
+    pub fn trained_role(self) -> &'static str {
+        match self {
+            Stage::Video | Stage::VideoAction | Stage::Post | Stage::DistillSlow => "world_model",
+            Stage::Fast | Stage::DistillFast => "action_head",
+            Stage::Tokenizer => "tokenizer",
+        }
+    }
+
     /// Whether the stage needs an `[action_head]` Fast DiT.
     pub fn trains_fast(self) -> bool {
         matches!(self, Stage::Fast | Stage::DistillFast)
@@ -118,18 +128,6 @@ impl Stage {
     /// [`crate::data::ClipSampler::with_frames_read`] to decode no other frame.
     pub fn frames_read(self, clip: &ClipSpec) -> Option<Vec<usize>> {
         self.trains_fast().then(|| (0..clip.chunks).map(|i| i * clip.frames_per_chunk).collect())
-    }
-
-    /// Whether the stage needs a `[world_model]` Slow DiT.
-    pub fn needs_slow(self) -> bool {
-        !matches!(self, Stage::Tokenizer | Stage::Fast)
-    }
-
-    /// Whether the stage reads a `[world_model]` Slow DiT when the config has one: every stage
-    /// that needs one, and `fast`, whose head is trained without guidance (the no-world-model
-    /// baseline) when the config has none.
-    pub fn uses_slow(self) -> bool {
-        self != Stage::Tokenizer
     }
 }
 
@@ -500,12 +498,9 @@ pub struct StageInputs<'a> {
     pub embodiment: Option<&'a dyn Embodiment>,
     /// Normaliser of states and actions.
     pub normalizer: Normalizer,
-    /// The Slow DiT (trained, or frozen for the Fast stages; not needed by `tokenizer`).
-    pub slow: Option<SlowDit>,
-    /// The Fast DiT (Fast stages).
-    pub fast: Option<FastDit>,
-    /// The causal VAE to train (stage `tokenizer`).
-    pub vae: Option<CausalVae>,
+    /// The config's `[world_model]` section, when a stage reads a world model it does not
+    /// train (the frozen Slow that guides a Fast head).
+    pub world_model: Option<ComponentParams>,
     /// The data.
     pub sampler: Arc<ClipSampler>,
     /// Run folder.
@@ -701,7 +696,7 @@ fn native_steps(
 
 /// A fresh adapter for stage `post`: its statistics from clips `0 … fit_clips − 1` of the
 /// sampler; with an embodiment, the native dims must match it.
-fn fit_adapter(
+pub(super) fn fit_adapter(
     a: &AdapterSection,
     inputs: &StageInputs<'_>,
     chunks: usize,
@@ -739,199 +734,37 @@ pub fn check_native_dims(cfg: &AdapterConfig, emb: &dyn Embodiment) -> Result<()
     Ok(())
 }
 
-enum Trainer {
-    Slow(Box<SlowTrainer>),
-    Adapted(Box<AdaptedPost>),
-    Fast(Box<FastTrainer>),
-    Dmd(Box<FastDmd>),
-    SlowDmd(Box<SlowDmd>),
-    Vae(Box<VaeTrainer>),
-}
-
-impl Trainer {
-    /// The checkpoint groups: `(group, store, optimiser)` (the DMD fake score has its own).
-    fn groups(&mut self) -> Vec<(&'static str, &mut zima_models::engine::ParamStore, &mut AdamW)> {
-        match self {
-            Trainer::Slow(t) => vec![("slow", t.dit.store_mut(), &mut t.opt)],
-            Trainer::Adapted(t) => {
-                vec![("slow", t.slow.dit.store_mut(), &mut t.slow.opt), ("adapter", t.adapter.store_mut(), &mut t.opt)]
-            }
-            Trainer::Fast(t) => vec![("fast", t.fast.store_mut(), &mut t.opt)],
-            Trainer::Dmd(d) => vec![
-                ("fast", d.student.fast.store_mut(), &mut d.student.opt),
-                ("fake", d.fake.store_mut(), &mut d.fake_opt),
-            ],
-            Trainer::SlowDmd(d) => vec![
-                ("slow", d.student.dit.store_mut(), &mut d.student.opt),
-                ("fake", d.fake.store_mut(), &mut d.fake_opt),
-            ],
-            Trainer::Vae(t) => vec![("tokenizer", t.vae.store_mut(), &mut t.opt)],
-        }
-    }
-}
-
-/// The trainer of `section`'s stage from its inputs (a tokenizer stage takes the VAE out of
-/// `inputs`); `latest` is the checkpoint the stage resumes from, if any.
-fn build_trainer(
+/// Runs (or resumes) one stage with the trainer `model` starts ([`super::trainer`]);
+/// `progress` selects how progress is shown.
+pub fn run_stage(
     section: &TrainSection,
-    inputs: &mut StageInputs<'_>,
-    slow_dit: Option<&SlowDit>,
-    cfg: &zima_models::config::Config,
-    latest: Option<&Checkpoint>,
-) -> Result<Trainer, RunnerError> {
-    let stage = section.stage;
-    let mut slow_cfg = section.slow.clone();
-    slow_cfg.video_only = stage == Stage::Video;
-    slow_cfg.seed = section.seed;
-    let mut fast_cfg = section.fast.clone();
-    fast_cfg.seed = section.seed;
-    let slow_of = || slow_dit.cloned().ok_or_else(|| RunnerError::Config("no Slow DiT".into()));
-    if let Some(a) = &section.adapter {
-        if stage != Stage::Post {
-            return Err(RunnerError::Config(format!(
-                "train.adapter: only stage 'post' trains an adapter, this config's stage is '{}'",
-                stage.name()
-            )));
-        }
-        a.validate()?;
-    }
-    Ok(match (stage, &section.adapter) {
-        (Stage::Post, Some(a)) => {
-            // a resumed run keeps the statistics it started with
-            let resumed = latest.as_ref().and_then(|ck| ck.extra.get("adapter")).cloned();
-            let acfg = match resumed {
-                Some(v) => serde_json::from_value(v)
-                    .map_err(|e| RunnerError::Config(format!("the checkpoint's extra.adapter: {e}")))?,
-                None => fit_adapter(a, inputs, cfg.video.chunks, cfg.action.horizon)?,
-            };
-            let slow = SlowTrainer::new(slow_of()?, slow_cfg, section.threads);
-            Trainer::Adapted(Box::new(AdaptedPost::new(
-                slow,
-                NativeAdapter::new(acfg, section.seed)?,
-                a.train_config(),
-            )))
-        }
-        (Stage::Video | Stage::VideoAction | Stage::Post, _) => {
-            Trainer::Slow(Box::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads)))
-        }
-        (Stage::DistillSlow, _) => {
-            section.dmd.validate()?;
-            let mut dmd = section.dmd.clone();
-            dmd.seed = section.seed;
-            Trainer::SlowDmd(Box::new(SlowDmd::new(SlowTrainer::new(slow_of()?, slow_cfg, section.threads), dmd)))
-        }
-        (Stage::Tokenizer, _) => {
-            let vae = inputs
-                .vae
-                .take()
-                .ok_or_else(|| RunnerError::Config("stage 'tokenizer' needs a [tokenizer] causal-vae".into()))?;
-            Trainer::Vae(Box::new(VaeTrainer::new(vae, section.tokenizer.clone(), section.threads)))
-        }
-        (Stage::Fast | Stage::DistillFast, _) => {
-            let fast = inputs.fast.clone().ok_or_else(|| {
-                RunnerError::Config(format!("stage '{}' needs an [action_head] fast-dit", stage.name()))
-            })?;
-            let frozen = slow_dit.cloned().map(|s| SlowWorldModel::new("slow-dit", s, 1));
-            let tr = FastTrainer::new(fast, frozen, fast_cfg, section.threads);
-            if stage == Stage::DistillFast {
-                section.dmd.validate()?;
-                let mut dmd = section.dmd.clone();
-                dmd.seed = section.seed;
-                Trainer::Dmd(Box::new(FastDmd::new(tr, dmd)))
-            } else {
-                Trainer::Fast(Box::new(tr))
-            }
-        }
-    })
-}
-
-/// One optimiser step of `trainer` on `clips` (encoded for its stage): the loss and the metrics
-/// row. A Fast sample of clip `i` uses chunk `i mod chunks` (`fpb` frames each).
-fn train_step(
-    trainer: &mut Trainer,
-    clips: &[PackedClip],
-    encoder: &ClipEncoder<'_>,
-    video_only: bool,
-    chunks: usize,
-    fpb: usize,
-    step: u64,
-) -> Result<(f32, serde_json::Value), RunnerError> {
-    Ok(match trainer {
-        Trainer::Slow(t) => {
-            let batch = clips.iter().map(|c| encoder.slow_sample(c, video_only)).collect::<Result<Vec<_>, _>>()?;
-            let r = t.step(&batch, step)?;
-            (
-                r.loss,
-                serde_json::json!({"loss": r.loss, "loss_vid": r.loss_vid, "loss_act": r.loss_act, "grad_norm": r.grad_norm, "lr": r.lr}),
-            )
-        }
-        Trainer::Adapted(t) => {
-            let batch = clips.iter().map(|c| encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
-            let r = t.step(&batch, step)?;
-            let s = r.slow;
-            (
-                s.loss,
-                serde_json::json!({"loss": s.loss, "loss_vid": s.loss_vid, "loss_act": s.loss_act, "grad_norm": s.grad_norm, "lr": s.lr, "adapter": r.adapter, "native": r.native}),
-            )
-        }
-        Trainer::Fast(t) => {
-            let batch = clips
-                .iter()
-                .map(|c| encoder.fast_sample(c, (c.index % chunks as u64) as usize, fpb))
-                .collect::<Result<Vec<_>, _>>()?;
-            let r = t.step(&batch, step)?;
-            (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
-        }
-        Trainer::Dmd(d) => {
-            let batch = clips
-                .iter()
-                .map(|c| encoder.fast_sample(c, (c.index % chunks as u64) as usize, fpb))
-                .collect::<Result<Vec<_>, _>>()?;
-            let r = d.step(&batch, step)?;
-            (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
-        }
-        Trainer::SlowDmd(d) => {
-            let batch = clips.iter().map(|c| encoder.slow_sample(c, false)).collect::<Result<Vec<_>, _>>()?;
-            let r = d.step(&batch, step)?;
-            (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
-        }
-        Trainer::Vae(t) => {
-            let batch = clips.iter().map(canvas_video).collect::<Result<Vec<_>, _>>()?;
-            let r = t.step(&batch, step)?;
-            (r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr}))
-        }
-    })
-}
-
-/// Runs (or resumes) one stage; `progress` selects how progress is shown.
-pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool) -> Result<StageSummary, RunnerError> {
+    inputs: StageInputs<'_>,
+    model: Box<dyn ModelTrainer>,
+    progress: bool,
+) -> Result<StageSummary, RunnerError> {
     let stage = section.stage;
     if section.batch == 0 || section.steps == 0 {
         return Err(RunnerError::Config("train.batch and train.steps must be > 0".into()));
     }
+    if !model.stages().contains(&stage) {
+        let names: Vec<&str> = model.stages().iter().map(|s| s.name()).collect();
+        return Err(RunnerError::Config(format!(
+            "the [{}] component trains stages {names:?}, not '{}'",
+            stage.trained_role(),
+            stage.name()
+        )));
+    }
+    validate_adapter(section)?;
     let run = RunDir::create_or_open(&inputs.out)?;
     run.write_config(&serde_json::to_value(section).map_err(|e| RunnerError::Config(e.to_string()))?)?;
-    let slow_dit = match (&inputs.slow, stage.needs_slow()) {
-        (Some(s), _) => Some(s.clone()),
-        (None, true) => {
-            return Err(RunnerError::Config(format!("stage '{}' needs a [world_model] slow-dit", stage.name())))
-        }
-        (None, false) => None,
-    };
-    let cfg = match (&slow_dit, &inputs.fast) {
-        (Some(s), _) => s.config().clone(),
-        (None, Some(f)) => f.config().clone(),
-        (None, None) => zima_models::config::Config::tiny(),
-    };
-    let video_only = stage == Stage::Video;
     let latest = run.load_latest()?;
-    let mut inputs = inputs;
-    let mut trainer = build_trainer(section, &mut inputs, slow_dit.as_ref(), &cfg, latest.as_ref())?;
+    let mut trainer = model.start(&StageSetup { section, inputs: &inputs, latest: latest.as_ref() })?;
+    let cfg = trainer.model_config();
     let (start, prior_s) = match &latest {
-        Some(ck) => resume(&mut trainer, &run, ck)?,
+        Some(ck) => resume(trainer.as_mut(), &run, ck)?,
         None => (0, 0.0),
     };
-    let mut ema = section.ema.map(|decay| start_ema(&mut trainer, decay, latest.as_ref())).transpose()?;
+    let mut ema = section.ema.map(|decay| start_ema(trainer.as_mut(), decay, latest.as_ref())).transpose()?;
     // rows are logged by step index; the checkpoint at `start` covers rows 0..start−1 (a row
     // the killed run wrote for step `start` is dropped, it is redone)
     let mut metrics = if start > 0 { run.metrics(Some(start - 1))? } else { MetricsLog::create(run.metrics_path())? };
@@ -943,6 +776,13 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         cfg.video.chunks,
         cfg.action.horizon,
     );
+    let data = StepData {
+        encoder: &encoder,
+        sampler: &inputs.sampler,
+        video_only: stage == Stage::Video,
+        chunks: cfg.video.chunks,
+        frames_per_chunk: section.clip.frames_per_chunk,
+    };
     let mut prefetch = Prefetcher::new(
         inputs.sampler.clone(),
         start * section.batch as u64,
@@ -953,9 +793,7 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
     bar.set_position(start);
     let t0 = Instant::now();
     let (mut first, mut last) = (f32::NAN, f32::NAN);
-    // the adapter's native-space error on a fixed batch, fixed noise: before and after
-    let native_eval = native_eval_before(&trainer, &encoder, &inputs.sampler, section)?;
-    let fpb = section.clip.frames_per_chunk;
+    trainer.begin(&data, section)?;
     let budget_s = budget_seconds(section.max_minutes)?;
     // a budget already spent by the runs before ends the stage where they left it
     let mut budget_reached = budget_s.is_some_and(|b| prior_s >= b) && start < section.steps;
@@ -968,9 +806,9 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         for _ in 0..section.batch {
             clips.push(prefetch.next()?);
         }
-        let (loss, row) = train_step(&mut trainer, &clips, &encoder, video_only, cfg.video.chunks, fpb, step)?;
+        let (loss, row) = trainer.step(&clips, &data, step)?;
         if let Some(e) = &mut ema {
-            e.update(model_store(&mut trainer)?)?;
+            e.update(model_store(trainer.as_mut())?)?;
         }
         if first.is_nan() {
             first = loss;
@@ -986,25 +824,18 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         budget_reached = budget_s.is_some_and(|b| trained_s >= b) && done < section.steps;
         if done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached {
             let ck = stage_checkpoint(done, &cfg, &inputs.normalizer, trained_s, budget_reached)?;
-            save_checkpoint(&mut trainer, ema.as_ref(), &run, ck, section.keep)?;
+            save_checkpoint(trainer.as_mut(), ema.as_ref(), &run, ck, section.keep)?;
         }
     }
     bar.finish();
     let _ = run.plot_metrics(&["loss"], &format!("{} loss", stage.name()));
     // the average becomes the model: written, and what an adapter's evaluation below sees
     if let Some(e) = &ema {
-        let store = model_store(&mut trainer)?;
+        let store = model_store(trainer.as_mut())?;
         *store = e.averaged(store)?;
     }
-    let model = save_model(&trainer, &run)?;
-    let (adapter, native_before, native_after) = match (&trainer, native_eval) {
-        (Trainer::Adapted(t), Some((clips, before))) => {
-            let after = t.eval_native(&clips, section.seed ^ NATIVE_EVAL_SEED)?;
-            let path = save(run.root().join("adapter.safetensors"), |p| t.adapter.save(p))?;
-            (Some(path.display().to_string()), Some(before), Some(after))
-        }
-        _ => (None, None, None),
-    };
+    let model = trainer.save_model(run.root())?;
+    let outputs = trainer.finish(run.root(), section)?;
     let done = done_steps.saturating_sub(start);
     let this_run_s = t0.elapsed().as_secs_f64();
     Ok(StageSummary {
@@ -1017,29 +848,22 @@ pub fn run_stage(section: &TrainSection, inputs: StageInputs<'_>, progress: bool
         train_seconds: if done > 0 { prior_s + this_run_s } else { prior_s },
         budget_reached,
         model: model.display().to_string(),
-        adapter,
-        native_before,
-        native_after,
+        adapter: outputs.adapter,
+        native_before: outputs.native_before,
+        native_after: outputs.native_after,
     })
 }
 
-/// Noise of the adapter's native-space evaluation (before and after training: the same draws).
-const NATIVE_EVAL_SEED: u64 = 0x6e61_7469_7665;
-
-/// The adapter's native-space error on a fixed batch before training (with that batch), for
-/// an adapted `post` stage; `None` for the others.
-fn native_eval_before(
-    trainer: &Trainer,
-    encoder: &ClipEncoder<'_>,
-    sampler: &ClipSampler,
-    section: &TrainSection,
-) -> Result<Option<(Vec<NativeClip>, f32)>, RunnerError> {
-    let Trainer::Adapted(t) = trainer else { return Ok(None) };
-    let clips = (0..section.batch.max(4) as u64)
-        .map(|i| encoder.native_clip(&sampler.sample_packed(i)?))
-        .collect::<Result<Vec<_>, RunnerError>>()?;
-    let before = t.eval_native(&clips, section.seed ^ NATIVE_EVAL_SEED)?;
-    Ok(Some((clips, before)))
+/// `train.adapter` only on stage `post`, with valid keys.
+fn validate_adapter(section: &TrainSection) -> Result<(), RunnerError> {
+    let Some(a) = &section.adapter else { return Ok(()) };
+    if section.stage != Stage::Post {
+        return Err(RunnerError::Config(format!(
+            "train.adapter: only stage 'post' trains an adapter, this config's stage is '{}'",
+            section.stage.name()
+        )));
+    }
+    a.validate()
 }
 
 /// The stage's progress bar (silent unless `progress`).
@@ -1067,7 +891,7 @@ fn budget_seconds(max_minutes: Option<f64>) -> Result<Option<f64>, RunnerError> 
 
 /// Loads the checkpoint `ck` into the trainer's groups (weights and optimiser states) and drops
 /// the run's later checkpoints; returns the step and the training seconds it was saved at.
-fn resume(trainer: &mut Trainer, run: &RunDir, ck: &Checkpoint) -> Result<(u64, f64), RunnerError> {
+fn resume(trainer: &mut dyn StageTrainer, run: &RunDir, ck: &Checkpoint) -> Result<(u64, f64), RunnerError> {
     let prior_s = ck.extra.get("train_seconds").and_then(|v| v.as_f64()).unwrap_or(0.0);
     for (group, store, opt) in trainer.groups() {
         ck.load_group_into(group, store)?;
@@ -1096,7 +920,7 @@ fn stage_checkpoint(
 }
 
 /// The store of the model a stage writes (the first of the trainer's groups).
-fn model_store(trainer: &mut Trainer) -> Result<&mut zima_models::engine::ParamStore, RunnerError> {
+fn model_store(trainer: &mut dyn StageTrainer) -> Result<&mut zima_models::engine::ParamStore, RunnerError> {
     trainer.groups().into_iter().next().map(|(_, s, _)| s).ok_or_else(|| RunnerError::Config("no model".into()))
 }
 
@@ -1105,7 +929,7 @@ const EMA_GROUP: &str = "ema";
 
 /// The weight average of a stage: restored from `latest` when it holds one, else starting at
 /// the model's current weights (a fresh run, or a run resumed from checkpoints without one).
-fn start_ema(trainer: &mut Trainer, decay: f32, latest: Option<&Checkpoint>) -> Result<Ema, RunnerError> {
+fn start_ema(trainer: &mut dyn StageTrainer, decay: f32, latest: Option<&Checkpoint>) -> Result<Ema, RunnerError> {
     let store = model_store(trainer)?;
     let mut ema = Ema::new(decay, store)?;
     if let Some(ck) = latest.filter(|ck| ck.group(EMA_GROUP).is_some()) {
@@ -1120,16 +944,13 @@ fn start_ema(trainer: &mut Trainer, decay: f32, latest: Option<&Checkpoint>) -> 
 /// Completes `ck` with the trainer's groups (the weight average's, an adapter's
 /// configuration) and saves it, keeping the newest `keep`.
 fn save_checkpoint(
-    trainer: &mut Trainer,
+    trainer: &mut dyn StageTrainer,
     ema: Option<&Ema>,
     run: &RunDir,
     mut ck: Checkpoint,
     keep: usize,
 ) -> Result<(), RunnerError> {
-    if let Trainer::Adapted(t) = &trainer {
-        ck.extra["adapter"] =
-            serde_json::to_value(t.adapter.config()).map_err(|e| RunnerError::Config(e.to_string()))?;
-    }
+    trainer.checkpoint_extra(&mut ck.extra)?;
     if let Some(e) = ema {
         ck.add_store(EMA_GROUP, &e.averaged(model_store(trainer)?)?);
         ck.extra["ema_updates"] = serde_json::json!(e.updates());
@@ -1142,30 +963,8 @@ fn save_checkpoint(
     Ok(())
 }
 
-/// Writes the trained model into the run folder; returns its path.
-fn save_model(trainer: &Trainer, run: &RunDir) -> Result<PathBuf, RunnerError> {
-    let root = run.root();
-    match trainer {
-        Trainer::Fast(t) => save(root.join("fast.safetensors"), |p| t.fast.save(p)),
-        Trainer::Dmd(d) => save(root.join("fast.safetensors"), |p| d.student.fast.save(p)),
-        Trainer::Slow(t) => save(root.join("slow.safetensors"), |p| t.dit.save(p)),
-        Trainer::Adapted(t) => save(root.join("slow.safetensors"), |p| t.slow.dit.save(p)),
-        Trainer::SlowDmd(d) => save(root.join("slow.safetensors"), |p| d.student.dit.save(p)),
-        Trainer::Vae(t) => save(root.join("tokenizer.safetensors"), |p| t.vae.save(p)),
-    }
-}
-
-/// Writes a model with `write` and returns its path.
-fn save<E: Into<RunnerError>>(
-    p: PathBuf,
-    write: impl FnOnce(&std::path::Path) -> Result<(), E>,
-) -> Result<PathBuf, RunnerError> {
-    write(&p).map_err(Into::into)?;
-    Ok(p)
-}
-
 /// A clip's canvas frames as `[T, 3, 3·Hrow, W]` (the tokenizer stage's input).
-fn canvas_video(clip: &PackedClip) -> Result<Array, RunnerError> {
+pub(super) fn canvas_video(clip: &PackedClip) -> Result<Array, RunnerError> {
     let (h, w) = (3 * clip.canvas.row_height, clip.canvas.width);
     Array::new(vec![clip.num_frames, 3, h, w], clip.frames.clone())
         .map_err(|e| RunnerError::Config(format!("clip {}: {e}", clip.index)))
