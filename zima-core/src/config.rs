@@ -167,6 +167,14 @@ impl ComponentParams {
         &self.table
     }
 
+    /// The table under `key` as the parameters of a nested component (a component built from
+    /// another's section): same file and folder, so its relative paths resolve as this
+    /// section's do, and its errors name `section.key.…`.
+    pub fn sub(&self, key: &str) -> Result<ComponentParams, ConfigError> {
+        let table: toml::Table = self.get(key)?;
+        Ok(ComponentParams { file: self.file.clone(), section: self.key_path(key), table, dir: self.dir.clone() })
+    }
+
     /// `section.key`, for messages.
     pub fn key_path(&self, key: &str) -> String {
         if self.section.is_empty() {

@@ -774,3 +774,66 @@ fn a_train_section_written_by_a_program_reads_back_as_written() {
     assert!(text.contains("peak = 0.001\n") && text.contains("weight_decay = 0.01\n"), "{text}");
     assert_ne!(back.train, TrainSection::new(Stage::Post, 12, "run"));
 }
+
+#[test]
+fn the_dmd_distillers_are_built_from_a_distiller_section_and_distil() {
+    use zima_core::distill::{Branch, Distiller, TrainBatch, TrainSample};
+    use zima_core::plugin::Registry;
+    let reg = Registry::with_plugins(vec![
+        Box::new(zima_models::plugin::ModelsPlugin),
+        Box::new(zima_train::train::TrainersPlugin),
+    ])
+    .unwrap();
+    let cfg = Config::tiny();
+    let batch = TrainBatch {
+        samples: (0..2)
+            .map(|n| {
+                let c = clip(&cfg, n, false);
+                TrainSample {
+                    embodiment: "test".into(),
+                    latents: c.latents,
+                    view_mask: c.view_mask,
+                    states: c.states.unwrap(),
+                    actions: c.actions.unwrap(),
+                    text: c.text,
+                }
+            })
+            .collect(),
+    };
+    let build = |section: &str| -> Result<Box<dyn Distiller>, String> {
+        let text = format!("[distiller]\n{section}");
+        let pc = zima_core::config::PipelineConfig::from_str_named(&text, "<test>").map_err(|e| e.to_string())?;
+        let p = pc.require("distiller", "a distiller").map_err(|e| e.to_string())?;
+        reg.build::<dyn Distiller>(&p, &zima_core::plugin::BuildContext::default()).map_err(|e| e.to_string())
+    };
+    let slow = "{ component = \"slow-dit\", preset = \"tiny\" }";
+    let cases = [
+        (format!("component = \"dmd-slow\"\nstudent = {slow}\ndmd = {{ fake_updates = 1 }}\n"), Branch::Slow),
+        (
+            format!(
+                "component = \"dmd-fast\"\nstudent = {{ component = \"fast-dit\", preset = \"tiny\", init = \"random\" }}\nworld_model = {slow}\ndmd = {{ fake_updates = 1 }}\n"
+            ),
+            Branch::Fast,
+        ),
+    ];
+    for (section, branch) in cases {
+        let mut d = build(&section).unwrap();
+        assert_eq!(d.branch(), branch);
+        assert_eq!((d.schedule().student_steps, d.schedule().fake_updates_per_generator), (2, 1));
+        for want in 1..=2 {
+            let r = d.update(&batch).unwrap();
+            assert_eq!(r.step, want);
+            assert!(r.generator_loss.is_finite() && r.fake_score_loss.is_finite(), "{r:?}");
+        }
+    }
+    // bad settings are refused with the key named
+    let e =
+        build(&format!("component = \"dmd-slow\"\nstudent = {slow}\ndmd = {{ student_steps = 0 }}\n")).err().unwrap();
+    assert!(e.contains("distiller.dmd"), "{e}");
+    let e =
+        build("component = \"dmd-fast\"\nstudent = { component = \"fast-dit\", preset = \"tiny\" }\n").err().unwrap();
+    assert!(e.contains("world_model"), "{e}");
+    let e = build(&format!("component = \"dmd-slow\"\nstudent = {slow}\nsteps = 3\n")).err().unwrap();
+    assert!(e.contains("steps"), "{e}");
+    assert_eq!(reg.names::<dyn Distiller>(), ["dmd-fast", "dmd-slow"]);
+}

@@ -20,6 +20,7 @@
 use std::path::{Path, PathBuf};
 
 use zima_core::config::{ComponentParams, ConfigError};
+use zima_core::distill::Distiller;
 use zima_core::plugin::{ComponentKind, Factories, Plugin, Registry, RegistryError};
 use zima_models::config::Config;
 use zima_models::engine::optim::AdamW;
@@ -33,7 +34,10 @@ use crate::run::Checkpoint;
 
 use super::runner::{canvas_video, fit_adapter, ClipEncoder, RunnerError, Stage, StageInputs, TrainSection};
 use super::tokenizer::VaeTrainer;
-use super::{AdaptedPost, FastDmd, FastTrainer, NativeAdapter, NativeClip, SlowDmd, SlowTrainer};
+use super::{
+    AdaptedPost, DmdConfig, FastDmd, FastTrainConfig, FastTrainer, NativeAdapter, NativeClip, SlowDmd, SlowTrainConfig,
+    SlowTrainer,
+};
 
 /// A trainable model, built by the registry from its config section: starts the trainer of a
 /// stage (the role `trainer`, module docs).
@@ -413,8 +417,28 @@ impl StageTrainer for VaeTrainer {
     }
 }
 
+/// The `dmd` table (every key optional, [`DmdConfig`]) and `threads` of a `[distiller]` section.
+fn dmd_settings(p: &ComponentParams) -> Result<(DmdConfig, usize), ConfigError> {
+    let dmd: DmdConfig = p.opt("dmd")?.unwrap_or_default();
+    dmd.validate().map_err(|e| p.invalid("dmd", e))?;
+    Ok((dmd, p.get_or("threads", 1usize)?))
+}
+
 /// Registers the trainers of zima's own models under their components' names: `slow-dit`,
-/// `fast-dit`, `causal-vae` (role `trainer`).
+/// `fast-dit`, `causal-vae` (role `trainer`), and the DMD distillers (role `distiller`, the
+/// core [`Distiller`] trait, for programs that feed them batches themselves): `dmd-slow`
+/// distils the `student` slow-dit section, `dmd-fast` the `student` fast-dit section reading
+/// the guidance of the frozen `world_model` slow-dit section:
+///
+/// ```toml
+/// [distiller]
+/// component = "dmd-fast"
+/// student = { component = "fast-dit", checkpoint = "runs/demo/stage3_fast/fast.safetensors" }
+/// world_model = { component = "slow-dit", checkpoint = "runs/demo/dmd_slow/slow.safetensors" }
+/// dmd = { student_steps = 2, teacher_steps = 8, fake_updates = 5 }
+/// ```
+///
+/// `zima distill` runs the same distillers as stages `distill_slow` / `distill_fast`.
 pub struct TrainersPlugin;
 
 impl Plugin for TrainersPlugin {
@@ -434,6 +458,19 @@ impl Plugin for TrainersPlugin {
             .register::<dyn ModelTrainer>("fast-dit", |p, ctx| Ok(Box::new(FastDitModel(build_fast_dit(p, ctx)?))))?;
         registry
             .register::<dyn ModelTrainer>("causal-vae", |p, _ctx| Ok(Box::new(CausalVaeModel(build_causal_vae(p)?))))?;
+        registry.register::<dyn Distiller>("dmd-slow", |p, _ctx| {
+            p.check_keys(&["component", "student", "threads", "dmd"])?;
+            let (dmd, threads) = dmd_settings(p)?;
+            let student = build_slow_dit(&p.sub("student")?)?;
+            Ok(Box::new(SlowDmd::new(SlowTrainer::new(student, SlowTrainConfig::default(), threads), dmd)))
+        })?;
+        registry.register::<dyn Distiller>("dmd-fast", |p, ctx| {
+            p.check_keys(&["component", "student", "world_model", "threads", "dmd"])?;
+            let (dmd, threads) = dmd_settings(p)?;
+            let student = build_fast_dit(&p.sub("student")?, ctx)?;
+            let slow = SlowWorldModel::new("slow-dit", build_slow_dit(&p.sub("world_model")?)?, 1);
+            Ok(Box::new(FastDmd::new(FastTrainer::new(student, Some(slow), FastTrainConfig::default(), threads), dmd)))
+        })?;
         Ok(())
     }
 }
