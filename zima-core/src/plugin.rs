@@ -194,6 +194,23 @@ pub trait ComponentKind: 'static {
     fn factories_mut(r: &mut Registry) -> Option<&mut Factories<Self>>;
 }
 
+/// Implements [`ComponentKind`] for an extension role (a role trait defined outside zima-core;
+/// see [`ComponentKind`]): `zima_core::extension_role!(dyn Gripper, "gripper");`.
+#[macro_export]
+macro_rules! extension_role {
+    ($t:ty, $kind:literal) => {
+        impl $crate::plugin::ComponentKind for $t {
+            const KIND: &'static str = $kind;
+            fn factories(r: &$crate::plugin::Registry) -> Option<&$crate::plugin::Factories<Self>> {
+                r.extension::<Self>()
+            }
+            fn factories_mut(r: &mut $crate::plugin::Registry) -> Option<&mut $crate::plugin::Factories<Self>> {
+                r.extension_mut::<Self>()
+            }
+        }
+    };
+}
+
 macro_rules! component_kind {
     ($t:ty, $kind:literal, $field:ident) => {
         impl ComponentKind for $t {

@@ -1,7 +1,7 @@
 //! The `robot` role: the robot I/O that `zima run` drives a policy on.
 //!
 //! A [`RobotIo`] is registered like any component (an extension role of the
-//! [`Registry`](zima_core::plugin::Registry), see [`ComponentKind`]) and chosen by name:
+//! [`Registry`](zima_core::plugin::Registry), see [`ComponentKind`](zima_core::plugin::ComponentKind)) and chosen by name:
 //! `zima run --robot <name>`, or the config's `[robot] component = "<name>"` (whose other keys
 //! are the factory's parameters). It receives a [`RobotSession`] — the pipeline's embodiment,
 //! its Slow and Fast branches, the executor settings and the run's limits — and runs the
@@ -27,7 +27,7 @@ use std::sync::Arc;
 use serde_json::json;
 use zima_core::config::PipelineConfig;
 use zima_core::embodiment::Embodiment;
-use zima_core::plugin::{ComponentKind, Factories, Plugin, Registry, RegistryError};
+use zima_core::plugin::{Plugin, Registry, RegistryError};
 
 use crate::closed_loop::{run_episode, EpisodeSettings};
 use crate::error::RuntimeError;
@@ -39,15 +39,7 @@ pub trait RobotIo: Send + Sync {
     fn run(&self, session: RobotSession<'_>) -> Result<serde_json::Value, RuntimeError>;
 }
 
-impl ComponentKind for dyn RobotIo {
-    const KIND: &'static str = "robot";
-    fn factories(r: &Registry) -> Option<&Factories<Self>> {
-        r.extension::<Self>()
-    }
-    fn factories_mut(r: &mut Registry) -> Option<&mut Factories<Self>> {
-        r.extension_mut::<Self>()
-    }
-}
+zima_core::extension_role!(dyn RobotIo, "robot");
 
 /// What a [`RobotIo`] runs: the policy's parts and the run's settings.
 pub struct RobotSession<'a> {

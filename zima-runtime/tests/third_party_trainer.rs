@@ -14,7 +14,7 @@ use zima_models::engine::optim::{AdamW, AdamWConfig};
 use zima_models::engine::{Cpu, Graph, ParamStore, Tensor};
 use zima_train::data::PackedClip;
 use zima_train::train::runner::RunnerError;
-use zima_train::train::{ModelTrainer, Stage, StageSetup, StageTrainer, StepData};
+use zima_train::train::{ModelTrainer, Stage, StageSetup, StageTrainer, StepData, StepResult};
 
 /// A linear map from the normalised state to the first action of the chunk (behaviour cloning
 /// in its smallest form), with its own weights, loss and file format.
@@ -56,12 +56,7 @@ impl StageTrainer for LinearBc {
     fn groups(&mut self) -> Vec<(&'static str, &mut ParamStore, &mut AdamW)> {
         vec![("linear_bc", &mut self.store, &mut self.opt)]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        _step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, _step: u64) -> StepResult {
         let (mut x, mut y, mut m) = (Vec::new(), Vec::new(), Vec::new());
         for c in clips {
             let s = data.encoder.fast_sample(c, 0, data.frames_per_chunk)?;

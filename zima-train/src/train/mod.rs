@@ -56,7 +56,7 @@ pub use runner::{
 pub use sample::{latent_frame, FastSample, SlowSample};
 pub use slow::{SlowTrainConfig, SlowTrainer};
 pub use tokenizer::{VaeTrainConfig, VaeTrainer};
-pub use trainer::{ModelTrainer, StageOutputs, StageSetup, StageTrainer, StepData, TrainersPlugin};
+pub use trainer::{ModelTrainer, StageOutputs, StageSetup, StageTrainer, StepData, StepResult, TrainersPlugin};
 
 use zima_models::engine::Rng;
 

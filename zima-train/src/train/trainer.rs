@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 
 use zima_core::config::{ComponentParams, ConfigError};
 use zima_core::distill::Distiller;
-use zima_core::plugin::{ComponentKind, Factories, Plugin, Registry, RegistryError};
+use zima_core::plugin::{Plugin, Registry, RegistryError};
 use zima_models::config::Config;
 use zima_models::engine::optim::AdamW;
 use zima_models::engine::ParamStore;
@@ -48,15 +48,7 @@ pub trait ModelTrainer: Send {
     fn start(self: Box<Self>, setup: &StageSetup<'_, '_>) -> Result<Box<dyn StageTrainer>, RunnerError>;
 }
 
-impl ComponentKind for dyn ModelTrainer {
-    const KIND: &'static str = "trainer";
-    fn factories(r: &Registry) -> Option<&Factories<Self>> {
-        r.extension::<Self>()
-    }
-    fn factories_mut(r: &mut Registry) -> Option<&mut Factories<Self>> {
-        r.extension_mut::<Self>()
-    }
-}
+zima_core::extension_role!(dyn ModelTrainer, "trainer");
 
 /// What a trainer starts from.
 pub struct StageSetup<'s, 'a> {
@@ -82,6 +74,14 @@ pub struct StepData<'e, 'a> {
     pub frames_per_chunk: usize,
 }
 
+/// The loss of one optimiser step and its metrics row.
+pub type StepResult = Result<(f32, serde_json::Value), RunnerError>;
+
+/// The metrics row of a DMD update.
+fn dmd_row(r: super::DmdReport) -> (f32, serde_json::Value) {
+    (r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake}))
+}
+
 /// What a stage writes besides its model.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StageOutputs {
@@ -102,12 +102,7 @@ pub trait StageTrainer {
     /// writes (and the one a weight average covers).
     fn groups(&mut self) -> Vec<(&'static str, &mut ParamStore, &mut AdamW)>;
     /// One optimiser step on `clips`: the loss and the metrics row.
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError>;
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult;
     /// Writes the trained model into the run folder `dir`; returns its path.
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError>;
     /// Adds what a resumed run needs besides the groups to a checkpoint's `extra`.
@@ -245,12 +240,7 @@ impl StageTrainer for SlowTrainer {
     fn groups(&mut self) -> Vec<(&'static str, &mut ParamStore, &mut AdamW)> {
         vec![("slow", self.dit.store_mut(), &mut self.opt)]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch =
             clips.iter().map(|c| data.encoder.slow_sample(c, data.video_only)).collect::<Result<Vec<_>, _>>()?;
         let r = SlowTrainer::step(self, &batch, step)?;
@@ -281,12 +271,7 @@ impl StageTrainer for AdaptedStage {
             ("adapter", self.t.adapter.store_mut(), &mut self.t.opt),
         ]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch = clips.iter().map(|c| data.encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
         let r = self.t.step(&batch, step)?;
         let s = r.slow;
@@ -333,15 +318,9 @@ impl StageTrainer for SlowDmd {
             ("fake", self.fake.store_mut(), &mut self.fake_opt),
         ]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch = clips.iter().map(|c| data.encoder.slow_sample(c, false)).collect::<Result<Vec<_>, _>>()?;
-        let r = SlowDmd::step(self, &batch, step)?;
-        Ok((r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake})))
+        Ok(dmd_row(SlowDmd::step(self, &batch, step)?))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {
         save(dir.join("slow.safetensors"), |p| self.student.dit.save(p))
@@ -356,12 +335,7 @@ impl StageTrainer for FastTrainer {
     fn groups(&mut self) -> Vec<(&'static str, &mut ParamStore, &mut AdamW)> {
         vec![("fast", self.fast.store_mut(), &mut self.opt)]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let r = FastTrainer::step(self, &fast_batch(clips, data)?, step)?;
         Ok((r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr})))
     }
@@ -380,14 +354,8 @@ impl StageTrainer for FastDmd {
             ("fake", self.fake.store_mut(), &mut self.fake_opt),
         ]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
-        let r = FastDmd::step(self, &fast_batch(clips, data)?, step)?;
-        Ok((r.loss, serde_json::json!({"loss": r.loss, "anchor": r.anchor, "dmd": r.dmd, "fake": r.fake})))
+    fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
+        Ok(dmd_row(FastDmd::step(self, &fast_batch(clips, data)?, step)?))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {
         save(dir.join("fast.safetensors"), |p| self.student.fast.save(p))
@@ -402,12 +370,7 @@ impl StageTrainer for VaeTrainer {
     fn groups(&mut self) -> Vec<(&'static str, &mut ParamStore, &mut AdamW)> {
         vec![("tokenizer", self.vae.store_mut(), &mut self.opt)]
     }
-    fn step(
-        &mut self,
-        clips: &[PackedClip],
-        _data: &StepData<'_, '_>,
-        step: u64,
-    ) -> Result<(f32, serde_json::Value), RunnerError> {
+    fn step(&mut self, clips: &[PackedClip], _data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch = clips.iter().map(canvas_video).collect::<Result<Vec<_>, _>>()?;
         let r = VaeTrainer::step(self, &batch, step)?;
         Ok((r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr})))
