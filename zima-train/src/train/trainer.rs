@@ -133,6 +133,12 @@ fn save<E: Into<RunnerError>>(p: PathBuf, write: impl FnOnce(&Path) -> Result<()
     Ok(p)
 }
 
+/// The DMD settings of a distillation stage: `[train] dmd`, checked, with the stage's seed.
+fn stage_dmd(section: &TrainSection) -> Result<DmdConfig, RunnerError> {
+    section.dmd.validate()?;
+    Ok(DmdConfig { seed: section.seed, ..section.dmd.clone() })
+}
+
 /// The trainer of the `slow-dit` world model: stages I–III (`post` with an adapter too) and its
 /// DMD.
 pub struct SlowDitModel(pub SlowDit);
@@ -161,12 +167,7 @@ impl ModelTrainer for SlowDitModel {
                 let t = AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config());
                 Box::new(AdaptedStage { t, eval: None })
             }
-            (Stage::DistillSlow, _) => {
-                section.dmd.validate()?;
-                let mut dmd = section.dmd.clone();
-                dmd.seed = section.seed;
-                Box::new(SlowDmd::new(slow, dmd))
-            }
+            (Stage::DistillSlow, _) => Box::new(SlowDmd::new(slow, stage_dmd(section)?)),
             _ => Box::new(slow),
         })
     }
@@ -203,10 +204,7 @@ impl ModelTrainer for FastDitModel {
         cfg.seed = section.seed;
         let tr = FastTrainer::new(self.0, frozen, cfg, section.threads);
         if section.stage == Stage::DistillFast {
-            section.dmd.validate()?;
-            let mut dmd = section.dmd.clone();
-            dmd.seed = section.seed;
-            return Ok(Box::new(FastDmd::new(tr, dmd)));
+            return Ok(Box::new(FastDmd::new(tr, stage_dmd(section)?)));
         }
         Ok(Box::new(tr))
     }
