@@ -88,7 +88,7 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
         let rec =
             Recorder::start(&path, &format!("ep{seed}"), emb.name(), emb.state_names(), 1.0 / rate).expect("recorder");
         // Run faster than real time (the simulator has no clock): 60 Hz control.
-        let cfg = ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+        let cfg = ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, ..Default::default() };
         let planner = Arc::new(ExpertPlanner::new(shared.clone(), 16));
         let exec = Executor::start_recording(SimRobot::new(shared.clone()), None, planner, safety, cfg, rec.sink())
             .expect("start");
@@ -138,4 +138,42 @@ fn executor_drives_the_simulator_to_success_with_safety_and_recording() {
     }
     assert_eq!(successes, episodes, "the expert through the async runtime should succeed");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A world model that never delivers (its weights are gone).
+struct BrokenSlow;
+
+impl zima_runtime::executor::SlowBranch for BrokenSlow {
+    fn rollout(&self, _obs: &RobotObservation, _seed: u64) -> Result<Guidance, RuntimeError> {
+        std::thread::sleep(Duration::from_millis(20));
+        Err(RuntimeError::Policy("slow.safetensors: no such file".into()))
+    }
+}
+
+/// An episode of the simulator whose Slow branch never delivers a first guidance ends, at the
+/// watchdog's limit, with an error naming the Slow failure; the arm never left its start.
+#[test]
+fn a_simulator_episode_without_a_first_guidance_ends_with_an_error_at_the_limit() {
+    use zima_runtime::closed_loop::{run_episode, EpisodeSettings};
+    use zima_runtime::executor::WatchdogConfig;
+    let emb = zima_embodiments::builtin::builtin("franka_droid").expect("franka");
+    let task = tasks::seen().into_iter().next().expect("task");
+    let mut sim = TabletopSim::new(SimConfig::default()).expect("sim");
+    sim.reset(&task, 0);
+    let planner = Arc::new(ExpertPlanner::new(Arc::new(Mutex::new(sim)), 16));
+    let settings = EpisodeSettings {
+        executor: ExecutorConfig {
+            control_hz: 60.0,
+            watchdog: WatchdogConfig { first_guidance_s: 0.5, ..Default::default() },
+            ..Default::default()
+        },
+        wall_limit_s: 20.0,
+        ..Default::default()
+    };
+    let t0 = Instant::now();
+    let err = run_episode(&emb, Some(Arc::new(BrokenSlow)), planner, &task, 0, &settings).expect_err("a fault");
+    let text = err.to_string();
+    assert!(text.contains("no guidance from the Slow branch within 0.5 s"), "{text}");
+    assert!(text.contains("slow.safetensors: no such file"), "{text}");
+    assert!(t0.elapsed() < Duration::from_secs(5), "ended only after {:?}", t0.elapsed());
 }

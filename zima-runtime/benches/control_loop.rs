@@ -26,7 +26,7 @@ fn main() {
     let emb = policy.parts().embodiment.as_deref().unwrap();
     let task = zima_sim_tabletop::tasks::seen().into_iter().next().unwrap();
     let mut settings = EpisodeSettings {
-        executor: ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, replan_ticks: 1, seed: 0 },
+        executor: ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, ..Default::default() },
         wall_limit_s: seconds,
         max_steps: Some(usize::MAX),
         ..Default::default()

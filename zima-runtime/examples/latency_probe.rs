@@ -23,7 +23,7 @@ fn main() {
         Some(slow),
         fast,
         safety,
-        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, replan_ticks: 1, seed: 0 },
+        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, ..Default::default() },
     )
     .unwrap();
     std::thread::sleep(std::time::Duration::from_secs(12));

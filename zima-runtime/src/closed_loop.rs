@@ -133,8 +133,13 @@ pub fn run_episode(
     )?;
     let t0 = Instant::now();
     let mut success = false;
+    let mut fault = None;
     while t0.elapsed().as_secs_f64() < settings.wall_limit_s {
         std::thread::sleep(Duration::from_millis(20));
+        fault = exec.fault();
+        if fault.is_some() {
+            break;
+        }
         let s = shared.lock().map_err(|_| RuntimeError::robot("simulator lock poisoned"))?;
         if s.success() {
             success = true;
@@ -147,6 +152,9 @@ pub fn run_episode(
     let (_robot, report) = exec.stop()?;
     if let Some(r) = recorder {
         r.finish()?;
+    }
+    if let Some(f) = fault {
+        return Err(RuntimeError::Executor(format!("{}-{seed}: {f}; the robot held its start", task.name)));
     }
     let (steps, goal_distance) = shared.lock().map(|s| (s.steps(), s.goal_distance())).unwrap_or((0, f64::INFINITY));
     let mut qp: Vec<f64> = report.chunks.iter().map(|c| c.projection_ms).collect();

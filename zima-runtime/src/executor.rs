@@ -62,6 +62,13 @@ pub trait Robot: Send {
     fn observe(&mut self) -> Result<RobotObservation, RuntimeError>;
     /// Sends one command (native action dims).
     fn command(&mut self, command: &[f64]) -> Result<(), RuntimeError>;
+    /// How long ago the state of the last [`Robot::observe`] was measured, for robots whose
+    /// states arrive on their own (a ROS 2 `/joint_states` subscription); `None` (the default)
+    /// when every observation is a fresh reading. The executor's watchdog holds the robot when
+    /// it exceeds [`WatchdogConfig::max_state_age_ticks`] control periods.
+    fn state_age(&self) -> Option<Duration> {
+        None
+    }
 }
 
 /// The Slow branch as the executor calls it.
@@ -117,12 +124,76 @@ pub struct ExecutorConfig {
     /// every model call exactly.
     #[serde(default)]
     pub seed: u64,
+    /// Limits on missing or late inputs.
+    #[serde(default)]
+    pub watchdog: WatchdogConfig,
 }
 
 impl Default for ExecutorConfig {
     fn default() -> ExecutorConfig {
-        ExecutorConfig { control_hz: 30.0, slow_hz: 2.0, prefix_steps: 2, replan_ticks: 1, seed: 0 }
+        ExecutorConfig {
+            control_hz: 30.0,
+            slow_hz: 2.0,
+            prefix_steps: 2,
+            replan_ticks: 1,
+            seed: 0,
+            watchdog: WatchdogConfig::default(),
+        }
     }
+}
+
+/// The executor's watchdogs: limits on missing or late inputs, past which the robot holds its
+/// last safe command (the `[policy.watchdog]` table of a policy config; every key optional).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WatchdogConfig {
+    /// With a Slow branch: seconds the first guidance may take. Past them the robot keeps
+    /// holding its start and [`Executor::fault`] reports the failure, so the run ends with an
+    /// error (0: wait forever). Default 30.
+    pub first_guidance_s: f64,
+    /// Control periods an observation may be missing (the robot's read failed) or old (its
+    /// [`Robot::state_age`]) before the robot holds; it resumes with the next fresh state.
+    /// Default 5.
+    pub max_state_age_ticks: u32,
+    /// Seconds of age (since its observation) past which the newest guidance is not used: Fast
+    /// makes no chunk, the queued uncommitted actions are dropped and the robot holds until the
+    /// Slow thread delivers again (0: no limit). Default 5.
+    pub max_guidance_age_s: f64,
+}
+
+impl Default for WatchdogConfig {
+    fn default() -> WatchdogConfig {
+        WatchdogConfig { first_guidance_s: 30.0, max_state_age_ticks: 5, max_guidance_age_s: 5.0 }
+    }
+}
+
+/// What a watchdog saw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WatchdogKind {
+    /// No first guidance within [`WatchdogConfig::first_guidance_s`] (fatal).
+    NoFirstGuidance,
+    /// Observations missing or old: the robot holds.
+    StateStale,
+    /// Fresh observations again: control resumes.
+    StateFresh,
+    /// The newest guidance is too old: the robot holds.
+    GuidanceStale,
+    /// A fresh guidance again: Fast resumes.
+    GuidanceFresh,
+}
+
+/// One watchdog event of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WatchdogEvent {
+    /// The control tick it happened at (the next tick to execute, for the Fast thread's).
+    pub tick: u64,
+    /// ms since the executor started.
+    pub at_ms: f64,
+    /// What happened.
+    pub kind: WatchdogKind,
+    /// Details.
+    pub message: String,
 }
 
 fn one_tick() -> usize {
@@ -202,6 +273,9 @@ pub struct ExecutorReport {
     pub io_errors: Vec<String>,
     /// Every (tick, action) handed to Fast as committed prefix.
     pub committed: Vec<(u64, Vec<f64>)>,
+    /// Watchdog events, in order.
+    #[serde(default)]
+    pub watchdog: Vec<WatchdogEvent>,
     /// Wall time of the run (s).
     pub seconds: f64,
 }
@@ -269,6 +343,10 @@ struct Shared {
     guidance: Mutex<Option<(Arc<Guidance>, u64)>>,
     queue: Mutex<Queue>,
     report: Mutex<ExecutorReport>,
+    /// Set by the Fast thread while the newest guidance is too old: the control loop holds.
+    guidance_hold: AtomicBool,
+    /// A failure that ends the run (see [`Executor::fault`]).
+    fault: Mutex<Option<String>>,
 }
 
 impl Shared {
@@ -290,6 +368,19 @@ impl Shared {
     fn record<F: FnOnce(&mut ExecutorReport)>(&self, f: F) {
         if let Ok(mut r) = self.report.lock() {
             f(&mut r);
+        }
+    }
+    fn watchdog(&self, tick: u64, kind: WatchdogKind, message: String) {
+        let at_ms = self.start.elapsed().as_secs_f64() * 1e3;
+        self.record(|r| r.watchdog.push(WatchdogEvent { tick, at_ms, kind, message }));
+    }
+    fn next_tick(&self) -> u64 {
+        self.queue.lock().map_or(0, |q| q.next_tick)
+    }
+    /// Drops every queued action not yet committed to a chunk's prefix.
+    fn drop_uncommitted(&self) {
+        if let Ok(mut q) = self.queue.lock() {
+            q.actions.retain(|_, (_, committed)| *committed);
         }
     }
 }
@@ -342,6 +433,8 @@ impl<R: Robot + 'static> Executor<R> {
             guidance: Mutex::new(None),
             queue: Mutex::new(Queue::default()),
             report: Mutex::new(ExecutorReport::default()),
+            guidance_hold: AtomicBool::new(false),
+            fault: Mutex::new(None),
         });
         let dt = Duration::from_secs_f64(1.0 / config.control_hz);
         let mut workers = Vec::new();
@@ -379,15 +472,24 @@ impl<R: Robot + 'static> Executor<R> {
             // a chunk must still cover the ticks until its successor lands (`d` of latency)
             let replan = config.replan_ticks.clamp(1, fast.horizon().saturating_sub(d).max(1)) as u64;
             let base_seed = config.seed;
+            let watchdog = config.watchdog.clone();
             workers.push(std::thread::spawn(move || {
-                fast_loop(FastLoop { sh, rec, fast, safety, d, replan, base_seed, needs_guidance })
+                fast_loop(FastLoop { sh, rec, fast, safety, d, replan, base_seed, needs_guidance, watchdog })
             }));
         }
 
         let sh = shared.clone();
         let rec = record;
-        let control = std::thread::spawn(move || control_loop(sh, rec, robot, first.state, dt));
+        let stale_ticks = config.watchdog.max_state_age_ticks;
+        let control = std::thread::spawn(move || control_loop(sh, rec, robot, first.state, dt, stale_ticks));
         Ok(Executor { shared, control: Some(control), workers })
+    }
+
+    /// A failure that ends the run, once a watchdog has found one (the robot holds meanwhile):
+    /// no first guidance within [`WatchdogConfig::first_guidance_s`]. Whoever drives the
+    /// executor checks it, stops, and reports the error.
+    pub fn fault(&self) -> Option<String> {
+        self.shared.fault.lock().ok().and_then(|f| f.clone())
     }
 
     /// Stops every thread and returns the robot and the report.
@@ -466,24 +568,25 @@ struct FastLoop {
     base_seed: u64,
     /// Wait for the first guidance before the first chunk.
     needs_guidance: bool,
+    watchdog: WatchdogConfig,
 }
 
 /// The Fast thread: commits the prefix, makes a chunk from the newest observation and guidance,
 /// projects it and writes its not-yet-executed, uncommitted steps into the queue.
 fn fast_loop(state: FastLoop) {
-    let FastLoop { sh, rec, fast, mut safety, d, replan, base_seed, needs_guidance } = state;
+    let FastLoop { sh, rec, fast, mut safety, d, replan, base_seed, needs_guidance, watchdog } = state;
     let mut last_tick = u64::MAX;
     while !sh.stop.load(Ordering::Relaxed) {
+        if needs_guidance && !guidance_usable(&sh, &watchdog) {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
         let Some((obs, t)) = sh.latest_obs_tick() else {
             std::thread::sleep(Duration::from_millis(1));
             continue;
         };
         if last_tick != u64::MAX && t < last_tick.saturating_add(replan) {
             std::thread::sleep(Duration::from_micros(200));
-            continue;
-        }
-        if needs_guidance && sh.latest_guidance().is_none() {
-            std::thread::sleep(Duration::from_millis(1));
             continue;
         }
         let Some(prefix) = commit_prefix(&sh, t, d) else { return };
@@ -553,6 +656,52 @@ fn fast_loop(state: FastLoop) {
     }
 }
 
+/// The guidance watchdogs, run by the Fast thread before each chunk: whether there is a
+/// guidance young enough to use. Past [`WatchdogConfig::first_guidance_s`] without one it
+/// records the fault; when the newest guidance gets older than
+/// [`WatchdogConfig::max_guidance_age_s`] it makes the control loop hold and drops the queued
+/// uncommitted actions, until a fresh guidance lands.
+fn guidance_usable(sh: &Shared, watchdog: &WatchdogConfig) -> bool {
+    let Some((g, seq)) = sh.latest_guidance() else {
+        let waited = sh.start.elapsed().as_secs_f64();
+        let limit = watchdog.first_guidance_s;
+        let faulted = sh.fault.lock().map_or(true, |f| f.is_some());
+        if limit > 0.0 && waited > limit && !faulted {
+            let last_error = sh.report.lock().ok().and_then(|r| r.slow_errors.last().cloned());
+            let message = format!(
+                "no guidance from the Slow branch within {limit} s{}",
+                last_error.map(|e| format!(" (last Slow error: {e})")).unwrap_or_default()
+            );
+            if let Ok(mut f) = sh.fault.lock() {
+                *f = Some(message.clone());
+            }
+            sh.watchdog(sh.next_tick(), WatchdogKind::NoFirstGuidance, message);
+        }
+        return false;
+    };
+    let age_s = sh.age_ms(g.observed_at) / 1e3;
+    let limit = watchdog.max_guidance_age_s;
+    let stale = limit > 0.0 && age_s > limit;
+    let holding = sh.guidance_hold.load(Ordering::Relaxed);
+    if stale && !holding {
+        sh.guidance_hold.store(true, Ordering::Relaxed);
+        sh.drop_uncommitted();
+        sh.watchdog(
+            sh.next_tick(),
+            WatchdogKind::GuidanceStale,
+            format!("guidance {seq} is {age_s:.2} s old (limit {limit} s): holding"),
+        );
+    } else if !stale && holding {
+        sh.guidance_hold.store(false, Ordering::Relaxed);
+        sh.watchdog(
+            sh.next_tick(),
+            WatchdogKind::GuidanceFresh,
+            format!("guidance {seq} is {age_s:.2} s old: resuming"),
+        );
+    }
+    !stale
+}
+
 /// Commits the prefix of a chunk observed at tick `t`: the commands of ticks `t … t+d−1`,
 /// sent (from the record of sent commands) or queued (marked committed, never replaced), up to
 /// the first tick that has none. `None` when the queue's lock is poisoned.
@@ -601,10 +750,20 @@ fn write_suffix(sh: &Shared, first_tick: u64, n: usize, values: &[f64]) -> usize
 
 /// The control thread: every `dt`, reads the robot, publishes the observation, sends the
 /// queued action of the tick (or holds the last safe command); returns the robot when stopped.
-fn control_loop<R: Robot>(sh: Arc<Shared>, rec: RecordSink, mut robot: R, start_state: Vec<f64>, dt: Duration) -> R {
+/// It holds while observations are missing or older than `max_stale` ticks (publishing none of
+/// them) and while the Fast thread's guidance watchdog says so.
+fn control_loop<R: Robot>(
+    sh: Arc<Shared>,
+    rec: RecordSink,
+    mut robot: R,
+    start_state: Vec<f64>,
+    dt: Duration,
+    max_stale: u32,
+) -> R {
     let mut last_safe = start_state;
     let mut deadline = Instant::now();
     let mut tick = 0u64;
+    let mut stale = StateWatch::new(dt, max_stale);
     while !sh.stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         if now < deadline {
@@ -630,6 +789,9 @@ fn control_loop<R: Robot>(sh: Arc<Shared>, rec: RecordSink, mut robot: R, start_
                 None
             }
         };
+        let state_hold = stale.update(&sh, tick, observed.is_some(), robot.state_age());
+        let observed = if state_hold { None } else { observed };
+        let hold = state_hold || sh.guidance_hold.load(Ordering::Relaxed);
         let mut queue = sh.queue.lock().ok();
         let action = queue.as_mut().and_then(|q| {
             q.next_tick = tick + 1;
@@ -642,7 +804,7 @@ fn control_loop<R: Robot>(sh: Arc<Shared>, rec: RecordSink, mut robot: R, start_
             a
         });
         let (command, held) = match action {
-            Some(a) if a.len() == last_safe.len() && a.iter().all(|v| v.is_finite()) => (a, false),
+            Some(a) if !hold && a.len() == last_safe.len() && a.iter().all(|v| v.is_finite()) => (a, false),
             _ => (last_safe.clone(), true),
         };
         if let Some(q) = queue.as_mut() {
@@ -673,6 +835,51 @@ fn control_loop<R: Robot>(sh: Arc<Shared>, rec: RecordSink, mut robot: R, start_
         }
     }
     robot
+}
+
+/// The state watchdog of the control loop: counts the ticks since the last fresh observation.
+struct StateWatch {
+    dt: Duration,
+    max_stale: u32,
+    missing: u32,
+    holding: bool,
+}
+
+impl StateWatch {
+    fn new(dt: Duration, max_stale: u32) -> StateWatch {
+        StateWatch { dt, max_stale, missing: 0, holding: false }
+    }
+
+    /// Whether this tick must hold: the observation failed (`observed` false) for more than
+    /// `max_stale` ticks in a row, or the robot's state is older than `max_stale` periods.
+    fn update(&mut self, sh: &Shared, tick: u64, observed: bool, age: Option<Duration>) -> bool {
+        let limit = self.dt * self.max_stale.max(1);
+        let old = age.filter(|a| *a > limit);
+        self.missing = if observed && old.is_none() { 0 } else { self.missing.saturating_add(1) };
+        let hold = old.is_some() || self.missing > self.max_stale;
+        if hold != self.holding {
+            self.holding = hold;
+            let (kind, message) = match (hold, old) {
+                (true, Some(a)) => (
+                    WatchdogKind::StateStale,
+                    format!(
+                        "robot state is {:.0} ms old (limit {:.0} ms): holding",
+                        a.as_secs_f64() * 1e3,
+                        limit.as_secs_f64() * 1e3
+                    ),
+                ),
+                (true, None) => {
+                    (WatchdogKind::StateStale, format!("no observation for {} ticks: holding", self.missing))
+                }
+                (false, _) => (WatchdogKind::StateFresh, "fresh robot state: resuming".to_string()),
+            };
+            if hold {
+                sh.drop_uncommitted();
+            }
+            sh.watchdog(tick, kind, message);
+        }
+        hold
+    }
 }
 
 impl<R: Robot + 'static> Drop for Executor<R> {

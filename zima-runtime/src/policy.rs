@@ -83,6 +83,9 @@ pub struct PolicySettings {
     /// `H/K` actions, no Fast head (the paper's Slow-only row). Default false (Slow + Fast).
     #[serde(default)]
     pub slow_only: bool,
+    /// The executor's watchdogs (`[policy.watchdog]`; see [`crate::executor::WatchdogConfig`]).
+    #[serde(default)]
+    pub watchdog: crate::executor::WatchdogConfig,
 }
 
 fn one() -> usize {
@@ -99,8 +102,8 @@ fn two() -> usize {
 
 impl PolicySettings {
     /// The executor settings that run this policy at `control_hz` with the Slow refreshed at
-    /// `slow_hz` and `prefix_steps` committed steps: the execution horizon (`replan_ticks`) and
-    /// the seed are the policy section's.
+    /// `slow_hz` and `prefix_steps` committed steps: the execution horizon (`replan_ticks`), the
+    /// seed and the watchdogs are the policy section's.
     pub fn executor(&self, control_hz: f64, slow_hz: f64, prefix_steps: usize) -> crate::executor::ExecutorConfig {
         crate::executor::ExecutorConfig {
             control_hz,
@@ -108,6 +111,7 @@ impl PolicySettings {
             prefix_steps,
             replan_ticks: self.replan_ticks,
             seed: self.seed,
+            watchdog: self.watchdog.clone(),
         }
     }
 }
@@ -124,6 +128,7 @@ impl Default for PolicySettings {
             replan_ticks: 1,
             adapter: None,
             slow_only: false,
+            watchdog: crate::executor::WatchdogConfig::default(),
         }
     }
 }
@@ -196,7 +201,8 @@ impl PipelinePolicy {
     /// Builds the pipeline of `config` with `registry` and checks it with a dry run.
     pub fn from_config(registry: &Registry, config: &Path) -> Result<PipelinePolicy, RuntimeError> {
         let cfg = PipelineConfig::from_file(config).map_err(RuntimeError::policy)?;
-        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2", "robot"]).map_err(RuntimeError::policy)?;
+        cfg.check_sections(&["policy", "topics", "train", "eval", "ros2", "robot", "server"])
+            .map_err(RuntimeError::policy)?;
         let settings: PolicySettings = match cfg.section("policy") {
             Some(p) => p.parse().map_err(RuntimeError::policy)?,
             None => PolicySettings::default(),

@@ -92,6 +92,7 @@ pub fn report_json(report: &ExecutorReport) -> serde_json::Value {
         "model_errors": report.chunks.iter().filter(|c| c.error.is_some()).count() + report.slow_errors.len(),
         "io_errors": report.io_errors.len(),
         "first_io_error": report.io_errors.first(),
+        "watchdog": &report.watchdog,
     })
 }
 
@@ -162,10 +163,21 @@ impl RobotIo for Ros2Io {
         let sink = recorder.as_ref().map(|r| r.sink()).unwrap_or_else(RecordSink::none);
         let exec = Executor::start_recording(robot, s.slow, s.fast, safety, s.executor, sink)?;
         let start = Instant::now();
+        let mut fault = None;
         while start.elapsed().as_secs_f64() < s.seconds && !INTERRUPTED.load(Ordering::SeqCst) {
+            fault = exec.fault();
+            if fault.is_some() {
+                break;
+            }
             std::thread::sleep(Duration::from_millis(20));
         }
         let (_robot, report) = exec.stop()?;
+        if let Some(f) = fault {
+            if let Some(r) = recorder {
+                r.finish()?;
+            }
+            return Err(RuntimeError::Executor(format!("{f}; the robot held its start, the run stopped")));
+        }
         let recording = match recorder {
             Some(r) => Some(r.finish()?),
             None => None,

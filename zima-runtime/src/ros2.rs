@@ -244,6 +244,8 @@ pub struct Ros2Robot {
     instruction_sub: Subscription<String>,
     command: Publisher<JointTrajectory>,
     latest: Option<JointState>,
+    /// When `latest` arrived.
+    latest_at: Option<std::time::Instant>,
     images: Vec<Option<Frame>>,
     instruction: String,
     period_s: f64,
@@ -288,6 +290,7 @@ impl Ros2Robot {
             instruction_sub,
             command,
             latest: None,
+            latest_at: None,
             images: vec![None; n],
             instruction: String::new(),
             period_s: config.period_s,
@@ -297,6 +300,7 @@ impl Ros2Robot {
     fn drain(&mut self) {
         while let Ok(Some((m, _))) = self.states.take() {
             self.latest = Some(m);
+            self.latest_at = Some(std::time::Instant::now());
         }
         for (i, (_, sub)) in self.cameras.iter().enumerate() {
             match sub {
@@ -365,6 +369,12 @@ impl Robot for Ros2Robot {
             instruction: self.instruction.clone(),
             stamp: Timestamp(0),
         })
+    }
+
+    /// Time since the newest `JointState` arrived: when `/joint_states` stop, the executor's
+    /// watchdog holds the robot instead of commanding from a stale state.
+    fn state_age(&self) -> Option<std::time::Duration> {
+        self.latest_at.map(|t| t.elapsed())
     }
 
     fn command(&mut self, command: &[f64]) -> Result<(), RuntimeError> {

@@ -112,7 +112,7 @@ fn limits() -> Limits {
 }
 
 fn run(fast: Reacher, slow_delay: Duration, secs: f64) -> (SimRobot, zima_runtime::executor::ExecutorReport) {
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, ..Default::default() };
     let safety = SafetyProjector::from_limits(
         &limits(),
         &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
@@ -207,7 +207,7 @@ fn commands_keep_the_eef_inside_the_workspace_box() {
     );
     let emb = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&boxed, "boxed.toml").expect("map")))
         .expect("emb");
-    let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, ..Default::default() };
     let safety =
         SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("safety");
     let robot = SimRobot { q: q0.clone(), sent: vec![] };
@@ -277,7 +277,7 @@ fn chunk_steps_run_at_the_ticks_they_were_planned_for() {
     // Step i of a chunk made from the observation read at tick t is tick t + i's command (as in
     // training, where step 0 is the command sent at the anchoring state). Aligning step 0 with
     // the next tick instead would make every command one tick late here.
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, ..Default::default() };
     // (limits loose enough that a held tick's catch-up is never projected)
     let loose = Limits {
         dims: (0..3)
@@ -316,7 +316,7 @@ fn chunk_steps_run_at_the_ticks_they_were_planned_for() {
 fn chunks_start_every_replan_ticks_and_still_run_on_time() {
     // An execution horizon of 5 ticks: chunk starts are at least 5 apart, never more than the
     // horizon minus the prefix (8 − 2), and every planned tick still runs its own command.
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 5, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, replan_ticks: 5, ..Default::default() };
     let loose = Limits {
         dims: (0..3)
             .map(|j| DimLimit { name: format!("j{j}"), lower: -10.0, upper: 10.0, velocity: 20.0, acceleration: 1e4 })
@@ -418,7 +418,7 @@ fn run_spy(
     slow_delay: Duration,
     secs: Duration,
 ) -> (Arc<GuidanceSpy>, SimRobot, zima_runtime::executor::ExecutorReport) {
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 10.0, ..Default::default() };
     let safety = SafetyProjector::from_limits(
         &limits(),
         &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
@@ -470,5 +470,153 @@ fn each_guidance_is_prepared_on_the_slow_thread_before_fast_reads_it() {
     let chunk_threads = spy.chunk_threads.lock().expect("lock").clone();
     for (seq, thread) in &prepared {
         assert!(!chunk_threads.contains(thread), "guidance {seq} was prepared on the Fast thread");
+    }
+}
+
+/// A Slow branch that fails (`broken`), or answers once and then stalls until `release`.
+struct StallingSlow {
+    broken: bool,
+    calls: AtomicUsize,
+    release: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl SlowBranch for StallingSlow {
+    fn rollout(&self, obs: &RobotObservation, seed: u64) -> Result<Guidance, RuntimeError> {
+        if self.broken {
+            std::thread::sleep(Duration::from_millis(20));
+            return Err(RuntimeError::Policy("world model weights missing".into()));
+        }
+        if self.calls.fetch_add(1, Ordering::SeqCst) > 0 {
+            while !self.release.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        SlowSleeper { delay: Duration::ZERO }.rollout(obs, seed)
+    }
+}
+
+/// A robot whose readings can go missing (`observe` fails) or stale (`state_age`) on demand.
+struct FlakyRobot {
+    inner: SimRobot,
+    fail: Arc<std::sync::atomic::AtomicBool>,
+    stale: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Robot for FlakyRobot {
+    fn observe(&mut self) -> Result<RobotObservation, RuntimeError> {
+        if self.fail.load(Ordering::SeqCst) {
+            return Err(RuntimeError::Robot("joint state read timed out".into()));
+        }
+        self.inner.observe()
+    }
+    fn command(&mut self, c: &[f64]) -> Result<(), RuntimeError> {
+        self.inner.command(c)
+    }
+    fn state_age(&self) -> Option<Duration> {
+        Some(if self.stale.load(Ordering::SeqCst) { Duration::from_secs(1) } else { Duration::ZERO })
+    }
+}
+
+fn watched(watchdog: zima_runtime::executor::WatchdogConfig) -> (ExecutorConfig, SafetyProjector) {
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 20.0, watchdog, ..Default::default() };
+    let safety = SafetyProjector::from_limits(
+        &limits(),
+        &SafetyConfig { dt: 1.0 / cfg.control_hz, workspace: false, ..Default::default() },
+    )
+    .expect("safety");
+    (cfg, safety)
+}
+
+fn reacher() -> Arc<Reacher> {
+    Arc::new(Reacher {
+        goal: 0.9,
+        step: 0.005,
+        delay: Duration::from_millis(1),
+        calls: AtomicUsize::new(0),
+        mode: "ok",
+    })
+}
+
+/// The ticks from `from` on, as (held, command).
+fn ticks_from(report: &zima_runtime::executor::ExecutorReport, from: u64) -> Vec<(bool, Vec<f64>)> {
+    report.ticks.iter().filter(|t| t.tick >= from).map(|t| (t.held, t.command.clone())).collect()
+}
+
+#[test]
+fn no_first_guidance_within_the_limit_is_a_fault_while_the_robot_holds_its_start() {
+    use zima_runtime::executor::{WatchdogConfig, WatchdogKind};
+    let (cfg, safety) = watched(WatchdogConfig { first_guidance_s: 0.3, ..Default::default() });
+    let slow = StallingSlow { broken: true, calls: AtomicUsize::new(0), release: Default::default() };
+    let robot = SimRobot { q: vec![0.1, 0.2, 0.3], sent: vec![] };
+    let exec = Executor::start(robot, Some(Arc::new(slow)), reacher(), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(150));
+    assert_eq!(exec.fault(), None, "no fault before the limit");
+    let t0 = std::time::Instant::now();
+    let fault = loop {
+        if let Some(f) = exec.fault() {
+            break f;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(3), "no fault after the limit");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(fault.contains("no guidance from the Slow branch within 0.3 s"), "{fault}");
+    assert!(fault.contains("world model weights missing"), "the Slow error is named: {fault}");
+    let (robot, report) = exec.stop().expect("stop");
+    assert!(robot.sent.iter().all(|c| c == &vec![0.1, 0.2, 0.3]), "the robot held its start");
+    assert_eq!(report.watchdog.iter().filter(|e| e.kind == WatchdogKind::NoFirstGuidance).count(), 1);
+}
+
+#[test]
+fn a_stalled_slow_thread_makes_the_robot_hold_past_the_guidance_age_limit_then_resume() {
+    use zima_runtime::executor::{WatchdogConfig, WatchdogKind};
+    let (cfg, safety) = watched(WatchdogConfig { max_guidance_age_s: 0.3, ..Default::default() });
+    let release = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let slow = StallingSlow { broken: false, calls: AtomicUsize::new(0), release: release.clone() };
+    let robot = SimRobot { q: vec![0.0; 3], sent: vec![] };
+    let exec = Executor::start(robot, Some(Arc::new(slow)), reacher(), safety, cfg).expect("start");
+    std::thread::sleep(Duration::from_millis(900));
+    release.store(true, Ordering::SeqCst);
+    std::thread::sleep(Duration::from_millis(400));
+    let (_robot, report) = exec.stop().expect("stop");
+    let stale = report.watchdog.iter().find(|e| e.kind == WatchdogKind::GuidanceStale).expect("stale event");
+    let fresh = report.watchdog.iter().find(|e| e.kind == WatchdogKind::GuidanceFresh).expect("fresh event");
+    assert!(stale.at_ms > 250.0 && stale.at_ms < 600.0, "{stale:?}");
+    assert!(fresh.tick > stale.tick + 10, "{stale:?} {fresh:?}");
+    // Moving before the stall, held (one command, repeated) from the event to the recovery,
+    // moving again after it.
+    let before = ticks_from(&report, 0);
+    assert!(before.iter().take_while(|(_, c)| c[0] < 0.01).count() < before.len(), "never moved");
+    let window: Vec<_> =
+        ticks_from(&report, stale.tick + 1).into_iter().take((fresh.tick - stale.tick - 1) as usize).collect();
+    assert!(window.iter().all(|(held, c)| *held && c == &window[0].1), "not held while stale: {window:?}");
+    let after = ticks_from(&report, fresh.tick + 5);
+    assert!(after.iter().any(|(held, _)| !held), "never resumed");
+    assert!(after.last().map(|(_, c)| c[0]) > Some(window[0].1[0]), "no progress after resuming");
+}
+
+#[test]
+fn missing_or_stale_robot_states_hold_the_robot_until_fresh_ones_arrive() {
+    use zima_runtime::executor::{WatchdogConfig, WatchdogKind};
+    for mode in ["fail", "stale"] {
+        let (cfg, safety) = watched(WatchdogConfig { max_state_age_ticks: 3, ..Default::default() });
+        let (fail, stale) =
+            (Arc::new(std::sync::atomic::AtomicBool::new(false)), Arc::new(std::sync::atomic::AtomicBool::new(false)));
+        let robot =
+            FlakyRobot { inner: SimRobot { q: vec![0.0; 3], sent: vec![] }, fail: fail.clone(), stale: stale.clone() };
+        let exec = Executor::start(robot, None, reacher(), safety, cfg).expect("start");
+        std::thread::sleep(Duration::from_millis(300));
+        let flag: &std::sync::atomic::AtomicBool = if mode == "fail" { &fail } else { &stale };
+        flag.store(true, Ordering::SeqCst);
+        std::thread::sleep(Duration::from_millis(400));
+        flag.store(false, Ordering::SeqCst);
+        std::thread::sleep(Duration::from_millis(300));
+        let (robot, report) = exec.stop().expect("stop");
+        let kinds: Vec<WatchdogKind> = report.watchdog.iter().map(|e| e.kind).collect();
+        assert_eq!(kinds, vec![WatchdogKind::StateStale, WatchdogKind::StateFresh], "{mode}: {:?}", report.watchdog);
+        let (hold, resume) = (report.watchdog[0].tick, report.watchdog[1].tick);
+        assert!(resume > hold + 10, "{mode}: {:?}", report.watchdog);
+        let window: Vec<_> = ticks_from(&report, hold).into_iter().take((resume - hold) as usize).collect();
+        assert!(window.iter().all(|(held, c)| *held && c == &window[0].1), "{mode}: moved without a state: {window:?}");
+        assert!(robot.inner.q[0] > window[0].1[0], "{mode}: no progress after the states came back");
     }
 }

@@ -73,7 +73,7 @@ fn a_run_records_to_mcap_that_both_readers_open() {
     let safety =
         SafetyProjector::from_limits(&limits, &SafetyConfig { dt: 0.02, workspace: false, ..Default::default() })
             .expect("safety");
-    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, prefix_steps: 2, replan_ticks: 1, seed: 0 };
+    let cfg = ExecutorConfig { control_hz: 50.0, slow_hz: 1.0, ..Default::default() };
     let exec = Executor::start_recording(
         Cam { q: vec![0.0, 0.0], frame: 0 },
         None,

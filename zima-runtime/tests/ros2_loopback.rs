@@ -159,6 +159,15 @@ impl RunSetup {
         RunSetup { dir, cfg_path, names, cameras: roles.len(), urdf }
     }
 
+    /// `zima run --robot ros2` on this setup's config for `seconds`, waiting up to 30 s for
+    /// the first joint state, with `extra` arguments.
+    fn zima_run(&self, seconds: u32, extra: &[&str]) -> std::process::Output {
+        let (cfg, secs) = (self.cfg_path.to_str().expect("utf8"), seconds.to_string());
+        let mut args = vec!["run", "--robot", "ros2", "--config", cfg, "--seconds", secs.as_str(), "--wait", "30"];
+        args.extend_from_slice(extra);
+        std::process::Command::new(env!("CARGO_BIN_EXE_zima")).args(&args).output().expect("zima run")
+    }
+
     /// The URDF range of `joint`.
     fn range(&self, joint: &str) -> (f64, f64) {
         let j = self.urdf.joint(joint).unwrap_or_else(|| panic!("'{joint}' is no joint of panda.urdf"));
@@ -189,53 +198,57 @@ impl RunSetup {
     }
 }
 
-#[test]
-fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::{Arc, Mutex};
+/// The peer robot of a `zima run` test: publishes the setup's joint states (following the last
+/// command, a perfect position controller), one image per camera and an instruction at 50 Hz,
+/// and keeps every command it receives with its arrival time. With `states_for`, it stops
+/// publishing joint states after that long (cameras and commands go on).
+struct Driver {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    commands: std::sync::Arc<std::sync::Mutex<Vec<(Instant, JointTrajectory)>>>,
+    thread: std::thread::JoinHandle<()>,
+    started: Instant,
+}
 
-    let domain = 200 + (std::process::id() % 30) as u16;
-    let setup = RunSetup::new("run", domain);
-    let (names, cfg_path, dir) = (setup.names.clone(), setup.cfg_path.clone(), setup.dir.clone());
-    let rec = dir.join("ros2_run.mcap");
-
-    // The driver: state follows the last command (a perfect position controller).
-    let mut driver = Ros2Node::new(domain, "driver", 5, true).expect("driver node");
-    let js_pub = driver.publisher::<JointState>("/joint_states", "sensor_msgs", "JointState").expect("pub");
-    let img_pubs: Vec<_> = (0..setup.cameras)
-        .map(|i| driver.publisher::<RosImage>(&format!("/cam{i}/image_raw"), "sensor_msgs", "Image").expect("pub"))
-        .collect();
-    let txt_pub = driver.publisher::<String>("/instruction", "std_msgs", "String").expect("pub");
-    let cmd_sub =
-        driver.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
-    let state = Arc::new(Mutex::new(setup.middle()));
-    let commands = Arc::new(Mutex::new(Vec::<JointTrajectory>::new()));
-    let stop = Arc::new(AtomicBool::new(false));
-    let driver_thread = {
-        let (state, commands, stop, names) = (state.clone(), commands.clone(), stop.clone(), names.clone());
-        std::thread::spawn(move || {
-            let mut k = 0u8;
-            while !stop.load(Ordering::Relaxed) {
+impl Driver {
+    fn start(setup: &RunSetup, domain: u16, states_for: Option<Duration>) -> Driver {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::{Arc, Mutex};
+        let names = setup.names.clone();
+        let mut node = Ros2Node::new(domain, "driver", 5, true).expect("driver node");
+        let js_pub = node.publisher::<JointState>("/joint_states", "sensor_msgs", "JointState").expect("pub");
+        let img_pubs: Vec<_> = (0..setup.cameras)
+            .map(|i| node.publisher::<RosImage>(&format!("/cam{i}/image_raw"), "sensor_msgs", "Image").expect("pub"))
+            .collect();
+        let txt_pub = node.publisher::<String>("/instruction", "std_msgs", "String").expect("pub");
+        let cmd_sub =
+            node.subscription::<JointTrajectory>("/joint_command", "trajectory_msgs", "JointTrajectory").expect("sub");
+        let mut state = setup.middle();
+        let commands = Arc::new(Mutex::new(Vec::new()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (c, st) = (commands.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let _node = node;
+            let (t0, mut k) = (Instant::now(), 0u8);
+            while !st.load(Ordering::Relaxed) {
                 while let Ok(Some((m, _))) = cmd_sub.take() {
                     if let Some(p) = m.points.first() {
-                        // a position controller: each named joint goes where it is sent
-                        let mut s = state.lock().expect("state");
                         for (j, v) in m.joint_names.iter().zip(&p.positions) {
                             if let Some(i) = names.iter().position(|n| n == j) {
-                                s[i] = *v;
+                                state[i] = *v;
                             }
                         }
                     }
-                    commands.lock().expect("commands").push(m);
+                    c.lock().expect("commands").push((Instant::now(), m));
                 }
-                let position = state.lock().expect("state").clone();
-                let _ = js_pub.publish(JointState {
-                    header: Header::default(),
-                    name: names.clone(),
-                    position,
-                    velocity: vec![],
-                    effort: vec![],
-                });
+                if states_for.is_none_or(|d| t0.elapsed() < d) {
+                    let _ = js_pub.publish(JointState {
+                        header: Header::default(),
+                        name: names.clone(),
+                        position: state.clone(),
+                        velocity: vec![],
+                        effort: vec![],
+                    });
+                }
                 for (i, p) in img_pubs.iter().enumerate() {
                     let data: Vec<u8> = (0..16 * 16 * 3)
                         .map(|j| (j as u8).wrapping_mul(7).wrapping_add(k).wrapping_add(40 * i as u8))
@@ -253,27 +266,54 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
                 k = k.wrapping_add(1);
                 std::thread::sleep(Duration::from_millis(20));
             }
-        })
-    };
+        });
+        Driver { stop, commands, thread, started: Instant::now() }
+    }
 
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
-        .args([
-            "run",
-            "--robot",
-            "ros2",
-            "--config",
-            cfg_path.to_str().expect("utf8"),
-            "--seconds",
-            "4",
-            "--wait",
-            "30",
-            "--record",
-            rec.to_str().expect("utf8"),
-        ])
-        .output()
-        .expect("zima run");
-    stop.store(true, Ordering::Relaxed);
-    driver_thread.join().expect("driver");
+    /// Stops the driver; the commands it received, with their arrival times.
+    fn finish(self) -> Vec<(Instant, JointTrajectory)> {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.join().expect("driver");
+        std::mem::take(&mut *self.commands.lock().expect("commands"))
+    }
+}
+
+/// When `/joint_states` stop while the cameras go on, `zima run` holds the robot: the watchdog
+/// reports the stale state, and every command from then on repeats one position.
+#[test]
+fn zima_run_holds_the_robot_when_joint_states_stop() {
+    let domain = 40 + (std::process::id() % 50) as u16;
+    let setup = RunSetup::new("stale", domain);
+    let states_for = Duration::from_secs(4);
+    let driver = Driver::start(&setup, domain, Some(states_for));
+    let started = driver.started;
+    let out = setup.zima_run(7, &[]);
+    let commands = driver.finish();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("line")).expect("json");
+    let events = report["watchdog"].as_array().expect("watchdog events");
+    assert!(events.iter().any(|e| e["kind"] == "state_stale"), "{report}");
+    // After the last state, the watchdog's limit (5 control periods) and DDS delivery: held.
+    let quiet = started + states_for + Duration::from_millis(800);
+    let late: Vec<&[f64]> =
+        commands.iter().filter(|(t, _)| *t > quiet).map(|(_, c)| c.points[0].positions.as_slice()).collect();
+    assert!(late.len() > 10, "the robot was not commanded to hold: {} late commands", late.len());
+    assert!(late.iter().all(|c| c == &late[0]), "commands moved without joint states");
+    setup.check_commands(commands.iter().map(|(_, c)| (c.joint_names.as_slice(), c.points[0].positions.as_slice())));
+    std::fs::remove_dir_all(&setup.dir).ok();
+}
+
+#[test]
+fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
+    let domain = 200 + (std::process::id() % 30) as u16;
+    let setup = RunSetup::new("run", domain);
+    let (cfg_path, dir) = (setup.cfg_path.clone(), setup.dir.clone());
+    let rec = dir.join("ros2_run.mcap");
+
+    let driver = Driver::start(&setup, domain, None);
+    let out = setup.zima_run(4, &["--record", rec.to_str().expect("utf8")]);
+    let commands = driver.finish();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let report: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("line")).expect("json");
@@ -282,9 +322,8 @@ fn zima_run_drives_a_ros2_robot_and_its_recording_replays() {
     assert!(report["chunks"].as_u64().expect("chunks") > 5, "{report}");
     assert_eq!(report["model_errors"], 0, "{report}");
 
-    let commands = commands.lock().expect("commands");
     assert!(commands.len() > 30, "only {} commands arrived over DDS", commands.len());
-    setup.check_commands(commands.iter().map(|c| (c.joint_names.as_slice(), c.points[0].positions.as_slice())));
+    setup.check_commands(commands.iter().map(|(_, c)| (c.joint_names.as_slice(), c.points[0].positions.as_slice())));
 
     let replay = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
         .args(["replay", rec.to_str().expect("utf8"), "--config", cfg_path.to_str().expect("utf8")])

@@ -7,7 +7,9 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use zima_runtime::error::RuntimeError;
-use zima_runtime::server::{ArraySpec, ObsValue, PolicyServer, ServedPolicy, ServerConfig, ServerMetadata, SpecDtype};
+use zima_runtime::server::{
+    ArraySpec, ObsValue, PolicyServer, ServedPolicy, ServerConfig, ServerLimits, ServerMetadata, SpecDtype,
+};
 
 /// Echoes the state into every action step (a deterministic test policy).
 struct Echo;
@@ -106,4 +108,75 @@ fn openpi_client_drives_zima_serve_with_the_tiny_model() {
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "openpi-client against zima serve failed:\n{text}");
     assert!(text.contains("openpi-client check passed"), "{text}");
+}
+
+#[path = "common/openpi_load.rs"]
+mod openpi_load;
+
+/// The load driver's report, asserting that it passed.
+fn load(py: &str, port: u16, args: &[&str]) -> serde_json::Value {
+    let (ok, report, text) = openpi_load::openpi_load(py, port, args);
+    assert!(ok, "openpi load failed:\n{text}");
+    report
+}
+
+/// 100 stock clients at once, beside 50 sockets that never send and 4 connections flooding
+/// malformed, text and over-size frames: every valid request is answered, every bad frame gets
+/// a clean close, and requests that arrive together are batched.
+#[test]
+fn a_hundred_openpi_clients_are_served_beside_idle_sockets_and_a_malformed_flood() {
+    let Some(py) = python() else { return };
+    let limits = ServerLimits { max_message_bytes: 1 << 20, handshake_timeout_ms: 1000, ..Default::default() };
+    let server =
+        PolicyServer::start(Arc::new(Echo), ServerConfig { port: 0, limits, ..Default::default() }).expect("bind");
+    let r = load(
+        &py,
+        server.addr().port(),
+        &["--clients", "100", "--requests", "5", "--idle", "50", "--flood", "4", "--oversize", "2000000"],
+    );
+    assert_eq!(r["errors"], 0, "{r}");
+    assert_eq!(r["requests"], 500, "{r}");
+    assert_eq!(r["flood_unanswered"], 0, "{r}");
+    assert!(r["flood_closes"].as_u64().unwrap_or(0) > 0, "the flood never ran: {r}");
+    assert!(r["max_batch"].as_u64().unwrap_or(0) > 1, "no request was batched with another: {r}");
+    server.stop();
+}
+
+/// Sockets that connect and never send fill every slot only until the handshake timeout.
+#[test]
+fn silent_sockets_free_their_slots_after_the_handshake_timeout() {
+    let Some(py) = python() else { return };
+    let limits = ServerLimits { max_clients: 8, handshake_timeout_ms: 300, ..Default::default() };
+    let server =
+        PolicyServer::start(Arc::new(Echo), ServerConfig { port: 0, limits, ..Default::default() }).expect("bind");
+    let silent: Vec<std::net::TcpStream> =
+        (0..8).map(|_| std::net::TcpStream::connect(server.addr()).expect("connect")).collect();
+    std::thread::sleep(std::time::Duration::from_millis(900));
+    let r = load(&py, server.addr().port(), &["--clients", "8", "--requests", "2"]);
+    assert_eq!(r["errors"], 0, "{r}");
+    drop(silent);
+    server.stop();
+}
+
+/// A client that connects and then sends nothing is closed after the idle timeout, with a
+/// text frame saying why.
+#[test]
+fn an_idle_client_is_closed_after_the_idle_timeout() {
+    let limits = ServerLimits { idle_timeout_s: 0.3, ..Default::default() };
+    let server =
+        PolicyServer::start(Arc::new(Echo), ServerConfig { port: 0, limits, ..Default::default() }).expect("bind");
+    let stream = std::net::TcpStream::connect(server.addr()).expect("connect");
+    let (mut ws, _) = tungstenite::client(format!("ws://{}", server.addr()), stream).expect("handshake");
+    let t = std::time::Instant::now();
+    assert!(matches!(ws.read().expect("metadata"), tungstenite::Message::Binary(_)));
+    let reason = loop {
+        match ws.read() {
+            Ok(tungstenite::Message::Text(t)) => break t.to_string(),
+            Ok(_) => continue,
+            Err(e) => panic!("closed without a reason: {e}"),
+        }
+    };
+    assert!(reason.contains("idle timeout"), "{reason}");
+    assert!(t.elapsed() < std::time::Duration::from_secs(5), "{:?}", t.elapsed());
+    server.stop();
 }

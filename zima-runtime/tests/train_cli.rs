@@ -19,6 +19,27 @@ fn config(dir: &Path, name: &str, files: &[PathBuf], stage: &str, steps: u64, ex
     )
 }
 
+/// The Fast stage of a tiny randomly initialised head, `train` its `[train]` keys.
+const TINY_HEAD: &str = "[action_head]\ncomponent = \"fast-dit\"\npreset = \"tiny\"\ninit = \"random\"\nthreads = 1\n";
+
+/// A fresh temporary folder `zima-train-<tag>-<pid>` with simulator data in it.
+fn workdir(tag: &str) -> (PathBuf, Vec<PathBuf>) {
+    let dir = std::env::temp_dir().join(format!("zima-train-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let files = data(&dir);
+    (dir, files)
+}
+
+/// `zima train --quiet` on `config` in the background, its output discarded.
+fn spawn_train(config: &Path) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_zima"))
+        .args(["train", "--config", config.to_str().expect("utf8"), "--quiet"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn")
+}
+
 fn losses(run: &Path) -> Vec<(u64, f64)> {
     rows(run).iter().map(|r| (r["step"].as_u64().expect("step"), r["loss"].as_f64().expect("loss"))).collect()
 }
@@ -44,12 +65,7 @@ fn stages_run_and_a_killed_run_resumes_exactly() {
 
     // the same run, killed after its first checkpoint, then resumed
     let b = config(&dir, "run_b", &files, "post", 9, SLOW);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_zima"))
-        .args(["train", "--config", b.to_str().expect("utf8"), "--quiet"])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("spawn");
+    let mut child = spawn_train(&b);
     let ckdir = dir.join("run_b/checkpoints");
     let t0 = Instant::now();
     loop {
@@ -103,15 +119,12 @@ fn stages_run_and_a_killed_run_resumes_exactly() {
 
 #[test]
 fn a_weight_average_is_the_model_a_stage_writes_and_resumes_with_the_run() {
-    let dir = std::env::temp_dir().join(format!("zima-train-ema-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    let files = data(&dir);
-    let head = "[action_head]\ncomponent = \"fast-dit\"\npreset = \"tiny\"\ninit = \"random\"\nthreads = 1\n";
+    let (dir, files) = workdir("ema");
     let cfg = |name: &str, steps: u64, ema: &str| {
         common::stage_config(
             &dir,
             name,
-            head,
+            TINY_HEAD,
             &format!("stage = \"fast\"\nsteps = {steps}\ncheckpoint_every = 3\nseed = 4\n{ema}"),
             &files,
         )
@@ -149,5 +162,56 @@ fn a_weight_average_is_the_model_a_stage_writes_and_resumes_with_the_run() {
         differ += usize::from(live[name] != *want);
     }
     assert!(differ > 0, "every averaged tensor equals its live weights");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// SIGKILL at random moments of a short stage (start-up, steps, checkpoint writes), resuming
+/// after each: the finished run has the uninterrupted run's losses, step for step.
+/// `ZIMA_KILL_POINTS` sets the number of kills (default 20).
+#[test]
+fn a_stage_killed_at_random_moments_resumes_to_the_uninterrupted_losses() {
+    let (dir, files) = workdir("kills");
+    let cfg = |name: &str| {
+        common::stage_config(
+            &dir,
+            name,
+            TINY_HEAD,
+            "stage = \"fast\"\nsteps = 300\ncheckpoint_every = 7\nseed = 7",
+            &files,
+        )
+    };
+    let (a, b) = (cfg("whole"), cfg("killed"));
+    let t0 = Instant::now();
+    let (ok, _, err) = zima(&["train", "--config", a.to_str().expect("utf8"), "--quiet"]);
+    assert!(ok, "{err}");
+    let total = t0.elapsed();
+    let want = losses(&dir.join("whole"));
+    assert_eq!(want.len(), 300);
+    let points: usize = std::env::var("ZIMA_KILL_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+    let mut seed = 0x9e37_79b9_7f4a_7c15u64 ^ u64::from(std::process::id());
+    let (mut kills, mut mid_run, mut finished) = (0, 0, false);
+    let ckdir = dir.join("killed/checkpoints");
+    let checkpoints = || std::fs::read_dir(&ckdir).map(|d| d.count()).unwrap_or(0);
+    for _ in 0..points {
+        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        // spread so that the kills, together, cover about one uninterrupted run
+        let at = total.mul_f64(2.0 / points as f64 * (seed >> 11) as f64 / (1u64 << 53) as f64);
+        let mut child = spawn_train(&b);
+        std::thread::sleep(at);
+        if child.try_wait().expect("wait").is_some() {
+            finished = true;
+            break;
+        }
+        let before = checkpoints();
+        child.kill().expect("SIGKILL");
+        let _ = child.wait();
+        kills += 1;
+        mid_run += usize::from(before > 0);
+    }
+    let (ok, _, err) = zima(&["train", "--config", b.to_str().expect("utf8"), "--quiet"]);
+    assert!(ok, "resuming after {kills} kills: {err}");
+    assert!(finished || mid_run > 0, "no kill landed after a checkpoint ({kills} kills)");
+    eprintln!("{kills} kills, {mid_run} after a checkpoint, finished early: {finished}");
+    assert_eq!(losses(&dir.join("killed")), want, "after {kills} kills the losses differ from the uninterrupted run");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -399,9 +399,10 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
         Command::Serve { config, host, port, api_key } => {
             let policy = crate::policy::PipelinePolicy::from_config(reg, &config)?;
             let api_key = api_key.or_else(|| std::env::var("ZIMA_API_KEY").ok().filter(|k| !k.is_empty()));
+            let limits = crate::server::ServerLimits::from_config(&config)?;
             let server = crate::server::PolicyServer::start(
                 std::sync::Arc::new(policy),
-                crate::server::ServerConfig { host, port, api_key, ..Default::default() },
+                crate::server::ServerConfig { host, port, api_key, limits },
             )?;
             crate::say!("listening on {}", server.addr());
             server.wait();

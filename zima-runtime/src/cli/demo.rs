@@ -893,6 +893,7 @@ fn episode_settings(opts: &DemoOptions) -> crate::closed_loop::EpisodeSettings {
             prefix_steps: 2,
             replan_ticks: REPLAN_TICKS,
             seed: opts.seed,
+            ..Default::default()
         },
         max_steps: opts.smoke.then_some(60),
         wall_limit_s: 120.0,

@@ -7,7 +7,7 @@
 //!   `observation_spec` (key → `{shape, dtype}`, dtype `uint8` / `float32` / `str`),
 //!   `action_shape` `[H, D]`, and descriptive fields (`embodiment`, `policy`, `zima_version`).
 //! - Then, repeatedly: one binary frame with the observation (a msgpack map) → one binary frame
-//!   with `{actions: ndarray float32 [H, D], server_timing: {infer_ms, total_ms}}`.
+//!   with `{actions: ndarray float32 [H, D], server_timing: {infer_ms, queue_ms, batch, total_ms}}`.
 //! - numpy arrays travel as msgpack maps with binary keys `__ndarray__` (true), `data` (raw
 //!   bytes), `dtype` (numpy dtype string such as `<f4`, `|u1`) and `shape`; numpy scalars as
 //!   `__npgeneric__`, `data`, `dtype`.
@@ -16,8 +16,16 @@
 //!   serving everyone else.
 //! - `GET /healthz` (a plain HTTP request on the same port) answers `200 OK`.
 //!
-//! Each connection has its own thread (at most `max_clients` at once, others get HTTP 503);
-//! messages above `max_message_bytes` are refused by the websocket layer.
+//! # Capacity
+//! Each connection has its own thread and has [`ServerLimits::handshake_timeout_ms`] to finish
+//! its handshake, so sockets that connect and never send free their slot; the accept loop never
+//! waits on a client. Requests queue, in arrival order, for a fixed pool of inference workers
+//! (the `queue` module), which hand every waiting request to [`ServedPolicy::infer_batch`] at once. At
+//! most [`ServerLimits::max_clients`] connections are open (others get HTTP 503), idle clients
+//! are closed after [`ServerLimits::idle_timeout_s`], and messages above
+//! [`ServerLimits::max_message_bytes`] are refused by the websocket layer.
+
+pub(crate) mod queue;
 
 use rmpv::{Value, ValueRef};
 use serde::{Deserialize, Serialize};
@@ -102,6 +110,74 @@ pub trait ServedPolicy: Send + Sync {
     fn metadata(&self) -> ServerMetadata;
     /// One request: validated observation → actions `[H, D]` row-major.
     fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, crate::error::RuntimeError>;
+
+    /// Several queued requests (from different clients) at once, one result per request in
+    /// order. The default answers them one by one; a policy whose model can run them as one
+    /// batch overrides it.
+    fn infer_batch(&self, obs: &[&BTreeMap<String, ObsValue>]) -> Vec<Result<Vec<f32>, crate::error::RuntimeError>> {
+        obs.iter().map(|o| self.infer(o)).collect()
+    }
+}
+
+/// Capacity and timeouts of the server: the `[server]` table of a policy config, every key
+/// optional.
+///
+/// ```toml
+/// [server]
+/// max_clients = 256           # open connections; beyond it new ones get HTTP 503
+/// workers = 0                 # inference workers (0: one per CPU)
+/// max_batch = 16              # queued requests one worker answers in one infer_batch call
+/// handshake_timeout_ms = 2000 # to finish the websocket handshake after connecting
+/// idle_timeout_s = 60.0       # a connected client that sends nothing is closed (0: never)
+/// max_message_bytes = 16777216
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerLimits {
+    /// Most open connections, handshaking or served; a connection beyond it gets HTTP 503.
+    pub max_clients: usize,
+    /// Inference workers; requests wait for them in arrival order (0: one per CPU).
+    pub workers: usize,
+    /// Most queued requests a worker answers in one [`ServedPolicy::infer_batch`] call.
+    pub max_batch: usize,
+    /// Time a new connection has to complete its websocket handshake (or its `/healthz`
+    /// request), so that sockets which connect and never send free their slot.
+    pub handshake_timeout_ms: u64,
+    /// A connected client that sends nothing for this long is closed (0: never).
+    pub idle_timeout_s: f64,
+    /// Largest accepted message (bytes); a larger one is refused with a text frame and a close.
+    pub max_message_bytes: usize,
+}
+
+impl Default for ServerLimits {
+    fn default() -> ServerLimits {
+        ServerLimits {
+            max_clients: 256,
+            workers: 0,
+            max_batch: 16,
+            handshake_timeout_ms: 2000,
+            idle_timeout_s: 60.0,
+            max_message_bytes: 16 << 20,
+        }
+    }
+}
+
+impl ServerLimits {
+    /// The `[server]` table of a policy config (defaults without one); unknown keys are refused.
+    pub fn from_config(path: &std::path::Path) -> Result<ServerLimits, crate::error::RuntimeError> {
+        let cfg = zima_core::config::PipelineConfig::from_file(path).map_err(crate::error::RuntimeError::policy)?;
+        match cfg.section("server") {
+            Some(p) => p.parse().map_err(crate::error::RuntimeError::policy),
+            None => Ok(ServerLimits::default()),
+        }
+    }
+
+    fn worker_count(&self) -> usize {
+        match self.workers {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
 }
 
 /// Server settings.
@@ -113,21 +189,13 @@ pub struct ServerConfig {
     pub port: u16,
     /// Required API key, if any.
     pub api_key: Option<String>,
-    /// Largest accepted message (bytes).
-    pub max_message_bytes: usize,
-    /// Most concurrent clients.
-    pub max_clients: usize,
+    /// Capacity and timeouts.
+    pub limits: ServerLimits,
 }
 
 impl Default for ServerConfig {
     fn default() -> ServerConfig {
-        ServerConfig {
-            host: "127.0.0.1".into(),
-            port: 8000,
-            api_key: None,
-            max_message_bytes: 16 << 20,
-            max_clients: 16,
-        }
+        ServerConfig { host: "127.0.0.1".into(), port: 8000, api_key: None, limits: ServerLimits::default() }
     }
 }
 
@@ -181,25 +249,45 @@ impl Drop for PolicyServer {
     }
 }
 
+/// Refusals (HTTP 503) being written at once; beyond it an over-limit connection is closed
+/// without a reply.
+const MAX_REFUSING: usize = 32;
+
+/// Accepts connections without ever blocking on one: each accepted connection gets its own
+/// thread for its handshake and requests; refusals are written from short-lived threads.
 fn accept_loop(listener: TcpListener, policy: Arc<dyn ServedPolicy>, config: ServerConfig, stop: Arc<AtomicBool>) {
     let active = Arc::new(AtomicUsize::new(0));
+    let refusing = Arc::new(AtomicUsize::new(0));
+    let queue = queue::InferenceQueue::start(policy.clone(), config.limits.worker_count(), config.limits.max_batch);
+    let meta = Arc::new(policy.metadata());
     let config = Arc::new(config);
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
             Ok((stream, _peer)) => {
                 let _ = stream.set_nonblocking(false);
-                if active.load(Ordering::Relaxed) >= config.max_clients {
-                    let _ = http_reply(stream, "503 Service Unavailable", "too many clients\n");
+                if active.load(Ordering::Relaxed) >= config.limits.max_clients {
+                    if refusing.fetch_add(1, Ordering::Relaxed) < MAX_REFUSING {
+                        let r = refusing.clone();
+                        std::thread::spawn(move || {
+                            let _ = http_reply(stream, "503 Service Unavailable", "too many clients\n");
+                            r.fetch_sub(1, Ordering::Relaxed);
+                        });
+                    } else {
+                        refusing.fetch_sub(1, Ordering::Relaxed);
+                    }
                     continue;
                 }
                 active.fetch_add(1, Ordering::Relaxed);
-                let (p, c, a, s) = (policy.clone(), config.clone(), active.clone(), stop.clone());
-                std::thread::spawn(move || {
-                    handle(stream, p.as_ref(), &c, &s);
+                let (q, m, c, a, s) = (queue.clone(), meta.clone(), config.clone(), active.clone(), stop.clone());
+                let spawned = std::thread::Builder::new().spawn(move || {
+                    handle(stream, &q, &m, &c, &s);
                     a.fetch_sub(1, Ordering::Relaxed);
                 });
+                if spawned.is_err() {
+                    active.fetch_sub(1, Ordering::Relaxed);
+                }
             }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(5)),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(2)),
             Err(_) => std::thread::sleep(Duration::from_millis(5)),
         }
     }
@@ -222,7 +310,7 @@ fn http_reply(mut stream: TcpStream, status: &str, body: &str) -> std::io::Resul
 fn drain_request_head(stream: &mut TcpStream) {
     use std::io::Read;
     // bounded: a client that sends nothing cannot hold the caller
-    let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(1)));
     let (mut buf, mut seen) = ([0u8; 1024], Vec::new());
     while seen.len() < 8192 {
         match stream.read(&mut buf) {
@@ -237,15 +325,21 @@ fn drain_request_head(stream: &mut TcpStream) {
     }
 }
 
-fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, stop: &AtomicBool) {
+type Socket = tungstenite::WebSocket<TcpStream>;
+
+/// The websocket handshake (or a `/healthz` reply), finished within the handshake timeout
+/// however slowly the peer sends.
+fn open(stream: TcpStream, config: &ServerConfig) -> Option<Socket> {
+    let deadline = Instant::now() + Duration::from_millis(config.limits.handshake_timeout_ms.max(1));
+    let remaining = || deadline.checked_duration_since(Instant::now()).filter(|d| !d.is_zero());
     // A plain `GET /healthz` (no websocket upgrade) gets a 200 without consuming a handshake.
     let mut head = [0u8; 512];
-    let _ = stream.set_read_timeout(Some(Duration::from_secs(10)));
+    let _ = stream.set_read_timeout(remaining());
     if let Ok(n) = stream.peek(&mut head) {
         let text = String::from_utf8_lossy(&head[..n]).to_ascii_lowercase();
         if text.starts_with("get /healthz") && !text.contains("upgrade: websocket") {
             let _ = http_reply(stream, "200 OK", "OK\n");
-            return;
+            return None;
         }
     }
     let key = config.api_key.clone();
@@ -261,69 +355,100 @@ fn handle(stream: TcpStream, policy: &dyn ServedPolicy, config: &ServerConfig, s
         Ok(resp)
     };
     let ws_config = WebSocketConfig::default()
-        .max_message_size(Some(config.max_message_bytes))
-        .max_frame_size(Some(config.max_message_bytes));
-    let Ok(mut ws) = tungstenite::accept_hdr_with_config(stream, check, Some(ws_config)) else { return };
+        .max_message_size(Some(config.limits.max_message_bytes))
+        .max_frame_size(Some(config.limits.max_message_bytes));
+    let mut attempt = tungstenite::accept_hdr_with_config(stream, check, Some(ws_config));
+    loop {
+        match attempt {
+            Ok(ws) => return Some(ws),
+            Err(tungstenite::HandshakeError::Interrupted(mid)) => {
+                let left = remaining()?;
+                let _ = mid.get_ref().get_ref().set_read_timeout(Some(left));
+                attempt = mid.handshake();
+            }
+            Err(tungstenite::HandshakeError::Failure(_)) => return None,
+        }
+    }
+}
+
+/// Sends a text frame with the error, closes, and waits (briefly) for the close handshake.
+fn refuse(ws: &mut Socket, text: String) {
+    let _ = ws.send(Message::text(text));
+    let _ = ws.close(None);
+    let _ = ws.flush();
+    for _ in 0..20 {
+        if ws.read().is_err() {
+            break;
+        }
+    }
+}
+
+fn handle(
+    stream: TcpStream,
+    queue: &queue::InferenceQueue,
+    meta: &ServerMetadata,
+    config: &ServerConfig,
+    stop: &AtomicBool,
+) {
+    let Some(mut ws) = open(stream, config) else { return };
     let _ = ws.get_mut().set_read_timeout(Some(Duration::from_millis(500)));
-    let meta = policy.metadata();
-    if ws.send(Message::binary(encode_metadata(&meta))).is_err() {
+    if ws.send(Message::binary(encode_metadata(meta))).is_err() {
         return;
     }
+    let idle = (config.limits.idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(config.limits.idle_timeout_s));
+    let mut last = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let msg = match ws.read() {
             Ok(m) => m,
             Err(tungstenite::Error::Io(e))
                 if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) =>
             {
-                continue
+                if idle.is_some_and(|d| last.elapsed() > d) {
+                    refuse(&mut ws, "zima: idle timeout, closing".into());
+                    return;
+                }
+                continue;
             }
             Err(tungstenite::Error::Capacity(e)) => {
-                let _ = ws.send(Message::text(format!("zima: message refused: {e}")));
-                let _ = ws.close(None);
-                let _ = ws.flush();
+                refuse(&mut ws, format!("zima: message refused: {e}"));
                 return;
             }
             Err(_) => return,
         };
+        last = Instant::now();
         let data = match msg {
             Message::Binary(b) => b,
             Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
             Message::Close(_) => return,
             Message::Text(_) => {
-                let _ = ws.send(Message::text("zima: expected a binary msgpack frame, got text"));
-                let _ = ws.close(None);
-                let _ = ws.flush();
+                refuse(&mut ws, "zima: expected a binary msgpack frame, got text".into());
                 return;
             }
         };
-        let t0 = Instant::now();
-        match answer(policy, &meta, &data, t0) {
+        match answer(queue, meta, &data, last) {
             Ok(bytes) => {
                 if ws.send(Message::binary(bytes)).is_err() {
                     return;
                 }
             }
             Err(e) => {
-                let _ = ws.send(Message::text(format!("zima: {e}")));
-                let _ = ws.close(None);
-                // Drain until the close handshake completes or the peer goes away.
-                for _ in 0..20 {
-                    match ws.read() {
-                        Ok(_) => continue,
-                        Err(_) => break,
-                    }
-                }
+                refuse(&mut ws, format!("zima: {e}"));
                 return;
             }
         }
+        last = Instant::now();
     }
 }
 
-fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Instant) -> Result<Vec<u8>, RequestError> {
+fn answer(
+    queue: &queue::InferenceQueue,
+    meta: &ServerMetadata,
+    data: &[u8],
+    t0: Instant,
+) -> Result<Vec<u8>, RequestError> {
     let obs = decode_observation(data, &meta.observation_spec)?;
-    let t1 = Instant::now();
-    let actions = policy.infer(&obs).map_err(|e| RequestError::Policy(e.to_string()))?;
-    let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let answer = queue.infer(obs);
+    let actions = answer.actions.map_err(|e| RequestError::Policy(e.to_string()))?;
     let [h, d] = meta.action_shape;
     if actions.len() != h * d {
         return Err(RequestError::Policy(format!("policy returned {} values, expected {h}x{d}", actions.len())));
@@ -337,7 +462,9 @@ fn answer(policy: &dyn ServedPolicy, meta: &ServerMetadata, data: &[u8], t0: Ins
         (
             Value::from("server_timing"),
             Value::Map(vec![
-                (Value::from("infer_ms"), Value::from(infer_ms)),
+                (Value::from("infer_ms"), Value::from(answer.infer_ms)),
+                (Value::from("queue_ms"), Value::from(answer.queue_ms)),
+                (Value::from("batch"), Value::from(answer.batch as u64)),
                 (Value::from("total_ms"), Value::from(total_ms)),
             ]),
         ),
