@@ -1,0 +1,211 @@
+//! Adversarial chunks through the full safety projection of every registered embodiment:
+//! NaN/Inf entries, huge values, jumps, chunks aimed past the joint limits, oscillations against
+//! the acceleration limits, and plain smooth chunks, from random reachable states (inside the
+//! limits, moving at most as fast as they can still stop). Every output is checked against
+//! every limit independently of the projector's own check.
+//!
+//! `ZIMA_ADVERSARIAL_CHUNKS` sets the number of chunks (default 100,000, split over the
+//! robots; 1,000,000 for the full check). Ends with one JSON line:
+//! `{"chunks", "violations", "non_finite", "refused", "worst_margin"}`, where `worst_margin` is
+//! the smallest slack of any output against any limit, as a fraction of that limit (negative
+//! would be a violation).
+
+use zima_core::embodiment::{DimLimit, Embodiment, NativeChunk};
+use zima_embodiments::kinematics::SplitMix;
+use zima_runtime::safety::{SafetyConfig, SafetyProjector};
+
+/// Relative tolerance of the check (the projector's own).
+const TOL: f64 = 1e-6;
+
+fn embodiments() -> Vec<Box<dyn Embodiment>> {
+    let reg = zima_runtime::core_registry().expect("registry");
+    let mut out = Vec::new();
+    for name in reg.names::<dyn Embodiment>() {
+        let text = format!("[pipeline]\nname = \"adversarial\"\n\n[embodiment]\ncomponent = \"{name}\"\n");
+        let cfg = zima_core::config::PipelineConfig::from_str_named(&text, "adversarial.toml").expect("config");
+        match reg.build_pipeline(&cfg) {
+            Ok(p) => out.extend(p.embodiment),
+            Err(e) => eprintln!("{name}: not built without settings ({e})"),
+        }
+    }
+    out
+}
+
+struct Rng(SplitMix);
+
+impl Rng {
+    fn u(&mut self) -> f64 {
+        (self.0.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn pick(&mut self, n: usize) -> usize {
+        (self.0.next_u64() % n.max(1) as u64) as usize
+    }
+}
+
+/// A reachable start: inside the limits, with a velocity the joint can still stop from.
+fn start(dims: &[DimLimit], rng: &mut Rng) -> (Vec<f64>, Vec<f64>) {
+    let mut q = Vec::new();
+    let mut qd = Vec::new();
+    for d in dims {
+        let (lo, hi) = (d.lower.max(-10.0), d.upper.min(10.0));
+        let x = lo + (0.02 + 0.96 * rng.u()) * (hi - lo);
+        let mut v = (rng.u() * 2.0 - 1.0) * d.velocity.min(1e3);
+        let room = if v > 0.0 { hi - x } else { x - lo };
+        let stop = v * v / (2.0 * d.acceleration);
+        if stop > 0.5 * room {
+            v *= (0.5 * room / stop).sqrt();
+        }
+        q.push(x);
+        qd.push(v);
+    }
+    (q, qd)
+}
+
+/// One adversarial chunk of `h` steps from `q`.
+fn chunk(dims: &[DimLimit], q: &[f64], h: usize, rng: &mut Rng) -> Vec<f64> {
+    let n = dims.len();
+    let kind = rng.pick(7);
+    let mut v = Vec::with_capacity(h * n);
+    for step in 0..h {
+        for (j, d) in dims.iter().enumerate() {
+            let span = (d.upper.min(10.0) - d.lower.max(-10.0)).max(1e-3);
+            let smooth = q[j] + (step as f64 + 1.0) * 0.3 * d.velocity.min(10.0) / 15.0 * (rng.u() - 0.3);
+            v.push(match kind {
+                0 if rng.u() < 0.2 => [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][rng.pick(3)],
+                1 => [1e9, -1e9, 1e300, -1e300, f64::MAX][rng.pick(5)],
+                2 => q[j] + if step >= h / 3 { [-1.0, 1.0][rng.pick(2)] * 3.0 * span } else { 0.0 },
+                3 => {
+                    if rng.u() < 0.5 {
+                        d.upper + 0.5 * span
+                    } else {
+                        d.lower - 0.5 * span
+                    }
+                }
+                4 => q[j] + if step % 2 == 0 { 0.2 } else { -0.2 } * span,
+                5 => q[j] + (rng.u() * 2.0 - 1.0) * 2.0 * span,
+                _ => smooth,
+            });
+        }
+    }
+    v
+}
+
+#[derive(Default, Debug)]
+struct Tally {
+    chunks: usize,
+    violations: usize,
+    non_finite: usize,
+    refused: usize,
+    worst_margin: f64,
+    worst: String,
+}
+
+impl Tally {
+    fn slack(&mut self, s: f64, what: impl FnOnce() -> String) {
+        if s < self.worst_margin {
+            self.worst_margin = s;
+            self.worst = what();
+        }
+        if s < -TOL {
+            self.violations += 1;
+        }
+    }
+}
+
+/// Checks `out` (`[h, n]`) from `(q, qd)` against position, velocity and acceleration limits.
+fn check(dims: &[DimLimit], q: &[f64], qd: &[f64], dt: f64, out: &[f64], name: &str, t: &mut Tally) {
+    let n = dims.len();
+    if out.iter().any(|v| !v.is_finite()) {
+        t.non_finite += 1;
+        return;
+    }
+    for (j, d) in dims.iter().enumerate() {
+        let x = |h: isize| -> f64 {
+            match h {
+                -2 => q[j] - qd[j] * dt,
+                -1 => q[j],
+                h => out[h as usize * n + j],
+            }
+        };
+        for h in 0..(out.len() / n) as isize {
+            let p = x(h);
+            if d.lower.is_finite() && d.upper.is_finite() {
+                let span = (d.upper - d.lower).max(1e-9);
+                t.slack(((p - d.lower).min(d.upper - p)) / span, || format!("{name} {} position {p}", d.name));
+            }
+            if d.velocity.is_finite() {
+                let dv = (p - x(h - 1)).abs();
+                t.slack(1.0 - dv / (d.velocity * dt), || format!("{name} {} velocity step {h}", d.name));
+            }
+            if d.acceleration.is_finite() {
+                let da = (p - 2.0 * x(h - 1) + x(h - 2)).abs();
+                t.slack(1.0 - da / (d.acceleration * dt * dt), || format!("{name} {} acceleration step {h}", d.name));
+            }
+        }
+    }
+}
+
+#[test]
+fn adversarial_chunks_never_leave_the_limits() {
+    let total: usize = std::env::var("ZIMA_ADVERSARIAL_CHUNKS").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
+    let robots = embodiments();
+    assert!(robots.len() >= 5, "only {} embodiments built", robots.len());
+    // one thread per robot (the projector is per robot); at most two at a time
+    let run = |r: usize, emb: &dyn Embodiment| -> Tally {
+        let dims = emb.limits().dims;
+        let dt = 1.0 / emb.control_rate_hz();
+        let mut p =
+            SafetyProjector::for_embodiment(emb, &SafetyConfig { dt, ..Default::default() }).expect("projector");
+        let mut rng = Rng(SplitMix(0xada5 + r as u64));
+        let mut t = Tally { worst_margin: f64::INFINITY, ..Default::default() };
+        let per = total / robots.len() + usize::from(r < total % robots.len());
+        for _ in 0..per {
+            let (q, qd) = start(&dims, &mut rng);
+            let h = 8 + rng.pick(25);
+            let raw = NativeChunk { dim: dims.len(), values: chunk(&dims, &q, h, &mut rng) };
+            t.chunks += 1;
+            match p.project(&raw, &q, Some(&qd), Some(&q), None) {
+                Ok(out) => check(&dims, &q, &qd, dt, &out.chunk.values, emb.name(), &mut t),
+                Err(_) => t.refused += 1,
+            }
+        }
+        println!(
+            "{}: {} chunks, {} violations, {} non-finite, {} refused, worst margin {:.3e} ({})",
+            emb.name(),
+            t.chunks,
+            t.violations,
+            t.non_finite,
+            t.refused,
+            t.worst_margin,
+            t.worst
+        );
+        t
+    };
+    let mut tallies = Vec::new();
+    for pair in robots.chunks(2).enumerate() {
+        let (k, group) = pair;
+        std::thread::scope(|s| {
+            let handles: Vec<_> =
+                group.iter().enumerate().map(|(i, emb)| s.spawn(move || run(2 * k + i, emb.as_ref()))).collect();
+            tallies.extend(handles.into_iter().map(|h| h.join().expect("robot thread")));
+        });
+    }
+    let mut all = Tally { worst_margin: f64::INFINITY, ..Default::default() };
+    for t in tallies {
+        all.chunks += t.chunks;
+        all.violations += t.violations;
+        all.non_finite += t.non_finite;
+        all.refused += t.refused;
+        if t.worst_margin < all.worst_margin {
+            all.worst_margin = t.worst_margin;
+            all.worst = t.worst;
+        }
+    }
+    println!(
+        "{{\"chunks\": {}, \"violations\": {}, \"non_finite\": {}, \"refused\": {}, \"worst_margin\": {:.3e}}}",
+        all.chunks, all.violations, all.non_finite, all.refused, all.worst_margin
+    );
+    assert_eq!(all.non_finite, 0, "non-finite commands");
+    assert_eq!(all.violations, 0, "limit violations; worst: {} ({:.3e})", all.worst, all.worst_margin);
+    assert_eq!(all.refused, 0, "reachable starts must always get a safe chunk");
+}
