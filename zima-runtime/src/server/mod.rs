@@ -166,10 +166,26 @@ impl ServerLimits {
     /// The `[server]` table of a policy config (defaults without one); unknown keys are refused.
     pub fn from_config(path: &std::path::Path) -> Result<ServerLimits, crate::error::RuntimeError> {
         let cfg = zima_core::config::PipelineConfig::from_file(path).map_err(crate::error::RuntimeError::policy)?;
-        match cfg.section("server") {
-            Some(p) => p.parse().map_err(crate::error::RuntimeError::policy),
-            None => Ok(ServerLimits::default()),
+        let limits: ServerLimits = match cfg.section("server") {
+            Some(p) => p.parse().map_err(crate::error::RuntimeError::policy)?,
+            None => ServerLimits::default(),
+        };
+        limits
+            .validate()
+            .map_err(|e| crate::error::RuntimeError::Policy(format!("{}: [server] {e}", path.display())))?;
+        Ok(limits)
+    }
+
+    /// Refuses limits the server cannot apply: a handshake timeout over an hour, an idle timeout
+    /// that is not a finite number of seconds ≥ 0 (0 turns it off).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.handshake_timeout_ms > 3_600_000 {
+            return Err(format!("handshake_timeout_ms = {} is over an hour", self.handshake_timeout_ms));
         }
+        if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s >= 0.0) {
+            return Err(format!("idle_timeout_s = {} must be a finite number of seconds ≥ 0", self.idle_timeout_s));
+        }
+        Ok(())
     }
 
     fn worker_count(&self) -> usize {
@@ -209,6 +225,7 @@ pub struct PolicyServer {
 impl PolicyServer {
     /// Binds and starts serving in a background thread.
     pub fn start(policy: Arc<dyn ServedPolicy>, config: ServerConfig) -> std::io::Result<PolicyServer> {
+        config.limits.validate().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
         let listener = TcpListener::bind((config.host.as_str(), config.port))?;
         listener.set_nonblocking(true)?;
         let addr = listener.local_addr()?;
@@ -763,6 +780,35 @@ mod tests {
         let e = decode_observation(&missing, &spec()).expect_err("missing");
         assert!(matches!(&e, RequestError::Missing { key, .. } if key == "observation/state"), "{e}");
         assert!(e.to_string().contains("missing observation key `observation/state`"), "{e}");
+    }
+
+    #[test]
+    fn unusable_limits_are_refused_before_serving() {
+        struct Never;
+        impl ServedPolicy for Never {
+            fn metadata(&self) -> ServerMetadata {
+                ServerMetadata {
+                    observation_spec: BTreeMap::new(),
+                    action_shape: [1, 1],
+                    embodiment: String::new(),
+                    policy: String::new(),
+                }
+            }
+            fn infer(&self, _: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, crate::error::RuntimeError> {
+                Ok(vec![0.0])
+            }
+        }
+        for limits in [
+            ServerLimits { idle_timeout_s: f64::INFINITY, ..Default::default() },
+            ServerLimits { idle_timeout_s: -1.0, ..Default::default() },
+            ServerLimits { idle_timeout_s: f64::NAN, ..Default::default() },
+            ServerLimits { handshake_timeout_ms: u64::MAX, ..Default::default() },
+        ] {
+            let config = ServerConfig { port: 0, limits, ..Default::default() };
+            let e = PolicyServer::start(Arc::new(Never), config).err().map(|e| e.kind());
+            assert_eq!(e, Some(std::io::ErrorKind::InvalidInput));
+        }
+        assert!(ServerLimits::default().validate().is_ok());
     }
 
     #[test]
