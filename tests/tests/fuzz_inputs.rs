@@ -1,8 +1,8 @@
 //! A stable-toolchain fuzz loop over the inputs zima reads from users and peers: embodiment
 //! mapping TOML (built into an embodiment on its URDF), pipeline TOML (built by the registry),
-//! and the CDR messages of ROS 2 topics and recordings. (URDF and MCAP have their own loops in
-//! `zima-embodiments/tests/fuzz_urdf.rs` and `zima-train/tests/robustness.rs`; the server's
-//! msgpack frames in `zima_runtime::server`'s tests.)
+//! the CDR messages of ROS 2 topics and recordings, and the msgpack observation frames of the
+//! policy server. (URDF and MCAP have their own loops in `zima-embodiments/tests/fuzz_urdf.rs`
+//! and `zima-train/tests/robustness.rs`.)
 //!
 //! Each target mutates its committed seeds for `ZIMA_FUZZ_SECONDS` (default 8) seconds; every
 //! input must be accepted or refused with an error, never panic. Inputs that once failed live in
@@ -261,4 +261,37 @@ fn mutated_cdr_messages_never_panic() {
         let c = RosImage::decode(input).map(|i| i.data.len() <= input.len()).unwrap_or(false);
         a || b || c
     });
+}
+
+#[test]
+fn mutated_msgpack_frames_never_panic() {
+    use rmpv::Value;
+    use std::collections::BTreeMap;
+    use zima_runtime::server::{decode_observation, ndarray_f32, ArraySpec, SpecDtype};
+    let spec = BTreeMap::from([
+        ("observation/state".to_string(), ArraySpec { shape: vec![8], dtype: SpecDtype::Float32 }),
+        ("observation/image".to_string(), ArraySpec { shape: vec![4, 4, 3], dtype: SpecDtype::Uint8 }),
+        ("prompt".to_string(), ArraySpec { shape: vec![], dtype: SpecDtype::Str }),
+    ]);
+    // an openpi client's frame: msgpack-numpy arrays (binary keys), a string prompt
+    let image = Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary((0..48).collect())),
+        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+        (Value::Binary(b"shape".to_vec()), Value::Array(vec![Value::from(4), Value::from(4), Value::from(3)])),
+    ]);
+    let frame = |extra: bool| {
+        let mut entries = vec![
+            (Value::from("observation/state"), ndarray_f32(&[0.1, -0.2, 0.3, 0.0, 1.0, -1.0, 0.5, 0.04], &[8])),
+            (Value::from("observation/image"), image.clone()),
+            (Value::from("prompt"), Value::from("reach the red disc")),
+        ];
+        if extra {
+            entries.push((Value::from("extra"), Value::Array(vec![Value::from(1), Value::F64(2.5)])));
+        }
+        let mut out = Vec::new();
+        rmpv::encode::write_value(&mut out, &Value::Map(entries)).expect("encode");
+        out
+    };
+    fuzz("msgpack", &[frame(false), frame(true)], mutate_bytes, |input| decode_observation(input, &spec).is_ok());
 }

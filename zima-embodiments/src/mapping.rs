@@ -68,9 +68,11 @@
 //! joints = ["root_x_axis_joint", "root_y_axis_joint", "root_z_rotation_joint"]
 //! # or: controller = "planar_velocity", channels = ["vx", "vy", "wz"]
 //!
-//! [workspace.left_arm]
+//! [workspace.left_arm]              # the EEF box (chain base frame, m); default: the chain's reach
 //! min = [-1.0, -1.0, -0.2]
 //! max = [1.0, 1.0, 1.5]
+//! floor = 0.0                     # the table top: the EEF stays `clearance` above it
+//! clearance = 0.01                # default 0.01
 //! ```
 
 use crate::descriptor::{JointKind, RobotDescriptor};
@@ -217,7 +219,7 @@ pub struct BaseMap {
     pub channels: Option<Vec<String>>,
 }
 
-/// A workspace box in the override file.
+/// A workspace box in the override file, with the floor the end effector works over.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoxMap {
@@ -225,6 +227,29 @@ pub struct BoxMap {
     pub min: [f64; 3],
     /// Upper corner.
     pub max: [f64; 3],
+    /// Height of the surface under the robot (m, chain base frame: a table top, the ground).
+    /// The end-effector point stays [`BoxMap::clearance`] above it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub floor: Option<f64>,
+    /// How far above the floor the end-effector point stays (m, default
+    /// [`DEFAULT_FLOOR_CLEARANCE`]: the fingertips reach below a gripper's TCP).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clearance: Option<f64>,
+}
+
+/// Default height of the end-effector point above a workspace floor (m).
+pub const DEFAULT_FLOOR_CLEARANCE: f64 = 0.01;
+
+impl BoxMap {
+    /// The box the end effector must stay in: the lower z raised to `floor + clearance` when a
+    /// floor is set.
+    pub fn effective(&self) -> ([f64; 3], [f64; 3]) {
+        let mut min = self.min;
+        if let Some(f) = self.floor {
+            min[2] = min[2].max(f + self.clearance.unwrap_or(DEFAULT_FLOOR_CLEARANCE));
+        }
+        (min, self.max)
+    }
 }
 
 /// The override (mapping) file. See the module docs for an example.
@@ -996,6 +1021,16 @@ fn check_settings(
         if !(0..3).all(|i| b.min[i].is_finite() && b.max[i].is_finite() && b.min[i] <= b.max[i]) {
             return Err(err(format!("`workspace.{k}`: min must be ≤ max and finite")));
         }
+        if b.floor.is_some_and(|f| !f.is_finite()) || b.clearance.is_some_and(|c| !(c.is_finite() && c >= 0.0)) {
+            return Err(err(format!("`workspace.{k}`: floor must be finite and clearance finite and ≥ 0")));
+        }
+        let (lo, hi) = b.effective();
+        if lo[2] > hi[2] {
+            return Err(err(format!(
+                "`workspace.{k}`: floor + clearance ({}) is above the box's top ({})",
+                lo[2], hi[2]
+            )));
+        }
     }
     let action = m.action.unwrap_or_default();
     if matches!(action, ActionMode::EefPose | ActionMode::EefDelta) && !has_arm {
@@ -1081,6 +1116,10 @@ impl SlotMapping {
         hands.sort_by_key(|h| h.side);
         let ignored = unused_joints(d, &p.ignored, &used);
         let (control_rate_hz, action) = check_settings(m, !arms.is_empty(), &err)?;
+        if let Some(k) = m.workspace.keys().find(|k| !arms.iter().any(|a| **k == format!("{}_arm", a.side.name()))) {
+            let chains: Vec<String> = arms.iter().map(|a| format!("{}_arm", a.side.name())).collect();
+            return Err(err(format!("`workspace.{k}` names no arm chain of this robot (chains: {chains:?})")));
+        }
         Ok(SlotMapping {
             name: m.name.clone().unwrap_or_else(|| d.name.clone()),
             control_rate_hz,

@@ -4,14 +4,17 @@
 //!   every link frame, the root at the origin. Joints not listed default to 0; a mimic joint that
 //!   is not listed follows its target (URDF rule), a listed one takes the listed value — so a
 //!   caller can set every movable joint independently (as the pybullet fixtures do).
-//! - [`inspect_report`]: the tree, the slot mapping (with reasons) and the mask.
+//! - [`inspect_report`]: the tree, the slot mapping (with reasons), the mask and the limits the
+//!   safety projection enforces (per command dim, and each arm chain's workspace box and floor).
 
 use crate::descriptor::RobotDescriptor;
 use crate::error::EmbodimentsError;
-use crate::mapping::{Mapping, SlotMapping};
+use crate::mapping::{Mapping, SlotMapping, DEFAULT_FLOOR_CLEARANCE};
+use crate::urdf_embodiment::{UrdfEmbodiment, ACCEL_FACTOR};
 use nalgebra::Isometry3;
 use serde_json::{json, Map, Value};
 use std::path::Path;
+use zima_core::embodiment::{Embodiment, Limits};
 
 /// Movable coordinates from a JSON object `{joint name: position}`: unknown names, fixed joints
 /// and non-numbers are errors; unlisted joints are 0 (mimic joints: follow their target).
@@ -114,19 +117,63 @@ pub fn inspect_report_str(urdf: &str, mapping_toml: Option<(&str, &str)>) -> Res
         None => None,
     };
     let sm = SlotMapping::resolve(&desc, mapping.as_ref())?;
+    let limits = UrdfEmbodiment::new(desc.clone(), sm.clone())?.limits();
     Ok(json!({
         "tree": tree_json(&desc),
         "mapping": sm.to_json(&desc),
         "mask": sm.mask(),
         "active_coordinates": sm.mask().count(),
+        "limits": limits_json(&desc, &sm, &limits),
         "warnings": desc.warnings,
     }))
 }
 
-/// `zima embodiment inspect <robot.urdf> [--mapping m.toml]`: the tree, the slot mapping (what
-/// went where and why) and the mask (sorted list of active coordinates) as JSON.
+/// The limits the safety projection enforces: per command dim (position range, velocity,
+/// acceleration and where the acceleration comes from) and per arm chain the workspace box of
+/// the end effector (the floor, when set, already raises its lower z) and the floor itself.
+pub fn limits_json(desc: &RobotDescriptor, sm: &SlotMapping, limits: &Limits) -> Value {
+    let dims: Vec<Value> = limits
+        .dims
+        .iter()
+        .map(|d| {
+            let urdf_acc = desc.joint(&d.name).is_some_and(|j| desc.joints[j].limits.acceleration.is_finite());
+            let source = if urdf_acc { "urdf".to_string() } else { format!("default: {ACCEL_FACTOR} × velocity") };
+            json!({
+                "name": d.name, "lower": d.lower, "upper": d.upper,
+                "velocity": d.velocity, "acceleration": d.acceleration, "acceleration_source": source,
+            })
+        })
+        .collect();
+    let mut workspace = Map::new();
+    for (chain, b) in &limits.workspace {
+        let given = sm.workspace.get(chain);
+        workspace.insert(
+            chain.clone(),
+            json!({
+                "min": b.min, "max": b.max,
+                "source": if given.is_some() { "mapping" } else { "default: the chain's reach" },
+                "floor": given.and_then(|g| g.floor),
+                "clearance": given.and_then(|g| g.floor.map(|_| g.clearance.unwrap_or(DEFAULT_FLOOR_CLEARANCE))),
+            }),
+        );
+    }
+    json!({ "dims": dims, "workspace": workspace })
+}
+
+/// `zima embodiment inspect <robot.urdf | built-in name> [--mapping m.toml]`: the tree, the slot
+/// mapping (what went where and why), the mask (sorted list of active coordinates) and the
+/// limits as JSON. A built-in's name (`franka_droid`, …) stands for its URDF and, without
+/// `--mapping`, its mapping file.
 pub fn inspect_report(urdf_path: &Path, mapping: Option<&Path>) -> Result<Value, EmbodimentsError> {
-    let urdf = read(urdf_path)?;
+    let builtin =
+        crate::builtin::BUILTIN_ROBOTS.iter().find(|r| !urdf_path.exists() && urdf_path.as_os_str() == r.name);
+    if let (Some(r), None) = (builtin, mapping) {
+        return inspect_report_str(r.urdf, Some((r.mapping, &format!("{}.toml (built in)", r.name))));
+    }
+    let urdf = match builtin {
+        Some(r) => r.urdf.to_string(),
+        None => read(urdf_path)?,
+    };
     match mapping {
         Some(m) => {
             let text = read(m)?;

@@ -376,7 +376,8 @@ impl UrdfEmbodiment {
 
     fn workspace_box(&self, a: &ArmChain) -> Aabb {
         if let Some(b) = self.map.workspace.get(&a.chain.name) {
-            return Aabb { min: b.min, max: b.max };
+            let (min, max) = b.effective();
+            return Aabb { min, max };
         }
         let (Some(b), Some(t)) = (self.desc.link(&a.chain.base_link), self.desc.link(&a.chain.tip_link)) else {
             return Aabb { min: [-UNBOUNDED; 3], max: [UNBOUNDED; 3] };

@@ -187,3 +187,61 @@ fn side_hints_read_side_letters_glued_to_body_parts() {
         assert_eq!(side_hint(name), want, "{name}");
     }
 }
+
+/// Every built-in robot with an arm states its own workspace box and the floor it works over,
+/// and `inspect` reports them with every command dim's limits (by name, without a URDF path).
+#[test]
+fn every_builtin_arm_states_its_box_and_floor() {
+    for r in BUILTIN_ROBOTS.iter() {
+        let e = builtin(r.name).expect("builtin");
+        let limits = e.limits();
+        let report = zima_embodiments::inspect_report(std::path::Path::new(r.name), None).expect("inspect by name");
+        let ws = &report["limits"]["workspace"];
+        for (chain, b) in &limits.workspace {
+            let entry = &ws[chain.as_str()];
+            assert_eq!(entry["source"], "mapping", "{}: {chain} has no stated box: {entry}", r.name);
+            let floor = entry["floor"].as_f64().unwrap_or_else(|| panic!("{}: {chain} has no floor", r.name));
+            assert!(
+                b.min[2] >= floor + 0.01 - 1e-12,
+                "{}: {chain}: the box bottom {} is below the floor",
+                r.name,
+                b.min[2]
+            );
+            assert_eq!(entry["min"][2].as_f64(), Some(b.min[2]));
+        }
+        let dims = report["limits"]["dims"].as_array().expect("dims");
+        assert_eq!(dims.len(), limits.dims.len(), "{}", r.name);
+        for d in dims {
+            assert!(d["acceleration"].as_f64().is_some_and(|a| a > 0.0), "{}: {d}", r.name);
+            assert!(d["acceleration_source"].as_str().is_some(), "{}: {d}", r.name);
+        }
+    }
+    // the Franka's box is its table cell, 1 cm above the table
+    let franka = builtin("franka_droid").expect("franka").limits();
+    assert_eq!(franka.workspace[0].1.min, [0.15, -0.55, 0.01]);
+}
+
+#[test]
+fn a_mapping_sets_the_box_and_floor_and_bad_ones_are_refused() {
+    let r = &BUILTIN_ROBOTS[0];
+    let with = |extra: &str| {
+        let text = format!("{}\n{extra}", r.mapping.split("[workspace.left_arm]").next().unwrap_or(r.mapping));
+        Mapping::from_toml(&text, "m.toml").and_then(|m| UrdfEmbodiment::from_urdf_str(r.urdf, Some(&m)))
+    };
+    let e =
+        with("[workspace.left_arm]\nmin = [0.2, -0.3, -0.1]\nmax = [0.7, 0.3, 0.6]\nfloor = 0.05\nclearance = 0.02\n")
+            .expect("a box with a floor");
+    assert_eq!(e.limits().workspace[0].1.min, [0.2, -0.3, 0.07]);
+    let e = with("[workspace.left_arm]\nmin = [0.2, -0.3, 0.1]\nmax = [0.7, 0.3, 0.6]\nfloor = 0.0\n")
+        .expect("box above floor");
+    assert_eq!(e.limits().workspace[0].1.min[2], 0.1, "a box bottom above the floor stays");
+    for (bad, why) in [
+        ("[workspace.left_arm]\nmin = [0.2, -0.3, -0.1]\nmax = [0.7, 0.3, 0.6]\nfloor = 0.7\n", "above the box's top"),
+        ("[workspace.left_arm]\nmin = [0.2, -0.3, -0.1]\nmax = [0.7, 0.3, 0.6]\nclearance = -0.1\n", "clearance"),
+        ("[workspace.right_arm]\nmin = [0.2, -0.3, -0.1]\nmax = [0.7, 0.3, 0.6]\n", "names no arm chain"),
+        ("[workspace.left_arm]\nmin = [0.2, -0.3, -0.1]\nmax = [0.7, 0.3, 0.6]\nfloor = nan\n", "floor must be finite"),
+    ] {
+        let e = with(bad).map(|_| ()).expect_err(bad).to_string();
+        assert!(e.contains(why), "{bad}: {e}");
+    }
+}

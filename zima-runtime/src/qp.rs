@@ -1,11 +1,12 @@
 //! A dense dual active-set QP solver (Goldfarb–Idnani) for small, strictly convex problems with
-//! a diagonal Hessian — the per-joint problems of the safety projection.
+//! a diagonal Hessian — the per-joint problems of the safety projection and its coupled problem
+//! with the linearised workspace-box rows.
 //!
 //! Written by hand because the projection must finish well inside a control period: clarabel
-//! (an interior-point method, used for the coupled problem and as the fallback of this one)
-//! spends most of a 24-variable solve on setup and KKT factorisations, while this method starts
-//! from the unconstrained optimum and typically adds only the few constraints that end up
-//! active. Problem:
+//! (an interior-point method, the fallback of this one) spends most of a solve on setup and KKT
+//! factorisations over every row, while this method starts from the unconstrained optimum (the
+//! raw chunk) and adds only the few constraints that end up active — on a chunk that leaves the
+//! box, the box rows of the steps outside it. Problem:
 //!
 //! ```text
 //! minimise ½ Σ w_i (x_i − a_i)²   subject to   c_kᵀ x ≤ b_k   (k = 1..m),   w_i > 0

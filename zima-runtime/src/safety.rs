@@ -14,7 +14,10 @@
 //!            box_min ≤ p_c(q_ref,h) + J_c(q_ref,h)(x_h − q_ref,h) ≤ box_max   (EEF workspace,
 //!                                                                  per chain c, linearised)
 //! ```
-//! solved with **clarabel** (interior point). The workspace rows are linearised at the clipped
+//! solved by the dense dual active-set method of [`crate::qp`] (per joint where no workspace
+//! row binds, coupled otherwise up to [`ACTIVE_SET_MAX_VARS`] variables), with **clarabel**
+//! (interior point) for larger coupled problems and as the fallback where the active set fails
+//! or its answer does not pass the check. The workspace rows are linearised at the clipped
 //! targets; after a solve, forward kinematics checks the box and, when it is violated by more
 //! than [`WORKSPACE_TOL`], the rows are re-linearised at the solution (at most
 //! [`MAX_SQP_ITERS`] solves).
@@ -42,6 +45,12 @@ use zima_core::embodiment::{Aabb, DimLimit, Embodiment, Kinematics, Limits, Nati
 
 /// Largest FK violation of the workspace box accepted after the SQP refinements (metres).
 pub const WORKSPACE_TOL: f64 = 1e-3;
+/// Largest coupled problem (chunk steps × command dims) solved by the dense active set; larger
+/// ones (a bimanual robot with hands: ~50 dims) go to clarabel, whose sparse factorisation does
+/// not grow with the square of the variables.
+pub const ACTIVE_SET_MAX_VARS: usize = 320;
+/// How far inside the workspace box the linearised rows keep the end effector (metres).
+pub const WORKSPACE_MARGIN: f64 = 3e-3;
 /// Most QP solves per projection (1 + re-linearisations of the workspace rows).
 pub const MAX_SQP_ITERS: usize = 3;
 /// Relative tightening of velocity/acceleration rows, absorbing solver tolerance.
@@ -413,6 +422,9 @@ impl SafetyProjector {
         if self.check(&target, q, qd).is_ok() && ws_ok(self, &target).is_ok() {
             return Ok(self.finish(t0, target.clone(), raw, Outcome::Unchanged, n));
         }
+        // The box rows are linearised first at the per-joint optimum where there is one: it
+        // already meets the joint limits and lies nearer the coupled optimum than the raw targets.
+        let mut lin = target.clone();
         if self.separable {
             let p = self.project_separable(t0, raw, &target, &weight, q, qd);
             // Without workspace rows, or when the per-joint optimum already lies inside every
@@ -420,22 +432,37 @@ impl SafetyProjector {
             if !use_ws || (matches!(p.outcome, Outcome::Projected { .. }) && ws_ok(self, &p.chunk.values).is_ok()) {
                 return Ok(p);
             }
+            if matches!(p.outcome, Outcome::Projected { .. } | Outcome::Unchanged) {
+                lin = p.chunk.values;
+            }
         }
-        let mut lin = target.clone();
         let mut solves = 0;
         let mut event = None;
         let mut result = None;
         while solves < MAX_SQP_ITERS {
             solves += 1;
-            match self.solve(
-                &self.dims,
-                &target,
-                &weight,
-                q,
-                qd,
-                if use_ws { Some((&lin, kin, state_vec.as_deref())) } else { None },
-                Solver::Clarabel,
-            ) {
+            let ws = if use_ws { Some((lin.as_slice(), kin, state_vec.as_deref())) } else { None };
+            // The active set first (it adds only the few rows that end up active), clarabel
+            // where it stops without an answer or its answer does not pass the check. Its
+            // infeasibility is a proof (a dual method: the dual grows without bound), kept.
+            let solver = if target.len() <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
+            let mut solved = self.solve(&self.dims, &target, &weight, q, qd, ws, solver);
+            if solver == Solver::ActiveSet {
+                let passes = |x: &Vec<f64>| {
+                    let mut x = x.clone();
+                    self.clamp_box(&mut x);
+                    self.check(&x, q, qd).is_ok()
+                };
+                let retry = match &solved {
+                    Ok(x) => !passes(x),
+                    Err(SolveError::ActiveSet(qp::QpError::Infeasible)) => false,
+                    Err(_) => true,
+                };
+                if retry {
+                    solved = self.solve(&self.dims, &target, &weight, q, qd, ws, Solver::Clarabel);
+                }
+            }
+            match solved {
                 Ok(mut x) => {
                     self.clamp_box(&mut x);
                     if let Err(v) = self.check(&x, q, qd) {
@@ -727,9 +754,12 @@ impl SafetyProjector {
                             lhs.push((s * n + ci, jv));
                             jx += jv * lin[s * n + ci];
                         }
-                        rows.push((lhs.clone(), c.aabb.max[a] - pose.p[a] + jx));
+                        // the rows hold a box shrunk by a margin that absorbs the linearisation
+                        // error, so the FK check against the true box passes in fewer solves
+                        let m = WORKSPACE_MARGIN.min(0.25 * (c.aabb.max[a] - c.aabb.min[a]));
+                        rows.push((lhs.clone(), c.aabb.max[a] - m - pose.p[a] + jx));
                         let neg: Vec<(usize, f64)> = lhs.iter().map(|&(i, v)| (i, -v)).collect();
-                        rows.push((neg, -(c.aabb.min[a] - pose.p[a] + jx)));
+                        rows.push((neg, -(c.aabb.min[a] + m - pose.p[a] + jx)));
                     }
                 }
             }
@@ -947,6 +977,58 @@ mod tests {
             compared += 1;
         }
         assert!(compared >= 10, "only {compared} cases needed the QP");
+    }
+
+    #[test]
+    fn active_set_equals_clarabel_on_coupled_workspace_problems() {
+        // The built-in Franka with its table-cell box and floor: chunks from poses around home
+        // that lower and extend the arm at a constant velocity, so the linearised box rows bind.
+        let emb = zima_embodiments::builtin::builtin("franka_droid").expect("franka_droid");
+        let p = SafetyProjector::for_embodiment(&emb, &SafetyConfig::default()).expect("projector");
+        let kin = emb.kinematics().expect("kinematics");
+        let home = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
+        let bias = [0.0, 0.06, 0.0, 0.05, 0.0, 0.0, 0.0];
+        let (h, n) = (24, p.dims.len());
+        let mut rng = Rng(5);
+        let mut binding = 0;
+        for case in 0..60 {
+            let mut q: Vec<f64> = home.iter().map(|v| v + rng.range(-0.15, 0.15)).collect();
+            let drift: Vec<f64> = bias.iter().map(|b| b + rng.range(-0.06, 0.06)).collect();
+            let mut qd: Vec<f64> = drift.iter().map(|d| d / p.dt).collect();
+            let mut state = q.clone();
+            state.push(0.02);
+            q.push(0.5);
+            qd.push(0.0);
+            let mut target = vec![0.0; h * n];
+            for s in 0..h {
+                for (j, d) in p.dims.iter().enumerate() {
+                    let t = if j < 7 { q[j] + drift[j] * (s + 1) as f64 } else { 0.5 };
+                    target[s * n + j] = t.clamp(d.lower, d.upper);
+                }
+            }
+            let weight = vec![1.0; h * n];
+            let ws = Some((target.as_slice(), Some(kin), Some(state.as_slice())));
+            let a = p.solve(&p.dims, &target, &weight, &q, &qd, ws, Solver::ActiveSet);
+            let c = p.solve(&p.dims, &target, &weight, &q, &qd, ws, Solver::Clarabel);
+            match (a, c) {
+                (Ok(a), Ok(c)) => {
+                    let obj = |x: &[f64]| -> f64 { x.iter().zip(&target).map(|(x, t)| 0.5 * (x - t) * (x - t)).sum() };
+                    let (fa, fc) = (obj(&a), obj(&c));
+                    p.check(&a, &q, &qd).expect("active-set solution inside the joint limits");
+                    assert!(fa <= fc + 1e-7 * (1.0 + fc), "case {case}: objective {fa} > clarabel {fc}");
+                    let bound = (2.0 * ((fc - fa).max(0.0) + 1e-7 * (1.0 + fc))).sqrt() + 1e-6;
+                    for (x, y) in a.iter().zip(&c) {
+                        assert!((x - y).abs() <= bound, "case {case}: active set {x} vs clarabel {y} (bound {bound})");
+                    }
+                    if fa > 1e-6 {
+                        binding += 1;
+                    }
+                }
+                (Err(_), Err(_)) => {}
+                (a, c) => panic!("case {case}: solvers disagree on feasibility: {a:?} vs {c:?}"),
+            }
+        }
+        assert!(binding >= 20, "only {binding} of 60 chunks met the box");
     }
 
     #[test]

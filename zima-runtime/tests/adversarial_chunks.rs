@@ -2,17 +2,18 @@
 //! NaN/Inf entries, huge values, jumps, chunks aimed past the joint limits, oscillations against
 //! the acceleration limits, and plain smooth chunks, from random reachable states (inside the
 //! limits, moving at most as fast as they can still stop). Every output is checked against
-//! every limit independently of the projector's own check.
+//! every limit independently of the projector's own check, and every output that is not the
+//! braking fallback against each arm's workspace box and floor (FK of the commanded joints).
 //!
 //! `ZIMA_ADVERSARIAL_CHUNKS` sets the number of chunks (default 100,000, split over the
 //! robots; 1,000,000 for the full check). Ends with one JSON line:
-//! `{"chunks", "violations", "non_finite", "refused", "worst_margin"}`, where `worst_margin` is
+//! `{"chunks", "box_checks", "violations", "non_finite", "refused", "worst_margin"}`, where `worst_margin` is
 //! the smallest slack of any output against any limit, as a fraction of that limit (negative
 //! would be a violation).
 
 use zima_core::embodiment::{DimLimit, Embodiment, NativeChunk};
 use zima_embodiments::kinematics::SplitMix;
-use zima_runtime::safety::{SafetyConfig, SafetyProjector};
+use zima_runtime::safety::{Outcome, SafetyConfig, SafetyProjector, WORKSPACE_TOL};
 
 /// Relative tolerance of the check (the projector's own).
 const TOL: f64 = 1e-6;
@@ -96,6 +97,8 @@ struct Tally {
     violations: usize,
     non_finite: usize,
     refused: usize,
+    /// EEF coordinates checked against a workspace box.
+    boxed: usize,
     worst_margin: f64,
     worst: String,
 }
@@ -145,6 +148,50 @@ fn check(dims: &[DimLimit], q: &[f64], qd: &[f64], dt: f64, out: &[f64], name: &
     }
 }
 
+/// Each workspace chain with its box and `(state index, command dim)` pairs of its joints.
+type BoxChain = (String, zima_core::embodiment::Aabb, Vec<(usize, usize)>);
+
+fn box_chains(emb: &dyn Embodiment) -> Vec<BoxChain> {
+    let (Some(kin), limits, names) = (emb.kinematics(), emb.limits(), emb.state_names()) else { return vec![] };
+    limits
+        .workspace
+        .iter()
+        .filter_map(|(c, b)| {
+            let joints = kin
+                .chain_joints(c)?
+                .into_iter()
+                .filter_map(|si| Some((si, limits.dims.iter().position(|d| Some(&d.name) == names.get(si))?)))
+                .collect();
+            Some((c.clone(), *b, joints))
+        })
+        .collect()
+}
+
+/// Checks every step of `out` against every chain's workspace box (FK of the commanded joints,
+/// the rest of the state as measured), the projector's own tolerance allowed.
+fn check_box(emb: &dyn Embodiment, chains: &[BoxChain], state: &[f64], out: &[f64], n: usize, t: &mut Tally) {
+    let Some(kin) = emb.kinematics() else { return };
+    for s in 0..out.len() / n.max(1) {
+        for (c, b, joints) in chains {
+            let mut full = state.to_vec();
+            for &(si, ci) in joints {
+                full[si] = out[s * n + ci];
+            }
+            let Ok(pose) = kin.fk(c, &full) else {
+                t.violations += 1;
+                continue;
+            };
+            for a in 0..3 {
+                let slack = (pose.p[a] - b.min[a]).min(b.max[a] - pose.p[a]) + WORKSPACE_TOL;
+                t.slack(slack / (b.max[a] - b.min[a]).max(1e-9), || {
+                    format!("{} {c} EEF axis {a} at {:.4} step {s}", emb.name(), pose.p[a])
+                });
+                t.boxed += 1;
+            }
+        }
+    }
+}
+
 #[test]
 fn adversarial_chunks_never_leave_the_limits() {
     let total: usize = std::env::var("ZIMA_ADVERSARIAL_CHUNKS").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
@@ -156,6 +203,7 @@ fn adversarial_chunks_never_leave_the_limits() {
         let dt = 1.0 / emb.control_rate_hz();
         let mut p =
             SafetyProjector::for_embodiment(emb, &SafetyConfig { dt, ..Default::default() }).expect("projector");
+        let chains = box_chains(emb);
         let mut rng = Rng(SplitMix(0xada5 + r as u64));
         let mut t = Tally { worst_margin: f64::INFINITY, ..Default::default() };
         let per = total / robots.len() + usize::from(r < total % robots.len());
@@ -165,14 +213,21 @@ fn adversarial_chunks_never_leave_the_limits() {
             let raw = NativeChunk { dim: dims.len(), values: chunk(&dims, &q, h, &mut rng) };
             t.chunks += 1;
             match p.project(&raw, &q, Some(&qd), Some(&q), None) {
-                Ok(out) => check(&dims, &q, &qd, dt, &out.chunk.values, emb.name(), &mut t),
+                Ok(out) => {
+                    check(&dims, &q, &qd, dt, &out.chunk.values, emb.name(), &mut t);
+                    // braking to a hold is the answer where no chunk inside the box exists
+                    if !matches!(out.outcome, Outcome::Fallback { .. }) {
+                        check_box(emb, &chains, &q, &out.chunk.values, dims.len(), &mut t);
+                    }
+                }
                 Err(_) => t.refused += 1,
             }
         }
         println!(
-            "{}: {} chunks, {} violations, {} non-finite, {} refused, worst margin {:.3e} ({})",
+            "{}: {} chunks, {} EEF coordinates checked against a box, {} violations, {} non-finite, {} refused, worst margin {:.3e} ({})",
             emb.name(),
             t.chunks,
+            t.boxed,
             t.violations,
             t.non_finite,
             t.refused,
@@ -196,15 +251,17 @@ fn adversarial_chunks_never_leave_the_limits() {
         all.violations += t.violations;
         all.non_finite += t.non_finite;
         all.refused += t.refused;
+        all.boxed += t.boxed;
         if t.worst_margin < all.worst_margin {
             all.worst_margin = t.worst_margin;
             all.worst = t.worst;
         }
     }
     println!(
-        "{{\"chunks\": {}, \"violations\": {}, \"non_finite\": {}, \"refused\": {}, \"worst_margin\": {:.3e}}}",
-        all.chunks, all.violations, all.non_finite, all.refused, all.worst_margin
+        "{{\"chunks\": {}, \"box_checks\": {}, \"violations\": {}, \"non_finite\": {}, \"refused\": {}, \"worst_margin\": {:.3e}}}",
+        all.chunks, all.boxed, all.violations, all.non_finite, all.refused, all.worst_margin
     );
+    assert!(all.boxed > 0, "no output was checked against a workspace box");
     assert_eq!(all.non_finite, 0, "non-finite commands");
     assert_eq!(all.violations, 0, "limit violations; worst: {} ({:.3e})", all.worst, all.worst_margin);
     assert_eq!(all.refused, 0, "reachable starts must always get a safe chunk");

@@ -282,3 +282,49 @@ fn expert_chunks_decode_from_eef_on_the_same_ik_branch() {
     }
     assert!(worst.0 < 0.5, "decoded joints left the expert's branch by {:.3} rad ({})", worst.0, worst.1);
 }
+
+/// The built-in `franka_droid` workspace box (with its table floor) admits every expert
+/// trajectory of every split: the projection never has to move a demonstration, and a policy
+/// that imitates one is not cut off by the box.
+#[test]
+fn expert_trajectories_stay_inside_the_franka_workspace_box() {
+    let emb = zima_embodiments::builtin::builtin("franka_droid").expect("franka_droid");
+    let limits = emb.limits();
+    let kin = emb.kinematics().expect("kinematics");
+    let (chain, aabb) = limits.workspace.first().expect("a workspace box").clone();
+    assert!(aabb.min[2] >= 0.0, "the table floor raises the box's bottom to the table top or above: {aabb:?}");
+    let mut s = sim();
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for t in tasks::seen().iter().chain(&tasks::video_only()).chain(&tasks::unseen()) {
+        for seed in 0..6 {
+            s.reset(t, seed);
+            let mut expert = Expert::new();
+            loop {
+                let cmd = expert.act(&s).expect("expert");
+                // the commanded targets (what the projection sees) and the reached TCP
+                let mut q = cmd[..7].to_vec();
+                q.push(0.04);
+                let target = kin.fk(&chain, &q).expect("fk").p;
+                let info = s.step(&cmd).expect("step");
+                let tcp = s.tcp().translation.vector;
+                for a in 0..3 {
+                    for p in [target[a], tcp[a]] {
+                        lo[a] = lo[a].min(p);
+                        hi[a] = hi[a].max(p);
+                        assert!(
+                            p >= aabb.min[a] && p <= aabb.max[a],
+                            "{} seed {seed}: axis {a} at {p:.3} outside [{:.3}, {:.3}]",
+                            t.name,
+                            aabb.min[a],
+                            aabb.max[a]
+                        );
+                    }
+                }
+                if info.done {
+                    break;
+                }
+            }
+        }
+    }
+    println!("expert TCP range: {lo:.3?} … {hi:.3?} inside {aabb:?}");
+}
