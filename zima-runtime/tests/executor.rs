@@ -196,6 +196,8 @@ fn commands_keep_the_eef_inside_the_workspace_box() {
     let chain = kin.chains()[0].clone();
     let p0 = kin.fk(&chain, &q0).expect("fk").p;
     let r = 0.04;
+    // the built-in's own box replaced by a small one around the start
+    let mapping = mapping.split("[workspace.").next().unwrap_or(&mapping).to_string();
     let boxed = format!(
         "{mapping}\n[workspace.{chain}]\nmin = [{}, {}, {}]\nmax = [{}, {}, {}]\n",
         p0.x - r,

@@ -212,9 +212,11 @@ enum EmbodimentCommand {
         #[arg(long)]
         joints: PathBuf,
     },
-    /// The kinematic tree, the proposed (or overridden) slot mapping and the 100-D mask as JSON.
+    /// The kinematic tree, the proposed (or overridden) slot mapping, the 100-D mask and the
+    /// limits the safety projection enforces (per command dim; each arm's workspace box and
+    /// floor) as JSON.
     Inspect {
-        /// The robot's URDF.
+        /// The robot's URDF, or a built-in robot's name (`franka_droid`, …).
         urdf: PathBuf,
         /// A mapping override file (TOML).
         #[arg(long)]
