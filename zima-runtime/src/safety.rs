@@ -17,8 +17,9 @@
 //! solved by the dense dual active-set method of [`crate::qp`] (per joint where no workspace
 //! row binds, coupled otherwise up to [`ACTIVE_SET_MAX_VARS`] variables), with **clarabel**
 //! (interior point) for larger coupled problems and as the fallback where the active set fails
-//! or its answer does not pass the check. The workspace rows are linearised at the clipped
-//! targets; after a solve, forward kinematics checks the box and, when it is violated by more
+//! or its answer does not pass the check. The workspace rows are linearised at the per-joint
+//! optimum (the clipped targets where there is none) and hold a box shrunk by
+//! [`WORKSPACE_MARGIN`]; after a solve, forward kinematics checks the box and, when it is violated by more
 //! than [`WORKSPACE_TOL`], the rows are re-linearised at the solution (at most
 //! [`MAX_SQP_ITERS`] solves).
 //!
@@ -446,26 +447,28 @@ impl SafetyProjector {
             // where it stops without an answer or its answer does not pass the check. Its
             // infeasibility is a proof (a dual method: the dual grows without bound), kept.
             let solver = if target.len() <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
-            let mut solved = self.solve(&self.dims, &target, &weight, q, qd, ws, solver);
-            if solver == Solver::ActiveSet {
-                let passes = |x: &Vec<f64>| {
-                    let mut x = x.clone();
+            let clamped = |r: Result<Vec<f64>, SolveError>| {
+                r.map(|mut x| {
                     self.clamp_box(&mut x);
-                    self.check(&x, q, qd).is_ok()
-                };
+                    x
+                })
+            };
+            let mut solved = clamped(self.solve(&self.dims, &target, &weight, q, qd, ws, solver));
+            let mut checked = None;
+            if solver == Solver::ActiveSet {
                 let retry = match &solved {
-                    Ok(x) => !passes(x),
+                    Ok(x) => checked.insert(self.check(x, q, qd)).is_err(),
                     Err(SolveError::ActiveSet(qp::QpError::Infeasible)) => false,
                     Err(_) => true,
                 };
                 if retry {
-                    solved = self.solve(&self.dims, &target, &weight, q, qd, ws, Solver::Clarabel);
+                    solved = clamped(self.solve(&self.dims, &target, &weight, q, qd, ws, Solver::Clarabel));
+                    checked = None;
                 }
             }
             match solved {
-                Ok(mut x) => {
-                    self.clamp_box(&mut x);
-                    if let Err(v) = self.check(&x, q, qd) {
+                Ok(x) => {
+                    if let Err(v) = checked.unwrap_or_else(|| self.check(&x, q, qd)) {
                         event = Some(SafetyEvent::CheckFailed { what: v.to_string() });
                         break;
                     }
