@@ -177,3 +177,32 @@ fn a_simulator_episode_without_a_first_guidance_ends_with_an_error_at_the_limit(
     assert!(text.contains("slow.safetensors: no such file"), "{text}");
     assert!(t0.elapsed() < Duration::from_secs(5), "ended only after {:?}", t0.elapsed());
 }
+
+/// The scripted expert as a chunked policy (`FastSource::Expert`): each chunk planned on the
+/// snapshot of its own observation, kept only at a model chunk's 8 steps over 17 ticks and
+/// interpolated as a trained head's chunks are, re-planned every 8 ticks with a committed
+/// prefix and the safety projection on. One scene of every seen task kind succeeds: the
+/// execution path a trained head's chunks take does not by itself cost success.
+#[test]
+fn the_expert_chunked_as_a_policy_succeeds_through_the_executor() {
+    use zima_runtime::closed_loop::{evaluate_source, EpisodeSettings, FastSource};
+    let emb = zima_embodiments::builtin::builtin("franka_droid").expect("franka");
+    let mut kinds = std::collections::BTreeSet::new();
+    let chosen: Vec<_> = tasks::seen()
+        .into_iter()
+        .filter(|t| kinds.insert(t.name.split('/').next().unwrap_or("").to_string()))
+        .collect();
+    let settings = EpisodeSettings {
+        executor: ExecutorConfig { control_hz: 60.0, slow_hz: 1.0, replan_ticks: 8, ..Default::default() },
+        wall_limit_s: 30.0,
+        workers: 2,
+        ..Default::default()
+    };
+    let fast = FastSource::Expert { horizon: 0, model_steps: Some((8, 2)) };
+    let r = evaluate_source(&emb, None, &fast, &chosen, 1, 3, &settings, |e| {
+        eprintln!("{} seed {}: success {} in {} steps, fallbacks {}", e.task, e.seed, e.success, e.steps, e.fallbacks)
+    })
+    .expect("episodes");
+    assert_eq!(r.episodes, chosen.len());
+    assert_eq!(r.successes, chosen.len(), "{:?}", r.tasks);
+}

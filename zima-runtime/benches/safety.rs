@@ -4,8 +4,10 @@
 //!    per-joint QPs (the default) against the single coupled QP measured in the same run.
 //! 2. The workspace box on: the built-in `franka_droid` (7 joints + gripper, its table-cell box
 //!    and floor), 24-step chunks from poses around home that drive the TCP out of the box or
-//!    through the table; the coupled QP with its linearised box rows solved by the dual active
-//!    set (the default, clarabel as its fallback) against clarabel alone, in the same run.
+//!    through the table; the full projection (targets pulled into the box, the per-joint QPs,
+//!    braking before the wall, the coupled QP with its linearised box rows where those fail)
+//!    with the dual active set (the default, clarabel as its fallback) against clarabel for
+//!    every QP, in the same run.
 //!
 //! `cargo bench -p zima-runtime --bench safety`
 
@@ -80,7 +82,7 @@ fn main() {
         ws.len(),
         ws_as.3
     );
-    for (name, r) in [("coupled dual active set (default)", &ws_as), ("coupled clarabel (baseline)      ", &ws_cl)] {
+    for (name, r) in [("dual active set (default)", &ws_as), ("clarabel for every QP    ", &ws_cl)] {
         println!("  {name}: p50 {:.3} ms, p99 {:.3} ms, {} fallbacks", r.0, r.1, r.2);
     }
     println!("  ratio p99 active set/clarabel: {:.3}", ws_as.1 / ws_cl.1);

@@ -15,7 +15,7 @@ use zima_sim_tabletop::{tasks::TaskSpec, SimConfig, TabletopSim};
 use crate::executor::{percentile, Executor, ExecutorConfig, FastBranch, SlowBranch};
 use crate::recorder::{RecordSink, Recorder};
 use crate::safety::{Outcome, SafetyConfig, SafetyProjector};
-use crate::sim::{SharedSim, SimRobot};
+use crate::sim::{ExpertBranch, SharedSim, SimRobot, Snapshots};
 
 /// How an episode runs.
 #[derive(Debug, Clone, PartialEq)]
@@ -95,6 +95,21 @@ pub fn projector_for(embodiment: &dyn Embodiment) -> Result<SafetyProjector, cra
     )
 }
 
+/// The Fast branch of closed-loop episodes.
+#[derive(Clone)]
+pub enum FastSource {
+    /// One branch for every episode (a trained policy, the random one).
+    Branch(Arc<dyn FastBranch>),
+    /// The scripted expert planning each chunk from its episode's simulator
+    /// ([`ExpertBranch`]): chunks of `horizon` ticks, `model_steps` as in [`ExpertBranch::new`].
+    Expert {
+        /// Chunk length (ticks) when `model_steps` is `None`.
+        horizon: usize,
+        /// `(h, r)`: only the commands at a model chunk's `h` steps, `r` ticks per action.
+        model_steps: Option<(usize, usize)>,
+    },
+}
+
 /// Runs `task` (scene `seed`) with `slow`/`fast` through the executor.
 pub fn run_episode(
     embodiment: &dyn Embodiment,
@@ -104,10 +119,32 @@ pub fn run_episode(
     seed: u64,
     settings: &EpisodeSettings,
 ) -> Result<EpisodeResult, RuntimeError> {
+    run_source_episode(embodiment, slow, &FastSource::Branch(fast), task, seed, settings)
+}
+
+/// [`run_episode`] with the Fast branch given by a [`FastSource`].
+pub fn run_source_episode(
+    embodiment: &dyn Embodiment,
+    slow: Option<Arc<dyn SlowBranch>>,
+    fast: &FastSource,
+    task: &TaskSpec,
+    seed: u64,
+    settings: &EpisodeSettings,
+) -> Result<EpisodeResult, RuntimeError> {
     let mut sim = TabletopSim::new(settings.sim)?;
     sim.reset(task, seed);
     let start_goal_distance = sim.goal_distance();
     let shared: SharedSim = Arc::new(Mutex::new(sim));
+    let (robot, fast): (SimRobot, Arc<dyn FastBranch>) = match fast {
+        FastSource::Branch(f) => (SimRobot::new(shared.clone()), f.clone()),
+        FastSource::Expert { horizon, model_steps } => {
+            let ring = Snapshots::default();
+            (
+                SimRobot::with_snapshots(shared.clone(), ring.clone()),
+                Arc::new(ExpertBranch::new(ring, *horizon, *model_steps)),
+            )
+        }
+    };
     let rate = embodiment.control_rate_hz();
     let safety = projector_for(embodiment)?;
     let recorder = match &settings.record {
@@ -123,7 +160,7 @@ pub fn run_episode(
     let sink = recorder.as_ref().map(|r| r.sink()).unwrap_or_else(RecordSink::none);
     let max_steps = settings.max_steps.unwrap_or(task.max_steps);
     let exec = Executor::start_recording(
-        SimRobot::new(shared.clone()),
+        robot,
         slow,
         fast,
         safety,
@@ -347,6 +384,21 @@ pub fn evaluate(
     settings: &EpisodeSettings,
     on_episode: impl FnMut(&EpisodeResult) + Send,
 ) -> Result<SplitResult, RuntimeError> {
+    evaluate_source(embodiment, slow, &FastSource::Branch(fast), tasks, episodes, seed, settings, on_episode)
+}
+
+/// [`evaluate`] with the Fast branch given by a [`FastSource`].
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_source(
+    embodiment: &dyn Embodiment,
+    slow: Option<Arc<dyn SlowBranch>>,
+    fast: &FastSource,
+    tasks: &[TaskSpec],
+    episodes: usize,
+    seed: u64,
+    settings: &EpisodeSettings,
+    on_episode: impl FnMut(&EpisodeResult) + Send,
+) -> Result<SplitResult, RuntimeError> {
     let jobs: Vec<(&TaskSpec, usize)> = tasks.iter().flat_map(|t| (0..episodes).map(move |e| (t, e))).collect();
     if let Some(dir) = settings.record.as_ref().map(|r| r.with_extension("")) {
         std::fs::create_dir_all(&dir).map_err(|e| RuntimeError::io(format!("creating {}", dir.display()), e))?;
@@ -362,7 +414,7 @@ pub fn evaluate(
             record: settings.record.as_deref().and_then(|r| episode_record(r, task, e)),
             ..settings.clone()
         };
-        let r = run_episode(embodiment, slow.clone(), fast.clone(), task, seed + e as u64, &s);
+        let r = run_source_episode(embodiment, slow.clone(), fast, task, seed + e as u64, &s);
         if let (Ok(r), Ok(mut f)) = (&r, on_episode.lock()) {
             (*f)(r);
         }

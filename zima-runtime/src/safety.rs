@@ -17,11 +17,32 @@
 //! solved by the dense dual active-set method of [`crate::qp`] (per joint where no workspace
 //! row binds, coupled otherwise up to [`ACTIVE_SET_MAX_VARS`] variables), with **clarabel**
 //! (interior point) for larger coupled problems and as the fallback where the active set fails
-//! or its answer does not pass the check. The workspace rows are linearised at the per-joint
-//! optimum (the clipped targets where there is none) and hold a box shrunk by
-//! [`WORKSPACE_MARGIN`]; after a solve, forward kinematics checks the box and, when it is violated by more
-//! than [`WORKSPACE_TOL`], the rows are re-linearised at the solution (at most
-//! [`MAX_SQP_ITERS`] solves).
+//! or its answer does not pass the check.
+//!
+//! # Workspace boxes
+//! Where a chain has a box, in this order, each step only where the one before leaves a step
+//! out of the box:
+//! 1. **Pull**: each target step whose EEF is outside the box is moved back along the chunk,
+//!    toward the step before it (the measured position before the first), to the last point
+//!    inside the box shrunk by [`PULL_MARGIN`] (bisection, forward kinematics only); the
+//!    objective is the distance to these pulled targets, so a chunk aimed out of the box stops
+//!    at its wall instead of being bent along it. Steps inside the box are not moved.
+//! 2. **Per joint**: the pulled targets projected onto the joint limits, joint by joint.
+//! 3. **Brake before the wall**: where step 2 moved a step out of the box, the per-joint optimum
+//!    up to 1, 2, 4, … steps before that step, then braking at the acceleration limits; the
+//!    first that stays inside.
+//! 4. **Coupled tail, then coupled chunk**: the QP with the box rows over the steps from
+//!    `TAIL_BACKOFF` before the first one out (the earlier steps kept), then over the whole
+//!    chunk. The box rows are linearised at the per-joint optimum and hold a box shrunk by
+//!    [`WORKSPACE_MARGIN`]; after a solve, forward kinematics checks the box and, when it is
+//!    violated by more than [`WORKSPACE_TOL`], the rows are re-linearised at the solution (at
+//!    most [`MAX_SQP_ITERS`] solves).
+//!
+//! The answer is therefore the QP optimum where the pulled targets' per-joint optimum stays
+//! inside the box, and a safe stop at the wall (not the optimum) where it does not. An arm
+//! whose measured EEF is already outside its box has the box widened, for that chunk, to where
+//! it is and to where braking carries it ([`SafetyProjector::project`]): it may come back in,
+//! never go farther out.
 //!
 //! Fast path: when the clipped targets already satisfy every constraint, they are the optimum
 //! and are returned without a solve.
@@ -54,6 +75,15 @@ pub const ACTIVE_SET_MAX_VARS: usize = 320;
 pub const WORKSPACE_MARGIN: f64 = 3e-3;
 /// Most QP solves per projection (1 + re-linearisations of the workspace rows).
 pub const MAX_SQP_ITERS: usize = 3;
+/// How far inside its box a target step is pulled back to before the solve (metres): more
+/// than [`WORKSPACE_MARGIN`], so the per-joint optimum of pulled targets keeps inside the box
+/// where the joint limits move it a few millimetres.
+pub const PULL_MARGIN: f64 = 3e-2;
+/// Steps before the first one out of a box that the shrinking-horizon repair re-solves too.
+const TAIL_BACKOFF: usize = 4;
+/// Bisection steps of the pull-back (the segment between two steps to 2⁻⁸ of its length:
+/// under half a millimetre at the fastest joint speeds).
+const PULL_BISECTIONS: usize = 8;
 /// Relative tightening of velocity/acceleration rows, absorbing solver tolerance.
 const TIGHTEN: f64 = 1e-6;
 /// Tolerance of the limit check on outputs (relative to each bound, plus 1e-9 absolute).
@@ -366,7 +396,66 @@ impl SafetyProjector {
 
     /// Projects `raw` given the measured command-space position `q` (and velocity `qd`, zero if
     /// unknown). `state` is the full native state for FK (needed only with workspace chains).
+    ///
+    /// A chain whose measured EEF is already outside its box (moved there by hand, or carried
+    /// past a wall by a braking fallback) has its box widened, for this chunk, to where the EEF
+    /// is and to where braking from the measured velocity at the acceleration limits carries it:
+    /// the chunk may bring it back in, never take it farther out than it already is or cannot
+    /// avoid going. A chain inside its box keeps its box.
     pub fn project(
+        &mut self,
+        raw: &NativeChunk,
+        q: &[f64],
+        qd: Option<&[f64]>,
+        state: Option<&[f64]>,
+        kin: Option<&dyn Kinematics>,
+    ) -> Result<Projection, SafetyError> {
+        let owned = self.kinematics.clone();
+        let saved: Vec<Aabb> = self.chains.iter().map(|c| c.aabb).collect();
+        let n = self.dims.len();
+        if let (Some(kin), Some(state)) = (kin.or(owned.as_deref()), state) {
+            if !self.chains.is_empty() && q.len() == n && q.iter().all(|x| x.is_finite()) {
+                let tcp = |c: &Chain, step: &[f64]| {
+                    kin.fk(&c.name, &Self::full_state(c, step, state))
+                        .ok()
+                        .map(|pose| [pose.p[0], pose.p[1], pose.p[2]])
+                        .filter(|p| p.iter().all(|v| v.is_finite()))
+                };
+                let outside = |c: &Chain, p: &[f64; 3]| {
+                    (0..3).any(|a| p[a] < c.aabb.min[a] - WORKSPACE_TOL || p[a] > c.aabb.max[a] + WORKSPACE_TOL)
+                };
+                let mut brake = None;
+                for i in 0..self.chains.len() {
+                    let Some(p) = tcp(&self.chains[i], q) else { continue };
+                    if !outside(&self.chains[i], &p) {
+                        continue;
+                    }
+                    // outside already: where it is and where braking carries it are allowed
+                    let path = brake.get_or_insert_with(|| {
+                        let zeros = vec![0.0; n];
+                        let v = qd.filter(|v| v.len() == n && v.iter().all(|x| x.is_finite())).unwrap_or(&zeros);
+                        self.decelerate(q, v, raw.horizon())
+                    });
+                    let mut reach = vec![p];
+                    reach.extend(path.chunks_exact(n.max(1)).filter_map(|step| tcp(&self.chains[i], step)));
+                    let c = &mut self.chains[i];
+                    for p in reach {
+                        for (a, v) in p.into_iter().enumerate() {
+                            c.aabb.min[a] = c.aabb.min[a].min(v);
+                            c.aabb.max[a] = c.aabb.max[a].max(v);
+                        }
+                    }
+                }
+            }
+        }
+        let out = self.project_within(raw, q, qd, state, kin);
+        for (c, b) in self.chains.iter_mut().zip(saved) {
+            c.aabb = b;
+        }
+        out
+    }
+
+    fn project_within(
         &mut self,
         raw: &NativeChunk,
         q: &[f64],
@@ -423,6 +512,14 @@ impl SafetyProjector {
         if self.check(&target, q, qd).is_ok() && ws_ok(self, &target).is_ok() {
             return Ok(self.finish(t0, target.clone(), raw, Outcome::Unchanged, n));
         }
+        // Targets that leave a workspace box are first pulled back along the chunk onto the
+        // box (shrunk by PULL_MARGIN): the per-joint optimum of pulled targets mostly stays
+        // inside, so the coupled problem is solved only where the joint limits move it out.
+        if use_ws {
+            if let (Some(kin), Some(state)) = (kin, state_vec.as_deref()) {
+                self.pull_into_boxes(&mut target, &hold, kin, state)?;
+            }
+        }
         // The box rows are linearised first at the per-joint optimum where there is one: it
         // already meets the joint limits and lies nearer the coupled optimum than the raw targets.
         let mut lin = target.clone();
@@ -435,6 +532,22 @@ impl SafetyProjector {
             }
             if matches!(p.outcome, Outcome::Projected { .. } | Outcome::Unchanged) {
                 lin = p.chunk.values;
+                // Shrinking-horizon repair: the steps before the first one out of a box (less
+                // TAIL_BACKOFF, room to turn) are kept from the per-joint optimum, and only the
+                // rest is solved coupled, from the state those steps end in.
+                if let (Some(kin), Some(state), Err(Violation::Workspace { step, .. })) =
+                    (kin, state_vec.as_deref(), ws_ok(self, &lin))
+                {
+                    if let Some(x) = self.brake_before_wall(&lin, step, q, qd, kin, state) {
+                        return Ok(self.finish(t0, x, raw, Outcome::Projected { solves: 0 }, n));
+                    }
+                    let start = step.saturating_sub(TAIL_BACKOFF);
+                    if start > 0 {
+                        if let Some(x) = self.solve_tail(&lin, start, &target, &weight, q, qd, kin, state) {
+                            return Ok(self.finish(t0, x, raw, Outcome::Projected { solves: 1 }, n));
+                        }
+                    }
+                }
             }
         }
         let mut solves = 0;
@@ -635,7 +748,137 @@ impl SafetyProjector {
         Ok(())
     }
 
-    fn full_state(&self, chain: &Chain, x_step: &[f64], state: &[f64]) -> Vec<f64> {
+    /// `lin` (the per-joint optimum) up to a step before `first_out` (its first step out of a
+    /// box), then braking at the acceleration limits ([`Self::decelerate`]) from the state that
+    /// step leaves: braking 1, 2, 4, … steps early, from the start at the latest; the first that
+    /// passes every check. `None` when none does.
+    fn brake_before_wall(
+        &self,
+        lin: &[f64],
+        first_out: usize,
+        q: &[f64],
+        qd: &[f64],
+        kin: &dyn Kinematics,
+        state: &[f64],
+    ) -> Option<Vec<f64>> {
+        let n = self.dims.len();
+        let h = lin.len() / n.max(1);
+        let mut early = 1;
+        loop {
+            let b = first_out.saturating_sub(early).min(h);
+            let (qb, qdb): (&[f64], Vec<f64>) = match b {
+                0 => (q, qd.to_vec()),
+                _ => {
+                    let last = &lin[(b - 1) * n..b * n];
+                    let before = if b >= 2 { &lin[(b - 2) * n..(b - 1) * n] } else { q };
+                    (last, last.iter().zip(before).map(|(a, c)| (a - c) / self.dt).collect())
+                }
+            };
+            let mut x = lin[..b * n].to_vec();
+            x.extend(self.decelerate(qb, &qdb, h - b));
+            // the steps before `b` are the per-joint optimum's, inside every box
+            if self.check(&x, q, qd).is_ok() && self.workspace_violation_from(&x, b, Some(kin), Some(state)).is_ok() {
+                return Some(x);
+            }
+            if b == 0 {
+                return None;
+            }
+            early *= 2;
+        }
+    }
+
+    /// The coupled problem over the steps `start..` of `lin` (the per-joint optimum), from the
+    /// state its earlier steps end in; the whole chunk when it passes every check, `None`
+    /// otherwise (the caller then solves the whole chunk).
+    #[allow(clippy::too_many_arguments)]
+    fn solve_tail(
+        &self,
+        lin: &[f64],
+        start: usize,
+        target: &[f64],
+        weight: &[f64],
+        q: &[f64],
+        qd: &[f64],
+        kin: &dyn Kinematics,
+        state: &[f64],
+    ) -> Option<Vec<f64>> {
+        let n = self.dims.len();
+        let q0 = &lin[(start - 1) * n..start * n];
+        let before = if start >= 2 { &lin[(start - 2) * n..(start - 1) * n] } else { q };
+        let qd0: Vec<f64> = q0.iter().zip(before).map(|(a, b)| (a - b) / self.dt).collect();
+        let mut lin_tail = lin[start * n..].to_vec();
+        for _ in 0..MAX_SQP_ITERS {
+            let ws = Some((lin_tail.as_slice(), Some(kin), Some(state)));
+            let tail_target = &target[start * n..];
+            let tail_weight = &weight[start * n..];
+            let solver = if tail_target.len() <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
+            let mut x = self.solve(&self.dims, tail_target, tail_weight, q0, &qd0, ws, solver).ok()?;
+            self.clamp_box(&mut x);
+            let mut full = lin[..start * n].to_vec();
+            full.extend_from_slice(&x);
+            self.check(&full, q, qd).ok()?;
+            match self.workspace_violation(&full, Some(kin), Some(state)) {
+                Ok(()) => return Some(full),
+                Err(_) => lin_tail = x,
+            }
+        }
+        None
+    }
+
+    /// Whether every chain's EEF at the command step `x_step` lies inside its box shrunk by
+    /// `margin` (a kinematics failure counts as outside).
+    fn inside_boxes(&self, x_step: &[f64], kin: &dyn Kinematics, state: &[f64], margin: f64) -> bool {
+        self.chains.iter().all(|c| {
+            let full = Self::full_state(c, x_step, state);
+            kin.fk(&c.name, &full).is_ok_and(|pose| {
+                (0..3).all(|a| {
+                    let m = margin.min(0.1 * (c.aabb.max[a] - c.aabb.min[a]));
+                    pose.p[a] >= c.aabb.min[a] + m && pose.p[a] <= c.aabb.max[a] - m
+                })
+            })
+        })
+    }
+
+    /// Pulls each step of `target` whose EEF leaves a box back toward the step before it (the
+    /// held position `hold` before the first), by bisection on the segment between them, to
+    /// the last point inside the box shrunk by [`PULL_MARGIN`]. A step whose predecessor is
+    /// itself outside (the robot starts outside its box) is left to the coupled solve and its
+    /// fallback.
+    fn pull_into_boxes(
+        &self,
+        target: &mut [f64],
+        hold: &[f64],
+        kin: &dyn Kinematics,
+        state: &[f64],
+    ) -> Result<(), SafetyError> {
+        let n = self.dims.len();
+        let mut prev = hold.to_vec();
+        for s in 0..target.len() / n {
+            let step = &mut target[s * n..(s + 1) * n];
+            if !self.inside_boxes(step, kin, state, 0.0) {
+                let (mut lo, mut hi) = (0.0f64, 1.0f64);
+                let mut point = vec![0.0; n];
+                for _ in 0..PULL_BISECTIONS {
+                    let mid = 0.5 * (lo + hi);
+                    for j in 0..n {
+                        point[j] = prev[j] + mid * (step[j] - prev[j]);
+                    }
+                    if self.inside_boxes(&point, kin, state, PULL_MARGIN) {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                for j in 0..n {
+                    step[j] = prev[j] + lo * (step[j] - prev[j]);
+                }
+            }
+            prev.copy_from_slice(step);
+        }
+        Ok(())
+    }
+
+    fn full_state(chain: &Chain, x_step: &[f64], state: &[f64]) -> Vec<f64> {
         let mut s = state.to_vec();
         for &(si, ci) in &chain.joints {
             if si < s.len() {
@@ -651,11 +894,22 @@ impl SafetyProjector {
         kin: Option<&dyn Kinematics>,
         state: Option<&[f64]>,
     ) -> Result<(), Violation> {
+        self.workspace_violation_from(x, 0, kin, state)
+    }
+
+    /// [`Self::workspace_violation`] of the steps `from..` of `x`.
+    fn workspace_violation_from(
+        &self,
+        x: &[f64],
+        from: usize,
+        kin: Option<&dyn Kinematics>,
+        state: Option<&[f64]>,
+    ) -> Result<(), Violation> {
         let (Some(kin), Some(state)) = (kin, state) else { return Ok(()) };
         let n = self.dims.len();
-        for s in 0..x.len() / n {
+        for s in from..x.len() / n {
             for c in &self.chains {
-                let full = self.full_state(c, &x[s * n..(s + 1) * n], state);
+                let full = Self::full_state(c, &x[s * n..(s + 1) * n], state);
                 let pose = kin.fk(&c.name, &full).map_err(|e| kinematics(c, e))?;
                 for a in 0..3 {
                     let p = pose.p[a];
@@ -741,7 +995,7 @@ impl SafetyProjector {
         if let Some((lin, Some(kin), Some(state))) = ws {
             for s in 0..h {
                 for c in &self.chains {
-                    let full = self.full_state(c, &lin[s * n..(s + 1) * n], state);
+                    let full = Self::full_state(c, &lin[s * n..(s + 1) * n], state);
                     let pose = kin.fk(&c.name, &full).map_err(|e| kinematics(c, e))?;
                     let jac = kin.jacobian(&c.name, &full).map_err(|e| kinematics(c, e))?;
                     let nj = c.joints.len();

@@ -3,7 +3,9 @@
 //! the acceleration limits, and plain smooth chunks, from random reachable states (inside the
 //! limits, moving at most as fast as they can still stop). Every output is checked against
 //! every limit independently of the projector's own check, and every output that is not the
-//! braking fallback against each arm's workspace box and floor (FK of the commanded joints).
+//! braking fallback against each arm's workspace box and floor (FK of the commanded joints),
+//! widened, where the start is outside it, to the start and its braking path (the projector's
+//! guarantee: never farther out than the arm already is or cannot avoid going).
 //!
 //! `ZIMA_ADVERSARIAL_CHUNKS` sets the number of chunks (default 100,000, split over the
 //! robots; 1,000,000 for the full check). Ends with one JSON line:
@@ -99,6 +101,8 @@ struct Tally {
     refused: usize,
     /// EEF coordinates checked against a workspace box.
     boxed: usize,
+    /// Chains whose start was outside their box (checked against the widened box).
+    outside_starts: usize,
     worst_margin: f64,
     worst: String,
 }
@@ -167,24 +171,62 @@ fn box_chains(emb: &dyn Embodiment) -> Vec<BoxChain> {
         .collect()
 }
 
-/// Checks every step of `out` against every chain's workspace box (FK of the commanded joints,
-/// the rest of the state as measured), the projector's own tolerance allowed.
-fn check_box(emb: &dyn Embodiment, chains: &[BoxChain], state: &[f64], out: &[f64], n: usize, t: &mut Tally) {
+/// The TCP of `chain` at the command step `step` (FK of the commanded joints, the rest of the
+/// state as measured).
+fn tcp(
+    kin: &dyn zima_core::embodiment::Kinematics,
+    c: &str,
+    joints: &[(usize, usize)],
+    state: &[f64],
+    step: &[f64],
+) -> Option<[f64; 3]> {
+    let mut full = state.to_vec();
+    for &(si, ci) in joints {
+        full[si] = step[ci];
+    }
+    kin.fk(c, &full).ok().map(|p| [p.p[0], p.p[1], p.p[2]])
+}
+
+/// Checks every step of `out` against every chain's workspace box, the projector's own
+/// tolerance allowed. Where the start is outside a box (moved there, or carried past a wall),
+/// that box is first widened to the start and to where braking from the measured velocity
+/// (`brake`, [`SafetyProjector::decelerate`]) carries the arm: it may stay there or come back,
+/// never go farther out. Starts inside their box are checked against the box itself.
+fn check_box(
+    emb: &dyn Embodiment,
+    chains: &[BoxChain],
+    state: &[f64],
+    brake: &[f64],
+    out: &[f64],
+    n: usize,
+    t: &mut Tally,
+) {
     let Some(kin) = emb.kinematics() else { return };
-    for s in 0..out.len() / n.max(1) {
-        for (c, b, joints) in chains {
-            let mut full = state.to_vec();
-            for &(si, ci) in joints {
-                full[si] = out[s * n + ci];
+    let mut boxes: Vec<zima_core::embodiment::Aabb> = chains.iter().map(|c| c.1).collect();
+    for ((c, _, joints), b) in chains.iter().zip(&mut boxes) {
+        let Some(p) = tcp(kin, c, joints, state, &state[..n]) else { continue };
+        if (0..3).all(|a| p[a] >= b.min[a] - WORKSPACE_TOL && p[a] <= b.max[a] + WORKSPACE_TOL) {
+            continue;
+        }
+        t.outside_starts += 1;
+        for p in std::iter::once(Some(p)).chain(brake.chunks(n.max(1)).map(|s| tcp(kin, c, joints, state, s))).flatten()
+        {
+            for (a, v) in p.into_iter().enumerate() {
+                b.min[a] = b.min[a].min(v);
+                b.max[a] = b.max[a].max(v);
             }
-            let Ok(pose) = kin.fk(c, &full) else {
+        }
+    }
+    for s in 0..out.len() / n.max(1) {
+        for ((c, _, joints), b) in chains.iter().zip(&boxes) {
+            let Some(p) = tcp(kin, c, joints, state, &out[s * n..(s + 1) * n]) else {
                 t.violations += 1;
                 continue;
             };
-            for a in 0..3 {
-                let slack = (pose.p[a] - b.min[a]).min(b.max[a] - pose.p[a]) + WORKSPACE_TOL;
+            for (a, v) in p.into_iter().enumerate() {
+                let slack = (v - b.min[a]).min(b.max[a] - v) + WORKSPACE_TOL;
                 t.slack(slack / (b.max[a] - b.min[a]).max(1e-9), || {
-                    format!("{} {c} EEF axis {a} at {:.4} step {s}", emb.name(), pose.p[a])
+                    format!("{} {c} EEF axis {a} at {v:.4} step {s}", emb.name())
                 });
                 t.boxed += 1;
             }
@@ -199,6 +241,7 @@ fn adversarial_chunks_never_leave_the_limits() {
     assert!(robots.len() >= 5, "only {} embodiments built", robots.len());
     // one thread per robot (the projector is per robot); at most two at a time
     let run = |r: usize, emb: &dyn Embodiment| -> Tally {
+        let t0 = std::time::Instant::now();
         let dims = emb.limits().dims;
         let dt = 1.0 / emb.control_rate_hz();
         let mut p =
@@ -217,17 +260,20 @@ fn adversarial_chunks_never_leave_the_limits() {
                     check(&dims, &q, &qd, dt, &out.chunk.values, emb.name(), &mut t);
                     // braking to a hold is the answer where no chunk inside the box exists
                     if !matches!(out.outcome, Outcome::Fallback { .. }) {
-                        check_box(emb, &chains, &q, &out.chunk.values, dims.len(), &mut t);
+                        let brake = p.decelerate(&q, &qd, h);
+                        check_box(emb, &chains, &q, &brake, &out.chunk.values, dims.len(), &mut t);
                     }
                 }
                 Err(_) => t.refused += 1,
             }
         }
         println!(
-            "{}: {} chunks, {} EEF coordinates checked against a box, {} violations, {} non-finite, {} refused, worst margin {:.3e} ({})",
+            "{}: {} chunks in {:.1} s, {} EEF coordinates checked against a box ({} chains starting outside theirs), {} violations, {} non-finite, {} refused, worst margin {:.3e} ({})",
             emb.name(),
             t.chunks,
+            t0.elapsed().as_secs_f64(),
             t.boxed,
+            t.outside_starts,
             t.violations,
             t.non_finite,
             t.refused,

@@ -1,5 +1,7 @@
 //! The executor under an artificially slow Slow branch, a failing Fast branch and NaN outputs.
 
+#[path = "common/boxed.rs"]
+mod boxed;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -182,33 +184,11 @@ fn failing_or_nan_fast_holds_safe_commands() {
 #[test]
 fn commands_keep_the_eef_inside_the_workspace_box() {
     use zima_core::embodiment::Embodiment;
-    use zima_embodiments::{Mapping, UrdfEmbodiment};
-    let urdf = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/panda.urdf"))
-        .expect("urdf");
-    let mapping =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../zima-embodiments/robots/franka_droid.toml"))
-            .expect("mapping");
-    let plain =
-        UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&mapping, "franka_droid.toml").expect("map")))
-            .expect("emb");
-    let q0: Vec<f64> = plain.limits().dims.iter().map(|d| 0.5 * (d.lower + d.upper)).collect();
-    let kin = plain.kinematics().expect("kinematics");
-    let chain = kin.chains()[0].clone();
-    let p0 = kin.fk(&chain, &q0).expect("fk").p;
     let r = 0.04;
     // the built-in's own box replaced by a small one around the start
-    let mapping = mapping.split("[workspace.").next().unwrap_or(&mapping).to_string();
-    let boxed = format!(
-        "{mapping}\n[workspace.{chain}]\nmin = [{}, {}, {}]\nmax = [{}, {}, {}]\n",
-        p0.x - r,
-        p0.y - r,
-        p0.z - r,
-        p0.x + r,
-        p0.y + r,
-        p0.z + r
-    );
-    let emb = UrdfEmbodiment::from_urdf_str(&urdf, Some(&Mapping::from_toml(&boxed, "boxed.toml").expect("map")))
-        .expect("emb");
+    let (emb, q0, p0) = boxed::boxed_panda(r);
+    let kin = emb.kinematics().expect("kinematics");
+    let chain = kin.chains()[0].clone();
     let cfg = ExecutorConfig { control_hz: 30.0, slow_hz: 1.0, ..Default::default() };
     let safety =
         SafetyProjector::for_embodiment(&emb, &SafetyConfig { dt: 1.0 / 15.0, ..Default::default() }).expect("safety");
@@ -222,7 +202,7 @@ fn commands_keep_the_eef_inside_the_workspace_box() {
     let mut moved = 0.0f64;
     for c in &robot.sent {
         let p = kin.fk(&chain, c).expect("fk").p;
-        for (a, (v, c0)) in [(p.x, p0.x), (p.y, p0.y), (p.z, p0.z)].into_iter().enumerate() {
+        for (a, (v, c0)) in [(p.x, p0[0]), (p.y, p0[1]), (p.z, p0[2])].into_iter().enumerate() {
             assert!((v - c0).abs() <= r + 2e-3, "axis {a}: EEF at {v:.4}, box centre {c0:.4} ± {r}");
             moved = moved.max((v - c0).abs());
         }

@@ -195,6 +195,11 @@ enum Command {
         /// Episode length in simulator steps (default: each task's own limit).
         #[arg(long)]
         max_steps: Option<usize>,
+        /// Also run the scripted expert through the executor as a chunked policy (each chunk
+        /// kept at the policy's model steps and interpolated as its chunks are): the upper
+        /// bound of the policy's execution path, reported as `expert_chunked`
+        #[arg(long)]
+        chunked_expert: bool,
     },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
@@ -446,11 +451,11 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
                 );
             }
         }
-        Command::Eval { config, episodes, workers, seed, control_hz, only, max_steps } => {
+        Command::Eval { config, episodes, workers, seed, control_hz, only, max_steps, chunked_expert } => {
             let summary = cli::eval::eval(
                 reg,
                 &config,
-                &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps },
+                &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps, chunked_expert },
             )?;
             crate::say!("{}", serde_json::to_string(&summary)?);
         }

@@ -8,7 +8,9 @@ use std::sync::Arc;
 use serde_json::json;
 use zima_core::plugin::Registry;
 
-use crate::closed_loop::{evaluate, evaluate_expert, EpisodeSettings, RandomPolicy, SplitResult};
+use crate::closed_loop::{
+    evaluate, evaluate_expert, evaluate_source, EpisodeSettings, FastSource, RandomPolicy, SplitResult,
+};
 use crate::executor::{FastBranch, SlowBranch};
 use crate::policy::PipelinePolicy;
 
@@ -27,6 +29,9 @@ pub struct EvalOptions {
     pub only: Option<String>,
     /// Episode length override (simulator steps).
     pub max_steps: Option<usize>,
+    /// Also run the scripted expert through the executor as a chunked policy at the policy's
+    /// model steps (`expert_chunked` in the result).
+    pub chunked_expert: bool,
 }
 
 /// Evaluates `config`; a config without `[world_model]` runs its head without guidance.
@@ -68,12 +73,25 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
             );
         })
     };
+    let heads = policy.parts().action_head.as_ref().map(|a| a.horizon());
+    let chunked = heads
+        .filter(|_| opts.chunked_expert)
+        .map(|h| FastSource::Expert { horizon: 0, model_steps: Some((h, policy.settings().ticks_per_action.max(1))) });
     let (mut out, mut rand, mut expert) = (serde_json::Map::new(), serde_json::Map::new(), serde_json::Map::new());
+    let mut expert_chunked = serde_json::Map::new();
     let mut first: Option<SplitResult> = None;
     for (name, tasks) in &splits {
         let p = run(slow.clone(), fast.clone(), tasks)?;
         let r = run(None, random.clone(), tasks)?;
         let e = evaluate_expert(tasks, n, opts.seed, settings.sim)?;
+        if let Some(c) = &chunked {
+            let x = evaluate_source(emb, None, c, tasks, n, opts.seed, &settings, |_| {})?;
+            crate::say!(
+                "  {name}: the expert through the executor, chunked as the policy: {:.2}",
+                x.task_macro_success
+            );
+            expert_chunked.insert(name.to_string(), serde_json::to_value(&x)?);
+        }
         crate::say!(
             "  {name}: policy {:.2} [{:.2}, {:.2}], random {:.2}, expert {:.2} over {} episodes",
             p.task_macro_success,
@@ -91,6 +109,9 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
     let first = first.unwrap_or_default();
     out.insert("random".into(), serde_json::Value::Object(rand));
     out.insert("expert".into(), serde_json::Value::Object(expert));
+    if chunked.is_some() {
+        out.insert("expert_chunked".into(), serde_json::Value::Object(expert_chunked));
+    }
     out.insert("control_hz".into(), json!(first.control_hz));
     out.insert("fast_p50_ms".into(), json!(first.fast_p50_ms));
     // the training wall time behind the policy's checkpoints (null when no `zima train` run
