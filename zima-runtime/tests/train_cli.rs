@@ -215,3 +215,100 @@ fn a_stage_killed_at_random_moments_resumes_to_the_uninterrupted_losses() {
     assert_eq!(losses(&dir.join("killed")), want, "after {kills} kills the losses differ from the uninterrupted run");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Whether this process may make a mount namespace and mount a tmpfs in it (root in CI).
+fn can_mount_tmpfs() -> bool {
+    Command::new("unshare")
+        .args(["-m", "--propagation", "private", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt && umount /mnt"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// The checkpoint files of a run folder: name → bytes.
+fn checkpoint_files(run: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(run.join("checkpoints"))
+        .expect("checkpoints")
+        .flatten()
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).expect("read")))
+        .collect()
+}
+
+/// A full disk: the run folder of a stage that has a checkpoint is put on a tmpfs (in a mount
+/// namespace of its own) filled to 16 KB of free space, and the stage resumed there. It ends
+/// with a non-zero exit and an error naming the write and the full device; the checkpoint it
+/// resumed from is byte for byte intact, no temporary file is left beside it, and resumed on a
+/// good disk the stage ends with the uninterrupted run's losses.
+#[test]
+fn a_full_disk_ends_the_stage_with_a_clear_error_and_keeps_the_checkpoint() {
+    if !can_mount_tmpfs() {
+        assert!(std::env::var_os("CI").is_none(), "CI must be able to mount a tmpfs in a mount namespace");
+        eprintln!("skipped: no mount namespace with tmpfs here (needs root)");
+        return;
+    }
+    let (dir, files) = workdir("diskfull");
+    let cfg = |name: &str, steps: u64| {
+        common::stage_config(
+            &dir,
+            name,
+            TINY_HEAD,
+            &format!("stage = \"fast\"\nsteps = {steps}\ncheckpoint_every = 3\nseed = 5"),
+            &files,
+        )
+    };
+    let train = |p: &Path| zima(&["train", "--config", p.to_str().expect("utf8"), "--quiet"]);
+    let whole = cfg("whole", 40);
+    let (ok, _, err) = train(&whole);
+    assert!(ok, "{err}");
+    // the run to resume: 6 steps, checkpoints at 3 and 6
+    let (ok, _, err) = train(&cfg("full", 6));
+    assert!(ok, "{err}");
+    let run = dir.join("full");
+    let before = checkpoint_files(&run);
+    assert!(before.keys().any(|k| k.contains("step_")), "no checkpoint written: {:?}", before.keys());
+    let longer = cfg("full", 40);
+    let out = dir.join("namespace");
+    std::fs::create_dir_all(out.join("after")).expect("dir");
+    let script = r#"set -e
+D="$1"; CFG="$2"; OUT="$3"; ZIMA="$4"
+cp -a "$D" "$OUT/before"
+mount -t tmpfs -o size=64m tmpfs "$D"
+cp -a "$OUT/before/." "$D/"
+dd if=/dev/zero of="$D/filler" bs=65536 2>/dev/null || true
+truncate -s -16K "$D/filler"
+set +e
+"$ZIMA" train --config "$CFG" --quiet 2> "$OUT/stderr"
+echo $? > "$OUT/rc"
+rm -f "$D/filler"
+cp -a "$D/." "$OUT/after/"
+umount "$D"
+"#;
+    let status = Command::new("unshare")
+        .args(["-m", "--propagation", "private", "sh", "-c", script, "sh"])
+        .args([run.as_os_str(), longer.as_os_str(), out.as_os_str()])
+        .arg(env!("CARGO_BIN_EXE_zima"))
+        .status()
+        .expect("unshare");
+    assert!(status.success(), "the namespace script failed: {status}");
+    let rc: i32 = std::fs::read_to_string(out.join("rc")).expect("rc").trim().parse().expect("rc number");
+    let stderr = std::fs::read_to_string(out.join("stderr")).expect("stderr");
+    assert_ne!(rc, 0, "the stage succeeded on a full disk: {stderr}");
+    assert!(stderr.contains("No space left on device"), "the error does not name the full disk: {stderr}");
+    assert!(stderr.contains(run.to_str().expect("utf8")), "the error does not name the run folder: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let after = checkpoint_files(&out.join("after"));
+    for (name, bytes) in &before {
+        assert_eq!(after.get(name), Some(bytes), "{name} changed on the full disk");
+    }
+    let left: Vec<&String> = after.keys().filter(|k| k.contains(".tmp-")).collect();
+    assert!(left.is_empty(), "temporary files left: {left:?}");
+    // the run folder as the full disk left it, resumed on a good disk
+    std::fs::remove_dir_all(&run).expect("rm");
+    std::fs::rename(out.join("after"), &run).expect("mv");
+    let (ok, _, err) = train(&longer);
+    assert!(ok, "resuming after the full disk: {err}");
+    assert_eq!(losses(&run), losses(&dir.join("whole")), "the resumed run's losses differ from the uninterrupted run");
+    eprintln!("full disk: exit {rc}, {}", stderr.lines().last().unwrap_or(""));
+    std::fs::remove_dir_all(&dir).ok();
+}
