@@ -75,9 +75,10 @@ pub const ACTIVE_SET_MAX_VARS: usize = 320;
 pub const WORKSPACE_MARGIN: f64 = 3e-3;
 /// Most QP solves per projection (1 + re-linearisations of the workspace rows).
 pub const MAX_SQP_ITERS: usize = 3;
-/// How far inside its box a target step is pulled back to before the solve (metres): more
-/// than [`WORKSPACE_MARGIN`], so the per-joint optimum of pulled targets keeps inside the box
-/// where the joint limits move it a few millimetres.
+/// How far inside its box a target step is pulled back to before the solve (metres; at most a
+/// tenth of the box's size on each axis): more than [`WORKSPACE_MARGIN`], so the per-joint
+/// optimum of pulled targets keeps inside the box where the joint limits move it a few
+/// centimetres.
 pub const PULL_MARGIN: f64 = 3e-2;
 /// Steps before the first one out of a box that the shrinking-horizon repair re-solves too.
 const TAIL_BACKOFF: usize = 4;
@@ -517,7 +518,7 @@ impl SafetyProjector {
         // inside, so the coupled problem is solved only where the joint limits move it out.
         if use_ws {
             if let (Some(kin), Some(state)) = (kin, state_vec.as_deref()) {
-                self.pull_into_boxes(&mut target, &hold, kin, state)?;
+                self.pull_into_boxes(&mut target, &hold, kin, state);
             }
         }
         // The box rows are linearised first at the per-joint optimum where there is one: it
@@ -532,15 +533,16 @@ impl SafetyProjector {
             }
             if matches!(p.outcome, Outcome::Projected { .. } | Outcome::Unchanged) {
                 lin = p.chunk.values;
-                // Shrinking-horizon repair: the steps before the first one out of a box (less
-                // TAIL_BACKOFF, room to turn) are kept from the per-joint optimum, and only the
-                // rest is solved coupled, from the state those steps end in.
                 if let (Some(kin), Some(state), Err(Violation::Workspace { step, .. })) =
                     (kin, state_vec.as_deref(), ws_ok(self, &lin))
                 {
+                    // Brake before the wall: the per-joint optimum up to a few steps before the
+                    // first one out of the box, then a stop at the acceleration limits.
                     if let Some(x) = self.brake_before_wall(&lin, step, q, qd, kin, state) {
                         return Ok(self.finish(t0, x, raw, Outcome::Projected { solves: 0 }, n));
                     }
+                    // Shrinking-horizon repair: those steps (less TAIL_BACKOFF, room to turn)
+                    // kept, only the rest solved coupled, from the state they end in.
                     let start = step.saturating_sub(TAIL_BACKOFF);
                     if start > 0 {
                         if let Some(x) = self.solve_tail(&lin, start, &target, &weight, q, qd, kin, state) {
@@ -841,16 +843,10 @@ impl SafetyProjector {
 
     /// Pulls each step of `target` whose EEF leaves a box back toward the step before it (the
     /// held position `hold` before the first), by bisection on the segment between them, to
-    /// the last point inside the box shrunk by [`PULL_MARGIN`]. A step whose predecessor is
-    /// itself outside (the robot starts outside its box) is left to the coupled solve and its
-    /// fallback.
-    fn pull_into_boxes(
-        &self,
-        target: &mut [f64],
-        hold: &[f64],
-        kin: &dyn Kinematics,
-        state: &[f64],
-    ) -> Result<(), SafetyError> {
+    /// the last point inside the box shrunk by [`PULL_MARGIN`]; where the step before is itself
+    /// within that margin of a wall, the step stays where the one before is. Steps inside the
+    /// box are not moved, however near a wall.
+    fn pull_into_boxes(&self, target: &mut [f64], hold: &[f64], kin: &dyn Kinematics, state: &[f64]) {
         let n = self.dims.len();
         let mut prev = hold.to_vec();
         for s in 0..target.len() / n {
@@ -875,7 +871,6 @@ impl SafetyProjector {
             }
             prev.copy_from_slice(step);
         }
-        Ok(())
     }
 
     fn full_state(chain: &Chain, x_step: &[f64], state: &[f64]) -> Vec<f64> {

@@ -73,10 +73,17 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
             );
         })
     };
-    let heads = policy.parts().action_head.as_ref().map(|a| a.horizon());
-    let chunked = heads
-        .filter(|_| opts.chunked_expert)
-        .map(|h| FastSource::Expert { horizon: 0, model_steps: Some((h, policy.settings().ticks_per_action.max(1))) });
+    let chunked = match (opts.chunked_expert, policy.parts().action_head.as_ref()) {
+        (false, _) => None,
+        (true, Some(head)) => Some(FastSource::Expert {
+            horizon: 0,
+            model_steps: Some((head.horizon(), policy.settings().ticks_per_action.max(1))),
+        }),
+        (true, None) => anyhow::bail!(
+            "{}: --chunked-expert chunks the expert as the policy's action head does, and the config has no [action_head]",
+            config.display()
+        ),
+    };
     let (mut out, mut rand, mut expert) = (serde_json::Map::new(), serde_json::Map::new(), serde_json::Map::new());
     let mut expert_chunked = serde_json::Map::new();
     let mut first: Option<SplitResult> = None;
