@@ -219,6 +219,17 @@ pub trait WorldModel: Send + Sync {
     fn horizon(&self) -> usize;
     /// Denoises the next chunk from context with `scheduler` and exports the guidance.
     fn rollout(&self, request: &SlowRequest<'_>, scheduler: &dyn Scheduler) -> Result<SlowOutput, ModelError>;
+    /// Several rollouts at once (requests from different clients, e.g. a policy server's
+    /// queue), one result per request, in order. Each is the rollout [`WorldModel::rollout`]
+    /// gives for that request alone, up to the rounding of a batched pass. The default runs
+    /// them one by one; a model that can evaluate them in one batched forward pass overrides it.
+    fn rollout_batch(
+        &self,
+        requests: &[SlowRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> Vec<Result<SlowOutput, ModelError>> {
+        requests.iter().map(|r| self.rollout(r, scheduler)).collect()
+    }
 }
 
 /// What the Fast branch gets for one action chunk.
@@ -253,6 +264,17 @@ pub trait ActionHead: Send + Sync {
     fn uses_guidance(&self) -> bool;
     /// Predicts a horizon-H chunk whose first `prefix.len()` steps equal the prefix.
     fn predict(&self, request: &FastRequest<'_>, scheduler: &dyn Scheduler) -> Result<ActionChunk, ModelError>;
+    /// Several chunks at once (requests from different clients, e.g. a policy server's queue),
+    /// one result per request, in order. Each is the chunk [`ActionHead::predict`] gives for
+    /// that request alone, up to the rounding of a batched pass. The default answers them one
+    /// by one; a head that can evaluate them in one batched forward pass overrides it.
+    fn predict_batch(
+        &self,
+        requests: &[FastRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> Vec<Result<ActionChunk, ModelError>> {
+        requests.iter().map(|r| self.predict(r, scheduler)).collect()
+    }
     /// Precompute what the head derives from a guidance alone (e.g. its adapted K/V), so that
     /// [`ActionHead::predict`] with this guidance finds it ready. The runtime calls this on the
     /// Slow thread as each guidance is produced, off the control path. Default: nothing.

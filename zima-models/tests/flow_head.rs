@@ -245,6 +245,58 @@ fn plugin_keeps_the_prefix_ignores_guidance_and_is_seeded() {
 }
 
 #[test]
+fn batched_chunks_equal_one_chunk_per_request() {
+    let fam = family();
+    let cfg = small_cfg(&fam);
+    let head = FlowActionHead::new("flow-head", FlowHead::new(&cfg, &fam, 5).unwrap(), 1);
+    let unipc = UniPcScheduler::new(5.0).unwrap();
+    let txts: Vec<Array> = (0..2).map(|i| rand_array(&[3, cfg.text_dim], 9 + i)).collect();
+    let obs: Vec<Array> = (0..5).map(|i| observation(&cfg, 1, 20 + i)).collect();
+    let states: Vec<StateVec> = (0..5)
+        .map(|i| {
+            let mut s = state();
+            s.values[0] += 0.25 * i as f32;
+            if i == 4 {
+                s.values[0] = f32::NAN;
+            }
+            s
+        })
+        .collect();
+    let prefix: Vec<StateVec> = vec![state(); 2];
+    for pre in [&[][..], &prefix[..]] {
+        let reqs: Vec<FastRequest> = (0..5)
+            .map(|i| FastRequest {
+                observation: &obs[i],
+                // request 3 sees two views: a group of its own
+                view_mask: if i == 3 { ViewMask([true, true, false]) } else { ViewMask::ALL },
+                state: &states[i],
+                text: &txts[i % 2],
+                guidance: None,
+                prefix: pre,
+                steps: 3,
+                seed: 30 + i as u64,
+            })
+            .collect();
+        let before = head.passes();
+        let batched = head.predict_batch(&reqs, &unipc);
+        assert_eq!(batched.len(), 5);
+        // two groups ({0, 1, 2} and {3}; 4 is refused before any pass), one pass per step each
+        assert_eq!(head.passes() - before, 2 * 3);
+        for (i, (r, b)) in reqs.iter().zip(&batched).enumerate().take(4) {
+            let one = head.predict(r, &unipc).unwrap();
+            let b = b.as_ref().unwrap();
+            let d = one.values.iter().zip(&b.values).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+            assert!(d < 1e-4, "request {i}: {d}");
+            for (k, p) in pre.iter().enumerate() {
+                assert_eq!(b.step(k), &p.values[..]);
+            }
+        }
+        assert!(batched[4].is_err());
+        assert_ne!(batched[0].as_ref().unwrap().values, batched[1].as_ref().unwrap().values);
+    }
+}
+
+#[test]
 fn padded_actions_do_not_reach_valid_outputs() {
     let fam = family();
     let cfg = small_cfg(&fam);

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use zima_core::array::Array;
-use zima_core::model::{ActionHead, FastRequest, Guidance, SlowRequest, WorldModel};
+use zima_core::model::{ActionHead, FastRequest, Guidance, ModelError, SlowRequest, WorldModel};
 use zima_core::observation::{Timestamp, ViewMask};
 use zima_core::slots::{Mask, Slot};
 use zima_core::vectors::StateVec;
@@ -291,7 +291,7 @@ fn batched_rollouts_equal_one_rollout_per_request() {
                     observed_at: Timestamp(i as u64),
                 })
                 .collect();
-            let batched = slow.rollout_batch(&reqs, &unipc).unwrap();
+            let batched = slow.rollout_group(&reqs, &unipc).unwrap();
             assert_eq!(batched.len(), 3);
             for (req, b) in reqs.iter().zip(&batched) {
                 let one = slow.rollout(req, &unipc).unwrap();
@@ -330,9 +330,120 @@ fn batched_rollouts_equal_one_rollout_per_request() {
         seed: 1,
         observed_at: Timestamp(0),
     };
-    assert!(slow.rollout_batch(&[req(&c1), req(&c3)], &unipc).is_err());
-    assert!(slow.rollout_batch(&[req(&c1), SlowRequest { steps: 3, ..req(&c1) }], &unipc).is_err());
-    assert!(slow.rollout_batch(&[], &unipc).unwrap().is_empty());
+    assert!(slow.rollout_group(&[req(&c1), req(&c3)], &unipc).is_err());
+    assert!(slow.rollout_group(&[req(&c1), SlowRequest { steps: 3, ..req(&c1) }], &unipc).is_err());
+    assert!(slow.rollout_group(&[], &unipc).unwrap().is_empty());
+}
+
+#[test]
+fn mixed_rollouts_through_the_trait_equal_one_rollout_per_request() {
+    let cfg = Config::tiny();
+    let slow = SlowWorldModel::new("slow-dit", SlowDit::new(&cfg, 5).unwrap(), 1);
+    let wm: &dyn WorldModel = &slow;
+    let unipc = UniPcScheduler::new(5.0).unwrap();
+    let (txt, st) = (text(&cfg), state());
+    let mut bad = state();
+    bad.values[0] = f32::NAN;
+    let ctxs: Vec<Array> = (0..4).map(|i| latents(&cfg, 1, 30 + i)).collect();
+    let req = |i: usize| SlowRequest {
+        context: &ctxs[i],
+        view_mask: ViewMask::ALL,
+        state: Some(&st),
+        text: &txt,
+        steps: 2,
+        seed: 50 + i as u64,
+        observed_at: Timestamp(i as u64),
+    };
+    // two that share a batch, one with another step count, one that is refused
+    let reqs = vec![req(0), SlowRequest { steps: 3, ..req(1) }, req(2), SlowRequest { state: Some(&bad), ..req(3) }];
+    let batched = wm.rollout_batch(&reqs, &unipc);
+    assert_eq!(batched.len(), 4);
+    for (r, b) in reqs.iter().zip(&batched).take(3) {
+        let one = wm.rollout(r, &unipc).unwrap();
+        let b = b.as_ref().unwrap();
+        assert!(max_diff(one.video.data(), b.video.data()) < 1e-4);
+        assert_eq!(one.guidance.steps.len(), b.guidance.steps.len());
+    }
+    assert!(matches!(batched[3], Err(ModelError::NonFinite { .. })), "{:?}", batched[3].as_ref().err());
+    assert!(wm.rollout_batch(&[], &unipc).is_empty());
+}
+
+#[test]
+fn batched_chunks_equal_one_chunk_per_request() {
+    let cfg = Config::tiny();
+    let slow = SlowWorldModel::new("slow-dit", SlowDit::new(&cfg, 5).unwrap(), 1);
+    let fast = FastActionHead::new("fast-dit", FastDit::from_slow(slow.dit()).unwrap(), 1);
+    let head: &dyn ActionHead = &fast;
+    let unipc = UniPcScheduler::new(5.0).unwrap();
+    let txt = text(&cfg);
+    let mut other_txt = txt.clone();
+    other_txt.data_mut()[0] += 1.0;
+    let two_views = ViewMask([true, false, true]);
+    let states: Vec<StateVec> = (0..5)
+        .map(|i| {
+            let mut s = state();
+            s.values[0] += 0.3 * i as f32;
+            if i == 4 {
+                s.values[1] = f32::INFINITY;
+            }
+            s
+        })
+        .collect();
+    let obs: Vec<Array> = (0..5).map(|i| latents(&cfg, 1, 60 + i)).collect();
+    // each request its own rollout; request 3 sees two views (another layout: its own group)
+    let guidance: Vec<std::sync::Arc<Guidance>> = (0..5)
+        .map(|i| {
+            let req = SlowRequest {
+                context: &obs[i],
+                view_mask: if i == 3 { two_views } else { ViewMask::ALL },
+                state: Some(&states[0]),
+                text: &txt,
+                steps: 2,
+                seed: 70 + i as u64,
+                observed_at: Timestamp(i as u64),
+            };
+            slow.rollout(&req, &unipc).unwrap().guidance
+        })
+        .collect();
+    let prefix: Vec<StateVec> = (0..2)
+        .map(|k| {
+            let mut p = state();
+            p.values[0] = 0.2 * k as f32 - 0.1;
+            p
+        })
+        .collect();
+    for pre in [&[][..], &prefix[..]] {
+        let reqs: Vec<FastRequest> = (0..5)
+            .map(|i| FastRequest {
+                observation: &obs[i],
+                view_mask: if i == 3 { two_views } else { ViewMask::ALL },
+                state: &states[i],
+                text: if i == 1 { &other_txt } else { &txt },
+                guidance: Some(&guidance[i]),
+                prefix: pre,
+                steps: 2,
+                seed: 80 + i as u64,
+            })
+            .collect();
+        let before = fast.passes();
+        let batched = head.predict_batch(&reqs, &unipc);
+        assert_eq!(batched.len(), 5);
+        // two groups ({0, 1, 2} and {3}; 4 is refused before any pass), one pass per step each
+        assert_eq!(fast.passes() - before, 2 * 2);
+        for (i, (r, b)) in reqs.iter().zip(&batched).enumerate().take(4) {
+            let one = head.predict(r, &unipc).unwrap();
+            let b = b.as_ref().unwrap();
+            assert!(max_diff(&one.values, &b.values) < 1e-4, "request {i}: {}", max_diff(&one.values, &b.values));
+            for (k, p) in pre.iter().enumerate() {
+                assert_eq!(b.step(k), &p.values[..], "request {i}: prefix step {k} not kept exactly");
+            }
+        }
+        // the bad request gets its own error; the others differ from each other
+        assert!(matches!(batched[4], Err(ModelError::NonFinite { .. })), "{:?}", batched[4].as_ref().err());
+        let (c0, c2) = (batched[0].as_ref().unwrap(), batched[2].as_ref().unwrap());
+        assert!(max_diff(&c0.values, &c2.values) > 1e-3);
+    }
+    assert!(head.predict_batch(&[], &unipc).is_empty());
 }
 
 #[test]

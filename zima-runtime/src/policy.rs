@@ -504,6 +504,99 @@ impl PipelinePolicy {
         Ok(native.values)
     }
 
+    /// Several observations at once (a server's queued requests): one native chunk per input,
+    /// in order, as [`PipelinePolicy::act`] gives them one after the other (the same noise
+    /// seeds; equal up to the rounding of a batched pass). The Slow rollouts run as one
+    /// [`WorldModel::rollout_batch`] and the Fast chunks as one [`ActionHead::predict_batch`],
+    /// so a model that batches evaluates each denoising step of all of them in one pass.
+    ///
+    /// [`WorldModel::rollout_batch`]: zima_core::model::WorldModel::rollout_batch
+    /// [`ActionHead::predict_batch`]: zima_core::model::ActionHead::predict_batch
+    pub fn act_batch(&self, inputs: &[PolicyInput<'_>]) -> Vec<Result<Vec<f64>, RuntimeError>> {
+        let seeds: Vec<u64> = inputs
+            .iter()
+            .map(|_| self.settings.seed.wrapping_add(self.requests.fetch_add(1, Ordering::SeqCst)))
+            .collect();
+        let mut out: Vec<Option<Result<Vec<f64>, RuntimeError>>> = inputs.iter().map(|_| None).collect();
+        let mut ready: Vec<(usize, Prepared)> = Vec::with_capacity(inputs.len());
+        for (i, input) in inputs.iter().enumerate() {
+            match self.prepare(input) {
+                Ok(p) => ready.push((i, p)),
+                Err(e) => out[i] = Some(Err(e)),
+            }
+        }
+        let p = &self.pipeline;
+        // the Slow rollouts, batched
+        let mut guidance: Vec<Option<std::sync::Arc<Guidance>>> = ready.iter().map(|_| None).collect();
+        if let Some(wm) = p.world_model.as_deref() {
+            let Some(sched) = p.scheduler.as_deref() else {
+                return fill(out, || RuntimeError::Policy("the pipeline lacks a scheduler".into()));
+            };
+            let reqs: Vec<SlowRequest<'_>> = ready
+                .iter()
+                .map(|(i, prep)| SlowRequest {
+                    context: &prep.latents,
+                    view_mask: prep.view_mask,
+                    state: Some(&prep.state),
+                    text: &prep.text,
+                    steps: self.settings.slow_steps,
+                    seed: seeds[*i],
+                    observed_at: prep.stamp,
+                })
+                .collect();
+            for (k, r) in wm.rollout_batch(&reqs, sched).into_iter().enumerate() {
+                let i = ready[k].0;
+                match r {
+                    Err(e) => out[i] = Some(Err(e.into())),
+                    Ok(o) if self.settings.slow_only => {
+                        out[i] = Some(match (self.embodiment(), o.actions) {
+                            (Ok(emb), Some(chunk)) => {
+                                self.decode_chunk(emb, chunk, inputs[i].state, &[]).map(|n| n.values)
+                            }
+                            (Err(e), _) => Err(e),
+                            (_, None) => Err(RuntimeError::Policy("the world model has no action stream".into())),
+                        })
+                    }
+                    Ok(o) => guidance[k] = Some(o.guidance),
+                }
+            }
+        } else if self.settings.slow_only {
+            return fill(out, || RuntimeError::Policy("the pipeline lacks a world model or a scheduler".into()));
+        }
+        // the Fast chunks, batched
+        let (Ok(emb), Some(head), Some(sched)) = (self.embodiment(), p.action_head.as_deref(), p.scheduler.as_deref())
+        else {
+            return fill(out, || {
+                RuntimeError::Policy("the pipeline lacks an embodiment, an action head or a scheduler".into())
+            });
+        };
+        let fast: Vec<usize> = (0..ready.len()).filter(|&k| out[ready[k].0].is_none()).collect();
+        let reqs: Vec<FastRequest<'_>> = fast
+            .iter()
+            .map(|&k| {
+                let (i, prep) = &ready[k];
+                FastRequest {
+                    observation: &prep.latents,
+                    view_mask: prep.view_mask,
+                    state: &prep.state,
+                    text: &prep.text,
+                    guidance: if head.uses_guidance() { guidance[k].as_deref() } else { None },
+                    prefix: &[],
+                    steps: self.settings.fast_steps,
+                    seed: seeds[*i] ^ 0x9e37_79b9_7f4a_7c15,
+                }
+            })
+            .collect();
+        for (&k, r) in fast.iter().zip(head.predict_batch(&reqs, sched)) {
+            let i = ready[k].0;
+            out[i] = Some(
+                r.map_err(RuntimeError::from)
+                    .and_then(|chunk| self.decode_chunk(emb, chunk, inputs[i].state, &[]).map(|n| n.values)),
+            );
+        }
+        fill(out, || RuntimeError::Policy("request not answered".into()))
+    }
+
     /// Actions per training clip, `H`: the Fast head's horizon (its chunk is a whole clip's
     /// actions); without an action head, the world model's (its chunk is then taken as a clip).
     fn clip_horizon(&self) -> usize {
@@ -668,6 +761,53 @@ impl ServedPolicy for PipelinePolicy {
     }
 
     fn infer(&self, obs: &BTreeMap<String, ObsValue>) -> Result<Vec<f32>, RuntimeError> {
+        let (images, state, prompt) = self.served_input(obs)?;
+        let out = self.act(&PolicyInput { images, state: &state, prompt: &prompt, stamp: Timestamp(0) })?;
+        Ok(out.into_iter().map(|v| v as f32).collect())
+    }
+
+    /// The queued requests as one [`PipelinePolicy::act_batch`].
+    fn infer_batch(&self, obs: &[&BTreeMap<String, ObsValue>]) -> Vec<Result<Vec<f32>, RuntimeError>> {
+        let decoded: Vec<Result<ServedInput, RuntimeError>> = obs.iter().map(|o| self.served_input(o)).collect();
+        let answers = {
+            let inputs: Vec<PolicyInput<'_>> = decoded
+                .iter()
+                .filter_map(|d| d.as_ref().ok())
+                .map(|(images, state, prompt)| PolicyInput {
+                    images: images.clone(),
+                    state,
+                    prompt,
+                    stamp: Timestamp(0),
+                })
+                .collect();
+            self.act_batch(&inputs)
+        };
+        let mut answers = answers.into_iter();
+        let mut out = Vec::with_capacity(obs.len());
+        for d in decoded {
+            out.push(match d {
+                Err(e) => Err(e),
+                Ok(_) => answers
+                    .next()
+                    .unwrap_or_else(|| Err(RuntimeError::Policy("request not answered".into())))
+                    .map(|v| v.into_iter().map(|x| x as f32).collect()),
+            });
+        }
+        out
+    }
+}
+
+/// A served observation decoded: camera images, native state, prompt.
+type ServedInput = (Vec<(CameraRole, Image)>, Vec<f64>, String);
+
+/// `Some` results as they are, `None` (unanswered) as `err()`.
+fn fill<T>(out: Vec<Option<Result<T, RuntimeError>>>, err: impl Fn() -> RuntimeError) -> Vec<Result<T, RuntimeError>> {
+    out.into_iter().map(|r| r.unwrap_or_else(|| Err(err()))).collect()
+}
+
+impl PipelinePolicy {
+    /// A served observation's images, state and prompt, checked.
+    fn served_input(&self, obs: &BTreeMap<String, ObsValue>) -> Result<ServedInput, RuntimeError> {
         let emb = self.embodiment()?;
         let mut images = Vec::new();
         for role in emb.camera_roles() {
@@ -689,8 +829,7 @@ impl ServedPolicy for PipelinePolicy {
             Some(ObsValue::Str(s)) => s.clone(),
             _ => String::new(),
         };
-        let out = self.act(&PolicyInput { images, state: &state, prompt: &prompt, stamp: Timestamp(0) })?;
-        Ok(out.into_iter().map(|v| v as f32).collect())
+        Ok((images, state, prompt))
     }
 }
 

@@ -21,7 +21,7 @@
 
 use zima_core::array::Array;
 use zima_core::model::{ActionHead, FastRequest, Guidance, ModelError};
-use zima_core::scheduler::{sample, Scheduler};
+use zima_core::scheduler::Scheduler;
 use zima_core::vectors::ActionChunk;
 
 use crate::config::Config;
@@ -384,6 +384,7 @@ pub struct FastActionHead {
     cpu: Cpu,
     adapted: std::sync::Mutex<Vec<AdaptedCache>>,
     adaptations: std::sync::atomic::AtomicUsize,
+    passes: std::sync::atomic::AtomicUsize,
     plan: std::sync::Mutex<Option<std::sync::Arc<ChunkPlan>>>,
     text_kv: std::sync::Mutex<Option<(u64, TextKv)>>,
     noise_scale: f32,
@@ -473,6 +474,7 @@ impl FastActionHead {
             cpu: Cpu::new(threads),
             adapted: std::sync::Mutex::new(Vec::new()),
             adaptations: std::sync::atomic::AtomicUsize::new(0),
+            passes: std::sync::atomic::AtomicUsize::new(0),
             plan: std::sync::Mutex::new(None),
             text_kv: std::sync::Mutex::new(None),
             noise_scale: 1.0,
@@ -498,6 +500,12 @@ impl FastActionHead {
     /// How many adapted guidance steps this head has computed (its cache misses; diagnostics).
     pub fn adaptations(&self) -> usize {
         self.adaptations.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// How many tower passes this head has run (one per denoising step of a chunk or of a
+    /// batch of chunks; diagnostics).
+    pub fn passes(&self) -> usize {
+        self.passes.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The cross-attention K/V of an instruction's features `[1, L, Ct]`, from the cache (the
@@ -629,40 +637,80 @@ pub(crate) fn head_request(
     })
 }
 
-/// Integrate the suffix of a chunk with `scheduler`; `velocity(step, sample_of_full_chunk, σ)`
-/// returns the `[H, A]` velocity. The prefix is held fixed. Returns the finished chunk.
+/// Integrate the suffixes of `B` chunks of one prefix length with `scheduler`, each with its
+/// own noise seed and its own sampler run (so each is integrated exactly as it would be alone;
+/// the prefixes are held fixed):
+/// `velocity(step, samples_of_full_chunks, σ)` returns the `[B, H, A]` velocities of all of them
+/// from one batched pass. Any failure fails the whole batch (callers fall back to one by one).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn sample_chunk(
+pub(crate) fn sample_chunks(
     name: &str,
     scheduler: &dyn Scheduler,
     steps: usize,
-    seed: u64,
+    seeds: &[u64],
     noise_scale: f32,
     horizon: usize,
-    hr: &HeadRequest,
-    mut velocity: impl FnMut(usize, &[f32], f32) -> Result<Vec<f32>>,
-) -> std::result::Result<ActionChunk, ModelError> {
-    let p = hr.prefix.len() / A;
-    let mut rng = Rng::new(seed);
-    let mut x: Vec<f32> = (0..(horizon - p) * A).map(|_| noise_scale * rng.normal() as f32).collect();
-    let mut step = 0usize;
-    let res = sample(scheduler, steps, &mut x, |xs, sigma| {
-        let mut full = hr.prefix.clone();
-        full.extend_from_slice(xs);
-        let v = velocity(step, &full, sigma).map_err(|e| e.to_string())?;
-        step += 1;
-        Ok(v[p * A..].to_vec())
-    });
-    res.map_err(|e| ModelError::Backend { model: name.into(), message: e.to_string() })?;
-    let mut full = hr.prefix.clone();
-    full.extend_from_slice(&x);
-    let mut chunk = ActionChunk::from_flat(full, hr.mask)
-        .map_err(|e| ModelError::Invalid { model: name.into(), message: e.to_string() })?;
-    chunk.zero_masked();
-    if chunk.check_finite().is_err() {
-        return Err(ModelError::NonFinite { model: name.into(), tensor: "actions".into() });
+    hrs: &[&HeadRequest],
+    mut velocity: impl FnMut(usize, &[Vec<f32>], f32) -> Result<Vec<f32>>,
+) -> std::result::Result<Vec<ActionChunk>, ModelError> {
+    let backend = |message: String| ModelError::Backend { model: name.into(), message };
+    let p = hrs.first().map_or(0, |hr| hr.prefix.len() / A);
+    if seeds.len() != hrs.len() || hrs.iter().any(|hr| hr.prefix.len() != p * A) {
+        return Err(ModelError::Invalid {
+            model: name.into(),
+            message: "a batch needs one seed per request and one prefix length".into(),
+        });
     }
-    Ok(chunk)
+    let n = (horizon - p) * A;
+    let mut xs: Vec<Vec<f32>> = seeds
+        .iter()
+        .map(|&seed| {
+            let mut rng = Rng::new(seed);
+            (0..n).map(|_| noise_scale * rng.normal() as f32).collect()
+        })
+        .collect();
+    let mut runs = Vec::with_capacity(hrs.len());
+    for _ in hrs {
+        runs.push(scheduler.start(steps).map_err(|e| backend(e.to_string()))?);
+    }
+    let mut step = 0usize;
+    while let Some(sigma) = runs.first().and_then(|r| r.sigma()) {
+        if runs.iter().any(|r| r.sigma() != Some(sigma)) {
+            return Err(backend("the batch's sampler runs disagree on σ".into()));
+        }
+        let fulls: Vec<Vec<f32>> = hrs
+            .iter()
+            .zip(&xs)
+            .map(|(hr, x)| {
+                let mut full = hr.prefix.clone();
+                full.extend_from_slice(x);
+                full
+            })
+            .collect();
+        let v = velocity(step, &fulls, sigma).map_err(|e| {
+            backend(zima_core::scheduler::SchedulerError::Model { step, message: e.to_string() }.to_string())
+        })?;
+        if v.len() != hrs.len() * horizon * A {
+            return Err(backend(format!("velocity has {} values, expected {}", v.len(), hrs.len() * horizon * A)));
+        }
+        for ((run, x), vb) in runs.iter_mut().zip(xs.iter_mut()).zip(v.chunks_exact(horizon * A)) {
+            run.step(&vb[p * A..], x).map_err(|e| backend(e.to_string()))?;
+        }
+        step += 1;
+    }
+    let mut out = Vec::with_capacity(hrs.len());
+    for (hr, x) in hrs.iter().zip(xs) {
+        let mut full = hr.prefix.clone();
+        full.extend_from_slice(&x);
+        let mut chunk = ActionChunk::from_flat(full, hr.mask)
+            .map_err(|e| ModelError::Invalid { model: name.into(), message: e.to_string() })?;
+        chunk.zero_masked();
+        if chunk.check_finite().is_err() {
+            return Err(ModelError::NonFinite { model: name.into(), tensor: "actions".into() });
+        }
+        out.push(chunk);
+    }
+    Ok(out)
 }
 
 /// Action tokens `[H, 2A]` of a full chunk under `mask`.
@@ -693,6 +741,14 @@ impl ActionHead for FastActionHead {
         scheduler: &dyn Scheduler,
     ) -> std::result::Result<ActionChunk, ModelError> {
         self.cpu.scope(|| self.predict_on_device(req, scheduler))
+    }
+
+    fn predict_batch(
+        &self,
+        requests: &[FastRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> Vec<std::result::Result<ActionChunk, ModelError>> {
+        self.cpu.scope(|| self.predict_batch_on_device(requests, scheduler))
     }
 
     fn prepare_guidance(&self, guidance: &Guidance) -> std::result::Result<(), ModelError> {
@@ -726,30 +782,121 @@ impl FastActionHead {
         req: &FastRequest<'_>,
         scheduler: &dyn Scheduler,
     ) -> std::result::Result<ActionChunk, ModelError> {
+        let one = self.chunk_request(req)?;
+        let plan = self.plan(&one.view_valid, req.guidance).map_err(|e| backend_err(&self.name, e))?;
+        let mut chunks = self.sample_batch(&[&one], &[req], &plan, scheduler)?;
+        chunks.pop().ok_or_else(|| backend_err(&self.name, invalid("FastActionHead", "no chunk sampled")))
+    }
+
+    /// A request checked and tokenised, with its view validity.
+    fn chunk_request(&self, req: &FastRequest<'_>) -> std::result::Result<ChunkRequest, ModelError> {
         let cfg = &self.dit.cfg;
-        let h = cfg.action.horizon;
         let geo = self.dit.geometry();
-        let hr = head_request(&self.name, req, &geo, cfg.fast.text_dim, cfg.text_len, h, cfg.action.state_input)?;
-        let p = hr.prefix.len() / A;
-        let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
+        let hr = head_request(
+            &self.name,
+            req,
+            &geo,
+            cfg.fast.text_dim,
+            cfg.text_len,
+            cfg.action.horizon,
+            cfg.action.state_input,
+        )?;
         if let Some(gd) = req.guidance {
             self.check_layers(gd)?;
         }
-        let plan = self.plan(&view_valid, req.guidance).map_err(|e| backend_err(&self.name, e))?;
-        let text_kv = self.text_kv(&hr.text).map_err(|e| backend_err(&self.name, e))?;
-        let mut chunk = FastChunk {
-            head: self,
-            hr: &hr,
-            text_kv: &text_kv,
-            guidance: req.guidance,
-            key: req.guidance.map(guidance_key),
-            plan: &plan,
-            static_kv: None,
-        };
-        sample_chunk(&self.name, scheduler, req.steps, req.seed, self.noise_scale, h, &hr, |step, full, sigma| {
-            chunk.step(step, full, sigma, p)
+        let view_valid = (0..cfg.video.views).map(|v| req.view_mask.get(v)).collect();
+        Ok(ChunkRequest { hr, view_valid })
+    }
+
+    /// [`ActionHead::predict_batch`] inside the device's [`Cpu::scope`]: requests that share a
+    /// layout (view validity, guidance token layout), a step count and a prefix length are
+    /// sampled together, one batched tower pass per step; a batch that fails is answered one
+    /// by one (so each request gets its own error).
+    fn predict_batch_on_device(
+        &self,
+        reqs: &[FastRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> Vec<std::result::Result<ActionChunk, ModelError>> {
+        let mut prepared = Vec::with_capacity(reqs.len());
+        let mut keys = Vec::with_capacity(reqs.len());
+        for r in reqs {
+            match self.chunk_request(r) {
+                Ok(cr) => {
+                    keys.push(Ok((
+                        plan_key(&cr.view_valid, r.guidance),
+                        r.steps,
+                        cr.hr.prefix.len(),
+                        cr.hr.text.shape().to_vec(),
+                    )));
+                    prepared.push(Some(cr));
+                }
+                Err(e) => {
+                    keys.push(Err(e));
+                    prepared.push(None);
+                }
+            }
+        }
+        super::answer_in_groups(
+            keys,
+            |members| {
+                let batch: Vec<&ChunkRequest> = members.iter().filter_map(|&i| prepared[i].as_ref()).collect();
+                let breqs: Vec<&FastRequest<'_>> = members.iter().map(|&i| &reqs[i]).collect();
+                let first = &reqs[members[0]];
+                let plan = self
+                    .plan(&batch.first().map(|c| c.view_valid.clone()).unwrap_or_default(), first.guidance)
+                    .map_err(|e| backend_err(&self.name, e))?;
+                self.sample_batch(&batch, &breqs, &plan, scheduler)
+            },
+            |i| self.predict_on_device(&reqs[i], scheduler),
+        )
+    }
+
+    /// Sample the chunks of `batch` (one plan, step count and prefix length) together.
+    fn sample_batch(
+        &self,
+        batch: &[&ChunkRequest],
+        reqs: &[&FastRequest<'_>],
+        plan: &ChunkPlan,
+        scheduler: &dyn Scheduler,
+    ) -> std::result::Result<Vec<ActionChunk>, ModelError> {
+        let be = |e| backend_err(&self.name, e);
+        let h = self.dit.cfg.action.horizon;
+        let hrs: Vec<&HeadRequest> = batch.iter().map(|c| &c.hr).collect();
+        let p = hrs.first().map_or(0, |hr| hr.prefix.len() / A);
+        let text_kv = self.batch_text_kv(&hrs).map_err(be)?;
+        let guidance: Vec<Option<(&Guidance, u64)>> =
+            reqs.iter().map(|r| r.guidance.map(|g| (g, guidance_key(g)))).collect();
+        let seeds: Vec<u64> = reqs.iter().map(|r| r.seed).collect();
+        let steps = reqs.first().map_or(0, |r| r.steps);
+        let mut chunk = FastChunk { head: self, hrs: &hrs, text_kv: &text_kv, guidance, plan, static_kv: None };
+        sample_chunks(&self.name, scheduler, steps, &seeds, self.noise_scale, h, &hrs, |step, fulls, sigma| {
+            chunk.step(step, fulls, sigma, p)
         })
     }
+
+    /// Every block's text K/V of a batch, `[B, L, D]` per block (the cached one when `B = 1`).
+    fn batch_text_kv(&self, hrs: &[&HeadRequest]) -> Result<TextKv> {
+        let per: Vec<TextKv> = hrs.iter().map(|hr| self.text_kv(&hr.text)).collect::<Result<_>>()?;
+        match per.as_slice() {
+            [one] => Ok(one.clone()),
+            _ => {
+                let layers = per.first().map_or(0, |kv| kv.len());
+                let mut kv = Vec::with_capacity(layers);
+                for l in 0..layers {
+                    let ks: Vec<&Tensor> = per.iter().map(|t| &t[l].0).collect();
+                    let vs: Vec<&Tensor> = per.iter().map(|t| &t[l].1).collect();
+                    kv.push((tokens::stack(&ks)?, tokens::stack(&vs)?));
+                }
+                Ok(std::sync::Arc::new(kv))
+            }
+        }
+    }
+}
+
+/// A checked, tokenised request of a batch.
+struct ChunkRequest {
+    hr: HeadRequest,
+    view_valid: Vec<bool>,
 }
 
 /// Everything about a chunk that depends only on the layout (view validity) and the guidance
@@ -846,33 +993,54 @@ fn row_runs(rows: &[usize]) -> Vec<(usize, usize)> {
     runs
 }
 
-/// One chunk being sampled. The first step runs the whole sequence (obs, state, actions;
-/// guidance keys appended) and keeps the per-layer K/V of the static obs/state tokens; later
-/// steps run only the action tokens against `[actions ; cached obs/state ; guidance]` keys.
+/// The chunks of a batch being sampled (one plan). The first step runs the whole sequence
+/// (obs, state, actions; guidance keys appended) and keeps the per-layer K/V of the static
+/// obs/state tokens; later steps run only the action tokens against
+/// `[actions ; cached obs/state ; guidance]` keys.
 struct FastChunk<'a> {
     head: &'a FastActionHead,
-    hr: &'a HeadRequest,
+    hrs: &'a [&'a HeadRequest],
     text_kv: &'a [(Tensor, Tensor)],
-    guidance: Option<&'a Guidance>,
-    key: Option<u64>,
+    /// Per request: its guidance and cache key (all present or all absent: one plan).
+    guidance: Vec<Option<(&'a Guidance, u64)>>,
     plan: &'a ChunkPlan,
     static_kv: Option<Vec<(Tensor, Tensor)>>,
 }
 
 impl FastChunk<'_> {
-    fn step(&mut self, step: usize, full: &[f32], sigma: f32, prefix: usize) -> Result<Vec<f32>> {
+    /// `[B, H, A]` velocities of the batch's full chunks `fulls` at `sigma`.
+    fn step(&mut self, step: usize, fulls: &[Vec<f32>], sigma: f32, prefix: usize) -> Result<Vec<f32>> {
         let dit = &self.head.dit;
         let c = &dit.cfg;
         let h = c.action.horizon;
-        let adapted = match (self.guidance, self.key) {
-            (Some(gd), Some(key)) => {
-                let j = step.min(gd.steps.len().saturating_sub(1));
-                Some(self.head.adapted(gd, key, j)?)
-            }
-            _ => None,
+        let b = self.hrs.len();
+        self.head.passes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        // per layer, the batch's adapted guidance of this step `[B, Tg, Df]`
+        let mut per = Vec::with_capacity(b);
+        for (gd, key) in self.guidance.iter().flatten() {
+            let j = step.min(gd.steps.len().saturating_sub(1));
+            per.push(self.head.adapted(gd, *key, j)?);
+        }
+        let adapted: Option<Vec<(Tensor, Tensor)>> = match per.as_slice() {
+            [] => None,
+            [one] => Some(one.as_ref().clone()),
+            _ => Some(
+                (0..per[0].len())
+                    .map(|l| {
+                        let ks: Vec<&Tensor> = per.iter().map(|a| &a[l].0).collect();
+                        let vs: Vec<&Tensor> = per.iter().map(|a| &a[l].1).collect();
+                        Ok((tokens::stack(&ks)?, tokens::stack(&vs)?))
+                    })
+                    .collect::<Result<_>>()?,
+            ),
         };
         let mut g = Graph::no_grad(&self.head.cpu);
-        let action = tokens::batch1(action_tokens(full, self.hr.mask), h, 2 * A, "action")?;
+        let mut flat = Vec::with_capacity(b * h * 2 * A);
+        for (full, hr) in fulls.iter().zip(self.hrs) {
+            flat.extend(action_tokens(full, hr.mask));
+        }
+        let action = tokens::batch(flat, b, h, 2 * A, "action")?;
+        let text = tokens::stack(&self.hrs.iter().map(|hr| &hr.text).collect::<Vec<_>>())?;
         let Some(static_kv) = &self.static_kv else {
             // first step: the whole sequence, keeping the obs/state K/V
             let extra = match &adapted {
@@ -882,24 +1050,29 @@ impl FastChunk<'_> {
                     .collect::<Result<Vec<_>>>()?,
                 None => Vec::new(),
             };
-            let mut ts = vec![0.0; self.plan.layout.len()];
+            let t = self.plan.layout.len();
+            let mut ts1 = vec![0.0; t];
             let a0 = self.plan.dynamic.rows[0];
-            for (i, t) in ts.iter_mut().enumerate().skip(a0 + prefix) {
+            for (i, v) in ts1.iter_mut().enumerate().skip(a0 + prefix) {
                 if i < a0 + h {
-                    *t = 1000.0 * sigma;
+                    *v = 1000.0 * sigma;
                 }
             }
-            let obs = tokens::batch1(self.hr.obs.clone(), self.hr.obs_tokens, dit.geometry().token_dim(), "obs")?;
+            let ts = ts1.repeat(b);
+            let tokens_per = self.hrs.first().map_or(0, |hr| hr.obs_tokens);
+            let obs_flat: Vec<f32> = self.hrs.iter().flat_map(|hr| hr.obs.iter().copied()).collect();
+            let obs = tokens::batch(obs_flat, b, tokens_per, dit.geometry().token_dim(), "obs")?;
+            let state_flat: Vec<f32> = self.hrs.iter().flat_map(|hr| hr.state.iter().copied()).collect();
             let (state_extra, video_extra) = dit.obs_feature(&mut g, &obs)?;
             let ti = TowerInputs {
                 layout: &self.plan.layout,
                 video: Some(obs),
-                state: Some(tokens::batch1(self.hr.state.clone(), 1, 2 * A, "state")?),
+                state: Some(tokens::batch(state_flat, b, 1, 2 * A, "state")?),
                 state_extra,
                 video_extra,
                 action: Some(action),
                 timesteps: &ts,
-                text: self.hr.text.clone(),
+                text,
                 text_kv: Some(self.text_kv),
                 rope: &self.plan.full_rope,
                 self_mask: &self.plan.full_mask,
@@ -935,10 +1108,11 @@ impl FastChunk<'_> {
             };
             extra.push(Some((g.cached("cache_k", k)?, g.cached("cache_v", v)?)));
         }
-        let mut ts = vec![1000.0 * sigma; h];
-        for t in ts.iter_mut().take(prefix) {
+        let mut ts1 = vec![1000.0 * sigma; h];
+        for t in ts1.iter_mut().take(prefix) {
             *t = 0.0;
         }
+        let ts = ts1.repeat(b);
         let ti = TowerInputs {
             layout: &self.plan.dynamic.layout,
             video: None,
@@ -947,7 +1121,7 @@ impl FastChunk<'_> {
             video_extra: None,
             action: Some(action),
             timesteps: &ts,
-            text: self.hr.text.clone(),
+            text,
             text_kv: Some(self.text_kv),
             rope: &self.plan.dynamic_rope,
             self_mask: &self.plan.dynamic_mask,

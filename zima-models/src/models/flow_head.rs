@@ -5,7 +5,7 @@
 //! Fast DiT ([`super::FastActionHead`]) is a change of pipeline configuration, not of code. It
 //! keeps the Fast head's conventions exactly — unified slots, `values·mask ‖ mask` tokens, the
 //! committed prefix given clean at σ = 0, per-token σ·1000 timesteps, the sampling loop
-//! ([`super::fast`]'s `sample_chunk`) — so the two are interchangeable behind the trait.
+//! ([`super::fast`]'s `sample_chunks`) — so the two are interchangeable behind the trait.
 //!
 //! Legend: `B` batch, `H` horizon, `A = 100` unified width, `D` width, `Nh` heads, `V` canvas
 //! views, `V'` valid views, `To` observation tokens of one latent frame (all views),
@@ -71,7 +71,7 @@ use crate::engine::io::load_safetensors;
 use crate::engine::{AttnMask, Cpu, Graph, ParamStore, Result, Rng, Rope3d, Tensor, Var};
 
 use super::backend_err;
-use super::fast::{action_tokens, head_request, sample_chunk};
+use super::fast::{action_tokens, head_request, sample_chunks};
 use super::tokens::{self, PatchGeometry, A};
 
 /// Format tag of flow-head checkpoints.
@@ -470,17 +470,24 @@ pub struct FlowActionHead {
     name: String,
     head: FlowHead,
     cpu: Cpu,
+    passes: std::sync::atomic::AtomicUsize,
 }
 
 impl FlowActionHead {
     /// Wrap a network; `threads` CPU threads.
     pub fn new(name: &str, head: FlowHead, threads: usize) -> Self {
-        Self { name: name.to_string(), head, cpu: Cpu::new(threads) }
+        Self { name: name.to_string(), head, cpu: Cpu::new(threads), passes: std::sync::atomic::AtomicUsize::new(0) }
     }
 
     /// The network.
     pub fn head(&self) -> &FlowHead {
         &self.head
+    }
+
+    /// How many network passes this head has run (one per denoising step of a chunk or of a
+    /// batch of chunks; diagnostics).
+    pub fn passes(&self) -> usize {
+        self.passes.load(std::sync::atomic::Ordering::Relaxed)
     }
 }
 
@@ -502,21 +509,94 @@ impl ActionHead for FlowActionHead {
         req: &FastRequest<'_>,
         scheduler: &dyn Scheduler,
     ) -> std::result::Result<ActionChunk, ModelError> {
+        let one = self.flow_request(req)?;
+        let mut chunks = self.sample_batch(&[&one], &[req], scheduler)?;
+        chunks.pop().ok_or_else(|| backend_err(&self.name, invalid("FlowActionHead", "no chunk sampled")))
+    }
+
+    /// Requests that share a view validity, a step count, a prefix length and a text shape are
+    /// sampled together, one batched pass per step; a batch that fails is answered one by one
+    /// (so each request gets its own error).
+    fn predict_batch(
+        &self,
+        requests: &[FastRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> Vec<std::result::Result<ActionChunk, ModelError>> {
+        let mut prepared = Vec::with_capacity(requests.len());
+        let mut keys = Vec::with_capacity(requests.len());
+        for r in requests {
+            match self.flow_request(r) {
+                Ok(fr) => {
+                    keys.push(Ok((fr.view_valid.clone(), r.steps, fr.hr.prefix.len(), fr.hr.text.shape().to_vec())));
+                    prepared.push(Some(fr));
+                }
+                Err(e) => {
+                    keys.push(Err(e));
+                    prepared.push(None);
+                }
+            }
+        }
+        super::answer_in_groups(
+            keys,
+            |members| {
+                let batch: Vec<&FlowRequest> = members.iter().filter_map(|&i| prepared[i].as_ref()).collect();
+                let reqs: Vec<&FastRequest<'_>> = members.iter().map(|&i| &requests[i]).collect();
+                self.sample_batch(&batch, &reqs, scheduler)
+            },
+            |i| self.predict(&requests[i], scheduler),
+        )
+    }
+}
+
+/// A checked, tokenised request.
+struct FlowRequest {
+    hr: super::fast::HeadRequest,
+    view_valid: Vec<bool>,
+}
+
+impl FlowActionHead {
+    fn flow_request(&self, req: &FastRequest<'_>) -> std::result::Result<FlowRequest, ModelError> {
+        let c = &self.head.cfg;
+        let hr =
+            head_request(&self.name, req, &c.geometry(), c.text_dim, self.head.family().text_len, c.horizon, true)?;
+        let view_valid = (0..c.views).map(|v| req.view_mask.get(v)).collect();
+        Ok(FlowRequest { hr, view_valid })
+    }
+
+    /// Sample the chunks of `batch` (one view validity, step count and prefix length) together.
+    fn sample_batch(
+        &self,
+        batch: &[&FlowRequest],
+        reqs: &[&FastRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> std::result::Result<Vec<ActionChunk>, ModelError> {
         let c = &self.head.cfg;
         let h = c.horizon;
+        let b = batch.len();
         let geo = c.geometry();
-        let hr = head_request(&self.name, req, &geo, c.text_dim, self.head.family().text_len, h, true)?;
-        let p = hr.prefix.len() / A;
-        let view_valid: Vec<bool> = (0..c.views).map(|v| req.view_mask.get(v)).collect();
+        let hrs: Vec<&super::fast::HeadRequest> = batch.iter().map(|f| &f.hr).collect();
+        let p = hrs.first().map_or(0, |hr| hr.prefix.len() / A);
+        let view_valid = batch.first().map(|f| f.view_valid.clone()).unwrap_or_default();
         let be = |e| backend_err(&self.name, e);
-        let obs = tokens::batch1(hr.obs.clone(), hr.obs_tokens, geo.token_dim(), "obs").map_err(be)?;
-        let state = tokens::batch1(hr.state.clone(), 1, 2 * A, "state").map_err(be)?;
+        let tokens_per = hrs.first().map_or(0, |hr| hr.obs_tokens);
+        let obs_flat: Vec<f32> = hrs.iter().flat_map(|hr| hr.obs.iter().copied()).collect();
+        let obs = tokens::batch(obs_flat, b, tokens_per, geo.token_dim(), "obs").map_err(be)?;
+        let state_flat: Vec<f32> = hrs.iter().flat_map(|hr| hr.state.iter().copied()).collect();
+        let state = tokens::batch(state_flat, b, 1, 2 * A, "state").map_err(be)?;
+        let text = tokens::stack(&hrs.iter().map(|hr| &hr.text).collect::<Vec<_>>()).map_err(be)?;
+        let seeds: Vec<u64> = reqs.iter().map(|r| r.seed).collect();
+        let steps = reqs.first().map_or(0, |r| r.steps);
+        let ts1: Vec<f32> = (0..h).map(|k| if k < p { 0.0 } else { 1000.0 }).collect();
         // every model pass runs in the sampling loop: inside the device's scope (one thread:
         // every kernel on this thread, as the Fast DiT head does)
         self.cpu.scope(|| {
-            sample_chunk(&self.name, scheduler, req.steps, req.seed, 1.0, h, &hr, |_, full, sigma| {
-                let action = tokens::batch1(action_tokens(full, hr.mask), h, 2 * A, "action")?;
-                let ts: Vec<f32> = (0..h).map(|k| if k < p { 0.0 } else { 1000.0 * sigma }).collect();
+            sample_chunks(&self.name, scheduler, steps, &seeds, 1.0, h, &hrs, |_, fulls, sigma| {
+                let mut flat = Vec::with_capacity(b * h * 2 * A);
+                for (full, hr) in fulls.iter().zip(&hrs) {
+                    flat.extend(action_tokens(full, hr.mask));
+                }
+                let action = tokens::batch(flat, b, h, 2 * A, "action")?;
+                let ts: Vec<f32> = ts1.iter().map(|t| t * sigma).collect::<Vec<_>>().repeat(b);
                 let inp = FlowInputs {
                     obs: obs.clone(),
                     view_valid: &view_valid,
@@ -524,8 +604,9 @@ impl ActionHead for FlowActionHead {
                     action,
                     timesteps: &ts,
                     action_valid: h,
-                    text: hr.text.clone(),
+                    text: text.clone(),
                 };
+                self.passes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let mut g = Graph::no_grad(&self.cpu);
                 let v = self.head.forward(&mut g, &inp)?;
                 Ok(g.value(v)?.to_vec())

@@ -65,3 +65,47 @@ pub fn pad_text(values: &[f32], rows: usize, width: usize, text_len: usize) -> V
     out.resize(text_len * width, 0.0);
     out
 }
+
+/// Answers requests of a batch in groups that can share a pass: `keys[i]` is request `i`'s
+/// group key (`Err`: the request is refused with that error). Each group (in order of first
+/// arrival) of several requests goes to `batch(members)`, which returns one result per member
+/// or fails as a whole; a single request, and every member of a group whose batch failed, goes
+/// to `one(i)` (so each request gets its own answer or error). Returns one result per request.
+pub(crate) fn answer_in_groups<K: PartialEq, T>(
+    keys: Vec<Result<K, ModelError>>,
+    mut batch: impl FnMut(&[usize]) -> Result<Vec<T>, ModelError>,
+    mut one: impl FnMut(usize) -> Result<T, ModelError>,
+) -> Vec<Result<T, ModelError>> {
+    let mut out: Vec<Option<Result<T, ModelError>>> = keys.iter().map(|_| None).collect();
+    let mut groups: Vec<(K, Vec<usize>)> = Vec::new();
+    for (i, key) in keys.into_iter().enumerate() {
+        match key {
+            Err(e) => out[i] = Some(Err(e)),
+            Ok(k) => match groups.iter_mut().find(|(g, _)| *g == k) {
+                Some((_, members)) => members.push(i),
+                None => groups.push((k, vec![i])),
+            },
+        }
+    }
+    for (_, members) in groups {
+        match (members.len() > 1).then(|| batch(&members)) {
+            Some(Ok(results)) if results.len() == members.len() => {
+                for (&i, r) in members.iter().zip(results) {
+                    out[i] = Some(Ok(r));
+                }
+            }
+            _ => {
+                for &i in &members {
+                    out[i] = Some(one(i));
+                }
+            }
+        }
+    }
+    out.into_iter()
+        .map(|r| {
+            r.unwrap_or_else(|| {
+                Err(ModelError::Invalid { model: String::new(), message: "request not answered".into() })
+            })
+        })
+        .collect()
+}

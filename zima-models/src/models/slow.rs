@@ -282,6 +282,30 @@ impl WorldModel for SlowWorldModel {
             message: "the rollout returned no output".into(),
         })
     }
+
+    /// Requests that can share a batch (see [`SlowWorldModel::rollout_group`]) are rolled out
+    /// together; a group that fails is rolled out one by one (so each request gets its own
+    /// error).
+    fn rollout_batch(
+        &self,
+        reqs: &[SlowRequest<'_>],
+        scheduler: &dyn Scheduler,
+    ) -> Vec<std::result::Result<SlowOutput, ModelError>> {
+        let keys = reqs
+            .iter()
+            .map(|r| {
+                Ok((r.context.shape().to_vec(), r.view_mask, r.state.map(|s| s.mask), r.steps, r.text.shape().to_vec()))
+            })
+            .collect();
+        super::answer_in_groups(
+            keys,
+            |members| {
+                let group: Vec<SlowRequest<'_>> = members.iter().map(|&i| reqs[i].clone()).collect();
+                self.rollout_group(&group, scheduler)
+            },
+            |i| self.rollout(&reqs[i], scheduler),
+        )
+    }
 }
 
 impl SlowWorldModel {
@@ -289,8 +313,9 @@ impl SlowWorldModel {
     /// [`WorldModel::rollout`] per request (up to float summation order, tested), with every
     /// network pass run once over the batch. The requests share the context shape, the view
     /// mask, the state's presence and slot mask, the text shape and the step count; their
-    /// contexts, states, texts and seeds may differ.
-    pub fn rollout_batch(
+    /// contexts, states, texts and seeds may differ (requests that do not are refused:
+    /// [`WorldModel::rollout_batch`] groups mixed requests first).
+    pub fn rollout_group(
         &self,
         reqs: &[SlowRequest<'_>],
         scheduler: &dyn Scheduler,
@@ -298,7 +323,7 @@ impl SlowWorldModel {
         self.cpu.scope(|| self.rollout_on_device(reqs, scheduler))
     }
 
-    /// [`Self::rollout_batch`] inside the device's [`Cpu::scope`].
+    /// [`Self::rollout_group`] inside the device's [`Cpu::scope`].
     fn rollout_on_device(
         &self,
         reqs: &[SlowRequest<'_>],

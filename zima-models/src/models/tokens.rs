@@ -191,10 +191,23 @@ pub fn runs(layout: &SequenceLayout, pick: impl Fn(Stream) -> bool) -> Vec<(usiz
 
 /// A `[1, n, d]` tensor from flat values, checked.
 pub fn batch1(values: Vec<f32>, n: usize, d: usize, what: &str) -> Result<Tensor> {
-    if values.len() != n * d {
-        return Err(shape_err("tokens", what, format!("[{n}, {d}]"), &[values.len()]));
+    batch(values, 1, n, d, what)
+}
+
+/// A `[b, n, d]` tensor from flat values (`b` row-major `[n, d]` blocks), checked.
+pub fn batch(values: Vec<f32>, b: usize, n: usize, d: usize, what: &str) -> Result<Tensor> {
+    if values.len() != b * n * d {
+        return Err(shape_err("tokens", what, format!("[{b}, {n}, {d}]"), &[values.len()]));
     }
-    Tensor::from_vec(values, &[1, n, d])
+    Tensor::from_vec(values, &[b, n, d])
+}
+
+/// `[B, …]` from `B` tensors `[1, …]` of one shape (the one tensor itself when `B = 1`).
+pub fn stack(parts: &[&Tensor]) -> Result<Tensor> {
+    match parts {
+        [one] => Ok((*one).clone()),
+        _ => Tensor::concat(parts, 0),
+    }
 }
 
 #[cfg(test)]

@@ -307,7 +307,7 @@ impl FastTrainer {
         let mut out = vec![None; idx.len()];
         for (_, members) in runs {
             let part: Vec<SlowRequest> = members.iter().map(|&i| reqs[i].clone()).collect();
-            let rolled = slow.rollout_batch(&part, &sched)?;
+            let rolled = slow.rollout_group(&part, &sched)?;
             for (&i, o) in members.iter().zip(rolled) {
                 out[i] = Some(o.guidance);
             }
