@@ -817,25 +817,11 @@ impl FastActionHead {
         reqs: &[FastRequest<'_>],
         scheduler: &dyn Scheduler,
     ) -> Vec<std::result::Result<ActionChunk, ModelError>> {
-        let mut prepared = Vec::with_capacity(reqs.len());
-        let mut keys = Vec::with_capacity(reqs.len());
-        for r in reqs {
-            match self.chunk_request(r) {
-                Ok(cr) => {
-                    keys.push(Ok((
-                        plan_key(&cr.view_valid, r.guidance),
-                        r.steps,
-                        cr.hr.prefix.len(),
-                        cr.hr.text.shape().to_vec(),
-                    )));
-                    prepared.push(Some(cr));
-                }
-                Err(e) => {
-                    keys.push(Err(e));
-                    prepared.push(None);
-                }
-            }
-        }
+        let (prepared, keys) = super::prepare_keyed(
+            reqs,
+            |r| self.chunk_request(r),
+            |cr, r| (plan_key(&cr.view_valid, r.guidance), r.steps, cr.hr.prefix.len(), cr.hr.text.shape().to_vec()),
+        );
         super::answer_in_groups(
             keys,
             |members| {

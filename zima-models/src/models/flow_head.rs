@@ -522,20 +522,11 @@ impl ActionHead for FlowActionHead {
         requests: &[FastRequest<'_>],
         scheduler: &dyn Scheduler,
     ) -> Vec<std::result::Result<ActionChunk, ModelError>> {
-        let mut prepared = Vec::with_capacity(requests.len());
-        let mut keys = Vec::with_capacity(requests.len());
-        for r in requests {
-            match self.flow_request(r) {
-                Ok(fr) => {
-                    keys.push(Ok((fr.view_valid.clone(), r.steps, fr.hr.prefix.len(), fr.hr.text.shape().to_vec())));
-                    prepared.push(Some(fr));
-                }
-                Err(e) => {
-                    keys.push(Err(e));
-                    prepared.push(None);
-                }
-            }
-        }
+        let (prepared, keys) = super::prepare_keyed(
+            requests,
+            |r| self.flow_request(r),
+            |fr, r| (fr.view_valid.clone(), r.steps, fr.hr.prefix.len(), fr.hr.text.shape().to_vec()),
+        );
         super::answer_in_groups(
             keys,
             |members| {

@@ -66,6 +66,30 @@ pub fn pad_text(values: &[f32], rows: usize, width: usize, text_len: usize) -> V
     out
 }
 
+/// Each request prepared (checked, tokenised) and its group key for [`answer_in_groups`]: the
+/// prepared requests (`None` where preparing failed) and the keys (that failure as the key).
+pub(crate) fn prepare_keyed<Q, R, K>(
+    reqs: &[Q],
+    mut prepare: impl FnMut(&Q) -> Result<R, ModelError>,
+    key: impl Fn(&R, &Q) -> K,
+) -> (Vec<Option<R>>, Vec<Result<K, ModelError>>) {
+    let mut prepared = Vec::with_capacity(reqs.len());
+    let mut keys = Vec::with_capacity(reqs.len());
+    for q in reqs {
+        match prepare(q) {
+            Ok(r) => {
+                keys.push(Ok(key(&r, q)));
+                prepared.push(Some(r));
+            }
+            Err(e) => {
+                keys.push(Err(e));
+                prepared.push(None);
+            }
+        }
+    }
+    (prepared, keys)
+}
+
 /// Answers requests of a batch in groups that can share a pass: `keys[i]` is request `i`'s
 /// group key (`Err`: the request is refused with that error). Each group (in order of first
 /// arrival) of several requests goes to `batch(members)`, which returns one result per member
