@@ -9,14 +9,71 @@
 //! decoding), the guidance refresh rate and the QP projection p99. The baseline measured in the
 //! same run is the Fast chunk alone with no Slow thread competing (the ratio shows what the
 //! concurrent Slow costs the Fast loop). Targets: ≥ 30 Hz, p99 ≤ 20 ms, guidance ≥ 1 Hz.
+//!
+//! Then every built-in robot's projection in a loop of the runtime's shape, with its workspace
+//! box and floor on: from a reachable start, chunks of the loop's 17 control ticks (the
+//! adversarial mix of `tests/adversarial_chunks.rs`: NaN/Inf, huge, jumps, past the limits,
+//! oscillating, random, smooth), each projected from the state the previous projected chunk
+//! left after its first 8 ticks; the p99 per robot and the largest (`qp_p99_ms_every_robot`).
 //! Ends with one JSON line.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use std::sync::Arc;
 
+#[path = "../tests/common/adversarial.rs"]
+mod adversarial;
+
+use zima_core::embodiment::NativeChunk;
+use zima_runtime::safety::{SafetyConfig, SafetyProjector};
+
 use zima_runtime::closed_loop::{run_episode, EpisodeSettings};
 use zima_runtime::executor::{ExecutorConfig, FastBranch, SlowBranch};
 use zima_runtime::policy::PipelinePolicy;
+
+/// Ticks of a chunk and ticks executed before the next one (the loop's: 8 model steps over 17
+/// ticks, a new chunk every 8).
+const CHUNK_TICKS: usize = 17;
+const EXECUTED_TICKS: usize = 8;
+
+/// Per built-in robot: (name, workspace chains, projection p99 in ms) over `chunks` chunks
+/// projected in a loop (see the module docs).
+fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64)> {
+    let mut out = Vec::new();
+    for emb in adversarial::embodiments() {
+        let limits = emb.limits();
+        let dims = limits.dims;
+        let dt = 1.0 / emb.control_rate_hz();
+        let mut p = SafetyProjector::for_embodiment(emb.as_ref(), &SafetyConfig { dt, ..Default::default() }).unwrap();
+        let mut rng = adversarial::Rng(zima_embodiments::kinematics::SplitMix(0xc0de));
+        let (mut q, mut qd) = adversarial::start(&dims, &mut rng);
+        let mut times = Vec::with_capacity(chunks);
+        for i in 0..chunks {
+            if i % 50 == 0 {
+                (q, qd) = adversarial::start(&dims, &mut rng);
+            }
+            let raw = NativeChunk { dim: dims.len(), values: adversarial::chunk(&dims, &q, CHUNK_TICKS, &mut rng) };
+            let t0 = std::time::Instant::now();
+            let res = p.project(&raw, &q, Some(&qd), Some(&q), None);
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            match res {
+                Ok(o) => {
+                    let n = dims.len();
+                    let at = |k: usize| &o.chunk.values[k * n..(k + 1) * n];
+                    let (last, before) = (at(EXECUTED_TICKS - 1), at(EXECUTED_TICKS - 2));
+                    qd = last.iter().zip(before).map(|(a, b)| (a - b) / dt).collect();
+                    q = last.to_vec();
+                }
+                Err(_) => qd.iter_mut().for_each(|v| *v = 0.0),
+            }
+        }
+        out.push((
+            emb.name().to_string(),
+            limits.workspace.len(),
+            zima_runtime::executor::percentile(&mut times, 0.99),
+        ));
+    }
+    out
+}
 
 fn main() {
     let seconds: f64 = std::env::var("ZIMA_BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(12.0);
@@ -78,6 +135,12 @@ fn main() {
         r.qp_p99_ms
     );
     println!("a Fast chunk alone (p50): observation encoding {encode_ms:.1} ms + model and decoding {model_ms:.1} ms");
+    let robots = every_robot_qp(2000);
+    println!("every built-in robot's projection, 2000 chunks of {CHUNK_TICKS} ticks in a loop, box and floor on:");
+    for (name, chains, p99) in &robots {
+        println!("  {name:<16} {chains} workspace chain(s)  QP p99 {p99:.2} ms");
+    }
+    let every = robots.iter().map(|r| r.2).fold(r.qp_p99_ms, f64::max);
     println!(
         "{}",
         serde_json::json!({
@@ -86,6 +149,7 @@ fn main() {
             "fast_p99_ms": r.fast_p99_ms,
             "guidance_hz": r.guidance_hz,
             "qp_p99_ms": r.qp_p99_ms,
+            "qp_p99_ms_every_robot": every,
             "fast_alone_p99_ms": alone.fast_p99_ms,
             "encode_p50_ms": encode_ms,
             "fast_model_p50_ms": model_ms,

@@ -19,13 +19,66 @@
 //! decreases, so the method ends at the optimum or proves infeasibility. Tolerance: constraints
 //! hold to `1e-9 · (1 + |b_k|)` on return.
 
-/// A constraint row `cᵀx ≤ b` with its non-zeros.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Row {
-    /// `(column, coefficient)` pairs.
-    pub coeffs: Vec<(usize, f64)>,
-    /// Right-hand side.
-    pub b: f64,
+/// Constraint rows `c_kᵀx ≤ b_k`, packed contiguously (compressed sparse rows): the solver scans
+/// every row each iteration, and the projection builds thousands of rows per chunk.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Rows {
+    start: Vec<usize>,
+    col: Vec<usize>,
+    val: Vec<f64>,
+    b: Vec<f64>,
+}
+
+impl Rows {
+    /// No rows, with room for `rows` rows of `nnz` non-zeros in all.
+    pub fn with_capacity(rows: usize, nnz: usize) -> Rows {
+        let mut start = Vec::with_capacity(rows + 1);
+        start.push(0);
+        Rows { start, col: Vec::with_capacity(nnz), val: Vec::with_capacity(nnz), b: Vec::with_capacity(rows) }
+    }
+
+    /// Appends the row `Σ coeffs · x ≤ b` (`(column, coefficient)` pairs).
+    pub fn push(&mut self, coeffs: impl IntoIterator<Item = (usize, f64)>, b: f64) {
+        if self.start.is_empty() {
+            self.start.push(0);
+        }
+        for (j, v) in coeffs {
+            self.col.push(j);
+            self.val.push(v);
+        }
+        self.start.push(self.col.len());
+        self.b.push(b);
+    }
+
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.b.len()
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.b.is_empty()
+    }
+
+    /// Row `k`'s `(column, coefficient)` pairs.
+    pub fn row(&self, k: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let (s, e) = (self.start[k], self.start[k + 1]);
+        self.col[s..e].iter().copied().zip(self.val[s..e].iter().copied())
+    }
+
+    /// Row `k`'s right-hand side.
+    pub fn rhs(&self, k: usize) -> f64 {
+        self.b[k]
+    }
+
+    fn dot(&self, k: usize, x: &[f64]) -> f64 {
+        let (s, e) = (self.start[k], self.start[k + 1]);
+        let mut d = 0.0;
+        for i in s..e {
+            d += self.val[i] * x[self.col[i]];
+        }
+        d
+    }
 }
 
 /// Why the solver stopped without a solution.
@@ -42,10 +95,6 @@ pub enum QpError {
     Invalid(String),
 }
 
-fn dot_row(row: &Row, x: &[f64]) -> f64 {
-    row.coeffs.iter().map(|&(j, c)| c * x[j]).sum()
-}
-
 /// Applies a Givens rotation to columns `c` and `c + 1` of the column-major `n × n` matrix.
 fn rotate_columns(m: &mut [f64], n: usize, c: usize, cs: f64, sn: f64) {
     let (left, right) = m.split_at_mut((c + 1) * n);
@@ -59,7 +108,7 @@ fn rotate_columns(m: &mut [f64], n: usize, c: usize, cs: f64, sn: f64) {
 }
 
 /// Solves the problem above; returns `x`.
-pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
+pub fn solve(w: &[f64], a: &[f64], rows: &Rows) -> Result<Vec<f64>, QpError> {
     let n = w.len();
     if a.len() != n {
         return Err(QpError::Invalid(format!("{} weights but {} targets", n, a.len())));
@@ -67,11 +116,15 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
     if w.iter().any(|v| !(v.is_finite() && *v > 0.0)) || a.iter().any(|v| !v.is_finite()) {
         return Err(QpError::Invalid("weights must be positive and targets finite".into()));
     }
-    for (k, r) in rows.iter().enumerate() {
-        if !r.b.is_finite() || r.coeffs.iter().any(|&(j, c)| j >= n || !c.is_finite()) {
+    for k in 0..rows.len() {
+        if !rows.b[k].is_finite() || rows.row(k).any(|(j, c)| j >= n || !c.is_finite()) {
             return Err(QpError::Invalid(format!("row {k} is not finite or indexes past {n} columns")));
         }
     }
+    // each row's violation tolerance and inverse norm, for the scan of every iteration
+    let tol: Vec<f64> = rows.b.iter().map(|b| 1e-10 * (1.0 + b.abs())).collect();
+    let inv_norm: Vec<f64> =
+        (0..rows.len()).map(|k| 1.0 / rows.row(k).map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300)).collect();
     // Constraints in GI form: nᵀx ≥ β with n = −c, β = −b.
     let mut x = a.to_vec();
     // J = L⁻ᵀ (G = diag(w) = L Lᵀ), dense column-major n×n.
@@ -89,10 +142,10 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
     let max_iter = 20 * (rows.len() + n) + 100;
     let mut iter = 0;
     loop {
-        let Some(p) = most_violated(rows, &x, &in_active) else { return Ok(x) };
+        let Some(p) = most_violated(rows, &x, &in_active, &tol, &inv_norm) else { return Ok(x) };
         // the constraint's normal n⁺ = −c_p, sparse
-        let nz: Vec<(usize, f64)> = rows[p].coeffs.iter().map(|&(j, c)| (j, -c)).collect();
-        let beta = -rows[p].b;
+        let nz: Vec<(usize, f64)> = rows.row(p).map(|(j, c)| (j, -c)).collect();
+        let beta = -rows.b[p];
         u_plus.clear();
         u_plus.extend_from_slice(&u);
         u_plus.push(0.0);
@@ -151,17 +204,13 @@ pub fn solve(w: &[f64], a: &[f64], rows: &[Row]) -> Result<Vec<f64>, QpError> {
 
 /// The most violated constraint not in the active set (violation scaled by the row norm), or
 /// `None` when `x` satisfies every row to the tolerance.
-fn most_violated(rows: &[Row], x: &[f64], in_active: &[bool]) -> Option<usize> {
+fn most_violated(rows: &Rows, x: &[f64], in_active: &[bool], tol: &[f64], inv_norm: &[f64]) -> Option<usize> {
     let mut p = None;
     let mut worst = 0.0;
-    for (k, row) in rows.iter().enumerate() {
-        if in_active[k] {
-            continue;
-        }
-        let viol = dot_row(row, x) - row.b;
-        if viol > 1e-10 * (1.0 + row.b.abs()) {
-            let norm: f64 = row.coeffs.iter().map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300);
-            let s = viol / norm;
+    for k in 0..rows.len() {
+        let viol = rows.dot(k, x) - rows.b[k];
+        if viol > tol[k] && !in_active[k] {
+            let s = viol * inv_norm[k];
             if s > worst {
                 worst = s;
                 p = Some(k);
@@ -213,7 +262,7 @@ fn add_column(d: &mut [f64], jm: &mut [f64], r: &mut [f64], n: usize, q: usize) 
         if b0 == 0.0 {
             continue;
         }
-        let h = a0.hypot(b0);
+        let h = (a0 * a0 + b0 * b0).sqrt();
         let (cs, sn) = (a0 / h, b0 / h);
         d[c - 1] = h;
         d[c] = 0.0;
@@ -241,7 +290,7 @@ fn drop_column(jm: &mut [f64], r: &mut [f64], n: usize, q: usize, l: usize) {
         if b0 == 0.0 {
             continue;
         }
-        let h = a0.hypot(b0);
+        let h = (a0 * a0 + b0 * b0).sqrt();
         let (cs, sn) = (a0 / h, b0 / h);
         for c in i..q - 1 {
             let (ra, rb) = (r[c * n + i], r[c * n + i + 1]);
@@ -256,37 +305,45 @@ fn drop_column(jm: &mut [f64], r: &mut [f64], n: usize, q: usize, l: usize) {
 mod tests {
     use super::*;
 
-    fn row(coeffs: &[(usize, f64)], b: f64) -> Row {
-        Row { coeffs: coeffs.to_vec(), b }
+    fn row(coeffs: &[(usize, f64)], b: f64) -> (Vec<(usize, f64)>, f64) {
+        (coeffs.to_vec(), b)
+    }
+
+    fn rows(list: &[(Vec<(usize, f64)>, f64)]) -> Rows {
+        let mut r = Rows::default();
+        for (c, b) in list {
+            r.push(c.iter().copied(), *b);
+        }
+        r
     }
 
     #[test]
     fn box_projection_is_clipping() {
-        let rows = vec![row(&[(0, 1.0)], 1.0), row(&[(0, -1.0)], 1.0), row(&[(1, 1.0)], 1.0), row(&[(1, -1.0)], 1.0)];
-        let x = solve(&[1.0, 2.0], &[3.0, -0.5], &rows).expect("solve");
+        let list = vec![row(&[(0, 1.0)], 1.0), row(&[(0, -1.0)], 1.0), row(&[(1, 1.0)], 1.0), row(&[(1, -1.0)], 1.0)];
+        let x = solve(&[1.0, 2.0], &[3.0, -0.5], &rows(&list)).expect("solve");
         assert!((x[0] - 1.0).abs() < 1e-12 && (x[1] + 0.5).abs() < 1e-12, "{x:?}");
     }
 
     #[test]
     fn coupled_constraint_matches_the_closed_form() {
         // min (x0−2)² + (x1−2)² s.t. x0 + x1 ≤ 1 → (0.5, 0.5)
-        let x = solve(&[1.0, 1.0], &[2.0, 2.0], &[row(&[(0, 1.0), (1, 1.0)], 1.0)]).expect("solve");
+        let x = solve(&[1.0, 1.0], &[2.0, 2.0], &rows(&[row(&[(0, 1.0), (1, 1.0)], 1.0)])).expect("solve");
         assert!((x[0] - 0.5).abs() < 1e-12 && (x[1] - 0.5).abs() < 1e-12, "{x:?}");
         // Weighted: min 1(x0−2)² + 3(x1−2)² s.t. x0 + x1 ≤ 1 → x0 = 2 − 3/4·3, x1 = 2 − 3/4
-        let x = solve(&[1.0, 3.0], &[2.0, 2.0], &[row(&[(0, 1.0), (1, 1.0)], 1.0)]).expect("solve");
+        let x = solve(&[1.0, 3.0], &[2.0, 2.0], &rows(&[row(&[(0, 1.0), (1, 1.0)], 1.0)])).expect("solve");
         assert!((x[0] + 0.25).abs() < 1e-12 && (x[1] - 1.25).abs() < 1e-12, "{x:?}");
     }
 
     #[test]
     fn dependent_and_redundant_constraints() {
         // x0 ≤ 1 twice, 2x0 ≤ 2, and x0 ≥ 0.5.
-        let rows = vec![row(&[(0, 1.0)], 1.0), row(&[(0, 1.0)], 1.0), row(&[(0, 2.0)], 2.0), row(&[(0, -1.0)], -0.5)];
-        let x = solve(&[1.0], &[5.0], &rows).expect("solve");
+        let list = vec![row(&[(0, 1.0)], 1.0), row(&[(0, 1.0)], 1.0), row(&[(0, 2.0)], 2.0), row(&[(0, -1.0)], -0.5)];
+        let x = solve(&[1.0], &[5.0], &rows(&list)).expect("solve");
         assert!((x[0] - 1.0).abs() < 1e-12, "{x:?}");
         // Infeasible: x0 ≤ 0 and x0 ≥ 1.
-        let rows = vec![row(&[(0, 1.0)], 0.0), row(&[(0, -1.0)], -1.0)];
-        assert_eq!(solve(&[1.0], &[0.0], &rows), Err(QpError::Infeasible));
-        assert!(matches!(solve(&[0.0], &[0.0], &[]), Err(QpError::Invalid(_))));
-        assert!(matches!(solve(&[1.0], &[0.0], &[row(&[(3, 1.0)], 0.0)]), Err(QpError::Invalid(_))));
+        let list = vec![row(&[(0, 1.0)], 0.0), row(&[(0, -1.0)], -1.0)];
+        assert_eq!(solve(&[1.0], &[0.0], &rows(&list)), Err(QpError::Infeasible));
+        assert!(matches!(solve(&[0.0], &[0.0], &Rows::default()), Err(QpError::Invalid(_))));
+        assert!(matches!(solve(&[1.0], &[0.0], &rows(&[row(&[(3, 1.0)], 0.0)])), Err(QpError::Invalid(_))));
     }
 }

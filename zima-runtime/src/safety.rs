@@ -938,10 +938,7 @@ impl SafetyProjector {
     ) -> Result<Vec<f64>, SolveError> {
         let rows = self.rows(dims, target.len() / dims.len().max(1), q, qd, ws)?;
         match solver {
-            Solver::ActiveSet => {
-                let qrows: Vec<qp::Row> = rows.into_iter().map(|(coeffs, b)| qp::Row { coeffs, b }).collect();
-                Ok(qp::solve(weight, target, &qrows)?)
-            }
+            Solver::ActiveSet => Ok(qp::solve(weight, target, &rows)?),
             Solver::Clarabel => solve_clarabel(&rows, target, weight),
         }
     }
@@ -954,37 +951,43 @@ impl SafetyProjector {
         q: &[f64],
         qd: &[f64],
         ws: Option<Linearisation<'_>>,
-    ) -> Result<SparseRows, Violation> {
+    ) -> Result<qp::Rows, Violation> {
         let n = dims.len();
         let nv = h * n;
         // Rows as sparse (col, value) lists with a right-hand side: row·x ≤ b.
-        let mut rows: Vec<(Vec<(usize, f64)>, f64)> = Vec::with_capacity(nv * 6);
+        let mut rows = qp::Rows::with_capacity(nv * 6, nv * 12);
         let dt = self.dt;
         for s in 0..h {
             for (j, d) in dims.iter().enumerate() {
                 let i = s * n + j;
-                rows.push((vec![(i, 1.0)], d.upper));
-                rows.push((vec![(i, -1.0)], -d.lower));
+                rows.push([(i, 1.0)], d.upper);
+                rows.push([(i, -1.0)], -d.lower);
                 let vb = d.velocity * dt * (1.0 - TIGHTEN);
                 // x_s − x_{s−1} within ±vb
-                let (mut lhs, c) = if s == 0 { (vec![(i, 1.0)], -q[j]) } else { (vec![(i, 1.0), (i - n, -1.0)], 0.0) };
-                rows.push((lhs.clone(), vb - c));
-                for e in lhs.iter_mut() {
-                    e.1 = -e.1;
+                if s == 0 {
+                    rows.push([(i, 1.0)], vb + q[j]);
+                    rows.push([(i, -1.0)], vb - q[j]);
+                } else {
+                    rows.push([(i, 1.0), (i - n, -1.0)], vb);
+                    rows.push([(i, -1.0), (i - n, 1.0)], vb);
                 }
-                rows.push((lhs, vb + c));
                 let ab = d.acceleration * dt * dt * (1.0 - TIGHTEN);
                 // x_s − 2x_{s−1} + x_{s−2}: constants from the measured state where s < 2.
-                let (mut lhs, c) = match s {
-                    0 => (vec![(i, 1.0)], -2.0 * q[j] + (q[j] - qd[j] * dt)),
-                    1 => (vec![(i, 1.0), (i - n, -2.0)], q[j]),
-                    _ => (vec![(i, 1.0), (i - n, -2.0), (i - 2 * n, 1.0)], 0.0),
-                };
-                rows.push((lhs.clone(), ab - c));
-                for e in lhs.iter_mut() {
-                    e.1 = -e.1;
+                match s {
+                    0 => {
+                        let c = -2.0 * q[j] + (q[j] - qd[j] * dt);
+                        rows.push([(i, 1.0)], ab - c);
+                        rows.push([(i, -1.0)], ab + c);
+                    }
+                    1 => {
+                        rows.push([(i, 1.0), (i - n, -2.0)], ab - q[j]);
+                        rows.push([(i, -1.0), (i - n, 2.0)], ab + q[j]);
+                    }
+                    _ => {
+                        rows.push([(i, 1.0), (i - n, -2.0), (i - 2 * n, 1.0)], ab);
+                        rows.push([(i, -1.0), (i - n, 2.0), (i - 2 * n, -1.0)], ab);
+                    }
                 }
-                rows.push((lhs, ab + c));
             }
         }
         if let Some((lin, Some(kin), Some(state))) = ws {
@@ -1009,9 +1012,8 @@ impl SafetyProjector {
                         // the rows hold a box shrunk by a margin that absorbs the linearisation
                         // error, so the FK check against the true box passes in fewer solves
                         let m = WORKSPACE_MARGIN.min(0.25 * (c.aabb.max[a] - c.aabb.min[a]));
-                        rows.push((lhs.clone(), c.aabb.max[a] - m - pose.p[a] + jx));
-                        let neg: Vec<(usize, f64)> = lhs.iter().map(|&(i, v)| (i, -v)).collect();
-                        rows.push((neg, -(c.aabb.min[a] + m - pose.p[a] + jx)));
+                        rows.push(lhs.iter().copied(), c.aabb.max[a] - m - pose.p[a] + jx);
+                        rows.push(lhs.iter().map(|&(i, v)| (i, -v)), -(c.aabb.min[a] + m - pose.p[a] + jx));
                     }
                 }
             }
@@ -1027,8 +1029,6 @@ fn kinematics(chain: &Chain, e: impl std::fmt::Display) -> Violation {
 
 /// Workspace linearisation point: `(x_lin [H, n], kinematics, full native state)`.
 type Linearisation<'a> = (&'a [f64], Option<&'a dyn Kinematics>, Option<&'a [f64]>);
-/// Constraint rows `Σ coeff·x ≤ b` as `(non-zeros, b)`.
-type SparseRows = Vec<(Vec<(usize, f64)>, f64)>;
 
 /// Which QP solver a projection uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1040,14 +1040,14 @@ enum Solver {
 }
 
 /// Solves `min ½ Σ w (x − t)²` s.t. `rows` with clarabel.
-fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f64]) -> Result<Vec<f64>, SolveError> {
+fn solve_clarabel(rows: &qp::Rows, target: &[f64], weight: &[f64]) -> Result<Vec<f64>, SolveError> {
     {
         let nv = target.len();
         let m = rows.len();
         // CSC of A (m × nv).
         let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nv];
-        for (r, (lhs, _)) in rows.iter().enumerate() {
-            for &(c, v) in lhs {
+        for r in 0..m {
+            for (c, v) in rows.row(r) {
                 cols[c].push((r, v));
             }
         }
@@ -1063,7 +1063,7 @@ fn solve_clarabel(rows: &[(Vec<(usize, f64)>, f64)], target: &[f64], weight: &[f
             colptr.push(rowval.len());
         }
         let a = CscMatrix::new(m, nv, colptr, rowval, nzval);
-        let b: Vec<f64> = rows.iter().map(|(_, b)| *b).collect();
+        let b: Vec<f64> = (0..m).map(|r| rows.rhs(r)).collect();
         let p = CscMatrix::new(nv, nv, (0..=nv).collect(), (0..nv).collect(), weight.to_vec());
         let lin_q: Vec<f64> = target.iter().zip(weight).map(|(t, w)| -t * w).collect();
         let settings = DefaultSettingsBuilder::default()
