@@ -35,9 +35,9 @@ use zima_runtime::policy::PipelinePolicy;
 const CHUNK_TICKS: usize = 17;
 const EXECUTED_TICKS: usize = 8;
 
-/// Per built-in robot: (name, workspace chains, projection p99 in ms) over `chunks` chunks
-/// projected in a loop (see the module docs).
-fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64)> {
+/// Per built-in robot: (name, workspace chains, projection p99 and max in ms) over `chunks`
+/// chunks projected in a loop (see the module docs).
+fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64, f64)> {
     let mut out = Vec::new();
     for emb in adversarial::embodiments() {
         let limits = emb.limits();
@@ -66,11 +66,9 @@ fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64)> {
                 Err(_) => qd.iter_mut().for_each(|v| *v = 0.0),
             }
         }
-        out.push((
-            emb.name().to_string(),
-            limits.workspace.len(),
-            zima_runtime::executor::percentile(&mut times, 0.99),
-        ));
+        let max = times.iter().copied().fold(0.0, f64::max);
+        let p99 = zima_runtime::executor::percentile(&mut times, 0.99);
+        out.push((emb.name().to_string(), limits.workspace.len(), p99, max));
     }
     out
 }
@@ -137,8 +135,8 @@ fn main() {
     println!("a Fast chunk alone (p50): observation encoding {encode_ms:.1} ms + model and decoding {model_ms:.1} ms");
     let robots = every_robot_qp(2000);
     println!("every built-in robot's projection, 2000 chunks of {CHUNK_TICKS} ticks in a loop, box and floor on:");
-    for (name, chains, p99) in &robots {
-        println!("  {name:<16} {chains} workspace chain(s)  QP p99 {p99:.2} ms");
+    for (name, chains, p99, max) in &robots {
+        println!("  {name:<16} {chains} workspace chain(s)  QP p99 {p99:.2} ms, max {max:.2} ms");
     }
     let every = robots.iter().map(|r| r.2).fold(r.qp_p99_ms, f64::max);
     println!(

@@ -90,6 +90,9 @@ pub enum QpError {
     /// The iteration limit was reached (degenerate problem).
     #[error("no convergence within {0} iterations")]
     MaxIterations(usize),
+    /// The caller's iteration budget ([`solve_within`]) ran out first.
+    #[error("stopped at its budget of {0} iterations")]
+    Budget(usize),
     /// Bad input (non-positive weight, non-finite data, column out of range).
     #[error("invalid problem: {0}")]
     Invalid(String),
@@ -109,6 +112,18 @@ fn rotate_columns(m: &mut [f64], n: usize, c: usize, cs: f64, sn: f64) {
 
 /// Solves the problem above; returns `x`.
 pub fn solve(w: &[f64], a: &[f64], rows: &Rows) -> Result<Vec<f64>, QpError> {
+    solve_within(w, a, rows, usize::MAX).0
+}
+
+/// [`solve`] stopping with [`QpError::Budget`] after `budget` iterations (an iteration adds or
+/// drops one row and costs `O(n²)`); returns the result and the iterations it took.
+pub fn solve_within(w: &[f64], a: &[f64], rows: &Rows, budget: usize) -> (Result<Vec<f64>, QpError>, usize) {
+    let mut iters = 0;
+    let r = solve_counted(w, a, rows, budget, &mut iters);
+    (r, iters)
+}
+
+fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut usize) -> Result<Vec<f64>, QpError> {
     let n = w.len();
     if a.len() != n {
         return Err(QpError::Invalid(format!("{} weights but {} targets", n, a.len())));
@@ -140,7 +155,6 @@ pub fn solve(w: &[f64], a: &[f64], rows: &Rows) -> Result<Vec<f64>, QpError> {
     let mut u_plus: Vec<f64> = Vec::with_capacity(n + 1);
     let (mut d, mut z, mut rv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let max_iter = 20 * (rows.len() + n) + 100;
-    let mut iter = 0;
     loop {
         let Some(p) = most_violated(rows, &x, &in_active, &tol, &inv_norm) else { return Ok(x) };
         // the constraint's normal n⁺ = −c_p, sparse
@@ -150,8 +164,11 @@ pub fn solve(w: &[f64], a: &[f64], rows: &Rows) -> Result<Vec<f64>, QpError> {
         u_plus.extend_from_slice(&u);
         u_plus.push(0.0);
         loop {
-            iter += 1;
-            if iter > max_iter {
+            if *iter >= budget && budget < max_iter {
+                return Err(QpError::Budget(budget));
+            }
+            *iter += 1;
+            if *iter > max_iter {
                 return Err(QpError::MaxIterations(max_iter));
             }
             let q = active.len();

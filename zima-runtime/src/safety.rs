@@ -52,7 +52,8 @@
 //! solver's tolerance; the velocity/acceleration rows are tightened by a relative 1e-6 so the
 //! clamp cannot push them over). The output is checked against every limit; when the QP is
 //! infeasible (e.g. the robot moves too fast to stop before a limit, or starts outside them),
-//! fails, or its output does not pass the check, the documented fallback is returned instead:
+//! fails, spends the projection's coupled work budget ([`COUPLED_WORK`]), or its output does
+//! not pass the check, the documented fallback is returned instead:
 //! **decelerate to hold** — every joint brakes from its measured velocity at its acceleration
 //! limit to a stop, clamped to the position limits — and a [`SafetyEvent`] says why. If the
 //! measured state itself is not finite, the last safe command is held; with no safe command
@@ -85,6 +86,13 @@ const TAIL_BACKOFF: usize = 4;
 /// Bisection steps of the pull-back (the segment between two steps to 2⁻⁸ of its length:
 /// under half a millimetre at the fastest joint speeds).
 const PULL_BISECTIONS: usize = 8;
+/// Work of the coupled active-set solves of one projection, in iterations × variables² (an
+/// iteration of a problem of `n` variables costs `O(n²)`): about 5 ms on the AMD EPYC this was
+/// measured on. A projection that spends it without an answer brakes to a hold (the
+/// fallback) rather than keep the chunk waiting: without it a dual-arm chunk of 272 coupled
+/// variables took up to 90 ms (three re-linearised solves of ~600 iterations each). Counted in
+/// iterations, not time, so a projection is the same on every run and every machine.
+pub const COUPLED_WORK: u64 = 8_000_000;
 /// Relative tightening of velocity/acceleration rows, absorbing solver tolerance.
 const TIGHTEN: f64 = 1e-6;
 /// Tolerance of the limit check on outputs (relative to each bound, plus 1e-9 absolute).
@@ -306,6 +314,8 @@ pub struct SafetyProjector {
     /// The embodiment's kinematics (owned), used for the workspace rows when a caller passes
     /// the full state but no kinematics of its own.
     kinematics: Option<std::sync::Arc<dyn Kinematics>>,
+    /// What is left of [`COUPLED_WORK`] in the projection running now.
+    work_left: std::sync::atomic::AtomicU64,
 }
 
 fn check_limits(dims: &[DimLimit]) -> Result<(), SafetyError> {
@@ -351,6 +361,7 @@ impl SafetyProjector {
             solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel },
             last_safe: None,
             kinematics: None,
+            work_left: std::sync::atomic::AtomicU64::new(COUPLED_WORK),
         })
     }
 
@@ -465,6 +476,7 @@ impl SafetyProjector {
         kin: Option<&dyn Kinematics>,
     ) -> Result<Projection, SafetyError> {
         let t0 = Instant::now();
+        self.work_left.store(COUPLED_WORK, std::sync::atomic::Ordering::Relaxed);
         let n = self.dims.len();
         if raw.dim != n || !raw.values.len().is_multiple_of(n.max(1)) {
             return Err(SafetyError::Dims { expected: n, got: raw.dim });
@@ -573,7 +585,8 @@ impl SafetyProjector {
             if solver == Solver::ActiveSet {
                 let retry = match &solved {
                     Ok(x) => checked.insert(self.check(x, q, qd)).is_err(),
-                    Err(SolveError::ActiveSet(qp::QpError::Infeasible)) => false,
+                    // infeasibility is proven; a spent budget brakes rather than wait longer
+                    Err(SolveError::ActiveSet(qp::QpError::Infeasible | qp::QpError::Budget(_))) => false,
                     Err(_) => true,
                 };
                 if retry {
@@ -938,6 +951,15 @@ impl SafetyProjector {
     ) -> Result<Vec<f64>, SolveError> {
         let rows = self.rows(dims, target.len() / dims.len().max(1), q, qd, ws)?;
         match solver {
+            // the coupled problems (with workspace rows) draw on the projection's work budget
+            Solver::ActiveSet if ws.is_some() => {
+                use std::sync::atomic::Ordering::Relaxed;
+                let per = (target.len() as u64).pow(2).max(1);
+                let left = self.work_left.load(Relaxed);
+                let (x, iters) = qp::solve_within(weight, target, &rows, (left / per) as usize);
+                self.work_left.store(left.saturating_sub(iters as u64 * per), Relaxed);
+                Ok(x?)
+            }
             Solver::ActiveSet => Ok(qp::solve(weight, target, &rows)?),
             Solver::Clarabel => solve_clarabel(&rows, target, weight),
         }
@@ -1260,6 +1282,8 @@ mod tests {
             }
             let weight = vec![1.0; h * n];
             let ws = Some((target.as_slice(), Some(kin), Some(state.as_slice())));
+            // each case a projection's coupled work budget of its own
+            p.work_left.store(COUPLED_WORK, std::sync::atomic::Ordering::Relaxed);
             let a = p.solve(&p.dims, &target, &weight, &q, &qd, ws, Solver::ActiveSet);
             let c = p.solve(&p.dims, &target, &weight, &q, &qd, ws, Solver::Clarabel);
             match (a, c) {

@@ -243,3 +243,38 @@ fn adversarial_chunks_never_leave_the_limits() {
     assert_eq!(all.violations, 0, "limit violations; worst: {} ({:.3e})", all.worst, all.worst_margin);
     assert_eq!(all.refused, 0, "reachable starts must always get a safe chunk");
 }
+
+/// The dual arm's hardest chunks need coupled solves of 272 variables: a projection that spends
+/// its coupled work (`COUPLED_WORK`) without an answer brakes to a hold, inside every limit,
+/// and gives the same output every time (the budget counts iterations, not time).
+#[test]
+fn a_projection_that_spends_its_coupled_work_brakes_to_a_hold() {
+    let emb = embodiments().into_iter().find(|e| e.name() == "franka_dual").expect("franka_dual");
+    let dims = emb.limits().dims;
+    let dt = 1.0 / emb.control_rate_hz();
+    let config = SafetyConfig { dt, ..Default::default() };
+    let mut p = SafetyProjector::for_embodiment(emb.as_ref(), &config).expect("projector");
+    let mut rng = Rng(SplitMix(0xc0de));
+    let mut spent = 0;
+    for _ in 0..3000 {
+        let (q, qd) = start(&dims, &mut rng);
+        let raw = NativeChunk { dim: dims.len(), values: chunk(&dims, &q, 17, &mut rng) };
+        let out = p.project(&raw, &q, Some(&qd), Some(&q), None).expect("projection");
+        let Outcome::Fallback { event } = &out.outcome else { continue };
+        if !format!("{event:?}").contains("budget") {
+            continue;
+        }
+        spent += 1;
+        assert_eq!(out.chunk.values, p.decelerate(&q, &qd, 17), "not the braking fallback");
+        let mut t = Tally { worst_margin: f64::INFINITY, ..Default::default() };
+        check(&dims, &q, &qd, dt, &out.chunk.values, emb.name(), &mut t);
+        assert_eq!((t.violations, t.non_finite), (0, 0), "{}", t.worst);
+        let mut fresh = SafetyProjector::for_embodiment(emb.as_ref(), &config).expect("projector");
+        let again = fresh.project(&raw, &q, Some(&qd), Some(&q), None).expect("projection");
+        assert_eq!(again.chunk.values, out.chunk.values, "the same chunk projected differently");
+        if spent == 3 {
+            break;
+        }
+    }
+    assert!(spent > 0, "no chunk spent the coupled work budget");
+}
