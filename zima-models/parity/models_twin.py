@@ -31,8 +31,10 @@ allowed key output 0 (as the engine's flash kernel does).
 Fixture keys: `slow.w.*` weights, `slow.in.*` inputs (canvas latents and their tokens, per-block
 σ, per-token timesteps, state/action tokens, text, targets and loss masks), `slow.layout.*`
 positions and dense mask, `slow.out.*` (target-token video velocity `[B, Tz, Cz·P]`, action
-velocity `[B, Na, 100]`, per-layer video K/V `[B, Tv, D]`, loss), `slow.grad.*`; `slow.pad.*`
-the same pass with view 1 padded (forward and loss only); `fast.init.*` the from-Slow weights,
+velocity `[B, Na, 100]`, per-layer video K/V `[B, Tv, D]`, loss), `slow.grad.*`; `slow.clean.*`
+the same pass with the video head predicting the clean targets (`video_prediction = "clean"`:
+velocity `(x_σ − x̂) / max(σ, 0.05)`; video velocity, loss, gradients); `slow.pad.*` the same pass
+with view 1 padded (forward and loss only); `fast.init.*` the from-Slow weights,
 `fast.in.*` (prefix p = 2 clean, RTC δ = 1), `fast.layout.*`, `fast.guidance.*` (positions and
 validity of the Slow K/V `slow.out.{k,v}.l` it reads), `fast.out.*`, `fast.grad.*`.
 
@@ -425,10 +427,20 @@ def tower(w, dc, segs, geo, video, state, action, t, text, pos, allowed, extra=N
     return x, e, kv, torch.tensor(idx["z"], dtype=torch.long), torch.tensor(idx["a"], dtype=torch.long)
 
 
-def slow_forward(w, c, segs, geo, video, state, action, t, text, pos, allowed, export):
+CLEAN_SIGMA_MIN = 0.05
+
+
+def slow_forward(w, c, segs, geo, video, state, action, t, text, pos, allowed, export, prediction="velocity"):
     sc = c["slow"]
     h, e, kv, zid, aid = tower(w, sc, segs, geo, video, state, action, t, text, pos, allowed, export=export)
     vel_v = mod_head(h[:, zid], e[:, zid], w, "head", sc["eps"])  # the noised target tokens
+    if prediction == "clean":
+        # the head predicted the clean targets x̂: velocity (x_σ − x̂) / max(σ, σ_min)
+        kinds = [s for s, _, kind in segs for _ in range(kind[2] * geo.tpf if kind[0] == "video" else kind[1])]
+        vz = torch.tensor([i for i, s in enumerate(s for s in kinds if s in ("c", "z")) if s == "z"], dtype=torch.long)
+        x_sigma = video[:, vz]
+        sig = (t[:, zid] / 1000.0).clamp(min=CLEAN_SIGMA_MIN)[..., None]
+        vel_v = (x_sigma - vel_v) / sig
     vel_a = mod_head(h[:, aid], e[:, aid], w, "action_head", sc["eps"])
     return vel_v, vel_a, kv
 
@@ -562,6 +574,18 @@ def fixture(path):
     for l, (k, v) in enumerate(kv):
         out[f"slow.out.k.{l}"] = f32(k)
         out[f"slow.out.v.{l}"] = f32(v)
+
+    # Slow, the same pass with the video head predicting the clean targets (`video_prediction =
+    # "clean"`): forward, loss and gradients
+    wc = {n: v.double().requires_grad_(True) for n, v in slow_w.items()}
+    vc, ac, _ = slow_forward(wc, c, segs, geo, video.double(), state.double(), action.double(), t,
+                             text.double(), pos, allowed, 0, prediction="clean")
+    lossc = masked_mse(vc, video_target.double(), video_loss_mask.double()) + \
+        masked_mse(ac, action_target.double(), action_loss_mask.double())
+    lossc.backward()
+    out.update({"slow.clean.out.video": f32(vc), "slow.clean.out.loss": f32(lossc.reshape(1))})
+    for n, p in wc.items():
+        out["slow.clean.grad." + n] = f32(p.grad)
 
     # Slow, second case: view 1 padded (forward and loss only; same inputs)
     vv2 = [True, False, True]

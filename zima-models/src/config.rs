@@ -381,6 +381,39 @@ pub struct Config {
     /// The Fast head's convolutional stem over the latest observation; `None`: none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fast_conv: Option<ConvStemConfig>,
+    /// What the Slow's video head outputs ([`VideoPrediction`]; default the velocity).
+    #[serde(default, skip_serializing_if = "VideoPrediction::is_velocity")]
+    pub video_prediction: VideoPrediction,
+}
+
+/// What the Slow DiT's video head regresses. Either way the network's video output is a
+/// flow-matching velocity `v̂ = ε − x` (the losses, samplers and distillers are unchanged); with
+/// [`VideoPrediction::Clean`] the head predicts the clean target `x̂` and the velocity follows
+/// from the noised input as `v̂ = (x_σ − x̂) / max(σ, σ_min)` ([`CLEAN_SIGMA_MIN`]).
+///
+/// A token of raw-pixel latents holds hundreds of values (768 for `mini-px`) and the towers
+/// are a few dozen wide: a velocity carries the token's noise, which no narrow network can pass
+/// through, while the clean frame lies near a low-dimensional set the network can reach (Li &
+/// He, "Back to Basics: Let Denoising Generative Models Denoise", 2025).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VideoPrediction {
+    /// The head outputs the velocity `ε − x` (Wan's parameterisation).
+    #[default]
+    Velocity,
+    /// The head outputs the clean target `x̂`.
+    Clean,
+}
+
+/// The σ below which [`VideoPrediction::Clean`] divides by this floor instead (the velocity
+/// of a nearly clean token would amplify the head's error without bound).
+pub const CLEAN_SIGMA_MIN: f32 = 0.05;
+
+impl VideoPrediction {
+    /// Whether this is the default [`VideoPrediction::Velocity`].
+    pub fn is_velocity(&self) -> bool {
+        *self == VideoPrediction::Velocity
+    }
 }
 
 impl Config {
@@ -423,6 +456,7 @@ impl Config {
             text_len: 16,
             fast_keypoints: None,
             fast_conv: None,
+            video_prediction: VideoPrediction::Velocity,
         }
     }
 
@@ -575,6 +609,7 @@ impl Config {
             text_len: 32,
             fast_keypoints: None,
             fast_conv: None,
+            video_prediction: VideoPrediction::Velocity,
         }
     }
 
@@ -620,6 +655,7 @@ impl Config {
             text_len: 512,
             fast_keypoints: None,
             fast_conv: None,
+            video_prediction: VideoPrediction::Velocity,
         }
     }
 

@@ -2,7 +2,7 @@
 //!
 //! | section | component | keys (all optional) |
 //! |---|---|---|
-//! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads` |
+//! | `[world_model]` | `slow-dit` | `preset` (tiny\|mini\|small\|paper, default small), `checkpoint`, `wan_checkpoint` (list of shards), `seed`, `threads`, `video_prediction` (`velocity` default \| `clean`: what the video head regresses, [`crate::config::VideoPrediction`]) |
 //! | `[action_head]` | `fast-dit` | `preset`, `checkpoint`, `init` (`from_slow` default \| `random`), `slow_checkpoint`, `seed`, `threads`, `state_input` (default true: the head reads the robot state), `obs_tokens` (default true: the observation's patch tokens are in the head's sequence; false: it sees the observation through `conv_stem`/`keypoints` alone), `keypoints` (keypoints per view of the spatial-softmax encoder, [`crate::models::keypoints`]; default none), `keypoint_channels`, `conv_stem` (widths of the conv stem, [`crate::models::conv_stem`]; default none), `conv_channels`, `conv_tokens` (the stem's per-cell features added to the observation tokens; default false), `noise_scale` (the sampler's initial noise scale in [0, 1], default 1; serving only) |
 //! | `[action_head]` | `flow-head` | `preset`, `checkpoint`, `seed`, `threads` (a small guidance-free flow-matching transformer, [`crate::models::flow_head`]) |
 //! | `[tokenizer]` | `patch` | `stride` (`[t, h, w]`, default `[4, 8, 8]`) |
@@ -22,7 +22,7 @@ use zima_core::config::{ComponentParams, ConfigError};
 use zima_core::model::{ActionHead, TextEncoder, Tokenizer, WorldModel};
 use zima_core::plugin::{BuildContext, Plugin, Registry, RegistryError};
 
-use crate::config::Config;
+use crate::config::{Config, VideoPrediction};
 use crate::models::{FastActionHead, FastDit, FlowActionHead, FlowHead, FlowHeadConfig, SlowDit, SlowWorldModel};
 use crate::text::{ByteTextConfig, ByteTextEncoder, PrecomputedText};
 use crate::tokenizers::{CausalVae, PatchTokenizer, VaeConfig};
@@ -77,16 +77,28 @@ fn refuse_paper(p: &ComponentParams, cfg: &Config) -> Result<(), ConfigError> {
 /// The Slow DiT a `[world_model]` section of component `slow-dit` describes (also used by the
 /// trainers, which need the network rather than the inference wrapper).
 pub fn build_slow_dit(p: &ComponentParams) -> Result<SlowDit, ConfigError> {
-    p.check_keys(&["preset", "checkpoint", "wan_checkpoint", "seed", "threads"])?;
+    p.check_keys(&["preset", "checkpoint", "wan_checkpoint", "seed", "threads", "video_prediction"])?;
+    let prediction = match p.opt::<String>("video_prediction")?.as_deref() {
+        None => None,
+        Some("velocity") => Some(VideoPrediction::Velocity),
+        Some("clean") => Some(VideoPrediction::Clean),
+        Some(other) => return Err(p.invalid("video_prediction", format!("'{other}' (expected velocity or clean)"))),
+    };
     let mut dit = match path(p, "checkpoint")? {
         Some(ck) => {
             let d = SlowDit::load(&ck).map_err(|e| p.invalid("checkpoint", e))?;
             agree(p, d.config())?;
+            if prediction.is_some_and(|want| want != d.config().video_prediction) {
+                return Err(p.invalid("video_prediction", "disagrees with the checkpoint's configuration"));
+            }
             d
         }
         None => {
-            let cfg = preset(p)?;
+            let mut cfg = preset(p)?;
             refuse_paper(p, &cfg)?;
+            if let Some(want) = prediction {
+                cfg.video_prediction = want;
+            }
             SlowDit::new(&cfg, p.get_or("seed", 0u64)?).map_err(|e| p.invalid("preset", e))?
         }
     };

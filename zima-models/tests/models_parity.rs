@@ -17,7 +17,7 @@
 
 use std::collections::BTreeMap;
 
-use zima_models::config::Config;
+use zima_models::config::{Config, VideoPrediction};
 use zima_models::engine::io::{load_safetensors, TensorFile};
 use zima_models::engine::{Cpu, Graph, ParamStore, Tensor};
 use zima_models::models::slow::layout_timesteps;
@@ -237,6 +237,33 @@ fn slow_forward_loss_gradients_match_torch() {
     slow.store_mut().zero_grad();
     g.backward(loss, slow.store_mut()).unwrap();
     check_grads(&f, slow.store(), "slow.grad.").report("slow gradients");
+}
+
+#[test]
+fn slow_predicting_clean_targets_matches_torch() {
+    let f = fixture();
+    let cpu = Cpu::new(2);
+    let mut cfg = Config::tiny();
+    cfg.video_prediction = VideoPrediction::Clean;
+    let mut slow = SlowDit::new(&cfg, 0).unwrap();
+    slow.store_mut().load_from(&prefixed(&f, "slow.w."), false).unwrap();
+    let layout = slow.training_layout(false, &[true; 3]).unwrap();
+    let ts = slow_inputs_check(&f, &slow, &layout);
+    let mut g = Graph::new(&cpu);
+    let pass = slow.forward(&mut g, &slow_inputs(&f, &layout, &ts), 0).unwrap();
+    let video = pass.video.unwrap();
+    let mut w = Worst::default();
+    close_out(&mut w, "slow.clean.out.video", g.value(video).unwrap(), get(&f, "slow.clean.out.video"), OUT_RTOL);
+    w.report("slow clean-prediction velocity");
+    let vt = g.constant("video_target", get(&f, "slow.in.video_target").clone()).unwrap();
+    let lv = g.masked_mse(video, vt, get(&f, "slow.in.video_loss_mask")).unwrap();
+    let at = g.constant("action_target", get(&f, "slow.in.action_target").clone()).unwrap();
+    let la = g.masked_mse(pass.action.unwrap(), at, get(&f, "slow.in.action_loss_mask")).unwrap();
+    let loss = g.add(lv, la).unwrap();
+    loss_close("slow clean loss", g.value(loss).unwrap().item().unwrap(), get(&f, "slow.clean.out.loss").to_vec()[0]);
+    slow.store_mut().zero_grad();
+    g.backward(loss, slow.store_mut()).unwrap();
+    check_grads(&f, slow.store(), "slow.clean.grad.").report("slow clean-prediction gradients");
 }
 
 #[test]

@@ -53,6 +53,10 @@ pub trait ForwardOps {
     fn attention(&mut self, q: Var, k: Var, v: Var, heads: usize, mask: &AttnMask, scale: Option<f32>) -> Result<Var>;
     /// See [`Graph::add`].
     fn add(&mut self, a: Var, b: Var) -> Result<Var>;
+    /// See [`Graph::sub`].
+    fn sub(&mut self, a: Var, b: Var) -> Result<Var>;
+    /// See [`Graph::mul`].
+    fn mul(&mut self, a: Var, b: Var) -> Result<Var>;
     /// See [`Graph::narrow`].
     fn narrow(&mut self, x: Var, axis: isize, start: usize, len: usize) -> Result<Var>;
     /// See [`Graph::reshape`].
@@ -127,6 +131,12 @@ impl ForwardOps for Graph {
     }
     fn add(&mut self, a: Var, b: Var) -> Result<Var> {
         Graph::add(self, a, b)
+    }
+    fn sub(&mut self, a: Var, b: Var) -> Result<Var> {
+        Graph::sub(self, a, b)
+    }
+    fn mul(&mut self, a: Var, b: Var) -> Result<Var> {
+        Graph::mul(self, a, b)
     }
     fn narrow(&mut self, x: Var, axis: isize, start: usize, len: usize) -> Result<Var> {
         Graph::narrow(self, x, axis, start, len)

@@ -27,7 +27,7 @@ use zima_core::model::{Guidance, LayerKv, ModelError, SlowOutput, SlowRequest, W
 use zima_core::scheduler::{sample, Scheduler};
 use zima_core::vectors::ActionChunk;
 
-use crate::config::Config;
+use crate::config::{Config, VideoPrediction, CLEAN_SIGMA_MIN};
 use crate::engine::blocks::{ForwardOps, ModulatedHead};
 use crate::engine::error::invalid;
 use crate::engine::{Cpu, Graph, ParamStore, Result, Rng, Rope3d, Tensor, Var};
@@ -207,7 +207,11 @@ impl SlowDit {
             let runs = tokens::runs(layout, |s| s == Stream::Target);
             let h = gather(g, out.h, &runs)?;
             let e = gather(g, out.e, &runs)?;
-            Some(self.head.forward(g, &self.store, h, e)?)
+            let y = self.head.forward(g, &self.store, h, e)?;
+            Some(match self.cfg.video_prediction {
+                VideoPrediction::Velocity => y,
+                VideoPrediction::Clean => velocity_of_clean(g, inp, y)?,
+            })
         } else {
             None
         };
@@ -215,6 +219,51 @@ impl SlowDit {
             if has(Stream::Action) { Some(self.tower.action_velocity(g, &self.store, layout, &out)?) } else { None };
         Ok((SlowPass { video, action, kv: out.kv.clone(), hidden: out.h }, out))
     }
+}
+
+/// The velocity `(x_σ − x̂) / max(σ, σ_min)` `[B, Tz, Cz·P]` of the target tokens whose clean
+/// values the head predicted as `clean` ([`VideoPrediction::Clean`]); `x_σ` and `σ` are the
+/// pass's noised inputs and timesteps.
+fn velocity_of_clean<O: ForwardOps + ?Sized>(g: &mut O, inp: &SlowInputs<'_>, clean: Var) -> Result<Var> {
+    let layout = inp.layout;
+    let shape = inp.video.shape();
+    let [b, tv, dz] = shape[..] else {
+        return Err(invalid("SlowDit", format!("video input of shape {shape:?}, expected [B, Tv, Cz·P]")));
+    };
+    let t = layout.len();
+    if inp.timesteps.len() != b * t {
+        return Err(invalid("SlowDit", format!("{} timesteps, expected {}", inp.timesteps.len(), b * t)));
+    }
+    // (row among the video tokens, row in the layout) of every target token
+    let (mut rows, mut vrow) = (Vec::new(), 0usize);
+    for (n, seg) in layout.segments().iter().enumerate() {
+        if !seg.stream.is_video() {
+            continue;
+        }
+        let (a, e) = (layout.offsets()[n], layout.offsets()[n + 1]);
+        if seg.stream == Stream::Target {
+            rows.extend((0..e - a).map(|i| (vrow + i, a + i)));
+        }
+        vrow += e - a;
+    }
+    if vrow != tv {
+        return Err(invalid("SlowDit", format!("{tv} video tokens given, the layout has {vrow}")));
+    }
+    let video = inp.video.to_vec();
+    let tz = rows.len();
+    let (mut scaled, mut inv) = (Vec::with_capacity(b * tz * dz), Vec::with_capacity(b * tz));
+    for s in 0..b {
+        for &(v, r) in &rows {
+            let k = 1.0 / (inp.timesteps[s * t + r] / 1000.0).max(CLEAN_SIGMA_MIN);
+            inv.push(k);
+            let o = (s * tv + v) * dz;
+            scaled.extend(video[o..o + dz].iter().map(|x| x * k));
+        }
+    }
+    let scaled = g.constant("clean_xs", Tensor::from_vec(scaled, &[b, tz, dz])?)?;
+    let inv = g.constant("clean_inv_sigma", Tensor::from_vec(inv, &[b, tz, 1])?)?;
+    let c = g.mul(clean, inv)?;
+    g.sub(scaled, c)
 }
 
 /// Latent patch geometry of a configuration's canvas.

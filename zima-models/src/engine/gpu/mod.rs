@@ -707,6 +707,12 @@ impl ForwardOps for GpuGraph<'_> {
     fn add(&mut self, a: Var, b: Var) -> Result<Var> {
         self.binary(0, a, b)
     }
+    fn sub(&mut self, a: Var, b: Var) -> Result<Var> {
+        GpuGraph::sub(self, a, b)
+    }
+    fn mul(&mut self, a: Var, b: Var) -> Result<Var> {
+        GpuGraph::mul(self, a, b)
+    }
     fn narrow(&mut self, x: Var, axis: isize, start: usize, len: usize) -> Result<Var> {
         let t = self.get(x)?.clone();
         let r = t.shape.len() as isize;
