@@ -113,6 +113,31 @@ fn build_err(text: &str) -> String {
 }
 
 #[test]
+fn the_slow_video_prediction_comes_from_its_section() {
+    let clean = BASE.replace(
+        "preset = \"tiny\"\nthreads = 1\n\n[action_head]",
+        "preset = \"tiny\"\nthreads = 1\nvideo_prediction = \"clean\"\n\n[action_head]",
+    );
+    assert_eq!(run(&clean), (8, true));
+    let e = build_err(&clean.replace("\"clean\"", "\"epsilon\""));
+    assert!(e.contains("world_model.video_prediction") && e.contains("epsilon"), "{e}");
+    // a checkpoint carries its parameterisation: a section that names the other one is refused
+    let dir = std::env::temp_dir().join(format!("zima-vpred-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut cfg = zima_models::config::Config::tiny();
+    cfg.video_prediction = zima_models::config::VideoPrediction::Clean;
+    let ck = dir.join("slow.safetensors");
+    zima_models::models::SlowDit::new(&cfg, 3).unwrap().save(&ck).unwrap();
+    let section = format!("checkpoint = \"{}\"\nthreads = 1", ck.display());
+    let with_ck =
+        BASE.replace("preset = \"tiny\"\nthreads = 1\n\n[action_head]", &format!("{section}\n\n[action_head]"));
+    assert_eq!(run(&with_ck), (8, true));
+    let e = build_err(&with_ck.replace(&section, &format!("{section}\nvideo_prediction = \"velocity\"")));
+    assert!(e.contains("world_model.video_prediction") && e.contains("checkpoint"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn bad_model_configs_are_named() {
     let e =
         build_err(&BASE.replace(
