@@ -15,7 +15,8 @@
 //! adversarial mix of `tests/adversarial_chunks.rs`: NaN/Inf, huge, jumps, past the limits,
 //! oscillating, random, smooth), each projected from the state the previous projected chunk
 //! left after its first 8 ticks; the p99 per robot and the largest (`qp_p99_ms_every_robot`).
-//! Ends with one JSON line.
+//! Ends with one JSON line. `ZIMA_BENCH_ROBOTS_ONLY=1` runs the every-robot projections alone
+//! (no control loop, no JSON line).
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use std::sync::Arc;
@@ -74,6 +75,13 @@ fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64, f64)> {
 }
 
 fn main() {
+    if std::env::var("ZIMA_BENCH_ROBOTS_ONLY").is_ok_and(|v| v == "1") {
+        // the every-robot projections alone (no control loop): for profiling the projection
+        for (name, chains, p99, max) in every_robot_qp(2000) {
+            println!("  {name:<16} {chains} workspace chain(s)  QP p99 {p99:.2} ms, max {max:.2} ms");
+        }
+        return;
+    }
     let seconds: f64 = std::env::var("ZIMA_BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(12.0);
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/small_models.toml");
     let reg = zima_runtime::core_registry().unwrap();

@@ -71,6 +71,18 @@ impl Rows {
         self.b[k]
     }
 
+    /// Whether row `k` is row `k − 1` negated (the same columns, every coefficient negated).
+    fn negates_previous(&self, k: usize) -> bool {
+        let (a, b, c) = (self.start[k - 1], self.start[k], self.start[k + 1]);
+        b - a == c - b && (0..c - b).all(|i| self.col[a + i] == self.col[b + i] && self.val[a + i] == -self.val[b + i])
+    }
+
+    /// Whether `x` meets every row to the solver's tolerance (`1e-9 · (1 + |b_k|)`).
+    pub fn satisfied_by(&self, x: &[f64]) -> bool {
+        (0..self.len()).all(|k| self.dot(k, x) <= self.b[k] + 1e-9 * (1.0 + self.b[k].abs()))
+    }
+
+    #[inline]
     fn dot(&self, k: usize, x: &[f64]) -> f64 {
         let (s, e) = (self.start[k], self.start[k + 1]);
         let mut d = 0.0;
@@ -136,8 +148,11 @@ fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut us
             return Err(QpError::Invalid(format!("row {k} is not finite or indexes past {n} columns")));
         }
     }
-    // each row's violation tolerance and inverse norm, for the scan of every iteration
+    // each row's violation tolerance and inverse norm, for the scan of every iteration, and
+    // whether it is the negation of the row before (the two sides of one bound: the scan
+    // computes their product with x once)
     let tol: Vec<f64> = rows.b.iter().map(|b| 1e-10 * (1.0 + b.abs())).collect();
+    let negates: Vec<bool> = (0..rows.len()).map(|k| k > 0 && rows.negates_previous(k)).collect();
     let inv_norm: Vec<f64> =
         (0..rows.len()).map(|k| 1.0 / rows.row(k).map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300)).collect();
     // Constraints in GI form: nᵀx ≥ β with n = −c, β = −b.
@@ -156,7 +171,7 @@ fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut us
     let (mut d, mut z, mut rv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let max_iter = 20 * (rows.len() + n) + 100;
     loop {
-        let Some(p) = most_violated(rows, &x, &in_active, &tol, &inv_norm) else { return Ok(x) };
+        let Some(p) = most_violated(rows, &x, &in_active, &tol, &inv_norm, &negates) else { return Ok(x) };
         // the constraint's normal n⁺ = −c_p, sparse
         let nz: Vec<(usize, f64)> = rows.row(p).map(|(j, c)| (j, -c)).collect();
         let beta = -rows.b[p];
@@ -220,12 +235,23 @@ fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut us
 }
 
 /// The most violated constraint not in the active set (violation scaled by the row norm), or
-/// `None` when `x` satisfies every row to the tolerance.
-fn most_violated(rows: &Rows, x: &[f64], in_active: &[bool], tol: &[f64], inv_norm: &[f64]) -> Option<usize> {
+/// `None` when `x` satisfies every row to the tolerance. A row that `negates` the one before
+/// reuses its product with `x`.
+fn most_violated(
+    rows: &Rows,
+    x: &[f64],
+    in_active: &[bool],
+    tol: &[f64],
+    inv_norm: &[f64],
+    negates: &[bool],
+) -> Option<usize> {
     let mut p = None;
     let mut worst = 0.0;
+    let mut prev = 0.0;
     for k in 0..rows.len() {
-        let viol = rows.dot(k, x) - rows.b[k];
+        let cx = if negates[k] { -prev } else { rows.dot(k, x) };
+        prev = cx;
+        let viol = cx - rows.b[k];
         if viol > tol[k] && !in_active[k] {
             let s = viol * inv_norm[k];
             if s > worst {
@@ -250,14 +276,14 @@ fn directions(
     z: &mut [f64],
     rv: &mut [f64],
 ) {
-    for (c, dc) in d.iter_mut().enumerate() {
-        *dc = nz.iter().map(|&(i, v)| jm[c * n + i] * v).sum();
+    for (dc, col) in d.iter_mut().zip(jm.chunks_exact(n)) {
+        *dc = nz.iter().map(|&(i, v)| col[i] * v).sum();
     }
     z.iter_mut().for_each(|v| *v = 0.0);
-    for c in q..n {
-        if d[c] != 0.0 {
-            for i in 0..n {
-                z[i] += d[c] * jm[c * n + i];
+    for (&dc, col) in d[q..].iter().zip(jm[q * n..].chunks_exact(n)) {
+        if dc != 0.0 {
+            for (zi, ji) in z.iter_mut().zip(col) {
+                *zi += dc * ji;
             }
         }
     }

@@ -302,12 +302,51 @@ struct Chain {
     joints: Vec<(usize, usize)>,
 }
 
+/// Chains that share command dims (a connected component), and their dims.
+#[derive(Debug, Clone, PartialEq)]
+struct Part {
+    /// Indices into the projector's chains.
+    chains: Vec<usize>,
+    /// Their command dims, sorted.
+    dims: Vec<usize>,
+}
+
+impl Part {
+    /// The connected components of `chains` under "share a command dim".
+    fn of_chains(chains: &[Chain]) -> Vec<Part> {
+        let mut parts: Vec<Part> = Vec::new();
+        for (k, c) in chains.iter().enumerate() {
+            let dims: Vec<usize> = c.joints.iter().map(|&(_, ci)| ci).collect();
+            let mut merged = Part { chains: vec![k], dims };
+            let mut i = 0;
+            while i < parts.len() {
+                if parts[i].dims.iter().any(|d| merged.dims.contains(d)) {
+                    let other = parts.swap_remove(i);
+                    merged.chains.extend(other.chains);
+                    merged.dims.extend(other.dims);
+                } else {
+                    i += 1;
+                }
+            }
+            merged.chains.sort_unstable();
+            merged.dims.sort_unstable();
+            merged.dims.dedup();
+            parts.push(merged);
+        }
+        parts.sort_by_key(|p| p.chains[0]);
+        parts
+    }
+}
+
 /// Projects chunks onto an embodiment's limits; keeps the last safe command.
 pub struct SafetyProjector {
     dims: Vec<DimLimit>,
     weights: Vec<f64>,
     dt: f64,
     chains: Vec<Chain>,
+    /// The chains grouped by the command dims they share: no box row involves a dim of two
+    /// parts, or a dim of none.
+    parts: Vec<Part>,
     separable: bool,
     solver: Solver,
     last_safe: Option<Vec<f64>>,
@@ -357,6 +396,7 @@ impl SafetyProjector {
             weights,
             dt: config.dt,
             chains: Vec::new(),
+            parts: Vec::new(),
             separable: config.separable,
             solver: if config.active_set { Solver::ActiveSet } else { Solver::Clarabel },
             last_safe: None,
@@ -390,6 +430,7 @@ impl SafetyProjector {
             }
             p.chains.push(Chain { name: chain.clone(), aabb: *aabb, joints });
         }
+        p.parts = Part::of_chains(&p.chains);
         if !p.chains.is_empty() {
             p.kinematics = emb.shared_kinematics();
         }
@@ -536,6 +577,9 @@ impl SafetyProjector {
         // The box rows are linearised first at the per-joint optimum where there is one: it
         // already meets the joint limits and lies nearer the coupled optimum than the raw targets.
         let mut lin = target.clone();
+        // The per-joint optimum, once there is one: the dims of no chain keep it in the coupled
+        // problem too (they appear in no box row, so that problem separates for them exactly).
+        let mut base: Option<Vec<f64>> = None;
         if self.separable {
             let p = self.project_separable(t0, raw, &target, &weight, q, qd);
             // Without workspace rows, or when the per-joint optimum already lies inside every
@@ -545,6 +589,7 @@ impl SafetyProjector {
             }
             if matches!(p.outcome, Outcome::Projected { .. } | Outcome::Unchanged) {
                 lin = p.chunk.values;
+                base = Some(lin.clone());
                 if let (Some(kin), Some(state), Err(Violation::Workspace { step, .. })) =
                     (kin, state_vec.as_deref(), ws_ok(self, &lin))
                 {
@@ -570,17 +615,20 @@ impl SafetyProjector {
         while solves < MAX_SQP_ITERS {
             solves += 1;
             let ws = if use_ws { Some((lin.as_slice(), kin, state_vec.as_deref())) } else { None };
+            let base = if use_ws { base.as_deref() } else { None };
             // The active set first (it adds only the few rows that end up active), clarabel
             // where it stops without an answer or its answer does not pass the check. Its
             // infeasibility is a proof (a dual method: the dual grows without bound), kept.
-            let solver = if target.len() <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
+            let vars = self.coupled_vars(target.len(), base.is_some());
+            let solver = if vars <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
             let clamped = |r: Result<Vec<f64>, SolveError>| {
                 r.map(|mut x| {
                     self.clamp_box(&mut x);
                     x
                 })
             };
-            let mut solved = clamped(self.solve(&self.dims, &target, &weight, q, qd, ws, solver));
+            let solve = |solver| self.solve_coupled(base, &target, &weight, q, qd, ws, solver);
+            let mut solved = clamped(solve(solver));
             let mut checked = None;
             if solver == Solver::ActiveSet {
                 let retry = match &solved {
@@ -590,7 +638,7 @@ impl SafetyProjector {
                     Err(_) => true,
                 };
                 if retry {
-                    solved = clamped(self.solve(&self.dims, &target, &weight, q, qd, ws, Solver::Clarabel));
+                    solved = clamped(solve(Solver::Clarabel));
                     checked = None;
                 }
             }
@@ -652,14 +700,14 @@ impl SafetyProjector {
             let wj: Vec<f64> = (0..h).map(|s| weight[s * n + j]).collect();
             solves += 1;
             let (qj, qdj) = (&q[j..j + 1], &qd[j..j + 1]);
-            let solved = match self.solve(dims, &tj, &wj, qj, qdj, None, self.solver) {
+            let solved = match self.solve(dims, None, &tj, &wj, qj, qdj, None, self.solver) {
                 Ok(xj)
                     if self.solver == Solver::ActiveSet && Self::check_dims(dims, self.dt, &xj, qj, qdj).is_err() =>
                 {
-                    self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel)
+                    self.solve(dims, None, &tj, &wj, qj, qdj, None, Solver::Clarabel)
                 }
                 Err(_) if self.solver == Solver::ActiveSet => {
-                    self.solve(dims, &tj, &wj, qj, qdj, None, Solver::Clarabel)
+                    self.solve(dims, None, &tj, &wj, qj, qdj, None, Solver::Clarabel)
                 }
                 other => other,
             };
@@ -826,8 +874,12 @@ impl SafetyProjector {
             let ws = Some((lin_tail.as_slice(), Some(kin), Some(state)));
             let tail_target = &target[start * n..];
             let tail_weight = &weight[start * n..];
-            let solver = if tail_target.len() <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
-            let mut x = self.solve(&self.dims, tail_target, tail_weight, q0, &qd0, ws, solver).ok()?;
+            // `lin` is the per-joint optimum: its tail is the per-joint optimum from the state
+            // its earlier steps end in, so the dims of no chain keep it
+            let tail_base = &lin[start * n..];
+            let vars = self.coupled_vars(tail_target.len(), true);
+            let solver = if vars <= ACTIVE_SET_MAX_VARS { self.solver } else { Solver::Clarabel };
+            let mut x = self.solve_coupled(Some(tail_base), tail_target, tail_weight, q0, &qd0, ws, solver).ok()?;
             self.clamp_box(&mut x);
             let mut full = lin[..start * n].to_vec();
             full.extend_from_slice(&x);
@@ -937,11 +989,28 @@ impl SafetyProjector {
         Ok(())
     }
 
-    /// Builds the QP and solves it with `solver`; returns the solution or why it failed.
+    /// Variables of the largest coupled problem over `vars` targets (chunk steps × command
+    /// dims): one part's when the dims keep a per-joint optimum outside it (`reduced`).
+    fn coupled_vars(&self, vars: usize, reduced: bool) -> usize {
+        let n = self.dims.len().max(1);
+        match self.parts.iter().map(|p| p.dims.len()).max() {
+            Some(m) if reduced => vars / n * m,
+            _ => vars,
+        }
+    }
+
+    /// The coupled problem: every dim's limits and the box rows linearised at `ws`. With `base`
+    /// (the per-joint optimum of the same targets and start), it is solved part by part (the
+    /// chains that share dims, [`Part`]) and every dim of no part keeps `base`: a box row
+    /// involves the dims of one part, and the objective and joint limits one dim each, so the
+    /// problem separates into the parts and the dims of none, whose optimum is their per-joint
+    /// one. A part whose rows `base` already meets keeps `base` too (it is the optimum of the
+    /// part without its box rows). A bimanual robot's hands and base (35 of its 50 dims) and a dual
+    /// arm's second arm leave the solve this way; an active-set iteration costs `O(variables²)`.
     #[allow(clippy::too_many_arguments)]
-    fn solve(
+    fn solve_coupled(
         &self,
-        dims: &[DimLimit],
+        base: Option<&[f64]>,
         target: &[f64],
         weight: &[f64],
         q: &[f64],
@@ -949,26 +1018,83 @@ impl SafetyProjector {
         ws: Option<Linearisation<'_>>,
         solver: Solver,
     ) -> Result<Vec<f64>, SolveError> {
-        let rows = self.rows(dims, target.len() / dims.len().max(1), q, qd, ws)?;
+        let n = self.dims.len();
+        let Some(base) = base.filter(|b| b.len() == target.len() && n > 0 && !self.parts.is_empty()) else {
+            return self.solve(&self.dims, None, target, weight, q, qd, ws, solver);
+        };
+        let h = target.len() / n;
+        let mut out = base.to_vec();
+        for part in &self.parts {
+            let cols = &part.dims;
+            let gather =
+                |v: &[f64]| -> Vec<f64> { (0..h).flat_map(|s| cols.iter().map(move |&j| v[s * n + j])).collect() };
+            let dims: Vec<DimLimit> = cols.iter().map(|&j| self.dims[j].clone()).collect();
+            let (qs, qds): (Vec<f64>, Vec<f64>) = cols.iter().map(|&j| (q[j], qd[j])).unzip();
+            let rows = self.rows(&dims, Some(part), h, &qs, &qds, ws)?;
+            let at_base = gather(base);
+            if rows.satisfied_by(&at_base) {
+                continue;
+            }
+            let x = self.solve_rows(&rows, &gather(target), &gather(weight), ws.is_some(), solver)?;
+            for s in 0..h {
+                for (k, &j) in cols.iter().enumerate() {
+                    out[s * n + j] = x[s * cols.len() + k];
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Builds the QP over `dims` (the dims of `part`, every dim when `None`) and solves it with
+    /// `solver`; returns the solution or why it failed.
+    #[allow(clippy::too_many_arguments)]
+    fn solve(
+        &self,
+        dims: &[DimLimit],
+        part: Option<&Part>,
+        target: &[f64],
+        weight: &[f64],
+        q: &[f64],
+        qd: &[f64],
+        ws: Option<Linearisation<'_>>,
+        solver: Solver,
+    ) -> Result<Vec<f64>, SolveError> {
+        let rows = self.rows(dims, part, target.len() / dims.len().max(1), q, qd, ws)?;
+        self.solve_rows(&rows, target, weight, ws.is_some(), solver)
+    }
+
+    /// Solves `min ½ Σ weight (x − target)²` over `rows` with `solver`; `coupled`: the rows hold
+    /// box rows, and an active-set solve draws on the projection's work budget.
+    fn solve_rows(
+        &self,
+        rows: &qp::Rows,
+        target: &[f64],
+        weight: &[f64],
+        coupled: bool,
+        solver: Solver,
+    ) -> Result<Vec<f64>, SolveError> {
         match solver {
             // the coupled problems (with workspace rows) draw on the projection's work budget
-            Solver::ActiveSet if ws.is_some() => {
+            Solver::ActiveSet if coupled => {
                 use std::sync::atomic::Ordering::Relaxed;
                 let per = (target.len() as u64).pow(2).max(1);
                 let left = self.work_left.load(Relaxed);
-                let (x, iters) = qp::solve_within(weight, target, &rows, (left / per) as usize);
+                let (x, iters) = qp::solve_within(weight, target, rows, (left / per) as usize);
                 self.work_left.store(left.saturating_sub(iters as u64 * per), Relaxed);
                 Ok(x?)
             }
-            Solver::ActiveSet => Ok(qp::solve(weight, target, &rows)?),
-            Solver::Clarabel => solve_clarabel(&rows, target, weight),
+            Solver::ActiveSet => Ok(qp::solve(weight, target, rows)?),
+            Solver::Clarabel => solve_clarabel(rows, target, weight),
         }
     }
 
-    /// The constraint rows `row·x ≤ b` of the projection (see the module docs).
+    /// The constraint rows `row·x ≤ b` of the projection (see the module docs) over `dims`: the
+    /// dims of `part` and the box rows of its chains, or every dim and chain when `None`. A
+    /// linearisation `ws` is over every dim.
     fn rows(
         &self,
         dims: &[DimLimit],
+        part: Option<&Part>,
         h: usize,
         q: &[f64],
         qd: &[f64],
@@ -1013,9 +1139,19 @@ impl SafetyProjector {
             }
         }
         if let Some((lin, Some(kin), Some(state))) = ws {
+            let nf = self.dims.len();
+            // a chain dim's column in this problem (a part's dims are sorted)
+            let col = |c: &Chain, ci: usize| match part {
+                None => Ok(ci),
+                Some(p) => p.dims.binary_search(&ci).map_err(|_| kinematics(c, "a chain joint outside its part")),
+            };
+            let chains: Vec<&Chain> = match part {
+                None => self.chains.iter().collect(),
+                Some(p) => p.chains.iter().filter_map(|&k| self.chains.get(k)).collect(),
+            };
             for s in 0..h {
-                for c in &self.chains {
-                    let full = Self::full_state(c, &lin[s * n..(s + 1) * n], state);
+                for &c in &chains {
+                    let full = Self::full_state(c, &lin[s * nf..(s + 1) * nf], state);
                     let pose = kin.fk(&c.name, &full).map_err(|e| kinematics(c, e))?;
                     let jac = kin.jacobian(&c.name, &full).map_err(|e| kinematics(c, e))?;
                     let nj = c.joints.len();
@@ -1028,8 +1164,8 @@ impl SafetyProjector {
                         let mut jx = 0.0;
                         for (k, &(_, ci)) in c.joints.iter().enumerate() {
                             let jv = jac[a * nj + k];
-                            lhs.push((s * n + ci, jv));
-                            jx += jv * lin[s * n + ci];
+                            lhs.push((s * n + col(c, ci)?, jv));
+                            jx += jv * lin[s * nf + ci];
                         }
                         // the rows hold a box shrunk by a margin that absorbs the linearisation
                         // error, so the FK check against the true box passes in fewer solves
@@ -1254,6 +1390,128 @@ mod tests {
     }
 
     #[test]
+    fn parts_are_the_chains_that_share_dims() {
+        let chain = |dims: &[usize]| Chain {
+            name: String::new(),
+            aabb: Aabb { min: [0.0; 3], max: [1.0; 3] },
+            joints: dims.iter().map(|&d| (d, d)).collect(),
+        };
+        let parts = Part::of_chains(&[chain(&[0, 1, 2]), chain(&[4, 3]), chain(&[5, 2]), chain(&[6]), chain(&[3, 7])]);
+        assert_eq!(
+            parts,
+            vec![
+                Part { chains: vec![0, 2], dims: vec![0, 1, 2, 5] },
+                Part { chains: vec![1, 4], dims: vec![3, 4, 7] },
+                Part { chains: vec![3], dims: vec![6] },
+            ]
+        );
+        assert!(Part::of_chains(&[]).is_empty());
+    }
+
+    #[test]
+    fn the_coupled_problem_solved_part_by_part_equals_the_whole() {
+        // Each robot's boxes shrunk to 4 cm around its end effectors, chunks that drift out of
+        // them and drive the dims of no chain past their limits: the coupled problem solved part
+        // by part (the dims of no chain kept at their per-joint optimum) has the objective of the
+        // whole problem solved over every dim. mobile_bimanual: its two arms share
+        // the torso (one part of 15 dims), its hands' 32 and its base's 3 are in no chain;
+        // franka_dual: two arms, two parts.
+        for (robot, parts, chain_dims) in [("mobile_bimanual", 1, 15), ("franka_dual", 2, 14), ("franka_droid", 1, 7)] {
+            let emb = zima_embodiments::builtin::builtin(robot).expect(robot);
+            let mut p = SafetyProjector::for_embodiment(&emb, &SafetyConfig::default()).expect("projector");
+            let kin = emb.kinematics().expect("kinematics");
+            let (h, n) = (8, p.dims.len());
+            let in_part: Vec<usize> = p.parts.iter().flat_map(|part| part.dims.clone()).collect();
+            assert_eq!((p.parts.len(), in_part.len()), (parts, chain_dims), "{robot}: parts and their dims");
+            let mut rng = Rng(11);
+            let mut binding = 0;
+            for case in 0..8 {
+                let q: Vec<f64> = p.dims.iter().map(|d| d.lower + (d.upper - d.lower) * rng.range(0.3, 0.7)).collect();
+                let qd = vec![0.0; n];
+                let mut state = vec![0.0; emb.state_names().len()];
+                for c in &p.chains {
+                    for &(si, ci) in &c.joints {
+                        state[si] = q[ci];
+                    }
+                }
+                let boxes: Vec<Aabb> = p
+                    .chains
+                    .iter()
+                    .map(|c| {
+                        let pose = kin.fk(&c.name, &SafetyProjector::full_state(c, &q, &state)).expect("fk");
+                        Aabb { min: [0, 1, 2].map(|a| pose.p[a] - 0.02), max: [0, 1, 2].map(|a| pose.p[a] + 0.02) }
+                    })
+                    .collect();
+                for (c, b) in p.chains.iter_mut().zip(boxes) {
+                    c.aabb = b;
+                }
+                let drift: Vec<f64> = p.dims.iter().map(|d| rng.range(-0.4, 0.4) * d.velocity * p.dt).collect();
+                let mut target = vec![0.0; h * n];
+                for s in 0..h {
+                    for (j, d) in p.dims.iter().enumerate() {
+                        let t = if in_part.contains(&j) {
+                            q[j] + drift[j] * (s + 1) as f64
+                        } else {
+                            rng.range(d.lower, d.upper)
+                        };
+                        target[s * n + j] = t.clamp(d.lower, d.upper);
+                    }
+                }
+                let weight = vec![1.0; h * n];
+                let raw = NativeChunk { dim: n, values: target.clone() };
+                let sep = p.project_separable(Instant::now(), &raw, &target, &weight, &q, &qd);
+                assert!(
+                    matches!(sep.outcome, Outcome::Projected { .. } | Outcome::Unchanged),
+                    "{robot} case {case}: {:?}",
+                    sep.outcome
+                );
+                let base = sep.chunk.values;
+                let ws = Some((base.as_slice(), Some(kin), Some(state.as_slice())));
+                p.work_left.store(COUPLED_WORK, std::sync::atomic::Ordering::Relaxed);
+                let parted = p.solve_coupled(Some(&base), &target, &weight, &q, &qd, ws, Solver::ActiveSet);
+                // the whole problem by the same method over every dim, without a work budget
+                p.work_left.store(u64::MAX, std::sync::atomic::Ordering::Relaxed);
+                let whole = p.solve(&p.dims, None, &target, &weight, &q, &qd, ws, Solver::ActiveSet);
+                let (parted, whole) = match (parted, whole) {
+                    (Ok(a), Ok(b)) => (a, b),
+                    // rows linearised far from the start can leave no point inside the box
+                    (
+                        Err(SolveError::ActiveSet(qp::QpError::Infeasible)),
+                        Err(SolveError::ActiveSet(qp::QpError::Infeasible)),
+                    ) => {
+                        continue;
+                    }
+                    (a, b) => panic!("{robot} case {case}: parts {a:?}, whole {b:?}"),
+                };
+                p.check(&parted, &q, &qd).expect("inside the joint limits");
+                for s in 0..h {
+                    for j in (0..n).filter(|j| !in_part.contains(j)) {
+                        assert_eq!(
+                            parted[s * n + j],
+                            base[s * n + j],
+                            "{robot} case {case}: dim {j} of no chain moved"
+                        );
+                    }
+                }
+                let obj = |x: &[f64]| -> f64 { x.iter().zip(&target).map(|(x, t)| 0.5 * (x - t) * (x - t)).sum() };
+                let (fp, fw, fb) = (obj(&parted), obj(&whole), obj(&base));
+                assert!(
+                    (fp - fw).abs() <= 1e-6 * (1.0 + fw),
+                    "{robot} case {case}: objective {fp} (parts) vs {fw} (whole)"
+                );
+                let bound = (2.0 * ((fp - fw).abs() + 1e-6 * (1.0 + fw))).sqrt() + 1e-5;
+                for (i, (x, y)) in parted.iter().zip(&whole).enumerate() {
+                    assert!((x - y).abs() <= bound, "{robot} case {case}, value {i}: {x} vs {y} (bound {bound})");
+                }
+                if fp > fb + 1e-6 {
+                    binding += 1;
+                }
+            }
+            assert!(binding >= 4, "{robot}: only {binding} of 8 cases bound a box row");
+        }
+    }
+
+    #[test]
     fn active_set_equals_clarabel_on_coupled_workspace_problems() {
         // The built-in Franka with its table-cell box and floor: chunks from poses around home
         // that lower and extend the arm at a constant velocity, so the linearised box rows bind.
@@ -1284,8 +1542,8 @@ mod tests {
             let ws = Some((target.as_slice(), Some(kin), Some(state.as_slice())));
             // each case a projection's coupled work budget of its own
             p.work_left.store(COUPLED_WORK, std::sync::atomic::Ordering::Relaxed);
-            let a = p.solve(&p.dims, &target, &weight, &q, &qd, ws, Solver::ActiveSet);
-            let c = p.solve(&p.dims, &target, &weight, &q, &qd, ws, Solver::Clarabel);
+            let a = p.solve(&p.dims, None, &target, &weight, &q, &qd, ws, Solver::ActiveSet);
+            let c = p.solve(&p.dims, None, &target, &weight, &q, &qd, ws, Solver::Clarabel);
             match (a, c) {
                 (Ok(a), Ok(c)) => {
                     let obj = |x: &[f64]| -> f64 { x.iter().zip(&target).map(|(x, t)| 0.5 * (x - t) * (x - t)).sum() };
@@ -1320,8 +1578,8 @@ mod tests {
             let target: Vec<f64> =
                 (0..h).map(|s| (q[0] + rng.range(-0.4, 0.4) * s as f64 * 0.3).clamp(-1.0, 1.0)).collect();
             let weight: Vec<f64> = (0..h).map(|_| if case % 7 == 0 { rng.range(1e-3, 2.0) } else { 1.0 }).collect();
-            let a = p.solve(&lim.dims, &target, &weight, &q, &qd, None, Solver::ActiveSet);
-            let c = p.solve(&lim.dims, &target, &weight, &q, &qd, None, Solver::Clarabel);
+            let a = p.solve(&lim.dims, None, &target, &weight, &q, &qd, None, Solver::ActiveSet);
+            let c = p.solve(&lim.dims, None, &target, &weight, &q, &qd, None, Solver::Clarabel);
             match (a, c) {
                 (Ok(a), Ok(c)) => {
                     // Same optimum: the active-set solution is feasible, no worse than
