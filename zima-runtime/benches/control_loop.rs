@@ -16,7 +16,7 @@
 //! oscillating, random, smooth), each projected from the state the previous projected chunk
 //! left after its first 8 ticks; the p99 per robot and the largest (`qp_p99_ms_every_robot`).
 //! Ends with one JSON line. `ZIMA_BENCH_ROBOTS_ONLY=1` runs the every-robot projections alone
-//! (no control loop, no JSON line).
+//! (no control loop, no JSON line), `ZIMA_BENCH_ROBOTS_ONLY=<robot>` one robot's.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 use std::sync::Arc;
@@ -38,9 +38,9 @@ const EXECUTED_TICKS: usize = 8;
 
 /// Per built-in robot: (name, workspace chains, projection p99 and max in ms) over `chunks`
 /// chunks projected in a loop (see the module docs).
-fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64, f64)> {
+fn every_robot_qp(chunks: usize, only: Option<&str>) -> Vec<(String, usize, f64, f64)> {
     let mut out = Vec::new();
-    for emb in adversarial::embodiments() {
+    for emb in adversarial::embodiments().into_iter().filter(|e| only.is_none_or(|o| o == e.name())) {
         let limits = emb.limits();
         let dims = limits.dims;
         let dt = 1.0 / emb.control_rate_hz();
@@ -75,9 +75,10 @@ fn every_robot_qp(chunks: usize) -> Vec<(String, usize, f64, f64)> {
 }
 
 fn main() {
-    if std::env::var("ZIMA_BENCH_ROBOTS_ONLY").is_ok_and(|v| v == "1") {
-        // the every-robot projections alone (no control loop): for profiling the projection
-        for (name, chains, p99, max) in every_robot_qp(2000) {
+    if let Ok(only) = std::env::var("ZIMA_BENCH_ROBOTS_ONLY") {
+        // the every-robot projections alone (no control loop), or one robot's: for profiling
+        let only = (only != "1").then_some(only.as_str());
+        for (name, chains, p99, max) in every_robot_qp(2000, only) {
             println!("  {name:<16} {chains} workspace chain(s)  QP p99 {p99:.2} ms, max {max:.2} ms");
         }
         return;
@@ -141,7 +142,7 @@ fn main() {
         r.qp_p99_ms
     );
     println!("a Fast chunk alone (p50): observation encoding {encode_ms:.1} ms + model and decoding {model_ms:.1} ms");
-    let robots = every_robot_qp(2000);
+    let robots = every_robot_qp(2000, None);
     println!("every built-in robot's projection, 2000 chunks of {CHUNK_TICKS} ticks in a loop, box and floor on:");
     for (name, chains, p99, max) in &robots {
         println!("  {name:<16} {chains} workspace chain(s)  QP p99 {p99:.2} ms, max {max:.2} ms");
