@@ -43,6 +43,10 @@ pub struct FastTrainConfig {
     /// Exact state values identify a training scene, so a head can replay it without looking;
     /// noise makes the state a coarse cue and leaves the scene to the observation.
     pub state_noise: f32,
+    /// Fraction of the samples whose observation the head does not see (its frames replaced by
+    /// zeros, mid-grey in the normalised pixels; 0: none): on those the chunk must come from the
+    /// state, the instruction and the Slow's guidance, so the head learns to read the guidance.
+    pub obs_dropout: f32,
     /// Seed of the per-step randomness.
     pub seed: u64,
 }
@@ -58,6 +62,7 @@ impl Default for FastTrainConfig {
             guidance_steps: 2,
             guidance_reuse: 1,
             state_noise: 0.0,
+            obs_dropout: 0.0,
             seed: 0,
         }
     }
@@ -345,6 +350,10 @@ impl FastTrainer {
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| first.view_mask.get(v)).collect();
         let layout = self.fast.layout(valid, &view_valid)?;
         let b = idx.len();
+        let dropout = self.cfg.obs_dropout;
+        if !(0.0..=1.0).contains(&dropout) {
+            return Err(bad(idx[0], format!("train.fast.obs_dropout must lie in [0, 1], got {dropout}")));
+        }
         let (mut obs, mut state, mut clean, mut slots) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut prefix, mut seeds, mut masks) = (Vec::new(), Vec::new(), Vec::new());
         for &i in idx {
@@ -362,7 +371,12 @@ impl FastTrainer {
             if s.actions.check_finite().is_err() || s.state.check_finite().is_err() || !s.obs.all_finite() {
                 return Err(bad(i, "non-finite input"));
             }
+            let at = obs.len();
             geo.patchify(s.obs.data(), 1, 0..1, &mut obs)?;
+            // drawn only where enabled, so runs without it keep their random stream
+            if dropout > 0.0 && rng.uniform() < f64::from(dropout) {
+                obs[at..].iter_mut().for_each(|v| *v = 0.0);
+            }
             if !cfg.action.state_input {
                 state.resize(state.len() + 2 * A, 0.0);
             } else if self.cfg.state_noise > 0.0 {
