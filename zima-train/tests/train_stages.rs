@@ -260,7 +260,8 @@ fn a_head_without_state_input_trains_blind_to_the_state() {
     assert_ne!(loss(true, &data), loss(true, &moved));
 }
 
-/// `obs_dropout = 1`: no observation reaches the loss; 0.5: some do; out of [0, 1]: refused.
+/// `obs_dropout = 1`: no observation reaches a step's loss; 0.5: some do; `eval` sees every
+/// observation; out of [0, 1]: refused.
 #[test]
 fn dropped_observations_never_reach_the_loss() {
     let cfg = Config::tiny();
@@ -271,18 +272,20 @@ fn dropped_observations_never_reach_the_loss() {
         s.obs = Array::new(s.obs.shape().to_vec(), s.obs.data().iter().map(|v| 0.5 - v).collect()).unwrap();
     }
     let trainer = |p: f32| {
-        FastTrainer::new(
-            FastDit::from_slow(&slow).unwrap(),
-            None,
-            FastTrainConfig { obs_dropout: p, ..Default::default() },
-            1,
-        )
+        let tc = FastTrainConfig { obs_dropout: p, ..Default::default() };
+        FastTrainer::new(FastDit::from_slow(&slow).unwrap(), None, tc, 1)
     };
-    let loss = |p: f32, batch: &[FastSample]| trainer(p).eval(batch, 9).unwrap().loss;
+    // the loss of a fresh trainer's first step (computed before its update)
+    let loss = |p: f32, batch: &[FastSample]| trainer(p).step(batch, 0).unwrap().loss;
     assert_eq!(loss(1.0, &data), loss(1.0, &moved), "a dropped observation reached the loss");
     assert_ne!(loss(0.5, &data), loss(0.5, &moved), "no observation reached the loss at obs_dropout = 0.5");
     assert_ne!(loss(0.0, &data), loss(0.0, &moved));
-    let err = trainer(1.5).eval(&data, 9).unwrap_err().to_string();
+    assert_eq!(
+        trainer(1.0).eval(&data, 9).unwrap().loss,
+        trainer(0.0).eval(&data, 9).unwrap().loss,
+        "eval dropped observations"
+    );
+    let err = trainer(1.5).step(&data, 0).unwrap_err().to_string();
     assert!(err.contains("obs_dropout"), "{err}");
 }
 

@@ -43,12 +43,23 @@ pub struct FastTrainConfig {
     /// Exact state values identify a training scene, so a head can replay it without looking;
     /// noise makes the state a coarse cue and leaves the scene to the observation.
     pub state_noise: f32,
-    /// Fraction of the samples whose observation the head does not see (its frames replaced by
-    /// zeros, mid-grey in the normalised pixels; 0: none): on those the chunk must come from the
-    /// state, the instruction and the Slow's guidance, so the head learns to read the guidance.
+    /// Fraction of the samples of a supervised step whose observation the head does not see
+    /// (its frames replaced by zeros, mid-grey in the normalised pixels; 0: none; not in
+    /// [`FastTrainer::eval`] nor in distillation): on those the chunk must come from the state,
+    /// the instruction and the Slow's guidance, so the head learns to read the guidance.
     pub obs_dropout: f32,
     /// Seed of the per-step randomness.
     pub seed: u64,
+}
+
+impl FastTrainConfig {
+    /// Checks the values a step relies on, naming the key (`train.fast.<key>`).
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.obs_dropout) {
+            return Err(format!("train.fast.obs_dropout must lie in [0, 1], got {}", self.obs_dropout));
+        }
+        Ok(())
+    }
 }
 
 impl Default for FastTrainConfig {
@@ -331,12 +342,14 @@ impl FastTrainer {
     }
 
     /// The inputs of one layout group (no noise drawn yet): observation/state/text tensors,
-    /// the clean chunks, the supervision masks, per-sample prefixes and guidance.
+    /// the clean chunks, the supervision masks, per-sample prefixes and guidance. `hide`: the
+    /// observations of a fraction [`FastTrainConfig::obs_dropout`] of the samples are zeroed.
     pub(crate) fn build_group(
         &self,
         batch: &[FastSample],
         idx: &[usize],
         rng: &mut zima_models::engine::Rng,
+        hide: bool,
     ) -> Result<FastGroup, TrainError> {
         let cfg = self.fast.config();
         let geo = self.fast.geometry();
@@ -350,10 +363,8 @@ impl FastTrainer {
         let view_valid: Vec<bool> = (0..cfg.video.views).map(|v| first.view_mask.get(v)).collect();
         let layout = self.fast.layout(valid, &view_valid)?;
         let b = idx.len();
-        let dropout = self.cfg.obs_dropout;
-        if !(0.0..=1.0).contains(&dropout) {
-            return Err(bad(idx[0], format!("train.fast.obs_dropout must lie in [0, 1], got {dropout}")));
-        }
+        self.cfg.validate().map_err(TrainError::Settings)?;
+        let dropout = if hide { self.cfg.obs_dropout } else { 0.0 };
         let (mut obs, mut state, mut clean, mut slots) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut prefix, mut seeds, mut masks) = (Vec::new(), Vec::new(), Vec::new());
         for &i in idx {
@@ -464,7 +475,7 @@ impl FastTrainer {
         let mut total = 0.0f32;
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len() as f32;
-            let grp = self.build_group(batch, &idx, &mut rng)?;
+            let grp = self.build_group(batch, &idx, &mut rng, true)?;
             let mut g = Graph::new(&self.cpu);
             let (l, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;
@@ -483,7 +494,7 @@ impl FastTrainer {
         let mut total = 0.0f32;
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len().max(1) as f32;
-            let grp = self.build_group(batch, &idx, &mut rng)?;
+            let grp = self.build_group(batch, &idx, &mut rng, false)?;
             let mut g = Graph::no_grad(&self.cpu);
             let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;

@@ -202,6 +202,7 @@ impl ModelTrainer for FastDitModel {
         };
         let mut cfg = section.fast.clone();
         cfg.seed = section.seed;
+        cfg.validate().map_err(RunnerError::Config)?;
         let tr = FastTrainer::new(self.0, frozen, cfg, section.threads);
         if section.stage == Stage::DistillFast {
             return Ok(Box::new(FastDmd::new(tr, stage_dmd(section)?)));

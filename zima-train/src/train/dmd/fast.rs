@@ -58,7 +58,7 @@ impl DmdNets for FastDmd {
     }
 
     fn build(&self, batch: &[FastSample], idx: &[usize], rng: &mut Rng) -> Result<Self::Group, TrainError> {
-        let grp = self.student.build_group(batch, idx, rng)?;
+        let grp = self.student.build_group(batch, idx, rng, false)?;
         let mut generated = vec![false; grp.b * grp.h * A];
         for s in 0..grp.b {
             for k in grp.prefix[s]..grp.valid {
