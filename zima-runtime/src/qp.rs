@@ -93,6 +93,227 @@ impl Rows {
     }
 }
 
+/// One joint's trajectory `x_0 … x_{H−1}` under its position, velocity and acceleration
+/// bounds — the per-joint problem of the safety projection — as rows the solver never stores:
+/// per step `s`, in this order,
+///
+/// ```text
+/// x_s ≤ upper,  −x_s ≤ −lower,
+/// ±(x_s − x_{s−1}) ≤ velocity,  ±(x_s − 2x_{s−1} + x_{s−2}) ≤ acceleration
+/// ```
+///
+/// with the fixed `x_{−1}, x_{−2}` of [`Trajectory::before`] moved to the right-hand side
+/// ([`Trajectory::push_step`] writes the same rows into [`Rows`]). Its scan computes the three
+/// differences of a step once for its six rows, where the packed rows read each row's columns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Trajectory {
+    /// Position bounds.
+    pub lower: f64,
+    /// Position bounds.
+    pub upper: f64,
+    /// Bound on `|x_s − x_{s−1}|`.
+    pub velocity: f64,
+    /// Bound on `|x_s − 2x_{s−1} + x_{s−2}|`.
+    pub acceleration: f64,
+    /// `[x_{−1}, x_{−2}]`: the fixed positions before the first step.
+    pub before: [f64; 2],
+}
+
+impl Trajectory {
+    /// Row `m` (0..6) of step `s`: its `(step, coefficient)` terms (steps ≥ 0 only, at most 3)
+    /// and its right-hand side.
+    fn step_row(&self, s: usize, m: usize) -> ([(usize, f64); 3], usize, f64) {
+        let sign = if m.is_multiple_of(2) { 1.0 } else { -1.0 };
+        // the difference's coefficients on x_s, x_{s−1}, x_{s−2}
+        let coef: &[f64] = match m / 2 {
+            0 => &[1.0],
+            1 => &[1.0, -1.0],
+            _ => &[1.0, -2.0, 1.0],
+        };
+        let bound = match m {
+            0 => self.upper,
+            1 => -self.lower,
+            2 | 3 => self.velocity,
+            _ => self.acceleration,
+        };
+        let mut terms = [(0, 0.0); 3];
+        let mut len = 0;
+        let mut rhs = bound;
+        for (back, &c) in coef.iter().enumerate() {
+            if back <= s {
+                terms[len] = (s - back, sign * c);
+                len += 1;
+            } else {
+                // x_{s−back} with s − back < 0: a fixed position, moved to the right
+                rhs -= sign * c * self.before[back - s - 1];
+            }
+        }
+        (terms, len, rhs)
+    }
+
+    /// Appends step `s`'s six rows to `rows`, step `t`'s variable at column `col(t)`.
+    pub fn push_step(&self, rows: &mut Rows, s: usize, col: impl Fn(usize) -> usize) {
+        for m in 0..6 {
+            let (terms, len, rhs) = self.step_row(s, m);
+            rows.push(terms[..len].iter().map(|&(t, c)| (col(t), c)), rhs);
+        }
+    }
+
+    fn check(&self) -> Result<(), QpError> {
+        let all = [self.lower, self.upper, self.velocity, self.acceleration, self.before[0], self.before[1]];
+        if all.iter().all(|v| v.is_finite()) {
+            Ok(())
+        } else {
+            Err(QpError::Invalid("trajectory bounds and start must be finite".into()))
+        }
+    }
+}
+
+/// The rows as the solver reads them: their count, one row's normal and right-hand side, and
+/// the scan for the most violated row not yet active.
+trait RowSet {
+    fn count(&self) -> usize;
+    /// Row `k`'s `(column, coefficient)` pairs, written into `out`.
+    fn normal(&self, k: usize, out: &mut Vec<(usize, f64)>);
+    fn rhs(&self, k: usize) -> f64;
+    /// The most violated row not in the active set (violation scaled by the row norm, beyond
+    /// the tolerance `1e-10 · (1 + |b_k|)`), or `None` when `x` satisfies every row.
+    fn most_violated(&self, x: &[f64], in_active: &[bool]) -> Option<usize>;
+}
+
+/// [`Rows`] with what the scan needs per row: tolerance, inverse norm, and whether the row
+/// negates the one before (the two sides of one bound: the scan computes their product once).
+struct Packed<'a> {
+    rows: &'a Rows,
+    tol: Vec<f64>,
+    inv_norm: Vec<f64>,
+    negates: Vec<bool>,
+}
+
+impl<'a> Packed<'a> {
+    fn new(rows: &'a Rows, n: usize) -> Result<Packed<'a>, QpError> {
+        for k in 0..rows.len() {
+            if !rows.b[k].is_finite() || rows.row(k).any(|(j, c)| j >= n || !c.is_finite()) {
+                return Err(QpError::Invalid(format!("row {k} is not finite or indexes past {n} columns")));
+            }
+        }
+        Ok(Packed {
+            rows,
+            tol: rows.b.iter().map(|b| 1e-10 * (1.0 + b.abs())).collect(),
+            inv_norm: (0..rows.len())
+                .map(|k| 1.0 / rows.row(k).map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300))
+                .collect(),
+            negates: (0..rows.len()).map(|k| k > 0 && rows.negates_previous(k)).collect(),
+        })
+    }
+}
+
+impl RowSet for Packed<'_> {
+    fn count(&self) -> usize {
+        self.rows.len()
+    }
+
+    fn normal(&self, k: usize, out: &mut Vec<(usize, f64)>) {
+        out.clear();
+        out.extend(self.rows.row(k));
+    }
+
+    fn rhs(&self, k: usize) -> f64 {
+        self.rows.b[k]
+    }
+
+    fn most_violated(&self, x: &[f64], in_active: &[bool]) -> Option<usize> {
+        let mut p = None;
+        let mut worst = 0.0;
+        let mut prev = 0.0;
+        for (k, &active) in in_active.iter().enumerate() {
+            let cx = if self.negates[k] { -prev } else { self.rows.dot(k, x) };
+            prev = cx;
+            let viol = cx - self.rows.b[k];
+            if viol > self.tol[k] && !active {
+                let s = viol * self.inv_norm[k];
+                if s > worst {
+                    worst = s;
+                    p = Some(k);
+                }
+            }
+        }
+        p
+    }
+}
+
+/// A [`Trajectory`] as the solver's rows (`6·h` of them, step by step), with the tolerances
+/// of the first two steps' rows (whose right-hand sides carry the fixed positions).
+struct Banded {
+    t: Trajectory,
+    h: usize,
+    tol_start: [f64; 12],
+}
+
+impl Banded {
+    fn new(t: Trajectory, h: usize) -> Banded {
+        let tol_start = std::array::from_fn(|k| 1e-10 * (1.0 + t.step_row(k / 6, k % 6).2.abs()));
+        Banded { t, h, tol_start }
+    }
+}
+
+impl RowSet for Banded {
+    fn count(&self) -> usize {
+        6 * self.h
+    }
+
+    fn normal(&self, k: usize, out: &mut Vec<(usize, f64)>) {
+        let (terms, len, _) = self.t.step_row(k / 6, k % 6);
+        out.clear();
+        out.extend_from_slice(&terms[..len]);
+    }
+
+    fn rhs(&self, k: usize) -> f64 {
+        self.t.step_row(k / 6, k % 6).2
+    }
+
+    fn most_violated(&self, x: &[f64], in_active: &[bool]) -> Option<usize> {
+        let t = &self.t;
+        let (mut p, mut worst) = (usize::MAX, 0.0);
+        let (mut x1, mut x2) = (t.before[0], t.before[1]);
+        // the rows' inverse norms: a difference over fewer free steps has fewer terms
+        const INV: [[f64; 3]; 3] = [
+            [1.0, 1.0, 1.0],
+            [1.0, std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2],
+            [1.0, 0.447_213_595_499_958, 0.408_248_290_463_863],
+        ];
+        let mid = 0.5 * (t.upper + t.lower);
+        let bound = [0.5 * (t.upper - t.lower), t.velocity, t.acceleration];
+        // the tolerance 1e-10 · (1 + |b_k|) of each row from step 2 on (no fixed positions in
+        // its right-hand side), by kind and side
+        let tol = [
+            [1e-10 * (1.0 + t.upper.abs()), 1e-10 * (1.0 + t.lower.abs())],
+            [1e-10 * (1.0 + t.velocity.abs()); 2],
+            [1e-10 * (1.0 + t.acceleration.abs()); 2],
+        ];
+        for (s, &xs) in x.iter().enumerate() {
+            // the position, velocity and acceleration at step s about their bounds' centres
+            // (the fixed positions included: the rows' right-hand sides carry their share, so
+            // a row's violation is ±e − bound either way); of a bound's two rows only the one
+            // on e's side can be violated
+            let e = [xs - mid, xs - x1, xs - 2.0 * x1 + x2];
+            for kind in 0..3 {
+                let viol = e[kind].abs() - bound[kind];
+                let side = usize::from(e[kind] < 0.0);
+                let k = 6 * s + 2 * kind + side;
+                let tol = if s < 2 { self.tol_start[k] } else { tol[kind][side] };
+                let v = if viol > tol && !in_active[k] { viol * INV[kind][s.min(2)] } else { 0.0 };
+                if v > worst {
+                    worst = v;
+                    p = k;
+                }
+            }
+            (x2, x1) = (x1, xs);
+        }
+        (p != usize::MAX).then_some(p)
+    }
+}
+
 /// Why the solver stopped without a solution.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum QpError {
@@ -131,11 +352,24 @@ pub fn solve(w: &[f64], a: &[f64], rows: &Rows) -> Result<Vec<f64>, QpError> {
 /// drops one row and costs `O(n²)`); returns the result and the iterations it took.
 pub fn solve_within(w: &[f64], a: &[f64], rows: &Rows, budget: usize) -> (Result<Vec<f64>, QpError>, usize) {
     let mut iters = 0;
-    let r = solve_counted(w, a, rows, budget, &mut iters);
+    let r = Packed::new(rows, w.len()).and_then(|p| solve_counted(w, a, &p, budget, &mut iters));
     (r, iters)
 }
 
-fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut usize) -> Result<Vec<f64>, QpError> {
+/// [`solve`] over the rows of one joint's trajectory (`w.len()` steps): the same method and
+/// optimum as [`solve`] on the rows [`Trajectory::push_step`] writes.
+pub fn solve_trajectory(w: &[f64], a: &[f64], t: &Trajectory) -> Result<Vec<f64>, QpError> {
+    t.check()?;
+    solve_counted(w, a, &Banded::new(*t, w.len()), usize::MAX, &mut 0)
+}
+
+fn solve_counted(
+    w: &[f64],
+    a: &[f64],
+    rows: &impl RowSet,
+    budget: usize,
+    iter: &mut usize,
+) -> Result<Vec<f64>, QpError> {
     let n = w.len();
     if a.len() != n {
         return Err(QpError::Invalid(format!("{} weights but {} targets", n, a.len())));
@@ -143,18 +377,7 @@ fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut us
     if w.iter().any(|v| !(v.is_finite() && *v > 0.0)) || a.iter().any(|v| !v.is_finite()) {
         return Err(QpError::Invalid("weights must be positive and targets finite".into()));
     }
-    for k in 0..rows.len() {
-        if !rows.b[k].is_finite() || rows.row(k).any(|(j, c)| j >= n || !c.is_finite()) {
-            return Err(QpError::Invalid(format!("row {k} is not finite or indexes past {n} columns")));
-        }
-    }
-    // each row's violation tolerance and inverse norm, for the scan of every iteration, and
-    // whether it is the negation of the row before (the two sides of one bound: the scan
-    // computes their product with x once)
-    let tol: Vec<f64> = rows.b.iter().map(|b| 1e-10 * (1.0 + b.abs())).collect();
-    let negates: Vec<bool> = (0..rows.len()).map(|k| k > 0 && rows.negates_previous(k)).collect();
-    let inv_norm: Vec<f64> =
-        (0..rows.len()).map(|k| 1.0 / rows.row(k).map(|(_, c)| c * c).sum::<f64>().sqrt().max(1e-300)).collect();
+    let m = rows.count();
     // Constraints in GI form: nᵀx ≥ β with n = −c, β = −b.
     let mut x = a.to_vec();
     // J = L⁻ᵀ (G = diag(w) = L Lᵀ), dense column-major n×n.
@@ -165,16 +388,18 @@ fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut us
     // R: upper triangular q×q, stored column-major in an n×n buffer.
     let mut r = vec![0.0; n * n];
     let mut active: Vec<usize> = Vec::new();
-    let mut in_active = vec![false; rows.len()];
+    let mut in_active = vec![false; m];
     let mut u: Vec<f64> = Vec::new();
     let mut u_plus: Vec<f64> = Vec::with_capacity(n + 1);
     let (mut d, mut z, mut rv) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-    let max_iter = 20 * (rows.len() + n) + 100;
+    let mut nz: Vec<(usize, f64)> = Vec::new();
+    let max_iter = 20 * (m + n) + 100;
     loop {
-        let Some(p) = most_violated(rows, &x, &in_active, &tol, &inv_norm, &negates) else { return Ok(x) };
+        let Some(p) = rows.most_violated(&x, &in_active) else { return Ok(x) };
         // the constraint's normal n⁺ = −c_p, sparse
-        let nz: Vec<(usize, f64)> = rows.row(p).map(|(j, c)| (j, -c)).collect();
-        let beta = -rows.b[p];
+        rows.normal(p, &mut nz);
+        nz.iter_mut().for_each(|t| t.1 = -t.1);
+        let beta = -rows.rhs(p);
         u_plus.clear();
         u_plus.extend_from_slice(&u);
         u_plus.push(0.0);
@@ -234,35 +459,6 @@ fn solve_counted(w: &[f64], a: &[f64], rows: &Rows, budget: usize, iter: &mut us
     }
 }
 
-/// The most violated constraint not in the active set (violation scaled by the row norm), or
-/// `None` when `x` satisfies every row to the tolerance. A row that `negates` the one before
-/// reuses its product with `x`.
-fn most_violated(
-    rows: &Rows,
-    x: &[f64],
-    in_active: &[bool],
-    tol: &[f64],
-    inv_norm: &[f64],
-    negates: &[bool],
-) -> Option<usize> {
-    let mut p = None;
-    let mut worst = 0.0;
-    let mut prev = 0.0;
-    for k in 0..rows.len() {
-        let cx = if negates[k] { -prev } else { rows.dot(k, x) };
-        prev = cx;
-        let viol = cx - rows.b[k];
-        if viol > tol[k] && !in_active[k] {
-            let s = viol * inv_norm[k];
-            if s > worst {
-                worst = s;
-                p = Some(k);
-            }
-        }
-    }
-    p
-}
-
 /// The step directions of constraint normal `nz` (sparse) with `q` active constraints:
 /// `d = Jᵀ n⁺`, the primal direction `z = Σ_{c ≥ q} d_c J_c` and the dual one `rv = R⁻¹ d[..q]`.
 #[allow(clippy::too_many_arguments)]
@@ -287,13 +483,18 @@ fn directions(
             }
         }
     }
+    // back substitution by columns: each solved entry updates the ones above it at once (R's
+    // column i is contiguous), not a dot product along a row of R per entry
+    rv[..q].copy_from_slice(&d[..q]);
     for i in (0..q).rev() {
-        let mut s = d[i];
-        for k in i + 1..q {
-            s -= r[k * n + i] * rv[k];
-        }
         let diag = r[i * n + i];
-        rv[i] = if diag.abs() > 1e-300 { s / diag } else { 0.0 };
+        let v = if diag.abs() > 1e-300 { rv[i] / diag } else { 0.0 };
+        rv[i] = v;
+        if v != 0.0 {
+            for (x, c) in rv[..i].iter_mut().zip(&r[i * n..i * n + i]) {
+                *x -= c * v;
+            }
+        }
     }
 }
 
@@ -319,14 +520,8 @@ fn add_column(d: &mut [f64], jm: &mut [f64], r: &mut [f64], n: usize, q: usize) 
 /// Partial step: active column `l` of `q` leaves. Shifts R's later columns left and restores
 /// its triangle with Givens rotations, applied to J's columns too.
 fn drop_column(jm: &mut [f64], r: &mut [f64], n: usize, q: usize, l: usize) {
-    for c in l..q - 1 {
-        for i in 0..n {
-            r[c * n + i] = r[(c + 1) * n + i];
-        }
-    }
-    for i in 0..n {
-        r[(q - 1) * n + i] = 0.0;
-    }
+    r.copy_within((l + 1) * n..q * n, l * n);
+    r[(q - 1) * n..q * n].iter_mut().for_each(|v| *v = 0.0);
     for i in l..q - 1 {
         // Zero R[i+1, i] using R[i, i].
         let (a0, b0) = (r[i * n + i], r[i * n + i + 1]);
@@ -375,6 +570,53 @@ mod tests {
         // Weighted: min 1(x0−2)² + 3(x1−2)² s.t. x0 + x1 ≤ 1 → x0 = 2 − 3/4·3, x1 = 2 − 3/4
         let x = solve(&[1.0, 3.0], &[2.0, 2.0], &rows(&[row(&[(0, 1.0), (1, 1.0)], 1.0)])).expect("solve");
         assert!((x[0] + 0.25).abs() < 1e-12 && (x[1] - 1.25).abs() < 1e-12, "{x:?}");
+    }
+
+    #[test]
+    fn a_trajectory_solves_as_its_packed_rows_do() {
+        // random joints (bounds, start, targets past every limit) against the same rows packed
+        let mut seed = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut u = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut infeasible = 0;
+        for case in 0..400 {
+            let h = 1 + case % 20;
+            let (lower, upper) = (-1.0 - u(), 1.0 + u());
+            let (velocity, acceleration) = (0.01 + 0.3 * u(), 0.002 + 0.1 * u());
+            // a start inside the box, moving at up to 1.3 times the velocity bound
+            let x1 = u() * 2.0 - 1.0;
+            let t = Trajectory {
+                lower,
+                upper,
+                velocity,
+                acceleration,
+                before: [x1, x1 - (u() * 2.0 - 1.0) * 1.3 * velocity],
+            };
+            let a: Vec<f64> = (0..h).map(|_| (u() * 2.0 - 1.0) * 3.0).collect();
+            let w: Vec<f64> = (0..h).map(|_| if u() < 0.1 { 1e-3 } else { 1.0 }).collect();
+            let mut rows = Rows::default();
+            for s in 0..h {
+                t.push_step(&mut rows, s, |t| t);
+            }
+            assert_eq!(rows.len(), 6 * h);
+            match (solve(&w, &a, &rows), solve_trajectory(&w, &a, &t)) {
+                (Ok(x), Ok(y)) => {
+                    assert!(rows.satisfied_by(&y), "case {case}: {y:?}");
+                    let gap = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+                    assert!(gap < 1e-8, "case {case}: {gap:e}");
+                }
+                (Err(QpError::Infeasible), Err(QpError::Infeasible)) => infeasible += 1,
+                (x, y) => panic!("case {case}: packed {x:?}, trajectory {y:?}"),
+            }
+        }
+        // a start moving faster than its bound allows is among the cases, most are feasible
+        assert!(infeasible > 0 && infeasible < 200, "{infeasible} of 400 infeasible");
+        let bad = Trajectory { lower: -1.0, upper: 1.0, velocity: f64::NAN, acceleration: 1.0, before: [0.0, 0.0] };
+        assert!(matches!(solve_trajectory(&[1.0], &[0.0], &bad), Err(QpError::Invalid(_))));
     }
 
     #[test]

@@ -700,7 +700,15 @@ impl SafetyProjector {
             let wj: Vec<f64> = (0..h).map(|s| weight[s * n + j]).collect();
             solves += 1;
             let (qj, qdj) = (&q[j..j + 1], &qd[j..j + 1]);
-            let solved = match self.solve(dims, None, &tj, &wj, qj, qdj, None, self.solver) {
+            // the active set over the joint's rows as a trajectory (no rows stored), clarabel
+            // where it fails or its answer does not pass the check
+            let first = match self.solver {
+                Solver::ActiveSet => {
+                    qp::solve_trajectory(&wj, &tj, &self.trajectory(&dims[0], q[j], qd[j])).map_err(SolveError::from)
+                }
+                Solver::Clarabel => self.solve(dims, None, &tj, &wj, qj, qdj, None, Solver::Clarabel),
+            };
+            let solved = match first {
                 Ok(xj)
                     if self.solver == Solver::ActiveSet && Self::check_dims(dims, self.dt, &xj, qj, qdj).is_err() =>
                 {
@@ -1088,6 +1096,20 @@ impl SafetyProjector {
         }
     }
 
+    /// One dim's rows over the chunk (see the module docs): its position box, its velocity and
+    /// acceleration bounds per control period (tightened by [`TIGHTEN`]) and the measured
+    /// position and velocity before the first step (`x[−1] = q`, `x[−2] = q − q̇·dt`).
+    fn trajectory(&self, d: &DimLimit, q: f64, qd: f64) -> qp::Trajectory {
+        let dt = self.dt;
+        qp::Trajectory {
+            lower: d.lower,
+            upper: d.upper,
+            velocity: d.velocity * dt * (1.0 - TIGHTEN),
+            acceleration: d.acceleration * dt * dt * (1.0 - TIGHTEN),
+            before: [q, q - qd * dt],
+        }
+    }
+
     /// The constraint rows `row·x ≤ b` of the projection (see the module docs) over `dims`: the
     /// dims of `part` and the box rows of its chains, or every dim and chain when `None`. A
     /// linearisation `ws` is over every dim.
@@ -1104,38 +1126,10 @@ impl SafetyProjector {
         let nv = h * n;
         // Rows as sparse (col, value) lists with a right-hand side: row·x ≤ b.
         let mut rows = qp::Rows::with_capacity(nv * 6, nv * 12);
-        let dt = self.dt;
+        let traj: Vec<qp::Trajectory> = dims.iter().enumerate().map(|(j, d)| self.trajectory(d, q[j], qd[j])).collect();
         for s in 0..h {
-            for (j, d) in dims.iter().enumerate() {
-                let i = s * n + j;
-                rows.push([(i, 1.0)], d.upper);
-                rows.push([(i, -1.0)], -d.lower);
-                let vb = d.velocity * dt * (1.0 - TIGHTEN);
-                // x_s − x_{s−1} within ±vb
-                if s == 0 {
-                    rows.push([(i, 1.0)], vb + q[j]);
-                    rows.push([(i, -1.0)], vb - q[j]);
-                } else {
-                    rows.push([(i, 1.0), (i - n, -1.0)], vb);
-                    rows.push([(i, -1.0), (i - n, 1.0)], vb);
-                }
-                let ab = d.acceleration * dt * dt * (1.0 - TIGHTEN);
-                // x_s − 2x_{s−1} + x_{s−2}: constants from the measured state where s < 2.
-                match s {
-                    0 => {
-                        let c = -2.0 * q[j] + (q[j] - qd[j] * dt);
-                        rows.push([(i, 1.0)], ab - c);
-                        rows.push([(i, -1.0)], ab + c);
-                    }
-                    1 => {
-                        rows.push([(i, 1.0), (i - n, -2.0)], ab - q[j]);
-                        rows.push([(i, -1.0), (i - n, 2.0)], ab + q[j]);
-                    }
-                    _ => {
-                        rows.push([(i, 1.0), (i - n, -2.0), (i - 2 * n, 1.0)], ab);
-                        rows.push([(i, -1.0), (i - n, 2.0), (i - 2 * n, -1.0)], ab);
-                    }
-                }
+            for (j, t) in traj.iter().enumerate() {
+                t.push_step(&mut rows, s, |t| t * n + j);
             }
         }
         if let Some((lin, Some(kin), Some(state))) = ws {
