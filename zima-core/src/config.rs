@@ -137,6 +137,13 @@ impl ComponentParams {
         ComponentParams { file: file.into(), section: section.into(), table, dir: PathBuf::from(".") }
     }
 
+    /// The same parameters with relative paths resolving against `dir` (the folder of the
+    /// file they were read from).
+    pub fn with_dir(mut self, dir: &Path) -> ComponentParams {
+        self.dir = dir.to_path_buf();
+        self
+    }
+
     /// The section name.
     pub fn section(&self) -> &str {
         &self.section

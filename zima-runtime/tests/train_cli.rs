@@ -4,10 +4,10 @@
 
 mod common;
 
-use common::{rows, sim_data as data, zima, MODELS, SLOW};
+use common::{losses, sim_data as data, zima, MODELS, SLOW};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 fn config(dir: &Path, name: &str, files: &[PathBuf], stage: &str, steps: u64, extra: &str) -> PathBuf {
     common::stage_config(
@@ -40,10 +40,6 @@ fn spawn_train(config: &Path) -> std::process::Child {
         .expect("spawn")
 }
 
-fn losses(run: &Path) -> Vec<(u64, f64)> {
-    rows(run).iter().map(|r| (r["step"].as_u64().expect("step"), r["loss"].as_f64().expect("loss"))).collect()
-}
-
 #[test]
 fn stages_run_and_a_killed_run_resumes_exactly() {
     let dir = std::env::temp_dir().join(format!("zima-train-cli-{}", std::process::id()));
@@ -65,20 +61,7 @@ fn stages_run_and_a_killed_run_resumes_exactly() {
 
     // the same run, killed after its first checkpoint, then resumed
     let b = config(&dir, "run_b", &files, "post", 9, SLOW);
-    let mut child = spawn_train(&b);
-    let ckdir = dir.join("run_b/checkpoints");
-    let t0 = Instant::now();
-    loop {
-        let any = std::fs::read_dir(&ckdir)
-            .map(|d| d.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".safetensors")))
-            .unwrap_or(false);
-        if any || t0.elapsed() > Duration::from_secs(120) {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    child.kill().expect("SIGKILL");
-    let _ = child.wait();
+    common::kill_at_first_checkpoint(&b, &dir.join("run_b"));
     let (ok, out, err) = zima(&["train", "--config", b.to_str().expect("utf8"), "--quiet"]);
     assert!(ok, "{err}");
     let summary: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("line")).expect("json");

@@ -472,6 +472,8 @@ fn data_file_patterns_expand_sorted_and_name_a_pattern_that_matches_nothing() {
         files: files.iter().map(|s| s.to_string()).collect(),
         weight: 1.0,
         video_only: false,
+        embodiment: None,
+        stats: None,
     };
     let got = entry(&["data/*.mcap", "other/plain.mcap"]).paths(&d, &zima_train::data::TopicMap::default()).unwrap();
     assert_eq!(got, vec![d.join("data/a.mcap"), d.join("data/b.mcap"), d.join("other/plain.mcap")]);

@@ -157,6 +157,78 @@ fn video_only_clips_never_reach_an_action_loss() {
     assert!(action_params.iter().any(|&id| tr.dit.store().grad(id).is_some_and(|g| g.iter().any(|x| *x != 0.0))));
 }
 
+/// Robot B of a two-robot batch: the test clip's coordinates plus slot 2's (a robot with more
+/// joints than robot A, the other samples of the batch).
+fn second_robot(mut c: SlowSample) -> SlowSample {
+    let m = mask().union(Mask::from_slot(Slot::of_index(2).unwrap()));
+    for s in c.states.iter_mut().flatten() {
+        s.mask = m;
+        for d in Slot::of_index(2).unwrap().range() {
+            s.values[d] = 0.3 - 0.01 * d as f32;
+        }
+    }
+    for a in c.actions.iter_mut().flatten() {
+        a.mask = m;
+        for h in 0..a.horizon() {
+            for d in Slot::of_index(2).unwrap().range() {
+                a.step_mut(h)[d] = 0.2 + 0.02 * (d + h) as f32;
+            }
+        }
+    }
+    c
+}
+
+/// `junk` written into every coordinate a sample's robot does not have (states and actions).
+fn with_junk(mut c: SlowSample, junk: f32) -> SlowSample {
+    for s in c.states.iter_mut().flatten() {
+        let m = s.mask;
+        (0..s.values.len()).filter(|&d| !m.get(d)).for_each(|d| s.values[d] = junk);
+    }
+    for a in c.actions.iter_mut().flatten() {
+        let m = a.mask;
+        for h in 0..a.horizon() {
+            let step = a.step_mut(h);
+            (0..step.len()).filter(|&d| !m.get(d)).for_each(|d| step[d] = junk);
+        }
+    }
+    c
+}
+
+/// Two robots in one Slow batch (stage II over a mixture): each sample's slot mask keeps the
+/// coordinates its robot does not have out of the loss and the gradient — junk written there
+/// changes neither, bit for bit — while a change to a coordinate it has does change them.
+#[test]
+fn a_batch_of_two_robots_keeps_each_to_its_own_slots() {
+    let cfg = Config::tiny();
+    let batch = |junk: Option<f32>| -> Vec<SlowSample> {
+        let b = vec![clip(&cfg, 0, false), second_robot(clip(&cfg, 1, false)), clip(&cfg, 2, false)];
+        match junk {
+            Some(j) => b.into_iter().map(|c| with_junk(c, j)).collect(),
+            None => b,
+        }
+    };
+    let step = |b: &[SlowSample]| {
+        let mut tr = SlowTrainer::new(SlowDit::new(&cfg, 1).unwrap(), SlowTrainConfig::default(), 1);
+        let r = tr.step(b, 0).unwrap();
+        let grads: Vec<Vec<f32>> =
+            tr.dit.store().ids().map(|id| tr.dit.store().grad(id).map(|g| g.to_vec()).unwrap_or_default()).collect();
+        (r.loss, r.loss_act, grads)
+    };
+    let clean = step(&batch(None));
+    assert!(clean.1 > 0.0);
+    for junk in [1e3_f32, -7.5] {
+        let got = step(&batch(Some(junk)));
+        assert_eq!(got.0.to_bits(), clean.0.to_bits(), "junk {junk} reached the loss");
+        assert!(got.2 == clean.2, "junk {junk} reached the gradient");
+    }
+    // robot B's own slot-2 coordinates do reach the action loss
+    let mut moved = batch(None);
+    for a in moved[1].actions.iter_mut().flatten() {
+        a.step_mut(0)[Slot::of_index(2).unwrap().range().start] += 1.0;
+    }
+    assert_ne!(step(&moved).1.to_bits(), clean.1.to_bits(), "robot B's own coordinate does not reach the loss");
+}
+
 /// The no-world-model baseline: the Fast head trained with no Slow (no guidance) learns too.
 #[test]
 fn fast_training_without_a_world_model_lowers_the_action_loss() {

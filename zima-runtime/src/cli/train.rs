@@ -14,6 +14,7 @@ use zima_core::model::{TextEncoder, Tokenizer};
 use zima_core::normalizer::Normalizer;
 use zima_core::plugin::{BuildContext, Registry};
 use zima_train::data::{ClipSampler, Dataset, TopicMap};
+use zima_train::train::runner::RobotRef;
 use zima_train::train::{run_stage, ModelTrainer, Stage, StageInputs, StageSummary, TrainSection};
 
 /// Runs the stage the config describes; `progress` shows a progress bar on a terminal.
@@ -95,22 +96,39 @@ fn run(
         None => Normalizer::identity(&emb_name),
     };
     let topics = TopicMap::from_config(&cfg)?;
+    // the further robots of a run over several, each built once with its normaliser
+    let mut robots: Vec<(Box<dyn Embodiment>, Normalizer, Option<String>)> = Vec::new();
     let mut datasets = Vec::new();
     for (i, d) in section.data.iter().enumerate() {
         let name = format!("data[{i}]");
         let files = d.paths(cfg.dir(), &topics).with_context(|| format!("{}: [train] {name}", cfg.file))?;
+        let robot = match &d.embodiment {
+            Some(r) => Some(entry_robot(registry, &cfg, &section, &ctx, &name, r, d.stats.as_deref(), &mut robots)?),
+            None => {
+                anyhow::ensure!(
+                    d.stats.is_none(),
+                    "{}: [train] {name} sets `stats` without `embodiment` (the config's robot reads [train] stats)",
+                    cfg.file
+                );
+                None
+            }
+        };
+        let (ds_emb, emb): (String, Option<&dyn Embodiment>) = match robot {
+            Some(k) => (robots[k].0.name().to_string(), Some(robots[k].0.as_ref())),
+            None => (emb_name.clone(), embodiment.as_deref()),
+        };
         let ds = if d.video_only {
             let mut eps = Vec::new();
             for f in &files {
                 eps.extend(zima_train::data::load_video_episodes(f, &topics)?.episodes);
             }
-            Dataset::new(&name, &emb_name, d.weight, eps)
+            Dataset::new(&name, &ds_emb, d.weight, eps)
         } else {
-            let (ds, warnings) = Dataset::load_files(&name, &emb_name, d.weight, &files, &topics)?;
+            let (ds, warnings) = Dataset::load_files(&name, &ds_emb, d.weight, &files, &topics)?;
             for w in warnings {
                 eprintln!("zima: warning: {w}");
             }
-            match &embodiment {
+            match emb {
                 Some(e) => ds.with_state_names(e.state_names()),
                 None => ds,
             }
@@ -132,6 +150,7 @@ fn run(
         text: text.as_ref(),
         embodiment: embodiment.as_deref(),
         normalizer,
+        robots: robots.iter().map(|(e, n, _)| (e.as_ref(), n.clone())).collect(),
         world_model,
         sampler,
         out: cfg.dir().join(&section.out),
@@ -151,6 +170,57 @@ fn run(
     std::fs::write(&path, serde_json::to_string_pretty(&text)?)
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(summary)
+}
+
+/// The index in `robots` of data entry `name`'s robot `r` (built and its normaliser loaded on
+/// first use): a robot named by two entries is one robot, with one normaliser. Its `stats`
+/// are required when `[train] stats` is set (two robots fill the same slots with different
+/// statistics); without either it is normalised by the identity, as the config's robot is.
+#[allow(clippy::too_many_arguments)]
+fn entry_robot(
+    registry: &Registry,
+    cfg: &PipelineConfig,
+    section: &TrainSection,
+    ctx: &BuildContext,
+    name: &str,
+    r: &RobotRef,
+    stats: Option<&str>,
+    robots: &mut Vec<(Box<dyn Embodiment>, Normalizer, Option<String>)>,
+) -> anyhow::Result<usize> {
+    let params = zima_core::config::ComponentParams::new(&cfg.file, &format!("train.{name}.embodiment"), r.table())
+        .with_dir(cfg.dir());
+    let emb = registry.build::<dyn Embodiment>(&params, ctx)?;
+    if let Some(k) = robots.iter().position(|(e, _, _)| e.name() == emb.name()) {
+        anyhow::ensure!(
+            robots[k].2.as_deref() == stats,
+            "{}: [train] {name}: the robot '{}' is named by another entry with other `stats` ({:?} here, {:?} there)",
+            cfg.file,
+            emb.name(),
+            stats,
+            robots[k].2
+        );
+        return Ok(k);
+    }
+    let normalizer = match stats {
+        Some(s) => {
+            let place = || format!("{}: [train] {name}.stats", cfg.file);
+            let n = Normalizer::load(&cfg.dir().join(s)).with_context(place)?;
+            n.check_embodiment(emb.name()).with_context(place)?;
+            n
+        }
+        None => {
+            anyhow::ensure!(
+                section.stats.is_none(),
+                "{}: [train] {name} records the robot '{}': give its normaliser with `stats` ([train] stats \
+                 normalises the config's robot only)",
+                cfg.file,
+                emb.name()
+            );
+            Normalizer::identity(emb.name())
+        }
+    };
+    robots.push((emb, normalizer, stats.map(str::to_string)));
+    Ok(robots.len() - 1)
 }
 
 /// The file a stage writes into its run folder: its summary and the training seconds of every

@@ -66,3 +66,32 @@ pub fn stage_config(dir: &Path, name: &str, models: &str, train: &str, files: &[
 pub fn rows(run: &Path) -> Vec<serde_json::Value> {
     zima_train::run::read_metrics(run.join("metrics.jsonl")).expect("metrics")
 }
+
+/// `zima train --quiet --config config` started in the background and killed with SIGKILL as
+/// soon as its run folder `run` holds a checkpoint (or after two minutes).
+pub fn kill_at_first_checkpoint(config: &Path, run: &Path) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_zima"))
+        .args(["train", "--config", config.to_str().expect("utf8"), "--quiet"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let ckdir = run.join("checkpoints");
+    let t0 = std::time::Instant::now();
+    loop {
+        let any = std::fs::read_dir(&ckdir)
+            .map(|d| d.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".safetensors")))
+            .unwrap_or(false);
+        if any || t0.elapsed() > std::time::Duration::from_secs(120) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().expect("SIGKILL");
+    let _ = child.wait();
+}
+
+/// The (step, loss) rows of a run folder.
+pub fn losses(run: &Path) -> Vec<(u64, f64)> {
+    rows(run).iter().map(|r| (r["step"].as_u64().expect("step"), r["loss"].as_f64().expect("loss"))).collect()
+}

@@ -382,6 +382,37 @@ pub struct DataEntry {
     /// Frames only (no states/actions).
     #[serde(default)]
     pub video_only: bool,
+    /// The robot that recorded these files when it is not the config's `[embodiment]` (a run
+    /// over several robots): a registered embodiment's name, or the table of its parameters
+    /// (`{ component = "…", … }`, as an `[embodiment]` section). Its states and actions are
+    /// placed in the shared slots by it and normalised by [`DataEntry::stats`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embodiment: Option<RobotRef>,
+    /// Normaliser statistics of [`DataEntry::embodiment`] (JSON, relative to the config file);
+    /// required with it when `[train] stats` is set, since two robots fill the same slots with
+    /// different statistics.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<String>,
+}
+
+/// A data entry's robot: a registered embodiment's name, or its parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum RobotRef {
+    /// A registered embodiment with its default parameters.
+    Name(String),
+    /// An embodiment's parameters (`component` and its keys).
+    Params(toml::Table),
+}
+
+impl RobotRef {
+    /// The parameters to build the embodiment from (`{ component = name }` for a name).
+    pub fn table(&self) -> toml::Table {
+        match self {
+            RobotRef::Name(n) => toml::Table::from_iter([("component".to_string(), toml::Value::String(n.clone()))]),
+            RobotRef::Params(t) => t.clone(),
+        }
+    }
 }
 
 fn unit() -> f64 {
@@ -391,7 +422,7 @@ fn unit() -> f64 {
 impl DataEntry {
     /// An entry of these files at weight 1; `video_only`: frames only.
     pub fn new(files: Vec<String>, video_only: bool) -> Self {
-        Self { files, weight: unit(), video_only }
+        Self { files, weight: unit(), video_only, embodiment: None, stats: None }
     }
 
     /// The files of this entry, relative to `dir` (the config file's folder), with glob patterns
@@ -498,6 +529,10 @@ pub struct StageInputs<'a> {
     pub embodiment: Option<&'a dyn Embodiment>,
     /// Normaliser of states and actions.
     pub normalizer: Normalizer,
+    /// The further robots of a run over several ([`DataEntry::embodiment`]), each with its
+    /// normaliser: a clip recorded by one of them (its dataset's embodiment name) is encoded
+    /// through it, every other clip through `embodiment` and `normalizer`.
+    pub robots: Vec<(&'a dyn Embodiment, Normalizer)>,
     /// The config's `[world_model]` section, when a stage reads a world model it does not
     /// train (the frozen Slow that guides a Fast head).
     pub world_model: Option<ComponentParams>,
@@ -513,6 +548,7 @@ pub struct ClipEncoder<'a> {
     text: &'a dyn TextEncoder,
     embodiment: Option<&'a dyn Embodiment>,
     normalizer: &'a Normalizer,
+    robots: &'a [(&'a dyn Embodiment, Normalizer)],
     chunks: usize,
     horizon: usize,
     cache: Mutex<HashMap<String, Array>>,
@@ -528,7 +564,33 @@ impl<'a> ClipEncoder<'a> {
         chunks: usize,
         horizon: usize,
     ) -> Self {
-        Self { tokenizer, text, embodiment, normalizer, chunks, horizon, cache: Mutex::new(HashMap::new()) }
+        Self {
+            tokenizer,
+            text,
+            embodiment,
+            normalizer,
+            robots: &[],
+            chunks,
+            horizon,
+            cache: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// The same encoder reading the clips of `robots` ([`StageInputs::robots`]) through their
+    /// own embodiment and normaliser.
+    pub fn with_robots(mut self, robots: &'a [(&'a dyn Embodiment, Normalizer)]) -> Self {
+        self.robots = robots;
+        self
+    }
+
+    /// The embodiment and normaliser of a clip's robot.
+    fn robot(&self, clip: &PackedClip) -> Result<(&'a dyn Embodiment, &'a Normalizer), RunnerError> {
+        if let Some((e, n)) = self.robots.iter().find(|(e, _)| e.name() == clip.embodiment) {
+            return Ok((*e, n));
+        }
+        let emb =
+            self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
+        Ok((emb, self.normalizer))
     }
 
     fn text(&self, s: &str) -> Result<Array, RunnerError> {
@@ -554,8 +616,7 @@ impl<'a> ClipEncoder<'a> {
     }
 
     fn relative(&self, clip: &PackedClip, from: usize, to: usize, state: &[f64]) -> Result<ActionChunk, RunnerError> {
-        let emb =
-            self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
+        let (emb, normalizer) = self.robot(clip)?;
         let acts =
             clip.actions.as_ref().ok_or_else(|| RunnerError::Config(format!("clip {} has no actions", clip.index)))?;
         let d = acts.dim;
@@ -563,17 +624,16 @@ impl<'a> ClipEncoder<'a> {
         let mut rel = emb
             .encode_actions_relative(&native, state)
             .map_err(|e| RunnerError::Config(format!("clip {} ({}): {e}", clip.index, clip.path.display())))?;
-        self.normalizer.normalize_chunk(&mut rel);
+        normalizer.normalize_chunk(&mut rel);
         Ok(rel)
     }
 
     fn state(&self, clip: &PackedClip, native: &[f64]) -> Result<zima_core::vectors::StateVec, RunnerError> {
-        let emb =
-            self.embodiment.ok_or_else(|| RunnerError::Config("stages with actions need an [embodiment]".into()))?;
+        let (emb, normalizer) = self.robot(clip)?;
         let mut s = emb
             .encode_state(native)
             .map_err(|e| RunnerError::Config(format!("clip {} ({}): {e}", clip.index, clip.path.display())))?;
-        self.normalizer.normalize_state(&mut s);
+        normalizer.normalize_state(&mut s);
         Ok(s)
     }
 
@@ -775,7 +835,8 @@ pub fn run_stage(
         &inputs.normalizer,
         cfg.video.chunks,
         cfg.action.horizon,
-    );
+    )
+    .with_robots(&inputs.robots);
     let data = StepData {
         encoder: &encoder,
         sampler: &inputs.sampler,
