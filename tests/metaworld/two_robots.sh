@@ -86,19 +86,20 @@ for v in own mixed; do
   "$ZIMA" eval --config "$OUT/franka_policy_$v.toml" --episodes 10 | tail -n 1 > "$OUT/eval_franka_$v.json"
 done
 
-# --- the Sawyer's evaluation: both Slows' policies, the same episodes -------------------------
+# --- the Sawyer's evaluation: both Slows' policies, the same episodes, a fresh server (its ----
+# --- noise seeded anew) for each split ----------------------------------------------------------
 mw() { (cd "$ROOT/tests/metaworld" && "$VENV/bin/python" -m zima_metaworld "$@"); }
 for p in policy_slow_fast policy_slow_fast_mixed; do
-  "$ZIMA" serve --config "configs/metaworld/$p.toml" --port "$PORT" > "$OUT/serve_$p.log" 2>&1 &
-  pid=$!
-  trap 'kill $pid 2>/dev/null || true' EXIT
   for split in ml10-train ml10-test; do
     step "sawyer: $p on $split"
+    "$ZIMA" serve --config "configs/metaworld/$p.toml" --port "$PORT" > "$OUT/serve_${p}_$split.log" 2>&1 &
+    pid=$!
+    trap 'kill $pid 2>/dev/null || true' EXIT
     mw eval --port "$PORT" --tasks "$split" --episodes "$EPISODES" --max-steps 200 | tail -n 1 > "$OUT/eval_sawyer_${p}_$split.json"
+    kill "$pid" 2>/dev/null || true
+    wait "$pid" 2>/dev/null || true
+    trap - EXIT
   done
-  kill "$pid" 2>/dev/null || true
-  wait "$pid" 2>/dev/null || true
-  trap - EXIT
 done
 python3 - "$OUT" <<'EOF'
 import json, sys, os

@@ -9,9 +9,8 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
@@ -47,26 +46,32 @@ fn harness(py: &str, args: &[&str]) -> serde_json::Value {
     serde_json::from_str(last).unwrap_or_else(|e| panic!("last line is not JSON ({e}): {last}\n{stderr}"))
 }
 
-/// `zima serve --config config --port 0`: the child and the port it prints.
-fn serve(config: &str) -> (std::process::Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_zima"))
-        .args(["serve", "--config", config, "--port", "0"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start zima serve");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("stdout")).read_line(&mut line).expect("read");
-    let port = line.trim().rsplit(':').next().unwrap_or("").to_string();
-    if port.parse::<u16>().is_err() {
-        let _ = child.kill();
-        let mut err = String::new();
-        if let Some(mut e) = child.stderr.take() {
-            let _ = e.read_to_string(&mut err);
-        }
-        panic!("zima serve did not start: {line} {err}");
-    }
-    (child, port)
+/// One reach-v3 episode of `max_steps` by the harness's eval against `zima serve --config
+/// config` (a new chunk every 8 steps): the harness's final JSON line.
+fn served_episode(py: &str, config: &str, max_steps: u32) -> serde_json::Value {
+    let (mut child, port) = common::serve(config, &[]);
+    let steps = max_steps.to_string();
+    let result = std::panic::catch_unwind(|| {
+        harness(
+            py,
+            &[
+                "eval",
+                "--port",
+                &port,
+                "--tasks",
+                "reach-v3",
+                "--episodes",
+                "1",
+                "--max-steps",
+                &steps,
+                "--replan",
+                "8",
+            ],
+        )
+    });
+    let _ = child.kill();
+    let _ = child.wait();
+    result.unwrap_or_else(|e| std::panic::resume_unwind(e))
 }
 
 fn zima(args: &[&str]) -> serde_json::Value {
@@ -123,16 +128,7 @@ fn metaworld_demo_is_readable_and_an_episode_runs_through_zima_serve() {
     assert!(Path::new(&norm).exists());
 
     // 4. zima serve + the harness's eval over openpi-client: one 20-step episode.
-    let (mut child, port) = serve(&config);
-    let result = std::panic::catch_unwind(|| {
-        harness(
-            &py,
-            &["eval", "--port", &port, "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "20", "--replan", "8"],
-        )
-    });
-    let _ = child.kill();
-    let _ = child.wait();
-    let r = result.unwrap_or_else(|e| std::panic::resume_unwind(e));
+    let r = served_episode(&py, &config, 20);
     let task = &r["tasks"]["reach-v3"];
     assert_eq!(task["attempts"], 1, "{r}");
     assert!(task["successes"].as_u64().is_some_and(|s| s <= 1), "{r}");
@@ -263,16 +259,7 @@ fn a_world_model_trained_on_two_robots_post_trains_and_serves_each() {
         std::fs::write(&p, text).expect("write policy");
         p.display().to_string()
     };
-    let (mut child, port) = serve(&policy("sawyer_metaworld", "post_sawyer", "sawyer.json"));
-    let result = std::panic::catch_unwind(|| {
-        harness(
-            &py,
-            &["eval", "--port", &port, "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "16", "--replan", "8"],
-        )
-    });
-    let _ = child.kill();
-    let _ = child.wait();
-    let r = result.unwrap_or_else(|e| std::panic::resume_unwind(e));
+    let r = served_episode(&py, &policy("sawyer_metaworld", "post_sawyer", "sawyer.json"), 16);
     assert_eq!(r["tasks"]["reach-v3"]["attempts"], 1, "{r}");
     assert_eq!(r["server"]["embodiment"], "sawyer_metaworld", "{r}");
     let franka_policy = policy("franka_droid", "post_franka", "franka.json");

@@ -79,28 +79,9 @@ fn openpi_client_with_api_key() {
 /// `zima serve` with the shipped tiny Slow/Fast pipeline, driven by the real client.
 #[test]
 fn openpi_client_drives_zima_serve_with_the_tiny_model() {
-    use std::io::{BufRead, BufReader};
     let Some(py) = python() else { return };
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny_models.toml");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_zima"))
-        .args(["serve", "--config", config, "--port", "0", "--api-key", "k3y"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("start zima serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).expect("read");
-    let port = line.trim().rsplit(':').next().unwrap_or("").to_string();
-    if port.parse::<u16>().is_err() {
-        let _ = child.kill();
-        let mut err = String::new();
-        if let Some(mut e) = child.stderr.take() {
-            use std::io::Read;
-            let _ = e.read_to_string(&mut err);
-        }
-        panic!("zima serve did not start: {line} {err}");
-    }
+    let (mut child, port) = common::serve(config, &["--api-key", "k3y"]);
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/openpi_client_check.py");
     let out = std::process::Command::new(py).args([script, "127.0.0.1", &port, "k3y"]).output().expect("run python");
     let _ = child.kill();
@@ -110,6 +91,7 @@ fn openpi_client_drives_zima_serve_with_the_tiny_model() {
     assert!(text.contains("openpi-client check passed"), "{text}");
 }
 
+mod common;
 #[path = "common/openpi_load.rs"]
 mod openpi_load;
 

@@ -95,3 +95,28 @@ pub fn kill_at_first_checkpoint(config: &Path, run: &Path) {
 pub fn losses(run: &Path) -> Vec<(u64, f64)> {
     rows(run).iter().map(|r| (r["step"].as_u64().expect("step"), r["loss"].as_f64().expect("loss"))).collect()
 }
+
+/// `zima serve --config config --port 0 extra…` started, and the port it prints (it panics with
+/// the server's stderr when none comes).
+pub fn serve(config: &str, extra: &[&str]) -> (std::process::Child, String) {
+    use std::io::{BufRead, Read};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_zima"))
+        .args(["serve", "--config", config, "--port", "0"])
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start zima serve");
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().expect("stdout")).read_line(&mut line).expect("read");
+    let port = line.trim().rsplit(':').next().unwrap_or("").to_string();
+    if port.parse::<u16>().is_err() {
+        let _ = child.kill();
+        let mut err = String::new();
+        if let Some(mut e) = child.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        panic!("zima serve did not start: {line} {err}");
+    }
+    (child, port)
+}
