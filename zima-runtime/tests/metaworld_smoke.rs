@@ -222,6 +222,13 @@ fn a_world_model_trained_on_two_robots_post_trains_and_serves_each() {
         stage("bad1", "sawyer_metaworld", None, "video_action", 1, &unnormalised).to_str().expect("utf8"),
     ]);
     assert!(!ok && err.contains("data[1]") && err.contains("stats"), "{err}");
+    let own = format!("{{ files = [{}], embodiment = \"sawyer_metaworld\", stats = \"sawyer.json\" }}", list(&sawyer));
+    let (ok, _, err) = common::zima(&[
+        "train",
+        "--config",
+        stage("bad0", "sawyer_metaworld", None, "video_action", 1, &own).to_str().expect("utf8"),
+    ]);
+    assert!(!ok && err.contains("data[0]") && err.contains("own robot"), "{err}");
     let wrong = both.replace("franka.json", "sawyer.json");
     let (ok, _, err) = common::zima(&[
         "train",

@@ -103,7 +103,16 @@ fn run(
         let name = format!("data[{i}]");
         let files = d.paths(cfg.dir(), &topics).with_context(|| format!("{}: [train] {name}", cfg.file))?;
         let robot = match &d.embodiment {
-            Some(r) => Some(entry_robot(registry, &cfg, &section, &ctx, &name, r, d.stats.as_deref(), &mut robots)?),
+            Some(r) => Some(entry_robot(
+                registry,
+                &cfg,
+                &section,
+                &ctx,
+                (&name, &emb_name),
+                r,
+                d.stats.as_deref(),
+                &mut robots,
+            )?),
             None => {
                 anyhow::ensure!(
                     d.stats.is_none(),
@@ -176,13 +185,14 @@ fn run(
 /// first use): a robot named by two entries is one robot, with one normaliser. Its `stats`
 /// are required when `[train] stats` is set (two robots fill the same slots with different
 /// statistics); without either it is normalised by the identity, as the config's robot is.
+/// The config's own robot (`own`) is refused: its entries leave `embodiment` out.
 #[allow(clippy::too_many_arguments)]
 fn entry_robot(
     registry: &Registry,
     cfg: &PipelineConfig,
     section: &TrainSection,
     ctx: &BuildContext,
-    name: &str,
+    (name, own): (&str, &str),
     r: &RobotRef,
     stats: Option<&str>,
     robots: &mut Vec<(Box<dyn Embodiment>, Normalizer, Option<String>)>,
@@ -190,6 +200,12 @@ fn entry_robot(
     let params = zima_core::config::ComponentParams::new(&cfg.file, &format!("train.{name}.embodiment"), r.table())
         .with_dir(cfg.dir());
     let emb = registry.build::<dyn Embodiment>(&params, ctx)?;
+    anyhow::ensure!(
+        emb.name() != own,
+        "{}: [train] {name} names the config's own robot '{own}' as its `embodiment`: leave it out (the entry then \
+         reads [embodiment] and [train] stats)",
+        cfg.file
+    );
     if let Some(k) = robots.iter().position(|(e, _, _)| e.name() == emb.name()) {
         anyhow::ensure!(
             robots[k].2.as_deref() == stats,
