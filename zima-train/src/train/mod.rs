@@ -105,6 +105,14 @@ pub fn step_rng(seed: u64, step: u64) -> Rng {
     Rng::new(z ^ (z >> 31))
 }
 
+/// The noise stream of the sample whose clip has sampler index `key` at step `step`: what it
+/// draws does not depend on the other samples of its batch nor on which rank of a
+/// data-parallel job ([`crate::parallel`]) trains it.
+pub fn sample_rng(seed: u64, step: u64, key: u64) -> Rng {
+    let mut r = step_rng(seed ^ key.wrapping_add(1).wrapping_mul(0xD1B5_4A32_D192_ED03), step);
+    Rng::new(r.next_u64())
+}
+
 /// A training σ from the shifted distribution (see the module docs).
 pub fn draw_sigma(rng: &mut Rng, shift: f64) -> f32 {
     let u = rng.uniform();

@@ -1,0 +1,159 @@
+//! Data-parallel `zima train` under Open MPI's `mpirun` (feature `mpi`): two ranks on this
+//! machine reproduce the single process's loss curve, a run killed mid-stage resumes with
+//! another number of ranks, ranks with different configs are refused, and a rank that dies
+//! ends the job with the last checkpoint intact.
+#![cfg(feature = "mpi")]
+#![allow(clippy::expect_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{losses, sim_data, stage_config, zima, SLOW};
+
+const HEAD: &str = "[action_head]\ncomponent = \"fast-dit\"\npreset = \"tiny\"\ninit = \"random\"\nthreads = 1\n";
+
+fn workdir(tag: &str) -> (PathBuf, Vec<PathBuf>) {
+    let dir = std::env::temp_dir().join(format!("zima-dp-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let files = sim_data(&dir);
+    (dir, files)
+}
+
+/// `mpirun` with what a root container needs, `n` ranks of `zima train --quiet` per config.
+fn mpirun(parts: &[(usize, &Path)]) -> Command {
+    let mut c = Command::new("mpirun");
+    c.env("OMPI_ALLOW_RUN_AS_ROOT", "1").env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1");
+    c.args(["--oversubscribe", "--bind-to", "none"]);
+    for (i, (n, config)) in parts.iter().enumerate() {
+        if i > 0 {
+            c.arg(":");
+        }
+        c.args(["-n", &n.to_string(), env!("CARGO_BIN_EXE_zima"), "train", "--quiet", "--config"]);
+        c.arg(config);
+    }
+    c
+}
+
+fn run_mpi(parts: &[(usize, &Path)]) -> (bool, String, String) {
+    let out = mpirun(parts).output().expect("mpirun (apt-get install openmpi-bin)");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The two loss curves agree step by step within `rel` (relative).
+fn assert_curves(a: &[(u64, f64)], b: &[(u64, f64)], rel: f64, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: {a:?} against {b:?}");
+    for ((sa, la), (sb, lb)) in a.iter().zip(b) {
+        assert_eq!(sa, sb, "{what}");
+        assert!((la - lb).abs() <= rel * la.abs().max(1e-6), "{what}: step {sa}: {la} against {lb}\n{a:?}\n{b:?}");
+    }
+}
+
+#[test]
+fn two_ranks_reproduce_the_single_process_loss_curve_and_resume_with_another_number() {
+    let (dir, files) = workdir("curve");
+    for (stage, models, rel) in [
+        // every sample of a Slow batch has the same loss terms: equal up to summation order
+        ("video_action", SLOW, 1e-3),
+        // a Fast sample's committed prefix changes how many entries its group's mean counts
+        // (the mean is over the group's entries, not per sample): a few percent
+        ("fast", HEAD, 0.05),
+    ] {
+        let train = format!("stage = \"{stage}\"\nsteps = 12\ncheckpoint_every = 4\n");
+        let one = stage_config(&dir, &format!("{stage}_1"), models, &train, &files);
+        let two = stage_config(&dir, &format!("{stage}_2"), models, &train, &files);
+        let (ok, out, err) = zima(&["train", "--quiet", "--config", one.to_str().expect("utf8")]);
+        assert!(ok, "{err}");
+        assert!(out.contains("\"ranks\":1"), "{out}");
+        let (ok, out, err) = run_mpi(&[(2, &two)]);
+        assert!(ok, "{out}\n{err}");
+        // one summary line (rank 0's), with the all-reduce figures
+        assert_eq!(out.matches("\"stage\"").count(), 1, "{out}");
+        assert!(out.contains("\"ranks\":2") && out.contains("\"overlap\""), "{out}");
+        let (a, b) = (losses(&dir.join(format!("{stage}_1"))), losses(&dir.join(format!("{stage}_2"))));
+        assert_eq!(a.len(), 12);
+        assert_curves(&a, &b, rel, stage);
+
+        // killed in the middle as one process, resumed as two ranks: the uninterrupted curve
+        let killed = stage_config(&dir, &format!("{stage}_k"), models, &train, &files);
+        common::kill_at_first_checkpoint(&killed, &dir.join(format!("{stage}_k")));
+        let (ok, out, err) = run_mpi(&[(2, &killed)]);
+        assert!(ok, "{out}\n{err}");
+        assert!(!out.contains("\"resumed_from\":0"), "it did not resume: {out}");
+        assert_curves(&a, &losses(&dir.join(format!("{stage}_k"))), rel, &format!("{stage}, resumed with 2 ranks"));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn ranks_with_different_configs_or_an_unshareable_batch_are_refused() {
+    let (dir, files) = workdir("refuse");
+    let a = stage_config(&dir, "a", HEAD, "stage = \"fast\"\nsteps = 4\n", &files);
+    let b = stage_config(&dir, "a2", HEAD, "stage = \"fast\"\nsteps = 4\nseed = 7\n", &files);
+    let (ok, out, err) = run_mpi(&[(1, &a), (1, &b)]);
+    assert!(!ok, "{out}");
+    assert!(err.contains("the ranks disagree on the config") && err.contains("ranks [1]"), "{err}");
+    // batch 2 over 3 ranks
+    let (ok, out, err) = run_mpi(&[(3, &a)]);
+    assert!(!ok, "{out}");
+    assert!(err.contains("not a multiple of the job's 3 ranks"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The pid of rank `rank` among the processes mpirun started (read from their environment).
+fn rank_pid(rank: usize) -> Option<u32> {
+    let want = format!("OMPI_COMM_WORLD_RANK={rank}");
+    let me = std::process::id();
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        if pid == me {
+            continue;
+        }
+        let Ok(env) = std::fs::read(e.path().join("environ")) else { continue };
+        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        let is_zima = String::from_utf8_lossy(&cmd).contains("train");
+        if is_zima && env.split(|b| *b == 0).any(|kv| kv == want.as_bytes()) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+#[test]
+fn a_rank_that_dies_ends_the_job_and_leaves_the_last_checkpoint_intact() {
+    let (dir, files) = workdir("dead");
+    let cfg = stage_config(&dir, "d", HEAD, "stage = \"fast\"\nsteps = 100000\ncheckpoint_every = 5\n", &files);
+    let job = mpirun(&[(2, &cfg)]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("mpirun");
+    let ckdir = dir.join("d/checkpoints");
+    let t0 = Instant::now();
+    let has_ck = || {
+        std::fs::read_dir(&ckdir)
+            .map(|d| d.flatten().any(|e| e.file_name().to_string_lossy().ends_with(".safetensors")))
+            .unwrap_or(false)
+    };
+    while !has_ck() && t0.elapsed() < Duration::from_secs(120) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(has_ck(), "no checkpoint in two minutes");
+    let pid = rank_pid(1).expect("rank 1's process");
+    let status = Command::new("kill").args(["-KILL", &pid.to_string()]).status().expect("kill");
+    assert!(status.success());
+    let out = job.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the job went on without rank 1");
+    // mpirun names the rank; rank 0 named each checkpoint's step as it wrote it
+    assert!(err.contains("rank 1"), "{err}");
+    assert!(err.contains("zima: rank 0 of 2: checkpoint at step"), "{err}");
+    // the last checkpoint loads: a single process resumes from it
+    let (ok, out, err) = zima(&["train", "--quiet", "--config", cfg.to_str().expect("utf8"), "--max-minutes", "0.02"]);
+    assert!(ok, "{err}");
+    assert!(!out.contains("\"resumed_from\":0"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
