@@ -33,6 +33,17 @@ pub trait ChunkStarter {
     /// Fills chunk `k` of the send buffer with `fill` and starts its reduction. Chunks are
     /// started in the same order on every rank.
     fn start(&mut self, k: usize, fill: &mut dyn FnMut(&mut [f32]));
+    /// Lets the reductions in flight advance (called as the pass goes).
+    fn progress(&mut self) {}
+}
+
+/// How a [`Collective::sum_overlapped`] call went.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct Overlapped {
+    /// Seconds spent waiting for the reductions after `produce` returned.
+    pub wait_s: f64,
+    /// Floats whose reduction had completed when `produce` returned (hidden behind it).
+    pub hidden: usize,
 }
 
 /// The collective operations data-parallel training needs.
@@ -48,14 +59,14 @@ pub trait Collective: Send + Sync + Debug {
     /// Element-wise sums over the ranks of the chunks `bounds[k] … bounds[k+1]` of `send` into
     /// `recv`: `produce` starts each chunk (all of them, each once) as its data is ready, while
     /// the reductions of the chunks already started proceed; returns when every chunk is
-    /// reduced, with the seconds spent waiting for them after `produce` returned.
+    /// reduced.
     fn sum_overlapped(
         &self,
         send: &mut [f32],
         recv: &mut [f32],
         bounds: &[usize],
         produce: &mut dyn FnMut(&mut dyn ChunkStarter) -> Result<(), String>,
-    ) -> Result<f64, String>;
+    ) -> Result<Overlapped, String>;
     /// Ends the whole job (every rank) with exit code `code`.
     fn abort(&self, code: i32) -> !;
 }
@@ -95,9 +106,9 @@ impl Collective for Solo {
         recv: &mut [f32],
         bounds: &[usize],
         produce: &mut dyn FnMut(&mut dyn ChunkStarter) -> Result<(), String>,
-    ) -> Result<f64, String> {
+    ) -> Result<Overlapped, String> {
         produce(&mut SoloStarter { send, recv, bounds })?;
-        Ok(0.0)
+        Ok(Overlapped { wait_s: 0.0, hidden: send.len() })
     }
     fn abort(&self, code: i32) -> ! {
         std::process::exit(code)
@@ -133,9 +144,11 @@ pub struct SyncStats {
     /// Seconds from the start of each backward pass whose gradients were reduced to the end of
     /// its reduction (the pass and the communication together).
     pub pass_s: f64,
-    /// Seconds spent waiting for the reductions after the pass ended (communication not hidden
-    /// behind the pass).
+    /// Seconds spent waiting for the reductions after the pass ended (the communication not
+    /// hidden behind the pass, and the wait for slower ranks).
     pub wait_s: f64,
+    /// Floats whose reduction had completed when the pass ended.
+    pub hidden_floats: u64,
 }
 
 /// The job a stage trains in: its communicator and what its reductions cost.
@@ -284,13 +297,17 @@ impl GradSync {
         let mut graph = pass;
         let mut failed = None;
         let bounds_ref = &bounds;
-        let wait = self
+        let done = self
             .comm
             .clone()
             .sum_overlapped(&mut self.send, &mut self.recv, &bounds, &mut |starter| {
                 // chunks start in descending order (the pass finishes the last parameters first)
                 let mut next = chunks;
-                let mut start_ready = |st: &ParamStore, pending: &[usize], next: &mut usize, all: bool| {
+                let start_ready = |starter: &mut dyn ChunkStarter,
+                                   st: &ParamStore,
+                                   pending: &[usize],
+                                   next: &mut usize,
+                                   all: bool| {
                     while *next > 0 && (all || pending[*next - 1] == 0) {
                         let k = *next - 1;
                         starter.start(k, &mut |dst| copy(st, bounds_ref[k]..bounds_ref[k + 1], dst));
@@ -307,13 +324,14 @@ impl GradSync {
                                     }
                                 }
                             }
-                            start_ready(st, &pending, &mut next, false);
+                            start_ready(&mut *starter, st, &pending, &mut next, false);
+                            starter.progress();
                         })
                         .map(|_| ()),
                     None => Ok(()),
                 };
                 // every chunk is started, also when the pass failed (the other ranks wait for it)
-                start_ready(store, &pending, &mut next, true);
+                start_ready(&mut *starter, store, &pending, &mut next, true);
                 if let Err(e) = r {
                     failed = Some(e);
                 }
@@ -333,7 +351,46 @@ impl GradSync {
         st.reduces += 1;
         st.floats += total as u64;
         st.pass_s += t0.elapsed().as_secs_f64();
-        st.wait_s += wait;
+        st.wait_s += done.wait_s;
+        st.hidden_floats += done.hidden as u64;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shards_of_a_step_are_disjoint_and_are_the_single_process_clips() {
+        for (batch, size) in [(8u64, 1u64), (8, 2), (12, 3), (32, 4), (6, 6)] {
+            let b = batch / size;
+            for step in 0..5u64 {
+                let mut all: Vec<u64> = (0..size)
+                    .flat_map(|r| (step * b..(step + 1) * b).map(move |i| shard_index(i, batch, r, size)))
+                    .collect();
+                all.sort_unstable();
+                let single: Vec<u64> = (step * batch..(step + 1) * batch).collect();
+                assert_eq!(all, single, "batch {batch}, {size} ranks, step {step}");
+            }
+        }
+    }
+
+    #[test]
+    fn one_process_keeps_its_gradients() {
+        use zima_models::engine::{Cpu, Tensor};
+        let mut store = ParamStore::new();
+        let w = store.add("w", Tensor::from_vec(vec![1.0, 2.0, 3.0], &[3]).unwrap()).unwrap();
+        let mut sync = GradSync::default();
+        let cpu = Cpu::new(1);
+        let mut g = Graph::new(&cpu);
+        let v = g.param(&store, w).unwrap();
+        let sq = g.mul(v, v).unwrap();
+        let l = g.sum_all(sq).unwrap();
+        store.zero_grad();
+        sync.backward(g, l, &mut store, true).unwrap();
+        assert_eq!(store.grad(w).unwrap(), &[2.0, 4.0, 6.0]);
+        sync.reduce(&mut store).unwrap();
+        assert_eq!(store.grad(w).unwrap(), &[2.0, 4.0, 6.0]);
     }
 }

@@ -15,7 +15,7 @@ use mpi::topology::{Communicator, SimpleCommunicator};
 use mpi::traits::*;
 use mpi::Threading;
 
-use super::{ChunkStarter, Collective};
+use super::{ChunkStarter, Collective, Overlapped};
 
 /// The world communicator of an MPI job.
 pub struct MpiWorld {
@@ -59,7 +59,10 @@ struct MpiStarter<'a, 'b> {
     world: &'b SimpleCommunicator,
     scope: &'b LocalScope<'a>,
     parts: Vec<Option<(&'a mut [f32], &'a mut [f32])>>,
-    requests: Vec<Request<'a, [f32], &'b LocalScope<'a>>>,
+    /// Reductions in flight and their floats.
+    requests: Vec<(Request<'a, [f32], &'b LocalScope<'a>>, usize)>,
+    /// Floats whose reduction has completed.
+    done: usize,
 }
 
 impl<'a, 'b> ChunkStarter for MpiStarter<'a, 'b> {
@@ -67,7 +70,20 @@ impl<'a, 'b> ChunkStarter for MpiStarter<'a, 'b> {
         let Some((send, recv)) = self.parts.get_mut(k).and_then(Option::take) else { return };
         fill(send);
         let send: &'a [f32] = send;
-        self.requests.push(self.world.immediate_all_reduce_into(self.scope, send, recv, SystemOperation::sum()));
+        let n = send.len();
+        self.requests.push((self.world.immediate_all_reduce_into(self.scope, send, recv, SystemOperation::sum()), n));
+        self.progress();
+    }
+
+    /// `MPI_Test` on every reduction in flight: Open MPI advances non-blocking collectives
+    /// only inside MPI calls, so the pass calls this as it goes.
+    fn progress(&mut self) {
+        for (r, n) in std::mem::take(&mut self.requests) {
+            match r.test() {
+                Ok(_) => self.done += n,
+                Err(r) => self.requests.push((r, n)),
+            }
+        }
     }
 }
 
@@ -95,7 +111,7 @@ impl Collective for MpiWorld {
         recv: &mut [f32],
         bounds: &[usize],
         produce: &mut dyn FnMut(&mut dyn ChunkStarter) -> Result<(), String>,
-    ) -> Result<f64, String> {
+    ) -> Result<Overlapped, String> {
         let _g = self.guard();
         if bounds.first() != Some(&0) || bounds.last() != Some(&send.len()) || send.len() != recv.len() {
             return Err(format!("chunk bounds {bounds:?} for buffers of {} and {} floats", send.len(), recv.len()));
@@ -112,18 +128,20 @@ impl Collective for MpiWorld {
         }
         let world = &self.world;
         mpi::request::scope(|scope| {
-            let mut starter = MpiStarter { world, scope, parts, requests: Vec::new() };
+            let mut starter = MpiStarter { world, scope, parts, requests: Vec::new(), done: 0 };
             let produced = produce(&mut starter);
             // a chunk `produce` left unstarted is started with what its buffer holds, so
             // that every rank issues the same reductions
             for k in 0..starter.parts.len() {
                 starter.start(k, &mut |_| {});
             }
+            starter.progress();
+            let hidden = starter.done;
             let t = Instant::now();
-            for q in starter.requests.drain(..) {
+            for (q, _) in starter.requests.drain(..) {
                 q.wait();
             }
-            produced.map(|()| t.elapsed().as_secs_f64())
+            produced.map(|()| Overlapped { wait_s: t.elapsed().as_secs_f64(), hidden })
         })
     }
     fn abort(&self, code: i32) -> ! {

@@ -1053,8 +1053,8 @@ fn mean_over_ranks(par: &crate::parallel::Parallel, loss: f32, row: &mut serde_j
     (vals[vals.len() - 1] / n) as f32
 }
 
-/// The stage's all-reduce figures: what the reductions cost and the fraction of it the
-/// backward passes hid (against a blocking reduction of the same floats timed now).
+/// The stage's all-reduce figures: what the reductions cost, and the share of the gradient
+/// whose reduction had completed before the backward pass ended.
 fn allreduce_report(
     par: &crate::parallel::Parallel,
     trainer: &mut dyn StageTrainer,
@@ -1068,13 +1068,12 @@ fn allreduce_report(
         .unwrap_or(0);
     let blocking_s = par.time_reduce(floats, 5)?;
     let reduces = st.reduces.max(1) as f64;
-    let wait_per = st.wait_s / reduces;
     Ok(AllreduceReport {
         reduces: st.reduces,
         floats_per_reduce: st.floats / st.reduces.max(1),
         blocking_ms: blocking_s * 1e3,
-        wait_ms: wait_per * 1e3,
-        overlap: if blocking_s > 0.0 { (1.0 - wait_per / blocking_s).clamp(0.0, 1.0) } else { 0.0 },
+        wait_ms: st.wait_s / reduces * 1e3,
+        overlap: st.hidden_floats as f64 / st.floats.max(1) as f64,
     })
 }
 
@@ -1087,9 +1086,11 @@ pub struct AllreduceReport {
     pub floats_per_reduce: u64,
     /// One blocking all-reduce of those floats, timed after the stage (ms).
     pub blocking_ms: f64,
-    /// Mean wait for the reductions after the backward pass ended (ms).
+    /// Mean wait for the reductions after the backward pass ended (ms): the communication not
+    /// hidden, and the wait for a slower rank's pass.
     pub wait_ms: f64,
-    /// `1 − wait / blocking`: the fraction of the communication the backward passes hid.
+    /// The share of the reduced floats whose all-reduce had completed when the backward pass
+    /// that produced them ended (hidden behind the pass).
     pub overlap: f64,
 }
 
