@@ -32,8 +32,10 @@
 //!   (`[train] adapter = { … }` of stage `post`, [`runner`]; `[policy] adapter` at runtime).
 //! * **Tokenizer** ([`tokenizer::VaeTrainer`]): the causal VAE by reconstruction.
 //!
-//! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
-//! checkpoint at step `n` draws exactly what the uninterrupted run drew.
+//! All randomness of step `n` comes from `mix(seed, n)`: in the Slow and Fast stages each
+//! sample draws from its own stream [`sample_rng`]`(seed, n, clip index)`, so a run resumed
+//! from a checkpoint at step `n` draws exactly what the uninterrupted run drew, and a sample
+//! draws the same on whichever rank of a data-parallel job ([`crate::parallel`]) trains it.
 
 pub mod adapter;
 pub mod dmd;
