@@ -157,3 +157,35 @@ fn a_rank_that_dies_ends_the_job_and_leaves_the_last_checkpoint_intact() {
     assert!(!out.contains("\"resumed_from\":0"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn every_stage_trains_under_two_ranks() {
+    let (dir, files) = workdir("stages");
+    let two = |name: &str, models: &str, train: &str| {
+        let cfg = stage_config(&dir, name, models, train, &files);
+        let (ok, out, err) = run_mpi(&[(2, &cfg)]);
+        assert!(ok, "{name}: {out}\n{err}");
+        let s: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("line")).expect("json");
+        assert_eq!(s["ranks"], 2, "{name}: {out}");
+        assert!(s["last_loss"].as_f64().expect("loss").is_finite(), "{name}: {out}");
+        assert_eq!(losses(&dir.join(name)).len() as u64, s["steps"].as_u64().expect("steps"), "{name}");
+    };
+    two("tok", "", "stage = \"tokenizer\"\nsteps = 3\n");
+    two("video", SLOW, "stage = \"video\"\nsteps = 4\n");
+    two("post", SLOW, "stage = \"post\"\nsteps = 3\n");
+    let slow = dir.join("video/slow.safetensors");
+    let slow_ck =
+        format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n", slow.display());
+    two("dmd_slow", &slow_ck, "stage = \"distill_slow\"\nsteps = 2\n");
+    let guided = format!(
+        "{slow_ck}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 1\n",
+        slow.display()
+    );
+    two("fast", &guided, "stage = \"fast\"\nsteps = 4\n");
+    let dmd = format!(
+        "{slow_ck}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n",
+        dir.join("fast/fast.safetensors").display()
+    );
+    two("dmd_fast", &dmd, "stage = \"distill_fast\"\nsteps = 2\n");
+    let _ = std::fs::remove_dir_all(&dir);
+}
