@@ -418,12 +418,7 @@ impl Graph {
     /// the order the pass finishes them: what lets a data-parallel all-reduce start on the
     /// first gradients while the pass computes the rest. Parameters the loss does not reach
     /// are not reported.
-    pub fn backward_observed(
-        self,
-        loss: Var,
-        store: &mut ParamStore,
-        done: &mut dyn FnMut(ParamId, &ParamStore),
-    ) -> Result<Grads> {
+    pub fn backward_observed(self, loss: Var, store: &mut ParamStore, done: &mut ParamDone<'_>) -> Result<Grads> {
         let lv = self.value(loss)?.clone();
         if lv.numel() != 1 {
             return Err(shape_err("backward", "loss", "a single element", lv.shape()));
@@ -438,7 +433,7 @@ impl Graph {
         out: Var,
         seed: Tensor,
         store: &mut ParamStore,
-        mut done: Option<&mut dyn FnMut(ParamId, &ParamStore)>,
+        mut done: Option<&mut ParamDone<'_>>,
     ) -> Result<(Grads, Option<Profile>)> {
         let mut profile = self.profile.clone();
         let ov = self.value(out)?;
@@ -495,13 +490,11 @@ impl Graph {
     }
 }
 
+/// What [`Graph::backward_observed`] calls when a parameter's gradient is complete.
+pub type ParamDone<'a> = dyn FnMut(ParamId, &ParamStore) + 'a;
+
 /// One use of `pid` back-propagated: reports the parameter once its last use is.
-fn finish_use(
-    pending: &mut HashMap<ParamId, usize>,
-    pid: ParamId,
-    store: &ParamStore,
-    done: &mut dyn FnMut(ParamId, &ParamStore),
-) {
+fn finish_use(pending: &mut HashMap<ParamId, usize>, pid: ParamId, store: &ParamStore, done: &mut ParamDone<'_>) {
     if let Some(n) = pending.get_mut(&pid) {
         *n -= 1;
         if *n == 0 {

@@ -139,7 +139,7 @@ impl Prefetcher {
         queue_capacity: usize,
         (batch, rank, size): (usize, usize, usize),
     ) -> Result<Prefetcher, ClipError> {
-        if size == 0 || rank >= size || batch % size != 0 || batch == 0 {
+        if size == 0 || rank >= size || !batch.is_multiple_of(size) || batch == 0 {
             return Err(ClipError::Config(format!(
                 "rank {rank} of {size} cannot take an equal share of a batch of {batch} clips"
             )));

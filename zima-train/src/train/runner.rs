@@ -826,7 +826,7 @@ pub fn run_stage(
     let par = inputs.parallel.clone();
     let (rank, ranks) = (par.comm.rank(), par.comm.size());
     let lead = rank == 0;
-    if section.batch % ranks != 0 {
+    if !section.batch.is_multiple_of(ranks) {
         return Err(RunnerError::Config(format!(
             "train.batch = {} is not a multiple of the job's {ranks} ranks (each takes an equal share)",
             section.batch
