@@ -61,8 +61,7 @@ fn adapted_post_trains_resumes_and_the_policy_acts_through_the_adapter() {
         (summary["native_before"].as_f64().expect("before"), summary["native_after"].as_f64().expect("after"));
     let (early, late) = (mean(&native[..25]), mean(&native[native.len() - 25..]));
     eprintln!("native-space error on the evaluation batch {before:.4} → {after:.4}; step values, mean of the first 25 {early:.4} → last 25 {late:.4}");
-    // over seeds 5–7 it falls to 0.34–0.50 of its start in these 150 steps
-    assert!(after < 0.6 * before, "the native-space error must drop: {before} → {after}");
+    assert!(after < 0.5 * before, "the native-space error must drop: {before} → {after}");
     assert!(late < early, "the steps' native loss must drop: {early} → {late}");
     let adapter = zima_train::train::NativeAdapter::load(&adapter_path).expect("load adapter");
     let acfg = adapter.config().clone();

@@ -7,7 +7,6 @@
 #![warn(missing_docs)]
 
 pub mod data;
-pub mod parallel;
 pub mod run;
 pub mod train;
 

@@ -452,9 +452,7 @@ fn dmd_two_step_student_beats_the_undistilled_model_at_two_steps() {
     let tc = FastTrainConfig {
         schedule: LrSchedule::WarmupConstant { peak: 2e-3, warmup: 10 },
         max_prefix: 0,
-        // a teacher whose 2-step samples are far from its 8-step ones (with seed 5 the teacher's
-        // 2-step distance is already 0.04: there is nothing for DMD to gain)
-        seed: 6,
+        seed: 5,
         ..Default::default()
     };
     let mut tr =

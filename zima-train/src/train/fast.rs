@@ -15,9 +15,7 @@ use zima_models::schedulers::UniPcScheduler;
 use zima_models::sequence::Stream;
 
 use super::slow::text_batch;
-use super::{draw_sigma, sample_rng, step_rng, FastSample, StepReport, TrainError};
-use crate::parallel::GradSync;
-use zima_models::engine::Rng;
+use super::{draw_sigma, step_rng, FastSample, StepReport, TrainError};
 
 /// Fast training settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -134,8 +132,6 @@ pub struct FastTrainer {
     pub cfg: FastTrainConfig,
     pub(crate) cpu: Cpu,
     cache: Mutex<GuidanceCache>,
-    /// The gradient all-reduce over the job's ranks (one process: none).
-    pub sync: GradSync,
 }
 
 /// The inputs of one layout group of Fast samples.
@@ -149,8 +145,6 @@ pub(crate) struct FastGroup {
     /// `[B, H, A]` 1 where supervised: valid slot, past the prefix, before the padding.
     pub supervised: Tensor,
     pub prefix: Vec<usize>,
-    /// The batch positions of the group's samples (which of the step's noise streams each reads).
-    pub idx: Vec<usize>,
     pub masks: Vec<zima_core::slots::Mask>,
     /// Per sample, the Slow guidance (none without a Slow: every sample of a trainer alike).
     pub guidance: Vec<Option<Arc<Guidance>>>,
@@ -228,7 +222,7 @@ impl FastTrainer {
     /// threads.
     pub fn new(fast: FastDit, slow: Option<SlowWorldModel>, cfg: FastTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
-        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads), cache: Mutex::default(), sync: GradSync::default() }
+        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads), cache: Mutex::default() }
     }
 
     /// The guidance of the frozen Slow for one sample, rolled out with noise seed `seed`
@@ -350,17 +344,13 @@ impl FastTrainer {
     /// The inputs of one layout group (no noise drawn yet): observation/state/text tensors,
     /// the clean chunks, the supervision masks, per-sample prefixes and guidance. `hide`: the
     /// observations of a fraction [`FastTrainConfig::obs_dropout`] of the samples are zeroed.
-    /// Sample `batch[i]` draws from `rngs[i]`.
     pub(crate) fn build_group(
         &self,
         batch: &[FastSample],
         idx: &[usize],
-        rngs: &mut [Rng],
+        rng: &mut zima_models::engine::Rng,
         hide: bool,
     ) -> Result<FastGroup, TrainError> {
-        if let Some(&i) = idx.iter().find(|&&i| i >= rngs.len()) {
-            return Err(bad(i, format!("no noise stream for sample {i} of {}", rngs.len())));
-        }
         let cfg = self.fast.config();
         let geo = self.fast.geometry();
         let dz = geo.token_dim();
@@ -379,7 +369,6 @@ impl FastTrainer {
         let (mut prefix, mut seeds, mut masks) = (Vec::new(), Vec::new(), Vec::new());
         for &i in idx {
             let s = &batch[i];
-            let rng = &mut rngs[i];
             let os = s.obs.shape();
             if os != [geo.channels, 1, geo.height, geo.width] {
                 return Err(bad(
@@ -431,7 +420,6 @@ impl FastTrainer {
             clean,
             supervised: Tensor::from_vec(slots, &[b, h, A])?,
             prefix,
-            idx: idx.to_vec(),
             masks,
             guidance,
             valid,
@@ -447,14 +435,13 @@ impl FastTrainer {
         dit: &FastDit,
         g: &mut Graph,
         grp: &FastGroup,
-        rngs: &mut [Rng],
+        rng: &mut zima_models::engine::Rng,
     ) -> Result<(zima_models::engine::Var, f32), TrainError> {
         let (b, h) = (grp.b, grp.h);
         let mut x = grp.clean.clone();
         let mut target = vec![0.0f32; b * h * A];
         let mut sigma = Vec::with_capacity(b);
         for s in 0..b {
-            let rng = rngs.get_mut(grp.idx[s]).ok_or_else(|| bad(grp.idx[s], "no noise stream"))?;
             let sg = draw_sigma(rng, self.cfg.shift);
             sigma.push(sg);
             for k in grp.prefix[s]..grp.valid {
@@ -469,8 +456,7 @@ impl FastTrainer {
         let js: Vec<usize> = grp
             .guidance
             .iter()
-            .zip(&grp.idx)
-            .map(|(gd, &i)| gd.as_ref().map_or(0, |gd| rngs[i].below(gd.steps.len().max(1) as u64) as usize))
+            .map(|gd| gd.as_ref().map_or(0, |gd| rng.below(gd.steps.len().max(1) as u64) as usize))
             .collect();
         let v = velocity(dit, g, grp, &x, &sigma, &js)?;
         let t = g.constant("target", Tensor::from_vec(target, &[b, h, A])?)?;
@@ -479,35 +465,22 @@ impl FastTrainer {
         Ok((loss, value))
     }
 
-    /// One optimiser step; sample `i` draws its noise from stream `i` of the step.
+    /// One optimiser step.
     pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<StepReport, TrainError> {
-        let keys: Vec<u64> = (0..batch.len() as u64).collect();
-        self.step_keyed(batch, &keys, step)
-    }
-
-    /// One optimiser step; sample `i` draws its noise from the stream of `keys[i]` (its clip's
-    /// sampler index, [`super::sample_rng`]), so that it draws the same whichever rank of a
-    /// data-parallel job trains it.
-    pub fn step_keyed(&mut self, batch: &[FastSample], keys: &[u64], step: u64) -> Result<StepReport, TrainError> {
         if batch.is_empty() {
             return Err(bad(0, "empty batch"));
         }
-        if keys.len() != batch.len() {
-            return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
-        }
-        let mut rngs: Vec<Rng> = keys.iter().map(|&k| sample_rng(self.cfg.seed, step, k)).collect();
+        let mut rng = step_rng(self.cfg.seed, step);
         self.fast.store_mut().zero_grad();
         let mut total = 0.0f32;
-        let groups = self.groups(batch);
-        let n = groups.len();
-        for (j, idx) in groups.into_iter().enumerate() {
+        for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len() as f32;
-            let grp = self.build_group(batch, &idx, &mut rngs, true)?;
+            let grp = self.build_group(batch, &idx, &mut rng, true)?;
             let mut g = Graph::new(&self.cpu);
-            let (l, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rngs)?;
+            let (l, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;
             let l = g.scale(l, w)?;
-            self.sync.backward(g, l, self.fast.store_mut(), j + 1 == n)?;
+            g.backward(l, self.fast.store_mut())?;
         }
         let grad_norm = clip_grad_norm(self.fast.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
@@ -517,20 +490,15 @@ impl FastTrainer {
 
     /// The loss on `batch` without updating (noise of `seed`).
     pub fn eval(&self, batch: &[FastSample], seed: u64) -> Result<StepReport, TrainError> {
-        let mut rngs = per_sample(&mut step_rng(seed, u64::MAX), batch.len());
+        let mut rng = step_rng(seed, u64::MAX);
         let mut total = 0.0f32;
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len().max(1) as f32;
-            let grp = self.build_group(batch, &idx, &mut rngs, false)?;
+            let grp = self.build_group(batch, &idx, &mut rng, false)?;
             let mut g = Graph::no_grad(&self.cpu);
-            let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rngs)?;
+            let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
             total += w * v;
         }
         Ok(StepReport { loss: total, loss_vid: 0.0, loss_act: total, grad_norm: 0.0, lr: 0.0 })
     }
-}
-
-/// `n` noise streams drawn from `rng` (one per sample of a batch).
-pub(crate) fn per_sample(rng: &mut Rng, n: usize) -> Vec<Rng> {
-    (0..n).map(|_| Rng::new(rng.next_u64())).collect()
 }

@@ -32,10 +32,8 @@
 //!   (`[train] adapter = { … }` of stage `post`, [`runner`]; `[policy] adapter` at runtime).
 //! * **Tokenizer** ([`tokenizer::VaeTrainer`]): the causal VAE by reconstruction.
 //!
-//! All randomness of step `n` comes from `mix(seed, n)`: in the Slow and Fast stages each
-//! sample draws from its own stream [`sample_rng`]`(seed, n, clip index)`, so a run resumed
-//! from a checkpoint at step `n` draws exactly what the uninterrupted run drew, and a sample
-//! draws the same on whichever rank of a data-parallel job ([`crate::parallel`]) trains it.
+//! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
+//! checkpoint at step `n` draws exactly what the uninterrupted run drew.
 
 pub mod adapter;
 pub mod dmd;
@@ -105,14 +103,6 @@ pub fn step_rng(seed: u64, step: u64) -> Rng {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     Rng::new(z ^ (z >> 31))
-}
-
-/// The noise stream of the sample whose clip has sampler index `key` at step `step`: what it
-/// draws does not depend on the other samples of its batch nor on which rank of a
-/// data-parallel job ([`crate::parallel`]) trains it.
-pub fn sample_rng(seed: u64, step: u64, key: u64) -> Rng {
-    let mut r = step_rng(seed ^ key.wrapping_add(1).wrapping_mul(0xD1B5_4A32_D192_ED03), step);
-    Rng::new(r.next_u64())
 }
 
 /// A training σ from the shifted distribution (see the module docs).

@@ -48,15 +48,13 @@ pub struct VaeTrainer {
     /// Settings.
     pub cfg: VaeTrainConfig,
     cpu: Cpu,
-    /// The gradient all-reduce over the job's ranks (one process: none).
-    pub sync: crate::parallel::GradSync,
 }
 
 impl VaeTrainer {
     /// A trainer for `vae`; `threads` CPU threads.
     pub fn new(vae: CausalVae, cfg: VaeTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
-        Self { vae, opt, cfg, cpu: Cpu::new(threads), sync: crate::parallel::GradSync::default() }
+        Self { vae, opt, cfg, cpu: Cpu::new(threads) }
     }
 
     /// `[B, T, 3, H, W]` of clips `[T, 3, H, W]` (all the same shape, finite).
@@ -92,7 +90,7 @@ impl VaeTrainer {
         let xv = g.constant("video", x)?;
         let l = self.vae.reconstruction_loss(&mut g, xv)?;
         let loss = g.value(l)?.item()?;
-        self.sync.backward(g, l, self.vae.store_mut(), true)?;
+        g.backward(l, self.vae.store_mut())?;
         let grad_norm = clip_grad_norm(self.vae.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
         self.opt.step(self.vae.store_mut(), lr)?;

@@ -154,8 +154,7 @@ impl ModelTrainer for SlowDitModel {
         cfg.video_only = section.stage == Stage::Video;
         cfg.seed = section.seed;
         let (chunks, horizon) = (self.0.config().video.chunks, self.0.config().action.horizon);
-        let mut slow = SlowTrainer::new(self.0, cfg, section.threads);
-        slow.sync = setup.inputs.parallel.grad_sync();
+        let slow = SlowTrainer::new(self.0, cfg, section.threads);
         Ok(match (section.stage, &section.adapter) {
             (Stage::Post, Some(a)) => {
                 // a resumed run keeps the statistics it started with
@@ -165,8 +164,7 @@ impl ModelTrainer for SlowDitModel {
                         .map_err(|e| RunnerError::Config(format!("the checkpoint's extra.adapter: {e}")))?,
                     None => fit_adapter(a, setup.inputs, chunks, horizon)?,
                 };
-                let mut t = AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config());
-                t.sync = setup.inputs.parallel.grad_sync();
+                let t = AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config());
                 Box::new(AdaptedStage { t, eval: None })
             }
             (Stage::DistillSlow, _) => Box::new(SlowDmd::new(slow, stage_dmd(section)?)),
@@ -205,8 +203,7 @@ impl ModelTrainer for FastDitModel {
         let mut cfg = section.fast.clone();
         cfg.seed = section.seed;
         cfg.validate().map_err(RunnerError::Config)?;
-        let mut tr = FastTrainer::new(self.0, frozen, cfg, section.threads);
-        tr.sync = setup.inputs.parallel.grad_sync();
+        let tr = FastTrainer::new(self.0, frozen, cfg, section.threads);
         if section.stage == Stage::DistillFast {
             return Ok(Box::new(FastDmd::new(tr, stage_dmd(section)?)));
         }
@@ -223,15 +220,8 @@ impl ModelTrainer for CausalVaeModel {
     }
 
     fn start(self: Box<Self>, setup: &StageSetup<'_, '_>) -> Result<Box<dyn StageTrainer>, RunnerError> {
-        let mut t = VaeTrainer::new(self.0, setup.section.tokenizer.clone(), setup.section.threads);
-        t.sync = setup.inputs.parallel.grad_sync();
-        Ok(Box::new(t))
+        Ok(Box::new(VaeTrainer::new(self.0, setup.section.tokenizer.clone(), setup.section.threads)))
     }
-}
-
-/// The noise keys of a batch: each clip's sampler index (the same on whichever rank trains it).
-fn keys(clips: &[PackedClip]) -> Vec<u64> {
-    clips.iter().map(|c| c.index).collect()
 }
 
 /// A Fast sample of each clip: clip `i` uses transition `i mod chunks`.
@@ -252,7 +242,7 @@ impl StageTrainer for SlowTrainer {
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch =
             clips.iter().map(|c| data.encoder.slow_sample(c, data.video_only)).collect::<Result<Vec<_>, _>>()?;
-        let r = self.step_with_estimates(&batch, &keys(clips), step)?.0;
+        let r = SlowTrainer::step(self, &batch, step)?;
         Ok((r.loss, json_row(r)?))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {
@@ -282,7 +272,7 @@ impl StageTrainer for AdaptedStage {
     }
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch = clips.iter().map(|c| data.encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
-        let r = self.t.step_keyed(&batch, &keys(clips), step)?;
+        let r = self.t.step(&batch, step)?;
         let s = r.slow;
         Ok((
             s.loss,
@@ -345,7 +335,7 @@ impl StageTrainer for FastTrainer {
         vec![("fast", self.fast.store_mut(), &mut self.opt)]
     }
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
-        let r = self.step_keyed(&fast_batch(clips, data)?, &keys(clips), step)?;
+        let r = FastTrainer::step(self, &fast_batch(clips, data)?, step)?;
         Ok((r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr})))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {

@@ -33,7 +33,6 @@ use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Tensor, Var};
 use zima_models::schedulers::UniPcScheduler;
 
 use super::{draw_sigma, step_rng, TrainError};
-use crate::parallel::GradSync;
 
 mod fast;
 mod slow;
@@ -285,21 +284,16 @@ pub(crate) fn dmd_update<N: DmdNets>(
     cfg: &DmdConfig,
     batch: &[N::Sample],
     step: u64,
-    sync: &mut GradSync,
 ) -> Result<DmdReport, TrainError> {
     if batch.is_empty() {
         return Err(bad("empty batch"));
     }
     cfg.validate()?;
-    // each rank of a data-parallel job its own stream (rank 0: the single process's)
-    let rank = sync.comm().rank() as u64;
-    let mut rng = step_rng(cfg.seed ^ rank.wrapping_mul(0x9E37_79B9_7F4A_7C15), step);
+    let mut rng = step_rng(cfg.seed, step);
     nets.train_parts(Net::Student)?.0.zero_grad();
     let (mut loss, mut anchor_sum, mut dmd_sum) = (0.0f32, 0.0f32, 0.0f32);
     let mut fakes: Vec<FakeItem<N::Group>> = Vec::new();
-    let groups = nets.groups(batch);
-    let n_groups = groups.len();
-    for (gi, idx) in groups.into_iter().enumerate() {
+    for idx in nets.groups(batch) {
         let w = idx.len() as f32 / batch.len() as f32;
         let grp = nets.build(batch, &idx, &mut rng)?;
         let b = nets.len(&grp);
@@ -355,7 +349,7 @@ pub(crate) fn dmd_update<N: DmdNets>(
         loss += g.value(total)?.item()?;
         anchor_sum += w * la_val;
         dmd_sum += w * ld_val;
-        sync.backward(g, total, nets.train_parts(Net::Student)?.0, gi + 1 == n_groups)?;
+        g.backward(total, nets.train_parts(Net::Student)?.0)?;
         fakes.push(FakeItem { grp, x: xg_val, step: j, w });
     }
     {
@@ -367,8 +361,7 @@ pub(crate) fn dmd_update<N: DmdNets>(
     let mut fake_sum = 0.0f32;
     for u in 0..cfg.fake_updates {
         nets.train_parts(Net::Fake)?.0.zero_grad();
-        for (fi, item) in fakes.iter().enumerate() {
-            let last = fi + 1 == fakes.len();
+        for item in &fakes {
             let parts = nets.parts(&item.grp);
             let b = nets.len(&item.grp);
             let sig: Vec<f32> = (0..b).map(|_| draw_sigma(&mut rng, nets.shift())).collect();
@@ -385,15 +378,10 @@ pub(crate) fn dmd_update<N: DmdNets>(
                     Some(acc) => g.add(acc, lp)?,
                 });
             }
-            let Some(l) = l else {
-                if last {
-                    sync.reduce(nets.train_parts(Net::Fake)?.0)?;
-                }
-                continue;
-            };
+            let Some(l) = l else { continue };
             let l = g.scale(l, item.w)?;
             fake_sum += g.value(l)?.item()?;
-            sync.backward(g, l, nets.train_parts(Net::Fake)?.0, last)?;
+            g.backward(l, nets.train_parts(Net::Fake)?.0)?;
         }
         let (store, opt) = nets.train_parts(Net::Fake)?;
         clip_grad_norm(store, cfg.clip_norm)?;

@@ -55,10 +55,7 @@ impl SlowDmd {
     /// One generator update and `fake_updates` fake-score updates.
     pub fn step(&mut self, batch: &[SlowSample], step: u64) -> Result<DmdReport, TrainError> {
         let cfg = self.cfg.clone();
-        let mut sync = std::mem::take(&mut self.student.sync);
-        let r = dmd_update(self, &cfg, batch, step, &mut sync);
-        self.student.sync = sync;
-        r
+        dmd_update(self, &cfg, batch, step)
     }
 }
 
@@ -131,9 +128,7 @@ impl DmdNets for SlowDmd {
     }
 
     fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError> {
-        let n = grp.0.idx.iter().max().map_or(0, |m| m + 1);
-        let (l, _, _) =
-            self.student.group_loss(&self.student.dit, g, &grp.0, &mut crate::train::fast::per_sample(rng, n))?;
+        let (l, _, _) = self.student.group_loss(&self.student.dit, g, &grp.0, rng)?;
         let v = g.value(l)?.item()?;
         Ok((l, v))
     }
