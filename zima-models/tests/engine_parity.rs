@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use zima_models::engine::blocks::{BlockInputs, DitStack, DitStackConfig};
 use zima_models::engine::io::{load_safetensors, TensorFile};
 use zima_models::engine::optim::{clip_grad_norm, AdamW, AdamWConfig};
-use zima_models::engine::{AttnMask, Cpu, Graph, ParamStore, Rng, Rope3d, Tensor};
+use zima_models::engine::{AttnMask, Cpu, Graph, ParamStore, Rng, Rope3d, Tensor, Var};
 
 const FIXTURE_VERSION: &str = "1";
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/engine_block_v1.safetensors");
@@ -68,17 +68,23 @@ fn setup() -> Setup {
     Setup { store, model, f, rope, smask }
 }
 
-/// Forward + loss + backward; returns (y, loss).
-fn step(s: &mut Setup, cpu: &Cpu) -> (Tensor, f32) {
-    let mut g = Graph::new(cpu);
+/// The fixture's forward pass and loss on `g`: (y, loss).
+fn forward_loss(s: &Setup, g: &mut Graph) -> (Var, Var) {
     let x = g.constant("x", s.f.get("in.x").unwrap().clone()).unwrap();
     let ctx = g.constant("context", s.f.get("in.context").unwrap().clone()).unwrap();
     let t = s.f.get("in.t").unwrap().to_vec();
     let cmask = AttnMask::None;
     let inp = BlockInputs { rope: &s.rope, self_mask: &s.smask, cross_mask: &cmask };
-    let y = s.model.forward(&mut g, &s.store, x, &t, ctx, &inp).unwrap();
+    let y = s.model.forward(g, &s.store, x, &t, ctx, &inp).unwrap();
     let target = g.constant("target", s.f.get("in.target").unwrap().clone()).unwrap();
     let loss = g.masked_mse(y, target, s.f.get("in.mask").unwrap()).unwrap();
+    (y, loss)
+}
+
+/// Forward + loss + backward; returns (y, loss).
+fn step(s: &mut Setup, cpu: &Cpu) -> (Tensor, f32) {
+    let mut g = Graph::new(cpu);
+    let (y, loss) = forward_loss(s, &mut g);
     let yv = g.value(y).unwrap().clone();
     let lv = g.value(loss).unwrap().item().unwrap();
     g.backward(loss, &mut s.store).unwrap();
@@ -162,4 +168,31 @@ fn gradient_accumulation_and_freezing() {
     }
     let total: usize = s.store.grad_buckets().iter().map(|b| b.len()).sum();
     assert_eq!(total, s.store.trainable_numel());
+}
+
+/// `backward_observed` reports every trainable parameter once, and at that moment its
+/// gradient is already the one the finished pass leaves (what lets an all-reduce start on it).
+#[test]
+fn an_observed_backward_reports_each_parameter_once_with_its_final_gradient() {
+    let cpu = Cpu::new(1);
+    let mut s = setup();
+    s.store.zero_grad();
+    let mut g = Graph::new(&cpu);
+    let (_, loss) = forward_loss(&s, &mut g);
+    let mut seen: Vec<(zima_models::engine::ParamId, Vec<f32>)> = Vec::new();
+    g.backward_observed(loss, &mut s.store, &mut |id, st| seen.push((id, st.grad(id).unwrap().to_vec()))).unwrap();
+    let mut ids: Vec<usize> = seen.iter().map(|(id, _)| id.index()).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    assert_eq!(ids.len(), seen.len(), "a parameter was reported twice");
+    assert_eq!(ids.len(), s.store.len(), "every parameter of the stack reaches the loss");
+    for (id, at_report) in &seen {
+        assert_eq!(at_report.as_slice(), s.store.grad(*id).unwrap(), "{}", s.store.name(*id).unwrap());
+    }
+    // the pass accumulates what a plain backward does
+    let observed: Vec<f32> = s.store.grad_buckets().iter().flatten().copied().collect();
+    s.store.zero_grad();
+    step(&mut s, &cpu);
+    let plain: Vec<f32> = s.store.grad_buckets().iter().flatten().copied().collect();
+    assert_eq!(observed, plain);
 }

@@ -7,6 +7,7 @@
 #![warn(missing_docs)]
 
 pub mod data;
+pub mod parallel;
 pub mod run;
 pub mod train;
 

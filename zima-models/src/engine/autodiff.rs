@@ -15,6 +15,7 @@
 //! forward, testable on its own by finite differences, and composable into new blocks without
 //! writing more backward code. `Graph::no_grad` records nothing (inference).
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use super::cpu::{BufferPool, Cpu};
@@ -409,6 +410,31 @@ impl Graph {
 
     /// As [`Graph::backward_with_seed`], also returning the [`Profile`] when enabled.
     pub fn backward_profiled(self, out: Var, seed: Tensor, store: &mut ParamStore) -> Result<(Grads, Option<Profile>)> {
+        self.backward_inner(out, seed, store, None)
+    }
+
+    /// As [`Graph::backward`], calling `done(id, store)` as soon as parameter `id`'s gradient
+    /// from this graph is complete in `store` (after its last use's contribution is added), in
+    /// the order the pass finishes them: what lets a data-parallel all-reduce start on the
+    /// first gradients while the pass computes the rest. Parameters the loss does not reach
+    /// are not reported.
+    pub fn backward_observed(self, loss: Var, store: &mut ParamStore, done: &mut ParamDone<'_>) -> Result<Grads> {
+        let lv = self.value(loss)?.clone();
+        if lv.numel() != 1 {
+            return Err(shape_err("backward", "loss", "a single element", lv.shape()));
+        }
+        lv.check_finite("loss", "backward")?;
+        let seed = Tensor::full(lv.shape(), 1.0);
+        self.backward_inner(loss, seed, store, Some(done)).map(|r| r.0)
+    }
+
+    fn backward_inner(
+        self,
+        out: Var,
+        seed: Tensor,
+        store: &mut ParamStore,
+        mut done: Option<&mut ParamDone<'_>>,
+    ) -> Result<(Grads, Option<Profile>)> {
         let mut profile = self.profile.clone();
         let ov = self.value(out)?;
         if ov.shape() != seed.shape() {
@@ -422,13 +448,31 @@ impl Graph {
             return Ok((Grads { grads: leaf_grads }, profile));
         }
         grads[out.0] = Some(seed);
+        // uses of each parameter not yet back-propagated (only counted when observed)
+        let mut pending: HashMap<ParamId, usize> = HashMap::new();
+        if done.is_some() {
+            for n in &self.nodes[..=out.0] {
+                if let (Some(pid), true) = (n.param, n.requires_grad) {
+                    *pending.entry(pid).or_default() += 1;
+                }
+            }
+        }
         let cpu = self.cpu.clone();
         let mut nodes = self.nodes;
         for i in (0..=out.0).rev() {
-            let Some(g) = grads[i].take() else { continue };
+            let Some(g) = grads[i].take() else {
+                // a use the loss does not reach still counts as finished
+                if let (Some(d), Some(pid)) = (done.as_mut(), nodes[i].param) {
+                    finish_use(&mut pending, pid, store, &mut **d);
+                }
+                continue;
+            };
             let node = &mut nodes[i];
             if let Some(pid) = node.param {
                 store.accumulate_grad(pid, &g)?;
+                if let Some(d) = done.as_mut() {
+                    finish_use(&mut pending, pid, store, &mut **d);
+                }
             } else if node.wants_grad {
                 leaf_grads[i] = Some(g);
             } else if let Some(bw) = node.backward.take() {
@@ -443,5 +487,19 @@ impl Graph {
             }
         }
         Ok((Grads { grads: leaf_grads }, profile))
+    }
+}
+
+/// What [`Graph::backward_observed`] calls when a parameter's gradient is complete.
+pub type ParamDone<'a> = dyn FnMut(ParamId, &ParamStore) + 'a;
+
+/// One use of `pid` back-propagated: reports the parameter once its last use is.
+fn finish_use(pending: &mut HashMap<ParamId, usize>, pid: ParamId, store: &ParamStore, done: &mut ParamDone<'_>) {
+    if let Some(n) = pending.get_mut(&pid) {
+        *n -= 1;
+        if *n == 0 {
+            pending.remove(&pid);
+            done(pid, store);
+        }
     }
 }

@@ -16,6 +16,13 @@ use super::tensor::Tensor;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct ParamId(pub(crate) usize);
 
+impl ParamId {
+    /// The parameter's position in its store's registration order ([`ParamStore::ids`]).
+    pub fn index(self) -> usize {
+        self.0
+    }
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Slot {
     bucket: usize,
@@ -240,6 +247,14 @@ impl ParamStore {
             return None;
         }
         self.buckets.get(s.bucket).map(|b| &b[s.offset..s.offset + s.len])
+    }
+
+    /// Where a parameter's gradient lives: `(bucket, range in that bucket)` of
+    /// [`ParamStore::grad_buckets`] (`None` when frozen).
+    pub fn grad_range(&mut self, id: ParamId) -> Option<(usize, std::ops::Range<usize>)> {
+        self.ensure_layout();
+        let s = self.entries.get(id.0)?.slot?;
+        Some((s.bucket, s.offset..s.offset + s.len))
     }
 
     /// The gradient as a tensor of the parameter's shape (`None` when frozen).

@@ -415,8 +415,18 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
             server.wait();
         }
         Command::Train { config, quiet, max_minutes } => {
-            let summary = cli::train::train_budgeted(reg, &config, !quiet, max_minutes)?;
-            crate::say!("{}", serde_json::to_string(&summary)?);
+            let job = cli::train::job()?;
+            let (rank, ranks) = (job.comm.rank(), job.comm.size());
+            match cli::train::train_in(reg, &config, !quiet && rank == 0, max_minutes, job.clone()) {
+                Ok(summary) if rank == 0 => crate::say!("{}", serde_json::to_string(&summary)?),
+                Ok(_) => {}
+                // the other ranks wait in a collective: the job ends here, all of it
+                Err(e) if ranks > 1 => {
+                    eprintln!("zima: rank {rank} of {ranks}: {e:#}");
+                    job.comm.abort(1)
+                }
+                Err(e) => return Err(e),
+            }
         }
         Command::Distill { config, quiet } => {
             let summary = cli::train::distill(reg, &config, !quiet)?;

@@ -14,6 +14,7 @@ use zima_core::model::{TextEncoder, Tokenizer};
 use zima_core::normalizer::Normalizer;
 use zima_core::plugin::{BuildContext, Registry};
 use zima_train::data::{ClipSampler, Dataset, TopicMap};
+use zima_train::parallel::Parallel;
 use zima_train::train::runner::RobotRef;
 use zima_train::train::{run_stage, ModelTrainer, Stage, StageInputs, StageSummary, TrainSection};
 
@@ -29,14 +30,45 @@ pub fn train_budgeted(
     progress: bool,
     max_minutes: Option<f64>,
 ) -> anyhow::Result<StageSummary> {
-    run(registry, config, progress, max_minutes, |_| Ok(()))
+    run(registry, config, progress, max_minutes, Parallel::default(), |_| Ok(()))
+}
+
+/// [`train_budgeted`] as one rank of the data-parallel job `job` ([`job`]): every rank runs
+/// this with the same config; rank 0 alone writes the run folder.
+pub fn train_in(
+    registry: &Registry,
+    config: &Path,
+    progress: bool,
+    max_minutes: Option<f64>,
+    job: Parallel,
+) -> anyhow::Result<StageSummary> {
+    run(registry, config, progress, max_minutes, job, |_| Ok(()))
+}
+
+/// The job this process belongs to: one of the ranks of an MPI job when an MPI launcher
+/// (`mpirun`, `srun`) started it, a single process otherwise. Started by a launcher without the
+/// `mpi` feature it refuses (each process would train alone into the same run folder).
+pub fn job() -> anyhow::Result<Parallel> {
+    if !zima_train::parallel::launched_by_mpi() {
+        return Ok(Parallel::default());
+    }
+    #[cfg(feature = "mpi")]
+    {
+        let world = zima_train::parallel::mpi::MpiWorld::init().map_err(anyhow::Error::msg)?;
+        Ok(Parallel::new(std::sync::Arc::new(world)))
+    }
+    #[cfg(not(feature = "mpi"))]
+    anyhow::bail!(
+        "zima was started by an MPI launcher (mpirun / srun) but built without the `mpi` feature: each process \
+         would train alone into the same run folder (build with `--features mpi`, docs/training.md)"
+    )
 }
 
 /// `zima distill`: [`train`] for a config whose stage is `distill_slow` or `distill_fast`
 /// (docs/design.md §6: the Slow first, then the Fast head reading the distilled Slow's per-step
 /// guidance); any other stage is an error naming it.
 pub fn distill(registry: &Registry, config: &Path, progress: bool) -> anyhow::Result<StageSummary> {
-    run(registry, config, progress, None, |stage| {
+    run(registry, config, progress, None, Parallel::default(), |stage| {
         anyhow::ensure!(
             matches!(stage, Stage::DistillSlow | Stage::DistillFast),
             "{}: `zima distill` runs stage 'distill_slow' or 'distill_fast', but train.stage is '{}' (use `zima train` for it)",
@@ -53,8 +85,10 @@ fn run(
     config: &Path,
     progress: bool,
     max_minutes: Option<f64>,
+    parallel: Parallel,
     allow: impl Fn(Stage) -> anyhow::Result<()>,
 ) -> anyhow::Result<StageSummary> {
+    let lead = parallel.comm.rank() == 0;
     let cfg = PipelineConfig::from_file(config)?;
     cfg.check_sections(&["train", "policy", "topics", "eval"])?;
     let mut section: TrainSection = cfg.require("train", "what to train")?.parse()?;
@@ -163,9 +197,13 @@ fn run(
         world_model,
         sampler,
         out: cfg.dir().join(&section.out),
+        parallel,
     };
     let out = inputs.out.clone();
-    let summary = run_stage(&section, inputs, model, progress)?;
+    let summary = run_stage(&section, inputs, model, progress && lead)?;
+    if !lead {
+        return Ok(summary);
+    }
     // The training time behind the stage's model: its own, and that of every stage whose model
     // it started from (each counted once: a union of run folders).
     let mut lineage = lineage(&cfg);

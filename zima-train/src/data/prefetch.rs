@@ -34,6 +34,9 @@ struct Shared {
     /// Signalled when the consumer takes a clip or on shutdown.
     space: Condvar,
     capacity: u64,
+    /// `(batch, rank, size)`: position `i` is the sampler's clip
+    /// [`crate::parallel::shard_index`]`(i, batch, rank, size)` (None: clip `i`).
+    shard: Option<(u64, u64, u64)>,
 }
 
 impl Shared {
@@ -100,8 +103,9 @@ fn worker(shared: Arc<Shared>, sampler: Arc<ClipSampler>) {
             st.claim += 1;
             i
         };
-        let result = catch_unwind(AssertUnwindSafe(|| sampler.sample_packed(index)))
-            .unwrap_or_else(|p| Err(ClipError::Panicked { index, message: panic_message(p.as_ref()) }));
+        let clip = shared.shard.map_or(index, |(b, r, n)| crate::parallel::shard_index(index, b, r, n));
+        let result = catch_unwind(AssertUnwindSafe(|| sampler.sample_packed(clip)))
+            .unwrap_or_else(|p| Err(ClipError::Panicked { index: clip, message: panic_message(p.as_ref()) }));
         let mut st = shared.lock();
         st.ready.insert(index, result);
         drop(st);
@@ -120,6 +124,36 @@ impl Prefetcher {
         workers: usize,
         queue_capacity: usize,
     ) -> Result<Prefetcher, ClipError> {
+        Self::start(sampler, start_index, workers, queue_capacity, None)
+    }
+
+    /// As [`Prefetcher::new`] for rank `rank` of a data-parallel job of `size` ranks sharing a
+    /// global batch of `batch` clips per step: position `i` (from `start_position`) is the
+    /// sampler's clip [`crate::parallel::shard_index`]`(i, batch, rank, size)`, so the ranks
+    /// prepare disjoint shards that together are the single process's clips. Errors unless
+    /// `size` divides `batch` and `rank < size`.
+    pub fn sharded(
+        sampler: Arc<ClipSampler>,
+        start_position: u64,
+        workers: usize,
+        queue_capacity: usize,
+        (batch, rank, size): (usize, usize, usize),
+    ) -> Result<Prefetcher, ClipError> {
+        if size == 0 || rank >= size || !batch.is_multiple_of(size) || batch == 0 {
+            return Err(ClipError::Config(format!(
+                "rank {rank} of {size} cannot take an equal share of a batch of {batch} clips"
+            )));
+        }
+        Self::start(sampler, start_position, workers, queue_capacity, Some((batch as u64, rank as u64, size as u64)))
+    }
+
+    fn start(
+        sampler: Arc<ClipSampler>,
+        start_index: u64,
+        workers: usize,
+        queue_capacity: usize,
+        shard: Option<(u64, u64, u64)>,
+    ) -> Result<Prefetcher, ClipError> {
         if workers == 0 {
             return Err(ClipError::Config("the prefetcher needs at least 1 worker".into()));
         }
@@ -137,6 +171,7 @@ impl Prefetcher {
             ready: Condvar::new(),
             space: Condvar::new(),
             capacity: queue_capacity as u64,
+            shard,
         });
         let mut p = Prefetcher { shared: shared.clone(), workers: Vec::with_capacity(workers), next: start_index };
         for i in 0..workers {

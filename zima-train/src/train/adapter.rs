@@ -455,6 +455,8 @@ pub struct AdaptedPost {
     /// Settings.
     pub cfg: AdapterTrainConfig,
     cpu: Cpu,
+    /// The adapter's gradient all-reduce over the job's ranks (the Slow's is `slow.sync`).
+    pub sync: crate::parallel::GradSync,
 }
 
 impl AdaptedPost {
@@ -466,6 +468,7 @@ impl AdaptedPost {
             opt: AdamW::new(AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() }),
             cfg,
             cpu: Cpu::new(1),
+            sync: crate::parallel::GradSync::default(),
         }
     }
 
@@ -489,8 +492,14 @@ impl AdaptedPost {
     /// One joint step: the Slow on the adapter's codes, then the adapter on the Slow's clean
     /// action estimates (native-space loss) and its reconstructions.
     pub fn step(&mut self, batch: &[NativeClip], step: u64) -> Result<AdaptedReport, TrainError> {
+        let keys: Vec<u64> = (0..batch.len() as u64).collect();
+        self.step_keyed(batch, &keys, step)
+    }
+
+    /// [`Self::step`], clip `i` drawing the noise of `keys[i]` ([`SlowTrainer::step_with_estimates`]).
+    pub fn step_keyed(&mut self, batch: &[NativeClip], keys: &[u64], step: u64) -> Result<AdaptedReport, TrainError> {
         let samples = batch.iter().map(|c| self.slow_sample(c)).collect::<Result<Vec<_>, _>>()?;
-        let (slow, estimates) = self.slow.step_with_estimates(&samples, step)?;
+        let (slow, estimates) = self.slow.step_with_estimates(&samples, keys, step)?;
         let (loss, native) = self.adapter_step(batch, &estimates, step)?;
         Ok(AdaptedReport { slow, adapter: loss, native })
     }
@@ -535,7 +544,7 @@ impl AdaptedPost {
         let mut g = Graph::new(&self.cpu);
         let (l, native) = self.adapter.loss(&mut g, q, a, u, self.cfg.lambda_native, self.cfg.lambda_rec)?;
         let loss = g.value(l)?.item()?;
-        g.backward(l, self.adapter.store_mut())?;
+        self.sync.backward(g, l, self.adapter.store_mut(), true)?;
         clip_grad_norm(self.adapter.store_mut(), self.cfg.clip_norm)?;
         self.opt.step(self.adapter.store_mut(), self.cfg.schedule.lr(step))?;
         Ok((loss, native))

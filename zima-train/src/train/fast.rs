@@ -15,7 +15,8 @@ use zima_models::schedulers::UniPcScheduler;
 use zima_models::sequence::Stream;
 
 use super::slow::text_batch;
-use super::{draw_sigma, step_rng, FastSample, StepReport, TrainError};
+use super::{draw_sigma, sample_rngs, step_rng, Draws, FastSample, StepReport, TrainError};
+use crate::parallel::GradSync;
 
 /// Fast training settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -132,6 +133,8 @@ pub struct FastTrainer {
     pub cfg: FastTrainConfig,
     pub(crate) cpu: Cpu,
     cache: Mutex<GuidanceCache>,
+    /// The gradient all-reduce over the job's ranks (one process: none).
+    pub sync: GradSync,
 }
 
 /// The inputs of one layout group of Fast samples.
@@ -145,6 +148,8 @@ pub(crate) struct FastGroup {
     /// `[B, H, A]` 1 where supervised: valid slot, past the prefix, before the padding.
     pub supervised: Tensor,
     pub prefix: Vec<usize>,
+    /// The batch positions of the group's samples (which of the step's noise streams each reads).
+    pub idx: Vec<usize>,
     pub masks: Vec<zima_core::slots::Mask>,
     /// Per sample, the Slow guidance (none without a Slow: every sample of a trainer alike).
     pub guidance: Vec<Option<Arc<Guidance>>>,
@@ -222,7 +227,7 @@ impl FastTrainer {
     /// threads.
     pub fn new(fast: FastDit, slow: Option<SlowWorldModel>, cfg: FastTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
-        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads), cache: Mutex::default() }
+        Self { fast, slow, opt, cfg, cpu: Cpu::new(threads), cache: Mutex::default(), sync: GradSync::default() }
     }
 
     /// The guidance of the frozen Slow for one sample, rolled out with noise seed `seed`
@@ -344,11 +349,12 @@ impl FastTrainer {
     /// The inputs of one layout group (no noise drawn yet): observation/state/text tensors,
     /// the clean chunks, the supervision masks, per-sample prefixes and guidance. `hide`: the
     /// observations of a fraction [`FastTrainConfig::obs_dropout`] of the samples are zeroed.
+    /// Sample `batch[i]` draws from `draws.at(i)`.
     pub(crate) fn build_group(
         &self,
         batch: &[FastSample],
         idx: &[usize],
-        rng: &mut zima_models::engine::Rng,
+        draws: &mut Draws<'_>,
         hide: bool,
     ) -> Result<FastGroup, TrainError> {
         let cfg = self.fast.config();
@@ -369,6 +375,7 @@ impl FastTrainer {
         let (mut prefix, mut seeds, mut masks) = (Vec::new(), Vec::new(), Vec::new());
         for &i in idx {
             let s = &batch[i];
+            let rng = draws.at(i).ok_or_else(|| bad(i, "no noise stream"))?;
             let os = s.obs.shape();
             if os != [geo.channels, 1, geo.height, geo.width] {
                 return Err(bad(
@@ -420,6 +427,7 @@ impl FastTrainer {
             clean,
             supervised: Tensor::from_vec(slots, &[b, h, A])?,
             prefix,
+            idx: idx.to_vec(),
             masks,
             guidance,
             valid,
@@ -435,13 +443,14 @@ impl FastTrainer {
         dit: &FastDit,
         g: &mut Graph,
         grp: &FastGroup,
-        rng: &mut zima_models::engine::Rng,
+        draws: &mut Draws<'_>,
     ) -> Result<(zima_models::engine::Var, f32), TrainError> {
         let (b, h) = (grp.b, grp.h);
         let mut x = grp.clean.clone();
         let mut target = vec![0.0f32; b * h * A];
         let mut sigma = Vec::with_capacity(b);
         for s in 0..b {
+            let rng = draws.at(grp.idx[s]).ok_or_else(|| bad(grp.idx[s], "no noise stream"))?;
             let sg = draw_sigma(rng, self.cfg.shift);
             sigma.push(sg);
             for k in grp.prefix[s]..grp.valid {
@@ -453,11 +462,11 @@ impl FastTrainer {
                 }
             }
         }
-        let js: Vec<usize> = grp
-            .guidance
-            .iter()
-            .map(|gd| gd.as_ref().map_or(0, |gd| rng.below(gd.steps.len().max(1) as u64) as usize))
-            .collect();
+        let mut js = Vec::with_capacity(grp.guidance.len());
+        for (gd, &i) in grp.guidance.iter().zip(&grp.idx) {
+            let rng = draws.at(i).ok_or_else(|| bad(i, "no noise stream"))?;
+            js.push(gd.as_ref().map_or(0, |gd| rng.below(gd.steps.len().max(1) as u64) as usize));
+        }
         let v = velocity(dit, g, grp, &x, &sigma, &js)?;
         let t = g.constant("target", Tensor::from_vec(target, &[b, h, A])?)?;
         let loss = g.masked_mse(v, t, &grp.supervised)?;
@@ -465,22 +474,39 @@ impl FastTrainer {
         Ok((loss, value))
     }
 
-    /// One optimiser step.
+    /// One optimiser step (one process: every sample from the step's one stream).
     pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<StepReport, TrainError> {
+        let keys: Vec<u64> = (0..batch.len() as u64).collect();
+        self.step_keyed(batch, &keys, step)
+    }
+
+    /// One optimiser step. Over several ranks sample `i` draws its noise from the stream of
+    /// `keys[i]` (its position in the step's global batch, [`super::sample_rngs`]), so that it
+    /// draws the same whichever rank trains it; one process draws the batch from one stream.
+    pub fn step_keyed(&mut self, batch: &[FastSample], keys: &[u64], step: u64) -> Result<StepReport, TrainError> {
         if batch.is_empty() {
             return Err(bad(0, "empty batch"));
         }
-        let mut rng = step_rng(self.cfg.seed, step);
+        if keys.len() != batch.len() {
+            return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
+        }
+        // one process: the step's one stream; several ranks: a stream per batch position
+        let ranks = self.sync.comm().size();
+        let mut shared = step_rng(self.cfg.seed, step);
+        let mut each = if ranks > 1 { sample_rngs(self.cfg.seed, step, keys) } else { Vec::new() };
+        let mut draws = if ranks > 1 { Draws::Each(&mut each) } else { Draws::Shared(&mut shared) };
         self.fast.store_mut().zero_grad();
         let mut total = 0.0f32;
-        for idx in self.groups(batch) {
+        let groups = self.groups(batch);
+        let n = groups.len();
+        for (j, idx) in groups.into_iter().enumerate() {
             let w = idx.len() as f32 / batch.len() as f32;
-            let grp = self.build_group(batch, &idx, &mut rng, true)?;
+            let grp = self.build_group(batch, &idx, &mut draws, true)?;
             let mut g = Graph::new(&self.cpu);
-            let (l, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
+            let (l, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut draws)?;
             total += w * v;
             let l = g.scale(l, w)?;
-            g.backward(l, self.fast.store_mut())?;
+            self.sync.backward(g, l, self.fast.store_mut(), j + 1 == n)?;
         }
         let grad_norm = clip_grad_norm(self.fast.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
@@ -491,12 +517,13 @@ impl FastTrainer {
     /// The loss on `batch` without updating (noise of `seed`).
     pub fn eval(&self, batch: &[FastSample], seed: u64) -> Result<StepReport, TrainError> {
         let mut rng = step_rng(seed, u64::MAX);
+        let mut draws = Draws::Shared(&mut rng);
         let mut total = 0.0f32;
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len().max(1) as f32;
-            let grp = self.build_group(batch, &idx, &mut rng, false)?;
+            let grp = self.build_group(batch, &idx, &mut draws, false)?;
             let mut g = Graph::no_grad(&self.cpu);
-            let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut rng)?;
+            let (_, v) = self.supervised_loss(&self.fast, &mut g, &grp, &mut draws)?;
             total += w * v;
         }
         Ok(StepReport { loss: total, loss_vid: 0.0, loss_act: total, grad_norm: 0.0, lr: 0.0 })

@@ -32,8 +32,10 @@
 //!   (`[train] adapter = { … }` of stage `post`, [`runner`]; `[policy] adapter` at runtime).
 //! * **Tokenizer** ([`tokenizer::VaeTrainer`]): the causal VAE by reconstruction.
 //!
-//! All randomness of step `n` comes from `Rng::new(mix(seed, n))`, so a run resumed from a
-//! checkpoint at step `n` draws exactly what the uninterrupted run drew.
+//! All randomness of step `n` comes from `mix(seed, n)` (over several ranks, in the Slow and
+//! Fast stages, each sample from its own stream: [`sample_rngs`], [`Draws`]), so a run resumed
+//! from a checkpoint at step `n` draws exactly what the uninterrupted run drew, and a sample
+//! draws the same on whichever rank of a data-parallel job ([`crate::parallel`]) trains it.
 
 pub mod adapter;
 pub mod dmd;
@@ -103,6 +105,37 @@ pub fn step_rng(seed: u64, step: u64) -> Rng {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     Rng::new(z ^ (z >> 31))
+}
+
+/// The noise streams of the samples at positions `keys` of step `step`'s global batch: stream
+/// `k` is the `k`-th seed drawn from the step's generator, so what a sample draws does not
+/// depend on the other samples of its shard nor on which rank of a data-parallel job
+/// ([`crate::parallel`]) trains it, and one process with keys `0 … B − 1` draws as before.
+pub fn sample_rngs(seed: u64, step: u64, keys: &[u64]) -> Vec<Rng> {
+    let n = keys.iter().max().map_or(0, |m| *m as usize + 1);
+    let mut r = step_rng(seed, step);
+    let all: Vec<u64> = (0..n).map(|_| r.next_u64()).collect();
+    keys.iter().map(|&k| Rng::new(all[k as usize])).collect()
+}
+
+/// Where the samples of a step draw their randomness: one process draws every sample from
+/// the step's one stream, in batch order; the ranks of a data-parallel job draw each sample
+/// from its own stream ([`sample_rngs`]), the same on whichever rank trains it.
+pub enum Draws<'a> {
+    /// Every sample from this stream, in order.
+    Shared(&'a mut Rng),
+    /// Sample `i` from stream `i`.
+    Each(&'a mut [Rng]),
+}
+
+impl Draws<'_> {
+    /// The stream of batch position `i` (`None` past the streams of [`Draws::Each`]).
+    pub fn at(&mut self, i: usize) -> Option<&mut Rng> {
+        match self {
+            Draws::Shared(r) => Some(&mut **r),
+            Draws::Each(v) => v.get_mut(i),
+        }
+    }
 }
 
 /// A training σ from the shifted distribution (see the module docs).

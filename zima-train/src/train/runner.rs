@@ -494,6 +494,12 @@ pub struct StageSummary {
     /// The same error at the end.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub native_after: Option<f32>,
+    /// Ranks of the data-parallel job (1: one process); `samples_per_s` counts the whole
+    /// job's samples.
+    pub ranks: usize,
+    /// With several ranks: the gradient all-reduces.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub allreduce: Option<AllreduceReport>,
 }
 
 /// Errors of a run.
@@ -540,6 +546,8 @@ pub struct StageInputs<'a> {
     pub sampler: Arc<ClipSampler>,
     /// Run folder.
     pub out: PathBuf,
+    /// The ranks of a data-parallel job ([`crate::parallel`]; one process by default).
+    pub parallel: crate::parallel::Parallel,
 }
 
 /// Packed clips → training samples.
@@ -815,19 +823,51 @@ pub fn run_stage(
         )));
     }
     validate_adapter(section)?;
-    let run = RunDir::create_or_open(&inputs.out)?;
-    run.write_config(&serde_json::to_value(section).map_err(|e| RunnerError::Config(e.to_string()))?)?;
+    let par = inputs.parallel.clone();
+    let (rank, ranks) = (par.comm.rank(), par.comm.size());
+    let lead = rank == 0;
+    if !section.batch.is_multiple_of(ranks) {
+        return Err(RunnerError::Config(format!(
+            "train.batch = {} is not a multiple of the job's {ranks} ranks (each takes an equal share)",
+            section.batch
+        )));
+    }
+    if ranks > 1 {
+        agree(&par, "the config", config_hash(section, &inputs))?;
+    }
+    let run = if lead {
+        let run = RunDir::create_or_open(&inputs.out)?;
+        run.write_config(&serde_json::to_value(section).map_err(|e| RunnerError::Config(e.to_string()))?)?;
+        par.comm.gather_u64(0);
+        run
+    } else {
+        // the run folder exists once rank 0 has made it
+        par.comm.gather_u64(0);
+        RunDir::create_or_open(&inputs.out)?
+    };
     let latest = run.load_latest()?;
+    if ranks > 1 {
+        agree(
+            &par,
+            "the checkpoint to resume from (every rank reads the run folder)",
+            latest.as_ref().map_or(0, |c| c.step),
+        )?;
+    }
     let mut trainer = model.start(&StageSetup { section, inputs: &inputs, latest: latest.as_ref() })?;
     let cfg = trainer.model_config();
     let (start, prior_s) = match &latest {
-        Some(ck) => resume(trainer.as_mut(), &run, ck)?,
+        Some(ck) if lead => resume(trainer.as_mut(), &run, ck)?,
+        Some(ck) => load_checkpoint(trainer.as_mut(), ck)?,
         None => (0, 0.0),
     };
     let mut ema = section.ema.map(|decay| start_ema(trainer.as_mut(), decay, latest.as_ref())).transpose()?;
     // rows are logged by step index; the checkpoint at `start` covers rows 0..start−1 (a row
     // the killed run wrote for step `start` is dropped, it is redone)
-    let mut metrics = if start > 0 { run.metrics(Some(start - 1))? } else { MetricsLog::create(run.metrics_path())? };
+    let mut metrics = match (lead, start) {
+        (false, _) => None,
+        (true, 0) => Some(MetricsLog::create(run.metrics_path())?),
+        (true, _) => Some(run.metrics(Some(start - 1))?),
+    };
     let encoder = ClipEncoder::new(
         inputs.tokenizer,
         inputs.text,
@@ -843,14 +883,17 @@ pub fn run_stage(
         video_only: stage == Stage::Video,
         chunks: cfg.video.chunks,
         frames_per_chunk: section.clip.frames_per_chunk,
+        batch: section.batch,
     };
-    let mut prefetch = Prefetcher::new(
+    let local = section.batch / ranks;
+    let mut prefetch = Prefetcher::sharded(
         inputs.sampler.clone(),
-        start * section.batch as u64,
+        start * local as u64,
         section.workers.max(1),
-        2 * section.batch,
+        2 * local,
+        (section.batch, rank, ranks),
     )?;
-    let mut bar = progress_bar(stage, section.steps, progress);
+    let mut bar = progress_bar(stage, section.steps, progress && lead);
     bar.set_position(start);
     let t0 = Instant::now();
     let (mut first, mut last) = (f32::NAN, f32::NAN);
@@ -863,11 +906,19 @@ pub fn run_stage(
         if budget_reached {
             break;
         }
-        let mut clips = Vec::with_capacity(section.batch);
-        for _ in 0..section.batch {
+        let mut clips = Vec::with_capacity(local);
+        for _ in 0..local {
             clips.push(prefetch.next()?);
         }
-        let (loss, row) = trainer.step(&clips, &data, step)?;
+        let (loss, mut row) = match trainer.step(&clips, &data, step) {
+            Ok(r) => r,
+            Err(e) if ranks > 1 => {
+                eprintln!("zima: rank {rank} of {ranks}: stage '{}' failed at step {step}: {e}", stage.name());
+                return Err(e);
+            }
+            Err(e) => return Err(e),
+        };
+        let loss = if ranks > 1 { mean_over_ranks(&par, loss, &mut row) } else { loss };
         if let Some(e) = &mut ema {
             e.update(model_store(trainer.as_mut())?)?;
         }
@@ -876,19 +927,51 @@ pub fn run_stage(
         }
         last = loss;
         bar.step(step + 1, Some(loss as f64));
-        if step % section.log_every.max(1) == 0 || step + 1 == section.steps {
-            metrics.log(step, &row)?;
+        if let Some(m) = &mut metrics {
+            if step % section.log_every.max(1) == 0 || step + 1 == section.steps {
+                m.log(step, &row)?;
+            }
         }
         let done = step + 1;
         done_steps = done;
         let trained_s = prior_s + t0.elapsed().as_secs_f64();
         budget_reached = budget_s.is_some_and(|b| trained_s >= b) && done < section.steps;
-        if done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached {
+        if ranks > 1 && budget_s.is_some() {
+            // rank 0's clock decides, so that every rank stops at the same step
+            let mut flag = [if lead && budget_reached { 1.0 } else { 0.0 }];
+            par.comm.sum_f64(&mut flag);
+            budget_reached = flag[0] > 0.0;
+        }
+        if lead && (done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached) {
             let ck = stage_checkpoint(done, &cfg, &inputs.normalizer, trained_s, budget_reached)?;
             save_checkpoint(trainer.as_mut(), ema.as_ref(), &run, ck, section.keep)?;
+            if ranks > 1 {
+                // where a job that loses a rank can resume from
+                eprintln!("zima: rank 0 of {ranks}: checkpoint at step {done}");
+            }
         }
     }
     bar.finish();
+    let this_run_s = t0.elapsed().as_secs_f64();
+    let allreduce = (ranks > 1).then(|| allreduce_report(&par, trainer.as_mut())).transpose()?;
+    if !lead {
+        return Ok(StageSummary {
+            stage: stage.name().to_string(),
+            steps: done_steps,
+            resumed_from: start,
+            first_loss: first,
+            last_loss: last,
+            samples_per_s: (done_steps.saturating_sub(start) as usize * section.batch) as f64 / this_run_s.max(1e-9),
+            train_seconds: prior_s + this_run_s,
+            budget_reached,
+            model: String::new(),
+            adapter: None,
+            native_before: None,
+            native_after: None,
+            ranks,
+            allreduce,
+        });
+    }
     let _ = run.plot_metrics(&["loss"], &format!("{} loss", stage.name()));
     // the average becomes the model: written, and what an adapter's evaluation below sees
     if let Some(e) = &ema {
@@ -898,7 +981,6 @@ pub fn run_stage(
     let model = trainer.save_model(run.root())?;
     let outputs = trainer.finish(run.root(), section)?;
     let done = done_steps.saturating_sub(start);
-    let this_run_s = t0.elapsed().as_secs_f64();
     Ok(StageSummary {
         stage: stage.name().to_string(),
         steps: done_steps,
@@ -912,7 +994,105 @@ pub fn run_stage(
         adapter: outputs.adapter,
         native_before: outputs.native_before,
         native_after: outputs.native_after,
+        ranks,
+        allreduce,
     })
+}
+
+/// Refuses to go on unless every rank has the same `value` of `what`, naming the ranks that
+/// differ from rank 0.
+fn agree(par: &crate::parallel::Parallel, what: &str, value: u64) -> Result<(), RunnerError> {
+    let all = par.comm.gather_u64(value);
+    let differ: Vec<usize> = (0..all.len()).filter(|&r| all[r] != all[0]).collect();
+    if differ.is_empty() {
+        return Ok(());
+    }
+    Err(RunnerError::Config(format!(
+        "the ranks disagree on {what}: ranks {differ:?} differ from rank 0 ({:?} against {:#x})",
+        differ.iter().map(|&r| format!("{:#x}", all[r])).collect::<Vec<_>>(),
+        all[0]
+    )))
+}
+
+/// What every rank must share: the stage's settings and the data it samples.
+fn config_hash(section: &TrainSection, inputs: &StageInputs<'_>) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    serde_json::to_string(section).unwrap_or_default().hash(&mut h);
+    let sa = &inputs.sampler;
+    (sa.seed(), sa.num_datasets()).hash(&mut h);
+    for i in 0..sa.num_datasets() {
+        sa.valid_starts(i).hash(&mut h);
+        sa.dataset(i).map(|d| d.episodes.len()).hash(&mut h);
+    }
+    inputs.normalizer.to_json().hash(&mut h);
+    h.finish()
+}
+
+/// The loss and every number of the metrics row averaged over the ranks (each rank's are
+/// of its shard); the row's fields are the same on every rank.
+fn mean_over_ranks(par: &crate::parallel::Parallel, loss: f32, row: &mut serde_json::Value) -> f32 {
+    fn leaves<'a>(v: &'a mut serde_json::Value, out: &mut Vec<&'a mut serde_json::Value>) {
+        match v {
+            serde_json::Value::Number(_) => out.push(v),
+            serde_json::Value::Object(m) => m.values_mut().for_each(|x| leaves(x, out)),
+            serde_json::Value::Array(a) => a.iter_mut().for_each(|x| leaves(x, out)),
+            _ => {}
+        }
+    }
+    let mut nums = Vec::new();
+    leaves(row, &mut nums);
+    let mut vals: Vec<f64> = nums.iter().map(|v| v.as_f64().unwrap_or(0.0)).collect();
+    vals.push(f64::from(loss));
+    par.comm.sum_f64(&mut vals);
+    let n = par.comm.size() as f64;
+    for (v, s) in nums.into_iter().zip(&vals) {
+        if let Some(x) = serde_json::Number::from_f64(s / n) {
+            *v = serde_json::Value::Number(x);
+        }
+    }
+    (vals[vals.len() - 1] / n) as f32
+}
+
+/// The stage's all-reduce figures: what the reductions cost, and the share of the gradient
+/// whose reduction had completed before the backward pass ended.
+fn allreduce_report(
+    par: &crate::parallel::Parallel,
+    trainer: &mut dyn StageTrainer,
+) -> Result<AllreduceReport, RunnerError> {
+    let st = par.stats();
+    let floats: usize = trainer
+        .groups()
+        .iter_mut()
+        .map(|(_, s, _)| s.grad_buckets().iter().map(Vec::len).sum::<usize>())
+        .max()
+        .unwrap_or(0);
+    let blocking_s = par.time_reduce(floats, 5)?;
+    let reduces = st.reduces.max(1) as f64;
+    Ok(AllreduceReport {
+        reduces: st.reduces,
+        floats_per_reduce: st.floats / st.reduces.max(1),
+        blocking_ms: blocking_s * 1e3,
+        wait_ms: st.wait_s / reduces * 1e3,
+        overlap: st.hidden_floats as f64 / st.floats.max(1) as f64,
+    })
+}
+
+/// How a data-parallel stage's gradient all-reduces went ([`StageSummary::allreduce`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AllreduceReport {
+    /// Reductions (one per optimiser update).
+    pub reduces: u64,
+    /// Floats per reduction.
+    pub floats_per_reduce: u64,
+    /// One blocking all-reduce of those floats, timed after the stage (ms).
+    pub blocking_ms: f64,
+    /// Mean wait for the reductions after the backward pass ended (ms): the communication not
+    /// hidden, and the wait for a slower rank's pass.
+    pub wait_ms: f64,
+    /// The share of the reduced floats whose all-reduce had completed when the backward pass
+    /// that produced them ended (hidden behind the pass).
+    pub overlap: f64,
 }
 
 /// `train.adapter` only on stage `post`, with valid keys.
@@ -953,6 +1133,14 @@ fn budget_seconds(max_minutes: Option<f64>) -> Result<Option<f64>, RunnerError> 
 /// Loads the checkpoint `ck` into the trainer's groups (weights and optimiser states) and drops
 /// the run's later checkpoints; returns the step and the training seconds it was saved at.
 fn resume(trainer: &mut dyn StageTrainer, run: &RunDir, ck: &Checkpoint) -> Result<(u64, f64), RunnerError> {
+    let r = load_checkpoint(trainer, ck)?;
+    run.discard_checkpoints_after(ck.step)?;
+    Ok(r)
+}
+
+/// Loads the checkpoint `ck` into the trainer's groups (weights and optimiser states); returns
+/// the step and the training seconds it was saved at.
+fn load_checkpoint(trainer: &mut dyn StageTrainer, ck: &Checkpoint) -> Result<(u64, f64), RunnerError> {
     let prior_s = ck.extra.get("train_seconds").and_then(|v| v.as_f64()).unwrap_or(0.0);
     for (group, store, opt) in trainer.groups() {
         ck.load_group_into(group, store)?;
@@ -960,7 +1148,6 @@ fn resume(trainer: &mut dyn StageTrainer, run: &RunDir, ck: &Checkpoint) -> Resu
             *opt = AdamW::load_state_bytes(b, store)?;
         }
     }
-    run.discard_checkpoints_after(ck.step)?;
     Ok((ck.step, prior_s))
 }
 

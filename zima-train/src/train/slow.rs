@@ -5,13 +5,14 @@ use std::collections::BTreeMap;
 
 use zima_models::config::Config;
 use zima_models::engine::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
-use zima_models::engine::{Cpu, Graph, Rng, Tensor, Var};
+use zima_models::engine::{Cpu, Graph, Tensor, Var};
 use zima_models::models::slow::layout_timesteps;
 use zima_models::models::tokens::{vector_token, A};
 use zima_models::models::{pad_text, SlowDit, SlowInputs};
 use zima_models::sequence::{SegmentKind, SequenceLayout, Stream};
 
-use super::{draw_sigma, step_rng, SlowSample, StepReport, TrainError};
+use super::{draw_sigma, sample_rngs, step_rng, Draws, SlowSample, StepReport, TrainError};
+use crate::parallel::GradSync;
 
 /// Slow training settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -60,6 +61,8 @@ pub struct SlowTrainer {
     /// Settings.
     pub cfg: SlowTrainConfig,
     pub(crate) cpu: Cpu,
+    /// The gradient all-reduce over the job's ranks (one process: none).
+    pub sync: GradSync,
 }
 
 /// The clean inputs of one layout group (no noise drawn): what the flow-matching loss, the
@@ -67,6 +70,8 @@ pub struct SlowTrainer {
 pub(crate) struct SlowGroup {
     pub layout: SequenceLayout,
     pub b: usize,
+    /// The batch positions of the group's samples (which of the step's noise streams each reads).
+    pub idx: Vec<usize>,
     /// `[B, Tv, Cz·P]` clean video tokens (context and targets) in layout order.
     pub clean_video: Vec<f32>,
     /// Rows (within `Tv`) and blocks of the target tokens, in layout order.
@@ -217,7 +222,7 @@ impl SlowTrainer {
     /// A trainer for `dit`; `threads` CPU threads.
     pub fn new(dit: SlowDit, cfg: SlowTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
-        Self { dit, opt, cfg, cpu: Cpu::new(threads) }
+        Self { dit, opt, cfg, cpu: Cpu::new(threads), sync: GradSync::default() }
     }
 
     fn model_cfg(&self) -> &Config {
@@ -320,6 +325,7 @@ impl SlowTrainer {
         }
         Ok(SlowGroup {
             b,
+            idx: idx.to_vec(),
             clean_video: video,
             target_rows,
             tv,
@@ -343,9 +349,9 @@ impl SlowTrainer {
         dit: &SlowDit,
         g: &mut Graph,
         gr: &SlowGroup,
-        rng: &mut Rng,
+        draws: &mut Draws<'_>,
     ) -> Result<(Var, f32, f32), TrainError> {
-        let (l, v, a, _) = self.group_loss_estimates(dit, g, gr, rng)?;
+        let (l, v, a, _) = self.group_loss_estimates(dit, g, gr, draws)?;
         Ok((l, v, a))
     }
 
@@ -356,25 +362,33 @@ impl SlowTrainer {
         dit: &SlowDit,
         g: &mut Graph,
         gr: &SlowGroup,
-        rng: &mut Rng,
+        draws: &mut Draws<'_>,
     ) -> Result<LossEstimates, TrainError> {
+        if let Some(&i) = gr.idx.iter().find(|&&i| draws.at(i).is_none()) {
+            return Err(TrainError::Sample { index: i, message: "no noise stream".into() });
+        }
         let k = self.model_cfg().video.chunks;
-        let sig: Vec<Vec<f32>> = (0..gr.b).map(|_| (0..k).map(|_| draw_sigma(rng, self.cfg.shift)).collect()).collect();
+        let sig: Vec<Vec<f32>> = gr
+            .idx
+            .iter()
+            .map(|&i| (0..k).filter_map(|_| draws.at(i).map(|r| draw_sigma(r, self.cfg.shift))).collect())
+            .collect();
         let sigma_of = |s: usize, blk: u32| sig[s].get(blk as usize).copied().unwrap_or(0.0);
-        let noise = |clean: &[f32], per: usize, block_of: &dyn Fn(usize) -> u32, rng: &mut Rng| {
+        let idx = &gr.idx;
+        let noise = |clean: &[f32], per: usize, block_of: &dyn Fn(usize) -> u32, draws: &mut Draws<'_>| {
             let (mut x, mut t) = (Vec::with_capacity(clean.len()), Vec::with_capacity(clean.len()));
             for (i, c) in clean.iter().enumerate() {
                 let s = i / per.max(1);
                 let sg = sigma_of(s, block_of(i % per.max(1)));
-                let e = rng.normal() as f32;
+                let e = draws.at(idx[s]).map_or(0.0, |r| r.normal() as f32);
                 x.push((1.0 - sg) * c + sg * e);
                 t.push(e - c);
             }
             (x, t)
         };
         let dz = gr.dz;
-        let (xz, tvz) = noise(&gr.clean_targets(), gr.tz() * dz, &|i| gr.target_rows[i / dz].1, rng);
-        let xa = gr.clean_actions.as_ref().map(|a| noise(a, gr.na_tokens * A, &|i| gr.action_blocks[i / A], rng));
+        let (xz, tvz) = noise(&gr.clean_targets(), gr.tz() * dz, &|i| gr.target_rows[i / dz].1, draws);
+        let xa = gr.clean_actions.as_ref().map(|a| noise(a, gr.na_tokens * A, &|i| gr.action_blocks[i / A], draws));
         let (pv, pa) = slow_velocity(dit, g, gr, &xz, xa.as_ref().map(|(x, _)| x.as_slice()), &sigma_of)?;
         let tv = g.constant("target_v", Tensor::from_vec(tvz, &[gr.b, gr.tz(), dz])?)?;
         let lv = g.masked_mse(pv, tv, &gr.mask_v)?;
@@ -410,20 +424,23 @@ impl SlowTrainer {
         map.into_values().collect()
     }
 
-    /// One optimiser step on `batch` (the randomness of step `step`).
+    /// One optimiser step on `batch` (the randomness of step `step`,
+    /// [`Self::step_with_estimates`]).
     pub fn step(&mut self, batch: &[SlowSample], step: u64) -> Result<StepReport, TrainError> {
-        Ok(self.step_with_estimates(batch, step)?.0)
+        let keys: Vec<u64> = (0..batch.len() as u64).collect();
+        Ok(self.step_with_estimates(batch, &keys, step)?.0)
     }
 
     /// The clean action estimates `[K·na·A]` per sample of the loss pass on `batch` (noise of
     /// `seed`), without updating (empty for video-only samples).
     pub fn estimates(&self, batch: &[SlowSample], seed: u64) -> Result<Vec<Vec<f32>>, TrainError> {
         let mut rng = step_rng(seed, u64::MAX);
+        let mut draws = Draws::Shared(&mut rng);
         let mut out = vec![Vec::new(); batch.len()];
         for idx in self.groups(batch) {
             let gr = self.clean_group(batch, &idx)?;
             let mut g = Graph::no_grad(&self.cpu);
-            let (_, _, _, e) = self.group_loss_estimates(&self.dit, &mut g, &gr, &mut rng)?;
+            let (_, _, _, e) = self.group_loss_estimates(&self.dit, &mut g, &gr, &mut draws)?;
             scatter_estimates(&mut out, &idx, e);
         }
         Ok(out)
@@ -431,29 +448,42 @@ impl SlowTrainer {
 
     /// [`Self::step`], also returning the pass's clean action estimates per sample (what the
     /// adapter's native-space loss reads, [`super::adapter`]).
+    /// Over several ranks sample `i` draws its noise from the stream of `keys[i]` (its position
+    /// in the step's global batch, [`super::sample_rngs`]), whichever rank trains it; one
+    /// process draws the batch from the step's one stream.
     pub fn step_with_estimates(
         &mut self,
         batch: &[SlowSample],
+        keys: &[u64],
         step: u64,
     ) -> Result<(StepReport, Vec<Vec<f32>>), TrainError> {
         if batch.is_empty() {
             return Err(bad(0, "empty batch"));
         }
-        let mut rng = step_rng(self.cfg.seed, step);
+        if keys.len() != batch.len() {
+            return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
+        }
+        // one process: the step's one stream; several ranks: a stream per batch position
+        let ranks = self.sync.comm().size();
+        let mut shared = step_rng(self.cfg.seed, step);
+        let mut each = if ranks > 1 { sample_rngs(self.cfg.seed, step, keys) } else { Vec::new() };
+        let mut draws = if ranks > 1 { Draws::Each(&mut each) } else { Draws::Shared(&mut shared) };
         self.dit.store_mut().zero_grad();
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);
         let mut est = vec![Vec::new(); batch.len()];
-        for idx in self.groups(batch) {
+        let groups = self.groups(batch);
+        let n = groups.len();
+        for (j, idx) in groups.into_iter().enumerate() {
             let w = idx.len() as f32 / batch.len() as f32;
             let gr = self.clean_group(batch, &idx)?;
             let mut g = Graph::new(&self.cpu);
-            let (l, v, a, e) = self.group_loss_estimates(&self.dit, &mut g, &gr, &mut rng)?;
+            let (l, v, a, e) = self.group_loss_estimates(&self.dit, &mut g, &gr, &mut draws)?;
             scatter_estimates(&mut est, &idx, e);
             let l = g.scale(l, w)?;
             loss += g.value(l)?.item()?;
             lv += w * v;
             la += w * a;
-            g.backward(l, self.dit.store_mut())?;
+            self.sync.backward(g, l, self.dit.store_mut(), j + 1 == n)?;
         }
         let grad_norm = clip_grad_norm(self.dit.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
@@ -465,12 +495,13 @@ impl SlowTrainer {
     /// The loss on `batch` without updating (held-out evaluation; noise of `seed`).
     pub fn eval(&self, batch: &[SlowSample], seed: u64) -> Result<StepReport, TrainError> {
         let mut rng = step_rng(seed, u64::MAX);
+        let mut draws = Draws::Shared(&mut rng);
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);
         for idx in self.groups(batch) {
             let w = idx.len() as f32 / batch.len().max(1) as f32;
             let gr = self.clean_group(batch, &idx)?;
             let mut g = Graph::no_grad(&self.cpu);
-            let (l, v, a) = self.group_loss(&self.dit, &mut g, &gr, &mut rng)?;
+            let (l, v, a) = self.group_loss(&self.dit, &mut g, &gr, &mut draws)?;
             loss += w * g.value(l)?.item()?;
             lv += w * v;
             la += w * a;

@@ -48,13 +48,15 @@ pub struct VaeTrainer {
     /// Settings.
     pub cfg: VaeTrainConfig,
     cpu: Cpu,
+    /// The gradient all-reduce over the job's ranks (one process: none).
+    pub sync: crate::parallel::GradSync,
 }
 
 impl VaeTrainer {
     /// A trainer for `vae`; `threads` CPU threads.
     pub fn new(vae: CausalVae, cfg: VaeTrainConfig, threads: usize) -> Self {
         let opt = AdamW::new(AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::default() });
-        Self { vae, opt, cfg, cpu: Cpu::new(threads) }
+        Self { vae, opt, cfg, cpu: Cpu::new(threads), sync: crate::parallel::GradSync::default() }
     }
 
     /// `[B, T, 3, H, W]` of clips `[T, 3, H, W]` (all the same shape, finite).
@@ -90,7 +92,7 @@ impl VaeTrainer {
         let xv = g.constant("video", x)?;
         let l = self.vae.reconstruction_loss(&mut g, xv)?;
         let loss = g.value(l)?.item()?;
-        g.backward(l, self.vae.store_mut())?;
+        self.sync.backward(g, l, self.vae.store_mut(), true)?;
         let grad_norm = clip_grad_norm(self.vae.store_mut(), self.cfg.clip_norm)?;
         let lr = self.cfg.schedule.lr(step);
         self.opt.step(self.vae.store_mut(), lr)?;

@@ -72,6 +72,8 @@ pub struct StepData<'e, 'a> {
     pub chunks: usize,
     /// Frames per transition (`clip.frames_per_chunk`).
     pub frames_per_chunk: usize,
+    /// The global batch (`[train] batch`, over every rank of a data-parallel job).
+    pub batch: usize,
 }
 
 /// The loss of one optimiser step and its metrics row.
@@ -154,7 +156,8 @@ impl ModelTrainer for SlowDitModel {
         cfg.video_only = section.stage == Stage::Video;
         cfg.seed = section.seed;
         let (chunks, horizon) = (self.0.config().video.chunks, self.0.config().action.horizon);
-        let slow = SlowTrainer::new(self.0, cfg, section.threads);
+        let mut slow = SlowTrainer::new(self.0, cfg, section.threads);
+        slow.sync = setup.inputs.parallel.grad_sync();
         Ok(match (section.stage, &section.adapter) {
             (Stage::Post, Some(a)) => {
                 // a resumed run keeps the statistics it started with
@@ -164,7 +167,8 @@ impl ModelTrainer for SlowDitModel {
                         .map_err(|e| RunnerError::Config(format!("the checkpoint's extra.adapter: {e}")))?,
                     None => fit_adapter(a, setup.inputs, chunks, horizon)?,
                 };
-                let t = AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config());
+                let mut t = AdaptedPost::new(slow, NativeAdapter::new(acfg, section.seed)?, a.train_config());
+                t.sync = setup.inputs.parallel.grad_sync();
                 Box::new(AdaptedStage { t, eval: None })
             }
             (Stage::DistillSlow, _) => Box::new(SlowDmd::new(slow, stage_dmd(section)?)),
@@ -203,7 +207,8 @@ impl ModelTrainer for FastDitModel {
         let mut cfg = section.fast.clone();
         cfg.seed = section.seed;
         cfg.validate().map_err(RunnerError::Config)?;
-        let tr = FastTrainer::new(self.0, frozen, cfg, section.threads);
+        let mut tr = FastTrainer::new(self.0, frozen, cfg, section.threads);
+        tr.sync = setup.inputs.parallel.grad_sync();
         if section.stage == Stage::DistillFast {
             return Ok(Box::new(FastDmd::new(tr, stage_dmd(section)?)));
         }
@@ -220,8 +225,16 @@ impl ModelTrainer for CausalVaeModel {
     }
 
     fn start(self: Box<Self>, setup: &StageSetup<'_, '_>) -> Result<Box<dyn StageTrainer>, RunnerError> {
-        Ok(Box::new(VaeTrainer::new(self.0, setup.section.tokenizer.clone(), setup.section.threads)))
+        let mut t = VaeTrainer::new(self.0, setup.section.tokenizer.clone(), setup.section.threads);
+        t.sync = setup.inputs.parallel.grad_sync();
+        Ok(Box::new(t))
     }
+}
+
+/// The noise keys of a batch: each clip's position in its step's global batch (the sampler
+/// index modulo the batch: the same on whichever rank trains it).
+fn keys(clips: &[PackedClip], data: &StepData<'_, '_>) -> Vec<u64> {
+    clips.iter().map(|c| c.index % data.batch.max(1) as u64).collect()
 }
 
 /// A Fast sample of each clip: clip `i` uses transition `i mod chunks`.
@@ -242,7 +255,7 @@ impl StageTrainer for SlowTrainer {
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch =
             clips.iter().map(|c| data.encoder.slow_sample(c, data.video_only)).collect::<Result<Vec<_>, _>>()?;
-        let r = SlowTrainer::step(self, &batch, step)?;
+        let r = self.step_with_estimates(&batch, &keys(clips, data), step)?.0;
         Ok((r.loss, json_row(r)?))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {
@@ -272,7 +285,7 @@ impl StageTrainer for AdaptedStage {
     }
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch = clips.iter().map(|c| data.encoder.native_clip(c)).collect::<Result<Vec<_>, _>>()?;
-        let r = self.t.step(&batch, step)?;
+        let r = self.t.step_keyed(&batch, &keys(clips, data), step)?;
         let s = r.slow;
         Ok((
             s.loss,
@@ -335,7 +348,7 @@ impl StageTrainer for FastTrainer {
         vec![("fast", self.fast.store_mut(), &mut self.opt)]
     }
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
-        let r = FastTrainer::step(self, &fast_batch(clips, data)?, step)?;
+        let r = self.step_keyed(&fast_batch(clips, data)?, &keys(clips, data), step)?;
         Ok((r.loss, serde_json::json!({"loss": r.loss, "grad_norm": r.grad_norm, "lr": r.lr})))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {

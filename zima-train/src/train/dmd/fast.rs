@@ -45,7 +45,10 @@ impl FastDmd {
     /// One generator update and `fake_updates` fake-score updates.
     pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<DmdReport, TrainError> {
         let cfg = self.cfg.clone();
-        dmd_update(self, &cfg, batch, step)
+        let mut sync = std::mem::take(&mut self.student.sync);
+        let r = dmd_update(self, &cfg, batch, step, &mut sync);
+        self.student.sync = sync;
+        r
     }
 }
 
@@ -58,7 +61,7 @@ impl DmdNets for FastDmd {
     }
 
     fn build(&self, batch: &[FastSample], idx: &[usize], rng: &mut Rng) -> Result<Self::Group, TrainError> {
-        let grp = self.student.build_group(batch, idx, rng, false)?;
+        let grp = self.student.build_group(batch, idx, &mut crate::train::Draws::Shared(rng), false)?;
         let mut generated = vec![false; grp.b * grp.h * A];
         for s in 0..grp.b {
             for k in grp.prefix[s]..grp.valid {
@@ -104,7 +107,7 @@ impl DmdNets for FastDmd {
     }
 
     fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError> {
-        self.student.supervised_loss(&self.student.fast, g, &grp.0, rng)
+        self.student.supervised_loss(&self.student.fast, g, &grp.0, &mut crate::train::Draws::Shared(rng))
     }
 
     fn train_parts(&mut self, net: Net) -> Result<(&mut ParamStore, &mut AdamW), TrainError> {

@@ -33,6 +33,7 @@ use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Tensor, Var};
 use zima_models::schedulers::UniPcScheduler;
 
 use super::{draw_sigma, step_rng, TrainError};
+use crate::parallel::GradSync;
 
 mod fast;
 mod slow;
@@ -284,16 +285,21 @@ pub(crate) fn dmd_update<N: DmdNets>(
     cfg: &DmdConfig,
     batch: &[N::Sample],
     step: u64,
+    sync: &mut GradSync,
 ) -> Result<DmdReport, TrainError> {
     if batch.is_empty() {
         return Err(bad("empty batch"));
     }
     cfg.validate()?;
-    let mut rng = step_rng(cfg.seed, step);
+    // each rank of a data-parallel job its own stream (rank 0: the single process's)
+    let rank = sync.comm().rank() as u64;
+    let mut rng = step_rng(cfg.seed ^ rank.wrapping_mul(0x9E37_79B9_7F4A_7C15), step);
     nets.train_parts(Net::Student)?.0.zero_grad();
     let (mut loss, mut anchor_sum, mut dmd_sum) = (0.0f32, 0.0f32, 0.0f32);
     let mut fakes: Vec<FakeItem<N::Group>> = Vec::new();
-    for idx in nets.groups(batch) {
+    let groups = nets.groups(batch);
+    let n_groups = groups.len();
+    for (gi, idx) in groups.into_iter().enumerate() {
         let w = idx.len() as f32 / batch.len() as f32;
         let grp = nets.build(batch, &idx, &mut rng)?;
         let b = nets.len(&grp);
@@ -349,7 +355,7 @@ pub(crate) fn dmd_update<N: DmdNets>(
         loss += g.value(total)?.item()?;
         anchor_sum += w * la_val;
         dmd_sum += w * ld_val;
-        g.backward(total, nets.train_parts(Net::Student)?.0)?;
+        sync.backward(g, total, nets.train_parts(Net::Student)?.0, gi + 1 == n_groups)?;
         fakes.push(FakeItem { grp, x: xg_val, step: j, w });
     }
     {
@@ -361,7 +367,8 @@ pub(crate) fn dmd_update<N: DmdNets>(
     let mut fake_sum = 0.0f32;
     for u in 0..cfg.fake_updates {
         nets.train_parts(Net::Fake)?.0.zero_grad();
-        for item in &fakes {
+        for (fi, item) in fakes.iter().enumerate() {
+            let last = fi + 1 == fakes.len();
             let parts = nets.parts(&item.grp);
             let b = nets.len(&item.grp);
             let sig: Vec<f32> = (0..b).map(|_| draw_sigma(&mut rng, nets.shift())).collect();
@@ -378,10 +385,15 @@ pub(crate) fn dmd_update<N: DmdNets>(
                     Some(acc) => g.add(acc, lp)?,
                 });
             }
-            let Some(l) = l else { continue };
+            let Some(l) = l else {
+                if last {
+                    sync.reduce(nets.train_parts(Net::Fake)?.0)?;
+                }
+                continue;
+            };
             let l = g.scale(l, item.w)?;
             fake_sum += g.value(l)?.item()?;
-            g.backward(l, nets.train_parts(Net::Fake)?.0)?;
+            sync.backward(g, l, nets.train_parts(Net::Fake)?.0, last)?;
         }
         let (store, opt) = nets.train_parts(Net::Fake)?;
         clip_grad_norm(store, cfg.clip_norm)?;

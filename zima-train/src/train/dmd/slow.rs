@@ -55,7 +55,10 @@ impl SlowDmd {
     /// One generator update and `fake_updates` fake-score updates.
     pub fn step(&mut self, batch: &[SlowSample], step: u64) -> Result<DmdReport, TrainError> {
         let cfg = self.cfg.clone();
-        dmd_update(self, &cfg, batch, step)
+        let mut sync = std::mem::take(&mut self.student.sync);
+        let r = dmd_update(self, &cfg, batch, step, &mut sync);
+        self.student.sync = sync;
+        r
     }
 }
 
@@ -128,7 +131,7 @@ impl DmdNets for SlowDmd {
     }
 
     fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError> {
-        let (l, _, _) = self.student.group_loss(&self.student.dit, g, &grp.0, rng)?;
+        let (l, _, _) = self.student.group_loss(&self.student.dit, g, &grp.0, &mut crate::train::Draws::Shared(rng))?;
         let v = g.value(l)?.item()?;
         Ok((l, v))
     }
