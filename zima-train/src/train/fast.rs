@@ -15,7 +15,7 @@ use zima_models::schedulers::UniPcScheduler;
 use zima_models::sequence::Stream;
 
 use super::slow::text_batch;
-use super::{draw_sigma, sample_rngs, step_rng, Draws, FastSample, StepReport, TrainError};
+use super::{draw_sigma, step_rng, Draws, FastSample, StepReport, StepStreams, TrainError};
 use crate::parallel::GradSync;
 
 /// Fast training settings.
@@ -491,10 +491,8 @@ impl FastTrainer {
             return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
         }
         // one process: the step's one stream; several ranks: a stream per batch position
-        let ranks = self.sync.comm().size();
-        let mut shared = step_rng(self.cfg.seed, step);
-        let mut each = if ranks > 1 { sample_rngs(self.cfg.seed, step, keys) } else { Vec::new() };
-        let mut draws = if ranks > 1 { Draws::Each(&mut each) } else { Draws::Shared(&mut shared) };
+        let mut streams = StepStreams::new(self.cfg.seed, step, keys, self.sync.comm().size());
+        let mut draws = streams.draws();
         self.fast.store_mut().zero_grad();
         let mut total = 0.0f32;
         let groups = self.groups(batch);

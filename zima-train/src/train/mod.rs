@@ -138,6 +138,31 @@ impl Draws<'_> {
     }
 }
 
+/// The streams of one step: the step's one stream for one process, one per batch position
+/// (`keys`, [`sample_rngs`]) over `ranks > 1` ranks; [`StepStreams::draws`] hands them out.
+pub struct StepStreams {
+    shared: Rng,
+    each: Vec<Rng>,
+    ranks: usize,
+}
+
+impl StepStreams {
+    /// The streams of step `step` for samples at batch positions `keys`.
+    pub fn new(seed: u64, step: u64, keys: &[u64], ranks: usize) -> Self {
+        let each = if ranks > 1 { sample_rngs(seed, step, keys) } else { Vec::new() };
+        StepStreams { shared: step_rng(seed, step), each, ranks }
+    }
+
+    /// Where the step's samples draw from.
+    pub fn draws(&mut self) -> Draws<'_> {
+        if self.ranks > 1 {
+            Draws::Each(&mut self.each)
+        } else {
+            Draws::Shared(&mut self.shared)
+        }
+    }
+}
+
 /// A training σ from the shifted distribution (see the module docs).
 pub fn draw_sigma(rng: &mut Rng, shift: f64) -> f32 {
     let u = rng.uniform();

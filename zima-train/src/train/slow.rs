@@ -11,7 +11,7 @@ use zima_models::models::tokens::{vector_token, A};
 use zima_models::models::{pad_text, SlowDit, SlowInputs};
 use zima_models::sequence::{SegmentKind, SequenceLayout, Stream};
 
-use super::{draw_sigma, sample_rngs, step_rng, Draws, SlowSample, StepReport, TrainError};
+use super::{draw_sigma, step_rng, Draws, SlowSample, StepReport, StepStreams, TrainError};
 use crate::parallel::GradSync;
 
 /// Slow training settings.
@@ -464,10 +464,8 @@ impl SlowTrainer {
             return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
         }
         // one process: the step's one stream; several ranks: a stream per batch position
-        let ranks = self.sync.comm().size();
-        let mut shared = step_rng(self.cfg.seed, step);
-        let mut each = if ranks > 1 { sample_rngs(self.cfg.seed, step, keys) } else { Vec::new() };
-        let mut draws = if ranks > 1 { Draws::Each(&mut each) } else { Draws::Shared(&mut shared) };
+        let mut streams = StepStreams::new(self.cfg.seed, step, keys, self.sync.comm().size());
+        let mut draws = streams.draws();
         self.dit.store_mut().zero_grad();
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);
         let mut est = vec![Vec::new(); batch.len()];
