@@ -110,7 +110,7 @@ pub fn step_rng(seed: u64, step: u64) -> Rng {
 /// The noise streams of the samples at positions `keys` of step `step`'s global batch: stream
 /// `k` is the `k`-th seed drawn from the step's generator, so what a sample draws does not
 /// depend on the other samples of its shard nor on which rank of a data-parallel job
-/// ([`crate::parallel`]) trains it, and one process with keys `0 … B − 1` draws as before.
+/// ([`crate::parallel`]) trains it.
 pub fn sample_rngs(seed: u64, step: u64, keys: &[u64]) -> Vec<Rng> {
     let n = keys.iter().max().map_or(0, |m| *m as usize + 1);
     let mut r = step_rng(seed, step);
