@@ -1,7 +1,7 @@
-//! Data-parallel `zima train` under Open MPI's `mpirun` (feature `mpi`): two and four ranks on
-//! this machine reproduce each other's loss curves and follow the single process's, a job
-//! stopped mid-stage resumes with another number of ranks, ranks with different configs are
-//! refused, and a rank that dies ends the job with the last checkpoint intact.
+//! Data-parallel `zima train` under Open MPI's `mpirun` (feature `mpi`): one process, two and
+//! four ranks on this machine give the same loss curve, a job stopped mid-stage resumes with
+//! another number of ranks, ranks with different configs are refused, and a rank that dies ends
+//! the job with the last checkpoint intact.
 #![cfg(feature = "mpi")]
 #![allow(clippy::expect_used)]
 
@@ -83,20 +83,13 @@ fn stop_mpi_at_first_checkpoint(n: usize, config: &Path, run: &Path) {
     let _ = job.wait();
 }
 
-fn mean(v: &[(u64, f64)]) -> f64 {
-    v.iter().map(|x| x.1).sum::<f64>() / v.len().max(1) as f64
-}
-
 #[test]
 fn ranks_reproduce_each_others_loss_curves_and_resume_with_another_number() {
     let (dir, files) = workdir("curve");
-    for (stage, models, rel) in [
-        // every sample of a Slow batch has the same loss terms: equal up to summation order
-        ("video_action", SLOW, 1e-3),
-        // a Fast sample's committed prefix changes how many entries its group's mean counts
-        // (the mean is over the group's entries, not per sample): a few percent
-        ("fast", HEAD, 0.05),
-    ] {
+    // each sample draws from its own stream and weighs the same in the loss, whichever rank
+    // trains it: the curves differ by the order of the float sums alone
+    let rel = 1e-3;
+    for (stage, models) in [("video_action", SLOW), ("fast", HEAD)] {
         let train = format!("stage = \"{stage}\"\nsteps = 12\ncheckpoint_every = 4\n");
         // two and four ranks sharing a global batch of 4 draw the same noise for each sample
         let two = config_with_batch(&dir, &format!("{stage}_2"), models, &train, &files, 4);
@@ -120,14 +113,12 @@ fn ranks_reproduce_each_others_loss_curves_and_resume_with_another_number() {
         assert!(!out.contains("\"resumed_from\":0"), "it did not resume: {out}");
         assert_curves(&a, &losses(&dir.join(format!("{stage}_k"))), rel, &format!("{stage}, resumed with 4 ranks"));
 
-        // one process draws the step's noise from one stream: the same curve statistically
+        // one process on the same global batch: the same curve
         let one = config_with_batch(&dir, &format!("{stage}_1"), models, &train, &files, 4);
         let (ok, out, err) = zima(&["train", "--quiet", "--config", one.to_str().expect("utf8")]);
         assert!(ok, "{err}");
         assert!(out.contains("\"ranks\":1"), "{out}");
-        let c = losses(&dir.join(format!("{stage}_1")));
-        let (m1, m2) = (mean(&c[6..]), mean(&a[6..]));
-        assert!((m1 - m2).abs() <= 0.3 * m1, "{stage}: mean loss of steps 6–11, one process {m1}, two ranks {m2}");
+        assert_curves(&a, &losses(&dir.join(format!("{stage}_1"))), rel, &format!("{stage}, one process"));
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -211,13 +202,21 @@ fn every_stage_trains_under_two_ranks() {
         assert!(s["last_loss"].as_f64().expect("loss").is_finite(), "{name}: {out}");
         assert_eq!(losses(&dir.join(name)).len() as u64, s["steps"].as_u64().expect("steps"), "{name}");
     };
+    // the distillations draw per sample too: one process gives the two ranks' curve
+    let same_as_one = |name: &str, models: &str, train: &str| {
+        let cfg = stage_config(&dir, &format!("{name}_1"), models, train, &files);
+        let (ok, out, err) = zima(&["train", "--quiet", "--config", cfg.to_str().expect("utf8")]);
+        assert!(ok, "{name}: {out}\n{err}");
+        assert_curves(&losses(&dir.join(name)), &losses(&dir.join(format!("{name}_1"))), 1e-3, name);
+    };
     two("tok", "", "stage = \"tokenizer\"\nsteps = 3\n");
     two("video", SLOW, "stage = \"video\"\nsteps = 4\n");
     two("post", SLOW, "stage = \"post\"\nsteps = 3\n");
     let slow = dir.join("video/slow.safetensors");
     let slow_ck =
         format!("[world_model]\ncomponent = \"slow-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n", slow.display());
-    two("dmd_slow", &slow_ck, "stage = \"distill_slow\"\nsteps = 2\n");
+    two("dmd_slow", &slow_ck, "stage = \"distill_slow\"\nsteps = 3\n");
+    same_as_one("dmd_slow", &slow_ck, "stage = \"distill_slow\"\nsteps = 3\n");
     let guided = format!(
         "{slow_ck}\n[action_head]\ncomponent = \"fast-dit\"\nslow_checkpoint = \"{}\"\nthreads = 1\n",
         slow.display()
@@ -227,6 +226,7 @@ fn every_stage_trains_under_two_ranks() {
         "{slow_ck}\n[action_head]\ncomponent = \"fast-dit\"\ncheckpoint = \"{}\"\nthreads = 1\n",
         dir.join("fast/fast.safetensors").display()
     );
-    two("dmd_fast", &dmd, "stage = \"distill_fast\"\nsteps = 2\n");
+    two("dmd_fast", &dmd, "stage = \"distill_fast\"\nsteps = 3\n");
+    same_as_one("dmd_fast", &dmd, "stage = \"distill_fast\"\nsteps = 3\n");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -187,8 +187,14 @@ pub const FAST_BATCH: usize = 32;
 
 /// The weight-average decay of the full run's Fast heads (the guided head and the baseline;
 /// `[train] ema`, docs/training.md "Weight averaging"): each is served as the moving average of
-/// its weights. The smoke's short runs serve their last weights.
+/// its weights.
 pub const FAST_EMA: f32 = 0.999;
+
+/// The smoke's (its 1,200 Fast steps at batch 2 average over about the last 100): served as
+/// their last weights its Slow + Fast heads solved none of their 4 training scenes with
+/// training seeds 1–3 and 0–2 of 4 with seed 0; as this average 1–3 of 4 in each of 13
+/// evaluations over seeds 0–3 (AMD EPYC, 2026-12-25).
+pub const SMOKE_EMA: f32 = 0.99;
 
 /// The keypoints per view of the `keypoints` perception (see [`DemoOptions::keypoints`]).
 pub const KEYPOINTS: usize = 16;
@@ -704,7 +710,7 @@ fn train_fast_heads(
         t.fast.schedule = warmup(1e-3, 20);
         t.fast.max_prefix = 2;
         t.fast.state_noise = opts.state_noise.unwrap_or(STATE_NOISE);
-        t.ema = (!opts.smoke).then_some(FAST_EMA);
+        t.ema = Some(if opts.smoke { SMOKE_EMA } else { FAST_EMA });
         t
     };
     let points = curve_points(opts);

@@ -5,8 +5,8 @@
 //! prepares clips `step·B + r·B/N … step·B + (r+1)·B/N − 1` of the sampler's stream
 //! ([`shard_index`]), so the ranks read disjoint shards and together the clips a single
 //! process reads. Every sample draws its noise from its own stream
-//! ([`crate::train::sample_rngs`], by its position in the global batch), so a sample's loss
-//! does not depend on which rank computes it. Each rank back-propagates its shard; [`GradSync`] sums the
+//! ([`crate::train::sample_rngs`], by its position in the global batch, in one process too),
+//! so a sample's loss does not depend on which rank computes it, nor on how many there are. Each rank back-propagates its shard; [`GradSync`] sums the
 //! gradients over the ranks while the last backward pass of the step still runs (bucket by
 //! bucket, as the pass finishes them) and divides by `N`: every rank then holds the gradient
 //! of the global batch and takes the same optimiser step, so the weights stay identical on

@@ -407,10 +407,15 @@ impl FastTrainer {
                 vector_token(&s.state.values, s.state.mask, &mut state);
             }
             let p = rng.below((self.cfg.max_prefix.min(valid - 1) + 1) as u64) as usize;
+            // each sample weighs the same whatever its prefix: its supervised entries weigh
+            // 1/count (the loss is the mean over samples of their own mean), so a batch split
+            // over ranks averages to the whole batch's loss
+            let count = (valid - p) * s.actions.mask.indices().count();
+            let weight = 1.0 / count.max(1) as f32;
             for k in 0..h {
                 for (d, x) in s.actions.step(k).iter().enumerate() {
                     clean.push(if k < valid { *x } else { 0.0 });
-                    slots.push(if k >= p && k < valid && s.actions.mask.get(d) { 1.0 } else { 0.0 });
+                    slots.push(if k >= p && k < valid && s.actions.mask.get(d) { weight } else { 0.0 });
                 }
             }
             prefix.push(p);
@@ -474,15 +479,15 @@ impl FastTrainer {
         Ok((loss, value))
     }
 
-    /// One optimiser step (one process: every sample from the step's one stream).
+    /// One optimiser step on a whole global batch (sample `i` at position `i`).
     pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<StepReport, TrainError> {
         let keys: Vec<u64> = (0..batch.len() as u64).collect();
         self.step_keyed(batch, &keys, step)
     }
 
-    /// One optimiser step. Over several ranks sample `i` draws its noise from the stream of
-    /// `keys[i]` (its position in the step's global batch, [`super::sample_rngs`]), so that it
-    /// draws the same whichever rank trains it; one process draws the batch from one stream.
+    /// One optimiser step, sample `i` drawing its noise from the stream of `keys[i]` (its
+    /// position in the step's global batch, [`super::sample_rngs`]), so that it draws the same
+    /// in one process as on whichever rank of a data-parallel job trains it.
     pub fn step_keyed(&mut self, batch: &[FastSample], keys: &[u64], step: u64) -> Result<StepReport, TrainError> {
         if batch.is_empty() {
             return Err(bad(0, "empty batch"));
@@ -490,8 +495,7 @@ impl FastTrainer {
         if keys.len() != batch.len() {
             return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
         }
-        // one process: the step's one stream; several ranks: a stream per batch position
-        let mut streams = StepStreams::new(self.cfg.seed, step, keys, self.sync.comm().size());
+        let mut streams = StepStreams::new(self.cfg.seed, step, keys);
         let mut draws = streams.draws();
         self.fast.store_mut().zero_grad();
         let mut total = 0.0f32;

@@ -32,10 +32,11 @@
 //!   (`[train] adapter = { … }` of stage `post`, [`runner`]; `[policy] adapter` at runtime).
 //! * **Tokenizer** ([`tokenizer::VaeTrainer`]): the causal VAE by reconstruction.
 //!
-//! All randomness of step `n` comes from `mix(seed, n)` (over several ranks, in the Slow and
-//! Fast stages, each sample from its own stream: [`sample_rngs`], [`Draws`]), so a run resumed
+//! All randomness of step `n` comes from `mix(seed, n)`, each sample from its own stream keyed
+//! by its position in the step's global batch ([`sample_rngs`], [`Draws`]), so a run resumed
 //! from a checkpoint at step `n` draws exactly what the uninterrupted run drew, and a sample
-//! draws the same on whichever rank of a data-parallel job ([`crate::parallel`]) trains it.
+//! draws the same in one process as on whichever rank of a data-parallel job
+//! ([`crate::parallel`]) trains it.
 
 pub mod adapter;
 pub mod dmd;
@@ -118,9 +119,10 @@ pub fn sample_rngs(seed: u64, step: u64, keys: &[u64]) -> Vec<Rng> {
     keys.iter().map(|&k| Rng::new(all[k as usize])).collect()
 }
 
-/// Where the samples of a step draw their randomness: one process draws every sample from
-/// the step's one stream, in batch order; the ranks of a data-parallel job draw each sample
-/// from its own stream ([`sample_rngs`]), the same on whichever rank trains it.
+/// Where samples draw their randomness: training steps draw sample `i` from its own stream
+/// ([`StepStreams`], keyed by its position in the step's global batch), so that a step draws
+/// the same in one process as over the ranks of a data-parallel job ([`crate::parallel`]);
+/// evaluation draws every sample from one stream, in batch order.
 pub enum Draws<'a> {
     /// Every sample from this stream, in order.
     Shared(&'a mut Rng),
@@ -138,28 +140,21 @@ impl Draws<'_> {
     }
 }
 
-/// The streams of one step: the step's one stream for one process, one per batch position
-/// (`keys`, [`sample_rngs`]) over `ranks > 1` ranks; [`StepStreams::draws`] hands them out.
+/// The noise streams of one training step: one per sample, keyed by the sample's position in
+/// the step's global batch ([`sample_rngs`]); [`StepStreams::draws`] hands them out.
 pub struct StepStreams {
-    shared: Rng,
     each: Vec<Rng>,
-    ranks: usize,
 }
 
 impl StepStreams {
-    /// The streams of step `step` for samples at batch positions `keys`.
-    pub fn new(seed: u64, step: u64, keys: &[u64], ranks: usize) -> Self {
-        let each = if ranks > 1 { sample_rngs(seed, step, keys) } else { Vec::new() };
-        StepStreams { shared: step_rng(seed, step), each, ranks }
+    /// The streams of step `step` for samples at global batch positions `keys`.
+    pub fn new(seed: u64, step: u64, keys: &[u64]) -> Self {
+        StepStreams { each: sample_rngs(seed, step, keys) }
     }
 
     /// Where the step's samples draw from.
     pub fn draws(&mut self) -> Draws<'_> {
-        if self.ranks > 1 {
-            Draws::Each(&mut self.each)
-        } else {
-            Draws::Shared(&mut self.shared)
-        }
+        Draws::Each(&mut self.each)
     }
 }
 

@@ -448,9 +448,9 @@ impl SlowTrainer {
 
     /// [`Self::step`], also returning the pass's clean action estimates per sample (what the
     /// adapter's native-space loss reads, [`super::adapter`]).
-    /// Over several ranks sample `i` draws its noise from the stream of `keys[i]` (its position
-    /// in the step's global batch, [`super::sample_rngs`]), whichever rank trains it; one
-    /// process draws the batch from the step's one stream.
+    /// Sample `i` draws its noise from the stream of `keys[i]` (its position in the step's
+    /// global batch, [`super::sample_rngs`]): the same in one process as on whichever rank of a
+    /// data-parallel job trains it.
     pub fn step_with_estimates(
         &mut self,
         batch: &[SlowSample],
@@ -463,8 +463,7 @@ impl SlowTrainer {
         if keys.len() != batch.len() {
             return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
         }
-        // one process: the step's one stream; several ranks: a stream per batch position
-        let mut streams = StepStreams::new(self.cfg.seed, step, keys, self.sync.comm().size());
+        let mut streams = StepStreams::new(self.cfg.seed, step, keys);
         let mut draws = streams.draws();
         self.dit.store_mut().zero_grad();
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);

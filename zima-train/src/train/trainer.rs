@@ -332,7 +332,7 @@ impl StageTrainer for SlowDmd {
     }
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
         let batch = clips.iter().map(|c| data.encoder.slow_sample(c, false)).collect::<Result<Vec<_>, _>>()?;
-        Ok(dmd_row(SlowDmd::step(self, &batch, step)?))
+        Ok(dmd_row(self.step_keyed(&batch, &keys(clips, data), step)?))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {
         save(dir.join("slow.safetensors"), |p| self.student.dit.save(p))
@@ -367,7 +367,7 @@ impl StageTrainer for FastDmd {
         ]
     }
     fn step(&mut self, clips: &[PackedClip], data: &StepData<'_, '_>, step: u64) -> StepResult {
-        Ok(dmd_row(FastDmd::step(self, &fast_batch(clips, data)?, step)?))
+        Ok(dmd_row(FastDmd::step_keyed(self, &fast_batch(clips, data)?, &keys(clips, data), step)?))
     }
     fn save_model(&self, dir: &Path) -> Result<PathBuf, RunnerError> {
         save(dir.join("fast.safetensors"), |p| self.student.fast.save(p))

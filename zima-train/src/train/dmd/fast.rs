@@ -4,12 +4,12 @@
 use zima_core::distill::{Branch, DistillReport, DistillSchedule, Distiller, TrainBatch};
 use zima_core::model::ModelError;
 use zima_models::engine::optim::{AdamW, AdamWConfig};
-use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Var};
+use zima_models::engine::{Cpu, Graph, ParamStore, Var};
 use zima_models::models::tokens::A;
 use zima_models::models::FastDit;
 
 use super::super::fast::{velocity, FastGroup};
-use super::super::{FastSample, FastTrainer, TrainError};
+use super::super::{Draws, FastSample, FastTrainer, TrainError};
 use super::{bad, distill_err, dmd_update, DmdConfig, DmdNets, DmdReport, Net, Part};
 
 /// DMD of a Fast head: the student inside a [`FastTrainer`] (with the frozen — possibly
@@ -42,11 +42,19 @@ impl FastDmd {
         Self { student, real, fake, fake_opt: AdamW::new(AdamWConfig::default()), cfg }
     }
 
-    /// One generator update and `fake_updates` fake-score updates.
+    /// One generator update and `fake_updates` fake-score updates on a whole global batch
+    /// (sample `i` at position `i`).
     pub fn step(&mut self, batch: &[FastSample], step: u64) -> Result<DmdReport, TrainError> {
+        let keys: Vec<u64> = (0..batch.len() as u64).collect();
+        self.step_keyed(batch, &keys, step)
+    }
+
+    /// [`Self::step`], sample `i` drawing from the stream of `keys[i]`, its position in the
+    /// step's global batch ([`crate::train::sample_rngs`]).
+    pub fn step_keyed(&mut self, batch: &[FastSample], keys: &[u64], step: u64) -> Result<DmdReport, TrainError> {
         let cfg = self.cfg.clone();
         let mut sync = std::mem::take(&mut self.student.sync);
-        let r = dmd_update(self, &cfg, batch, step, &mut sync);
+        let r = dmd_update(self, &cfg, batch, keys, step, &mut sync);
         self.student.sync = sync;
         r
     }
@@ -60,8 +68,8 @@ impl DmdNets for FastDmd {
         self.student.groups(batch)
     }
 
-    fn build(&self, batch: &[FastSample], idx: &[usize], rng: &mut Rng) -> Result<Self::Group, TrainError> {
-        let grp = self.student.build_group(batch, idx, &mut crate::train::Draws::Shared(rng), false)?;
+    fn build(&self, batch: &[FastSample], idx: &[usize], draws: &mut Draws<'_>) -> Result<Self::Group, TrainError> {
+        let grp = self.student.build_group(batch, idx, draws, false)?;
         let mut generated = vec![false; grp.b * grp.h * A];
         for s in 0..grp.b {
             for k in grp.prefix[s]..grp.valid {
@@ -106,8 +114,8 @@ impl DmdNets for FastDmd {
         Ok(vec![velocity(dit, g, &grp.0, x, sigma, &vec![step; grp.0.b])?])
     }
 
-    fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError> {
-        self.student.supervised_loss(&self.student.fast, g, &grp.0, &mut crate::train::Draws::Shared(rng))
+    fn anchor(&self, g: &mut Graph, grp: &Self::Group, draws: &mut Draws<'_>) -> Result<(Var, f32), TrainError> {
+        self.student.supervised_loss(&self.student.fast, g, &grp.0, draws)
     }
 
     fn train_parts(&mut self, net: Net) -> Result<(&mut ParamStore, &mut AdamW), TrainError> {

@@ -22,8 +22,11 @@
 //! 5. `D_f` then takes `fake_updates` (5) plain flow-matching steps on the detached student
 //!    samples (two time-scale update rule).
 //!
-//! The randomness of generator update `n` comes from `step_rng(seed, n)`, so a resumed run
-//! repeats the uninterrupted one.
+//! The randomness of generator update `n` comes from `mix(seed, n)`: the step `j` from the
+//! update's own stream, every per-sample draw (the Fast prefix, the rollout's noise, `σ'`, the
+//! fake score's σ and noise) from the sample's stream keyed by its position in the global batch
+//! ([`super::sample_rngs`]). A resumed run repeats the uninterrupted one, and a data-parallel
+//! job ([`crate::parallel`]) draws what one process draws.
 
 use zima_core::distill::DistillSchedule;
 use zima_core::model::ModelError;
@@ -32,7 +35,7 @@ use zima_models::engine::optim::{clip_grad_norm, AdamW, LrSchedule};
 use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Tensor, Var};
 use zima_models::schedulers::UniPcScheduler;
 
-use super::{draw_sigma, step_rng, TrainError};
+use super::{draw_sigma, step_rng, Draws, StepStreams, TrainError};
 use crate::parallel::GradSync;
 
 mod fast;
@@ -158,8 +161,9 @@ pub(crate) trait DmdNets {
     type Group;
     /// Samples grouped by layout.
     fn groups(&self, batch: &[Self::Sample]) -> Vec<Vec<usize>>;
-    /// The clean inputs of one group (draws its non-noise randomness, e.g. the Fast prefix).
-    fn build(&self, batch: &[Self::Sample], idx: &[usize], rng: &mut Rng) -> Result<Self::Group, TrainError>;
+    /// The clean inputs of one group (draws its non-noise randomness, e.g. the Fast prefix;
+    /// sample `batch[i]` from `draws.at(i)`).
+    fn build(&self, batch: &[Self::Sample], idx: &[usize], draws: &mut Draws<'_>) -> Result<Self::Group, TrainError>;
     /// What the group generates.
     fn parts<'g>(&self, grp: &'g Self::Group) -> &'g [Part];
     /// Samples in the group.
@@ -176,7 +180,7 @@ pub(crate) trait DmdNets {
         step: usize,
     ) -> Result<Vec<Var>, TrainError>;
     /// The student's supervised flow-matching loss on the group: `(loss, value)`.
-    fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError>;
+    fn anchor(&self, g: &mut Graph, grp: &Self::Group, draws: &mut Draws<'_>) -> Result<(Var, f32), TrainError>;
     /// A network's parameters and optimiser (`Real` has none: it is frozen).
     fn train_parts(&mut self, net: Net) -> Result<(&mut ParamStore, &mut AdamW), TrainError>;
     /// Shift of the σ schedule and of the fake score's training σ.
@@ -196,15 +200,27 @@ fn hold(parts: &[Part], x: &mut [Vec<f32>]) {
     }
 }
 
-/// `x_σ = (1 − σ_s)·x + σ_s·ε` on the generated entries (σ per sample), the clean value
-/// elsewhere; with `target` also the flow-matching target `ε − x` (0 elsewhere).
+/// The stream of sample `s` of a group whose samples sit at batch positions `idx`.
+fn stream<'d>(draws: &'d mut Draws<'_>, idx: &[usize], s: usize) -> Result<&'d mut Rng, TrainError> {
+    let i = idx.get(s).copied().ok_or_else(|| bad(format!("group sample {s} of {}", idx.len())))?;
+    draws.at(i).ok_or_else(|| bad(format!("no noise stream for batch position {i}")))
+}
+
+/// One σ per sample of a group (`idx`), each from its sample's stream.
+fn per_sample<T>(draws: &mut Draws<'_>, idx: &[usize], mut f: impl FnMut(&mut Rng) -> T) -> Result<Vec<T>, TrainError> {
+    (0..idx.len()).map(|s| Ok(f(stream(draws, idx, s)?))).collect()
+}
+
+/// `x_σ = (1 − σ_s)·x + σ_s·ε` on the generated entries (σ per sample; sample `s`'s noise from
+/// its stream), the clean value elsewhere; with `target` also the flow-matching target `ε − x`
+/// (0 elsewhere).
 fn noise_parts(
     parts: &[Part],
     x: &[Vec<f32>],
     sigma: &[f32],
-    rng: &mut Rng,
+    (draws, idx): (&mut Draws<'_>, &[usize]),
     mut target: Option<&mut Vec<Vec<f32>>>,
-) -> Vec<Vec<f32>> {
+) -> Result<Vec<Vec<f32>>, TrainError> {
     let mut out = Vec::with_capacity(parts.len());
     for (pi, (p, xs)) in parts.iter().zip(x).enumerate() {
         let per = p.per_sample().max(1);
@@ -213,7 +229,7 @@ fn noise_parts(
         for i in 0..v.len() {
             if p.generated[i] {
                 let s = sigma[i / per];
-                let e = rng.normal() as f32;
+                let e = stream(draws, idx, i / per)?.normal() as f32;
                 v[i] = (1.0 - s) * xs[i] + s * e;
                 t[i] = e - xs[i];
             }
@@ -225,7 +241,7 @@ fn noise_parts(
         }
         out.push(v);
     }
-    out
+    Ok(out)
 }
 
 /// Clean estimates `x − σ·v` (σ per sample) of a network's velocity values.
@@ -239,16 +255,23 @@ fn rollout_to<N: DmdNets>(
     cfg: &DmdConfig,
     grp: &N::Group,
     j: usize,
-    rng: &mut Rng,
+    (draws, idx): (&mut Draws<'_>, &[usize]),
 ) -> Result<(Vec<Vec<f32>>, f32), TrainError> {
     let sched = UniPcScheduler::new(nets.shift()).map_err(|e| bad(e.to_string()))?;
     let sigmas = sched.sigmas(cfg.student_steps);
     let parts = nets.parts(grp);
     let b = nets.len(grp);
-    let mut x: Vec<Vec<f32>> = parts
-        .iter()
-        .map(|p| p.clean.iter().zip(&p.generated).map(|(c, g)| if *g { rng.normal() as f32 } else { *c }).collect())
-        .collect();
+    let mut x = Vec::with_capacity(parts.len());
+    for p in parts {
+        let per = p.per_sample().max(1);
+        let mut xs = p.clean.clone();
+        for (i, v) in xs.iter_mut().enumerate() {
+            if p.generated[i] {
+                *v = stream(draws, idx, i / per)?.normal() as f32;
+            }
+        }
+        x.push(xs);
+    }
     let mut run = sched.start(cfg.student_steps).map_err(|e| bad(e.to_string()))?;
     for step in 0..j {
         let sigma = run.sigma().ok_or_else(|| bad("the schedule ended early"))?;
@@ -271,9 +294,13 @@ fn rollout_to<N: DmdNets>(
     Ok((x, sigmas.get(j).copied().unwrap_or(0.0)))
 }
 
+/// Salt of the stream that draws each update's student step `j`.
+const STEP_SALT: u64 = 0x646d_645f_7374_6570;
+
 /// A detached student sample kept for the fake-score updates.
 struct FakeItem<G> {
     grp: G,
+    idx: Vec<usize>,
     x: Vec<Vec<f32>>,
     step: usize,
     w: f32,
@@ -284,16 +311,21 @@ pub(crate) fn dmd_update<N: DmdNets>(
     nets: &mut N,
     cfg: &DmdConfig,
     batch: &[N::Sample],
+    keys: &[u64],
     step: u64,
     sync: &mut GradSync,
 ) -> Result<DmdReport, TrainError> {
     if batch.is_empty() {
         return Err(bad("empty batch"));
     }
+    if keys.len() != batch.len() {
+        return Err(bad(format!("{} noise keys for {} samples", keys.len(), batch.len())));
+    }
     cfg.validate()?;
-    // each rank of a data-parallel job its own stream (rank 0: the single process's)
-    let rank = sync.comm().rank() as u64;
-    let mut rng = step_rng(cfg.seed ^ rank.wrapping_mul(0x9E37_79B9_7F4A_7C15), step);
+    // the step j from the update's own stream (the same on every rank), the rest per sample
+    let j = step_rng(cfg.seed ^ STEP_SALT, step).below(cfg.student_steps.max(1) as u64) as usize;
+    let mut streams = StepStreams::new(cfg.seed, step, keys);
+    let mut draws = streams.draws();
     nets.train_parts(Net::Student)?.0.zero_grad();
     let (mut loss, mut anchor_sum, mut dmd_sum) = (0.0f32, 0.0f32, 0.0f32);
     let mut fakes: Vec<FakeItem<N::Group>> = Vec::new();
@@ -301,10 +333,9 @@ pub(crate) fn dmd_update<N: DmdNets>(
     let n_groups = groups.len();
     for (gi, idx) in groups.into_iter().enumerate() {
         let w = idx.len() as f32 / batch.len() as f32;
-        let grp = nets.build(batch, &idx, &mut rng)?;
+        let grp = nets.build(batch, &idx, &mut draws)?;
         let b = nets.len(&grp);
-        let j = rng.below(cfg.student_steps.max(1) as u64) as usize;
-        let (xj, sj) = rollout_to(nets, cfg, &grp, j, &mut rng)?;
+        let (xj, sj) = rollout_to(nets, cfg, &grp, j, (&mut draws, &idx))?;
         let parts = nets.parts(&grp);
         // the student's clean estimate with gradient
         let mut g = Graph::new(nets.cpu());
@@ -320,8 +351,8 @@ pub(crate) fn dmd_update<N: DmdNets>(
         }
         // re-noise and score with the real and fake networks
         let (lo, hi) = cfg.sigma_range;
-        let sig: Vec<f32> = (0..b).map(|_| lo + (hi - lo) * rng.uniform() as f32).collect();
-        let xr = noise_parts(parts, &xg_val, &sig, &mut rng, None);
+        let sig = per_sample(&mut draws, &idx, |r| lo + (hi - lo) * r.uniform() as f32)?;
+        let xr = noise_parts(parts, &xg_val, &sig, (&mut draws, &idx), None)?;
         let estimate = |net: Net| -> Result<Vec<Vec<f32>>, TrainError> {
             let mut g = Graph::no_grad(nets.cpu());
             let vs = nets.velocity(net, &mut g, &grp, &xr, &sig, j)?;
@@ -346,7 +377,7 @@ pub(crate) fn dmd_update<N: DmdNets>(
                 Some(acc) => g.add(acc, ld)?,
             });
         }
-        let (la, la_val) = nets.anchor(&mut g, &grp, &mut rng)?;
+        let (la, la_val) = nets.anchor(&mut g, &grp, &mut draws)?;
         let total = match total {
             Some(t) => g.add(la, t)?,
             None => la,
@@ -356,7 +387,7 @@ pub(crate) fn dmd_update<N: DmdNets>(
         anchor_sum += w * la_val;
         dmd_sum += w * ld_val;
         sync.backward(g, total, nets.train_parts(Net::Student)?.0, gi + 1 == n_groups)?;
-        fakes.push(FakeItem { grp, x: xg_val, step: j, w });
+        fakes.push(FakeItem { grp, idx, x: xg_val, step: j, w });
     }
     {
         let (store, opt) = nets.train_parts(Net::Student)?;
@@ -370,10 +401,9 @@ pub(crate) fn dmd_update<N: DmdNets>(
         for (fi, item) in fakes.iter().enumerate() {
             let last = fi + 1 == fakes.len();
             let parts = nets.parts(&item.grp);
-            let b = nets.len(&item.grp);
-            let sig: Vec<f32> = (0..b).map(|_| draw_sigma(&mut rng, nets.shift())).collect();
+            let sig = per_sample(&mut draws, &item.idx, |r| draw_sigma(r, nets.shift()))?;
             let mut targets = vec![Vec::new(); parts.len()];
-            let x = noise_parts(parts, &item.x, &sig, &mut rng, Some(&mut targets));
+            let x = noise_parts(parts, &item.x, &sig, (&mut draws, &item.idx), Some(&mut targets))?;
             let mut g = Graph::new(nets.cpu());
             let vs = nets.velocity(Net::Fake, &mut g, &item.grp, &x, &sig, item.step)?;
             let mut l = None;

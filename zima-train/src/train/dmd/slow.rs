@@ -19,12 +19,12 @@
 use zima_core::distill::{Branch, DistillReport, DistillSchedule, Distiller, TrainBatch};
 use zima_core::model::ModelError;
 use zima_models::engine::optim::{AdamW, AdamWConfig};
-use zima_models::engine::{Cpu, Graph, ParamStore, Rng, Tensor, Var};
+use zima_models::engine::{Cpu, Graph, ParamStore, Tensor, Var};
 use zima_models::models::tokens::A;
 use zima_models::models::SlowDit;
 
 use super::super::slow::{slow_velocity, SlowGroup};
-use super::super::{SlowSample, SlowTrainer, TrainError};
+use super::super::{Draws, SlowSample, SlowTrainer, TrainError};
 use super::{bad, distill_err, dmd_update, DmdConfig, DmdNets, DmdReport, Net, Part};
 
 /// DMD of a Slow DiT: the student inside a [`SlowTrainer`], the frozen teacher, the fake score.
@@ -52,11 +52,19 @@ impl SlowDmd {
         Self { student, real, fake, fake_opt: AdamW::new(AdamWConfig::default()), cfg }
     }
 
-    /// One generator update and `fake_updates` fake-score updates.
+    /// One generator update and `fake_updates` fake-score updates on a whole global batch
+    /// (sample `i` at position `i`).
     pub fn step(&mut self, batch: &[SlowSample], step: u64) -> Result<DmdReport, TrainError> {
+        let keys: Vec<u64> = (0..batch.len() as u64).collect();
+        self.step_keyed(batch, &keys, step)
+    }
+
+    /// [`Self::step`], sample `i` drawing from the stream of `keys[i]`, its position in the
+    /// step's global batch ([`crate::train::sample_rngs`]).
+    pub fn step_keyed(&mut self, batch: &[SlowSample], keys: &[u64], step: u64) -> Result<DmdReport, TrainError> {
         let cfg = self.cfg.clone();
         let mut sync = std::mem::take(&mut self.student.sync);
-        let r = dmd_update(self, &cfg, batch, step, &mut sync);
+        let r = dmd_update(self, &cfg, batch, keys, step, &mut sync);
         self.student.sync = sync;
         r
     }
@@ -93,7 +101,7 @@ impl DmdNets for SlowDmd {
         self.student.groups(batch)
     }
 
-    fn build(&self, batch: &[SlowSample], idx: &[usize], _rng: &mut Rng) -> Result<Self::Group, TrainError> {
+    fn build(&self, batch: &[SlowSample], idx: &[usize], _draws: &mut Draws<'_>) -> Result<Self::Group, TrainError> {
         let grp = self.student.clean_group(batch, idx)?;
         let parts = slow_parts(&grp)?;
         Ok((grp, parts))
@@ -130,8 +138,8 @@ impl DmdNets for SlowDmd {
         Ok(out)
     }
 
-    fn anchor(&self, g: &mut Graph, grp: &Self::Group, rng: &mut Rng) -> Result<(Var, f32), TrainError> {
-        let (l, _, _) = self.student.group_loss(&self.student.dit, g, &grp.0, &mut crate::train::Draws::Shared(rng))?;
+    fn anchor(&self, g: &mut Graph, grp: &Self::Group, draws: &mut Draws<'_>) -> Result<(Var, f32), TrainError> {
+        let (l, _, _) = self.student.group_loss(&self.student.dit, g, &grp.0, draws)?;
         let v = g.value(l)?.item()?;
         Ok((l, v))
     }
