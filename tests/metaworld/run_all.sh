@@ -15,7 +15,10 @@
 # HELDOUT (ml10-test), DEMOS (10 per task), EPISODES (evaluation episodes per task, 10),
 # MAX_STEPS (200), PORT (8765), SKIP_TRAIN=1 (evaluate existing checkpoints), SKIP_BASELINES=1 (keep
 # the expert/random results already in results/), ONLY_BASELINES=1
-# (expert + random only: no zima build or training needed).
+# (expert + random only: no zima build or training needed), RANKS (1; N > 1 trains the guided
+# Fast head and the baseline as N MPI ranks × 1 thread each: a build with the `mpi` feature and
+# Open MPI's `mpirun`, docs/training.md "Data-parallel training over MPI"), FAST_MINUTES (the
+# guided head's budget; default its config's 8.5).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT="$PWD"
@@ -26,6 +29,8 @@ DEMOS="${DEMOS:-10}"
 EPISODES="${EPISODES:-10}"
 MAX_STEPS="${MAX_STEPS:-200}"
 PORT="${PORT:-8765}"
+RANKS="${RANKS:-1}"
+FAST_MINUTES="${FAST_MINUTES:-}"
 RUN="$ROOT/runs/metaworld"
 RES="$RUN/results"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -52,8 +57,27 @@ if [ "${ONLY_BASELINES:-0}" = 1 ]; then
 fi
 
 step "build zima"
-cargo build --release -p zima-runtime --bin zima
+if [ "$RANKS" -gt 1 ]; then
+  cargo build --release -p zima-runtime --bin zima --features mpi
+else
+  cargo build --release -p zima-runtime --bin zima
+fi
 ZIMA="$ROOT/target/release/zima"
+export OMPI_ALLOW_RUN_AS_ROOT="${OMPI_ALLOW_RUN_AS_ROOT:-1}" OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="${OMPI_ALLOW_RUN_AS_ROOT_CONFIRM:-1}"
+# `zima train` of configs/metaworld/<stage>.toml; with RANKS > 1 the Fast heads (stage3_fast,
+# baseline_fast) train as RANKS ranks of one thread each, from a copy of the config beside it
+train() {
+  local s=$1; shift
+  local cfg="configs/metaworld/$s.toml"
+  if [ "$RANKS" -gt 1 ] && { [ "$s" = stage3_fast ] || [ "$s" = baseline_fast ]; }; then
+    local ranked="configs/metaworld/.ranks_$s.toml"
+    sed -e 's|^threads = .*|threads = 1|' "$cfg" > "$ranked"
+    mpirun -n "$RANKS" --oversubscribe --bind-to none "$ZIMA" train --quiet --config "$ranked" "$@"
+    rm -f "$ranked"
+  else
+    "$ZIMA" train --quiet --config "$cfg" "$@"
+  fi
+}
 
 step "expert demonstrations ($TRAIN_TASKS x $DEMOS, cached)"
 timed mw gen --tasks "$TRAIN_TASKS" --episodes "$DEMOS" --out "$RUN/data" | tail -n 1 > "$RES/gen.json"
@@ -80,14 +104,18 @@ if [ "${SKIP_TRAIN:-0}" != 1 ]; then
   "$ZIMA" stats --config configs/metaworld/serve_random.toml --horizon 33 --out "$RUN/normalizer.json" "$RUN"/data/*.mcap
   for s in stage1_video stage2_video_action stage3_post stage3_fast dmd_fast; do
     step "train $s"
-    timed "$ZIMA" train --quiet --config "configs/metaworld/$s.toml" | tail -n 1 > "$RES/train_$s.json"
+    if [ "$s" = stage3_fast ] && [ -n "$FAST_MINUTES" ]; then
+      timed train "$s" --max-minutes "$FAST_MINUTES" | tail -n 1 > "$RES/train_$s.json"
+    else
+      timed train "$s" | tail -n 1 > "$RES/train_$s.json"
+    fi
   done
   # the baseline gets the wall time the world model's stages I-III and its Fast head took
   budget=$("$PY" -c 'import json, sys
 print(sum(json.loads(open(f).read().strip().splitlines()[-1])["train_seconds"] for f in sys.argv[1:]) / 60.0)' \
     "$RES"/train_stage1_video.json "$RES"/train_stage2_video_action.json "$RES"/train_stage3_post.json "$RES"/train_stage3_fast.json)
   step "train baseline_fast (no world model, $budget min)"
-  timed "$ZIMA" train --quiet --config configs/metaworld/baseline_fast.toml --max-minutes "$budget" | tail -n 1 > "$RES/train_baseline_fast.json"
+  timed train baseline_fast --max-minutes "$budget" | tail -n 1 > "$RES/train_baseline_fast.json"
 fi
 
 for p in policy_slow_only policy_slow_fast policy_distilled policy_baseline; do

@@ -14,7 +14,7 @@
 //!   `seed`), reporting its success and goal distance.
 //! * `ros2` — a ROS 2 robot through the config's `[ros2]` section (topics, QoS, domain; see
 //!   [`crate::ros2`]): waits for the first `JointState`, controls until `seconds` pass or
-//!   Ctrl-C, stops cleanly (the robot holds the last safe command) and finishes the recording
+//!   Ctrl-C (or SIGTERM), stops cleanly (the robot holds the last safe command) and finishes the recording
 //!   atomically. Needs the `ros2` feature; without it the run is refused with that reason.
 //!
 //! A robot crate adds its own (a vendor SDK, another simulator) by registering a factory in its
@@ -115,7 +115,7 @@ impl RobotIo for SimIo {
     }
 }
 
-/// Set by Ctrl-C: a ROS 2 session stops at its next check.
+/// Set by Ctrl-C or SIGTERM: a ROS 2 session stops at its next check.
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// A ROS 2 robot through the config's `[ros2]` section.

@@ -180,9 +180,12 @@ fn a_rank_that_dies_ends_the_job_and_leaves_the_last_checkpoint_intact() {
     let out = job.wait_with_output().expect("wait");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "the job went on without rank 1");
-    // mpirun names the rank; rank 0 named each checkpoint's step as it wrote it
+    // mpirun names the rank that died; rank 0 named each checkpoint's step as it wrote it, and
+    // the step it was in when mpirun stopped it
     assert!(err.contains("rank 1"), "{err}");
     assert!(err.contains("zima: rank 0 of 2: checkpoint at step"), "{err}");
+    assert!(err.contains("zima: rank 0 of 2: stopped by a signal in stage 'fast' during step "), "{err}");
+    assert!(err.contains("(last checkpoint: step "), "{err}");
     // the last checkpoint loads: a single process resumes from it
     let (ok, out, err) = zima(&["train", "--quiet", "--config", cfg.to_str().expect("utf8"), "--max-minutes", "0.02"]);
     assert!(ok, "{err}");

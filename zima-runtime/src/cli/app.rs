@@ -115,7 +115,7 @@ enum Command {
     /// thread, control clock, safety projection). The robot I/O is a registered `robot`
     /// component (`zima plugins` lists them): the built-in tabletop simulator `sim` (one task
     /// episode), a ROS 2 robot `ros2` (topics, QoS and domain from the config's `[ros2]`
-    /// section; runs until `--seconds` or Ctrl-C), or a plugin's own. Prints one JSON line:
+    /// section; runs until `--seconds`, Ctrl-C or SIGTERM), or a plugin's own. Prints one JSON line:
     /// control rate, Fast latency, guidance rate, held ticks (and success, steps on the
     /// simulator).
     Run {

@@ -55,7 +55,17 @@ pub fn job() -> anyhow::Result<Parallel> {
     #[cfg(feature = "mpi")]
     {
         let world = zima_train::parallel::mpi::MpiWorld::init().map_err(anyhow::Error::msg)?;
-        Ok(Parallel::new(std::sync::Arc::new(world)))
+        let job = Parallel::new(std::sync::Arc::new(world));
+        // a job that loses a rank is ended by mpirun: SIGTERM to the others (SIGKILL a second
+        // later), which finds them blocked in the step's all-reduce; each names where it was
+        let (progress, rank, size) = (job.progress.clone(), job.comm.rank(), job.comm.size());
+        if let Err(e) = ctrlc::set_handler(move || {
+            eprintln!("{}", progress.report(rank, size, "stopped by a signal"));
+            std::process::exit(143);
+        }) {
+            eprintln!("zima: rank {rank} of {size}: no report on a signal ({e})");
+        }
+        Ok(job)
     }
     #[cfg(not(feature = "mpi"))]
     anyhow::bail!(

@@ -17,6 +17,7 @@
 //! which `zima train` opens when it is started by `mpirun` or `srun` ([`launched_by_mpi`]).
 
 use std::fmt::Debug;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -151,13 +152,57 @@ pub struct SyncStats {
     pub hidden_floats: u64,
 }
 
-/// The job a stage trains in: its communicator and what its reductions cost.
+/// Where this rank's training stands: the stage, the step it is in and the last checkpoint
+/// (rank 0's), readable from another thread — what a rank stopped by a signal reports
+/// ([`JobProgress::report`]; a rank blocked in a collective of a job that lost a rank is
+/// stopped by `mpirun` this way).
+#[derive(Debug, Default)]
+pub struct JobProgress {
+    stage: Mutex<String>,
+    step: AtomicU64,
+    checkpoint: AtomicU64,
+}
+
+impl JobProgress {
+    /// A stage starts at step `step` (resumed from the checkpoint of `step` steps when > 0).
+    pub fn start(&self, stage: &str, step: u64) {
+        *self.stage.lock().unwrap_or_else(|e| e.into_inner()) = stage.to_string();
+        self.step.store(step, Ordering::SeqCst);
+        self.checkpoint.store(step, Ordering::SeqCst);
+    }
+
+    /// Step `step` (0-based) begins.
+    pub fn step(&self, step: u64) {
+        self.step.store(step, Ordering::SeqCst);
+    }
+
+    /// A checkpoint of `steps` completed steps was written.
+    pub fn checkpoint(&self, steps: u64) {
+        self.checkpoint.store(steps, Ordering::SeqCst);
+    }
+
+    /// `zima: rank r of N: <why> in stage 's' during step k (last checkpoint: step c)`.
+    pub fn report(&self, rank: usize, size: usize, why: &str) -> String {
+        let stage = self.stage.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        let (step, ck) = (self.step.load(Ordering::SeqCst), self.checkpoint.load(Ordering::SeqCst));
+        let ck = if ck == 0 { "none yet".to_string() } else { format!("step {ck}") };
+        if stage.is_empty() {
+            format!("zima: rank {rank} of {size}: {why} before its stage started")
+        } else {
+            format!("zima: rank {rank} of {size}: {why} in stage '{stage}' during step {step} (last checkpoint: {ck})")
+        }
+    }
+}
+
+/// The job a stage trains in: its communicator, what its reductions cost and where it stands.
 #[derive(Debug, Clone)]
 pub struct Parallel {
     /// The ranks.
     pub comm: Arc<dyn Collective>,
     /// Summed over every [`GradSync`] made by [`Parallel::grad_sync`].
     pub stats: Arc<Mutex<SyncStats>>,
+    /// The stage and step this rank is in.
+    pub progress: Arc<JobProgress>,
 }
 
 impl Default for Parallel {
@@ -169,7 +214,7 @@ impl Default for Parallel {
 impl Parallel {
     /// The job of `comm`'s ranks.
     pub fn new(comm: Arc<dyn Collective>) -> Self {
-        Parallel { comm, stats: Arc::default() }
+        Parallel { comm, stats: Arc::default(), progress: Arc::default() }
     }
 
     /// A gradient reducer over the job's ranks, counting into [`Parallel::stats`].
@@ -375,6 +420,22 @@ mod tests {
                 assert_eq!(all, single, "batch {batch}, {size} ranks, step {step}");
             }
         }
+    }
+
+    #[test]
+    fn a_rank_names_its_stage_step_and_last_checkpoint() {
+        let p = JobProgress::default();
+        assert_eq!(p.report(1, 2, "stopped"), "zima: rank 1 of 2: stopped before its stage started");
+        p.start("fast", 0);
+        p.step(3);
+        let none = "zima: rank 0 of 2: stopped in stage 'fast' during step 3 (last checkpoint: none yet)";
+        assert_eq!(p.report(0, 2, "stopped"), none);
+        p.checkpoint(5);
+        p.step(7);
+        assert!(p.report(0, 2, "stopped").ends_with("during step 7 (last checkpoint: step 5)"));
+        // a resumed stage starts from its checkpoint
+        p.start("video", 40);
+        assert!(p.report(0, 4, "stopped").ends_with("in stage 'video' during step 40 (last checkpoint: step 40)"));
     }
 
     #[test]

@@ -902,10 +902,12 @@ pub fn run_stage(
     // a budget already spent by the runs before ends the stage where they left it
     let mut budget_reached = budget_s.is_some_and(|b| prior_s >= b) && start < section.steps;
     let mut done_steps = start;
+    par.progress.start(stage.name(), start);
     for step in start..section.steps {
         if budget_reached {
             break;
         }
+        par.progress.step(step);
         let mut clips = Vec::with_capacity(local);
         for _ in 0..local {
             clips.push(prefetch.next()?);
@@ -942,13 +944,16 @@ pub fn run_stage(
             par.comm.sum_f64(&mut flag);
             budget_reached = flag[0] > 0.0;
         }
-        if lead && (done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached) {
-            let ck = stage_checkpoint(done, &cfg, &inputs.normalizer, trained_s, budget_reached)?;
-            save_checkpoint(trainer.as_mut(), ema.as_ref(), &run, ck, section.keep)?;
-            if ranks > 1 {
-                // where a job that loses a rank can resume from
-                eprintln!("zima: rank 0 of {ranks}: checkpoint at step {done}");
+        if done % section.checkpoint_every.max(1) == 0 || done == section.steps || budget_reached {
+            if lead {
+                let ck = stage_checkpoint(done, &cfg, &inputs.normalizer, trained_s, budget_reached)?;
+                save_checkpoint(trainer.as_mut(), ema.as_ref(), &run, ck, section.keep)?;
+                if ranks > 1 {
+                    // where a job that loses a rank can resume from
+                    eprintln!("zima: rank 0 of {ranks}: checkpoint at step {done}");
+                }
             }
+            par.progress.checkpoint(done);
         }
     }
     bar.finish();
