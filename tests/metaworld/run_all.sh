@@ -18,7 +18,10 @@
 # (expert + random only: no zima build or training needed), RANKS (1; N > 1 trains the guided
 # Fast head and the baseline as N MPI ranks × 1 thread each: a build with the `mpi` feature and
 # Open MPI's `mpirun`, docs/training.md "Data-parallel training over MPI"), FAST_MINUTES (the
-# guided head's budget; default its config's 8.5).
+# guided head's budget; default its config's 8.5), EVAL_ARGS (how the served chunks are run:
+# default "--replan 4 --ensemble 0.1", a chunk requested every 4 control steps and the chunks
+# covering a step averaged, ACT's temporal ensembling; "--replan 16" runs each chunk open-loop
+# for 16 steps).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT="$PWD"
@@ -31,6 +34,7 @@ MAX_STEPS="${MAX_STEPS:-200}"
 PORT="${PORT:-8765}"
 RANKS="${RANKS:-1}"
 FAST_MINUTES="${FAST_MINUTES:-}"
+EVAL_ARGS="${EVAL_ARGS:---replan 4 --ensemble 0.1}"
 RUN="$ROOT/runs/metaworld"
 RES="$RUN/results"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -123,7 +127,8 @@ for p in policy_slow_only policy_slow_fast policy_distilled policy_baseline; do
   "$ZIMA" serve --config "configs/metaworld/$p.toml" --port "$PORT" > "$RES/serve_$p.log" 2>&1 &
   pid=$!
   trap 'kill $pid 2>/dev/null || true' EXIT
-  mw eval --port "$PORT" --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --heldout-split video_only --episodes "$EPISODES" --max-steps "$MAX_STEPS" | tail -n 1 > "$RES/$p.json"
+  # shellcheck disable=SC2086 # EVAL_ARGS is a list of flags
+  mw eval --port "$PORT" --tasks "$TRAIN_TASKS" --heldout "$HELDOUT" --heldout-split video_only --episodes "$EPISODES" --max-steps "$MAX_STEPS" $EVAL_ARGS | tail -n 1 > "$RES/$p.json"
   kill "$pid" 2>/dev/null || true
   wait "$pid" 2>/dev/null || true
   trap - EXIT
