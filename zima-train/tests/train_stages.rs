@@ -388,6 +388,9 @@ fn a_fast_step_on_a_batch_averages_the_losses_of_its_halves() {
         let half = 0.5 * (a + b);
         assert!((whole - half).abs() <= 1e-5 * whole, "step {step}: batch {whole}, halves {a} and {b}");
     }
+    // a noise key past any global batch is an error, not a panic or a huge allocation
+    let e = fresh().step_keyed(&data[..1], &[u64::MAX], 0).unwrap_err().to_string();
+    assert!(e.contains("noise key"), "{e}");
 }
 
 /// Fast samples whose actions are bimodal given the observation (pairs of samples share the

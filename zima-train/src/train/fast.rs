@@ -495,7 +495,7 @@ impl FastTrainer {
         if keys.len() != batch.len() {
             return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
         }
-        let mut streams = StepStreams::new(self.cfg.seed, step, keys);
+        let mut streams = StepStreams::new(self.cfg.seed, step, keys)?;
         let mut draws = streams.draws();
         self.fast.store_mut().zero_grad();
         let mut total = 0.0f32;

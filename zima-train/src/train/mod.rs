@@ -112,12 +112,23 @@ pub fn step_rng(seed: u64, step: u64) -> Rng {
 /// `k` is the `k`-th seed drawn from the step's generator, so what a sample draws does not
 /// depend on the other samples of its shard nor on which rank of a data-parallel job
 /// ([`crate::parallel`]) trains it.
-pub fn sample_rngs(seed: u64, step: u64, keys: &[u64]) -> Vec<Rng> {
+///
+/// Errors for a key at or past [`MAX_BATCH_POSITION`].
+pub fn sample_rngs(seed: u64, step: u64, keys: &[u64]) -> Result<Vec<Rng>, TrainError> {
+    if let Some((i, k)) = keys.iter().enumerate().find(|(_, k)| **k >= MAX_BATCH_POSITION) {
+        return Err(TrainError::Sample {
+            index: i,
+            message: format!("noise key {k}: a position in the global batch must be below {MAX_BATCH_POSITION}"),
+        });
+    }
     let n = keys.iter().max().map_or(0, |m| *m as usize + 1);
     let mut r = step_rng(seed, step);
     let all: Vec<u64> = (0..n).map(|_| r.next_u64()).collect();
-    keys.iter().map(|&k| Rng::new(all[k as usize])).collect()
+    Ok(keys.iter().map(|&k| Rng::new(all[k as usize])).collect())
 }
+
+/// The largest global batch whose positions [`sample_rngs`] keys (2²⁰ samples per step).
+pub const MAX_BATCH_POSITION: u64 = 1 << 20;
 
 /// Where samples draw their randomness: training steps draw sample `i` from its own stream
 /// ([`StepStreams`], keyed by its position in the step's global batch), so that a step draws
@@ -148,8 +159,8 @@ pub struct StepStreams {
 
 impl StepStreams {
     /// The streams of step `step` for samples at global batch positions `keys`.
-    pub fn new(seed: u64, step: u64, keys: &[u64]) -> Self {
-        StepStreams { each: sample_rngs(seed, step, keys) }
+    pub fn new(seed: u64, step: u64, keys: &[u64]) -> Result<Self, TrainError> {
+        Ok(StepStreams { each: sample_rngs(seed, step, keys)? })
     }
 
     /// Where the step's samples draw from.

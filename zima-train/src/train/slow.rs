@@ -463,7 +463,7 @@ impl SlowTrainer {
         if keys.len() != batch.len() {
             return Err(bad(0, format!("{} noise keys for {} samples", keys.len(), batch.len())));
         }
-        let mut streams = StepStreams::new(self.cfg.seed, step, keys);
+        let mut streams = StepStreams::new(self.cfg.seed, step, keys)?;
         let mut draws = streams.draws();
         self.dit.store_mut().zero_grad();
         let (mut loss, mut lv, mut la) = (0.0f32, 0.0f32, 0.0f32);

@@ -206,7 +206,7 @@ fn stream<'d>(draws: &'d mut Draws<'_>, idx: &[usize], s: usize) -> Result<&'d m
     draws.at(i).ok_or_else(|| bad(format!("no noise stream for batch position {i}")))
 }
 
-/// One σ per sample of a group (`idx`), each from its sample's stream.
+/// One value per sample of a group (`idx`), each drawn from its sample's stream.
 fn per_sample<T>(draws: &mut Draws<'_>, idx: &[usize], mut f: impl FnMut(&mut Rng) -> T) -> Result<Vec<T>, TrainError> {
     (0..idx.len()).map(|s| Ok(f(stream(draws, idx, s)?))).collect()
 }
@@ -226,12 +226,14 @@ fn noise_parts(
         let per = p.per_sample().max(1);
         let mut v = p.clean.clone();
         let mut t = vec![0.0f32; v.len()];
-        for i in 0..v.len() {
-            if p.generated[i] {
-                let s = sigma[i / per];
-                let e = stream(draws, idx, i / per)?.normal() as f32;
-                v[i] = (1.0 - s) * xs[i] + s * e;
-                t[i] = e - xs[i];
+        for (s, &sg) in sigma.iter().enumerate().take(v.len().div_ceil(per)) {
+            let rng = stream(draws, idx, s)?;
+            for i in s * per..((s + 1) * per).min(v.len()) {
+                if p.generated[i] {
+                    let e = rng.normal() as f32;
+                    v[i] = (1.0 - sg) * xs[i] + sg * e;
+                    t[i] = e - xs[i];
+                }
             }
         }
         if let Some(tg) = target.as_deref_mut() {
@@ -265,9 +267,12 @@ fn rollout_to<N: DmdNets>(
     for p in parts {
         let per = p.per_sample().max(1);
         let mut xs = p.clean.clone();
-        for (i, v) in xs.iter_mut().enumerate() {
-            if p.generated[i] {
-                *v = stream(draws, idx, i / per)?.normal() as f32;
+        for (s, sample) in xs.chunks_mut(per).enumerate() {
+            let rng = stream(draws, idx, s)?;
+            for (v, gen) in sample.iter_mut().zip(&p.generated[s * per..]) {
+                if *gen {
+                    *v = rng.normal() as f32;
+                }
             }
         }
         x.push(xs);
@@ -324,7 +329,7 @@ pub(crate) fn dmd_update<N: DmdNets>(
     cfg.validate()?;
     // the step j from the update's own stream (the same on every rank), the rest per sample
     let j = step_rng(cfg.seed ^ STEP_SALT, step).below(cfg.student_steps.max(1) as u64) as usize;
-    let mut streams = StepStreams::new(cfg.seed, step, keys);
+    let mut streams = StepStreams::new(cfg.seed, step, keys)?;
     let mut draws = streams.draws();
     nets.train_parts(Net::Student)?.0.zero_grad();
     let (mut loss, mut anchor_sum, mut dmd_sum) = (0.0f32, 0.0f32, 0.0f32);
