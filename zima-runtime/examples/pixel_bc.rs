@@ -18,15 +18,17 @@
 //!   a new chunk every `replan` ticks, no executor. It prints one JSON line (task-macro success,
 //!   the 95% Wilson interval, the mean goal distance, per-task counts).
 #![allow(missing_docs)]
+mod common;
+
 use anyhow::{bail, ensure, Context};
+use common::{label, record_expert, rollout, AHEAD, DOF};
 use std::io::{BufWriter, Read, Write};
 use std::process::{Command, Stdio};
 use std::time::Instant;
-use zima_sim_tabletop::tasks::{self, TaskSpec};
-use zima_sim_tabletop::{Expert, SimConfig, TabletopSim};
+use zima_sim_tabletop::tasks;
+use zima_sim_tabletop::{SimConfig, TabletopSim};
 
-const AHEAD: usize = 16;
-const WIDTH: usize = 8;
+const WIDTH: usize = DOF + 1;
 const VIEW: usize = 64;
 
 fn input(sim: &TabletopSim, task: usize, out: &mut Vec<u8>) {
@@ -44,16 +46,6 @@ fn views(sim: &TabletopSim, out: &mut Vec<u8>) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn label(q: &[f64], cmds: &[Vec<f64>], out: &mut Vec<u8>) {
-    for k in 0..AHEAD {
-        let c = &cmds[k.min(cmds.len() - 1)];
-        for j in 0..WIDTH - 1 {
-            out.extend(((c[j] - q[j]) as f32).to_le_bytes());
-        }
-        out.extend((c[WIDTH - 1] as f32).to_le_bytes());
-    }
-}
-
 fn config() -> SimConfig {
     SimConfig { width: VIEW, height: VIEW, ..SimConfig::default() }
 }
@@ -67,32 +59,19 @@ fn dump(scenes: u64, path: &str) -> anyhow::Result<()> {
     let (t0, mut records) = (Instant::now(), 0usize);
     for (id, task) in seen.iter().enumerate() {
         for seed in 0..scenes {
-            let mut sim = TabletopSim::new(config())?;
-            sim.reset(task, seed);
-            let mut expert = Expert::new();
-            let (mut frames, mut cmds) = (vec![], vec![]);
-            let mut after = None;
-            for _ in 0..task.max_steps + AHEAD {
+            let mut frames = vec![];
+            let cmds = record_expert(task, seed, config(), |sim| {
                 let (mut x, mut v) = (vec![], vec![]);
-                input(&sim, id, &mut x);
-                views(&sim, &mut v)?;
+                input(sim, id, &mut x);
+                views(sim, &mut v)?;
                 frames.push((x, v, sim.state()));
-                let c = expert.act(&sim)?;
-                sim.step(&c)?;
-                cmds.push(c);
-                if sim.success() && after.is_none() {
-                    after = Some(cmds.len() + AHEAD);
-                }
-                if after.is_some_and(|a| cmds.len() >= a) {
-                    break;
-                }
-            }
-            ensure!(after.is_some(), "{} seed {seed}: the expert failed", task.name);
+                Ok(())
+            })?;
             for (i, (x, v, q)) in frames.iter().enumerate() {
-                let mut y = vec![];
-                label(q, &cmds[i..], &mut y);
                 w.write_all(x)?;
-                w.write_all(&y)?;
+                for y in label(q, &cmds[i..]) {
+                    w.write_all(&y.to_le_bytes())?;
+                }
                 w.write_all(v)?;
                 records += 1;
             }
@@ -128,30 +107,6 @@ impl Policy {
     }
 }
 
-fn rollout(p: &mut Policy, task: &TaskSpec, id: usize, seed: u64, replan: usize) -> anyhow::Result<(bool, f64)> {
-    let mut sim = TabletopSim::new(config())?;
-    sim.reset(task, seed);
-    let limits: Vec<(f64, f64)> = sim.arm().limits().iter().map(|l| (l.lower, l.upper)).collect();
-    let mut t = 0;
-    while t < task.max_steps {
-        let q = sim.state();
-        let y = p.chunk(&sim, id)?;
-        for k in 0..replan {
-            let mut c: Vec<f64> = (0..WIDTH - 1).map(|j| q[j] + y[k * WIDTH + j] as f64).collect();
-            c.push((y[k * WIDTH + WIDTH - 1] as f64).clamp(0.0, 1.0));
-            for (v, (lo, hi)) in c.iter_mut().zip(&limits) {
-                *v = v.clamp(*lo, *hi);
-            }
-            sim.step(&c)?;
-            t += 1;
-            if sim.success() {
-                return Ok((true, sim.goal_distance()));
-            }
-        }
-    }
-    Ok((false, sim.goal_distance()))
-}
-
 fn eval(replan: usize, first: u64, program: &[String]) -> anyhow::Result<()> {
     let (prog, args) = program.split_first().context("eval needs a policy program")?;
     let mut child =
@@ -159,32 +114,15 @@ fn eval(replan: usize, first: u64, program: &[String]) -> anyhow::Result<()> {
     let stdin = child.stdin.take().context("stdin")?;
     let stdout = child.stdout.take().context("stdout")?;
     let mut p = Policy { child, stdin, stdout };
-    let seen = tasks::seen();
-    let mut per_task = serde_json::Map::new();
-    let (mut wins, mut eps, mut dist, mut macro_sum) = (0, 0, 0.0, 0.0);
     let t0 = Instant::now();
-    for (id, task) in seen.iter().enumerate() {
-        let mut k = 0;
-        for seed in first..first + 10 {
-            let (ok, d) = rollout(&mut p, task, id, seed, replan)?;
-            k += ok as usize;
-            dist += d;
-            eps += 1;
-        }
-        wins += k;
-        macro_sum += k as f64 / 10.0;
-        per_task.insert(task.name.clone(), serde_json::json!([k, 10]));
-    }
+    let extra = serde_json::json!({ "replan_ticks": replan, "first_seed": first });
+    common::evaluate(&tasks::seen(), first..first + 10, extra, |id, task, seed| {
+        let (ok, d, _) = rollout(task, seed, config(), replan, |sim| p.chunk(sim, id))?;
+        Ok((ok, d))
+    })?;
+    eprintln!("evaluated in {:.1} s", t0.elapsed().as_secs_f64());
     drop(p.stdin);
     let _ = p.child.wait();
-    println!(
-        "{}",
-        serde_json::json!({
-            "replan_ticks": replan, "first_seed": first, "seen_task_macro": macro_sum / seen.len() as f64,
-            "ci95": zima_runtime::closed_loop::wilson95(wins, eps), "mean_goal_distance_m": dist / eps as f64,
-            "eval_seconds": t0.elapsed().as_secs_f64(), "tasks": per_task,
-        })
-    );
     Ok(())
 }
 

@@ -17,14 +17,14 @@
 //! separates what the views make hard (finding the objects) from what the tasks make hard
 //! (the motion that follows from known object positions) at the demo's amount of data.
 #![allow(missing_docs)]
+mod common;
+
 use anyhow::Context;
+use common::{label, record_expert, rollout, AHEAD};
 use nalgebra::DMatrix;
 use std::time::Instant;
-use zima_sim_tabletop::tasks::{self, TaskKind, TaskSpec};
+use zima_sim_tabletop::tasks::{self, TaskKind};
 use zima_sim_tabletop::{Expert, SimConfig, TabletopSim};
-
-const AHEAD: usize = 16;
-const DOF: usize = 7;
 
 /// Whether the features hide the objects (`blind`: the object, goal, grasp and drawer features
 /// are zero), set once from the command line.
@@ -87,17 +87,6 @@ fn all_features(sim: &TabletopSim, task_id: usize, n_tasks: usize) -> Vec<f32> {
     f.push(w.drawer.as_ref().map_or(0.0, |d| d.opening as f32));
     f.extend((0..n_tasks).map(|i| if i == task_id { 1.0 } else { 0.0 }));
     f
-}
-
-/// The label of a state: the next `AHEAD` commands (joint deltas from `q`, gripper absolute).
-fn label(q: &[f64], cmds: &[Vec<f64>]) -> Vec<f32> {
-    let mut y = Vec::with_capacity(AHEAD * (DOF + 1));
-    for k in 0..AHEAD {
-        let c = &cmds[k.min(cmds.len() - 1)];
-        y.extend((0..DOF).map(|j| (c[j] - q[j]) as f32));
-        y.push(c[DOF] as f32);
-    }
-    y
 }
 
 /// The expert's commands from a copy of `sim` (a fresh plan from its current world).
@@ -249,42 +238,6 @@ fn predict(net: &Mlp, norm: &Norm, f: &[f32]) -> Vec<f32> {
     (0..out.ncols()).map(|c| out[(0, c)] * norm.sy[c] + norm.my[c]).collect()
 }
 
-/// Runs the policy on `task`/`seed`; returns success, the goal distance and the visited
-/// simulator states at each replanning tick.
-fn rollout(
-    net: &Mlp,
-    norm: &Norm,
-    task: &TaskSpec,
-    id: usize,
-    n: usize,
-    seed: u64,
-    replan: usize,
-) -> anyhow::Result<(bool, f64, Vec<TabletopSim>)> {
-    let mut sim = TabletopSim::new(SimConfig::default())?;
-    sim.reset(task, seed);
-    let limits: Vec<(f64, f64)> = sim.arm().limits().iter().map(|l| (l.lower, l.upper)).collect();
-    let mut visited = vec![];
-    let mut t = 0;
-    while t < task.max_steps {
-        visited.push(sim.clone());
-        let q = sim.state();
-        let y = predict(net, norm, &features(&sim, id, n));
-        for k in 0..replan {
-            let mut c: Vec<f64> = (0..DOF).map(|j| q[j] + y[k * (DOF + 1) + j] as f64).collect();
-            c.push((y[k * (DOF + 1) + DOF] as f64).clamp(0.0, 1.0));
-            for (v, (lo, hi)) in c.iter_mut().zip(&limits) {
-                *v = v.clamp(*lo, *hi);
-            }
-            sim.step(&c)?;
-            t += 1;
-            if sim.success() {
-                return Ok((true, sim.goal_distance(), visited));
-            }
-        }
-    }
-    Ok((false, sim.goal_distance(), visited))
-}
-
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let num = |i: usize, d: f64| args.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(d);
@@ -299,24 +252,11 @@ fn main() -> anyhow::Result<()> {
     let t0 = Instant::now();
     for (id, task) in seen.iter().enumerate() {
         for seed in 0..scenes {
-            let mut sim = TabletopSim::new(SimConfig::default())?;
-            sim.reset(task, seed);
-            let mut expert = Expert::new();
-            let (mut states, mut cmds) = (vec![], vec![]);
-            let mut after = None;
-            for _ in 0..task.max_steps + AHEAD {
-                states.push((features(&sim, id, n), sim.state()));
-                let c = expert.act(&sim)?;
-                sim.step(&c)?;
-                cmds.push(c);
-                if sim.success() && after.is_none() {
-                    after = Some(cmds.len() + AHEAD);
-                }
-                if after.is_some_and(|a| cmds.len() >= a) {
-                    break;
-                }
-            }
-            anyhow::ensure!(after.is_some(), "{} seed {seed}: the expert failed", task.name);
+            let mut states = vec![];
+            let cmds = record_expert(task, seed, SimConfig::default(), |sim| {
+                states.push((features(sim, id, n), sim.state()));
+                Ok(())
+            })?;
             for (i, (f, q)) in states.iter().enumerate() {
                 data.x.push(f.clone());
                 data.y.push(label(q, &cmds[i..]));
@@ -326,29 +266,18 @@ fn main() -> anyhow::Result<()> {
     eprintln!("{} samples from {} episodes in {:.1} s", data.x.len(), scenes as usize * n, t0.elapsed().as_secs_f64());
     for round in 0..=rounds {
         let (net, norm) = train(&data, minutes, round as u64 + 1);
-        let mut per_task = serde_json::Map::new();
-        let (mut wins, mut eps, mut dist) = (0, 0, 0.0);
-        let mut macro_sum = 0.0;
-        for (id, task) in seen.iter().enumerate() {
-            let mut k = 0;
-            for seed in 1000..1010 {
-                let (ok, d, _) = rollout(&net, &norm, task, id, n, seed, replan)?;
-                k += ok as usize;
-                dist += d;
-                eps += 1;
-            }
-            wins += k;
-            macro_sum += k as f64 / 10.0;
-            per_task.insert(task.name.clone(), serde_json::json!([k, 10]));
-        }
-        println!(
-            "{}",
-            serde_json::json!({
-                "scenes_per_task": scenes, "train_minutes": minutes, "replan_ticks": replan, "dagger_round": round,
-                "samples": data.x.len(), "blind": BLIND.get().copied().unwrap_or(false), "seen_task_macro": macro_sum / n as f64, "ci95": zima_runtime::closed_loop::wilson95(wins, eps),
-                "mean_goal_distance_m": dist / eps as f64, "tasks": per_task,
-            })
-        );
+        let (net, norm) = (&net, &norm);
+        let policy = |id: usize| {
+            move |sim: &TabletopSim| -> anyhow::Result<Vec<f32>> { Ok(predict(net, norm, &features(sim, id, n))) }
+        };
+        let extra = serde_json::json!({
+            "scenes_per_task": scenes, "train_minutes": minutes, "replan_ticks": replan, "dagger_round": round,
+            "samples": data.x.len(), "blind": BLIND.get().copied().unwrap_or(false),
+        });
+        common::evaluate(&seen, 1000..1010, extra, |id, task, seed| {
+            let (ok, d, _) = rollout(task, seed, SimConfig::default(), replan, policy(id))?;
+            Ok((ok, d))
+        })?;
         if round == rounds {
             break;
         }
@@ -356,7 +285,7 @@ fn main() -> anyhow::Result<()> {
         let before = data.x.len();
         for (id, task) in seen.iter().enumerate() {
             for seed in 0..scenes {
-                let (_, _, visited) = rollout(&net, &norm, task, id, n, seed, replan)?;
+                let (_, _, visited) = rollout(task, seed, SimConfig::default(), replan, policy(id))?;
                 for s in visited {
                     let cmds = expert_rollout(&s, None).with_context(|| format!("{} seed {seed}", task.name))?;
                     data.x.push(features(&s, id, n));
