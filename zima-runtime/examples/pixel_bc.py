@@ -1,13 +1,16 @@
 """The PyTorch half of the `pixel_bc` example: a plain CNN behaviour-cloning policy on the
 tabletop's rendered views (see pixel_bc.rs for the record format and the evaluation).
 
-    python pixel_bc.py train <records> <model.pt> [--minutes 5] [--size 32] [--state] [--shift 0]
+    python pixel_bc.py train <records> <model.pt> [--minutes 5] [--steps 0] [--size 32] [--state] [--shift 0]
+                             [--bottleneck 0]
     python pixel_bc.py serve <model.pt>          # started by `pixel_bc eval`
 
 Model: the three views stacked as channels → 4 convolutions (32 5×5/2, 64 3×3/2, 64 3×3/2,
 128 3×3/2, ReLU) flattened, a learned 32-D task embedding (and with --state the normalised
 joints) → MLP 256-256 → the 16 × 8 chunk, normalised per dimension; MSE, Adam 3e-4, batch 64.
 --shift k: random translations of up to k pixels (replicate padding) while training.
+--bottleneck n: a linear map of the flattened conv features onto n values before the MLP (zima's
+conv stem projects its map onto the head's width, 32 for `mini-px`).
 """
 
 import argparse
@@ -33,19 +36,22 @@ def to_input(img, size):
 
 
 class Net(nn.Module):
-    def __init__(self, size, n_tasks, state):
+    def __init__(self, size, n_tasks, state, bottleneck=0):
         super().__init__()
         self.conv = nn.Sequential(nn.Conv2d(9, 32, 5, 2, 2), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 128, 3, 2, 1), nn.ReLU())
         with torch.no_grad():
             nf = self.conv(torch.zeros(1, 9, size, size)).numel()
+        self.squeeze = nn.Linear(nf, bottleneck) if bottleneck > 0 else None
+        nf = bottleneck if bottleneck > 0 else nf
         self.task = nn.Embedding(n_tasks, 32)
         self.state = state
         self.mlp = nn.Sequential(nn.Linear(nf + 32 + (8 if state else 0), 256), nn.ReLU(), nn.Linear(256, 256),
                                  nn.ReLU(), nn.Linear(256, AHEAD * WIDTH))
 
     def forward(self, x, st, t):
-        f = [self.conv(x).flatten(1), self.task(t)]
+        f = self.conv(x).flatten(1)
+        f = [f if self.squeeze is None else self.squeeze(f), self.task(t)]
         if self.state:
             f.append(st)
         return self.mlp(torch.cat(f, 1))
@@ -80,10 +86,10 @@ def train(a):
     t = torch.from_numpy(rec["task"].astype(np.int64))
     sm, ss = st.mean(0), st.std(0).clamp_min(1e-3)
     ym, ys = y.mean(0), y.std(0).clamp_min(1e-3)
-    net = Net(a.size, n_tasks, a.state)
+    net = Net(a.size, n_tasks, a.state, a.bottleneck)
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
     t0, step = time.time(), 0
-    while time.time() - t0 < a.minutes * 60:
+    while time.time() - t0 < a.minutes * 60 and (a.steps <= 0 or step < a.steps):
         i = torch.randint(0, n, (a.batch,))
         xb = shift(x_all[i], a.shift)
         loss = F.mse_loss(net(xb, (st[i] - sm) / ss, t[i]), (y[i] - ym) / ys)
@@ -96,13 +102,13 @@ def train(a):
     print(f"trained {step} steps at batch {a.batch} on {n} records in {time.time() - t0:.0f} s, loss {loss.item():.4f}",
           file=sys.stderr)
     torch.save({"net": net.state_dict(), "norm": (sm, ss, ym, ys), "size": a.size, "n_tasks": n_tasks,
-                "state": a.state, "steps": step}, a.model)
+                "state": a.state, "bottleneck": a.bottleneck, "steps": step}, a.model)
 
 
 def serve(a):
     torch.set_num_threads(1)
     ck = torch.load(a.model, weights_only=False)
-    net = Net(ck["size"], ck["n_tasks"], ck["state"])
+    net = Net(ck["size"], ck["n_tasks"], ck["state"], ck.get("bottleneck", 0))
     net.load_state_dict(ck["net"])
     net.eval()
     sm, ss, ym, ys = ck["norm"]
@@ -133,6 +139,9 @@ def main():
     t.add_argument("--shift", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: the minutes decide)")
+    t.add_argument("--bottleneck", type=int, default=0,
+                   help="project the conv features onto this many values before the MLP (0: none)")
     s = sub.add_parser("serve")
     s.add_argument("model")
     a = p.parse_args()

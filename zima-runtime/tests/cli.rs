@@ -252,6 +252,20 @@ fn eval_prints_the_success_tables_with_the_random_baseline() {
 }
 
 #[test]
+fn eval_split_runs_one_split_and_refuses_an_unknown_one() {
+    let cfg = root("configs/tiny_models.toml");
+    let base = ["eval", "--config", cfg.as_str(), "--only", "reach/red", "--episodes", "1", "--workers", "1"];
+    let (ok, out, err) = zima(&[&base[..], &["--split", "seen"]].concat());
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim().lines().last().expect("line")).expect("json");
+    assert_eq!(v["seen"]["episodes"], 1, "{v}");
+    assert!(v.get("unseen").is_none() && v.get("video_only").is_none(), "{v}");
+    assert!(v["random"]["seen"]["task_macro_success"].as_f64().is_some() && v["random"].get("unseen").is_none());
+    let (ok, _, err) = zima(&[&base[..], &["--split", "held_out"]].concat());
+    assert!(!ok && err.contains("--split held_out") && err.contains("video_only"), "{err}");
+}
+
+#[test]
 fn distill_refuses_a_non_distill_stage_naming_it() {
     let dir = std::env::temp_dir().join(format!("zima-cli-distill-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");

@@ -192,6 +192,14 @@ enum Command {
         /// Only tasks whose name starts with this.
         #[arg(long)]
         only: Option<String>,
+        /// Only this split: seen, video_only or unseen (default: all three; the JSON line then
+        /// holds that split alone).
+        #[arg(long)]
+        split: Option<String>,
+        /// Committed prefix of each chunk (ticks: the inference delay the Fast head covers;
+        /// its commands are handed to the head as the chunk's clean start).
+        #[arg(long, default_value_t = 2)]
+        prefix: usize,
         /// Episode length in simulator steps (default: each task's own limit).
         #[arg(long)]
         max_steps: Option<usize>,
@@ -461,11 +469,32 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
                 );
             }
         }
-        Command::Eval { config, episodes, workers, seed, control_hz, only, max_steps, chunked_expert } => {
+        Command::Eval {
+            config,
+            episodes,
+            workers,
+            seed,
+            control_hz,
+            only,
+            split,
+            prefix,
+            max_steps,
+            chunked_expert,
+        } => {
             let summary = cli::eval::eval(
                 reg,
                 &config,
-                &cli::eval::EvalOptions { episodes, workers, seed, control_hz, only, max_steps, chunked_expert },
+                &cli::eval::EvalOptions {
+                    episodes,
+                    workers,
+                    seed,
+                    control_hz,
+                    only,
+                    split,
+                    prefix,
+                    max_steps,
+                    chunked_expert,
+                },
             )?;
             crate::say!("{}", serde_json::to_string(&summary)?);
         }

@@ -27,6 +27,10 @@ pub struct EvalOptions {
     pub control_hz: f64,
     /// Only tasks whose name starts with this (split prefixes included: `unseen/`, `video/`).
     pub only: Option<String>,
+    /// Only this split (`seen`, `video_only` or `unseen`); `None`: all three.
+    pub split: Option<String>,
+    /// Committed prefix of each chunk (ticks; the inference delay Fast covers).
+    pub prefix: usize,
     /// Episode length override (simulator steps).
     pub max_steps: Option<usize>,
     /// Also run the scripted expert through the executor as a chunked policy at the policy's
@@ -47,8 +51,14 @@ pub fn eval(registry: &Registry, config: &Path, opts: &EvalOptions) -> anyhow::R
         ("unseen", zima_sim_tabletop::tasks::unseen()),
     ]
     .map(|(n, ts)| (n, ts.into_iter().filter(keep).collect::<Vec<_>>()));
+    if let Some(want) = opts.split.as_deref() {
+        if !splits.iter().any(|(n, _)| *n == want) {
+            anyhow::bail!("--split {want}: expected one of seen, video_only, unseen");
+        }
+    }
+    let splits: Vec<_> = splits.into_iter().filter(|(n, _)| opts.split.as_deref().is_none_or(|w| w == *n)).collect();
     let settings = EpisodeSettings {
-        executor: policy.settings().executor(opts.control_hz, 4.0, 2),
+        executor: policy.settings().executor(opts.control_hz, 4.0, opts.prefix),
         max_steps: opts.max_steps,
         workers: opts.workers.max(1),
         ..Default::default()
