@@ -177,37 +177,9 @@ enum Command {
         /// The policy's pipeline config (TOML) with every model role and a `[policy]` section.
         #[arg(long)]
         config: PathBuf,
-        /// Episodes per task.
-        #[arg(long, default_value_t = 10)]
-        episodes: usize,
-        /// Episodes run at once (each with its own simulator and runtime threads).
-        #[arg(long, default_value_t = 4)]
-        workers: usize,
-        /// First scene seed.
-        #[arg(long, default_value_t = 1000)]
-        seed: u64,
-        /// Control rate (Hz; the simulator has no clock, so faster than 15 Hz is fine).
-        #[arg(long, default_value_t = 60.0)]
-        control_hz: f64,
-        /// Only tasks whose name starts with this.
-        #[arg(long)]
-        only: Option<String>,
-        /// Only this split: seen, video_only or unseen (default: all three; the JSON line then
-        /// holds that split alone).
-        #[arg(long)]
-        split: Option<String>,
-        /// Committed prefix of each chunk (ticks: the inference delay the Fast head covers;
-        /// its commands are handed to the head as the chunk's clean start).
-        #[arg(long, default_value_t = 2)]
-        prefix: usize,
-        /// Episode length in simulator steps (default: each task's own limit).
-        #[arg(long)]
-        max_steps: Option<usize>,
-        /// Also run the scripted expert through the executor as a chunked policy (each chunk
-        /// kept at the policy's model steps and interpolated as its chunks are): the upper
-        /// bound of the policy's execution path, reported as `expert_chunked`
-        #[arg(long)]
-        chunked_expert: bool,
+        /// The flags.
+        #[command(flatten)]
+        opts: cli::eval::EvalOptions,
     },
     /// The main job on the built-in default: runs every stage of the pipeline this build has
     /// (data, statistics, …), says which stages are not built yet, ends with one JSON line.
@@ -469,33 +441,8 @@ fn run(cli: Cli, reg: &Registry) -> anyhow::Result<()> {
                 );
             }
         }
-        Command::Eval {
-            config,
-            episodes,
-            workers,
-            seed,
-            control_hz,
-            only,
-            split,
-            prefix,
-            max_steps,
-            chunked_expert,
-        } => {
-            let summary = cli::eval::eval(
-                reg,
-                &config,
-                &cli::eval::EvalOptions {
-                    episodes,
-                    workers,
-                    seed,
-                    control_hz,
-                    only,
-                    split,
-                    prefix,
-                    max_steps,
-                    chunked_expert,
-                },
-            )?;
+        Command::Eval { config, opts } => {
+            let summary = cli::eval::eval(reg, &config, &opts)?;
             crate::say!("{}", serde_json::to_string(&summary)?);
         }
         Command::Demo(args) => demo(reg, args)?,

@@ -14,27 +14,39 @@ use crate::closed_loop::{
 use crate::executor::{FastBranch, SlowBranch};
 use crate::policy::PipelinePolicy;
 
-/// Options of `zima eval`.
-#[derive(Debug, Clone)]
+/// Options of `zima eval` (its command-line flags).
+#[derive(Debug, Clone, clap::Args)]
 pub struct EvalOptions {
     /// Episodes per task (scene seeds `seed..seed + episodes`).
+    #[arg(long, default_value_t = 10)]
     pub episodes: usize,
-    /// Episodes run at once.
+    /// Episodes run at once (each with its own simulator and runtime threads).
+    #[arg(long, default_value_t = 4)]
     pub workers: usize,
     /// First scene seed.
+    #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// Control rate (Hz).
+    /// Control rate (Hz; the simulator has no clock, so faster than 15 Hz is fine).
+    #[arg(long, default_value_t = 60.0)]
     pub control_hz: f64,
     /// Only tasks whose name starts with this (split prefixes included: `unseen/`, `video/`).
+    #[arg(long)]
     pub only: Option<String>,
-    /// Only this split (`seen`, `video_only` or `unseen`); `None`: all three.
+    /// Only this split: seen, video_only or unseen (default: all three; the JSON line then
+    /// holds that split alone).
+    #[arg(long)]
     pub split: Option<String>,
-    /// Committed prefix of each chunk (ticks; the inference delay Fast covers).
+    /// Committed prefix of each chunk (ticks: the inference delay the Fast head covers; its
+    /// commands are handed to the head as the chunk's clean start).
+    #[arg(long, default_value_t = 2)]
     pub prefix: usize,
-    /// Episode length override (simulator steps).
+    /// Episode length in simulator steps (default: each task's own limit).
+    #[arg(long)]
     pub max_steps: Option<usize>,
-    /// Also run the scripted expert through the executor as a chunked policy at the policy's
-    /// model steps (`expert_chunked` in the result).
+    /// Also run the scripted expert through the executor as a chunked policy (each chunk kept
+    /// at the policy's model steps and interpolated as its chunks are): the upper bound of the
+    /// policy's execution path, reported as `expert_chunked`.
+    #[arg(long)]
     pub chunked_expert: bool,
 }
 
