@@ -2,7 +2,7 @@
 tabletop's rendered views (see pixel_bc.rs for the record format and the evaluation).
 
     python pixel_bc.py train <records> <model.pt> [--minutes 5] [--steps 0] [--size 32] [--state] [--shift 0]
-                             [--bottleneck 0]
+                             [--bottleneck 0] [--flow]
     python pixel_bc.py serve <model.pt>          # started by `pixel_bc eval`
 
 Model: the three views stacked as channels → 4 convolutions (32 5×5/2, 64 3×3/2, 64 3×3/2,
@@ -11,6 +11,8 @@ joints) → MLP 256-256 → the 16 × 8 chunk, normalised per dimension; MSE, Ad
 --shift k: random translations of up to k pixels (replicate padding) while training.
 --bottleneck n: a linear map of the flattened conv features onto n values before the MLP (zima's
 conv stem projects its map onto the head's width, 32 for `mini-px`).
+--flow: flow matching as zima's head trains (the noised chunk and σ join the MLP's input, σ drawn on
+zima's grid shifted by 5, target ε − y), served by 8 Euler steps from noise.
 """
 
 import argparse
@@ -36,8 +38,9 @@ def to_input(img, size):
 
 
 class Net(nn.Module):
-    def __init__(self, size, n_tasks, state, bottleneck=0):
+    def __init__(self, size, n_tasks, state, bottleneck=0, flow=False):
         super().__init__()
+        self.flow = flow
         self.conv = nn.Sequential(nn.Conv2d(9, 32, 5, 2, 2), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 128, 3, 2, 1), nn.ReLU())
         with torch.no_grad():
@@ -46,15 +49,34 @@ class Net(nn.Module):
         nf = bottleneck if bottleneck > 0 else nf
         self.task = nn.Embedding(n_tasks, 32)
         self.state = state
-        self.mlp = nn.Sequential(nn.Linear(nf + 32 + (8 if state else 0), 256), nn.ReLU(), nn.Linear(256, 256),
+        extra = (8 if state else 0) + (AHEAD * WIDTH + 1 if flow else 0)
+        self.mlp = nn.Sequential(nn.Linear(nf + 32 + extra, 256), nn.ReLU(), nn.Linear(256, 256),
                                  nn.ReLU(), nn.Linear(256, AHEAD * WIDTH))
 
-    def forward(self, x, st, t):
+    def forward(self, x, st, t, noisy=None, sigma=None):
+        """The chunk (regression) or, with ``flow``, the velocity ``ε − y`` at the noised chunk."""
         f = self.conv(x).flatten(1)
         f = [f if self.squeeze is None else self.squeeze(f), self.task(t)]
         if self.state:
             f.append(st)
+        if self.flow:
+            f += [noisy, sigma[:, None]]
         return self.mlp(torch.cat(f, 1))
+
+    def act(self, x, st, t, steps=8, shift=5.0):
+        """The normalised chunk: the regression output, or Euler steps from noise along the flow
+        (σ on zima's shifted grid, ``σ(u) = s·u / (1 + (s − 1)·u)``)."""
+        if not self.flow:
+            return self(x, st, t)
+        y = torch.randn(x.shape[0], AHEAD * WIDTH)
+        for i in range(steps):
+            s0, s1 = (shifted(1.0 - k / steps, shift) for k in (i, i + 1))
+            y = y + (s1 - s0) * self(x, st, t, y, torch.full((x.shape[0],), s0))
+        return y
+
+
+def shifted(u, shift):
+    return shift * u / (1.0 + (shift - 1.0) * u)
 
 
 def shift(x, k):
@@ -86,13 +108,20 @@ def train(a):
     t = torch.from_numpy(rec["task"].astype(np.int64))
     sm, ss = st.mean(0), st.std(0).clamp_min(1e-3)
     ym, ys = y.mean(0), y.std(0).clamp_min(1e-3)
-    net = Net(a.size, n_tasks, a.state, a.bottleneck)
+    net = Net(a.size, n_tasks, a.state, a.bottleneck, a.flow)
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
     t0, step = time.time(), 0
     while time.time() - t0 < a.minutes * 60 and (a.steps <= 0 or step < a.steps):
         i = torch.randint(0, n, (a.batch,))
         xb = shift(x_all[i], a.shift)
-        loss = F.mse_loss(net(xb, (st[i] - sm) / ss, t[i]), (y[i] - ym) / ys)
+        yb, sb = (y[i] - ym) / ys, (st[i] - sm) / ss
+        if a.flow:
+            # flow matching as zima's head trains: σ on the shifted grid, target ε − y
+            sg = shifted(torch.rand(a.batch), 5.0)
+            e = torch.randn_like(yb)
+            loss = F.mse_loss(net(xb, sb, t[i], (1 - sg[:, None]) * yb + sg[:, None] * e, sg), e - yb)
+        else:
+            loss = F.mse_loss(net(xb, sb, t[i]), yb)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -102,13 +131,14 @@ def train(a):
     print(f"trained {step} steps at batch {a.batch} on {n} records in {time.time() - t0:.0f} s, loss {loss.item():.4f}",
           file=sys.stderr)
     torch.save({"net": net.state_dict(), "norm": (sm, ss, ym, ys), "size": a.size, "n_tasks": n_tasks,
-                "state": a.state, "bottleneck": a.bottleneck, "steps": step}, a.model)
+                "state": a.state, "bottleneck": a.bottleneck, "flow": a.flow, "steps": step}, a.model)
 
 
 def serve(a):
     torch.set_num_threads(1)
     ck = torch.load(a.model, weights_only=False)
-    net = Net(ck["size"], ck["n_tasks"], ck["state"], ck.get("bottleneck", 0))
+    torch.manual_seed(0)
+    net = Net(ck["size"], ck["n_tasks"], ck["state"], ck.get("bottleneck", 0), ck.get("flow", False))
     net.load_state_dict(ck["net"])
     net.eval()
     sm, ss, ym, ys = ck["norm"]
@@ -121,7 +151,7 @@ def serve(a):
         with torch.no_grad():
             x = to_input(r["img"], ck["size"])
             st = (torch.from_numpy(r["state"].copy()) - sm) / ss
-            yb = net(x, st, torch.from_numpy(r["task"].astype(np.int64)))[0] * ys + ym
+            yb = net.act(x, st, torch.from_numpy(r["task"].astype(np.int64)))[0] * ys + ym
         out.write(yb.numpy().astype("<f4").tobytes())
         out.flush()
 
@@ -140,6 +170,8 @@ def main():
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: the minutes decide)")
+    t.add_argument("--flow", action="store_true",
+                   help="flow matching (zima's objective) instead of regression; served with 8 Euler steps")
     t.add_argument("--bottleneck", type=int, default=0,
                    help="project the conv features onto this many values before the MLP (0: none)")
     s = sub.add_parser("serve")
